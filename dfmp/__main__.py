@@ -1,0 +1,5 @@
+"""``python -m dfmp`` is the ``dfmp`` command."""
+
+from dfmp.cli import main
+
+main()

@@ -1,0 +1,3 @@
+def doctor() -> None:
+    """(being written)"""
+

@@ -1,0 +1,3 @@
+def nodes() -> None:
+    """(being written)"""
+
