@@ -1,0 +1,12 @@
+"""`dfmp` commands owned by the `sim` package (registered via the `dfmp.commands` entry point).
+
+Keep imports of heavy libraries (torch, mujoco, pinocchio) inside the command functions.
+"""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add this package's commands to the root `dfmp` app."""
