@@ -10,3 +10,6 @@ import typer
 
 def register(app: typer.Typer) -> None:
     """Add this package's commands to the root `dfmp` app."""
+    from train.tokenizers_cli import register_tokenizers
+
+    register_tokenizers(app)
