@@ -1,3 +1,37 @@
-def nodes() -> None:
-    """(being written)"""
+"""``dfmp nodes``: the nodes alive on the bus, from their Zenoh liveliness tokens."""
 
+from __future__ import annotations
+
+import json
+
+import typer
+
+
+def nodes(
+    timeout: float = typer.Option(1.0, "--timeout", min=0.05, help="How long to wait for replies [s]."),
+    as_json: bool = typer.Option(False, "--json", help="Print a JSON list instead of a table."),
+    connect: str = typer.Option("", "--connect", help="Zenoh endpoint(s) to connect to, comma-separated."),
+) -> None:
+    """List live dfmp nodes (robot id, kind, name).
+
+    Example: [bold]dfmp nodes[/bold]
+    """
+    from rich.console import Console
+    from rich.table import Table
+
+    from dfmp.bus import BusConfig, Node
+
+    cfg = BusConfig.from_env(connect=tuple(c for c in connect.split(",") if c) or None)
+    with Node("nodes-cli", kind="tool", robot_id="cli", config=cfg, liveliness=False) as node:
+        found = node.alive_nodes(timeout_s=timeout)
+    if as_json:
+        typer.echo(json.dumps([{"robot_id": r, "kind": k, "name": n} for r, k, n in found]))
+        return
+    console = Console()
+    if not found:
+        console.print("[yellow]no dfmp nodes found[/yellow] (is anything running? `dfmp deploy --sim` starts some)")
+        return
+    table = Table("robot id", "kind", "name", box=None, header_style="bold")
+    for row in found:
+        table.add_row(*row)
+    console.print(table)

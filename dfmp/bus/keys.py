@@ -1,0 +1,94 @@
+"""Key expressions, in one place. Every robot has its own namespace ``dfmp/<robot_id>/...``.
+
+| key                                   | message            | publisher           |
+|---------------------------------------|--------------------|---------------------|
+| ``dfmp/<rid>/state``                  | JointState         | robot node          |
+| ``dfmp/<rid>/ee_pose``                | EndEffectorPose    | robot node          |
+| ``dfmp/<rid>/command``                | JointCommand       | teleop / controller |
+| ``dfmp/<rid>/leader``                 | JointState         | leader node         |
+| ``dfmp/<rid>/camera/<name>``          | CameraFrame        | camera node         |
+| ``dfmp/<rid>/policy/chunk``           | ActionChunk        | policy node         |
+| ``dfmp/<rid>/episode/events``         | EpisodeEvent       | recorder            |
+| ``dfmp/<rid>/episode/<verb>``         | queryable          | recorder            |
+| ``dfmp/<rid>/estop``                  | queryable          | robot node          |
+| ``dfmp/<rid>/node/<kind>/<name>``     | liveliness token   | every node          |
+"""
+
+from __future__ import annotations
+
+import re
+
+from dfmp.errors import ConfigError
+
+ROOT = "dfmp"
+_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
+EPISODE_VERBS = ("start", "keep", "discard", "stop")
+
+
+def check_id(value: str, what: str = "robot id") -> str:
+    """Validate one key chunk (robot id, node name, camera name): letters, digits, ``_`` and ``-``."""
+    if not isinstance(value, str) or not _ID.match(value):
+        raise ConfigError(f"invalid {what} {value!r}: use letters, digits, '_' or '-' (no '/', '*', '$', '@')")
+    return value
+
+
+def ns(robot_id: str) -> str:
+    return f"{ROOT}/{check_id(robot_id)}"
+
+
+def state(robot_id: str) -> str:
+    return f"{ns(robot_id)}/state"
+
+
+def ee_pose(robot_id: str) -> str:
+    return f"{ns(robot_id)}/ee_pose"
+
+
+def command(robot_id: str) -> str:
+    return f"{ns(robot_id)}/command"
+
+
+def leader(robot_id: str) -> str:
+    return f"{ns(robot_id)}/leader"
+
+
+def camera(robot_id: str, name: str) -> str:
+    return f"{ns(robot_id)}/camera/{check_id(name, 'camera name')}"
+
+
+def cameras(robot_id: str) -> str:
+    """Wildcard over every camera of a robot."""
+    return f"{ns(robot_id)}/camera/*"
+
+
+def chunk(robot_id: str) -> str:
+    return f"{ns(robot_id)}/policy/chunk"
+
+
+def episode_events(robot_id: str) -> str:
+    return f"{ns(robot_id)}/episode/events"
+
+
+def episode(robot_id: str, verb: str) -> str:
+    if verb not in EPISODE_VERBS:
+        raise ConfigError(f"unknown episode verb {verb!r}; allowed: {EPISODE_VERBS}")
+    return f"{ns(robot_id)}/episode/{verb}"
+
+
+def estop(robot_id: str) -> str:
+    return f"{ns(robot_id)}/estop"
+
+
+def node(robot_id: str, kind: str, name: str) -> str:
+    return f"{ns(robot_id)}/node/{check_id(kind, 'node kind')}/{check_id(name, 'node name')}"
+
+
+ALL_NODES = f"{ROOT}/*/node/**"
+
+
+def parse_node(key: str) -> tuple[str, str, str] | None:
+    """``dfmp/<rid>/node/<kind>/<name>`` → (robot_id, kind, name), or None if not a node key."""
+    parts = str(key).split("/")
+    if len(parts) == 5 and parts[0] == ROOT and parts[2] == "node":
+        return parts[1], parts[3], parts[4]
+    return None

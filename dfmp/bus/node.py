@@ -1,0 +1,257 @@
+"""The node base: one Zenoh session, a liveliness token, typed publish/subscribe, RPC, counters,
+and a shutdown that always undeclares and closes (a process that exits with a callback
+subscriber still declared hangs — DESIGN.md).
+
+    with Node("sim", kind="robot", robot_id="ur5") as node:
+        pub = node.publisher(keys.state("ur5"))
+        node.subscribe(keys.command("ur5"), JointCommand, on_command)
+        while not node.stopping:
+            pub.put(JointState(...))
+
+Callbacks run on Zenoh's threads: keep them short (copy the message into a slot, return).
+A malformed payload never reaches a callback: it is dropped and counted in ``node.counters``.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from dfmp.bus import keys
+from dfmp.bus.config import BusConfig
+from dfmp.messages import MessageError, decode, encode
+
+log = logging.getLogger("dfmp.bus")
+M = TypeVar("M")
+
+
+@dataclass
+class Counters:
+    """What a node has done. Plain ints: increments from Zenoh threads are GIL-atomic enough for stats."""
+
+    sent: int = 0
+    received: int = 0
+    malformed: int = 0
+    callback_errors: int = 0
+    queries: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+class Publisher:
+    """A typed publisher: ``put(msg)`` encodes and sends, counting in the node's counters."""
+
+    def __init__(self, node: Node, key: str, zpub: Any) -> None:
+        self.key = key
+        self._node = node
+        self._pub = zpub
+
+    def put(self, msg: Any) -> None:
+        self._pub.put(encode(msg))
+        self._node.counters.sent += 1
+
+    def put_bytes(self, payload: bytes) -> None:
+        """Send raw bytes (tests use it for malformed payloads; normal code calls ``put``)."""
+        self._pub.put(bytes(payload))
+        self._node.counters.sent += 1
+
+
+class Node:
+    """A bus participant.
+
+    Args:
+        name: node name, unique per (robot_id, kind).
+        kind: what it is: ``robot``, ``leader``, ``camera``, ``recorder``, ``policy``, ``controller``, ``tool``.
+        robot_id: the robot namespace it belongs to.
+        config: bus configuration; :meth:`BusConfig.from_env` when None.
+        handle_signals: on SIGINT/SIGTERM set :attr:`stopping` (main thread only).
+        liveliness: declare ``dfmp/<rid>/node/<kind>/<name>`` so ``dfmp nodes`` lists it.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        kind: str,
+        robot_id: str,
+        config: BusConfig | None = None,
+        handle_signals: bool = True,
+        liveliness: bool = True,
+    ) -> None:
+        self.name = keys.check_id(name, "node name")
+        self.kind = keys.check_id(kind, "node kind")
+        self.robot_id = keys.check_id(robot_id)
+        self.config = config if config is not None else BusConfig.from_env()
+        self.counters = Counters()
+        self._stop = threading.Event()
+        self._handle_signals = handle_signals
+        self._liveliness = liveliness
+        self._declared: list[Any] = []
+        self._session: Any = None
+        self._old_handlers: dict[int, Any] = {}
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> Node:
+        import zenoh
+
+        self._session = zenoh.open(self.config.to_zenoh())
+        try:
+            if self._liveliness:
+                key = keys.node(self.robot_id, self.kind, self.name)
+                self._declared.append(self._session.liveliness().declare_token(key))
+            if self._handle_signals and threading.current_thread() is threading.main_thread():
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    self._old_handlers[sig] = signal.signal(sig, self._on_signal)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        log.info("%s/%s: signal %d, stopping", self.kind, self.name, signum)
+        self._stop.set()
+
+    def close(self) -> None:
+        """Undeclare everything (newest first) and close the session. Safe to call twice."""
+        self._stop.set()
+        while self._declared:
+            ent = self._declared.pop()
+            try:
+                ent.undeclare()
+            except Exception as e:  # already gone
+                log.debug("undeclare failed: %s", e)
+        if self._session is not None:
+            try:
+                self._session.close()
+            finally:
+                self._session = None
+        for sig, old in self._old_handlers.items():
+            try:
+                signal.signal(sig, old)
+            except (ValueError, TypeError):
+                pass
+        self._old_handlers.clear()
+
+    def __enter__(self) -> Node:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def session(self) -> Any:
+        if self._session is None:
+            raise RuntimeError("node is not open (use `with Node(...) as node:`)")
+        return self._session
+
+    @property
+    def stopping(self) -> bool:
+        """True once SIGINT/SIGTERM arrived or :meth:`stop` was called."""
+        return self._stop.is_set()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Block until stopping (True) or the timeout passes (False)."""
+        return self._stop.wait(timeout_s)
+
+    # ------------------------------------------------------------------ pub/sub
+    def publisher(self, key: str, express: bool = True, reliable: bool = False) -> Publisher:
+        """Declare a publisher. ``express`` sends at once (no batching): lowest latency for small messages.
+
+        Congestion control is DROP (Zenoh's default): a slow subscriber never blocks a control loop.
+        """
+        import zenoh
+
+        zpub = self.session.declare_publisher(
+            key,
+            express=express,
+            reliability=zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT,
+        )
+        self._declared.append(zpub)
+        return Publisher(self, key, zpub)
+
+    def subscribe(self, key: str, msg_type: type[M] | None, callback: Callable[[M], None]) -> None:
+        """Subscribe to ``key``; ``callback(msg)`` gets decoded messages of ``msg_type`` (any type if None).
+
+        Malformed or wrong-type payloads are dropped and counted; an exception in the callback is
+        logged and counted, never propagated into Zenoh.
+        """
+
+        def _cb(sample: Any) -> None:
+            payload = sample.payload.to_bytes()
+            try:
+                msg = decode(payload, expect=msg_type)
+            except MessageError as e:
+                self.counters.malformed += 1
+                log.debug("dropped malformed payload on %s: %s", sample.key_expr, e)
+                return
+            self.counters.received += 1
+            try:
+                callback(msg)
+            except Exception:
+                self.counters.callback_errors += 1
+                log.exception("callback on %s failed", key)
+
+        self._declared.append(self.session.declare_subscriber(key, _cb))
+
+    def subscribe_raw(self, key: str, callback: Callable[[str, bytes], None]) -> None:
+        """Subscribe to raw payloads: ``callback(key, payload)`` (the recorder stores them verbatim)."""
+
+        def _cb(sample: Any) -> None:
+            self.counters.received += 1
+            try:
+                callback(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:
+                self.counters.callback_errors += 1
+                log.exception("raw callback on %s failed", key)
+
+        self._declared.append(self.session.declare_subscriber(key, _cb))
+
+    # ------------------------------------------------------------------ RPC
+    def queryable(self, key: str, handler: Callable[[bytes], bytes]) -> None:
+        """Serve ``key``: ``handler(request_payload) -> reply_payload``. A handler exception becomes an error reply."""
+
+        def _cb(query: Any) -> None:
+            self.counters.queries += 1
+            req = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                rep = handler(req)
+            except Exception as e:
+                self.counters.callback_errors += 1
+                log.exception("queryable %s failed", key)
+                query.reply_err(str(e).encode())
+                return
+            query.reply(key, bytes(rep))
+
+        self._declared.append(self.session.declare_queryable(key, _cb))
+
+    def get(self, key: str, payload: bytes = b"", timeout_s: float = 2.0) -> list[bytes]:
+        """Query ``key`` and return the OK replies' payloads (errors raise :class:`RpcError`)."""
+        out: list[bytes] = []
+        for reply in self.session.get(key, payload=payload or None, timeout=timeout_s):
+            if reply.ok is not None:
+                out.append(reply.ok.payload.to_bytes())
+            else:
+                raise RpcError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+        return out
+
+    def alive_nodes(self, timeout_s: float = 1.0) -> list[tuple[str, str, str]]:
+        """(robot_id, kind, name) of every node whose liveliness token is visible."""
+        found = []
+        for reply in self.session.liveliness().get(keys.ALL_NODES, timeout=timeout_s):
+            if reply.ok is not None and (parsed := keys.parse_node(str(reply.ok.key_expr))):
+                found.append(parsed)
+        return sorted(set(found))
+
+    def __repr__(self) -> str:
+        return f"Node({self.kind}/{self.name} @ {self.robot_id}, {self.counters.as_dict()})"
+
+
+class RpcError(RuntimeError):
+    """A queryable answered with an error."""

@@ -1,0 +1,84 @@
+"""Small real nodes used by ``dfmp doctor``, the bus tests and ``bench/bus.py``.
+
+They run in spawned processes, so they live in an importable module (not in a test file).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from dfmp.bus.config import BusConfig
+from dfmp.bus.node import Node
+from dfmp.messages import CameraFrame, JointState, decode, encode
+
+JOINTS = ("j1", "j2", "j3", "j4", "j5", "j6")
+
+
+def demo_joint_state(i: int = 0) -> JointState:
+    q = np.linspace(-1, 1, len(JOINTS)) + 0.001 * i
+    return JointState(time.time_ns(), JOINTS, q, np.zeros(len(JOINTS)), np.zeros(len(JOINTS)), np.array([0.0]))
+
+
+def demo_jpeg(width: int = 640, height: int = 480, seed: int = 0) -> bytes:
+    """A JPEG of a smooth synthetic scene (realistic size, unlike noise)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:height, 0:width]
+    img = np.stack([(xx * 255 // width), (yy * 255 // height), np.full_like(xx, 128)], -1).astype(np.uint8)
+    for _ in range(8):
+        c = (int(rng.integers(0, width)), int(rng.integers(0, height)))
+        cv2.circle(img, c, int(rng.integers(10, 80)), tuple(int(v) for v in rng.integers(0, 255, 3)), -1)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return buf.tobytes()
+
+
+def publisher_main(robot_id: str, hz: float, frames: bool, malformed_every: int, ready: Any = None,
+                   config: BusConfig | None = None) -> None:
+    """Publish joint states (and 640x480 JPEG frames) at ``hz`` until SIGTERM; every
+    ``malformed_every``-th message is followed by a garbage payload (0 = never)."""
+    from dfmp.bus import keys
+
+    jpg = demo_jpeg() if frames else b""
+    with Node("selftest-pub", kind="tool", robot_id=robot_id, config=config) as node:
+        pub = node.publisher(keys.state(robot_id))
+        cam = node.publisher(keys.camera(robot_id, "front")) if frames else None
+        if ready is not None:
+            ready.set()
+        i = 0
+        period = 1.0 / hz
+        while not node.stopping:
+            pub.put(demo_joint_state(i))
+            if cam is not None:
+                cam.put(CameraFrame(time.time_ns(), "front", 640, 480, "jpeg", jpg, seq=i))
+            if malformed_every and i % malformed_every == 0:
+                pub.put_bytes(b"\x00garbage" + bytes([i % 256]))
+            i += 1
+            node.wait(period)
+
+
+def echo_main(robot_id: str, ready: Any = None, config: BusConfig | None = None) -> None:
+    """Echo server: re-publishes every payload of ``dfmp/<rid>/ping/**`` on ``dfmp/<rid>/pong/<same>``."""
+    with Node("selftest-echo", kind="tool", robot_id=robot_id, config=config) as node:
+        pubs: dict[str, Any] = {}
+
+        def on(key: str, payload: bytes) -> None:
+            sub = key.split("/ping/", 1)[1]
+            if sub not in pubs:
+                pubs[sub] = node.session.declare_publisher(f"dfmp/{robot_id}/pong/{sub}", express=True)
+            pubs[sub].put(payload)
+
+        node.subscribe_raw(f"dfmp/{robot_id}/ping/**", on)
+        if ready is not None:
+            ready.set()
+        node.wait()
+        for p in pubs.values():
+            p.undeclare()
+
+
+def roundtrip_check(payload_msg: Any) -> bool:
+    """Encode/decode sanity used by the doctor."""
+    return type(decode(encode(payload_msg))) is type(payload_msg)

@@ -1,0 +1,72 @@
+"""The `dfmp` command as a user runs it (real subprocesses)."""
+
+import json
+import subprocess
+import sys
+import time
+
+from dfmp import __version__
+from dfmp.bus import spawn_process, stop_process
+from dfmp.bus.selftest import publisher_main
+
+DFMP = [sys.executable, "-m", "dfmp"]
+
+
+def run(*args, timeout=120):
+    return subprocess.run([*DFMP, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_version():
+    p = run("--version")
+    assert p.returncode == 0 and p.stdout.strip() == f"dfmp {__version__}"
+
+
+def test_help_lists_every_group_and_imports_no_torch():
+    code = (
+        "import sys; from dfmp.cli import build_app; import typer.main as tm; "
+        "tm.get_command(build_app()); "
+        "bad=[m for m in ('torch','mujoco','pinocchio','zenoh','cv2') if m in sys.modules]; print(bad)"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "[]", f"`dfmp --help` imports {p.stdout.strip()}"
+    h = run("--help")
+    assert h.returncode == 0
+    for cmd in ("doctor", "nodes", "echo"):
+        assert cmd in h.stdout
+
+
+def test_unknown_command_is_a_clear_error():
+    p = run("fly")
+    assert p.returncode != 0 and "No such command" in (p.stderr + p.stdout)
+
+
+def test_echo_and_nodes_against_a_live_publisher():
+    from dfmp.bus import process as bproc
+
+    ready = bproc.event()
+    pub = spawn_process(publisher_main, "clitest", 50.0, False, 2, ready)
+    try:
+        assert ready.wait(30)
+        p = run("echo", "dfmp/clitest/state", "-n", "3", "--duration", "20")
+        assert p.returncode == 0, p.stderr
+        lines = [ln for ln in p.stdout.splitlines() if "JointState" in ln]
+        assert len(lines) >= 3 and lines[0].count(",") >= 5 and "grip=[0.0]" in lines[0]
+        assert "malformed" in p.stderr  # the garbage in between was counted, not printed
+        h = run("echo", "dfmp/clitest/state", "--hz", "--duration", "2.5")
+        assert h.returncode == 0 and " Hz" in h.stdout
+        rate = float(h.stdout.splitlines()[-1].split(":")[1].split("Hz")[0])
+        assert 20 < rate < 80, h.stdout
+        n = run("nodes", "--json")
+        assert {"robot_id": "clitest", "kind": "tool", "name": "selftest-pub"} in json.loads(n.stdout)
+    finally:
+        t0 = time.monotonic()
+        assert stop_process(pub) == 0
+        assert time.monotonic() - t0 < 1.0
+
+
+def test_doctor_is_green_here():
+    p = run("doctor", timeout=180)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "all required checks passed" in p.stdout
+    assert "Zenoh loopback self-test" in p.stdout and "EGL offscreen render" in p.stdout
