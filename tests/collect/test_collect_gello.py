@@ -1,0 +1,113 @@
+"""Gello leader through the real dynamixel-sdk against the protocol 2.0 emulator on a pty."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+dynamixel_sdk = pytest.importorskip("dynamixel_sdk")
+
+from collect.errors import LeaderError  # noqa: E402
+from collect.leaders import GelloLeader, make_leader  # noqa: E402
+from collect.leaders.dxl_emulator import DynamixelEmulator, build_packet, crc16, stuff, unstuff  # noqa: E402
+from collect.leaders.gello import calibrate_gello  # noqa: E402
+from collect.leaders.gello_config import GelloConfig, GripperConfig, calibrate_offsets  # noqa: E402
+
+
+def _sdk_crc(data: bytes) -> int:
+    return dynamixel_sdk.PacketHandler(2.0).updateCRC(0, list(data), len(data))
+
+
+def test_crc_matches_the_sdk_table() -> None:
+    rng = np.random.default_rng(0)
+    for n in (1, 7, 64, 300):
+        data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        assert crc16(data) == _sdk_crc(data)
+    # a known packet from the ROBOTIS e-manual: ping id 1 -> CRC 0x4E19
+    assert crc16(bytes.fromhex("FFFFFD0001030001")) == 0x4E19
+
+
+def test_stuffing_round_trip_and_length() -> None:
+    body = bytes([0x55, 0x00, 0xFF, 0xFF, 0xFD, 0x01, 0xFF, 0xFF, 0xFD, 0xFD])
+    s = stuff(body)
+    assert s == bytes([0x55, 0x00, 0xFF, 0xFF, 0xFD, 0xFD, 0x01, 0xFF, 0xFF, 0xFD, 0xFD, 0xFD])
+    assert unstuff(s) == body
+    pkt = build_packet(1, 0x55, bytes([0xFF, 0xFF, 0xFD, 0x00]), error=0)
+    assert pkt[5] | pkt[6] << 8 == len(pkt) - 7  # length counts the stuffed body + CRC
+
+
+def _config(n: int = 7, gripper: bool = True) -> GelloConfig:
+    return GelloConfig(
+        robot="test",
+        ids=tuple(range(1, n + 1)),
+        signs=(1, -1, 1, 1, -1, 1, 1)[:n],
+        offsets_rad=(0.0, math.pi / 2, math.pi, 0.0, -math.pi / 2, 0.0, 2 * math.pi)[:n],
+        calibration_pose_rad=(0.0,) * n,
+        gripper=GripperConfig(n + 1, 1000, 1500) if gripper else None,
+        baud=1_000_000,
+    )
+
+
+def test_reads_emulated_servos_with_offsets_signs_and_gripper() -> None:
+    cfg = _config()
+    rng = np.random.default_rng(1)
+    ticks = rng.integers(-3000, 6000, cfg.n_joints)
+    positions = {i: int(t) for i, t in zip(cfg.ids, ticks, strict=True)}
+    positions[cfg.gripper.id] = 1250
+    with DynamixelEmulator(positions, baud=cfg.baud) as emu, GelloLeader(cfg, emu.port) as leader:
+        r = leader.read()
+        expected = (ticks * math.pi / 2048 - np.array(cfg.offsets_rad)) * np.array(cfg.signs)
+        np.testing.assert_allclose(r.q, expected, atol=1e-12)
+        np.testing.assert_allclose(r.gripper, [0.5])
+        # torque was switched off on every servo (a WRITE went through the SDK)
+        assert all(emu.read_u8(i, 64) == 0 for i in cfg.all_ids)
+        # the reading follows the servos, including a stuffed byte pattern (0xFDFFFF.. ticks)
+        emu.set_position(1, 0x00FDFFFF)
+        emu.set_position(cfg.gripper.id, 9999)
+        r2 = leader.read()
+        assert r2.q[0] == pytest.approx(0x00FDFFFF * math.pi / 2048)
+        assert r2.gripper[0] == 1.0
+        assert r2.stamp_ns >= r.stamp_ns
+        assert emu.crc_errors == 0
+
+
+def test_missing_servo_is_named() -> None:
+    cfg = _config(3, gripper=False)
+    with DynamixelEmulator({1: 0, 3: 0}) as emu:
+        with pytest.raises(LeaderError, match=r"id\(s\) \[2\]"):
+            GelloLeader(cfg, emu.port).connect()
+
+
+def test_calibration_finds_quarter_turn_offsets() -> None:
+    cfg = _config(6, gripper=False)
+    pose = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
+    true_off = np.array([0, 1, -2, 4, 3, -1]) * (math.pi / 2)
+    signs = np.array(cfg.signs)
+    raw = pose * signs + true_off + np.array([0.05, -0.1, 0.02, 0.0, 0.3, -0.2])  # held roughly
+    ticks = np.round(raw * 2048 / math.pi).astype(int)
+    cfg = GelloConfig(**{**cfg.__dict__, "calibration_pose_rad": tuple(pose)})
+    with DynamixelEmulator(dict(zip(cfg.ids, map(int, ticks), strict=True))) as emu, GelloLeader(cfg, emu.port) as leader:
+        new_cfg, cal = calibrate_gello(leader, samples=2)
+    np.testing.assert_allclose(new_cfg.offsets_rad, true_off, atol=1e-9)
+    assert cal.residual_rad.max() < 0.31
+    # brute force over multiples of pi/2 (GELLO's search) agrees with the closed form
+    grid = np.arange(-16, 17) * math.pi / 2
+    for j in range(6):
+        best = grid[np.argmin([abs(signs[j] * (raw[j] - o) - pose[j]) for o in grid])]
+        assert best == pytest.approx(calibrate_offsets(raw, pose, signs).offsets_rad[j])
+
+
+def test_config_files_round_trip(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("DFMP_CONFIG_DIR", str(tmp_path))
+    for robot, n in (("ur5", 6), ("panda", 7)):
+        cfg = GelloConfig.load(robot)
+        assert cfg.n_joints == n and cfg.gripper is not None
+        saved = cfg.with_offsets(np.full(n, math.pi)).save()
+        assert saved.parent == tmp_path / "gello"
+        assert GelloConfig.load(robot).offsets_rad == (math.pi,) * n
+    with pytest.raises(LeaderError, match="signs must be"):
+        GelloConfig("x", (1,), (2,), (0,), (0,))
+    with pytest.raises(LeaderError, match="unknown leader"):
+        make_leader("spacemouse")
