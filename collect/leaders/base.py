@@ -54,6 +54,7 @@ class Leader(ABC):
 
     def connect(self) -> None:
         """Open the device; the default does nothing."""
+        return None
 
     @abstractmethod
     def read(self) -> LeaderReading:
@@ -61,6 +62,7 @@ class Leader(ABC):
 
     def close(self) -> None:
         """Release the device; the default does nothing."""
+        return None
 
     def __enter__(self) -> Leader:
         self.connect()
