@@ -1,0 +1,1 @@
+"""DFMP, the Discrete Flow Matching Policy: ``flow`` holds the CTMC math, ``policy`` the network."""
