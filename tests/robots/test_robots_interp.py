@@ -1,0 +1,125 @@
+"""The ruckig interpolator: limits on the sampled trajectory (finite differences), holds, clamping, inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from robots.interpolator import InterpolatorError, JointInterpolator, gripper_max_step, slew_gripper
+from robots.spec import get_robot_spec
+
+
+def _fd(qs: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    v = np.diff(qs, axis=0) / dt
+    a = np.diff(v, axis=0) / dt
+    j = np.diff(a, axis=0) / dt
+    return v, a, j
+
+
+@pytest.mark.parametrize("robot", ["ur5", "panda"])
+def test_random_30hz_stream_stays_within_v_a_j_and_position_limits(robot: str) -> None:
+    spec = get_robot_spec(robot)
+    interp = JointInterpolator(spec)
+    rng = np.random.default_rng(0)
+    interp.reset(spec.q_home)
+    per_target = int(round(spec.driver_hz / 30.0))
+    lo, hi = spec.q_min, spec.q_max
+    qs = [interp.state[0]]
+    target = spec.q_home.copy()
+    for _ in range(45):  # 1.5 s of a jumpy 30 Hz stream, some targets beyond the limits
+        target = np.clip(target + rng.normal(0, 0.3, spec.n_joints), lo - 0.5, hi + 0.5)
+        interp.set_target(target)
+        for _ in range(per_target):
+            qs.append(interp.update().q)
+    qs = np.array(qs)
+    v, a, j = _fd(qs, interp.dt_s)
+    assert np.all(qs >= lo) and np.all(qs <= hi)
+    assert np.all(np.abs(v) <= spec.v_max * (1 + 1e-6) + 1e-9), np.abs(v).max(0)
+    assert np.all(np.abs(a) <= spec.a_max * (1 + 1e-4) + 1e-6), np.abs(a).max(0)
+    assert np.all(np.abs(j) <= spec.j_max * (1 + 1e-3) + 1e-3), np.abs(j).max(0)
+    assert np.abs(v).max() > 0.2  # it did move
+
+
+def test_reaches_a_target_at_rest_and_reports_the_calculation() -> None:
+    spec = get_robot_spec("ur5")
+    interp = JointInterpolator(spec)
+    interp.reset(spec.q_home)
+    goal = spec.q_home + np.array([0.3, -0.2, 0.1, 0.0, 0.4, -0.5])
+    interp.set_target(goal)
+    first = interp.update()
+    assert first.new_calculation and first.duration_us > 0
+    assert not interp.update().new_calculation  # same input: no replanning
+    for _ in range(3000):
+        out = interp.update()
+        if out.finished:
+            break
+    assert out.finished
+    np.testing.assert_allclose(out.q, goal, atol=1e-9)
+    np.testing.assert_allclose(out.qd, 0.0, atol=1e-9)
+
+
+def test_target_beyond_limits_is_clamped_and_never_exceeded() -> None:
+    spec = get_robot_spec("panda")
+    interp = JointInterpolator(spec)
+    interp.reset(spec.q_home)
+    far = spec.q_max + 1.0
+    np.testing.assert_array_equal(interp.set_target(far), spec.q_max)
+    qs = np.array([interp.update().q for _ in range(3000)])
+    assert np.all(qs <= spec.q_max)
+    np.testing.assert_allclose(qs[-1], spec.q_max, atol=1e-9)
+
+
+def test_hold_decelerates_within_limits_and_stays() -> None:
+    spec = get_robot_spec("ur5")
+    interp = JointInterpolator(spec)
+    interp.reset(spec.q_home)
+    interp.set_target(spec.q_home + 2.0)
+    for _ in range(250):  # 0.5 s: at speed
+        interp.update()
+    v0 = np.abs(interp.state[1]).max()
+    assert v0 > 1.0
+    interp.hold()
+    qs = [interp.state[0]]
+    for _ in range(500):
+        out = interp.update()
+        qs.append(out.q)
+    assert out.holding and out.finished
+    np.testing.assert_allclose(out.qd, 0.0, atol=1e-9)
+    qs = np.array(qs)
+    v, a, _ = _fd(qs, interp.dt_s)
+    assert np.all(np.abs(a) <= spec.a_max * (1 + 1e-4) + 1e-6)
+    # stopping distance is bounded by v0 * (v0/a + a/j) (trapezoidal-acceleration stop)
+    a_m, j_m = spec.a_max[0], spec.j_max[0]
+    assert np.abs(qs[-1] - qs[0]).max() <= v0 * (v0 / a_m + a_m / j_m)
+    np.testing.assert_allclose(qs[-50:], qs[-1:].repeat(50, 0), atol=1e-12)  # stays
+
+
+def test_reset_starts_at_rest_holding_and_inputs_are_checked() -> None:
+    spec = get_robot_spec("ur5")
+    interp = JointInterpolator(spec)
+    with pytest.raises(InterpolatorError, match="before reset"):
+        interp.update()
+    interp.reset(spec.q_home)
+    out = interp.update()
+    assert out.holding
+    np.testing.assert_allclose(out.q, spec.q_home)
+    with pytest.raises(InterpolatorError, match="expected 6"):
+        interp.set_target(np.zeros(7))
+    with pytest.raises(InterpolatorError, match="not finite"):
+        interp.set_target(np.full(6, np.nan))
+    with pytest.raises(InterpolatorError, match="dt_s"):
+        JointInterpolator(spec, dt_s=0.0)
+    with pytest.raises(InterpolatorError, match="limit_scale"):
+        JointInterpolator(spec, limit_scale=1.5)
+
+
+def test_gripper_slews_at_the_jaw_speed() -> None:
+    spec = get_robot_spec("panda")
+    step = gripper_max_step(spec, 0.002)
+    # Franka Hand: 0.1 m/s over an 0.08 m stroke -> 1.25 strokes/s -> 0.0025 per 2 ms
+    np.testing.assert_allclose(step, [0.1 / 0.08 * 0.002])
+    g = np.zeros(1)
+    for _ in range(100):
+        g = slew_gripper(g, np.array([1.0]), step)
+    np.testing.assert_allclose(g, [min(1.0, 100 * step[0])])
+    assert slew_gripper(np.array([0.999]), np.array([2.0]), step)[0] == 1.0  # clipped into [0, 1]
