@@ -22,16 +22,17 @@ class Clock(Protocol):
         """Current time [ns]."""
         ...
 
-    def sleep_until_ns(self, t_ns: int) -> None:
-        """Block (wall) or jump (sim) until ``now_ns() >= t_ns``."""
+    def sleep_until_ns(self, t_ns: int, spin_ns: int | None = None) -> None:
+        """Block (wall) or jump (sim) until ``now_ns() >= t_ns``; a wall clock busy-waits the last ``spin_ns``."""
         ...
 
 
 class WallClock:
     """Real time: ``now_ns`` is ``time.time_ns()``.
 
-    ``sleep_until_ns`` sleeps until ~0.4 ms before the deadline and spins the rest, which keeps
-    wake-up jitter well under 0.1 ms on a loaded Linux box at the cost of a short busy wait.
+    ``sleep_until_ns`` sleeps until ``spin_ns`` before the deadline and busy-waits the rest: the
+    kernel's sleep overshoots by 0.1–2 ms on a loaded machine, the spin does not. The rate loop
+    picks ``spin_ns`` per rate (1.5 ms at 30 Hz, 0.25 ms at 500 Hz) so the busy share stays ≤ 12.5 %.
     """
 
     spin_ns: int = 400_000
@@ -39,13 +40,14 @@ class WallClock:
     def now_ns(self) -> int:
         return time.time_ns()
 
-    def sleep_until_ns(self, t_ns: int) -> None:
+    def sleep_until_ns(self, t_ns: int, spin_ns: int | None = None) -> None:
+        spin = self.spin_ns if spin_ns is None else spin_ns
         while True:
             remaining = t_ns - time.time_ns()
             if remaining <= 0:
                 return
-            if remaining > self.spin_ns:
-                time.sleep((remaining - self.spin_ns) / NS_PER_S)
+            if remaining > spin:
+                time.sleep((remaining - spin) / NS_PER_S)
 
     def __repr__(self) -> str:
         return "WallClock()"
@@ -62,7 +64,7 @@ class SimClock:
     def now_ns(self) -> int:
         return self._t_ns
 
-    def sleep_until_ns(self, t_ns: int) -> None:
+    def sleep_until_ns(self, t_ns: int, spin_ns: int | None = None) -> None:
         if t_ns > self._t_ns:
             self._t_ns = int(t_ns)
 

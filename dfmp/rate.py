@@ -74,6 +74,7 @@ class RateLoop:
         self.hz = float(hz)
         self.period_ns = int(round(NS_PER_S / self.hz))
         self.clock: Clock = clock if clock is not None else WallClock()
+        self.spin_ns = min(1_500_000, self.period_ns // 8)  # busy-wait share of a period ≤ 12.5 %
         self._t0_ns: int | None = None
         self._k = 0
         self._overruns = 0
@@ -120,7 +121,7 @@ class RateLoop:
                 self._k += skipped
                 due = self._t0_ns + self._k * self.period_ns
         else:
-            self.clock.sleep_until_ns(due)
+            self.clock.sleep_until_ns(due, self.spin_ns)
         woke = self.clock.now_ns()
         lateness = max(0, woke - due)
         if not overrun:

@@ -1,0 +1,76 @@
+"""``python -m bench [NAME ...] [--json FILE]``: run benchmark modules and print one table.
+
+Every ``bench/<name>.py`` exposes ``run() -> list[dict]`` with rows
+``{"bench": str, "metric": str, "value": float, "unit": str}`` (optional ``"target"``: str).
+Set ``DFMP_BENCH_QUICK=1`` for shorter runs (fewer samples; the figures are noisier).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import pkgutil
+import platform
+import sys
+import time
+import traceback
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+
+def discover() -> list[str]:
+    here = Path(__file__).parent
+    return sorted(m.name for m in pkgutil.iter_modules([str(here)]) if not m.name.startswith("_"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {discover()})")
+    ap.add_argument("--json", type=Path, default=None, help="also write the rows to this JSON file")
+    args = ap.parse_args(argv)
+    names = args.names or discover()
+    unknown = sorted(set(names) - set(discover()))
+    if unknown:
+        ap.error(f"unknown benchmark(s) {unknown}; available: {discover()}")
+
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    rows: list[dict] = []
+    failed: list[str] = []
+    for name in names:
+        t0 = time.perf_counter()
+        console.print(f"[bold]bench/{name}.py[/bold] …")
+        try:
+            mod = importlib.import_module(f"bench.{name}")
+            got = mod.run()
+        except Exception:
+            traceback.print_exc()
+            failed.append(name)
+            continue
+        rows.extend(got)
+        console.print(f"  {len(got)} figures in {time.perf_counter() - t0:.1f} s")
+
+    table = Table(title=f"dfmp benchmarks — {platform.node()}, {os.cpu_count()} CPUs, Python {platform.python_version()}")
+    for col in ("bench", "metric", "value", "unit", "target"):
+        table.add_column(col, justify="right" if col == "value" else "left")
+    for r in rows:
+        v = r["value"]
+        table.add_row(r["bench"], r["metric"], f"{v:.4g}" if isinstance(v, float) else str(v), r.get("unit", ""), r.get("target", ""))
+    console.print(table)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"host": platform.node(), "cpus": os.cpu_count(), "rows": rows}, indent=1))
+    if failed:
+        console.print(f"[red]benchmarks that crashed: {failed}[/red]")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
