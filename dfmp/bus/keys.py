@@ -86,6 +86,12 @@ def node(robot_id: str, kind: str, name: str) -> str:
 ALL_NODES = f"{ROOT}/*/node/**"
 
 
+def nodes_of(robot_id: str, kind: str = "*") -> str:
+    """Liveliness wildcard for the nodes of one robot (and one kind, if given)."""
+    k = kind if kind == "*" else check_id(kind, "node kind")
+    return f"{ns(robot_id)}/node/{k}/*"
+
+
 def parse_node(key: str) -> tuple[str, str, str] | None:
     """``dfmp/<rid>/node/<kind>/<name>`` → (robot_id, kind, name), or None if not a node key."""
     parts = str(key).split("/")

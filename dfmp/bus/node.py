@@ -249,6 +249,24 @@ class Node:
                 found.append(parsed)
         return sorted(set(found))
 
+    def watch_nodes(self, key: str, callback: Callable[[tuple[str, str, str], bool], None]) -> None:
+        """Call ``callback((robot_id, kind, name), alive)`` when a node matching the liveliness ``key``
+        (e.g. ``keys.nodes_of(rid, "policy")``) appears (True) or disappears (False) — how the
+        controller tells a dead policy from a slow one. Nodes already alive are reported at once."""
+        import zenoh
+
+        def _cb(sample: Any) -> None:
+            parsed = keys.parse_node(str(sample.key_expr))
+            if parsed is None:
+                return
+            try:
+                callback(parsed, sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                self.counters.callback_errors += 1
+                log.exception("liveliness callback failed")
+
+        self._declared.append(self.session.liveliness().declare_subscriber(key, _cb, history=True))
+
     def __repr__(self) -> str:
         return f"Node({self.kind}/{self.name} @ {self.robot_id}, {self.counters.as_dict()})"
 

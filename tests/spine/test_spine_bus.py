@@ -123,3 +123,12 @@ def test_echo_process_round_trip():
     assert got[0] == b"hello"
     with pytest.raises(MessageError):
         decode(got[0])
+
+
+def test_watch_nodes_sees_a_node_come_and_go():
+    events = []
+    with Node("watcher", kind="tool", robot_id="watch", handle_signals=False) as w:
+        w.watch_nodes(keys.nodes_of("watch", "policy"), lambda who, alive: events.append((who, alive)))
+        with Node("pol", kind="policy", robot_id="watch", handle_signals=False):
+            assert wait_for(lambda: (("watch", "policy", "pol"), True) in events)
+        assert wait_for(lambda: (("watch", "policy", "pol"), False) in events)
