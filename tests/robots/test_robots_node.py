@@ -1,0 +1,101 @@
+"""The robot node in its own process, over real Zenoh: state stream, own-namespace commands, watchdog, e-stop."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+
+from dfmp.bus import Node, keys, spawn_process, stop_process
+from dfmp.bus import process as bproc
+from dfmp.messages import JointCommand, JointState
+from robots.node import DriverFactory, run_robot_node
+from robots.safety import SafetyConfig
+from robots.spec import get_robot_spec
+
+RID = "r2nodetest"
+
+
+def wait_for(pred, timeout_s: float = 10.0) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def stream(pub, q: np.ndarray, seconds: float, hz: float = 30.0) -> None:
+    for _ in range(int(seconds * hz)):
+        pub.put(JointCommand(time.time_ns(), q, np.array([1.0]), source="test"))
+        time.sleep(1.0 / hz)
+
+
+def test_robot_node_over_zenoh() -> None:
+    spec = get_robot_spec("ur5")
+    ready = bproc.event()
+    p = spawn_process(
+        run_robot_node, RID, DriverFactory("kinematic", {"robot": "ur5"}), safety=SafetyConfig(watchdog_timeout_s=0.2), ready=ready
+    )
+    states: list[JointState] = []
+    lock = threading.Lock()
+
+    def on_state(s: JointState) -> None:
+        with lock:
+            states.append(s)
+
+    def latest() -> JointState:
+        with lock:
+            return states[-1]
+
+    try:
+        assert ready.wait(60), "robot node did not come up"
+        with Node("tester", kind="tool", robot_id=RID, handle_signals=False) as node:
+            node.subscribe(keys.state(RID), JointState, on_state)
+            assert wait_for(lambda: len(states) > 50)
+            assert (RID, "robot", "driver") in node.alive_nodes()
+            # state at the driver's rate (500 Hz; loose bound: two cores shared by many)
+            n0, t0 = len(states), time.monotonic()
+            time.sleep(0.5)
+            rate = (len(states) - n0) / (time.monotonic() - t0)
+            assert rate > 200, f"state rate {rate:.0f} Hz"
+            np.testing.assert_allclose(latest().position, spec.q_home, atol=1e-12)
+            assert latest().names == spec.joint_names
+
+            # commands for another robot are never followed
+            other = node.publisher(keys.command("someoneelse"))
+            stream(other, spec.q_home + 0.5, 0.3)
+            np.testing.assert_allclose(latest().position, spec.q_home, atol=1e-12)
+
+            # its own command stream is followed (interpolated, within limits), gripper too
+            own = node.publisher(keys.command(RID))
+            own.put_bytes(b"garbage")  # dropped and counted
+            goal = spec.q_home + 0.3
+            stream(own, goal, 1.0)
+            assert wait_for(lambda: np.allclose(latest().position, goal, atol=1e-6), 3.0)
+            assert latest().gripper[0] > 0.9
+
+            # a stream that stops: the watchdog holds (status says so)
+            stream(own, spec.q_home - 0.3, 0.2)  # moving back...
+            time.sleep(0.5)  # ...and silence
+            st = json.loads(node.get(keys.estop(RID), b"status")[0])
+            assert st["status"] == "stale" and st["safety"]["stale"] >= 1 and not st["estop"]
+            assert st["bus"]["malformed"] == 1
+            q_held = latest().position.copy()
+            time.sleep(0.2)
+            np.testing.assert_allclose(latest().position, q_held, atol=1e-12)  # at rest
+
+            # e-stop over the bus latches: commands are ignored until cleared
+            st = json.loads(node.get(keys.estop(RID))[0])
+            assert st["estop"]
+            stream(own, spec.q_home, 0.3)
+            np.testing.assert_allclose(latest().position, q_held, atol=1e-12)
+            st = json.loads(node.get(keys.estop(RID), b"clear")[0])
+            assert not st["estop"]
+            stream(own, spec.q_home, 1.0)
+            assert wait_for(lambda: np.allclose(latest().position, spec.q_home, atol=1e-6), 3.0)
+    finally:
+        code = stop_process(p, timeout_s=5.0)
+    assert code == 0, f"robot node exit code {code}"
