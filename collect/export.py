@@ -1,0 +1,300 @@
+"""Episodes (MCAP) -> one zarr store in the Diffusion Policy replay-buffer layout (zarr format 2).
+
+Layout::
+
+    /data/action        (N, D_a) float32   joint targets + gripper, per arm, concatenated
+    /data/state         (N, D_o) float32   robot q + gripper [+ task object state]
+    /data/robot_q       (N, n)   float32   robot joint positions [rad]
+    /data/ee_pose       (N, 7k)  float32   end-effector poses xyz [m] + wxyz (if recorded)
+    /data/timestamp_ns  (N,)     int64     the resampled tick times [ns]
+    /data/images_<cam>  (N, H, W, 3) uint8 (if cameras are exported)
+    /meta/episode_ends  (E,)     int64     one past the last row of each episode
+    attrs: format_version, robot, task, action_space, control_hz, obs_keys, ...
+
+Resampling: ticks ``t_k = t_0 + k/control_hz`` from the first time every needed stream has a
+sample to the last time state and action both have one; each key takes its latest sample at or
+before ``t_k`` (zero-order hold, no look-ahead).
+
+Atomic episodes: data rows are appended first and ``meta/episode_ends`` last, so a crash leaves
+at most rows past ``episode_ends[-1]``, which readers ignore and the next writer truncates.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from collect.episode import Episode, read_episode
+from collect.errors import ExportError
+from collect.mcap_schemas import Stream
+from dfmp.clock import NS_PER_S
+
+FORMAT_VERSION = 1
+IMAGE_PREFIX = "images_"
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """Attributes:
+    control_hz: resampling rate [Hz].
+    image_hw: (H, W) images are resized to [px]; None = do not export images.
+    cameras: camera names to export (None = all recorded).
+    action_source: ``command`` (what the robot was told), ``leader``, or ``auto`` (command if recorded).
+    """
+
+    control_hz: float = 30.0
+    image_hw: tuple[int, int] | None = (96, 96)
+    cameras: tuple[str, ...] | None = None
+    action_source: str = "auto"
+
+    def __post_init__(self) -> None:
+        if not self.control_hz > 0:
+            raise ExportError(f"control_hz must be > 0, got {self.control_hz}")
+        if self.action_source not in ("auto", "command", "leader"):
+            raise ExportError(f"action_source must be auto, command or leader; got {self.action_source!r}")
+        if self.image_hw is not None and (len(self.image_hw) != 2 or min(self.image_hw) <= 0):
+            raise ExportError(f"image_hw must be (H, W) > 0, got {self.image_hw}")
+
+
+def _hold(stamps: np.ndarray, ticks: np.ndarray) -> np.ndarray:
+    """Index of the latest sample at or before each tick (stamps sorted ascending)."""
+    return np.searchsorted(stamps, ticks, side="right") - 1
+
+
+def _sorted(msgs: list) -> tuple[np.ndarray, list]:
+    order = sorted(range(len(msgs)), key=lambda i: msgs[i].stamp_ns)
+    return np.array([msgs[i].stamp_ns for i in order], dtype=np.int64), [msgs[i] for i in order]
+
+
+def episode_arrays(ep: Episode, config: ExportConfig = ExportConfig()) -> dict[str, np.ndarray]:
+    """Resample one episode to ``config.control_hz``: {key: (N, ...)} as described in the module doc."""
+    states = ep.streams.get(Stream.STATE, [])
+    src = config.action_source
+    if src == "auto":
+        src = "command" if ep.streams.get(Stream.COMMAND) else "leader"
+    actions = ep.streams.get(Stream.COMMAND if src == "command" else Stream.LEADER, [])
+    if not states or not actions:
+        raise ExportError(f"{ep.path}: needs state and {src} messages, has {len(states)} and {len(actions)}")
+    ts, states = _sorted(states)
+    ta, actions = _sorted(actions)
+    held = {"ee": ep.streams.get(Stream.EE_POSE, []), "obj": ep.streams.get(Stream.OBJECTS, [])}
+    cams = {}
+    if config.image_hw is not None:
+        names = sorted(ep.cameras) if config.cameras is None else list(config.cameras)
+        missing = [c for c in names if c not in ep.cameras]
+        if missing:
+            raise ExportError(f"{ep.path}: no frames from camera(s) {missing}; recorded: {sorted(ep.cameras)}")
+        cams = {c: _sorted(ep.cameras[c]) for c in names}
+    starts = [ts[0], ta[0]] + [s[0] for s, _ in cams.values()]
+    sorted_held = {k: _sorted(v) for k, v in held.items() if v}
+    starts += [s[0] for s, _ in sorted_held.values()]
+    t0, t1 = max(starts), min(ts[-1], ta[-1])
+    if t1 < t0:
+        raise ExportError(f"{ep.path}: streams do not overlap in time")
+    dt_ns = NS_PER_S / config.control_hz
+    ticks = (t0 + np.arange(int((t1 - t0) // dt_ns) + 1) * dt_ns).astype(np.int64)
+    si, ai = _hold(ts, ticks), _hold(ta, ticks)
+    q = np.stack([states[i].position for i in si]).astype(np.float32)
+    g = np.stack([states[i].gripper for i in si]).astype(np.float32)
+    act = np.stack([np.concatenate([actions[i].position, actions[i].gripper]) for i in ai]).astype(np.float32)
+    parts = [q, g]
+    out: dict[str, np.ndarray] = {"action": act, "robot_q": q, "timestamp_ns": ticks}
+    if "ee" in sorted_held:
+        s, m = sorted_held["ee"]
+        out["ee_pose"] = np.stack([m[i].pose.reshape(-1) for i in _hold(s, ticks)]).astype(np.float32)
+    if "obj" in sorted_held:
+        s, m = sorted_held["obj"]
+        obj = np.stack([m[i].position for i in _hold(s, ticks)]).astype(np.float32)
+        parts.append(obj)
+        out["object_state"] = obj
+    out["state"] = np.concatenate(parts, axis=1)
+    for c, (s, frames) in cams.items():
+        out[IMAGE_PREFIX + c] = _images([frames[i] for i in _hold(s, ticks)], config.image_hw)
+    return out
+
+
+def _images(frames: list, hw: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    h, w = hw
+    out = np.empty((len(frames), h, w, 3), np.uint8)
+    cache: dict[int, np.ndarray] = {}
+    for k, f in enumerate(frames):
+        img = cache.get(id(f))
+        if img is None:
+            rgb = f.to_rgb()
+            img = rgb if rgb.shape[:2] == (h, w) else cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+            cache = {id(f): img}  # frames repeat only consecutively
+        out[k] = img
+    return out
+
+
+class DatasetWriter:
+    """Appends episodes to a zarr (format 2) store, each committed atomically.
+
+    Args:
+        path: the ``.zarr`` directory (created if missing; reopened to add episodes).
+        attrs: root attributes for a new store (robot, task, control_hz, ...); on reopen the
+            robot, task and control_hz must match.
+    """
+
+    def __init__(self, path: str | Path, attrs: dict) -> None:
+        import zarr
+
+        self.path = Path(path)
+        exists = (self.path / ".zgroup").exists()
+        self.root = zarr.open_group(str(self.path), mode="a", zarr_format=2)
+        if exists:
+            old = dict(self.root.attrs)
+            for k in ("robot", "task", "control_hz"):
+                if k in attrs and k in old and old[k] != attrs[k]:
+                    raise ExportError(f"{self.path} holds {k}={old[k]!r}; cannot add episodes with {k}={attrs[k]!r}")
+        else:
+            self.root.attrs.update({"format_version": FORMAT_VERSION, "action_space": "joint", **attrs})
+        self.data = self.root.require_group("data")
+        meta = self.root.require_group("meta")
+        if "episode_ends" not in meta:
+            meta.create_array("episode_ends", shape=(0,), chunks=(4096,), dtype="int64")
+        self.episode_ends = meta["episode_ends"]
+        self._repair()
+
+    @property
+    def n_steps(self) -> int:
+        e = self.episode_ends
+        return int(e[e.shape[0] - 1]) if e.shape[0] else 0
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.episode_ends.shape[0])
+
+    def _repair(self) -> None:
+        """Drop rows past the last committed episode (left by a crash mid-append)."""
+        n = self.n_steps
+        for _, arr in self.data.arrays():
+            if arr.shape[0] != n:
+                arr.resize((n, *arr.shape[1:]))
+
+    def append(self, arrays: dict[str, np.ndarray], before_commit: Callable[[], None] | None = None) -> int:
+        """Append one episode's rows (every key the same length N) and commit it; returns its index."""
+        lengths = {k: v.shape[0] for k, v in arrays.items()}
+        if len(set(lengths.values())) != 1:
+            raise ExportError(f"episode arrays differ in length: {lengths}")
+        n_new = next(iter(lengths.values()))
+        have = {k for k, _ in self.data.arrays()}
+        if self.n_episodes and have != set(arrays):
+            raise ExportError(f"episode keys {sorted(arrays)} differ from the dataset's {sorted(have)}")
+        for k, v in arrays.items():
+            if k not in have:
+                rows = max(1, min(1024, (4 << 20) // max(1, v[0].nbytes)))
+                self.data.create_array(k, shape=(0, *v.shape[1:]), chunks=(rows, *v.shape[1:]), dtype=v.dtype)
+            arr = self.data[k]
+            if arr.shape[1:] != v.shape[1:] or arr.dtype != v.dtype:
+                raise ExportError(f"key {k!r}: episode has {v.shape[1:]} {v.dtype}, dataset {arr.shape[1:]} {arr.dtype}")
+            arr.append(v, axis=0)
+        if before_commit is not None:
+            before_commit()
+        self.episode_ends.append(np.array([self.n_steps + n_new], dtype=np.int64))
+        if "obs_keys" not in self.root.attrs:
+            self.root.attrs["obs_keys"] = sorted(k for k in arrays if k not in ("action", "timestamp_ns"))
+        return self.n_episodes - 1
+
+
+@dataclass(frozen=True)
+class ExportReport:
+    """Episodes written, rows written, and the wall time it took [s]."""
+
+    path: Path
+    episodes: int
+    steps: int
+    seconds: float
+
+
+def export_episodes(paths: Iterable[str | Path], out: str | Path, config: ExportConfig = ExportConfig(), progress: Callable[[int], None] | None = None) -> ExportReport:
+    """Append the episode files ``paths`` (in order) to the dataset ``out``."""
+    import time
+
+    t = time.perf_counter()
+    writer: DatasetWriter | None = None
+    n_ep = steps = 0
+    for k, p in enumerate(paths):
+        ep = read_episode(p, cameras=config.image_hw is not None)
+        arrays = episode_arrays(ep, config)
+        if writer is None:
+            m = ep.metadata
+            writer = DatasetWriter(out, {"robot": m.robot, "task": m.task, "control_hz": config.control_hz, "joint_names": list(m.joint_names), "n_arms": m.n_arms})
+        writer.append(arrays)
+        n_ep += 1
+        steps += arrays["action"].shape[0]
+        if progress is not None:
+            progress(k)
+    return ExportReport(Path(out), n_ep, steps, time.perf_counter() - t)
+
+
+@dataclass(frozen=True)
+class DatasetInfo:
+    """Summary of a dataset: attrs, per-episode lengths, keys with shapes, action min/max (D_a,)."""
+
+    path: Path
+    attrs: dict
+    lengths: np.ndarray
+    keys: dict[str, tuple]
+    action_min: np.ndarray
+    action_max: np.ndarray
+
+
+def dataset_info(path: str | Path) -> DatasetInfo:
+    """Read a dataset's summary (only committed episodes count)."""
+    import zarr
+
+    p = Path(path)
+    if not (p / ".zgroup").exists():
+        raise ExportError(f"{p} is not a zarr (format 2) dataset")
+    root = zarr.open_group(str(p), mode="r", zarr_format=2)
+    ends = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
+    n = int(ends[-1]) if ends.size else 0
+    data = root["data"]
+    keys = {k: (n, *a.shape[1:]) for k, a in data.arrays()}
+    act = np.asarray(data["action"][:n]) if "action" in data and n else np.zeros((0, 0), np.float32)
+    lengths = np.diff(np.concatenate([[0], ends]))
+    amin = act.min(axis=0) if act.size else np.zeros(0)
+    amax = act.max(axis=0) if act.size else np.zeros(0)
+    return DatasetInfo(p, dict(root.attrs), lengths, keys, amin, amax)
+
+
+def plot_dataset(path: str | Path, out_png: str | Path, max_episodes: int = 20) -> Path:
+    """Draw each action dimension over time for up to ``max_episodes`` episodes into a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import zarr
+
+    root = zarr.open_group(str(path), mode="r", zarr_format=2)
+    ends = np.asarray(root["meta/episode_ends"][:])
+    act = np.asarray(root["data/action"][: int(ends[-1]) if ends.size else 0])
+    d = act.shape[1] if act.ndim == 2 else 0
+    if d == 0:
+        raise ExportError(f"{path} has no committed episodes to plot")
+    hz = float(root.attrs.get("control_hz", 30.0))
+    cols = min(4, d)
+    rows = -(-d // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.2 * rows), squeeze=False)
+    start = 0
+    for e, end in enumerate(ends[:max_episodes]):
+        seg = act[start:end]
+        t = np.arange(seg.shape[0]) / hz
+        for j in range(d):
+            axes[j // cols][j % cols].plot(t, seg[:, j], lw=0.8, alpha=0.7, label=f"ep {e}")
+        start = end
+    for j in range(d):
+        ax = axes[j // cols][j % cols]
+        ax.set_title(f"action[{j}]", fontsize=8)
+        ax.set_xlabel("t [s]", fontsize=7)
+    fig.tight_layout()
+    out = Path(out_png)
+    fig.savefig(out, dpi=80)
+    plt.close(fig)
+    return out

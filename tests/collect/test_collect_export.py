@@ -1,0 +1,116 @@
+"""MCAP episodes -> zarr (format 2) Diffusion Policy layout: resampling, keys, atomic commit."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from collect.episode import read_episode
+from collect.errors import ExportError
+from collect.export import (
+    DatasetWriter,
+    ExportConfig,
+    dataset_info,
+    episode_arrays,
+    export_episodes,
+    plot_dataset,
+)
+from collect.mcap_schemas import Stream
+from collect.recorder import EpisodeMetadata, EpisodeRecorder
+from dfmp.messages import JointState
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _collect_fixtures import NAMES, command, ee, frame, state  # noqa: E402
+
+S = 1_000_000_000
+
+
+def _episode(path: Path, seconds: float = 1.0, phase: float = 0.0) -> None:
+    rec = EpisodeRecorder(path, EpisodeMetadata(robot="ur5", task="pick_place", joint_names=NAMES))
+    t0 = 5 * S
+    for k in range(int(seconds * 500)):  # state at 500 Hz: q_j = t [s] + j
+        t = t0 + k * 2_000_000
+        ts = (t - t0) / S
+        rec.write(state(t, ts + np.arange(6) + phase, g=ts))
+        if k % 5 == 0:  # commands at 100 Hz, stamped 1 ms after the state
+            rec.write(command(t + 1_000_000, ts + 0.5 + np.arange(6), g=1.0))
+            rec.write(ee(t, ts))
+            rec.write(JointState(t, ("cube_x", "cube_y"), [ts, -ts], [0, 0], [0, 0]), Stream.OBJECTS)
+        if k % 17 == 0:  # ~30 fps camera
+            rec.write(frame(t, k // 17))
+    rec.close()
+
+
+def test_resampling_holds_the_latest_sample(tmp_path: Path) -> None:
+    _episode(tmp_path / "e.mcap")
+    a = episode_arrays(read_episode(tmp_path / "e.mcap"), ExportConfig(control_hz=30.0, image_hw=(24, 32)))
+    n = a["action"].shape[0]
+    assert 28 <= n <= 30
+    t = (a["timestamp_ns"] - 5 * S) / S
+    np.testing.assert_allclose(np.diff(a["timestamp_ns"]), S / 30, atol=1)
+    # latest 500 Hz state at or before each tick: floor to 2 ms
+    held = np.floor(t * 500 + 1e-9) / 500
+    np.testing.assert_allclose(a["robot_q"][:, 0], held, atol=1e-6)
+    np.testing.assert_allclose(a["state"][:, 6], held, atol=1e-6)  # gripper
+    np.testing.assert_allclose(a["state"][:, 7:], np.stack([np.floor(t * 100 + 1e-9) / 100, -np.floor(t * 100 + 1e-9) / 100], 1), atol=1e-6)
+    # commands at 100 Hz stamped +1 ms: never one from the future
+    cmd_t = a["action"][:, 0] - 0.5
+    assert np.all(cmd_t <= t + 1e-6) and np.all(t - cmd_t < 0.0101 + 1e-6)
+    assert a["action"].shape == (n, 7) and a["action"][0, 6] == 1.0
+    assert a["ee_pose"].shape == (n, 7)
+    assert a["images_front"].shape == (n, 24, 32, 3) and a["images_front"].dtype == np.uint8
+    assert a["state"].dtype == np.float32 and a["timestamp_ns"].dtype == np.int64
+
+
+def test_export_layout_readable_as_zarr2(tmp_path: Path) -> None:
+    paths = [tmp_path / f"episode_{i:04d}.mcap" for i in range(3)]
+    for i, p in enumerate(paths):
+        _episode(p, seconds=0.5 + 0.25 * i, phase=i)
+    out = tmp_path / "dataset.zarr"
+    rep = export_episodes(paths[:2], out, ExportConfig(image_hw=(24, 32)))
+    assert rep.episodes == 2
+    export_episodes(paths[2:], out, ExportConfig(image_hw=(24, 32)))  # resume: appended
+    # zarr format 2 on disk: .zgroup/.zarray JSON, no zarr.json
+    assert json.loads((out / ".zgroup").read_text())["zarr_format"] == 2
+    assert json.loads((out / "data" / "action" / ".zarray").read_text())["zarr_format"] == 2
+    assert not (out / "zarr.json").exists()
+    info = dataset_info(out)
+    assert len(info.lengths) == 3 and np.all(np.diff(info.lengths) > 0) and info.lengths.sum() == info.keys["action"][0]
+    assert info.attrs["format_version"] == 1 and info.attrs["robot"] == "ur5" and info.attrs["control_hz"] == 30
+    assert info.attrs["action_space"] == "joint" and "state" in info.attrs["obs_keys"] and "images_front" in info.attrs["obs_keys"]
+    assert info.keys["action"][1:] == (7,)
+    assert info.action_max[0] > info.action_min[0]
+    png = plot_dataset(out, tmp_path / "p.png")
+    assert png.stat().st_size > 1000
+    with pytest.raises(ExportError, match="robot"):
+        DatasetWriter(out, {"robot": "panda"})
+
+
+def test_crash_mid_append_never_shows_half_an_episode(tmp_path: Path) -> None:
+    out = tmp_path / "d.zarr"
+    ep = {"action": np.ones((10, 3), np.float32), "state": np.zeros((10, 2), np.float32)}
+    w = DatasetWriter(out, {"robot": "ur5", "task": "t"})
+    w.append(ep)
+
+    def crash() -> None:
+        raise KeyboardInterrupt("power cut")
+
+    with pytest.raises(KeyboardInterrupt):
+        w.append({k: v * 2 for k, v in ep.items()}, before_commit=crash)
+    info = dataset_info(out)
+    assert info.lengths.tolist() == [10] and info.keys["action"] == (10, 3)
+    assert float(info.action_max.max()) == 1.0  # the half-written episode is invisible
+    w2 = DatasetWriter(out, {"robot": "ur5", "task": "t"})  # reopen repairs the tail
+    w2.append({k: v * 3 for k, v in ep.items()})
+    import zarr
+
+    root = zarr.open_group(str(out), mode="r", zarr_format=2)
+    assert root["meta/episode_ends"][:].tolist() == [10, 20]
+    assert root["data/action"].shape == (20, 3)
+    assert root["data/action"][10:].max() == 3.0
+    with pytest.raises(ExportError, match="differ"):
+        w2.append({"action": np.ones((5, 3), np.float32)})
