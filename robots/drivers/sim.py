@@ -2,7 +2,7 @@
 
 The world is :class:`sim.world.SimWorld` (or anything with the same methods):
 
-    world.spec                       RobotSpec of the robot in the scene
+    world.robot                      RobotSpec of the robot in the scene (or ``world.spec``)
     world.set_targets(q, gripper)    position-actuator targets (n,) [rad], (g,) in [0, 1]
     world.step()                     one physics step (2 ms at 500 Hz)
     world.joint_state() -> JointState
@@ -33,7 +33,7 @@ class SimDriver(Driver):
 
     Args:
         world: the simulation (see the module docstring for the methods used).
-        spec: the robot spec; ``world.spec`` when None.
+        spec: the robot spec; ``world.robot`` (or ``world.spec``) when None.
     """
 
     def __init__(self, world: Any, spec: RobotSpec | None = None) -> None:
@@ -41,9 +41,9 @@ class SimDriver(Driver):
         if missing:
             raise DriverError(f"the sim driver needs a world with {_WORLD_METHODS}; {type(world).__name__} lacks {missing}")
         self.world = world
-        self.spec = spec if spec is not None else getattr(world, "spec", None)
+        self.spec = spec if spec is not None else getattr(world, "robot", None) or getattr(world, "spec", None)
         if self.spec is None:
-            raise DriverError("the sim driver needs a spec (pass spec=, or a world with .spec)")
+            raise DriverError("the sim driver needs a spec (pass spec=, or a world with .robot)")
         dt = getattr(world, "dt_s", None)
         self.rate_hz = float(1.0 / dt) if dt else float(self.spec.driver_hz)
         self._q_last: np.ndarray | None = None
