@@ -1,0 +1,71 @@
+"""Cameras: video-file capture through OpenCV, sim renders, JPEG, stamps, fps and drop counters."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from collect.cameras import FrameGapCounter, JpegEncoder, OpenCVCamera, RealSenseCamera, SimCamera
+from collect.errors import CameraError
+from dfmp.clock import SimClock
+
+
+def _video(path: Path, n: int = 6, w: int = 64, h: int = 48) -> None:
+    import cv2
+
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (w, h))
+    assert vw.isOpened()
+    for k in range(n):
+        img = np.zeros((h, w, 3), np.uint8)
+        img[..., 2] = 40 * k  # red channel in BGR order
+        vw.write(img)
+    vw.release()
+
+
+def test_opencv_file_capture_jpeg_and_counters(tmp_path: Path) -> None:
+    path = tmp_path / "v.avi"
+    _video(path)
+    clock = SimClock(1000)
+    with OpenCVCamera(str(path), name="front", width=32, height=24, clock=clock) as cam:
+        frames = []
+        for _ in range(8):
+            clock.advance_ns(33_333_333)
+            frames.append(cam.grab())
+    got = [f for f in frames if f is not None]
+    assert len(got) == 6 and frames[-1] is None
+    st = cam.stats()
+    assert st.frames == 6 and st.dropped == 2 and st.fps == pytest.approx(30.0, rel=1e-6)
+    f = got[3]
+    assert (f.width, f.height, f.encoding, f.camera, f.seq) == (32, 24, "jpeg", "front", 3)
+    rgb = f.to_rgb()
+    assert rgb.shape == (24, 32, 3) and abs(int(rgb[..., 0].mean()) - 120) < 10 and rgb[..., 2].mean() < 10
+    assert got[1].stamp_ns - got[0].stamp_ns == 33_333_333
+
+
+def test_sim_camera_and_gap_counter() -> None:
+    img = np.zeros((10, 12, 3), np.uint8)
+    img[:, :6] = 255
+    frames = iter([img, None, img, img])
+    cam = SimCamera("wrist", lambda: next(frames), clock=SimClock(), encoder=None)
+    out = [cam.grab() for _ in range(4)]
+    assert out[1] is None and cam.dropped == 1
+    np.testing.assert_array_equal(out[0].to_rgb(), img)
+    gaps = FrameGapCounter()
+    assert [gaps.update(f) for f in out if f is not None] == [0, 1, 0]
+    assert gaps.dropped["wrist"] == 1
+    jpeg = JpegEncoder(quality=95)(img)
+    assert jpeg[:2] == b"\xff\xd8"
+
+
+def test_errors_are_clear(tmp_path: Path) -> None:
+    with pytest.raises(CameraError, match="cannot open"):
+        OpenCVCamera(str(tmp_path / "missing.avi")).open()
+    with pytest.raises(CameraError, match="quality"):
+        JpegEncoder(quality=0)
+    try:
+        import pyrealsense2  # noqa: F401
+    except ImportError:
+        with pytest.raises(CameraError, match="pyrealsense2"):
+            RealSenseCamera().open()
