@@ -1,0 +1,120 @@
+"""Chunk scheduler: time indexing, stale/no-chunk, refusals, ACT ensembling, prefix for inpainting."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deploy.errors import DeployError
+from deploy.scheduler import ChunkScheduler, SchedulerConfig, ScheduleStatus, SwitchMode
+from dfmp.messages import ActionChunk
+
+DT = 33_333_333
+
+
+def ramp_chunk(stamp_ns: int, seq: int, T: int = 16, D: int = 3, start_offset: int = -1, base: float = 0.0) -> ActionChunk:
+    """Action i = base + time_of(i) in seconds on every dim: the plan value is known at any time."""
+    t = (stamp_ns + (start_offset + np.arange(T)) * DT) / 1e9
+    return ActionChunk(stamp_ns, DT, np.repeat((base + t)[:, None], D, 1), start_offset=start_offset, seq=seq)
+
+
+def test_indexes_by_chunk_time_not_arrival():
+    s = ChunkScheduler(SchedulerConfig(mode=SwitchMode.REPLACE))
+    stamp = 10 * DT
+    c = ramp_chunk(stamp, seq=1)
+    s.add(c)
+    # at the observation's own time the action is a[T_o - 1] = a[1] (start_offset = -1)
+    out = s.action_at(stamp)
+    assert out.status is ScheduleStatus.OK and out.new_chunk and out.chunk_seq == 1
+    np.testing.assert_allclose(out.action, c.actions[1], atol=1e-6)
+    assert out.index == pytest.approx(1.0)
+    # 80 ms of "inference latency" later: the plan is where the clock is, not restarted at a0
+    late = stamp + 80_000_000
+    out = s.action_at(late)
+    np.testing.assert_allclose(out.action, np.full(3, late / 1e9), atol=1e-6)
+    assert not out.new_chunk and out.age_ns == 80_000_000
+
+
+def test_interpolation_and_hold_modes():
+    c = ActionChunk(0, DT, np.array([[0.0], [1.0], [2.0]]), start_offset=0, seq=0)
+    lin = ChunkScheduler(SchedulerConfig(interpolate=True))
+    zoh = ChunkScheduler(SchedulerConfig(interpolate=False))
+    lin.add(c)
+    zoh.add(c)
+    assert lin.action_at(DT // 4).action[0] == pytest.approx(0.25, abs=1e-6)
+    assert zoh.action_at(DT // 4).action[0] == 0.0
+    # the last action is held through its own period, then the plan is stale
+    assert lin.action_at(2 * DT + DT // 2).action[0] == 2.0
+    out = lin.action_at(3 * DT + 1)
+    assert out.status is ScheduleStatus.STALE and out.action is None
+
+
+def test_no_chunk_and_stale():
+    s = ChunkScheduler()
+    assert s.action_at(0).status is ScheduleStatus.NO_CHUNK
+    s.add(ramp_chunk(0, 0, T=4, start_offset=0))
+    assert s.action_at(3 * DT).status is ScheduleStatus.OK
+    assert s.action_at(4 * DT).status is ScheduleStatus.STALE
+    assert s.newest is None  # dropped once it ended
+
+
+def test_refuses_nonfinite_wrong_dim_and_out_of_order():
+    s = ChunkScheduler(action_dim=3)
+    bad = ramp_chunk(DT, 0).actions.copy()
+    bad[5, 1] = np.nan
+    assert not s.add(ActionChunk(DT, DT, bad))
+    assert not s.add(ramp_chunk(DT, 1, D=4))
+    inf = ramp_chunk(DT, 2).actions.copy()
+    inf[0, 0] = np.inf
+    assert not s.add(ActionChunk(DT, DT, inf))
+    assert s.add(ramp_chunk(5 * DT, 3))
+    assert not s.add(ramp_chunk(4 * DT, 4))  # answers an older observation than the newest kept
+    assert dict(s.counters) == {"nonfinite": 2, "wrong_dim": 1, "accepted": 1, "out_of_order": 1}
+    assert s.action_at(5 * DT).chunk_seq == 3
+
+
+def test_replace_switches_to_newest_covering_chunk():
+    s = ChunkScheduler(SchedulerConfig(mode=SwitchMode.REPLACE))
+    s.add(ramp_chunk(0, 0, base=0.0))
+    s.add(ramp_chunk(8 * DT, 1, base=10.0))
+    assert s.action_at(7 * DT).chunk_seq == 1  # the newer one covers from 7·dt (start_offset -1)
+    assert s.action_at(7 * DT).action[0] == pytest.approx(10.0 + 7 * DT / 1e9, abs=1e-5)
+    assert s.action_at(6 * DT + DT // 2).chunk_seq == 0
+
+
+def test_ensemble_matches_act_weights():
+    m = 0.5
+    s = ChunkScheduler(SchedulerConfig(mode=SwitchMode.ENSEMBLE, ensemble_decay=m))
+    chunks = [ramp_chunk(k * 4 * DT, k, base=float(k)) for k in range(3)]
+    for c in chunks:
+        s.add(c)
+    t = 9 * DT  # inside all three: covers [k·4·dt - dt, k·4·dt + 15·dt)
+    vals = np.array([k + t / 1e9 for k in range(3)])
+    w = np.exp(-m * np.arange(3))  # ACT: w_0 is the oldest prediction
+    out = s.action_at(t)
+    assert out.n_chunks == 3 and out.chunk_seq == 2
+    np.testing.assert_allclose(out.action, np.full(3, (w * vals).sum() / w.sum()), atol=1e-5)
+
+
+def test_prefix_for_gives_the_plan_until_the_new_chunk_takes_over():
+    s = ChunkScheduler()
+    c = ramp_chunk(0, 0, T=16)
+    s.add(c)
+    obs = 8 * DT
+    first = obs - DT  # new chunk's start_offset = -1
+    p = s.prefix_for(first, DT, 16, until_ns=obs + 2 * DT)
+    assert p.known_steps == 4  # times obs-dt, obs, obs+dt, obs+2dt
+    assert p.mask.tolist() == [True] * 4 + [False] * 12
+    np.testing.assert_allclose(p.actions[:4, 0], (first + np.arange(4) * DT) / 1e9, atol=1e-6)
+    np.testing.assert_allclose(p.actions[4:], np.repeat(p.actions[3:4], 12, 0))
+    # a plan that ends before `until` gives only what it covers
+    p2 = s.prefix_for(13 * DT, DT, 16, until_ns=20 * DT)
+    assert p2.known_steps == 2  # the plan covers [-dt, 15 dt): rows at 13 dt and 14 dt
+    assert ChunkScheduler(action_dim=3).prefix_for(0, DT, 16, DT).known_steps == 0
+
+
+def test_config_validation_names_bad_value():
+    with pytest.raises(DeployError, match="blend"):
+        SchedulerConfig(mode="blend")
+    with pytest.raises(DeployError, match="max_chunks"):
+        SchedulerConfig(max_chunks=0)
