@@ -1,0 +1,64 @@
+"""collect's CLI commands end to end (calibrate against the emulator, recover, dataset export/info)."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from dfmp.cli import build_app
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _collect_fixtures import NAMES, command, state  # noqa: E402
+
+runner = CliRunner()
+
+
+def test_calibrate_gello_against_the_emulator(tmp_path: Path) -> None:
+    pytest.importorskip("dynamixel_sdk")
+    from collect.leaders.dxl_emulator import DynamixelEmulator
+    from collect.leaders.gello_config import GelloConfig
+
+    cfg = GelloConfig.load("ur5")
+    pose = np.array(cfg.calibration_pose_rad)
+    true_off = np.array([1, 0, -1, 2, 0, 1]) * math.pi / 2
+    ticks = np.round((pose * np.array(cfg.signs) + true_off) * 2048 / math.pi).astype(int)
+    servos = {i: int(t) for i, t in zip(cfg.ids, ticks, strict=True)} | {cfg.gripper.id: 2000}
+    out = tmp_path / "ur5.json"
+    with DynamixelEmulator(servos) as emu:
+        r = runner.invoke(build_app(), ["calibrate", "gello", "--robot", "ur5", "--port", emu.port, "--baud", "1000000", "--out", str(out), "--yes"])
+    assert r.exit_code == 0, r.output
+    saved = json.loads(out.read_text())
+    np.testing.assert_allclose(saved["offsets_rad"], true_off, atol=1e-9)
+    r = runner.invoke(build_app(), ["calibrate", "gello", "--robot", "ur5", "--port", str(tmp_path / "nope"), "--yes"])
+    assert r.exit_code == 2 and "cannot open serial port" in r.output
+
+
+def test_recover_and_dataset_commands(tmp_path: Path) -> None:
+    from collect.recorder import EpisodeMetadata, EpisodeRecorder
+
+    eps = tmp_path / "episodes"
+    for e in range(2):
+        rec = EpisodeRecorder(eps / f"episode_{e:04d}.mcap", EpisodeMetadata(robot="ur5", task="t", joint_names=NAMES))
+        for k in range(60):
+            t = k * 10_000_000
+            rec.write(state(t, np.full(6, k * 0.01)))
+            rec.write(command(t, np.full(6, k * 0.01 + e)))
+        rec.close()
+    app = build_app()
+    r = runner.invoke(app, ["recover", str(eps / "episode_0000.mcap")])
+    assert r.exit_code == 0 and "already complete" in r.output, r.output
+    r = runner.invoke(app, ["dataset", "export", str(eps), "--out", str(tmp_path / "d.zarr"), "--image-size", "none"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["dataset", "info", str(tmp_path / "d.zarr"), "--plot", str(tmp_path / "a.png")])
+    assert r.exit_code == 0, r.output
+    assert "episodes: 2" in r.output and "data/action: (36, 7)" in r.output and (tmp_path / "a.png").exists()
+    r = runner.invoke(app, ["dataset", "info", str(tmp_path / "missing.zarr")])
+    assert r.exit_code == 2 and "not a zarr" in r.output
+    r = runner.invoke(app, ["recover", str(tmp_path / "missing.mcap")])
+    assert r.exit_code == 2 and "no such file" in r.output
