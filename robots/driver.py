@@ -175,6 +175,7 @@ class SafeDriver(Driver):
         self.interp = JointInterpolator(self.spec, self.dt_s, limit_scale=limit_scale)
         self._gripper_step = gripper_max_step(self.spec, self.dt_s)
         self._lock = threading.Lock()
+        self._safety_lock = threading.Lock()  # e-stop calls come from bus threads, filter runs in the cycle
         self._pending: Command | None = None
         self._state: JointState | None = None
         self._q_sent: np.ndarray | None = None
@@ -195,6 +196,14 @@ class SafeDriver(Driver):
         state = self.backend.read_state()
         self._state = state
         q = np.asarray(state.position, float)
+        out = (q < self.spec.q_min - 1e-3) | (q > self.spec.q_max + 1e-3) | ~np.isfinite(q)
+        if out.any():
+            self.backend.close()
+            idx = np.flatnonzero(out).tolist()
+            raise DriverError(
+                f"{self.spec.name} is outside its position limits at joint(s) {idx}: q={q[idx].tolist()}, "
+                f"limits [{self.spec.q_min[idx].tolist()}, {self.spec.q_max[idx].tolist()}]; move it back by hand"
+            )
         self.interp.reset(q)
         grip = np.asarray(state.gripper, float) if len(state.gripper) == self.spec.n_arms else np.zeros(self.spec.n_arms)
         self.safety.reset(q, np.clip(grip, 0.0, 1.0))
@@ -203,7 +212,7 @@ class SafeDriver(Driver):
         self._connected = True
 
     def read_state(self) -> JointState:
-        """The newest backend state (read every cycle)."""
+        """The backend state read at the start of the last cycle (before that cycle's target was sent)."""
         if self._state is None:
             raise DriverError("read_state before connect()")
         return self._state
@@ -227,14 +236,16 @@ class SafeDriver(Driver):
             self._hold_requested = True
 
     def estop(self, reason: str = "e-stop") -> None:
-        """Latch the e-stop (decelerate and hold until :meth:`clear_estop`)."""
-        self.safety.estop(reason)
+        """Latch the e-stop (decelerate and hold until :meth:`clear_estop`). Thread-safe."""
+        with self._safety_lock:
+            self.safety.estop(reason)
 
     def clear_estop(self) -> None:
-        """Release the e-stop; motion resumes with the next command sent after this call."""
+        """Release the e-stop; motion resumes with the next command sent after this call. Thread-safe."""
         with self._lock:
             self._pending = None
-        self.safety.clear_estop(self.clock.now_ns())
+        with self._safety_lock:
+            self.safety.clear_estop(self.clock.now_ns())
 
     def close(self) -> None:
         """Stop the cycle thread, hold the backend and close it."""
@@ -257,7 +268,8 @@ class SafeDriver(Driver):
             cmd, self._pending = self._pending, None
             hold_req = self._hold_requested
         self._state = self.backend.read_state()
-        verdict = self.safety.filter(now, cmd)
+        with self._safety_lock:
+            verdict = self.safety.filter(now, cmd)
         if verdict.hold or hold_req:
             if not self.interp.holding:
                 self.interp.hold()
@@ -311,6 +323,11 @@ class SafeDriver(Driver):
     def rate_stats(self) -> RateStats | None:
         """Timing of the cycle thread (None before :meth:`start`)."""
         return self._loop.stats() if self._loop is not None else None
+
+    def safety_counters(self) -> dict[str, int]:
+        """A consistent copy of the safety layer's counters (thread-safe)."""
+        with self._safety_lock:
+            return dict(self.safety.counters)
 
     @property
     def status(self) -> SafetyStatus | None:

@@ -95,7 +95,7 @@ class RobotNode:
             "estop": self.robot.safety.estopped,
             "status": last.safety.status.value if last is not None else "idle",
             "reason": last.safety.reason if last is not None else "",
-            "safety": dict(self.robot.safety.counters),
+            "safety": self.robot.safety_counters(),
             "bus": self.node.counters.as_dict(),
             "cycles": self.cycles,
         }

@@ -369,6 +369,15 @@ def test_franka_streams_set_control_at_1khz_within_limits_and_grasps() -> None:
     assert grasp[2][2] == 20.0  # force [N]
 
 
+def test_connect_refuses_a_robot_outside_its_limits() -> None:
+    spec = get_robot_spec("panda")
+    q0 = spec.q_home.copy()
+    q0[3] = spec.q_max[3] + 0.1
+    backend = make_driver("kinematic", robot="panda", q0=q0)
+    with pytest.raises(DriverError, match=r"outside its position limits at joint\(s\) \[3\]"):
+        SafeDriver(backend).connect()
+
+
 # ---------------------------------------------------------------------- registry
 
 
@@ -376,7 +385,7 @@ def test_registry_builds_backends_by_name_and_lists_them_on_error() -> None:
     spec = get_robot_spec("ur5")
     drv = make_driver("ur5", host="10.0.0.2", rtde=fake_ur_rtde(FakeArm(spec.q_home)))
     assert isinstance(drv, UR5Driver) and DRIVERS["ur5"] is UR5Driver
-    with pytest.raises(DriverError, match="known drivers: franka, sim, ur5"):
+    with pytest.raises(DriverError, match="known drivers: franka, kinematic, sim, ur5"):
         make_driver("kuka")
 
 
