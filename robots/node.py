@@ -2,6 +2,8 @@
 
     dfmp/<rid>/command   JointCommand in  — the only command input; other robots' keys are never read
     dfmp/<rid>/state     JointState out   — every driver cycle (``state_every`` = 1) or every k-th
+    dfmp/<rid>/ee_pose   EndEffectorPose  — TCP poses from pin FK of the measured state, every
+                                            ``ee_pose_every``-th cycle (0 = off)
     dfmp/<rid>/estop     queryable        — ``b"estop"`` (or empty) latches, ``b"clear"`` releases,
                                             ``b"status"`` only reports; the reply is JSON (see below)
     dfmp/<rid>/node/robot/<name>          liveliness token (declared by :class:`dfmp.bus.Node`)
@@ -30,7 +32,7 @@ from typing import Any
 
 from dfmp.bus import BusConfig, Node, keys
 from dfmp.clock import WallClock
-from dfmp.messages import JointCommand
+from dfmp.messages import EndEffectorPose, JointCommand
 from dfmp.rate import RateLoop
 from robots.driver import Driver, SafeDriver, make_driver
 from robots.errors import RobotError
@@ -59,17 +61,28 @@ class RobotNode:
         robot: the connected safe driver.
         node: the open bus node (its ``robot_id`` names the keys).
         state_every: publish the state every k-th driver cycle (1 = at the driver rate).
+        ee_pose_every: publish FK end-effector poses every k-th cycle (0 = never; pin is imported only if > 0).
     """
 
-    def __init__(self, robot: SafeDriver, node: Node, state_every: int = 1) -> None:
+    def __init__(self, robot: SafeDriver, node: Node, state_every: int = 1, ee_pose_every: int = 0) -> None:
         if int(state_every) < 1:
             raise RobotError(f"state_every must be >= 1, got {state_every!r}")
+        if int(ee_pose_every) < 0:
+            raise RobotError(f"ee_pose_every must be >= 0 (0 = off), got {ee_pose_every!r}")
         self.robot = robot
         self.node = node
         self.rid = node.robot_id
         self.state_every = int(state_every)
+        self.ee_pose_every = int(ee_pose_every)
         self.cycles = 0
         self._pub = node.publisher(keys.state(self.rid))
+        self._fk = None
+        if self.ee_pose_every:
+            from robots.kinematics import Kinematics
+
+            self._fk = Kinematics(robot.spec)
+            self._frames = tuple(a.prefix + a.ee_frame for a in robot.spec.arms)
+            self._ee_pub = node.publisher(keys.ee_pose(self.rid))
         node.subscribe(keys.command(self.rid), JointCommand, self._on_command)
         node.queryable(keys.estop(self.rid), self._on_estop)
 
@@ -106,6 +119,9 @@ class RobotNode:
         self.cycles += 1
         if self.cycles % self.state_every == 0:
             self._pub.put(self.robot.read_state())
+        if self._fk is not None and self.cycles % self.ee_pose_every == 0:
+            st = self.robot.read_state()
+            self._ee_pub.put(EndEffectorPose(st.stamp_ns, self._frames, self._fk.fk(st.position)))
 
     def spin(self, max_cycles: int | None = None) -> None:
         """Cycle at the driver's rate until the node is stopping (SIGINT/SIGTERM) or ``max_cycles``."""
@@ -123,6 +139,7 @@ def run_robot_node(
     safety: SafetyConfig | None = None,
     bus: BusConfig | None = None,
     state_every: int = 1,
+    ee_pose_every: int = 0,
     ready: Any = None,
 ) -> None:
     """Process entry point: build and connect the backend, join the bus, cycle until SIGTERM, hold, close.
@@ -134,11 +151,12 @@ def run_robot_node(
         safety: watchdog / margins; defaults when None.
         bus: bus config; ``BusConfig.from_env()`` when None.
         state_every: publish the state every k-th cycle.
+        ee_pose_every: publish FK end-effector poses every k-th cycle (0 = off).
         ready: an Event (``dfmp.bus.process.event()``) set once the node serves the bus.
     """
     robot = SafeDriver(driver_factory(), safety)
     with robot, Node(name, kind="robot", robot_id=robot_id, config=bus) as node:
-        adapter = RobotNode(robot, node, state_every)
+        adapter = RobotNode(robot, node, state_every, ee_pose_every)
         if ready is not None:
             ready.set()
         adapter.spin()

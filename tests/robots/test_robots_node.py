@@ -10,7 +10,8 @@ import numpy as np
 
 from dfmp.bus import Node, keys, spawn_process, stop_process
 from dfmp.bus import process as bproc
-from dfmp.messages import JointCommand, JointState
+from dfmp.messages import EndEffectorPose, JointCommand, JointState
+from robots.kinematics import Kinematics
 from robots.node import DriverFactory, run_robot_node
 from robots.safety import SafetyConfig
 from robots.spec import get_robot_spec
@@ -37,7 +38,12 @@ def test_robot_node_over_zenoh() -> None:
     spec = get_robot_spec("ur5")
     ready = bproc.event()
     p = spawn_process(
-        run_robot_node, RID, DriverFactory("kinematic", {"robot": "ur5"}), safety=SafetyConfig(watchdog_timeout_s=0.2), ready=ready
+                run_robot_node,
+        RID,
+        DriverFactory("kinematic", {"robot": "ur5"}),
+        safety=SafetyConfig(watchdog_timeout_s=0.2),
+        ee_pose_every=25,
+        ready=ready,
     )
     states: list[JointState] = []
     lock = threading.Lock()
@@ -54,7 +60,11 @@ def test_robot_node_over_zenoh() -> None:
         assert ready.wait(60), "robot node did not come up"
         with Node("tester", kind="tool", robot_id=RID, handle_signals=False) as node:
             node.subscribe(keys.state(RID), JointState, on_state)
-            assert wait_for(lambda: len(states) > 50)
+            poses: list[EndEffectorPose] = []
+            node.subscribe(keys.ee_pose(RID), EndEffectorPose, poses.append)
+            assert wait_for(lambda: len(states) > 50 and len(poses) > 2)
+            assert poses[-1].frames == ("tcp",)
+            np.testing.assert_allclose(poses[-1].pose, Kinematics(spec).fk(spec.q_home), atol=1e-9)
             assert (RID, "robot", "driver") in node.alive_nodes()
             # state at the driver's rate (500 Hz; loose bound: two cores shared by many)
             n0, t0 = len(states), time.monotonic()
