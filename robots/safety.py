@@ -7,7 +7,8 @@ It sits in the robot node, in front of every driver (sim, UR5, Franka), not in t
 - **position limits** — targets are clamped into ``[q_min + margin, q_max - margin]``;
 - **rate limit** — a target may move away from the last accepted target by at most
   ``v_max · Δt`` (Δt = time since that target, at least one cycle), so a jump in the stream
-  is clamped rather than replayed as a lurch; the gripper is clamped into [0, 1];
+  is clamped rather than replayed as a lurch (the first target after a reset is bounded by the
+  position limits only: ruckig turns it into a v/a/j-limited move); the gripper is clamped into [0, 1];
 - **watchdog** — no fresh accepted command within ``watchdog_timeout_s`` → decelerate and hold;
 - **e-stop** — a latch: once set, every cycle holds until :meth:`SafetyLayer.clear_estop`, and
   tracking resumes only with a command that arrives after the clear;

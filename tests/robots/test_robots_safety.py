@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from robots.safety import Command, SafetyConfig, SafetyError, SafetyLayer, SafetyStatus
 from robots.spec import get_robot_spec
@@ -126,3 +128,33 @@ def test_config_is_validated() -> None:
         SafetyConfig(rate_scale=2.0)
     with pytest.raises(SafetyError, match="finite"):
         SafetyLayer(get_robot_spec("panda")).reset(np.full(7, np.nan))
+
+
+_floats = st.floats(allow_nan=True, allow_infinity=True, width=64, min_value=None, max_value=None)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(
+    stream=st.lists(
+        st.tuples(st.lists(_floats, min_size=5, max_size=7), st.lists(_floats, max_size=2), st.integers(0, 60)),
+        min_size=1,
+        max_size=20,
+    )
+)
+def test_any_command_stream_yields_finite_targets_inside_the_limits(stream) -> None:
+    spec = get_robot_spec("ur5")
+    layer = SafetyLayer(spec, SafetyConfig(watchdog_timeout_s=0.1))
+    layer.reset(spec.q_home)
+    t = 0
+    prev, t_prev = layer.filter(t).q_target, None
+    for q, g, gap_ms in stream:
+        t += gap_ms * MS
+        out = layer.filter(t, Command(np.array(q), np.array(g), t))
+        assert np.all(np.isfinite(out.q_target)) and np.all(np.isfinite(out.gripper))
+        assert np.all(out.q_target >= spec.q_min) and np.all(out.q_target <= spec.q_max)
+        assert np.all((out.gripper >= 0) & (out.gripper <= 1))
+        if out.new_target:
+            if t_prev is not None:  # never faster than v_max since the last accepted target (one cycle at least)
+                dt = max((t - t_prev) * 1e-9, layer.dt_s)
+                assert np.all(np.abs(out.q_target - prev) <= spec.v_max * dt * (1 + 1e-9) + 1e-12)
+            prev, t_prev = out.q_target, t
