@@ -369,6 +369,23 @@ def test_franka_streams_set_control_at_1khz_within_limits_and_grasps() -> None:
     assert grasp[2][2] == 20.0  # force [N]
 
 
+def test_hold_decelerates_to_rest_until_the_next_command() -> None:
+    spec = get_robot_spec("ur5")
+    clock = SimClock(0)
+    robot = SafeDriver(make_driver("kinematic", robot="ur5"), clock=clock)
+    robot.connect()
+    far = spec.q_home + 2.0 * np.array([1, 1, -1, 1, 1, 1])
+    run_lockstep(robot, clock, 0.3, lambda t: (far, None))
+    assert np.abs(robot.read_state().velocity).max() > 1.0
+    robot.hold()
+    cycles = run_lockstep(robot, clock, 0.8)  # the stream stops too, but the hold acts at once
+    assert cycles[0].interp.holding and np.abs(cycles[-1].interp.qd).max() < 1e-9
+    q_rest = cycles[-1].q_sent
+    assert np.all(np.abs(q_rest - far) > 0.05)
+    cycles = run_lockstep(robot, clock, 0.1, lambda t: (far, None))
+    assert not cycles[-1].interp.holding and np.abs(cycles[-1].q_sent - q_rest).max() > 1e-3  # moving again
+
+
 def test_connect_refuses_a_robot_outside_its_limits() -> None:
     spec = get_robot_spec("panda")
     q0 = spec.q_home.copy()
