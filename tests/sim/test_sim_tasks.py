@@ -1,0 +1,119 @@
+"""Tasks and scripted experts: success, measured modes, failing actors fail, registry, CLI JSON."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sim.errors import SimError, UnknownTaskError
+from sim.rollout import rollout
+from sim.tasks import TASKS, make_task
+
+SEEDS = range(6)
+
+
+@pytest.fixture(scope="module", params=[(t, r) for t in ("pick_place", "avoid") for r in ("ur5", "panda")], ids=str)
+def task(request):
+    name, robot = request.param
+    return make_task(name, robot=robot)
+
+
+class Hold:
+    """Keeps the arm where it starts, gripper open."""
+
+    def __init__(self, task):
+        self.task = task
+
+    def act(self, obs, t_s):
+        return obs["state"][: self.task.robot.n_joints], np.zeros(1)
+
+
+def test_expert_succeeds_and_mode_is_measured(task):
+    results = [rollout(task, task.expert, seed=s) for s in SEEDS]
+    assert all(r.success for r in results), [(r.seed, r.mode) for r in results]
+    # The mode the task measured from the physics is the one the expert chose.
+    assert all(r.mode == r.expert_mode for r in results)
+    assert {r.mode for r in results} == set(task.modes)  # both modes show within 6 seeds
+
+
+def test_doing_nothing_fails(task):
+    res = rollout(task, Hold(task), seed=0, max_steps=60)
+    assert not res.success and res.mode is None
+
+
+def test_rollout_is_deterministic(task):
+    a = rollout(task, task.expert, seed=3, max_steps=40, record=True)
+    b = rollout(task, task.expert, seed=3, max_steps=40, record=True)
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    assert a.states.shape == (40, task.obs_dim) and a.actions.shape == (40, task.robot.n_joints + 1)
+
+
+def test_reset_randomises_objects_from_the_seed(task):
+    s0 = task.reset(0)["state"][task.robot.n_joints + 1 :]
+    s1 = task.reset(1)["state"][task.robot.n_joints + 1 :]
+    assert not np.allclose(s0, s1)
+    np.testing.assert_array_equal(task.reset(0)["state"][task.robot.n_joints + 1 :], s0)
+
+
+def test_avoid_touching_the_obstacle_fails():
+    task = make_task("avoid", robot="panda")
+    task.reset(0)
+    from sim.expert import Waypoint, WaypointExpert
+
+    straight = WaypointExpert(
+        task.ik, task.world.q(), Waypoint(tuple(task.tcp_xyz()), task.avoid_yaw, 0.0, 1.0),
+        [Waypoint(tuple(task.goal), task.avoid_yaw, 0.0, 2.5)], "straight",
+    )
+    res = rollout(task, lambda rng: straight, seed=0)
+    assert task.touched and not res.success
+
+
+def test_pick_place_released_outside_bin_fails():
+    task = make_task("pick_place", robot="panda")
+    task.reset(2)
+    from sim.expert import Waypoint, WaypointExpert
+
+    bx, by, _ = task.block_pose()[:3]
+    y = task.home_yaw
+    lift_and_drop = WaypointExpert(
+        task.ik, task.world.q(), Waypoint(tuple(task.tcp_xyz()), y, 0.0, 1.0),
+        [
+            Waypoint((bx, by, 0.15), y, 0.0, 1.5), Waypoint((bx, by, 0.022), y, 0.0, 1.0),
+            Waypoint((bx, by, 0.022), y, 1.0, 0.6), Waypoint((bx, by, 0.15), y, 1.0, 1.0),
+            Waypoint((bx, by, 0.15), y, 0.0, 0.5),
+        ],
+        "yaw0",
+    )
+    res = rollout(task, lambda rng: lift_and_drop, seed=2)
+    assert res.mode == "yaw0" and not res.success
+
+
+def test_images_in_observation():
+    task = make_task("avoid", robot="ur5", cameras=("front", "wrist"), image_size=(48, 64))
+    obs = task.reset(0)
+    assert obs["images/front"].shape == (48, 64, 3) and obs["images/wrist"].dtype == np.uint8
+
+
+def test_registry_and_bad_inputs():
+    assert set(TASKS) == {"pick_place", "avoid"}
+    with pytest.raises(UnknownTaskError, match="pick_place"):
+        make_task("stack")
+    with pytest.raises(SimError, match="single-arm"):
+        make_task("avoid", robot="panda_bimanual")
+
+
+def test_cli_expert_json():
+    from typer.testing import CliRunner
+
+    from dfmp.cli import build_app
+
+    res = CliRunner().invoke(build_app(), ["sim", "expert", "--task", "avoid", "--robot", "ur5", "--episodes", "2", "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output.strip().splitlines()[-1])
+    assert set(out) == {"success_rate", "episodes", "modes"}
+    assert out["episodes"] == 2 and out["success_rate"] == 1.0 and sum(out["modes"].values()) == 2
+    bad = CliRunner().invoke(build_app(), ["sim", "expert", "--task", "nope", "--episodes", "1"])
+    assert bad.exit_code == 2 and "unknown task" in bad.output
