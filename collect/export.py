@@ -13,7 +13,8 @@ Layout::
 
 Resampling: ticks ``t_k = t_0 + k/control_hz`` from the first time every needed stream has a
 sample to the last time state and action both have one; each key takes its latest sample at or
-before ``t_k`` (zero-order hold, no look-ahead).
+before ``t_k + hold_tolerance_s`` (zero-order hold; the tolerance, 2 ms by default, absorbs
+stamp jitter such as lock-step stamps on the 2 ms physics grid).
 
 Atomic episodes: data rows are appended first and ``meta/episode_ends`` last, so a crash leaves
 at most rows past ``episode_ends[-1]``, which readers ignore and the next writer truncates.
@@ -43,18 +44,23 @@ class ExportConfig:
     image_hw: (H, W) images are resized to [px]; None = do not export images.
     cameras: camera names to export (None = all recorded).
     action_source: ``command`` (what the robot was told), ``leader``, or ``auto`` (command if recorded).
+    hold_tolerance_s: a sample stamped up to this much after a tick still counts as "at" the tick
+        (lock-step stamps sit on the 2 ms physics grid, up to 1 ms off the ideal tick) [s].
     """
 
     control_hz: float = 30.0
     image_hw: tuple[int, int] | None = (96, 96)
     cameras: tuple[str, ...] | None = None
     action_source: str = "auto"
+    hold_tolerance_s: float = 0.002
 
     def __post_init__(self) -> None:
         if not self.control_hz > 0:
             raise ExportError(f"control_hz must be > 0, got {self.control_hz}")
         if self.action_source not in ("auto", "command", "leader"):
             raise ExportError(f"action_source must be auto, command or leader; got {self.action_source!r}")
+        if not 0 <= self.hold_tolerance_s < 0.5 / self.control_hz:
+            raise ExportError(f"hold_tolerance_s must be in [0, half a tick), got {self.hold_tolerance_s}")
         if self.image_hw is not None and (len(self.image_hw) != 2 or min(self.image_hw) <= 0):
             raise ExportError(f"image_hw must be (H, W) > 0, got {self.image_hw}")
 
@@ -88,15 +94,17 @@ def episode_arrays(ep: Episode, config: ExportConfig = ExportConfig()) -> dict[s
         if missing:
             raise ExportError(f"{ep.path}: no frames from camera(s) {missing}; recorded: {sorted(ep.cameras)}")
         cams = {c: _sorted(ep.cameras[c]) for c in names}
-    starts = [ts[0], ta[0]] + [s[0] for s, _ in cams.values()]
+    starts = [ts[0], ta[0]] + [s[0] for s, _ in cams.values()]  # the first tick every stream has reached
     sorted_held = {k: _sorted(v) for k, v in held.items() if v}
     starts += [s[0] for s, _ in sorted_held.values()]
     t0, t1 = max(starts), min(ts[-1], ta[-1])
     if t1 < t0:
         raise ExportError(f"{ep.path}: streams do not overlap in time")
     dt_ns = NS_PER_S / config.control_hz
-    ticks = (t0 + np.arange(int((t1 - t0) // dt_ns) + 1) * dt_ns).astype(np.int64)
-    si, ai = _hold(ts, ticks), _hold(ta, ticks)
+    tol = int(config.hold_tolerance_s * NS_PER_S)
+    ticks = (t0 + np.arange(int((t1 + tol - t0) // dt_ns) + 1) * dt_ns).astype(np.int64)
+    look = ticks + tol
+    si, ai = _hold(ts, look), _hold(ta, look)
     q = np.stack([states[i].position for i in si]).astype(np.float32)
     g = np.stack([states[i].gripper for i in si]).astype(np.float32)
     act = np.stack([np.concatenate([actions[i].position, actions[i].gripper]) for i in ai]).astype(np.float32)
@@ -104,15 +112,15 @@ def episode_arrays(ep: Episode, config: ExportConfig = ExportConfig()) -> dict[s
     out: dict[str, np.ndarray] = {"action": act, "robot_q": q, "timestamp_ns": ticks}
     if "ee" in sorted_held:
         s, m = sorted_held["ee"]
-        out["ee_pose"] = np.stack([m[i].pose.reshape(-1) for i in _hold(s, ticks)]).astype(np.float32)
+        out["ee_pose"] = np.stack([m[i].pose.reshape(-1) for i in _hold(s, look)]).astype(np.float32)
     if "obj" in sorted_held:
         s, m = sorted_held["obj"]
-        obj = np.stack([m[i].position for i in _hold(s, ticks)]).astype(np.float32)
+        obj = np.stack([m[i].position for i in _hold(s, look)]).astype(np.float32)
         parts.append(obj)
         out["object_state"] = obj
     out["state"] = np.concatenate(parts, axis=1)
     for c, (s, frames) in cams.items():
-        out[IMAGE_PREFIX + c] = _images([frames[i] for i in _hold(s, ticks)], config.image_hw)
+        out[IMAGE_PREFIX + c] = _images([frames[i] for i in _hold(s, look)], config.image_hw)
     return out
 
 

@@ -47,7 +47,7 @@ def _episode(path: Path, seconds: float = 1.0, phase: float = 0.0) -> None:
 
 def test_resampling_holds_the_latest_sample(tmp_path: Path) -> None:
     _episode(tmp_path / "e.mcap")
-    a = episode_arrays(read_episode(tmp_path / "e.mcap"), ExportConfig(control_hz=30.0, image_hw=(24, 32)))
+    a = episode_arrays(read_episode(tmp_path / "e.mcap"), ExportConfig(control_hz=30.0, image_hw=(24, 32), hold_tolerance_s=0.0))
     n = a["action"].shape[0]
     assert 28 <= n <= 30
     t = (a["timestamp_ns"] - 5 * S) / S

@@ -1,0 +1,67 @@
+"""`dfmp collect --fast` (scripted leader, lock-step sim) -> MCAP + zarr; `dfmp replay` reproduces it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from dfmp.cli import build_app
+
+runner = CliRunner()
+
+
+def test_fast_collect_then_replay(tmp_path: Path) -> None:
+    import zarr
+
+    out = tmp_path / "run"
+    args = ["collect", "--robot", "ur5", "--sim", "--task", "pick_place", "--leader", "scripted", "--episodes", "2",
+            "--out", str(out), "--fast", "--cameras", "front", "--image-size", "24x32", "--max-seconds", "1.0", "--keep-failures"]
+    r = runner.invoke(build_app(), args)
+    assert r.exit_code == 0, r.output
+    eps = sorted((out / "episodes").glob("episode_*.mcap"))
+    assert [p.name for p in eps] == ["episode_0000.mcap", "episode_0001.mcap"]
+    root = zarr.open_group(str(out / "dataset.zarr"), mode="r", zarr_format=2)
+    ends = root["meta/episode_ends"][:]
+    assert ends.tolist() == [30, 60]  # 1 s at 30 Hz, one row per control tick
+    assert root["data/images_front"].shape == (60, 24, 32, 3)
+    assert root["data/state"].shape == (60, 6 + 1 + 7)
+    # the action row k is the command sent at tick k; the state row k+1 moved toward it
+    act, q = root["data/action"][:30], root["data/robot_q"][:30]
+    assert np.abs(act[:-1, :6] - q[:-1]).max() < 0.5
+    # refusing to overwrite, then resuming
+    r = runner.invoke(build_app(), args)
+    assert r.exit_code == 2 and "--resume" in r.output
+    r = runner.invoke(build_app(), [*args[:9], "1", *args[10:], "--resume"])
+    assert r.exit_code == 0, r.output
+    assert zarr.open_group(str(out / "dataset.zarr"), mode="r")["meta/episode_ends"][:].tolist() == [30, 60, 90]
+    # replay: same commands through the safety layer reproduce the recorded joints
+    r = runner.invoke(build_app(), ["replay", str(eps[1]), "--robot", "ur5", "--sim"])
+    assert r.exit_code == 0, r.output
+    err = float(r.output.split("max joint error ")[1].split(" rad")[0])
+    assert err < 1e-3
+    r = runner.invoke(build_app(), ["replay", str(eps[1]), "--robot", "panda", "--sim"])
+    assert r.exit_code == 2 and "recorded on 'ur5'" in r.output
+
+
+def test_collect_refuses_bad_options(tmp_path: Path) -> None:
+    r = runner.invoke(build_app(), ["collect", "--sim", "--leader", "gello", "--fast", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "scripted" in r.output
+    r = runner.invoke(build_app(), ["collect", "--sim", "--fast", "--image-size", "big", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "HxW" in r.output
+
+
+@pytest.mark.parametrize("layout", [("block_xyz", "block_quat_wxyz")])
+def test_object_names(layout) -> None:
+    from collect.lockstep import object_names
+
+    class T:
+        obs_dim = 6 + 1 + 7
+        state_layout = ("q", "gripper", *layout)
+
+        class robot:  # noqa: N801
+            n_joints = 6
+
+    assert object_names(T()) == ("block_x", "block_y", "block_z", "block_quat_w", "block_quat_x", "block_quat_y", "block_quat_z")
