@@ -6,7 +6,8 @@ One small API::
     q_target = ik.solve(q_now, target_pose)       # q_now (n_total,) [rad]; target (n_arms, 7) or (7,)
     res = ik.solve_full(q_now, target_pose)       # IKResult: q, converged, pos_err_m, rot_err_rad, iterations
 
-Targets are TCP poses in the robot frame, xyz [m] + quaternion wxyz. Each iteration solves mink's
+Targets are TCP poses in the robot frame, xyz [m] + quaternion wxyz (or homogeneous transforms
+(n_arms, 4, 4) / (4, 4)). Each iteration solves mink's
 QP (solver ``daqp``) for a joint velocity over ``dt_s`` under the configuration limits (the spec's
 q_min/q_max) and velocity limits (the spec's v_max), and integrates it; the loop stops when the
 position and orientation errors are below the tolerances or after ``max_iters``. The result is always
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robots.errors import IKError
-from robots.kinematics import mount_transform, pose_to_matrix
+from robots.kinematics import matrix_to_pose, mount_transform, pose_to_matrix
 from robots.spec import ArmSpec, RobotSpec
 
 SOLVER = "daqp"
@@ -149,6 +150,10 @@ class IKSolver:
 
     def _targets(self, target_pose: np.ndarray) -> np.ndarray:
         t = np.asarray(target_pose, dtype=np.float64)
+        if t.shape[-2:] == (4, 4):  # homogeneous transforms (4, 4) or (n_arms, 4, 4)
+            if not np.all(np.isfinite(t)):
+                raise IKError(f"target_pose must be finite, got {t.tolist()}")
+            t = np.stack([matrix_to_pose(T) for T in t.reshape(-1, 4, 4)])
         if t.shape == (7,) and self.spec.n_arms == 1:
             t = t[None]
         if t.shape != (self.spec.n_arms, 7):

@@ -36,6 +36,13 @@ def test_reaches_random_reachable_targets_within_1mm(setup):
         assert min(np.abs(reached[3:] - target[0, 3:]).max(), np.abs(reached[3:] + target[0, 3:]).max()) < 2e-3
 
 
+def test_accepts_homogeneous_transforms(setup):
+    spec, kin, ik = setup
+    q_goal = np.clip(spec.q_home + 0.2, spec.q_min, spec.q_max)
+    q = ik.solve(spec.q_home, kin.fk_matrices(q_goal)[0])
+    np.testing.assert_allclose(kin.fk(q)[0, :3], kin.fk(q_goal)[0, :3], atol=1e-3)
+
+
 def test_unreachable_target_stays_inside_limits(setup):
     spec, kin, ik = setup
     target = kin.fk(spec.q_home)[0]
