@@ -271,3 +271,44 @@ class DynamixelEmulator:
                         self.servos[i].table[addr : addr + n] = rest[k + 1 : k + 1 + n]
                 return []
             return [self._status(dxl_id, error=ERR_INSTRUCTION)] if dxl_id in self.servos else []
+
+
+def _emulator_main(positions: dict[int, int], baud: int, emulate_timing: bool, conn) -> None:
+    with DynamixelEmulator(positions, baud=baud, emulate_timing=emulate_timing) as emu:
+        conn.send(emu.port)
+        conn.recv()  # block until the parent says stop (or dies: EOFError)
+
+
+class EmulatorProcess:
+    """A :class:`DynamixelEmulator` in its own (spawned) process, like real servos on their own bus.
+
+    In one process, the SDK's polling read loop and the emulator thread share the GIL, which adds
+    milliseconds of jitter that real hardware does not have; benchmarks use this class.
+    """
+
+    def __init__(self, positions: dict[int, int], baud: int = 1_000_000, emulate_timing: bool = True) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_emulator_main, args=(positions, baud, emulate_timing, child), daemon=True)
+        self._proc.start()
+        if not self._conn.poll(30.0):
+            self._proc.kill()
+            raise RuntimeError("Dynamixel emulator process did not start within 30 s")
+        self.port: str = self._conn.recv()
+
+    def stop(self) -> None:
+        try:
+            self._conn.send("stop")
+        except (BrokenPipeError, OSError):
+            pass
+        self._proc.join(timeout=5.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+
+    def __enter__(self) -> EmulatorProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
