@@ -27,7 +27,7 @@ import numpy as np
 
 from dfmp.messages import JointState
 from robots.kinematics import mat_to_quat_wxyz
-from robots.mjcf import FINGER_JOINTS
+from robots.mjcf import FINGER_JOINTS, ROBOT_CONTYPE
 from robots.spec import RobotSpec
 from sim.errors import SimError
 
@@ -177,6 +177,7 @@ class SimWorld:
         return np.concatenate([self.data.xpos[i], self.data.xquat[i]])
 
     def geom_ids(self, names: list[str]) -> np.ndarray:
+        """Geom ids (k,) for geom names; unknown names raise :class:`SimError`."""
         ids = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in names]
         bad = [n for n, i in zip(names, ids, strict=True) if i < 0]
         if bad:
@@ -185,7 +186,7 @@ class SimWorld:
 
     def body_geom_ids(self, body_prefix: str = "") -> np.ndarray:
         """Ids of every geom on a body whose name starts with `body_prefix` and belongs to the robot."""
-        ids = [g for g in range(self.model.ngeom) if self.model.geom_contype[g] == 2]
+        ids = [g for g in range(self.model.ngeom) if self.model.geom_contype[g] == ROBOT_CONTYPE]
         if body_prefix:
             ids = [g for g in ids if mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, self.model.geom_bodyid[g]).startswith(body_prefix)]
         return np.array(ids)
