@@ -56,3 +56,37 @@ def tiny_policy(tiny_run):
     from train.inference import InferencePolicy
 
     return InferencePolicy.load(tiny_run, device="cpu")
+
+
+@pytest.fixture(scope="session")
+def avoid_run(tmp_path_factory):
+    """Run folder of a tiny DFMP trained 10 steps on 4 scripted `avoid` rollouts (sim UR5, joint space)."""
+    import torch
+
+    from sim.rollout import rollout
+    from sim.tasks import make_task
+    from train.data.replay import ReplayBuffer, write_replay
+    from train.trainer import TrainConfig, train
+
+    task = make_task("avoid", robot="ur5")
+    states, actions, ends = [], [], []
+    for seed in range(4):
+        r = rollout(task, task.expert, seed, record=True)
+        states.append(r.states)
+        actions.append(r.actions)
+        ends.append(sum(len(s) for s in states))
+    task.close()
+    n = ends[-1]
+    data = {"state": np.concatenate(states).astype(np.float32), "action": np.concatenate(actions).astype(np.float32),
+            "timestamp_ns": np.arange(n, dtype=np.int64) * 33_333_333}
+    attrs = {"robot": "ur5", "task": "avoid", "action_space": "joint", "control_hz": 30, "obs_keys": ["state"]}
+    root = tmp_path_factory.mktemp("deploy_avoid")
+    ds = write_replay(root / "avoid.zarr", ReplayBuffer(data, np.array(ends), attrs))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        res = train(TrainConfig(dataset=str(ds), out=str(root / "run"), policy="dfmp", preset="tiny", steps=10,
+                                device="cpu", progress=False, val_fraction=0.0))
+    finally:
+        torch.set_num_threads(threads)
+    return res.run_dir

@@ -1,0 +1,77 @@
+"""Lock-step eval: Wilson interval against known values, same seed -> identical result, latency and
+switch modes run, boundary jerk measured, a checkpoint for another robot refused."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from deploy.errors import DeployError, IncompatibleCheckpointError
+from deploy.eval import EvalConfig, _jerk, evaluate, wilson_interval
+
+
+def test_wilson_interval_matches_reference_values():
+    # reference: statsmodels proportion_confint(45, 50, method="wilson") = (0.7864, 0.9565)
+    lo, hi = wilson_interval(45, 50)
+    assert lo == pytest.approx(0.7864, abs=1e-4) and hi == pytest.approx(0.9565, abs=1e-4)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(1 - hi) and lo == pytest.approx(0.2366, abs=1e-4)
+    with pytest.raises(DeployError):
+        wilson_interval(11, 10)
+
+
+def test_jerk_is_the_third_difference():
+    dt = 0.1
+    t = np.arange(10) * dt
+    q = (t**3)[:, None] * np.array([1.0, 0.0])  # q''' = 6 everywhere
+    b, i = _jerk(q, [5], dt)
+    assert b == pytest.approx(6.0) and i == pytest.approx(6.0)
+    q2 = q.copy()
+    q2[5:, 0] += 0.01  # a step between ticks 4 and 5: third differences 6 + 10, 6 - 20, 6 + 10 [rad/s³]
+    b2, i2 = _jerk(q2, [5], dt)
+    assert b2 == pytest.approx(16.0) and i2 == pytest.approx(6.0)
+
+
+@pytest.fixture(scope="module")
+def avoid_policy(avoid_run):
+    import torch
+
+    from train.inference import InferencePolicy
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # batch-1 inference on 2 shared cores: extra threads only contend
+    yield InferencePolicy.load(avoid_run, device="cpu")
+    torch.set_num_threads(threads)
+
+
+def test_same_seed_same_result_and_json_shape(avoid_policy):
+    cfg = EvalConfig(episodes=2, seed=5, max_steps=24)
+    a, b = evaluate(avoid_policy, cfg), evaluate(avoid_policy, cfg)
+    ja, jb = a.to_json(), b.to_json()
+    assert ja.pop("inference_ms_p50") > 0 and jb.pop("inference_ms_p50") > 0  # wall time: the one figure that may differ
+    assert json.dumps(ja) == json.dumps(jb)
+    assert a.per_episode == b.per_episode
+    assert [r.seed for r in a.per_episode] == [r.seed for r in b.per_episode]
+    j = a.to_json()
+    assert set(j) >= {"success_rate", "episodes", "ci95", "modes"} and j["episodes"] == 2
+    assert all(r.chunks == 3 for r in a.per_episode)  # ticks 0, 8, 16 with T_a = 8
+    other = evaluate(avoid_policy, EvalConfig(episodes=2, seed=6, max_steps=24))
+    assert [r.seed for r in other.per_episode] != [r.seed for r in a.per_episode]
+
+
+def test_latency_and_switch_modes_run(avoid_policy):
+    for switch in ("prefix", "replace", "ensemble"):
+        r = evaluate(avoid_policy, EvalConfig(episodes=1, seed=1, max_steps=20, latency_steps=2, switch=switch))
+        ep = r.per_episode[0]
+        assert ep.holds == 2  # nothing to command until the first chunk arrives 2 ticks late
+        assert np.isfinite(r.jerk_boundary) and r.jerk_boundary > 0
+
+
+def test_refuses_a_checkpoint_for_another_robot(avoid_policy):
+    with pytest.raises(IncompatibleCheckpointError, match="panda"):
+        evaluate(avoid_policy, EvalConfig(episodes=1, robot="panda"))
+    with pytest.raises(DeployError, match="switch"):
+        EvalConfig(switch="blend")
