@@ -274,7 +274,7 @@ class SafeDriver(Driver):
             if not self.interp.holding:
                 self.interp.hold()
         elif verdict.new_target:
-            self.interp.set_target(verdict.q_target)
+            self.interp.set_target(verdict.q_target, verdict.qd_target)
         sample = self.interp.update()
         q = self.safety.limit_sample(self._q_sent, sample.q, self.dt_s)
         grip = slew_gripper(self._gripper_sent, verdict.gripper, self._gripper_step)

@@ -17,6 +17,15 @@ kinematic state (position, velocity, acceleration) — a continuous trajectory w
 target stream does. Targets are clamped to the position limits before planning, and the
 sampled positions are clamped again, so the output never leaves ``[q_min, q_max]``.
 
+Velocity feed-forward: ``set_target(q, qd)`` asks to pass ``q`` *moving* at ``qd`` (the stream's
+own velocity), which removes most of the lag of stopping at every sparse target (a 0.5 Hz,
+0.5 rad sine streamed at 30 Hz: mean error 0.15 → 0.04 rad on the Panda, 0.15 → 0.10 rad on
+the UR5 whose jerk limit is low). A target reached while moving is followed at constant
+velocity for at most ``coast_s``, then the interpolator decelerates and holds; a joint whose
+stopping distance at full speed would cross a position limit from ``q`` gets ``qd = 0`` (near
+the limits every target is reached at rest), and coasting stops early when its stopping point
+would leave the limits.
+
 The gripper is not a ruckig degree of freedom: :func:`slew_gripper` moves it toward its target
 at the gripper's maximum speed.
 """
@@ -71,14 +80,19 @@ class JointInterpolator:
         dt_s: cycle time [s]; ``1 / spec.driver_hz`` when None.
         limit_scale: fraction in (0, 1] of the spec's v/a/j limits to plan with (a margin the
             safety layer checks against the full limits).
+        coast_s: longest time a target reached with a non-zero velocity is followed at that
+            velocity before decelerating to a hold [s].
     """
 
-    def __init__(self, spec: RobotSpec, dt_s: float | None = None, *, limit_scale: float = 1.0) -> None:
+    def __init__(self, spec: RobotSpec, dt_s: float | None = None, *, limit_scale: float = 1.0, coast_s: float = 0.05) -> None:
         dt = 1.0 / float(spec.driver_hz) if dt_s is None else float(dt_s)
         if not (0.0 < dt <= 0.1):
             raise InterpolatorError(f"dt_s must be in (0, 0.1] s, got {dt_s!r}")
         if not (0.0 < limit_scale <= 1.0):
             raise InterpolatorError(f"limit_scale must be in (0, 1], got {limit_scale!r}")
+        if not (0.0 <= coast_s <= 1.0):
+            raise InterpolatorError(f"coast_s must be in [0, 1] s, got {coast_s!r}")
+        self.coast_s = float(coast_s)
         self.spec = spec
         self.dt_s = dt
         self.n = int(spec.n_joints)
@@ -94,6 +108,8 @@ class JointInterpolator:
         self._inp.max_acceleration = self.a_max.tolist()
         self._inp.max_jerk = self.j_max.tolist()
         self._holding = False
+        self._moving_target = False
+        self._coast_cycles = 0
         self._ready = False
         self._q = np.zeros(self.n)
         self._qd = np.zeros(self.n)
@@ -120,20 +136,56 @@ class JointInterpolator:
         self._ready = True
         self.hold()
 
-    def set_target(self, q: np.ndarray) -> np.ndarray:
-        """Plan toward ``q`` (n,) [rad], reached at rest; returns the target after clamping to the limits."""
+    def _own_stop(self, v: np.ndarray) -> np.ndarray:
+        """Per joint, alone: distance [rad] of a jerk-limited stop from speed ``v`` (n,): ``v/2 · (v/a + a/j)``."""
+        return 0.5 * v * (v / self.a_max + self.a_max / self.j_max)
+
+    def stopping_distance(self, qd: np.ndarray) -> np.ndarray:
+        """Upper bound (n,) [rad] of each joint's travel during a hold from velocity ``qd`` (n,) [rad/s].
+
+        A hold is time-synchronised: every joint stops when the slowest does, after at most
+        ``T = max_k(|qd_k|/a_k + a_k/j_k)`` [s], its speed only decreasing: travel <= ``|qd_i| · T``.
+        """
+        v = np.abs(qd)
+        return v * float(np.max(v / self.a_max + self.a_max / self.j_max))
+
+    def _stop_point_inside(self, q: np.ndarray, qd: np.ndarray, slack: float = 0.0) -> np.ndarray:
+        """Per joint: a hold from (q, qd) stays inside the limits (with ``slack`` [rad] to spare)."""
+        stop = q + np.sign(qd) * (self.stopping_distance(qd) + slack)
+        return (stop >= self.q_min) & (stop <= self.q_max)
+
+    def _feedforward_allowed(self, target: np.ndarray) -> np.ndarray:
+        """Per joint: passing ``target`` while moving keeps the way in or out of it inside the limits.
+
+        Reaching a moving target may need to pass it and turn back, at up to ``v_max``: the
+        stop from ``v_max`` must fit on both sides of the target.
+        """
+        d = self._own_stop(self.v_max)
+        return (target - d >= self.q_min) & (target + d <= self.q_max)
+
+    def set_target(self, q: np.ndarray, qd: np.ndarray | None = None) -> np.ndarray:
+        """Plan toward ``q`` (n,) [rad], passing it at velocity ``qd`` (n,) [rad/s] (at rest when None).
+
+        ``qd`` is clipped into ``±v_max`` and zeroed on joints that could not stop inside the limits.
+        Returns the target position after clamping to the limits.
+        """
         if not self._ready:
             raise InterpolatorError("set_target before reset(q): the interpolator does not know where the robot is")
         target = np.clip(self._vec(q, "target q"), self.q_min, self.q_max)
+        vel = np.zeros(self.n) if qd is None else np.clip(self._vec(qd, "target qd"), -self.v_max, self.v_max)
+        vel = np.where(self._feedforward_allowed(target), vel, 0.0)
         self._inp.control_interface = ControlInterface.Position
         self._inp.target_position = target.tolist()
-        self._inp.target_velocity = [0.0] * self.n
+        self._inp.target_velocity = vel.tolist()
         self._inp.target_acceleration = [0.0] * self.n
         self._holding = False
+        self._moving_target = bool(np.any(vel != 0.0))
+        self._coast_cycles = 0
         return target
 
     def hold(self) -> None:
         """Decelerate to rest within the jerk limit and stay there until the next :meth:`set_target`."""
+        self._moving_target = False
         self._inp.control_interface = ControlInterface.Velocity
         self._inp.target_velocity = [0.0] * self.n
         self._inp.target_acceleration = [0.0] * self.n
@@ -163,6 +215,12 @@ class JointInterpolator:
         qd = np.asarray(self._out.new_velocity)
         qdd = np.asarray(self._out.new_acceleration)
         self._q, self._qd, self._qdd = q, qd, qdd
+        if self._moving_target and not self._holding and result == Result.Finished:
+            # reached a moving target and no newer one came: coast a little, then decelerate and hold
+            self._coast_cycles += 1
+            slack = np.abs(qd) * self.dt_s
+            if self._coast_cycles * self.dt_s >= self.coast_s or not np.all(self._stop_point_inside(q, qd, slack)):
+                self.hold()
         return InterpolatorOutput(
             q=q,
             qd=qd,

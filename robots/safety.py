@@ -58,11 +58,15 @@ class SafetyConfig:
         watchdog_timeout_s: longest gap between fresh commands before holding [s].
         position_margin_rad: targets are kept this far inside the position limits [rad].
         rate_scale: fraction of ``v_max`` a target may move per second of stream time.
+        feedforward_gap_s: the stream's velocity (difference of the last two accepted targets over
+            their arrival gap) is passed on as ``qd_target`` when that gap is at most this [s];
+            0 turns the feed-forward off (every target is then reached at rest).
     """
 
     watchdog_timeout_s: float = 0.25
     position_margin_rad: float = 0.0
     rate_scale: float = 1.0
+    feedforward_gap_s: float = 0.1
 
     def __post_init__(self) -> None:
         if not (0.0 < self.watchdog_timeout_s <= 10.0):
@@ -71,6 +75,8 @@ class SafetyConfig:
             raise SafetyError(f"position_margin_rad must be in [0, 0.5) rad, got {self.position_margin_rad!r}")
         if not (0.0 < self.rate_scale <= 1.0):
             raise SafetyError(f"rate_scale must be in (0, 1], got {self.rate_scale!r}")
+        if not (0.0 <= self.feedforward_gap_s <= 1.0):
+            raise SafetyError(f"feedforward_gap_s must be in [0, 1] s (0 = off), got {self.feedforward_gap_s!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,6 +90,8 @@ class SafetyOutput:
         new_target: ``q_target`` is a newly accepted target to plan toward.
         q_target: (n,) the current safe joint target [rad] (the hold point's reference when holding).
         gripper: (g,) the current safe gripper target in [0, 1].
+        qd_target: (n,) the stream's velocity at ``q_target`` [rad/s] (zeros when the feed-forward
+            is off or the last two targets are too far apart in time); within ``v_max``.
     """
 
     status: SafetyStatus
@@ -92,6 +100,7 @@ class SafetyOutput:
     new_target: bool
     q_target: np.ndarray
     gripper: np.ndarray
+    qd_target: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,6 +138,7 @@ class SafetyLayer:
         self.v_max = np.asarray(spec.v_max, float)
         self.counters: Counter[str] = Counter()
         self._q_target = np.clip(np.asarray(spec.q_home, float), self.q_lo, self.q_hi)
+        self._qd_target = np.zeros(self.n)
         self._gripper = np.zeros(self.g)
         self._last_fresh_ns: int | None = None
         self._target_ns: int | None = None
@@ -147,6 +157,7 @@ class SafetyLayer:
         if q.shape != (self.n,) or not np.all(np.isfinite(q)):
             raise SafetyError(f"reset needs {self.n} finite joint positions, got {q.tolist()}")
         self._q_target = np.clip(q, self.q_lo, self.q_hi)
+        self._qd_target = np.zeros(self.n)
         if gripper is not None:
             self._gripper = np.clip(np.asarray(gripper, float).reshape(self.g), 0.0, 1.0)
         self._last_fresh_ns = None
@@ -203,7 +214,7 @@ class SafetyLayer:
         return qc, grc, "; ".join(reasons)
 
     def _out(self, status: SafetyStatus, reason: str, hold: bool, new: bool = False) -> SafetyOutput:
-        return SafetyOutput(status, reason, hold, new, self._q_target.copy(), self._gripper.copy())
+        return SafetyOutput(status, reason, hold, new, self._q_target.copy(), self._gripper.copy(), self._qd_target.copy())
 
     def filter(self, now_ns: int, command: Command | None = None) -> SafetyOutput:
         """Judge one cycle at ``now_ns`` [ns], given the newest command that arrived since the last cycle."""
@@ -224,6 +235,11 @@ class SafetyLayer:
                 verdict = self._out(SafetyStatus.REJECTED, checked, hold=False)
             else:
                 q, gr, why = checked
+                gap_s = None if self._target_ns is None else (command.arrival_ns - self._target_ns) * 1e-9
+                if gap_s is not None and 0.0 < gap_s <= self.config.feedforward_gap_s:
+                    self._qd_target = np.clip((q - self._q_target) / gap_s, -self.v_max, self.v_max)
+                else:
+                    self._qd_target = np.zeros(self.n)
                 self._q_target, self._gripper = q, gr
                 self._target_ns = command.arrival_ns
                 self._last_fresh_ns = command.arrival_ns

@@ -412,3 +412,25 @@ def test_real_client_libraries_are_imported_only_on_connect() -> None:
         drv.connect()
     with pytest.raises(DriverError, match=r"pip install 'dfmp\[franka\]'"):
         make_driver("franka").connect()
+
+
+def test_velocity_feedforward_cuts_the_tracking_lag_of_a_30hz_stream() -> None:
+    """A 0.5 Hz, 0.4 rad sine streamed at 30 Hz to a Panda: mean error with and without feed-forward."""
+    spec = get_robot_spec("panda")
+    errors = {}
+    for gap in (0.0, 0.1):
+        clock = SimClock(0)
+        robot = SafeDriver(make_driver("kinematic", robot="panda"), SafetyConfig(feedforward_gap_s=gap), clock=clock)
+        robot.connect()
+
+        def ref(t_s: float) -> np.ndarray:
+            return spec.q_home + 0.4 * np.sin(np.pi * t_s)
+
+        cycles = run_lockstep(robot, clock, 3.0, lambda t: (ref(t), None))
+        t = np.arange(len(cycles)) / robot.rate_hz
+        sent = np.array([c.q_sent for c in cycles])
+        steady = t > 1.0
+        expected = spec.q_home + 0.4 * np.sin(np.pi * t[steady])[:, None]
+        errors[gap] = float(np.abs(sent[steady] - expected).mean())
+        assert_within_limits(sent, spec, 0.001)
+    assert errors[0.1] < 0.5 * errors[0.0], errors

@@ -123,3 +123,60 @@ def test_gripper_slews_at_the_jaw_speed() -> None:
         g = slew_gripper(g, np.array([1.0]), step)
     np.testing.assert_allclose(g, [min(1.0, 100 * step[0])])
     assert slew_gripper(np.array([0.999]), np.array([2.0]), step)[0] == 1.0  # clipped into [0, 1]
+
+
+@pytest.mark.parametrize("robot", ["ur5", "panda"])
+def test_feedforward_stream_near_the_limits_keeps_v_a_j_and_positions(robot: str) -> None:
+    """Targets with velocities, many at or beyond the limits, moving toward them: never a clamped stop."""
+    spec = get_robot_spec(robot)
+    interp = JointInterpolator(spec)
+    rng = np.random.default_rng(3)
+    interp.reset(spec.q_max - 0.05)
+    every = int(round(spec.driver_hz / 30.0))
+    qs = [interp.state[0]]
+    for _ in range(45):
+        target = spec.q_max - rng.uniform(-0.1, 0.3, spec.n_joints)  # some beyond q_max
+        qd = rng.uniform(-1, 1, spec.n_joints) * spec.v_max  # often toward the limit
+        interp.set_target(target, qd)
+        for _ in range(every):
+            qs.append(interp.update().q)
+    for _ in range(500):  # the stream stops: coast, then hold
+        qs.append(interp.update().q)
+    qs = np.array(qs)
+    v, a, j = _fd(qs, interp.dt_s)
+    assert np.all(qs <= spec.q_max) and np.all(qs >= spec.q_min)
+    assert np.all(np.abs(v) <= spec.v_max * (1 + 1e-6) + 1e-9)
+    assert np.all(np.abs(a) <= spec.a_max * (1 + 1e-4) + 1e-6), np.abs(a).max(0)
+    assert np.all(np.abs(j) <= spec.j_max * (1 + 1e-3) + 1e-3), np.abs(j).max(0)
+    np.testing.assert_allclose(interp.state[1], 0.0, atol=1e-9)  # at rest
+
+
+def test_a_moving_target_is_coasted_through_then_held() -> None:
+    spec = get_robot_spec("panda")
+    interp = JointInterpolator(spec, coast_s=0.05)
+    interp.reset(spec.q_home)
+    qd = np.full(7, 0.5)
+    target = spec.q_home + 0.2
+    interp.set_target(target, qd)
+    outs = [interp.update() for _ in range(2000)]
+    reached = next(i for i, o in enumerate(outs) if o.finished)
+    np.testing.assert_allclose(outs[reached].q, target, atol=0.5 * interp.dt_s)  # sampled within one cycle of arrival
+    np.testing.assert_allclose(outs[reached].qd, qd, atol=1e-6)  # passes the target at the stream's velocity
+    held = next(i for i, o in enumerate(outs) if o.holding)
+    assert (held - reached) * interp.dt_s == pytest.approx(0.05, abs=2 * interp.dt_s)
+    end = outs[-1]
+    assert end.holding and end.finished
+    np.testing.assert_allclose(end.qd, 0.0, atol=1e-9)
+    overshoot = end.q - target
+    assert np.all(overshoot > 0) and np.all(overshoot <= qd * (0.05 + 2 * interp.dt_s) + interp.stopping_distance(qd))
+
+
+def test_feedforward_toward_a_limit_is_dropped() -> None:
+    spec = get_robot_spec("ur5")
+    interp = JointInterpolator(spec)
+    interp.reset(spec.q_home)
+    at_limit = spec.q_home.copy()
+    at_limit[2] = spec.q_max[2] - 0.01  # the elbow, 0.01 rad below +pi
+    interp.set_target(at_limit, np.full(6, 1.0))
+    tv = np.asarray(interp._inp.target_velocity)
+    assert tv[2] == 0.0 and np.all(np.delete(tv, 2) == 1.0)

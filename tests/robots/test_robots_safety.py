@@ -158,3 +158,19 @@ def test_any_command_stream_yields_finite_targets_inside_the_limits(stream) -> N
                 dt = max((t - t_prev) * 1e-9, layer.dt_s)
                 assert np.all(np.abs(out.q_target - prev) <= spec.v_max * dt * (1 + 1e-9) + 1e-12)
             prev, t_prev = out.q_target, t
+
+
+def test_stream_velocity_is_estimated_from_consecutive_targets(layer: SafetyLayer) -> None:
+    q0 = layer.spec.q_home
+    out = layer.filter(0, cmd(q0, 0))
+    np.testing.assert_array_equal(out.qd_target, 0.0)  # one target: no velocity yet
+    out = layer.filter(33 * MS, cmd(q0 + 0.033, 33 * MS))
+    np.testing.assert_allclose(out.qd_target, 1.0)  # 0.033 rad in 33 ms
+    out = layer.filter(35 * MS)
+    np.testing.assert_allclose(out.qd_target, 1.0)  # kept between targets
+    out = layer.filter(300 * MS, cmd(q0 + 0.04, 300 * MS))  # 267 ms gap > feedforward_gap_s
+    np.testing.assert_array_equal(out.qd_target, 0.0)
+    off = SafetyLayer(layer.spec, SafetyConfig(feedforward_gap_s=0.0))
+    off.reset(q0)
+    off.filter(0, cmd(q0, 0))
+    np.testing.assert_array_equal(off.filter(33 * MS, cmd(q0 + 0.033, 33 * MS)).qd_target, 0.0)
