@@ -13,7 +13,8 @@ How a driver (or a test) uses it::
 Nothing here sleeps or reads a wall clock: ``time_ns`` is simulated time, so a driver that wants real
 time paces ``step()`` itself (e.g. with ``dfmp.rate.RateLoop``). Targets go straight to the position
 actuators (critically damped, gravity compensated); smoothing a 30 Hz stream (ruckig) is the
-driver's job. Monitors added with :meth:`add_monitor` run after every :meth:`step` call and once
+driver's job. The finger setpoints move toward the gripper target no faster than the spec's
+``GripperSpec.max_speed`` (per step for :meth:`step`, per call for :meth:`step_control`). Monitors added with :meth:`add_monitor` run after every :meth:`step` call and once
 after every :meth:`step_control` call (tasks use them to watch contacts and grasps). The world is
 deterministic: the same reset and the same target sequence give the same trajectory.
 """
@@ -70,6 +71,7 @@ class SimWorld:
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self.q_target = robot.q_home.copy()
         self.gripper_target = np.zeros(robot.n_arms)
+        self._finger_ctrl = np.array([a.gripper.open_m / 2 for a in robot.arms])
 
     # ----------------------------------------------------------------- time and state
 
@@ -92,7 +94,9 @@ class SimWorld:
         self.data.qpos[self._qadr] = q
         widths = np.array([a.gripper.width_m(gk) for a, gk in zip(self.robot.arms, g, strict=True)])
         self.data.qpos[self._finger_qadr] = (widths / 2)[:, None]
+        self._finger_ctrl = widths / 2
         self.set_targets(q, g)
+        self._apply_gripper(0)
         mujoco.mj_forward(self.model, self.data)
 
     def _check(self, q: np.ndarray, gripper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -112,11 +116,19 @@ class SimWorld:
         self.q_target = np.clip(q, self._q_min, self._q_max)
         self.gripper_target = np.clip(g, 0.0, 1.0)
         self.data.ctrl[self._act] = self.q_target
+
+    def _apply_gripper(self, n_steps: int) -> None:
+        """Move each finger's setpoint toward its target at most max_speed / 2 [m/s] over `n_steps` steps."""
         for k, arm in enumerate(self.robot.arms):
-            self.data.ctrl[self._finger_act[k]] = arm.gripper.width_m(self.gripper_target[k]) / 2
+            goal = arm.gripper.width_m(self.gripper_target[k]) / 2
+            step = arm.gripper.max_speed / 2 * self.dt_s * n_steps
+            cur = self._finger_ctrl[k] if n_steps else goal
+            self._finger_ctrl[k] = cur + np.clip(goal - cur, -step, step)
+            self.data.ctrl[self._finger_act[k]] = self._finger_ctrl[k]
 
     def step(self) -> None:
         """Advance one physics step (dt_s = 2 ms), then run the monitors."""
+        self._apply_gripper(1)
         mujoco.mj_step(self.model, self.data)
         self._steps += 1
         for m in self._monitors:
@@ -127,6 +139,7 @@ class SimWorld:
         if n_substeps < 1:
             raise SimError(f"n_substeps must be >= 1, got {n_substeps}")
         self.set_targets(q, gripper)
+        self._apply_gripper(int(n_substeps))
         mujoco.mj_step(self.model, self.data, nstep=int(n_substeps))
         self._steps += int(n_substeps)
         for m in self._monitors:

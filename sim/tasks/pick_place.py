@@ -37,7 +37,7 @@ RELEASE_Z_M = 0.10
 class PickPlace(Task):
     name: ClassVar[str] = "pick_place"
     modes: ClassVar[tuple[str, ...]] = ("yaw0", "yaw90")
-    max_steps: ClassVar[int] = 270
+    max_steps: ClassVar[int] = 300
     state_layout: ClassVar[tuple[str, ...]] = ("q", "gripper", "block_xyz", "block_quat_wxyz")
 
     def _add_objects(self, scene: mujoco.MjSpec) -> None:
@@ -108,10 +108,11 @@ class PickPlace(Task):
             Waypoint(hover, yaw, 0.0, 1.6),
             Waypoint((bx, by, GRASP_Z_M), yaw, 0.0, 1.0),
             Waypoint((bx, by, GRASP_Z_M), yaw, 1.0, 0.5),
-            Waypoint((bx, by, GRASP_Z_M), yaw, 1.0, 0.2),
+            Waypoint((bx, by, GRASP_Z_M), yaw, 1.0, 0.3),
             Waypoint(hover, yaw, 1.0, 0.9),
             Waypoint(above_bin, yaw, 1.0, 1.4),
             Waypoint((BIN_XY_M[0], BIN_XY_M[1], RELEASE_Z_M), yaw, 1.0, 0.6),
+            Waypoint((BIN_XY_M[0], BIN_XY_M[1], RELEASE_Z_M), yaw, 0.0, 0.3),
             Waypoint((BIN_XY_M[0], BIN_XY_M[1], RELEASE_Z_M), yaw, 0.0, 0.4),
             Waypoint(above_bin, yaw, 0.0, 0.6),
         ]

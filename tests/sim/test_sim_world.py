@@ -51,12 +51,25 @@ def test_bad_targets_are_refused(world):
 
 def test_joint_state_is_a_stamped_message(world):
     world.reset()
-    world.step_control(world.robot.q_home, [1.0], 50)
+    world.step_control(world.robot.q_home, [1.0], 500)
     st = world.joint_state()
     assert isinstance(st, JointState)
     assert st.stamp_ns == world.time_ns and st.names == world.robot.joint_names
     assert st.position.shape == (7,) and st.gripper.shape == (1,)
     assert st.gripper[0] > 0.95  # closed on nothing
+
+
+def test_gripper_closes_no_faster_than_its_spec(world):
+    grip = world.robot.arms[0].gripper
+    world.reset()
+    for _ in range(10):
+        world.step()  # 20 ms: the setpoint may move 2 mm of width at 0.1 m/s
+    width = grip.width_m(world.gripper()[0])
+    world.set_targets(world.robot.q_home, [1.0])
+    for _ in range(100):  # 0.2 s
+        world.step()
+    closed_by = width - grip.width_m(world.gripper()[0])
+    assert 0.5 * grip.max_speed * 0.2 < closed_by <= grip.max_speed * 0.2 + 1e-4
 
 
 def test_same_targets_give_the_same_trajectory(world):
