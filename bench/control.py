@@ -1,6 +1,7 @@
 """Control-path benchmarks: ruckig update time (UR5 6 DoF, Panda 7 DoF), safety filter per cycle,
 SafeDriver cycle (safety + ruckig + sample check + backend) with the kinematic and the MuJoCo
-sim backends, and the live servo thread's rate and jitter at 500 Hz (UR5) and 1 kHz (Panda)."""
+sim backends, tracking error of a 30 Hz stream with and without velocity feed-forward, and the
+live servo thread's jitter and overruns at 500 Hz (UR5) and 1 kHz (Panda)."""
 
 from __future__ import annotations
 
@@ -115,6 +116,32 @@ def bench_wrapper() -> list[dict]:
     return rows
 
 
+def bench_tracking() -> list[dict]:
+    """Mean |error| [rad] following a 0.5 Hz, 0.4 rad sine streamed at 30 Hz, with and without feed-forward."""
+    from dfmp.clock import SimClock
+    from robots.driver import SafeDriver, make_driver, period_ns
+    from robots.safety import SafetyConfig
+
+    rows = []
+    for robot in ("ur5", "panda"):
+        for gap, label in ((0.0, "targets reached at rest"), (0.1, "velocity feed-forward")):
+            clock = SimClock()
+            drv = SafeDriver(make_driver("kinematic", robot=robot), SafetyConfig(feedforward_gap_s=gap), clock=clock)
+            drv.connect()
+            home, every, dt = drv.spec.q_home, int(round(drv.rate_hz / 30)), period_ns(drv.rate_hz)
+            err = []
+            for k in range(int(3 * drv.rate_hz)):
+                t = clock.now_ns() * 1e-9
+                if k % every == 0:
+                    drv.command(home + 0.4 * np.sin(np.pi * t))
+                q = drv.step().q_sent
+                if t > 1.0:
+                    err.append(np.abs(q - home - 0.4 * np.sin(np.pi * t)).mean())
+                clock.advance_ns(dt)
+            rows.append(row("control", f"30 Hz sine tracking error ({robot}, {label})", float(np.mean(err)), "rad"))
+    return rows
+
+
 def bench_live_rate() -> list[dict]:
     from robots.driver import SafeDriver, make_driver
 
@@ -140,4 +167,4 @@ def bench_live_rate() -> list[dict]:
 
 
 def run() -> list[dict]:
-    return bench_ruckig() + bench_safety() + bench_wrapper() + bench_live_rate()
+    return bench_ruckig() + bench_safety() + bench_wrapper() + bench_tracking() + bench_live_rate()
