@@ -188,6 +188,8 @@ class VQTokenizer(Tokenizer):
                     used.zero_()
         finally:
             self.requires_grad_(False)
+            for p in self.parameters():
+                p.grad = None
 
     @torch.no_grad()
     def _restart_dead_codes(self, used: torch.Tensor, z: torch.Tensor, g: torch.Generator) -> None:

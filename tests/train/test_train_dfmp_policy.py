@@ -1,0 +1,146 @@
+"""The DFMP policy: loss and gradients, seeded sampling, prefix inpainting, safetensors round trip,
+config errors, and a tiny CPU training run that must find both modes of a bimodal target."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from train.errors import TrainError
+from train.policies import make_policy
+from train.policies.base import PolicyShapes
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tiny tensors: one thread is fastest, and fair on the shared 2-core machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+SMALL_UNET = {"down_dims": [16, 32], "kernel_size": 3, "n_groups": 4, "step_embed_dim": 16}
+
+
+def small_policy(tokenizer: str = "bin", vocab: int = 16, action_dim: int = 2, horizon: int = 8, **config):
+    shapes = PolicyShapes(obs_dim=2, action_dim=action_dim, T_o=1, T_p=horizon, T_a=4)
+    options = {"steps": 40, "batch_size": 64} if "vq" in tokenizer else {}
+    cfg = {"tokenizer": tokenizer, "vocab_size": vocab, "tokenizer_options": options, "embed_dim": 16,
+           "unet": SMALL_UNET, **config}
+    return make_policy("dfmp", shapes, cfg)
+
+
+def chunks(n: int, horizon: int = 8, dim: int = 2, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 1, horizon)[None, :, None]
+    return np.clip(np.sin(2 * np.pi * t + rng.uniform(0, 6.3, (n, 1, dim))) * 0.9, -1, 1).astype(np.float32)
+
+
+@pytest.mark.parametrize(("tokenizer", "loss", "source"), [("bin", "kl", "uniform"), ("chunkvq", "ce", "mask"),
+                                                           ("kdtree", "kl", "mask")])
+def test_loss_trains_the_network_but_not_the_tokenizer(tokenizer, loss, source):
+    policy = small_policy(tokenizer, loss=loss, source=source)
+    data = chunks(64)
+    policy.fit(data)
+    obs = {"state": torch.randn(8, 1, 2)}
+    value = policy.compute_loss(obs, torch.from_numpy(data[:8]))
+    assert value.ndim == 0 and torch.isfinite(value)
+    value.backward()
+    assert policy.embed.weight.grad is not None and policy.embed.weight.grad.abs().sum() > 0
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.net.parameters())
+    assert all(p.grad is None for p in policy.tokenizer.parameters())
+
+
+def test_sampling_is_seeded_and_has_the_chunk_shape():
+    policy = small_policy().eval()
+    policy.fit(chunks(64))
+    obs = {"state": torch.randn(3, 1, 2)}
+    a = policy.predict_normalized(obs, generator=torch.Generator().manual_seed(7))
+    b = policy.predict_normalized(obs, generator=torch.Generator().manual_seed(7))
+    assert a.shape == (3, 8, 2) and a.dtype == torch.float32
+    assert torch.equal(a, b)
+    assert a.abs().max() <= 1.0 + 1e-6
+
+
+@pytest.mark.parametrize("tokenizer", ["bin", "kdtree", "chunkvq"])
+def test_prefix_keeps_the_known_steps(tokenizer):
+    policy = small_policy(tokenizer).eval()
+    data = chunks(64)
+    policy.fit(data)
+    previous = torch.from_numpy(data[:4])
+    tokens, mask = policy.prefix_from_actions(previous, known_steps=3)
+    cond = policy.obs_encoder({"state": torch.randn(4, 1, 2)})
+    out = policy.sample_tokens(cond, torch.Generator().manual_seed(0), steps=5, prefix=(tokens, mask))
+    assert torch.equal(out[mask], tokens[mask])
+    if tokenizer == "chunkvq":
+        assert not mask.any()  # a whole-chunk token is never clamped
+    else:
+        clamped = policy.tokenizer.decode(out)[:, :3]
+        assert torch.allclose(clamped, policy.tokenizer.decode(tokens)[:, :3])
+        assert int(mask.sum()) == 4 * 3 * (2 if tokenizer == "bin" else 1)
+
+
+def test_checkpoint_round_trip_through_safetensors(tmp_path):
+    policy = small_policy("quantile", source="mask").eval()
+    policy.fit(chunks(64))
+    path = tmp_path / "model.safetensors"
+    save_file({k: v.contiguous() for k, v in policy.state_dict().items()}, str(path))
+    shapes = policy.shapes
+    fresh = make_policy("dfmp", shapes, policy.checkpoint_config()).eval()
+    fresh.load_state_dict(load_file(str(path)))
+    obs = {"state": torch.randn(2, 1, 2)}
+    a = policy.predict_normalized(obs, generator=torch.Generator().manual_seed(1))
+    b = fresh.predict_normalized(obs, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a, b)
+
+
+def test_config_errors_name_the_bad_value():
+    with pytest.raises(TrainError, match="unknown dfmp config keys \\['vocabulary'\\]"):
+        small_policy(vocabulary=3)
+    with pytest.raises(TrainError, match="loss must be one of"):
+        small_policy(loss="mse")
+    with pytest.raises(TrainError, match="source must be one of"):
+        small_policy(source="gauss")
+    with pytest.raises(TrainError, match="flow_steps"):
+        small_policy(flow_steps=0)
+    policy = small_policy()
+    with pytest.raises(TrainError, match="before encode"):  # TokenizerError is a TrainError
+        policy.compute_loss({"state": torch.zeros(1, 1, 2)}, torch.zeros(1, 8, 2))
+
+
+def test_a_tiny_dfmp_finds_both_modes_of_a_bimodal_target():
+    """One observation, two equally likely chunks (+0.6 or -0.6 everywhere): a trained DFMP must
+    produce both (each >= 30% of 200 samples) and few chunks in between."""
+    high, low = _train_bimodal_and_sample()
+    assert high >= 0.3 and low >= 0.3, (high, low)
+    assert 1 - high - low <= 0.15, (high, low)
+
+
+def _train_bimodal_and_sample() -> tuple[float, float]:
+    torch.manual_seed(0)
+    shapes = PolicyShapes(obs_dim=1, action_dim=1, T_o=1, T_p=4, T_a=2)
+    policy = make_policy("dfmp", shapes, {"tokenizer": "bin", "vocab_size": 8, "embed_dim": 16,
+                                          "unet": {"down_dims": [16, 32], "kernel_size": 3, "n_groups": 8,
+                                                   "step_embed_dim": 32}})
+    rng = np.random.default_rng(0)
+    modes = np.where(rng.random(512) < 0.5, 0.6, -0.6).astype(np.float32)
+    data = np.repeat(modes[:, None, None], 4, axis=1) + rng.normal(0, 0.02, (512, 4, 1)).astype(np.float32)
+    # The bins span [-1, 1]: fit on the data plus the two extreme chunks.
+    policy.fit(np.concatenate([data, [[[-1.0]] * 4, [[1.0]] * 4]]).astype(np.float32))
+    opt = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=3e-3)
+    actions = torch.from_numpy(data)
+    obs = {"state": torch.zeros(64, 1, 1)}
+    g = torch.Generator().manual_seed(0)
+    for _ in range(250):
+        batch = actions[torch.randint(len(actions), (64,), generator=g)]
+        loss = policy.compute_loss(obs, batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    policy.eval()
+    out = policy.predict_normalized({"state": torch.zeros(200, 1, 1)}, generator=torch.Generator().manual_seed(1))
+    mean = out.mean(dim=(1, 2))
+    return (mean > 0.4).float().mean().item(), (mean < -0.4).float().mean().item()

@@ -1,0 +1,208 @@
+"""Discrete flow matching math, checked against the definitions: the mixture path's marginal,
+the CTMC velocity, the Euler sampler with an oracle posterior, the loss minimiser, clamping."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from train.errors import TrainError
+from train.policies.dfmp import flow
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tiny tensors: one thread is fastest, and fair on the shared 2-core machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def binomial_tolerance(p: float, n: int, sigmas: float = 5.0) -> float:
+    return sigmas * math.sqrt(max(p * (1 - p), 1e-12) / n) + 1e-9
+
+
+@settings(max_examples=15, deadline=None)
+@given(t=st.floats(0.0, 1.0), seed=st.integers(0, 2**31 - 1))
+def test_path_marginal_is_the_mixture_of_the_endpoints(t, seed):
+    n, vocab = 20_000, 7
+    g = torch.Generator().manual_seed(seed)
+    x0 = torch.randint(vocab, (n, 1), generator=g)
+    x1 = (x0 + 1 + torch.randint(vocab - 1, (n, 1), generator=g)) % vocab  # x1 != x0 everywhere
+    x_t = flow.sample_path(x0, x1, torch.full((n,), t), generator=g)
+    at_x1 = (x_t == x1).float().mean().item()
+    at_x0 = (x_t == x0).float().mean().item()
+    assert at_x0 + at_x1 == pytest.approx(1.0)  # nothing but the two endpoints
+    assert abs(at_x1 - t**2) <= binomial_tolerance(t**2, n)
+
+
+def test_path_uses_each_rows_own_time():
+    n = 4000
+    x0, x1 = torch.zeros(2, n, dtype=torch.long), torch.ones(2, n, dtype=torch.long)
+    x_t = flow.sample_path(x0, x1, torch.tensor([0.3, 0.9]), generator=torch.Generator().manual_seed(0))
+    for row, t in enumerate([0.3, 0.9]):
+        assert abs(x_t[row].float().mean().item() - t**2) <= binomial_tolerance(t**2, n)
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    vocab=st.integers(2, 12),
+    t=st.floats(0.0, 0.999),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_velocity_rows_sum_to_zero_and_are_a_rate_matrix(vocab, t, seed):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randint(vocab, (3, 5), generator=g)
+    x1 = torch.randint(vocab, (3, 5), generator=g)
+    tt = torch.full((3,), t)
+    u = flow.conditional_velocity(x, x1, tt, vocab)
+    assert u.shape == (3, 5, vocab)
+    assert torch.allclose(u.sum(-1), torch.zeros(3, 5), atol=1e-4)
+    off = u.clone()
+    off.scatter_(-1, x.unsqueeze(-1), 0.0)
+    assert (off >= 0).all() and (u.gather(-1, x.unsqueeze(-1)) <= 0).all()
+    rate = 2 * t / (1 - t * t)
+    moved = x != x1
+    assert torch.allclose(u.gather(-1, x1.unsqueeze(-1)).squeeze(-1)[moved], torch.full_like(u[..., 0][moved], rate), rtol=1e-3)
+    post = torch.softmax(torch.randn(3, 5, vocab, generator=g), -1)
+    assert torch.allclose(flow.posterior_velocity(x, post, tt).sum(-1), torch.zeros(3, 5), atol=1e-4)
+    # The marginal velocity at the posterior delta(x1) is the conditional velocity.
+    assert torch.allclose(flow.posterior_velocity(x, torch.nn.functional.one_hot(x1, vocab).float(), tt), u)
+
+
+def oracle(x1: torch.Tensor, vocab: int, calls: list | None = None):
+    def posterior_logits(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        if calls is not None:
+            calls.append((x_t.clone(), t.clone()))
+        return torch.nn.functional.one_hot(x1, vocab).float() * 1e4
+
+    return posterior_logits
+
+
+@pytest.mark.parametrize("steps", [1, 2, 10, 25])
+@pytest.mark.parametrize("source", ["uniform", "mask"])
+def test_sampler_driven_by_an_oracle_posterior_returns_x1(steps, source):
+    vocab = 9
+    g = torch.Generator().manual_seed(steps)
+    x1 = torch.randint(vocab, (16, 12), generator=g)
+    x0 = flow.sample_source((16, 12), vocab, source, generator=g)
+    calls: list = []
+    out = flow.sample_tokens(oracle(x1, vocab, calls), x0, steps=steps, generator=g)
+    assert torch.equal(out, x1)
+    assert [round(float(t[0]), 6) for _, t in calls] == [round(i / steps, 6) for i in range(steps)]
+
+
+@pytest.mark.parametrize("t", [0.1, 0.5, 0.8])
+def test_one_euler_step_jumps_with_probability_h_times_the_rate(t):
+    n, vocab, h = 40_000, 5, 0.1
+    g = torch.Generator().manual_seed(0)
+    x = torch.zeros(n, 1, dtype=torch.long)
+    x1 = torch.ones(n, 1, dtype=torch.long)
+    out = flow.euler_step(x, oracle(x1, vocab)(x, torch.full((n,), t)), t, h, generator=g)
+    p = h * 2 * t / (1 - t * t)
+    assert set(out.unique().tolist()) <= {0, 1}
+    assert abs(out.float().mean().item() - p) <= binomial_tolerance(p, n)
+
+
+def exact_expected_loss(logits: torch.Tensor, q1: torch.Tensor, t: float, kind: str, source: str) -> torch.Tensor:
+    """E over x1 ~ q1 and x_t ~ path of the per-token loss, by enumeration (V states, one token).
+
+    logits: (S, V), the prediction for each value of x_t (S = V, or V + 1 with the mask token).
+    """
+    vocab = q1.shape[0]
+    states = vocab + (source == "mask")
+    total = logits.new_zeros(())
+    for y in range(vocab):  # x1
+        for x in range(states):  # x_t
+            if source == "uniform":
+                p_x = t * t * (x == y) + (1 - t * t) / vocab
+            else:
+                p_x = t * t * (x == y) + (1 - t * t) * (x == vocab)
+            if p_x == 0:
+                continue
+            weight = q1[y] * p_x
+            loss = flow.flow_loss(logits[x].view(1, 1, -1), torch.tensor([[y]]), torch.tensor([[x]]), torch.tensor([t]), kind)
+            total = total + weight * loss
+    return total
+
+
+def true_posterior_logits(q1: torch.Tensor, t: float, source: str) -> torch.Tensor:
+    vocab = q1.shape[0]
+    states = vocab + (source == "mask")
+    rows = []
+    for x in range(states):
+        if source == "uniform":
+            like = t * t * (torch.arange(vocab) == x).float() + (1 - t * t) / vocab
+        else:
+            like = t * t * (torch.arange(vocab) == x).float() + (1 - t * t) * float(x == vocab)
+        post = q1 * like
+        rows.append(torch.log(post / post.sum() + 1e-30))
+    return torch.stack(rows)
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    t=st.floats(0.05, 0.95),
+    seed=st.integers(0, 2**31 - 1),
+    kind=st.sampled_from(["kl", "ce"]),
+    source=st.sampled_from(["uniform", "mask"]),
+)
+def test_loss_is_smallest_at_the_true_posterior(t, seed, kind, source):
+    vocab = 4
+    g = torch.Generator().manual_seed(seed)
+    q1 = torch.softmax(torch.randn(vocab, generator=g) * 1.5, 0)
+    best = true_posterior_logits(q1, t, source).requires_grad_(True)
+    at_best = exact_expected_loss(best, q1, t, kind, source)
+    (grad,) = torch.autograd.grad(at_best, best)
+    assert grad.abs().max() < 1e-4  # a stationary point ...
+    for _ in range(5):  # ... and a minimum
+        other = best.detach() + torch.randn(best.shape, generator=g)
+        assert exact_expected_loss(other, q1, t, kind, source) > at_best.detach() - 1e-6
+
+
+def test_generalized_kl_is_zero_when_the_posterior_is_exact_and_the_token_arrived():
+    logits = torch.tensor([[[20.0, -20.0, -20.0]]])
+    x1 = torch.tensor([[0]])
+    assert flow.generalized_kl_loss(logits, x1, x1, torch.tensor([0.5])).abs().item() < 1e-6
+
+
+def test_prefix_clamping_keeps_clamped_tokens_at_every_step():
+    vocab, b, k = 6, 8, 10
+    g = torch.Generator().manual_seed(3)
+    tokens = torch.randint(vocab, (b, k), generator=g)
+    mask = torch.rand(b, k, generator=g) < 0.4
+    calls: list = []
+
+    def noisy(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        calls.append(x_t.clone())
+        return torch.randn(b, k, vocab, generator=g)
+
+    x0 = flow.sample_source((b, k), vocab, "mask")
+    out = flow.sample_tokens(noisy, x0, steps=10, generator=g, prefix=(tokens, mask))
+    for x in [*calls, out]:
+        assert torch.equal(x[mask], tokens[mask])
+    assert (out[~mask] < vocab).all()
+
+
+def test_sample_time_lies_in_zero_to_one_minus_eps():
+    t = flow.sample_time(50_000, eps=0.1, generator=torch.Generator().manual_seed(0))
+    assert t.min() >= 0 and t.max() < 0.9 and t.max() > 0.89
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(TrainError, match="allowed: kl, ce"):
+        flow.flow_loss(torch.zeros(1, 1, 2), torch.zeros(1, 1, dtype=torch.long), torch.zeros(1, 1, dtype=torch.long),
+                       torch.zeros(1), "mse")
+    with pytest.raises(TrainError, match="allowed: uniform, mask"):
+        flow.sample_source((1, 2), 4, "gauss")
+    with pytest.raises(TrainError, match="steps must be >= 1"):
+        flow.sample_tokens(oracle(torch.zeros(1, 2, dtype=torch.long), 4), torch.zeros(1, 2, dtype=torch.long), steps=0)
+    with pytest.raises(TrainError, match="prefix"):
+        flow.clamp_prefix(torch.zeros(2, 3, dtype=torch.long), (torch.zeros(2, 4, dtype=torch.long), torch.ones(2, 3)))
+    with pytest.raises(TrainError, match="eps"):
+        flow.sample_time(4, eps=1.5)

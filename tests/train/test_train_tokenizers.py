@@ -1,0 +1,201 @@
+"""Tokenizers: properties from their definitions (bins, quantiles, KD-tree leaves, VQ training),
+state round trips through safetensors, and clear errors for bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from safetensors.torch import load_file, save_file
+
+from train.errors import TokenizerError
+from train.tokenizers import TOKENIZERS, available_tokenizers, make_tokenizer, tokenizer_from_config
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tiny tensors: one thread is fastest, and fair on the shared 2-core machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+SEVEN = ["bin", "quantile", "kdtree", "vqvae", "perdimvq", "chunkvq", "chunkperdimvq"]
+VQ = ["vqvae", "perdimvq", "chunkvq", "chunkperdimvq"]
+FAST_VQ = {"steps": 60, "batch_size": 128}
+
+
+def smooth_chunks(n: int, horizon: int, dim: int, seed: int = 0) -> np.ndarray:
+    """Action chunks (n, horizon, dim) in [-1, 1]: sinusoids with random phase/frequency plus noise."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 1.0, horizon)[None, :, None]
+    phase = rng.uniform(0, 2 * np.pi, (n, 1, dim))
+    freq = rng.uniform(0.3, 1.0, (n, 1, dim))
+    x = 0.8 * np.sin(2 * np.pi * freq * t + phase) + 0.05 * rng.standard_normal((n, horizon, dim))
+    return np.clip(x, -1, 1).astype(np.float32)
+
+
+def test_registry_holds_the_seven_and_refuses_unknown_names():
+    assert sorted(available_tokenizers()) == sorted(SEVEN)
+    with pytest.raises(TokenizerError, match="available: .*kdtree"):
+        make_tokenizer("nope", 16, 2, 8)
+
+
+def test_tokens_per_chunk_and_token_steps():
+    horizon, dim = 8, 3
+    expected_k = {"bin": 24, "quantile": 24, "kdtree": 8, "vqvae": 8, "perdimvq": 24, "chunkvq": 1, "chunkperdimvq": 3}
+    for name, k in expected_k.items():
+        tok = make_tokenizer(name, 16, dim, horizon)
+        assert tok.tokens_per_chunk(horizon) == k == tok.num_tokens, name
+        steps = tok.token_steps()
+        assert steps.shape == (k,)
+        if name.startswith("chunk"):
+            assert (steps == -1).all()
+        else:
+            assert steps.min() == 0 and steps.max() == horizon - 1 and (steps.diff() >= 0).all()
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    vocab=st.integers(2, 300),
+    dim=st.integers(1, 4),
+    seed=st.integers(0, 10_000),
+    scale=st.floats(0.01, 1.0),
+)
+def test_bin_round_trip_within_half_a_bin(vocab, dim, seed, scale):
+    data = smooth_chunks(40, 6, dim, seed) * scale
+    tok = make_tokenizer("bin", vocab, dim, 6).fit(data)
+    x = torch.from_numpy(data)
+    err = (tok.decode(tok.encode(x)) - x).abs()
+    half_bin = (tok.high - tok.low) / (2 * vocab)
+    assert (err <= half_bin * (1 + 1e-4) + 1e-7).all()
+
+
+@settings(max_examples=10, deadline=None)
+@given(vocab=st.integers(2, 200), n=st.integers(20, 120), seed=st.integers(0, 10_000))
+def test_quantile_bins_hold_balanced_counts(vocab, n, seed):
+    horizon, dim = 4, 2
+    values = n * horizon
+    if values < vocab:
+        return
+    rng = np.random.default_rng(seed)
+    data = rng.standard_normal((n, horizon, dim)).astype(np.float32)  # distinct values
+    tok = make_tokenizer("quantile", vocab, dim, horizon).fit(data)
+    tokens = tok.encode(torch.from_numpy(data)).reshape(-1, dim)
+    for d in range(dim):
+        counts = torch.bincount(tokens[:, d], minlength=vocab)
+        assert counts.min() >= values // vocab and counts.max() <= -(-values // vocab), counts
+
+
+@settings(max_examples=10, deadline=None)
+@given(depth=st.integers(1, 8), n=st.integers(64, 200), dim=st.integers(1, 5), seed=st.integers(0, 10_000))
+def test_kdtree_has_exactly_v_balanced_leaves(depth, n, dim, seed):
+    vocab, horizon = 2**depth, 2
+    rng = np.random.default_rng(seed)
+    data = (rng.standard_normal((n, horizon, dim)) * rng.uniform(0.1, 2.0, dim)).astype(np.float32)
+    if n * horizon < vocab:
+        return
+    tok = make_tokenizer("kdtree", vocab, dim, horizon).fit(data)
+    counts = torch.bincount(tok.encode(torch.from_numpy(data)).reshape(-1), minlength=vocab)
+    assert counts.shape == (vocab,)
+    assert counts.min() >= 1 and counts.max() - counts.min() <= 1, counts
+
+
+def test_kdtree_refuses_a_vocabulary_that_is_not_a_power_of_two():
+    with pytest.raises(TokenizerError, match="power of two"):
+        make_tokenizer("kdtree", 48, 2, 4)
+
+
+@pytest.mark.parametrize("name", ["bin", "quantile", "kdtree"])
+def test_encode_of_decode_is_the_identity_on_tokens(name):
+    vocab, horizon, dim = 64, 8, 3
+    tok = make_tokenizer(name, vocab, dim, horizon).fit(smooth_chunks(300, horizon, dim))
+    g = torch.Generator().manual_seed(1)
+    tokens = torch.randint(vocab, (50, tok.num_tokens), generator=g)
+    assert torch.equal(tok.encode(tok.decode(tokens)), tokens)
+
+
+@pytest.mark.parametrize("name", VQ)
+def test_vq_reconstruction_error_falls_as_it_trains(name):
+    horizon, dim, vocab = 8, 2, 16
+    data = smooth_chunks(400, horizon, dim)
+    x = torch.from_numpy(data)
+
+    def mse(steps: int) -> float:
+        tok = make_tokenizer(name, vocab, dim, horizon, steps=steps, batch_size=128).fit(data)
+        return float(((tok.decode(tok.encode(x)) - x) ** 2).mean())
+
+    short, trained = mse(5), mse(150)
+    assert trained < 0.7 * short, (short, trained)
+    tok = make_tokenizer(name, vocab, dim, horizon, steps=150, batch_size=128).fit(data)
+    hist = tok.loss_history
+    assert len(hist) == 150 and np.mean(hist[-15:]) < 0.7 * np.mean(hist[:15])
+
+
+@pytest.mark.parametrize("name", VQ)
+def test_vq_fit_is_seeded_and_leaves_weights_frozen(name):
+    data = smooth_chunks(64, 4, 2)
+    a = make_tokenizer(name, 8, 2, 4, seed=3, **FAST_VQ).fit(data)
+    b = make_tokenizer(name, 8, 2, 4, seed=3, **FAST_VQ).fit(data)
+    x = torch.from_numpy(data)
+    assert torch.equal(a.encode(x), b.encode(x))
+    assert all(not p.requires_grad for p in a.parameters())
+
+
+@pytest.mark.parametrize("name", SEVEN)
+def test_state_round_trips_through_safetensors(name, tmp_path):
+    horizon, dim = 4, 2
+    data = smooth_chunks(64, horizon, dim)
+    tok = make_tokenizer(name, 8, dim, horizon, **(FAST_VQ if name in VQ else {})).fit(data)
+    path = tmp_path / "tok.safetensors"
+    save_file({k: v.contiguous() for k, v in tok.state_dict().items()}, str(path))
+    fresh = tokenizer_from_config(tok.config())
+    assert not fresh.is_fitted
+    fresh.load_state_dict(load_file(str(path)))
+    x = torch.from_numpy(data)
+    assert fresh.is_fitted
+    assert torch.equal(fresh.encode(x), tok.encode(x))
+    assert torch.allclose(fresh.decode(tok.encode(x)), tok.decode(tok.encode(x)))
+
+
+@pytest.mark.parametrize("name", SEVEN)
+def test_bad_input_gets_a_clear_error(name):
+    horizon, dim = 4, 2
+    tok = make_tokenizer(name, 8, dim, horizon, **(FAST_VQ if name in VQ else {}))
+    data = smooth_chunks(32, horizon, dim)
+    with pytest.raises(TokenizerError, match="before encode"):
+        tok.encode(torch.from_numpy(data))
+    bad = data.copy()
+    bad[3, 1, 0] = np.nan
+    with pytest.raises(TokenizerError, match="NaN"):
+        tok.fit(bad)
+    with pytest.raises(TokenizerError, match=r"\(B, 4, 2\)"):
+        tok.fit(data[:, :, :1])
+    with pytest.raises(TokenizerError, match=r"\(B, 4, 2\)"):
+        tok.fit(data[0])
+    tok.fit(data)
+    with pytest.raises(TokenizerError, match=r"in \[0, 8\)"):
+        tok.decode(torch.full((1, tok.num_tokens), 8))
+    with pytest.raises(TokenizerError, match="shape"):
+        tok.decode(torch.zeros(1, tok.num_tokens + 1, dtype=torch.long))
+
+
+@pytest.mark.parametrize(
+    ("name", "chunks"), [("quantile", 3), ("kdtree", 3), ("vqvae", 3), ("perdimvq", 3), ("chunkvq", 40), ("chunkperdimvq", 40)]
+)
+def test_vocabulary_larger_than_the_data_supports_is_refused(name, chunks):
+    tok = make_tokenizer(name, 64, 2, 4, **(FAST_VQ if name in VQ else {}))
+    with pytest.raises(TokenizerError, match="vocab_size=64 needs at least 64"):
+        tok.fit(smooth_chunks(chunks, 4, 2))
+
+
+def test_constructor_validates_sizes():
+    for kwargs in ({"vocab_size": 1}, {"action_dim": 0}, {"horizon": -2}, {"vocab_size": 2.5}):
+        args = {"vocab_size": 16, "action_dim": 2, "horizon": 4, **kwargs}
+        with pytest.raises(TokenizerError, match="must be an integer"):
+            TOKENIZERS["bin"](**args)
+    with pytest.raises(TokenizerError, match="lr must be"):
+        make_tokenizer("vqvae", 16, 2, 4, lr=-1.0)
