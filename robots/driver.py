@@ -94,13 +94,15 @@ DRIVERS: dict[str, type[Driver]] = {}
 D = TypeVar("D", bound=type[Driver])
 
 
-def register_driver(name: str) -> Callable[[D], D]:
-    """Class decorator: register a backend under ``name`` (written once, read by :func:`make_driver`)."""
+def register_driver(name: str, *aliases: str) -> Callable[[D], D]:
+    """Class decorator: register a backend under ``name`` and optional ``aliases`` (e.g. the robot
+    name it drives, so ``make_driver(spec.name)`` works), written once, read by :func:`make_driver`."""
 
     def deco(cls: D) -> D:
-        if name in DRIVERS and DRIVERS[name] is not cls:
-            raise DriverError(f"driver {name!r} is already registered by {DRIVERS[name].__qualname__}")
-        DRIVERS[name] = cls
+        for key in (name, *aliases):
+            if key in DRIVERS and DRIVERS[key] is not cls:
+                raise DriverError(f"driver {key!r} is already registered by {DRIVERS[key].__qualname__}")
+            DRIVERS[key] = cls
         cls.driver_name = name  # type: ignore[attr-defined]
         return cls
 

@@ -50,7 +50,7 @@ def load_panda_py() -> PandaApi:
     return PandaApi(panda=panda_py.Panda, joint_position_controller=controllers.JointPosition, gripper=libfranka.Gripper)
 
 
-@register_driver("franka")
+@register_driver("franka", "panda")
 class FrankaDriver(Driver):
     """Franka Panda via panda-python's ``JointPosition`` controller (one dense target per call).
 

@@ -16,10 +16,12 @@ so a :class:`robots.driver.SafeDriver` stepping this backend advances the simula
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
 
+from dfmp.clock import Clock
 from dfmp.messages import JointState
 from robots.driver import Driver, DriverError, register_driver
 from robots.spec import RobotSpec
@@ -34,9 +36,11 @@ class SimDriver(Driver):
     Args:
         world: the simulation (see the module docstring for the methods used).
         spec: the robot spec; ``world.robot`` (or ``world.spec``) when None.
+        clock: when given, states are stamped with ``clock.now_ns()`` instead of the world's
+            simulated time (live processes share the wall clock: pass ``WallClock()``).
     """
 
-    def __init__(self, world: Any, spec: RobotSpec | None = None) -> None:
+    def __init__(self, world: Any, spec: RobotSpec | None = None, clock: Clock | None = None) -> None:
         missing = [m for m in _WORLD_METHODS if not callable(getattr(world, m, None))]
         if missing:
             raise DriverError(f"the sim driver needs a world with {_WORLD_METHODS}; {type(world).__name__} lacks {missing}")
@@ -48,6 +52,7 @@ class SimDriver(Driver):
         self.rate_hz = float(1.0 / dt) if dt else float(self.spec.driver_hz)
         self._q_last: np.ndarray | None = None
         self._g_last = np.zeros(self.spec.n_arms)
+        self._clock = clock
         self._connected = False
         self.steps = 0
 
@@ -64,7 +69,10 @@ class SimDriver(Driver):
 
     def read_state(self) -> JointState:
         self._need()
-        return self.world.joint_state()
+        st = self.world.joint_state()
+        if self._clock is not None:
+            st = dataclasses.replace(st, stamp_ns=self._clock.now_ns())
+        return st
 
     def command(self, q: np.ndarray, gripper: np.ndarray | None = None) -> None:
         self._need()

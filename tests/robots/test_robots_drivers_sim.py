@@ -95,6 +95,17 @@ def test_sim_driver_estop_latches_against_the_world(sim_robot) -> None:
     assert robot.read_state().stamp_ns == world.time_ns - 2_000_000  # read at the start of the last cycle
 
 
+def test_sim_driver_can_stamp_states_with_another_clock() -> None:
+    spec = get_robot_spec("ur5")
+    world = SimWorld(build_scene(spec).compile(), spec)
+    world.reset()
+    clock = SimClock(123_456_789)
+    drv = SimDriver(world, clock=clock)
+    drv.connect()
+    drv.command(spec.q_home, np.zeros(1))
+    assert world.time_ns == 2_000_000 and drv.read_state().stamp_ns == 123_456_789
+
+
 def test_sim_driver_needs_a_world_with_the_documented_methods() -> None:
     with pytest.raises(DriverError, match="lacks"):
         SimDriver(object())
