@@ -86,3 +86,35 @@ def test_kinematics_rejects_bad_q():
         kin.fk(np.zeros(7))
     with pytest.raises(KinematicsError, match="finite"):
         kin.fk(np.array([np.nan] + [0.0] * 5))
+
+
+def test_spec_validation_names_the_bad_value():
+    import dataclasses
+
+    from robots.errors import RobotError
+    from robots.spec import GripperSpec, ur5_arm
+
+    arm = ur5_arm()
+    with pytest.raises(RobotError, match="q_home"):
+        dataclasses.replace(arm, q_home=arm.q_max + 1.0)
+    with pytest.raises(RobotError, match=r"shape \(5,\)"):
+        dataclasses.replace(arm, v_max=np.ones(5))
+    with pytest.raises(RobotError, match="closed_m"):
+        GripperSpec(open_m=0.01, closed_m=0.02, max_speed=0.1)
+    g = arm.gripper
+    assert g.width_m(0.0) == g.open_m and g.width_m(1.0) == g.closed_m
+    assert g.command(g.width_m(0.3)) == pytest.approx(0.3)
+
+
+def test_limits_are_inside_the_urdf_limits():
+    import pinocchio as pin
+
+    from robots.description import urdf_path
+
+    for name in ("ur5", "panda"):
+        arm = get_robot_spec(name).arms[0]
+        full = pin.buildModelFromUrdf(str(urdf_path(name)))
+        for i, j in enumerate(arm.joint_names):
+            jid = full.getJointId(j)
+            lo, hi = full.lowerPositionLimit[full.idx_qs[jid]], full.upperPositionLimit[full.idx_qs[jid]]
+            assert lo - 1e-9 <= arm.q_min[i] < arm.q_max[i] <= hi + 1e-9, (name, j)
