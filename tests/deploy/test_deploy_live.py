@@ -1,0 +1,82 @@
+"""End to end over real Zenoh processes: sim robot node, policy node (tiny DFMP), controller node.
+Chunks arrive, the controller commands the sim UR5 at 30 Hz; the policy killed mid-run -> the
+controller reports the hold and the robot comes to rest within its limits."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+
+from deploy.nodes import launch, status_key
+from dfmp.bus import Node, keys
+from dfmp.messages import ActionChunk, JointCommand, JointState
+from robots.spec import get_robot_spec
+
+RID = "deploye2e"
+
+
+def wait_for(pred, timeout_s: float) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_live_deploy_then_policy_killed(tiny_run):
+    spec = get_robot_spec("ur5")
+    chunks: list[ActionChunk] = []
+    commands: list[tuple[float, JointCommand]] = []
+    states: list[JointState] = []
+    lock = threading.Lock()
+
+    def keep(lst, item):
+        with lock:
+            lst.append(item)
+
+    with Node("e2e-watch", kind="tool", robot_id=RID, handle_signals=False) as node:
+        node.subscribe(keys.chunk(RID), ActionChunk, lambda c: keep(chunks, c))
+        node.subscribe(keys.command(RID), JointCommand, lambda c: keep(commands, (time.monotonic(), c)))
+        node.subscribe(keys.state(RID), JointState, lambda s: keep(states, s))
+        dep = launch(RID, tiny_run, robot="ur5", sim_task="avoid", chunk_timeout_s=0.4, device="cpu")
+        try:
+            assert wait_for(lambda: len(chunks) >= 3, 30.0), f"{len(chunks)} chunks arrived"
+            # 30 Hz commands from the controller, while chunks keep coming
+            with lock:
+                n0 = len(commands)
+            time.sleep(1.5)
+            with lock:
+                window = [t for t, _ in commands[n0:]]
+            rate = (len(window) - 1) / (window[-1] - window[0])
+            assert 24.0 < rate < 36.0, f"command rate {rate:.1f} Hz"
+            assert all(c.source == "controller" for _, c in commands)
+            st = json.loads(node.get(status_key(RID), timeout_s=3.0)[0])
+            assert st["status"] == "ok" and st["policy_alive"], st
+
+            os.kill(dep.processes["policy"].pid, signal.SIGKILL)  # no goodbye: the token and chunks just stop
+            assert wait_for(lambda: json.loads(node.get(status_key(RID), timeout_s=3.0)[0])["status"]
+                            in ("hold_timeout", "hold_stale"), 5.0)
+            time.sleep(1.0)
+            st = json.loads(node.get(status_key(RID), timeout_s=3.0)[0])
+            assert st["status"] in ("hold_timeout", "hold_stale"), st
+            assert "no fresh chunk" in st["reason"] or "plan ended" in st["reason"], st
+            assert not st["policy_alive"], st
+            with lock:
+                held = [c.position for _, c in commands[-5:]]
+                last_states = states[-50:]
+            assert all(np.array_equal(h, held[0]) for h in held)  # the same hold target, again and again
+            q = np.stack([s.position for s in last_states])
+            assert np.all(q >= spec.q_min) and np.all(q <= spec.q_max)
+            assert np.abs(last_states[-1].velocity).max() < 0.05  # at rest
+            assert np.all(np.isfinite(q))
+            err = np.abs(last_states[-1].position - held[0]).max()
+            assert err < 0.02, f"the sim robot rests {err:.4f} rad from the held target"
+        finally:
+            dep.stop()
+    assert not any(dep.alive().values())
