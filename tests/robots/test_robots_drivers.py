@@ -435,3 +435,18 @@ def test_velocity_feedforward_cuts_the_tracking_lag_of_a_30hz_stream() -> None:
         errors[gap] = float(np.abs(sent[steady] - expected).mean())
         assert_within_limits(sent, spec, 0.001)
     assert errors[0.1] < 0.5 * errors[0.0], errors
+
+
+@pytest.mark.parametrize("robot", ["ur5", "panda"])
+def test_a_stream_ramping_into_the_limits_stops_on_them_within_v_and_a(robot: str) -> None:
+    spec = get_robot_spec(robot)
+    clock = SimClock(0)
+    drv = SafeDriver(make_driver("kinematic", robot=robot), clock=clock)
+    drv.connect()
+    start = spec.q_home.copy()
+    cycles = run_lockstep(drv, clock, 4.0, lambda t: (start + spec.v_max * t, None))  # at full speed, then beyond
+    sent = np.array([c.q_sent for c in cycles])
+    assert_within_limits(sent, spec, 1.0 / drv.rate_hz)
+    assert drv.safety.counters["sample_clamped"] == 0  # the interpolator itself never asked for more
+    reached = np.isclose(sent[-1], spec.q_max, atol=1e-9)
+    assert reached.sum() >= spec.n_joints - 1, sent[-1] - spec.q_max  # all but a joint with a very wide range
