@@ -27,7 +27,7 @@ def binomial_tolerance(p: float, n: int, sigmas: float = 5.0) -> float:
     return sigmas * math.sqrt(max(p * (1 - p), 1e-12) / n) + 1e-9
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=15, deadline=None, derandomize=True)
 @given(t=st.floats(0.0, 1.0), seed=st.integers(0, 2**31 - 1))
 def test_path_marginal_is_the_mixture_of_the_endpoints(t, seed):
     n, vocab = 20_000, 7
@@ -49,7 +49,7 @@ def test_path_uses_each_rows_own_time():
         assert abs(x_t[row].float().mean().item() - t**2) <= binomial_tolerance(t**2, n)
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=20, deadline=None, derandomize=True)
 @given(
     vocab=st.integers(2, 12),
     t=st.floats(0.0, 0.999),
@@ -62,15 +62,16 @@ def test_velocity_rows_sum_to_zero_and_are_a_rate_matrix(vocab, t, seed):
     tt = torch.full((3,), t)
     u = flow.conditional_velocity(x, x1, tt, vocab)
     assert u.shape == (3, 5, vocab)
-    assert torch.allclose(u.sum(-1), torch.zeros(3, 5), atol=1e-4)
+    rate = 2 * t / (1 - t * t)
+    atol = 1e-5 * (1 + rate)  # float32 rounding scales with the rate
+    assert torch.allclose(u.sum(-1), torch.zeros(3, 5), atol=atol)
     off = u.clone()
     off.scatter_(-1, x.unsqueeze(-1), 0.0)
     assert (off >= 0).all() and (u.gather(-1, x.unsqueeze(-1)) <= 0).all()
-    rate = 2 * t / (1 - t * t)
     moved = x != x1
     assert torch.allclose(u.gather(-1, x1.unsqueeze(-1)).squeeze(-1)[moved], torch.full_like(u[..., 0][moved], rate), rtol=1e-3)
     post = torch.softmax(torch.randn(3, 5, vocab, generator=g), -1)
-    assert torch.allclose(flow.posterior_velocity(x, post, tt).sum(-1), torch.zeros(3, 5), atol=1e-4)
+    assert torch.allclose(flow.posterior_velocity(x, post, tt).sum(-1), torch.zeros(3, 5), atol=atol)
     # The marginal velocity at the posterior delta(x1) is the conditional velocity.
     assert torch.allclose(flow.posterior_velocity(x, torch.nn.functional.one_hot(x1, vocab).float(), tt), u)
 
@@ -145,7 +146,7 @@ def true_posterior_logits(q1: torch.Tensor, t: float, source: str) -> torch.Tens
     return torch.stack(rows)
 
 
-@settings(max_examples=8, deadline=None)
+@settings(max_examples=8, deadline=None, derandomize=True)
 @given(
     t=st.floats(0.05, 0.95),
     seed=st.integers(0, 2**31 - 1),

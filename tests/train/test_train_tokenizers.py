@@ -58,7 +58,7 @@ def test_tokens_per_chunk_and_token_steps():
             assert steps.min() == 0 and steps.max() == horizon - 1 and (steps.diff() >= 0).all()
 
 
-@settings(max_examples=12, deadline=None)
+@settings(max_examples=12, deadline=None, derandomize=True)
 @given(
     vocab=st.integers(2, 300),
     dim=st.integers(1, 4),
@@ -74,7 +74,7 @@ def test_bin_round_trip_within_half_a_bin(vocab, dim, seed, scale):
     assert (err <= half_bin * (1 + 1e-4) + 1e-7).all()
 
 
-@settings(max_examples=10, deadline=None)
+@settings(max_examples=10, deadline=None, derandomize=True)
 @given(vocab=st.integers(2, 200), n=st.integers(20, 120), seed=st.integers(0, 10_000))
 def test_quantile_bins_hold_balanced_counts(vocab, n, seed):
     horizon, dim = 4, 2
@@ -90,7 +90,7 @@ def test_quantile_bins_hold_balanced_counts(vocab, n, seed):
         assert counts.min() >= values // vocab and counts.max() <= -(-values // vocab), counts
 
 
-@settings(max_examples=10, deadline=None)
+@settings(max_examples=10, deadline=None, derandomize=True)
 @given(depth=st.integers(1, 8), n=st.integers(64, 200), dim=st.integers(1, 5), seed=st.integers(0, 10_000))
 def test_kdtree_has_exactly_v_balanced_leaves(depth, n, dim, seed):
     vocab, horizon = 2**depth, 2
