@@ -115,7 +115,7 @@ def replay(
             _write_video(video, res.frames, m.control_hz)
     except DfmpError as e:
         raise _fail(e) from None
-    typer.echo(f"replayed {res.steps} commands of {file.name} (seed {seed}): max joint error {res.max_joint_error_rad:.2e} rad, success={res.success}")
+    typer.echo(f"replayed {res.steps} commands of {file.name} (seed {seed}): max joint error {res.max_joint_error_rad:.2e} rad (mean {res.mean_joint_error_rad:.2e}), success={res.success}")
     if video is not None:
         typer.echo(f"video: {video}")
 

@@ -6,10 +6,12 @@ Per control tick (``control_hz``, 30 Hz) of :func:`record_episode`::
     read = scripted leader (the task's expert)     LeaderReading at sim time
     out  = teleop bridge (alignment, ramp, follow) JointCommand
     record state, ee pose, object state, leader, command, camera frames (JPEG) at the tick's stamp
-    world.step_control(command, substeps)          physics to the next tick (500 Hz steps)
+    robot.command(out.command); robot.step() x k   SafeDriver(SimDriver(world)): safety + ruckig +
+                                                   one 2 ms physics step per cycle, to the next tick
 
-The messages go through the same :class:`~collect.recorder.EpisodeRecorder` as a live session, and
-the files through the same export. Stamps are the sim world's time [ns] (0 at reset).
+The robot side is the live robot node's (``SafeDriver`` over the sim backend) on a clock that is
+the world's time; the messages go through the same :class:`~collect.recorder.EpisodeRecorder`
+as a live session, and the files through the same export. Stamps are sim time [ns] (0 at reset).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from collect.leaders.scripted import ScriptedLeader
 from collect.mcap_schemas import Stream
 from collect.recorder import EpisodeRecorder
 from collect.teleop import TeleopBridge, TeleopConfig, TeleopPhase
+from dfmp.clock import NS_PER_S
 from dfmp.messages import EndEffectorPose, EpisodeEvent, EpisodeEventKind, JointCommand, JointState
 
 
@@ -65,6 +68,20 @@ def object_names(task: Any) -> tuple[str, ...]:
     return tuple(names) if len(names) == n_obj else tuple(f"object{i}" for i in range(n_obj))
 
 
+def sim_robot(task: Any) -> Any:
+    """The task's world behind ``SafeDriver(SimDriver(world))`` on the world's clock (connect after reset)."""
+    from robots.driver import SafeDriver
+    from robots.drivers.sim import SimDriver
+
+    return SafeDriver(SimDriver(task.world), clock=_WorldClock(task.world))
+
+
+def _advance(robot: Any, world: Any, until_ns: int) -> None:
+    """Cycle the robot (one physics step per cycle) until the world's time reaches ``until_ns``."""
+    while world.time_ns < until_ns:
+        robot.step()
+
+
 def record_episode(
     task: Any,
     seed: int,
@@ -78,6 +95,8 @@ def record_episode(
     world = task.world
     obs = task.reset(seed)
     clock = _WorldClock(world)
+    robot = sim_robot(task)
+    robot.connect()
     expert = task.expert(np.random.default_rng([seed, 1]))
     leader = ScriptedLeader(expert, n_joints=task.robot.n_joints, n_grippers=task.robot.n_arms, clock=clock)
     bridge = TeleopBridge(TeleopConfig(source="teleop"), joint_names=task.robot.joint_names)
@@ -86,7 +105,7 @@ def record_episode(
     frames = tuple(a.ee_frame for a in task.robot.arms)
     obj_names = object_names(task)
     n, n_arms = task.robot.n_joints, task.robot.n_arms
-    ratio = world.physics_hz / control_hz
+    tick_ns = NS_PER_S / control_hz
     max_steps = task.max_steps if max_steps is None else int(max_steps)
     recorder.write(EpisodeEvent(clock.now_ns(), EpisodeEventKind.START, recorder.metadata.episode, f"seed={seed}"))
     held = k = 0
@@ -108,8 +127,8 @@ def record_episode(
         if out.phase is TeleopPhase.REFUSED:
             raise CollectError(f"seed {seed}: teleop refused to start: {out.message}")
         recorder.write(out.command, Stream.COMMAND)
-        steps = round((k + 1) * ratio) - round(k * ratio)
-        world.step_control(out.command.position, out.command.gripper, steps)
+        robot.command(out.command.position, out.command.gripper, out.command.source)
+        _advance(robot, world, round((k + 1) * tick_ns))
         obs = task.observation()
         held = held + 1 if task.success() else 0
         if held >= settle_ticks:
@@ -122,9 +141,10 @@ def record_episode(
 
 @dataclass(frozen=True)
 class ReplayResult:
-    """Replay of an episode's commands: max |q_replayed − q_recorded| over time and joints [rad], ticks, frames."""
+    """Replay of an episode's commands: max and mean |q_replayed − q_recorded| over time and joints [rad]."""
 
     max_joint_error_rad: float
+    mean_joint_error_rad: float
     steps: int
     success: bool
     frames: np.ndarray | None
@@ -134,31 +154,39 @@ def replay_episode(
     episode: Any, task: Any, seed: int, video_camera: str | None = None, video_hw: tuple[int, int] = (240, 320)
 ) -> ReplayResult:
     """Play ``episode``'s recorded commands into a fresh ``task`` (reset with ``seed``) through the
-    robot's :class:`robots.safety.SafetyLayer`, and compare the joint trajectory with the recording.
-    """
-    from robots.safety import Command, SafetyLayer
+    robot node's path (``SafeDriver``: safety layer + ruckig, over the sim backend) and compare the
+    joint trajectory with the recording.
 
+    Time origin = the first command's stamp; command k is handed to the robot when sim time reaches
+    ``stamp_k − origin``. The error is max |q_sim − q_recorded| over joints, at every command time,
+    against the recorded state within 3 ms of it [rad]. Lock-step recordings replay exactly; live
+    ones differ by the live loop's timing (a loaded machine runs the 500 Hz loop late).
+    """
     cmds = sorted(episode.streams.get(Stream.COMMAND, []), key=lambda m: m.stamp_ns)
     states = sorted(episode.streams.get(Stream.STATE, []), key=lambda m: m.stamp_ns)
     if not cmds or not states:
         raise CollectError(f"{episode.path}: no commands or states to replay")
     world = task.world
     task.reset(seed)
-    safety = SafetyLayer(task.robot, dt_s=world.dt_s)
-    safety.reset(world.q(), world.gripper())
-    rec_t = np.array([s.stamp_ns for s in states])
+    robot = sim_robot(task)
+    robot.connect()
+    origin = cmds[0].stamp_ns
+    rec_t = np.array([s.stamp_ns - origin for s in states])
     rec_q = np.stack([s.position for s in states])
-    err = 0.0
+    errs: list[float] = []
     frames = []
-    for k, c in enumerate(cmds):
-        # state recorded at this command's tick, compared before the command acts
-        i = int(np.searchsorted(rec_t, world.time_ns, side="right") - 1)
-        if i >= 0 and abs(int(rec_t[i]) - world.time_ns) <= 1_000_000:
-            err = max(err, float(np.max(np.abs(world.q() - rec_q[i]))))
+    for c in cmds:
+        t_rel = c.stamp_ns - origin
+        _advance(robot, world, t_rel)
+        i = int(np.argmin(np.abs(rec_t - t_rel)))
+        if abs(int(rec_t[i]) - t_rel) <= 3_000_000:
+            errs.append(float(np.max(np.abs(world.q() - rec_q[i]))))
         if video_camera is not None:
             frames.append(world.render(video_camera, video_hw))
-        out = safety.filter(world.time_ns, Command(c.position, c.gripper, world.time_ns, c.source))
-        t_next = cmds[k + 1].stamp_ns if k + 1 < len(cmds) else c.stamp_ns + (cmds[1].stamp_ns - cmds[0].stamp_ns if len(cmds) > 1 else 33_333_333)
-        steps = max(1, round((t_next - world.time_ns) / (world.dt_s * 1e9)))
-        world.step_control(out.q_target, out.gripper, steps)
-    return ReplayResult(err, len(cmds), bool(task.success()), np.stack(frames) if frames else None)
+        robot.command(c.position, c.gripper, "replay")
+    _advance(robot, world, world.time_ns + 33_333_333)
+    safety = robot.safety_counters()
+    if safety.get("rejected", 0):
+        raise CollectError(f"{episode.path}: the safety layer rejected {safety['rejected']} replayed commands")
+    e = np.asarray(errs) if errs else np.zeros(1)
+    return ReplayResult(float(e.max()), float(e.mean()), len(cmds), bool(task.success()), np.stack(frames) if frames else None)

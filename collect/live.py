@@ -1,0 +1,487 @@
+"""Live collection over Zenoh: separate processes on the wall clock (``dfmp collect`` without ``--fast``).
+
+    sim node      (robot)    SafeDriver(SimDriver(task world)) at 500 Hz: state, ee_pose, objects,
+                             camera renders every k-th cycle; serves ``collect/reset`` (seed)
+    leader node   (leader)   gello or scripted (its own copy of the task, reset to the same seed)
+                             -> ``leader`` (JointCommand, source ``leader:<name>``); ``collect/leader``
+    teleop node   (teleop)   TeleopBridge: leader + state -> ``command``; ``collect/teleop`` pause|resume
+    this process  (recorder) subscribes to everything into a QueuedRecorder; episode control from
+                             the terminal (n keep, d discard, q stop) or the ``episode/<verb>`` queryables
+
+Every stamp is wall time (``time.time_ns``), so streams from different processes line up.
+Private control keys live under ``dfmp/<rid>/collect/*``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from collect.errors import CollectError
+from dfmp.bus import BusConfig, Node, keys
+from dfmp.clock import NS_PER_S, WallClock
+from dfmp.messages import (
+    CameraFrame,
+    EndEffectorPose,
+    EpisodeEvent,
+    EpisodeEventKind,
+    JointCommand,
+    JointState,
+)
+
+log = logging.getLogger("dfmp.collect.live")
+
+
+def control_key(rid: str, verb: str) -> str:
+    """Private control keys of a live collection: ``dfmp/<rid>/collect/<verb>``."""
+    return f"{keys.ns(rid)}/collect/{keys.check_id(verb, 'verb')}"
+
+
+def objects_key(rid: str) -> str:
+    return f"{keys.ns(rid)}/objects"
+
+
+class _WallStampedWorld:
+    """A sim world whose joint states are stamped with wall time (for cross-process recording)."""
+
+    def __init__(self, world: Any) -> None:
+        self._w = world
+        self.robot = world.robot
+        self.dt_s = world.dt_s
+
+    def set_targets(self, q: np.ndarray, gripper: np.ndarray) -> None:
+        self._w.set_targets(q, gripper)
+
+    def step(self) -> None:
+        self._w.step()
+
+    @property
+    def time_ns(self) -> int:
+        return time.time_ns()
+
+    def joint_state(self) -> JointState:
+        s = self._w.joint_state()
+        return JointState(time.time_ns(), s.names, s.position, s.velocity, s.effort, s.gripper)
+
+
+# ---------------------------------------------------------------------------- processes
+
+
+def run_sim_node(robot: str, task_name: str, cameras: tuple[str, ...], image_hw: tuple[int, int], camera_hz: float, obs_hz: float, bus: BusConfig | None, ready: Any = None) -> None:
+    """Process: the sim robot with its task, on the bus (see the module docstring)."""
+    from collect.cameras import SimCamera
+    from collect.lockstep import object_names
+    from dfmp.rate import RateLoop
+    from robots.driver import SafeDriver
+    from robots.drivers.sim import SimDriver
+    from robots.node import RobotNode
+    from sim.tasks import make_task
+
+    task = make_task(task_name, robot=robot, cameras=cameras, image_size=image_hw)
+    world = _WallStampedWorld(task.world)
+    drv = SafeDriver(SimDriver(world))
+    pending: dict[str, Any] = {}
+    lock = threading.Lock()
+    done = threading.Event()
+    obj_names = object_names(task)
+    with drv, Node("sim", kind="robot", robot_id=robot, config=bus) as node:
+        adapter = RobotNode(drv, node)
+        ee_pub = node.publisher(keys.ee_pose(robot))
+        obj_pub = node.publisher(objects_key(robot))
+        cam_pubs = {c: node.publisher(keys.camera(robot, c)) for c in cameras}
+        cams = {c: SimCamera(c, (lambda c=c: task.world.render(c, image_hw)), clock=WallClock()) for c in cameras}
+        frames = tuple(a.ee_frame for a in task.robot.arms)
+
+        def on_reset(payload: bytes) -> bytes:
+            req = json.loads(payload or b"{}")
+            with lock:
+                pending["reset"] = int(req.get("seed", 0))
+                done.clear()
+            if not done.wait(10.0):
+                raise CollectError("sim reset timed out")
+            return json.dumps({"q": task.world.q().tolist()}).encode()
+
+        def on_status(payload: bytes) -> bytes:
+            return json.dumps({"success": bool(task.success()), "mode": task.mode()}).encode()
+
+        node.queryable(control_key(robot, "reset"), on_reset)
+        node.queryable(control_key(robot, "status"), on_status)
+        if ready is not None:
+            ready.set()
+        loop = RateLoop(drv.rate_hz, WallClock())
+        cam_every = max(1, round(drv.rate_hz / camera_hz)) if camera_hz > 0 else 0
+        obs_every = max(1, round(drv.rate_hz / obs_hz))
+        dt_ns = round(1e9 / drv.rate_hz)
+        t0, cycles = time.perf_counter_ns(), 0
+        while not node.stopping:
+            loop.sleep()
+            with lock:
+                seed = pending.pop("reset", None)
+            if seed is not None:
+                task.reset(seed)
+                drv.connect()  # re-seat interpolator and safety on the reset pose
+                t0, cycles = time.perf_counter_ns(), 0
+                done.set()
+            # keep sim time locked to wall time: a late wake-up runs the missed cycles (at most 8)
+            due = (time.perf_counter_ns() - t0) // dt_ns + 1
+            for _ in range(min(8, max(1, due - cycles))):
+                adapter.cycle()
+                cycles += 1
+            if due - cycles > 8:
+                t0 += (due - cycles) * dt_ns  # too far behind: drop the backlog instead of bursting
+            k = adapter.cycles
+            if k % obs_every == 0:
+                t = time.time_ns()
+                ee_pub.put(EndEffectorPose(t, frames, task.world.ee_pose()))
+                obj = task._object_state()  # no public accessor yet; observation() would also render
+                z = np.zeros(len(obj))
+                obj_pub.put(JointState(t, obj_names, obj, z, z))
+            if cam_every and k % cam_every == 0:
+                for c, cam in cams.items():
+                    f = cam.grab()
+                    if f is not None:
+                        cam_pubs[c].put(f)
+    task.close()
+
+
+def run_leader_node(robot: str, leader: str, leader_kwargs: dict, rate_hz: float, bus: BusConfig | None, ready: Any = None) -> None:
+    """Process: read a leader at ``rate_hz`` and publish its readings on ``leader``.
+
+    ``scripted``: ``leader_kwargs = {"task": name}``; ``collect/leader`` with ``{"seed": s}``
+    rebuilds the expert for that episode (same placement as the sim node) and replies its duration.
+    Until then, and for ``gello`` always, readings stream continuously.
+    """
+    from collect.leaders import make_leader
+    from dfmp.rate import RateLoop
+
+    state: dict[str, Any] = {"active": leader != "scripted"}
+    lock = threading.Lock()
+    task = None
+    if leader == "scripted":
+        from collect.leaders.scripted import ScriptedLeader
+        from sim.tasks import make_task
+
+        task = make_task(leader_kwargs["task"], robot=robot)
+        lead = ScriptedLeader(task.expert(np.random.default_rng(0)), n_joints=task.robot.n_joints, n_grippers=task.robot.n_arms)
+    else:
+        lead = make_leader(leader, **leader_kwargs)
+    with lead, Node(leader, kind="leader", robot_id=robot, config=bus) as node:
+        pub = node.publisher(keys.leader(robot))
+
+        def on_episode(payload: bytes) -> bytes:
+            req = json.loads(payload or b"{}")
+            if task is None:
+                return b"{}"
+            seed = int(req.get("seed", 0))
+            with lock:
+                task.reset(seed)
+                expert = task.expert(np.random.default_rng([seed, 1]))
+                lead.reset(expert)
+                state["active"] = True
+            return json.dumps({"duration_s": float(getattr(expert, "duration_s", 0.0)), "mode": getattr(expert, "mode", None)}).encode()
+
+        node.queryable(control_key(robot, "leader"), on_episode)
+        if ready is not None:
+            ready.set()
+        loop = RateLoop(rate_hz, WallClock())
+        source = f"leader:{leader}"
+        while not node.stopping:
+            loop.sleep()
+            with lock:
+                if not state["active"]:
+                    continue
+                r = lead.read()
+            pub.put(JointCommand(r.stamp_ns, r.q, r.gripper, source))
+
+
+def run_teleop_node(robot: str, max_start_gap_rad: float, ramp_speed_rad_s: float, bus: BusConfig | None, ready: Any = None, start_active: bool = False) -> None:
+    """Process: the teleop bridge between ``leader`` and ``state`` -> ``command``.
+
+    ``collect/teleop`` with ``pause`` stops commanding; ``resume`` re-checks the alignment and ramps.
+    Refusals are logged (once a second) with the joints and gaps.
+    """
+    from collect.leaders.base import LeaderReading
+    from collect.teleop import TeleopBridge, TeleopConfig, TeleopPhase
+
+    bridge = TeleopBridge(TeleopConfig(max_start_gap_rad=max_start_gap_rad, ramp_speed_rad_s=ramp_speed_rad_s))
+    st: dict[str, Any] = {"q": None, "active": start_active, "last_warn": 0.0, "phase": "paused", "message": ""}
+    lock = threading.Lock()
+    with Node("teleop", kind="teleop", robot_id=robot, config=bus) as node:
+        pub = node.publisher(keys.command(robot))
+
+        def on_state(msg: JointState) -> None:
+            st["q"] = msg.position
+
+        def on_leader(msg: JointCommand) -> None:
+            q = st["q"]
+            with lock:
+                if not st["active"] or q is None or q.shape != msg.position.shape:
+                    return
+                out = bridge.step(LeaderReading(msg.stamp_ns, msg.position, msg.gripper), q)
+                st["phase"], st["message"] = out.phase.value, out.message
+            if out.command is not None:
+                pub.put(out.command)
+            elif out.phase is TeleopPhase.REFUSED and time.monotonic() - st["last_warn"] > 1.0:
+                st["last_warn"] = time.monotonic()
+                log.warning("%s", out.message)
+
+        def on_control(payload: bytes) -> bytes:
+            verb = bytes(payload).decode().strip()
+            with lock:
+                if verb == "pause":
+                    st["active"] = False
+                    st["phase"] = "paused"
+                elif verb == "resume":
+                    bridge.reset()
+                    st["active"] = True
+                elif verb != "status":
+                    raise CollectError(f"unknown teleop verb {verb!r}; allowed: pause, resume, status")
+                return json.dumps({"phase": st["phase"], "message": st["message"]}).encode()
+
+        node.subscribe(keys.state(robot), JointState, on_state)
+        node.subscribe(keys.leader(robot), JointCommand, on_leader)
+        node.queryable(control_key(robot, "teleop"), on_control)
+        if ready is not None:
+            ready.set()
+        node.wait()
+
+
+# ---------------------------------------------------------------------------- orchestration
+
+
+class _Keys:
+    """Single-key terminal control (n / d / q) when stdin is a TTY; otherwise nothing is read."""
+
+    def __init__(self) -> None:
+        import sys
+
+        self.pressed: list[str] = []
+        self._tty = sys.stdin.isatty()
+        self._old = None
+        if self._tty:
+            import termios
+            import tty
+
+            self._old = termios.tcgetattr(sys.stdin.fileno())
+            tty.setcbreak(sys.stdin.fileno())
+            threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        import sys
+
+        while True:
+            ch = sys.stdin.read(1)
+            if not ch:
+                return
+            self.pressed.append(ch.lower())
+
+    def take(self) -> str | None:
+        return self.pressed.pop(0) if self.pressed else None
+
+    def close(self) -> None:
+        if self._old is not None:
+            import sys
+            import termios
+
+            termios.tcsetattr(sys.stdin.fileno(), termios.TCSADRAIN, self._old)
+
+
+def _ask(node: Node, key: str, payload: bytes = b"", timeout_s: float = 15.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            got = node.get(key, payload, timeout_s=min(5.0, timeout_s))
+        except Exception as e:  # RpcError from the handler
+            raise CollectError(f"{key}: {e}") from None
+        if got:
+            return json.loads(got[0] or b"{}")
+        if time.monotonic() > deadline:
+            raise CollectError(f"no answer from {key} (is the node running?)")
+        time.sleep(0.2)
+
+
+def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 30.0, settle_s: float = 1.0, reset_s: float = 0.5) -> Any:
+    """Live ``dfmp collect`` (see the module docstring); returns a :class:`collect.session.CollectReport`."""
+    from rich.console import Console
+
+    from collect.export import DatasetWriter, ExportConfig, episode_arrays
+    from collect.mcap_schemas import Stream
+    from collect.recorder import EpisodeFiles, EpisodeMetadata, EpisodeRecorder, QueuedRecorder
+    from collect.session import CollectReport
+    from dfmp.bus import process as bproc
+    from dfmp.bus import spawn_process, stop_process
+    from robots.spec import get_robot_spec
+
+    console = Console()
+    rid = cfg.robot
+    bus = bus or BusConfig.from_env()
+    spec = get_robot_spec(rid)
+    out = Path(cfg.out)
+    files = EpisodeFiles(out / "episodes")
+    if files.existing() and not cfg.resume:
+        raise CollectError(f"{files.dir} already holds {len(files.existing())} episodes; pass --resume to add to them")
+    if cfg.leader == "gello":
+        raise CollectError("live gello collection needs --port; not wired to the CLI yet (use the GelloLeader API)")
+    events = [bproc.event() for _ in range(3)]
+    procs = [
+        spawn_process(run_sim_node, rid, cfg.task, tuple(cfg.cameras), tuple(cfg.image_hw), camera_hz, cfg.control_hz, bus, events[0], name="dfmp-sim"),
+        spawn_process(run_leader_node, rid, cfg.leader, {"task": cfg.task}, 100.0, bus, events[1], name="dfmp-leader"),
+        spawn_process(run_teleop_node, rid, 0.8, 1.0, bus, events[2], name="dfmp-teleop"),
+    ]
+    kept = failed = discarded = 0
+    t_start = time.perf_counter()
+    keys_in = _Keys()
+    export_cfg = ExportConfig(control_hz=cfg.control_hz, image_hw=tuple(cfg.image_hw) if cfg.cameras else None)
+    writer = DatasetWriter(out / "dataset.zarr", {"robot": rid, "task": cfg.task, "control_hz": cfg.control_hz, "joint_names": list(spec.joint_names), "n_arms": spec.n_arms})
+    current: dict[str, Any] = {"rec": None}
+    control: list[str] = []
+    try:
+        for p, e in zip(procs, events, strict=True):
+            if not e.wait(120.0):
+                raise CollectError(f"{p.name} did not start (exit code {p.exitcode})")
+        with Node("recorder", kind="recorder", robot_id=rid, config=bus) as node:
+
+            def sink(stream: Stream | None):
+                def cb(msg: Any) -> None:
+                    rec = current["rec"]
+                    if rec is not None:
+                        rec.submit(msg, stream, time.time_ns())
+
+                return cb
+
+            node.subscribe(keys.state(rid), JointState, sink(Stream.STATE))
+            node.subscribe(keys.command(rid), JointCommand, sink(Stream.COMMAND))
+            node.subscribe(keys.leader(rid), JointCommand, sink(Stream.LEADER))
+            node.subscribe(keys.ee_pose(rid), EndEffectorPose, sink(Stream.EE_POSE))
+            node.subscribe(objects_key(rid), JointState, sink(Stream.OBJECTS))
+            node.subscribe(keys.cameras(rid), CameraFrame, sink(Stream.CAMERA))
+            for verb in ("keep", "discard", "stop"):
+                node.queryable(keys.episode(rid, verb), lambda _p, v=verb: (control.append(v), b"{}")[1])
+            attempts = 0
+            while kept < cfg.episodes and not node.stopping:
+                attempts += 1
+                if attempts > 3 * cfg.episodes + 10:
+                    raise CollectError(f"gave up after {attempts - 1} attempts: {kept} episodes kept")
+                idx = files.next_index()
+                seed = cfg.seed + idx
+                _ask(node, control_key(rid, "teleop"), b"pause")
+                _ask(node, control_key(rid, "reset"), json.dumps({"seed": seed}).encode())
+                plan = _ask(node, control_key(rid, "leader"), json.dumps({"seed": seed}).encode())
+                limit_s = cfg.max_seconds or (float(plan.get("duration_s") or 0.0) + settle_s) or 30.0
+                meta = EpisodeMetadata(
+                    robot=rid, task=cfg.task, episode=idx, control_hz=cfg.control_hz, leader=cfg.leader,
+                    joint_names=spec.joint_names, n_arms=spec.n_arms,
+                    rates_hz={"state": 500.0, "leader": 100.0, **{f"camera/{c}": camera_hz for c in cfg.cameras}},
+                    extra={"seed": str(seed), "mode": "live"},
+                )
+                path = files.path(idx)
+                rec = QueuedRecorder(EpisodeRecorder(path, meta))
+                rec.submit(EpisodeEvent(time.time_ns(), EpisodeEventKind.START, idx, f"seed={seed}"))
+                current["rec"] = rec
+                _ask(node, control_key(rid, "teleop"), b"resume")
+                t0 = time.monotonic()
+                verdict = None
+                last_print = 0.0
+                while verdict is None and not node.stopping:
+                    time.sleep(0.05)
+                    k = keys_in.take() or (control.pop(0)[0] if control else None)
+                    if k in ("n", "k"):
+                        verdict = "keep"
+                    elif k == "d":
+                        verdict = "discard"
+                    elif k in ("q", "s"):
+                        verdict = "stop"
+                    elif time.monotonic() - t0 >= limit_s:
+                        verdict = "auto"
+                    if time.monotonic() - last_print > 1.0:
+                        last_print = time.monotonic()
+                        c = rec.recorder.counts
+                        drops = sum(rec.dropped.values())
+                        el = time.monotonic() - t0
+                        console.print(
+                            f"episode {idx} {el:5.1f}/{limit_s:.0f} s  state {c.get('/state', 0) / max(el, 1e-3):5.0f} Hz  "
+                            f"cmd {c.get('/command', 0) / max(el, 1e-3):4.0f} Hz  drops {drops}  [n]ext/keep [d]iscard [q]uit",
+                            highlight=False,
+                            markup=False,
+                        )
+                _ask(node, control_key(rid, "teleop"), b"pause")
+                current["rec"] = None
+                status = _ask(node, control_key(rid, "status"))
+                success = bool(status.get("success"))
+                keep = verdict == "keep" or (verdict == "auto" and (success or cfg.keep_failures)) or (verdict == "stop" and success)
+                rec.submit(EpisodeEvent(time.time_ns(), EpisodeEventKind.KEEP if keep else EpisodeEventKind.DISCARD, idx, "success" if success else "failure"))
+                summary = rec.close({"success": str(success).lower(), "verdict": str(verdict), "dropped": json.dumps(dict(rec.dropped))})
+                if not success:
+                    failed += 1
+                if keep:
+                    from collect.episode import read_episode
+
+                    writer.append(episode_arrays(read_episode(path, cameras=export_cfg.image_hw is not None), export_cfg))
+                    kept += 1
+                    console.print(f"[green]kept[/green] {path.name}: {summary.duration_s:.1f} s, success={success}")
+                else:
+                    files.discard(path)
+                    discarded += 1
+                    console.print(f"[yellow]discarded[/yellow] episode {idx} (success={success})")
+                if verdict == "stop":
+                    break
+                time.sleep(reset_s)
+    finally:
+        keys_in.close()
+        for p in reversed(procs):
+            stop_process(p)
+    return CollectReport(kept, failed, discarded, files.dir, writer.path, time.perf_counter() - t_start)
+
+
+# ---------------------------------------------------------------------------- benchmark helper
+
+
+def measure_teleop_latency(n: int = 1000, rate_hz: float = 200.0, bus: BusConfig | None = None) -> np.ndarray:
+    """Leader -> command latency through a teleop node in another process [s], (n,).
+
+    This process publishes leader readings (stamped at send) and a follower state; the spawned
+    teleop node turns each into a command; latency = command arrival − leader stamp.
+    """
+    from dfmp.bus import process as bproc
+    from dfmp.bus import spawn_process, stop_process
+
+    rid = "benchteleop"
+    bus = bus or BusConfig.from_env()
+    ready = bproc.event()
+    p = spawn_process(run_teleop_node, rid, 0.8, 1.0, bus, ready, True, name="dfmp-teleop-bench")
+    lat: list[float] = []
+    got = threading.Event()
+    try:
+        if not ready.wait(120.0):
+            raise CollectError("teleop node did not start")
+        with Node("bench", kind="tool", robot_id=rid, config=bus) as node:
+            def on_cmd(msg: JointCommand) -> None:
+                lat.append((time.time_ns() - msg.stamp_ns) / NS_PER_S)
+                got.set()
+
+            node.subscribe(keys.command(rid), JointCommand, on_cmd)
+            state_pub = node.publisher(keys.state(rid))
+            lead_pub = node.publisher(keys.leader(rid))
+            names = tuple(f"j{i}" for i in range(7))
+            q = np.zeros(7)
+            for _ in range(20):
+                state_pub.put(JointState(time.time_ns(), names, q, q, q, np.zeros(1)))
+                time.sleep(0.05)
+            period = 1.0 / rate_hz
+            warm = 50
+            for k in range(n + warm):
+                got.clear()
+                lead_pub.put(JointCommand(time.time_ns(), q, np.zeros(1), "leader:bench"))
+                got.wait(0.5)
+                if k == warm:
+                    lat.clear()
+                time.sleep(period)
+    finally:
+        stop_process(p)
+    return np.asarray(lat)
