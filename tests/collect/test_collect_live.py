@@ -1,0 +1,72 @@
+"""Live `dfmp collect` (separate processes over Zenoh, wall clock) and the teleop node's refusal."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from collect.session import CollectConfig, run_collect
+
+
+def test_live_collect_one_short_episode(tmp_path: Path) -> None:
+    import zarr
+
+    cfg = CollectConfig(robot="ur5", task="pick_place", episodes=1, out=tmp_path, fast=False, cameras=("front",),
+                        image_hw=(24, 32), max_seconds=2.0, keep_failures=True)
+    rep = run_collect(cfg)
+    assert rep.kept == 1
+    from collect.episode import read_episode
+    from collect.mcap_schemas import Stream
+
+    ep = read_episode(tmp_path / "episodes" / "episode_0000.mcap")
+    n_state = len(ep.streams[Stream.STATE])
+    assert n_state > 300  # ~500 Hz for ~2 s, on a loaded machine
+    assert len(ep.streams[Stream.COMMAND]) > 50 and len(ep.streams[Stream.LEADER]) > 50
+    assert len(ep.cameras["front"]) > 10
+    # commands move the follower: the state trajectory is not constant
+    q = np.stack([m.position for m in ep.streams[Stream.STATE]])
+    assert np.ptp(q, axis=0).max() > 0.05
+    root = zarr.open_group(str(tmp_path / "dataset.zarr"), mode="r", zarr_format=2)
+    n = int(root["meta/episode_ends"][-1])
+    assert 50 <= n <= 62 and root["data/images_front"].shape[0] == n
+
+
+def test_teleop_node_refuses_misaligned_leader() -> None:
+    from collect.live import control_key, run_teleop_node
+    from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
+    from dfmp.bus import process as bproc
+    from dfmp.messages import JointCommand, JointState
+
+    rid = "teleoptest"
+    ready = bproc.event()
+    p = spawn_process(run_teleop_node, rid, 0.8, 1.0, BusConfig(), ready, True)
+    got: list[JointCommand] = []
+    try:
+        assert ready.wait(120.0)
+        with Node("t", kind="tool", robot_id=rid, config=BusConfig()) as node:
+            node.subscribe(keys.command(rid), JointCommand, got.append)
+            sp, lp = node.publisher(keys.state(rid)), node.publisher(keys.leader(rid))
+            names = ("a", "b", "c")
+            z = np.zeros(3)
+            for _ in range(10):
+                sp.put(JointState(time.time_ns(), names, z, z, z, np.zeros(1)))
+                time.sleep(0.02)
+            for _ in range(10):  # joint b 1.2 rad away: refused
+                lp.put(JointCommand(time.time_ns(), np.array([0.0, 1.2, 0.0]), np.zeros(1), "leader:t"))
+                time.sleep(0.02)
+            time.sleep(0.2)
+            assert got == []
+            status = json.loads(node.get(control_key(rid, "teleop"), b"status")[0])
+            assert status["phase"] == "refused" and "joint1 +1.200 rad" in status["message"]
+            for _ in range(10):  # aligned: follows
+                lp.put(JointCommand(time.time_ns(), np.array([0.0, 0.005, 0.0]), np.zeros(1), "leader:t"))
+                time.sleep(0.02)
+            deadline = time.monotonic() + 5
+            while not got and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert got and got[-1].source == "teleop"
+    finally:
+        stop_process(p)
