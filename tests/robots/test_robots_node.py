@@ -7,16 +7,21 @@ import threading
 import time
 
 import numpy as np
+import typer
+from typer.testing import CliRunner
 
 from dfmp.bus import Node, keys, spawn_process, stop_process
 from dfmp.bus import process as bproc
 from dfmp.messages import EndEffectorPose, JointCommand, JointState
+from robots.cli_driver import register
 from robots.kinematics import Kinematics
 from robots.node import DriverFactory, run_robot_node
 from robots.safety import SafetyConfig
 from robots.spec import get_robot_spec
 
 RID = "r2nodetest"
+cli_app = typer.Typer()
+register(cli_app)
 
 
 def wait_for(pred, timeout_s: float = 10.0) -> bool:
@@ -97,8 +102,10 @@ def test_robot_node_over_zenoh() -> None:
             time.sleep(0.2)
             np.testing.assert_allclose(latest().position, q_held, atol=1e-12)  # at rest
 
-            # e-stop over the bus latches: commands are ignored until cleared
-            st = json.loads(node.get(keys.estop(RID))[0])
+            # e-stop over the bus (the `dfmp robot estop` command) latches: commands are ignored until cleared
+            res = CliRunner().invoke(cli_app, ["robot", "estop", RID])
+            assert res.exit_code == 0 and "LATCHED" in res.output, res.output
+            st = json.loads(node.get(keys.estop(RID), b"status")[0])
             assert st["estop"]
             stream(own, spec.q_home, 0.3)
             np.testing.assert_allclose(latest().position, q_held, atol=1e-12)
@@ -109,3 +116,15 @@ def test_robot_node_over_zenoh() -> None:
     finally:
         code = stop_process(p, timeout_s=5.0)
     assert code == 0, f"robot node exit code {code}"
+
+
+def test_robot_cli_lists_drivers_and_explains_mistakes() -> None:
+    runner = CliRunner()
+    res = runner.invoke(cli_app, ["robot", "drivers"])
+    assert res.exit_code == 0 and "panda (alias of franka)" in res.output and "kinematic" in res.output
+    res = runner.invoke(cli_app, ["robot", "node", "--driver", "kuka"])
+    assert res.exit_code == 2 and "unknown driver 'kuka'" in res.output
+    res = runner.invoke(cli_app, ["robot", "node", "--driver", "ur5"])
+    assert res.exit_code == 2 and "needs --host" in res.output
+    res = runner.invoke(cli_app, ["robot", "estop", "nobodyhere", "--timeout-s", "0.3"])
+    assert res.exit_code == 2 and "no robot node answered" in res.output
