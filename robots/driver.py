@@ -193,7 +193,11 @@ class SafeDriver(Driver):
 
     # ------------------------------------------------------------------ Driver
     def connect(self) -> None:
-        """Connect the backend and start holding at its measured position."""
+        """Connect the backend and start holding at its measured position.
+
+        Calling it again (e.g. after a sim task reset moved the robot) re-seats the interpolator
+        and the safety layer on the new measured position; the e-stop latch is kept.
+        """
         self.backend.connect()
         state = self.backend.read_state()
         self._state = state
@@ -211,6 +215,9 @@ class SafeDriver(Driver):
         self.safety.reset(q, np.clip(grip, 0.0, 1.0))
         self._q_sent = self.interp.state[0]
         self._gripper_sent = np.clip(grip, 0.0, 1.0)
+        with self._lock:  # a (re)connect forgets commands meant for the robot as it was
+            self._pending = None
+            self._hold_requested = False
         self._connected = True
 
     def read_state(self) -> JointState:

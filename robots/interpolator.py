@@ -141,7 +141,7 @@ class JointInterpolator:
         return 0.5 * v * (v / self.a_max + self.a_max / self.j_max)
 
     def stopping_distance(self, qd: np.ndarray) -> np.ndarray:
-        """Upper bound (n,) [rad] of each joint's travel during a hold from velocity ``qd`` (n,) [rad/s].
+        """Upper bound (n,) [rad] of each joint's travel during a hold from velocity ``qd`` (n,) [rad/s], at zero acceleration.
 
         A hold is time-synchronised: every joint stops when the slowest does, after at most
         ``T = max_k(|qd_k|/a_k + a_k/j_k)`` [s], its speed only decreasing: travel <= ``|qd_i| · T``.
