@@ -136,6 +136,8 @@ class UR5Driver(Driver):
         lookahead_time_s: servoJ look-ahead in [0.03, 0.2] s.
         gain: servoJ proportional gain in [100, 2000].
         stop_deceleration: ``servoStop`` deceleration [rad/s^2] used by :meth:`hold`.
+        rtde_frequency: RTDE update rate passed to both interfaces [Hz]; -1 lets ur-rtde pick the
+            controller's own (500 on e-Series, 125 on CB3, where extra servo targets are overwritten).
     """
 
     def __init__(
@@ -147,6 +149,7 @@ class UR5Driver(Driver):
         lookahead_time_s: float = 0.1,
         gain: float = 300.0,
         stop_deceleration: float = 4.0,
+        rtde_frequency: float = -1.0,
     ) -> None:
         if not (0.03 <= lookahead_time_s <= 0.2):
             raise DriverError(f"servoJ lookahead_time_s must be in [0.03, 0.2] s, got {lookahead_time_s!r}")
@@ -161,6 +164,7 @@ class UR5Driver(Driver):
         self.lookahead_time_s = float(lookahead_time_s)
         self.gain = float(gain)
         self.stop_deceleration = float(stop_deceleration)
+        self.rtde_frequency = float(rtde_frequency)
         self._api = rtde
         self._gripper = RobotiqGripper(host) if robotiq is True else (robotiq or None)
         self._worker: GripperWorker | None = None
@@ -173,8 +177,8 @@ class UR5Driver(Driver):
     def connect(self) -> None:
         api = self._api if self._api is not None else load_ur_rtde()
         try:
-            self._c = api.control(self.host, self.rate_hz)
-            self._r = api.receive(self.host, self.rate_hz)
+            self._c = api.control(self.host, self.rtde_frequency)
+            self._r = api.receive(self.host, self.rtde_frequency)
         except (RuntimeError, OSError) as e:
             self._c = self._r = None
             raise DriverError(f"cannot connect to the UR5 at {self.host}: {e}") from None
