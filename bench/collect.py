@@ -114,17 +114,24 @@ def bench_gello() -> list[dict]:
     rows = []
     for timing in (True, False):
         with EmulatorProcess({i: 2048 for i in range(1, 8)}, baud=1_000_000, emulate_timing=timing) as emu, GelloLeader(cfg, emu.port) as leader:
-            for _ in range(20):
-                leader.read()
-            dts = []
-            t_end = time.perf_counter() + seconds
+            from collect.errors import LeaderError
+
+            dts, failed = [], 0
+            t_end = time.perf_counter() + seconds + 0.1
+            k = 0
             while time.perf_counter() < t_end:
                 t = time.perf_counter()
-                leader.read()
-                dts.append(time.perf_counter() - t)
+                try:
+                    leader.read()
+                except LeaderError:  # a timed-out sync read (the SDK waits ~34 ms): counted, loop goes on
+                    failed += 1
+                k += 1
+                if k > 20:  # after warm-up
+                    dts.append(time.perf_counter() - t)
         what = "wire time emulated" if timing else "pty, no wire time"
         rows.append(row(B, f"gello loop, 7 servos @1 Mbaud ({what})", 1.0 / float(np.mean(dts)), "Hz", ">= 200" if timing else ""))
         rows.append(row(B, f"gello read p99 ({what})", pct(dts, 99), "ms"))
+        rows.append(row(B, f"gello failed reads ({what})", failed, "reads"))
     return rows
 
 

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from collect.errors import CollectError
+from collect.errors import CollectError, LeaderError
 from dfmp.bus import BusConfig, Node, keys
 from dfmp.clock import NS_PER_S, WallClock
 from dfmp.messages import (
@@ -196,7 +196,12 @@ def run_leader_node(robot: str, leader: str, leader_kwargs: dict, rate_hz: float
             with lock:
                 if not state["active"]:
                     continue
-                r = lead.read()
+                try:
+                    r = lead.read()
+                except LeaderError as e:  # one failed bus read: skip the cycle, keep going
+                    state["errors"] = state.get("errors", 0) + 1
+                    log.warning("leader read failed (%d so far): %s", state["errors"], e)
+                    continue
             pub.put(JointCommand(r.stamp_ns, r.q, r.gripper, source))
 
 
