@@ -211,7 +211,7 @@ class JointInterpolator:
         if result not in (Result.Working, Result.Finished):
             raise InterpolatorError(f"ruckig failed with {result!r} (input: {self._inp!r})")
         self._out.pass_to_input(self._inp)
-        q = np.clip(np.asarray(self._out.new_position), self.q_min, self.q_max)
+        q = np.minimum(np.maximum(np.asarray(self._out.new_position), self.q_min), self.q_max)  # np.clip is slow on (n,)
         qd = np.asarray(self._out.new_velocity)
         qdd = np.asarray(self._out.new_acceleration)
         self._q, self._qd, self._qdd = q, qd, qdd
@@ -237,8 +237,8 @@ class JointInterpolator:
 
 def slew_gripper(current: np.ndarray, target: np.ndarray, max_step: np.ndarray) -> np.ndarray:
     """Move gripper commands (g,) in [0, 1] toward ``target`` by at most ``max_step`` (g,) per cycle."""
-    step = np.clip(np.asarray(target, float) - current, -max_step, max_step)
-    return np.clip(current + step, 0.0, 1.0)
+    step = np.minimum(np.maximum(np.asarray(target, float) - current, -max_step), max_step)
+    return np.minimum(np.maximum(current + step, 0.0), 1.0)
 
 
 def gripper_max_step(spec: RobotSpec, dt_s: float) -> np.ndarray:

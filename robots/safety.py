@@ -269,7 +269,8 @@ class SafetyLayer:
         """Last line before the hardware: ``q_next`` (n,) clamped into the limits and within ``v_max·dt`` of ``q_prev``."""
         dt = self.dt_s if dt_s is None else dt_s
         step = self.v_max * dt * (1.0 + 1e-6) + 1e-12
-        q = np.clip(np.clip(q_next, q_prev - step, q_prev + step), self.q_min, self.q_max)
+        q = np.minimum(np.maximum(q_next, q_prev - step), q_prev + step)
+        q = np.minimum(np.maximum(q, self.q_min), self.q_max)
         if not np.array_equal(q, q_next):
             self.counters["sample_clamped"] += 1
         return q

@@ -77,6 +77,7 @@ class FrankaDriver(Driver):
             raise DriverError(f"grasp_force_n must be in (0, 70] N (Franka Hand continuous force), got {grasp_force_n!r}")
         self.host = host
         self.rate_hz = float(self.spec.driver_hz)
+        self._names = self.spec.joint_names
         self.dt_s = 1.0 / self.rate_hz
         self.use_gripper = use_gripper
         self.grasp_force_n = float(grasp_force_n)
@@ -123,7 +124,7 @@ class FrankaDriver(Driver):
         st = self._panda.get_state()
         return JointState(
             self._clock.now_ns(),
-            self.spec.joint_names,
+            self._names,
             np.asarray(st.q, dtype=float),
             np.asarray(st.dq, dtype=float),
             np.asarray(st.tau_J, dtype=float),

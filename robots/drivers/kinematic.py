@@ -29,6 +29,7 @@ class KinematicDriver(Driver):
     def __init__(self, robot: str = "ur5", spec: RobotSpec | None = None, q0: np.ndarray | None = None, clock: Clock | None = None) -> None:
         self.spec = spec if spec is not None else get_robot_spec(robot)
         self.rate_hz = float(self.spec.driver_hz)
+        self._names = self.spec.joint_names
         self._clock = clock if clock is not None else WallClock()
         q = self.spec.q_home if q0 is None else np.asarray(q0, dtype=float)
         if q.shape != (self.spec.n_joints,):
@@ -45,7 +46,7 @@ class KinematicDriver(Driver):
     def read_state(self) -> JointState:
         if not self._connected:
             raise DriverError("the kinematic driver is not connected (call connect())")
-        return JointState(self._clock.now_ns(), self.spec.joint_names, self._q.copy(), self._qd.copy(), np.zeros(self.spec.n_joints), self._g.copy())
+        return JointState(self._clock.now_ns(), self._names, self._q.copy(), self._qd.copy(), np.zeros(self.spec.n_joints), self._g.copy())
 
     def command(self, q: np.ndarray, gripper: np.ndarray | None = None) -> None:
         if not self._connected:

@@ -160,6 +160,7 @@ class UR5Driver(Driver):
             raise DriverError(f"the ur5 driver drives one 6-joint arm, spec {self.spec.name!r} has {self.spec.n_joints} joints")
         self.host = host
         self.rate_hz = float(self.spec.driver_hz)
+        self._names = self.spec.joint_names
         self.dt_s = 1.0 / self.rate_hz
         self.lookahead_time_s = float(lookahead_time_s)
         self.gain = float(gain)
@@ -196,7 +197,7 @@ class UR5Driver(Driver):
         q = np.asarray(self._r.getActualQ(), dtype=float)
         qd = np.asarray(self._r.getActualQd(), dtype=float)
         grip = np.array([self._gripper.position]) if self._gripper is not None else np.zeros(1)
-        return JointState(self._clock.now_ns(), self.spec.joint_names, q, qd, np.zeros(6), grip)
+        return JointState(self._clock.now_ns(), self._names, q, qd, np.zeros(6), grip)
 
     def command(self, q: np.ndarray, gripper: np.ndarray | None = None) -> None:
         c = self._need()
