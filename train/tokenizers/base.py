@@ -48,7 +48,7 @@ def register_tokenizer(name: str) -> Callable[[type[Tokenizer]], type[Tokenizer]
     return deco
 
 
-_SKIP_MODULES = {"base", "vq"}
+_SKIP_MODULES = {"base", "vq", "compare"}
 
 
 def _load_all() -> None:
