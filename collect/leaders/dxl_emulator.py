@@ -116,7 +116,8 @@ class DynamixelEmulator:
         positions: servo id -> present position [ticks] (4096 per turn, signed 32-bit).
         baud: emulated bus rate [bit/s]; with ``emulate_timing`` each byte costs 10/baud seconds
             on the wire (request and answer), as on a real half-duplex bus.
-        emulate_timing: sleep the wire time of every packet before answering.
+        emulate_timing: before answering, sleep the wire time of the request and the answers
+            (one sleep per request; answers without a reply cost nothing).
         return_delay_s: extra delay before each status packet [s] (the servo's Return Delay Time).
     """
 
@@ -198,7 +199,7 @@ class DynamixelEmulator:
             for pkt in self._packets():
                 reply = self._handle(pkt)
                 if reply:
-                    self._send(reply)
+                    self._send(reply, len(pkt))
 
     def _packets(self) -> list[bytes]:
         out = []
@@ -217,19 +218,20 @@ class DynamixelEmulator:
             out.append(bytes(self._buf[:total]))
             del self._buf[:total]
 
-    def _send(self, packets: list[bytes]) -> None:
-        for p in packets:
-            if self.emulate_timing or self.return_delay_s:
-                time.sleep(self.return_delay_s + (len(p) * 10 / self.baud if self.emulate_timing else 0.0))
-            os.write(self._master, p)
+    def _send(self, packets: list[bytes], request_bytes: int = 0) -> None:
+        """Write the answers after the wire time of the request and of the answers (one sleep)."""
+        delay = len(packets) * self.return_delay_s
+        if self.emulate_timing:
+            delay += (request_bytes + sum(len(p) for p in packets)) * 10 / self.baud
+        if delay > 0:
+            time.sleep(delay)
+        os.write(self._master, b"".join(packets))
 
     def _status(self, dxl_id: int, params: bytes = b"", error: int = 0) -> bytes:
         return build_packet(dxl_id, INST_STATUS, params, error=error)
 
     def _handle(self, pkt: bytes) -> list[bytes]:
         self.packets += 1
-        if self.emulate_timing:
-            time.sleep(len(pkt) * 10 / self.baud)
         dxl_id = pkt[4]
         (crc,) = struct.unpack_from("<H", pkt, len(pkt) - 2)
         if crc16(pkt[:-2]) != crc:
