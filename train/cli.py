@@ -13,3 +13,6 @@ def register(app: typer.Typer) -> None:
     from train.tokenizers_cli import register_tokenizers
 
     register_tokenizers(app)
+    from train.train_cli import register_train
+
+    register_train(app)

@@ -29,7 +29,7 @@ from train import checkpoint as ckpt
 from train.data.dataset import SequenceDataset
 from train.data.normalizer import MinMaxNormalizer
 from train.errors import TrainError
-from train.policies import make_policy
+from train.policies import POLICIES, make_policy
 from train.policies.base import Policy, PolicyShapes
 from train.presets import Preset, get_preset
 
@@ -67,6 +67,9 @@ class TrainConfig:
     cameras: tuple[str, ...] | None = None
     policy_overrides: dict = field(default_factory=dict)
     progress: bool = True
+    until: int | None = None
+    """Stop (with a checkpoint) once this step is reached, keeping the schedule of ``steps``: lets a
+    long run be trained in slices with ``resume``."""
 
     def resolved_preset(self) -> Preset:
         return get_preset(self.preset).with_overrides(
@@ -120,6 +123,17 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
         return (step + 1) / max(1, warmup)
     progress = (step - warmup) / max(1, total - warmup)
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def preset_policy_config(policy: str, preset: Preset, overrides: dict | None = None) -> dict:
+    """Policy config from a preset: the U-Net, flow steps and tokenizer where the policy reads them."""
+    cls = POLICIES.get(policy)
+    if cls is None:
+        raise TrainError(f"unknown policy {policy!r}; available: {', '.join(POLICIES)}")
+    offered = {"flow_steps": preset.flow_steps, "tokenizer": preset.tokenizer, "vocab_size": preset.vocab}
+    keys = cls.CONFIG_KEYS
+    config = {"unet": preset.unet_config(), **{k: v for k, v in offered.items() if keys is None or k in keys}}
+    return {**config, **(overrides or {})}
 
 
 def _dist_info() -> tuple[int, int, int]:
@@ -181,8 +195,7 @@ class _Run:
         if saved is not None:
             policy_config = saved["policy_config"]
         else:
-            policy_config = {"unet": p.unet_config(), "flow_steps": p.flow_steps, "tokenizer": p.tokenizer,
-                             "vocab_size": p.vocab, **cfg.policy_overrides}
+            policy_config = preset_policy_config(self.policy_name, p, cfg.policy_overrides)
         self.policy = make_policy(self.policy_name, self.shapes, policy_config).to(self.device)
         if saved is None:
             self.policy.fit(self.data.train.action_chunks(limit=FIT_LIMIT, seed=seed))
@@ -367,13 +380,17 @@ def train(cfg: TrainConfig) -> TrainResult:
         raise TrainError(f"run {str(run.run_dir)!r} is already at step {run.step} >= --steps {p.steps}")
     if run.step == 0:
         run.save()  # the config exists from the start; a crash before the first checkpoint still names the run
+    stop = p.steps if cfg.until is None else min(p.steps, cfg.until)
+    if stop <= run.step:
+        raise TrainError(f"until={cfg.until} is not past the run's step {run.step}")
     window: list[float] = []
     last_loss, last_val, tick, tick_step = float("nan"), None, time.perf_counter(), run.step
     with _progress(cfg.progress and run.main) as bar:
         task = bar.add_task("train", total=p.steps, completed=run.step, loss=0.0, lr=0.0, its=0.0)
-        while run.step < p.steps:
+        while run.step < stop:
             window.append(run.train_step())
-            if run.step % p.log_every == 0 or run.step == p.steps:
+            last = run.step == stop
+            if run.step % p.log_every == 0 or last:
                 now = time.perf_counter()
                 its = (run.step - tick_step) / max(now - tick, 1e-9)
                 last_loss = float(np.mean(window))
@@ -381,11 +398,11 @@ def train(cfg: TrainConfig) -> TrainResult:
                 run.log({"step": run.step, "loss": last_loss, "lr": lr, "it_s": its})
                 bar.update(task, completed=run.step, loss=last_loss, lr=lr, its=its)
                 window, tick, tick_step = [], now, run.step
-            if run.step % p.val_every == 0 or run.step == p.steps:
+            if run.step % p.val_every == 0 or last:
                 last_val = run.validate()
                 if last_val is not None:
                     run.log(last_val)
-            if run.step % p.checkpoint_every == 0 or run.step == p.steps:
+            if run.step % p.checkpoint_every == 0 or last:
                 run.save()
                 run.plot()
     in_sync = run.ddp_in_sync()

@@ -93,11 +93,20 @@ class Policy(nn.Module):
     """
 
     name: ClassVar[str] = "base"
+    CONFIG_KEYS: ClassVar[frozenset[str] | None] = None
+    """Config keys this policy reads besides ``unet`` / ``obs_encoder``; others are refused.
+    ``None``: the subclass validates its own keys (and the trainer offers it every default)."""
+    SHARED_KEYS: ClassVar[frozenset[str]] = frozenset({"unet", "obs_encoder"})
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
         super().__init__()
         self.shapes = shapes
         self.config = dict(config)
+        if self.CONFIG_KEYS is not None:
+            unknown = set(self.config) - self.CONFIG_KEYS - self.SHARED_KEYS
+            if unknown:
+                allowed = sorted(self.CONFIG_KEYS | self.SHARED_KEYS)
+                raise TrainError(f"unknown {self.name} config keys {sorted(unknown)}; allowed: {allowed}")
         self.obs_encoder = ObsEncoder(
             shapes.obs_dim, shapes.T_o, shapes.cameras, shapes.image_size, dict(self.config.get("obs_encoder", {}))
         )

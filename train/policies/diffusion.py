@@ -26,6 +26,8 @@ SCHEDULERS = ("ddpm", "ddim")
 class DiffusionPolicy(Policy):
     """DDPM / DDIM over normalized action chunks (B, T_p, D_a)."""
 
+    CONFIG_KEYS = frozenset({"num_train_steps", "inference_steps", "scheduler"})
+
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
         super().__init__(shapes, config)
         from diffusers import DDIMScheduler, DDPMScheduler

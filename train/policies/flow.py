@@ -22,6 +22,8 @@ from train.policies.base import Policy, PolicyShapes, randn
 class FlowPolicy(Policy):
     """Continuous flow matching over normalized action chunks (B, T_p, D_a)."""
 
+    CONFIG_KEYS = frozenset({"flow_steps"})
+
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
         super().__init__(shapes, config)
         self.steps = int(self.config.get("flow_steps", 10))

@@ -24,6 +24,8 @@ from train.policies.base import Policy, PolicyShapes, randn
 class ImlePolicy(Policy):
     """Rejection-sampling IMLE over normalized action chunks (B, T_p, D_a)."""
 
+    CONFIG_KEYS = frozenset({"imle_samples", "imle_epsilon"})
+
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
         super().__init__(shapes, config)
         self.samples = int(self.config.get("imle_samples", 20))

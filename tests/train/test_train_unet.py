@@ -1,0 +1,113 @@
+"""The conditional U-Net and the observation encoders: shapes, the FiLM cache, bf16, keypoints, crops."""
+
+import pytest
+import torch
+from torch import nn
+
+from train.errors import TrainError
+from train.networks.obs_encoder import ObsEncoder, ResNet18Keypoints, SpatialSoftmax
+from train.networks.unet1d import ConditionalUnet1D, unet_from_config
+
+torch.set_num_threads(1)
+
+
+def small_unet(**kw) -> ConditionalUnet1D:
+    torch.manual_seed(0)
+    return ConditionalUnet1D(3, 5, 6, down_dims=(16, 32, 64), kernel_size=5, n_groups=8, step_embed_dim=16, **kw)
+
+
+@pytest.mark.parametrize("length", [16, 13, 1])
+def test_unet_maps_sequence_to_output_dim_for_any_length(length):
+    net = small_unet()
+    out = net(torch.randn(2, length, 3), torch.rand(2), torch.randn(2, 6))
+    assert out.shape == (2, length, 5)
+    assert torch.isfinite(out).all()
+
+
+def test_cached_film_equals_direct_condition_and_condition_matters():
+    net = small_unet().eval()
+    x, t, cond = torch.randn(4, 16, 3), torch.rand(4), torch.randn(4, 6)
+    direct = net(x, t, cond)
+    cached = net(x, t, net.encode_cond(cond))
+    torch.testing.assert_close(direct, cached)
+    assert (net(x, t, cond + 1.0) - direct).abs().max() > 1e-4
+    assert (net(x, t * 0.5, cond) - direct).abs().max() > 1e-4
+
+
+def test_film_split_is_the_linear_map_of_the_concatenation():
+    """Diffusion Policy applies Linear(Mish([t_emb; cond])); our split time/obs projections are that map."""
+    net = small_unet()
+    block = net.mid[0]
+    t_act, c_act = torch.randn(3, 16), torch.randn(3, 6)
+    full = nn.Linear(16 + 6, block.time_proj.out_features)
+    with torch.no_grad():
+        full.weight.copy_(torch.cat([block.time_proj.weight, block.obs_proj.weight], dim=1))
+        full.bias.copy_(block.obs_proj.bias)
+    torch.testing.assert_close(full(torch.cat([t_act, c_act], 1)), block.time_proj(t_act) + block.obs_film(c_act))
+
+
+def test_bf16_weights_stay_close_to_fp32():
+    net = small_unet().eval()
+    x, t, cond = torch.randn(2, 16, 3), torch.rand(2), torch.randn(2, 6)
+    ref = net(x, t, cond)
+    out = net.to(torch.bfloat16)(x, t, cond)
+    assert out.dtype == torch.float32
+    assert (out - ref).abs().max() / ref.abs().max() < 0.05
+
+
+def test_unet_refuses_bad_shapes_and_config():
+    net = small_unet()
+    with pytest.raises(TrainError, match=r"\(B, T, 3\)"):
+        net(torch.randn(2, 16, 4), torch.rand(2), torch.randn(2, 6))
+    with pytest.raises(TrainError, match=r"\(B, 6\)"):
+        net.encode_cond(torch.randn(2, 7))
+    with pytest.raises(TrainError, match="multiples of n_groups"):
+        ConditionalUnet1D(2, 2, 4, down_dims=(12, 24))
+    with pytest.raises(TrainError, match="unknown unet config keys"):
+        unet_from_config(2, 2, 4, {"unet": {"down_dim": [8]}})
+
+
+def test_unet_paper_size_matches_diffusion_policy_parameter_count():
+    """DP's ConditionalUnet1D(input 2, global_cond 20, [256,512,1024], k5, dsed 256): ~65 M parameters."""
+    net = ConditionalUnet1D(2, 2, 20)
+    n = sum(p.numel() for p in net.parameters())
+    assert 60e6 < n < 70e6
+
+
+def test_spatial_softmax_finds_a_bright_spot():
+    ss = SpatialSoftmax(1, 1)
+    with torch.no_grad():
+        ss.keypoints.weight.fill_(1.0)
+        ss.keypoints.bias.zero_()
+    feat = torch.zeros(1, 1, 9, 9)
+    feat[0, 0, 2, 6] = 50.0  # row 2 (y), column 6 (x)
+    x, y = ss(feat)[0].tolist()
+    assert x == pytest.approx(-1 + 2 * 6 / 8, abs=1e-3)
+    assert y == pytest.approx(-1 + 2 * 2 / 8, abs=1e-3)
+
+
+def test_resnet_uses_group_norm_and_crops_randomly_only_in_training():
+    enc = ResNet18Keypoints((32, 32), crop_ratio=0.75, num_kp=4, out_dim=8)
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in enc.modules())
+    assert any(isinstance(m, nn.GroupNorm) for m in enc.modules())
+    img = torch.arange(32 * 32, dtype=torch.float32).reshape(1, 1, 32, 32).expand(64, 3, 32, 32)
+    enc.train()
+    crops = enc._crop(img)
+    assert crops.shape == (64, 3, 24, 24)
+    assert len({float(c[0, 0, 0]) for c in crops}) > 10  # different offsets per image
+    enc.eval()
+    centre = enc._crop(img)
+    assert float(centre[0, 0, 0, 0]) == 4 * 32 + 4
+    out = enc(torch.randint(0, 255, (2, 32, 32, 3), dtype=torch.uint8))
+    assert out.shape == (2, 8)
+
+
+def test_obs_encoder_concatenates_state_and_cameras_over_steps():
+    enc = ObsEncoder(3, 2, ("front",), (32, 32), {"state_hidden": [16], "image_feat": 8, "num_kp": 4})
+    assert enc.out_dim == 2 * (16 + 8)
+    obs = {"state": torch.randn(2, 2, 3), "images/front": torch.zeros(2, 2, 32, 32, 3, dtype=torch.uint8)}
+    assert enc(obs).shape == (2, enc.out_dim)
+    with pytest.raises(TrainError, match="images/front"):
+        enc({"state": obs["state"]})
+    with pytest.raises(TrainError, match=r"\(B, 2, 3\)"):
+        enc({"state": torch.randn(2, 3, 3), "images/front": obs["images/front"]})
