@@ -10,3 +10,6 @@ import typer
 
 def register(app: typer.Typer) -> None:
     """Add this package's commands to the root `dfmp` app."""
+    from robots.cli_driver import register as register_driver_commands
+
+    register_driver_commands(app)
