@@ -48,13 +48,18 @@ def collect(
     seed: int = typer.Option(0, "--seed", help="Seed of the first episode (episode i uses seed + i)."),
     resume: bool = typer.Option(False, "--resume", help="Add episodes to an existing OUT."),
     keep_failures: bool = typer.Option(False, "--keep-failures", help="Also keep episodes the task judged failed."),
-    max_seconds: float = typer.Option(0.0, "--max-seconds", min=0.0, help="Episode time limit [s] (0 = the task's)."),
+    max_seconds: float = typer.Option(0.0, "--max-seconds", min=0.0, help="Episode time limit in seconds (0 = the task's / 60 s for gello)."),
+    port: str = typer.Option("", "--port", help="Serial port of the Gello leader (see `dfmp ports`)."),
+    leader_hz: float = typer.Option(100.0, "--leader-hz", help="Leader read rate [Hz] (live)."),
 ) -> None:
     """Record teleoperated episodes to MCAP and export them to a zarr dataset.
 
     Examples:
       [bold]dfmp collect --robot ur5 --sim --task pick_place --leader scripted --episodes 100 --out data/pp --fast[/bold]
       [bold]dfmp collect --robot ur5 --sim --leader scripted --episodes 5 --out data/pp5[/bold]
+      [bold]dfmp collect --robot ur5 --sim --leader gello --port /dev/ttyUSB0 --episodes 20 --out data/gello[/bold]
+
+    Live: keys [bold]n[/bold] keep, [bold]d[/bold] discard and re-record, [bold]q[/bold] stop (or query dfmp/<robot>/episode/keep|discard|stop).
     """
     try:
         if not sim:
@@ -70,7 +75,7 @@ def collect(
         cfg = CollectConfig(
             robot=robot, task=task, leader=leader, episodes=episodes, out=out, fast=fast, cameras=cams,
             image_hw=hw, control_hz=hz, seed=seed, resume=resume, keep_failures=keep_failures,
-            max_seconds=max_seconds,
+            max_seconds=max_seconds, port=port, leader_hz=leader_hz,
         )
         report = run_collect(cfg)
     except DfmpError as e:

@@ -331,12 +331,11 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
     files = EpisodeFiles(out / "episodes")
     if files.existing() and not cfg.resume:
         raise CollectError(f"{files.dir} already holds {len(files.existing())} episodes; pass --resume to add to them")
-    if cfg.leader == "gello":
-        raise CollectError("live gello collection needs --port; not wired to the CLI yet (use the GelloLeader API)")
+    leader_kwargs = {"task": cfg.task} if cfg.leader == "scripted" else {"config": rid, "port": cfg.port}
     events = [bproc.event() for _ in range(3)]
     procs = [
         spawn_process(run_sim_node, rid, cfg.task, tuple(cfg.cameras), tuple(cfg.image_hw), camera_hz, cfg.control_hz, bus, events[0], name="dfmp-sim"),
-        spawn_process(run_leader_node, rid, cfg.leader, {"task": cfg.task}, 100.0, bus, events[1], name="dfmp-leader"),
+        spawn_process(run_leader_node, rid, cfg.leader, leader_kwargs, cfg.leader_hz, bus, events[1], name="dfmp-leader"),
         spawn_process(run_teleop_node, rid, 0.8, 1.0, bus, events[2], name="dfmp-teleop"),
     ]
     kept = failed = discarded = 0
@@ -378,11 +377,11 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                 _ask(node, control_key(rid, "teleop"), b"pause")
                 _ask(node, control_key(rid, "reset"), json.dumps({"seed": seed}).encode())
                 plan = _ask(node, control_key(rid, "leader"), json.dumps({"seed": seed}).encode())
-                limit_s = cfg.max_seconds or (float(plan.get("duration_s") or 0.0) + settle_s) or 30.0
+                limit_s = cfg.max_seconds or (float(plan["duration_s"]) + settle_s if plan.get("duration_s") else 60.0)
                 meta = EpisodeMetadata(
                     robot=rid, task=cfg.task, episode=idx, control_hz=cfg.control_hz, leader=cfg.leader,
                     joint_names=spec.joint_names, n_arms=spec.n_arms,
-                    rates_hz={"state": 500.0, "leader": 100.0, **{f"camera/{c}": camera_hz for c in cfg.cameras}},
+                    rates_hz={"state": 500.0, "leader": cfg.leader_hz, **{f"camera/{c}": camera_hz for c in cfg.cameras}},
                     extra={"seed": str(seed), "mode": "live"},
                 )
                 path = files.path(idx)

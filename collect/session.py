@@ -33,12 +33,16 @@ class CollectConfig:
     resume: bool = False
     keep_failures: bool = False
     max_seconds: float = 0.0
+    port: str = ""
+    leader_hz: float = 100.0
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise CollectError(f"episodes must be >= 1, got {self.episodes}")
         if not self.control_hz > 0:
             raise CollectError(f"control_hz must be > 0, got {self.control_hz}")
+        if self.leader == "gello" and not self.port:
+            raise CollectError("the gello leader needs --port (see `dfmp ports`)")
 
 
 @dataclass(frozen=True)

@@ -62,3 +62,8 @@ def test_recover_and_dataset_commands(tmp_path: Path) -> None:
     assert r.exit_code == 2 and "not a zarr" in r.output
     r = runner.invoke(app, ["recover", str(tmp_path / "missing.mcap")])
     assert r.exit_code == 2 and "no such file" in r.output
+
+
+def test_ports_lists_or_says_none() -> None:
+    r = runner.invoke(build_app(), ["ports"])
+    assert r.exit_code == 0 and r.output.strip()

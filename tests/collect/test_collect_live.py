@@ -70,3 +70,35 @@ def test_teleop_node_refuses_misaligned_leader() -> None:
             assert got and got[-1].source == "teleop"
     finally:
         stop_process(p)
+
+
+def test_live_collect_with_an_emulated_gello(tmp_path: Path, monkeypatch) -> None:
+    """Gello servos (emulator process) -> leader node (dynamixel-sdk) -> teleop -> sim, recorded."""
+    import math
+
+    import pytest
+
+    pytest.importorskip("dynamixel_sdk")
+    from collect.episode import read_episode
+    from collect.leaders.dxl_emulator import EmulatorProcess
+    from collect.leaders.gello_config import GelloConfig
+    from collect.mcap_schemas import Stream
+    from robots.spec import get_robot_spec
+
+    monkeypatch.setenv("DFMP_CONFIG_DIR", str(tmp_path / "cfg"))
+    cfg = GelloConfig.load("ur5")
+    cfg = GelloConfig(**{**cfg.__dict__, "baud": 1_000_000})
+    cfg.save()
+    home = get_robot_spec("ur5").q_home
+    ticks = {i: int(round(s * q * 2048 / math.pi)) for i, s, q in zip(cfg.ids, cfg.signs, home, strict=True)}
+    ticks[cfg.gripper.id] = cfg.gripper.open_ticks
+    with EmulatorProcess(ticks, baud=cfg.baud, emulate_timing=False) as emu:
+        c = CollectConfig(robot="ur5", task="pick_place", leader="gello", port=emu.port, episodes=1, out=tmp_path / "run",
+                          fast=False, cameras=(), max_seconds=1.5, keep_failures=True)
+        rep = run_collect(c)
+    assert rep.kept == 1
+    ep = read_episode(tmp_path / "run" / "episodes" / "episode_0000.mcap", cameras=False)
+    lead = ep.streams[Stream.LEADER]
+    assert len(lead) > 30 and lead[0].source == "leader:gello"
+    np.testing.assert_allclose(lead[-1].position, home, atol=2e-3)  # tick quantisation: pi/2048
+    assert len(ep.streams[Stream.COMMAND]) > 30
