@@ -1,0 +1,105 @@
+"""One registry type for every "name → class" table (robots, drivers, leaders, tasks, tokenizers,
+policies): each name is written once, in a decorator on the thing it names; factories read the
+registry; built-in entries are discovered by importing a package's modules on first use (lazily,
+so nothing heavy is imported until someone asks for a name).
+
+    TOKENIZERS = Registry("tokenizer", error=TokenizerError, package="train.tokenizers")
+
+    @TOKENIZERS.register("bin")
+    class BinTokenizer(Tokenizer): ...
+
+    TOKENIZERS.get("bin")      # -> BinTokenizer; an unknown name raises `error` listing the known ones
+    list(TOKENIZERS)           # -> ["bin", ...]
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+from collections.abc import Callable, Iterator, Mapping
+from typing import Generic, TypeVar
+
+from dfmp.errors import DfmpError
+
+T = TypeVar("T")
+
+
+class Registry(Mapping[str, T], Generic[T]):
+    """A read-only mapping ``name -> entry`` filled by :meth:`register`.
+
+    Args:
+        kind: what is registered (``"policy"``), for error messages.
+        error: exception type raised for unknown or duplicate names (a :class:`DfmpError` subclass).
+        package: dotted package whose modules are imported on first lookup so that their decorators run.
+        skip: module names of ``package`` not to import during discovery.
+    """
+
+    def __init__(self, kind: str, error: type[DfmpError] = DfmpError, package: str | None = None,
+                 skip: tuple[str, ...] = ()) -> None:
+        self.kind = kind
+        self.error = error
+        self._package = package
+        self._skip = set(skip)
+        self._entries: dict[str, T] = {}
+        self._aliases: dict[str, str] = {}
+        self._discovered = package is None
+
+    def register(self, name: str, *aliases: str, set_name: bool = True) -> Callable[[T], T]:
+        """Decorator: register the decorated class/function under ``name`` (and ``aliases``).
+
+        Sets ``entry.name = name`` on classes when ``set_name``. Registering a different entry under
+        a taken name raises ``error``.
+        """
+
+        def deco(entry: T) -> T:
+            for n in (name, *aliases):
+                prev = self._entries.get(n) or self._entries.get(self._aliases.get(n, ""))
+                if prev is not None and prev is not entry:
+                    raise self.error(f"{self.kind} name {n!r} is already registered by {getattr(prev, '__qualname__', prev)}")
+            self._entries[name] = entry
+            for a in aliases:
+                self._aliases[a] = name
+            if set_name and isinstance(entry, type):
+                entry.name = name  # type: ignore[attr-defined]
+            return entry
+
+        return deco
+
+    def _discover(self) -> None:
+        if self._discovered:
+            return
+        self._discovered = True
+        pkg = importlib.import_module(self._package)  # type: ignore[arg-type]
+        for info in pkgutil.iter_modules(pkg.__path__):
+            if info.name not in self._skip and not info.name.startswith("_"):
+                importlib.import_module(f"{pkg.__name__}.{info.name}")
+
+    def get(self, name: str) -> T:  # type: ignore[override]
+        """The entry for ``name`` (or an alias); unknown names raise ``error`` listing the known ones."""
+        self._discover()
+        key = self._aliases.get(name, name)
+        if key not in self._entries:
+            raise self.error(f"unknown {self.kind} {name!r}; known: {', '.join(sorted(self._entries)) or '(none)'}")
+        return self._entries[key]
+
+    def __getitem__(self, name: str) -> T:
+        return self.get(name)
+
+    def __contains__(self, name: object) -> bool:
+        self._discover()
+        return name in self._entries or name in self._aliases
+
+    def __iter__(self) -> Iterator[str]:
+        self._discover()
+        return iter(sorted(self._entries))
+
+    def __len__(self) -> int:
+        self._discover()
+        return len(self._entries)
+
+    def names(self) -> tuple[str, ...]:
+        """Registered names (aliases excluded), sorted."""
+        return tuple(self)
+
+    def __repr__(self) -> str:
+        return f"Registry({self.kind!r}, {list(self._entries)})"
