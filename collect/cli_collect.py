@@ -51,6 +51,7 @@ def collect(
     max_seconds: float = typer.Option(0.0, "--max-seconds", min=0.0, help="Episode time limit in seconds (0 = the task's / 60 s for gello)."),
     port: str = typer.Option("", "--port", help="Serial port of the Gello leader (see `dfmp ports`)."),
     leader_hz: float = typer.Option(100.0, "--leader-hz", help="Leader read rate [Hz] (live)."),
+    reset_s: float = typer.Option(0.5, "--reset-s", min=0.0, help="Pause between live episodes, in seconds (time to reset the scene)."),
 ) -> None:
     """Record teleoperated episodes to MCAP and export them to a zarr dataset.
 
@@ -75,7 +76,7 @@ def collect(
         cfg = CollectConfig(
             robot=robot, task=task, leader=leader, episodes=episodes, out=out, fast=fast, cameras=cams,
             image_hw=hw, control_hz=hz, seed=seed, resume=resume, keep_failures=keep_failures,
-            max_seconds=max_seconds, port=port, leader_hz=leader_hz,
+            max_seconds=max_seconds, port=port, leader_hz=leader_hz, reset_s=reset_s,
         )
         report = run_collect(cfg)
     except DfmpError as e:

@@ -311,7 +311,7 @@ def _ask(node: Node, key: str, payload: bytes = b"", timeout_s: float = 15.0) ->
         time.sleep(0.2)
 
 
-def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 30.0, settle_s: float = 1.0, reset_s: float = 0.5) -> Any:
+def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 30.0, settle_s: float = 1.0) -> Any:
     """Live ``dfmp collect`` (see the module docstring); returns a :class:`collect.session.CollectReport`."""
     from rich.console import Console
 
@@ -332,6 +332,11 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
     if files.existing() and not cfg.resume:
         raise CollectError(f"{files.dir} already holds {len(files.existing())} episodes; pass --resume to add to them")
     leader_kwargs = {"task": cfg.task} if cfg.leader == "scripted" else {"config": rid, "port": cfg.port}
+    calibration = ""
+    if cfg.leader == "gello":
+        from collect.leaders.gello_config import GelloConfig
+
+        calibration = GelloConfig.load(rid).to_json()
     events = [bproc.event() for _ in range(3)]
     procs = [
         spawn_process(run_sim_node, rid, cfg.task, tuple(cfg.cameras), tuple(cfg.image_hw), camera_hz, cfg.control_hz, bus, events[0], name="dfmp-sim"),
@@ -380,7 +385,7 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                 limit_s = cfg.max_seconds or (float(plan["duration_s"]) + settle_s if plan.get("duration_s") else 60.0)
                 meta = EpisodeMetadata(
                     robot=rid, task=cfg.task, episode=idx, control_hz=cfg.control_hz, leader=cfg.leader,
-                    joint_names=spec.joint_names, n_arms=spec.n_arms,
+                    joint_names=spec.joint_names, n_arms=spec.n_arms, calibration=calibration,
                     rates_hz={"state": 500.0, "leader": cfg.leader_hz, **{f"camera/{c}": camera_hz for c in cfg.cameras}},
                     extra={"seed": str(seed), "mode": "live"},
                 )
@@ -435,7 +440,7 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                     console.print(f"[yellow]discarded[/yellow] episode {idx} (success={success})")
                 if verdict == "stop":
                     break
-                time.sleep(reset_s)
+                time.sleep(cfg.reset_s)
     finally:
         keys_in.close()
         for p in reversed(procs):

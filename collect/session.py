@@ -35,6 +35,7 @@ class CollectConfig:
     max_seconds: float = 0.0
     port: str = ""
     leader_hz: float = 100.0
+    reset_s: float = 0.5
 
     def __post_init__(self) -> None:
         if self.episodes < 1:

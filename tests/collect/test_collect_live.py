@@ -102,3 +102,4 @@ def test_live_collect_with_an_emulated_gello(tmp_path: Path, monkeypatch) -> Non
     assert len(lead) > 30 and lead[0].source == "leader:gello"
     np.testing.assert_allclose(lead[-1].position, home, atol=2e-3)  # tick quantisation: pi/2048
     assert len(ep.streams[Stream.COMMAND]) > 30
+    assert GelloConfig.from_dict(json.loads(ep.metadata.calibration)).baud == 1_000_000
