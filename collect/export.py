@@ -2,7 +2,8 @@
 
 Layout::
 
-    /data/action        (N, D_a) float32   joint targets + gripper, per arm, concatenated
+    /data/action        (N, D_a) float32   per arm [joint targets, gripper], arms concatenated
+                                           (``RobotSpec.join_action``'s layout; arms split equally)
     /data/state         (N, D_o) float32   robot q + gripper [+ task object state]
     /data/robot_q       (N, n)   float32   robot joint positions [rad]
     /data/ee_pose       (N, 7k)  float32   end-effector poses xyz [m] + wxyz (if recorded)
@@ -107,7 +108,7 @@ def episode_arrays(ep: Episode, config: ExportConfig = ExportConfig()) -> dict[s
     si, ai = _hold(ts, look), _hold(ta, look)
     q = np.stack([states[i].position for i in si]).astype(np.float32)
     g = np.stack([states[i].gripper for i in si]).astype(np.float32)
-    act = np.stack([np.concatenate([actions[i].position, actions[i].gripper]) for i in ai]).astype(np.float32)
+    act = join_per_arm(np.stack([actions[i].position for i in ai]), np.stack([actions[i].gripper for i in ai])).astype(np.float32)
     parts = [q, g]
     out: dict[str, np.ndarray] = {"action": act, "robot_q": q, "timestamp_ns": ticks}
     if "ee" in sorted_held:
@@ -124,18 +125,47 @@ def episode_arrays(ep: Episode, config: ExportConfig = ExportConfig()) -> dict[s
     return out
 
 
-def _images(frames: list, hw: tuple[int, int]) -> np.ndarray:
+def join_per_arm(q: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+    """(N, n) joints + (N, g) grippers -> (N, n + g) as [q_arm0, g_arm0, q_arm1, g_arm1, ...].
+
+    The joints are split equally between the g arms (every registered multi-arm robot has equal arms).
+    """
+    g = gripper.shape[1]
+    if g <= 1:
+        return np.concatenate([q, gripper], axis=1)
+    if q.shape[1] % g:
+        raise ExportError(f"{q.shape[1]} joints do not split equally between {g} arms")
+    per = q.shape[1] // g
+    return np.concatenate([x for k in range(g) for x in (q[:, k * per : (k + 1) * per], gripper[:, k : k + 1])], axis=1)
+
+
+def _decode_rgb(frame, hw: tuple[int, int]) -> np.ndarray:
+    """Decode a frame to (H, W, 3) RGB at ``hw``; JPEGs decode at 1/2, 1/4 or 1/8 scale when that is still >= hw."""
     import cv2
 
     h, w = hw
+    if frame.encoding == "jpeg" and frame.width and frame.height:
+        flag = cv2.IMREAD_COLOR
+        for k, f in ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2)):
+            if frame.width // k >= w and frame.height // k >= h:
+                flag = f
+                break
+        bgr = cv2.imdecode(np.frombuffer(frame.data, np.uint8), flag)
+        if bgr is None:
+            raise ExportError(f"camera {frame.camera!r}: frame {frame.seq} does not decode")
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    else:
+        rgb = frame.to_rgb()
+    return rgb if rgb.shape[:2] == (h, w) else cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def _images(frames: list, hw: tuple[int, int]) -> np.ndarray:
+    h, w = hw
     out = np.empty((len(frames), h, w, 3), np.uint8)
-    cache: dict[int, np.ndarray] = {}
+    last_id, img = None, None
     for k, f in enumerate(frames):
-        img = cache.get(id(f))
-        if img is None:
-            rgb = f.to_rgb()
-            img = rgb if rgb.shape[:2] == (h, w) else cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-            cache = {id(f): img}  # frames repeat only consecutively
+        if id(f) != last_id:  # a held frame repeats only consecutively
+            img, last_id = _decode_rgb(f, hw), id(f)
         out[k] = img
     return out
 

@@ -90,6 +90,17 @@ def test_export_layout_readable_as_zarr2(tmp_path: Path) -> None:
         DatasetWriter(out, {"robot": "panda"})
 
 
+def test_bimanual_action_is_per_arm() -> None:
+    from collect.export import join_per_arm
+
+    q = np.arange(14, dtype=float)[None]
+    g = np.array([[100.0, 200.0]])
+    assert join_per_arm(q, g)[0].tolist() == [*range(7), 100.0, *range(7, 14), 200.0]
+    assert join_per_arm(q[:, :6], g[:, :1])[0].tolist() == [*range(6), 100.0]
+    with pytest.raises(ExportError, match="equally"):
+        join_per_arm(q[:, :13], g)
+
+
 def test_crash_mid_append_never_shows_half_an_episode(tmp_path: Path) -> None:
     out = tmp_path / "d.zarr"
     ep = {"action": np.ones((10, 3), np.float32), "state": np.zeros((10, 2), np.float32)}
