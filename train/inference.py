@@ -52,12 +52,18 @@ class InferencePolicy:
         shapes = PolicyShapes.from_json(config["shapes"])
         policy = make_policy(config["policy"], shapes, config["policy_config"])
         tensors, _ = ckpt.load_weights(Path(run_dir) / ckpt.MODEL_FILE)
-        missing, unexpected = policy.load_state_dict(tensors, strict=False)
-        if missing or unexpected:
+        expected = policy.state_dict()
+        missing = sorted(set(expected) - set(tensors))
+        unexpected = sorted(set(tensors) - set(expected))
+        shapes_off = [f"{k} {tuple(tensors[k].shape)} vs {tuple(v.shape)}" for k, v in expected.items()
+                      if k in tensors and tensors[k].shape != v.shape]
+        if missing or unexpected or shapes_off:
             raise ckpt.CheckpointError(
-                f"{str(run_dir)!r} does not match policy {config['policy']!r}: "
-                f"missing {sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}"
+                f"weights in {str(run_dir)!r} do not match policy {config['policy']!r} built for shapes "
+                f"{config['shapes']}: missing {missing[:3]}, unexpected {unexpected[:3]}, "
+                f"shape (saved vs built) {shapes_off[:3]}"
             )
+        policy.load_state_dict(tensors)
         policy = policy.to(dev)
         if dtype != "fp32":
             policy = policy.to(DTYPES[dtype])

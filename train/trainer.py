@@ -260,7 +260,7 @@ class _Run:
         self.policy.load_state_dict(part("model."))
         self.ema.model.load_state_dict(part("ema."))
         self.ema.step = int(meta["ema_step"])
-        ckpt.load_optimizer(self.opt, part("optim."), meta["optimizer"])
+        ckpt.load_optimizer(self.opt, tensors, meta["optimizer"])
         self.sched.load_state_dict(meta["scheduler"])
         self.step = int(meta["step"])
         if self.rank == 0:
@@ -308,12 +308,13 @@ class _Run:
             gen = torch.Generator().manual_seed(12345)
             model = self.ema.model
             losses, errors = [], []
-            for _ in range(batches):
+            for i in range(batches):
                 obs, action = split.random_batch(min(batch_size, len(split)), gen, self.device)
                 with self._autocast():
                     losses.append(float(model.compute_loss(obs, action)))
-                pred = model.predict_normalized(obs)
-                errors.append(float(((pred - action.float()) ** 2).mean()))
+                if i == 0:  # sampling costs up to 100 network passes (DDPM): one batch for the action error
+                    pred = model.predict_normalized(obs)
+                    errors.append(float(((pred - action.float()) ** 2).mean()))
         return {"step": self.step, "val_loss": float(np.mean(losses)), "val_action_mse": float(np.mean(errors))}
 
     # ---- outputs --------------------------------------------------------------------------------

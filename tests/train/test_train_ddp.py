@@ -1,0 +1,27 @@
+"""DDP: ``torchrun`` with two CPU processes (gloo) trains one run whose ranks stay in sync."""
+
+import json
+import os
+import subprocess
+import sys
+
+from train.checkpoint import load_config
+from train.data.synthetic import write_bimodal
+
+
+def test_torchrun_two_cpu_processes_gloo(tmp_path):
+    data = write_bimodal(tmp_path / "d.zarr", episodes=4, length=24)
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "train.train_cli", "--dataset", str(data), "--out", str(out), "--policy", "flow",
+           "--preset", "tiny", "--steps", "4", "--batch-size", "8", "--device", "cpu", "--threads", "1",
+           "--no-progress"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    rows = [json.loads(r) for r in (out / "metrics.jsonl").read_text().splitlines()]
+    done = [r for r in rows if r.get("done")]
+    assert len(done) == 1, rows          # only rank 0 writes the run folder
+    assert done[0]["world_size"] == 2 and done[0]["ddp_in_sync"] is True
+    assert load_config(out)["train"]["world_size"] == 2
+    assert (out / "model.safetensors").exists()

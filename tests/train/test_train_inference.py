@@ -1,0 +1,81 @@
+"""train -> checkpoint -> InferencePolicy.load -> predict, for every registered policy type."""
+
+import numpy as np
+import pytest
+import torch
+
+from train.checkpoint import CheckpointError, load_config, save_config
+from train.data.synthetic import write_bimodal
+from train.errors import TrainError
+from train.inference import InferencePolicy
+from train.policies import POLICIES
+from train.trainer import TrainConfig, train
+
+torch.set_num_threads(1)
+
+OVERRIDES = {"imle": {"imle_samples": 2}, "diffusion": {"inference_steps": 10}}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return str(write_bimodal(tmp_path_factory.mktemp("data") / "d.zarr", episodes=4, length=24, image_size=(32, 32)))
+
+
+def tiny_run(dataset, out, policy, **kw):
+    train(TrainConfig(dataset=dataset, out=str(out), policy=policy, preset="tiny", steps=3, batch_size=8,
+                      val_fraction=0.0, progress=False, vocab=16, policy_overrides=OVERRIDES.get(policy, {}), **kw))
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(POLICIES))
+def test_round_trip_predicts_chunks_in_robot_units(tmp_path, dataset, name):
+    run = tiny_run(dataset, tmp_path / name, name)
+    policy = InferencePolicy.load(run, device="cpu")
+    assert policy.shapes.T_p == 16 and policy.action_start == 1
+    window = {"state": np.array([[0.1, 0.05], [0.13, 0.07]], np.float32)}
+    chunk = policy.predict(window, generator=torch.Generator().manual_seed(0))
+    assert chunk.shape == (16, 2) and chunk.dtype == np.float32
+    again = policy.predict(window, generator=torch.Generator().manual_seed(0))
+    np.testing.assert_array_equal(chunk, again)
+    # robot units: the same sample through the normalized path, un-normalized by the checkpoint's stats
+    obs = policy.obs_tensors(window)
+    norm = policy.policy.predict_normalized(obs, generator=torch.Generator().manual_seed(0))[0].numpy()
+    stats = load_config(run)["normalizer"]["action"]
+    lo, hi = np.array(stats["min"]), np.array(stats["max"])
+    np.testing.assert_allclose(chunk, (norm + 1) / 2 * (hi - lo) + lo, rtol=1e-5, atol=1e-5)
+
+
+def test_camera_policy_round_trip_and_bf16(tmp_path, dataset):
+    run = tiny_run(dataset, tmp_path / "cam", "flow", cameras=("front",))
+    window = {"state": np.zeros((2, 2), np.float32), "images/front": np.zeros((2, 32, 32, 3), np.uint8)}
+    fp32 = InferencePolicy.load(run, device="cpu").predict(window, generator=torch.Generator().manual_seed(0))
+    bf16 = InferencePolicy.load(run, device="cpu", dtype="bf16")
+    assert next(bf16.policy.parameters()).dtype == torch.bfloat16
+    out = bf16.predict(window, generator=torch.Generator().manual_seed(0))
+    assert out.shape == (16, 2) and np.abs(out - fp32).max() < 0.1 * (np.abs(fp32).max() + 1e-3) + 0.05
+    with pytest.raises(TrainError, match=r"images/front.*uint8 \(2, 32, 32, 3\)"):
+        bf16.predict({"state": window["state"]})
+
+
+def test_incompatible_robot_or_action_dimension_is_refused_clearly(tmp_path, dataset):
+    run = tiny_run(dataset, tmp_path / "f", "flow")
+    policy = InferencePolicy.load(run, device="cpu")
+    policy.check_compatible(robot="point2d", action_dim=2, action_space="joint")
+    with pytest.raises(TrainError, match="action_dim: checkpoint has 2, asked for 7"):
+        policy.check_compatible(robot="point2d", action_dim=7)
+    with pytest.raises(TrainError, match="robot: checkpoint has 'point2d', asked for 'ur5'.*action_space"):
+        policy.check_compatible(robot="ur5", action_space="ee")
+    with pytest.raises(TrainError, match=r"obs_window\['state'\] must be \(2, 2\)"):
+        policy.predict({"state": np.zeros((3, 2), np.float32)})
+    with pytest.raises(TrainError, match="dtype must be one of"):
+        InferencePolicy.load(run, dtype="fp8")
+    # a config whose shapes do not match the weights (another action dimension) is refused on load
+    config = load_config(run)
+    config["shapes"]["action_dim"] = 3
+    save_config(run, {k: v for k, v in config.items() if k != "architecture_version"})
+    with pytest.raises(CheckpointError, match=r"do not match policy .*shape \(saved vs built\)"):
+        InferencePolicy.load(run, device="cpu")
+    config["architecture_version"] = 99
+    (run / "config.json").write_text(__import__("json").dumps(config))
+    with pytest.raises(CheckpointError, match="architecture_version 99"):
+        InferencePolicy.load(run)
