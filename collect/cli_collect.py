@@ -36,7 +36,7 @@ def _parse_hw(size: str) -> tuple[int, int]:
 
 def collect(
     robot: str = typer.Option("ur5", "--robot", help="ur5 or panda."),
-    sim: bool = typer.Option(False, "--sim", help="Use the MuJoCo sim robot (the only backend wired to collect yet)."),
+    sim: bool = typer.Option(False, "--sim", help="Use the MuJoCo sim robot and its task (else a real robot via --driver)."),
     task: str = typer.Option("pick_place", "--task", help="Sim task (pick_place, avoid)."),
     leader: str = typer.Option("scripted", "--leader", help="gello or scripted."),
     episodes: int = typer.Option(5, "--episodes", min=1, help="Episodes to keep."),
@@ -51,6 +51,9 @@ def collect(
     max_seconds: float = typer.Option(0.0, "--max-seconds", min=0.0, help="Episode time limit in seconds (0 = the task's / 60 s for gello)."),
     port: str = typer.Option("", "--port", help="Serial port of the Gello leader (see `dfmp ports`)."),
     leader_hz: float = typer.Option(100.0, "--leader-hz", help="Leader read rate [Hz] (live)."),
+    driver: str = typer.Option("", "--driver", help="Real-robot backend: ur5, franka or kinematic (default: --robot)."),
+    host: str = typer.Option("", "--host", help="Robot controller address for the real driver, e.g. 192.168.1.10."),
+    camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file); repeat for more."),
     reset_s: float = typer.Option(0.5, "--reset-s", min=0.0, help="Pause between live episodes, in seconds (time to reset the scene)."),
 ) -> None:
     """Record teleoperated episodes to MCAP and export them to a zarr dataset.
@@ -59,24 +62,30 @@ def collect(
       [bold]dfmp collect --robot ur5 --sim --task pick_place --leader scripted --episodes 100 --out data/pp --fast[/bold]
       [bold]dfmp collect --robot ur5 --sim --leader scripted --episodes 5 --out data/pp5[/bold]
       [bold]dfmp collect --robot ur5 --sim --leader gello --port /dev/ttyUSB0 --episodes 20 --out data/gello[/bold]
+      [bold]dfmp collect --robot ur5 --host 192.168.1.10 --leader gello --port /dev/ttyUSB0 --camera front=0 --out data/real[/bold]
 
     Live: keys [bold]n[/bold] keep, [bold]d[/bold] discard and re-record, [bold]q[/bold] stop (or query dfmp/<robot>/episode/keep|discard|stop).
     """
     try:
-        if not sim:
-            raise DfmpError("only --sim collection is wired up so far; pass --sim")
         if leader not in ("scripted", "gello"):
             raise DfmpError(f"--leader must be gello or scripted, got {leader!r}")
         if fast and leader != "scripted":
             raise DfmpError("--fast runs lock-step, which needs the scripted leader")
         cams = _parse_cameras(cameras)
         hw = _parse_hw(image_size)
+        sources = []
+        for spec_ in camera:
+            name, sep, src = spec_.partition("=")
+            if not sep or not name or not src:
+                raise DfmpError(f"--camera must look like front=0 or front=clip.mp4, got {spec_!r}")
+            sources.append((name, src))
         from collect.session import CollectConfig, run_collect
 
         cfg = CollectConfig(
             robot=robot, task=task, leader=leader, episodes=episodes, out=out, fast=fast, cameras=cams,
             image_hw=hw, control_hz=hz, seed=seed, resume=resume, keep_failures=keep_failures,
             max_seconds=max_seconds, port=port, leader_hz=leader_hz, reset_s=reset_s,
+            sim=sim, driver=driver, driver_kwargs={"host": host} if host else {}, camera_sources=tuple(sources),
         )
         report = run_collect(cfg)
     except DfmpError as e:

@@ -2,6 +2,8 @@
 
     sim node      (robot)    SafeDriver(SimDriver(task world)) at 500 Hz: state, ee_pose, objects,
                              camera renders every k-th cycle; serves ``collect/reset`` (seed)
+      or robot node (robot)  a real driver (``robots.node.run_robot_node``: ur5, franka, kinematic)
+    camera nodes  (camera)   OpenCV devices or files (real robots; sim cameras render in the sim node)
     leader node   (leader)   gello or scripted (its own copy of the task, reset to the same seed)
                              -> ``leader`` (JointCommand, source ``leader:<name>``); ``collect/leader``
     teleop node   (teleop)   TeleopBridge: leader + state -> ``command``; ``collect/teleop`` pause|resume
@@ -205,6 +207,24 @@ def run_leader_node(robot: str, leader: str, leader_kwargs: dict, rate_hz: float
             pub.put(JointCommand(r.stamp_ns, r.q, r.gripper, source))
 
 
+def run_camera_node(robot: str, name: str, source: str, fps: float, width: int, height: int, bus: BusConfig | None, ready: Any = None) -> None:
+    """Process: an OpenCV camera (V4L2 index or file, files loop) published at ``fps`` on ``camera/<name>``."""
+    from collect.cameras import OpenCVCamera
+    from dfmp.rate import RateLoop
+
+    cam = OpenCVCamera(source, name=name, width=width or None, height=height or None, fps=fps, loop=not str(source).isdigit())
+    with cam, Node(name, kind="camera", robot_id=robot, config=bus) as node:
+        pub = node.publisher(keys.camera(robot, name))
+        if ready is not None:
+            ready.set()
+        loop = RateLoop(fps, WallClock())
+        while not node.stopping:
+            loop.sleep()
+            f = cam.grab()
+            if f is not None:
+                pub.put(f)
+
+
 def run_teleop_node(robot: str, max_start_gap_rad: float, ramp_speed_rad_s: float, bus: BusConfig | None, ready: Any = None, start_active: bool = False) -> None:
     """Process: the teleop bridge between ``leader`` and ``state`` -> ``command``.
 
@@ -337,16 +357,33 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
         from collect.leaders.gello_config import GelloConfig
 
         calibration = GelloConfig.load(rid).to_json()
-    events = [bproc.event() for _ in range(3)]
-    procs = [
-        spawn_process(run_sim_node, rid, cfg.task, tuple(cfg.cameras), tuple(cfg.image_hw), camera_hz, cfg.control_hz, bus, events[0], name="dfmp-sim"),
-        spawn_process(run_leader_node, rid, cfg.leader, leader_kwargs, cfg.leader_hz, bus, events[1], name="dfmp-leader"),
-        spawn_process(run_teleop_node, rid, 0.8, 1.0, bus, events[2], name="dfmp-teleop"),
+    if cfg.sim:
+        robot_proc = (run_sim_node, (rid, cfg.task, tuple(cfg.cameras), tuple(cfg.image_hw), camera_hz, cfg.control_hz, bus), "dfmp-sim")
+    else:
+        from robots.node import DriverFactory, run_robot_node
+
+        kwargs = dict(cfg.driver_kwargs)
+        if (cfg.driver or rid) == "kinematic":
+            kwargs.setdefault("robot", rid)
+        factory = DriverFactory(cfg.driver or rid, kwargs)
+        ee_every = max(1, round(spec.driver_hz / cfg.control_hz))
+        robot_proc = (run_robot_node, (rid, factory, "driver", None, bus, 1, ee_every), "dfmp-robot")
+    plan_procs = [
+        robot_proc,
+        (run_leader_node, (rid, cfg.leader, leader_kwargs, cfg.leader_hz, bus), "dfmp-leader"),
+        (run_teleop_node, (rid, 0.8, 1.0, bus), "dfmp-teleop"),
     ]
+    for name, src in cfg.camera_sources:
+        plan_procs.append((run_camera_node, (rid, name, src, camera_hz, 0, 0, bus), f"dfmp-camera-{name}"))
+    events = [bproc.event() for _ in plan_procs]
+    procs = []
+    for (fn, args, pname), ev in zip(plan_procs, events, strict=True):
+        procs.append(spawn_process(fn, *args, name=pname, ready=ev))
     kept = failed = discarded = 0
     t_start = time.perf_counter()
     keys_in = _Keys()
-    export_cfg = ExportConfig(control_hz=cfg.control_hz, image_hw=tuple(cfg.image_hw) if cfg.cameras else None)
+    has_cameras = bool(cfg.cameras if cfg.sim else cfg.camera_sources)
+    export_cfg = ExportConfig(control_hz=cfg.control_hz, image_hw=tuple(cfg.image_hw) if has_cameras else None)
     writer = DatasetWriter(out / "dataset.zarr", {"robot": rid, "task": cfg.task, "control_hz": cfg.control_hz, "joint_names": list(spec.joint_names), "n_arms": spec.n_arms})
     current: dict[str, Any] = {"rec": None}
     control: list[str] = []
@@ -380,14 +417,15 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                 idx = files.next_index()
                 seed = cfg.seed + idx
                 _ask(node, control_key(rid, "teleop"), b"pause")
-                _ask(node, control_key(rid, "reset"), json.dumps({"seed": seed}).encode())
+                if cfg.sim:
+                    _ask(node, control_key(rid, "reset"), json.dumps({"seed": seed}).encode())
                 plan = _ask(node, control_key(rid, "leader"), json.dumps({"seed": seed}).encode())
                 limit_s = cfg.max_seconds or (float(plan["duration_s"]) + settle_s if plan.get("duration_s") else 60.0)
                 meta = EpisodeMetadata(
                     robot=rid, task=cfg.task, episode=idx, control_hz=cfg.control_hz, leader=cfg.leader,
                     joint_names=spec.joint_names, n_arms=spec.n_arms, calibration=calibration,
-                    rates_hz={"state": 500.0, "leader": cfg.leader_hz, **{f"camera/{c}": camera_hz for c in cfg.cameras}},
-                    extra={"seed": str(seed), "mode": "live"},
+                    rates_hz={"state": float(spec.driver_hz), "leader": cfg.leader_hz, **{f"camera/{c}": camera_hz for c in (cfg.cameras if cfg.sim else [n for n, _ in cfg.camera_sources])}},
+                    extra={"seed": str(seed), "mode": "live", "backend": "sim" if cfg.sim else (cfg.driver or rid)},
                 )
                 path = files.path(idx)
                 rec = QueuedRecorder(EpisodeRecorder(path, meta))
@@ -421,9 +459,12 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                         )
                 _ask(node, control_key(rid, "teleop"), b"pause")
                 current["rec"] = None
-                status = _ask(node, control_key(rid, "status"))
-                success = bool(status.get("success"))
-                keep = verdict == "keep" or (verdict == "auto" and (success or cfg.keep_failures)) or (verdict == "stop" and success)
+                if cfg.sim:
+                    success = bool(_ask(node, control_key(rid, "status")).get("success"))
+                    keep = verdict == "keep" or (verdict == "auto" and (success or cfg.keep_failures)) or (verdict == "stop" and success)
+                else:  # no judge on a real robot: the operator discards with 'd'
+                    success = verdict != "discard"
+                    keep = verdict in ("keep", "auto")
                 rec.submit(EpisodeEvent(time.time_ns(), EpisodeEventKind.KEEP if keep else EpisodeEventKind.DISCARD, idx, "success" if success else "failure"))
                 summary = rec.close({"success": str(success).lower(), "verdict": str(verdict), "dropped": json.dumps(dict(rec.dropped))})
                 if not success:

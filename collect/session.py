@@ -8,7 +8,7 @@ process (:func:`collect.lockstep.record_episode`); every kept episode is appende
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from collect.errors import CollectError
@@ -18,7 +18,12 @@ from collect.recorder import EpisodeFiles, EpisodeMetadata, EpisodeRecorder
 
 @dataclass(frozen=True)
 class CollectConfig:
-    """Everything ``dfmp collect`` was asked (see its --help); ``image_hw`` is (H, W) [px]."""
+    """Everything ``dfmp collect`` was asked (see its --help); ``image_hw`` is (H, W) [px].
+
+    ``sim=False`` drives a real robot: ``driver`` (``ur5``, ``franka``, ``kinematic``) with
+    ``driver_kwargs`` (e.g. ``{"host": "192.168.1.10"}``), cameras from ``camera_sources``
+    ((name, V4L2 index or file), ...), a gello leader, and episodes ended by the operator.
+    """
 
     robot: str = "ur5"
     task: str = "pick_place"
@@ -36,6 +41,10 @@ class CollectConfig:
     port: str = ""
     leader_hz: float = 100.0
     reset_s: float = 0.5
+    sim: bool = True
+    driver: str = ""
+    driver_kwargs: dict = field(default_factory=dict)
+    camera_sources: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -44,6 +53,10 @@ class CollectConfig:
             raise CollectError(f"control_hz must be > 0, got {self.control_hz}")
         if self.leader == "gello" and not self.port:
             raise CollectError("the gello leader needs --port (see `dfmp ports`)")
+        if not self.sim and self.leader != "gello":
+            raise CollectError(f"a real robot is teleoperated with the gello leader, not {self.leader!r}")
+        if not self.sim and self.fast:
+            raise CollectError("--fast (lock-step) needs --sim")
 
 
 @dataclass(frozen=True)

@@ -72,17 +72,11 @@ def test_teleop_node_refuses_misaligned_leader() -> None:
         stop_process(p)
 
 
-def test_live_collect_with_an_emulated_gello(tmp_path: Path, monkeypatch) -> None:
-    """Gello servos (emulator process) -> leader node (dynamixel-sdk) -> teleop -> sim, recorded."""
+def _home_gello(tmp_path: Path, monkeypatch):
+    """A calibrated ur5 Gello config at 1 Mbaud, and emulator ticks holding it at the robot's home."""
     import math
 
-    import pytest
-
-    pytest.importorskip("dynamixel_sdk")
-    from collect.episode import read_episode
-    from collect.leaders.dxl_emulator import EmulatorProcess
     from collect.leaders.gello_config import GelloConfig
-    from collect.mcap_schemas import Stream
     from robots.spec import get_robot_spec
 
     monkeypatch.setenv("DFMP_CONFIG_DIR", str(tmp_path / "cfg"))
@@ -92,6 +86,53 @@ def test_live_collect_with_an_emulated_gello(tmp_path: Path, monkeypatch) -> Non
     home = get_robot_spec("ur5").q_home
     ticks = {i: int(round(s * q * 2048 / math.pi)) for i, s, q in zip(cfg.ids, cfg.signs, home, strict=True)}
     ticks[cfg.gripper.id] = cfg.gripper.open_ticks
+    return cfg, ticks, home
+
+
+def test_real_robot_path_with_kinematic_driver_gello_and_file_camera(tmp_path: Path, monkeypatch) -> None:
+    """The non-sim path: robots.node driver process + emulated Gello + OpenCV camera process."""
+    import cv2
+    import pytest
+
+    pytest.importorskip("dynamixel_sdk")
+    import zarr
+
+    from collect.episode import read_episode
+    from collect.leaders.dxl_emulator import EmulatorProcess
+    from collect.mcap_schemas import Stream
+
+    video = tmp_path / "cam.avi"
+    vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
+    for k in range(10):
+        vw.write(np.full((48, 64, 3), 20 * k, np.uint8))
+    vw.release()
+    cfg, ticks, home = _home_gello(tmp_path, monkeypatch)
+    with EmulatorProcess(ticks, baud=cfg.baud, emulate_timing=False) as emu:
+        c = CollectConfig(robot="ur5", leader="gello", port=emu.port, episodes=1, out=tmp_path / "run", fast=False,
+                          sim=False, driver="kinematic", camera_sources=(("front", str(video)),), image_hw=(24, 32), max_seconds=1.5)
+        rep = run_collect(c)
+    assert rep.kept == 1
+    ep = read_episode(tmp_path / "run" / "episodes" / "episode_0000.mcap")
+    assert ep.metadata.extra["backend"] == "kinematic"
+    assert len(ep.streams[Stream.STATE]) > 200 and len(ep.streams[Stream.COMMAND]) > 30
+    assert len(ep.streams[Stream.EE_POSE]) > 10  # pin FK in the robot node
+    assert len(ep.cameras["front"]) > 10
+    root = zarr.open_group(str(tmp_path / "run" / "dataset.zarr"), mode="r", zarr_format=2)
+    n = int(root["meta/episode_ends"][-1])
+    assert root["data/images_front"].shape == (n, 24, 32, 3) and root["data/ee_pose"].shape == (n, 7)
+
+
+def test_live_collect_with_an_emulated_gello(tmp_path: Path, monkeypatch) -> None:
+    """Gello servos (emulator process) -> leader node (dynamixel-sdk) -> teleop -> sim, recorded."""
+    import pytest
+
+    pytest.importorskip("dynamixel_sdk")
+    from collect.episode import read_episode
+    from collect.leaders.dxl_emulator import EmulatorProcess
+    from collect.leaders.gello_config import GelloConfig
+    from collect.mcap_schemas import Stream
+
+    cfg, ticks, home = _home_gello(tmp_path, monkeypatch)
     with EmulatorProcess(ticks, baud=cfg.baud, emulate_timing=False) as emu:
         c = CollectConfig(robot="ur5", task="pick_place", leader="gello", port=emu.port, episodes=1, out=tmp_path / "run",
                           fast=False, cameras=(), max_seconds=1.5, keep_failures=True)
