@@ -317,6 +317,17 @@ class _Keys:
             termios.tcsetattr(sys.stdin.fileno(), termios.TCSADRAIN, self._old)
 
 
+def _wait_ready(procs: list, events: list, timeout_s: float) -> None:
+    """Wait until every process set its ready event; fail fast (with its exit code) if one dies."""
+    deadline = time.monotonic() + timeout_s
+    for p, e in zip(procs, events, strict=True):
+        while not e.wait(0.2):
+            if not p.is_alive():
+                raise CollectError(f"{p.name} exited with code {p.exitcode} before it was ready (its error is printed above)")
+            if time.monotonic() > deadline:
+                raise CollectError(f"{p.name} was not ready within {timeout_s:.0f} s")
+
+
 def _ask(node: Node, key: str, payload: bytes = b"", timeout_s: float = 15.0) -> dict:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -388,9 +399,7 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
     current: dict[str, Any] = {"rec": None}
     control: list[str] = []
     try:
-        for p, e in zip(procs, events, strict=True):
-            if not e.wait(120.0):
-                raise CollectError(f"{p.name} did not start (exit code {p.exitcode})")
+        _wait_ready(procs, events, 120.0)
         with Node("recorder", kind="recorder", robot_id=rid, config=bus) as node:
 
             def sink(stream: Stream | None):
