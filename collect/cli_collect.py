@@ -100,17 +100,21 @@ def collect(
 def replay(
     file: Path = typer.Argument(..., help="An episode .mcap file."),
     robot: str = typer.Option("", "--robot", help="Robot (default: the episode's)."),
-    sim: bool = typer.Option(True, "--sim/--real", help="Replay in the MuJoCo sim (real robots: not wired yet)."),
+    sim: bool = typer.Option(True, "--sim/--real", help="Replay in the MuJoCo sim (lock-step), or on a robot node in real time."),
+    driver: str = typer.Option("", "--driver", help="--real backend: ur5, franka or kinematic (default: the robot)."),
+    host: str = typer.Option("", "--host", help="--real robot controller address."),
     video: Path = typer.Option(None, "--video", help="Write an MP4 of the replay from --camera."),
     camera: str = typer.Option("front", "--camera", help="Sim camera for --video."),
 ) -> None:
     """Play an episode's recorded commands back through the robot's safety layer; report the max joint error.
 
-    Example: [bold]dfmp replay data/pp/episodes/episode_0003.mcap --robot ur5 --sim --video ep3.mp4[/bold]
+    The sim replay resets the task to the episode's seed; a real replay first checks that the robot
+    is within 0.8 rad of the episode's start on every joint.
+
+    Examples: [bold]dfmp replay data/pp/episodes/episode_0003.mcap --robot ur5 --sim --video ep3.mp4[/bold]
+              [bold]dfmp replay data/real/episodes/episode_0000.mcap --real --host 192.168.1.10[/bold]
     """
     try:
-        if not sim:
-            raise DfmpError("replay on a real robot is not wired up yet; use --sim")
         from collect.episode import read_episode
         from collect.lockstep import replay_episode
         from sim.tasks import make_task
@@ -121,6 +125,12 @@ def replay(
         if rb != m.robot:
             raise DfmpError(f"{file} was recorded on {m.robot!r}, not {rb!r}")
         seed = int(m.extra.get("seed", 0))
+        if not sim:
+            from collect.live import replay_on_robot
+
+            res = replay_on_robot(ep, driver or rb, {"host": host} if host else {})
+            typer.echo(f"replayed {res.steps} commands of {file.name} on {driver or rb}: max joint error {res.max_joint_error_rad:.2e} rad (mean {res.mean_joint_error_rad:.2e})")
+            return
         task = make_task(m.task, robot=rb, cameras=(camera,) if video else ())
         try:
             res = replay_episode(ep, task, seed, video_camera=camera if video else None)

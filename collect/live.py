@@ -544,3 +544,64 @@ def measure_teleop_latency(n: int = 1000, rate_hz: float = 200.0, bus: BusConfig
     finally:
         stop_process(p)
     return np.asarray(lat)
+
+
+# ---------------------------------------------------------------------------- replay on a robot node
+
+
+def replay_on_robot(episode: Any, driver: str, driver_kwargs: dict | None = None, bus: BusConfig | None = None, max_start_gap_rad: float = 0.8) -> Any:
+    """Replay ``episode``'s commands on a robot node (its safety layer and interpolator) in real time.
+
+    Refuses to start if the robot is more than ``max_start_gap_rad`` away from the episode's first
+    recorded state (naming the joints). Returns a :class:`collect.lockstep.ReplayResult` whose
+    errors compare the robot's measured joints with the recorded ones at every command time.
+    """
+    from collect.lockstep import ReplayResult
+    from collect.mcap_schemas import Stream
+    from collect.teleop import alignment_gaps
+    from dfmp.bus import process as bproc
+    from dfmp.bus import spawn_process, stop_process
+    from robots.node import DriverFactory, run_robot_node
+
+    rid = episode.metadata.robot
+    cmds = sorted(episode.streams.get(Stream.COMMAND, []), key=lambda m: m.stamp_ns)
+    states = sorted(episode.streams.get(Stream.STATE, []), key=lambda m: m.stamp_ns)
+    if not cmds or not states:
+        raise CollectError(f"{episode.path}: no commands or states to replay")
+    kwargs = dict(driver_kwargs or {})
+    if driver == "kinematic":
+        kwargs.setdefault("robot", rid)
+    bus = bus or BusConfig.from_env()
+    ready = bproc.event()
+    p = spawn_process(run_robot_node, rid, DriverFactory(driver, kwargs), "replay", None, bus, 1, 0, name="dfmp-robot", ready=ready)
+    latest: dict[str, Any] = {}
+    try:
+        _wait_ready([p], [ready], 120.0)
+        with Node("replay", kind="tool", robot_id=rid, config=bus) as node:
+            node.subscribe(keys.state(rid), JointState, lambda m: latest.__setitem__("q", m.position))
+            pub = node.publisher(keys.command(rid))
+            deadline = time.monotonic() + 5.0
+            while "q" not in latest:
+                if time.monotonic() > deadline:
+                    raise CollectError(f"no state from the {rid} robot node")
+                time.sleep(0.02)
+            gaps = alignment_gaps(states[0].position, latest["q"], max_start_gap_rad, episode.metadata.joint_names or None)
+            if gaps:
+                raise CollectError(f"the robot is too far from the episode's start to replay: {', '.join(map(str, gaps))}")
+            origin = cmds[0].stamp_ns
+            rec_t = np.array([s.stamp_ns - origin for s in states])
+            rec_q = np.stack([s.position for s in states])
+            errs = []
+            t0 = time.perf_counter_ns()
+            for c in cmds:
+                t_rel = c.stamp_ns - origin
+                while time.perf_counter_ns() - t0 < t_rel:
+                    time.sleep(0.0005)
+                i = int(np.argmin(np.abs(rec_t - t_rel)))
+                if abs(int(rec_t[i]) - t_rel) <= 3_000_000:
+                    errs.append(float(np.max(np.abs(latest["q"] - rec_q[i]))))
+                pub.put(JointCommand(time.time_ns(), c.position, c.gripper, "replay"))
+    finally:
+        stop_process(p)
+    e = np.asarray(errs) if errs else np.zeros(1)
+    return ReplayResult(float(e.max()), float(e.mean()), len(cmds), False, None)

@@ -65,3 +65,24 @@ def test_object_names(layout) -> None:
             n_joints = 6
 
     assert object_names(T()) == ("block_x", "block_y", "block_z", "block_quat_w", "block_quat_x", "block_quat_y", "block_quat_z")
+
+
+def test_replay_on_a_robot_node(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    r = runner.invoke(build_app(), ["collect", "--sim", "--fast", "--episodes", "1", "--out", str(out), "--cameras", "none",
+                                    "--max-seconds", "1.0", "--keep-failures"])
+    assert r.exit_code == 0, r.output
+    ep = out / "episodes" / "episode_0000.mcap"
+    r = runner.invoke(build_app(), ["replay", str(ep), "--real", "--driver", "kinematic"])
+    assert r.exit_code == 0, r.output
+    assert "replayed 30 commands" in r.output
+    assert float(r.output.split("max joint error ")[1].split(" rad")[0]) < 0.3
+    from collect.episode import read_episode
+    from collect.errors import CollectError
+    from collect.live import replay_on_robot
+    from robots.spec import get_robot_spec
+
+    q0 = get_robot_spec("ur5").q_home.copy()
+    q0[2] += 1.0
+    with pytest.raises(CollectError, match=r"too far .* \+?-?1\.000 rad"):
+        replay_on_robot(read_episode(ep, cameras=False), "kinematic", {"q0": q0})
