@@ -1,0 +1,83 @@
+"""Deploy benchmarks: the live 30 Hz controller's jitter and overruns while the policy infers in its
+own process (robot node, policy node and controller over Zenoh, as ``dfmp deploy --sim`` runs them),
+observation → command latency, and chunk inference latency (batch 1, one CPU thread).
+
+The live checkpoint is a tiny DFMP trained here on synthetic reach episodes (the live robot
+publishes joints + gripper only); the inference figures also cover ``runs/demo/run`` when the demo
+has been run. ``DFMP_BENCH_QUICK=1`` shortens the live run from 120 s to 15 s.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench._util import quick, row
+
+DEMO_RUN = Path("runs/demo/run")
+
+
+def bench_live(run_dir: Path, seconds: float) -> list[dict]:
+    from deploy.nodes import launch, status_key
+    from dfmp.bus import Node
+
+    rid = "benchdeploy"
+    dep = launch(rid, run_dir, robot="ur5", sim_task="avoid", device="cpu")
+    try:
+        with Node("bench-deploy", kind="tool", robot_id=rid, handle_signals=False) as node:
+            time.sleep(seconds)
+            st = json.loads(node.get(status_key(rid), timeout_s=3.0)[0])
+    finally:
+        dep.stop()
+    r = st["rate"]
+    return [
+        row("deploy", "controller 30 Hz jitter p50 (policy inferring in its own process)", r["jitter_p50_ms"], "ms"),
+        row("deploy", "controller 30 Hz jitter p99 (policy inferring in its own process)", r["jitter_p99_ms"], "ms", "≤ 1 ms"),
+        row("deploy", f"controller overruns in {seconds:.0f} s ({r['cycles']} cycles)", r["overruns"], "count", "0"),
+        row("deploy", "observation → first command of its chunk p50", st["obs_to_command_ms_p50"] or float("nan"), "ms"),
+        row("deploy", "observation → first command of its chunk p99", st["obs_to_command_ms_p99"] or float("nan"), "ms"),
+        row("deploy", "controller status at the end", 1.0 if st["status"] == "ok" else 0.0, "1 = ok"),
+    ]
+
+
+def bench_inference(run_dir: Path, label: str, n: int) -> list[dict]:
+    import torch
+
+    from deploy.runner import ObservationBuffer, PolicyRunner
+    from train.inference import InferencePolicy
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        policy = InferencePolicy.load(run_dir, device="cpu")
+        runner = PolicyRunner(policy, 33_333_333)
+        buf = ObservationBuffer(int(policy.shapes.T_o), 33_333_333)
+        lo, hi = policy.normalizers["state"].min.numpy(), policy.normalizers["state"].max.numpy()
+        buf.add_state(0, (lo + hi) / 2)
+        w = buf.window()
+        for _ in range(3):
+            runner.infer(w)
+        lat = [runner.infer(w).latency_s for _ in range(n)]
+    finally:
+        torch.set_num_threads(threads)
+    return [
+        row("deploy", f"chunk inference {label} p50 (batch 1, 1 thread)", float(np.percentile(lat, 50)) * 1e3, "ms"),
+        row("deploy", f"chunk inference {label} p99", float(np.percentile(lat, 99)) * 1e3, "ms"),
+    ]
+
+
+def run() -> list[dict]:
+    from deploy.reach_data import train_reach_checkpoint
+
+    rows: list[dict] = []
+    with tempfile.TemporaryDirectory(prefix="dfmp-bench-deploy-") as tmp:
+        tiny = train_reach_checkpoint(tmp, steps=10)
+        rows += bench_inference(tiny, "tiny DFMP (10 flow steps)", 20 if quick() else 100)
+        if (DEMO_RUN / "config.json").exists():
+            rows += bench_inference(DEMO_RUN, "demo DFMP cpu_small (10 flow steps)", 20 if quick() else 100)
+        rows += bench_live(tiny, 15.0 if quick() else 120.0)
+    return rows

@@ -1,0 +1,38 @@
+"""`dfmp eval` / `dfmp deploy` / `dfmp demo` commands: JSON output, clear errors without tracebacks."""
+
+from __future__ import annotations
+
+import json
+
+from typer.testing import CliRunner
+
+from dfmp.cli import build_app
+
+runner = CliRunner()
+
+
+def test_eval_json(avoid_run):
+    res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--episodes", "1", "--max-steps", "12",
+                                      "--seed", "3", "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["episodes"] == 1 and 0.0 <= out["success_rate"] <= 1.0 and len(out["ci95"]) == 2
+    assert out["switch"] == "prefix" and isinstance(out["modes"], dict)
+
+
+def test_errors_are_one_red_line(avoid_run, tmp_path):
+    res = runner.invoke(build_app(), ["eval", "--checkpoint", str(tmp_path / "nope"), "--episodes", "1"])
+    assert res.exit_code == 2 and "error:" in res.output and "Traceback" not in res.output
+    res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--switch", "blend"])
+    assert res.exit_code == 2 and "switch" in res.output
+    # a checkpoint that needs the task's object state cannot run on the live robot: refused before anything starts
+    res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--sim", "--task", "avoid"])
+    assert res.exit_code == 2 and "observes a state of 10 values" in res.output, res.output
+    res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--robot", "panda", "--sim"])
+    assert res.exit_code == 2 and "'ur5', this robot needs 'panda'" in res.output, res.output
+
+
+def test_help_names_an_example():
+    for cmd in ("eval", "deploy", "demo"):
+        res = runner.invoke(build_app(), [cmd, "--help"])
+        assert res.exit_code == 0 and "Example" in res.output
