@@ -37,19 +37,15 @@ DEFAULTS: dict = {
     "flow_steps": 10,
     "eps": 1e-3,
 }
-_SHARED_KEYS = {"unet", "obs_encoder"}
 
 
 @register_policy("dfmp")
 class DFMPPolicy(Policy):
     """Discrete Flow Matching Policy over the tokens of a fitted :class:`~train.tokenizers.Tokenizer`."""
 
+    CONFIG_KEYS = frozenset(DEFAULTS)
+
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
-        unknown = set(config) - set(DEFAULTS) - _SHARED_KEYS
-        if unknown:
-            raise TrainError(
-                f"unknown dfmp config keys {sorted(unknown)}; allowed: {sorted(set(DEFAULTS) | _SHARED_KEYS)}"
-            )
         super().__init__(shapes, {**DEFAULTS, **config})
         cfg = self.config
         if cfg["loss"] not in flow.LOSSES:
