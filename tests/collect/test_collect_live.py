@@ -11,7 +11,7 @@ import numpy as np
 from collect.session import CollectConfig, run_collect
 
 
-def test_live_collect_one_short_episode(tmp_path: Path) -> None:
+def test_live_collect_one_short_episode(tmp_path: Path, private_bus) -> None:
     import zarr
 
     cfg = CollectConfig(robot="ur5", task="pick_place", episodes=1, out=tmp_path, fast=False, cameras=("front",),
@@ -34,7 +34,7 @@ def test_live_collect_one_short_episode(tmp_path: Path) -> None:
     assert 50 <= n <= 62 and root["data/images_front"].shape[0] == n
 
 
-def test_teleop_node_refuses_misaligned_leader() -> None:
+def test_teleop_node_refuses_misaligned_leader(private_bus) -> None:
     from collect.live import control_key, run_teleop_node
     from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
     from dfmp.bus import process as bproc
@@ -42,11 +42,11 @@ def test_teleop_node_refuses_misaligned_leader() -> None:
 
     rid = "teleoptest"
     ready = bproc.event()
-    p = spawn_process(run_teleop_node, rid, 0.8, 1.0, BusConfig(), ready, True)
+    p = spawn_process(run_teleop_node, rid, 0.8, 1.0, BusConfig.from_env(), ready, True)
     got: list[JointCommand] = []
     try:
         assert ready.wait(120.0)
-        with Node("t", kind="tool", robot_id=rid, config=BusConfig()) as node:
+        with Node("t", kind="tool", robot_id=rid, config=BusConfig.from_env()) as node:
             node.subscribe(keys.command(rid), JointCommand, got.append)
             sp, lp = node.publisher(keys.state(rid)), node.publisher(keys.leader(rid))
             names = ("a", "b", "c")
@@ -89,7 +89,7 @@ def _home_gello(tmp_path: Path, monkeypatch):
     return cfg, ticks, home
 
 
-def test_real_robot_path_with_kinematic_driver_gello_and_file_camera(tmp_path: Path, monkeypatch) -> None:
+def test_real_robot_path_with_kinematic_driver_gello_and_file_camera(tmp_path: Path, monkeypatch, private_bus) -> None:
     """The non-sim path: robots.node driver process + emulated Gello + OpenCV camera process."""
     import cv2
     import pytest
@@ -122,7 +122,7 @@ def test_real_robot_path_with_kinematic_driver_gello_and_file_camera(tmp_path: P
     assert root["data/images_front"].shape == (n, 24, 32, 3) and root["data/ee_pose"].shape == (n, 7)
 
 
-def test_live_collect_with_an_emulated_gello(tmp_path: Path, monkeypatch) -> None:
+def test_live_collect_with_an_emulated_gello(tmp_path: Path, monkeypatch, private_bus) -> None:
     """Gello servos (emulator process) -> leader node (dynamixel-sdk) -> teleop -> sim, recorded."""
     import pytest
 

@@ -67,7 +67,7 @@ def test_object_names(layout) -> None:
     assert object_names(T()) == ("block_x", "block_y", "block_z", "block_quat_w", "block_quat_x", "block_quat_y", "block_quat_z")
 
 
-def test_replay_on_a_robot_node(tmp_path: Path) -> None:
+def test_replay_on_a_robot_node(tmp_path: Path, private_bus) -> None:
     out = tmp_path / "run"
     r = runner.invoke(build_app(), ["collect", "--sim", "--fast", "--episodes", "1", "--out", str(out), "--cameras", "none",
                                     "--max-seconds", "1.0", "--keep-failures"])
