@@ -14,12 +14,8 @@ from pathlib import Path
 
 import typer
 
+from collect.cli import fail as _fail
 from dfmp.errors import DfmpError
-
-
-def _fail(e: Exception) -> typer.Exit:
-    typer.secho(f"error: {e}", fg="red", err=True)
-    return typer.Exit(2)
 
 
 def _parse_cameras(cameras: str) -> tuple[str, ...]:
