@@ -346,6 +346,7 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
     """Live ``dfmp collect`` (see the module docstring); returns a :class:`collect.session.CollectReport`."""
     from rich.console import Console
 
+    from collect.cameras import FrameGapCounter
     from collect.export import DatasetWriter, ExportConfig, episode_arrays
     from collect.mcap_schemas import Stream
     from collect.recorder import EpisodeFiles, EpisodeMetadata, EpisodeRecorder, QueuedRecorder
@@ -396,7 +397,7 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
     has_cameras = bool(cfg.cameras if cfg.sim else cfg.camera_sources)
     export_cfg = ExportConfig(control_hz=cfg.control_hz, image_hw=tuple(cfg.image_hw) if has_cameras else None)
     writer = DatasetWriter(out / "dataset.zarr", {"robot": rid, "task": cfg.task, "control_hz": cfg.control_hz, "joint_names": list(spec.joint_names), "n_arms": spec.n_arms})
-    current: dict[str, Any] = {"rec": None}
+    current: dict[str, Any] = {"rec": None, "gaps": None}
     control: list[str] = []
     try:
         _wait_ready(procs, events, 120.0)
@@ -406,6 +407,8 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                 def cb(msg: Any) -> None:
                     rec = current["rec"]
                     if rec is not None:
+                        if stream is Stream.CAMERA:
+                            current["gaps"].update(msg)  # frames lost between camera and recorder
                         rec.submit(msg, stream, time.time_ns())
 
                 return cb
@@ -439,6 +442,7 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                 path = files.path(idx)
                 rec = QueuedRecorder(EpisodeRecorder(path, meta))
                 rec.submit(EpisodeEvent(time.time_ns(), EpisodeEventKind.START, idx, f"seed={seed}"))
+                current["gaps"] = FrameGapCounter()
                 current["rec"] = rec
                 _ask(node, control_key(rid, "teleop"), b"resume")
                 t0 = time.monotonic()
@@ -459,10 +463,13 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                         last_print = time.monotonic()
                         c = rec.recorder.counts
                         drops = sum(rec.dropped.values())
+                        lost = sum(current["gaps"].dropped.values())
                         el = time.monotonic() - t0
+                        fps = " ".join(f"{k[len('/camera/'):]} {v / max(el, 1e-3):.0f} fps" for k, v in c.items() if k.startswith("/camera/"))
                         console.print(
                             f"episode {idx} {el:5.1f}/{limit_s:.0f} s  state {c.get('/state', 0) / max(el, 1e-3):5.0f} Hz  "
-                            f"cmd {c.get('/command', 0) / max(el, 1e-3):4.0f} Hz  drops {drops}  [n]ext/keep [d]iscard [q]uit",
+                            f"cmd {c.get('/command', 0) / max(el, 1e-3):4.0f} Hz  {fps}  recorder drops {drops}  frames lost {lost}  "
+                            "[n]ext/keep [d]iscard [q]uit",
                             highlight=False,
                             markup=False,
                         )
@@ -475,7 +482,10 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                     success = verdict != "discard"
                     keep = verdict in ("keep", "auto")
                 rec.submit(EpisodeEvent(time.time_ns(), EpisodeEventKind.KEEP if keep else EpisodeEventKind.DISCARD, idx, "success" if success else "failure"))
-                summary = rec.close({"success": str(success).lower(), "verdict": str(verdict), "dropped": json.dumps(dict(rec.dropped))})
+                summary = rec.close({
+                    "success": str(success).lower(), "verdict": str(verdict), "dropped": json.dumps(dict(rec.dropped)),
+                    "frames_lost": json.dumps(current["gaps"].dropped),
+                })
                 if not success:
                     failed += 1
                 if keep:

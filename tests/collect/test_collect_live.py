@@ -26,6 +26,7 @@ def test_live_collect_one_short_episode(tmp_path: Path, private_bus) -> None:
     assert n_state > 300  # ~500 Hz for ~2 s, on a loaded machine
     assert len(ep.streams[Stream.COMMAND]) > 50 and len(ep.streams[Stream.LEADER]) > 50
     assert len(ep.cameras["front"]) > 10
+    assert json.loads(ep.end["frames_lost"]).get("front", 0) <= 2
     # commands move the follower: the state trajectory is not constant
     q = np.stack([m.position for m in ep.streams[Stream.STATE]])
     assert np.ptp(q, axis=0).max() > 0.05
