@@ -212,6 +212,7 @@ class SafeDriver(Driver):
             )
         self.interp.reset(q)
         grip = np.asarray(state.gripper, float) if len(state.gripper) == self.spec.n_arms else np.zeros(self.spec.n_arms)
+        grip = np.where(np.isfinite(grip), grip, 0.0)  # a NaN reading must never become the held target
         self.safety.reset(q, np.clip(grip, 0.0, 1.0))
         self._q_sent = self.interp.state[0]
         self._gripper_sent = np.clip(grip, 0.0, 1.0)

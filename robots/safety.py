@@ -159,7 +159,9 @@ class SafetyLayer:
         self._q_target = np.clip(q, self.q_lo, self.q_hi)
         self._qd_target = np.zeros(self.n)
         if gripper is not None:
-            self._gripper = np.clip(np.asarray(gripper, float).reshape(self.g), 0.0, 1.0)
+            g = np.asarray(gripper, float).reshape(self.g)
+            # an unreadable gripper (NaN from the backend) is taken as open, never propagated
+            self._gripper = np.clip(np.where(np.isfinite(g), g, 0.0), 0.0, 1.0)
         self._last_fresh_ns = None
         self._target_ns = None
         self._stale = False
@@ -268,6 +270,10 @@ class SafetyLayer:
     def limit_sample(self, q_prev: np.ndarray, q_next: np.ndarray, dt_s: float | None = None) -> np.ndarray:
         """Last line before the hardware: ``q_next`` (n,) clamped into the limits and within ``v_max·dt`` of ``q_prev``."""
         dt = self.dt_s if dt_s is None else dt_s
+        q_next = np.asarray(q_next, float)
+        if not np.all(np.isfinite(q_next)):  # np.minimum/maximum pass NaN through: stay where we are
+            self.counters["sample_clamped"] += 1
+            return np.asarray(q_prev, float).copy()
         step = self.v_max * dt * (1.0 + 1e-6) + 1e-12
         q = np.minimum(np.maximum(q_next, q_prev - step), q_prev + step)
         q = np.minimum(np.maximum(q, self.q_min), self.q_max)

@@ -174,6 +174,8 @@ class UR5Driver(Driver):
         self._clock = WallClock()
         self.servo_calls = 0
         self.servo_failures = 0
+        self._failures_in_row = 0
+        self.max_failures_in_row = 25  # 50 ms at 500 Hz
 
     def connect(self) -> None:
         api = self._api if self._api is not None else load_ur_rtde()
@@ -205,6 +207,14 @@ class UR5Driver(Driver):
         self.servo_calls += 1
         if ok is False:
             self.servo_failures += 1
+            self._failures_in_row += 1
+            if self._failures_in_row >= self.max_failures_in_row:
+                raise DriverError(
+                    f"UR5 at {self.host}: servoJ refused {self._failures_in_row} targets in a row "
+                    "(protective stop or remote control lost?); check the teach pendant"
+                )
+        else:
+            self._failures_in_row = 0
         if self._worker is not None and gripper is not None and len(gripper):
             self._worker.set(float(gripper[0]))
 

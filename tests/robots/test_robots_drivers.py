@@ -450,3 +450,25 @@ def test_a_stream_ramping_into_the_limits_stops_on_them_within_v_and_a(robot: st
     assert drv.safety.counters["sample_clamped"] == 0  # the interpolator itself never asked for more
     reached = np.isclose(sent[-1], spec.q_max, atol=1e-9)
     assert reached.sum() >= spec.n_joints - 1, sent[-1] - spec.q_max  # all but a joint with a very wide range
+
+
+def test_ur5_protective_stop_ends_streaming_with_a_clear_error() -> None:
+    """servoJ returning False (protective stop) many times in a row must stop the stream, not be ignored."""
+    spec = get_robot_spec("ur5")
+    arm = FakeArm(spec.q_home)
+    api = fake_ur_rtde(arm)
+
+    class StoppedControl(api.control):
+        def servoJ(self, *a: object) -> bool:
+            super().servoJ(*a)
+            return False
+
+    drv = UR5Driver("10.0.0.2", rtde=RtdeApi(control=StoppedControl, receive=api.receive))
+    drv.connect()
+    try:
+        for _ in range(drv.max_failures_in_row - 1):
+            drv.command(spec.q_home)
+        with pytest.raises(DriverError, match="refused 25 targets in a row"):
+            drv.command(spec.q_home)
+    finally:
+        drv.close()

@@ -174,3 +174,27 @@ def test_stream_velocity_is_estimated_from_consecutive_targets(layer: SafetyLaye
     off.reset(q0)
     off.filter(0, cmd(q0, 0))
     np.testing.assert_array_equal(off.filter(33 * MS, cmd(q0 + 0.033, 33 * MS)).qd_target, 0.0)
+
+
+def test_last_line_clamp_never_passes_nan():
+    from robots.safety import SafetyLayer
+    from robots.spec import get_robot_spec
+
+    spec = get_robot_spec("ur5")
+    layer = SafetyLayer(spec)
+    q_prev = np.asarray(spec.q_home, float)
+    bad = q_prev.copy()
+    bad[2] = np.nan
+    out = layer.limit_sample(q_prev, bad)
+    assert np.all(np.isfinite(out)) and np.array_equal(out, q_prev)
+
+
+def test_nan_gripper_reading_is_not_held():
+    from robots.safety import SafetyLayer
+    from robots.spec import get_robot_spec
+
+    spec = get_robot_spec("ur5")
+    layer = SafetyLayer(spec)
+    layer.reset(spec.q_home, np.array([np.nan]))
+    out = layer.filter(0, None)
+    assert np.all(np.isfinite(out.gripper))
