@@ -39,6 +39,8 @@ def eval_cmd(
     max_steps: int = typer.Option(None, "--max-steps", help="Control steps per episode (default: the task's)."),
     flow_steps: int = typer.Option(None, "--flow-steps", help="Sampler steps (default: the checkpoint's)."),
     as_json: bool = typer.Option(False, "--json", help='Print {"success_rate", "episodes", "ci95", "modes", ...} only.'),
+    compare: bool = typer.Option(False, "--compare", help="Run the same episodes with prefix and with replace switching "
+                                 "(success and boundary jerk with and without prefix conditioning)."),
     video: Path = typer.Option(None, "--video", help="Write mp4s of the first episodes to this folder."),
     device: str = typer.Option("cpu", "--device", help="torch device for inference (cpu, cuda)."),
     threads: int = typer.Option(1, "--threads", help="torch CPU threads (batch-1 inference: 1 is fastest on a busy CPU)."),
@@ -63,10 +65,30 @@ def eval_cmd(
                          switch=switch, max_steps=max_steps, video_dir=video, flow_steps=flow_steps)
         policy = InferencePolicy.load(checkpoint, device=device)
         with Progress(console=console, transient=True, disable=as_json) as bar:
-            tid = bar.add_task("evaluating", total=episodes)
-            res = evaluate(policy, cfg, progress=lambda i, n: bar.update(tid, completed=i))
+            tid = bar.add_task("evaluating", total=episodes * (2 if compare else 1))
+            done = [0]
+
+            def step(i: int, n: int) -> None:
+                bar.update(tid, completed=done[0] + i)
+                if i == n:
+                    done[0] += n
+
+            if compare:
+                from deploy.eval import compare_switching
+
+                both = compare_switching(policy, cfg, progress=step)
+            else:
+                res = evaluate(policy, cfg, progress=step)
     except DfmpError as e:
         raise _fail(e) from None
+    if compare:
+        if as_json:
+            typer.echo(json.dumps({m: r.to_json() for m, r in both.items()}))
+            return
+        for m, r in both.items():
+            typer.echo(f"{m:>8}: success {r.success_rate:.1%} (95% CI {r.ci95[0]:.1%} – {r.ci95[1]:.1%}), jerk at "
+                       f"chunk boundaries {r.jerk_boundary:.1f} rad/s³ (interior {r.jerk_interior:.1f})")
+        return
     if as_json:
         typer.echo(json.dumps(res.to_json()))
         return
@@ -139,7 +161,8 @@ def deploy_cmd(
                 node.wait(0.5)
     finally:
         dep.stop()
-    console.print(json.dumps({k: st.get(k) for k in ("status", "commands", "rate", "obs_to_command_ms_p50")}))
+    console.print()
+    console.print(json.dumps({k: st.get(k) for k in ("status", "commands", "rate", "obs_to_command_ms_p50", "realtime")}))
 
 
 def demo_cmd(

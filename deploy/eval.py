@@ -23,6 +23,7 @@ span holds a chunk switch (``jerk_boundary``), and the mean over the ticks whose
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from collections import Counter
@@ -311,6 +312,13 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
         latency_steps=config.latency_steps,
         per_episode=results,
     )
+
+
+def compare_switching(policy: Any, config: EvalConfig, modes: tuple[str, ...] = ("prefix", "replace"),
+                      progress: Any = None) -> dict[str, EvalResult]:
+    """The same episodes (same seeds) under each switch mode: success and boundary jerk with and
+    without prefix conditioning."""
+    return {m: evaluate(policy, dataclasses.replace(config, switch=SwitchMode(m), video_dir=None), progress) for m in modes}
 
 
 def write_video(path: Path, frames: np.ndarray, fps: float) -> None:

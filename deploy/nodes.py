@@ -39,6 +39,19 @@ from dfmp.messages import ActionChunk, ActionSpace, CameraFrame, JointState
 from dfmp.rate import RateLoop
 
 log = logging.getLogger("dfmp.deploy")
+REAL_DRIVER = {"panda": "franka"}  # robot name -> registered real driver, where they differ
+
+
+def try_realtime(priority: int = 10) -> bool:
+    """Ask for SCHED_FIFO ``priority`` for the calling thread (what robot control loops run at); False
+    when the OS refuses (no privilege, not Linux) — the loop then runs at normal priority."""
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (AttributeError, OSError, PermissionError):
+        return False
 
 
 def status_key(robot_id: str) -> str:
@@ -207,13 +220,15 @@ def run_policy_node(robot_id: str, config: PolicyNodeConfig, bus: BusConfig | No
 
 @dataclass(frozen=True)
 class ControllerNodeConfig:
-    """Controller node settings: robot, rate [Hz], action space, switching, chunk timeout [s]."""
+    """Controller node settings: robot, rate [Hz], action space, switching, chunk timeout [s], and whether
+    to ask the OS for real-time (SCHED_FIFO) scheduling of the control loop."""
 
     robot: str = "ur5"
     hz: float = 30.0
     action_space: ActionSpace = ActionSpace.JOINT
     switch: SwitchMode = SwitchMode.PREFIX
     chunk_timeout_s: float = 0.5
+    realtime: bool = True
 
 
 class ControllerService:
@@ -229,6 +244,7 @@ class ControllerService:
         self.commands = 0
         self.latencies_ms: deque[float] = deque(maxlen=10_000)
         self.transitions: list[tuple[int, str, str]] = []
+        self.realtime = False
 
     def on_policy(self, who: tuple[str, str, str], alive: bool) -> None:
         self.policy_alive = alive
@@ -256,6 +272,7 @@ class ControllerService:
             "status": last.status.value if last is not None else ControlStatus.WAITING.value,
             "reason": last.reason if last is not None else "no state received yet",
             "policy_alive": self.policy_alive,
+            "realtime": self.realtime,
             "commands": self.commands,
             "counters": dict(self.controller.counters),
             "rate": {"hz": s.hz, "cycles": s.cycles, "overruns": s.overruns, "skipped": s.skipped,
@@ -293,6 +310,7 @@ def run_controller_node(robot_id: str, config: ControllerNodeConfig, bus: BusCon
         node.watch_nodes(keys.nodes_of(robot_id, "policy"), svc.on_policy)
         node.queryable(status_key(robot_id), on_status)
         pub = node.publisher(keys.command(robot_id))
+        svc.realtime = config.realtime and try_realtime()
         if ready is not None:
             ready.set()
         while not node.stopping:
@@ -368,7 +386,8 @@ def launch(
     else:
         if not host:
             raise DeployError("a real robot needs --host (or pass --sim)")
-        factory = DriverFactory(robot, {"host": host})
+        # the real backend of each robot (robots' registry names drivers, not robots): panda runs on "franka"
+        factory = DriverFactory(REAL_DRIVER.get(robot, robot), {"host": host})
     readies = {n: bproc.event() for n in ("robot", "policy", "controller")}
     procs: dict[str, Any] = {}
     dep = Deployment(robot_id, procs)

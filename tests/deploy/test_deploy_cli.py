@@ -18,6 +18,12 @@ def test_eval_json(avoid_run):
     out = json.loads(res.stdout.strip().splitlines()[-1])
     assert out["episodes"] == 1 and 0.0 <= out["success_rate"] <= 1.0 and len(out["ci95"]) == 2
     assert out["switch"] == "prefix" and isinstance(out["modes"], dict)
+    res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--episodes", "1", "--max-steps", "12",
+                                      "--seed", "3", "--json", "--compare"])
+    assert res.exit_code == 0, res.output
+    both = json.loads(res.stdout.strip().splitlines()[-1])
+    assert set(both) == {"prefix", "replace"} and both["prefix"]["switch"] == "prefix"
+    assert both["prefix"]["success_rate"] == out["success_rate"]  # the same episodes as the plain run
 
 
 def test_errors_are_one_red_line(avoid_run, tmp_path):
