@@ -35,12 +35,13 @@ def bench_recorder() -> list[dict]:
     from dfmp.messages import CameraFrame, JointCommand, JointState
 
     seconds = 3.0 if quick() else 10.0
-    jpegs = [_camera_jpeg(s) for s in range(6)]
+    jpegs = [_camera_jpeg(s) for s in range(32)]  # distinct frames: no unrealistic compression
     names = tuple(f"j{i}" for i in range(7))
     with tempfile.TemporaryDirectory() as d:
         rec = QueuedRecorder(EpisodeRecorder(Path(d) / "e.mcap", EpisodeMetadata(robot="panda", task="bench", joint_names=names)))
         t0 = time.perf_counter_ns()
         seq = {c: 0 for c in ("front", "side", "wrist")}
+        offset = {c: 11 * i for i, c in enumerate(seq)}
         k_state = 0
         n_frames = 0
         while True:
@@ -57,7 +58,7 @@ def bench_recorder() -> list[dict]:
             due_frame = int(now / 33_333_333)
             for c in seq:
                 while seq[c] <= due_frame:
-                    rec.submit(CameraFrame(time.time_ns(), c, 640, 480, "jpeg", jpegs[seq[c] % 6], seq[c]))
+                    rec.submit(CameraFrame(time.time_ns(), c, 640, 480, "jpeg", jpegs[(seq[c] * 3 + offset[c]) % 32], seq[c]))
                     seq[c] += 1
                     n_frames += 1
             time.sleep(0.0005)
