@@ -14,11 +14,14 @@ Environment overrides (so every process of a deployment agrees): ``DFMP_ZENOH_CO
 from __future__ import annotations
 
 import json
+import logging
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 from dfmp.errors import ConfigError
+
+log = logging.getLogger("dfmp.bus")
 
 MODES = ("peer", "client", "router")
 LOOPBACK_LISTEN = ("tcp/127.0.0.1:0",)
@@ -89,11 +92,26 @@ class BusConfig:
             out["transport/shared_memory/enabled"] = "false"
         return out
 
+    def exposure_warnings(self) -> list[str]:
+        """Why this config may reach beyond this machine (empty for the loopback default)."""
+        out = []
+        if self.config_file is not None and self.listen is None:
+            out.append(f"bus: listen endpoints and scouting come from {self.config_file}; "
+                       "without them Zenoh listens on all interfaces")
+        if self.multicast and self.multicast_interface is None and self.config_file is None:
+            out.append("bus: multicast scouting on all interfaces: peers on the LAN can discover this process")
+        for ep in self.listen or ():
+            if "127.0.0.1" not in ep and "localhost" not in ep and "[::1]" not in ep:
+                out.append(f"bus: listening on {ep}, which is reachable beyond loopback")
+        return out
+
     def to_zenoh(self):  # -> zenoh.Config
         """Build the ``zenoh.Config``."""
         import zenoh
 
         conf = zenoh.Config.from_file(str(self.config_file)) if self.config_file is not None else zenoh.Config()
+        for warning in self.exposure_warnings():
+            log.warning(warning)
         for path, value in self.to_json5().items():
             try:
                 conf.insert_json5(path, value)

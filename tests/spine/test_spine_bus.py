@@ -132,3 +132,12 @@ def test_watch_nodes_sees_a_node_come_and_go():
         with Node("pol", kind="policy", robot_id="watch", handle_signals=False):
             assert wait_for(lambda: (("watch", "policy", "pol"), True) in events)
         assert wait_for(lambda: (("watch", "policy", "pol"), False) in events)
+
+
+def test_exposure_beyond_loopback_is_warned_about(tmp_path):
+    assert BusConfig().exposure_warnings() == []
+    assert any("all interfaces" in w for w in BusConfig(multicast_interface=None).exposure_warnings())
+    assert any("reachable beyond loopback" in w for w in BusConfig(listen=("tcp/0.0.0.0:7447",)).exposure_warnings())
+    f = tmp_path / "z.json5"
+    f.write_text("{}")
+    assert any(str(f) in w for w in BusConfig(config_file=f).exposure_warnings())
