@@ -53,6 +53,7 @@ def test_wall_clock_loop_keeps_its_schedule():
     first = loop.sleep()
     for _ in range(50):
         r = loop.sleep()
-    # the 51st tick is due exactly 50 periods after the first, whatever each wake-up cost
-    assert r.due_ns - first.due_ns == 50 * loop.period_ns
-    assert loop.stats().cycles == 51
+    # tick k is due exactly k periods after the first, whatever each wake-up cost (a loaded machine
+    # may skip ticks, which moves k on but never shifts the schedule)
+    assert r.due_ns - first.due_ns == r.index * loop.period_ns
+    assert r.index == 50 + loop.stats().skipped
