@@ -51,8 +51,15 @@ def register_tokenizer(name: str) -> Callable[[type[Tokenizer]], type[Tokenizer]
 _SKIP_MODULES = {"base", "vq", "compare"}
 
 
+_loaded = False
+
+
 def _load_all() -> None:
     """Import every module of this package once so that its ``@register_tokenizer`` runs."""
+    global _loaded
+    if _loaded:
+        return
+    _loaded = True
     package = importlib.import_module(__name__.rsplit(".", 1)[0])
     for info in pkgutil.iter_modules(package.__path__):
         if info.name not in _SKIP_MODULES and not info.name.startswith("_"):

@@ -120,7 +120,12 @@ class DFMPPolicy(Policy):
     def prefix_from_actions(self, actions: Tensor, known_steps: int) -> tuple[Tensor, Tensor]:
         """Token prefix for inpainting: the tokens of ``actions`` (B, T_p, D_a) that describe steps
         [0, known_steps) -> (tokens (B, K), mask (B, K) bool). Chunk-level tokens (chunkvq,
-        chunkperdimvq) are never clamped."""
+        chunkperdimvq) are never clamped.
+
+        ``actions`` must already be aligned with the new chunk: row t is the action planned for
+        the new chunk's step t (e.g. the previous chunk shifted by the steps executed since), in
+        normalized units. Pass the result as ``sample(cond, prefix=...)``.
+        """
         if not 0 <= known_steps <= self.shapes.T_p:
             raise TrainError(f"known_steps must lie in [0, {self.shapes.T_p}], got {known_steps}")
         tokens = self.tokenizer.encode(actions)
