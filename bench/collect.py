@@ -75,6 +75,79 @@ def bench_recorder() -> list[dict]:
     ]
 
 
+def _stream_main(rid: str, seconds: float, ready, go) -> None:
+    """Spawned publisher: three 640x480 JPEG cameras at 30 fps + state and command at 500 Hz."""
+    from dfmp.bus import BusConfig, Node, keys
+    from dfmp.messages import CameraFrame, JointCommand, JointState
+
+    jpegs = [_camera_jpeg(s) for s in range(32)]
+    names = tuple(f"j{i}" for i in range(7))
+    cams = ("front", "side", "wrist")
+    with Node("streamer", kind="tool", robot_id=rid, config=BusConfig.from_env()) as node:
+        sp, cp = node.publisher(keys.state(rid)), node.publisher(keys.command(rid))
+        fp = {c: node.publisher(keys.camera(rid, c)) for c in cams}
+        ready.set()
+        go.wait(60)
+        t0 = time.perf_counter_ns()
+        k = f = 0
+        while (now := time.perf_counter_ns() - t0) < seconds * 1e9:
+            while k <= now // 2_000_000:
+                q = np.full(7, k * 1e-3)
+                sp.put(JointState(time.time_ns(), names, q, q, q, np.array([0.5])))
+                cp.put(JointCommand(time.time_ns(), q, np.array([0.5]), "teleop"))
+                k += 1
+            while f <= now // 33_333_333:
+                for i, c in enumerate(cams):
+                    fp[c].put(CameraFrame(time.time_ns(), c, 640, 480, "jpeg", jpegs[(3 * f + 11 * i) % 32], f))
+                f += 1
+            time.sleep(0.0005)
+
+
+def bench_recorder_node() -> list[dict]:
+    """The live recorder as a process: Zenoh subscriptions (decode) + queue + MCAP writer, fed by
+    another process; CPU = this process's CPU time over the window."""
+    from collect.cameras import FrameGapCounter
+    from collect.mcap_schemas import Stream
+    from collect.recorder import EpisodeMetadata, EpisodeRecorder, QueuedRecorder
+    from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
+    from dfmp.bus import process as bproc
+    from dfmp.messages import CameraFrame, JointCommand, JointState
+
+    rid = "benchrec"
+    seconds = 3.0 if quick() else 10.0
+    ready, go = bproc.event(), bproc.event()
+    p = spawn_process(_stream_main, rid, seconds, ready, go)
+    try:
+        if not ready.wait(120):
+            raise RuntimeError("stream publisher did not start")
+        with tempfile.TemporaryDirectory() as d, Node("rec", kind="recorder", robot_id=rid, config=BusConfig.from_env()) as node:
+            rec = QueuedRecorder(EpisodeRecorder(Path(d) / "e.mcap", EpisodeMetadata(robot="panda", task="bench")))
+            gaps = FrameGapCounter()
+
+            def on_frame(m: CameraFrame) -> None:
+                gaps.update(m)
+                rec.submit(m, Stream.CAMERA, time.time_ns())
+
+            node.subscribe(keys.state(rid), JointState, lambda m: rec.submit(m, Stream.STATE, time.time_ns()))
+            node.subscribe(keys.command(rid), JointCommand, lambda m: rec.submit(m, Stream.COMMAND, time.time_ns()))
+            node.subscribe(keys.cameras(rid), CameraFrame, on_frame)
+            time.sleep(1.0)  # discovery
+            c0, t0 = time.process_time(), time.perf_counter()
+            go.set()
+            p.join(seconds + 30)
+            time.sleep(0.2)
+            cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+            s = rec.close()
+    finally:
+        stop_process(p)
+    frames = sum(v for k, v in s.messages.items() if k.startswith("/camera/"))
+    return [
+        row(B, "recorder process CPU over Zenoh (3 cams @30 fps + 2x500 Hz)", 100 * cpu / wall, "% of one core", "<= 50"),
+        row(B, "recorder process frames dropped (queue + seq gaps)", sum(v for k, v in rec.dropped.items() if k.startswith("/camera/")) + sum(gaps.dropped.values()), "frames", "0"),
+        row(B, "recorder process frames written (of 3 x 30 fps x duration published)", frames, "frames", f"{3 * (int(seconds * 30) + 1)}"),
+    ]
+
+
 def bench_export() -> list[dict]:
     from collect.export import ExportConfig, export_episodes
     from collect.recorder import EpisodeMetadata, EpisodeRecorder
@@ -147,7 +220,7 @@ def bench_teleop_latency() -> list[dict]:
 
 
 def run() -> list[dict]:
-    out = bench_gello() + bench_export() + bench_recorder()
+    out = bench_gello() + bench_export() + bench_recorder() + bench_recorder_node()
     try:
         out += bench_teleop_latency()
     except ImportError:
