@@ -95,7 +95,9 @@ def test_sampler_driven_by_an_oracle_posterior_returns_x1(steps, source):
     calls: list = []
     out = flow.sample_tokens(oracle(x1, vocab, calls), x0, steps=steps, generator=g)
     assert torch.equal(out, x1)
-    assert [round(float(t[0]), 6) for _, t in calls] == [round(i / steps, 6) for i in range(steps)]
+    # The step at t = 0 has zero rate and makes no network call (unless it is the only, last step).
+    expected = [round(i / steps, 6) for i in range(steps)][1 if steps > 1 else 0 :]
+    assert [round(float(t[0]), 6) for _, t in calls] == expected
 
 
 @pytest.mark.parametrize("t", [0.1, 0.5, 0.8])

@@ -214,6 +214,8 @@ def sample_tokens(
         posterior_logits: callable (x_t (B, K), t (B,) float32) -> logits (B, K, V).
         x0: source tokens (uniform or mask).
         steps: Euler steps on the uniform grid t_i = i / steps; the last draws from the posterior.
+            The step at t = 0 has rate kappa'(0) = 0 and is skipped (no network call), so
+            ``steps`` Euler steps cost ``steps - 1`` calls of ``posterior_logits`` (1 when steps = 1).
         prefix: optional (tokens (B, K), mask (B, K) bool) of known tokens, clamped before every
             step and in the result (token-space inpainting).
     """
@@ -223,6 +225,8 @@ def sample_tokens(
     x = clamp_prefix(x0, prefix)
     for i in range(steps):
         t = i * h
+        if i < steps - 1 and float(jump_rate(torch.tensor(t))) == 0.0:
+            continue  # kappa'(0) = 0: the step at t = 0 moves nothing, so skip its network call
         logits = posterior_logits(x, torch.full((x.shape[0],), t, device=x.device))
         x = clamp_prefix(euler_step(x, logits, t, h, generator, last=i == steps - 1), prefix)
     return x
