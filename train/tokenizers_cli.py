@@ -51,15 +51,13 @@ def compare_command(
             raise typer.BadParameter(f"--vocab must be comma-separated integers, got {vocab!r}") from None
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-        from train.tokenizers.base import available_tokenizers
+        from train.tokenizers.base import TOKENIZERS, available_tokenizers
         from train.tokenizers.compare import action_chunks, compare_tokenizers, plot_comparison
         from train.tokenizers.vq import VQTokenizer
 
         names = _parse_list(only, "--only") if only else available_tokenizers()
         chunks = action_chunks(dataset, horizon=horizon, max_chunks=max_chunks, seed=seed)
         err.print(f"{len(chunks)} chunks of shape {chunks.shape[1:]} (T_p, D_a) from {dataset}")
-        from train.tokenizers.base import TOKENIZERS
-
         options = {
             n: {"steps": vq_steps, "seed": seed} if issubclass(TOKENIZERS[n], VQTokenizer) else {"seed": seed}
             for n in names
