@@ -44,11 +44,11 @@ class Registry(Mapping[str, T], Generic[T]):
         self._aliases: dict[str, str] = {}
         self._discovered = package is None
 
-    def register(self, name: str, *aliases: str, set_name: bool = True) -> Callable[[T], T]:
+    def register(self, name: str, *aliases: str, name_attr: str | None = "name") -> Callable[[T], T]:
         """Decorator: register the decorated class/function under ``name`` (and ``aliases``).
 
-        Sets ``entry.name = name`` on classes when ``set_name``. Registering a different entry under
-        a taken name raises ``error``.
+        Sets ``entry.<name_attr> = name`` on classes (None: leave the class alone). Registering a
+        different entry under a taken name raises ``error``.
         """
 
         def deco(entry: T) -> T:
@@ -59,8 +59,8 @@ class Registry(Mapping[str, T], Generic[T]):
             self._entries[name] = entry
             for a in aliases:
                 self._aliases[a] = name
-            if set_name and isinstance(entry, type):
-                entry.name = name  # type: ignore[attr-defined]
+            if name_attr and isinstance(entry, type):
+                setattr(entry, name_attr, name)
             return entry
 
         return deco
@@ -79,7 +79,7 @@ class Registry(Mapping[str, T], Generic[T]):
         self._discover()
         key = self._aliases.get(name, name)
         if key not in self._entries:
-            raise self.error(f"unknown {self.kind} {name!r}; known: {', '.join(sorted(self._entries)) or '(none)'}")
+            raise self.error(f"unknown {self.kind} {name!r}; known: {', '.join(self.names(aliases=True)) or '(none)'}")
         return self._entries[key]
 
     def __getitem__(self, name: str) -> T:
@@ -97,9 +97,10 @@ class Registry(Mapping[str, T], Generic[T]):
         self._discover()
         return len(self._entries)
 
-    def names(self) -> tuple[str, ...]:
-        """Registered names (aliases excluded), sorted."""
-        return tuple(self)
+    def names(self, aliases: bool = False) -> tuple[str, ...]:
+        """Registered names, sorted (with ``aliases=True`` the aliases too)."""
+        self._discover()
+        return tuple(sorted([*self._entries, *(self._aliases if aliases else ())]))
 
     def __repr__(self) -> str:
         return f"Registry({self.kind!r}, {list(self._entries)})"

@@ -37,6 +37,7 @@ import numpy as np
 from dfmp.clock import NS_PER_S, Clock, WallClock
 from dfmp.messages import JointState
 from dfmp.rate import RateLoop, RateStats
+from dfmp.registry import Registry
 from robots.errors import RobotError
 from robots.interpolator import InterpolatorOutput, JointInterpolator, gripper_max_step, slew_gripper
 from robots.safety import Command, SafetyConfig, SafetyLayer, SafetyOutput, SafetyStatus
@@ -90,38 +91,26 @@ class Driver(ABC):
 
 # ---------------------------------------------------------------------- registry
 
-DRIVERS: dict[str, type[Driver]] = {}
+DRIVERS: Registry[type[Driver]] = Registry("driver", error=DriverError, package="robots.drivers", skip=("gripper_worker",))
+"""Backends by name; the ``robots.drivers`` modules register themselves on first lookup (no
+hardware library is imported until a backend connects)."""
 D = TypeVar("D", bound=type[Driver])
 
 
 def register_driver(name: str, *aliases: str) -> Callable[[D], D]:
     """Class decorator: register a backend under ``name`` and optional ``aliases`` (e.g. the robot
     name it drives, so ``make_driver(spec.name)`` works), written once, read by :func:`make_driver`."""
-
-    def deco(cls: D) -> D:
-        for key in (name, *aliases):
-            if key in DRIVERS and DRIVERS[key] is not cls:
-                raise DriverError(f"driver {key!r} is already registered by {DRIVERS[key].__qualname__}")
-            DRIVERS[key] = cls
-        cls.driver_name = name  # type: ignore[attr-defined]
-        return cls
-
-    return deco
+    return DRIVERS.register(name, *aliases, name_attr="driver_name")  # type: ignore[return-value]
 
 
 def driver_names() -> tuple[str, ...]:
-    """Every registered backend name."""
-    import robots.drivers  # noqa: F401  (the backends register themselves; no hardware library is imported)
-
-    return tuple(sorted(DRIVERS))
+    """Every registered backend name and alias."""
+    return DRIVERS.names(aliases=True)
 
 
 def make_driver(name: str, **kwargs: Any) -> Driver:
     """Build the backend registered as ``name`` with its keyword arguments (not yet connected)."""
-    names = driver_names()
-    if name not in DRIVERS:
-        raise DriverError(f"unknown driver {name!r}; known drivers: {', '.join(names)}")
-    return DRIVERS[name](**kwargs)
+    return DRIVERS.get(name)(**kwargs)
 
 
 # ---------------------------------------------------------------------- the safe wrapper

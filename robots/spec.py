@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dfmp.registry import Registry
 from robots.errors import RobotError, UnknownRobotError
 
 
@@ -294,19 +295,9 @@ def panda_arm(prefix: str = "", mount_xyz: tuple[float, float, float] = (0.0, 0.
 
 # --------------------------------------------------------------------------- registry
 
-_REGISTRY: dict[str, Callable[[], RobotSpec]] = {}
-
-
-def register_robot(name: str) -> Callable[[Callable[[], RobotSpec]], Callable[[], RobotSpec]]:
-    """Decorator: register a zero-argument factory returning the :class:`RobotSpec` called `name`."""
-
-    def deco(fn: Callable[[], RobotSpec]) -> Callable[[], RobotSpec]:
-        if name in _REGISTRY:
-            raise RobotError(f"robot {name!r} is registered twice")
-        _REGISTRY[name] = fn
-        return fn
-
-    return deco
+_ROBOTS: Registry[Callable[[], RobotSpec]] = Registry("robot", error=UnknownRobotError)
+register_robot = _ROBOTS.register
+"""Decorator: register a zero-argument factory returning the :class:`RobotSpec` called ``name``."""
 
 
 @register_robot("ur5")
@@ -328,13 +319,9 @@ def _panda_bimanual() -> RobotSpec:
     )
 
 
-ROBOTS: tuple[str, ...] = tuple(_REGISTRY)
+ROBOTS: tuple[str, ...] = _ROBOTS.names()
 
 
 def get_robot_spec(name: str) -> RobotSpec:
     """The registered :class:`RobotSpec` called `name`; unknown names raise :class:`UnknownRobotError`."""
-    try:
-        factory = _REGISTRY[name]
-    except KeyError:
-        raise UnknownRobotError(f"unknown robot {name!r}; registered: {', '.join(sorted(_REGISTRY))}") from None
-    return factory()
+    return _ROBOTS.get(name)()

@@ -20,7 +20,7 @@ from robots.errors import RobotError
 from sim.errors import SimError
 from sim.expert import Waypoint, WaypointExpert, top_down_pose
 from sim.scene import add_box
-from sim.tasks.base import Task
+from sim.tasks.base import Task, register_task
 
 OBSTACLE_XY_M = (0.475, 0.0)
 OBSTACLE_HALF_M = (0.03, 0.03, 0.10)
@@ -31,8 +31,8 @@ PASS_Y_M = 0.15
 GOAL_TOL_M = 0.02
 
 
+@register_task("avoid")
 class Avoid(Task):
-    name: ClassVar[str] = "avoid"
     modes: ClassVar[tuple[str, ...]] = ("left", "right")
     max_steps: ClassVar[int] = 150
     state_layout: ClassVar[tuple[str, ...]] = ("q", "gripper", "goal_xyz")

@@ -19,12 +19,17 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
+from dfmp.registry import Registry
 from robots.ik import IKSolver
 from robots.spec import RobotSpec, get_robot_spec
-from sim.errors import SimError
+from sim.errors import SimError, UnknownTaskError
 from sim.expert import WaypointExpert, yaw_of
 from sim.scene import build_scene
 from sim.world import SimWorld
+
+TASKS: Registry[type[Task]] = Registry("task", error=UnknownTaskError, package="sim.tasks", skip=("base",))
+"""Task classes by name, filled by :func:`register_task` on each task's class."""
+register_task = TASKS.register
 
 
 class Task(ABC):

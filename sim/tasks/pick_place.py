@@ -20,7 +20,7 @@ import numpy as np
 from robots.mjcf import FINGER_JOINTS
 from sim.expert import Waypoint, WaypointExpert
 from sim.scene import add_box
-from sim.tasks.base import Task
+from sim.tasks.base import Task, register_task
 
 BLOCK_HALF_M = 0.02
 BLOCK_X_RANGE_M = (0.42, 0.58)
@@ -34,8 +34,8 @@ GRASP_Z_M = 0.022
 RELEASE_Z_M = 0.10
 
 
+@register_task("pick_place")
 class PickPlace(Task):
-    name: ClassVar[str] = "pick_place"
     modes: ClassVar[tuple[str, ...]] = ("yaw0", "yaw90")
     max_steps: ClassVar[int] = 300
     state_layout: ClassVar[tuple[str, ...]] = ("q", "gripper", "block_xyz", "block_quat_wxyz")
