@@ -23,7 +23,7 @@ def tiny_policy(tiny_run):
 
 @pytest.fixture(scope="session")
 def avoid_run(tmp_path_factory):
-    """Run folder of a tiny DFMP trained 10 steps on 4 scripted `avoid` rollouts (sim UR5, joint space)."""
+    """Run folder of a tiny DFMP trained 10 steps on 3 scripted `avoid` rollouts (60 ticks each) (sim UR5, joint space)."""
     import torch
 
     from sim.rollout import rollout
@@ -33,8 +33,8 @@ def avoid_run(tmp_path_factory):
 
     task = make_task("avoid", robot="ur5")
     states, actions, ends = [], [], []
-    for seed in range(4):
-        r = rollout(task, task.expert, seed, record=True)
+    for seed in range(3):
+        r = rollout(task, task.expert, seed, max_steps=60, record=True)
         states.append(r.states)
         actions.append(r.actions)
         ends.append(sum(len(s) for s in states))

@@ -75,3 +75,17 @@ def test_refuses_a_checkpoint_for_another_robot(avoid_policy):
         evaluate(avoid_policy, EvalConfig(episodes=1, robot="panda"))
     with pytest.raises(DeployError, match="switch"):
         EvalConfig(switch="blend")
+
+
+def test_video_of_the_first_episodes(avoid_policy, tmp_path):
+    import cv2
+
+    evaluate(avoid_policy, EvalConfig(episodes=2, seed=0, max_steps=6, video_dir=tmp_path, video_episodes=1))
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert files == ["episode_000.mp4"]
+    cap = cv2.VideoCapture(str(tmp_path / files[0]))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    cap.release()
+    assert n == 6
