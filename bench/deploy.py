@@ -37,7 +37,7 @@ def bench_live(run_dir: Path, seconds: float) -> list[dict]:
     return [
         row("deploy", "controller 30 Hz jitter p50 (policy inferring in its own process)", r["jitter_p50_ms"], "ms"),
         row("deploy", "controller 30 Hz jitter p99 (policy inferring in its own process)", r["jitter_p99_ms"], "ms", "≤ 1 ms"),
-        row("deploy", f"controller overruns in {seconds:.0f} s ({r['cycles']} cycles)", r["overruns"], "count", "0"),
+        row("deploy", f"controller overruns in {r['cycles'] / r['hz']:.0f} s ({r['cycles']} cycles)", r["overruns"], "count", "0"),
         row("deploy", "observation → first command of its chunk p50", st["obs_to_command_ms_p50"] or float("nan"), "ms"),
         row("deploy", "observation → first command of its chunk p99", st["obs_to_command_ms_p99"] or float("nan"), "ms"),
         row("deploy", "controller status at the end", 1.0 if st["status"] == "ok" else 0.0, "1 = ok"),
