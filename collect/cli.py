@@ -116,8 +116,12 @@ def dataset_export(
     out: Path = typer.Option(..., "--out", help="The .zarr dataset to create or append to."),
     hz: float = typer.Option(30.0, "--hz", help="Control rate to resample to [Hz]."),
     image_size: str = typer.Option("96x96", "--image-size", help="HxW of exported images, or 'none'."),
+    include_partial: bool = typer.Option(False, "--include-partial", help="Also export partial episodes (recovered after a crash, or never ended)."),
 ) -> None:
     """Resample episodes to the control rate and append them to a zarr (format 2) dataset.
+
+    Files the dataset already holds (same content hash) are skipped, so re-running after a
+    failure adds only what is missing.
 
     Example: [bold]dfmp dataset export data/pick_place/episodes --out data/pick_place.zarr[/bold]
     """
@@ -133,10 +137,24 @@ def dataset_export(
             raise DfmpError(f"no episode_*.mcap files in {episodes}")
         with Progress() as bar:
             task = bar.add_task("exporting", total=len(files))
-            rep = export_episodes(files, out, cfg, progress=lambda k: bar.advance(task))
+            rep = export_episodes(files, out, cfg, progress=lambda k: bar.advance(task), include_partial=include_partial)
     except (DfmpError, ValueError) as e:
         raise fail(e) from None
+    if rep.repaired.ends_dropped or rep.repaired.rows_dropped:
+        typer.secho(f"repaired {rep.path} after an interrupted write: dropped {rep.repaired.ends_dropped} uncommitted episode end(s), "
+                    f"{rep.repaired.rows_dropped} uncommitted row(s)", fg="yellow")
+    if rep.skipped_exported:
+        typer.echo(f"skipped {len(rep.skipped_exported)} file(s) already in the dataset: {_names(rep.skipped_exported)}")
+    if rep.skipped_partial:
+        typer.secho(f"skipped {len(rep.skipped_partial)} partial episode(s) (recovered or never ended): {_names(rep.skipped_partial)}; "
+                    "pass --include-partial to export them", fg="yellow")
     typer.secho(f"{rep.path}: +{rep.episodes} episodes, +{rep.steps} steps in {rep.seconds:.1f} s", fg="green")
+
+
+def _names(paths: tuple[Path, ...], most: int = 5) -> str:
+    """``a.mcap, b.mcap, ... (+n more)``."""
+    shown = ", ".join(p.name for p in paths[:most])
+    return shown + (f" (+{len(paths) - most} more)" if len(paths) > most else "")
 
 
 @dataset_app.command("info")

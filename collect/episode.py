@@ -37,6 +37,11 @@ class Episode:
     streams: dict[Stream, list] = field(default_factory=dict)
     cameras: dict[str, list[CameraFrame]] = field(default_factory=dict)
 
+    @property
+    def partial(self) -> bool:
+        """True when the recording did not end normally: no end record, or one ``dfmp recover`` added."""
+        return not self.end or self.end.get("recovered") == "true"
+
 
 def read_episode(path: str | Path, cameras: bool = True) -> Episode:
     """Load an episode file (a finished one; run ``dfmp recover`` on a crashed one first)."""

@@ -18,11 +18,23 @@ before ``t_k + hold_tolerance_s`` (zero-order hold; the tolerance, 2 ms by defau
 stamp jitter such as lock-step stamps on the 2 ms physics grid).
 
 Atomic episodes: data rows are appended first and ``meta/episode_ends`` last, so a crash leaves
-at most rows past ``episode_ends[-1]``, which readers ignore and the next writer truncates.
+at most rows past ``episode_ends[-1]``, which readers ignore and the next writer truncates. zarr's
+``append`` resizes an array's metadata before it writes the chunk, so a crash inside the commit
+itself leaves a trailing end at the fill value 0: only the strictly increasing prefix of
+``episode_ends`` that lies within the rows present counts as committed (:func:`committed_ends`).
+
+Provenance: ``attrs["episode_sources"]`` holds one entry per episode, ``{"name", "size",
+"sha256"}`` of the MCAP file it came from (None when appended without one); an entry is written
+just before its episode's commit and entries past the committed episodes are dropped on reopen.
+:func:`export_episodes` skips files whose hash is already there, so a re-run after a failure
+adds only what is missing, and skips partial episodes (recovered or without an end record)
+unless asked to include them.
 """
 
 from __future__ import annotations
 
+import hashlib
+import logging
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +48,9 @@ from dfmp.clock import NS_PER_S
 
 FORMAT_VERSION = 1
 IMAGE_PREFIX = "images_"
+SOURCES_ATTR = "episode_sources"
+
+log = logging.getLogger("dfmp.collect.export")
 
 
 @dataclass(frozen=True)
@@ -170,6 +185,34 @@ def _images(frames: list, hw: tuple[int, int]) -> np.ndarray:
     return out
 
 
+def committed_ends(ends: np.ndarray, rows: int) -> np.ndarray:
+    """The committed prefix of ``episode_ends`` (E,): strictly increasing from > 0 and <= ``rows``.
+
+    A crash inside zarr's ``append`` (metadata resized, chunk not yet written) leaves a trailing
+    end at the fill value 0; such an entry and everything after it is not committed.
+    """
+    e = np.asarray(ends, dtype=np.int64).reshape(-1)
+    ok = (np.diff(np.concatenate([[0], e])) > 0) & (e <= rows)
+    k = int(np.argmin(ok)) if not ok.all() else e.size
+    return e[:k]
+
+
+def episode_source(path: str | Path) -> dict:
+    """Provenance of an episode file: ``{"name", "size" [bytes], "sha256"}`` (hex digest of its bytes)."""
+    p = Path(path)
+    with open(p, "rb") as f:
+        digest = hashlib.file_digest(f, "sha256").hexdigest()
+    return {"name": p.name, "size": p.stat().st_size, "sha256": digest}
+
+
+@dataclass(frozen=True)
+class RepairReport:
+    """What reopening a store dropped: uncommitted ``episode_ends`` entries and data rows."""
+
+    ends_dropped: int = 0
+    rows_dropped: int = 0
+
+
 class DatasetWriter:
     """Appends episodes to a zarr (format 2) store, each committed atomically.
 
@@ -208,19 +251,47 @@ class DatasetWriter:
     def n_episodes(self) -> int:
         return int(self.episode_ends.shape[0])
 
+    @property
+    def sources(self) -> list[dict | None]:
+        """One provenance entry per committed episode (see the module docstring)."""
+        return list(self.root.attrs.get(SOURCES_ATTR, []))[: self.n_episodes]
+
     def _repair(self) -> None:
-        """Drop rows past the last committed episode (left by a crash mid-append)."""
-        n = self.n_steps
+        """Make the store exactly its committed episodes again after a crash.
+
+        Drops trailing ``episode_ends`` entries a torn commit left (not strictly increasing, or
+        past the rows present), then data rows past the last committed end, then provenance
+        entries past the committed episodes. Committed episodes are never touched.
+        """
+        rows = min((a.shape[0] for _, a in self.data.arrays()), default=0)
+        raw = np.asarray(self.episode_ends[:], dtype=np.int64)
+        ends = committed_ends(raw, rows)
+        if ends.size < raw.size:
+            log.warning("%s: dropping %d uncommitted episode_ends entries %s", self.path, raw.size - ends.size, raw[ends.size :][:8].tolist())
+            self.episode_ends.resize((ends.size,))
+        n = int(ends[-1]) if ends.size else 0
+        rows_dropped = 0
         for _, arr in self.data.arrays():
             if arr.shape[0] != n:
+                rows_dropped = max(rows_dropped, arr.shape[0] - n)
                 arr.resize((n, *arr.shape[1:]))
+        src = list(self.root.attrs.get(SOURCES_ATTR, []))
+        fixed = (src + [None] * ends.size)[: ends.size]
+        if fixed != src:
+            self.root.attrs[SOURCES_ATTR] = fixed
+        self.repaired = RepairReport(int(raw.size - ends.size), int(rows_dropped))
 
-    def append(self, arrays: dict[str, np.ndarray], before_commit: Callable[[], None] | None = None) -> int:
-        """Append one episode's rows (every key the same length N) and commit it; returns its index."""
+    def append(self, arrays: dict[str, np.ndarray], before_commit: Callable[[], None] | None = None, source: dict | None = None) -> int:
+        """Append one episode's rows (every key the same length N >= 1) and commit it; returns its index.
+
+        ``source``: the episode file's provenance (:func:`episode_source`), recorded with the commit.
+        """
         lengths = {k: v.shape[0] for k, v in arrays.items()}
         if len(set(lengths.values())) != 1:
             raise ExportError(f"episode arrays differ in length: {lengths}")
         n_new = next(iter(lengths.values()))
+        if n_new < 1:
+            raise ExportError("an episode needs at least one row, got 0")
         have = {k for k, _ in self.data.arrays()}
         if self.n_episodes and have != set(arrays):
             raise ExportError(f"episode keys {sorted(arrays)} differ from the dataset's {sorted(have)}")
@@ -232,6 +303,8 @@ class DatasetWriter:
             if arr.shape[1:] != v.shape[1:] or arr.dtype != v.dtype:
                 raise ExportError(f"key {k!r}: episode has {v.shape[1:]} {v.dtype}, dataset {arr.shape[1:]} {arr.dtype}")
             arr.append(v, axis=0)
+        # provenance first: an entry past the committed episodes is dropped on reopen
+        self.root.attrs[SOURCES_ATTR] = [*self.sources, source]
         if before_commit is not None:
             before_commit()
         self.episode_ends.append(np.array([self.n_steps + n_new], dtype=np.int64))
@@ -242,33 +315,89 @@ class DatasetWriter:
 
 @dataclass(frozen=True)
 class ExportReport:
-    """Episodes written, rows written, and the wall time it took [s]."""
+    """What :func:`export_episodes` did.
+
+    Attributes:
+        path: the dataset.
+        episodes: episodes appended.
+        steps: rows appended.
+        seconds: wall time [s].
+        skipped_partial: files skipped as partial (recovered, or no end record).
+        skipped_exported: files skipped because the dataset already holds them (same sha256).
+        repaired: what opening the dataset dropped of a crashed earlier write.
+    """
 
     path: Path
     episodes: int
     steps: int
     seconds: float
+    skipped_partial: tuple[Path, ...] = ()
+    skipped_exported: tuple[Path, ...] = ()
+    repaired: RepairReport = RepairReport()
 
 
-def export_episodes(paths: Iterable[str | Path], out: str | Path, config: ExportConfig = ExportConfig(), progress: Callable[[int], None] | None = None) -> ExportReport:
-    """Append the episode files ``paths`` (in order) to the dataset ``out``."""
+def export_episodes(
+    paths: Iterable[str | Path],
+    out: str | Path,
+    config: ExportConfig = ExportConfig(),
+    progress: Callable[[int], None] | None = None,
+    include_partial: bool = False,
+) -> ExportReport:
+    """Append the episode files ``paths`` (in order) to the dataset ``out``.
+
+    Skips files the dataset already holds (by content hash, so a re-run is idempotent) and,
+    unless ``include_partial``, episodes that are partial (:attr:`Episode.partial`).
+    """
     import time
 
     t = time.perf_counter()
     writer: DatasetWriter | None = None
     n_ep = steps = 0
-    for k, p in enumerate(paths):
-        ep = read_episode(p, cameras=config.image_hw is not None)
-        arrays = episode_arrays(ep, config)
-        if writer is None:
-            m = ep.metadata
-            writer = DatasetWriter(out, {"robot": m.robot, "task": m.task, "control_hz": config.control_hz, "joint_names": list(m.joint_names), "n_arms": m.n_arms})
-        writer.append(arrays)
-        n_ep += 1
-        steps += arrays["action"].shape[0]
+    partial: list[Path] = []
+    done: list[Path] = []
+    exported = exported_hashes(out)
+    for k, p in enumerate(map(Path, paths)):
+        src = episode_source(p)
+        if src["sha256"] in exported:
+            done.append(p)
+        else:
+            ep = read_episode(p, cameras=config.image_hw is not None)
+            if ep.partial and not include_partial:
+                partial.append(p)
+            else:
+                arrays = episode_arrays(ep, config)
+                if writer is None:
+                    m = ep.metadata
+                    writer = DatasetWriter(out, {"robot": m.robot, "task": m.task, "control_hz": config.control_hz, "joint_names": list(m.joint_names), "n_arms": m.n_arms})
+                writer.append(arrays, source=src)
+                exported.add(src["sha256"])
+                n_ep += 1
+                steps += arrays["action"].shape[0]
         if progress is not None:
             progress(k)
-    return ExportReport(Path(out), n_ep, steps, time.perf_counter() - t)
+    repaired = writer.repaired if writer is not None else RepairReport()
+    return ExportReport(Path(out), n_ep, steps, time.perf_counter() - t, tuple(partial), tuple(done), repaired)
+
+
+def _open_committed(path: str | Path):
+    """(root group opened read-only, committed episode_ends (E,)) of a format-2 store."""
+    import zarr
+
+    p = Path(path)
+    if not (p / ".zgroup").exists():
+        raise ExportError(f"{p} is not a zarr (format 2) dataset")
+    root = zarr.open_group(str(p), mode="r", zarr_format=2)
+    rows = min((a.shape[0] for _, a in root["data"].arrays()), default=0) if "data" in root else 0
+    raw = root["meta/episode_ends"][:] if "meta/episode_ends" in root else np.zeros(0, np.int64)
+    return root, committed_ends(raw, rows)
+
+
+def exported_hashes(path: str | Path) -> set[str]:
+    """sha256 digests of the episode files a dataset's committed episodes came from (empty if none yet)."""
+    if not (Path(path) / ".zgroup").exists():
+        return set()
+    root, ends = _open_committed(path)
+    return {s["sha256"] for s in list(root.attrs.get(SOURCES_ATTR, []))[: ends.size] if s and "sha256" in s}
 
 
 @dataclass(frozen=True)
@@ -285,13 +414,8 @@ class DatasetInfo:
 
 def dataset_info(path: str | Path) -> DatasetInfo:
     """Read a dataset's summary (only committed episodes count)."""
-    import zarr
-
     p = Path(path)
-    if not (p / ".zgroup").exists():
-        raise ExportError(f"{p} is not a zarr (format 2) dataset")
-    root = zarr.open_group(str(p), mode="r", zarr_format=2)
-    ends = np.asarray(root["meta/episode_ends"][:], dtype=np.int64)
+    root, ends = _open_committed(p)
     n = int(ends[-1]) if ends.size else 0
     data = root["data"]
     keys = {k: (n, *a.shape[1:]) for k, a in data.arrays()}
@@ -308,10 +432,8 @@ def plot_dataset(path: str | Path, out_png: str | Path, max_episodes: int = 20) 
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import zarr
 
-    root = zarr.open_group(str(path), mode="r", zarr_format=2)
-    ends = np.asarray(root["meta/episode_ends"][:])
+    root, ends = _open_committed(path)
     act = np.asarray(root["data/action"][: int(ends[-1]) if ends.size else 0])
     d = act.shape[1] if act.ndim == 2 else 0
     if d == 0:

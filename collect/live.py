@@ -347,7 +347,7 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
     from rich.console import Console
 
     from collect.cameras import FrameGapCounter
-    from collect.export import DatasetWriter, ExportConfig, episode_arrays
+    from collect.export import DatasetWriter, ExportConfig, episode_arrays, episode_source
     from collect.mcap_schemas import Stream
     from collect.recorder import EpisodeFiles, EpisodeMetadata, EpisodeRecorder, QueuedRecorder
     from collect.session import CollectReport
@@ -491,7 +491,7 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                 if keep:
                     from collect.episode import read_episode
 
-                    writer.append(episode_arrays(read_episode(path, cameras=export_cfg.image_hw is not None), export_cfg))
+                    writer.append(episode_arrays(read_episode(path, cameras=export_cfg.image_hw is not None), export_cfg), source=episode_source(path))
                     kept += 1
                     console.print(f"[green]kept[/green] {path.name}: {summary.duration_s:.1f} s, success={success}")
                 else:

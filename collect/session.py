@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from collect.errors import CollectError
-from collect.export import DatasetWriter, ExportConfig, episode_arrays
+from collect.export import DatasetWriter, ExportConfig, episode_arrays, episode_source
 from collect.recorder import EpisodeFiles, EpisodeMetadata, EpisodeRecorder
 
 
@@ -123,7 +123,7 @@ def run_collect(cfg: CollectConfig, progress: bool = True) -> CollectReport:
                 if outcome.success or cfg.keep_failures:
                     from collect.episode import read_episode
 
-                    writer.append(episode_arrays(read_episode(path, cameras=export_cfg.image_hw is not None), export_cfg))
+                    writer.append(episode_arrays(read_episode(path, cameras=export_cfg.image_hw is not None), export_cfg), source=episode_source(path))
                     kept += 1
                     bar.advance(job)
                 else:

@@ -67,3 +67,31 @@ def test_recover_and_dataset_commands(tmp_path: Path) -> None:
 def test_ports_lists_or_says_none() -> None:
     r = runner.invoke(build_app(), ["ports"])
     assert r.exit_code == 0 and r.output.strip()
+
+
+def test_dataset_export_reports_partial_and_already_exported_episodes(tmp_path: Path) -> None:
+    from collect.recorder import EpisodeMetadata, EpisodeRecorder
+
+    eps = tmp_path / "episodes"
+    for e in range(2):
+        rec = EpisodeRecorder(eps / f"episode_{e:04d}.mcap", EpisodeMetadata(robot="ur5", task="t", joint_names=NAMES))
+        for k in range(60):
+            rec.write(state(k * 10_000_000, np.full(6, k * 0.01)))
+            rec.write(command(k * 10_000_000, np.full(6, k * 0.01 + e)))
+        if e == 1:  # crashed: flushed, never closed, then recovered
+            rec.flush()
+            rec.abort()
+        else:
+            rec.close()
+    app = build_app()
+    assert runner.invoke(app, ["recover", str(eps / "episode_0001.mcap")]).exit_code == 0
+    export = ["dataset", "export", str(eps), "--out", str(tmp_path / "d.zarr"), "--image-size", "none"]
+    r = runner.invoke(app, export)
+    assert r.exit_code == 0, r.output
+    assert "skipped 1 partial episode(s)" in r.output and "episode_0001.mcap" in r.output and "--include-partial" in r.output
+    assert "+1 episodes" in r.output
+    r = runner.invoke(app, [*export, "--include-partial"])
+    assert r.exit_code == 0, r.output
+    assert "skipped 1 file(s) already in the dataset: episode_0000.mcap" in r.output and "+1 episodes" in r.output
+    r = runner.invoke(app, export)
+    assert "skipped 2 file(s) already in the dataset" in r.output and "+0 episodes" in r.output

@@ -29,7 +29,8 @@ from _collect_fixtures import NAMES, command, ee, frame, state  # noqa: E402
 S = 1_000_000_000
 
 
-def _episode(path: Path, seconds: float = 1.0, phase: float = 0.0) -> None:
+def _episode(path: Path, seconds: float = 1.0, phase: float = 0.0, crash: bool = False) -> None:
+    """Record a synthetic episode; ``crash``: flush what was written, then die before ``close()``."""
     rec = EpisodeRecorder(path, EpisodeMetadata(robot="ur5", task="pick_place", joint_names=NAMES))
     t0 = 5 * S
     for k in range(int(seconds * 500)):  # state at 500 Hz: q_j = t [s] + j
@@ -42,7 +43,11 @@ def _episode(path: Path, seconds: float = 1.0, phase: float = 0.0) -> None:
             rec.write(JointState(t, ("cube_x", "cube_y"), [ts, -ts], [0, 0], [0, 0]), Stream.OBJECTS)
         if k % 17 == 0:  # ~30 fps camera
             rec.write(frame(t, k // 17))
-    rec.close()
+    if crash:
+        rec.flush()
+        rec.abort()
+    else:
+        rec.close()
 
 
 def test_resampling_holds_the_latest_sample(tmp_path: Path) -> None:
@@ -125,3 +130,81 @@ def test_crash_mid_append_never_shows_half_an_episode(tmp_path: Path) -> None:
     assert root["data/action"][10:].max() == 3.0
     with pytest.raises(ExportError, match="differ"):
         w2.append({"action": np.ones((5, 3), np.float32)})
+
+
+def test_torn_commit_keeps_every_committed_episode(tmp_path: Path) -> None:
+    """zarr's append resizes the metadata before it writes the chunk: a crash between the two
+    leaves ``episode_ends[-1]`` at the fill value 0, which must not truncate the dataset."""
+    import zarr
+
+    out = tmp_path / "d.zarr"
+    w = DatasetWriter(out, {"robot": "ur5", "task": "t"})
+    for n, v in ((5, 1.0), (4, 2.0)):
+        w.append({"action": np.full((n, 3), v, np.float32)})
+
+    def torn() -> None:  # the episode's rows are written; the commit's metadata lands, its chunk does not
+        w.episode_ends.resize((w.n_episodes + 1,))
+        raise KeyboardInterrupt("power cut inside the commit")
+
+    with pytest.raises(KeyboardInterrupt):
+        w.append({"action": np.full((6, 3), 3.0, np.float32)}, before_commit=torn)
+    root = zarr.open_group(str(out), mode="r", zarr_format=2)
+    assert root["meta/episode_ends"][:].tolist() == [5, 9, 0]  # the torn state on disk
+    info = dataset_info(out)  # readers see only the committed episodes
+    assert info.lengths.tolist() == [5, 4] and info.keys["action"] == (9, 3)
+    w2 = DatasetWriter(out, {"robot": "ur5", "task": "t"})
+    assert w2.repaired.ends_dropped == 1 and w2.repaired.rows_dropped == 6
+    root = zarr.open_group(str(out), mode="r", zarr_format=2)
+    assert root["meta/episode_ends"][:].tolist() == [5, 9] and root["data/action"].shape == (9, 3)
+    np.testing.assert_array_equal(root["data/action"][:, 0], [1.0] * 5 + [2.0] * 4)
+    assert len(w2.sources) == 2  # the torn episode's provenance entry is gone too
+    w2.append({"action": np.full((2, 3), 4.0, np.float32)})
+    assert zarr.open_group(str(out), mode="r", zarr_format=2)["meta/episode_ends"][:].tolist() == [5, 9, 11]
+    # an end past the rows present (rows lost, end kept) is not committed either
+    w2.episode_ends.append(np.array([50], np.int64))
+    assert DatasetWriter(out, {"robot": "ur5"}).n_episodes == 3
+    with pytest.raises(ExportError, match="at least one row"):
+        w2.append({"action": np.zeros((0, 3), np.float32)})
+
+
+def test_export_skips_partial_episodes_unless_asked(tmp_path: Path) -> None:
+    from collect.recover import recover
+
+    good, crashed = tmp_path / "episode_0000.mcap", tmp_path / "episode_0001.mcap"
+    _episode(good, seconds=0.5)
+    _episode(crashed, seconds=0.6, crash=True)  # killed mid-episode: no end record
+    assert recover(crashed).messages > 0  # readable again, marked recovered
+    assert read_episode(crashed).partial and not read_episode(good).partial
+    cfg = ExportConfig(image_hw=None)
+    rep = export_episodes([good, crashed], tmp_path / "d.zarr", cfg)
+    assert rep.episodes == 1 and rep.skipped_partial == (crashed,)
+    assert len(dataset_info(tmp_path / "d.zarr").lengths) == 1
+    rep = export_episodes([good, crashed], tmp_path / "d.zarr", cfg, include_partial=True)
+    assert rep.episodes == 1 and rep.skipped_exported == (good,) and rep.skipped_partial == ()
+    assert len(dataset_info(tmp_path / "d.zarr").lengths) == 2
+
+
+def test_export_rerun_after_a_failure_adds_no_duplicates(tmp_path: Path) -> None:
+    from collect.errors import RecorderError
+
+    paths = [tmp_path / f"episode_{i:04d}.mcap" for i in range(3)]
+    for i, p in enumerate(paths):
+        _episode(p, seconds=0.4 + 0.1 * i, phase=i)
+    bad = paths[1].read_bytes()
+    paths[1].write_bytes(bad[:200])  # unreadable: the export fails midway
+    out = tmp_path / "d.zarr"
+    cfg = ExportConfig(image_hw=None)
+    with pytest.raises(RecorderError):
+        export_episodes(paths, out, cfg)
+    assert len(dataset_info(out).lengths) == 1
+    paths[1].write_bytes(bad)  # fixed; run the same export again
+    rep = export_episodes(paths, out, cfg)
+    assert rep.episodes == 2 and rep.skipped_exported == (paths[0],)
+    info = dataset_info(out)
+    assert len(info.lengths) == 3 and np.all(np.diff(info.lengths) > 0)
+    assert [s["name"] for s in info.attrs["episode_sources"]] == [p.name for p in paths]
+    assert export_episodes(paths, out, cfg).episodes == 0  # a third run adds nothing
+    # a different file under a known name is new content: exported
+    paths[0].unlink()
+    _episode(paths[0], seconds=0.3, phase=5)
+    assert export_episodes(paths[:1], out, cfg).episodes == 1

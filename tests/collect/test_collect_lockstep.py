@@ -37,6 +37,9 @@ def test_fast_collect_then_replay(tmp_path: Path) -> None:
     r = runner.invoke(build_app(), [*args[:9], "1", *args[10:], "--resume"])
     assert r.exit_code == 0, r.output
     assert zarr.open_group(str(out / "dataset.zarr"), mode="r")["meta/episode_ends"][:].tolist() == [30, 60, 90]
+    # the session recorded where each episode came from: exporting its episodes again adds nothing
+    r = runner.invoke(build_app(), ["dataset", "export", str(out / "episodes"), "--out", str(out / "dataset.zarr"), "--image-size", "24x32"])
+    assert r.exit_code == 0 and "skipped 3 file(s) already in the dataset" in r.output and "+0 episodes" in r.output, r.output
     # replay: same commands through the safety layer reproduce the recorded joints
     r = runner.invoke(build_app(), ["replay", str(eps[1]), "--robot", "ur5", "--sim"])
     assert r.exit_code == 0, r.output
