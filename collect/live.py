@@ -229,9 +229,9 @@ def run_teleop_node(robot: str, max_start_gap_rad: float, ramp_speed_rad_s: floa
     """Process: the teleop bridge between ``leader`` and ``state`` -> ``command``.
 
     ``collect/teleop`` with ``pause`` stops commanding; ``resume`` re-checks the alignment and ramps.
-    Refusals are logged (once a second) with the joints and gaps.
+    Refusals are logged (once a second) with the joints and gaps. A non-finite leader sample is
+    dropped and counted (``rejected`` in the status reply); the bridge carries on with the next.
     """
-    from collect.leaders.base import LeaderReading
     from collect.teleop import TeleopBridge, TeleopConfig, TeleopPhase
 
     bridge = TeleopBridge(TeleopConfig(max_start_gap_rad=max_start_gap_rad, ramp_speed_rad_s=ramp_speed_rad_s))
@@ -248,9 +248,14 @@ def run_teleop_node(robot: str, max_start_gap_rad: float, ramp_speed_rad_s: floa
             with lock:
                 if not st["active"] or q is None or q.shape != msg.position.shape:
                     return
-                out = bridge.step(LeaderReading(msg.stamp_ns, msg.position, msg.gripper), q)
-                st["phase"], st["message"] = out.phase.value, out.message
-            if out.command is not None:
+                out = bridge.step_sample(msg.stamp_ns, msg.position, msg.gripper, q)
+                if out is not None:
+                    st["phase"], st["message"] = out.phase.value, out.message
+            if out is None:
+                if time.monotonic() - st["last_warn"] > 1.0:
+                    st["last_warn"] = time.monotonic()
+                    log.warning("dropped a non-finite leader sample (%d so far)", bridge.rejected)
+            elif out.command is not None:
                 pub.put(out.command)
             elif out.phase is TeleopPhase.REFUSED and time.monotonic() - st["last_warn"] > 1.0:
                 st["last_warn"] = time.monotonic()
@@ -267,7 +272,7 @@ def run_teleop_node(robot: str, max_start_gap_rad: float, ramp_speed_rad_s: floa
                     st["active"] = True
                 elif verb != "status":
                     raise CollectError(f"unknown teleop verb {verb!r}; allowed: pause, resume, status")
-                return json.dumps({"phase": st["phase"], "message": st["message"]}).encode()
+                return json.dumps({"phase": st["phase"], "message": st["message"], "rejected": bridge.rejected}).encode()
 
         node.subscribe(keys.state(robot), JointState, on_state)
         node.subscribe(keys.leader(robot), JointCommand, on_leader)

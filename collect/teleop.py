@@ -20,7 +20,7 @@ from enum import Enum
 
 import numpy as np
 
-from collect.errors import AlignmentError
+from collect.errors import AlignmentError, LeaderError
 from collect.leaders.base import LeaderReading
 from dfmp.clock import NS_PER_S
 from dfmp.messages import JointCommand
@@ -109,12 +109,26 @@ class TeleopBridge:
         self.phase = TeleopPhase.REFUSED
         self._cmd: np.ndarray | None = None
         self._last_ns: int | None = None
+        self.rejected = 0
 
     def reset(self) -> None:
         """Back to REFUSED: the next step checks the alignment again."""
         self.phase = TeleopPhase.REFUSED
         self._cmd = None
         self._last_ns = None
+
+    def step_sample(self, stamp_ns: int, q: np.ndarray, gripper: np.ndarray, follower_q: np.ndarray) -> TeleopOutput | None:
+        """:meth:`step` on a raw leader sample (e.g. off the bus): q (n,) [rad], gripper (g,).
+
+        A sample that is not a valid :class:`LeaderReading` (NaN/Inf, wrong rank) is dropped and
+        counted in :attr:`rejected`; it returns None and leaves the phase and the ramp untouched.
+        """
+        try:
+            reading = LeaderReading(stamp_ns, q, gripper)
+        except LeaderError:
+            self.rejected += 1
+            return None
+        return self.step(reading, follower_q)
 
     def step(self, reading: LeaderReading, follower_q: np.ndarray) -> TeleopOutput:
         """Advance one leader reading; ``follower_q`` (n,) [rad] is the follower's measured position."""

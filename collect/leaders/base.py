@@ -27,6 +27,9 @@ class LeaderReading:
         stamp_ns: capture time [ns] from the leader's clock.
         q: (n,) joint positions [rad] in the follower's joint convention.
         gripper: (g,) gripper closure in [0, 1] (0 open, 1 closed); g = number of arms.
+
+    Every value must be finite: a NaN or Inf raises :class:`LeaderError` (naming the entries), so
+    one bad sample can never reach a command.
     """
 
     stamp_ns: int
@@ -38,6 +41,9 @@ class LeaderReading:
         g = np.asarray(self.gripper, dtype=np.float64)
         if q.ndim != 1 or g.ndim != 1:
             raise LeaderError(f"LeaderReading q and gripper must be 1-D, got shapes {q.shape} and {g.shape}")
+        bad = [f"q[{i}]={q[i]}" for i in np.flatnonzero(~np.isfinite(q))] + [f"gripper[{i}]={g[i]}" for i in np.flatnonzero(~np.isfinite(g))]
+        if bad:
+            raise LeaderError(f"LeaderReading must be finite; non-finite entries: {', '.join(bad)}")
         object.__setattr__(self, "q", q)
         object.__setattr__(self, "gripper", g)
 

@@ -56,6 +56,7 @@ class GelloLeader(Leader):
         self._sync = None
         self.reads = 0
         self.errors = 0
+        self.rejected = 0
 
     def connect(self) -> None:
         """Open the port, ping every servo, disable torque (the arm is moved by hand)."""
@@ -112,12 +113,18 @@ class GelloLeader(Leader):
         return out
 
     def read(self) -> LeaderReading:
+        """One reading; a failed bus read or a non-finite result raises :class:`LeaderError` and is
+        counted (``errors`` / ``rejected``), so the caller skips the cycle and keeps going."""
         ticks = self.read_ticks()
         stamp = self.clock.now_ns()
         n = self.n_joints
         q = self.config.joints_rad(ticks[:n])
         g = np.array([self.config.gripper.closure(int(ticks[n]))]) if self.config.gripper else np.zeros(0)
-        return LeaderReading(stamp, q, g)
+        try:
+            return LeaderReading(stamp, q, g)
+        except LeaderError as e:
+            self.rejected += 1
+            raise LeaderError(f"gello on {self.port}: ticks {ticks.tolist()} gave a reading that is not finite ({e})") from None
 
 
 def calibrate_gello(leader: GelloLeader, pose_rad: np.ndarray | None = None, samples: int = 10) -> tuple[GelloConfig, Calibration]:

@@ -83,6 +83,8 @@ class GelloConfig:
             v = tuple(float(x) for x in getattr(self, name))
             if len(v) != n:
                 raise LeaderError(f"gello config {self.robot!r}: {name} has {len(v)} entries for {n} ids {self.ids}")
+            if not all(math.isfinite(x) for x in v):
+                raise LeaderError(f"gello config {self.robot!r}: {name} must be finite, got {v}")
             object.__setattr__(self, name, v)
         object.__setattr__(self, "ids", tuple(int(i) for i in self.ids))
         if any(s not in (1.0, -1.0) for s in self.signs):

@@ -111,3 +111,16 @@ def test_config_files_round_trip(tmp_path, monkeypatch) -> None:
         GelloConfig("x", (1,), (2,), (0,), (0,))
     with pytest.raises(LeaderError, match="unknown leader"):
         make_leader("spacemouse")
+
+
+def test_non_finite_config_is_refused_and_a_non_finite_reading_is_dropped_and_counted(monkeypatch) -> None:
+    with pytest.raises(LeaderError, match="offsets_rad must be finite"):
+        GelloConfig("x", (1,), (1,), (float("nan"),), (0,))
+    cfg = _config(3, gripper=False)
+    with DynamixelEmulator({1: 0, 2: 100, 3: 200}, baud=cfg.baud) as emu, GelloLeader(cfg, emu.port) as leader:
+        with monkeypatch.context() as m:  # a mapping that yields NaN (e.g. a corrupt calibration)
+            m.setattr(GelloConfig, "joints_rad", lambda self, ticks: np.full(len(ticks), np.nan))
+            with pytest.raises(LeaderError, match=r"ticks \[0, 100, 200\].*not finite"):
+                leader.read()
+        assert leader.rejected == 1
+        assert np.all(np.isfinite(leader.read().q))  # the next read goes on as normal

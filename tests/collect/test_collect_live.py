@@ -69,6 +69,18 @@ def test_teleop_node_refuses_misaligned_leader(private_bus) -> None:
             while not got and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert got and got[-1].source == "teleop"
+            # a NaN leader sample is dropped and counted; the node keeps following
+            n_before = len(got)
+            lp.put(JointCommand(time.time_ns(), np.array([0.0, np.nan, 0.0]), np.zeros(1), "leader:t"))
+            for _ in range(5):
+                lp.put(JointCommand(time.time_ns(), np.array([0.0, 0.01, 0.0]), np.zeros(1), "leader:t"))
+                time.sleep(0.02)
+            deadline = time.monotonic() + 5
+            while len(got) < n_before + 5 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            status = json.loads(node.get(control_key(rid, "teleop"), b"status")[0])
+            assert status["rejected"] == 1 and status["phase"] == "following"
+            assert all(np.all(np.isfinite(c.position)) for c in got) and len(got) >= n_before + 5
     finally:
         stop_process(p)
 
