@@ -27,8 +27,15 @@ class CameraStats:
     fps: float
 
 
+def _check_rgb(rgb: np.ndarray) -> None:
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise CameraError(f"expected an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+
+
 class JpegEncoder:
-    """RGB (H, W, 3) uint8 -> JPEG bytes with OpenCV at ``quality`` (1..100)."""
+    """RGB (H, W, 3) uint8 -> JPEG bytes with OpenCV at ``quality`` (1..100); ``encoding`` = ``jpeg``."""
+
+    encoding = "jpeg"
 
     def __init__(self, quality: int = 90) -> None:
         if not 1 <= quality <= 100:
@@ -38,12 +45,24 @@ class JpegEncoder:
     def __call__(self, rgb: np.ndarray) -> bytes:
         import cv2
 
-        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise CameraError(f"expected an (H, W, 3) uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+        _check_rgb(rgb)
         ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, self.quality])
         if not ok:
             raise CameraError("JPEG encoding failed")
         return buf.tobytes()
+
+
+class RawEncoder:
+    """RGB (H, W, 3) uint8 -> its raw bytes, row-major; ``encoding`` = ``rgb8``."""
+
+    encoding = "rgb8"
+
+    def __call__(self, rgb: np.ndarray) -> bytes:
+        _check_rgb(rgb)
+        return np.ascontiguousarray(rgb).tobytes()
+
+
+Encoder = JpegEncoder | RawEncoder
 
 
 class Camera(ABC):
@@ -52,15 +71,16 @@ class Camera(ABC):
     Args:
         name: camera name (last part of its bus key, MCAP topic ``/camera/<name>``).
         clock: stamps frames at capture.
-        encoder: RGB -> bytes (default JPEG quality 90); None publishes raw ``rgb8``.
+        encoder: RGB -> bytes: a :class:`JpegEncoder` or :class:`RawEncoder` (``rgb8``); None builds
+            this camera its own ``JpegEncoder()`` (quality 90).
     """
 
-    def __init__(self, name: str, clock: Clock | None = None, encoder: JpegEncoder | None = JpegEncoder()) -> None:
+    def __init__(self, name: str, clock: Clock | None = None, encoder: Encoder | None = None) -> None:
         if not name or "/" in name:
             raise CameraError(f"camera name must be non-empty without '/', got {name!r}")
         self.name = name
         self.clock = clock or WallClock()
-        self.encoder = encoder
+        self.encoder: Encoder = encoder if encoder is not None else JpegEncoder()
         self.frames = 0
         self.dropped = 0
         self._seq = 0
@@ -93,10 +113,7 @@ class Camera(ABC):
             self.dropped += 1
             return None
         h, w = rgb.shape[:2]
-        if self.encoder is None:
-            frame = CameraFrame(stamp, self.name, w, h, "rgb8", np.ascontiguousarray(rgb, np.uint8).tobytes(), seq)
-        else:
-            frame = CameraFrame(stamp, self.name, w, h, "jpeg", self.encoder(rgb), seq)
+        frame = CameraFrame(stamp, self.name, w, h, self.encoder.encoding, self.encoder(rgb), seq)
         self.frames += 1
         self._stamps.append(stamp)
         return frame

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from collect.cameras.base import Camera, JpegEncoder
+from collect.cameras.base import Camera, Encoder
 from collect.errors import CameraError
 from dfmp.clock import Clock
 
@@ -27,7 +27,7 @@ class OpenCVCamera(Camera):
         fps: float | None = None,
         loop: bool = False,
         clock: Clock | None = None,
-        encoder: JpegEncoder | None = JpegEncoder(),
+        encoder: Encoder | None = None,
     ) -> None:
         super().__init__(name, clock, encoder)
         self.source = source

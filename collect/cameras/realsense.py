@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from collect.cameras.base import Camera, JpegEncoder
+from collect.cameras.base import Camera, Encoder
 from collect.errors import CameraError
 from dfmp.clock import Clock
 
@@ -20,7 +20,7 @@ class RealSenseCamera(Camera):
         height: int = 480,
         fps: int = 30,
         clock: Clock | None = None,
-        encoder: JpegEncoder | None = JpegEncoder(),
+        encoder: Encoder | None = None,
     ) -> None:
         super().__init__(name, clock, encoder)
         self.serial, self.width, self.height, self.fps = serial, width, height, fps

@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from collect.cameras.base import Camera, JpegEncoder
+from collect.cameras.base import Camera, Encoder
 from collect.errors import CameraError
 from dfmp.clock import Clock
 
@@ -14,7 +14,7 @@ from dfmp.clock import Clock
 class SimCamera(Camera):
     """Args: render — returns an (H, W, 3) uint8 RGB array (or None when it has no frame)."""
 
-    def __init__(self, name: str, render: Callable[[], np.ndarray | None], clock: Clock | None = None, encoder: JpegEncoder | None = JpegEncoder()) -> None:
+    def __init__(self, name: str, render: Callable[[], np.ndarray | None], clock: Clock | None = None, encoder: Encoder | None = None) -> None:
         if not callable(render):
             raise CameraError(f"SimCamera {name!r}: render must be callable, got {type(render).__name__}")
         super().__init__(name, clock, encoder)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from collect.cameras import FrameGapCounter, JpegEncoder, OpenCVCamera, RealSenseCamera, SimCamera
+from collect.cameras import FrameGapCounter, JpegEncoder, OpenCVCamera, RawEncoder, RealSenseCamera, SimCamera
 from collect.errors import CameraError
 from dfmp.clock import SimClock
 
@@ -48,7 +48,7 @@ def test_sim_camera_and_gap_counter() -> None:
     img = np.zeros((10, 12, 3), np.uint8)
     img[:, :6] = 255
     frames = iter([img, None, img, img])
-    cam = SimCamera("wrist", lambda: next(frames), clock=SimClock(), encoder=None)
+    cam = SimCamera("wrist", lambda: next(frames), clock=SimClock(), encoder=RawEncoder())
     out = [cam.grab() for _ in range(4)]
     assert out[1] is None and cam.dropped == 1
     np.testing.assert_array_equal(out[0].to_rgb(), img)
@@ -69,3 +69,13 @@ def test_errors_are_clear(tmp_path: Path) -> None:
     except ImportError:
         with pytest.raises(CameraError, match="pyrealsense2"):
             RealSenseCamera().open()
+
+
+def test_each_camera_builds_its_own_default_encoder() -> None:
+    a, b = SimCamera("a", lambda: None), SimCamera("b", lambda: None)
+    assert isinstance(a.encoder, JpegEncoder) and a.encoder.quality == 90
+    assert a.encoder is not b.encoder  # no shared default instance
+    a.encoder.quality = 50
+    assert b.encoder.quality == 90 and OpenCVCamera("x.avi").encoder.quality == 90
+    with pytest.raises(CameraError, match="uint8"):
+        RawEncoder()(np.zeros((2, 2, 3), np.float32))
