@@ -97,6 +97,16 @@ def test_checkpoint_round_trip_through_safetensors(tmp_path):
     assert torch.equal(a, b)
 
 
+def test_bf16_policy_samples_with_a_float32_tokenizer():
+    policy = small_policy("chunkperdimvq").eval()
+    policy.fit(chunks(64))
+    policy.to(torch.bfloat16)
+    assert policy.net.final[1].weight.dtype == torch.bfloat16
+    assert all(p.dtype == torch.float32 for p in policy.tokenizer.parameters())
+    out = policy.predict_normalized({"state": torch.randn(2, 1, 2)}, generator=torch.Generator().manual_seed(0))
+    assert out.shape == (2, 8, 2) and out.dtype == torch.float32 and torch.isfinite(out).all()
+
+
 def test_config_errors_name_the_bad_value():
     with pytest.raises(TrainError, match="unknown dfmp config keys \\['vocabulary'\\]"):
         small_policy(vocabulary=3)

@@ -199,3 +199,14 @@ def test_constructor_validates_sizes():
             TOKENIZERS["bin"](**args)
     with pytest.raises(TokenizerError, match="lr must be"):
         make_tokenizer("vqvae", 16, 2, 4, lr=-1.0)
+
+
+@pytest.mark.parametrize("name", ["bin", "vqvae"])
+def test_a_dtype_cast_leaves_the_state_in_float32(name):
+    data = smooth_chunks(64, 4, 2)
+    tok = make_tokenizer(name, 8, 2, 4, **(FAST_VQ if name in VQ else {})).fit(data)
+    x = torch.from_numpy(data)
+    before = tok.decode(tok.encode(x))
+    tok.to(torch.bfloat16)
+    assert all(t.dtype in (torch.float32, torch.bool, torch.long) for t in [*tok.parameters(), *tok.buffers()])
+    assert torch.equal(tok.decode(tok.encode(x)), before)

@@ -207,6 +207,16 @@ class Tokenizer(nn.Module, ABC):
         with torch.no_grad():
             return self._decode(tokens.to(self.fitted.device, torch.long))
 
+    def _apply(self, fn, recurse: bool = True):
+        """Keep the tokenizer's state in float32: a dtype cast of the enclosing policy (e.g.
+        ``policy.to(torch.bfloat16)`` for bf16 inference) only moves the tokenizer to the new
+        device, so bin edges, leaves and VQ weights keep their precision."""
+        probe = fn(torch.zeros((), device=self.fitted.device))
+        if isinstance(probe, torch.Tensor) and probe.is_floating_point() and probe.dtype != torch.float32:
+            device = probe.device
+            return super()._apply(lambda t: t.to(device), recurse)
+        return super()._apply(fn, recurse)
+
     # --- helpers for subclasses ----------------------------------------------------------------
     def _require_samples(self, count: int, what: str) -> None:
         """Refuse a vocabulary larger than the number of ``what`` the data provides."""
