@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from collect.errors import CollectError, LeaderError
-from dfmp.bus import BusConfig, Node, keys
+from dfmp.bus import BusConfig, Node, RpcError, keys
 from dfmp.clock import NS_PER_S, WallClock
 from dfmp.messages import (
     CameraFrame,
@@ -334,14 +334,27 @@ def _wait_ready(procs: list, events: list, timeout_s: float) -> None:
 
 
 def _ask(node: Node, key: str, payload: bytes = b"", timeout_s: float = 15.0) -> dict:
+    """Query a control queryable and return its JSON reply; retries until one answers or ``timeout_s`` [s].
+
+    Raises :class:`CollectError` when the handler fails (``RpcError``), Zenoh refuses the query
+    (``zenoh.ZError``), the reply is not a JSON object, or nobody answers in time.
+    """
+    import zenoh
+
     deadline = time.monotonic() + timeout_s
     while True:
         try:
             got = node.get(key, payload, timeout_s=min(5.0, timeout_s))
-        except Exception as e:  # RpcError from the handler
+        except (RpcError, zenoh.ZError) as e:
             raise CollectError(f"{key}: {e}") from None
         if got:
-            return json.loads(got[0] or b"{}")
+            try:
+                reply = json.loads(got[0] or b"{}")
+            except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+                raise CollectError(f"{key}: the reply is not JSON ({e}): {bytes(got[0][:80])!r}") from None
+            if not isinstance(reply, dict):
+                raise CollectError(f"{key}: expected a JSON object, got {reply!r:.80}")
+            return reply
         if time.monotonic() > deadline:
             raise CollectError(f"no answer from {key} (is the node running?)")
         time.sleep(0.2)

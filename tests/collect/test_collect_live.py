@@ -157,3 +157,32 @@ def test_live_collect_with_an_emulated_gello(tmp_path: Path, monkeypatch, privat
     np.testing.assert_allclose(lead[-1].position, home, atol=2e-3)  # tick quantisation: pi/2048
     assert len(ep.streams[Stream.COMMAND]) > 30
     assert GelloConfig.from_dict(json.loads(ep.metadata.calibration)).baud == 1_000_000
+
+
+def test_control_queries_turn_handler_failures_and_bad_replies_into_collect_errors(private_bus) -> None:
+    import pytest
+
+    from collect.errors import CollectError
+    from collect.live import _ask, control_key
+    from dfmp.bus import BusConfig, Node
+
+    rid = "asktest"
+
+    def broken(_p: bytes) -> bytes:
+        raise CollectError("sim reset timed out")
+
+    with Node("served", kind="tool", robot_id=rid, config=BusConfig.from_env()) as server, \
+            Node("asker", kind="tool", robot_id=rid, config=BusConfig.from_env()) as node:
+        server.queryable(control_key(rid, "ok"), lambda _p: b'{"q": [1.0]}')
+        server.queryable(control_key(rid, "broken"), broken)
+        server.queryable(control_key(rid, "garbage"), lambda _p: b"\xff not json")
+        server.queryable(control_key(rid, "list"), lambda _p: b"[1, 2]")
+        assert _ask(node, control_key(rid, "ok")) == {"q": [1.0]}
+        with pytest.raises(CollectError, match="broken.*sim reset timed out"):
+            _ask(node, control_key(rid, "broken"))
+        with pytest.raises(CollectError, match="not JSON"):
+            _ask(node, control_key(rid, "garbage"))
+        with pytest.raises(CollectError, match="JSON object"):
+            _ask(node, control_key(rid, "list"))
+        with pytest.raises(CollectError, match="no answer"):
+            _ask(node, control_key(rid, "nobody"), timeout_s=0.3)
