@@ -7,6 +7,7 @@ process (:func:`collect.lockstep.record_episode`); every kept episode is appende
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,8 +50,15 @@ class CollectConfig:
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise CollectError(f"episodes must be >= 1, got {self.episodes}")
-        if not self.control_hz > 0:
-            raise CollectError(f"control_hz must be > 0, got {self.control_hz}")
+        for name, low, strict in (("control_hz", 0.0, True), ("leader_hz", 0.0, True), ("reset_s", 0.0, False), ("max_seconds", 0.0, False)):
+            v = getattr(self, name)
+            ok = isinstance(v, int | float) and math.isfinite(v) and (v > low if strict else v >= low)
+            if not ok:
+                rule = f"> {low:g}" if strict else f">= {low:g}"
+                extra = " (0 = the task's own limit)" if name == "max_seconds" else ""
+                raise CollectError(f"{name} must be a finite number {rule}{extra}, got {v!r}")
+        if len(self.image_hw) != 2 or min(self.image_hw) < 1:
+            raise CollectError(f"image_hw must be (H, W) with both >= 1 px, got {self.image_hw}")
         if self.leader == "gello" and not self.port:
             raise CollectError("the gello leader needs --port (see `dfmp ports`)")
         if not self.sim and self.leader != "gello":

@@ -28,6 +28,8 @@ import time
 import tty
 from dataclasses import dataclass
 
+from collect.errors import LeaderError
+
 HEADER = b"\xff\xff\xfd\x00"
 BROADCAST_ID = 0xFE
 INST_PING, INST_READ, INST_WRITE = 0x01, 0x02, 0x03
@@ -129,12 +131,12 @@ class DynamixelEmulator:
         return_delay_s: float = 0.0,
     ) -> None:
         if not positions:
-            raise ValueError("DynamixelEmulator needs at least one servo id")
+            raise LeaderError("DynamixelEmulator needs at least one servo id, got none")
         bad = [i for i in positions if not 0 <= i < BROADCAST_ID]
         if bad:
-            raise ValueError(f"servo ids must be in [0, 253], got {bad}")
+            raise LeaderError(f"servo ids must be in [0, 253], got {bad}")
         if baud <= 0:
-            raise ValueError(f"baud must be > 0, got {baud}")
+            raise LeaderError(f"baud must be > 0, got {baud}")
         self.servos = {i: ServoState.new(i, t) for i, t in positions.items()}
         self.baud = baud
         self.emulate_timing = emulate_timing
@@ -297,7 +299,7 @@ class EmulatorProcess:
         self._proc.start()
         if not self._conn.poll(30.0):
             self._proc.kill()
-            raise RuntimeError("Dynamixel emulator process did not start within 30 s")
+            raise LeaderError("Dynamixel emulator process did not start within 30 s")
         self.port: str = self._conn.recv()
 
     def stop(self) -> None:

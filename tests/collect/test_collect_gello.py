@@ -124,3 +124,13 @@ def test_non_finite_config_is_refused_and_a_non_finite_reading_is_dropped_and_co
                 leader.read()
         assert leader.rejected == 1
         assert np.all(np.isfinite(leader.read().q))  # the next read goes on as normal
+
+
+def test_emulator_errors_use_the_package_base() -> None:
+    from collect.errors import CollectError
+
+    for bad in ({}, {254: 0}):
+        with pytest.raises(CollectError, match="servo id"):
+            DynamixelEmulator(bad)
+    with pytest.raises(LeaderError, match="baud must be > 0, got 0"):
+        DynamixelEmulator({1: 0}, baud=0)

@@ -89,3 +89,18 @@ def test_replay_on_a_robot_node(tmp_path: Path, private_bus) -> None:
     q0[2] += 1.0
     with pytest.raises(CollectError, match=r"too far .* \+?-?1\.000 rad"):
         replay_on_robot(read_episode(ep, cameras=False), "kinematic", {"q0": q0})
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "says"),
+    [("leader_hz", 0.0, "leader_hz must be a finite number > 0, got 0.0"), ("leader_hz", float("nan"), "leader_hz"),
+     ("reset_s", -1.0, "reset_s must be a finite number >= 0, got -1.0"), ("max_seconds", -2.0, "max_seconds"),
+     ("max_seconds", float("inf"), "max_seconds"), ("control_hz", -30.0, "control_hz"), ("image_hw", (0, 96), "image_hw")],
+)
+def test_collect_config_names_the_bad_value(field: str, value, says: str) -> None:
+    from collect.errors import CollectError
+    from collect.session import CollectConfig
+
+    with pytest.raises(CollectError, match=says.replace("(", r"\(").replace(")", r"\)")):
+        CollectConfig(**{field: value})
+    CollectConfig(max_seconds=0.0, reset_s=0.0)  # the documented "use the default" values are fine
