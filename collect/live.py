@@ -141,7 +141,7 @@ def run_sim_node(robot: str, task_name: str, cameras: tuple[str, ...], image_hw:
             if k % obs_every == 0:
                 t = time.time_ns()
                 ee_pub.put(EndEffectorPose(t, frames, task.world.ee_pose()))
-                obj = task._object_state()  # no public accessor yet; observation() would also render
+                obj = task.object_state()
                 z = np.zeros(len(obj))
                 obj_pub.put(JointState(t, obj_names, obj, z, z))
             if cam_every and k % cam_every == 0:
@@ -322,6 +322,23 @@ class _Keys:
             termios.tcsetattr(sys.stdin.fileno(), termios.TCSADRAIN, self._old)
 
 
+def backend_kwargs(driver: str, robot: str, kwargs: dict) -> dict:
+    """``kwargs`` for the registered driver ``driver``, plus ``robot=<robot>`` when its constructor
+    takes a robot name (the hardware-free ``kinematic`` backend does; ur5 and franka know their robot).
+
+    Asks the registry entry itself (its constructor's signature), so no backend is special-cased by
+    name here. Unknown names raise the registry's error listing the known backends.
+    """
+    import inspect
+
+    from robots.driver import DRIVERS
+
+    out = dict(kwargs)
+    if "robot" in inspect.signature(DRIVERS.get(driver)).parameters:
+        out.setdefault("robot", robot)
+    return out
+
+
 def _wait_ready(procs: list, events: list, timeout_s: float) -> None:
     """Wait until every process set its ready event; fail fast (with its exit code) if one dies."""
     deadline = time.monotonic() + timeout_s
@@ -392,10 +409,7 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
     else:
         from robots.node import DriverFactory, run_robot_node
 
-        kwargs = dict(cfg.driver_kwargs)
-        if (cfg.driver or rid) == "kinematic":
-            kwargs.setdefault("robot", rid)
-        factory = DriverFactory(cfg.driver or rid, kwargs)
+        factory = DriverFactory(cfg.driver or rid, backend_kwargs(cfg.driver or rid, rid, cfg.driver_kwargs))
         ee_every = max(1, round(spec.driver_hz / cfg.control_hz))
         robot_proc = (run_robot_node, (rid, factory, "driver", None, bus, 1, ee_every), "dfmp-robot")
     plan_procs = [
@@ -596,9 +610,7 @@ def replay_on_robot(episode: Any, driver: str, driver_kwargs: dict | None = None
     states = sorted(episode.streams.get(Stream.STATE, []), key=lambda m: m.stamp_ns)
     if not cmds or not states:
         raise CollectError(f"{episode.path}: no commands or states to replay")
-    kwargs = dict(driver_kwargs or {})
-    if driver == "kinematic":
-        kwargs.setdefault("robot", rid)
+    kwargs = backend_kwargs(driver, rid, driver_kwargs or {})
     bus = bus or BusConfig.from_env()
     ready = bproc.event()
     p = spawn_process(run_robot_node, rid, DriverFactory(driver, kwargs), "replay", None, bus, 1, 0, name="dfmp-robot", ready=ready)

@@ -76,6 +76,10 @@ class Task(ABC):
             obs[f"images/{cam}"] = self.world.render(cam, self.image_size)
         return obs
 
+    def object_state(self) -> np.ndarray:
+        """The task part of ``observation()["state"]`` (after q and gripper; see ``state_layout``), without rendering."""
+        return self._object_state()
+
     def mode(self) -> str | None:
         """The mode this episode has shown so far (one of ``modes``), or None if not yet decided."""
         return self._mode

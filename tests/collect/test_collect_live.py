@@ -186,3 +186,16 @@ def test_control_queries_turn_handler_failures_and_bad_replies_into_collect_erro
             _ask(node, control_key(rid, "list"))
         with pytest.raises(CollectError, match="no answer"):
             _ask(node, control_key(rid, "nobody"), timeout_s=0.3)
+
+
+def test_backend_kwargs_ask_the_driver_registry() -> None:
+    import pytest
+
+    from collect.live import backend_kwargs
+    from dfmp.errors import DfmpError
+
+    assert backend_kwargs("kinematic", "panda", {}) == {"robot": "panda"}
+    assert backend_kwargs("kinematic", "panda", {"robot": "ur5"}) == {"robot": "ur5"}  # an explicit choice wins
+    assert backend_kwargs("ur5", "ur5", {"host": "10.0.0.2"}) == {"host": "10.0.0.2"}  # takes a spec, not a name
+    with pytest.raises(DfmpError, match="unknown driver 'nope'"):
+        backend_kwargs("nope", "ur5", {})

@@ -104,3 +104,16 @@ def test_collect_config_names_the_bad_value(field: str, value, says: str) -> Non
     with pytest.raises(CollectError, match=says.replace("(", r"\(").replace(")", r"\)")):
         CollectConfig(**{field: value})
     CollectConfig(max_seconds=0.0, reset_s=0.0)  # the documented "use the default" values are fine
+
+
+def test_task_object_state_is_the_tail_of_the_observed_state() -> None:
+    from sim.tasks import make_task
+
+    task = make_task("pick_place", robot="ur5", cameras=(), image_size=(24, 32))
+    try:
+        obs = task.reset(3)
+        n = task.robot.n_joints + task.robot.n_arms
+        np.testing.assert_array_equal(task.object_state(), obs["state"][n:])
+        assert task.object_state().shape == (task.obs_dim - n,)
+    finally:
+        task.close()
