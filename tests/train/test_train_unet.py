@@ -111,3 +111,34 @@ def test_obs_encoder_concatenates_state_and_cameras_over_steps():
         enc({"state": obs["state"]})
     with pytest.raises(TrainError, match=r"\(B, 2, 3\)"):
         enc({"state": torch.randn(2, 3, 3), "images/front": obs["images/front"]})
+
+
+@pytest.mark.parametrize("args", [(8, 16, 5, 1, 2), (16, 16, 3, 2, 1), (8, 4, 1, 1, 0)])
+def test_matmul_conv_equals_torch_conv_in_value_and_gradient(args):
+    from train.networks.unet1d import MatmulConv1d
+
+    torch.manual_seed(1)
+    ours, ref = MatmulConv1d(*args), nn.Conv1d(*args)
+    ref.load_state_dict(ours.state_dict())
+    x = torch.randn(3, args[0], 13, requires_grad=True)
+    y_ours, y_ref = ours.matmul_forward(x), ref(x)
+    with torch.no_grad():
+        torch.testing.assert_close(ours(x), y_ref, rtol=1e-5, atol=1e-5)  # no-grad path = matmul
+    torch.testing.assert_close(y_ours, y_ref, rtol=1e-5, atol=1e-5)
+    g = torch.randn_like(y_ref)
+    (gx_ours,) = torch.autograd.grad(y_ours, x, g)
+    (gx_ref,) = torch.autograd.grad(y_ref, x, g)
+    torch.testing.assert_close(gx_ours, gx_ref, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("length", [1, 4, 7])
+def test_matmul_transposed_conv_equals_torch(length):
+    from train.networks.unet1d import MatmulConvTranspose1d
+
+    torch.manual_seed(2)
+    ours, ref = MatmulConvTranspose1d(6, 5, 4, 2, 1), nn.ConvTranspose1d(6, 5, 4, 2, 1)
+    ref.load_state_dict(ours.state_dict())
+    x = torch.randn(2, 6, length)
+    with torch.no_grad():
+        torch.testing.assert_close(ours(x), ref(x), rtol=1e-5, atol=1e-5)
+        assert ours(x).shape == (2, 5, 2 * length)

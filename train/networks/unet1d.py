@@ -52,12 +52,65 @@ class SinusoidalEmbedding(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
+class MatmulConv1d(nn.Conv1d):
+    """``nn.Conv1d`` (same parameters and state dict) computed as im2col + one matrix product.
+
+    At batch 1 the U-Net reads every weight once per step; on CPU PyTorch's direct Conv1d kernels
+    reach a fraction of memory bandwidth (and get slower in bf16), while a GEMM over the unfolded
+    input streams the weights at full speed and uses AMX in bf16 (measured here: 1024->1024, k=5,
+    T=4: 5.8 ms Conv1d fp32, 6.3 ms bf16, 0.83 ms GEMM bf16). Used without autograd (inference);
+    training keeps PyTorch's kernels, which were ~10 % faster at batch 64. Weight (C_out, C_in, k) is
+    viewed as (C_out, C_in·k) without a copy; only the small activation is rearranged.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        # with autograd on (training) PyTorch's kernels are as fast or faster here: keep them
+        if torch.is_grad_enabled() or self.groups != 1 or self.dilation != (1,) or self.padding_mode != "zeros":
+            return super().forward(x)
+        return self.matmul_forward(x)
+
+    def matmul_forward(self, x: Tensor) -> Tensor:
+        """x (B, C_in, T) -> (B, C_out, T_out) by im2col + GEMM (differentiable)."""
+        k, stride, pad = self.kernel_size[0], self.stride[0], self.padding[0]
+        if pad:
+            x = F.pad(x, (pad, pad))
+        cols = x.unfold(2, k, stride)  # (B, C_in, T_out, k)
+        b, c, t_out, _ = cols.shape
+        cols = cols.permute(0, 2, 1, 3).reshape(b * t_out, c * k)
+        out = F.linear(cols, self.weight.reshape(self.out_channels, c * k), self.bias)
+        return out.reshape(b, t_out, self.out_channels).transpose(1, 2)
+
+
+class MatmulConvTranspose1d(nn.ConvTranspose1d):
+    """``nn.ConvTranspose1d`` (same state dict) as one matrix product plus an overlap-add (``F.fold``).
+
+    Weight (C_in, C_out, k) is viewed as (C_in, C_out·k): each input step emits k output taps that
+    are added at stride ``s``, then ``padding`` steps are cropped from both ends.
+    """
+
+    def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
+        if torch.is_grad_enabled() or self.groups != 1 or self.dilation != (1,) or self.output_padding != (0,) \
+                or output_size:
+            return super().forward(x, output_size)
+        return self.matmul_forward(x)
+
+    def matmul_forward(self, x: Tensor) -> Tensor:
+        """x (B, C_in, T) -> (B, C_out, stride·(T-1) + k - 2·padding) by GEMM + overlap-add."""
+        k, stride, pad = self.kernel_size[0], self.stride[0], self.padding[0]
+        b, c_in, t = x.shape
+        taps = F.linear(x.transpose(1, 2), self.weight.reshape(c_in, self.out_channels * k).t())  # (B, T, C_out·k)
+        full = (t - 1) * stride + k
+        out = F.fold(taps.transpose(1, 2), output_size=(1, full), kernel_size=(1, k), stride=(1, stride))
+        out = out.reshape(b, self.out_channels, full)[:, :, pad : full - pad]
+        return out if self.bias is None else out + self.bias[None, :, None]
+
+
 class Conv1dBlock(nn.Sequential):
     """Conv1d -> GroupNorm -> Mish on (B, C, T)."""
 
     def __init__(self, in_ch: int, out_ch: int, kernel_size: int, n_groups: int) -> None:
         super().__init__(
-            nn.Conv1d(in_ch, out_ch, kernel_size, padding=kernel_size // 2),
+            MatmulConv1d(in_ch, out_ch, kernel_size, padding=kernel_size // 2),
             nn.GroupNorm(n_groups, out_ch),
             nn.Mish(),
         )
@@ -75,7 +128,7 @@ class ConditionalResidualBlock1D(nn.Module):
         self.time_proj = nn.Linear(step_dim, 2 * out_ch, bias=False)
         self.obs_proj = nn.Linear(obs_dim, 2 * out_ch) if obs_dim > 0 else None
         self.obs_bias = None if obs_dim > 0 else nn.Parameter(torch.zeros(2 * out_ch))
-        self.residual = nn.Conv1d(in_ch, out_ch, 1) if in_ch != out_ch else nn.Identity()
+        self.residual = MatmulConv1d(in_ch, out_ch, 1) if in_ch != out_ch else nn.Identity()
 
     def obs_film(self, cond_act: Tensor) -> Tensor:
         """Mish-activated observation features (B, obs_dim) -> (B, 2·C)."""
@@ -142,16 +195,16 @@ class ConditionalUnet1D(nn.Module):
         self.down = nn.ModuleList()
         for ind, (din, dout) in enumerate(in_out):
             last = ind == len(in_out) - 1
-            down = nn.Identity() if last else nn.Conv1d(dout, dout, 3, 2, 1)
+            down = nn.Identity() if last else MatmulConv1d(dout, dout, 3, 2, 1)
             self.down.append(nn.ModuleList([block(din, dout), block(dout, dout), down]))
         mid = down_dims[-1]
         self.mid = nn.ModuleList([block(mid, mid), block(mid, mid)])
         self.up = nn.ModuleList()
         for din, dout in reversed(in_out[1:]):
-            up = nn.ConvTranspose1d(din, din, 4, 2, 1)
+            up = MatmulConvTranspose1d(din, din, 4, 2, 1)
             self.up.append(nn.ModuleList([block(dout * 2, din), block(din, din), up]))
         start = down_dims[0]
-        self.final = nn.Sequential(Conv1dBlock(start, start, kernel_size, n_groups), nn.Conv1d(start, output_dim, 1))
+        self.final = nn.Sequential(Conv1dBlock(start, start, kernel_size, n_groups), MatmulConv1d(start, output_dim, 1))
         self._blocks = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
         self.stride = 2 ** (len(down_dims) - 1)
 

@@ -1,0 +1,106 @@
+"""Training benchmarks: chunk inference latency at batch 1 (CPU) for every policy at the paper's
+network size and the small CPU size, fp32 and bf16 weights, and training step time per policy.
+
+Shapes: D_o = 14, D_a = 7 (a 6-DoF arm + gripper), T_o = 2, T_p = 16; DFMP uses the bin tokenizer
+(V = 256, K = T_p · D_a = 112 tokens) with 10 Euler steps, diffusion 100 DDPM steps, flow 10 Euler
+steps, IMLE one pass. Weights are random: latency does not depend on their values.
+Run: ``python -m bench train`` (``DFMP_BENCH_QUICK=1`` for fewer repeats).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+
+from bench._util import quick, row
+
+OBS_DIM, ACTION_DIM = 14, 7
+SIZES = {"paper": "paper", "small": "cpu_small"}
+STEPS = {"dfmp": 10, "diffusion": 100, "flow": 10, "imle": 1}
+
+
+def _policy(name: str, preset_name: str):
+    import torch
+
+    from train.policies import make_policy
+    from train.policies.base import PolicyShapes
+    from train.presets import get_preset
+    from train.trainer import preset_policy_config
+
+    preset = get_preset(preset_name)
+    shapes = PolicyShapes(OBS_DIM, ACTION_DIM, preset.T_o, preset.T_p, preset.T_a)
+    torch.manual_seed(0)
+    policy = make_policy(name, shapes, preset_policy_config(name, preset.with_overrides(vocab=256)))
+    rng = np.random.default_rng(0)
+    policy.fit(np.clip(rng.normal(0, 0.4, (2048, shapes.T_p, ACTION_DIM)), -1, 1).astype(np.float32))
+    return policy, shapes
+
+
+def _median_s(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_latency() -> list[dict]:
+    import torch
+
+    rows = []
+    for size, preset in SIZES.items():
+        for dtype in ("fp32", "bf16"):
+            lat = {}
+            for name in STEPS:
+                policy, shapes = _policy(name, preset)
+                policy = policy.eval().to(torch.bfloat16 if dtype == "bf16" else torch.float32)
+                obs = {"state": torch.zeros(1, shapes.T_o, OBS_DIM)}
+                gen = torch.Generator().manual_seed(0)
+                repeats = (2 if name == "diffusion" else 5) if quick() else (5 if name == "diffusion" else 20)
+                with torch.inference_mode():
+                    lat[name] = _median_s(lambda p=policy, o=obs, g=gen: p.predict_normalized(o, generator=g), repeats)
+                target = ""
+                if name == "dfmp":
+                    target = "<= 100 ms" if size == "paper" else "<= 25 ms"
+                rows.append(row("train", f"chunk latency {name} ({STEPS[name]} steps) {size} {dtype} B=1",
+                                lat[name] * 1e3, "ms", target))
+            rows.append(row("train", f"speed-up dfmp vs 100-step DDPM {size} {dtype}",
+                            lat["diffusion"] / lat["dfmp"], "x", ">= 25x" if size == "paper" else ""))
+    return rows
+
+
+def bench_train_step() -> list[dict]:
+    import torch
+
+    rows = []
+    for size, preset in SIZES.items():
+        batch = 64
+        for name in STEPS:
+            if size == "paper" and name == "imle":
+                continue  # 20 generator passes per sample: minutes per step at paper size on this CPU
+            policy, shapes = _policy(name, preset)
+            policy.train()
+            opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+            obs = {"state": torch.randn(batch, shapes.T_o, OBS_DIM)}
+            action = torch.rand(batch, shapes.T_p, ACTION_DIM) * 2 - 1
+
+            def step(p=policy, o=opt, ob=obs, a=action):
+                loss = p.compute_loss(ob, a)
+                o.zero_grad()
+                loss.backward()
+                o.step()
+
+            repeats = 1 if quick() or size == "paper" else 3
+            rows.append(row("train", f"train step {name} {size} fp32 B={batch}", _median_s(step, repeats) * 1e3, "ms"))
+    return rows
+
+
+def run() -> list[dict]:
+    import torch
+
+    rows = [row("train", "torch threads", torch.get_num_threads(), "threads")]
+    return rows + bench_latency() + bench_train_step()
