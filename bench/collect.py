@@ -1,7 +1,8 @@
 """Collect benchmarks: recorder throughput (three 640x480 JPEG cameras at 30 fps + state at 500 Hz:
 the writer thread's CPU share and frames dropped), export speed (episodes/s), the Gello leader
 loop rate for 7 emulated servos at 1 Mbaud (wire time emulated), and leader -> command latency
-through Zenoh (leader node -> teleop bridge node -> back, p50/p99)."""
+through Zenoh (leader node -> teleop bridge node -> back, p50/p99), and the stream rates one live
+``dfmp collect`` episode reaches (state, command, camera fps, frames lost)."""
 
 from __future__ import annotations
 
@@ -219,10 +220,39 @@ def bench_teleop_latency() -> list[dict]:
     ]
 
 
+def bench_live_collect() -> list[dict]:
+    """One live ``dfmp collect`` episode (sim node, scripted leader, teleop node, recorder; 96x96
+    camera at 30 fps): the rates each stream reached, from the recorded episode's stamps."""
+    import json
+
+    from collect.episode import read_episode
+    from collect.mcap_schemas import Stream
+    from collect.session import CollectConfig, run_collect
+
+    seconds = 3.0 if quick() else 8.0
+    with tempfile.TemporaryDirectory() as d:
+        cfg = CollectConfig(robot="ur5", task="pick_place", episodes=1, out=Path(d), fast=False, cameras=("front",),
+                            max_seconds=seconds, keep_failures=True)
+        run_collect(cfg)
+        ep = read_episode(Path(d) / "episodes" / "episode_0000.mcap")
+
+    def hz(msgs: list) -> float:
+        t = sorted(m.stamp_ns for m in msgs)
+        return (len(t) - 1) * 1e9 / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else 0.0
+
+    lost = json.loads(ep.end.get("frames_lost", "{}")).get("front", 0)
+    return [
+        row(B, f"live collect {seconds:.0f} s: state rate (sim node)", hz(ep.streams.get(Stream.STATE, [])), "Hz", "500"),
+        row(B, f"live collect {seconds:.0f} s: command rate (teleop node)", hz(ep.streams.get(Stream.COMMAND, [])), "Hz", "100"),
+        row(B, f"live collect {seconds:.0f} s: camera rate", hz(ep.cameras.get("front", [])), "fps", "30"),
+        row(B, f"live collect {seconds:.0f} s: camera frames lost", lost, "frames", "<= 2"),
+    ]
+
+
 def run() -> list[dict]:
     out = bench_gello() + bench_export() + bench_recorder() + bench_recorder_node()
     try:
-        out += bench_teleop_latency()
+        out += bench_teleop_latency() + bench_live_collect()
     except ImportError:
         pass
     return out

@@ -118,7 +118,8 @@ def episode_arrays(ep: Episode, config: ExportConfig = ExportConfig()) -> dict[s
         raise ExportError(f"{ep.path}: streams do not overlap in time")
     dt_ns = NS_PER_S / config.control_hz
     tol = int(config.hold_tolerance_s * NS_PER_S)
-    ticks = (t0 + np.arange(int((t1 + tol - t0) // dt_ns) + 1) * dt_ns).astype(np.int64)
+    # offsets from t0 in float, then int64: wall-clock stamps (~1.8e18 ns) would lose 256 ns in float64
+    ticks = int(t0) + np.round(np.arange(int((t1 + tol - t0) // dt_ns) + 1) * dt_ns).astype(np.int64)
     look = ticks + tol
     si, ai = _hold(ts, look), _hold(ta, look)
     q = np.stack([states[i].position for i in si]).astype(np.float32)

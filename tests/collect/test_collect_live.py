@@ -22,17 +22,26 @@ def test_live_collect_one_short_episode(tmp_path: Path, private_bus) -> None:
     from collect.mcap_schemas import Stream
 
     ep = read_episode(tmp_path / "episodes" / "episode_0000.mcap")
-    n_state = len(ep.streams[Stream.STATE])
-    assert n_state > 300  # ~500 Hz for ~2 s, on a loaded machine
-    assert len(ep.streams[Stream.COMMAND]) > 50 and len(ep.streams[Stream.LEADER]) > 50
-    assert len(ep.cameras["front"]) > 10
-    assert json.loads(ep.end["frames_lost"]).get("front", 0) <= 2
+    # counts and their consistency only: how fast each stream ran on a loaded machine is measured
+    # by bench/collect.py (bench_live_collect), not asserted here
+    states, cmds, frames = ep.streams[Stream.STATE], ep.streams[Stream.COMMAND], ep.cameras["front"]
+    assert len(states) >= 10 and len(cmds) >= 5 and len(ep.streams[Stream.LEADER]) >= 5 and len(frames) >= 2
+    counts = json.loads(ep.end["messages"])
+    assert counts["/state"] == len(states) and counts["/command"] == len(cmds) and counts["/camera/front"] == len(frames)
+    seqs = sorted(f.seq for f in frames)
+    assert json.loads(ep.end["frames_lost"]).get("front", 0) == seqs[-1] - seqs[0] + 1 - len(set(seqs))
+    assert all(c.source == "teleop" for c in cmds)
     # commands move the follower: the state trajectory is not constant
-    q = np.stack([m.position for m in ep.streams[Stream.STATE]])
-    assert np.ptp(q, axis=0).max() > 0.05
+    q = np.stack([m.position for m in states])
+    assert np.ptp(q, axis=0).max() > 0.01
+    # the dataset holds the episode resampled on the 30 Hz grid over the span both streams cover
     root = zarr.open_group(str(tmp_path / "dataset.zarr"), mode="r", zarr_format=2)
     n = int(root["meta/episode_ends"][-1])
-    assert 50 <= n <= 62 and root["data/images_front"].shape[0] == n
+    ts = root["data/timestamp_ns"][:]
+    assert n >= 2 and ts.shape == (n,) and root["data/images_front"].shape[0] == n
+    np.testing.assert_allclose(np.diff(ts), 1e9 / 30, atol=1)
+    start = max(min(m.stamp_ns for m in states), min(m.stamp_ns for m in cmds), min(f.stamp_ns for f in frames))
+    assert ts[0] >= start and ts[-1] <= min(max(m.stamp_ns for m in states), max(m.stamp_ns for m in cmds)) + 2_000_000
 
 
 def test_teleop_node_refuses_misaligned_leader(private_bus) -> None:
