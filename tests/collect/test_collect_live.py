@@ -136,9 +136,10 @@ def test_real_robot_path_with_kinematic_driver_gello_and_file_camera(tmp_path: P
     assert rep.kept == 1
     ep = read_episode(tmp_path / "run" / "episodes" / "episode_0000.mcap")
     assert ep.metadata.extra["backend"] == "kinematic"
-    assert len(ep.streams[Stream.STATE]) > 200 and len(ep.streams[Stream.COMMAND]) > 30
-    assert len(ep.streams[Stream.EE_POSE]) > 10  # pin FK in the robot node
-    assert len(ep.cameras["front"]) > 10
+    # every stream arrived (counts, not rates: rates are bench_live_collect's job)
+    assert len(ep.streams[Stream.STATE]) >= 20 and len(ep.streams[Stream.COMMAND]) >= 5
+    assert len(ep.streams[Stream.EE_POSE]) >= 2  # pin FK in the robot node
+    assert len(ep.cameras["front"]) >= 2
     root = zarr.open_group(str(tmp_path / "run" / "dataset.zarr"), mode="r", zarr_format=2)
     n = int(root["meta/episode_ends"][-1])
     assert root["data/images_front"].shape == (n, 24, 32, 3) and root["data/ee_pose"].shape == (n, 7)
@@ -162,9 +163,9 @@ def test_live_collect_with_an_emulated_gello(tmp_path: Path, monkeypatch, privat
     assert rep.kept == 1
     ep = read_episode(tmp_path / "run" / "episodes" / "episode_0000.mcap", cameras=False)
     lead = ep.streams[Stream.LEADER]
-    assert len(lead) > 30 and lead[0].source == "leader:gello"
+    assert len(lead) >= 5 and lead[0].source == "leader:gello"
     np.testing.assert_allclose(lead[-1].position, home, atol=2e-3)  # tick quantisation: pi/2048
-    assert len(ep.streams[Stream.COMMAND]) > 30
+    assert len(ep.streams[Stream.COMMAND]) >= 5
     assert GelloConfig.from_dict(json.loads(ep.metadata.calibration)).baud == 1_000_000
 
 
