@@ -4,8 +4,10 @@
    subprocess: ``deploy`` does not import ``collect``), state only, into ``OUT/data``;
 2. train a small state-based DFMP (preset ``cpu_small``) on the CPU into ``OUT/run``;
 3. evaluate ``eval_episodes`` lock-step episodes (``deploy.eval``);
-4. measure the 30 Hz control loop while chunks are inferred on a worker thread (jitter, overruns);
-5. write ``OUT/report.json`` and return it.
+4. re-run the first ``compare_episodes`` with ``replace`` switching: success and chunk-boundary jerk
+   with and without prefix conditioning, on the same seeds;
+5. measure the 30 Hz control loop while chunks are inferred on a worker thread (jitter, overruns);
+6. write ``OUT/report.json`` and return it.
 
 An existing dataset with enough episodes, or a finished run with the requested steps, is reused,
 so a second ``make demo`` only evaluates.
@@ -32,7 +34,9 @@ DEMO_ROBOT = "ur5"
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Demo settings: output folder, episodes to collect / evaluate, training preset and steps, seed, CPU threads."""
+    """Demo settings: output folder, episodes to collect / evaluate, training preset and steps, seed, CPU
+    threads for training (1: on a shared 2-core machine a second thread mostly waits), seconds of loop
+    timing, and how many of the evaluated episodes are re-run with ``replace`` switching to compare."""
 
     out: Path = Path("runs/demo")
     episodes: int = 100
@@ -40,8 +44,9 @@ class DemoConfig:
     preset: str = "cpu_small"
     steps: int = 3000
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
     loop_seconds: float = 5.0
+    compare_episodes: int = 20
 
     def __post_init__(self) -> None:
         if self.episodes < 2 or self.eval_episodes < 1 or self.steps < 1:
@@ -139,6 +144,27 @@ def measure_loop(policy: Any, seconds: float, hz: float = 30.0) -> dict[str, flo
             "cycles": s.cycles, "inference_ms_p50": float(np.median(lat)) if len(lat) else 0.0}
 
 
+def compare_replace(policy: Any, prefix_result: Any, cfg: DemoConfig) -> dict[str, Any]:
+    """Re-run the first ``compare_episodes`` evaluated episodes with ``replace`` switching (no prefix):
+    success and chunk-boundary jerk [rad/s³] with and without prefix conditioning, on the same seeds."""
+    from deploy.eval import EvalConfig, evaluate
+
+    n = min(cfg.compare_episodes, len(prefix_result.per_episode))
+    if n < 1:
+        return {}
+    rep = evaluate(policy, EvalConfig(task=DEMO_TASK, robot=DEMO_ROBOT, episodes=n, seed=cfg.seed, switch="replace"))
+    pre = prefix_result.per_episode[:n]
+    if [e.seed for e in pre] != [e.seed for e in rep.per_episode]:
+        raise DeployError("the comparison episodes do not share seeds with the evaluation")
+
+    def summary(eps: list) -> dict[str, float]:
+        return {"success_rate": sum(e.success for e in eps) / len(eps),
+                "jerk_boundary_rad_s3": float(np.mean([e.jerk_boundary for e in eps])),
+                "jerk_interior_rad_s3": float(np.mean([e.jerk_interior for e in eps]))}
+
+    return {"episodes": n, "prefix": summary(pre), "replace": summary(rep.per_episode)}
+
+
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """The whole demo (module docstring); returns the report that is also written to ``OUT/report.json``."""
     import torch
@@ -159,6 +185,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     res = evaluate(policy, EvalConfig(task=DEMO_TASK, robot=DEMO_ROBOT, episodes=cfg.eval_episodes, seed=cfg.seed))
     eval_s = time.perf_counter() - t0
+    switching = compare_replace(policy, res, cfg)
     _say(f"measuring the 30 Hz loop for {cfg.loop_seconds:g} s with inference on a worker thread")
     loop = measure_loop(policy, cfg.loop_seconds)
     report = {
@@ -175,6 +202,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "loop_jitter_p99_ms": loop["jitter_p99_ms"],
         "loop_overruns": loop["overruns"],
         "loop_cycles": loop["cycles"],
+        "switching": switching,
         "dataset": str(dataset),
         "run": str(run),
         "task": DEMO_TASK,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from typer.testing import CliRunner
 
 from dfmp.cli import build_app
@@ -42,3 +43,14 @@ def test_help_names_an_example():
     for cmd in ("eval", "deploy", "demo"):
         res = runner.invoke(build_app(), [cmd, "--help"])
         assert res.exit_code == 0 and "Example" in res.output
+
+
+def test_demo_loop_measurement_runs_the_controller_with_async_inference(tiny_policy):
+    from deploy.demo import DemoConfig, measure_loop
+    from deploy.errors import DeployError
+
+    m = measure_loop(tiny_policy, seconds=1.0)
+    assert m["cycles"] >= 25 and m["inference_ms_p50"] > 0
+    assert 0 <= m["jitter_p50_ms"] <= m["jitter_p99_ms"]
+    with pytest.raises(DeployError, match="episodes >= 2"):
+        DemoConfig(episodes=1)
