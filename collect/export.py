@@ -285,7 +285,10 @@ class DatasetWriter:
     def append(self, arrays: dict[str, np.ndarray], before_commit: Callable[[], None] | None = None, source: dict | None = None) -> int:
         """Append one episode's rows (every key the same length N >= 1) and commit it; returns its index.
 
-        ``source``: the episode file's provenance (:func:`episode_source`), recorded with the commit.
+        Everything is checked before the first row is written. ``source``: the episode file's
+        provenance (:func:`episode_source`), recorded with the commit. If anything raises on the
+        way (``before_commit`` included: a test hook run just before the commit), the rows written
+        so far are dropped again and the store holds exactly its committed episodes.
         """
         lengths = {k: v.shape[0] for k, v in arrays.items()}
         if len(set(lengths.values())) != 1:
@@ -293,22 +296,29 @@ class DatasetWriter:
         n_new = next(iter(lengths.values()))
         if n_new < 1:
             raise ExportError("an episode needs at least one row, got 0")
-        have = {k for k, _ in self.data.arrays()}
-        if self.n_episodes and have != set(arrays):
+        have = {k: a for k, a in self.data.arrays()}
+        if self.n_episodes and set(have) != set(arrays):
             raise ExportError(f"episode keys {sorted(arrays)} differ from the dataset's {sorted(have)}")
         for k, v in arrays.items():
-            if k not in have:
-                rows = max(1, min(1024, (4 << 20) // max(1, v[0].nbytes)))
-                self.data.create_array(k, shape=(0, *v.shape[1:]), chunks=(rows, *v.shape[1:]), dtype=v.dtype)
-            arr = self.data[k]
-            if arr.shape[1:] != v.shape[1:] or arr.dtype != v.dtype:
+            arr = have.get(k)
+            if arr is not None and (arr.shape[1:] != v.shape[1:] or arr.dtype != v.dtype):
                 raise ExportError(f"key {k!r}: episode has {v.shape[1:]} {v.dtype}, dataset {arr.shape[1:]} {arr.dtype}")
-            arr.append(v, axis=0)
-        # provenance first: an entry past the committed episodes is dropped on reopen
-        self.root.attrs[SOURCES_ATTR] = [*self.sources, source]
-        if before_commit is not None:
-            before_commit()
-        self.episode_ends.append(np.array([self.n_steps + n_new], dtype=np.int64))
+        try:
+            for k in set(have) - set(arrays):  # left by an uncommitted first episode
+                del self.data[k]
+            for k, v in arrays.items():
+                if k not in have:
+                    rows = max(1, min(1024, (4 << 20) // max(1, v[0].nbytes)))
+                    self.data.create_array(k, shape=(0, *v.shape[1:]), chunks=(rows, *v.shape[1:]), dtype=v.dtype)
+                self.data[k].append(v, axis=0)
+            # provenance first: an entry past the committed episodes is dropped on reopen
+            self.root.attrs[SOURCES_ATTR] = [*self.sources, source]
+            if before_commit is not None:
+                before_commit()
+            self.episode_ends.append(np.array([self.n_steps + n_new], dtype=np.int64))
+        except BaseException:
+            self._repair()
+            raise
         if "obs_keys" not in self.root.attrs:
             self.root.attrs["obs_keys"] = sorted(k for k in arrays if k not in ("action", "timestamp_ns"))
         return self.n_episodes - 1

@@ -117,6 +117,7 @@ def test_crash_mid_append_never_shows_half_an_episode(tmp_path: Path) -> None:
 
     with pytest.raises(KeyboardInterrupt):
         w.append({k: v * 2 for k, v in ep.items()}, before_commit=crash)
+    assert w.data["action"].shape == (10, 3)  # rolled back in-process too
     info = dataset_info(out)
     assert info.lengths.tolist() == [10] and info.keys["action"] == (10, 3)
     assert float(info.action_max.max()) == 1.0  # the half-written episode is invisible
@@ -130,6 +131,9 @@ def test_crash_mid_append_never_shows_half_an_episode(tmp_path: Path) -> None:
     assert root["data/action"][10:].max() == 3.0
     with pytest.raises(ExportError, match="differ"):
         w2.append({"action": np.ones((5, 3), np.float32)})
+    with pytest.raises(ExportError, match="'state'"):  # checked before any row is written
+        w2.append({"action": np.ones((5, 3), np.float32), "state": np.ones((5, 4), np.float32)})
+    assert root["data/action"].shape == (20, 3)
 
 
 def test_torn_commit_keeps_every_committed_episode(tmp_path: Path) -> None:
@@ -142,12 +146,12 @@ def test_torn_commit_keeps_every_committed_episode(tmp_path: Path) -> None:
     for n, v in ((5, 1.0), (4, 2.0)):
         w.append({"action": np.full((n, 3), v, np.float32)})
 
-    def torn() -> None:  # the episode's rows are written; the commit's metadata lands, its chunk does not
-        w.episode_ends.resize((w.n_episodes + 1,))
-        raise KeyboardInterrupt("power cut inside the commit")
-
-    with pytest.raises(KeyboardInterrupt):
-        w.append({"action": np.full((6, 3), 3.0, np.float32)}, before_commit=torn)
+    # the process dies inside the third append's commit: its rows and provenance are written, the
+    # commit's metadata resize lands, its chunk does not
+    w.data["action"].append(np.full((6, 3), 3.0, np.float32), axis=0)
+    w.root.attrs["episode_sources"] = [*w.sources, {"name": "torn.mcap", "sha256": "0" * 64}]
+    w.episode_ends.resize((w.n_episodes + 1,))
+    del w
     root = zarr.open_group(str(out), mode="r", zarr_format=2)
     assert root["meta/episode_ends"][:].tolist() == [5, 9, 0]  # the torn state on disk
     info = dataset_info(out)  # readers see only the committed episodes
@@ -208,3 +212,17 @@ def test_export_rerun_after_a_failure_adds_no_duplicates(tmp_path: Path) -> None
     paths[0].unlink()
     _episode(paths[0], seconds=0.3, phase=5)
     assert export_episodes(paths[:1], out, cfg).episodes == 1
+
+
+def test_a_failed_first_episode_leaves_no_keys_behind(tmp_path: Path) -> None:
+    w = DatasetWriter(tmp_path / "d.zarr", {"robot": "ur5"})
+
+    def fail() -> None:
+        raise OSError("disk full")
+
+    with pytest.raises(OSError):
+        w.append({"action": np.ones((3, 2), np.float32), "state": np.ones((3, 1), np.float32)}, before_commit=fail)
+    assert w.n_episodes == 0 and all(a.shape[0] == 0 for _, a in w.data.arrays())
+    w.append({"action": np.ones((4, 2), np.float32)})  # a different key set is fine for the real first episode
+    info = dataset_info(tmp_path / "d.zarr")
+    assert sorted(info.keys) == ["action"] and info.lengths.tolist() == [4] and info.attrs["episode_sources"] == [None]
