@@ -121,25 +121,49 @@ def test_config_errors_name_the_bad_value():
         policy.compute_loss({"state": torch.zeros(1, 1, 2)}, torch.zeros(1, 8, 2))
 
 
+def test_token_layout_resolves_per_tokenizer_and_refuses_step_for_chunk_tokens():
+    expected = {"bin": ("step", 2), "quantile": ("step", 2), "perdimvq": ("step", 2), "kdtree": ("step", 1),
+                "vqvae": ("step", 1), "chunkvq": ("sequence", 1), "chunkperdimvq": ("sequence", 1)}
+    for name, (layout, groups) in expected.items():
+        policy = small_policy(name)
+        assert (policy.layout, policy.groups) == (layout, groups), name
+    assert small_policy("bin", token_layout="sequence").layout == "sequence"
+    with pytest.raises(TrainError, match="token_layout 'step' needs tokens grouped per time step"):
+        small_policy("chunkperdimvq", token_layout="step")
+    with pytest.raises(TrainError, match="token_layout must be one of"):
+        small_policy(token_layout="grid")
+
+
+@pytest.mark.parametrize("layout", ["step", "sequence"])
+def test_logits_have_one_row_per_token(layout):
+    policy = small_policy("bin", token_layout=layout)
+    policy.fit(chunks(32))
+    x_t = torch.randint(16, (3, policy.num_tokens))
+    logits = policy.posterior_logits(x_t, torch.rand(3), policy.obs_encoder({"state": torch.zeros(3, 1, 2)}))
+    assert logits.shape == (3, 16, 16)  # K = T_p * D_a = 16 tokens, V = 16
+
+
 def test_a_tiny_dfmp_finds_both_modes_of_a_bimodal_target():
-    """One observation, two equally likely chunks (+0.6 or -0.6 everywhere): a trained DFMP must
-    produce both (each >= 30% of 200 samples) and few chunks in between."""
-    high, low = _train_bimodal_and_sample()
-    assert high >= 0.3 and low >= 0.3, (high, low)
-    assert 1 - high - low <= 0.15, (high, low)
+    """One observation, two equally likely chunks, (+0.6, -0.6) or (-0.6, +0.6) at every step: a
+    trained DFMP (bin tokens, step layout) must produce both (each >= 30% of 200 samples) with
+    the two dimensions matched, and few chunks anywhere else."""
+    first, second = _train_bimodal_and_sample()
+    assert first >= 0.3 and second >= 0.3, (first, second)
+    assert 1 - first - second <= 0.15, (first, second)
 
 
 def _train_bimodal_and_sample() -> tuple[float, float]:
     torch.manual_seed(0)
-    shapes = PolicyShapes(obs_dim=1, action_dim=1, T_o=1, T_p=4, T_a=2)
+    shapes = PolicyShapes(obs_dim=1, action_dim=2, T_o=1, T_p=4, T_a=2)
     policy = make_policy("dfmp", shapes, {"tokenizer": "bin", "vocab_size": 8, "embed_dim": 16,
                                           "unet": {"down_dims": [16, 32], "kernel_size": 3, "n_groups": 8,
                                                    "step_embed_dim": 32}})
     rng = np.random.default_rng(0)
-    modes = np.where(rng.random(512) < 0.5, 0.6, -0.6).astype(np.float32)
-    data = np.repeat(modes[:, None, None], 4, axis=1) + rng.normal(0, 0.02, (512, 4, 1)).astype(np.float32)
+    sign = np.where(rng.random(512) < 0.5, 1.0, -1.0)
+    data = np.stack([0.6 * sign, -0.6 * sign], -1)[:, None, :].repeat(4, 1) + rng.normal(0, 0.02, (512, 4, 2))
+    data = np.clip(data, -1, 1).astype(np.float32)
     # The bins span [-1, 1]: fit on the data plus the two extreme chunks.
-    policy.fit(np.concatenate([data, [[[-1.0]] * 4, [[1.0]] * 4]]).astype(np.float32))
+    policy.fit(np.concatenate([data, -np.ones((1, 4, 2)), np.ones((1, 4, 2))]).astype(np.float32))
     opt = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=3e-3)
     actions = torch.from_numpy(data)
     obs = {"state": torch.zeros(64, 1, 1)}
@@ -152,5 +176,7 @@ def _train_bimodal_and_sample() -> tuple[float, float]:
         opt.step()
     policy.eval()
     out = policy.predict_normalized({"state": torch.zeros(200, 1, 1)}, generator=torch.Generator().manual_seed(1))
-    mean = out.mean(dim=(1, 2))
-    return (mean > 0.4).float().mean().item(), (mean < -0.4).float().mean().item()
+    mean = out.mean(dim=1)  # (200, D_a)
+    first = ((mean[:, 0] > 0.4) & (mean[:, 1] < -0.4)).float().mean().item()
+    second = ((mean[:, 0] < -0.4) & (mean[:, 1] > 0.4)).float().mean().item()
+    return first, second

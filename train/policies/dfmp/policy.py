@@ -3,14 +3,26 @@
 Pipeline (B batch, K tokens per chunk, V vocabulary, E embedding size)::
 
     action (B, T_p, D_a) --tokenizer.encode--> x1 (B, K) in [0, V)
-    x_t ~ mixture path(x0, x1, t)  --embed--> (B, K, E) --U-Net(t, cond)--> logits (B, K, V)
+    x_t ~ mixture path(x0, x1, t)  --embed--> U-Net(t, cond) --> logits (B, K, V)
     loss = generalized KL (or cross-entropy) against x1            (see train.policies.dfmp.flow)
 
     sample: x0 (uniform or mask) --10 Euler steps, last samples the posterior--> x1 --decode--> (B, T_p, D_a)
 
+Token layout on the U-Net's sequence axis (``token_layout``):
+
+* ``step``: the G tokens of one time step share a position (tokens time-major, k = t G + g; bin,
+  quantile, perdimvq have G = D_a, kdtree and vqvae G = 1). Token g has its own embedding table;
+  the U-Net runs over T_p positions with G E input channels and G V output logits per position,
+  as Diffusion Policy's U-Net runs over actions. Dimensions are told apart by channel, and a
+  per-dimension tokenizer costs no more than a per-step one (T_p positions, not T_p D_a).
+* ``sequence``: one position per token, plus a learned position embedding (K, E) so that the
+  network can tell tokens apart (chunkvq, chunkperdimvq, whose tokens are not per step).
+* ``auto`` (default): ``step`` where the tokenizer's tokens are grouped per step, else ``sequence``.
+
 Config keys (all optional; unknown keys are refused):
     ``tokenizer`` ("bin"), ``vocab_size`` (256), ``tokenizer_options`` ({} e.g. {"steps": 400}),
-    ``embed_dim`` (128), ``loss`` ("kl" | "ce"), ``source`` ("uniform" | "mask"),
+    ``embed_dim`` (128, per token), ``token_layout`` ("auto" | "step" | "sequence"),
+    ``loss`` ("kl" | "ce"), ``source`` ("uniform" | "mask"),
     ``flow_steps`` (10), ``eps`` (1e-3, t ~ U[0, 1 - eps)), ``unet``, ``obs_encoder``.
 """
 
@@ -32,11 +44,25 @@ DEFAULTS: dict = {
     "vocab_size": 256,
     "tokenizer_options": {},
     "embed_dim": 128,
+    "token_layout": "auto",
     "loss": "kl",
     "source": "uniform",
     "flow_steps": 10,
     "eps": 1e-3,
 }
+
+
+LAYOUTS = ("auto", "step", "sequence")
+
+
+def step_groups(tokenizer: Tokenizer) -> int | None:
+    """G when the tokenizer's K tokens are G per time step, time-major (token k describes step
+    k // G), else None."""
+    k, horizon = tokenizer.num_tokens, tokenizer.horizon
+    if k % horizon:
+        return None
+    groups = k // horizon
+    return groups if torch.equal(tokenizer.token_steps(), torch.arange(k) // groups) else None
 
 
 @register_policy("dfmp")
@@ -62,9 +88,30 @@ class DFMPPolicy(Policy):
         self.vocab_size = self.tokenizer.vocab_size
         self.num_tokens = self.tokenizer.num_tokens
         self.mask_source = cfg["source"] == "mask"
+        self.layout = self._resolve_layout(cfg["token_layout"])
         states = self.vocab_size + int(self.mask_source)
-        self.embed = nn.Embedding(states, int(cfg["embed_dim"]))
-        self.net = unet_from_config(int(cfg["embed_dim"]), self.vocab_size, self.cond_dim, cfg)
+        embed_dim = int(cfg["embed_dim"])
+        if self.layout == "step":
+            self.groups = step_groups(self.tokenizer)
+            self.embed = nn.Embedding(self.groups * states, embed_dim)  # one table per token of a step
+            self.register_buffer("group_offset", torch.arange(self.groups) * states, persistent=False)
+            self.net = unet_from_config(self.groups * embed_dim, self.groups * self.vocab_size, self.cond_dim, cfg)
+        else:
+            self.groups = 1
+            self.embed = nn.Embedding(states, embed_dim)
+            self.position = nn.Parameter(torch.randn(self.num_tokens, embed_dim) * 0.1)
+            self.net = unet_from_config(embed_dim, self.vocab_size, self.cond_dim, cfg)
+
+    def _resolve_layout(self, layout: str) -> str:
+        if layout not in LAYOUTS:
+            raise TrainError(f"dfmp token_layout must be one of {LAYOUTS}, got {layout!r}")
+        grouped = step_groups(self.tokenizer) is not None
+        if layout == "step" and not grouped:
+            raise TrainError(
+                f"dfmp token_layout 'step' needs tokens grouped per time step; {self.tokenizer.name}'s "
+                f"{self.num_tokens} tokens describe the whole chunk; use 'sequence' or 'auto'"
+            )
+        return "step" if layout == "auto" and grouped else ("sequence" if layout == "auto" else layout)
 
     # --- training ------------------------------------------------------------------------------
     def fit(self, actions: np.ndarray) -> None:
@@ -73,7 +120,12 @@ class DFMPPolicy(Policy):
 
     def posterior_logits(self, x_t: Tensor, t: Tensor, cond) -> Tensor:
         """Logits (B, K, V) of p_{1|t}(. | x_t) for tokens x_t (B, K), t (B,), cond (B, cond_dim) or its cache."""
-        return self.net(self.embed(x_t), t, cond)
+        b = x_t.shape[0]
+        if self.layout == "step":
+            steps = x_t.reshape(b, -1, self.groups) + self.group_offset  # (B, T_p, G) rows of the tables
+            h = self.embed(steps).reshape(b, steps.shape[1], -1)  # (B, T_p, G E)
+            return self.net(h, t, cond).reshape(b, self.num_tokens, self.vocab_size)
+        return self.net(self.embed(x_t) + self.position, t, cond)
 
     def loss(self, cond: Tensor, action: Tensor) -> Tensor:
         """Scalar DFMP loss for cond (B, cond_dim) and normalized action (B, T_p, D_a)."""
