@@ -165,7 +165,7 @@ def bench_export() -> list[dict]:
             rec = EpisodeRecorder(p, EpisodeMetadata(robot="ur5", task="bench", joint_names=names))
             for k in range(int(seconds * 500)):
                 t = k * 2_000_000
-                q = np.full(6, k * 1e-3)
+                q = np.full(6, k * 1e-3 + e)  # distinct episodes (identical files would be skipped as duplicates)
                 rec.write(JointState(t, names, q, q, q, np.array([0.0])))
                 if k % 5 == 0:
                     rec.write(JointCommand(t, q, np.array([0.0]), "teleop"))
