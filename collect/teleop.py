@@ -9,7 +9,9 @@ States (one :meth:`TeleopBridge.step` per leader reading)::
 While REFUSED, no command is produced and the output names the joints that are too far apart and
 by how much. While RAMPING, the command moves from the follower's position toward the (moving)
 leader at no more than ``ramp_speed_rad_s``. The bridge does no I/O: a node feeds it readings and
-follower states and publishes the commands it returns.
+follower states and publishes the commands it returns. A non-finite leader sample never reaches
+the ramp or a command: :class:`LeaderReading` refuses it, and :meth:`TeleopBridge.step_sample`
+drops and counts it (``rejected``) without changing the phase.
 """
 
 from __future__ import annotations
