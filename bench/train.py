@@ -1,10 +1,12 @@
 """Training benchmarks: chunk inference latency at batch 1 (CPU) for every policy at the paper's
 network size and the small CPU size, fp32 and bf16 weights, and training step time per policy.
 
-Shapes: D_o = 14, D_a = 7 (a 6-DoF arm + gripper), T_o = 2, T_p = 16; DFMP uses the bin tokenizer
-(V = 256, K = T_p · D_a = 112 tokens) with 10 Euler steps, diffusion 100 DDPM steps, flow 10 Euler
-steps, IMLE one pass. Weights are random: latency does not depend on their values.
-Run: ``python -m bench train`` (``DFMP_BENCH_QUICK=1`` for fewer repeats).
+Shapes: D_o = 14, D_a = 7 (a 6-DoF arm + gripper), T_o = 2, T_p = 16; DFMP with 10 Euler steps and
+V = 256, once with the bin tokenizer (K = T_p · D_a = 112 tokens on the U-Net's axis) and once with
+the KD-tree tokenizer (K = T_p = 16); diffusion 100 DDPM steps, flow 10 Euler steps, IMLE one pass.
+Weights are random: latency does not depend on their values. The speed-up rows divide 100-step DDPM
+in fp32 (Diffusion Policy's default) by DFMP in the given dtype, measured in the same run.
+Run: ``python -m bench train`` (``DFMP_BENCH_QUICK=1`` fewer repeats, ``DFMP_BENCH_THREADS=N``).
 """
 
 from __future__ import annotations
@@ -18,10 +20,16 @@ from bench._util import quick, row
 
 OBS_DIM, ACTION_DIM = 14, 7
 SIZES = {"paper": "paper", "small": "cpu_small"}
-STEPS = {"dfmp": 10, "diffusion": 100, "flow": 10, "imle": 1}
+VARIANTS = {  # label: (policy, config overrides, sampler steps)
+    "dfmp/bin": ("dfmp", {"tokenizer": "bin"}, 10),
+    "dfmp/kdtree": ("dfmp", {"tokenizer": "kdtree"}, 10),
+    "diffusion": ("diffusion", {}, 100),
+    "flow": ("flow", {}, 10),
+    "imle": ("imle", {}, 1),
+}
 
 
-def _policy(name: str, preset_name: str):
+def _policy(name: str, preset_name: str, overrides: dict | None = None):
     import torch
 
     from train.policies import make_policy
@@ -32,7 +40,7 @@ def _policy(name: str, preset_name: str):
     preset = get_preset(preset_name)
     shapes = PolicyShapes(OBS_DIM, ACTION_DIM, preset.T_o, preset.T_p, preset.T_a)
     torch.manual_seed(0)
-    policy = make_policy(name, shapes, preset_policy_config(name, preset.with_overrides(vocab=256)))
+    policy = make_policy(name, shapes, preset_policy_config(name, preset.with_overrides(vocab=256), overrides))
     rng = np.random.default_rng(0)
     policy.fit(np.clip(rng.normal(0, 0.4, (2048, shapes.T_p, ACTION_DIM)), -1, 1).astype(np.float32))
     return policy, shapes
@@ -53,23 +61,28 @@ def bench_latency() -> list[dict]:
 
     rows = []
     for size, preset in SIZES.items():
+        lat: dict[tuple[str, str], float] = {}
         for dtype in ("fp32", "bf16"):
-            lat = {}
-            for name in STEPS:
-                policy, shapes = _policy(name, preset)
+            for label, (name, overrides, steps) in VARIANTS.items():
+                policy, shapes = _policy(name, preset, overrides)
                 policy = policy.eval().to(torch.bfloat16 if dtype == "bf16" else torch.float32)
                 obs = {"state": torch.zeros(1, shapes.T_o, OBS_DIM)}
                 gen = torch.Generator().manual_seed(0)
-                repeats = (2 if name == "diffusion" else 5) if quick() else (5 if name == "diffusion" else 20)
+                slow = name == "diffusion"
+                repeats = (2 if slow else 5) if quick() else (5 if slow else 20)
                 with torch.inference_mode():
-                    lat[name] = _median_s(lambda p=policy, o=obs, g=gen: p.predict_normalized(o, generator=g), repeats)
+                    lat[label, dtype] = _median_s(
+                        lambda p=policy, o=obs, g=gen: p.predict_normalized(o, generator=g), repeats)
                 target = ""
                 if name == "dfmp":
                     target = "<= 100 ms" if size == "paper" else "<= 25 ms"
-                rows.append(row("train", f"chunk latency {name} ({STEPS[name]} steps) {size} {dtype} B=1",
-                                lat[name] * 1e3, "ms", target))
-            rows.append(row("train", f"speed-up dfmp vs 100-step DDPM {size} {dtype}",
-                            lat["diffusion"] / lat["dfmp"], "x", ">= 25x" if size == "paper" else ""))
+                rows.append(row("train", f"chunk latency {label} ({steps} steps) {size} {dtype} B=1",
+                                lat[label, dtype] * 1e3, "ms", target))
+        for dtype in ("fp32", "bf16"):
+            for label in ("dfmp/bin", "dfmp/kdtree"):
+                rows.append(row("train", f"speed-up {label} {dtype} vs 100-step DDPM fp32, {size}",
+                                lat["diffusion", "fp32"] / lat[label, dtype], "x",
+                                ">= 25x" if size == "paper" else ""))
     return rows
 
 
@@ -79,10 +92,10 @@ def bench_train_step() -> list[dict]:
     rows = []
     for size, preset in SIZES.items():
         batch = 64
-        for name in STEPS:
+        for label, (name, overrides, _) in VARIANTS.items():
             if size == "paper" and name == "imle":
-                continue  # 20 generator passes per sample: minutes per step at paper size on this CPU
-            policy, shapes = _policy(name, preset)
+                continue  # 20 generator passes per sample: tens of seconds per step at paper size here
+            policy, shapes = _policy(name, preset, overrides)
             policy.train()
             opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
             obs = {"state": torch.randn(batch, shapes.T_o, OBS_DIM)}
@@ -95,12 +108,16 @@ def bench_train_step() -> list[dict]:
                 o.step()
 
             repeats = 1 if quick() or size == "paper" else 3
-            rows.append(row("train", f"train step {name} {size} fp32 B={batch}", _median_s(step, repeats) * 1e3, "ms"))
+            rows.append(row("train", f"train step {label} {size} fp32 B={batch}", _median_s(step, repeats) * 1e3, "ms"))
     return rows
 
 
 def run() -> list[dict]:
+    import os
+
     import torch
 
+    if os.environ.get("DFMP_BENCH_THREADS"):
+        torch.set_num_threads(int(os.environ["DFMP_BENCH_THREADS"]))
     rows = [row("train", "torch threads", torch.get_num_threads(), "threads")]
     return rows + bench_latency() + bench_train_step()

@@ -7,8 +7,9 @@
 
 ``state_window`` is (T_o, D_o) float in robot units, oldest first; each ``images/<cam>`` is
 (T_o, H, W, 3) uint8. Row ``action_start = T_o - 1`` of the chunk is the action for the latest
-observation. ``dtype="bf16"`` stores the weights in bfloat16 (half the bytes read per step, which
-is what batch-1 latency on a CPU is bound by); sampling arithmetic outside the network stays fp32.
+observation. ``dtype="bf16"`` stores the U-Net's convolution weights in bfloat16 (half the bytes
+read per step, which is what batch-1 latency on a CPU is bound by); activations, normalization and
+the sampler stay fp32.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import torch
 from train import checkpoint as ckpt
 from train.data.normalizer import MinMaxNormalizer
 from train.errors import TrainError
+from train.networks.unet1d import cast_conv_weights
 from train.policies import make_policy
 from train.policies.base import Policy, PolicyShapes
 
@@ -66,7 +68,7 @@ class InferencePolicy:
         policy.load_state_dict(tensors)
         policy = policy.to(dev)
         if dtype != "fp32":
-            policy = policy.to(DTYPES[dtype])
+            cast_conv_weights(policy, DTYPES[dtype])
         normalizers = {k: MinMaxNormalizer.from_json(v) for k, v in config["normalizer"].items()}
         return cls(policy, normalizers, config, dev, dtype)
 

@@ -6,7 +6,7 @@ from torch import nn
 
 from train.errors import TrainError
 from train.networks.obs_encoder import ObsEncoder, ResNet18Keypoints, SpatialSoftmax
-from train.networks.unet1d import ConditionalUnet1D, unet_from_config
+from train.networks.unet1d import ConditionalUnet1D, cast_conv_weights, unet_from_config
 
 torch.set_num_threads(1)
 
@@ -50,7 +50,10 @@ def test_bf16_weights_stay_close_to_fp32():
     net = small_unet().eval()
     x, t, cond = torch.randn(2, 16, 3), torch.rand(2), torch.randn(2, 6)
     ref = net(x, t, cond)
-    out = net.to(torch.bfloat16)(x, t, cond)
+    cast_conv_weights(net, torch.bfloat16)
+    assert net.final[1].weight.dtype == torch.bfloat16 and net.mid[0].time_proj.weight.dtype == torch.float32
+    with torch.no_grad():
+        out = net(x, t, cond)
     assert out.dtype == torch.float32
     assert (out - ref).abs().max() / ref.abs().max() < 0.05
 

@@ -76,8 +76,8 @@ class MatmulConv1d(nn.Conv1d):
             x = F.pad(x, (pad, pad))
         cols = x.unfold(2, k, stride)  # (B, C_in, T_out, k)
         b, c, t_out, _ = cols.shape
-        cols = cols.permute(0, 2, 1, 3).reshape(b * t_out, c * k)
-        out = F.linear(cols, self.weight.reshape(self.out_channels, c * k), self.bias)
+        cols = cols.permute(0, 2, 1, 3).reshape(b * t_out, c * k).to(self.weight.dtype)
+        out = F.linear(cols, self.weight.reshape(self.out_channels, c * k), self.bias).to(x.dtype)
         return out.reshape(b, t_out, self.out_channels).transpose(1, 2)
 
 
@@ -98,11 +98,12 @@ class MatmulConvTranspose1d(nn.ConvTranspose1d):
         """x (B, C_in, T) -> (B, C_out, stride·(T-1) + k - 2·padding) by GEMM + overlap-add."""
         k, stride, pad = self.kernel_size[0], self.stride[0], self.padding[0]
         b, c_in, t = x.shape
-        taps = F.linear(x.transpose(1, 2), self.weight.reshape(c_in, self.out_channels * k).t())  # (B, T, C_out·k)
+        w = self.weight.reshape(c_in, self.out_channels * k).t()
+        taps = F.linear(x.transpose(1, 2).to(w.dtype), w).to(x.dtype)  # (B, T, C_out·k)
         full = (t - 1) * stride + k
         out = F.fold(taps.transpose(1, 2), output_size=(1, full), kernel_size=(1, k), stride=(1, stride))
         out = out.reshape(b, self.out_channels, full)[:, :, pad : full - pad]
-        return out if self.bias is None else out + self.bias[None, :, None]
+        return out if self.bias is None else out + self.bias.to(x.dtype)[None, :, None]
 
 
 class Conv1dBlock(nn.Sequential):
@@ -212,16 +213,14 @@ class ConditionalUnet1D(nn.Module):
         """Observation features (B, cond_dim) -> the observation part of every FiLM layer."""
         if cond.ndim != 2 or cond.shape[1] != self.cond_dim:
             raise TrainError(f"cond must have shape (B, {self.cond_dim}), got {tuple(cond.shape)}")
-        act = F.mish(cond.to(self._dtype()))
+        act = F.mish(cond.float())
         return CondCache(tuple(b.obs_film(act) for b in self._blocks))
-
-    def _dtype(self) -> torch.dtype:
-        return self.final[1].weight.dtype
 
     def forward(self, x: Tensor, t: Tensor, cond: Tensor | CondCache) -> Tensor:
         """x (B, T, input_dim), t (B,) in [0, 1] or scalar, cond (B, cond_dim) or its cache -> (B, T, output_dim).
 
-        The output has the dtype of ``x``; the computation runs in the weights' dtype (fp32 or bf16).
+        Activations are fp32; convolution weights may be bf16 (:func:`cast_conv_weights`), in which
+        case each convolution's GEMM runs in bf16 and returns fp32.
         """
         if x.ndim != 3 or x.shape[2] != self.input_dim:
             raise TrainError(f"x must have shape (B, T, {self.input_dim}), got {tuple(x.shape)}")
@@ -230,10 +229,9 @@ class ConditionalUnet1D(nn.Module):
         t = torch.as_tensor(t, device=x.device).float()
         if t.ndim == 0:
             t = t.expand(batch)
-        dtype = self._dtype()
-        time_act = F.mish(self.step_encoder[1:](self.step_encoder[0](t).to(dtype)))
+        time_act = F.mish(self.step_encoder(t))
         pad = (-length) % self.stride
-        h = x.to(dtype).transpose(1, 2)
+        h = x.float().transpose(1, 2)
         if pad:
             h = F.pad(h, (0, pad), mode="replicate")
         films = iter(cache.film)
@@ -259,3 +257,13 @@ def unet_from_config(input_dim: int, output_dim: int, cond_dim: int, config: dic
     if unknown:
         raise TrainError(f"unknown unet config keys {sorted(unknown)}; allowed: {sorted(allowed)}")
     return ConditionalUnet1D(input_dim, output_dim, cond_dim, **section)
+
+
+def cast_conv_weights(module: nn.Module, dtype: torch.dtype) -> nn.Module:
+    """Store the U-Net convolution weights of ``module`` (any policy) in ``dtype``, e.g. bf16 for
+    batch-1 CPU inference: those weights are nearly all the bytes read per step, and the GEMMs run
+    in bf16 (AMX) while GroupNorm, Mish, FiLM and the sampler stay fp32. Returns ``module``."""
+    for m in module.modules():
+        if isinstance(m, MatmulConv1d | MatmulConvTranspose1d):
+            m.to(dtype)
+    return module
