@@ -59,13 +59,17 @@ def _median_s(fn, repeats: int) -> float:
 def bench_latency() -> list[dict]:
     import torch
 
+    from train.networks.unet1d import cast_conv_weights
+
     rows = []
     for size, preset in SIZES.items():
         lat: dict[tuple[str, str], float] = {}
         for dtype in ("fp32", "bf16"):
             for label, (name, overrides, steps) in VARIANTS.items():
                 policy, shapes = _policy(name, preset, overrides)
-                policy = policy.eval().to(torch.bfloat16 if dtype == "bf16" else torch.float32)
+                policy = policy.eval()
+                if dtype == "bf16":
+                    cast_conv_weights(policy, torch.bfloat16)  # what InferencePolicy.load(dtype="bf16") does
                 obs = {"state": torch.zeros(1, shapes.T_o, OBS_DIM)}
                 gen = torch.Generator().manual_seed(0)
                 slow = name == "diffusion"
