@@ -54,8 +54,9 @@ def test_loss_trains_the_network_but_not_the_tokenizer(tokenizer, loss, source):
     assert all(p.grad is None for p in policy.tokenizer.parameters())
 
 
-def test_sampling_is_seeded_and_has_the_chunk_shape():
-    policy = small_policy().eval()
+@pytest.mark.parametrize("jump", ["euler", "exact"])
+def test_sampling_is_seeded_and_has_the_chunk_shape(jump):
+    policy = small_policy(jump=jump).eval()
     policy.fit(chunks(64))
     obs = {"state": torch.randn(3, 1, 2)}
     a = policy.predict_normalized(obs, generator=torch.Generator().manual_seed(7))
@@ -114,6 +115,8 @@ def test_config_errors_name_the_bad_value():
         small_policy(loss="mse")
     with pytest.raises(TrainError, match="source must be one of"):
         small_policy(source="gauss")
+    with pytest.raises(TrainError, match="jump must be one of"):
+        small_policy(jump="rk4")
     with pytest.raises(TrainError, match="flow_steps"):
         small_policy(flow_steps=0)
     policy = small_policy()

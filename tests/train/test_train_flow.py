@@ -100,6 +100,41 @@ def test_sampler_driven_by_an_oracle_posterior_returns_x1(steps, source):
     assert [round(float(t[0]), 6) for _, t in calls] == expected
 
 
+def true_posterior(q1: torch.Tensor):
+    """Exact posterior logits of the mixture path with a uniform source and target q1 (V,), per token."""
+    vocab = q1.shape[0]
+
+    def posterior_logits(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        k = (t * t)[:, None, None]
+        like = k * torch.nn.functional.one_hot(x_t, vocab).float() + (1 - k) / vocab
+        return torch.log(q1 * like)
+
+    return posterior_logits
+
+
+@pytest.mark.parametrize(("jump", "steps", "tv_max"), [("exact", 10, 0.008), ("exact", 3, 0.008),
+                                                       ("euler", 1, 0.008), ("euler", 10, 0.025)])
+def test_sampler_with_the_true_posterior_reproduces_the_target(jump, steps, tv_max):
+    """Driven by the exact posterior, the sampler's output follows q1: to Monte Carlo noise with the
+    exact jump (and with one step), within Euler's O(h) bias (~0.01 at 10 steps) otherwise."""
+    n = 100_000
+    q1 = torch.tensor([0.5, 0.3, 0.15, 0.05])
+    g = torch.Generator().manual_seed(0)
+    x0 = flow.sample_source((n, 1), 4, "uniform", generator=g)
+    out = flow.sample_tokens(true_posterior(q1), x0, steps=steps, generator=g, jump=jump)
+    empirical = torch.bincount(out.view(-1), minlength=4).float() / n
+    assert 0.5 * (empirical - q1).abs().sum().item() <= tv_max, empirical
+
+
+def test_exact_jump_probabilities_compose_to_the_scheduler():
+    """Not arriving in any of the steps from 0 to t has probability 1 - kappa(t)."""
+    h = 0.1
+    stay = 1.0
+    for i in range(7):
+        stay *= 1 - flow.jump_probability(i * h, h, "exact")
+    assert stay == pytest.approx(1 - 0.7**2)
+
+
 @pytest.mark.parametrize("t", [0.1, 0.5, 0.8])
 def test_one_euler_step_jumps_with_probability_h_times_the_rate(t):
     n, vocab, h = 40_000, 5, 0.1
@@ -207,5 +242,7 @@ def test_bad_arguments_are_refused():
         flow.sample_tokens(oracle(torch.zeros(1, 2, dtype=torch.long), 4), torch.zeros(1, 2, dtype=torch.long), steps=0)
     with pytest.raises(TrainError, match="prefix"):
         flow.clamp_prefix(torch.zeros(2, 3, dtype=torch.long), (torch.zeros(2, 4, dtype=torch.long), torch.ones(2, 3)))
+    with pytest.raises(TrainError, match="allowed: euler, exact"):
+        flow.sample_tokens(oracle(torch.zeros(1, 2, dtype=torch.long), 4), torch.zeros(1, 2, dtype=torch.long), jump="rk4")
     with pytest.raises(TrainError, match="eps"):
         flow.sample_time(4, eps=1.5)

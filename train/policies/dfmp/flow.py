@@ -36,6 +36,9 @@ LOSSES = ("kl", "ce")
 SOURCES = ("uniform", "mask")
 """``uniform``: x0 uniform over [0, V); ``mask``: x0 is the extra mask token V everywhere."""
 
+JUMPS = ("euler", "exact")
+"""Per-step jump probability of the sampler, see :func:`jump_probability`."""
+
 
 def kappa(t: Tensor) -> Tensor:
     """Scheduler kappa(t) = t^2: probability that a token has reached x1 by time t."""
@@ -183,19 +186,42 @@ def clamp_prefix(x: Tensor, prefix: tuple[Tensor, Tensor] | None) -> Tensor:
     return torch.where(mask.to(torch.bool), tokens.to(x.dtype), x)
 
 
+def jump_probability(t: float, h: float, jump: str = "euler") -> float:
+    """Probability that a token jumps to its posterior draw in the step from t to t + h.
+
+    ``euler``: min(1, h kappa'(t) / (1 - kappa(t))), the Euler step of the CTMC.
+    ``exact``: (kappa(t + h) - kappa(t)) / (1 - kappa(t)), the probability that the conditional
+    path reaches x1 in (t, t + h] given it had not by t; with the true posterior, a token's
+    marginal then stays on the path at every grid time (Euler lags it by O(h)).
+    """
+    if jump == "euler":
+        return min(1.0, h * float(jump_rate(torch.tensor(t))))
+    if jump == "exact":
+        k0, k1 = float(kappa(torch.tensor(t))), float(kappa(torch.tensor(min(t + h, 1.0))))
+        return min(1.0, (k1 - k0) / (1.0 - k0))
+    raise TrainError(f"unknown jump {jump!r}; allowed: {', '.join(JUMPS)}")
+
+
 def euler_step(
-    x_t: Tensor, logits: Tensor, t: float, h: float, generator: torch.Generator | None = None, last: bool = False
+    x_t: Tensor,
+    logits: Tensor,
+    t: float,
+    h: float,
+    generator: torch.Generator | None = None,
+    last: bool = False,
+    jump: str = "euler",
 ) -> Tensor:
     """One Euler step of the CTMC from t to t + h, driven by posterior logits (B, K, V).
 
     Euler: P(x_{t+h} = y) = delta(y, x_t) + h u_t(y, x_t) with u_t = 2t/(1 - t^2) [p(y) - delta(y, x_t)],
-    i.e. draw x1 ~ p and jump to it with probability min(1, h 2t / (1 - t^2)). With ``last`` the
+    i.e. draw x1 ~ p and jump to it with probability min(1, h 2t / (1 - t^2)) (``jump="exact"``
+    uses the integrated probability instead, see :func:`jump_probability`). With ``last`` the
     step returns the posterior draw itself (the last step samples the posterior).
     """
     x1 = _categorical(torch.softmax(logits.float(), dim=-1), generator)
     if last:
         return x1
-    p_jump = min(1.0, h * float(jump_rate(torch.tensor(t))))
+    p_jump = jump_probability(t, h, jump)
     gen_device = generator.device if generator is not None else x_t.device
     jump = torch.rand(x_t.shape, generator=generator, device=gen_device).to(x_t.device) < p_jump
     return torch.where(jump, x1, x_t)
@@ -207,6 +233,7 @@ def sample_tokens(
     steps: int = 10,
     generator: torch.Generator | None = None,
     prefix: tuple[Tensor, Tensor] | None = None,
+    jump: str = "euler",
 ) -> Tensor:
     """Run ``steps`` Euler steps from x0 (B, K) at t = 0 to t = 1; returns x1 (B, K) in [0, V).
 
@@ -214,19 +241,21 @@ def sample_tokens(
         posterior_logits: callable (x_t (B, K), t (B,) float32) -> logits (B, K, V).
         x0: source tokens (uniform or mask).
         steps: Euler steps on the uniform grid t_i = i / steps; the last draws from the posterior.
-            The step at t = 0 has rate kappa'(0) = 0 and is skipped (no network call), so
-            ``steps`` Euler steps cost ``steps - 1`` calls of ``posterior_logits`` (1 when steps = 1).
+            With ``euler`` the step at t = 0 has rate kappa'(0) = 0 and is skipped (no network
+            call), so ``steps`` steps cost ``steps - 1`` calls of ``posterior_logits`` (1 when steps = 1).
         prefix: optional (tokens (B, K), mask (B, K) bool) of known tokens, clamped before every
             step and in the result (token-space inpainting).
+        jump: ``euler`` (default) or ``exact``, see :func:`jump_probability`.
     """
     if steps < 1:
         raise TrainError(f"steps must be >= 1, got {steps}")
+    jump_probability(0.0, 1.0, jump)  # validates ``jump``
     h = 1.0 / steps
     x = clamp_prefix(x0, prefix)
     for i in range(steps):
         t = i * h
-        if i < steps - 1 and float(jump_rate(torch.tensor(t))) == 0.0:
-            continue  # kappa'(0) = 0: the step at t = 0 moves nothing, so skip its network call
+        if i < steps - 1 and jump_probability(t, h, jump) == 0.0:
+            continue  # e.g. Euler at t = 0 (kappa'(0) = 0): the step moves nothing, skip its network call
         logits = posterior_logits(x, torch.full((x.shape[0],), t, device=x.device))
-        x = clamp_prefix(euler_step(x, logits, t, h, generator, last=i == steps - 1), prefix)
+        x = clamp_prefix(euler_step(x, logits, t, h, generator, last=i == steps - 1, jump=jump), prefix)
     return x

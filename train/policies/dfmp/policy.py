@@ -23,7 +23,8 @@ Config keys (all optional; unknown keys are refused):
     ``tokenizer`` ("bin"), ``vocab_size`` (256), ``tokenizer_options`` ({} e.g. {"steps": 400}),
     ``embed_dim`` (128, per token), ``token_layout`` ("auto" | "step" | "sequence"),
     ``loss`` ("kl" | "ce"), ``source`` ("uniform" | "mask"),
-    ``flow_steps`` (10), ``eps`` (1e-3, t ~ U[0, 1 - eps)), ``unet``, ``obs_encoder``.
+    ``flow_steps`` (10), ``jump`` ("euler" | "exact", the sampler's per-step jump probability),
+    ``eps`` (1e-3, t ~ U[0, 1 - eps)), ``unet``, ``obs_encoder``.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ DEFAULTS: dict = {
     "loss": "kl",
     "source": "uniform",
     "flow_steps": 10,
+    "jump": "euler",
     "eps": 1e-3,
 }
 
@@ -78,6 +80,8 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp loss must be one of {flow.LOSSES}, got {cfg['loss']!r}")
         if cfg["source"] not in flow.SOURCES:
             raise TrainError(f"dfmp source must be one of {flow.SOURCES}, got {cfg['source']!r}")
+        if cfg["jump"] not in flow.JUMPS:
+            raise TrainError(f"dfmp jump must be one of {flow.JUMPS}, got {cfg['jump']!r}")
         if int(cfg["flow_steps"]) < 1:
             raise TrainError(f"dfmp flow_steps must be >= 1, got {cfg['flow_steps']!r}")
         if not 0 < float(cfg["eps"]) < 1:
@@ -155,7 +159,9 @@ class DFMPPolicy(Policy):
         if prefix is not None:
             prefix = (prefix[0].to(cond.device), prefix[1].to(cond.device))
         n = int(steps or self.config["flow_steps"])
-        return flow.sample_tokens(lambda x, t: self.posterior_logits(x, t, cache), x0, n, generator, prefix)
+        return flow.sample_tokens(
+            lambda x, t: self.posterior_logits(x, t, cache), x0, n, generator, prefix, jump=self.config["jump"]
+        )
 
     @torch.no_grad()
     def sample(
