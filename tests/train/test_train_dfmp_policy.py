@@ -98,10 +98,12 @@ def test_checkpoint_round_trip_through_safetensors(tmp_path):
     assert torch.equal(a, b)
 
 
-def test_bf16_policy_samples_with_a_float32_tokenizer():
+def test_bf16_inference_cast_samples_with_a_float32_tokenizer():
+    from train.networks.unet1d import cast_conv_weights
+
     policy = small_policy("chunkperdimvq").eval()
     policy.fit(chunks(64))
-    policy.to(torch.bfloat16)
+    cast_conv_weights(policy, torch.bfloat16)  # what InferencePolicy.load(dtype="bf16") does
     assert policy.net.final[1].weight.dtype == torch.bfloat16
     assert all(p.dtype == torch.float32 for p in policy.tokenizer.parameters())
     out = policy.predict_normalized({"state": torch.randn(2, 1, 2)}, generator=torch.Generator().manual_seed(0))
