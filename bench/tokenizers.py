@@ -1,5 +1,5 @@
 """Tokenizer benchmarks: fit time, and encode / decode time per chunk at batch 1 and batch 256,
-for all seven tokenizers at V = 256, T_p = 16, D_a = 7 (CPU, one torch thread per call site)."""
+for all seven tokenizers at V = 256, T_p = 16, D_a = 7 (CPU, one torch thread)."""
 
 from __future__ import annotations
 
@@ -47,6 +47,17 @@ def _encode_decode_rows(name: str, tok, one, many, repeats: int) -> list[dict]:
 
 
 def run() -> list[dict]:
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny tensors: one thread is fastest, and the figures do not depend on load from others
+    try:
+        return _run()
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run() -> list[dict]:
     import torch
 
     from train.tokenizers import available_tokenizers, make_tokenizer

@@ -34,6 +34,7 @@ def compare_command(
     max_chunks: int = typer.Option(20_000, "--max-chunks", help="Fit and score on at most this many chunks (seeded subset)."),
     vq_steps: int = typer.Option(400, "--vq-steps", help="Adam steps for the VQ tokenizers' fit."),
     seed: int = typer.Option(0, "--seed", help="Seed of the chunk subset and the VQ training."),
+    threads: int = typer.Option(1, "--threads", help="torch CPU threads (the VQ models are tiny: 1 is fastest)."),
     as_json: bool = typer.Option(False, "--json", help='Print {"bin": {"16": 0.0123, ...}, ...} to stdout (null = unsupported).'),
     plot: Path = typer.Option(None, "--plot", help="Write a PNG with one line per tokenizer."),
 ) -> None:
@@ -49,12 +50,16 @@ def compare_command(
             sizes = [int(v) for v in _parse_list(vocab, "--vocab")]
         except ValueError:
             raise typer.BadParameter(f"--vocab must be comma-separated integers, got {vocab!r}") from None
+        import torch
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
         from train.tokenizers.base import TOKENIZERS, available_tokenizers
         from train.tokenizers.compare import action_chunks, compare_tokenizers, plot_comparison
         from train.tokenizers.vq import VQTokenizer
 
+        if threads < 1:
+            raise typer.BadParameter(f"--threads must be >= 1, got {threads}")
+        torch.set_num_threads(threads)
         names = _parse_list(only, "--only") if only else available_tokenizers()
         chunks = action_chunks(dataset, horizon=horizon, max_chunks=max_chunks, seed=seed)
         err.print(f"{len(chunks)} chunks of shape {chunks.shape[1:]} (T_p, D_a) from {dataset}")

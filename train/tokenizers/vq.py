@@ -17,7 +17,8 @@ latent codes (V, L) and MLP decoder. A unit-group is one token, so K = U * G:
 with a ``torch.Generator``): reconstruction MSE with the straight-through estimator, plus the
 codebook and commitment terms of van den Oord et al. (beta = 0.25). The codebook starts at the
 encodings of V distinct training units, and codes unused for ``restart_every`` steps are moved to
-random encodings from the current batch. After ``fit`` the weights are frozen
+random encodings from the current batch. The latent size L defaults to 8 for whole-vector units
+(vqvae, chunkvq) and 4 for per-dimension groups. After ``fit`` the weights are frozen
 (``requires_grad=False``) so that a policy's optimizer leaves them alone.
 """
 
@@ -69,7 +70,7 @@ class VQTokenizer(Tokenizer):
         steps: int = 400,
         batch_size: int = 256,
         hidden: int = 64,
-        latent_dim: int = 4,
+        latent_dim: int | None = None,
         lr: float = 3e-3,
         beta: float = 0.25,
         restart_every: int = 50,
@@ -78,7 +79,9 @@ class VQTokenizer(Tokenizer):
         self.steps = _positive_int(steps, "steps", minimum=0)
         self.batch_size = _positive_int(batch_size, "batch_size")
         self.hidden = _positive_int(hidden, "hidden")
-        self.latent_dim = _positive_int(latent_dim, "latent_dim")
+        # Per-dimension groups code low-dimensional units; whole vectors / chunks get more room.
+        self.latent_dim = _positive_int(latent_dim if latent_dim is not None else (4 if self.groups > 1 else 8),
+                                        "latent_dim")
         self.restart_every = _positive_int(restart_every, "restart_every")
         if not (lr > 0 and math.isfinite(lr)):
             raise TokenizerError(f"lr must be a positive finite float, got {lr!r}")
