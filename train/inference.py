@@ -22,11 +22,20 @@ import torch
 from train import checkpoint as ckpt
 from train.data.normalizer import MinMaxNormalizer
 from train.errors import TrainError
-from train.networks.unet1d import cast_conv_weights
+from train.networks.unet1d import MatmulConv1d, MatmulConvTranspose1d, cast_conv_weights
 from train.policies import make_policy
 from train.policies.base import Policy, PolicyShapes
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+AUTO_BF16_BYTES = 32 * 2**20
+"""``dtype="auto"`` picks bf16 on CPU when the fp32 convolution weights exceed this (paper size:
+~260 MB, where bf16 halves the time of a step; the small CPU size is faster in fp32)."""
+
+
+def conv_weight_bytes(policy: torch.nn.Module) -> int:
+    """Bytes of the U-Net convolution weights of ``policy`` (what a batch-1 step reads)."""
+    return sum(m.weight.numel() * m.weight.element_size() for m in policy.modules()
+               if isinstance(m, MatmulConv1d | MatmulConvTranspose1d))
 
 
 class InferencePolicy:
@@ -45,10 +54,11 @@ class InferencePolicy:
     def load(cls, run_dir: str | Path, device: str | None = None, dtype: str = "fp32") -> InferencePolicy:
         """Rebuild the policy from ``config.json`` and its EMA weights from ``model.safetensors``.
 
-        device: ``"cpu"``, ``"cuda"``… (default CUDA if available); dtype: ``"fp32"`` or ``"bf16"``.
+        device: ``"cpu"``, ``"cuda"``… (default CUDA if available); dtype: ``"fp32"``, ``"bf16"`` or
+        ``"auto"`` (bf16 on CPU for large networks, see :data:`AUTO_BF16_BYTES`).
         """
-        if dtype not in DTYPES:
-            raise TrainError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+        if dtype not in (*DTYPES, "auto"):
+            raise TrainError(f"dtype must be one of {sorted(DTYPES) + ['auto']}, got {dtype!r}")
         config = ckpt.load_config(run_dir)
         dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         shapes = PolicyShapes.from_json(config["shapes"])
@@ -67,6 +77,8 @@ class InferencePolicy:
             )
         policy.load_state_dict(tensors)
         policy = policy.to(dev)
+        if dtype == "auto":
+            dtype = "bf16" if dev.type == "cpu" and conv_weight_bytes(policy) >= AUTO_BF16_BYTES else "fp32"
         if dtype != "fp32":
             cast_conv_weights(policy, DTYPES[dtype])
         normalizers = {k: MinMaxNormalizer.from_json(v) for k, v in config["normalizer"].items()}

@@ -53,6 +53,8 @@ def test_camera_policy_round_trip_and_bf16(tmp_path, dataset):
     assert bf16.policy.net.final[1].weight.dtype == torch.bfloat16
     out = bf16.predict(window, generator=torch.Generator().manual_seed(0))
     assert out.shape == (16, 2) and np.abs(out - fp32).max() < 0.1 * (np.abs(fp32).max() + 1e-3) + 0.05
+    auto = InferencePolicy.load(run, device="cpu", dtype="auto")   # tiny network: stays fp32
+    assert auto.dtype == "fp32" and auto.policy.net.final[1].weight.dtype == torch.float32
     with pytest.raises(TrainError, match=r"images/front.*uint8 \(2, 32, 32, 3\)"):
         bf16.predict({"state": window["state"]})
 

@@ -31,7 +31,7 @@ def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.
     return np.sort(order[n_val:]), np.sort(order[:n_val])
 
 
-@dataclass
+@dataclass(frozen=True)
 class Split:
     """Windows of one episode split over shared arrays."""
 
