@@ -1,12 +1,86 @@
 """``dfmp bench ...`` commands (registered via the ``dfmp.commands`` entry point).
 
+    dfmp bench paper --quick                      # ≈ 1 h on 2 CPU cores -> BENCHMARKS.md, docs/bench/*.png
+    dfmp bench paper                              # the full, GPU-sized run
+    dfmp bench paper --tiny --out /tmp/B.md       # pipeline check in under a minute
+    dfmp bench paper --quick --only speed,systems # refresh two sections
+
 Keep heavy imports inside the command bodies.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
+
+from dfmp.errors import DfmpError
+
+bench_app = typer.Typer(help="Benchmarks: reproduce the paper's claims (speed figures: python -m bench).",
+                        no_args_is_help=True)
+
+
+def _fail(e: Exception) -> typer.Exit:
+    typer.secho(f"error: {e}", fg="red", err=True)
+    return typer.Exit(2)
+
+
+@bench_app.command("paper")
+def paper_cmd(
+    quick: bool = typer.Option(False, "--quick", help="Small networks, fewer steps and trials: about an hour on 2 CPU cores."),
+    tiny: bool = typer.Option(False, "--tiny", help="Pipeline check in under a minute (numbers mean nothing)."),
+    out: Path = typer.Option(Path("BENCHMARKS.md"), "--out", help="Markdown file to write."),
+    figures: Path = typer.Option(None, "--figures", help="Folder of the PNGs (default: docs/bench next to --out)."),
+    only: str = typer.Option(None, "--only", help="Comma-separated studies: tokenizers, multimodality, success, "
+                             "convergence, speed, systems (default: all)."),
+    root: Path = typer.Option(Path("runs/paper"), "--root", help="Cache of datasets, checkpoints and evaluations."),
+    device: str = typer.Option(None, "--device", help="torch device for training (default: the profile's; full uses cuda)."),
+) -> None:
+    """Reproduce the paper's claims on the sim tasks and write BENCHMARKS.md with tables and plots.
+
+    Studies: tokenizers (Fig. 6), multimodality (Fig. 5), success (Table 1), convergence (Fig. 7),
+    speed (Fig. 9), systems. Datasets, checkpoints and evaluations are cached under --root, so a
+    re-run reuses them and the Markdown is rewritten after every study.
+
+    Example: [bold]dfmp bench paper --quick[/bold]
+    """
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    try:
+        if quick and tiny:
+            raise DfmpError("choose one of --quick and --tiny")
+        from bench.paper.config import get_profile
+        from bench.paper.runner import run_paper
+        from bench.paper.study import select
+
+        cfg = get_profile("tiny" if tiny else "quick" if quick else "full")
+        changes = {"root": root, **({"device": device} if device else {})}
+        if cfg.device == "cuda" and not device:
+            import torch
+
+            if not torch.cuda.is_available():
+                raise DfmpError("the full profile trains on cuda and none is available; pass --device cpu "
+                                "(hours to days on a CPU) or use --quick")
+        cfg = cfg.replace(**changes)
+        names = [s.strip() for s in only.split(",") if s.strip()] if only else None
+        select(names)  # unknown names fail here, before any work
+        figures_dir = figures if figures is not None else out.parent / "docs" / "bench"
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        with Progress(TextColumn("[bold]paper[/bold] {task.description}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn(), console=console) as bar:
+            job = bar.add_task("starting", total=None)
+
+            def on_study(spec, i: int, n: int) -> None:
+                bar.update(job, total=n, completed=i, description=f"{spec.name}" if i < n else "done")
+
+            run_paper(cfg, out, figures_dir, names, log=lambda m: bar.console.print(f"[dim]{m}[/dim]"), on_study=on_study)
+    except DfmpError as e:
+        raise _fail(e) from None
+    console.print(f"[green]wrote {out}[/green] (figures in {figures_dir}, cache {cfg.cache})")
 
 
 def register(app: typer.Typer) -> None:
     """Add the benchmark commands to the root ``dfmp`` app."""
+    app.add_typer(bench_app, name="bench")

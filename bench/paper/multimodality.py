@@ -1,0 +1,211 @@
+"""Study 2, the paper's Fig. 5: do the policies keep both ways around the ``avoid`` pillar?
+
+Every policy (trained on ``avoid`` demonstrations that go left or right with probability 1/2)
+is rolled out ``cfg.rollouts`` times from ONE initial state (the task reset with a fixed seed);
+only the sampling noise changes between rollouts (noise seed i for rollout i). The scripted
+expert is rolled out the same way as the reference (its side drawn with rng i). Outcome of a
+rollout: ``left`` / ``right`` (the side of the pillar the TCP passed, for a successful rollout)
+or ``failed``. The TCP path (x, y) [m] of every rollout is plotted from above.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+from bench.paper.config import PaperConfig
+from bench.paper.result import Figure, Provenance, StudyResult, Table, figure_path
+from bench.paper.study import study
+from bench.paper.workspace import Checkpoint, Workspace
+
+TASK = "avoid"
+START_SEED = 424_242
+"""Task seed of the one initial state every rollout starts from."""
+OUTCOMES = ("left", "right", "failed")
+
+
+class _FixedStartActor:
+    """Wraps an actor: the episode seed picks the initial state only; the actor's own noise seed is
+    ``noise_seed``. Records the TCP position (3,) [m] at every tick."""
+
+    def __init__(self, actor: Any, task: Any) -> None:
+        self.actor, self.task = actor, task
+        self.noise_seed = 0
+        self.path: list[np.ndarray] = []
+
+    def reset(self, seed: int) -> None:
+        self.path = []
+        if hasattr(self.actor, "reset"):
+            self.actor.reset(self.noise_seed)
+
+    def act(self, obs: dict[str, np.ndarray], t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        self.path.append(self.task.tcp_xyz()[:2].copy())
+        return self.actor.act(obs, t_s)
+
+
+def _policy_actor(ckpt: Checkpoint, task: Any, robot: str) -> Any:
+    """The deploy components for ``ckpt`` as a lock-step actor, exactly as ``deploy.eval.evaluate`` builds them."""
+    from deploy.controller import Controller, ControllerConfig
+    from deploy.eval import PolicyActor
+    from deploy.runner import PolicyRunner
+    from deploy.scheduler import SchedulerConfig, SwitchMode
+    from dfmp.clock import NS_PER_S
+    from dfmp.messages import ActionSpace
+    from robots.spec import get_robot_spec
+    from train.inference import InferencePolicy
+
+    policy = InferencePolicy.load(ckpt.path, device="cpu")
+    spec = get_robot_spec(robot)
+    hz = float(policy.config.get("control_hz") or 30.0)
+    space = ActionSpace[(policy.action_space or "joint").upper()]
+    ctrl = Controller(spec, ControllerConfig(hz=hz, action_space=space, chunk_timeout_s=3600.0,
+                                             scheduler=SchedulerConfig(mode=SwitchMode.PREFIX)), ik=task.ik)
+    return PolicyActor(PolicyRunner(policy, int(round(NS_PER_S / hz)), space), ctrl, spec, 0, hz)
+
+
+class _Expert:
+    """The scripted expert as an actor whose side is drawn with ``np.random.default_rng(noise_seed)``."""
+
+    def __init__(self, task: Any) -> None:
+        self.task, self._inner = task, None
+
+    def reset(self, noise_seed: int) -> None:
+        self._inner = self.task.expert(np.random.default_rng(noise_seed))
+
+    def act(self, obs: dict[str, np.ndarray], t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        return self._inner.act(obs, t_s)
+
+
+def rollouts(actor: Any, task: Any, n: int, max_steps: int | None) -> dict[str, Any]:
+    """``n`` rollouts of ``actor`` from the fixed start: outcomes, sides taken and TCP paths."""
+    from sim.rollout import rollout
+
+    wrapped = _FixedStartActor(actor, task)
+    outcomes, sides, paths = [], [], []
+    for i in range(n):
+        wrapped.noise_seed = i
+        r = rollout(task, wrapped, START_SEED, max_steps)
+        sides.append(r.mode or "none")
+        outcomes.append((r.mode or "failed") if r.success else "failed")
+        paths.append(np.round(np.stack(wrapped.path), 4).tolist())
+    return {"outcomes": outcomes, "sides": sides, "paths": paths}
+
+
+def plot(results: dict[str, dict], path, n: int) -> None:
+    """Top view of every rollout's TCP path per policy (colour = outcome), with pillar and goal."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    from sim.tasks.avoid import GOAL_XYZ_M, OBSTACLE_HALF_M, OBSTACLE_XY_M
+
+    colour = {"left": "tab:blue", "right": "tab:orange", "failed": "tab:red"}
+    fig, axes = plt.subplots(1, len(results), figsize=(2.6 * len(results), 3.2), dpi=120, sharey=True)
+    for ax, (name, res) in zip(np.atleast_1d(axes), results.items(), strict=True):
+        ax.add_patch(Rectangle((OBSTACLE_XY_M[0] - OBSTACLE_HALF_M[0], OBSTACLE_XY_M[1] - OBSTACLE_HALF_M[1]),
+                               2 * OBSTACLE_HALF_M[0], 2 * OBSTACLE_HALF_M[1], color="0.4"))
+        for p, o in zip(res["paths"], res["outcomes"], strict=True):
+            p = np.asarray(p)
+            ax.plot(p[:, 0], p[:, 1], color=colour[o], alpha=0.5, lw=0.8)
+        ax.plot(*GOAL_XYZ_M[:2], "g*", ms=10)
+        c = Counter(res["outcomes"])
+        ax.set_title(f"{name}\nL {c['left']} / R {c['right']} / fail {c['failed']}", fontsize=8)
+        ax.set_xlabel("x [m]")
+        ax.set_aspect("equal")
+        ax.set_xlim(0.25, 0.72)
+        ax.set_ylim(-0.25, 0.25)
+    np.atleast_1d(axes)[0].set_ylabel("y [m]")
+    fig.suptitle(f"avoid: {n} rollouts from one initial state", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_histogram(results: dict[str, dict], path) -> None:
+    """Grouped bars: left / right / failed counts per policy."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results)
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(6.0, 3.4), dpi=120)
+    for j, o in enumerate(OUTCOMES):
+        ax.bar(x + (j - 1) * 0.27, [Counter(results[n]["outcomes"])[o] for n in names], 0.27, label=o)
+    ax.set_xticks(x, names)
+    ax.set_ylabel("rollouts")
+    ax.legend()
+    ax.grid(True, axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _entropy_bits(c: Counter) -> float:
+    """Entropy [bits] of the left/right split of the successful rollouts (1 = an even split, 0 = one mode)."""
+    k = np.array([c["left"], c["right"]], dtype=float)
+    if k.sum() == 0:
+        return 0.0
+    q = k[k > 0] / k.sum()
+    return float(-(q * np.log2(q)).sum())
+
+
+@study("multimodality", section=2, priority=4, title="Multimodality (paper Fig. 5)",
+       claim="DFMP keeps both behaviour modes (left and right of the obstacle) where continuous Flow Matching collapses to one.")
+def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
+    from sim.tasks import make_task
+
+    t0 = time.perf_counter()
+    n = cfg.rollouts
+    results: dict[str, dict] = {}
+    for name in ("expert", *cfg.policies):
+        def compute(name: str = name) -> dict:
+            task = make_task(TASK, robot=cfg.robot)
+            try:
+                if name == "expert":
+                    actor: Any = _Expert(task)
+                else:
+                    actor = _policy_actor(ws.train(TASK, name).final, task, cfg.robot)
+                ws.log(f"multimodality: {n} rollouts of {name} from one {TASK} state")
+                return rollouts(actor, task, n, cfg.eval_max_steps)
+            finally:
+                task.close()
+
+        key = f"modes-{name}-n{n}-s{START_SEED}-t{cfg.eval_max_steps or 'task'}"
+        if name != "expert":
+            key += f"-{ws.train(TASK, name).path.name}"
+        results[name] = ws.cached(key, compute)
+    counts = {k: Counter(v["outcomes"]) for k, v in results.items()}
+    sides = {k: Counter(v["sides"]) for k, v in results.items()}
+    rows = [(k, str(c["left"]), str(c["right"]), str(c["failed"]), f"{_entropy_bits(c):.2f}",
+             f"{sides[k]['left']}/{sides[k]['right']}/{sides[k]['none']}") for k, c in counts.items()]
+    traj_png = figure_path(ws.figures_dir, "multimodality_paths.png")
+    hist_png = figure_path(ws.figures_dir, "multimodality_histogram.png")
+    plot(results, traj_png, n)
+    plot_histogram(results, hist_png)
+    findings = []
+    ent = {k: _entropy_bits(c) for k, c in counts.items()}
+    succ = {k: c["left"] + c["right"] for k, c in counts.items()}
+    both = [k for k in cfg.policies if counts[k]["left"] and counts[k]["right"]]
+    findings.append(f"From one avoid state, {', '.join(both) or 'no policy'} produced successful rollouts on both sides; "
+                    f"mode entropy (1 bit = even split) " + ", ".join(f"{k} {ent[k]:.2f}" for k in cfg.policies)
+                    + f" (expert {ent['expert']:.2f}); successes " + ", ".join(f"{k} {succ[k]}/{n}" for k in cfg.policies) + ".")
+    return StudyResult(
+        name="multimodality",
+        tables=(Table(f"{n} rollouts from one {TASK} initial state (task seed {START_SEED}); outcome = side passed for a "
+                      "success, else failed; mode entropy of the successes [bits]; sides passed by all rollouts",
+                      ("actor", "left", "right", "failed", "entropy", "sides L/R/none (all)"), tuple(rows)),),
+        figures=(Figure(str(hist_png), "Left / right / failed per policy (one initial state)."),
+                 Figure(str(traj_png), "TCP paths from above; pillar grey, goal green; blue left, orange right, red failed.")),
+        findings=tuple(findings),
+        notes=("The final checkpoint of each policy's avoid run (the one in the success study) is used.",),
+        provenance=Provenance(cfg.command(), f"task seed {START_SEED}; noise seeds 0..{n - 1}; training seed {cfg.seed}",
+                              f"{n} rollouts per policy; {cfg.episodes} demonstrations", ws.hardware, time.perf_counter() - t0),
+        data={"counts": {k: dict(c) for k, c in counts.items()}, "entropy": ent},
+    )

@@ -1,0 +1,148 @@
+"""The Markdown writer: a list of :class:`StudyResult` → ``BENCHMARKS.md``.
+
+Layout: title, a banner naming the profile (a ``tiny`` run says its numbers are not evidence),
+the run's sizes and provenance, the reading (every study's findings, then why), then one section
+per study in the issue's order with its claim, tables, figures (paths relative to the Markdown
+file), notes and a provenance line. A study that has not run yet shows as such, so the file can
+be written after every study.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+from pathlib import Path
+
+from bench.paper.config import PaperConfig
+from bench.paper.result import StudyResult, Table
+from bench.paper.study import StudySpec
+
+BANNERS = {
+    "tiny": "**TINY run — a pipeline check, not evidence.** {steps} training steps, {trials} evaluation episode(s) of "
+            "{ticks} ticks, {rollouts} rollouts: every table below is filled from a real run, but no number in it says anything about the "
+            "policies. Run `dfmp bench paper --quick` (≈ 1 h on 2 CPU cores) or `dfmp bench paper` (GPU) for results.",
+    "quick": "**QUICK run — small networks, short training, few trials (2 CPU cores).** The paper trains the "
+             "[256, 512, 1024] U-Net for far longer and evaluates 50 trials; here the networks are the `{preset}` "
+             "preset, {steps} optimizer steps, {trials} trials per checkpoint and {rollouts} rollouts. Read the "
+             "ratios and the trends, not the absolute success rates.",
+    "full": "**FULL run** — the paper's network ({preset} preset), {steps} steps, {trials} trials, {rollouts} rollouts.",
+}
+
+
+def _table(t: Table) -> str:
+    head = "| " + " | ".join(t.columns) + " |\n|" + "|".join("---" for _ in t.columns) + "|\n"
+    body = "".join("| " + " | ".join(c.replace("|", "\\|") for c in r) + " |\n" for r in t.rows)
+    return f"*{t.caption}*\n\n{head}{body}"
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5).stdout.strip() or "?"
+    except (OSError, subprocess.SubprocessError):
+        return "?"
+
+
+def _why(results: dict[str, StudyResult]) -> list[str]:
+    """Mechanisms behind the findings, stated only where the numbers they explain exist."""
+    out = []
+    speed = results.get("speed")
+    if speed is not None:
+        cpu = speed.data["latency_ms"]["cpu"]
+        flow_cmp = (f"Against Flow Matching, which also takes 10 steps, DFMP takes {cpu['dfmp'] / cpu['flow']:.1f}x the time: "
+                    "its U-Net runs over T_p·D_a token positions (an embedding per token) instead of T_p positions."
+                    if cpu["dfmp"] > cpu["flow"] else
+                    f"Against Flow Matching, which also takes 10 steps, DFMP is not slower ({cpu['dfmp'] / cpu['flow']:.2f}x).")
+        out.append(f"DFMP's speed advantage over Diffusion Policy ({cpu['diffusion'] / cpu['dfmp']:.0f}x here) is the step "
+                   f"count: 10 CTMC Euler steps against 100 DDPM steps on the same U-Net. {flow_cmp} IMLE's single pass is "
+                   "the cheapest of all.")
+    conv = results.get("convergence")
+    if conv is not None and "dfmp" in conv.data["curves"] and "diffusion" in conv.data["curves"]:
+        c = conv.data["curves"]
+        r = (c["dfmp"][-1]["train_s"] / max(1, c["dfmp"][-1]["step"])) / max(1e-9, c["diffusion"][-1]["train_s"] / max(1, c["diffusion"][-1]["step"]))
+        out.append(f"A DFMP training step cost {r:.1f}x a Diffusion step on this CPU for the same reason (longer sequence, "
+                   "a V-way softmax per token), so at equal wall time DFMP has seen fewer batches.")
+    mm = results.get("multimodality")
+    if mm is not None:
+        ent = mm.data["entropy"]
+        out.append("Mode coverage: a policy that samples each chunk from a learned distribution (DFMP's per-token "
+                   "categoricals, Diffusion's and Flow's noise, IMLE's latent) can keep both sides; the entropies measured "
+                   "here (" + ", ".join(f"{k} {v:.2f} bit" for k, v in ent.items()) + ") show which did, after this "
+                   "much training. Temporal consistency comes from prefix conditioning (DFMP) or from committing to T_a steps.")
+    succ = results.get("success")
+    if succ is not None:
+        out.append("Success differences smaller than the Wilson intervals in the success table are not evidence either way; "
+                   "with few trials per checkpoint most of them are within noise.")
+    return out
+
+
+def render(cfg: PaperConfig, specs: list[StudySpec], results: dict[str, StudyResult], md_path: Path,
+           total_wall_s: float, started: str) -> str:
+    """The whole Markdown document (see the module docstring)."""
+    from train.presets import get_preset
+
+    preset = get_preset(cfg.preset)
+    banner = BANNERS[cfg.profile].format(preset=cfg.preset, steps=cfg.steps, trials=cfg.trials, rollouts=cfg.rollouts,
+                                         ticks=cfg.eval_max_steps or "the task's")
+    done = [s for s in specs if s.name in results]
+    hw = next((r.provenance.hardware for r in results.values() if r.provenance), "?")
+    lines = [
+        "# BENCHMARKS — dfmp against the seed paper's claims",
+        "",
+        f"> {banner}",
+        "",
+        f"Produced by `{cfg.command()}` (cache `{cfg.cache}`), commit `{_git_commit()}`, started {started}, "
+        f"{total_wall_s / 60:.1f} min for the studies run in this invocation; {len(done)}/{len(specs)} studies present.",
+        f"Hardware: {hw}.",
+        "",
+        f"Sizes: robot `{cfg.robot}` (sim, lock-step, state observations — no cameras), training preset `{cfg.preset}` "
+        f"(U-Net {list(preset.down_dims)}, T_o={preset.T_o}, T_p={preset.T_p}, T_a={preset.T_a}), {cfg.steps} steps, "
+        f"batch {cfg.batch_size or preset.batch_size}, {cfg.episodes} scripted demonstrations per task, checkpoints at steps "
+        f"{cfg.checkpoint_steps()}, {cfg.trials} evaluation episodes per checkpoint"
+        f"{f' of at most {cfg.eval_max_steps} ticks' if cfg.eval_max_steps else ''}, {cfg.rollouts} multimodality rollouts, "
+        f"DFMP bin tokenizer V={cfg.vocab}. Regenerate with `{cfg.command()}` (cached runs are reused).",
+        "",
+        "## Reading",
+        "",
+        "What the numbers below say (computed from them):",
+        "",
+    ]
+    for s in specs:
+        if s.name in results:
+            lines += [f"- **{s.title}** — {f}" for f in results[s.name].findings]
+    why = _why(results)
+    if why:
+        lines += ["", "Why:", ""] + [f"- {w}" for w in why]
+    lines.append("")
+    for s in specs:
+        lines += [f"## {s.section}. {s.title}", "", f"*Paper's claim:* {s.claim}", ""]
+        r = results.get(s.name)
+        if r is None:
+            lines += ["_Not run yet in this profile (run the command above; `--only " + s.name + "` runs just this study)._", ""]
+            continue
+        for t in r.tables:
+            lines += [_table(t)]
+        for f in r.figures:
+            rel = os.path.relpath(Path(f.path).resolve(), Path(md_path).resolve().parent)
+            lines += [f"![{f.caption}]({rel})", "", f"*{f.caption}*", ""]
+        if r.findings:
+            lines += [f"**Finding:** {f}" for f in r.findings] + [""]
+        if r.notes:
+            lines += ["Notes:", ""] + [f"- {n}" for n in r.notes] + [""]
+        p = r.provenance
+        if p is not None:
+            lines += [f"<sub>Produced by `{p.command}` · seeds: {p.seeds} · episodes: {p.episodes} · hardware: {p.hardware} · "
+                      f"{p.wall_s:.0f} s wall (cached parts cost ~0).</sub>", ""]
+    return "\n".join(lines)
+
+
+def write_markdown(cfg: PaperConfig, specs: list[StudySpec], results: dict[str, StudyResult], md_path: Path,
+                   total_wall_s: float, started: str | None = None) -> Path:
+    """Write :func:`render`'s document to ``md_path`` (atomically) and return the path."""
+    md_path = Path(md_path)
+    md_path.parent.mkdir(parents=True, exist_ok=True)
+    text = render(cfg, specs, results, md_path, total_wall_s, started or time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+    tmp = md_path.with_name(md_path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, md_path)
+    return md_path

@@ -1,0 +1,111 @@
+"""``dfmp bench paper --tiny`` end to end: every section of the Markdown is filled from a real run
+(collected data, trained checkpoints, lock-step evaluations, timed inference, a real benchmark
+subprocess), the figures exist, and a second run reuses the cache."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from bench.paper.config import PROFILES, PaperConfig, get_profile
+from bench.paper.errors import PaperBenchError
+from bench.paper.result import StudyResult, Table
+from bench.paper.study import STUDIES, select
+from bench.paper.systems import meets
+
+SECTIONS = ("tokenizers", "multimodality", "success", "convergence", "speed", "systems")
+
+
+def test_profiles_validate_and_name_their_command():
+    assert set(PROFILES) == {"tiny", "quick", "full"}
+    assert get_profile("quick").command() == "dfmp bench paper --quick"
+    assert get_profile("full").command() == "dfmp bench paper"
+    assert get_profile("quick").checkpoint_steps()[-1] == get_profile("quick").steps
+    with pytest.raises(PaperBenchError, match="available: tiny, quick, full"):
+        get_profile("huge")
+    with pytest.raises(PaperBenchError, match="checkpoints"):
+        PaperConfig(profile="x", steps=2, checkpoints=3)
+    with pytest.raises(PaperBenchError, match="policies must start with 'dfmp'"):
+        PaperConfig(profile="x", policies=("flow", "dfmp"))
+
+
+def test_registry_holds_the_six_studies_and_refuses_unknown_names():
+    assert sorted(STUDIES) == sorted(SECTIONS)
+    assert [s.section for s in select(None)] != sorted(s.section for s in select(None))  # cheap studies run first
+    with pytest.raises(PaperBenchError, match="unknown paper study 'nope'"):
+        select(["nope"])
+
+
+def test_target_parser():
+    assert meets(14.0, "≤ 20 µs") is True
+    assert meets(25.0, "<= 20 us") is False
+    assert meets(30.0, ">= 25x") is True
+    assert meets(0.0, "0") is True and meets(1.0, "0") is False
+    assert meets(3.0, "") is None
+
+
+def test_study_result_round_trips_and_checks_rows():
+    r = StudyResult("x", "X", "c", tables=(Table("t", ("a", "b"), (("1", "2"),)),), data={"k": [1]})
+    assert StudyResult.from_json(json.loads(json.dumps(r.to_json()))) == r
+    with pytest.raises(PaperBenchError, match="do not have 2 cells"):
+        Table("t", ("a", "b"), (("1",),))
+
+
+def _number_cells(md: str, section: str) -> list[str]:
+    body = md.split(f"## {SECTIONS.index(section) + 1}. ")[1].split("\n## ")[0]
+    rows = [ln for ln in body.splitlines() if ln.startswith("| ") and not ln.startswith("| ---")]
+    return [c for ln in rows[1:] for c in ln.strip("|").split("|") if re.search(r"\d", c)]
+
+
+def test_tiny_run_fills_every_section(tmp_path: Path):
+    from typer.testing import CliRunner
+
+    from dfmp.cli import build_app
+
+    app = build_app()
+
+    out = tmp_path / "BENCHMARKS.md"
+    args = ["bench", "paper", "--tiny", "--out", str(out), "--root", str(tmp_path / "runs")]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    md = out.read_text()
+    assert "TINY run" in md and "not evidence" in md
+    assert "Not run yet" not in md
+    for i, name in enumerate(SECTIONS, 1):
+        assert f"## {i}. " in md
+        assert len(_number_cells(md, name)) >= 4, f"section {name} has no numeric table"
+    assert "<sub>Produced by `dfmp bench paper --tiny`" in md and "seeds:" in md and "hardware:" in md
+    for png in re.findall(r"\]\((docs/bench/[^)]+\.png)\)", md):
+        assert (tmp_path / png).stat().st_size > 1000
+    assert len(re.findall(r"\]\((docs/bench/[^)]+\.png)\)", md)) == 6
+    cache = tmp_path / "runs" / "tiny"
+    # real artifacts behind the numbers: datasets, checkpoints per step, evaluations, systems JSON
+    assert (cache / "data" / "pick_place" / "dataset.zarr").exists()
+    steps = sorted(p.name for p in (cache / "runs" / "avoid").glob("dfmp-*/step_*"))
+    assert steps == ["step_000001", "step_000002"]
+    evals = list(cache.glob("runs/*/*/step_*/eval-*.json"))
+    assert len(evals) >= 16
+    assert all(json.loads(e.read_text())["episodes"] == 1 for e in evals)
+    speed = json.loads((cache / "studies" / "result-speed.json").read_text())["data"]["latency_ms"]["cpu"]
+    assert set(speed) >= {"dfmp", "flow", "diffusion", "imle"} and speed["diffusion"] > speed["dfmp"] > 0
+    # a second run of one study reuses the cache and keeps the other sections
+    res = CliRunner().invoke(app, [*args, "--only", "convergence"])
+    assert res.exit_code == 0, res.output
+    md2 = out.read_text()
+    assert "Not run yet" not in md2 and "training " not in res.output
+
+
+def test_cli_refuses_bad_input_without_traceback(tmp_path: Path):
+    from typer.testing import CliRunner
+
+    from dfmp.cli import build_app
+
+    app = build_app()
+
+    res = CliRunner().invoke(app, ["bench", "paper", "--tiny", "--only", "nope", "--root", str(tmp_path)])
+    assert res.exit_code == 2 and "unknown paper study" in res.output and "Traceback" not in res.output
+    res = CliRunner().invoke(app, ["bench", "paper", "--tiny", "--quick"])
+    assert res.exit_code == 2 and "choose one" in res.output
