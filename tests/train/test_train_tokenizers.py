@@ -40,7 +40,7 @@ def smooth_chunks(n: int, horizon: int, dim: int, seed: int = 0) -> np.ndarray:
 
 def test_registry_holds_the_seven_and_refuses_unknown_names():
     assert sorted(available_tokenizers()) == sorted(SEVEN)
-    with pytest.raises(TokenizerError, match="available: .*kdtree"):
+    with pytest.raises(TokenizerError, match="unknown tokenizer 'nope'; known: .*kdtree"):
         make_tokenizer("nope", 16, 2, 8)
 
 

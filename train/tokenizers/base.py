@@ -13,63 +13,35 @@ T_p for joint-space schemes, 1 for one token per chunk). A tokenizer is an ``nn.
 state lives in buffers of fixed shape, so a policy's safetensors file carries it and a freshly
 constructed tokenizer with the same ``config()`` loads it with ``load_state_dict``.
 
-Each tokenizer registers itself once with ``@register_tokenizer("name")``; ``make_tokenizer``
-reads the registry, which is filled lazily from the modules of this package.
+Each tokenizer registers itself once with ``@register_tokenizer("name")`` (a
+:class:`dfmp.registry.Registry`); ``make_tokenizer`` reads the registry, which is filled lazily
+from the modules of this package.
 """
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
 from abc import ABC, abstractmethod
-from collections.abc import Callable
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
 from torch import nn
 
+from dfmp.registry import Registry
 from train.errors import TokenizerError
 
-TOKENIZERS: dict[str, type[Tokenizer]] = {}
-"""Registered tokenizer classes by name. Use :func:`available_tokenizers` to see them all."""
+TOKENIZERS: Registry[type[Tokenizer]] = Registry(
+    "tokenizer", error=TokenizerError, package="train.tokenizers", skip=("base", "vq", "compare")
+)
+"""Registered tokenizer classes by name (filled lazily from this package's modules)."""
 
-
-def register_tokenizer(name: str) -> Callable[[type[Tokenizer]], type[Tokenizer]]:
-    """Class decorator: register a :class:`Tokenizer` subclass under ``name``."""
-
-    def deco(cls: type[Tokenizer]) -> type[Tokenizer]:
-        if name in TOKENIZERS and TOKENIZERS[name] is not cls:
-            raise TokenizerError(f"tokenizer name {name!r} is already registered by {TOKENIZERS[name].__name__}")
-        cls.name = name
-        TOKENIZERS[name] = cls
-        return cls
-
-    return deco
-
-
-_SKIP_MODULES = {"base", "vq", "compare"}
-
-
-_loaded = False
-
-
-def _load_all() -> None:
-    """Import every module of this package once so that its ``@register_tokenizer`` runs."""
-    global _loaded
-    if _loaded:
-        return
-    _loaded = True
-    package = importlib.import_module(__name__.rsplit(".", 1)[0])
-    for info in pkgutil.iter_modules(package.__path__):
-        if info.name not in _SKIP_MODULES and not info.name.startswith("_"):
-            importlib.import_module(f"{package.__name__}.{info.name}")
+register_tokenizer = TOKENIZERS.register
+"""Class decorator: ``@register_tokenizer("bin")`` registers a :class:`Tokenizer` subclass (and sets its ``name``)."""
 
 
 def available_tokenizers() -> list[str]:
-    """Names of every registered tokenizer, in registration order."""
-    _load_all()
-    return list(TOKENIZERS)
+    """Names of every registered tokenizer, sorted."""
+    return list(TOKENIZERS.names())
 
 
 def make_tokenizer(name: str, vocab_size: int, action_dim: int, horizon: int, **kw: Any) -> Tokenizer:
@@ -82,10 +54,7 @@ def make_tokenizer(name: str, vocab_size: int, action_dim: int, horizon: int, **
         horizon: T_p, actions per chunk.
         **kw: tokenizer-specific options (e.g. ``steps`` for the VQ tokenizers).
     """
-    names = available_tokenizers()
-    if name not in TOKENIZERS:
-        raise TokenizerError(f"unknown tokenizer {name!r}; available: {', '.join(names)}")
-    return TOKENIZERS[name](vocab_size=vocab_size, action_dim=action_dim, horizon=horizon, **kw)
+    return TOKENIZERS.get(name)(vocab_size=vocab_size, action_dim=action_dim, horizon=horizon, **kw)
 
 
 def tokenizer_from_config(config: dict[str, Any]) -> Tokenizer:
