@@ -53,9 +53,8 @@ def compare_command(
         import torch
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-        from train.tokenizers.base import TOKENIZERS, available_tokenizers
-        from train.tokenizers.compare import action_chunks, compare_tokenizers, plot_comparison
-        from train.tokenizers.vq import VQTokenizer
+        from train.tokenizers.base import available_tokenizers
+        from train.tokenizers.compare import action_chunks, compare_tokenizers, fit_options, plot_comparison
 
         if threads < 1:
             raise typer.BadParameter(f"--threads must be >= 1, got {threads}")
@@ -63,11 +62,7 @@ def compare_command(
         names = _parse_list(only, "--only") if only else available_tokenizers()
         chunks = action_chunks(dataset, horizon=horizon, max_chunks=max_chunks, seed=seed)
         err.print(f"{len(chunks)} chunks of shape {chunks.shape[1:]} (T_p, D_a) from {dataset}")
-        options = {
-            n: {"steps": vq_steps, "seed": seed} if issubclass(TOKENIZERS[n], VQTokenizer) else {"seed": seed}
-            for n in names
-            if n in TOKENIZERS
-        }
+        options = fit_options(names, vq_steps, seed)
         columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                    TimeElapsedColumn())
         with Progress(*columns, console=err, transient=True) as bar:

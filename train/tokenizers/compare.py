@@ -51,6 +51,15 @@ class Comparison:
     skipped: dict[str, dict[str, str]] = field(default_factory=dict)
 
 
+def fit_options(names: Sequence[str], vq_steps: int = 400, seed: int = 0) -> dict[str, dict]:
+    """Constructor options for ``compare_tokenizers``: ``seed`` for all, ``steps`` for the VQ tokenizers."""
+    from train.tokenizers.base import TOKENIZERS
+    from train.tokenizers.vq import VQTokenizer
+
+    return {n: {"seed": seed, **({"steps": vq_steps} if issubclass(TOKENIZERS[n], VQTokenizer) else {})}
+            for n in names if n in TOKENIZERS}
+
+
 def reconstruction_mse(name: str, vocab: int, chunks: np.ndarray, batch: int = 4096, **options) -> float:
     """Fit tokenizer ``name`` with vocabulary ``vocab`` on chunks (N, T_p, D_a); MSE of the round trip."""
     tok = make_tokenizer(name, vocab, chunks.shape[2], chunks.shape[1], **options).fit(chunks)
