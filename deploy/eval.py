@@ -70,6 +70,9 @@ class EvalConfig:
         video_episodes: how many episodes to film.
         video_camera: the camera filmed.
         flow_steps: sampler steps (None: the checkpoint's).
+        infer_every: control ticks between inferences (None: the checkpoint's T_a); fewer ticks give
+            temporal ensembling more overlapping chunks to average.
+        ensemble_decay: ACT's m for ``switch=ensemble``.
     """
 
     task: str | None = None
@@ -83,8 +86,12 @@ class EvalConfig:
     video_episodes: int = 4
     video_camera: str = "front"
     flow_steps: int | None = None
+    infer_every: int | None = None
+    ensemble_decay: float = 0.01
 
     def __post_init__(self) -> None:
+        if self.infer_every is not None and self.infer_every < 1:
+            raise DeployError(f"infer_every must be >= 1 control ticks, got {self.infer_every}")
         if self.episodes < 1:
             raise DeployError(f"episodes must be >= 1, got {self.episodes}")
         if self.latency_steps < 0:
@@ -170,15 +177,17 @@ class PolicyActor:
         spec: the robot (splits the observed state into joints and grippers).
         latency_steps: simulated inference latency [control ticks].
         control_hz: the tick rate [Hz].
+        infer_every: ticks between inferences (None: T_a).
     """
 
     def __init__(self, runner: PolicyRunner, controller: Controller, spec: Any, latency_steps: int = 0,
-                 control_hz: float = 30.0) -> None:
+                 control_hz: float = 30.0, infer_every: int | None = None) -> None:
         self.runner, self.controller, self.spec = runner, controller, spec
         self.latency_steps = int(latency_steps)
         self.period_ns = int(round(NS_PER_S / control_hz))
         shapes = runner.shapes
-        self.T_a, self.T_p = int(shapes.T_a), int(shapes.T_p)
+        self.T_a = int(infer_every or shapes.T_a)
+        self.T_p = int(shapes.T_p)
         self.cameras = tuple(shapes.cameras)
         self.buffer = ObservationBuffer(int(shapes.T_o), self.period_ns, self.cameras, capacity=8)
         self.reset(0)
@@ -279,9 +288,10 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
     if task.obs_dim != shapes.obs_dim:
         raise DeployError(f"task {task_name!r} observes {task.obs_dim} state values, the checkpoint wants {shapes.obs_dim}")
     ctrl = Controller(spec, ControllerConfig(hz=hz, action_space=space, chunk_timeout_s=3600.0,
-                                             scheduler=SchedulerConfig(mode=config.switch)), ik=task.ik)
+                                             scheduler=SchedulerConfig(mode=config.switch, ensemble_decay=config.ensemble_decay,
+                                                                       max_chunks=16)), ik=task.ik)
     runner = PolicyRunner(policy, int(round(NS_PER_S / hz)), space, seed=config.seed, steps=config.flow_steps)
-    actor = PolicyActor(runner, ctrl, spec, config.latency_steps, hz)
+    actor = PolicyActor(runner, ctrl, spec, config.latency_steps, hz, config.infer_every)
     results: list[EpisodeResult] = []
     try:
         for i, seed in enumerate(config.episode_seeds()):
