@@ -45,6 +45,7 @@ from collect.episode import Episode, read_episode
 from collect.errors import ExportError
 from collect.mcap_schemas import Stream
 from dfmp.clock import NS_PER_S
+from dfmp.replay_format import committed_ends
 
 FORMAT_VERSION = 1
 IMAGE_PREFIX = "images_"
@@ -184,18 +185,6 @@ def _images(frames: list, hw: tuple[int, int]) -> np.ndarray:
             img, last_id = _decode_rgb(f, hw), id(f)
         out[k] = img
     return out
-
-
-def committed_ends(ends: np.ndarray, rows: int) -> np.ndarray:
-    """The committed prefix of ``episode_ends`` (E,): strictly increasing from > 0 and <= ``rows``.
-
-    A crash inside zarr's ``append`` (metadata resized, chunk not yet written) leaves a trailing
-    end at the fill value 0; such an entry and everything after it is not committed.
-    """
-    e = np.asarray(ends, dtype=np.int64).reshape(-1)
-    ok = (np.diff(np.concatenate([[0], e])) > 0) & (e <= rows)
-    k = int(np.argmin(ok)) if not ok.all() else e.size
-    return e[:k]
 
 
 def episode_source(path: str | Path) -> dict:

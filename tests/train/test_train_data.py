@@ -111,3 +111,21 @@ def test_mode_shares_classifies_true_modes():
     a = buf.data["action"].reshape(4, 32, 2)[:, :16]
     assert mode_shares(a) == {"up": 0.5, "down": 0.5, "between": 0.0}
     assert mode_shares(np.zeros((10, 16, 2)))["between"] == 1.0
+
+
+def test_reader_ignores_rows_of_an_uncommitted_episode(tmp_path):
+    """A writer that crashed mid-append leaves extra rows (and maybe a torn end at 0): the reader
+    sees the committed episodes only, never a partial one."""
+    import zarr
+
+    from train.data.replay import load_replay
+
+    root = zarr.open_group(str(tmp_path / "torn.zarr"), mode="w", zarr_format=2)
+    data = root.require_group("data")
+    data.create_array("action", data=np.arange(14, dtype=np.float32).reshape(7, 2))
+    data.create_array("state", data=np.arange(7, dtype=np.float32).reshape(7, 1))
+    meta = root.require_group("meta")
+    meta.create_array("episode_ends", data=np.array([2, 5, 0], dtype=np.int64))  # third end torn
+    buf = load_replay(tmp_path / "torn.zarr")
+    assert buf.episode_ends.tolist() == [2, 5]
+    assert buf.data["action"].shape == (5, 2) and buf.data["state"][-1, 0] == 4

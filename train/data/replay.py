@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dfmp.replay_format import committed_ends
 from train.errors import TrainError
 
 FORMAT_VERSION = 1
@@ -84,8 +85,14 @@ def load_replay(path: str | Path, keys: tuple[str, ...] | None = None) -> Replay
         if missing:
             raise DatasetError(f"dataset {str(path)!r} has no data/{missing[0]}; keys present: {names}")
         names = list(keys)
-    data = {k: np.asarray(data_group[k][...]) for k in names}
-    return ReplayBuffer(data, np.asarray(root["meta"]["episode_ends"][...]), dict(root.attrs))
+    # rows past the last committed episode (a writer that crashed mid-append) are not part of the dataset
+    rows = min((data_group[k].shape[0] for k in data_group.array_keys()), default=0)
+    ends = committed_ends(np.asarray(root["meta"]["episode_ends"][...]), rows)
+    if len(ends) == 0:
+        raise DatasetError(f"dataset {str(path)!r} holds no committed episode")
+    n = int(ends[-1])
+    data = {k: np.asarray(data_group[k][:n]) for k in names}
+    return ReplayBuffer(data, ends, dict(root.attrs))
 
 
 def write_replay(path: str | Path, buffer: ReplayBuffer) -> Path:
