@@ -30,7 +30,7 @@ class Registry(Mapping[str, T], Generic[T]):
     Args:
         kind: what is registered (``"policy"``), for error messages.
         error: exception type raised for unknown or duplicate names (a :class:`DfmpError` subclass).
-        package: dotted package whose modules are imported on first lookup so that their decorators run.
+        package: dotted package whose modules (recursively) are imported on first lookup so that their decorators run.
         skip: module names of ``package`` not to import during discovery.
     """
 
@@ -70,9 +70,10 @@ class Registry(Mapping[str, T], Generic[T]):
             return
         self._discovered = True
         pkg = importlib.import_module(self._package)  # type: ignore[arg-type]
-        for info in pkgutil.iter_modules(pkg.__path__):
-            if info.name not in self._skip and not info.name.startswith("_"):
-                importlib.import_module(f"{pkg.__name__}.{info.name}")
+        for info in pkgutil.walk_packages(pkg.__path__, prefix=f"{pkg.__name__}."):
+            leaf = info.name.rsplit(".", 1)[-1]
+            if leaf not in self._skip and not leaf.startswith("_"):
+                importlib.import_module(info.name)
 
     def get(self, name: str) -> T:  # type: ignore[override]
         """The entry for ``name`` (or an alias); unknown names raise ``error`` listing the known ones."""

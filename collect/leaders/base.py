@@ -17,6 +17,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from collect.errors import LeaderError
+from dfmp.registry import Registry
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,27 +79,17 @@ class Leader(ABC):
         self.close()
 
 
-LEADERS: dict[str, type[Leader]] = {}
+LEADERS: Registry[type[Leader]] = Registry("leader", error=LeaderError, package="collect.leaders",
+                                           skip=("base", "dxl_emulator", "gello_config"))
+"""Leader classes by name (``gello``, ``scripted``), discovered on first read."""
 L = TypeVar("L", bound=type[Leader])
 
 
 def register_leader(name: str) -> Callable[[L], L]:
-    """Class decorator that registers a :class:`Leader` under ``name`` (written once, here)."""
-
-    def deco(cls: L) -> L:
-        if name in LEADERS and LEADERS[name] is not cls:
-            raise LeaderError(f"leader name {name!r} is already registered by {LEADERS[name].__name__}")
-        LEADERS[name] = cls
-        cls.registry_name = name  # type: ignore[attr-defined]
-        return cls
-
-    return deco
+    """Class decorator that registers a :class:`Leader` under ``name`` (written once, on the class)."""
+    return LEADERS.register(name, name_attr="registry_name")  # type: ignore[return-value]
 
 
 def make_leader(name: str, **kwargs: Any) -> Leader:
     """Build the leader registered as ``name`` with its constructor's keyword arguments."""
-    try:
-        cls = LEADERS[name]
-    except KeyError:
-        raise LeaderError(f"unknown leader {name!r}; registered: {sorted(LEADERS)}") from None
-    return cls(**kwargs)
+    return LEADERS.get(name)(**kwargs)

@@ -22,8 +22,8 @@ UNET = {"unet": {"down_dims": [16, 32], "step_embed_dim": 16}}
 
 
 def test_registry_lists_every_policy_and_refuses_unknown_names():
-    assert {"diffusion", "flow", "imle"} <= set(POLICIES)
-    with pytest.raises(TrainError, match="available: .*diffusion"):
+    assert {"dfmp", "diffusion", "flow", "imle"} <= set(POLICIES)
+    with pytest.raises(TrainError, match="unknown policy 'difusion'; known: .*diffusion"):
         make_policy("difusion", SHAPES, UNET)
     with pytest.raises(TrainError, match="unknown flow config keys"):
         make_policy("flow", SHAPES, {**UNET, "flow_step": 3})
@@ -85,8 +85,7 @@ MODE_RUNS = {
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(MODE_RUNS))
 def test_bimodal_dataset_gives_both_modes(tmp_path, name):
-    if name not in POLICIES:
-        pytest.skip(f"policy {name!r} not registered")
+    assert name in POLICIES, f"policy {name!r} is not registered"
     run = MODE_RUNS[name]
     data = write_bimodal(tmp_path / "bimodal.zarr", episodes=20, length=32)
     train(TrainConfig(dataset=str(data), out=str(tmp_path / "run"), policy=name, preset="tiny",
