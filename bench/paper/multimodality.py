@@ -19,7 +19,7 @@ import numpy as np
 from bench.paper.config import PaperConfig
 from bench.paper.result import Figure, Provenance, StudyResult, Table, figure_path
 from bench.paper.study import study
-from bench.paper.workspace import Checkpoint, Workspace
+from bench.paper.workspace import Checkpoint, Workspace, torch_threads
 
 TASK = "avoid"
 START_SEED = 424_242
@@ -156,31 +156,35 @@ def _entropy_bits(c: Counter) -> float:
     return float(-(q * np.log2(q)).sum())
 
 
+def actor_rollouts(cfg: PaperConfig, ws: Workspace, name: str) -> dict[str, Any]:
+    """``cfg.rollouts`` rollouts of ``name`` (a policy's final avoid checkpoint, or ``expert``) from the
+    fixed start, cached: ``{"outcomes", "sides", "paths"}``."""
+    from sim.tasks import make_task
+
+    n = cfg.rollouts
+    key = f"modes-{name}-n{n}-s{START_SEED}-t{cfg.eval_max_steps or 'task'}"
+    if name != "expert":
+        key += f"-{ws.train(TASK, name).path.name}"
+
+    def compute() -> dict:
+        task = make_task(TASK, robot=cfg.robot)
+        try:
+            actor = _Expert(task) if name == "expert" else _policy_actor(ws.train(TASK, name).final, task, cfg.robot)
+            ws.log(f"multimodality: {n} rollouts of {name} from one {TASK} state")
+            with torch_threads(1):
+                return rollouts(actor, task, n, cfg.eval_max_steps)
+        finally:
+            task.close()
+
+    return ws.cached(key, compute)
+
+
 @study("multimodality", section=2, priority=4, title="Multimodality (paper Fig. 5)",
        claim="DFMP keeps both behaviour modes (left and right of the obstacle) where continuous Flow Matching collapses to one.")
 def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
-    from sim.tasks import make_task
-
     t0 = time.perf_counter()
     n = cfg.rollouts
-    results: dict[str, dict] = {}
-    for name in ("expert", *cfg.policies):
-        def compute(name: str = name) -> dict:
-            task = make_task(TASK, robot=cfg.robot)
-            try:
-                if name == "expert":
-                    actor: Any = _Expert(task)
-                else:
-                    actor = _policy_actor(ws.train(TASK, name).final, task, cfg.robot)
-                ws.log(f"multimodality: {n} rollouts of {name} from one {TASK} state")
-                return rollouts(actor, task, n, cfg.eval_max_steps)
-            finally:
-                task.close()
-
-        key = f"modes-{name}-n{n}-s{START_SEED}-t{cfg.eval_max_steps or 'task'}"
-        if name != "expert":
-            key += f"-{ws.train(TASK, name).path.name}"
-        results[name] = ws.cached(key, compute)
+    results = {name: actor_rollouts(cfg, ws, name) for name in ("expert", *cfg.policies)}
     counts = {k: Counter(v["outcomes"]) for k, v in results.items()}
     sides = {k: Counter(v["sides"]) for k, v in results.items()}
     rows = [(k, str(c["left"]), str(c["right"]), str(c["failed"]), f"{_entropy_bits(c):.2f}",

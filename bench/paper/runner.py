@@ -2,8 +2,9 @@
 
     results = run_paper(get_profile("quick"), Path("BENCHMARKS.md"), Path("docs/bench"))
 
-Before the studies, :func:`prefetch` trains every run the studies will ask for (and evaluates its
-checkpoints) in ``cfg.workers`` processes, longest jobs first; the studies then read the cache.
+Before a study that reads trained runs, :func:`prefetch` trains those runs (and evaluates their
+checkpoints) in ``cfg.workers`` processes, longest jobs first; the study then reads the cache.
+Studies run cheap-first (:func:`bench.paper.study.select`), so a run cut short keeps those.
 
 Each finished :class:`StudyResult` is stored as ``<cache>/studies/result-<name>.json``; the
 Markdown is rewritten from every stored result of the profile after each study, so ``--only``
@@ -25,6 +26,7 @@ from bench.paper.result import StudyResult
 from bench.paper.study import StudySpec, select, studies_in_section_order
 from bench.paper.workspace import Workspace
 
+ROLLOUT_TASK = "avoid"
 COST_RANK = {"dfmp": 0, "imle": 1, "diffusion": 2, "flow": 3}
 """Longest training per step first (measured on this CPU: DFMP and IMLE cost ~5-10x a Flow step)."""
 
@@ -40,16 +42,21 @@ class Job:
     eval_all: bool = True
 
 
-def training_jobs(cfg: PaperConfig) -> list[Job]:
-    """Every run the studies use: each policy on each task (all checkpoints evaluated: success,
-    convergence; the avoid runs also serve multimodality) and the tokenizer ablation's DFMP runs
-    (final checkpoint), without duplicates, longest first."""
-    jobs = [Job(t, p) for t in cfg.tasks for p in cfg.policies]
-    for tok in cfg.token_success:
-        for v in cfg.token_vocabs:
-            main = tok == "bin" and v == cfg.vocab and cfg.token_task in cfg.tasks
-            if not main:
-                jobs.append(Job(cfg.token_task, "dfmp", tok, v, eval_all=False))
+MAIN_RUN_STUDIES = ("success", "convergence", "multimodality")
+"""Studies that read the main runs (each policy on each task, every checkpoint evaluated)."""
+
+
+def training_jobs(cfg: PaperConfig, study_name: str) -> list[Job]:
+    """The runs ``study_name`` reads, longest first: the main runs for :data:`MAIN_RUN_STUDIES`
+    (the avoid runs also feed multimodality), the tokenizer ablation's DFMP runs (final checkpoint
+    evaluated; the one equal to a main run is not repeated) for ``tokenizers``, none otherwise."""
+    if study_name in MAIN_RUN_STUDIES:
+        jobs = [Job(t, p) for t in cfg.tasks for p in cfg.policies]
+    elif study_name == "tokenizers":
+        jobs = [Job(cfg.token_task, "dfmp", tok, v, eval_all=False) for tok in cfg.token_success for v in cfg.token_vocabs
+                if not (tok == "bin" and v == cfg.vocab and cfg.token_task in cfg.tasks)]
+    else:
+        jobs = []
     return sorted(jobs, key=lambda j: (COST_RANK[j.policy], j.task))
 
 
@@ -62,27 +69,47 @@ def run_job(cfg: PaperConfig, job: Job) -> str:
     return run.label
 
 
-def prefetch(cfg: PaperConfig, log: Callable[[str], None], names: list[str] | None = None) -> None:
-    """Collect the datasets here, then run :func:`training_jobs` in ``cfg.workers`` spawned processes."""
-    needs_runs = {"tokenizers", "multimodality", "success", "convergence"}
-    if names is not None and not needs_runs & set(names):
+def prefetch(cfg: PaperConfig, jobs: list[Job], rollouts: bool, log: Callable[[str], None]) -> None:
+    """Collect the datasets here, then run ``jobs`` (and, with ``rollouts``, the multimodality rollouts of
+    the expert and of each avoid run once it is trained) in ``cfg.workers`` spawned processes."""
+    if not jobs:
         return
     ws = Workspace(cfg, cfg.cache / "figures", log)
-    for task in sorted({*cfg.tasks, cfg.token_task}):
+    for task in sorted({j.task for j in jobs}):
         ws.dataset(task)
-    jobs = training_jobs(cfg)
     if cfg.workers <= 1:
         for j in jobs:
             run_job(cfg, j)
         return
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    log(f"training and evaluating {len(jobs)} runs in {cfg.workers} processes")
+    log(f"training and evaluating {len(jobs)} runs in {cfg.workers} processes"
+        + (" (multimodality rollouts start as each avoid run finishes)" if rollouts else ""))
     with ProcessPoolExecutor(cfg.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(run_job, cfg, j): j for j in jobs}
-        for i, f in enumerate(as_completed(futures), 1):
-            log(f"run {i}/{len(jobs)} done: {f.result()} on {futures[f].task}")
+        pending = {pool.submit(run_job, cfg, j): j for j in jobs}
+        if rollouts:
+            pending[pool.submit(run_rollouts, cfg, "expert")] = None
+        done_runs = 0
+        while pending:
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for f in finished:
+                job = pending.pop(f)
+                label = f.result()
+                if job is None:
+                    continue
+                done_runs += 1
+                log(f"run {done_runs}/{len(jobs)} done: {label} on {job.task}")
+                if rollouts and job.task == ROLLOUT_TASK and job.tokenizer is None:
+                    pending[pool.submit(run_rollouts, cfg, job.policy)] = None
+
+
+def run_rollouts(cfg: PaperConfig, name: str) -> str:
+    """The multimodality rollouts of ``name`` (in this process; cached)."""
+    from bench.paper.multimodality import actor_rollouts
+
+    actor_rollouts(cfg, Workspace(cfg, cfg.cache / "figures"), name)
+    return name
 
 
 def _result_path(cfg: PaperConfig, name: str) -> Path:
@@ -115,11 +142,18 @@ def run_paper(
     ws = Workspace(cfg, figures_dir, log)
     started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     t0 = time.perf_counter()
-    prefetch(cfg, ws.log, only)
+    prefetched: set[Job] = set()
     for i, spec in enumerate(specs):
         if on_study is not None:
             on_study(spec, i, len(specs))
+        jobs = [j for j in training_jobs(cfg, spec.name) if j not in prefetched]
+        t_study = time.perf_counter()
+        prefetch(cfg, jobs, spec.name in MAIN_RUN_STUDIES and (only is None or "multimodality" in only), ws.log)
+        prefetched.update(jobs)
+        prefetch_s = time.perf_counter() - t_study
         res = dataclasses.replace(spec.run(cfg, ws), name=spec.name, title=spec.title, claim=spec.claim)
+        if res.provenance is not None and prefetch_s > 1:  # the training and evaluation done for this study
+            res = dataclasses.replace(res, provenance=dataclasses.replace(res.provenance, wall_s=res.provenance.wall_s + prefetch_s))
         path = _result_path(cfg, spec.name)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(res.to_json(), indent=1))

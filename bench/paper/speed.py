@@ -20,7 +20,7 @@ import numpy as np
 from bench.paper.config import PaperConfig
 from bench.paper.result import Figure, Provenance, StudyResult, Table, figure_path
 from bench.paper.study import study
-from bench.paper.workspace import Workspace
+from bench.paper.workspace import Workspace, torch_threads
 
 OBS_DIM, ACTION_DIM = 14, 7
 SAMPLER = {"dfmp": "10 CTMC Euler steps", "flow": "10 Euler steps", "diffusion": "100 DDPM steps", "imle": "1 pass"}
@@ -81,16 +81,12 @@ def measure(cfg: PaperConfig, ws: Workspace) -> dict[str, dict[str, float]]:
 
     def compute() -> dict:
         out: dict[str, dict[str, float]] = {d: {} for d in devices}
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
+        with torch_threads(1):
             for label, name, kw in VARIANTS:
                 ws.log(f"speed: {label} at the {cfg.speed_preset} network size")
                 policy, shapes = _build(name, cfg)
                 for d in devices:
                     out[d][label] = 1e3 * latency_s(policy, shapes, d, cfg.speed_repeats, **kw)
-        finally:
-            torch.set_num_threads(threads)
         return out
 
     return ws.cached(f"speed-{cfg.speed_preset}-V{cfg.vocab}-r{cfg.speed_repeats}-{'-'.join(devices)}", compute)

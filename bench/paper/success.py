@@ -62,6 +62,10 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         others = {p: stats[t][p]["last3"] for p in cfg.policies if p != "dfmp"}
         best_other = max(others, key=others.get)
         verdict = "beats" if d > others[best_other] else "ties" if d == others[best_other] else "trails"
+        if all(stats[t][p]["best"] == 0 for p in cfg.policies):
+            findings.append(f"{t}: no policy succeeded in any evaluated checkpoint ({cfg.steps} steps, preset {cfg.preset}): "
+                            "this run cannot rank the policies on success.")
+            continue
         findings.append(f"{t}: DFMP {verdict} the best baseline ({best_other}) on mean-of-last-3 success: "
                         f"{100 * d:.0f} % vs {100 * others[best_other]:.0f} % ({n} trials per checkpoint).")
     steps = cfg.checkpoint_steps()

@@ -14,7 +14,7 @@ import time
 from bench.paper.config import PaperConfig
 from bench.paper.result import Figure, Provenance, StudyResult, Table, figure_path, pct
 from bench.paper.study import study
-from bench.paper.workspace import EVAL_SEED_OFFSET, Workspace
+from bench.paper.workspace import EVAL_SEED_OFFSET, Workspace, torch_threads
 
 RECON_TASK = "pick_place"
 
@@ -35,7 +35,8 @@ def reconstruction(cfg: PaperConfig, ws: Workspace) -> dict:
         options = {n: {"steps": cfg.vq_steps, "seed": cfg.seed} if issubclass(TOKENIZERS[n], VQTokenizer) else {"seed": cfg.seed}
                    for n in names}
         ws.log(f"tokenizers: fitting {len(names)} tokenizers x V={list(cfg.recon_vocabs)} on {len(chunks)} chunks")
-        comp = compare_tokenizers(chunks, cfg.recon_vocabs, names, options)
+        with torch_threads(cfg.threads):
+            comp = compare_tokenizers(chunks, cfg.recon_vocabs, names, options)
         return {"mse": comp.mse, "skipped": comp.skipped, "chunks": int(len(chunks)), "horizon": horizon}
 
     return ws.cached(f"tokenizer-recon-{'-'.join(map(str, cfg.recon_vocabs))}-c{cfg.recon_chunks}-vq{cfg.vq_steps}", compute)

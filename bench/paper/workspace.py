@@ -16,6 +16,8 @@ evaluated step, which is how "the last 3 checkpoints" exist.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import hashlib
 import json
 import os
@@ -23,7 +25,7 @@ import platform
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -59,6 +61,20 @@ class TrainedRun:
         return self.checkpoints[-1]
 
 
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch CPU threads (batch-1 inference: 1 is fastest on a shared CPU)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@functools.lru_cache(maxsize=1)
 def hardware() -> str:
     """``host, CPU model, N cores (load a/b/c), torch x.y, T threads`` — what produced a figure."""
     model = platform.processor() or platform.machine()
@@ -163,8 +179,6 @@ class Workspace:
         return TrainedRun(task, policy, label, home, tuple(checkpoints), walls)
 
     def _train_slice(self, spec: dict[str, Any], home: Path, until: int, label: str) -> float:
-        import torch
-
         from train.trainer import TrainConfig, train
 
         c = self.cfg
@@ -174,18 +188,14 @@ class Workspace:
             return 0.0  # trained past this step already (a snapshot was lost): reuse the newest weights
         dataset = self.dataset(spec["task"])
         self.log(f"training {label} on {spec['task']} to step {until}/{c.steps} ({c.preset}, {c.device})")
-        threads = torch.get_num_threads()
-        torch.set_num_threads(c.threads)
         t0 = time.perf_counter()
-        try:
+        with torch_threads(c.threads):
             train(TrainConfig(
                 dataset=str(dataset), out=str(run_dir), policy=spec["policy"], preset=c.preset,
                 tokenizer=spec["tokenizer"], vocab=spec["vocab"], steps=c.steps, until=until, batch_size=c.batch_size,
                 device=c.device, seed=c.seed, val_fraction=0.0, val_every=10**9, checkpoint_every=10**9,
                 log_every=max(1, min(50, c.steps // 10)), resume=resume, progress=False,
             ))
-        finally:
-            torch.set_num_threads(threads)
         return time.perf_counter() - t0
 
     # ---- evaluation -------------------------------------------------------------------------
@@ -200,19 +210,13 @@ class Workspace:
         path = ckpt.path / f"eval-{task}-n{n}-s{seed}-t{self.cfg.eval_max_steps or 'task'}.json"
         if path.exists():
             return json.loads(path.read_text())
-        import torch
-
         from deploy.eval import EvalConfig, evaluate
         from train.inference import InferencePolicy
 
         self.log(f"evaluating {ckpt.path.parent.name}@{ckpt.step} on {task}: {n} episodes")
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
+        with torch_threads(1):
             res = evaluate(InferencePolicy.load(ckpt.path, device="cpu"),
                            EvalConfig(task=task, robot=self.cfg.robot, episodes=n, seed=seed, max_steps=self.cfg.eval_max_steps))
-        finally:
-            torch.set_num_threads(threads)
         out = {**res.to_json(), "successes": sum(e.success for e in res.per_episode),
                "per_episode": [bool(e.success) for e in res.per_episode], "seed": seed, "step": ckpt.step}
         _write_json(path, out)
