@@ -12,16 +12,6 @@ from train.errors import TrainError
 from train.policies import make_policy
 from train.policies.base import PolicyShapes
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Tiny tensors: one thread is fastest, and fair on the shared 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 SMALL_UNET = {"down_dims": [16, 32], "kernel_size": 3, "n_groups": 4, "step_embed_dim": 16}
 
 

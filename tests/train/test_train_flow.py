@@ -14,15 +14,6 @@ from train.errors import TrainError
 from train.policies.dfmp import flow
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Tiny tensors: one thread is fastest, and fair on the shared 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def binomial_tolerance(p: float, n: int, sigmas: float = 5.0) -> float:
     return sigmas * math.sqrt(max(p * (1 - p), 1e-12) / n) + 1e-9
 

@@ -13,16 +13,6 @@ from safetensors.torch import load_file, save_file
 from train.errors import TokenizerError
 from train.tokenizers import TOKENIZERS, available_tokenizers, make_tokenizer, tokenizer_from_config
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Tiny tensors: one thread is fastest, and fair on the shared 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 SEVEN = ["bin", "quantile", "kdtree", "vqvae", "perdimvq", "chunkvq", "chunkperdimvq"]
 VQ = ["vqvae", "perdimvq", "chunkvq", "chunkperdimvq"]
 FAST_VQ = {"steps": 60, "batch_size": 128}

@@ -7,20 +7,11 @@ import json
 
 import numpy as np
 import pytest
-import torch
 from typer.testing import CliRunner
 
 from dfmp.cli import build_app
 from train.data.synthetic import write_bimodal
 from train.tokenizers.compare import action_chunks, reconstruction_mse
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

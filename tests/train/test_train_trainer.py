@@ -102,7 +102,7 @@ def test_cli_trains_and_reports_user_errors_without_traceback(tmp_path, dataset)
     assert bad.exit_code == 2
     assert "does not exist" in bad.output and "Traceback" not in bad.output
     bad = runner.invoke(app, ["train", "--dataset", dataset, "--out", str(tmp_path / "r"), "--policy", "nope"])
-    assert bad.exit_code == 2 and "available:" in bad.output
+    assert bad.exit_code == 2 and "known: dfmp, diffusion, flow, imle" in bad.output
     ok = runner.invoke(app, ["train", "--dataset", dataset, "--out", str(tmp_path / "r"), "--policy", "flow",
                              "--preset", "tiny", "--steps", "3", "--no-progress", "--set", "flow_steps=4"])
     assert ok.exit_code == 0, ok.output
