@@ -34,7 +34,8 @@ DEMO_ROBOT = "ur5"
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Demo settings: output folder, episodes to collect / evaluate, training preset and steps, seed, CPU
+    """Demo settings: output folder, episodes to collect / evaluate, training preset, steps and DFMP loss
+    (cross-entropy reached a lower validation action error than the generalised KL in 3000 steps here), seed, CPU
     threads for training (1: on a shared 2-core machine a second thread mostly waits), seconds of loop
     timing, and how many of the evaluated episodes are re-run with ``replace`` switching to compare."""
 
@@ -43,6 +44,7 @@ class DemoConfig:
     eval_episodes: int = 50
     preset: str = "cpu_small"
     steps: int = 3000
+    loss: str = "ce"
     seed: int = 0
     threads: int = 1
     loop_seconds: float = 5.0
@@ -102,7 +104,8 @@ def train_policy(cfg: DemoConfig, dataset: Path) -> tuple[Path, float]:
     _say(f"training DFMP ({cfg.preset}, {cfg.steps} steps) on {dataset}")
     t0 = time.perf_counter()
     train(TrainConfig(dataset=str(dataset), out=str(run), policy="dfmp", preset=cfg.preset, steps=cfg.steps,
-                      device="cpu", seed=cfg.seed, val_fraction=0.05, resume=cfg_file.exists()))
+                      device="cpu", seed=cfg.seed, val_fraction=0.05, resume=cfg_file.exists(),
+                      policy_overrides={"loss": cfg.loss}, progress=sys.stderr.isatty()))
     return run, time.perf_counter() - t0
 
 
