@@ -65,9 +65,11 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
                  for p, pts in curves.items()}
         rate = {p: pts[-1]["successes"] / pts[-1]["trials"] for p, pts in curves.items()}
         cost = {p: pts[-1]["train_s"] / max(1, pts[-1]["step"]) for p, pts in curves.items()}
+        best = ("neither succeeded at any checkpoint" if all(pt["successes"] == 0 for pts in curves.values() for pt in pts)
+                else f"each reaches its best at step {first['dfmp']} and {first['diffusion']}")
         findings.append(
             f"{TASK}: at the last step DFMP {100 * rate['dfmp']:.0f} % vs Diffusion {100 * rate['diffusion']:.0f} %; "
-            f"each reaches its best at step {first['dfmp']} and {first['diffusion']}. One DFMP training step cost "
+            f"{best}. One DFMP training step cost "
             f"{cost['dfmp'] / max(cost['diffusion'], 1e-9):.1f}x a Diffusion step here "
             f"({1e3 * cost['dfmp']:.0f} vs {1e3 * cost['diffusion']:.0f} ms).")
     return StudyResult(

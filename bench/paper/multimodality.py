@@ -105,7 +105,7 @@ def plot(results: dict[str, dict], path, n: int) -> None:
     from sim.tasks.avoid import GOAL_XYZ_M, OBSTACLE_HALF_M, OBSTACLE_XY_M
 
     colour = {"left": "tab:blue", "right": "tab:orange", "failed": "tab:red"}
-    fig, axes = plt.subplots(1, len(results), figsize=(2.6 * len(results), 3.2), dpi=120, sharey=True)
+    fig, axes = plt.subplots(1, len(results), figsize=(2.6 * len(results), 3.6), dpi=120, sharey=True)
     for ax, (name, res) in zip(np.atleast_1d(axes), results.items(), strict=True):
         ax.add_patch(Rectangle((OBSTACLE_XY_M[0] - OBSTACLE_HALF_M[0], OBSTACLE_XY_M[1] - OBSTACLE_HALF_M[1]),
                                2 * OBSTACLE_HALF_M[0], 2 * OBSTACLE_HALF_M[1], color="0.4"))
@@ -121,7 +121,7 @@ def plot(results: dict[str, dict], path, n: int) -> None:
         ax.set_ylim(-0.25, 0.25)
     np.atleast_1d(axes)[0].set_ylabel("y [m]")
     fig.suptitle(f"avoid: {n} rollouts from one initial state", fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     fig.savefig(path)
     plt.close(fig)
 
@@ -153,7 +153,7 @@ def _entropy_bits(c: Counter) -> float:
     if k.sum() == 0:
         return 0.0
     q = k[k > 0] / k.sum()
-    return float(-(q * np.log2(q)).sum())
+    return abs(float(-(q * np.log2(q)).sum()))
 
 
 def actor_rollouts(cfg: PaperConfig, ws: Workspace, name: str) -> dict[str, Any]:
@@ -187,29 +187,36 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
     results = {name: actor_rollouts(cfg, ws, name) for name in ("expert", *cfg.policies)}
     counts = {k: Counter(v["outcomes"]) for k, v in results.items()}
     sides = {k: Counter(v["sides"]) for k, v in results.items()}
-    rows = [(k, str(c["left"]), str(c["right"]), str(c["failed"]), f"{_entropy_bits(c):.2f}",
-             f"{sides[k]['left']}/{sides[k]['right']}/{sides[k]['none']}") for k, c in counts.items()]
+    ent = {k: _entropy_bits(c) for k, c in counts.items()}
+    side_ent = {k: _entropy_bits(c) for k, c in sides.items()}
+    rows = [(k, str(c["left"]), str(c["right"]), str(c["failed"]), f"{ent[k]:.2f}",
+             f"{sides[k]['left']}/{sides[k]['right']}/{sides[k]['none']}", f"{side_ent[k]:.2f}") for k, c in counts.items()]
     traj_png = figure_path(ws.figures_dir, "multimodality_paths.png")
     hist_png = figure_path(ws.figures_dir, "multimodality_histogram.png")
     plot(results, traj_png, n)
     plot_histogram(results, hist_png)
-    findings = []
-    ent = {k: _entropy_bits(c) for k, c in counts.items()}
     succ = {k: c["left"] + c["right"] for k, c in counts.items()}
     both = [k for k in cfg.policies if counts[k]["left"] and counts[k]["right"]]
-    findings.append(f"From one avoid state, {', '.join(both) or 'no policy'} produced successful rollouts on both sides; "
-                    f"mode entropy (1 bit = even split) " + ", ".join(f"{k} {ent[k]:.2f}" for k in cfg.policies)
-                    + f" (expert {ent['expert']:.2f}); successes " + ", ".join(f"{k} {succ[k]}/{n}" for k in cfg.policies) + ".")
+    findings = [
+        f"From one avoid state, {', '.join(both) or 'no policy'} succeeded on both sides; successes "
+        + ", ".join(f"{k} {succ[k]}/{n}" for k in cfg.policies) + f" (expert {succ['expert']}/{n}).",
+        "Side of the pillar passed by all rollouts, successful or not (entropy, 1 bit = even split): "
+        + ", ".join(f"{k} {sides[k]['left']}L/{sides[k]['right']}R ({side_ent[k]:.2f})" for k in cfg.policies)
+        + f"; expert {sides['expert']['left']}L/{sides['expert']['right']}R.",
+    ]
     return StudyResult(
         name="multimodality",
         tables=(Table(f"{n} rollouts from one {TASK} initial state (task seed {START_SEED}); outcome = side passed for a "
-                      "success, else failed; mode entropy of the successes [bits]; sides passed by all rollouts",
-                      ("actor", "left", "right", "failed", "entropy", "sides L/R/none (all)"), tuple(rows)),),
+                      "success, else failed; mode entropy of the successes [bits]; side passed by every rollout "
+                      "(none = never reached the pillar) and its entropy",
+                      ("actor", "left", "right", "failed", "entropy", "sides L/R/none (all)", "side entropy"),
+                      tuple(rows)),),
         figures=(Figure(str(hist_png), "Left / right / failed per policy (one initial state)."),
                  Figure(str(traj_png), "TCP paths from above; pillar grey, goal green; blue left, orange right, red failed.")),
         findings=tuple(findings),
         notes=("The final checkpoint of each policy's avoid run (the one in the success study) is used.",),
         provenance=Provenance(cfg.command(), f"task seed {START_SEED}; noise seeds 0..{n - 1}; training seed {cfg.seed}",
                               f"{n} rollouts per policy; {cfg.episodes} demonstrations", ws.hardware, time.perf_counter() - t0),
-        data={"counts": {k: dict(c) for k, c in counts.items()}, "entropy": ent},
+        data={"counts": {k: dict(c) for k, c in counts.items()}, "entropy": ent, "side_entropy": side_ent,
+              "sides": {k: dict(c) for k, c in sides.items()}},
     )

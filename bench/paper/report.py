@@ -63,16 +63,26 @@ def _why(results: dict[str, StudyResult]) -> list[str]:
         out.append(f"A DFMP training step cost {r:.1f}x a Diffusion step on this CPU for the same reason (longer sequence, "
                    "a V-way softmax per token), so at equal wall time DFMP has seen fewer batches.")
     mm = results.get("multimodality")
-    if mm is not None:
-        ent = mm.data["entropy"]
-        out.append("Mode coverage: a policy that samples each chunk from a learned distribution (DFMP's per-token "
-                   "categoricals, Diffusion's and Flow's noise, IMLE's latent) can keep both sides; the entropies measured "
-                   "here (" + ", ".join(f"{k} {v:.2f} bit" for k, v in ent.items()) + ") show which did, after this "
-                   "much training. Temporal consistency comes from prefix conditioning (DFMP) or from committing to T_a steps.")
+    if mm is not None and "side_entropy" in mm.data:
+        se = mm.data["side_entropy"]
+        others = {k: v for k, v in se.items() if k not in ("dfmp", "expert")}
+        if others:
+            best = max(others, key=others.get)
+            rel = "more evenly than" if se["dfmp"] > others[best] else "no more evenly than"
+            out.append(f"Mode coverage: DFMP split its rollouts between the two sides {rel} the best baseline "
+                       f"({best}: {others[best]:.2f} vs DFMP {se['dfmp']:.2f} bit, expert {se.get('expert', 0):.2f}). DFMP "
+                       "samples each token from a categorical, so both sides stay reachable as long as the network keeps "
+                       "both in its logits; a continuous policy maps Gaussian noise through a smooth network, and an "
+                       "under-trained one tends to average the two sides (into the pillar) or pick one.")
     succ = results.get("success")
     if succ is not None:
-        out.append("Success differences smaller than the Wilson intervals in the success table are not evidence either way; "
-                   "with few trials per checkpoint most of them are within noise.")
+        stats = succ.data["stats"]
+        if all(v["best"] == 0 for by in stats.values() for v in by.values()):
+            out.append("No policy succeeded at this training budget, so this run neither supports nor contradicts the "
+                       "paper's success claim; that needs the full profile (the paper's network, 20k+ steps).")
+        else:
+            out.append("Success differences smaller than the Wilson intervals of the success table are not evidence "
+                       "either way; with few trials per checkpoint most of them are within noise.")
     return out
 
 

@@ -105,9 +105,11 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         findings.append(f"Reconstruction at V={largest}: lowest MSE {best} ({at_max[best]:.1e}); "
                         + ", ".join(f"{k} {e:.1e}" for k, e in sorted(at_max.items(), key=lambda kv: kv[1])) + ".")
     top = max(((t, v) for t in rates for v in rates[t]), key=lambda tv: rates[tv[0]][tv[1]])
-    findings.append(f"DFMP success on {task} by tokenizer: best {top[0]} V={top[1]} ({100 * rates[top[0]][top[1]]:.0f} %); "
-                    + "; ".join(f"{t} " + "/".join(f"{100 * rates[t][v]:.0f}" for v in cfg.token_vocabs) + " %"
-                                for t in rates) + f" at V={'/'.join(map(str, cfg.token_vocabs))}.")
+    lead = (f"best {top[0]} V={top[1]} ({100 * rates[top[0]][top[1]]:.0f} %)" if rates[top[0]][top[1]] > 0
+            else "no tokenizer succeeded at this budget")
+    findings.append(f"DFMP success on {task} by tokenizer: {lead}; "
+                    + "; ".join(f"{t} " + " / ".join(f"{100 * rates[t][v]:.0f} %" for v in cfg.token_vocabs)
+                                for t in rates) + f" at V = {' / '.join(map(str, cfg.token_vocabs))}.")
     skipped = [f"{name} V={v}: {why}" for name, by in rec["skipped"].items() for v, why in by.items()]
     return StudyResult(
         name="tokenizers",
