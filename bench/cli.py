@@ -34,7 +34,10 @@ def paper_cmd(
     only: str = typer.Option(None, "--only", help="Comma-separated studies: tokenizers, multimodality, success, "
                              "convergence, speed, systems (default: all)."),
     root: Path = typer.Option(Path("runs/paper"), "--root", help="Cache of datasets, checkpoints and evaluations."),
-    device: str = typer.Option(None, "--device", help="torch device for training (default: the profile's; full uses cuda)."),
+    device: str = typer.Option(None, "--device", help="torch device for training and evaluation (default: the profile's; "
+                               "full uses cuda)."),
+    workers: int = typer.Option(None, "--workers", min=1, help="Processes that train and evaluate runs side by side "
+                                "(default: the profile's; quick uses 2)."),
 ) -> None:
     """Reproduce the paper's claims on the sim tasks and write BENCHMARKS.md with tables and plots.
 
@@ -55,7 +58,7 @@ def paper_cmd(
         from bench.paper.study import select
 
         cfg = get_profile("tiny" if tiny else "quick" if quick else "full")
-        changes = {"root": root, **({"device": device} if device else {})}
+        changes = {"root": root, **({"device": device} if device else {}), **({"workers": workers} if workers else {})}
         if cfg.device == "cuda" and not device:
             import torch
 

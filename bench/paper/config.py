@@ -51,7 +51,7 @@ class PaperConfig:
         seed: master seed of collection, training and evaluation.
         threads: torch CPU threads for training (evaluation and latency use 1).
         workers: processes that train and evaluate runs side by side (1 = in this process).
-        device: torch device for training (evaluation runs on the CPU, lock-step).
+        device: torch device for training and for the policy in lock-step evaluation and rollouts.
     """
 
     profile: str

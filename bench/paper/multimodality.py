@@ -46,7 +46,7 @@ class _FixedStartActor:
         return self.actor.act(obs, t_s)
 
 
-def _policy_actor(ckpt: Checkpoint, task: Any, robot: str) -> Any:
+def _policy_actor(ckpt: Checkpoint, task: Any, robot: str, device: str) -> Any:
     """The deploy components for ``ckpt`` as a lock-step actor, exactly as ``deploy.eval.evaluate`` builds them."""
     from deploy.controller import Controller, ControllerConfig
     from deploy.eval import PolicyActor
@@ -57,7 +57,7 @@ def _policy_actor(ckpt: Checkpoint, task: Any, robot: str) -> Any:
     from robots.spec import get_robot_spec
     from train.inference import InferencePolicy
 
-    policy = InferencePolicy.load(ckpt.path, device="cpu")
+    policy = InferencePolicy.load(ckpt.path, device=device)
     spec = get_robot_spec(robot)
     hz = float(policy.config.get("control_hz") or 30.0)
     space = ActionSpace[(policy.action_space or "joint").upper()]
@@ -169,7 +169,7 @@ def actor_rollouts(cfg: PaperConfig, ws: Workspace, name: str) -> dict[str, Any]
     def compute() -> dict:
         task = make_task(TASK, robot=cfg.robot)
         try:
-            actor = _Expert(task) if name == "expert" else _policy_actor(ws.train(TASK, name).final, task, cfg.robot)
+            actor = _Expert(task) if name == "expert" else _policy_actor(ws.train(TASK, name).final, task, cfg.robot, cfg.device)
             ws.log(f"multimodality: {n} rollouts of {name} from one {TASK} state")
             with torch_threads(1):
                 return rollouts(actor, task, n, cfg.eval_max_steps)

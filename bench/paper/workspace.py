@@ -215,7 +215,7 @@ class Workspace:
 
         self.log(f"evaluating {ckpt.path.parent.name}@{ckpt.step} on {task}: {n} episodes")
         with torch_threads(1):
-            res = evaluate(InferencePolicy.load(ckpt.path, device="cpu"),
+            res = evaluate(InferencePolicy.load(ckpt.path, device=self.cfg.device),
                            EvalConfig(task=task, robot=self.cfg.robot, episodes=n, seed=seed, max_steps=self.cfg.eval_max_steps))
         out = {**res.to_json(), "successes": sum(e.success for e in res.per_episode),
                "per_episode": [bool(e.success) for e in res.per_episode], "seed": seed, "step": ckpt.step}
