@@ -1,8 +1,8 @@
 """How big a paper run is: one frozen :class:`PaperConfig` per profile (``tiny``, ``quick``, ``full``).
 
 ``tiny`` checks the whole pipeline in about a minute of CPU time (its numbers mean nothing);
-``quick`` fits in about an hour on 2 shared CPU cores (the ``tiny`` U-Net [32, 64], 300 steps,
-6 trials per checkpoint, 12 rollouts, two worker processes); ``full`` follows the paper (its
+``quick`` fits in about an hour on 2 shared CPU cores (the ``tiny`` U-Net [32, 64], 1500 steps,
+10 trials per checkpoint, 20 rollouts, two worker processes); ``full`` follows the paper (its
 network, 20k steps, 50 trials, 100 rollouts) and is sized for a GPU. Every field can be
 replaced with :meth:`PaperConfig.replace` (the CLI's ``--device``, ``--root``).
 """
@@ -131,8 +131,8 @@ PROFILES: dict[str, PaperConfig] = {
         speed_preset="tiny", speed_repeats=1, systems=("control",), systems_quick=True,
     ),
     "quick": PaperConfig(
-        profile="quick", preset="tiny", steps=300, batch_size=16, checkpoints=3, episodes=30, trials=6,
-        rollouts=12, vocab=64, token_task="avoid", token_vocabs=(16, 64), recon_vocabs=(16, 64, 256), recon_chunks=4000,
+        profile="quick", preset="tiny", steps=1500, batch_size=16, checkpoints=3, episodes=50, trials=10,
+        rollouts=20, vocab=64, token_task="avoid", token_vocabs=(16, 64), recon_vocabs=(16, 64, 256), recon_chunks=4000,
         vq_steps=100, speed_preset="paper", speed_repeats=3, systems_quick=True, workers=2,
     ),
     "full": PaperConfig(

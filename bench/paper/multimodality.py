@@ -147,6 +147,23 @@ def plot_histogram(results: dict[str, dict], path) -> None:
     plt.close(fig)
 
 
+SWITCH_Y_M = 0.03
+"""A rollout has switched sides when its TCP was beyond +3 cm and beyond -3 cm in y before the pillar."""
+
+
+def switched_sides(path: list[list[float]]) -> bool:
+    """Whether a TCP path (T, 2) [m] went to both sides (|y| > 3 cm) while still before the pillar's x:
+    the chunk-to-chunk mode switching that temporal consistency is meant to prevent."""
+    from sim.tasks.avoid import OBSTACLE_HALF_M, OBSTACLE_XY_M
+
+    p = np.asarray(path)
+    if p.size == 0:
+        return False
+    before = p[p[:, 0] < OBSTACLE_XY_M[0] - OBSTACLE_HALF_M[0]]
+    y = before[:, 1] - OBSTACLE_XY_M[1]
+    return bool((y > SWITCH_Y_M).any() and (y < -SWITCH_Y_M).any())
+
+
 def _entropy_bits(c: Counter) -> float:
     """Entropy [bits] of the left/right split of the successful rollouts (1 = an even split, 0 = one mode)."""
     k = np.array([c["left"], c["right"]], dtype=float)
@@ -189,8 +206,10 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
     sides = {k: Counter(v["sides"]) for k, v in results.items()}
     ent = {k: _entropy_bits(c) for k, c in counts.items()}
     side_ent = {k: _entropy_bits(c) for k, c in sides.items()}
+    switches = {k: sum(switched_sides(p) for p in v["paths"]) for k, v in results.items()}
     rows = [(k, str(c["left"]), str(c["right"]), str(c["failed"]), f"{ent[k]:.2f}",
-             f"{sides[k]['left']}/{sides[k]['right']}/{sides[k]['none']}", f"{side_ent[k]:.2f}") for k, c in counts.items()]
+             f"{sides[k]['left']}/{sides[k]['right']}/{sides[k]['none']}", f"{side_ent[k]:.2f}", f"{switches[k]}/{n}")
+            for k, c in counts.items()]
     traj_png = figure_path(ws.figures_dir, "multimodality_paths.png")
     hist_png = figure_path(ws.figures_dir, "multimodality_histogram.png")
     plot(results, traj_png, n)
@@ -203,13 +222,16 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         "Side of the pillar passed by all rollouts, successful or not (entropy, 1 bit = even split): "
         + ", ".join(f"{k} {sides[k]['left']}L/{sides[k]['right']}R ({side_ent[k]:.2f})" for k in cfg.policies)
         + f"; expert {sides['expert']['left']}L/{sides['expert']['right']}R.",
+        "Rollouts that went to both sides before reaching the pillar (switched mode between chunks): "
+        + ", ".join(f"{k} {switches[k]}/{n}" for k in cfg.policies) + f" (expert {switches['expert']}/{n}).",
     ]
     return StudyResult(
         name="multimodality",
         tables=(Table(f"{n} rollouts from one {TASK} initial state (task seed {START_SEED}); outcome = side passed for a "
                       "success, else failed; mode entropy of the successes [bits]; side passed by every rollout "
-                      "(none = never reached the pillar) and its entropy",
-                      ("actor", "left", "right", "failed", "entropy", "sides L/R/none (all)", "side entropy"),
+                      "(none = never reached the pillar) and its entropy; rollouts that were beyond ±3 cm on both sides "
+                      "before the pillar (switched)",
+                      ("actor", "left", "right", "failed", "entropy", "sides L/R/none (all)", "side entropy", "switched"),
                       tuple(rows)),),
         figures=(Figure(str(hist_png), "Left / right / failed per policy (one initial state)."),
                  Figure(str(traj_png), "TCP paths from above; pillar grey, goal green; blue left, orange right, red failed.")),
@@ -218,5 +240,6 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         provenance=Provenance(cfg.command(), f"task seed {START_SEED}; noise seeds 0..{n - 1}; training seed {cfg.seed}",
                               f"{n} rollouts per policy; {cfg.episodes} demonstrations", ws.hardware, time.perf_counter() - t0),
         data={"counts": {k: dict(c) for k, c in counts.items()}, "entropy": ent, "side_entropy": side_ent,
+              "switched": switches,
               "sides": {k: dict(c) for k, c in sides.items()}},
     )

@@ -74,6 +74,14 @@ def _why(results: dict[str, StudyResult]) -> list[str]:
                        "samples each token from a categorical, so both sides stay reachable as long as the network keeps "
                        "both in its logits; a continuous policy maps Gaussian noise through a smooth network, and an "
                        "under-trained one tends to average the two sides (into the pillar) or pick one.")
+    if mm is not None and "switched" in mm.data:
+        sw, n = mm.data["switched"], sum(mm.data["counts"].get("expert", {}).values()) or 1
+        out.append("Temporal consistency: rollouts that went to both sides of the pillar before reaching it (a new mode "
+                   "drawn in a later chunk) — " + ", ".join(f"{k} {v}/{n}" for k, v in sw.items() if k != "expert")
+                   + ". A fresh chunk every T_a steps may pick the other side; DFMP clamps the still-planned part of the "
+                   "previous chunk as a token prefix (deploy's default switching), the baselines replace the chunk, so "
+                   "this is where DFMP is designed to win. Switching sweeps the arm across the pillar, which is one way "
+                   "these rollouts fail.")
     succ = results.get("success")
     if succ is not None:
         stats = succ.data["stats"]
