@@ -89,3 +89,52 @@ def test_video_of_the_first_episodes(avoid_policy, tmp_path):
         n += 1
     cap.release()
     assert n == 6
+
+
+class _ReplayPolicy:
+    """Stand-in with the policy's predict signature: answers a window with the recorded expert actions
+    from the window's first step on (a0 aligned with o0, as trained) — an oracle for the timeline."""
+
+    def __init__(self, actions: np.ndarray) -> None:
+        from types import SimpleNamespace
+
+        self.actions = actions
+        self.shapes = SimpleNamespace(T_o=2, T_p=16, T_a=8, obs_dim=10, action_dim=7, cameras=(), image_size=(96, 96))
+
+    def predict(self, obs_window, generator=None, **kw):
+        k = int(round(self.stamp_ns / 33_333_333))
+        idx = np.clip(np.arange(k - 1, k + 15), 0, len(self.actions) - 1)
+        return self.actions[idx].astype(np.float32)
+
+
+def test_recorded_expert_replayed_as_chunks_succeeds_smoothly():
+    """The timeline end to end: the expert's own actions, cut into chunks stamped by observation time,
+    scheduled and commanded by the deploy components, redo the expert's success with its smoothness."""
+    from deploy.controller import Controller, ControllerConfig
+    from deploy.eval import PolicyActor
+    from deploy.runner import PolicyRunner
+    from deploy.scheduler import SchedulerConfig
+    from sim.rollout import rollout
+    from sim.tasks import make_task
+
+    task = make_task("avoid", robot="ur5")
+    expert = rollout(task, task.expert, seed=2, record=True)
+    assert expert.success
+    oracle = _ReplayPolicy(expert.actions)
+    runner = PolicyRunner(oracle, 33_333_333)
+    infer = runner.infer
+
+    def stamped(window, prefix=None):
+        oracle.stamp_ns = window.stamp_ns
+        return infer(window, prefix)
+
+    runner.infer = stamped
+    ctrl = Controller(task.robot, ControllerConfig(chunk_timeout_s=3600.0, scheduler=SchedulerConfig(mode="replace")), ik=task.ik)
+    actor = PolicyActor(runner, ctrl, task.robot)
+    res = rollout(task, actor, seed=2)
+    task.close()
+    assert res.success and res.mode == expert.mode
+    q = np.stack(actor.q_log)
+    np.testing.assert_allclose(q[: len(expert.actions)], expert.actions[: len(q), :6], atol=1e-5)
+    b, i = _jerk(q, actor.boundaries, 1 / 30)
+    assert len(actor.boundaries) >= 3 and b < 5 * max(i, 1.0)  # no step at chunk boundaries
