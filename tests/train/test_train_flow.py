@@ -237,3 +237,27 @@ def test_bad_arguments_are_refused():
         flow.sample_tokens(oracle(torch.zeros(1, 2, dtype=torch.long), 4), torch.zeros(1, 2, dtype=torch.long), jump="rk4")
     with pytest.raises(TrainError, match="eps"):
         flow.sample_time(4, eps=1.5)
+
+
+def test_temperature_zero_and_last_argmax_take_the_posterior_mode():
+    """Greedy sampling returns the posterior's mode whatever the seed; a temperature below 1 sharpens draws."""
+    V, K = 6, 5
+    probs = torch.tensor([0.05, 0.1, 0.5, 0.15, 0.1, 0.1])
+    logits = probs.log().expand(1, K, V)
+    x0 = torch.zeros(1, K, dtype=torch.long)
+    for seed in range(3):
+        g = torch.Generator().manual_seed(seed)
+        greedy = flow.sample_tokens(lambda x, t: logits, x0, steps=4, generator=g, temperature=0.0)
+        assert greedy.tolist() == [[2] * K]
+        g = torch.Generator().manual_seed(seed)
+        last = flow.euler_step(x0, logits, 0.9, 0.1, g, last=True, last_argmax=True)
+        assert last.tolist() == [[2] * K]
+    g = torch.Generator().manual_seed(0)
+    many = torch.zeros(4000, K, dtype=torch.long)
+    cold = flow.euler_step(many, probs.log().expand(4000, K, V), 0.9, 0.1, g, last=True, temperature=0.5)
+    hot = flow.euler_step(many, probs.log().expand(4000, K, V), 0.9, 0.1, g, last=True, temperature=1.0)
+    # p^(1/T) renormalised: the mode's share rises from 0.5 to 0.25 / (0.25 + 0.0025 + 0.01 + 0.0225 + 0.01 + 0.01)
+    assert abs((hot == 2).float().mean().item() - 0.5) < 0.02
+    assert abs((cold == 2).float().mean().item() - 0.25 / 0.305) < 0.02
+    with pytest.raises(TrainError, match="temperature must be >= 0"):
+        flow.euler_step(x0, logits, 0.5, 0.1, temperature=-1.0)

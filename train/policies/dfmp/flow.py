@@ -210,15 +210,25 @@ def euler_step(
     generator: torch.Generator | None = None,
     last: bool = False,
     jump: str = "euler",
+    temperature: float = 1.0,
+    last_argmax: bool = False,
 ) -> Tensor:
     """One Euler step of the CTMC from t to t + h, driven by posterior logits (B, K, V).
+
+    ``temperature`` divides the logits before the draw (1 = the learned posterior, 0 = its mode);
+    ``last_argmax`` takes the posterior's mode on the last step instead of a draw.
 
     Euler: P(x_{t+h} = y) = delta(y, x_t) + h u_t(y, x_t) with u_t = 2t/(1 - t^2) [p(y) - delta(y, x_t)],
     i.e. draw x1 ~ p and jump to it with probability min(1, h 2t / (1 - t^2)) (``jump="exact"``
     uses the integrated probability instead, see :func:`jump_probability`). With ``last`` the
     step returns the posterior draw itself (the last step samples the posterior).
     """
-    x1 = _categorical(torch.softmax(logits.float(), dim=-1), generator)
+    if temperature < 0:
+        raise TrainError(f"temperature must be >= 0, got {temperature}")
+    if (last and last_argmax) or temperature == 0:
+        x1 = logits.argmax(dim=-1)
+    else:
+        x1 = _categorical(torch.softmax(logits.float() / temperature, dim=-1), generator)
     if last:
         return x1
     p_jump = jump_probability(t, h, jump)
@@ -234,6 +244,8 @@ def sample_tokens(
     generator: torch.Generator | None = None,
     prefix: tuple[Tensor, Tensor] | None = None,
     jump: str = "euler",
+    temperature: float = 1.0,
+    last_argmax: bool = False,
 ) -> Tensor:
     """Run ``steps`` Euler steps from x0 (B, K) at t = 0 to t = 1; returns x1 (B, K) in [0, V).
 
@@ -246,6 +258,7 @@ def sample_tokens(
         prefix: optional (tokens (B, K), mask (B, K) bool) of known tokens, clamped before every
             step and in the result (token-space inpainting).
         jump: ``euler`` (default) or ``exact``, see :func:`jump_probability`.
+        temperature, last_argmax: see :func:`euler_step`.
     """
     if steps < 1:
         raise TrainError(f"steps must be >= 1, got {steps}")
@@ -257,5 +270,9 @@ def sample_tokens(
         if i < steps - 1 and jump_probability(t, h, jump) == 0.0:
             continue  # e.g. Euler at t = 0 (kappa'(0) = 0): the step moves nothing, skip its network call
         logits = posterior_logits(x, torch.full((x.shape[0],), t, device=x.device))
-        x = clamp_prefix(euler_step(x, logits, t, h, generator, last=i == steps - 1, jump=jump), prefix)
+        x = clamp_prefix(
+            euler_step(x, logits, t, h, generator, last=i == steps - 1, jump=jump, temperature=temperature,
+                       last_argmax=last_argmax),
+            prefix,
+        )
     return x

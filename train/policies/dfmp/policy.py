@@ -24,7 +24,9 @@ Config keys (all optional; unknown keys are refused):
     ``embed_dim`` (128, per token), ``token_layout`` ("auto" | "step" | "sequence"),
     ``loss`` ("kl" | "ce"), ``source`` ("uniform" | "mask"),
     ``flow_steps`` (10), ``jump`` ("euler" | "exact", the sampler's per-step jump probability),
-    ``eps`` (1e-3, t ~ U[0, 1 - eps)), ``unet``, ``obs_encoder``.
+    ``eps`` (1e-3, t ~ U[0, 1 - eps)), ``temperature`` (1.0: sampling temperature of every step,
+    0 = greedy), ``last_argmax`` (False: the last step takes the posterior's mode instead of a draw),
+    ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
 """
 
 from __future__ import annotations
@@ -51,6 +53,8 @@ DEFAULTS: dict = {
     "flow_steps": 10,
     "jump": "euler",
     "eps": 1e-3,
+    "temperature": 1.0,
+    "last_argmax": False,
 }
 
 
@@ -84,6 +88,8 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp jump must be one of {flow.JUMPS}, got {cfg['jump']!r}")
         if int(cfg["flow_steps"]) < 1:
             raise TrainError(f"dfmp flow_steps must be >= 1, got {cfg['flow_steps']!r}")
+        if float(cfg["temperature"]) < 0:
+            raise TrainError(f"dfmp temperature must be >= 0, got {cfg['temperature']!r}")
         if not 0 < float(cfg["eps"]) < 1:
             raise TrainError(f"dfmp eps must lie in (0, 1), got {cfg['eps']!r}")
         self.tokenizer: Tokenizer = make_tokenizer(
@@ -148,10 +154,13 @@ class DFMPPolicy(Policy):
         generator: torch.Generator | None = None,
         steps: int | None = None,
         prefix: tuple[Tensor, Tensor] | None = None,
+        temperature: float | None = None,
+        last_argmax: bool | None = None,
     ) -> Tensor:
         """Draw tokens (B, K) in [0, V) for cond (B, cond_dim) with ``steps`` Euler steps (default config).
 
-        ``prefix`` = (tokens (B, K), mask (B, K) bool) clamps known tokens at every step.
+        ``prefix`` = (tokens (B, K), mask (B, K) bool) clamps known tokens at every step;
+        ``temperature`` / ``last_argmax`` override the config's sampling settings.
         """
         cache = self.net.encode_cond(cond)
         shape = (cond.shape[0], self.num_tokens)
@@ -160,7 +169,9 @@ class DFMPPolicy(Policy):
             prefix = (prefix[0].to(cond.device), prefix[1].to(cond.device))
         n = int(steps or self.config["flow_steps"])
         return flow.sample_tokens(
-            lambda x, t: self.posterior_logits(x, t, cache), x0, n, generator, prefix, jump=self.config["jump"]
+            lambda x, t: self.posterior_logits(x, t, cache), x0, n, generator, prefix, jump=self.config["jump"],
+            temperature=float(self.config["temperature"] if temperature is None else temperature),
+            last_argmax=bool(self.config["last_argmax"] if last_argmax is None else last_argmax),
         )
 
     @torch.no_grad()
@@ -170,10 +181,12 @@ class DFMPPolicy(Policy):
         generator: torch.Generator | None = None,
         steps: int | None = None,
         prefix: tuple[Tensor, Tensor] | None = None,
+        temperature: float | None = None,
+        last_argmax: bool | None = None,
         **kw,
     ) -> Tensor:
         """Normalized actions (B, T_p, D_a) for cond (B, cond_dim); see :meth:`sample_tokens`."""
-        return self.tokenizer.decode(self.sample_tokens(cond, generator, steps, prefix))
+        return self.tokenizer.decode(self.sample_tokens(cond, generator, steps, prefix, temperature, last_argmax))
 
     def prefix_from_actions(self, actions: Tensor, known_steps: int) -> tuple[Tensor, Tensor]:
         """Token prefix for inpainting: the tokens of ``actions`` (B, T_p, D_a) that describe steps
