@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup test lint bench demo clean
+.PHONY: setup test lint bench bench-paper demo clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -24,6 +24,14 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
+
+bench-paper: $(STAMP)
+	$(BIN)/dfmp bench paper --quick
+
+# collect 100 scripted pick_place episodes (sim UR5, lock-step), train a small DFMP on CPU,
+# evaluate 50 episodes; prints a report and writes runs/demo/report.json
+demo: $(STAMP)
+	$(BIN)/dfmp demo --out runs/demo
 
 clean:
 	rm -rf $(VENV) build *.egg-info
