@@ -62,10 +62,10 @@ def calibrate_gello_cmd(
 
     try:
         cfg = GelloConfig.from_file(config) if config else GelloConfig.load(robot)
-        typer.echo(f"hold the {robot} Gello in the pose {np.round(cfg.calibration_pose_rad, 3).tolist()} rad")
-        if not yes:
-            typer.prompt("press Enter when it is there", default="", show_default=False)
-        with GelloLeader(cfg, port, baud=baud or None) as leader:
+        with GelloLeader(cfg, port, baud=baud or None) as leader:  # open the port first: fail before asking
+            typer.echo(f"hold the {robot} Gello in the pose {np.round(cfg.calibration_pose_rad, 3).tolist()} rad")
+            if not yes:
+                typer.prompt("press Enter when it is there", default="", show_default=False)
             new, cal = calibrate_gello(leader)
             typer.echo(f"offsets [rad]: {np.round(cal.offsets_rad, 4).tolist()}")
             typer.echo(f"residual [rad]: {np.round(cal.residual_rad, 3).tolist()}")
