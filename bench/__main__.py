@@ -3,6 +3,8 @@
 Every ``bench/<name>.py`` exposes ``run() -> list[dict]`` with rows
 ``{"bench": str, "metric": str, "value": float, "unit": str}`` (optional ``"target"``: str).
 Set ``DFMP_BENCH_QUICK=1`` for shorter runs (fewer samples; the figures are noisier).
+Each module runs in its own interpreter, so one benchmark's threads, GL context or Zenoh session
+never skews (or crashes) the next.
 """
 
 from __future__ import annotations
@@ -13,9 +15,10 @@ import json
 import os
 import pkgutil
 import platform
+import subprocess
 import sys
+import tempfile
 import time
-import traceback
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -31,7 +34,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("names", nargs="*", help=f"benchmarks to run (default: all of {discover()})")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows to this JSON file")
+    ap.add_argument("--in-process", action="store_true", help=argparse.SUPPRESS)  # the child side of one module
     args = ap.parse_args(argv)
+    if args.in_process:
+        rows = importlib.import_module(f"bench.{args.names[0]}").run()
+        args.json.write_text(json.dumps(rows))
+        return 0
     names = args.names or discover()
     unknown = sorted(set(names) - set(discover()))
     if unknown:
@@ -46,13 +54,14 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         t0 = time.perf_counter()
         console.print(f"[bold]bench/{name}.py[/bold] …")
-        try:
-            mod = importlib.import_module(f"bench.{name}")
-            got = mod.run()
-        except Exception:
-            traceback.print_exc()
-            failed.append(name)
-            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "rows.json"
+            proc = subprocess.run([sys.executable, "-m", "bench", "--in-process", name, "--json", str(out)])
+            if proc.returncode != 0 or not out.exists():
+                console.print(f"[red]bench/{name}.py failed (exit code {proc.returncode})[/red]")
+                failed.append(name)
+                continue
+            got = json.loads(out.read_text())
         rows.extend(got)
         console.print(f"  {len(got)} figures in {time.perf_counter() - t0:.1f} s")
 
