@@ -35,7 +35,8 @@ DEMO_ROBOT = "ur5"
 @dataclass(frozen=True)
 class DemoConfig:
     """Demo settings: output folder, episodes to collect / evaluate, training preset, steps and DFMP loss
-    (cross-entropy reached a lower validation action error than the generalised KL in 3000 steps here), seed, CPU
+    (cross-entropy reached a lower validation action error than the generalised KL in 3000 steps here), sampling
+    temperature (0.5: 30 % vs 10 % at 1.0 on 20 pick_place episodes of one 8000-step checkpoint here), seed, CPU
     threads for training (1: on a shared 2-core machine a second thread mostly waits), seconds of loop
     timing, and how many of the evaluated episodes are re-run with ``replace`` switching to compare."""
 
@@ -45,6 +46,7 @@ class DemoConfig:
     preset: str = "cpu_small"
     steps: int = 3000
     loss: str = "ce"
+    temperature: float = 0.5
     seed: int = 0
     threads: int = 1
     loop_seconds: float = 5.0
@@ -105,7 +107,8 @@ def train_policy(cfg: DemoConfig, dataset: Path) -> tuple[Path, float]:
     t0 = time.perf_counter()
     train(TrainConfig(dataset=str(dataset), out=str(run), policy="dfmp", preset=cfg.preset, steps=cfg.steps,
                       device="cpu", seed=cfg.seed, val_fraction=0.05, resume=cfg_file.exists(),
-                      policy_overrides={"loss": cfg.loss}, progress=sys.stderr.isatty()))
+                      policy_overrides={"loss": cfg.loss, "temperature": cfg.temperature},
+                      progress=sys.stderr.isatty()))
     return run, time.perf_counter() - t0
 
 
