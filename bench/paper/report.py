@@ -60,8 +60,8 @@ def _why(results: dict[str, StudyResult]) -> list[str]:
     if conv is not None and "dfmp" in conv.data["curves"] and "diffusion" in conv.data["curves"]:
         c = conv.data["curves"]
         r = (c["dfmp"][-1]["train_s"] / max(1, c["dfmp"][-1]["step"])) / max(1e-9, c["diffusion"][-1]["train_s"] / max(1, c["diffusion"][-1]["step"]))
-        out.append(f"A DFMP training step cost {r:.1f}x a Diffusion step on this CPU for the same reason (longer sequence, "
-                   "a V-way softmax per token), so at equal wall time DFMP has seen fewer batches.")
+        out.append(f"A DFMP training step cost {r:.1f}x a Diffusion step on this CPU (an embedding per token in, a V-way "
+                   "softmax and the generalized-KL loss per token out), so at equal wall time DFMP has seen fewer batches.")
     mm = results.get("multimodality")
     if mm is not None and "side_entropy" in mm.data:
         se = mm.data["side_entropy"]
@@ -78,10 +78,11 @@ def _why(results: dict[str, StudyResult]) -> list[str]:
         sw, n = mm.data["switched"], sum(mm.data["counts"].get("expert", {}).values()) or 1
         out.append("Temporal consistency: rollouts that went to both sides of the pillar before reaching it (a new mode "
                    "drawn in a later chunk) — " + ", ".join(f"{k} {v}/{n}" for k, v in sw.items() if k != "expert")
-                   + ". A fresh chunk every T_a steps may pick the other side; DFMP clamps the still-planned part of the "
-                   "previous chunk as a token prefix (deploy's default switching), the baselines replace the chunk, so "
-                   "this is where DFMP is designed to win. Switching sweeps the arm across the pillar, which is one way "
-                   "these rollouts fail.")
+                   + ". DFMP is meant to win here by inpainting the previous plan as a token prefix, but deploy's prefix "
+                   "(`ChunkScheduler.prefix_for`) clamps only the rows up to the time the new chunk takes over: with the "
+                   "simulated latency of 0 ticks used in lock-step evaluation that is T_o = 2 of T_p = 16 rows, so DFMP "
+                   "redraws the side at every chunk like the baselines do. Switching sweeps the arm across the pillar, "
+                   "which is how most of these rollouts fail.")
     succ = results.get("success")
     if succ is not None:
         stats = succ.data["stats"]
@@ -89,8 +90,13 @@ def _why(results: dict[str, StudyResult]) -> list[str]:
             out.append("No policy succeeded at this training budget, so this run neither supports nor contradicts the "
                        "paper's success claim; that needs the full profile (the paper's network, 20k+ steps).")
         else:
-            out.append("Success differences smaller than the Wilson intervals of the success table are not evidence "
-                       "either way; with few trials per checkpoint most of them are within noise.")
+            curves = succ.data["curves"]
+            best = max(((t, p) for t in stats for p in stats[t]), key=lambda tp: stats[tp[0]][tp[1]]["best"])
+            cost = ", ".join(f"{p} {curves[best[0]][p][-1]['train_s']:.0f} s" for p in curves[best[0]])
+            out.append(f"The only clear success signal is {best[1]} on {best[0]} (best {100 * stats[best[0]][best[1]]['best']:.0f} %). "
+                       f"Equal optimizer steps are not equal compute: training wall time to the last checkpoint on {best[0]} "
+                       f"was {cost} (IMLE's step runs its generator on 20 samples per demonstration). Differences inside "
+                       "the Wilson intervals of the success table are not evidence either way.")
     return out
 
 
@@ -109,8 +115,9 @@ def render(cfg: PaperConfig, specs: list[StudySpec], results: dict[str, StudyRes
         "",
         f"> {banner}",
         "",
-        f"Produced by `{cfg.command()}` (cache `{cfg.cache}`), commit `{_git_commit()}`, started {started}, "
-        f"{total_wall_s / 60:.1f} min for the studies run in this invocation; {len(done)}/{len(specs)} studies present.",
+        f"Produced by `{cfg.command()}` (cache `{cfg.cache}`), commit `{_git_commit()}`, written {started}; computing the "
+        f"{len(done)}/{len(specs)} studies present took {sum(r.provenance.wall_s for r in results.values() if r.provenance) / 60:.1f} "
+        f"min of wall time (this invocation: {total_wall_s / 60:.1f} min, the rest from the cache).",
         f"Hardware: {hw}.",
         "",
         f"Sizes: robot `{cfg.robot}` (sim, lock-step, state observations — no cameras), training preset `{cfg.preset}` "

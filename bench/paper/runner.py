@@ -155,6 +155,10 @@ def run_paper(
         if res.provenance is not None and prefetch_s > 1:  # the training and evaluation done for this study
             res = dataclasses.replace(res, provenance=dataclasses.replace(res.provenance, wall_s=res.provenance.wall_s + prefetch_s))
         path = _result_path(cfg, spec.name)
+        if path.exists() and res.provenance is not None:  # a re-run from the cache keeps what computing it cost
+            before = StudyResult.from_json(json.loads(path.read_text())).provenance
+            if before is not None and before.wall_s > res.provenance.wall_s:
+                res = dataclasses.replace(res, provenance=dataclasses.replace(res.provenance, wall_s=before.wall_s))
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(res.to_json(), indent=1))
         write_markdown(cfg, studies_in_section_order(), stored_results(cfg), md_path, time.perf_counter() - t0, started)
