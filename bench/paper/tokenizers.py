@@ -116,8 +116,8 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         tables=(Table(f"Reconstruction MSE (normalized units) on {rec['chunks']} {RECON_TASK} chunks of T_p={rec['horizon']}",
                       ("tokenizer", *(f"V={v}" for v in vocabs)), tuple(recon_rows)),
                 Table(f"DFMP success on {task} by tokenizer ({n} trials, final checkpoint at step {cfg.steps}) "
-                      "and that tokenizer's reconstruction MSE",
-                      ("tokenizer", *(f"success V={v}" for v in cfg.token_vocabs), *(f"MSE V={v}" for v in cfg.token_vocabs)),
+                      f"and that tokenizer's reconstruction MSE on the {RECON_TASK} chunks of the table above",
+                      ("tokenizer", *(f"success V={v}" for v in cfg.token_vocabs), *(f"MSE V={v} ({RECON_TASK})" for v in cfg.token_vocabs)),
                       tuple(succ_rows))),
         figures=(Figure(str(recon_png), "Reconstruction MSE against vocabulary size, all seven tokenizers."),
                  Figure(str(succ_png), f"DFMP success by tokenizer and vocabulary on {task}.")),
