@@ -27,7 +27,9 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 def discover() -> list[str]:
     here = Path(__file__).parent
-    return sorted(m.name for m in pkgutil.iter_modules([str(here)]) if not m.name.startswith("_"))
+    # benchmark modules only: not sub-packages (`paper`, run by `dfmp bench paper`) nor the CLI module
+    return sorted(m.name for m in pkgutil.iter_modules([str(here)])
+                  if not m.name.startswith("_") and not m.ispkg and m.name != "cli")
 
 
 def main(argv: list[str] | None = None) -> int:
