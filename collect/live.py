@@ -49,29 +49,6 @@ def objects_key(rid: str) -> str:
     return f"{keys.ns(rid)}/objects"
 
 
-class _WallStampedWorld:
-    """A sim world whose joint states are stamped with wall time (for cross-process recording)."""
-
-    def __init__(self, world: Any) -> None:
-        self._w = world
-        self.robot = world.robot
-        self.dt_s = world.dt_s
-
-    def set_targets(self, q: np.ndarray, gripper: np.ndarray) -> None:
-        self._w.set_targets(q, gripper)
-
-    def step(self) -> None:
-        self._w.step()
-
-    @property
-    def time_ns(self) -> int:
-        return time.time_ns()
-
-    def joint_state(self) -> JointState:
-        s = self._w.joint_state()
-        return JointState(time.time_ns(), s.names, s.position, s.velocity, s.effort, s.gripper)
-
-
 # ---------------------------------------------------------------------------- processes
 
 
@@ -86,8 +63,7 @@ def run_sim_node(robot: str, task_name: str, cameras: tuple[str, ...], image_hw:
     from sim.tasks import make_task
 
     task = make_task(task_name, robot=robot, cameras=cameras, image_size=image_hw)
-    world = _WallStampedWorld(task.world)
-    drv = SafeDriver(SimDriver(world))
+    drv = SafeDriver(SimDriver(task.world, clock=WallClock()))  # wall-clock stamps: shared between processes
     pending: dict[str, Any] = {}
     lock = threading.Lock()
     done = threading.Event()

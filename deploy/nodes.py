@@ -15,7 +15,6 @@ sim robot's states are restamped on the wall clock so the processes agree on tim
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import threading
@@ -62,24 +61,6 @@ def status_key(robot_id: str) -> str:
 # --------------------------------------------------------------------------- the sim robot
 
 
-class _WallStampedWorld:
-    """A sim world whose states carry wall-clock stamps (the live processes share ``time.time_ns``)."""
-
-    def __init__(self, world: Any) -> None:
-        self._world = world
-        self.dt_s = world.dt_s
-        self.spec = world.robot
-
-    def set_targets(self, q: np.ndarray, gripper: np.ndarray) -> None:
-        self._world.set_targets(q, gripper)
-
-    def step(self) -> None:
-        self._world.step()
-
-    def joint_state(self) -> JointState:
-        return dataclasses.replace(self._world.joint_state(), stamp_ns=time.time_ns())
-
-
 @dataclass(frozen=True)
 class SimTaskDriverFactory:
     """Picklable recipe of the sim robot: the task's scene (reset with ``seed``) behind the ``sim`` driver."""
@@ -94,7 +75,7 @@ class SimTaskDriverFactory:
 
         t = make_task(self.task, robot=self.robot)
         t.reset(self.seed)
-        return SimDriver(_WallStampedWorld(t.world), spec=t.robot)
+        return SimDriver(t.world, spec=t.robot, clock=WallClock())  # live processes share the wall clock
 
 
 # --------------------------------------------------------------------------- policy node
