@@ -82,3 +82,13 @@ def echo_main(robot_id: str, ready: Any = None, config: BusConfig | None = None)
 def roundtrip_check(payload_msg: Any) -> bool:
     """Encode/decode sanity used by the doctor."""
     return type(decode(encode(payload_msg))) is type(payload_msg)
+
+
+def wait_for(pred: Any, timeout_s: float = 10.0, poll_s: float = 0.01) -> bool:
+    """Poll ``pred()`` every ``poll_s`` [s] until it is true (True) or ``timeout_s`` [s] passes (False)."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(poll_s)
+    return False

@@ -14,19 +14,13 @@ import numpy as np
 
 from deploy.nodes import launch, status_key
 from dfmp.bus import Node, keys
+from dfmp.bus.selftest import wait_for
 from dfmp.messages import ActionChunk, JointCommand, JointState
 from robots.spec import get_robot_spec
 
 RID = "deploye2e"
 
 
-def wait_for(pred, timeout_s: float) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_live_deploy_then_policy_killed(tiny_run):

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from dfmp.bus import Node, keys, spawn_process, stop_process
 from dfmp.bus import process as bproc
+from dfmp.bus.selftest import wait_for
 from dfmp.messages import EndEffectorPose, JointCommand, JointState
 from robots.cli_driver import register
 from robots.kinematics import Kinematics
@@ -24,13 +25,6 @@ cli_app = typer.Typer()
 register(cli_app)
 
 
-def wait_for(pred, timeout_s: float = 10.0) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 def stream(pub, q: np.ndarray, seconds: float, hz: float = 30.0) -> None:

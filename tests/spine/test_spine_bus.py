@@ -9,18 +9,9 @@ import pytest
 
 from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
 from dfmp.bus import process as bproc
-from dfmp.bus.selftest import echo_main, publisher_main
+from dfmp.bus.selftest import echo_main, publisher_main, wait_for
 from dfmp.errors import ConfigError
 from dfmp.messages import CameraFrame, JointState, MessageError, decode
-
-
-def wait_for(pred, timeout_s=10.0):
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 def test_default_config_listens_on_loopback_only():
