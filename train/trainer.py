@@ -127,9 +127,7 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
 
 def preset_policy_config(policy: str, preset: Preset, overrides: dict | None = None) -> dict:
     """Policy config from a preset: the U-Net, flow steps and tokenizer where the policy reads them."""
-    cls = POLICIES.get(policy)
-    if cls is None:
-        raise TrainError(f"unknown policy {policy!r}; available: {', '.join(POLICIES)}")
+    cls = POLICIES.get(policy)  # an unknown name raises TrainError listing the known ones
     offered = {"flow_steps": preset.flow_steps, "tokenizer": preset.tokenizer, "vocab_size": preset.vocab}
     keys = cls.CONFIG_KEYS
     config = {"unet": preset.unet_config(), **{k: v for k, v in offered.items() if keys is None or k in keys}}
