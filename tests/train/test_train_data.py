@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from train.data.dataset import SequenceDataset, split_episodes
-from train.data.normalizer import MinMaxNormalizer
+from train.data.normalizer import MIN_FIT_RANGE, MinMaxNormalizer
 from train.data.replay import DatasetError, ReplayBuffer, load_replay, write_replay
 from train.data.sampler import SequenceSampler
 from train.data.synthetic import bimodal_buffer, mode_shares, write_bimodal
@@ -53,6 +53,21 @@ def test_normalizer_maps_range_to_unit_interval_and_back():
         MinMaxNormalizer.fit(np.array([[np.nan]]))
     with pytest.raises(TrainError, match="last dimension 3"):
         norm.normalize(np.zeros((2, 4)))
+
+
+def test_normalizer_widens_a_range_that_is_only_noise():
+    """A joint the demonstrations never turned (range 5e-6 rad) must not turn 1e-4 rad of tracking error
+    into a normalized value of 40: fit widens it to MIN_FIT_RANGE around its centre."""
+    rng = np.random.default_rng(0)
+    data = np.stack([rng.uniform(-1, 1, 500), -1.5708 + rng.uniform(0, 5e-6, 500)], axis=1)
+    norm = MinMaxNormalizer.fit(data)
+    np.testing.assert_allclose(norm.max.numpy() - norm.min.numpy(), [np.ptp(data[:, 0]), MIN_FIT_RANGE], rtol=1e-4)
+    x = norm.normalize(data)
+    assert np.abs(x).max() <= 1.0 + 1e-6
+    off = norm.normalize(np.array([[0.0, -1.5708 + 1e-4]]))
+    assert abs(off[0, 1]) < 0.05
+    raw = MinMaxNormalizer.fit(data, min_range=0.0)
+    assert abs(raw.normalize(np.array([[0.0, -1.5708 + 1e-4]]))[0, 1]) > 30   # what the raw range did
 
 
 def test_split_is_by_episode_disjoint_and_seeded():

@@ -1,7 +1,11 @@
 """Min/max normalizer to [-1, 1], a module whose statistics travel with the checkpoint.
 
-``normalize(x) = 2·(x - min)/(max - min) - 1`` per feature; features whose range is below
-``1e-6`` map to 0 (and back to their constant value).
+``normalize(x) = 2·(x - min)/(max - min) - 1`` per feature. :meth:`MinMaxNormalizer.fit` widens a
+feature whose range in the data is below ``min_range`` (default :data:`MIN_FIT_RANGE`, in the data's
+units: rad, m, gripper fraction) to that range around its centre, so a feature that is constant up to
+numerical noise (a wrist joint the IK never turns, a block's quaternion) is not blown up into [-1, 1]:
+with the raw range, 1e-4 rad of tracking error on a joint whose range in the demonstrations was 5e-6 rad
+normalizes to 40, far outside anything the network saw. Stored ranges below ``1e-6`` map to 0.
 """
 
 from __future__ import annotations
@@ -13,6 +17,8 @@ from torch import Tensor, nn
 from train.errors import TrainError
 
 MIN_RANGE = 1e-6
+MIN_FIT_RANGE = 1e-2
+"""Smallest per-feature range [data units] :meth:`MinMaxNormalizer.fit` keeps (0.01 rad ≈ 6 mm at 0.6 m reach)."""
 
 
 class MinMaxNormalizer(nn.Module):
@@ -30,12 +36,17 @@ class MinMaxNormalizer(nn.Module):
         self.register_buffer("max", hi)
 
     @classmethod
-    def fit(cls, data: np.ndarray) -> MinMaxNormalizer:
-        """Stats from data (N, D) (or (N, ..., D)); NaN/Inf raise."""
+    def fit(cls, data: np.ndarray, min_range: float = MIN_FIT_RANGE) -> MinMaxNormalizer:
+        """Stats from data (N, D) (or (N, ..., D)); ranges below ``min_range`` are widened to it around
+        their centre (module docstring); NaN/Inf raise."""
         flat = np.asarray(data, dtype=np.float64).reshape(-1, np.asarray(data).shape[-1])
         if not np.isfinite(flat).all():
             raise TrainError("cannot fit a normalizer on data with NaN or Inf")
-        return cls(flat.min(axis=0), flat.max(axis=0))
+        if min_range < 0:
+            raise TrainError(f"min_range must be >= 0, got {min_range}")
+        lo, hi = flat.min(axis=0), flat.max(axis=0)
+        pad = np.maximum(min_range - (hi - lo), 0.0) / 2
+        return cls(lo - pad, hi + pad)
 
     @property
     def dim(self) -> int:
