@@ -86,9 +86,34 @@ def test_sampler_driven_by_an_oracle_posterior_returns_x1(steps, source):
     calls: list = []
     out = flow.sample_tokens(oracle(x1, vocab, calls), x0, steps=steps, generator=g)
     assert torch.equal(out, x1)
-    # The step at t = 0 has zero rate and makes no network call (unless it is the only, last step).
-    expected = [round(i / steps, 6) for i in range(steps)][1 if steps > 1 else 0 :]
-    assert [round(float(t[0]), 6) for _, t in calls] == expected
+    # The step at t = 0 has zero rate and makes no network call (unless it is the only, last step);
+    # the others call it unless no token jumps in them; the last step always does.
+    grid = [round(i / steps, 6) for i in range(steps)][1 if steps > 1 else 0 :]
+    times = [round(float(t[0]), 6) for _, t in calls]
+    assert set(times) <= set(grid) and times == sorted(times) and times[-1] == grid[-1]
+
+
+def test_a_step_in_which_no_token_jumps_makes_no_network_call_and_keeps_the_distribution():
+    """Batch 1, 2 tokens: the early steps (jump probability 2-7 % per token) are mostly skipped, and
+    the output still follows the target q1 (the jumps are drawn before, and independently of, the
+    posterior)."""
+    q1 = torch.tensor([0.5, 0.3, 0.15, 0.05])
+    g = torch.Generator().manual_seed(1)
+    counts = torch.zeros(4)
+    n_calls = 0
+    post = true_posterior(q1)
+
+    def counted(x_t, t):
+        nonlocal n_calls
+        n_calls += 1
+        return post(x_t, t)
+
+    n = 3000
+    for _ in range(n):
+        x0 = flow.sample_source((1, 2), 4, "uniform", generator=g)
+        counts += torch.bincount(flow.sample_tokens(counted, x0, steps=10, generator=g).view(-1), minlength=4)
+    assert n_calls < 0.75 * 9 * n        # 9 calls per chunk without the skip
+    assert 0.5 * (counts / counts.sum() - q1).abs().sum().item() <= 0.04
 
 
 def true_posterior(q1: torch.Tensor):

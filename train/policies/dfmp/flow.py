@@ -163,14 +163,18 @@ def flow_loss(logits: Tensor, x1: Tensor, x_t: Tensor, t: Tensor, kind: str = "k
     raise TrainError(f"unknown loss {kind!r}; allowed: {', '.join(LOSSES)}")
 
 
-def _categorical(probs: Tensor, generator: torch.Generator | None) -> Tensor:
-    """One draw per row of probs (..., V) -> (...) int64."""
-    flat = probs.reshape(-1, probs.shape[-1]).float()
-    if generator is not None and generator.device != flat.device:
-        draws = torch.multinomial(flat.to(generator.device), 1, generator=generator).to(flat.device)
-    else:
-        draws = torch.multinomial(flat, 1, generator=generator)
-    return draws.reshape(probs.shape[:-1])
+def _draw(logits: Tensor, temperature: float, generator: torch.Generator | None) -> Tensor:
+    """One draw per row of softmax(logits / temperature) (..., V) -> (...) int64; temperature 0 = argmax.
+
+    Gumbel-max: argmax(logits / T + G) with G = -log(-log U), U ~ U(0, 1), is an exact draw from the
+    softmax and costs a third of softmax + multinomial here (0.19 vs 0.64 ms for 112 x 256 logits).
+    """
+    if temperature == 0:
+        return logits.argmax(dim=-1)
+    gen_device = generator.device if generator is not None else logits.device
+    u = torch.rand(logits.shape, generator=generator, device=gen_device).to(logits.device)
+    gumbel = -torch.log(-torch.log(u.clamp_(min=1e-20, max=1.0 - 1e-7)))
+    return (logits.float() / temperature + gumbel).argmax(dim=-1)
 
 
 def clamp_prefix(x: Tensor, prefix: tuple[Tensor, Tensor] | None) -> Tensor:
@@ -225,10 +229,7 @@ def euler_step(
     """
     if temperature < 0:
         raise TrainError(f"temperature must be >= 0, got {temperature}")
-    if (last and last_argmax) or temperature == 0:
-        x1 = logits.argmax(dim=-1)
-    else:
-        x1 = _categorical(torch.softmax(logits.float() / temperature, dim=-1), generator)
+    x1 = _draw(logits, 0.0 if last and last_argmax else temperature, generator)
     if last:
         return x1
     p_jump = jump_probability(t, h, jump)
@@ -253,8 +254,12 @@ def sample_tokens(
         posterior_logits: callable (x_t (B, K), t (B,) float32) -> logits (B, K, V).
         x0: source tokens (uniform or mask).
         steps: Euler steps on the uniform grid t_i = i / steps; the last draws from the posterior.
-            With ``euler`` the step at t = 0 has rate kappa'(0) = 0 and is skipped (no network
-            call), so ``steps`` steps cost ``steps - 1`` calls of ``posterior_logits`` (1 when steps = 1).
+            Which tokens jump in a step is drawn *before* the network is asked for the posterior
+            (the jump does not depend on it), and a step in which no free token jumps makes no
+            call: x is unchanged, so the result has the same distribution. With ``euler`` the step
+            at t = 0 (rate kappa'(0) = 0) is always such a step, so ``steps`` steps cost at most
+            ``steps - 1`` calls of ``posterior_logits`` (1 when steps = 1); with few tokens per chunk
+            (kdtree: K = T_p = 16) the early steps are often skipped (about 2 of 9 calls).
         prefix: optional (tokens (B, K), mask (B, K) bool) of known tokens, clamped before every
             step and in the result (token-space inpainting).
         jump: ``euler`` (default) or ``exact``, see :func:`jump_probability`.
@@ -262,17 +267,27 @@ def sample_tokens(
     """
     if steps < 1:
         raise TrainError(f"steps must be >= 1, got {steps}")
+    if temperature < 0:
+        raise TrainError(f"temperature must be >= 0, got {temperature}")
     jump_probability(0.0, 1.0, jump)  # validates ``jump``
     h = 1.0 / steps
     x = clamp_prefix(x0, prefix)
+    free = None if prefix is None else ~prefix[1].to(torch.bool)
+    gen_device = generator.device if generator is not None else x.device
     for i in range(steps):
         t = i * h
-        if i < steps - 1 and jump_probability(t, h, jump) == 0.0:
-            continue  # e.g. Euler at t = 0 (kappa'(0) = 0): the step moves nothing, skip its network call
-        logits = posterior_logits(x, torch.full((x.shape[0],), t, device=x.device))
-        x = clamp_prefix(
-            euler_step(x, logits, t, h, generator, last=i == steps - 1, jump=jump, temperature=temperature,
-                       last_argmax=last_argmax),
-            prefix,
-        )
+        t_batch = torch.full((x.shape[0],), t, device=x.device)
+        if i == steps - 1:  # the last step returns the posterior draw (or its mode) for every token
+            logits = posterior_logits(x, t_batch)
+            return clamp_prefix(_draw(logits, 0.0 if last_argmax else temperature, generator), prefix)
+        p_jump = jump_probability(t, h, jump)
+        if p_jump == 0.0:
+            continue  # e.g. Euler at t = 0 (kappa'(0) = 0): nothing moves, no network call
+        jumps = torch.rand(x.shape, generator=generator, device=gen_device).to(x.device) < p_jump
+        if free is not None:
+            jumps &= free
+        if not bool(jumps.any()):
+            continue  # no token jumps in this step: x stays, and the posterior is not needed
+        logits = posterior_logits(x, t_batch)
+        x = torch.where(jumps, _draw(logits, temperature, generator), x)
     return x
