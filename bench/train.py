@@ -4,8 +4,10 @@ network size and the small CPU size, fp32 and bf16 weights, and training step ti
 Shapes: D_o = 14, D_a = 7 (a 6-DoF arm + gripper), T_o = 2, T_p = 16; DFMP with 10 Euler steps and
 V = 256, once with the bin tokenizer (K = T_p · D_a = 112 tokens on the U-Net's axis) and once with
 the KD-tree tokenizer (K = T_p = 16); diffusion 100 DDPM steps, flow 10 Euler steps, IMLE one pass.
-Weights are random: latency does not depend on their values. The speed-up rows divide 100-step DDPM
-in fp32 (Diffusion Policy's default) by DFMP in the given dtype, measured in the same run.
+Weights are random: latency does not depend on their values. Each of fp32 / bf16 weights is timed
+eagerly and, for DFMP and diffusion, after ``torch.compile`` (``InferencePolicy.load(compile=True)``).
+The speed-up rows divide 100-step DDPM in eager fp32 (Diffusion Policy's default) by DFMP in the
+given variant, and, like for like, DDPM by DFMP with the same optimizations, all in the same run.
 Run: ``python -m bench train`` (``DFMP_BENCH_QUICK=1`` fewer repeats, ``DFMP_BENCH_THREADS=N``).
 """
 
@@ -56,37 +58,51 @@ def _median_s(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
+COMPILED = ("dfmp/bin", "dfmp/kdtree", "diffusion")
+"""Variants also timed after ``torch.compile`` (the baseline too, for a like-for-like ratio)."""
+
+
 def bench_latency() -> list[dict]:
     import torch
 
-    from train.networks.unet1d import cast_conv_weights
+    from train.networks.unet1d import cast_conv_weights, compile_networks
 
     rows = []
     for size, preset in SIZES.items():
         lat: dict[tuple[str, str], float] = {}
         for dtype in ("fp32", "bf16"):
-            for label, (name, overrides, steps) in VARIANTS.items():
-                policy, shapes = _policy(name, preset, overrides)
-                policy = policy.eval()
-                if dtype == "bf16":
-                    cast_conv_weights(policy, torch.bfloat16)  # what InferencePolicy.load(dtype="bf16") does
-                obs = {"state": torch.zeros(1, shapes.T_o, OBS_DIM)}
-                gen = torch.Generator().manual_seed(0)
-                slow = name == "diffusion"
-                repeats = (2 if slow else 5) if quick() else (5 if slow else 20)
-                with torch.inference_mode():
-                    lat[label, dtype] = _median_s(
-                        lambda p=policy, o=obs, g=gen: p.predict_normalized(o, generator=g), repeats)
-                target = ""
-                if name == "dfmp":
-                    target = "<= 100 ms" if size == "paper" else "<= 25 ms"
-                rows.append(row("train", f"chunk latency {label} ({steps} steps) {size} {dtype} B=1",
-                                lat[label, dtype] * 1e3, "ms", target))
-        for dtype in ("fp32", "bf16"):
+            for compiled in (False, True):
+                for label, (name, overrides, steps) in VARIANTS.items():
+                    if compiled and label not in COMPILED:
+                        continue
+                    policy, shapes = _policy(name, preset, overrides)
+                    policy = policy.eval()
+                    if dtype == "bf16":
+                        cast_conv_weights(policy, torch.bfloat16)  # what InferencePolicy.load(dtype="bf16") does
+                    if compiled:
+                        compile_networks(policy)  # what InferencePolicy.load(compile=True) does
+                    obs = {"state": torch.zeros(1, shapes.T_o, OBS_DIM)}
+                    gen = torch.Generator().manual_seed(0)
+                    slow = name == "diffusion"
+                    repeats = (2 if slow else 5) if quick() else (5 if slow else 20)
+                    with torch.inference_mode():
+                        if compiled:
+                            policy.predict_normalized(obs, generator=gen)  # compiles (tens of seconds, once)
+                        lat[label, dtype + compiled * "+compile"] = t = _median_s(
+                            lambda p=policy, o=obs, g=gen: p.predict_normalized(o, generator=g), repeats)
+                    target = ""
+                    if name == "dfmp":
+                        target = "<= 100 ms" if size == "paper" else "<= 25 ms"
+                    rows.append(row("train", f"chunk latency {label} ({steps} steps) {size} {dtype}"
+                                    f"{' compiled' if compiled else ''} B=1", t * 1e3, "ms", target))
+        for variant in ("fp32", "bf16", "fp32+compile", "bf16+compile"):
             for label in ("dfmp/bin", "dfmp/kdtree"):
-                rows.append(row("train", f"speed-up {label} {dtype} vs 100-step DDPM fp32, {size}",
-                                lat["diffusion", "fp32"] / lat[label, dtype], "x",
+                rows.append(row("train", f"speed-up {label} {variant} vs 100-step DDPM fp32, {size}",
+                                lat["diffusion", "fp32"] / lat[label, variant], "x",
                                 ">= 25x" if size == "paper" else ""))
+            for label in ("dfmp/bin", "dfmp/kdtree"):  # both sides with the same optimizations
+                rows.append(row("train", f"speed-up {label} vs 100-step DDPM, both {variant}, {size}",
+                                lat["diffusion", variant] / lat[label, variant], "x"))
     return rows
 
 

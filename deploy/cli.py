@@ -44,6 +44,8 @@ def eval_cmd(
     video: Path = typer.Option(None, "--video", help="Write mp4s of the first episodes to this folder."),
     device: str = typer.Option("cpu", "--device", help="torch device for inference (cpu, cuda)."),
     threads: int = typer.Option(1, "--threads", help="torch CPU threads (batch-1 inference: 1 is fastest on a busy CPU)."),
+    dtype: str = typer.Option("fp32", "--dtype", help="U-Net weights: fp32, bf16 or auto (bf16 for paper-size networks on CPU)."),
+    compile_: bool = typer.Option(False, "--compile", help="torch.compile the U-Net: faster chunks after a first call of seconds to a minute."),
 ) -> None:
     """Evaluate a checkpoint lock-step on its sim task: success rate with a Wilson 95% interval.
 
@@ -63,7 +65,7 @@ def eval_cmd(
             torch.set_num_threads(threads)
         cfg = EvalConfig(task=task, robot=robot, episodes=episodes, seed=seed, latency_steps=latency_steps,
                          switch=switch, max_steps=max_steps, video_dir=video, flow_steps=flow_steps)
-        policy = InferencePolicy.load(checkpoint, device=device)
+        policy = InferencePolicy.load(checkpoint, device=device, dtype=dtype, compile=compile_)
         with Progress(console=console, transient=True, disable=as_json) as bar:
             tid = bar.add_task("evaluating", total=episodes * (2 if compare else 1))
             done = [0]
@@ -112,6 +114,8 @@ def deploy_cmd(
     chunk_timeout: float = typer.Option(0.5, "--chunk-timeout", help="Hold when no chunk arrived for this long [s]."),
     duration: float = typer.Option(0.0, "--duration", min=0.0, help="Stop after this many seconds (0 = until Ctrl-C)."),
     device: str = typer.Option(None, "--device", help="torch device of the policy (default: cuda when present)."),
+    dtype: str = typer.Option("fp32", "--dtype", help="U-Net weights: fp32, bf16 or auto (bf16 for paper-size networks on CPU)."),
+    compile_: bool = typer.Option(False, "--compile", help="torch.compile the U-Net (the policy process compiles before it reports ready)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the sim scene and the sampling noise."),
 ) -> None:
     """Run robot node, policy node and 30 Hz controller as processes over Zenoh, in real time.
@@ -134,7 +138,8 @@ def deploy_cmd(
     try:
         with console.status("starting robot, policy and controller processes…"):
             dep = launch(rid, checkpoint, robot=robot, sim_task=task if sim else None, host=host, hz=hz,
-                         switch=SwitchMode(switch), seed=seed, chunk_timeout_s=chunk_timeout, device=device)
+                         switch=SwitchMode(switch), seed=seed, chunk_timeout_s=chunk_timeout, device=device,
+                         dtype=dtype, compile=compile_)
     except DfmpError as e:
         raise _fail(e) from None
     t_end = time.monotonic() + duration if duration else None

@@ -94,6 +94,8 @@ class PolicyNodeConfig:
         device: torch device (None: CUDA when present).
         latency_margin_s: added to the measured inference latency when predicting when a chunk lands [s].
         threads: torch CPU threads (0: torch's choice).
+        dtype: U-Net weight dtype, ``fp32`` / ``bf16`` / ``auto`` (see ``InferencePolicy.load``).
+        compile: ``torch.compile`` the U-Net; the node compiles with one prediction before it reports ready.
     """
 
     run_dir: str
@@ -104,6 +106,8 @@ class PolicyNodeConfig:
     device: str | None = None
     latency_margin_s: float = 0.01
     threads: int = 1
+    dtype: str = "fp32"
+    compile: bool = False
 
 
 class PolicyService:
@@ -170,10 +174,12 @@ def run_policy_node(robot_id: str, config: PolicyNodeConfig, bus: BusConfig | No
     if config.threads:
         torch.set_num_threads(config.threads)
     spec = get_robot_spec(config.robot)
-    policy = InferencePolicy.load(config.run_dir, device=config.device)
+    policy = InferencePolicy.load(config.run_dir, device=config.device, dtype=config.dtype, compile=config.compile)
     space = ActionSpace[(policy.action_space or "joint").upper()]
     check_policy_fits(policy, config.robot, space, action_dim(spec, space),
                       obs_dim=spec.n_joints + spec.n_arms if not policy.shapes.cameras else None)
+    if config.compile:
+        policy.warm_up()  # compiles now (seconds to a minute), not on the first live observation
     runner = PolicyRunner(policy, int(round(NS_PER_S / config.hz)), space, seed=config.seed)
     clock = WallClock()
     with Node("policy", kind="policy", robot_id=robot_id, config=bus) as node, AsyncRunner(runner) as worker:
@@ -337,6 +343,8 @@ def launch(
     device: str | None = None,
     bus: BusConfig | None = None,
     ready_timeout_s: float = 120.0,
+    dtype: str = "fp32",
+    compile: bool = False,
 ) -> Deployment:
     """Spawn robot node (sim task scene, or the real driver at ``host``), policy node and controller node.
 
@@ -380,7 +388,8 @@ def launch(
             ControllerNodeConfig(robot, hz, ActionSpace[space_name], SwitchMode(switch), chunk_timeout_s),
             bus, readies["controller"], name=f"{robot_id}-controller")
         procs["policy"] = spawn_process(
-            run_policy_node, robot_id, PolicyNodeConfig(str(run_dir), robot, hz, SwitchMode(switch), seed, device),
+            run_policy_node, robot_id, PolicyNodeConfig(str(run_dir), robot, hz, SwitchMode(switch), seed, device,
+                                                     dtype=dtype, compile=compile),
             bus, readies["policy"], name=f"{robot_id}-policy")
         t_end = time.monotonic() + ready_timeout_s
         for n, ev in readies.items():

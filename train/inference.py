@@ -22,7 +22,7 @@ import torch
 from train import checkpoint as ckpt
 from train.data.normalizer import MinMaxNormalizer
 from train.errors import TrainError
-from train.networks.unet1d import MatmulConv1d, MatmulConvTranspose1d, cast_conv_weights
+from train.networks.unet1d import MatmulConv1d, MatmulConvTranspose1d, cast_conv_weights, compile_networks
 from train.policies import make_policy
 from train.policies.base import Policy, PolicyShapes
 
@@ -51,11 +51,14 @@ class InferencePolicy:
         self.shapes: PolicyShapes = policy.shapes
 
     @classmethod
-    def load(cls, run_dir: str | Path, device: str | None = None, dtype: str = "fp32") -> InferencePolicy:
+    def load(cls, run_dir: str | Path, device: str | None = None, dtype: str = "fp32",
+             compile: bool = False) -> InferencePolicy:
         """Rebuild the policy from ``config.json`` and its EMA weights from ``model.safetensors``.
 
         device: ``"cpu"``, ``"cuda"``… (default CUDA if available); dtype: ``"fp32"``, ``"bf16"`` or
-        ``"auto"`` (bf16 on CPU for large networks, see :data:`AUTO_BF16_BYTES`).
+        ``"auto"`` (bf16 on CPU for large networks, see :data:`AUTO_BF16_BYTES`); compile:
+        ``torch.compile`` the U-Net (:func:`train.networks.unet1d.compile_networks`): the first
+        prediction then takes tens of seconds, later ones are faster (see ``bench/train.py``).
         """
         if dtype not in (*DTYPES, "auto"):
             raise TrainError(f"dtype must be one of {sorted(DTYPES) + ['auto']}, got {dtype!r}")
@@ -81,6 +84,8 @@ class InferencePolicy:
             dtype = "bf16" if dev.type == "cpu" and conv_weight_bytes(policy) >= AUTO_BF16_BYTES else "fp32"
         if dtype != "fp32":
             cast_conv_weights(policy, DTYPES[dtype])
+        if compile:
+            compile_networks(policy)
         normalizers = {k: MinMaxNormalizer.from_json(v) for k, v in config["normalizer"].items()}
         return cls(policy, normalizers, config, dev, dtype)
 
@@ -141,6 +146,15 @@ class InferencePolicy:
         obs = self.obs_tensors(obs_window)
         action = self.policy.predict_normalized(obs, generator=generator, **kw)[0]
         return self.normalizers["action"].unnormalize(action.float().cpu().numpy())
+
+    def warm_up(self) -> None:
+        """One prediction on a mid-range observation (zero images), e.g. to compile before going live."""
+        s = self.shapes
+        lo, hi = self.normalizers["state"].min.cpu().numpy(), self.normalizers["state"].max.cpu().numpy()
+        window = {"state": np.tile((lo + hi) / 2, (s.T_o, 1)).astype(np.float32)}
+        for cam in s.cameras:
+            window[f"images/{cam}"] = np.zeros((s.T_o, *s.image_size, 3), np.uint8)
+        self.predict(window, torch.Generator(device="cpu").manual_seed(0))
 
     @torch.inference_mode()
     def predict_batch(self, obs: dict[str, torch.Tensor], generator: torch.Generator | None = None,

@@ -59,6 +59,20 @@ def test_camera_policy_round_trip_and_bf16(tmp_path, dataset):
         bf16.predict({"state": window["state"]})
 
 
+def test_compiled_dfmp_predicts_what_the_eager_one_does(tmp_path, dataset):
+    """``compile=True`` (torch.compile of the U-Net) changes speed, not the sample: same seed, same
+    tokens up to float rounding in the logits (so the decoded chunks agree to a bin)."""
+    run = tiny_run(dataset, tmp_path / "d", "dfmp")
+    window = {"state": np.array([[0.1, 0.05], [0.13, 0.07]], np.float32)}
+    eager = InferencePolicy.load(run, device="cpu")
+    compiled = InferencePolicy.load(run, device="cpu", compile=True)
+    compiled.warm_up()  # what the deploy policy node does before it reports ready
+    a = eager.predict(window, generator=torch.Generator().manual_seed(3))
+    b = compiled.predict(window, generator=torch.Generator().manual_seed(3))
+    width = (np.array(load_config(run)["normalizer"]["action"]["max"]) - load_config(run)["normalizer"]["action"]["min"]) / 16
+    assert b.shape == (16, 2) and np.mean(np.abs(a - b) <= width + 1e-6) >= 0.95
+
+
 def test_incompatible_robot_or_action_dimension_is_refused_clearly(tmp_path, dataset):
     run = tiny_run(dataset, tmp_path / "f", "flow")
     policy = InferencePolicy.load(run, device="cpu")

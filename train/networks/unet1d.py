@@ -267,3 +267,16 @@ def cast_conv_weights(module: nn.Module, dtype: torch.dtype) -> nn.Module:
         if isinstance(m, MatmulConv1d | MatmulConvTranspose1d):
             m.to(dtype)
     return module
+
+
+def compile_networks(module: nn.Module) -> nn.Module:
+    """``torch.compile`` (inductor, static shapes) every :class:`ConditionalUnet1D` of ``module`` in place,
+    for batch-1 inference in a long-running process: at batch 1 a U-Net step is a few dozen GEMMs
+    wrapped in hundreds of small GroupNorm / Mish / FiLM / pad / dtype-copy kernels, and fusing
+    those is what the compiler buys (the first call then takes tens of seconds on a CPU; later
+    calls with the same shapes reuse the compiled code). Returns ``module``."""
+    for m in module.modules():
+        if isinstance(m, ConditionalUnet1D):
+            m.compile(dynamic=False)
+    return module
+
