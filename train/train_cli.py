@@ -23,7 +23,7 @@ from dfmp.errors import DfmpError
 def train_command(
     dataset: Path = typer.Option(..., "--dataset", "-d", help="zarr replay store (data/<key>, meta/episode_ends)."),
     out: Path = typer.Option(..., "--out", "-o", help="Run folder for checkpoints, metrics.jsonl and loss.png."),
-    policy: str = typer.Option("dfmp", "--policy", "-p", help="dfmp | diffusion | flow | imle."),
+    policy: str = typer.Option(None, "--policy", "-p", help="dfmp | diffusion | flow | imle (default dfmp; with --resume, the run's)."),
     tokenizer: str = typer.Option(None, "--tokenizer", help="DFMP tokenizer (bin, quantile, kdtree, vqvae, "
                                   "perdimvq, chunkvq, chunkperdimvq); default from the preset."),
     vocab: int = typer.Option(None, "--vocab", "-V", help="DFMP vocabulary size; default from the preset."),

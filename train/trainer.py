@@ -50,7 +50,7 @@ class TrainConfig:
 
     dataset: str
     out: str
-    policy: str = "dfmp"
+    policy: str | None = None
     preset: str = "cpu_small"
     tokenizer: str | None = None
     vocab: int | None = None
@@ -162,6 +162,17 @@ def _rng_bytes(gen: torch.Generator | None = None) -> torch.Tensor:
 class _Run:
     """State of one training run (kept out of the public API: call :func:`train`)."""
 
+    def _check_resume_matches(self, saved: dict) -> None:
+        """--resume continues the saved run as it was: an explicitly different policy, tokenizer or
+        vocabulary would silently be ignored, so it is refused."""
+        cfg, want = self.cfg, saved.get("policy_config", {})
+        asked = {"policy": (cfg.policy, saved["policy"]), "tokenizer": (cfg.tokenizer, want.get("tokenizer")),
+                 "vocab": (cfg.vocab, want.get("vocab_size"))}
+        bad = [f"--{k} {a!r} (the run has {h!r})" for k, (a, h) in asked.items() if a is not None and h is not None and a != h]
+        if bad:
+            raise TrainError(f"--resume continues the run in {str(self.run_dir)!r} as it was saved, but you asked for "
+                             f"{', '.join(bad)}; drop those options or train into another --out")
+
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
         self.rank, self.world, local = _dist_info()
@@ -176,6 +187,7 @@ class _Run:
         if saved is None and (self.run_dir / ckpt.CONFIG_FILE).exists() and self.main:
             raise TrainError(f"{str(self.run_dir)!r} already holds a run; pass --resume or choose another --out")
         if saved is not None:
+            self._check_resume_matches(saved)
             preset = Preset(**{**saved["train"]["preset"], "down_dims": tuple(saved["train"]["preset"]["down_dims"]),
                                "cameras": tuple(saved["train"]["preset"]["cameras"])})
             self.preset = preset.with_overrides(steps=cfg.steps)
@@ -183,7 +195,7 @@ class _Run:
             self.policy_name, seed, val_fraction = saved["policy"], saved["train"]["seed"], saved["train"]["val_fraction"]
         else:
             self.preset, norms = cfg.resolved_preset(), None
-            self.policy_name, seed, val_fraction = cfg.policy, cfg.seed, cfg.val_fraction
+            self.policy_name, seed, val_fraction = cfg.policy or "dfmp", cfg.seed, cfg.val_fraction
         p = self.preset
         self.seed, self.val_fraction = seed, val_fraction
         self.data = SequenceDataset(cfg.dataset, p.T_o, p.T_p, p.T_a, p.cameras, val_fraction, seed, norms)

@@ -93,6 +93,9 @@ def test_refuses_to_overwrite_a_run_or_resume_nothing(tmp_path, dataset):
         train(TrainConfig(dataset=dataset, out=str(out), resume=True, progress=False))
     with pytest.raises(CheckpointError, match="not a run folder"):
         train(TrainConfig(dataset=dataset, out=str(tmp_path / "empty"), resume=True, progress=False))
+    # resuming with another policy would silently train the saved one: refused, saying which
+    with pytest.raises(TrainError, match=r"--policy 'dfmp' \(the run has 'imle'\)"):
+        train(TrainConfig(dataset=dataset, out=str(out), policy="dfmp", steps=4, resume=True, progress=False))
 
 
 def test_cli_trains_and_reports_user_errors_without_traceback(tmp_path, dataset):
