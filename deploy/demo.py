@@ -36,9 +36,12 @@ DEMO_ROBOT = "ur5"
 class DemoConfig:
     """Demo settings: output folder, episodes to collect / evaluate, training preset, steps and DFMP loss
     (cross-entropy reached a lower validation action error than the generalised KL in 3000 steps here), sampling
-    temperature (0.5: 30 % vs 10 % at 1.0 on 20 pick_place episodes of one 8000-step checkpoint here), seed, CPU
-    threads for training (1: on a shared 2-core machine a second thread mostly waits), seconds of loop
-    timing, and how many of the evaluated episodes are re-run with ``replace`` switching to compare."""
+    temperature (0.5: 30 % vs 10 % at 1.0 on 20 pick_place episodes of one 8000-step checkpoint here), chunks
+    drawn per inference and how many of them are averaged (``samples`` / ``consensus`` of the DFMP config:
+    62 % vs 50 % success and a quarter of the interior jerk on the same 50 episodes of one 3000-step
+    checkpoint here), seed, CPU threads for training (1: on a shared 2-core machine a second thread mostly
+    waits), seconds of loop timing, and how many of the evaluated episodes are re-run with ``replace``
+    switching to compare."""
 
     out: Path = Path("runs/demo")
     episodes: int = 100
@@ -47,6 +50,8 @@ class DemoConfig:
     steps: int = 3000
     loss: str = "ce"
     temperature: float = 0.5
+    samples: int = 16
+    consensus: int = 8
     seed: int = 0
     threads: int = 1
     loop_seconds: float = 5.0
@@ -107,7 +112,8 @@ def train_policy(cfg: DemoConfig, dataset: Path) -> tuple[Path, float]:
     t0 = time.perf_counter()
     train(TrainConfig(dataset=str(dataset), out=str(run), policy="dfmp", preset=cfg.preset, steps=cfg.steps,
                       device="cpu", seed=cfg.seed, val_fraction=0.05, resume=cfg_file.exists(),
-                      policy_overrides={"loss": cfg.loss, "temperature": cfg.temperature},
+                      policy_overrides={"loss": cfg.loss, "temperature": cfg.temperature, "samples": cfg.samples,
+                                        "consensus": cfg.consensus},
                       progress=sys.stderr.isatty()))
     return run, time.perf_counter() - t0
 

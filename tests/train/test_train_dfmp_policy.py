@@ -11,6 +11,7 @@ from safetensors.torch import load_file, save_file
 from train.errors import TrainError
 from train.policies import make_policy
 from train.policies.base import PolicyShapes
+from train.policies.dfmp.policy import consensus_mean
 
 SMALL_UNET = {"down_dims": [16, 32], "kernel_size": 3, "n_groups": 4, "step_embed_dim": 16}
 
@@ -72,6 +73,35 @@ def test_prefix_keeps_the_known_steps(tokenizer):
         clamped = policy.tokenizer.decode(out)[:, :3]
         assert torch.allclose(clamped, policy.tokenizer.decode(tokens)[:, :3])
         assert int(mask.sum()) == 4 * 3 * (2 if tokenizer == "bin" else 1)
+
+
+def test_consensus_mean_stays_in_the_majority_mode_and_averages_its_noise():
+    rng = torch.Generator().manual_seed(0)
+    mode_a = 0.5 + 0.05 * torch.randn(5, 8, 2, generator=rng)     # 5 noisy chunks around +0.5
+    mode_b = -0.5 + 0.05 * torch.randn(3, 8, 2, generator=rng)    # 3 around -0.5
+    chunks_ = torch.cat([mode_b[:1], mode_a, mode_b[1:]])[None]  # (1, 8, 8, 2), modes interleaved
+    out = consensus_mean(chunks_, keep=4)
+    assert out.shape == (1, 8, 2)
+    assert (out - 0.5).abs().max() < 0.1                         # not the two-mode mean (~0.125)
+    assert (out - 0.5).std() < mode_a.std()                      # less noise than one draw
+    with pytest.raises(TrainError, match="consensus must be in"):
+        consensus_mean(chunks_, keep=9)
+
+
+def test_samples_draws_several_chunks_per_observation_and_keeps_the_prefix():
+    policy = small_policy(samples=6, consensus=3).eval()
+    data = chunks(64)
+    policy.fit(data)
+    obs = {"state": torch.randn(2, 1, 2)}
+    a = policy.predict_normalized(obs, generator=torch.Generator().manual_seed(1))
+    b = policy.predict_normalized(obs, generator=torch.Generator().manual_seed(1))
+    assert a.shape == (2, 8, 2) and torch.equal(a, b)
+    tokens, mask = policy.prefix_from_actions(torch.from_numpy(data[:2]), known_steps=3)
+    cond = policy.obs_encoder(obs)
+    out = policy.sample(cond, torch.Generator().manual_seed(0), prefix=(tokens, mask))
+    assert torch.allclose(out[:, :3], policy.tokenizer.decode(tokens)[:, :3])
+    with pytest.raises(TrainError, match="samples >= 1 and 0 <= consensus <= samples"):
+        small_policy(samples=2, consensus=3)
 
 
 def test_checkpoint_round_trip_through_safetensors(tmp_path):

@@ -26,6 +26,7 @@ Config keys (all optional; unknown keys are refused):
     ``flow_steps`` (10), ``jump`` ("euler" | "exact", the sampler's per-step jump probability),
     ``eps`` (1e-3, t ~ U[0, 1 - eps)), ``temperature`` (1.0: sampling temperature of every step,
     0 = greedy), ``last_argmax`` (False: the last step takes the posterior's mode instead of a draw),
+    ``samples`` (1) and ``consensus`` (0 = samples // 2), see :func:`consensus_mean`,
     ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
 """
 
@@ -55,10 +56,32 @@ DEFAULTS: dict = {
     "eps": 1e-3,
     "temperature": 1.0,
     "last_argmax": False,
+    "samples": 1,
+    "consensus": 0,
 }
 
 
 LAYOUTS = ("auto", "step", "sequence")
+
+
+def consensus_mean(chunks: Tensor, keep: int) -> Tensor:
+    """Mean of the ``keep`` chunks nearest the medoid of each group: (B, N, T_p, D_a) -> (B, T_p, D_a).
+
+    The factorized posterior draws every token on its own, so one DFMP chunk carries independent
+    per-token (per-bin) noise: jerky targets for the robot. N chunks for one observation cost little
+    more than one at batch 1 (the weights are read once per step for the whole batch). Their medoid
+    (least summed L2 distance to the others) lies in the mode most of them share, and averaging
+    the ``keep`` chunks nearest it removes the token noise without averaging two modes together
+    (a plain mean would). With a clamped prefix all N continue the same plan.
+    """
+    b, n = chunks.shape[:2]
+    if not 1 <= keep <= n:
+        raise TrainError(f"consensus must be in [1, samples = {n}], got {keep}")
+    flat = chunks.reshape(b, n, -1).float()
+    dist = torch.cdist(flat, flat)  # (B, N, N)
+    medoid = dist.sum(-1).argmin(-1)  # (B,)
+    near = dist[torch.arange(b), medoid].argsort(-1)[:, :keep]  # (B, keep), the medoid first
+    return chunks[torch.arange(b)[:, None], near].mean(1)
 
 
 def step_groups(tokenizer: Tokenizer) -> int | None:
@@ -92,6 +115,9 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp temperature must be >= 0, got {cfg['temperature']!r}")
         if not 0 < float(cfg["eps"]) < 1:
             raise TrainError(f"dfmp eps must lie in (0, 1), got {cfg['eps']!r}")
+        if int(cfg["samples"]) < 1 or not 0 <= int(cfg["consensus"]) <= int(cfg["samples"]):
+            raise TrainError(f"dfmp needs samples >= 1 and 0 <= consensus <= samples, got samples={cfg['samples']!r}, "
+                             f"consensus={cfg['consensus']!r}")
         self.tokenizer: Tokenizer = make_tokenizer(
             cfg["tokenizer"], int(cfg["vocab_size"]), shapes.action_dim, shapes.T_p, **dict(cfg["tokenizer_options"])
         )
@@ -185,8 +211,20 @@ class DFMPPolicy(Policy):
         last_argmax: bool | None = None,
         **kw,
     ) -> Tensor:
-        """Normalized actions (B, T_p, D_a) for cond (B, cond_dim); see :meth:`sample_tokens`."""
-        return self.tokenizer.decode(self.sample_tokens(cond, generator, steps, prefix, temperature, last_argmax))
+        """Normalized actions (B, T_p, D_a) for cond (B, cond_dim); see :meth:`sample_tokens`.
+
+        With ``samples`` N > 1 (config or keyword) N chunks are drawn per observation in one batch and
+        reduced by :func:`consensus_mean` over ``consensus`` of them (0: N // 2).
+        """
+        n = int(kw.get("samples") or self.config["samples"])
+        if n == 1:
+            return self.tokenizer.decode(self.sample_tokens(cond, generator, steps, prefix, temperature, last_argmax))
+        keep = int(kw.get("consensus") or self.config["consensus"]) or max(1, n // 2)
+        rep = cond.repeat_interleave(n, dim=0)
+        if prefix is not None:
+            prefix = (prefix[0].repeat_interleave(n, dim=0), prefix[1].repeat_interleave(n, dim=0))
+        chunks = self.tokenizer.decode(self.sample_tokens(rep, generator, steps, prefix, temperature, last_argmax))
+        return consensus_mean(chunks.reshape(cond.shape[0], n, *chunks.shape[1:]), keep)
 
     def prefix_from_actions(self, actions: Tensor, known_steps: int) -> tuple[Tensor, Tensor]:
         """Token prefix for inpainting: the tokens of ``actions`` (B, T_p, D_a) that describe steps
