@@ -18,6 +18,7 @@ from pathlib import Path
 
 import typer
 
+from dfmp.cli import parse_settings
 from dfmp.errors import DfmpError
 
 SWITCH_HELP = "Chunk switching: prefix (DFMP inpainting, default), replace, or ensemble (ACT temporal ensembling)."
@@ -46,6 +47,8 @@ def eval_cmd(
     threads: int = typer.Option(1, "--threads", help="torch CPU threads (batch-1 inference: 1 is fastest on a busy CPU)."),
     dtype: str = typer.Option("fp32", "--dtype", help="U-Net weights: fp32, bf16 or auto (bf16 for paper-size networks on CPU)."),
     compile_: bool = typer.Option(False, "--compile", help="torch.compile the U-Net: faster chunks after a first call of seconds to a minute."),
+    set_: list[str] = typer.Option(None, "--set", help="Sampling setting of the checkpoint's policy, KEY=JSON, repeatable "
+                                   "(DFMP: samples, consensus, temperature, last_argmax, flow_steps, jump; e.g. --set samples=16)."),
 ) -> None:
     """Evaluate a checkpoint lock-step on its sim task: success rate with a Wilson 95% interval.
 
@@ -66,6 +69,7 @@ def eval_cmd(
         cfg = EvalConfig(task=task, robot=robot, episodes=episodes, seed=seed, latency_steps=latency_steps,
                          switch=switch, max_steps=max_steps, video_dir=video, flow_steps=flow_steps)
         policy = InferencePolicy.load(checkpoint, device=device, dtype=dtype, compile=compile_)
+        policy.set_sampling(parse_settings(set_))
         with Progress(console=console, transient=True, disable=as_json) as bar:
             tid = bar.add_task("evaluating", total=episodes * (2 if compare else 1))
             done = [0]

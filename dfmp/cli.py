@@ -17,6 +17,23 @@ from dfmp import __version__
 ENTRY_POINT_GROUP = "dfmp.commands"
 
 
+def parse_settings(items: list[str] | None, flag: str = "--set") -> dict:
+    """``KEY=JSON`` strings (repeatable ``--set`` options) -> dict; a value that is not JSON stays a string
+    (``loss=ce`` is ``{"loss": "ce"}``, ``samples=16`` is ``{"samples": 16}``)."""
+    import json
+
+    out: dict = {}
+    for item in items or []:
+        if "=" not in item:
+            raise typer.BadParameter(f"{flag} wants KEY=JSON, got {item!r}")
+        key, raw = item.split("=", 1)
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
 def _version_callback(value: bool) -> None:
     if value:
         typer.echo(f"dfmp {__version__}")

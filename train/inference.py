@@ -147,6 +147,24 @@ class InferencePolicy:
         action = self.policy.predict_normalized(obs, generator=generator, **kw)[0]
         return self.normalizers["action"].unnormalize(action.float().cpu().numpy())
 
+    def set_sampling(self, options: dict) -> None:
+        """Change inference-only settings of the loaded policy (its class's ``SAMPLING_KEYS``, e.g. DFMP's
+        ``samples``, ``temperature``); other keys and bad values raise TrainError naming what is allowed."""
+        policy = self.policy
+        allowed = sorted(getattr(policy, "SAMPLING_KEYS", frozenset()))
+        bad = sorted(set(options) - set(allowed))
+        if bad:
+            raise TrainError(f"{bad} cannot be changed on a trained {self.config.get('policy')!r} checkpoint; "
+                             f"sampling settings: {allowed or 'none'}")
+        trial = {**policy.config, **options}
+        check = getattr(policy, "check_config", None)
+        try:
+            if check is not None:
+                check(trial)
+        except (TypeError, ValueError) as e:
+            raise TrainError(f"bad sampling setting in {options}: {e}") from None
+        policy.config.update(options)
+
     def warm_up(self) -> None:
         """One prediction on a mid-range observation (zero images), e.g. to compile before going live."""
         s = self.shapes

@@ -12,7 +12,6 @@ Heavy libraries (torch, zarr) are imported inside the command body.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import typer
@@ -47,15 +46,9 @@ def train_command(
 
     console = Console(stderr=True)
     try:
-        overrides = {}
-        for item in set_ or []:
-            if "=" not in item:
-                raise typer.BadParameter(f"--set wants KEY=JSON, got {item!r}")
-            key, raw = item.split("=", 1)
-            try:
-                overrides[key] = json.loads(raw)
-            except json.JSONDecodeError:
-                overrides[key] = raw
+        from dfmp.cli import parse_settings
+
+        overrides = parse_settings(set_)
         import torch
 
         from train.trainer import TrainConfig, train

@@ -73,6 +73,21 @@ def test_compiled_dfmp_predicts_what_the_eager_one_does(tmp_path, dataset):
     assert b.shape == (16, 2) and np.mean(np.abs(a - b) <= width + 1e-6) >= 0.95
 
 
+def test_sampling_settings_change_on_a_loaded_checkpoint_and_bad_ones_are_refused(tmp_path, dataset):
+    policy = InferencePolicy.load(tiny_run(dataset, tmp_path / "s", "dfmp"), device="cpu")
+    window = {"state": np.zeros((2, 2), np.float32)}
+    policy.set_sampling({"samples": 4, "consensus": 2, "temperature": 0.5})
+    assert policy.policy.config["samples"] == 4
+    assert policy.predict(window, generator=torch.Generator().manual_seed(0)).shape == (16, 2)
+    with pytest.raises(TrainError, match=r"\['vocab_size'\] cannot be changed.*sampling settings: \['consensus'"):
+        policy.set_sampling({"vocab_size": 8})
+    with pytest.raises(TrainError, match="consensus <= samples"):
+        policy.set_sampling({"consensus": 9})
+    with pytest.raises(TrainError, match="bad sampling setting"):
+        policy.set_sampling({"samples": "many"})
+    assert policy.policy.config["samples"] == 4   # a refused change changes nothing
+
+
 def test_incompatible_robot_or_action_dimension_is_refused_clearly(tmp_path, dataset):
     run = tiny_run(dataset, tmp_path / "f", "flow")
     policy = InferencePolicy.load(run, device="cpu")

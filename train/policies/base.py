@@ -94,6 +94,8 @@ class Policy(nn.Module):
 
     name: ClassVar[str] = "base"
     CONFIG_KEYS: ClassVar[frozenset[str] | None] = None
+    SAMPLING_KEYS: ClassVar[frozenset[str]] = frozenset()
+    """Config keys that only change inference (may be set on a loaded checkpoint, ``dfmp eval --set``)."""
     """Config keys this policy reads besides ``unet`` / ``obs_encoder``; others are refused.
     ``None``: the subclass validates its own keys (and the trainer offers it every default)."""
     SHARED_KEYS: ClassVar[frozenset[str]] = frozenset({"unet", "obs_encoder"})

@@ -99,25 +99,12 @@ class DFMPPolicy(Policy):
     """Discrete Flow Matching Policy over the tokens of a fitted :class:`~train.tokenizers.Tokenizer`."""
 
     CONFIG_KEYS = frozenset(DEFAULTS)
+    SAMPLING_KEYS = frozenset({"flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus"})
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
         super().__init__(shapes, {**DEFAULTS, **config})
+        self.check_config(self.config)
         cfg = self.config
-        if cfg["loss"] not in flow.LOSSES:
-            raise TrainError(f"dfmp loss must be one of {flow.LOSSES}, got {cfg['loss']!r}")
-        if cfg["source"] not in flow.SOURCES:
-            raise TrainError(f"dfmp source must be one of {flow.SOURCES}, got {cfg['source']!r}")
-        if cfg["jump"] not in flow.JUMPS:
-            raise TrainError(f"dfmp jump must be one of {flow.JUMPS}, got {cfg['jump']!r}")
-        if int(cfg["flow_steps"]) < 1:
-            raise TrainError(f"dfmp flow_steps must be >= 1, got {cfg['flow_steps']!r}")
-        if float(cfg["temperature"]) < 0:
-            raise TrainError(f"dfmp temperature must be >= 0, got {cfg['temperature']!r}")
-        if not 0 < float(cfg["eps"]) < 1:
-            raise TrainError(f"dfmp eps must lie in (0, 1), got {cfg['eps']!r}")
-        if int(cfg["samples"]) < 1 or not 0 <= int(cfg["consensus"]) <= int(cfg["samples"]):
-            raise TrainError(f"dfmp needs samples >= 1 and 0 <= consensus <= samples, got samples={cfg['samples']!r}, "
-                             f"consensus={cfg['consensus']!r}")
         self.tokenizer: Tokenizer = make_tokenizer(
             cfg["tokenizer"], int(cfg["vocab_size"]), shapes.action_dim, shapes.T_p, **dict(cfg["tokenizer_options"])
         )
@@ -137,6 +124,25 @@ class DFMPPolicy(Policy):
             self.embed = nn.Embedding(states, embed_dim)
             self.position = nn.Parameter(torch.randn(self.num_tokens, embed_dim) * 0.1)
             self.net = unet_from_config(embed_dim, self.vocab_size, self.cond_dim, cfg)
+
+    @staticmethod
+    def check_config(cfg: dict) -> None:
+        """Raise TrainError for a config value out of range (also used when sampling keys change)."""
+        if cfg["loss"] not in flow.LOSSES:
+            raise TrainError(f"dfmp loss must be one of {flow.LOSSES}, got {cfg['loss']!r}")
+        if cfg["source"] not in flow.SOURCES:
+            raise TrainError(f"dfmp source must be one of {flow.SOURCES}, got {cfg['source']!r}")
+        if cfg["jump"] not in flow.JUMPS:
+            raise TrainError(f"dfmp jump must be one of {flow.JUMPS}, got {cfg['jump']!r}")
+        if int(cfg["flow_steps"]) < 1:
+            raise TrainError(f"dfmp flow_steps must be >= 1, got {cfg['flow_steps']!r}")
+        if float(cfg["temperature"]) < 0:
+            raise TrainError(f"dfmp temperature must be >= 0, got {cfg['temperature']!r}")
+        if not 0 < float(cfg["eps"]) < 1:
+            raise TrainError(f"dfmp eps must lie in (0, 1), got {cfg['eps']!r}")
+        if int(cfg["samples"]) < 1 or not 0 <= int(cfg["consensus"]) <= int(cfg["samples"]):
+            raise TrainError(f"dfmp needs samples >= 1 and 0 <= consensus <= samples, got samples={cfg['samples']!r}, "
+                             f"consensus={cfg['consensus']!r}")
 
     def _resolve_layout(self, layout: str) -> str:
         if layout not in LAYOUTS:
