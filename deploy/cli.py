@@ -39,6 +39,8 @@ def eval_cmd(
     latency_steps: int = typer.Option(0, "--latency-steps", min=0, help="Simulated inference latency [control steps]."),
     max_steps: int = typer.Option(None, "--max-steps", help="Control steps per episode (default: the task's)."),
     flow_steps: int = typer.Option(None, "--flow-steps", help="Sampler steps (default: the checkpoint's)."),
+    infer_every: int = typer.Option(None, "--infer-every", min=1, help="Control steps between inferences (default: the checkpoint's T_a; "
+                                    "fewer give --switch ensemble more chunks to average)."),
     as_json: bool = typer.Option(False, "--json", help='Print {"success_rate", "episodes", "ci95", "modes", ...} only.'),
     compare: bool = typer.Option(False, "--compare", help="Run the same episodes with prefix and with replace switching "
                                  "(success and boundary jerk with and without prefix conditioning)."),
@@ -67,7 +69,8 @@ def eval_cmd(
         if threads:
             torch.set_num_threads(threads)
         cfg = EvalConfig(task=task, robot=robot, episodes=episodes, seed=seed, latency_steps=latency_steps,
-                         switch=switch, max_steps=max_steps, video_dir=video, flow_steps=flow_steps)
+                         switch=switch, max_steps=max_steps, video_dir=video, flow_steps=flow_steps,
+                         infer_every=infer_every)
         policy = InferencePolicy.load(checkpoint, device=device, dtype=dtype, compile=compile_)
         policy.set_sampling(parse_settings(set_))
         with Progress(console=console, transient=True, disable=as_json) as bar:

@@ -25,6 +25,10 @@ def test_eval_json(avoid_run):
     both = json.loads(res.stdout.strip().splitlines()[-1])
     assert set(both) == {"prefix", "replace"} and both["prefix"]["switch"] == "prefix"
     assert both["prefix"]["success_rate"] == out["success_rate"]  # the same episodes as the plain run
+    res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--episodes", "1", "--max-steps", "12",
+                                      "--switch", "ensemble", "--infer-every", "2", "--set", "samples=2", "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout.strip().splitlines()[-1])["switch"] == "ensemble"
 
 
 def test_errors_are_one_red_line(avoid_run, tmp_path):
@@ -32,6 +36,8 @@ def test_errors_are_one_red_line(avoid_run, tmp_path):
     assert res.exit_code == 2 and "error:" in res.output and "Traceback" not in res.output
     res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--switch", "blend"])
     assert res.exit_code == 2 and "switch" in res.output
+    res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--set", "vocab_size=8"])
+    assert res.exit_code == 2 and "cannot be changed" in res.output and "Traceback" not in res.output
     # a checkpoint that needs the task's object state cannot run on the live robot: refused before anything starts
     res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--sim", "--task", "avoid"])
     assert res.exit_code == 2 and "observes a state of 10 values" in res.output, res.output
