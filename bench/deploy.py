@@ -56,8 +56,7 @@ def bench_inference(run_dir: Path, label: str, n: int) -> list[dict]:
         policy = InferencePolicy.load(run_dir, device="cpu")
         runner = PolicyRunner(policy, 33_333_333)
         buf = ObservationBuffer(int(policy.shapes.T_o), 33_333_333)
-        lo, hi = policy.normalizers["state"].min.numpy(), policy.normalizers["state"].max.numpy()
-        buf.add_state(0, (lo + hi) / 2)
+        buf.add_state(0, policy.neutral_state())
         w = buf.window()
         for _ in range(3):
             runner.infer(w)

@@ -135,8 +135,7 @@ def measure_loop(policy: Any, seconds: float, hz: float = 30.0) -> dict[str, flo
     runner = PolicyRunner(policy, dt_ns)
     shapes = policy.shapes
     buf = ObservationBuffer(int(shapes.T_o), dt_ns)
-    lo, hi = policy.normalizers["state"].min.numpy(), policy.normalizers["state"].max.numpy()
-    state = (lo + hi) / 2
+    state = policy.neutral_state()
     loop = RateLoop(hz, clock)
     n = spec.n_joints
     with AsyncRunner(runner) as worker:

@@ -151,25 +151,26 @@ class InferencePolicy:
         """Change inference-only settings of the loaded policy (its class's ``SAMPLING_KEYS``, e.g. DFMP's
         ``samples``, ``temperature``); other keys and bad values raise TrainError naming what is allowed."""
         policy = self.policy
-        allowed = sorted(getattr(policy, "SAMPLING_KEYS", frozenset()))
+        allowed = sorted(policy.SAMPLING_KEYS)
         bad = sorted(set(options) - set(allowed))
         if bad:
             raise TrainError(f"{bad} cannot be changed on a trained {self.config.get('policy')!r} checkpoint; "
                              f"sampling settings: {allowed or 'none'}")
-        trial = {**policy.config, **options}
-        check = getattr(policy, "check_config", None)
         try:
-            if check is not None:
-                check(trial)
+            policy.check_config({**policy.config, **options})
         except (TypeError, ValueError) as e:
             raise TrainError(f"bad sampling setting in {options}: {e}") from None
         policy.config.update(options)
 
+    def neutral_state(self) -> np.ndarray:
+        """(D_o,) the middle of every state feature's training range (robot units): a valid observation."""
+        norm = self.normalizers["state"]
+        return ((norm.min + norm.max) / 2).cpu().numpy()
+
     def warm_up(self) -> None:
-        """One prediction on a mid-range observation (zero images), e.g. to compile before going live."""
+        """One prediction on the neutral observation (zero images), e.g. to compile before going live."""
         s = self.shapes
-        lo, hi = self.normalizers["state"].min.cpu().numpy(), self.normalizers["state"].max.cpu().numpy()
-        window = {"state": np.tile((lo + hi) / 2, (s.T_o, 1)).astype(np.float32)}
+        window = {"state": np.tile(self.neutral_state(), (s.T_o, 1)).astype(np.float32)}
         for cam in s.cameras:
             window[f"images/{cam}"] = np.zeros((s.T_o, *s.image_size, 3), np.uint8)
         self.predict(window, torch.Generator(device="cpu").manual_seed(0))

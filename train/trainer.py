@@ -162,17 +162,6 @@ def _rng_bytes(gen: torch.Generator | None = None) -> torch.Tensor:
 class _Run:
     """State of one training run (kept out of the public API: call :func:`train`)."""
 
-    def _check_resume_matches(self, saved: dict) -> None:
-        """--resume continues the saved run as it was: an explicitly different policy, tokenizer or
-        vocabulary would silently be ignored, so it is refused."""
-        cfg, want = self.cfg, saved.get("policy_config", {})
-        asked = {"policy": (cfg.policy, saved["policy"]), "tokenizer": (cfg.tokenizer, want.get("tokenizer")),
-                 "vocab": (cfg.vocab, want.get("vocab_size"))}
-        bad = [f"--{k} {a!r} (the run has {h!r})" for k, (a, h) in asked.items() if a is not None and h is not None and a != h]
-        if bad:
-            raise TrainError(f"--resume continues the run in {str(self.run_dir)!r} as it was saved, but you asked for "
-                             f"{', '.join(bad)}; drop those options or train into another --out")
-
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
         self.rank, self.world, local = _dist_info()
@@ -225,6 +214,17 @@ class _Run:
                                                              find_unused_parameters=True)
 
     # ---- checkpoints -------------------------------------------------------------------------
+    def _check_resume_matches(self, saved: dict) -> None:
+        """--resume continues the saved run as it was: an explicitly different policy, tokenizer or
+        vocabulary would silently be ignored, so it is refused."""
+        cfg, want = self.cfg, saved.get("policy_config", {})
+        asked = {"policy": (cfg.policy, saved["policy"]), "tokenizer": (cfg.tokenizer, want.get("tokenizer")),
+                 "vocab": (cfg.vocab, want.get("vocab_size"))}
+        bad = [f"--{k} {a!r} (the run has {h!r})" for k, (a, h) in asked.items() if a is not None and h is not None and a != h]
+        if bad:
+            raise TrainError(f"--resume continues the run in {str(self.run_dir)!r} as it was saved, but you asked for "
+                             f"{', '.join(bad)}; drop those options or train into another --out")
+
     def _config_json(self) -> dict:
         attrs = self.data.attrs
         return {

@@ -279,4 +279,3 @@ def compile_networks(module: nn.Module) -> nn.Module:
         if isinstance(m, ConditionalUnet1D):
             m.compile(dynamic=False)
     return module
-

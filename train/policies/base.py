@@ -94,10 +94,10 @@ class Policy(nn.Module):
 
     name: ClassVar[str] = "base"
     CONFIG_KEYS: ClassVar[frozenset[str] | None] = None
-    SAMPLING_KEYS: ClassVar[frozenset[str]] = frozenset()
-    """Config keys that only change inference (may be set on a loaded checkpoint, ``dfmp eval --set``)."""
     """Config keys this policy reads besides ``unet`` / ``obs_encoder``; others are refused.
     ``None``: the subclass validates its own keys (and the trainer offers it every default)."""
+    SAMPLING_KEYS: ClassVar[frozenset[str]] = frozenset()
+    """Config keys that only change inference (may be set on a loaded checkpoint, ``dfmp eval --set``)."""
     SHARED_KEYS: ClassVar[frozenset[str]] = frozenset({"unet", "obs_encoder"})
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
@@ -113,6 +113,10 @@ class Policy(nn.Module):
             shapes.obs_dim, shapes.T_o, shapes.cameras, shapes.image_size, dict(self.config.get("obs_encoder", {}))
         )
         self.cond_dim = self.obs_encoder.out_dim
+
+    @staticmethod
+    def check_config(cfg: dict) -> None:
+        """Raise TrainError for a config value out of range; subclasses check their own keys."""
 
     def fit(self, actions: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Data-dependent initialisation before training; actions (N, T_p, D_a) normalized."""

@@ -177,6 +177,12 @@ def _draw(logits: Tensor, temperature: float, generator: torch.Generator | None)
     return (logits.float() / temperature + gumbel).argmax(dim=-1)
 
 
+def _jumps(x: Tensor, p_jump: float, generator: torch.Generator | None) -> Tensor:
+    """Which tokens of x (B, K) jump in a step: bool (B, K), each True with probability ``p_jump``."""
+    gen_device = generator.device if generator is not None else x.device
+    return torch.rand(x.shape, generator=generator, device=gen_device).to(x.device) < p_jump
+
+
 def clamp_prefix(x: Tensor, prefix: tuple[Tensor, Tensor] | None) -> Tensor:
     """Overwrite known tokens: x (B, K) where mask (B, K) bool is set takes prefix tokens (B, K)."""
     if prefix is None:
@@ -232,10 +238,7 @@ def euler_step(
     x1 = _draw(logits, 0.0 if last and last_argmax else temperature, generator)
     if last:
         return x1
-    p_jump = jump_probability(t, h, jump)
-    gen_device = generator.device if generator is not None else x_t.device
-    jump = torch.rand(x_t.shape, generator=generator, device=gen_device).to(x_t.device) < p_jump
-    return torch.where(jump, x1, x_t)
+    return torch.where(_jumps(x_t, jump_probability(t, h, jump), generator), x1, x_t)
 
 
 def sample_tokens(
@@ -273,7 +276,6 @@ def sample_tokens(
     h = 1.0 / steps
     x = clamp_prefix(x0, prefix)
     free = None if prefix is None else ~prefix[1].to(torch.bool)
-    gen_device = generator.device if generator is not None else x.device
     for i in range(steps):
         t = i * h
         t_batch = torch.full((x.shape[0],), t, device=x.device)
@@ -283,7 +285,7 @@ def sample_tokens(
         p_jump = jump_probability(t, h, jump)
         if p_jump == 0.0:
             continue  # e.g. Euler at t = 0 (kappa'(0) = 0): nothing moves, no network call
-        jumps = torch.rand(x.shape, generator=generator, device=gen_device).to(x.device) < p_jump
+        jumps = _jumps(x, p_jump, generator)
         if free is not None:
             jumps &= free
         if not bool(jumps.any()):
