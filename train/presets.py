@@ -17,7 +17,9 @@ from train.errors import TrainError
 class Preset:
     """Defaults for one task; every field can be overridden on the command line.
 
-    Window sizes in steps; lr per step of AdamW; warmup_steps and steps in optimizer steps.
+    Window sizes in steps; lr per step of AdamW; warmup_steps and steps in optimizer steps;
+    ``obs_noise``: std of Gaussian noise added to the normalized state observation ([-1, 1] units) of
+    every training batch (0 = none), a smoothness prior for low-data runs.
     """
 
     T_o: int = 2
@@ -35,12 +37,17 @@ class Preset:
     steps: int = 100_000
     batch_size: int = 64
     grad_clip: float = 1.0
+    obs_noise: float = 0.0
     tokenizer: str = "bin"
     vocab: int = 256
     cameras: tuple[str, ...] = ()
     checkpoint_every: int = 5_000
     val_every: int = 1_000
     log_every: int = 50
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.obs_noise < 1.0:
+            raise TrainError(f"obs_noise is a std in normalized [-1, 1] units and must be in [0, 1), got {self.obs_noise}")
 
     def with_overrides(self, **kw) -> Preset:
         """A copy with the non-None keyword values replaced (unknown names raise)."""

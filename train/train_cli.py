@@ -30,6 +30,8 @@ def train_command(
     steps: int = typer.Option(None, "--steps", "-n", help="Total optimizer steps (with --resume: the new total)."),
     batch_size: int = typer.Option(None, "--batch-size", "-b", help="Batch size per process."),
     lr: float = typer.Option(None, "--lr", help="Peak AdamW learning rate."),
+    obs_noise: float = typer.Option(None, "--obs-noise", help="Std of Gaussian noise on the normalized state "
+                                    "([-1, 1] units) in training batches; default from the preset."),
     device: str = typer.Option(None, "--device", help="cpu | cuda | cuda:1 (default: cuda if available)."),
     camera: list[str] = typer.Option(None, "--camera", help="Camera to condition on (repeatable)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the split, initialisation, batches and noise."),
@@ -57,7 +59,7 @@ def train_command(
             torch.set_num_threads(threads)
         cfg = TrainConfig(
             dataset=str(dataset), out=str(out), policy=policy, preset=preset, tokenizer=tokenizer, vocab=vocab,
-            steps=steps, batch_size=batch_size, lr=lr, device=device, seed=seed, val_fraction=val_fraction,
+            steps=steps, batch_size=batch_size, lr=lr, obs_noise=obs_noise, device=device, seed=seed, val_fraction=val_fraction,
             resume=resume, checkpoint_every=checkpoint_every, cameras=tuple(camera) if camera else None,
             policy_overrides=overrides, progress=progress, until=until,
         )

@@ -65,6 +65,7 @@ class TrainConfig:
     val_every: int | None = None
     log_every: int | None = None
     cameras: tuple[str, ...] | None = None
+    obs_noise: float | None = None
     policy_overrides: dict = field(default_factory=dict)
     progress: bool = True
     until: int | None = None
@@ -82,6 +83,7 @@ class TrainConfig:
             val_every=self.val_every,
             log_every=self.log_every,
             cameras=self.cameras,
+            obs_noise=self.obs_noise,
         )
 
 
@@ -295,6 +297,8 @@ class _Run:
     def train_step(self) -> float:
         self.policy.train()
         obs, action = self.data.train.random_batch(self.preset.batch_size, self.batch_gen, self.device)
+        if self.preset.obs_noise > 0:
+            obs["state"] = obs["state"] + self.preset.obs_noise * torch.randn_like(obs["state"])
         with self._autocast():
             loss = self.model(obs, action)
         self.opt.zero_grad(set_to_none=True)

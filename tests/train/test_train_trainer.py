@@ -98,6 +98,19 @@ def test_refuses_to_overwrite_a_run_or_resume_nothing(tmp_path, dataset):
         train(TrainConfig(dataset=dataset, out=str(out), policy="dfmp", steps=4, resume=True, progress=False))
 
 
+def test_obs_noise_perturbs_the_training_states_and_is_validated(tmp_path, dataset):
+    def weights(out, noise):
+        train(TrainConfig(dataset=dataset, out=str(tmp_path / out), policy="dfmp", preset="tiny", steps=3,
+                          obs_noise=noise, progress=False))
+        return load_weights(tmp_path / out / "model.safetensors")[0]
+
+    a, b, c = weights("a", 0.0), weights("b", 0.0), weights("c", 0.3)
+    assert all(torch.equal(a[k], b[k]) for k in a)  # the runs are seeded ...
+    assert any(not torch.equal(a[k], c[k]) for k in a)  # ... so only the noise changed these weights
+    with pytest.raises(TrainError, match="obs_noise"):
+        TrainConfig(dataset=dataset, out=str(tmp_path / "d"), obs_noise=-0.1).resolved_preset()
+
+
 def test_cli_trains_and_reports_user_errors_without_traceback(tmp_path, dataset):
     runner = CliRunner()
     app = build_app()
