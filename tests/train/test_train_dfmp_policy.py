@@ -146,6 +146,26 @@ def test_config_errors_name_the_bad_value():
         policy.compute_loss({"state": torch.zeros(1, 1, 2)}, torch.zeros(1, 8, 2))
 
 
+def test_label_sigma_smooths_the_ce_labels_and_is_refused_where_it_means_nothing():
+    data = torch.from_numpy(chunks(16))
+    obs = {"state": torch.randn(16, 1, 2)}
+    hard, soft = small_policy(loss="ce"), small_policy(loss="ce", label_sigma=1.0)
+    soft.load_state_dict(hard.state_dict())
+    for p in (hard, soft):
+        p.fit(data.numpy())
+    torch.manual_seed(0)
+    l_hard = hard.compute_loss(obs, data)
+    torch.manual_seed(0)
+    l_soft = soft.compute_loss(obs, data)
+    assert torch.isfinite(l_soft) and not torch.isclose(l_hard, l_soft)  # same draws, other labels
+    with pytest.raises(TrainError, match="needs loss 'ce' and an ordinal tokenizer"):
+        small_policy(loss="kl", label_sigma=1.0)
+    with pytest.raises(TrainError, match="needs loss 'ce' and an ordinal tokenizer"):
+        small_policy("kdtree", loss="ce", label_sigma=1.0)
+    with pytest.raises(TrainError, match="label_sigma"):
+        small_policy(loss="ce", label_sigma=-1.0)
+
+
 def test_token_layout_resolves_per_tokenizer_and_refuses_step_for_chunk_tokens():
     expected = {"bin": ("step", 2), "quantile": ("step", 2), "perdimvq": ("step", 2), "kdtree": ("step", 1),
                 "vqvae": ("step", 1), "chunkvq": ("sequence", 1), "chunkperdimvq": ("sequence", 1)}

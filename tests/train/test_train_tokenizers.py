@@ -64,6 +64,28 @@ def test_bin_round_trip_within_half_a_bin(vocab, dim, seed, scale):
     assert (err <= half_bin * (1 + 1e-4) + 1e-7).all()
 
 
+def test_bin_soft_targets_are_gaussians_centred_on_the_continuous_value():
+    data = smooth_chunks(40, 6, 2, seed=3)
+    tok = make_tokenizer("bin", 32, 2, 6).fit(data)
+    x = torch.from_numpy(data)
+    q = tok.soft_targets(x, 1.5)
+    assert q.shape == (40, 12, 32) and torch.allclose(q.sum(-1), torch.ones(40, 12))
+    assert (q.argmax(-1) - tok.encode(x)).abs().max() <= 1  # the peak is the hard label or its neighbour
+    u = ((x - tok.low) / tok.bin_width - 0.5).reshape(40, -1)
+    mean = (q * torch.arange(32.0)).sum(-1)
+    inner = (u > 6) & (u < 25)  # away from the ends, where the Gaussian is cut off
+    assert inner.any() and torch.allclose(mean[inner], u[inner], atol=1e-3)  # a label between bins stays between them
+
+
+@pytest.mark.parametrize("name", ["quantile", "kdtree"])
+def test_soft_targets_are_refused_by_tokenizers_without_uniform_ordinal_bins(name):
+    data = smooth_chunks(64, 6, 2)
+    tok = make_tokenizer(name, 8, 2, 6).fit(data)
+    assert not tok.ordinal
+    with pytest.raises(TokenizerError, match="no ordinal bins"):
+        tok.soft_targets(torch.from_numpy(data), 1.0)
+
+
 @settings(max_examples=10, deadline=None, derandomize=True)
 @given(vocab=st.integers(2, 200), n=st.integers(20, 120), seed=st.integers(0, 10_000))
 def test_quantile_bins_hold_balanced_counts(vocab, n, seed):

@@ -115,6 +115,15 @@ class Tokenizer(nn.Module, ABC):
         """Subclass options that ``config()`` must carry to rebuild this tokenizer."""
         return {}
 
+    ordinal: ClassVar[bool] = False
+    """Whether token j of a scalar lies next to tokens j ± 1 in action space (then :meth:`soft_targets`)."""
+
+    def soft_targets(self, actions: torch.Tensor, sigma_bins: float) -> torch.Tensor:
+        """Ordinal label smoothing: (B, T_p, D_a) actions -> (B, K, V) target distributions, a Gaussian of
+        ``sigma_bins`` bins around each scalar's continuous bin position. Only ordinal tokenizers have it."""
+        raise TokenizerError(f"tokenizer {self.name!r} has no ordinal bins; soft targets need a per-scalar bin "
+                             f"tokenizer (ordinal = True)")
+
     # --- the public contract -------------------------------------------------------------------
     @property
     def num_tokens(self) -> int:

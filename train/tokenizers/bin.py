@@ -19,6 +19,8 @@ _MIN_WIDTH = 1e-6
 class BinTokenizer(Tokenizer):
     """Uniform per-dimension bins over the fitted [low, high] of each dimension."""
 
+    ordinal = True
+
     def __init__(self, vocab_size: int, action_dim: int, horizon: int, seed: int = 0) -> None:
         super().__init__(vocab_size, action_dim, horizon, seed)
         self.register_buffer("low", -torch.ones(action_dim))
@@ -49,3 +51,12 @@ class BinTokenizer(Tokenizer):
     def _decode(self, tokens: torch.Tensor) -> torch.Tensor:
         idx = tokens.reshape(tokens.shape[0], self.horizon, self.action_dim).float()
         return self.low + (idx + 0.5) * self.bin_width
+
+    def soft_targets(self, actions: torch.Tensor, sigma_bins: float) -> torch.Tensor:
+        """(B, T_p, D_a) -> (B, K, V): q_j ∝ exp(-(j - u)² / 2σ²) with u = (a - low) / width - 1/2 the
+        scalar's continuous bin coordinate (bin j's centre sits at u = j) and σ = ``sigma_bins``."""
+        actions = self._check_actions(actions, "soft_targets")
+        u = ((actions - self.low) / self.bin_width - 0.5).clamp(0, self.vocab_size - 1)
+        j = torch.arange(self.vocab_size, device=actions.device, dtype=actions.dtype)
+        logq = -0.5 * ((j - u.reshape(actions.shape[0], -1, 1)) / sigma_bins) ** 2
+        return logq.softmax(dim=-1)

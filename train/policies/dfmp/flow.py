@@ -154,8 +154,19 @@ def cross_entropy_loss(logits: Tensor, x1: Tensor) -> Tensor:
     return -log_p.gather(-1, x1.unsqueeze(-1)).squeeze(-1)
 
 
-def flow_loss(logits: Tensor, x1: Tensor, x_t: Tensor, t: Tensor, kind: str = "kl") -> Tensor:
-    """Mean token loss (scalar) of kind ``kl`` (generalized KL) or ``ce`` (cross-entropy)."""
+def soft_cross_entropy_loss(logits: Tensor, target: Tensor) -> Tensor:
+    """Cross-entropy -Σ_j q_j log p_j per token, (B, K), for logits (B, K, V) and target distributions q (B, K, V)."""
+    return -(target * F.log_softmax(logits.float(), dim=-1)).sum(-1)
+
+
+def flow_loss(logits: Tensor, x1: Tensor, x_t: Tensor, t: Tensor, kind: str = "kl",
+              target: Tensor | None = None) -> Tensor:
+    """Mean token loss (scalar) of kind ``kl`` (generalized KL) or ``ce`` (cross-entropy); with ``target``
+    (B, K, V) the cross-entropy is taken against those smoothed labels instead of one-hot x1."""
+    if target is not None:
+        if kind != "ce":
+            raise TrainError(f"smoothed targets need the 'ce' loss, got {kind!r}")
+        return soft_cross_entropy_loss(logits, target).mean()
     if kind == "kl":
         return generalized_kl_loss(logits, x1, x_t, t).mean()
     if kind == "ce":

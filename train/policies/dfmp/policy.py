@@ -26,7 +26,9 @@ Config keys (all optional; unknown keys are refused):
     ``flow_steps`` (10), ``jump`` ("euler" | "exact", the sampler's per-step jump probability),
     ``eps`` (1e-3, t ~ U[0, 1 - eps)), ``temperature`` (1.0: sampling temperature of every step,
     0 = greedy), ``last_argmax`` (False: the last step takes the posterior's mode instead of a draw),
-    ``samples`` (1) and ``consensus`` (0 = samples // 2), see :func:`consensus_mean`,
+    ``samples`` (1) and ``consensus`` (0 = samples // 2), see :func:`consensus_mean`, ``label_sigma`` (0:
+    one-hot labels; > 0: cross-entropy against a Gaussian of that many bins around the true value, for ordinal
+    tokenizers, so that a new input between two training inputs can land between their bins),
     ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
 """
 
@@ -58,6 +60,7 @@ DEFAULTS: dict = {
     "last_argmax": False,
     "samples": 1,
     "consensus": 0,
+    "label_sigma": 0.0,
 }
 
 
@@ -112,6 +115,9 @@ class DFMPPolicy(Policy):
         self.num_tokens = self.tokenizer.num_tokens
         self.mask_source = cfg["source"] == "mask"
         self.layout = self._resolve_layout(cfg["token_layout"])
+        if float(cfg["label_sigma"]) > 0 and not (self.tokenizer.ordinal and cfg["loss"] == "ce"):
+            raise TrainError(f"label_sigma > 0 smooths cross-entropy labels over neighbouring bins: it needs loss 'ce' "
+                             f"and an ordinal tokenizer (bin), got loss {cfg['loss']!r} and tokenizer {cfg['tokenizer']!r}")
         states = self.vocab_size + int(self.mask_source)
         embed_dim = int(cfg["embed_dim"])
         if self.layout == "step":
@@ -140,6 +146,8 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp temperature must be >= 0, got {cfg['temperature']!r}")
         if not 0 < float(cfg["eps"]) < 1:
             raise TrainError(f"dfmp eps must lie in (0, 1), got {cfg['eps']!r}")
+        if not float(cfg["label_sigma"]) >= 0:
+            raise TrainError(f"dfmp label_sigma [bins] must be >= 0, got {cfg['label_sigma']!r}")
         if int(cfg["samples"]) < 1 or not 0 <= int(cfg["consensus"]) <= int(cfg["samples"]):
             raise TrainError(f"dfmp needs samples >= 1 and 0 <= consensus <= samples, got samples={cfg['samples']!r}, "
                              f"consensus={cfg['consensus']!r}")
@@ -176,7 +184,9 @@ class DFMPPolicy(Policy):
         t = flow.sample_time(b, float(self.config["eps"]), device=x1.device)
         x0 = flow.sample_source(tuple(x1.shape), self.vocab_size, self.config["source"], device=x1.device)
         x_t = flow.sample_path(x0, x1, t)
-        return flow.flow_loss(self.posterior_logits(x_t, t, cond), x1, x_t, t, self.config["loss"])
+        sigma = float(self.config["label_sigma"])
+        target = self.tokenizer.soft_targets(action, sigma) if sigma > 0 else None
+        return flow.flow_loss(self.posterior_logits(x_t, t, cond), x1, x_t, t, self.config["loss"], target)
 
     # --- inference -----------------------------------------------------------------------------
     @torch.no_grad()
