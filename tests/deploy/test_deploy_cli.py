@@ -60,3 +60,16 @@ def test_demo_loop_measurement_runs_the_controller_with_async_inference(tiny_pol
     assert 0 <= m["jitter_p50_ms"] <= m["jitter_p99_ms"]
     with pytest.raises(DeployError, match="episodes >= 2"):
         DemoConfig(episodes=1)
+
+
+def test_demo_refuses_to_reuse_a_run_trained_with_other_settings(tmp_path):
+    import json
+
+    from deploy.demo import DemoConfig, train_policy
+    from deploy.errors import DeployError
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"step": 3000, "policy_config": {"loss": "ce"}}))
+    with pytest.raises(DeployError, match="trained with .*'label_sigma': 0.0.* remove"):
+        train_policy(DemoConfig(out=tmp_path), tmp_path / "data" / "dataset.zarr")
