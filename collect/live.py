@@ -45,22 +45,18 @@ def control_key(rid: str, verb: str) -> str:
     return f"{keys.ns(rid)}/collect/{keys.check_id(verb, 'verb')}"
 
 
-def objects_key(rid: str) -> str:
-    return f"{keys.ns(rid)}/objects"
-
-
 # ---------------------------------------------------------------------------- processes
 
 
 def run_sim_node(robot: str, task_name: str, cameras: tuple[str, ...], image_hw: tuple[int, int], camera_hz: float, obs_hz: float, bus: BusConfig | None, ready: Any = None) -> None:
     """Process: the sim robot with its task, on the bus (see the module docstring)."""
     from collect.cameras import SimCamera
-    from collect.lockstep import object_names
     from dfmp.rate import RateLoop
     from robots.driver import SafeDriver
     from robots.drivers.sim import SimDriver
     from robots.node import RobotNode
     from sim.tasks import make_task
+    from sim.tasks.base import object_names
 
     task = make_task(task_name, robot=robot, cameras=cameras, image_size=image_hw)
     drv = SafeDriver(SimDriver(task.world, clock=WallClock()))  # wall-clock stamps: shared between processes
@@ -71,7 +67,7 @@ def run_sim_node(robot: str, task_name: str, cameras: tuple[str, ...], image_hw:
     with drv, Node("sim", kind="robot", robot_id=robot, config=bus) as node:
         adapter = RobotNode(drv, node)
         ee_pub = node.publisher(keys.ee_pose(robot))
-        obj_pub = node.publisher(objects_key(robot))
+        obj_pub = node.publisher(keys.objects(robot))
         cam_pubs = {c: node.publisher(keys.camera(robot, c)) for c in cameras}
         cams = {c: SimCamera(c, (lambda c=c: task.world.render(c, image_hw)), clock=WallClock()) for c in cameras}
         frames = tuple(a.ee_frame for a in task.robot.arms)
@@ -425,7 +421,7 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
             node.subscribe(keys.command(rid), JointCommand, sink(Stream.COMMAND))
             node.subscribe(keys.leader(rid), JointCommand, sink(Stream.LEADER))
             node.subscribe(keys.ee_pose(rid), EndEffectorPose, sink(Stream.EE_POSE))
-            node.subscribe(objects_key(rid), JointState, sink(Stream.OBJECTS))
+            node.subscribe(keys.objects(rid), JointState, sink(Stream.OBJECTS))
             node.subscribe(keys.cameras(rid), CameraFrame, sink(Stream.CAMERA))
             for verb in ("keep", "discard", "stop"):
                 node.queryable(keys.episode(rid, verb), lambda _p, v=verb: (control.append(v), b"{}")[1])

@@ -29,6 +29,7 @@ from collect.recorder import EpisodeRecorder
 from collect.teleop import TeleopBridge, TeleopConfig, TeleopPhase
 from dfmp.clock import NS_PER_S
 from dfmp.messages import EndEffectorPose, EpisodeEvent, EpisodeEventKind, JointCommand, JointState
+from sim.tasks.base import object_names
 
 
 class _WorldClock:
@@ -52,20 +53,6 @@ class EpisodeOutcome:
     steps: int
     mode: str | None
     expert_mode: str | None
-
-
-def object_names(task: Any) -> tuple[str, ...]:
-    """Names of the task's object-state entries, from its ``state_layout`` (e.g. block_xyz -> 3 names)."""
-    n_obj = task.obs_dim - task.robot.n_joints - 1
-    names: list[str] = []
-    for part in getattr(task, "state_layout", ())[2:]:
-        if part.endswith("wxyz"):
-            names += [f"{part[:-4]}{c}" for c in "wxyz"]
-        elif part.endswith("xyz"):
-            names += [f"{part[:-3]}{c}" for c in "xyz"]
-        else:
-            names.append(part)
-    return tuple(names) if len(names) == n_obj else tuple(f"object{i}" for i in range(n_obj))
 
 
 def sim_robot(task: Any) -> Any:

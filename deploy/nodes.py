@@ -3,6 +3,7 @@ the sim robot's driver factory, and :func:`launch`, which starts robot, policy a
 separate spawned processes (``dfmp deploy``).
 
     robot node       (robots.node)  dfmp/<rid>/state      JointState, 500 Hz      ← dfmp/<rid>/command
+                                    dfmp/<rid>/objects    JointState (sim only: the task's object state, same stamp)
     policy node      (here)         dfmp/<rid>/policy/chunk ActionChunk, every T_a steps, inferred on a worker thread
     controller node  (here)         dfmp/<rid>/command    JointCommand, 30 Hz
                                     dfmp/<rid>/controller/status  queryable -> JSON (status, reason, policy_alive, timing)
@@ -70,12 +71,47 @@ class SimTaskDriverFactory:
     seed: int = 0
 
     def __call__(self) -> Any:
-        from robots.drivers.sim import SimDriver
+        return self.driver_for(self.make_task())
+
+    def make_task(self) -> Any:
+        """The task scene, reset with ``seed``."""
         from sim.tasks import make_task
 
         t = make_task(self.task, robot=self.robot)
         t.reset(self.seed)
-        return SimDriver(t.world, spec=t.robot, clock=WallClock())  # live processes share the wall clock
+        return t
+
+    @staticmethod
+    def driver_for(task: Any) -> Any:
+        from robots.drivers.sim import SimDriver
+
+        return SimDriver(task.world, spec=task.robot, clock=WallClock())  # live processes share the wall clock
+
+
+def run_sim_robot_node(robot_id: str, factory: SimTaskDriverFactory, safety: Any = None, bus: BusConfig | None = None,
+                       ready: Any = None) -> None:
+    """Process entry point: the sim robot node (``robots.node``) that also publishes its task's object state
+    on ``dfmp/<rid>/objects`` with every state, stamped like it, so a checkpoint trained on robot + object
+    state (``dfmp collect --sim``) sees what it saw in training."""
+    from robots.driver import SafeDriver
+    from robots.node import RobotNode
+    from sim.tasks.base import object_names
+
+    task = factory.make_task()
+    names = object_names(task)
+    robot = SafeDriver(factory.driver_for(task), safety)
+    with robot, Node("driver", kind="robot", robot_id=robot_id, config=bus) as node:
+        pub = node.publisher(keys.objects(robot_id))
+        zero = np.zeros(len(names))
+
+        def objects(st: JointState) -> None:
+            pub.put(JointState(st.stamp_ns, names, task.object_state(), zero, zero))
+
+        adapter = RobotNode(robot, node, on_state=objects)
+        if ready is not None:
+            ready.set()
+        adapter.spin()
+    task.close()
 
 
 # --------------------------------------------------------------------------- policy node
@@ -163,6 +199,34 @@ class PolicyService:
         return True
 
 
+class ObjectStates:
+    """The newest task object state (``dfmp/<rid>/objects``) to append to each robot state: the policy
+    observes ``[q, gripper, objects]`` as in lock-step eval. A message of the wrong length or with NaN is
+    dropped and counted; a robot state older than any object state is skipped (counted) until one arrives."""
+
+    def __init__(self, n: int) -> None:
+        self.n = int(n)
+        self._latest: tuple[int, np.ndarray] | None = None
+        self.counters: dict[str, int] = {"objects": 0, "objects_dropped": 0, "states_without_objects": 0}
+
+    def add(self, msg: JointState) -> None:
+        pos = np.asarray(msg.position, np.float64)
+        if pos.shape != (self.n,) or not np.all(np.isfinite(pos)):
+            self.counters["objects_dropped"] += 1
+            return
+        self.counters["objects"] += 1
+        if self._latest is None or msg.stamp_ns >= self._latest[0]:
+            self._latest = (int(msg.stamp_ns), pos)
+
+    def complete(self, stamp_ns: int, robot_state: np.ndarray) -> np.ndarray | None:
+        """(n_robot + n,) robot state with the newest object state, or None when there is none yet."""
+        latest = self._latest
+        if latest is None:
+            self.counters["states_without_objects"] += 1
+            return None
+        return np.concatenate([robot_state, latest[1]])
+
+
 def run_policy_node(robot_id: str, config: PolicyNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
     """Process entry point: load the checkpoint (refusing one that does not fit), then infer on a worker
     thread and publish chunks until SIGTERM."""
@@ -176,15 +240,29 @@ def run_policy_node(robot_id: str, config: PolicyNodeConfig, bus: BusConfig | No
     spec = get_robot_spec(config.robot)
     policy = InferencePolicy.load(config.run_dir, device=config.device, dtype=config.dtype, compile=config.compile)
     space = ActionSpace[(policy.action_space or "joint").upper()]
+    n_robot = spec.n_joints + spec.n_arms
+    n_objects = int(policy.shapes.obs_dim) - n_robot  # > 0: the checkpoint also observes the task's objects
     check_policy_fits(policy, config.robot, space, action_dim(spec, space),
-                      obs_dim=spec.n_joints + spec.n_arms if not policy.shapes.cameras else None)
+                      obs_dim=None if policy.shapes.cameras or n_objects > 0 else n_robot)
     if config.compile:
         policy.warm_up()  # compiles now (seconds to a minute), not on the first live observation
     runner = PolicyRunner(policy, int(round(NS_PER_S / config.hz)), space, seed=config.seed)
     clock = WallClock()
     with Node("policy", kind="policy", robot_id=robot_id, config=bus) as node, AsyncRunner(runner) as worker:
         svc = PolicyService(worker, config.switch, config.latency_margin_s)
-        node.subscribe(keys.state(robot_id), JointState, lambda js: svc.buffer.add_state(js.stamp_ns, state_vector(js)))
+        objects = ObjectStates(n_objects) if n_objects > 0 else None
+
+        def on_state(js: JointState) -> None:
+            state = state_vector(js)
+            if objects is not None:
+                state = objects.complete(js.stamp_ns, state)
+                if state is None:
+                    return
+            svc.buffer.add_state(js.stamp_ns, state)
+
+        if objects is not None:
+            node.subscribe(keys.objects(robot_id), JointState, objects.add)
+        node.subscribe(keys.state(robot_id), JointState, on_state)
         for cam in policy.shapes.cameras:
             node.subscribe(keys.camera(robot_id, cam), CameraFrame,
                            lambda f, c=cam: svc.buffer.add_image(c, f.stamp_ns, f.to_rgb()))
@@ -364,11 +442,20 @@ def launch(
     info = SimpleNamespace(robot=cfg.get("robot"), action_space=cfg.get("action_space"), shapes=SimpleNamespace(**cfg["shapes"]))
     live_obs = spec.n_joints + spec.n_arms
     check_policy_fits(info, robot, ActionSpace[space_name], action_dim(spec, ActionSpace[space_name]))
-    if not info.shapes.cameras and int(info.shapes.obs_dim) != live_obs:
+    sim_obs = live_obs
+    if sim_task is not None:
+        from sim.tasks import make_task
+
+        t = make_task(sim_task, robot=robot)
+        sim_obs = t.obs_dim  # the sim robot node also publishes the task's object state
+        t.close()
+    obs_dim = int(info.shapes.obs_dim)
+    if not info.shapes.cameras and obs_dim != live_obs and not (sim_task is not None and obs_dim == sim_obs):
+        where = (f"the sim {robot} with task {sim_task!r} publishes {sim_obs} (joints + gripper + object state)"
+                 if sim_task is not None else f"the real {robot} publishes {live_obs} (joints + gripper)")
         raise DeployError(
-            f"the checkpoint observes a state of {info.shapes.obs_dim} values (robot state plus task object state, "
-            f"as in lock-step eval); the live {robot} publishes {live_obs} (joints + gripper). Deploy a checkpoint "
-            f"trained on robot state and cameras, or evaluate this one with `dfmp eval`."
+            f"the checkpoint observes a state of {obs_dim} values; {where}. Deploy it on the sim task it was "
+            f"trained on (--sim --task), or a checkpoint trained on robot state and cameras on the real robot."
         )
     if sim_task is not None:
         factory: Any = SimTaskDriverFactory(robot, sim_task, seed)
@@ -381,8 +468,13 @@ def launch(
     procs: dict[str, Any] = {}
     dep = Deployment(robot_id, procs)
     try:
-        procs["robot"] = spawn_process(run_robot_node, robot_id, factory, safety=SafetyConfig(watchdog_timeout_s=watchdog_timeout_s),
-                                       bus=bus, ready=readies["robot"], name=f"{robot_id}-robot")
+        safety = SafetyConfig(watchdog_timeout_s=watchdog_timeout_s)
+        if sim_task is not None:
+            procs["robot"] = spawn_process(run_sim_robot_node, robot_id, factory, safety, bus, readies["robot"],
+                                           name=f"{robot_id}-robot")
+        else:
+            procs["robot"] = spawn_process(run_robot_node, robot_id, factory, safety=safety, bus=bus,
+                                           ready=readies["robot"], name=f"{robot_id}-robot")
         procs["controller"] = spawn_process(
             run_controller_node, robot_id,
             ControllerNodeConfig(robot, hz, ActionSpace[space_name], SwitchMode(switch), chunk_timeout_s),

@@ -32,7 +32,7 @@ from typing import Any
 
 from dfmp.bus import BusConfig, Node, keys
 from dfmp.clock import WallClock
-from dfmp.messages import EndEffectorPose, JointCommand
+from dfmp.messages import EndEffectorPose, JointCommand, JointState
 from dfmp.rate import RateLoop
 from robots.driver import Driver, SafeDriver, make_driver
 from robots.errors import RobotError
@@ -62,9 +62,12 @@ class RobotNode:
         node: the open bus node (its ``robot_id`` names the keys).
         state_every: publish the state every k-th driver cycle (1 = at the driver rate).
         ee_pose_every: publish FK end-effector poses every k-th cycle (0 = never; pin is imported only if > 0).
+        on_state: called with every published state, after it went out (e.g. a sim node publishing its
+            task's object state with the same stamp).
     """
 
-    def __init__(self, robot: SafeDriver, node: Node, state_every: int = 1, ee_pose_every: int = 0) -> None:
+    def __init__(self, robot: SafeDriver, node: Node, state_every: int = 1, ee_pose_every: int = 0,
+                 on_state: Callable[[JointState], None] | None = None) -> None:
         if int(state_every) < 1:
             raise RobotError(f"state_every must be >= 1, got {state_every!r}")
         if int(ee_pose_every) < 0:
@@ -75,6 +78,7 @@ class RobotNode:
         self.state_every = int(state_every)
         self.ee_pose_every = int(ee_pose_every)
         self.cycles = 0
+        self.on_state = on_state
         self._pub = node.publisher(keys.state(self.rid))
         self._fk = None
         if self.ee_pose_every:
@@ -118,7 +122,10 @@ class RobotNode:
         self.robot.step()
         self.cycles += 1
         if self.cycles % self.state_every == 0:
-            self._pub.put(self.robot.read_state())
+            st = self.robot.read_state()
+            self._pub.put(st)
+            if self.on_state is not None:
+                self.on_state(st)
         if self._fk is not None and self.cycles % self.ee_pose_every == 0:
             st = self.robot.read_state()
             self._ee_pub.put(EndEffectorPose(st.stamp_ns, self._frames, self._fk.fk(st.position)))

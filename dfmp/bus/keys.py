@@ -44,6 +44,11 @@ def ee_pose(robot_id: str) -> str:
     return f"{ns(robot_id)}/ee_pose"
 
 
+def objects(robot_id: str) -> str:
+    """Task object state of a sim robot (JointState: names, positions), published with its robot state."""
+    return f"{ns(robot_id)}/objects"
+
+
 def command(robot_id: str) -> str:
     return f"{ns(robot_id)}/command"
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -131,3 +131,17 @@ class Task(ABC):
     @abstractmethod
     def expert(self, rng: np.random.Generator) -> WaypointExpert:
         """A scripted expert for the current episode (call after ``reset``); picks its mode from `rng`."""
+
+
+def object_names(task: Any) -> tuple[str, ...]:
+    """Names of the task's object-state entries, from its ``state_layout`` (e.g. block_xyz -> 3 names)."""
+    n_obj = task.obs_dim - task.robot.n_joints - 1
+    names: list[str] = []
+    for part in getattr(task, "state_layout", ())[2:]:
+        if part.endswith("wxyz"):
+            names += [f"{part[:-4]}{c}" for c in "wxyz"]
+        elif part.endswith("xyz"):
+            names += [f"{part[:-3]}{c}" for c in "xyz"]
+        else:
+            names.append(part)
+    return tuple(names) if len(names) == n_obj else tuple(f"object{i}" for i in range(n_obj))

@@ -58,7 +58,7 @@ def test_collect_refuses_bad_options(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("layout", [("block_xyz", "block_quat_wxyz")])
 def test_object_names(layout) -> None:
-    from collect.lockstep import object_names
+    from sim.tasks.base import object_names
 
     class T:
         obs_dim = 6 + 1 + 7

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from deploy.nodes import launch, status_key
+from deploy.nodes import ObjectStates, launch, status_key
 from dfmp.bus import Node, keys
 from dfmp.bus.selftest import wait_for
 from dfmp.messages import ActionChunk, JointCommand, JointState
@@ -73,6 +73,39 @@ def test_live_deploy_then_policy_killed(tiny_run):
             # policy may have pushed the arm against the task's pillar, which stops it short.)
             spread = np.ptp(q, axis=0).max()
             assert spread < 0.01, f"the sim robot still moves {spread:.4f} rad while holding"
+        finally:
+            dep.stop()
+    assert not any(dep.alive().values())
+
+
+def test_object_states_complete_robot_states_and_drop_bad_messages():
+    objs = ObjectStates(3)
+    assert objs.complete(10, np.zeros(7)) is None  # no object state yet: skipped, counted
+    objs.add(JointState(5, ("a", "b"), np.zeros(2), np.zeros(2), np.zeros(2)))  # wrong length
+    objs.add(JointState(6, ("a", "b", "c"), np.array([1.0, np.nan, 0.0]), np.zeros(3), np.zeros(3)))  # NaN
+    objs.add(JointState(7, ("a", "b", "c"), np.array([1.0, 2.0, 3.0]), np.zeros(3), np.zeros(3)))
+    objs.add(JointState(4, ("a", "b", "c"), np.array([9.0, 9.0, 9.0]), np.zeros(3), np.zeros(3)))  # older: ignored
+    assert objs.complete(10, np.arange(7.0)).tolist() == [0, 1, 2, 3, 4, 5, 6, 1, 2, 3]
+    assert objs.counters == {"objects": 2, "objects_dropped": 2, "states_without_objects": 1}
+
+
+def test_live_deploy_of_a_checkpoint_that_observes_the_task_objects(avoid_run):
+    """The avoid checkpoint observes q, gripper and the goal (10 values): the sim robot node publishes the
+    goal on dfmp/<rid>/objects with each state, the policy node appends it, chunks and commands flow."""
+    rid = "deployobj"
+    chunks: list[ActionChunk] = []
+    objects: list[JointState] = []
+    commands: list[JointCommand] = []
+    with Node("e2e-watch-obj", kind="tool", robot_id=rid, handle_signals=False) as node:
+        node.subscribe(keys.chunk(rid), ActionChunk, chunks.append)
+        node.subscribe(keys.objects(rid), JointState, objects.append)
+        node.subscribe(keys.command(rid), JointCommand, commands.append)
+        dep = launch(rid, avoid_run, robot="ur5", sim_task="avoid", chunk_timeout_s=0.4, device="cpu")
+        try:
+            assert wait_for(lambda: len(chunks) >= 3 and len(commands) >= 10, 30.0), (len(chunks), len(commands))
+            assert objects and objects[-1].position.shape == (3,) and objects[-1].names == ("goal_x", "goal_y", "goal_z")
+            st = json.loads(node.get(status_key(rid), timeout_s=3.0)[0])
+            assert st["status"] == "ok" and st["policy_alive"], st
         finally:
             dep.stop()
     assert not any(dep.alive().values())
