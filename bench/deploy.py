@@ -2,9 +2,10 @@
 own process (robot node, policy node and controller over Zenoh, as ``dfmp deploy --sim`` runs them),
 observation → command latency, and chunk inference latency (batch 1, one CPU thread).
 
-The live checkpoint is a tiny DFMP trained here on synthetic reach episodes (the live robot
-publishes joints + gripper only); the inference figures also cover ``runs/demo/run`` when the demo
-has been run. ``DFMP_BENCH_QUICK=1`` shortens the live run from 120 s to 15 s.
+The live checkpoint is ``runs/demo/run`` on the sim ``pick_place`` scene when the demo has been run
+(16 chunks drawn per inference: the heaviest load the demo puts on the CPU), else a tiny DFMP trained
+here on synthetic reach episodes; the inference figures cover both. The live run lasts 600 s (the
+issue's "0 overruns in 10 minutes"); ``DFMP_BENCH_QUICK=1`` shortens it to 15 s.
 """
 
 from __future__ import annotations
@@ -21,12 +22,12 @@ from bench._util import quick, row
 DEMO_RUN = Path("runs/demo/run")
 
 
-def bench_live(run_dir: Path, seconds: float) -> list[dict]:
+def bench_live(run_dir: Path, seconds: float, task: str = "avoid", label: str = "tiny DFMP") -> list[dict]:
     from deploy.nodes import launch, status_key
     from dfmp.bus import Node
 
     rid = "benchdeploy"
-    dep = launch(rid, run_dir, robot="ur5", sim_task="avoid", device="cpu")
+    dep = launch(rid, run_dir, robot="ur5", sim_task=task, device="cpu")
     try:
         with Node("bench-deploy", kind="tool", robot_id=rid, handle_signals=False) as node:
             time.sleep(seconds)
@@ -35,8 +36,8 @@ def bench_live(run_dir: Path, seconds: float) -> list[dict]:
         dep.stop()
     r = st["rate"]
     return [
-        row("deploy", "controller 30 Hz jitter p50 (policy inferring in its own process)", r["jitter_p50_ms"], "ms"),
-        row("deploy", "controller 30 Hz jitter p99 (policy inferring in its own process)", r["jitter_p99_ms"], "ms", "≤ 1 ms"),
+        row("deploy", f"controller 30 Hz jitter p50 ({label} inferring in its own process)", r["jitter_p50_ms"], "ms"),
+        row("deploy", f"controller 30 Hz jitter p99 ({label} inferring in its own process)", r["jitter_p99_ms"], "ms", "≤ 1 ms"),
         row("deploy", f"controller overruns in {r['cycles'] / r['hz']:.0f} s ({r['cycles']} cycles)", r["overruns"], "count", "0"),
         row("deploy", "observation → first command of its chunk p50", st["obs_to_command_ms_p50"] or float("nan"), "ms"),
         row("deploy", "observation → first command of its chunk p99", st["obs_to_command_ms_p99"] or float("nan"), "ms"),
@@ -77,6 +78,10 @@ def run() -> list[dict]:
         tiny = train_reach_checkpoint(tmp, steps=10)
         rows += bench_inference(tiny, "tiny DFMP (10 flow steps)", 20 if quick() else 100)
         if (DEMO_RUN / "config.json").exists():
-            rows += bench_inference(DEMO_RUN, "demo DFMP cpu_small (10 flow steps)", 20 if quick() else 100)
-        rows += bench_live(tiny, 15.0 if quick() else 120.0)
+            rows += bench_inference(DEMO_RUN, "demo DFMP cpu_small (10 flow steps, 16 samples)", 20 if quick() else 100)
+        seconds = 15.0 if quick() else 600.0
+        if (DEMO_RUN / "config.json").exists():
+            rows += bench_live(DEMO_RUN, seconds, task="pick_place", label="demo DFMP, 16 samples,")
+        else:
+            rows += bench_live(tiny, seconds)
     return rows
