@@ -77,10 +77,9 @@ def run() -> list[dict]:
     with tempfile.TemporaryDirectory(prefix="dfmp-bench-deploy-") as tmp:
         tiny = train_reach_checkpoint(tmp, steps=10)
         rows += bench_inference(tiny, "tiny DFMP (10 flow steps)", 20 if quick() else 100)
-        if (DEMO_RUN / "config.json").exists():
-            rows += bench_inference(DEMO_RUN, "demo DFMP cpu_small (10 flow steps, 16 samples)", 20 if quick() else 100)
         seconds = 15.0 if quick() else 600.0
         if (DEMO_RUN / "config.json").exists():
+            rows += bench_inference(DEMO_RUN, "demo DFMP cpu_small (10 flow steps, 16 samples)", 20 if quick() else 100)
             rows += bench_live(DEMO_RUN, seconds, task="pick_place", label="demo DFMP, 16 samples,")
         else:
             rows += bench_live(tiny, seconds)

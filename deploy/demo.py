@@ -110,14 +110,15 @@ def train_policy(cfg: DemoConfig, dataset: Path) -> tuple[Path, float]:
 
     run = Path(cfg.out) / "run"
     cfg_file = run / "config.json"
-    if cfg_file.exists():
-        saved = json.loads(cfg_file.read_text()).get("policy_config", {})
+    saved = json.loads(cfg_file.read_text()) if cfg_file.exists() else None
+    if saved is not None:
+        pc = saved.get("policy_config", {})
         want = {"loss": cfg.loss, "label_sigma": cfg.label_sigma}
-        have = {k: saved.get(k, 0.0 if k == "label_sigma" else None) for k in want}
+        have = {"loss": pc.get("loss"), "label_sigma": pc.get("label_sigma", 0.0)}  # runs from before label_sigma: 0
         if have != want:
             raise DeployError(f"{run} was trained with {have}, the demo trains with {want}: remove {run} "
                               f"(or pass another --out) to train it again")
-    if cfg_file.exists() and json.loads(cfg_file.read_text()).get("step") == cfg.steps:
+    if saved is not None and saved.get("step") == cfg.steps:
         prev = Path(cfg.out) / "report.json"
         wall = json.loads(prev.read_text()).get("train_wall_s", 0.0) if prev.exists() else 0.0
         _say(f"reusing {run} (trained {cfg.steps} steps)")
@@ -126,7 +127,7 @@ def train_policy(cfg: DemoConfig, dataset: Path) -> tuple[Path, float]:
     _say(f"training DFMP ({cfg.preset}, {cfg.steps} steps) on {dataset}")
     t0 = time.perf_counter()
     train(TrainConfig(dataset=str(dataset), out=str(run), policy="dfmp", preset=cfg.preset, steps=cfg.steps,
-                      device="cpu", seed=cfg.seed, val_fraction=0.05, resume=cfg_file.exists(),
+                      device="cpu", seed=cfg.seed, val_fraction=0.05, resume=saved is not None,
                       policy_overrides={"loss": cfg.loss, "label_sigma": cfg.label_sigma, **sampling(cfg)},
                       progress=sys.stderr.isatty()))
     return run, time.perf_counter() - t0

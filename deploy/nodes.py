@@ -1,5 +1,5 @@
 """The live deployment: policy node and controller node over Zenoh (thin adapters over the components),
-the sim robot's driver factory, and :func:`launch`, which starts robot, policy and controller as
+the sim robot node, and :func:`launch`, which starts robot, policy and controller as
 separate spawned processes (``dfmp deploy``).
 
     robot node       (robots.node)  dfmp/<rid>/state      JointState, 500 Hz      ← dfmp/<rid>/command
@@ -63,43 +63,34 @@ def status_key(robot_id: str) -> str:
 
 
 @dataclass(frozen=True)
-class SimTaskDriverFactory:
-    """Picklable recipe of the sim robot: the task's scene (reset with ``seed``) behind the ``sim`` driver."""
+class SimTaskScene:
+    """Picklable recipe of the sim robot's world: the task's scene, reset with ``seed``."""
 
     robot: str = "ur5"
     task: str = "pick_place"
     seed: int = 0
 
-    def __call__(self) -> Any:
-        return self.driver_for(self.make_task())
-
     def make_task(self) -> Any:
-        """The task scene, reset with ``seed``."""
         from sim.tasks import make_task
 
         t = make_task(self.task, robot=self.robot)
         t.reset(self.seed)
         return t
 
-    @staticmethod
-    def driver_for(task: Any) -> Any:
-        from robots.drivers.sim import SimDriver
 
-        return SimDriver(task.world, spec=task.robot, clock=WallClock())  # live processes share the wall clock
-
-
-def run_sim_robot_node(robot_id: str, factory: SimTaskDriverFactory, safety: Any = None, bus: BusConfig | None = None,
+def run_sim_robot_node(robot_id: str, scene: SimTaskScene, safety: Any = None, bus: BusConfig | None = None,
                        ready: Any = None) -> None:
     """Process entry point: the sim robot node (``robots.node``) that also publishes its task's object state
     on ``dfmp/<rid>/objects`` with every state, stamped like it, so a checkpoint trained on robot + object
     state (``dfmp collect --sim``) sees what it saw in training."""
     from robots.driver import SafeDriver
+    from robots.drivers.sim import SimDriver
     from robots.node import RobotNode
     from sim.tasks.base import object_names
 
-    task = factory.make_task()
+    task = scene.make_task()
     names = object_names(task)
-    robot = SafeDriver(factory.driver_for(task), safety)
+    robot = SafeDriver(SimDriver(task.world, spec=task.robot, clock=WallClock()), safety)  # processes share the wall clock
     with robot, Node("driver", kind="robot", robot_id=robot_id, config=bus) as node:
         pub = node.publisher(keys.objects(robot_id))
         zero = np.zeros(len(names))
@@ -218,7 +209,7 @@ class ObjectStates:
         if self._latest is None or msg.stamp_ns >= self._latest[0]:
             self._latest = (int(msg.stamp_ns), pos)
 
-    def complete(self, stamp_ns: int, robot_state: np.ndarray) -> np.ndarray | None:
+    def complete(self, robot_state: np.ndarray) -> np.ndarray | None:
         """(n_robot + n,) robot state with the newest object state, or None when there is none yet."""
         latest = self._latest
         if latest is None:
@@ -255,7 +246,7 @@ def run_policy_node(robot_id: str, config: PolicyNodeConfig, bus: BusConfig | No
         def on_state(js: JointState) -> None:
             state = state_vector(js)
             if objects is not None:
-                state = objects.complete(js.stamp_ns, state)
+                state = objects.complete(state)
                 if state is None:
                     return
             svc.buffer.add_state(js.stamp_ns, state)
@@ -458,23 +449,18 @@ def launch(
             f"trained on (--sim --task), or a checkpoint trained on robot state and cameras on the real robot."
         )
     if sim_task is not None:
-        factory: Any = SimTaskDriverFactory(robot, sim_task, seed)
+        robot_entry, source = run_sim_robot_node, SimTaskScene(robot, sim_task, seed)
     else:
         if not host:
             raise DeployError("a real robot needs --host (or pass --sim)")
         # the real backend of each robot (robots' registry names drivers, not robots): panda runs on "franka"
-        factory = DriverFactory(REAL_DRIVER.get(robot, robot), {"host": host})
+        robot_entry, source = run_robot_node, DriverFactory(REAL_DRIVER.get(robot, robot), {"host": host})
     readies = {n: bproc.event() for n in ("robot", "policy", "controller")}
     procs: dict[str, Any] = {}
     dep = Deployment(robot_id, procs)
     try:
-        safety = SafetyConfig(watchdog_timeout_s=watchdog_timeout_s)
-        if sim_task is not None:
-            procs["robot"] = spawn_process(run_sim_robot_node, robot_id, factory, safety, bus, readies["robot"],
-                                           name=f"{robot_id}-robot")
-        else:
-            procs["robot"] = spawn_process(run_robot_node, robot_id, factory, safety=safety, bus=bus,
-                                           ready=readies["robot"], name=f"{robot_id}-robot")
+        procs["robot"] = spawn_process(robot_entry, robot_id, source, safety=SafetyConfig(watchdog_timeout_s=watchdog_timeout_s),
+                                       bus=bus, ready=readies["robot"], name=f"{robot_id}-robot")
         procs["controller"] = spawn_process(
             run_controller_node, robot_id,
             ControllerNodeConfig(robot, hz, ActionSpace[space_name], SwitchMode(switch), chunk_timeout_s),

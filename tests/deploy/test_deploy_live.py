@@ -80,12 +80,12 @@ def test_live_deploy_then_policy_killed(tiny_run):
 
 def test_object_states_complete_robot_states_and_drop_bad_messages():
     objs = ObjectStates(3)
-    assert objs.complete(10, np.zeros(7)) is None  # no object state yet: skipped, counted
+    assert objs.complete(np.zeros(7)) is None  # no object state yet: skipped, counted
     objs.add(JointState(5, ("a", "b"), np.zeros(2), np.zeros(2), np.zeros(2)))  # wrong length
     objs.add(JointState(6, ("a", "b", "c"), np.array([1.0, np.nan, 0.0]), np.zeros(3), np.zeros(3)))  # NaN
     objs.add(JointState(7, ("a", "b", "c"), np.array([1.0, 2.0, 3.0]), np.zeros(3), np.zeros(3)))
     objs.add(JointState(4, ("a", "b", "c"), np.array([9.0, 9.0, 9.0]), np.zeros(3), np.zeros(3)))  # older: ignored
-    assert objs.complete(10, np.arange(7.0)).tolist() == [0, 1, 2, 3, 4, 5, 6, 1, 2, 3]
+    assert objs.complete(np.arange(7.0)).tolist() == [0, 1, 2, 3, 4, 5, 6, 1, 2, 3]
     assert objs.counters == {"objects": 2, "objects_dropped": 2, "states_without_objects": 1}
 
 

@@ -159,14 +159,8 @@ def soft_cross_entropy_loss(logits: Tensor, target: Tensor) -> Tensor:
     return -(target * F.log_softmax(logits.float(), dim=-1)).sum(-1)
 
 
-def flow_loss(logits: Tensor, x1: Tensor, x_t: Tensor, t: Tensor, kind: str = "kl",
-              target: Tensor | None = None) -> Tensor:
-    """Mean token loss (scalar) of kind ``kl`` (generalized KL) or ``ce`` (cross-entropy); with ``target``
-    (B, K, V) the cross-entropy is taken against those smoothed labels instead of one-hot x1."""
-    if target is not None:
-        if kind != "ce":
-            raise TrainError(f"smoothed targets need the 'ce' loss, got {kind!r}")
-        return soft_cross_entropy_loss(logits, target).mean()
+def flow_loss(logits: Tensor, x1: Tensor, x_t: Tensor, t: Tensor, kind: str = "kl") -> Tensor:
+    """Mean token loss (scalar) of kind ``kl`` (generalized KL) or ``ce`` (cross-entropy)."""
     if kind == "kl":
         return generalized_kl_loss(logits, x1, x_t, t).mean()
     if kind == "ce":

@@ -184,9 +184,11 @@ class DFMPPolicy(Policy):
         t = flow.sample_time(b, float(self.config["eps"]), device=x1.device)
         x0 = flow.sample_source(tuple(x1.shape), self.vocab_size, self.config["source"], device=x1.device)
         x_t = flow.sample_path(x0, x1, t)
+        logits = self.posterior_logits(x_t, t, cond)
         sigma = float(self.config["label_sigma"])
-        target = self.tokenizer.soft_targets(action, sigma) if sigma > 0 else None
-        return flow.flow_loss(self.posterior_logits(x_t, t, cond), x1, x_t, t, self.config["loss"], target)
+        if sigma > 0:  # cross-entropy against smoothed labels (loss "ce", ordinal tokenizer: checked at construction)
+            return flow.soft_cross_entropy_loss(logits, self.tokenizer.soft_targets(action, sigma)).mean()
+        return flow.flow_loss(logits, x1, x_t, t, self.config["loss"])
 
     # --- inference -----------------------------------------------------------------------------
     @torch.no_grad()
