@@ -1,8 +1,8 @@
 """How big a paper run is: one frozen :class:`PaperConfig` per profile (``tiny``, ``quick``, ``full``).
 
 ``tiny`` checks the whole pipeline in about a minute of CPU time (its numbers mean nothing);
-``quick`` fits in about an hour on 2 shared CPU cores (the ``tiny`` U-Net [32, 64], 1500 steps,
-10 trials per checkpoint, 20 rollouts, two worker processes); ``full`` follows the paper (its
+``quick`` fits in about an hour on 2 shared CPU cores (the demo's ``cpu_small`` U-Net [64, 128] at
+batch 64, 2000 steps, 100 demonstrations, 10 trials per checkpoint, 20 rollouts, two worker processes); ``full`` follows the paper (its
 network, 20k steps, 50 trials, 100 rollouts) and is sized for a GPU. Every field can be
 replaced with :meth:`PaperConfig.replace` (the CLI's ``--device``, ``--root``).
 """
@@ -19,6 +19,17 @@ POLICIES = ("dfmp", "flow", "diffusion", "imle")
 """The four policies of the paper's comparison, DFMP first (ratios are taken to it)."""
 
 TASKS = ("pick_place", "avoid")
+
+
+def dfmp_settings(samples: int = 1) -> tuple[tuple[str, float | int | str], ...]:
+    """The demo's DFMP settings (:class:`deploy.demo.DemoConfig`, one source of truth: loss ``ce``,
+    ``label_sigma``, ``temperature``) with ``samples`` chunks per inference (1: no consensus averaging, the
+    same single draw the baselines make, and the only setting under which modes can be counted)."""
+    from deploy.demo import DemoConfig
+
+    d = DemoConfig()
+    return (("loss", d.loss), ("label_sigma", d.label_sigma), ("temperature", d.temperature), ("samples", samples),
+            ("consensus", samples))
 
 
 @dataclass(frozen=True)
@@ -38,6 +49,9 @@ class PaperConfig:
         eval_max_steps: control ticks per evaluation episode (None: the task's limit).
         rollouts: rollouts from the one ``avoid`` state per policy (multimodality).
         vocab: DFMP's vocabulary size in the policy comparison (bin tokenizer).
+        dfmp: DFMP config keys of every DFMP run (:func:`dfmp_settings`: the demo's loss, label smoothing and
+            temperature, one chunk per inference like the baselines); ``label_sigma`` is dropped for a
+            tokenizer without ordinal bins (KD-Tree, VQ).
         token_task: task of the tokenizer success ablation.
         token_success: tokenizers whose success is measured.
         token_vocabs: the two vocabulary sizes of the success ablation.
@@ -66,6 +80,7 @@ class PaperConfig:
     eval_max_steps: int | None = None
     rollouts: int = 100
     vocab: int = 64
+    dfmp: tuple[tuple[str, float | int | str], ...] = field(default_factory=lambda: dfmp_settings())
     token_task: str = "pick_place"
     token_success: tuple[str, ...] = ("bin", "quantile", "kdtree")
     token_vocabs: tuple[int, int] = (16, 64)
@@ -131,9 +146,9 @@ PROFILES: dict[str, PaperConfig] = {
         speed_preset="tiny", speed_repeats=1, systems=("control",), systems_quick=True,
     ),
     "quick": PaperConfig(
-        profile="quick", preset="tiny", steps=1500, batch_size=16, checkpoints=3, episodes=50, trials=10,
-        rollouts=20, vocab=64, token_task="avoid", token_vocabs=(16, 64), recon_vocabs=(16, 64, 256), recon_chunks=4000,
-        vq_steps=100, speed_preset="paper", speed_repeats=3, systems_quick=True, workers=2,
+        profile="quick", preset="cpu_small", steps=2000, checkpoints=3, episodes=100, trials=10, rollouts=20, vocab=64,
+        token_vocabs=(16, 64), recon_vocabs=(16, 64, 256), recon_chunks=4000, vq_steps=100, speed_preset="paper",
+        speed_repeats=3, systems_quick=True, workers=2,
     ),
     "full": PaperConfig(
         profile="full", preset="paper", steps=20_000, checkpoints=5, episodes=100, trials=50, rollouts=100,

@@ -43,7 +43,15 @@ def _git_commit() -> str:
         return "?"
 
 
-def _why(results: dict[str, StudyResult]) -> list[str]:
+def _dfmp_loss(cfg: PaperConfig) -> str:
+    keys = dict(cfg.dfmp)
+    if keys.get("loss", "kl") == "ce":
+        smooth = f" against labels smoothed over σ = {keys['label_sigma']:g} bins" if keys.get("label_sigma") else ""
+        return f"the cross-entropy per token{smooth}"
+    return "the generalized-KL loss per token"
+
+
+def _why(cfg: PaperConfig, results: dict[str, StudyResult]) -> list[str]:
     """Mechanisms behind the findings, stated only where the numbers they explain exist."""
     out = []
     speed = results.get("speed")
@@ -61,7 +69,7 @@ def _why(results: dict[str, StudyResult]) -> list[str]:
         c = conv.data["curves"]
         r = (c["dfmp"][-1]["train_s"] / max(1, c["dfmp"][-1]["step"])) / max(1e-9, c["diffusion"][-1]["train_s"] / max(1, c["diffusion"][-1]["step"]))
         out.append(f"A DFMP training step cost {r:.1f}x a Diffusion step on this CPU (an embedding per token in, a V-way "
-                   "softmax and the generalized-KL loss per token out), so at equal wall time DFMP has seen fewer batches.")
+                   f"softmax and {_dfmp_loss(cfg)} out), so at equal wall time DFMP has seen fewer batches.")
     mm = results.get("multimodality")
     if mm is not None and "side_entropy" in mm.data:
         se = mm.data["side_entropy"]
@@ -125,7 +133,8 @@ def render(cfg: PaperConfig, specs: list[StudySpec], results: dict[str, StudyRes
         f"batch {cfg.batch_size or preset.batch_size}, {cfg.episodes} scripted demonstrations per task, checkpoints at steps "
         f"{cfg.checkpoint_steps()}, {cfg.trials} evaluation episodes per checkpoint"
         f"{f' of at most {cfg.eval_max_steps} ticks' if cfg.eval_max_steps else ''}, {cfg.rollouts} multimodality rollouts, "
-        f"DFMP bin tokenizer V={cfg.vocab}. Regenerate with `{cfg.command()}` (cached runs are reused).",
+        f"DFMP bin tokenizer V={cfg.vocab} with {', '.join(f'{k} {v}' for k, v in cfg.dfmp)} (the demo's settings; "
+        "one chunk per inference, as the baselines draw). Regenerate with `{cfg.command()}` (cached runs are reused).",
         "",
         "## Reading",
         "",
@@ -135,7 +144,7 @@ def render(cfg: PaperConfig, specs: list[StudySpec], results: dict[str, StudyRes
     for s in specs:
         if s.name in results:
             lines += [f"- **{s.title}** — {f}" for f in results[s.name].findings]
-    why = _why(results)
+    why = _why(cfg, results)
     if why:
         lines += ["", "Why:", ""] + [f"- {w}" for w in why]
     lines.append("")

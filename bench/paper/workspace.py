@@ -8,8 +8,8 @@ Layout (``<cache>`` = ``runs/paper/<profile>``)::
     <cache>/runs/.../step_000200/eval-*.json   an evaluation of that checkpoint (seed, trials, ticks)
     <cache>/studies/<name>.json                 other cached results (systems figures, reconstruction)
 
-``<hash>`` covers everything that changes the weights (task, policy, tokenizer, vocabulary,
-preset, steps, batch, seed, demonstrations), so a changed profile never reuses a stale run.
+``<hash>`` covers everything that changes the weights or the saved sampling settings (task, policy,
+tokenizer, vocabulary, preset, steps, batch, seed, demonstrations, DFMP config keys), so a changed profile never reuses a stale run.
 A run is trained in slices (``TrainConfig.until`` + ``resume``) and snapshotted at each
 evaluated step, which is how "the last 3 checkpoints" exist.
 """
@@ -147,7 +147,20 @@ class Workspace:
     def _spec(self, task: str, policy: str, tokenizer: str | None, vocab: int | None) -> dict[str, Any]:
         c = self.cfg
         return {"task": task, "policy": policy, "tokenizer": tokenizer, "vocab": vocab, "preset": c.preset,
-                "steps": c.steps, "batch_size": c.batch_size, "seed": c.seed, "episodes": c.episodes, "robot": c.robot}
+                "steps": c.steps, "batch_size": c.batch_size, "seed": c.seed, "episodes": c.episodes, "robot": c.robot,
+                "overrides": self.policy_overrides(policy, tokenizer)}
+
+    def policy_overrides(self, policy: str, tokenizer: str | None) -> dict[str, Any]:
+        """Policy config keys of a run: ``cfg.dfmp`` for DFMP (without ``label_sigma`` where ``tokenizer``
+        has no ordinal bins), none for the baselines."""
+        if policy != "dfmp":
+            return {}
+        from train.tokenizers.base import TOKENIZERS
+
+        keys = dict(self.cfg.dfmp)
+        if not TOKENIZERS.get(tokenizer or "bin").ordinal:
+            keys.pop("label_sigma", None)
+        return keys
 
     def train(self, task: str, policy: str, tokenizer: str | None = None, vocab: int | None = None) -> TrainedRun:
         """``policy`` trained on ``task`` with snapshots at ``cfg.checkpoint_steps()`` (trained once).
@@ -195,6 +208,7 @@ class Workspace:
                 tokenizer=spec["tokenizer"], vocab=spec["vocab"], steps=c.steps, until=until, batch_size=c.batch_size,
                 device=c.device, seed=c.seed, val_fraction=0.0, val_every=10**9, checkpoint_every=10**9,
                 log_every=max(1, min(50, c.steps // 10)), resume=resume, progress=False,
+                policy_overrides=spec["overrides"],
             ))
         return time.perf_counter() - t0
 

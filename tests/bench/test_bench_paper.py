@@ -86,6 +86,12 @@ def test_tiny_run_fills_every_section(tmp_path: Path):
     assert (cache / "data" / "pick_place" / "dataset.zarr").exists()
     steps = sorted(p.name for p in (cache / "runs" / "avoid").glob("dfmp-*/step_*"))
     assert steps == ["step_000001", "step_000002"]
+    # DFMP runs use the demo's settings; label smoothing only where the tokenizer has ordinal bins
+    pc = {p.parent.parent.name.rsplit("-", 1)[0]: json.loads(p.read_text())["policy_config"]
+          for p in (cache / "runs" / "pick_place").glob("dfmp*/step_000002/config.json")}
+    assert {"dfmp", "dfmp-quantile8", "dfmp-kdtree8"} <= set(pc)
+    assert (pc["dfmp"]["loss"], pc["dfmp"]["label_sigma"], pc["dfmp"]["temperature"], pc["dfmp"]["samples"]) == ("ce", 1.0, 0.3, 1)
+    assert pc["dfmp-quantile8"]["label_sigma"] == 1.0 and pc["dfmp-kdtree8"]["label_sigma"] == 0.0
     evals = list(cache.glob("runs/*/*/step_*/eval-*.json"))
     assert len(evals) >= 16
     assert all(json.loads(e.read_text())["episodes"] == 1 for e in evals)

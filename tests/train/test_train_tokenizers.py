@@ -77,7 +77,21 @@ def test_bin_soft_targets_are_gaussians_centred_on_the_continuous_value():
     assert inner.any() and torch.allclose(mean[inner], u[inner], atol=1e-3)  # a label between bins stays between them
 
 
-@pytest.mark.parametrize("name", ["quantile", "kdtree"])
+def test_quantile_soft_targets_are_centred_between_the_bin_means():
+    data = smooth_chunks(40, 6, 2, seed=4)
+    tok = make_tokenizer("quantile", 16, 2, 6).fit(data)
+    assert tok.ordinal
+    c = tok.centres  # (D_a, V) sorted bin means
+    mid = 0.75 * c[:, 5] + 0.25 * c[:, 6]  # a quarter of the way from bin 5's mean to bin 6's
+    x = torch.stack([c[:, 5], mid, c[:, 9]]).reshape(1, 3, 2).repeat(1, 2, 1)  # (1, T_p=6, D_a=2)
+    q = tok.soft_targets(x, 1.0)
+    assert q.shape == (1, 12, 16) and torch.allclose(q.sum(-1), torch.ones(1, 12))
+    mean = (q * torch.arange(16.0)).sum(-1).reshape(6, 2)
+    assert torch.allclose(mean[:3], torch.tensor([[5.0, 5.0], [5.25, 5.25], [9.0, 9.0]]), atol=1e-3)
+    assert (q.argmax(-1) == tok.encode(x)).all()  # at and near a bin mean the peak is the hard label
+
+
+@pytest.mark.parametrize("name", ["kdtree", "perdimvq"])
 def test_soft_targets_are_refused_by_tokenizers_without_uniform_ordinal_bins(name):
     data = smooth_chunks(64, 6, 2)
     tok = make_tokenizer(name, 8, 2, 6).fit(data)

@@ -118,11 +118,23 @@ class Tokenizer(nn.Module, ABC):
     ordinal: ClassVar[bool] = False
     """Whether token j of a scalar lies next to tokens j ± 1 in action space (then :meth:`soft_targets`)."""
 
+    def _bin_coordinate(self, actions: torch.Tensor) -> torch.Tensor:
+        """(B, T_p, D_a) -> (B, T_p, D_a) continuous bin position u in [0, V - 1] (bin j's centre at u = j);
+        ordinal tokenizers implement it."""
+        raise NotImplementedError
+
     def soft_targets(self, actions: torch.Tensor, sigma_bins: float) -> torch.Tensor:
-        """Ordinal label smoothing: (B, T_p, D_a) actions -> (B, K, V) target distributions, a Gaussian of
-        ``sigma_bins`` bins around each scalar's continuous bin position. Only ordinal tokenizers have it."""
-        raise TokenizerError(f"tokenizer {self.name!r} has no ordinal bins; soft targets need a per-scalar bin "
-                             f"tokenizer (ordinal = True)")
+        """Ordinal label smoothing: (B, T_p, D_a) actions -> (B, K, V) target distributions,
+        q_j ∝ exp(-(j - u)² / 2σ²) around each scalar's continuous bin coordinate u
+        (:meth:`_bin_coordinate`), σ = ``sigma_bins`` bins. Only ordinal tokenizers have it."""
+        if not self.ordinal:
+            raise TokenizerError(f"tokenizer {self.name!r} has no ordinal bins; soft targets need a per-scalar bin "
+                                 f"tokenizer (ordinal = True: bin, quantile)")
+        actions = self._check_actions(actions, "soft_targets")
+        u = self._bin_coordinate(actions).clamp(0, self.vocab_size - 1)
+        j = torch.arange(self.vocab_size, device=actions.device, dtype=actions.dtype)
+        logq = -0.5 * ((j - u.reshape(actions.shape[0], -1, 1)) / sigma_bins) ** 2
+        return logq.softmax(dim=-1)
 
     # --- the public contract -------------------------------------------------------------------
     @property

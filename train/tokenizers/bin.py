@@ -52,11 +52,6 @@ class BinTokenizer(Tokenizer):
         idx = tokens.reshape(tokens.shape[0], self.horizon, self.action_dim).float()
         return self.low + (idx + 0.5) * self.bin_width
 
-    def soft_targets(self, actions: torch.Tensor, sigma_bins: float) -> torch.Tensor:
-        """(B, T_p, D_a) -> (B, K, V): q_j ∝ exp(-(j - u)² / 2σ²) with u = (a - low) / width - 1/2 the
-        scalar's continuous bin coordinate (bin j's centre sits at u = j) and σ = ``sigma_bins``."""
-        actions = self._check_actions(actions, "soft_targets")
-        u = ((actions - self.low) / self.bin_width - 0.5).clamp(0, self.vocab_size - 1)
-        j = torch.arange(self.vocab_size, device=actions.device, dtype=actions.dtype)
-        logq = -0.5 * ((j - u.reshape(actions.shape[0], -1, 1)) / sigma_bins) ** 2
-        return logq.softmax(dim=-1)
+    def _bin_coordinate(self, actions: torch.Tensor) -> torch.Tensor:
+        """u = (a - low) / width - 1/2: bin j's centre sits at u = j."""
+        return (actions - self.low) / self.bin_width - 0.5

@@ -4,7 +4,8 @@
 values at positions floor(i n / V) - 1 and floor(i n / V), so every bin holds floor(n / V) or
 ceil(n / V) of the training values (exactly, when the values are distinct). A token decodes to
 the mean of its bin's training values, which lies inside the bin, so encode(decode(tokens)) is
-the identity. Tokens are time-major: token k = t * D_a + d.
+the identity. Tokens are time-major: token k = t * D_a + d. Bins are ordered, so label smoothing
+(:meth:`soft_targets`) applies: a scalar's bin coordinate interpolates linearly between the bin means.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from train.tokenizers.base import Tokenizer, register_tokenizer
 @register_tokenizer("quantile")
 class QuantileTokenizer(Tokenizer):
     """Equal-count (quantile) bins per dimension; decodes to per-bin means."""
+
+    ordinal = True
 
     def __init__(self, vocab_size: int, action_dim: int, horizon: int, seed: int = 0) -> None:
         super().__init__(vocab_size, action_dim, horizon, seed)
@@ -53,3 +56,12 @@ class QuantileTokenizer(Tokenizer):
         idx = tokens.reshape(-1, self.action_dim).T  # (D_a, B * T_p)
         values = torch.gather(self.centres, 1, idx)
         return values.T.reshape(tokens.shape[0], self.horizon, self.action_dim)
+
+    def _bin_coordinate(self, actions: torch.Tensor) -> torch.Tensor:
+        """u = j + (a - c_j) / (c_{j+1} - c_j) for c_j <= a < c_{j+1}, c = the (sorted) bin means; u = j at c_j."""
+        b = actions.shape[0]
+        values = actions.reshape(-1, self.action_dim).T.contiguous()  # (D_a, B * T_p)
+        hi = torch.searchsorted(self.centres, values).clamp(1, self.vocab_size - 1)
+        c_lo, c_hi = torch.gather(self.centres, 1, hi - 1), torch.gather(self.centres, 1, hi)
+        frac = ((values - c_lo) / (c_hi - c_lo).clamp_min(1e-9)).clamp(0, 1)
+        return ((hi - 1).to(values.dtype) + frac).T.reshape(b, self.horizon, self.action_dim)
