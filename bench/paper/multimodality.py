@@ -25,6 +25,9 @@ TASK = "avoid"
 START_SEED = 424_242
 """Task seed of the one initial state every rollout starts from."""
 OUTCOMES = ("left", "right", "failed")
+VARIANTS: dict[str, tuple[str, dict[str, float]]] = {"dfmp-T1": ("dfmp", {"temperature": 1.0})}
+"""Extra actors: the same final checkpoint with other sampling settings (DFMP's runs sample at the demo's
+temperature 0.3; at temperature 1 the CTMC draws from the learned distribution itself)."""
 
 
 class _FixedStartActor:
@@ -46,8 +49,9 @@ class _FixedStartActor:
         return self.actor.act(obs, t_s)
 
 
-def _policy_actor(ckpt: Checkpoint, task: Any, robot: str, device: str) -> Any:
-    """The deploy components for ``ckpt`` as a lock-step actor, exactly as ``deploy.eval.evaluate`` builds them."""
+def _policy_actor(ckpt: Checkpoint, task: Any, robot: str, device: str, sampling: dict[str, float] | None = None) -> Any:
+    """The deploy components for ``ckpt`` as a lock-step actor, exactly as ``deploy.eval.evaluate`` builds them
+    (``sampling``: :meth:`InferencePolicy.set_sampling` options)."""
     from deploy.controller import Controller, ControllerConfig
     from deploy.eval import PolicyActor
     from deploy.runner import PolicyRunner
@@ -58,6 +62,8 @@ def _policy_actor(ckpt: Checkpoint, task: Any, robot: str, device: str) -> Any:
     from train.inference import InferencePolicy
 
     policy = InferencePolicy.load(ckpt.path, device=device)
+    if sampling:
+        policy.set_sampling(sampling)
     spec = get_robot_spec(robot)
     hz = float(policy.config.get("control_hz") or 30.0)
     space = ActionSpace[(policy.action_space or "joint").upper()]
@@ -174,19 +180,21 @@ def _entropy_bits(c: Counter) -> float:
 
 
 def actor_rollouts(cfg: PaperConfig, ws: Workspace, name: str) -> dict[str, Any]:
-    """``cfg.rollouts`` rollouts of ``name`` (a policy's final avoid checkpoint, or ``expert``) from the
-    fixed start, cached: ``{"outcomes", "sides", "paths"}``."""
+    """``cfg.rollouts`` rollouts of ``name`` (a policy's final avoid checkpoint, a :data:`VARIANTS` name, or
+    ``expert``) from the fixed start, cached: ``{"outcomes", "sides", "paths"}``."""
     from sim.tasks import make_task
 
     n = cfg.rollouts
+    policy, sampling = VARIANTS.get(name, (name, {}))
     key = f"modes-{name}-n{n}-s{START_SEED}-t{cfg.eval_max_steps or 'task'}"
     if name != "expert":
-        key += f"-{ws.train(TASK, name).path.name}"
+        key += f"-{ws.train(TASK, policy).path.name}"
 
     def compute() -> dict:
         task = make_task(TASK, robot=cfg.robot)
         try:
-            actor = _Expert(task) if name == "expert" else _policy_actor(ws.train(TASK, name).final, task, cfg.robot, cfg.device)
+            actor = (_Expert(task) if name == "expert" else
+                     _policy_actor(ws.train(TASK, policy).final, task, cfg.robot, cfg.device, sampling))
             ws.log(f"multimodality: {n} rollouts of {name} from one {TASK} state")
             with torch_threads(1):
                 return rollouts(actor, task, n, cfg.eval_max_steps)
@@ -201,7 +209,8 @@ def actor_rollouts(cfg: PaperConfig, ws: Workspace, name: str) -> dict[str, Any]
 def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
     t0 = time.perf_counter()
     n = cfg.rollouts
-    results = {name: actor_rollouts(cfg, ws, name) for name in ("expert", *cfg.policies)}
+    variants = [v for v, (base, _) in VARIANTS.items() if base in cfg.policies]
+    results = {name: actor_rollouts(cfg, ws, name) for name in ("expert", *cfg.policies, *variants)}
     counts = {k: Counter(v["outcomes"]) for k, v in results.items()}
     sides = {k: Counter(v["sides"]) for k, v in results.items()}
     ent = {k: _entropy_bits(c) for k, c in counts.items()}
@@ -225,6 +234,11 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         "Rollouts that went to both sides before reaching the pillar (switched mode between chunks): "
         + ", ".join(f"{k} {switches[k]}/{n}" for k in cfg.policies) + f" (expert {switches['expert']}/{n}).",
     ]
+    for v in variants:
+        base, opts = VARIANTS[v]
+        findings.append(f"The same {base} checkpoint sampled with {opts} ({v}): {succ[v]}/{n} successes, sides "
+                        f"{sides[v]['left']}L/{sides[v]['right']}R ({side_ent[v]:.2f} bit) against "
+                        f"{sides[base]['left']}L/{sides[base]['right']}R ({side_ent[base]:.2f} bit) at its own settings.")
     return StudyResult(
         name="multimodality",
         tables=(Table(f"{n} rollouts from one {TASK} initial state (task seed {START_SEED}); outcome = side passed for a "
@@ -236,10 +250,11 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         figures=(Figure(str(hist_png), "Left / right / failed per policy (one initial state)."),
                  Figure(str(traj_png), "TCP paths from above; pillar grey, goal green; blue left, orange right, red failed.")),
         findings=tuple(findings),
-        notes=("The final checkpoint of each policy's avoid run (the one in the success study) is used.",),
+        notes=("The final checkpoint of each policy's avoid run (the one in the success study) is used.",
+               *(f"{v}: the {VARIANTS[v][0]} checkpoint with sampling {VARIANTS[v][1]}." for v in variants)),
         provenance=Provenance(cfg.command(), f"task seed {START_SEED}; noise seeds 0..{n - 1}; training seed {cfg.seed}",
                               f"{n} rollouts per policy; {cfg.episodes} demonstrations", ws.hardware, time.perf_counter() - t0),
         data={"counts": {k: dict(c) for k, c in counts.items()}, "entropy": ent, "side_entropy": side_ent,
-              "switched": switches,
+              "switched": switches, "variants": variants,
               "sides": {k: dict(c) for k, c in sides.items()}},
     )

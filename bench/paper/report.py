@@ -73,24 +73,39 @@ def _why(cfg: PaperConfig, results: dict[str, StudyResult]) -> list[str]:
     mm = results.get("multimodality")
     if mm is not None and "side_entropy" in mm.data:
         se = mm.data["side_entropy"]
-        others = {k: v for k, v in se.items() if k not in ("dfmp", "expert")}
+        others = {k: v for k, v in se.items() if k not in ("dfmp", "expert", *mm.data.get("variants", ()))}
         if others:
             best = max(others, key=others.get)
             rel = "more evenly than" if se["dfmp"] > others[best] else "no more evenly than"
-            out.append(f"Mode coverage: DFMP split its rollouts between the two sides {rel} the best baseline "
-                       f"({best}: {others[best]:.2f} vs DFMP {se['dfmp']:.2f} bit, expert {se.get('expert', 0):.2f}). DFMP "
-                       "samples each token from a categorical, so both sides stay reachable as long as the network keeps "
-                       "both in its logits; a continuous policy maps Gaussian noise through a smooth network, and an "
-                       "under-trained one tends to average the two sides (into the pillar) or pick one.")
+            temp = dict(cfg.dfmp).get("temperature", 1.0)
+            line = (f"Mode coverage: DFMP split its rollouts between the two sides {rel} the best baseline "
+                    f"({best}: {others[best]:.2f} vs DFMP {se['dfmp']:.2f} bit, expert {se.get('expert', 0):.2f}). DFMP "
+                    "samples each token from a categorical, so both sides stay reachable as long as the network keeps "
+                    "both in its logits")
+            if temp < 1.0:
+                line += (f"; but it samples at temperature {temp:g} (the demo's setting, chosen for success), which "
+                         "sharpens every token's distribution towards its most likely value and so towards the side the "
+                         "network favours from this state")
+                if "dfmp-T1" in se:
+                    line += (f". The same checkpoint at temperature 1 split {se['dfmp-T1']:.2f} bit "
+                             f"({mm.data['sides']['dfmp-T1'].get('left', 0)}L/{mm.data['sides']['dfmp-T1'].get('right', 0)}R), "
+                             f"succeeding {mm.data['counts']['dfmp-T1'].get('left', 0) + mm.data['counts']['dfmp-T1'].get('right', 0)} "
+                             "times: temperature trades coverage against precision")
+            out.append(line + ".")
     if mm is not None and "switched" in mm.data:
         sw, n = mm.data["switched"], sum(mm.data["counts"].get("expert", {}).values()) or 1
-        out.append("Temporal consistency: rollouts that went to both sides of the pillar before reaching it (a new mode "
-                   "drawn in a later chunk) — " + ", ".join(f"{k} {v}/{n}" for k, v in sw.items() if k != "expert")
-                   + ". DFMP is meant to win here by inpainting the previous plan as a token prefix, but deploy's prefix "
-                   "(`ChunkScheduler.prefix_for`) clamps only the rows up to the time the new chunk takes over: with the "
-                   "simulated latency of 0 ticks used in lock-step evaluation that is T_o = 2 of T_p = 16 rows, so DFMP "
-                   "redraws the side at every chunk like the baselines do. Switching sweeps the arm across the pillar, "
-                   "which is how most of these rollouts fail.")
+        failed = {k: c.get("failed", 0) for k, c in mm.data["counts"].items()}
+        line = ("Temporal consistency: rollouts that went to both sides of the pillar before reaching it (a new mode "
+                "drawn in a later chunk) — " + ", ".join(f"{k} {v}/{n}" for k, v in sw.items() if k != "expert")
+                + ". DFMP's prefix inpainting (`ChunkScheduler.prefix_for`) clamps only the rows up to the time the new "
+                "chunk takes over: with the simulated latency of 0 ticks of lock-step evaluation that is T_o = 2 of "
+                "T_p = 16 rows, so DFMP may redraw the side at every chunk as the baselines do")
+        if max((v for k, v in sw.items() if k != "expert"), default=0) <= 0.1 * n:
+            line += ("; here every policy committed to a side in its first chunks in at least 90 % of the rollouts, so "
+                     "this test does not separate them")
+        elif sw.get("dfmp", 0) * 2 >= failed.get("dfmp", 0) > 0:
+            line += "; switching sweeps the arm across the pillar, which is how most of DFMP's failed rollouts fail"
+        out.append(line + ".")
     succ = results.get("success")
     if succ is not None:
         stats = succ.data["stats"]
@@ -98,13 +113,23 @@ def _why(cfg: PaperConfig, results: dict[str, StudyResult]) -> list[str]:
             out.append("No policy succeeded at this training budget, so this run neither supports nor contradicts the "
                        "paper's success claim; that needs the full profile (the paper's network, 20k+ steps).")
         else:
+            from deploy.eval import wilson_interval
+
             curves = succ.data["curves"]
-            best = max(((t, p) for t in stats for p in stats[t]), key=lambda tp: stats[tp[0]][tp[1]]["best"])
-            cost = ", ".join(f"{p} {curves[best[0]][p][-1]['train_s']:.0f} s" for p in curves[best[0]])
-            out.append(f"The only clear success signal is {best[1]} on {best[0]} (best {100 * stats[best[0]][best[1]]['best']:.0f} %). "
-                       f"Equal optimizer steps are not equal compute: training wall time to the last checkpoint on {best[0]} "
-                       f"was {cost} (IMLE's step runs its generator on 20 samples per demonstration). Differences inside "
-                       "the Wilson intervals of the success table are not evidence either way.")
+            for task, by in curves.items():
+                pooled = {p: (sum(pt["successes"] for pt in c[-3:]), sum(pt["trials"] for pt in c[-3:])) for p, c in by.items()}
+                best = max((p for p in pooled if p != "dfmp"), key=lambda p: pooled[p][0] / pooled[p][1])
+                lo_d, hi_d = wilson_interval(*pooled["dfmp"])
+                lo_b, hi_b = wilson_interval(*pooled[best])
+                apart = hi_d < lo_b or hi_b < lo_d
+                cost = ", ".join(f"{p} {c[-1]['train_s']:.0f} s" for p, c in by.items())
+                out.append(f"{task}: pooled over the last 3 checkpoints (same episode seeds), DFMP {pooled['dfmp'][0]}/"
+                           f"{pooled['dfmp'][1]} (95 % CI {lo_d:.2f}–{hi_d:.2f}) against {best} {pooled[best][0]}/"
+                           f"{pooled[best][1]} ({lo_b:.2f}–{hi_b:.2f}): "
+                           + ("the intervals do not overlap." if apart else "the intervals overlap, so this run does not "
+                              "rank the two.")
+                           + f" Equal optimizer steps are not equal compute: training wall time to the last checkpoint "
+                           f"was {cost}.")
     return out
 
 
@@ -134,7 +159,7 @@ def render(cfg: PaperConfig, specs: list[StudySpec], results: dict[str, StudyRes
         f"{cfg.checkpoint_steps()}, {cfg.trials} evaluation episodes per checkpoint"
         f"{f' of at most {cfg.eval_max_steps} ticks' if cfg.eval_max_steps else ''}, {cfg.rollouts} multimodality rollouts, "
         f"DFMP bin tokenizer V={cfg.vocab} with {', '.join(f'{k} {v}' for k, v in cfg.dfmp)} (the demo's settings; "
-        "one chunk per inference, as the baselines draw). Regenerate with `{cfg.command()}` (cached runs are reused).",
+        f"one chunk per inference, as the baselines draw). Regenerate with `{cfg.command()}` (cached runs are reused).",
         "",
         "## Reading",
         "",

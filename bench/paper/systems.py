@@ -23,18 +23,23 @@ from bench.paper.workspace import Workspace
 _TARGET = re.compile(r"^\s*(<=|>=|≤|≥|<|>)?\s*([0-9.eE+-]+)")
 
 
+NOMINAL_TOLERANCE = 0.01
+"""A bare-number target is a nominal figure (``500`` Hz, ``0`` frames): met within this relative tolerance."""
+
+
 def meets(value: float, target: str) -> bool | None:
-    """Whether ``value`` meets a target like ``<= 20 µs``, ``≥ 25x`` or ``0`` (None when there is no number)."""
+    """Whether ``value`` meets a target like ``<= 20 µs``, ``≥ 25x`` or a nominal ``500`` (within
+    :data:`NOMINAL_TOLERANCE`; ``0`` is exact) — None when there is no number."""
     m = _TARGET.match(target or "")
     if not m:
         return None
     op, bound = m.group(1) or "==", float(m.group(2))
     return {"<=": value <= bound, "≤": value <= bound, "<": value < bound, ">=": value >= bound, "≥": value >= bound,
-            ">": value > bound, "==": value == bound}[op]
+            ">": value > bound, "==": abs(value - bound) <= NOMINAL_TOLERANCE * abs(bound)}[op]
 
 
-def _fmt(v: float) -> str:
-    return f"{v:.4g}" if isinstance(v, float) else str(v)
+def _fmt(v: float, digits: int = 4) -> str:
+    return f"{v:.{digits}g}" if isinstance(v, float) else str(v)
 
 
 @study("systems", section=6, priority=1, title="Systems",
@@ -54,9 +59,9 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
     rows, missed = [], []
     for r in rows_in:
         ok = meets(r["value"], r.get("target", ""))
-        mark = "" if ok is None else ("yes" if ok else "**no**")
+        mark = "" if ok is None else ("yes" if ok else "**no**")  # a miss shows 7 digits: 99.99 is not 100
         if ok is False:
-            missed.append(f"{r['bench']}: {r['metric']} = {_fmt(r['value'])} {r['unit']} (target {r['target']})")
+            missed.append(f"{r['bench']}: {r['metric']} = {_fmt(r['value'], 7)} {r['unit']} (target {r['target']})")
         rows.append((r["bench"], r["metric"], _fmt(r["value"]), r.get("unit", ""), r.get("target", ""), mark))
     findings = [f"{len(rows)} figures from {', '.join(cfg.systems)}; "
                 + (f"{len(missed)} miss their target: " + "; ".join(missed) if missed else "every figure with a target meets it") + "."]

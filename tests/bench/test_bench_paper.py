@@ -45,6 +45,7 @@ def test_target_parser():
     assert meets(30.0, ">= 25x") is True
     assert meets(0.0, "0") is True and meets(1.0, "0") is False
     assert meets(3.0, "") is None
+    assert meets(498.7, "500") is True and meets(29.39, "30") is False and meets(270.0, "273") is False
 
 
 def test_study_result_round_trips_and_checks_rows():
@@ -73,6 +74,7 @@ def test_tiny_run_fills_every_section(tmp_path: Path):
     assert res.exit_code == 0, res.output
     md = out.read_text()
     assert "TINY run" in md and "not evidence" in md
+    assert "| dfmp-T1 |" in md  # the DFMP checkpoint again at temperature 1 in the multimodality table
     assert "Not run yet" not in md
     for i, name in enumerate(SECTIONS, 1):
         assert f"## {i}. " in md
