@@ -57,17 +57,20 @@ def paper_cmd(
         from bench.paper.runner import run_paper
         from bench.paper.study import select
 
-        cfg = get_profile("tiny" if tiny else "quick" if quick else "full")
-        changes = {"root": root, **({"device": device} if device else {}), **({"workers": workers} if workers else {})}
-        if cfg.device == "cuda" and not device:
-            import torch
-
-            if not torch.cuda.is_available():
-                raise DfmpError("the full profile trains on cuda and none is available; pass --device cpu "
-                                "(hours to days on a CPU) or use --quick")
-        cfg = cfg.replace(**changes)
         names = [s.strip() for s in only.split(",") if s.strip()] if only else None
         select(names)  # unknown names fail here, before any work
+        cfg = get_profile("tiny" if tiny else "quick" if quick else "full")
+        changes = {"root": root, **({"device": device} if device else {}), **({"workers": workers} if workers else {})}
+        import torch
+
+        try:
+            want = torch.device(device or cfg.device)
+        except RuntimeError:
+            raise DfmpError(f"unknown torch device {device!r}; use cpu, cuda or cuda:N") from None
+        if want.type == "cuda" and not torch.cuda.is_available():
+            raise DfmpError(f"the {cfg.profile} profile would train on {want} and no CUDA device is available; "
+                            "pass --device cpu (the full profile takes hours to days on a CPU) or use --quick")
+        cfg = cfg.replace(**changes)
         figures_dir = figures if figures is not None else out.parent / "docs" / "bench"
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 

@@ -66,7 +66,7 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         rate = {p: pts[-1]["successes"] / pts[-1]["trials"] for p, pts in curves.items()}
         cost = {p: pts[-1]["train_s"] / max(1, pts[-1]["step"]) for p, pts in curves.items()}
         best = ("neither succeeded at any checkpoint" if all(pt["successes"] == 0 for pts in curves.values() for pt in pts)
-                else f"each reaches its best at step {first['dfmp']} and {first['diffusion']}")
+                else f"DFMP first reaches its best at step {first['dfmp']}, Diffusion at step {first['diffusion']}")
         findings.append(
             f"{TASK}: at the last step DFMP {100 * rate['dfmp']:.0f} % vs Diffusion {100 * rate['diffusion']:.0f} %; "
             f"{best}. One DFMP training step cost "

@@ -236,9 +236,11 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
     ]
     for v in variants:
         base, opts = VARIANTS[v]
-        findings.append(f"The same {base} checkpoint sampled with {opts} ({v}): {succ[v]}/{n} successes, sides "
-                        f"{sides[v]['left']}L/{sides[v]['right']}R ({side_ent[v]:.2f} bit) against "
-                        f"{sides[base]['left']}L/{sides[base]['right']}R ({side_ent[base]:.2f} bit) at its own settings.")
+        how = ", ".join(f"{k} {x:g}" for k, x in opts.items())
+        findings.append(f"The same {base} checkpoint sampled at {how} ({v}): {succ[v]}/{n} successes, sides "
+                        f"{sides[v]['left']}L/{sides[v]['right']}R ({side_ent[v]:.2f} bit), switched {switches[v]}/{n}; "
+                        f"at its own settings {succ[base]}/{n}, {sides[base]['left']}L/{sides[base]['right']}R "
+                        f"({side_ent[base]:.2f} bit), switched {switches[base]}/{n}.")
     return StudyResult(
         name="multimodality",
         tables=(Table(f"{n} rollouts from one {TASK} initial state (task seed {START_SEED}); outcome = side passed for a "
@@ -251,7 +253,8 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
                  Figure(str(traj_png), "TCP paths from above; pillar grey, goal green; blue left, orange right, red failed.")),
         findings=tuple(findings),
         notes=("The final checkpoint of each policy's avoid run (the one in the success study) is used.",
-               *(f"{v}: the {VARIANTS[v][0]} checkpoint with sampling {VARIANTS[v][1]}." for v in variants)),
+               *(f"{v}: the {VARIANTS[v][0]} checkpoint with sampling "
+                 f"{', '.join(f'{k} {x:g}' for k, x in VARIANTS[v][1].items())}." for v in variants)),
         provenance=Provenance(cfg.command(), f"task seed {START_SEED}; noise seeds 0..{n - 1}; training seed {cfg.seed}",
                               f"{n} rollouts per policy; {cfg.episodes} demonstrations", ws.hardware, time.perf_counter() - t0),
         data={"counts": {k: dict(c) for k, c in counts.items()}, "entropy": ent, "side_entropy": side_ent,

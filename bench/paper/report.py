@@ -94,17 +94,23 @@ def _why(cfg: PaperConfig, results: dict[str, StudyResult]) -> list[str]:
             out.append(line + ".")
     if mm is not None and "switched" in mm.data:
         sw, n = mm.data["switched"], sum(mm.data["counts"].get("expert", {}).values()) or 1
+        variants = set(mm.data.get("variants", ()))
         failed = {k: c.get("failed", 0) for k, c in mm.data["counts"].items()}
+        policies = {k: v for k, v in sw.items() if k != "expert" and k not in variants}
         line = ("Temporal consistency: rollouts that went to both sides of the pillar before reaching it (a new mode "
-                "drawn in a later chunk) — " + ", ".join(f"{k} {v}/{n}" for k, v in sw.items() if k != "expert")
+                "drawn in a later chunk) — " + ", ".join(f"{k} {v}/{n}" for k, v in policies.items())
                 + ". DFMP's prefix inpainting (`ChunkScheduler.prefix_for`) clamps only the rows up to the time the new "
                 "chunk takes over: with the simulated latency of 0 ticks of lock-step evaluation that is T_o = 2 of "
                 "T_p = 16 rows, so DFMP may redraw the side at every chunk as the baselines do")
-        if max((v for k, v in sw.items() if k != "expert"), default=0) <= 0.1 * n:
+        if max(policies.values(), default=0) <= 0.1 * n:
             line += ("; here every policy committed to a side in its first chunks in at least 90 % of the rollouts, so "
                      "this test does not separate them")
         elif sw.get("dfmp", 0) * 2 >= failed.get("dfmp", 0) > 0:
             line += "; switching sweeps the arm across the pillar, which is how most of DFMP's failed rollouts fail"
+        if "dfmp-T1" in sw:
+            line += (f". At temperature 1 the same DFMP checkpoint switched in {sw['dfmp-T1']}/{n} rollouts and failed "
+                     f"{failed.get('dfmp-T1', 0)}/{n}: what keeps this DFMP on one side is the low temperature, not the "
+                     "two-row prefix")
         out.append(line + ".")
     succ = results.get("success")
     if succ is not None:

@@ -117,3 +117,5 @@ def test_cli_refuses_bad_input_without_traceback(tmp_path: Path):
     assert res.exit_code == 2 and "unknown paper study" in res.output and "Traceback" not in res.output
     res = CliRunner().invoke(app, ["bench", "paper", "--tiny", "--quick"])
     assert res.exit_code == 2 and "choose one" in res.output
+    res = CliRunner().invoke(app, ["bench", "paper", "--tiny", "--device", "bogus", "--root", str(tmp_path)])
+    assert res.exit_code == 2 and "unknown torch device 'bogus'" in res.output and "Traceback" not in res.output
