@@ -138,10 +138,11 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
     if "cuda" in lat:
         g = lat["cuda"]
         findings.append(f"CUDA: Diffusion/DFMP {g['diffusion'] / g['dfmp']:.1f}x, Flow/DFMP {g['flow'] / g['dfmp']:.2f}x.")
-    k = preset.T_p * ACTION_DIM
-    notes = (f"DFMP's U-Net runs over the K = T_p·D_a = {k} token positions (embedding {128} channels in), a continuous "
-             f"policy's over T_p = {preset.T_p} positions with D_a = {ACTION_DIM} channels, so one DFMP network pass costs "
-             "more than one Flow pass; the saving against Diffusion comes from the step count alone.",
+    notes = (f"DFMP's U-Net (bin tokenizer, `step` token layout) runs over the same T_p = {preset.T_p} positions as a "
+             f"continuous policy's, with D_a·E = {ACTION_DIM}·128 input channels (an embedding per token) and "
+             f"D_a·V = {ACTION_DIM}·{cfg.vocab} output logits per position where Flow has D_a = {ACTION_DIM} channels in "
+             f"and out; one DFMP pass cost {cpu['dfmp'] / cpu['flow']:.2f}x a Flow pass here, so the saving against "
+             "Diffusion comes from the step count alone.",
              "CPU latency is for one torch thread on a machine shared with other jobs (see hardware); only the ratios "
              "are meant to carry over.")
     return StudyResult(
