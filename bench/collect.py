@@ -76,8 +76,9 @@ def bench_recorder() -> list[dict]:
     ]
 
 
-def _stream_main(rid: str, seconds: float, ready, go) -> None:
-    """Spawned publisher: three 640x480 JPEG cameras at 30 fps + state and command at 500 Hz."""
+def _stream_main(rid: str, seconds: float, ready, go, published) -> None:
+    """Spawned publisher: three 640x480 JPEG cameras at 30 fps + state and command at 500 Hz; puts the
+    number of camera frames it published on the ``published`` queue at the end."""
     from dfmp.bus import BusConfig, Node, keys
     from dfmp.messages import CameraFrame, JointCommand, JointState
 
@@ -102,6 +103,7 @@ def _stream_main(rid: str, seconds: float, ready, go) -> None:
                     fp[c].put(CameraFrame(time.time_ns(), c, 640, 480, "jpeg", jpegs[(3 * f + 11 * i) % 32], f))
                 f += 1
             time.sleep(0.0005)
+        published.put(len(cams) * f)
 
 
 def bench_recorder_node() -> list[dict]:
@@ -116,8 +118,8 @@ def bench_recorder_node() -> list[dict]:
 
     rid = "benchrec"
     seconds = 3.0 if quick() else 10.0
-    ready, go = bproc.event(), bproc.event()
-    p = spawn_process(_stream_main, rid, seconds, ready, go)
+    ready, go, published = bproc.event(), bproc.event(), bproc.queue()
+    p = spawn_process(_stream_main, rid, seconds, ready, go, published)
     try:
         if not ready.wait(120):
             raise RuntimeError("stream publisher did not start")
@@ -135,7 +137,8 @@ def bench_recorder_node() -> list[dict]:
             time.sleep(1.0)  # discovery
             c0, t0 = time.process_time(), time.perf_counter()
             go.set()
-            p.join(seconds + 30)
+            sent = int(published.get(timeout=seconds + 30))
+            p.join(10)
             time.sleep(0.2)
             cpu, wall = time.process_time() - c0, time.perf_counter() - t0
             s = rec.close()
@@ -145,7 +148,7 @@ def bench_recorder_node() -> list[dict]:
     return [
         row(B, "recorder process CPU over Zenoh (3 cams @30 fps + 2x500 Hz)", 100 * cpu / wall, "% of one core", "<= 50"),
         row(B, "recorder process frames dropped (queue + seq gaps)", sum(v for k, v in rec.dropped.items() if k.startswith("/camera/")) + sum(gaps.dropped.values()), "frames", "0"),
-        row(B, "recorder process frames written (of 3 x 30 fps x duration published)", frames, "frames", f"{3 * (int(seconds * 30) + 1)}"),
+        row(B, "recorder process frames written (target: the frames the publisher sent)", frames, "frames", f"{sent}"),
     ]
 
 

@@ -1,7 +1,7 @@
 """Live collection over Zenoh: separate processes on the wall clock (``dfmp collect`` without ``--fast``).
 
     sim node      (robot)    SafeDriver(SimDriver(task world)) at 500 Hz: state, ee_pose, objects,
-                             camera renders every k-th cycle; serves ``collect/reset`` (seed)
+                             cameras render at camera_hz (RateDivider); serves ``collect/reset`` (seed)
       or robot node (robot)  a real driver (``robots.node.run_robot_node``: ur5, franka, kinematic)
     camera nodes  (camera)   OpenCV devices or files (real robots; sim cameras render in the sim node)
     leader node   (leader)   gello or scripted (its own copy of the task, reset to the same seed)
@@ -48,6 +48,23 @@ def control_key(rid: str, verb: str) -> str:
 # ---------------------------------------------------------------------------- processes
 
 
+class RateDivider:
+    """Fires at ``hz`` on average from a cycle count at ``rate_hz``: on every cycle where floor(k·hz / rate_hz)
+    changes (intervals of 16 and 17 cycles for 30 of 500 Hz). A rounded period, round(rate_hz / hz) = 17, would
+    give 500 / 17 = 29.4 Hz. Tolerates skipped counts (the sim node's catch-up cycles)."""
+
+    def __init__(self, hz: float, rate_hz: float) -> None:
+        self.hz, self.rate_hz, self._last = float(hz), float(rate_hz), -1
+
+    def due(self, k: int) -> bool:
+        """Whether a tick is due at cycle count ``k`` (non-decreasing)."""
+        if self.hz <= 0:
+            return False
+        n = int(k * self.hz // self.rate_hz)
+        fire, self._last = n != self._last, n
+        return fire
+
+
 def run_sim_node(robot: str, task_name: str, cameras: tuple[str, ...], image_hw: tuple[int, int], camera_hz: float, obs_hz: float, bus: BusConfig | None, ready: Any = None) -> None:
     """Process: the sim robot with its task, on the bus (see the module docstring)."""
     from collect.cameras import SimCamera
@@ -89,8 +106,7 @@ def run_sim_node(robot: str, task_name: str, cameras: tuple[str, ...], image_hw:
         if ready is not None:
             ready.set()
         loop = RateLoop(drv.rate_hz, WallClock())
-        cam_every = max(1, round(drv.rate_hz / camera_hz)) if camera_hz > 0 else 0
-        obs_every = max(1, round(drv.rate_hz / obs_hz))
+        cam_tick, obs_tick = RateDivider(camera_hz, drv.rate_hz), RateDivider(obs_hz, drv.rate_hz)
         dt_ns = round(1e9 / drv.rate_hz)
         t0, cycles = time.perf_counter_ns(), 0
         while not node.stopping:
@@ -110,13 +126,13 @@ def run_sim_node(robot: str, task_name: str, cameras: tuple[str, ...], image_hw:
             if due - cycles > 8:
                 t0 += (due - cycles) * dt_ns  # too far behind: drop the backlog instead of bursting
             k = adapter.cycles
-            if k % obs_every == 0:
+            if obs_tick.due(k):
                 t = time.time_ns()
                 ee_pub.put(EndEffectorPose(t, frames, task.world.ee_pose()))
                 obj = task.object_state()
                 z = np.zeros(len(obj))
                 obj_pub.put(JointState(t, obj_names, obj, z, z))
-            if cam_every and k % cam_every == 0:
+            if cam_tick.due(k):
                 for c, cam in cams.items():
                     f = cam.grab()
                     if f is not None:

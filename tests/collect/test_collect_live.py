@@ -209,3 +209,15 @@ def test_backend_kwargs_ask_the_driver_registry() -> None:
     assert backend_kwargs("ur5", "ur5", {"host": "10.0.0.2"}) == {"host": "10.0.0.2"}  # takes a spec, not a name
     with pytest.raises(DfmpError, match="unknown driver 'nope'"):
         backend_kwargs("nope", "ur5", {})
+
+
+def test_rate_divider_fires_at_the_mean_rate_even_when_counts_are_skipped():
+    from collect.live import RateDivider
+
+    every = RateDivider(30.0, 500.0)
+    fired = [k for k in range(1, 5001) if every.due(k)]
+    assert len(fired) == 1 + 300  # the first cycle, then 10 s at 30 Hz exactly (not 500 / 17 = 29.4 Hz)
+    assert set(np.diff(fired)) == {16, 17}
+    skipping = RateDivider(30.0, 500.0)
+    assert sum(skipping.due(k) for k in range(3, 5002, 3)) == 1 + 300  # catch-up cycles skip counts (k = 3 .. 5001)
+    assert not any(RateDivider(0.0, 500.0).due(k) for k in range(100))
