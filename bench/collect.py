@@ -104,6 +104,7 @@ def _stream_main(rid: str, seconds: float, ready, go, published) -> None:
                 f += 1
             time.sleep(0.0005)
         published.put(len(cams) * f)
+        time.sleep(0.5)  # let the last frames leave before the session closes (teardown is not the recorder's loss)
 
 
 def bench_recorder_node() -> list[dict]:
