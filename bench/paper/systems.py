@@ -64,7 +64,7 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
             missed.append(f"{r['bench']}: {r['metric']} = {_fmt(r['value'], 7)} {r['unit']} (target {r['target']})")
         rows.append((r["bench"], r["metric"], _fmt(r["value"]), r.get("unit", ""), r.get("target", ""), mark))
     findings = [f"{len(rows)} figures from {', '.join(cfg.systems)}; "
-                + (f"{len(missed)} miss their target: " + "; ".join(missed) if missed else "every figure with a target meets it") + "."]
+                + (f"{len(missed)} {'misses its' if len(missed) == 1 else 'miss their'} target: " + "; ".join(missed) if missed else "every figure with a target meets it") + "."]
     return StudyResult(
         name="systems",
         tables=(Table(f"python -m bench {' '.join(cfg.systems)}{' (DFMP_BENCH_QUICK=1)' if cfg.systems_quick else ''}",
