@@ -48,27 +48,10 @@ def control_key(rid: str, verb: str) -> str:
 # ---------------------------------------------------------------------------- processes
 
 
-class RateDivider:
-    """Fires at ``hz`` on average from a cycle count at ``rate_hz``: on every cycle where floor(k·hz / rate_hz)
-    changes (intervals of 16 and 17 cycles for 30 of 500 Hz). A rounded period, round(rate_hz / hz) = 17, would
-    give 500 / 17 = 29.4 Hz. Tolerates skipped counts (the sim node's catch-up cycles)."""
-
-    def __init__(self, hz: float, rate_hz: float) -> None:
-        self.hz, self.rate_hz, self._last = float(hz), float(rate_hz), -1
-
-    def due(self, k: int) -> bool:
-        """Whether a tick is due at cycle count ``k`` (non-decreasing)."""
-        if self.hz <= 0:
-            return False
-        n = int(k * self.hz // self.rate_hz)
-        fire, self._last = n != self._last, n
-        return fire
-
-
 def run_sim_node(robot: str, task_name: str, cameras: tuple[str, ...], image_hw: tuple[int, int], camera_hz: float, obs_hz: float, bus: BusConfig | None, ready: Any = None) -> None:
     """Process: the sim robot with its task, on the bus (see the module docstring)."""
     from collect.cameras import SimCamera
-    from dfmp.rate import RateLoop
+    from dfmp.rate import RateDivider, RateLoop
     from robots.driver import SafeDriver
     from robots.drivers.sim import SimDriver
     from robots.node import RobotNode

@@ -9,6 +9,8 @@ never bursts to catch up.
         report = loop.sleep()           # -> CycleReport(index, lateness_ns, overrun, skipped)
         ...
     loop.stats()                        # -> RateStats(cycles, overruns, jitter p50/p99 [ms], ...)
+
+:class:`RateDivider` derives a slower rate (a 30 fps camera) from a fast loop's cycle count.
 """
 
 from __future__ import annotations
@@ -148,3 +150,20 @@ class RateLoop:
 
     def __repr__(self) -> str:
         return f"RateLoop(hz={self.hz:g}, clock={self.clock!r}, cycles={self._k}, overruns={self._overruns})"
+
+
+class RateDivider:
+    """Fires at ``hz`` on average from a cycle count at ``rate_hz``: on every cycle where floor(k·hz / rate_hz)
+    changes (intervals of 16 and 17 cycles for 30 of 500 Hz). A rounded period, round(rate_hz / hz) = 17, would
+    give 500 / 17 = 29.4 Hz. Tolerates skipped counts (the sim node's catch-up cycles)."""
+
+    def __init__(self, hz: float, rate_hz: float) -> None:
+        self.hz, self.rate_hz, self._last = float(hz), float(rate_hz), -1
+
+    def due(self, k: int) -> bool:
+        """Whether a tick is due at cycle count ``k`` (non-decreasing)."""
+        if self.hz <= 0:
+            return False
+        n = int(k * self.hz // self.rate_hz)
+        fire, self._last = n != self._last, n
+        return fire

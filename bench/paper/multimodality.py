@@ -25,7 +25,8 @@ TASK = "avoid"
 START_SEED = 424_242
 """Task seed of the one initial state every rollout starts from."""
 OUTCOMES = ("left", "right", "failed")
-VARIANTS: dict[str, tuple[str, dict[str, float]]] = {"dfmp-T1": ("dfmp", {"temperature": 1.0})}
+DFMP_T1 = "dfmp-T1"
+VARIANTS: dict[str, tuple[str, dict[str, float]]] = {DFMP_T1: ("dfmp", {"temperature": 1.0})}
 """Extra actors: the same final checkpoint with other sampling settings (DFMP's runs sample at the demo's
 temperature 0.3; at temperature 1 the CTMC draws from the learned distribution itself)."""
 
@@ -47,6 +48,11 @@ class _FixedStartActor:
     def act(self, obs: dict[str, np.ndarray], t_s: float) -> tuple[np.ndarray, np.ndarray]:
         self.path.append(self.task.tcp_xyz()[:2].copy())
         return self.actor.act(obs, t_s)
+
+
+def sampling_label(opts: dict[str, float]) -> str:
+    """``{"temperature": 1.0}`` -> ``temperature 1``."""
+    return ", ".join(f"{k} {x:g}" for k, x in opts.items())
 
 
 def _policy_actor(ckpt: Checkpoint, task: Any, robot: str, device: str, sampling: dict[str, float] | None = None) -> Any:
@@ -236,8 +242,7 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
     ]
     for v in variants:
         base, opts = VARIANTS[v]
-        how = ", ".join(f"{k} {x:g}" for k, x in opts.items())
-        findings.append(f"The same {base} checkpoint sampled at {how} ({v}): {succ[v]}/{n} successes, sides "
+        findings.append(f"The same {base} checkpoint sampled at {sampling_label(opts)} ({v}): {succ[v]}/{n} successes, sides "
                         f"{sides[v]['left']}L/{sides[v]['right']}R ({side_ent[v]:.2f} bit), switched {switches[v]}/{n}; "
                         f"at its own settings {succ[base]}/{n}, {sides[base]['left']}L/{sides[base]['right']}R "
                         f"({side_ent[base]:.2f} bit), switched {switches[base]}/{n}.")
@@ -253,8 +258,7 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
                  Figure(str(traj_png), "TCP paths from above; pillar grey, goal green; blue left, orange right, red failed.")),
         findings=tuple(findings),
         notes=("The final checkpoint of each policy's avoid run (the one in the success study) is used.",
-               *(f"{v}: the {VARIANTS[v][0]} checkpoint with sampling "
-                 f"{', '.join(f'{k} {x:g}' for k, x in VARIANTS[v][1].items())}." for v in variants)),
+               *(f"{v}: the {VARIANTS[v][0]} checkpoint with sampling {sampling_label(VARIANTS[v][1])}." for v in variants)),
         provenance=Provenance(cfg.command(), f"task seed {START_SEED}; noise seeds 0..{n - 1}; training seed {cfg.seed}",
                               f"{n} rollouts per policy; {cfg.episodes} demonstrations", ws.hardware, time.perf_counter() - t0),
         data={"counts": {k: dict(c) for k, c in counts.items()}, "entropy": ent, "side_entropy": side_ent,

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from bench.paper.config import PaperConfig
+from bench.paper.multimodality import DFMP_T1
 from bench.paper.result import StudyResult, Table
 from bench.paper.study import StudySpec
 
@@ -86,11 +87,12 @@ def _why(cfg: PaperConfig, results: dict[str, StudyResult]) -> list[str]:
                 line += (f"; but it samples at temperature {temp:g} (the demo's setting, chosen for success), which "
                          "sharpens every token's distribution towards its most likely value and so towards the side the "
                          "network favours from this state")
-                if "dfmp-T1" in se:
-                    line += (f". The same checkpoint at temperature 1 split {se['dfmp-T1']:.2f} bit "
-                             f"({mm.data['sides']['dfmp-T1'].get('left', 0)}L/{mm.data['sides']['dfmp-T1'].get('right', 0)}R), "
-                             f"succeeding {mm.data['counts']['dfmp-T1'].get('left', 0) + mm.data['counts']['dfmp-T1'].get('right', 0)} "
-                             "times: temperature trades coverage against precision")
+                if DFMP_T1 in se:
+                    sides, counts = mm.data["sides"][DFMP_T1], mm.data["counts"][DFMP_T1]
+                    line += (f". The same checkpoint at temperature 1 split {se[DFMP_T1]:.2f} bit "
+                             f"({sides.get('left', 0)}L/{sides.get('right', 0)}R), succeeding "
+                             f"{counts.get('left', 0) + counts.get('right', 0)} times: temperature trades coverage "
+                             "against precision")
             out.append(line + ".")
     if mm is not None and "switched" in mm.data:
         sw, n = mm.data["switched"], sum(mm.data["counts"].get("expert", {}).values()) or 1
@@ -107,9 +109,9 @@ def _why(cfg: PaperConfig, results: dict[str, StudyResult]) -> list[str]:
                      "this test does not separate them")
         elif sw.get("dfmp", 0) * 2 >= failed.get("dfmp", 0) > 0:
             line += "; switching sweeps the arm across the pillar, which is how most of DFMP's failed rollouts fail"
-        if "dfmp-T1" in sw:
-            line += (f". At temperature 1 the same DFMP checkpoint switched in {sw['dfmp-T1']}/{n} rollouts and failed "
-                     f"{failed.get('dfmp-T1', 0)}/{n}: what keeps this DFMP on one side is the low temperature, not the "
+        if DFMP_T1 in sw:
+            line += (f". At temperature 1 the same DFMP checkpoint switched in {sw[DFMP_T1]}/{n} rollouts and failed "
+                     f"{failed.get(DFMP_T1, 0)}/{n}: what keeps this DFMP on one side is the low temperature, not the "
                      "two-row prefix")
         out.append(line + ".")
     succ = results.get("success")

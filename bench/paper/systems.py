@@ -59,8 +59,8 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
     rows, missed = [], []
     for r in rows_in:
         ok = meets(r["value"], r.get("target", ""))
-        mark = "" if ok is None else ("yes" if ok else "**no**")  # a miss shows 7 digits: 99.99 is not 100
-        if ok is False:
+        mark = "" if ok is None else ("yes" if ok else "**no**")
+        if ok is False:  # a miss shows 7 digits: 99.99 is not 100
             missed.append(f"{r['bench']}: {r['metric']} = {_fmt(r['value'], 7)} {r['unit']} (target {r['target']})")
         rows.append((r["bench"], r["metric"], _fmt(r["value"]), r.get("unit", ""), r.get("target", ""), mark))
     findings = [f"{len(rows)} figures from {', '.join(cfg.systems)}; "

@@ -212,7 +212,7 @@ def test_backend_kwargs_ask_the_driver_registry() -> None:
 
 
 def test_rate_divider_fires_at_the_mean_rate_even_when_counts_are_skipped():
-    from collect.live import RateDivider
+    from dfmp.rate import RateDivider
 
     every = RateDivider(30.0, 500.0)
     fired = [k for k in range(1, 5001) if every.due(k)]

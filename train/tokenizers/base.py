@@ -119,17 +119,15 @@ class Tokenizer(nn.Module, ABC):
     """Whether token j of a scalar lies next to tokens j ± 1 in action space (then :meth:`soft_targets`)."""
 
     def _bin_coordinate(self, actions: torch.Tensor) -> torch.Tensor:
-        """(B, T_p, D_a) -> (B, T_p, D_a) continuous bin position u in [0, V - 1] (bin j's centre at u = j);
-        ordinal tokenizers implement it."""
-        raise NotImplementedError
+        """(B, T_p, D_a) -> (B, T_p, D_a) continuous bin position u in [0, V - 1] (bin j's centre at u = j).
+        Ordinal tokenizers override it; every other tokenizer refuses soft targets here."""
+        raise TokenizerError(f"tokenizer {self.name!r} has no ordinal bins; soft targets need a per-scalar bin "
+                             f"tokenizer (ordinal = True: bin, quantile)")
 
     def soft_targets(self, actions: torch.Tensor, sigma_bins: float) -> torch.Tensor:
         """Ordinal label smoothing: (B, T_p, D_a) actions -> (B, K, V) target distributions,
         q_j ∝ exp(-(j - u)² / 2σ²) around each scalar's continuous bin coordinate u
         (:meth:`_bin_coordinate`), σ = ``sigma_bins`` bins. Only ordinal tokenizers have it."""
-        if not self.ordinal:
-            raise TokenizerError(f"tokenizer {self.name!r} has no ordinal bins; soft targets need a per-scalar bin "
-                                 f"tokenizer (ordinal = True: bin, quantile)")
         actions = self._check_actions(actions, "soft_targets")
         u = self._bin_coordinate(actions).clamp(0, self.vocab_size - 1)
         j = torch.arange(self.vocab_size, device=actions.device, dtype=actions.dtype)

@@ -117,7 +117,7 @@ class DFMPPolicy(Policy):
         self.layout = self._resolve_layout(cfg["token_layout"])
         if float(cfg["label_sigma"]) > 0 and not (self.tokenizer.ordinal and cfg["loss"] == "ce"):
             raise TrainError(f"label_sigma > 0 smooths cross-entropy labels over neighbouring bins: it needs loss 'ce' "
-                             f"and an ordinal tokenizer (bin), got loss {cfg['loss']!r} and tokenizer {cfg['tokenizer']!r}")
+                             f"and an ordinal tokenizer (bin, quantile), got loss {cfg['loss']!r} and tokenizer {cfg['tokenizer']!r}")
         states = self.vocab_size + int(self.mask_source)
         embed_dim = int(cfg["embed_dim"])
         if self.layout == "step":
