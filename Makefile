@@ -23,7 +23,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 bench: $(STAMP)
-	$(BIN)/python -m bench
+	$(BIN)/python -m dfmp.bench
 
 bench-paper: $(STAMP)
 	$(BIN)/dfmp bench paper --quick

@@ -8,9 +8,13 @@ reached that way must import heavy libraries (torch, mujoco) inside the command 
 
 from __future__ import annotations
 
+import sys
 from importlib.metadata import entry_points
+from typing import Any
 
 import typer
+from typer import _click as click  # Typer >= 0.25 vendors click: its exceptions live here
+from typer.core import TyperGroup
 
 from dfmp import __version__
 
@@ -34,6 +38,40 @@ def parse_settings(items: list[str] | None, flag: str = "--set") -> dict:
     return out
 
 
+class OneLineErrors(TyperGroup):
+    """The root group: a usage error is printed as ``error: <message>`` on one line, never wrapped to the
+    terminal width (Typer's rich error panel hard-wraps a long path, so it no longer survives copy-paste,
+    and what a test or a log sees depends on ``COLUMNS``). Help pages keep their rich layout."""
+
+    def main(self, args: Any = None, prog_name: str | None = None, complete_var: str | None = None,
+             standalone_mode: bool = True, **extra: Any) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.exceptions.NoArgsIsHelpError as e:
+            e.show()
+            sys.exit(e.exit_code)
+        except click.ClickException as e:
+            ctx = getattr(e, "ctx", None)
+            if ctx is not None:
+                click.echo(ctx.get_usage(), err=True)
+                click.echo(f"Try '{ctx.command_path} {ctx.help_option_names[0]}' for help.", err=True)
+            click.echo(f"error: {e.format_message()}", err=True)
+            sys.exit(e.exit_code)
+        except click.Abort:
+            click.echo("Aborted.", err=True)
+            sys.exit(1)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def fail(err: Exception | str, code: int = 2) -> typer.Exit:
+    """Print a user-facing error as one unwrapped line (``error: ...``, red on a terminal) and return the
+    :class:`typer.Exit` to raise: ``raise fail(e)``. Every command group uses this one helper."""
+    typer.secho(f"error: {err}", fg="red", err=True)
+    return typer.Exit(code)
+
+
 def _version_callback(value: bool) -> None:
     if value:
         typer.echo(f"dfmp {__version__}")
@@ -44,6 +82,7 @@ def build_app() -> typer.Typer:
     """Create the root app and let every registered package add its commands."""
     app = typer.Typer(
         name="dfmp",
+        cls=OneLineErrors,
         help="Teleop data collection, DFMP training and deployment for robot arms.",
         no_args_is_help=True,
         add_completion=False,

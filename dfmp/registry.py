@@ -3,7 +3,7 @@ policies): each name is written once, in a decorator on the thing it names; fact
 registry; built-in entries are discovered by importing a package's modules on first use (lazily,
 so nothing heavy is imported until someone asks for a name).
 
-    TOKENIZERS = Registry("tokenizer", error=TokenizerError, package="train.tokenizers")
+    TOKENIZERS = Registry("tokenizer", error=TokenizerError, package="dfmp.train.tokenizers")
 
     @TOKENIZERS.register("bin")
     class BinTokenizer(Tokenizer): ...

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from bench.paper.config import PROFILES, PaperConfig, get_profile
-from bench.paper.errors import PaperBenchError
-from bench.paper.result import StudyResult, Table
-from bench.paper.study import STUDIES, select
-from bench.paper.systems import meets
+from dfmp.bench.paper.config import PROFILES, PaperConfig, get_profile
+from dfmp.bench.paper.errors import PaperBenchError
+from dfmp.bench.paper.result import StudyResult, Table
+from dfmp.bench.paper.study import STUDIES, select
+from dfmp.bench.paper.systems import meets
 
 SECTIONS = ("tokenizers", "multimodality", "success", "convergence", "speed", "systems")
 

@@ -7,9 +7,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from collect.cameras import FrameGapCounter, JpegEncoder, OpenCVCamera, RawEncoder, RealSenseCamera, SimCamera
-from collect.errors import CameraError
 from dfmp.clock import SimClock
+from dfmp.collect.cameras import (
+    FrameGapCounter,
+    JpegEncoder,
+    OpenCVCamera,
+    RawEncoder,
+    RealSenseCamera,
+    SimCamera,
+)
+from dfmp.collect.errors import CameraError
 
 
 def _video(path: Path, n: int = 6, w: int = 64, h: int = 48) -> None:

@@ -21,8 +21,8 @@ runner = CliRunner()
 
 def test_calibrate_gello_against_the_emulator(tmp_path: Path) -> None:
     pytest.importorskip("dynamixel_sdk")
-    from collect.leaders.dxl_emulator import DynamixelEmulator
-    from collect.leaders.gello_config import GelloConfig
+    from dfmp.collect.leaders.dxl_emulator import DynamixelEmulator
+    from dfmp.collect.leaders.gello_config import GelloConfig
 
     cfg = GelloConfig.load("ur5")
     pose = np.array(cfg.calibration_pose_rad)
@@ -40,7 +40,7 @@ def test_calibrate_gello_against_the_emulator(tmp_path: Path) -> None:
 
 
 def test_recover_and_dataset_commands(tmp_path: Path) -> None:
-    from collect.recorder import EpisodeMetadata, EpisodeRecorder
+    from dfmp.collect.recorder import EpisodeMetadata, EpisodeRecorder
 
     eps = tmp_path / "episodes"
     for e in range(2):
@@ -70,7 +70,7 @@ def test_ports_lists_or_says_none() -> None:
 
 
 def test_dataset_export_reports_partial_and_already_exported_episodes(tmp_path: Path) -> None:
-    from collect.recorder import EpisodeMetadata, EpisodeRecorder
+    from dfmp.collect.recorder import EpisodeMetadata, EpisodeRecorder
 
     eps = tmp_path / "episodes"
     for e in range(2):

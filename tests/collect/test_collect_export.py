@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from collect.episode import read_episode
-from collect.errors import ExportError
-from collect.export import (
+from dfmp.collect.episode import read_episode
+from dfmp.collect.errors import ExportError
+from dfmp.collect.export import (
     DatasetWriter,
     ExportConfig,
     dataset_info,
@@ -19,8 +19,8 @@ from collect.export import (
     export_episodes,
     plot_dataset,
 )
-from collect.mcap_schemas import Stream
-from collect.recorder import EpisodeMetadata, EpisodeRecorder
+from dfmp.collect.mcap_schemas import Stream
+from dfmp.collect.recorder import EpisodeMetadata, EpisodeRecorder
 from dfmp.messages import JointState
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -96,7 +96,7 @@ def test_export_layout_readable_as_zarr2(tmp_path: Path) -> None:
 
 
 def test_bimanual_action_is_per_arm() -> None:
-    from collect.export import join_per_arm
+    from dfmp.collect.export import join_per_arm
 
     q = np.arange(14, dtype=float)[None]
     g = np.array([[100.0, 200.0]])
@@ -172,7 +172,7 @@ def test_torn_commit_keeps_every_committed_episode(tmp_path: Path) -> None:
 
 
 def test_export_skips_partial_episodes_unless_asked(tmp_path: Path) -> None:
-    from collect.recover import recover
+    from dfmp.collect.recover import recover
 
     good, crashed = tmp_path / "episode_0000.mcap", tmp_path / "episode_0001.mcap"
     _episode(good, seconds=0.5)
@@ -189,7 +189,7 @@ def test_export_skips_partial_episodes_unless_asked(tmp_path: Path) -> None:
 
 
 def test_export_rerun_after_a_failure_adds_no_duplicates(tmp_path: Path) -> None:
-    from collect.errors import RecorderError
+    from dfmp.collect.errors import RecorderError
 
     paths = [tmp_path / f"episode_{i:04d}.mcap" for i in range(3)]
     for i, p in enumerate(paths):

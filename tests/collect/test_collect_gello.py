@@ -9,11 +9,11 @@ import pytest
 
 dynamixel_sdk = pytest.importorskip("dynamixel_sdk")
 
-from collect.errors import LeaderError  # noqa: E402
-from collect.leaders import GelloLeader, make_leader  # noqa: E402
-from collect.leaders.dxl_emulator import DynamixelEmulator, build_packet, crc16, stuff, unstuff  # noqa: E402
-from collect.leaders.gello import calibrate_gello  # noqa: E402
-from collect.leaders.gello_config import GelloConfig, GripperConfig, calibrate_offsets  # noqa: E402
+from dfmp.collect.errors import LeaderError  # noqa: E402
+from dfmp.collect.leaders import GelloLeader, make_leader  # noqa: E402
+from dfmp.collect.leaders.dxl_emulator import DynamixelEmulator, build_packet, crc16, stuff, unstuff  # noqa: E402
+from dfmp.collect.leaders.gello import calibrate_gello  # noqa: E402
+from dfmp.collect.leaders.gello_config import GelloConfig, GripperConfig, calibrate_offsets  # noqa: E402
 
 
 def _sdk_crc(data: bytes) -> int:
@@ -127,7 +127,7 @@ def test_non_finite_config_is_refused_and_a_non_finite_reading_is_dropped_and_co
 
 
 def test_emulator_errors_use_the_package_base() -> None:
-    from collect.errors import CollectError
+    from dfmp.collect.errors import CollectError
 
     for bad in ({}, {254: 0}):
         with pytest.raises(CollectError, match="servo id"):

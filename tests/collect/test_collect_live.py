@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.session import CollectConfig, run_collect
+from dfmp.collect.session import CollectConfig, run_collect
 
 
 def test_live_collect_one_short_episode(tmp_path: Path, private_bus) -> None:
@@ -18,8 +18,8 @@ def test_live_collect_one_short_episode(tmp_path: Path, private_bus) -> None:
                         image_hw=(24, 32), max_seconds=2.0, keep_failures=True)
     rep = run_collect(cfg)
     assert rep.kept == 1
-    from collect.episode import read_episode
-    from collect.mcap_schemas import Stream
+    from dfmp.collect.episode import read_episode
+    from dfmp.collect.mcap_schemas import Stream
 
     ep = read_episode(tmp_path / "episodes" / "episode_0000.mcap")
     # counts and their consistency only: how fast each stream ran on a loaded machine is measured
@@ -45,9 +45,9 @@ def test_live_collect_one_short_episode(tmp_path: Path, private_bus) -> None:
 
 
 def test_teleop_node_refuses_misaligned_leader(private_bus) -> None:
-    from collect.live import control_key, run_teleop_node
     from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
     from dfmp.bus import process as bproc
+    from dfmp.collect.live import control_key, run_teleop_node
     from dfmp.messages import JointCommand, JointState
 
     rid = "teleoptest"
@@ -98,8 +98,8 @@ def _home_gello(tmp_path: Path, monkeypatch):
     """A calibrated ur5 Gello config at 1 Mbaud, and emulator ticks holding it at the robot's home."""
     import math
 
-    from collect.leaders.gello_config import GelloConfig
-    from robots.spec import get_robot_spec
+    from dfmp.collect.leaders.gello_config import GelloConfig
+    from dfmp.robots.spec import get_robot_spec
 
     monkeypatch.setenv("DFMP_CONFIG_DIR", str(tmp_path / "cfg"))
     cfg = GelloConfig.load("ur5")
@@ -112,16 +112,16 @@ def _home_gello(tmp_path: Path, monkeypatch):
 
 
 def test_real_robot_path_with_kinematic_driver_gello_and_file_camera(tmp_path: Path, monkeypatch, private_bus) -> None:
-    """The non-sim path: robots.node driver process + emulated Gello + OpenCV camera process."""
+    """The non-sim path: dfmp.robots.node driver process + emulated Gello + OpenCV camera process."""
     import cv2
     import pytest
 
     pytest.importorskip("dynamixel_sdk")
     import zarr
 
-    from collect.episode import read_episode
-    from collect.leaders.dxl_emulator import EmulatorProcess
-    from collect.mcap_schemas import Stream
+    from dfmp.collect.episode import read_episode
+    from dfmp.collect.leaders.dxl_emulator import EmulatorProcess
+    from dfmp.collect.mcap_schemas import Stream
 
     video = tmp_path / "cam.avi"
     vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
@@ -150,10 +150,10 @@ def test_live_collect_with_an_emulated_gello(tmp_path: Path, monkeypatch, privat
     import pytest
 
     pytest.importorskip("dynamixel_sdk")
-    from collect.episode import read_episode
-    from collect.leaders.dxl_emulator import EmulatorProcess
-    from collect.leaders.gello_config import GelloConfig
-    from collect.mcap_schemas import Stream
+    from dfmp.collect.episode import read_episode
+    from dfmp.collect.leaders.dxl_emulator import EmulatorProcess
+    from dfmp.collect.leaders.gello_config import GelloConfig
+    from dfmp.collect.mcap_schemas import Stream
 
     cfg, ticks, home = _home_gello(tmp_path, monkeypatch)
     with EmulatorProcess(ticks, baud=cfg.baud, emulate_timing=False) as emu:
@@ -172,9 +172,9 @@ def test_live_collect_with_an_emulated_gello(tmp_path: Path, monkeypatch, privat
 def test_control_queries_turn_handler_failures_and_bad_replies_into_collect_errors(private_bus) -> None:
     import pytest
 
-    from collect.errors import CollectError
-    from collect.live import _ask, control_key
     from dfmp.bus import BusConfig, Node
+    from dfmp.collect.errors import CollectError
+    from dfmp.collect.live import _ask, control_key
 
     rid = "asktest"
 
@@ -201,7 +201,7 @@ def test_control_queries_turn_handler_failures_and_bad_replies_into_collect_erro
 def test_backend_kwargs_ask_the_driver_registry() -> None:
     import pytest
 
-    from collect.live import backend_kwargs
+    from dfmp.collect.live import backend_kwargs
     from dfmp.errors import DfmpError
 
     assert backend_kwargs("kinematic", "panda", {}) == {"robot": "panda"}

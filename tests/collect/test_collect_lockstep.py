@@ -58,7 +58,7 @@ def test_collect_refuses_bad_options(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("layout", [("block_xyz", "block_quat_wxyz")])
 def test_object_names(layout) -> None:
-    from sim.tasks.base import object_names
+    from dfmp.sim.tasks.base import object_names
 
     class T:
         obs_dim = 6 + 1 + 7
@@ -80,10 +80,10 @@ def test_replay_on_a_robot_node(tmp_path: Path, private_bus) -> None:
     assert r.exit_code == 0, r.output
     assert "replayed 30 commands" in r.output
     assert float(r.output.split("max joint error ")[1].split(" rad")[0]) < 0.3
-    from collect.episode import read_episode
-    from collect.errors import CollectError
-    from collect.live import replay_on_robot
-    from robots.spec import get_robot_spec
+    from dfmp.collect.episode import read_episode
+    from dfmp.collect.errors import CollectError
+    from dfmp.collect.live import replay_on_robot
+    from dfmp.robots.spec import get_robot_spec
 
     q0 = get_robot_spec("ur5").q_home.copy()
     q0[2] += 1.0
@@ -98,8 +98,8 @@ def test_replay_on_a_robot_node(tmp_path: Path, private_bus) -> None:
      ("max_seconds", float("inf"), "max_seconds"), ("control_hz", -30.0, "control_hz"), ("image_hw", (0, 96), "image_hw")],
 )
 def test_collect_config_names_the_bad_value(field: str, value, says: str) -> None:
-    from collect.errors import CollectError
-    from collect.session import CollectConfig
+    from dfmp.collect.errors import CollectError
+    from dfmp.collect.session import CollectConfig
 
     with pytest.raises(CollectError, match=says.replace("(", r"\(").replace(")", r"\)")):
         CollectConfig(**{field: value})
@@ -107,7 +107,7 @@ def test_collect_config_names_the_bad_value(field: str, value, says: str) -> Non
 
 
 def test_task_object_state_is_the_tail_of_the_observed_state() -> None:
-    from sim.tasks import make_task
+    from dfmp.sim.tasks import make_task
 
     task = make_task("pick_place", robot="ur5", cameras=(), image_size=(24, 32))
     try:

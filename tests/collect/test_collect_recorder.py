@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from collect.episode import read_episode
-from collect.errors import RecorderError
-from collect.mcap_schemas import Stream, protobuf_fields, protobuf_records
-from collect.recorder import EpisodeFiles, EpisodeMetadata, EpisodeRecorder, QueuedRecorder
-from collect.recover import recover
+from dfmp.collect.episode import read_episode
+from dfmp.collect.errors import RecorderError
+from dfmp.collect.mcap_schemas import Stream, protobuf_fields, protobuf_records
+from dfmp.collect.recorder import EpisodeFiles, EpisodeMetadata, EpisodeRecorder, QueuedRecorder
+from dfmp.collect.recover import recover
 from dfmp.messages import EpisodeEvent, EpisodeEventKind
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -97,7 +97,7 @@ CHILD = textwrap.dedent(
     import sys, time, numpy as np
     sys.path.insert(0, {here!r})
     from _collect_fixtures import state, frame, NAMES
-    from collect.recorder import EpisodeRecorder, EpisodeMetadata
+    from dfmp.collect.recorder import EpisodeRecorder, EpisodeMetadata
     rec = EpisodeRecorder({path!r}, EpisodeMetadata(robot="ur5", task="t", joint_names=NAMES), flush_period_s=1e9)
     k = 0
     while True:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from collect.errors import AlignmentError, LeaderError
-from collect.leaders.base import LeaderReading
-from collect.teleop import TeleopBridge, TeleopConfig, TeleopPhase
+from dfmp.collect.errors import AlignmentError, LeaderError
+from dfmp.collect.leaders.base import LeaderReading
+from dfmp.collect.teleop import TeleopBridge, TeleopConfig, TeleopPhase
 
 DT = 10_000_000  # 100 Hz leader
 

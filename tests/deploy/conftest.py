@@ -9,14 +9,14 @@ import pytest
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
     """Run folder of a tiny DFMP (preset ``tiny``, 10 steps) on synthetic UR5 reach episodes (state = q + gripper)."""
-    from deploy.reach_data import train_reach_checkpoint
+    from dfmp.deploy.reach_data import train_reach_checkpoint
 
     return train_reach_checkpoint(tmp_path_factory.mktemp("deploy_ckpt"))
 
 
 @pytest.fixture(scope="session")
 def tiny_policy(tiny_run):
-    from train.inference import InferencePolicy
+    from dfmp.train.inference import InferencePolicy
 
     return InferencePolicy.load(tiny_run, device="cpu")
 
@@ -26,10 +26,10 @@ def avoid_run(tmp_path_factory):
     """Run folder of a tiny DFMP trained 10 steps on 3 scripted `avoid` rollouts (60 ticks each) (sim UR5, joint space)."""
     import torch
 
-    from sim.rollout import rollout
-    from sim.tasks import make_task
-    from train.data.replay import ReplayBuffer, write_replay
-    from train.trainer import TrainConfig, train
+    from dfmp.sim.rollout import rollout
+    from dfmp.sim.tasks import make_task
+    from dfmp.train.data.replay import ReplayBuffer, write_replay
+    from dfmp.train.trainer import TrainConfig, train
 
     task = make_task("avoid", robot="ur5")
     states, actions, ends = [], [], []

@@ -55,8 +55,8 @@ def test_help_names_an_example():
 
 
 def test_demo_loop_measurement_runs_the_controller_with_async_inference(tiny_policy):
-    from deploy.demo import DemoConfig, measure_loop
-    from deploy.errors import DeployError
+    from dfmp.deploy.demo import DemoConfig, measure_loop
+    from dfmp.deploy.errors import DeployError
 
     m = measure_loop(tiny_policy, seconds=1.0)
     assert m["cycles"] >= 25 and m["inference_ms_p50"] > 0
@@ -68,8 +68,8 @@ def test_demo_loop_measurement_runs_the_controller_with_async_inference(tiny_pol
 def test_demo_refuses_to_reuse_a_run_trained_with_other_settings(tmp_path):
     import json
 
-    from deploy.demo import DemoConfig, train_policy
-    from deploy.errors import DeployError
+    from dfmp.deploy.demo import DemoConfig, train_policy
+    from dfmp.deploy.errors import DeployError
 
     run = tmp_path / "run"
     run.mkdir()

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deploy.controller import Controller, ControllerConfig, ControlStatus
-from deploy.errors import DeployError
 from dfmp.clock import SimClock
+from dfmp.deploy.controller import Controller, ControllerConfig, ControlStatus
+from dfmp.deploy.errors import DeployError
 from dfmp.messages import ActionChunk, ActionSpace, JointState
 from dfmp.rate import RateLoop
-from robots.spec import get_robot_spec
+from dfmp.robots.spec import get_robot_spec
 
 DT = 33_333_333
 SPEC = get_robot_spec("ur5")
@@ -85,7 +85,7 @@ def test_wrong_action_space_or_dimension_is_refused():
 
 
 def test_ee_actions_go_through_ik():
-    from robots.kinematics import Kinematics
+    from dfmp.robots.kinematics import Kinematics
 
     kin = Kinematics(SPEC)
     rng = np.random.default_rng(3)

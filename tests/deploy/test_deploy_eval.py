@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from deploy.errors import DeployError, IncompatibleCheckpointError
-from deploy.eval import EvalConfig, _jerk, evaluate, wilson_interval
+from dfmp.deploy.errors import DeployError, IncompatibleCheckpointError
+from dfmp.deploy.eval import EvalConfig, _jerk, evaluate, wilson_interval
 
 
 def test_wilson_interval_matches_reference_values():
@@ -39,7 +39,7 @@ def test_jerk_is_the_third_difference():
 def avoid_policy(avoid_run):
     import torch
 
-    from train.inference import InferencePolicy
+    from dfmp.train.inference import InferencePolicy
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # batch-1 inference on 2 shared cores: extra threads only contend
@@ -110,12 +110,12 @@ class _ReplayPolicy:
 def test_recorded_expert_replayed_as_chunks_succeeds_smoothly():
     """The timeline end to end: the expert's own actions, cut into chunks stamped by observation time,
     scheduled and commanded by the deploy components, redo the expert's success with its smoothness."""
-    from deploy.controller import Controller, ControllerConfig
-    from deploy.eval import PolicyActor
-    from deploy.runner import PolicyRunner
-    from deploy.scheduler import SchedulerConfig
-    from sim.rollout import rollout
-    from sim.tasks import make_task
+    from dfmp.deploy.controller import Controller, ControllerConfig
+    from dfmp.deploy.eval import PolicyActor
+    from dfmp.deploy.runner import PolicyRunner
+    from dfmp.deploy.scheduler import SchedulerConfig
+    from dfmp.sim.rollout import rollout
+    from dfmp.sim.tasks import make_task
 
     task = make_task("avoid", robot="ur5")
     expert = rollout(task, task.expert, seed=2, record=True)

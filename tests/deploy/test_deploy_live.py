@@ -12,11 +12,11 @@ import time
 
 import numpy as np
 
-from deploy.nodes import ObjectStates, launch, status_key
 from dfmp.bus import Node, keys
 from dfmp.bus.selftest import wait_for
+from dfmp.deploy.nodes import ObjectStates, launch, status_key
 from dfmp.messages import ActionChunk, JointCommand, JointState
-from robots.spec import get_robot_spec
+from dfmp.robots.spec import get_robot_spec
 
 RID = "deploye2e"
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deploy.errors import DeployError, IncompatibleCheckpointError
-from deploy.runner import AsyncRunner, ObservationBuffer, PolicyRunner, check_policy_fits, state_vector
-from deploy.scheduler import Prefix
+from dfmp.deploy.errors import DeployError, IncompatibleCheckpointError
+from dfmp.deploy.runner import AsyncRunner, ObservationBuffer, PolicyRunner, check_policy_fits, state_vector
+from dfmp.deploy.scheduler import Prefix
 from dfmp.messages import ActionSpace, JointState
 
 DT = 33_333_333

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deploy.errors import DeployError
-from deploy.scheduler import ChunkScheduler, SchedulerConfig, ScheduleStatus, SwitchMode
+from dfmp.deploy.errors import DeployError
+from dfmp.deploy.scheduler import ChunkScheduler, SchedulerConfig, ScheduleStatus, SwitchMode
 from dfmp.messages import ActionChunk
 
 DT = 33_333_333

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 from dfmp.clock import SimClock
-from robots.driver import DRIVERS, DriverError, SafeDriver, make_driver, period_ns
-from robots.drivers.franka import FrankaDriver, PandaApi
-from robots.drivers.ur5 import RobotiqGripper, RtdeApi, UR5Driver
-from robots.safety import SafetyConfig, SafetyStatus
-from robots.spec import get_robot_spec
+from dfmp.robots.driver import DRIVERS, DriverError, SafeDriver, make_driver, period_ns
+from dfmp.robots.drivers.franka import FrankaDriver, PandaApi
+from dfmp.robots.drivers.ur5 import RobotiqGripper, RtdeApi, UR5Driver
+from dfmp.robots.safety import SafetyConfig, SafetyStatus
+from dfmp.robots.spec import get_robot_spec
 
 # ---------------------------------------------------------------------- fakes
 

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from dfmp.clock import SimClock
-from robots.driver import DriverError, SafeDriver, make_driver, period_ns
-from robots.drivers.sim import SimDriver
-from robots.safety import SafetyConfig, SafetyStatus
-from robots.spec import get_robot_spec
-from sim.scene import build_scene
-from sim.world import SimWorld
+from dfmp.robots.driver import DriverError, SafeDriver, make_driver, period_ns
+from dfmp.robots.drivers.sim import SimDriver
+from dfmp.robots.safety import SafetyConfig, SafetyStatus
+from dfmp.robots.spec import get_robot_spec
+from dfmp.sim.scene import build_scene
+from dfmp.sim.world import SimWorld
 
 
 class Recorder:

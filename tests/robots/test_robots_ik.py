@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robots.errors import IKError
-from robots.ik import IKSolver
-from robots.kinematics import Kinematics
-from robots.spec import get_robot_spec
+from dfmp.robots.errors import IKError
+from dfmp.robots.ik import IKSolver
+from dfmp.robots.kinematics import Kinematics
+from dfmp.robots.spec import get_robot_spec
 
 
 @pytest.fixture(scope="module", params=["ur5", "panda"])

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robots.interpolator import InterpolatorError, JointInterpolator, gripper_max_step, slew_gripper
-from robots.spec import get_robot_spec
+from dfmp.robots.interpolator import InterpolatorError, JointInterpolator, gripper_max_step, slew_gripper
+from dfmp.robots.spec import get_robot_spec
 
 
 def _fd(qs: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -6,10 +6,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from robots.errors import KinematicsError, UnknownRobotError
-from robots.kinematics import Kinematics, mat_to_quat_wxyz
-from robots.mjcf import arm_spec
-from robots.spec import ROBOTS, get_robot_spec
+from dfmp.robots.errors import KinematicsError, UnknownRobotError
+from dfmp.robots.kinematics import Kinematics, mat_to_quat_wxyz
+from dfmp.robots.mjcf import arm_spec
+from dfmp.robots.spec import ROBOTS, get_robot_spec
 
 
 def test_registry_lists_known_names_on_error():
@@ -91,8 +91,8 @@ def test_kinematics_rejects_bad_q():
 def test_spec_validation_names_the_bad_value():
     import dataclasses
 
-    from robots.errors import RobotError
-    from robots.spec import GripperSpec, ur5_arm
+    from dfmp.robots.errors import RobotError
+    from dfmp.robots.spec import GripperSpec, ur5_arm
 
     arm = ur5_arm()
     with pytest.raises(RobotError, match="q_home"):
@@ -109,7 +109,7 @@ def test_spec_validation_names_the_bad_value():
 def test_limits_are_inside_the_urdf_limits():
     import pinocchio as pin
 
-    from robots.description import urdf_path
+    from dfmp.robots.description import urdf_path
 
     for name in ("ur5", "panda"):
         arm = get_robot_spec(name).arms[0]

@@ -14,11 +14,11 @@ from dfmp.bus import Node, keys, spawn_process, stop_process
 from dfmp.bus import process as bproc
 from dfmp.bus.selftest import wait_for
 from dfmp.messages import EndEffectorPose, JointCommand, JointState
-from robots.cli_driver import register
-from robots.kinematics import Kinematics
-from robots.node import DriverFactory, run_robot_node
-from robots.safety import SafetyConfig
-from robots.spec import get_robot_spec
+from dfmp.robots.cli_driver import register
+from dfmp.robots.kinematics import Kinematics
+from dfmp.robots.node import DriverFactory, run_robot_node
+from dfmp.robots.safety import SafetyConfig
+from dfmp.robots.spec import get_robot_spec
 
 RID = "r2nodetest"
 cli_app = typer.Typer()

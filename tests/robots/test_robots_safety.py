@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from robots.safety import Command, SafetyConfig, SafetyError, SafetyLayer, SafetyStatus
-from robots.spec import get_robot_spec
+from dfmp.robots.safety import Command, SafetyConfig, SafetyError, SafetyLayer, SafetyStatus
+from dfmp.robots.spec import get_robot_spec
 
 MS = 1_000_000
 
@@ -177,8 +177,8 @@ def test_stream_velocity_is_estimated_from_consecutive_targets(layer: SafetyLaye
 
 
 def test_last_line_clamp_never_passes_nan():
-    from robots.safety import SafetyLayer
-    from robots.spec import get_robot_spec
+    from dfmp.robots.safety import SafetyLayer
+    from dfmp.robots.spec import get_robot_spec
 
     spec = get_robot_spec("ur5")
     layer = SafetyLayer(spec)
@@ -190,8 +190,8 @@ def test_last_line_clamp_never_passes_nan():
 
 
 def test_nan_gripper_reading_is_not_held():
-    from robots.safety import SafetyLayer
-    from robots.spec import get_robot_spec
+    from dfmp.robots.safety import SafetyLayer
+    from dfmp.robots.spec import get_robot_spec
 
     spec = get_robot_spec("ur5")
     layer = SafetyLayer(spec)

@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from sim.errors import SimError, UnknownTaskError
-from sim.rollout import rollout
-from sim.tasks import TASKS, make_task
+from dfmp.sim.errors import SimError, UnknownTaskError
+from dfmp.sim.rollout import rollout
+from dfmp.sim.tasks import TASKS, make_task
 
 SEEDS = range(6)
 
@@ -61,7 +61,7 @@ def test_reset_randomises_objects_from_the_seed(task):
 def test_avoid_touching_the_obstacle_fails():
     task = make_task("avoid", robot="panda")
     task.reset(0)
-    from sim.expert import Waypoint, WaypointExpert
+    from dfmp.sim.expert import Waypoint, WaypointExpert
 
     straight = WaypointExpert(
         task.ik, task.world.q(), Waypoint(tuple(task.tcp_xyz()), task.avoid_yaw, 0.0, 1.0),
@@ -74,7 +74,7 @@ def test_avoid_touching_the_obstacle_fails():
 def test_pick_place_released_outside_bin_fails():
     task = make_task("pick_place", robot="panda")
     task.reset(2)
-    from sim.expert import Waypoint, WaypointExpert
+    from dfmp.sim.expert import Waypoint, WaypointExpert
 
     bx, by, _ = task.block_pose()[:3]
     y = task.home_yaw

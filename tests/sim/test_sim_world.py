@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from dfmp.messages import JointState
-from robots.spec import get_robot_spec
-from sim.errors import SimError
-from sim.scene import build_scene
-from sim.world import SimWorld
+from dfmp.robots.spec import get_robot_spec
+from dfmp.sim.errors import SimError
+from dfmp.sim.scene import build_scene
+from dfmp.sim.world import SimWorld
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +85,7 @@ def test_same_targets_give_the_same_trajectory(world):
 
 
 def test_grasp_holds_by_friction_not_by_a_weld():
-    from sim.tasks import make_task
+    from dfmp.sim.tasks import make_task
 
     task = make_task("pick_place", robot="ur5")
     assert task.world.model.neq == 0  # no weld / equality constraint anywhere in the scene

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from train.data.synthetic import mode_shares, write_bimodal
-from train.errors import TrainError
-from train.inference import InferencePolicy
-from train.policies import POLICIES, make_policy
-from train.policies.base import PolicyShapes
-from train.trainer import TrainConfig, train
+from dfmp.train.data.synthetic import mode_shares, write_bimodal
+from dfmp.train.errors import TrainError
+from dfmp.train.inference import InferencePolicy
+from dfmp.train.policies import POLICIES, make_policy
+from dfmp.train.policies.base import PolicyShapes
+from dfmp.train.trainer import TrainConfig, train
 
 torch.set_num_threads(1)
 

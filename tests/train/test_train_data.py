@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from train.data.dataset import SequenceDataset, split_episodes
-from train.data.normalizer import MIN_FIT_RANGE, MinMaxNormalizer
-from train.data.replay import DatasetError, ReplayBuffer, load_replay, write_replay
-from train.data.sampler import SequenceSampler
-from train.data.synthetic import bimodal_buffer, mode_shares, write_bimodal
-from train.errors import TrainError
+from dfmp.train.data.dataset import SequenceDataset, split_episodes
+from dfmp.train.data.normalizer import MIN_FIT_RANGE, MinMaxNormalizer
+from dfmp.train.data.replay import DatasetError, ReplayBuffer, load_replay, write_replay
+from dfmp.train.data.sampler import SequenceSampler
+from dfmp.train.data.synthetic import bimodal_buffer, mode_shares, write_bimodal
+from dfmp.train.errors import TrainError
 
 
 def test_windows_pad_at_edges_and_never_cross_episodes():
@@ -133,7 +133,7 @@ def test_reader_ignores_rows_of_an_uncommitted_episode(tmp_path):
     sees the committed episodes only, never a partial one."""
     import zarr
 
-    from train.data.replay import load_replay
+    from dfmp.train.data.replay import load_replay
 
     root = zarr.open_group(str(tmp_path / "torn.zarr"), mode="w", zarr_format=2)
     data = root.require_group("data")

@@ -5,15 +5,15 @@ import os
 import subprocess
 import sys
 
-from train.checkpoint import load_config
-from train.data.synthetic import write_bimodal
+from dfmp.train.checkpoint import load_config
+from dfmp.train.data.synthetic import write_bimodal
 
 
 def test_torchrun_two_cpu_processes_gloo(tmp_path):
     data = write_bimodal(tmp_path / "d.zarr", episodes=4, length=24)
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "train.train_cli", "--dataset", str(data), "--out", str(out), "--policy", "flow",
+           "-m", "dfmp.train.train_cli", "--dataset", str(data), "--out", str(out), "--policy", "flow",
            "--preset", "tiny", "--steps", "4", "--batch-size", "8", "--device", "cpu", "--threads", "1",
            "--no-progress"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}

@@ -8,10 +8,10 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from train.errors import TrainError
-from train.policies import make_policy
-from train.policies.base import PolicyShapes
-from train.policies.dfmp.policy import consensus_mean
+from dfmp.train.errors import TrainError
+from dfmp.train.policies import make_policy
+from dfmp.train.policies.base import PolicyShapes
+from dfmp.train.policies.dfmp.policy import consensus_mean
 
 SMALL_UNET = {"down_dims": [16, 32], "kernel_size": 3, "n_groups": 4, "step_embed_dim": 16}
 
@@ -119,7 +119,7 @@ def test_checkpoint_round_trip_through_safetensors(tmp_path):
 
 
 def test_bf16_inference_cast_samples_with_a_float32_tokenizer():
-    from train.networks.unet1d import cast_conv_weights
+    from dfmp.train.networks.unet1d import cast_conv_weights
 
     policy = small_policy("chunkperdimvq").eval()
     policy.fit(chunks(64))

@@ -10,8 +10,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from train.errors import TrainError
-from train.policies.dfmp import flow
+from dfmp.train.errors import TrainError
+from dfmp.train.policies.dfmp import flow
 
 
 def binomial_tolerance(p: float, n: int, sigmas: float = 5.0) -> float:

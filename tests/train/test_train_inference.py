@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 import torch
 
-from train.checkpoint import CheckpointError, load_config, save_config
-from train.data.synthetic import write_bimodal
-from train.errors import TrainError
-from train.inference import InferencePolicy
-from train.policies import POLICIES
-from train.trainer import TrainConfig, train
+from dfmp.train.checkpoint import CheckpointError, load_config, save_config
+from dfmp.train.data.synthetic import write_bimodal
+from dfmp.train.errors import TrainError
+from dfmp.train.inference import InferencePolicy
+from dfmp.train.policies import POLICIES
+from dfmp.train.trainer import TrainConfig, train
 
 torch.set_num_threads(1)
 

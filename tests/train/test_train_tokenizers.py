@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from safetensors.torch import load_file, save_file
 
-from train.errors import TokenizerError
-from train.tokenizers import TOKENIZERS, available_tokenizers, make_tokenizer, tokenizer_from_config
+from dfmp.train.errors import TokenizerError
+from dfmp.train.tokenizers import TOKENIZERS, available_tokenizers, make_tokenizer, tokenizer_from_config
 
 SEVEN = ["bin", "quantile", "kdtree", "vqvae", "perdimvq", "chunkvq", "chunkperdimvq"]
 VQ = ["vqvae", "perdimvq", "chunkvq", "chunkperdimvq"]

@@ -10,8 +10,8 @@ import pytest
 from typer.testing import CliRunner
 
 from dfmp.cli import build_app
-from train.data.synthetic import write_bimodal
-from train.tokenizers.compare import action_chunks, reconstruction_mse
+from dfmp.train.data.synthetic import write_bimodal
+from dfmp.train.tokenizers.compare import action_chunks, reconstruction_mse
 
 
 @pytest.fixture(scope="module")

@@ -7,10 +7,10 @@ import torch
 from typer.testing import CliRunner
 
 from dfmp.cli import build_app
-from train.checkpoint import CheckpointError, load_config, load_weights
-from train.data.synthetic import write_bimodal
-from train.errors import TrainError
-from train.trainer import Ema, TrainConfig, lr_factor, train
+from dfmp.train.checkpoint import CheckpointError, load_config, load_weights
+from dfmp.train.data.synthetic import write_bimodal
+from dfmp.train.errors import TrainError
+from dfmp.train.trainer import Ema, TrainConfig, lr_factor, train
 
 torch.set_num_threads(1)
 

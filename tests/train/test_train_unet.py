@@ -4,9 +4,9 @@ import pytest
 import torch
 from torch import nn
 
-from train.errors import TrainError
-from train.networks.obs_encoder import ObsEncoder, ResNet18Keypoints, SpatialSoftmax
-from train.networks.unet1d import ConditionalUnet1D, cast_conv_weights, unet_from_config
+from dfmp.train.errors import TrainError
+from dfmp.train.networks.obs_encoder import ObsEncoder, ResNet18Keypoints, SpatialSoftmax
+from dfmp.train.networks.unet1d import ConditionalUnet1D, cast_conv_weights, unet_from_config
 
 torch.set_num_threads(1)
 
@@ -118,7 +118,7 @@ def test_obs_encoder_concatenates_state_and_cameras_over_steps():
 
 @pytest.mark.parametrize("args", [(8, 16, 5, 1, 2), (16, 16, 3, 2, 1), (8, 4, 1, 1, 0)])
 def test_matmul_conv_equals_torch_conv_in_value_and_gradient(args):
-    from train.networks.unet1d import MatmulConv1d
+    from dfmp.train.networks.unet1d import MatmulConv1d
 
     torch.manual_seed(1)
     ours, ref = MatmulConv1d(*args), nn.Conv1d(*args)
@@ -136,7 +136,7 @@ def test_matmul_conv_equals_torch_conv_in_value_and_gradient(args):
 
 @pytest.mark.parametrize("length", [1, 4, 7])
 def test_matmul_transposed_conv_equals_torch(length):
-    from train.networks.unet1d import MatmulConvTranspose1d
+    from dfmp.train.networks.unet1d import MatmulConvTranspose1d
 
     torch.manual_seed(2)
     ours, ref = MatmulConvTranspose1d(6, 5, 4, 2, 1), nn.ConvTranspose1d(6, 5, 4, 2, 1)

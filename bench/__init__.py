@@ -1,2 +1,0 @@
-"""Benchmarks: ``python -m bench`` (``make bench``) runs every ``bench/*.py`` module's ``run()``
-and prints one table. Figures are measured, never asserted."""

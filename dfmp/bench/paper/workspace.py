@@ -1,0 +1,237 @@
+"""The cache of a paper run: datasets, trained checkpoints and evaluations under ``cfg.cache``.
+
+Layout (``<cache>`` = ``runs/paper/<profile>``)::
+
+    <cache>/data/<task>/                       dfmp collect --fast output (episodes/, dataset.zarr)
+    <cache>/runs/<task>/<label>-<hash>/train/  the trainer's run folder (resumed slice by slice)
+    <cache>/runs/<task>/<label>-<hash>/step_000200/   config.json + model.safetensors at that step
+    <cache>/runs/.../step_000200/eval-*.json   an evaluation of that checkpoint (seed, trials, ticks)
+    <cache>/studies/<name>.json                 other cached results (systems figures, reconstruction)
+
+``<hash>`` covers everything that changes the weights or the saved sampling settings (task, policy,
+tokenizer, vocabulary, preset, steps, batch, seed, demonstrations, DFMP config keys), so a changed profile never reuses a stale run.
+A run is trained in slices (``TrainConfig.until`` + ``resume``) and snapshotted at each
+evaluated step, which is how "the last 3 checkpoints" exist.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import hashlib
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from dfmp.bench.paper.config import PaperConfig
+from dfmp.bench.paper.errors import PaperBenchError
+
+EVAL_SEED_OFFSET = 1000
+"""Evaluation master seed = cfg.seed + this (episode seeds are drawn from it, far from collection seeds 0..N)."""
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A snapshot of a run at ``step``: a folder ``InferencePolicy.load`` accepts."""
+
+    step: int
+    path: Path
+
+
+@dataclass(frozen=True)
+class TrainedRun:
+    """A trained policy: label (``dfmp``, ``dfmp-kdtree16``), checkpoints by step, training wall time per slice [s]."""
+
+    task: str
+    policy: str
+    label: str
+    path: Path
+    checkpoints: tuple[Checkpoint, ...]
+    slice_wall_s: tuple[float, ...]
+
+    @property
+    def final(self) -> Checkpoint:
+        return self.checkpoints[-1]
+
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch CPU threads (batch-1 inference: 1 is fastest on a shared CPU)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@functools.lru_cache(maxsize=1)
+def hardware() -> str:
+    """``host, CPU model, N cores (load a/b/c), torch x.y, T threads`` — what produced a figure."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    load = "/".join(f"{x:.1f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "?"
+    import torch
+
+    gpu = f", GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ", no GPU"
+    return f"{platform.node()}: {model}, {os.cpu_count()} cores (load {load} at start){gpu}, torch {torch.__version__}"
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+class Workspace:
+    """Cached datasets, runs and evaluations of one profile (module docstring).
+
+    Args:
+        cfg: the profile.
+        figures_dir: where studies write their PNGs.
+        log: one-line progress messages (default: stderr).
+    """
+
+    def __init__(self, cfg: PaperConfig, figures_dir: Path, log: Callable[[str], None] | None = None) -> None:
+        self.cfg = cfg
+        self.root = cfg.cache
+        self.figures_dir = Path(figures_dir)
+        self.log = log or (lambda msg: print(f"[paper] {msg}", file=sys.stderr, flush=True))
+        self.hardware = hardware()
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    # ---- generic cache ----------------------------------------------------------------------
+    def cached(self, name: str, compute: Callable[[], Any]) -> Any:
+        """``compute()`` once; its JSON is kept in ``<cache>/studies/<name>.json``."""
+        path = self.root / "studies" / f"{name}.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        value = compute()
+        _write_json(path, value)
+        return value
+
+    # ---- data -------------------------------------------------------------------------------
+    def dataset(self, task: str) -> Path:
+        """The zarr dataset of ``cfg.episodes`` scripted ``task`` demonstrations (collected once)."""
+        import zarr
+
+        from dfmp.collect.session import CollectConfig, run_collect
+
+        out = self.root / "data" / task
+        store = out / "dataset.zarr"
+        have = int(zarr.open(str(store), mode="r")["meta/episode_ends"].shape[0]) if (store / "meta").exists() else 0
+        if have >= self.cfg.episodes:
+            return store
+        self.log(f"collecting {self.cfg.episodes - have} scripted {task} episodes (lock-step, state only) -> {out}")
+        run_collect(CollectConfig(robot=self.cfg.robot, task=task, episodes=self.cfg.episodes - have, out=out, fast=True,
+                                  cameras=(), seed=self.cfg.seed + have, resume=have > 0), progress=False)
+        return store
+
+    # ---- training ---------------------------------------------------------------------------
+    def _spec(self, task: str, policy: str, tokenizer: str | None, vocab: int | None) -> dict[str, Any]:
+        c = self.cfg
+        return {"task": task, "policy": policy, "tokenizer": tokenizer, "vocab": vocab, "preset": c.preset,
+                "steps": c.steps, "batch_size": c.batch_size, "seed": c.seed, "episodes": c.episodes, "robot": c.robot,
+                "overrides": self.policy_overrides(policy, tokenizer)}
+
+    def policy_overrides(self, policy: str, tokenizer: str | None) -> dict[str, Any]:
+        """Policy config keys of a run: ``cfg.dfmp`` for DFMP (without ``label_sigma`` where ``tokenizer``
+        has no ordinal bins), none for the baselines."""
+        if policy != "dfmp":
+            return {}
+        from dfmp.train.tokenizers.base import TOKENIZERS
+
+        keys = dict(self.cfg.dfmp)
+        if not TOKENIZERS.get(tokenizer or "bin").ordinal:
+            keys.pop("label_sigma", None)
+        return keys
+
+    def train(self, task: str, policy: str, tokenizer: str | None = None, vocab: int | None = None) -> TrainedRun:
+        """``policy`` trained on ``task`` with snapshots at ``cfg.checkpoint_steps()`` (trained once).
+
+        ``tokenizer`` / ``vocab`` apply to DFMP (None: bin at ``cfg.vocab``).
+        """
+        if policy == "dfmp":
+            tokenizer, vocab = tokenizer or "bin", int(vocab or self.cfg.vocab)
+        elif tokenizer is not None or vocab is not None:
+            raise PaperBenchError(f"tokenizer/vocab apply to dfmp only, not to {policy!r}")
+        spec = self._spec(task, policy, tokenizer, vocab)
+        digest = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:8]
+        label = policy if tokenizer in (None, "bin") and vocab in (None, self.cfg.vocab) else f"{policy}-{tokenizer}{vocab}"
+        home = self.root / "runs" / task / f"{label}-{digest}"
+        timing_file = home / "timing.json"
+        timing: dict[str, float] = json.loads(timing_file.read_text()) if timing_file.exists() else {}
+        checkpoints = []
+        for step in self.cfg.checkpoint_steps():
+            snap = home / f"step_{step:06d}"
+            if not (snap / "model.safetensors").exists():
+                timing[str(step)] = self._train_slice(spec, home, step, label)
+                _write_json(timing_file, timing)
+                snap.mkdir(parents=True, exist_ok=True)
+                for f in ("config.json", "model.safetensors"):
+                    shutil.copy2(home / "train" / f, snap / f)
+            checkpoints.append(Checkpoint(step, snap))
+        _write_json(home / "spec.json", spec)
+        walls = tuple(float(timing.get(str(s), float("nan"))) for s in self.cfg.checkpoint_steps())
+        return TrainedRun(task, policy, label, home, tuple(checkpoints), walls)
+
+    def _train_slice(self, spec: dict[str, Any], home: Path, until: int, label: str) -> float:
+        from dfmp.train.trainer import TrainConfig, train
+
+        c = self.cfg
+        run_dir = home / "train"
+        resume = (run_dir / "config.json").exists()
+        if resume and json.loads((run_dir / "config.json").read_text()).get("step", 0) >= until:
+            return 0.0  # trained past this step already (a snapshot was lost): reuse the newest weights
+        dataset = self.dataset(spec["task"])
+        self.log(f"training {label} on {spec['task']} to step {until}/{c.steps} ({c.preset}, {c.device})")
+        t0 = time.perf_counter()
+        with torch_threads(c.threads):
+            train(TrainConfig(
+                dataset=str(dataset), out=str(run_dir), policy=spec["policy"], preset=c.preset,
+                tokenizer=spec["tokenizer"], vocab=spec["vocab"], steps=c.steps, until=until, batch_size=c.batch_size,
+                device=c.device, seed=c.seed, val_fraction=0.0, val_every=10**9, checkpoint_every=10**9,
+                log_every=max(1, min(50, c.steps // 10)), resume=resume, progress=False,
+                policy_overrides=spec["overrides"],
+            ))
+        return time.perf_counter() - t0
+
+    # ---- evaluation -------------------------------------------------------------------------
+    def evaluate(self, ckpt: Checkpoint, task: str, trials: int | None = None) -> dict[str, Any]:
+        """Lock-step success of ``ckpt`` on ``task`` over ``trials`` episodes (``dfmp.deploy.eval``), cached.
+
+        Returns ``EvalResult.to_json()`` plus ``successes`` (int) and ``per_episode`` success flags.
+        Every checkpoint is evaluated on the same episode seeds (paired comparison).
+        """
+        n = int(trials or self.cfg.trials)
+        seed = self.cfg.seed + EVAL_SEED_OFFSET
+        path = ckpt.path / f"eval-{task}-n{n}-s{seed}-t{self.cfg.eval_max_steps or 'task'}.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        from dfmp.deploy.eval import EvalConfig, evaluate
+        from dfmp.train.inference import InferencePolicy
+
+        self.log(f"evaluating {ckpt.path.parent.name}@{ckpt.step} on {task}: {n} episodes")
+        with torch_threads(1):
+            res = evaluate(InferencePolicy.load(ckpt.path, device=self.cfg.device),
+                           EvalConfig(task=task, robot=self.cfg.robot, episodes=n, seed=seed, max_steps=self.cfg.eval_max_steps))
+        out = {**res.to_json(), "successes": sum(e.success for e in res.per_episode),
+               "per_episode": [bool(e.success) for e in res.per_episode], "seed": seed, "step": ckpt.step}
+        _write_json(path, out)
+        return out

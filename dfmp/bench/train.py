@@ -1,0 +1,143 @@
+"""Training benchmarks: chunk inference latency at batch 1 (CPU) for every policy at the paper's
+network size and the small CPU size, fp32 and bf16 weights, and training step time per policy.
+
+Shapes: D_o = 14, D_a = 7 (a 6-DoF arm + gripper), T_o = 2, T_p = 16; DFMP with 10 Euler steps and
+V = 256, once with the bin tokenizer (K = T_p · D_a = 112 tokens on the U-Net's axis) and once with
+the KD-tree tokenizer (K = T_p = 16); diffusion 100 DDPM steps, flow 10 Euler steps, IMLE one pass.
+Weights are random: latency does not depend on their values. Each of fp32 / bf16 weights is timed
+eagerly and, for DFMP and diffusion, after ``torch.compile`` (``InferencePolicy.load(compile=True)``).
+The speed-up rows divide 100-step DDPM in eager fp32 (Diffusion Policy's default) by DFMP in the
+given variant, and, like for like, DDPM by DFMP with the same optimizations, all in the same run.
+Run: ``python -m dfmp.bench train`` (``DFMP_BENCH_QUICK=1`` fewer repeats, ``DFMP_BENCH_THREADS=N``).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+
+from dfmp.bench._util import quick, row
+
+OBS_DIM, ACTION_DIM = 14, 7
+SIZES = {"paper": "paper", "small": "cpu_small"}
+VARIANTS = {  # label: (policy, config overrides, sampler steps)
+    "dfmp/bin": ("dfmp", {"tokenizer": "bin"}, 10),
+    "dfmp/kdtree": ("dfmp", {"tokenizer": "kdtree"}, 10),
+    "diffusion": ("diffusion", {}, 100),
+    "flow": ("flow", {}, 10),
+    "imle": ("imle", {}, 1),
+}
+
+
+def _policy(name: str, preset_name: str, overrides: dict | None = None):
+    import torch
+
+    from dfmp.train.policies import make_policy
+    from dfmp.train.policies.base import PolicyShapes
+    from dfmp.train.presets import get_preset
+    from dfmp.train.trainer import preset_policy_config
+
+    preset = get_preset(preset_name)
+    shapes = PolicyShapes(OBS_DIM, ACTION_DIM, preset.T_o, preset.T_p, preset.T_a)
+    torch.manual_seed(0)
+    policy = make_policy(name, shapes, preset_policy_config(name, preset.with_overrides(vocab=256), overrides))
+    rng = np.random.default_rng(0)
+    policy.fit(np.clip(rng.normal(0, 0.4, (2048, shapes.T_p, ACTION_DIM)), -1, 1).astype(np.float32))
+    return policy, shapes
+
+
+def _median_s(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+COMPILED = ("dfmp/bin", "dfmp/kdtree", "diffusion")
+"""Variants also timed after ``torch.compile`` (the baseline too, for a like-for-like ratio)."""
+
+
+def bench_latency() -> list[dict]:
+    import torch
+
+    from dfmp.train.networks.unet1d import cast_conv_weights, compile_networks
+
+    rows = []
+    for size, preset in SIZES.items():
+        lat: dict[tuple[str, str], float] = {}
+        for dtype in ("fp32", "bf16"):
+            for compiled in (False, True):
+                for label, (name, overrides, steps) in VARIANTS.items():
+                    if compiled and label not in COMPILED:
+                        continue
+                    policy, shapes = _policy(name, preset, overrides)
+                    policy = policy.eval()
+                    if dtype == "bf16":
+                        cast_conv_weights(policy, torch.bfloat16)  # what InferencePolicy.load(dtype="bf16") does
+                    if compiled:
+                        compile_networks(policy)  # what InferencePolicy.load(compile=True) does
+                    obs = {"state": torch.zeros(1, shapes.T_o, OBS_DIM)}
+                    gen = torch.Generator().manual_seed(0)
+                    slow = name == "diffusion"
+                    repeats = (2 if slow else 5) if quick() else (5 if slow else 20)
+                    with torch.inference_mode():
+                        if compiled:
+                            policy.predict_normalized(obs, generator=gen)  # compiles (tens of seconds, once)
+                        lat[label, dtype + compiled * "+compile"] = t = _median_s(
+                            lambda p=policy, o=obs, g=gen: p.predict_normalized(o, generator=g), repeats)
+                    target = ""
+                    if name == "dfmp":
+                        target = "<= 100 ms" if size == "paper" else "<= 25 ms"
+                    rows.append(row("train", f"chunk latency {label} ({steps} steps) {size} {dtype}"
+                                    f"{' compiled' if compiled else ''} B=1", t * 1e3, "ms", target))
+        for variant in ("fp32", "bf16", "fp32+compile", "bf16+compile"):
+            for label in ("dfmp/bin", "dfmp/kdtree"):
+                rows.append(row("train", f"speed-up {label} {variant} vs 100-step DDPM fp32, {size}",
+                                lat["diffusion", "fp32"] / lat[label, variant], "x",
+                                ">= 25x" if size == "paper" else ""))
+            for label in ("dfmp/bin", "dfmp/kdtree"):  # both sides with the same optimizations
+                rows.append(row("train", f"speed-up {label} vs 100-step DDPM, both {variant}, {size}",
+                                lat["diffusion", variant] / lat[label, variant], "x"))
+    return rows
+
+
+def bench_train_step() -> list[dict]:
+    import torch
+
+    rows = []
+    for size, preset in SIZES.items():
+        batch = 64
+        for label, (name, overrides, _) in VARIANTS.items():
+            if size == "paper" and name == "imle":
+                continue  # 20 generator passes per sample: tens of seconds per step at paper size here
+            policy, shapes = _policy(name, preset, overrides)
+            policy.train()
+            opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+            obs = {"state": torch.randn(batch, shapes.T_o, OBS_DIM)}
+            action = torch.rand(batch, shapes.T_p, ACTION_DIM) * 2 - 1
+
+            def step(p=policy, o=opt, ob=obs, a=action):
+                loss = p.compute_loss(ob, a)
+                o.zero_grad()
+                loss.backward()
+                o.step()
+
+            repeats = 1 if quick() or size == "paper" else 3
+            rows.append(row("train", f"train step {label} {size} fp32 B={batch}", _median_s(step, repeats) * 1e3, "ms"))
+    return rows
+
+
+def run() -> list[dict]:
+    import os
+
+    import torch
+
+    if os.environ.get("DFMP_BENCH_THREADS"):
+        torch.set_num_threads(int(os.environ["DFMP_BENCH_THREADS"]))
+    rows = [row("train", "torch threads", torch.get_num_threads(), "threads")]
+    return rows + bench_latency() + bench_train_step()

@@ -1,0 +1,159 @@
+"""`dfmp collect` and `dfmp replay`.
+
+    dfmp collect --robot ur5 --sim --task pick_place --leader scripted --episodes 100 --out data/pp --fast
+    dfmp replay data/pp/episodes/episode_0003.mcap --robot ur5 --sim --video ep3.mp4
+
+Output of collect: ``OUT/episodes/episode_NNNN.mcap`` and ``OUT/dataset.zarr`` (each kept episode
+exported right after it is recorded, committed atomically). ``--resume`` continues numbering in
+an existing OUT.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from dfmp.cli import fail
+from dfmp.errors import DfmpError
+
+
+def _parse_cameras(cameras: str) -> tuple[str, ...]:
+    return () if cameras.strip().lower() in ("", "none") else tuple(c.strip() for c in cameras.split(",") if c.strip())
+
+
+def _parse_hw(size: str) -> tuple[int, int]:
+    try:
+        h, w = (int(x) for x in size.lower().split("x"))
+    except ValueError:
+        raise DfmpError(f"--image-size must look like 96x96 (HxW), got {size!r}") from None
+    return h, w
+
+
+def collect(
+    robot: str = typer.Option("ur5", "--robot", help="ur5 or panda."),
+    sim: bool = typer.Option(False, "--sim", help="Use the MuJoCo sim robot and its task (else a real robot via --driver)."),
+    task: str = typer.Option("pick_place", "--task", help="Sim task (pick_place, avoid)."),
+    leader: str = typer.Option("scripted", "--leader", help="gello or scripted."),
+    episodes: int = typer.Option(5, "--episodes", min=1, help="Episodes to keep."),
+    out: Path = typer.Option(Path("data/run"), "--out", help="Output directory (episodes/ and dataset.zarr)."),
+    fast: bool = typer.Option(False, "--fast", help="Lock-step, as fast as the CPU allows (scripted leader only)."),
+    cameras: str = typer.Option("front", "--cameras", help="Comma-separated sim cameras (front, side, wrist) or 'none'."),
+    image_size: str = typer.Option("96x96", "--image-size", help="HxW of camera renders and exported images."),
+    hz: float = typer.Option(30.0, "--hz", help="Control rate [Hz]."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the first episode (episode i uses seed + i)."),
+    resume: bool = typer.Option(False, "--resume", help="Add episodes to an existing OUT."),
+    keep_failures: bool = typer.Option(False, "--keep-failures", help="Also keep episodes the task judged failed."),
+    max_seconds: float = typer.Option(0.0, "--max-seconds", min=0.0, help="Episode time limit in seconds (0 = the task's / 60 s for gello)."),
+    port: str = typer.Option("", "--port", help="Serial port of the Gello leader (see `dfmp ports`)."),
+    leader_hz: float = typer.Option(100.0, "--leader-hz", help="Leader read rate [Hz] (live)."),
+    driver: str = typer.Option("", "--driver", help="Real-robot backend: ur5, franka or kinematic (default: --robot)."),
+    host: str = typer.Option("", "--host", help="Robot controller address for the real driver, e.g. 192.168.1.10."),
+    camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file); repeat for more."),
+    reset_s: float = typer.Option(0.5, "--reset-s", min=0.0, help="Pause between live episodes, in seconds (time to reset the scene)."),
+) -> None:
+    """Record teleoperated episodes to MCAP and export them to a zarr dataset.
+
+    Examples:
+      [bold]dfmp collect --robot ur5 --sim --task pick_place --leader scripted --episodes 100 --out data/pp --fast[/bold]
+      [bold]dfmp collect --robot ur5 --sim --leader scripted --episodes 5 --out data/pp5[/bold]
+      [bold]dfmp collect --robot ur5 --sim --leader gello --port /dev/ttyUSB0 --episodes 20 --out data/gello[/bold]
+      [bold]dfmp collect --robot ur5 --host 192.168.1.10 --leader gello --port /dev/ttyUSB0 --camera front=0 --out data/real[/bold]
+
+    Live: keys [bold]n[/bold] keep, [bold]d[/bold] discard and re-record, [bold]q[/bold] stop (or query dfmp/<robot>/episode/keep|discard|stop).
+    """
+    try:
+        if leader not in ("scripted", "gello"):
+            raise DfmpError(f"--leader must be gello or scripted, got {leader!r}")
+        if fast and leader != "scripted":
+            raise DfmpError("--fast runs lock-step, which needs the scripted leader")
+        cams = _parse_cameras(cameras)
+        hw = _parse_hw(image_size)
+        sources = []
+        for spec_ in camera:
+            name, sep, src = spec_.partition("=")
+            if not sep or not name or not src:
+                raise DfmpError(f"--camera must look like front=0 or front=clip.mp4, got {spec_!r}")
+            sources.append((name, src))
+        from dfmp.collect.session import CollectConfig, run_collect
+
+        cfg = CollectConfig(
+            robot=robot, task=task, leader=leader, episodes=episodes, out=out, fast=fast, cameras=cams,
+            image_hw=hw, control_hz=hz, seed=seed, resume=resume, keep_failures=keep_failures,
+            max_seconds=max_seconds, port=port, leader_hz=leader_hz, reset_s=reset_s,
+            sim=sim, driver=driver, driver_kwargs={"host": host} if host else {}, camera_sources=tuple(sources),
+        )
+        report = run_collect(cfg)
+    except DfmpError as e:
+        raise fail(e) from None
+    typer.secho(
+        f"kept {report.kept} episodes ({report.failed} failed, {report.discarded} discarded) in {report.seconds:.1f} s "
+        f"-> {report.episodes_dir} and {report.dataset}",
+        fg="green",
+    )
+
+
+def replay(
+    file: Path = typer.Argument(..., help="An episode .mcap file."),
+    robot: str = typer.Option("", "--robot", help="Robot (default: the episode's)."),
+    sim: bool = typer.Option(True, "--sim/--real", help="Replay in the MuJoCo sim (lock-step), or on a robot node in real time."),
+    driver: str = typer.Option("", "--driver", help="--real backend: ur5, franka or kinematic (default: the robot)."),
+    host: str = typer.Option("", "--host", help="--real robot controller address."),
+    video: Path = typer.Option(None, "--video", help="Write an MP4 of the replay from --camera."),
+    camera: str = typer.Option("front", "--camera", help="Sim camera for --video."),
+) -> None:
+    """Play an episode's recorded commands back through the robot's safety layer; report the max joint error.
+
+    The sim replay resets the task to the episode's seed; a real replay first checks that the robot
+    is within 0.8 rad of the episode's start on every joint.
+
+    Examples: [bold]dfmp replay data/pp/episodes/episode_0003.mcap --robot ur5 --sim --video ep3.mp4[/bold]
+              [bold]dfmp replay data/real/episodes/episode_0000.mcap --real --host 192.168.1.10[/bold]
+    """
+    try:
+        from dfmp.collect.episode import read_episode
+        from dfmp.collect.lockstep import replay_episode
+        from dfmp.sim.tasks import make_task
+
+        ep = read_episode(file, cameras=False)
+        m = ep.metadata
+        rb = robot or m.robot
+        if rb != m.robot:
+            raise DfmpError(f"{file} was recorded on {m.robot!r}, not {rb!r}")
+        seed = int(m.extra.get("seed", 0))
+        if not sim:
+            from dfmp.collect.live import replay_on_robot
+
+            res = replay_on_robot(ep, driver or rb, {"host": host} if host else {})
+            typer.echo(f"replayed {res.steps} commands of {file.name} on {driver or rb}: max joint error {res.max_joint_error_rad:.2e} rad (mean {res.mean_joint_error_rad:.2e})")
+            return
+        task = make_task(m.task, robot=rb, cameras=(camera,) if video else ())
+        try:
+            res = replay_episode(ep, task, seed, video_camera=camera if video else None)
+        finally:
+            task.close()
+        if video is not None and res.frames is not None:
+            _write_video(video, res.frames, m.control_hz)
+    except DfmpError as e:
+        raise fail(e) from None
+    typer.echo(f"replayed {res.steps} commands of {file.name} (seed {seed}): max joint error {res.max_joint_error_rad:.2e} rad (mean {res.mean_joint_error_rad:.2e}), success={res.success}")
+    if video is not None:
+        typer.echo(f"video: {video}")
+
+
+def _write_video(path: Path, frames, fps: float) -> None:
+    import cv2
+
+    h, w = frames.shape[1:3]
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+    if not vw.isOpened():
+        raise DfmpError(f"cannot write video {path}")
+    for f in frames:
+        vw.write(f[..., ::-1])
+    vw.release()
+
+
+def register(app: typer.Typer) -> None:
+    """Add `collect` and `replay` to the root app."""
+    app.command("collect")(collect)
+    app.command("replay")(replay)

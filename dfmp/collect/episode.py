@@ -1,0 +1,75 @@
+"""Reading an episode MCAP back into dfmp messages (the raw wire channels and the camera images)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dfmp.collect.errors import RecorderError
+from dfmp.collect.mcap_schemas import (
+    CAMERA_PREFIX,
+    META_EPISODE,
+    META_EPISODE_END,
+    RAW_ENCODING,
+    RAW_PREFIX,
+    Stream,
+    camera_frame_from_foxglove,
+)
+from dfmp.collect.recorder import EpisodeMetadata
+from dfmp.messages import CameraFrame, MessageError, decode
+
+
+@dataclass
+class Episode:
+    """One episode file's content.
+
+    Attributes:
+        path: the file.
+        metadata: its ``dfmp.episode`` record.
+        end: its ``dfmp.episode_end`` record ({} if missing).
+        streams: stream -> messages in file order (stamps [ns] in each message).
+        cameras: camera name -> frames in file order.
+    """
+
+    path: Path
+    metadata: EpisodeMetadata
+    end: dict[str, str]
+    streams: dict[Stream, list] = field(default_factory=dict)
+    cameras: dict[str, list[CameraFrame]] = field(default_factory=dict)
+
+    @property
+    def partial(self) -> bool:
+        """True when the recording did not end normally: no end record, or one ``dfmp recover`` added."""
+        return not self.end or self.end.get("recovered") == "true"
+
+
+def read_episode(path: str | Path, cameras: bool = True) -> Episode:
+    """Load an episode file (a finished one; run ``dfmp recover`` on a crashed one first)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    p = Path(path)
+    try:
+        f = open(p, "rb")  # noqa: SIM115
+    except OSError as e:
+        raise RecorderError(f"cannot open episode {p}: {e}") from None
+    with f:
+        try:
+            reader = make_reader(f)
+            meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            if META_EPISODE not in meta:
+                raise RecorderError(f"{p} has no {META_EPISODE} metadata; not a dfmp episode")
+            ep = Episode(p, EpisodeMetadata.from_record(meta[META_EPISODE]), meta.get(META_EPISODE_END, {}))
+            by_topic = {s.raw_topic: s for s in Stream}
+            for _, ch, msg in reader.iter_messages(log_time_order=False):
+                if ch.message_encoding == RAW_ENCODING and ch.topic.startswith(RAW_PREFIX):
+                    s = by_topic.get(ch.topic)
+                    if s is not None:
+                        ep.streams.setdefault(s, []).append(decode(msg.data))
+                elif cameras and ch.topic.startswith(CAMERA_PREFIX):
+                    md = ch.metadata
+                    frame = camera_frame_from_foxglove(msg.data, msg.sequence, int(md.get("width", 0)), int(md.get("height", 0)))
+                    ep.cameras.setdefault(md.get("camera", ch.topic[len(CAMERA_PREFIX) :]), []).append(frame)
+        except (McapError, MessageError, ValueError, EOFError) as e:
+            raise RecorderError(f"cannot read episode {p} ({type(e).__name__}: {e}); if it crashed, run `dfmp recover {p}`") from None
+    return ep

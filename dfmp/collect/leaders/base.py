@@ -1,0 +1,95 @@
+"""The leader interface (what a human — or a script playing one — moves) and its registry.
+
+A leader is a plain component: ``read()`` returns the latest :class:`LeaderReading`; it does no
+bus I/O. A node publishes readings; the teleop bridge turns them into joint commands.
+
+Register an implementation once with ``@register_leader("name")``; :func:`make_leader` reads the
+registry, so there is no hand-written factory listing names.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import numpy as np
+
+from dfmp.collect.errors import LeaderError
+from dfmp.registry import Registry
+
+
+@dataclass(frozen=True, eq=False)
+class LeaderReading:
+    """One reading of a leader.
+
+    Attributes:
+        stamp_ns: capture time [ns] from the leader's clock.
+        q: (n,) joint positions [rad] in the follower's joint convention.
+        gripper: (g,) gripper closure in [0, 1] (0 open, 1 closed); g = number of arms.
+
+    Every value must be finite: a NaN or Inf raises :class:`LeaderError` (naming the entries), so
+    one bad sample can never reach a command.
+    """
+
+    stamp_ns: int
+    q: np.ndarray
+    gripper: np.ndarray
+
+    def __post_init__(self) -> None:
+        q = np.asarray(self.q, dtype=np.float64)
+        g = np.asarray(self.gripper, dtype=np.float64)
+        if q.ndim != 1 or g.ndim != 1:
+            raise LeaderError(f"LeaderReading q and gripper must be 1-D, got shapes {q.shape} and {g.shape}")
+        bad = [f"q[{i}]={q[i]}" for i in np.flatnonzero(~np.isfinite(q))] + [f"gripper[{i}]={g[i]}" for i in np.flatnonzero(~np.isfinite(g))]
+        if bad:
+            raise LeaderError(f"LeaderReading must be finite; non-finite entries: {', '.join(bad)}")
+        object.__setattr__(self, "q", q)
+        object.__setattr__(self, "gripper", g)
+
+
+class Leader(ABC):
+    """A device (or script) whose joint positions the follower should copy.
+
+    Subclasses set ``n_joints`` and ``n_grippers`` before ``read`` is first called.
+    Use as a context manager to connect and close.
+    """
+
+    n_joints: int
+    n_grippers: int
+
+    def connect(self) -> None:
+        """Open the device; the default does nothing."""
+        return None
+
+    @abstractmethod
+    def read(self) -> LeaderReading:
+        """The latest reading: q (n_joints,) [rad], gripper (n_grippers,) in [0, 1]."""
+
+    def close(self) -> None:
+        """Release the device; the default does nothing."""
+        return None
+
+    def __enter__(self) -> Leader:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+LEADERS: Registry[type[Leader]] = Registry("leader", error=LeaderError, package="dfmp.collect.leaders",
+                                           skip=("base", "dxl_emulator", "gello_config"))
+"""Leader classes by name (``gello``, ``scripted``), discovered on first read."""
+L = TypeVar("L", bound=type[Leader])
+
+
+def register_leader(name: str) -> Callable[[L], L]:
+    """Class decorator that registers a :class:`Leader` under ``name`` (written once, on the class)."""
+    return LEADERS.register(name, name_attr="registry_name")  # type: ignore[return-value]
+
+
+def make_leader(name: str, **kwargs: Any) -> Leader:
+    """Build the leader registered as ``name`` with its constructor's keyword arguments."""
+    return LEADERS.get(name)(**kwargs)

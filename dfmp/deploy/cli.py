@@ -1,0 +1,200 @@
+"""`dfmp eval`, `dfmp deploy`, `dfmp demo` (registered via the `dfmp.commands` entry point).
+
+Examples::
+
+    dfmp eval --checkpoint runs/demo/run --episodes 50 --seed 0 --json
+    dfmp eval --checkpoint runs/demo/run --episodes 20 --switch replace --latency-steps 2 --video runs/demo/videos
+    dfmp deploy --robot ur5 --sim --task avoid --checkpoint runs/reach --duration 30
+    dfmp demo
+
+Heavy libraries (torch, mujoco) are imported inside the command bodies, so `dfmp --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import typer
+
+from dfmp.cli import fail, parse_settings
+from dfmp.errors import DfmpError
+
+SWITCH_HELP = "Chunk switching: prefix (DFMP inpainting, default), replace, or ensemble (ACT temporal ensembling)."
+
+
+def eval_cmd(
+    checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="Run folder (config.json + model.safetensors)."),
+    episodes: int = typer.Option(50, "--episodes", "-n", min=1, help="Episodes to run."),
+    seed: int = typer.Option(0, "--seed", help="Master seed: same seed, same result."),
+    task: str = typer.Option(None, "--task", help="Sim task (default: the checkpoint's)."),
+    robot: str = typer.Option(None, "--robot", help="Robot (default: the checkpoint's)."),
+    switch: str = typer.Option("prefix", "--switch", help=SWITCH_HELP),
+    latency_steps: int = typer.Option(0, "--latency-steps", min=0, help="Simulated inference latency [control steps]."),
+    max_steps: int = typer.Option(None, "--max-steps", help="Control steps per episode (default: the task's)."),
+    flow_steps: int = typer.Option(None, "--flow-steps", help="Sampler steps (default: the checkpoint's)."),
+    infer_every: int = typer.Option(None, "--infer-every", min=1, help="Control steps between inferences (default: the checkpoint's T_a; "
+                                    "fewer give --switch ensemble more chunks to average)."),
+    as_json: bool = typer.Option(False, "--json", help='Print {"success_rate", "episodes", "ci95", "modes", ...} only.'),
+    compare: bool = typer.Option(False, "--compare", help="Run the same episodes with prefix and with replace switching "
+                                 "(success and boundary jerk with and without prefix conditioning)."),
+    video: Path = typer.Option(None, "--video", help="Write mp4s of the first episodes to this folder."),
+    device: str = typer.Option("cpu", "--device", help="torch device for inference (cpu, cuda)."),
+    threads: int = typer.Option(1, "--threads", help="torch CPU threads (batch-1 inference: 1 is fastest on a busy CPU)."),
+    dtype: str = typer.Option("fp32", "--dtype", help="U-Net weights: fp32, bf16 or auto (bf16 for paper-size networks on CPU)."),
+    compile_: bool = typer.Option(False, "--compile", help="torch.compile the U-Net: faster chunks after a first call of seconds to a minute."),
+    set_: list[str] = typer.Option(None, "--set", help="Sampling setting of the checkpoint's policy, KEY=JSON, repeatable "
+                                   "(DFMP: samples, consensus, temperature, last_argmax, flow_steps, jump; e.g. --set samples=16)."),
+) -> None:
+    """Evaluate a checkpoint lock-step on its sim task: success rate with a Wilson 95% interval.
+
+    Example: [bold]dfmp eval --checkpoint runs/demo/run --episodes 50 --seed 0 --json[/bold]
+    """
+    from rich.console import Console
+    from rich.progress import Progress
+
+    console = Console(stderr=True)
+    try:
+        import torch
+
+        from dfmp.deploy.eval import EvalConfig, evaluate
+        from dfmp.train.inference import InferencePolicy
+
+        if threads:
+            torch.set_num_threads(threads)
+        cfg = EvalConfig(task=task, robot=robot, episodes=episodes, seed=seed, latency_steps=latency_steps,
+                         switch=switch, max_steps=max_steps, video_dir=video, flow_steps=flow_steps,
+                         infer_every=infer_every)
+        policy = InferencePolicy.load(checkpoint, device=device, dtype=dtype, compile=compile_)
+        policy.set_sampling(parse_settings(set_))
+        with Progress(console=console, transient=True, disable=as_json) as bar:
+            tid = bar.add_task("evaluating", total=episodes * (2 if compare else 1))
+            done = [0]
+
+            def step(i: int, n: int) -> None:
+                bar.update(tid, completed=done[0] + i)
+                if i == n:
+                    done[0] += n
+
+            if compare:
+                from dfmp.deploy.eval import compare_switching
+
+                both = compare_switching(policy, cfg, progress=step)
+            else:
+                res = evaluate(policy, cfg, progress=step)
+    except DfmpError as e:
+        raise fail(e) from None
+    if compare:
+        if as_json:
+            typer.echo(json.dumps({m: r.to_json() for m, r in both.items()}))
+            return
+        for m, r in both.items():
+            typer.echo(f"{m:>8}: success {r.success_rate:.1%} (95% CI {r.ci95[0]:.1%} – {r.ci95[1]:.1%}), jerk at "
+                       f"chunk boundaries {r.jerk_boundary:.1f} rad/s³ (interior {r.jerk_interior:.1f})")
+        return
+    if as_json:
+        typer.echo(json.dumps(res.to_json()))
+        return
+    lo, hi = res.ci95
+    typer.echo(f"success {res.success_rate:.1%} over {res.episodes} episodes (95% CI {lo:.1%} – {hi:.1%})")
+    if res.modes:
+        typer.echo("modes: " + ", ".join(f"{k} {v}" for k, v in sorted(res.modes.items())))
+    typer.echo(f"jerk at chunk boundaries {res.jerk_boundary:.1f} rad/s³ (interior {res.jerk_interior:.1f}), "
+               f"switch={res.switch}, latency {res.latency_steps} steps, inference p50 {res.inference_ms_p50:.1f} ms")
+
+
+def deploy_cmd(
+    checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="Run folder to deploy."),
+    robot: str = typer.Option("ur5", "--robot", help="ur5 or panda."),
+    sim: bool = typer.Option(False, "--sim", help="Drive the MuJoCo sim robot instead of the real one."),
+    task: str = typer.Option("pick_place", "--task", help="Sim scene to load with --sim."),
+    host: str = typer.Option(None, "--host", help="Robot address for the real driver (without --sim)."),
+    robot_id: str = typer.Option(None, "--robot-id", help="Bus namespace (default: the robot name)."),
+    hz: float = typer.Option(30.0, "--hz", help="Control rate [Hz]."),
+    switch: str = typer.Option("prefix", "--switch", help=SWITCH_HELP),
+    chunk_timeout: float = typer.Option(0.5, "--chunk-timeout", help="Hold when no chunk arrived for this long [s]."),
+    duration: float = typer.Option(0.0, "--duration", min=0.0, help="Stop after this many seconds (0 = until Ctrl-C)."),
+    device: str = typer.Option(None, "--device", help="torch device of the policy (default: cuda when present)."),
+    dtype: str = typer.Option("fp32", "--dtype", help="U-Net weights: fp32, bf16 or auto (bf16 for paper-size networks on CPU)."),
+    compile_: bool = typer.Option(False, "--compile", help="torch.compile the U-Net (the policy process compiles before it reports ready)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the sim scene and the sampling noise."),
+) -> None:
+    """Run robot node, policy node and 30 Hz controller as processes over Zenoh, in real time.
+
+    Example: [bold]dfmp deploy --robot ur5 --sim --checkpoint runs/reach --duration 30[/bold]
+    """
+    from rich.console import Console
+    from rich.live import Live
+
+    from dfmp.bus import Node
+    from dfmp.deploy.nodes import launch, status_key
+    from dfmp.deploy.scheduler import SwitchMode
+
+    console = Console()
+    rid = robot_id or robot
+    try:
+        SwitchMode(switch)
+    except ValueError:
+        raise fail(DfmpError(f"--switch must be one of {[m.value for m in SwitchMode]}, got {switch!r}")) from None
+    try:
+        with console.status("starting robot, policy and controller processes…"):
+            dep = launch(rid, checkpoint, robot=robot, sim_task=task if sim else None, host=host, hz=hz,
+                         switch=SwitchMode(switch), seed=seed, chunk_timeout_s=chunk_timeout, device=device,
+                         dtype=dtype, compile=compile_)
+    except DfmpError as e:
+        raise fail(e) from None
+    t_end = time.monotonic() + duration if duration else None
+    st: dict = {}
+    try:
+        with Node("deploy-cli", kind="tool", robot_id=rid) as node, Live(console=console, refresh_per_second=2) as live:
+            while not node.stopping and (t_end is None or time.monotonic() < t_end):
+                try:
+                    st = json.loads(node.get(status_key(rid), timeout_s=1.0)[0])
+                except Exception:  # the controller may be restarting; keep the last line
+                    pass
+                alive = dep.alive()
+                r = st.get("rate", {})
+                colour = "green" if st.get("status") == "ok" else "yellow"
+                live.update(
+                    f"[{colour}]{st.get('status', '?')}[/{colour}] {st.get('reason', '')}  "
+                    f"policy {'alive' if st.get('policy_alive') else 'GONE'}  commands {st.get('commands', 0)}  "
+                    f"jitter p99 {r.get('jitter_p99_ms', 0):.2f} ms  overruns {r.get('overruns', 0)}  "
+                    f"processes {', '.join(k for k, v in alive.items() if v)}"
+                )
+                if not all(alive.values()):
+                    console.print(f"[red]a process exited: {alive}[/red]")
+                    break
+                node.wait(0.5)
+    finally:
+        dep.stop()
+    console.print()
+    console.print(json.dumps({k: st.get(k) for k in ("status", "commands", "rate", "obs_to_command_ms_p50", "realtime")}))
+
+
+def demo_cmd(
+    out: Path = typer.Option(Path("runs/demo"), "--out", help="Folder for the data, the run and report.json."),
+    episodes: int = typer.Option(100, "--episodes", help="Scripted pick_place episodes to collect."),
+    eval_episodes: int = typer.Option(50, "--eval-episodes", help="Episodes to evaluate."),
+    steps: int = typer.Option(None, "--steps", help="Training steps (default: the demo's preset)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of collection, training and evaluation."),
+) -> None:
+    """Collect 100 scripted pick_place episodes, train a small state-based DFMP on CPU, evaluate 50 episodes.
+
+    Example: [bold]dfmp demo[/bold]  (writes runs/demo/report.json)
+    """
+    try:
+        from dfmp.deploy.demo import DemoConfig, run_demo
+
+        kw = {"steps": steps} if steps else {}
+        report = run_demo(DemoConfig(out=out, episodes=episodes, eval_episodes=eval_episodes, seed=seed, **kw))
+    except DfmpError as e:
+        raise fail(e) from None
+    typer.echo(json.dumps(report, indent=1))
+
+
+def register(app: typer.Typer) -> None:
+    """Add this package's commands to the root `dfmp` app."""
+    app.command("eval")(eval_cmd)
+    app.command("deploy")(deploy_cmd)
+    app.command("demo")(demo_cmd)

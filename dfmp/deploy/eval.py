@@ -1,0 +1,345 @@
+"""Lock-step evaluation: the deploy components (runner, scheduler, controller) on a sim task, in one
+process on simulated time — deterministic, as fast as the CPU allows, same seed → same result.
+
+    res = evaluate(InferencePolicy.load(run), EvalConfig(episodes=50, seed=0))
+    res.success_rate, res.ci95, res.modes, res.jerk_boundary     # also res.to_json()
+
+Per control tick k (``now = k·dt``, dt = 1 / control_hz), inside :class:`PolicyActor` driven by
+:func:`dfmp.sim.rollout.rollout` (the same physics path the scripted expert collects data on)::
+
+    observe                          → ObservationBuffer (stamped now)
+    every T_a ticks                  → runner.infer(window, prefix)     chunk stamped with the obs time
+    chunk delivered after latency    → controller.on_chunk              (``latency_steps`` ticks later; 0 = at once)
+    controller.step(now, state)      → joint targets for the sim robot
+
+Inference latency is *simulated* (a fixed number of control ticks), so the figure does not depend
+on the machine; with ``latency_steps > 0`` the prefix holds the actions executed meanwhile.
+
+Jerk at chunk boundaries: third finite difference of the commanded joint targets,
+``‖q[k+1] − 3q[k] + 3q[k−1] − q[k−2]‖ / dt³`` [rad/s³]: the largest over the three ticks whose
+span holds a chunk switch (``jerk_boundary``), and the mean over the ticks whose span holds none
+(``jerk_interior``), averaged over episodes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dfmp.clock import NS_PER_S
+from dfmp.deploy.controller import Controller, ControllerConfig, ControlStatus, action_dim
+from dfmp.deploy.errors import DeployError
+from dfmp.deploy.runner import InferenceResult, ObservationBuffer, PolicyRunner, check_policy_fits
+from dfmp.deploy.scheduler import SchedulerConfig, SwitchMode
+from dfmp.messages import ActionSpace, JointState
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % for the default z); (0, 1) when n = 0."""
+    if n <= 0:
+        return 0.0, 1.0
+    if not 0 <= successes <= n:
+        raise DeployError(f"successes must be in [0, {n}], got {successes}")
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What to evaluate.
+
+    Attributes:
+        task: sim task name (None: the checkpoint's ``task``).
+        robot: robot name (None: the checkpoint's ``robot``).
+        episodes: episodes to run, >= 1.
+        seed: master seed; episode i's seed is drawn from it (distinct from collection seeds 0..N).
+        latency_steps: simulated inference latency [control ticks], >= 0.
+        switch: chunk switching (PREFIX is DFMP's default).
+        max_steps: control ticks per episode (None: the task's).
+        video_dir: write ``episode_XXX.mp4`` for the first ``video_episodes`` episodes here.
+        video_episodes: how many episodes to film.
+        video_camera: the camera filmed.
+        flow_steps: sampler steps (None: the checkpoint's).
+        infer_every: control ticks between inferences (None: the checkpoint's T_a); fewer ticks give
+            temporal ensembling more overlapping chunks to average.
+        ensemble_decay: ACT's m for ``switch=ensemble``.
+    """
+
+    task: str | None = None
+    robot: str | None = None
+    episodes: int = 50
+    seed: int = 0
+    latency_steps: int = 0
+    switch: SwitchMode = SwitchMode.PREFIX
+    max_steps: int | None = None
+    video_dir: Path | None = None
+    video_episodes: int = 4
+    video_camera: str = "front"
+    flow_steps: int | None = None
+    infer_every: int | None = None
+    ensemble_decay: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.infer_every is not None and self.infer_every < 1:
+            raise DeployError(f"infer_every must be >= 1 control ticks, got {self.infer_every}")
+        if self.episodes < 1:
+            raise DeployError(f"episodes must be >= 1, got {self.episodes}")
+        if self.latency_steps < 0:
+            raise DeployError(f"latency_steps must be >= 0 control ticks, got {self.latency_steps}")
+        try:
+            object.__setattr__(self, "switch", SwitchMode(self.switch))
+        except ValueError:
+            raise DeployError(f"unknown switch mode {self.switch!r}; allowed: {[m.value for m in SwitchMode]}") from None
+
+    def episode_seeds(self) -> list[int]:
+        return [int(s) for s in np.random.default_rng([self.seed, 6]).integers(1_000_000, 2**31 - 1, self.episodes)]
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One episode: seed, success, mode, ticks, chunks, jerk means [rad/s³], hold ticks."""
+
+    seed: int
+    success: bool
+    mode: str | None
+    steps: int
+    chunks: int
+    jerk_boundary: float
+    jerk_interior: float
+    holds: int
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Summary over episodes (see :meth:`to_json`)."""
+
+    success_rate: float
+    episodes: int
+    ci95: tuple[float, float]
+    modes: dict[str, int]
+    jerk_boundary: float
+    jerk_interior: float
+    inference_ms_p50: float
+    switch: str
+    latency_steps: int
+    per_episode: list[EpisodeResult] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        """``{"success_rate", "episodes", "ci95", "modes", ...}``; exact floats so runs can be compared."""
+        return {
+            "success_rate": self.success_rate,
+            "episodes": self.episodes,
+            "ci95": [round(self.ci95[0], 4), round(self.ci95[1], 4)],
+            "modes": dict(sorted(self.modes.items())),
+            "jerk_boundary_rad_s3": self.jerk_boundary,
+            "jerk_interior_rad_s3": self.jerk_interior,
+            "switch": self.switch,
+            "latency_steps": self.latency_steps,
+            "inference_ms_p50": self.inference_ms_p50,
+        }
+
+
+def _jerk(q: np.ndarray, boundaries: list[int], dt_s: float) -> tuple[float, float]:
+    """Jerk [rad/s³] of commanded targets q (T, n): (mean over boundaries, mean over interior ticks).
+
+    The third difference at tick k spans q[k-2 .. k+1]; a switch between ticks b-1 and b lies in the
+    spans of ticks b-1, b, b+1, and the boundary's jerk is the largest of those three. Interior
+    ticks are the ones whose span holds no switch.
+    """
+    if len(q) < 4:
+        return 0.0, 0.0
+    j = np.linalg.norm(q[3:] - 3 * q[2:-1] + 3 * q[1:-2] - q[:-3], axis=1) / dt_s**3  # j[i] is tick k = i + 2
+    ticks = np.arange(2, len(q) - 1)
+    bs = [b for b in boundaries if b > 0]
+    per_b = [j[(ticks >= b - 1) & (ticks <= b + 1)].max() for b in bs if np.any((ticks >= b - 1) & (ticks <= b + 1))]
+    near = np.zeros(len(ticks), dtype=bool)
+    for b in bs:
+        near |= (ticks >= b - 1) & (ticks <= b + 1)
+    return (float(np.mean(per_b)) if per_b else 0.0), (float(j[~near].mean()) if (~near).any() else 0.0)
+
+
+class PolicyActor:
+    """The deploy components as a :class:`dfmp.sim.expert.Actor` for lock-step rollouts (module docstring).
+
+    Args:
+        runner: makes chunks from windows.
+        controller: turns the plan into joint targets.
+        spec: the robot (splits the observed state into joints and grippers).
+        latency_steps: simulated inference latency [control ticks].
+        control_hz: the tick rate [Hz].
+        infer_every: ticks between inferences (None: T_a).
+    """
+
+    def __init__(self, runner: PolicyRunner, controller: Controller, spec: Any, latency_steps: int = 0,
+                 control_hz: float = 30.0, infer_every: int | None = None) -> None:
+        self.runner, self.controller, self.spec = runner, controller, spec
+        self.latency_steps = int(latency_steps)
+        self.period_ns = int(round(NS_PER_S / control_hz))
+        shapes = runner.shapes
+        self.T_a = int(infer_every or shapes.T_a)
+        self.T_p = int(shapes.T_p)
+        self.cameras = tuple(shapes.cameras)
+        self.buffer = ObservationBuffer(int(shapes.T_o), self.period_ns, self.cameras, capacity=8)
+        self.reset(0)
+
+    def reset(self, seed: int) -> None:
+        self.controller.reset()
+        self.buffer.clear()
+        self.runner.reset(seed)
+        self._k = 0
+        self._pending: tuple[InferenceResult, int] | None = None
+        self._next_infer = 0
+        self.q_log: list[np.ndarray] = []
+        self.boundaries: list[int] = []
+        self.holds = 0
+        self.chunks = 0
+
+    def _state(self, now_ns: int, state: np.ndarray) -> JointState:
+        n, g = self.spec.n_joints, self.spec.n_arms
+        z = np.zeros(n)
+        return JointState(now_ns, self.spec.joint_names, state[:n], z, z, state[n : n + g])
+
+    def act(self, obs: dict[str, np.ndarray], t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Joint targets (n,) [rad] and grippers (g,) for tick ``k`` (``t_s`` is k / control_hz)."""
+        k, now = self._k, self._k * self.period_ns
+        state = np.asarray(obs["state"], dtype=np.float64)
+        self.buffer.add_state(now, state)
+        for cam in self.cameras:
+            self.buffer.add_image(cam, now, obs[f"images/{cam}"])
+        if self._pending is not None and self._pending[1] <= now:
+            self.controller.on_chunk(self._pending[0].chunk, now)
+            self._pending = None
+        if self._pending is None and k >= self._next_infer:
+            self._infer(now)
+            self._next_infer = k + self.T_a
+        out = self.controller.step(now, self._state(now, state))
+        if out.command is not None:
+            q, g = out.command.position, out.command.gripper
+        else:
+            n = self.spec.n_joints
+            q, g = state[:n].copy(), state[n : n + self.spec.n_arms].copy()
+        if out.new_chunk:
+            self.boundaries.append(k)
+        if out.status.holding or out.status is ControlStatus.WAITING:
+            self.holds += 1
+        self.q_log.append(np.asarray(q, dtype=np.float64).copy())
+        self._k += 1
+        return q, g
+
+    def _infer(self, now: int) -> None:
+        window = self.buffer.window()
+        if window is None:
+            return
+        ready = now + self.latency_steps * self.period_ns
+        prefix = None
+        if self.controller.config.scheduler.mode is SwitchMode.PREFIX and self.controller.scheduler.newest is not None:
+            first = window.stamp_ns + self.runner.start_offset() * self.period_ns
+            prefix = self.controller.scheduler.prefix_for(first, self.period_ns, self.T_p, until_ns=ready)
+        res = self.runner.infer(window, prefix)
+        self.chunks += 1
+        if self.latency_steps == 0:
+            self.controller.on_chunk(res.chunk, now)
+        else:
+            self._pending = (res, ready)
+
+
+def _space(policy: Any) -> ActionSpace:
+    name = (getattr(policy, "action_space", None) or "joint").upper()
+    try:
+        return ActionSpace[name]
+    except KeyError:
+        raise DeployError(f"checkpoint action space {name.lower()!r} is not one of {[a.name.lower() for a in ActionSpace]}") from None
+
+
+def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResult:
+    """Run ``config.episodes`` lock-step episodes of ``policy`` (an InferencePolicy) on its sim task.
+
+    ``progress(i, n)`` is called after each episode when given.
+    """
+    from dfmp.robots.spec import get_robot_spec
+    from dfmp.sim.rollout import rollout
+    from dfmp.sim.tasks import make_task
+
+    pconf = getattr(policy, "config", {}) or {}
+    robot = config.robot or getattr(policy, "robot", None) or pconf.get("robot")
+    task_name = config.task or pconf.get("task")
+    if not robot or not task_name:
+        raise DeployError(f"the checkpoint names robot={robot!r}, task={task_name!r}; pass --robot and --task")
+    spec = get_robot_spec(robot)
+    space = _space(policy)
+    shapes = policy.shapes
+    hz = float(pconf.get("control_hz") or 30.0)
+    check_policy_fits(policy, robot, space, action_dim(spec, space))
+    cams = tuple(shapes.cameras)
+    task = make_task(task_name, robot=spec, cameras=cams, image_size=tuple(shapes.image_size))
+    film_task = task
+    if config.video_dir is not None and config.video_camera not in cams:  # film on a twin that also renders it
+        film_task = make_task(task_name, robot=spec, cameras=(*cams, config.video_camera), image_size=tuple(shapes.image_size))
+    if task.obs_dim != shapes.obs_dim:
+        raise DeployError(f"task {task_name!r} observes {task.obs_dim} state values, the checkpoint wants {shapes.obs_dim}")
+    ctrl = Controller(spec, ControllerConfig(hz=hz, action_space=space, chunk_timeout_s=3600.0,
+                                             scheduler=SchedulerConfig(mode=config.switch, ensemble_decay=config.ensemble_decay,
+                                                                       max_chunks=16)), ik=task.ik)
+    runner = PolicyRunner(policy, int(round(NS_PER_S / hz)), space, seed=config.seed, steps=config.flow_steps)
+    actor = PolicyActor(runner, ctrl, spec, config.latency_steps, hz, config.infer_every)
+    results: list[EpisodeResult] = []
+    try:
+        for i, seed in enumerate(config.episode_seeds()):
+            film = config.video_dir is not None and i < config.video_episodes
+            r = rollout(film_task if film else task, actor, seed, config.max_steps, hz, record=film)
+            jb, ji = _jerk(np.stack(actor.q_log), actor.boundaries, 1.0 / hz)
+            results.append(EpisodeResult(seed, bool(r.success), r.mode, r.steps, actor.chunks, jb, ji, actor.holds))
+            if film and config.video_camera in r.frames:
+                write_video(Path(config.video_dir) / f"episode_{i:03d}.mp4", r.frames[config.video_camera], hz)
+            if progress is not None:
+                progress(i + 1, config.episodes)
+    finally:
+        task.close()
+        if film_task is not task:
+            film_task.close()
+    k = sum(r.success for r in results)
+    modes = Counter(r.mode for r in results if r.mode is not None)
+    lat = np.asarray(runner.latencies_s) * 1e3
+    return EvalResult(
+        success_rate=k / len(results),
+        episodes=len(results),
+        ci95=wilson_interval(k, len(results)),
+        modes=dict(modes),
+        jerk_boundary=float(np.mean([r.jerk_boundary for r in results])),
+        jerk_interior=float(np.mean([r.jerk_interior for r in results])),
+        inference_ms_p50=float(np.percentile(lat, 50)) if len(lat) else 0.0,
+        switch=config.switch.value,
+        latency_steps=config.latency_steps,
+        per_episode=results,
+    )
+
+
+def compare_switching(policy: Any, config: EvalConfig, modes: tuple[str, ...] = ("prefix", "replace"),
+                      progress: Any = None) -> dict[str, EvalResult]:
+    """The same episodes (same seeds) under each switch mode: success and boundary jerk with and
+    without prefix conditioning."""
+    return {m: evaluate(policy, dataclasses.replace(config, switch=SwitchMode(m), video_dir=None), progress) for m in modes}
+
+
+def write_video(path: Path, frames: np.ndarray, fps: float) -> None:
+    """Write (T, H, W, 3) uint8 RGB frames as an mp4 (OpenCV, mp4v)."""
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames.shape[1:3]
+    vw = cv2.VideoWriter(os.fspath(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    try:
+        for f in frames:
+            vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    finally:
+        vw.release()

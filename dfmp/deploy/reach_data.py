@@ -1,0 +1,58 @@
+"""Synthetic joint-space reach episodes for a robot, in the replay layout: the smallest honest dataset
+whose checkpoint the *live* path can run (state = joints + grippers, as the robot node publishes).
+
+Each episode starts at home and moves every joint to a per-episode offset along a smooth-step
+(3s² − 2s³) profile while the gripper closes over the second half; state_t = (q_t, g_t) and
+action_t = (q_{t+1}, g_{t+1}), 30 Hz. Used by the deploy tests and ``bench/deploy.py``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CONTROL_HZ = 30
+
+
+def reach_buffer(robot: str = "ur5", episodes: int = 12, length: int = 40, seed: int = 0, spread_rad: float = 0.3) -> Any:
+    """A ``dfmp.train.data.replay.ReplayBuffer`` of ``episodes`` × ``length`` steps for ``robot`` (single arm)."""
+    from dfmp.robots.spec import get_robot_spec
+    from dfmp.train.data.replay import ReplayBuffer
+
+    spec = get_robot_spec(robot)
+    rng = np.random.default_rng(seed)
+    states, actions = [], []
+    for _ in range(episodes):
+        goal = spec.q_home + rng.uniform(-spread_rad, spread_rad, spec.n_joints)
+        s = np.linspace(0.0, 1.0, length + 1)[:, None]
+        q = spec.q_home + (3 * s**2 - 2 * s**3) * (goal - spec.q_home)
+        g = np.repeat(np.clip(2 * s - 1, 0, 1), spec.n_arms, axis=1)
+        traj = np.hstack([q, g]).astype(np.float32)
+        states.append(traj[:-1])
+        actions.append(traj[1:])
+    n = episodes * length
+    data = {"state": np.concatenate(states), "action": np.concatenate(actions),
+            "timestamp_ns": np.arange(n, dtype=np.int64) * (1_000_000_000 // CONTROL_HZ)}
+    attrs = {"robot": robot, "task": "reach", "action_space": "joint", "control_hz": CONTROL_HZ, "obs_keys": ["state"]}
+    return ReplayBuffer(data, np.arange(1, episodes + 1) * length, attrs)
+
+
+def train_reach_checkpoint(root: str | Path, robot: str = "ur5", steps: int = 10, preset: str = "tiny") -> Path:
+    """Write the reach dataset under ``root`` and train a DFMP on it (CPU, one thread); returns the run folder."""
+    import torch
+
+    from dfmp.train.data.replay import write_replay
+    from dfmp.train.trainer import TrainConfig, train
+
+    root = Path(root)
+    ds = write_replay(root / f"reach_{robot}.zarr", reach_buffer(robot))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # 2 shared cores: more threads only contend
+    try:
+        res = train(TrainConfig(dataset=str(ds), out=str(root / f"run_{robot}"), policy="dfmp", preset=preset, steps=steps,
+                                device="cpu", progress=False, val_fraction=0.0))
+    finally:
+        torch.set_num_threads(threads)
+    return Path(res.run_dir)

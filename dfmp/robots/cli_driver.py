@@ -1,0 +1,125 @@
+"""``dfmp robot ...``: run a robot node, press its e-stop, list the driver backends.
+
+    dfmp robot drivers                                    # registered backends
+    dfmp robot node --driver ur5 --host 192.168.1.10      # the UR5 on the bus as robot id "ur5"
+    dfmp robot node --driver kinematic --robot panda      # a hardware-free Panda, for dry runs
+    dfmp robot estop ur5                                  # latch the e-stop of robot "ur5"
+    dfmp robot estop ur5 --clear                          # release it
+    dfmp robot estop ur5 --status                         # only report
+
+The sim robot runs inside ``dfmp collect --sim`` / ``dfmp deploy --sim`` (the world comes from
+``sim``, which ``robots`` does not import). Wire the group with one line in ``robots/cli.py``'s
+``register``: ``from dfmp.robots.cli_driver import register as register_driver_cli; register_driver_cli(app)``.
+No torch / mujoco / pinocchio is imported until a command runs.
+"""
+
+from __future__ import annotations
+
+import json
+
+import typer
+from rich.console import Console
+
+from dfmp.cli import fail
+from dfmp.errors import DfmpError
+
+console = Console()
+err_console = Console(stderr=True)
+
+robot_app = typer.Typer(help="Robot drivers: run a robot node, e-stop it, list the backends.", no_args_is_help=True)
+
+
+@robot_app.command("drivers")
+def drivers_cmd() -> None:
+    """List the registered driver backends.
+
+    Example: dfmp robot drivers
+    """
+    from dfmp.robots.driver import DRIVERS, driver_names
+
+    for name in driver_names():
+        cls = DRIVERS[name]
+        alias = "" if cls.driver_name == name else f" (alias of {cls.driver_name})"
+        console.print(f"{name}{alias}: {(cls.__doc__ or '').strip().splitlines()[0]}")
+
+
+@robot_app.command("node")
+def node_cmd(
+    driver: str = typer.Option(..., help="backend: ur5, franka (= panda) or kinematic (no hardware)"),
+    host: str = typer.Option("", help="robot controller address (ur5, franka)"),
+    robot: str = typer.Option("", help="robot spec name (default: the driver's own robot)"),
+    robot_id: str = typer.Option("", "--id", help="bus namespace dfmp/<id>/... (default: the robot name)"),
+    watchdog_s: float = typer.Option(0.25, help="hold when no fresh command arrives within this [s]"),
+    state_every: int = typer.Option(1, help="publish the state every k-th driver cycle"),
+    ee_pose_every: int = typer.Option(0, help="publish FK end-effector poses every k-th cycle (0 = off)"),
+) -> None:
+    """Run a robot node in the foreground until Ctrl-C: state out, commands in, e-stop queryable.
+
+    Example: dfmp robot node --driver ur5 --host 192.168.1.10
+    """
+    from dfmp.robots.driver import DRIVERS, driver_names
+    from dfmp.robots.node import DriverFactory, run_robot_node
+    from dfmp.robots.safety import SafetyConfig
+    from dfmp.robots.spec import get_robot_spec
+
+    try:
+        if driver == "sim":
+            raise DfmpError("the sim robot runs inside `dfmp collect --sim` or `dfmp deploy --sim`")
+        if driver not in driver_names():
+            raise DfmpError(f"unknown driver {driver!r}; known drivers: {', '.join(driver_names())}")
+        kwargs: dict[str, object] = {}
+        name = DRIVERS[driver].driver_name
+        if name == "kinematic":
+            kwargs["robot"] = robot or "ur5"
+        else:
+            if not host:
+                raise DfmpError(f"the {driver} driver needs --host (the robot controller's address)")
+            kwargs["host"] = host
+            if robot:
+                kwargs["spec"] = get_robot_spec(robot)
+        default_robot = kwargs.get("robot") or {"ur5": "ur5", "franka": "panda"}.get(name, name)
+        rid = robot_id or robot or default_robot
+        safety = SafetyConfig(watchdog_timeout_s=watchdog_s)
+        console.print(f"robot node [bold]{rid}[/bold]: driver {driver}; Ctrl-C to stop")
+        run_robot_node(str(rid), DriverFactory(driver, kwargs), safety=safety, state_every=state_every, ee_pose_every=ee_pose_every)
+    except DfmpError as e:
+        raise fail(e) from None
+
+
+@robot_app.command("estop")
+def estop_cmd(
+    robot_id: str = typer.Argument(..., help="the robot's bus id (dfmp/<id>/estop)"),
+    clear: bool = typer.Option(False, "--clear", help="release the e-stop instead"),
+    status: bool = typer.Option(False, "--status", help="only report the robot's safety status"),
+    timeout_s: float = typer.Option(2.0, help="how long to wait for the robot node [s]"),
+) -> None:
+    """Latch (default), release or query a robot node's e-stop over the bus.
+
+    Example: dfmp robot estop ur5
+    """
+    import time
+
+    from dfmp.bus import Node, RpcError, keys
+
+    verb = b"status" if status else b"clear" if clear else b"estop"
+    replies: list[bytes] = []
+    try:
+        with Node("estop-cli", kind="tool", robot_id=robot_id, handle_signals=False, liveliness=False) as node:
+            deadline = time.monotonic() + timeout_s
+            while not replies and time.monotonic() < deadline:  # a fresh session needs a moment to find peers
+                replies = node.get(keys.estop(robot_id), verb, timeout_s=max(0.05, min(0.5, deadline - time.monotonic())))
+                if not replies:
+                    time.sleep(0.05)
+    except (DfmpError, RpcError) as e:
+        raise fail(e) from None
+    if not replies:
+        raise fail(DfmpError(f"no robot node answered on {keys.estop(robot_id)} within {timeout_s:g} s"))
+    st = json.loads(replies[0])
+    colour = "red" if st["estop"] else "green"
+    console.print(f"[{colour}]e-stop {'LATCHED' if st['estop'] else 'released'}[/{colour}]  status {st['status']}  {st['reason']}")
+    console.print(json.dumps({"safety": st["safety"], "cycles": st["cycles"]}))
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``dfmp robot ...`` to the root app."""
+    app.add_typer(robot_app, name="robot")

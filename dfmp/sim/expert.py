@@ -1,0 +1,119 @@
+"""Scripted experts: a top-down TCP path through waypoints, turned into joint targets by IK at 30 Hz.
+
+An expert acts through the same interface as a human leader: at each control tick it returns joint
+targets (n,) [rad] and gripper commands (g,) in [0, 1]. Its plan is fixed when it is built (from
+the task state after ``reset``); :meth:`WaypointExpert.act` looks up the TCP pose for time ``t_s``
+on a minimum-jerk path and solves IK warm-started from its previous answer, so its targets are
+smooth and deterministic.
+
+TCP orientations are "top-down": the approach axis (TCP z) points to -z of the world, rotated by a
+yaw [rad] about the vertical: ``R = diag(1, -1, -1) @ Rz(yaw)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from dfmp.robots.ik import IKSolver
+from dfmp.robots.kinematics import mat_to_quat_wxyz
+from dfmp.sim.errors import SimError
+
+_R_DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+class Actor(Protocol):
+    """Anything that drives a task: a scripted expert, a human leader, a policy."""
+
+    def act(self, obs: dict[str, np.ndarray], t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Joint targets (n,) [rad] and gripper commands (g,) in [0, 1] for time `t_s` [s] since reset."""
+        ...
+
+
+def top_down_rotation(yaw_rad: float) -> np.ndarray:
+    """(3, 3) TCP rotation with the approach axis pointing down, turned by `yaw_rad` about the vertical."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return _R_DOWN @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def top_down_pose(xyz: Sequence[float], yaw_rad: float) -> np.ndarray:
+    """(7,) xyz [m] + wxyz of a top-down TCP pose."""
+    return np.concatenate([np.asarray(xyz, dtype=np.float64), mat_to_quat_wxyz(top_down_rotation(yaw_rad))])
+
+
+def yaw_of(R: np.ndarray) -> float:
+    """Yaw [rad] of a (nearly) top-down TCP rotation (inverse of :func:`top_down_rotation`)."""
+    M = _R_DOWN @ R
+    return float(np.arctan2(M[1, 0], M[0, 0]))
+
+
+def min_jerk(tau: float) -> float:
+    """Minimum-jerk blend 10τ³ − 15τ⁴ + 6τ⁵ for τ in [0, 1] (clipped)."""
+    t = min(max(tau, 0.0), 1.0)
+    return t * t * t * (10.0 + t * (-15.0 + 6.0 * t))
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """A TCP goal reached `duration_s` [s] after the previous one.
+
+    Attributes:
+        xyz: (3,) TCP position [m] in the world frame.
+        yaw_rad: top-down yaw [rad].
+        gripper: gripper command in [0, 1] at arrival (blended linearly along the segment).
+        duration_s: time from the previous waypoint [s] (> 0).
+    """
+
+    xyz: tuple[float, float, float]
+    yaw_rad: float
+    gripper: float
+    duration_s: float
+
+    def __post_init__(self) -> None:
+        if not self.duration_s > 0:
+            raise SimError(f"waypoint duration_s must be > 0 [s], got {self.duration_s}")
+        if not 0.0 <= self.gripper <= 1.0:
+            raise SimError(f"waypoint gripper must be in [0, 1], got {self.gripper}")
+
+
+class WaypointExpert:
+    """Follows a minimum-jerk top-down path through waypoints, one IK solve per tick (single arm)."""
+
+    def __init__(self, ik: IKSolver, q_start: np.ndarray, start: Waypoint, waypoints: Sequence[Waypoint], mode: str) -> None:
+        if ik.spec.n_arms != 1:
+            raise SimError(f"WaypointExpert drives one arm, robot {ik.spec.name!r} has {ik.spec.n_arms}")
+        if not waypoints:
+            raise SimError("WaypointExpert needs at least one waypoint")
+        self.ik = ik
+        self.mode = mode
+        self._points = [start, *waypoints]
+        self._t_end = np.cumsum([0.0] + [w.duration_s for w in waypoints])
+        self._q = np.asarray(q_start, dtype=np.float64).copy()
+
+    @property
+    def duration_s(self) -> float:
+        """Time [s] at which the last waypoint is reached."""
+        return float(self._t_end[-1])
+
+    def reference(self, t_s: float) -> tuple[np.ndarray, float, float]:
+        """TCP position (3,) [m], yaw [rad] and gripper command at time `t_s` [s]."""
+        i = int(np.searchsorted(self._t_end, t_s, side="right"))
+        if i >= len(self._points):
+            w = self._points[-1]
+            return np.array(w.xyz), w.yaw_rad, w.gripper
+        a, b = self._points[i - 1], self._points[i]
+        tau = (t_s - self._t_end[i - 1]) / b.duration_s
+        s = min_jerk(tau)
+        xyz = (1 - s) * np.array(a.xyz) + s * np.array(b.xyz)
+        g = a.gripper + min(max(tau, 0.0), 1.0) * (b.gripper - a.gripper)
+        return xyz, (1 - s) * a.yaw_rad + s * b.yaw_rad, g
+
+    def act(self, obs: dict[str, np.ndarray], t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Joint targets (n,) [rad] and gripper (1,) for time `t_s` [s]."""
+        del obs  # the plan is fixed at construction; the tick time selects the pose
+        xyz, yaw, g = self.reference(t_s)
+        self._q = self.ik.solve(self._q, top_down_pose(xyz, yaw))
+        return self._q.copy(), np.array([g])

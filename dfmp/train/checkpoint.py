@@ -1,0 +1,113 @@
+"""Checkpoints: safetensors weights plus a JSON config; loading never unpickles code.
+
+A run folder holds
+    ``config.json``              policy name and config, tokenizer config, shapes (T_o/T_p/T_a, D_o, D_a,
+                                 cameras), normalizer stats, robot, action space, architecture version,
+                                 training settings and the step reached;
+    ``model.safetensors``        the EMA weights used for inference;
+    ``train_state.safetensors``  raw weights, AdamW moments, RNG states (for ``--resume``), with the
+                                 step and optimizer hyper-parameters as JSON metadata.
+Every file is written to a temporary name and renamed, so a crash keeps the previous checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from dfmp.train.errors import TrainError
+
+ARCHITECTURE_VERSION = 1
+CONFIG_FILE = "config.json"
+MODEL_FILE = "model.safetensors"
+TRAIN_STATE_FILE = "train_state.safetensors"
+
+
+class CheckpointError(TrainError):
+    """A checkpoint is missing, malformed, of another architecture version, or does not fit."""
+
+
+def _atomic(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _contiguous(tensors: dict[str, Tensor]) -> dict[str, Tensor]:
+    return {k: v.detach().contiguous().cpu().clone() for k, v in tensors.items()}
+
+
+def save_weights(path: Path, tensors: dict[str, Tensor], metadata: dict | None = None) -> None:
+    """Write ``tensors`` to a safetensors file (``metadata`` stored as one JSON string)."""
+    from safetensors.torch import save_file
+
+    meta = {"json": json.dumps(metadata)} if metadata is not None else None
+    _atomic(Path(path), lambda tmp: save_file(_contiguous(tensors), str(tmp), metadata=meta))
+
+
+def load_weights(path: Path) -> tuple[dict[str, Tensor], dict]:
+    """Read a safetensors file -> (tensors, JSON metadata or {})."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint file {str(path)!r} does not exist")
+    with safe_open(str(path), framework="pt") as f:
+        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - safe_open has no __iter__
+        meta = f.metadata() or {}
+    return tensors, json.loads(meta["json"]) if "json" in meta else {}
+
+
+def save_config(run_dir: Path, config: dict) -> None:
+    text = json.dumps({"architecture_version": ARCHITECTURE_VERSION, **config}, indent=2, sort_keys=True)
+    _atomic(Path(run_dir) / CONFIG_FILE, lambda tmp: tmp.write_text(text + "\n"))
+
+
+def load_config(run_dir: str | Path) -> dict:
+    """Read and check ``config.json`` of a run folder."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.exists():
+        raise CheckpointError(f"{str(run_dir)!r} is not a run folder: no {CONFIG_FILE}")
+    try:
+        config = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{str(path)!r} is not valid JSON: {exc}") from exc
+    version = config.get("architecture_version")
+    if version != ARCHITECTURE_VERSION:
+        raise CheckpointError(
+            f"{str(path)!r} has architecture_version {version!r}; this dfmp reads {ARCHITECTURE_VERSION}"
+        )
+    for key in ("policy", "policy_config", "shapes", "normalizer"):
+        if key not in config:
+            raise CheckpointError(f"{str(path)!r} lacks {key!r}")
+    return config
+
+
+def optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, Tensor], dict]:
+    """Flatten an optimizer's state: tensors ``optim.<param index>.<name>`` and JSON (groups, scalars)."""
+    state = optimizer.state_dict()
+    tensors, scalars = {}, {}
+    for idx, slots in state["state"].items():
+        for name, value in slots.items():
+            if isinstance(value, Tensor):
+                tensors[f"optim.{idx}.{name}"] = value
+            else:
+                scalars[f"{idx}.{name}"] = value
+    return tensors, {"param_groups": state["param_groups"], "scalars": scalars}
+
+
+def load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, Tensor], meta: dict) -> None:
+    """Inverse of :func:`optimizer_tensors`."""
+    slots: dict[int, dict] = {}
+    for key, value in tensors.items():
+        if key.startswith("optim."):
+            _, idx, name = key.split(".", 2)
+            slots.setdefault(int(idx), {})[name] = value
+    for key, value in meta["scalars"].items():
+        idx, name = key.split(".", 1)
+        slots.setdefault(int(idx), {})[name] = value
+    optimizer.load_state_dict({"state": slots, "param_groups": meta["param_groups"]})

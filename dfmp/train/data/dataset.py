@@ -1,0 +1,121 @@
+"""The training dataset: a replay buffer, its episode split, windows and normalized batches.
+
+A batch is ``(obs, action)`` with
+    ``obs["state"]``         (B, T_o, D_o) float32 normalized,
+    ``obs["images/<cam>"]``  (B, T_o, H, W, 3) uint8 (augmented inside the encoder, on the device),
+    ``action``               (B, T_p, D_a) float32 normalized.
+Arrays stay in memory as stored; a batch is one vectorized gather, so images (uint8, converted to
+float on the training device) do not become the bottleneck.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dfmp.train.data.normalizer import MinMaxNormalizer
+from dfmp.train.data.replay import DatasetError, ReplayBuffer, load_replay
+from dfmp.train.data.sampler import SequenceSampler
+
+
+def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Shuffle episode indices with ``seed`` and hold out ``val_fraction`` of them (at least one
+    when there are two or more episodes and val_fraction > 0). Returns (train, val) sorted."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise DatasetError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    order = np.random.default_rng(seed).permutation(n_episodes)
+    n_val = 0 if val_fraction == 0 or n_episodes < 2 else max(1, int(round(n_episodes * val_fraction)))
+    return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+
+@dataclass(frozen=True)
+class Split:
+    """Windows of one episode split over shared arrays."""
+
+    sampler: SequenceSampler
+    state: np.ndarray
+    action: np.ndarray
+    images: dict[str, np.ndarray]
+    T_o: int
+
+    def __len__(self) -> int:
+        return len(self.sampler)
+
+    def batch(self, idx: np.ndarray, device: torch.device | str = "cpu") -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Sample indices (B,) -> (obs dict, action (B, T_p, D_a)) tensors on ``device``."""
+        win = self.sampler.windows(idx)
+        obs_win = win[:, : self.T_o]
+        obs = {"state": torch.from_numpy(self.state[obs_win]).to(device)}
+        for cam, arr in self.images.items():
+            obs[f"images/{cam}"] = torch.from_numpy(arr[obs_win]).to(device)
+        return obs, torch.from_numpy(self.action[win]).to(device)
+
+    def random_batch(self, batch_size: int, generator: torch.Generator, device: torch.device | str = "cpu"):
+        """A uniformly drawn batch; indices come from ``generator`` (so resuming reproduces them)."""
+        idx = torch.randint(0, len(self), (batch_size,), generator=generator).numpy()
+        return self.batch(idx, device)
+
+    def action_chunks(self, limit: int | None = None, seed: int = 0) -> np.ndarray:
+        """Normalized action windows (N, T_p, D_a) of this split (a seeded subset if ``limit``)."""
+        idx = np.arange(len(self))
+        if limit is not None and len(idx) > limit:
+            idx = np.sort(np.random.default_rng(seed).choice(idx, limit, replace=False))
+        return self.action[self.sampler.windows(idx)]
+
+
+class SequenceDataset:
+    """A zarr replay buffer prepared for training: normalizers fitted on all steps, split by episode.
+
+    Args:
+        path: zarr store in the replay layout (``data/state``, ``data/action``, optional ``data/images_<cam>``).
+        T_o, T_p, T_a: window sizes.
+        cameras: cameras to read (their ``images_<cam>`` must exist).
+        val_fraction: share of episodes held out for validation.
+        seed: the split's seed.
+        normalizers: reuse saved stats (resume) instead of fitting them.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        T_o: int,
+        T_p: int,
+        T_a: int,
+        cameras: tuple[str, ...] = (),
+        val_fraction: float = 0.1,
+        seed: int = 0,
+        normalizers: dict[str, MinMaxNormalizer] | None = None,
+    ) -> None:
+        keys = ("action", "state", *(f"images_{c}" for c in cameras))
+        self.path = Path(path)
+        self.buffer: ReplayBuffer = load_replay(path, keys)
+        action = self.buffer.require("action").astype(np.float32)
+        state = self.buffer.require("state").astype(np.float32)
+        if action.ndim != 2 or state.ndim != 2:
+            raise DatasetError(f"data/action and data/state must be (N, D), got {action.shape} and {state.shape}")
+        self.normalizers = normalizers or {
+            "action": MinMaxNormalizer.fit(action),
+            "state": MinMaxNormalizer.fit(state),
+        }
+        images = {c: self.buffer.require(f"images_{c}") for c in cameras}
+        for cam, arr in images.items():
+            if arr.dtype != np.uint8 or arr.ndim != 4 or arr.shape[-1] != 3:
+                raise DatasetError(f"data/images_{cam} must be (N, H, W, 3) uint8, got {arr.shape} {arr.dtype}")
+        self.image_size = next(iter(images.values())).shape[1:3] if images else (96, 96)
+        self.cameras = tuple(cameras)
+        norm_state = self.normalizers["state"].normalize(state)
+        norm_action = self.normalizers["action"].normalize(action)
+        train_eps, val_eps = split_episodes(self.buffer.n_episodes, val_fraction, seed)
+        ends = self.buffer.episode_ends
+
+        def split(eps: np.ndarray) -> Split:
+            return Split(SequenceSampler(ends, eps, T_o, T_p, T_a), norm_state, norm_action, images, T_o)
+
+        self.train, self.val = split(train_eps), split(val_eps)
+        if len(self.train) == 0:
+            raise DatasetError(f"no training windows of T_p={T_p} steps in {str(path)!r} (episodes too short?)")
+        self.obs_dim, self.action_dim = state.shape[1], action.shape[1]
+        self.attrs = dict(self.buffer.attrs)

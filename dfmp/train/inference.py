@@ -1,0 +1,188 @@
+"""Load a run folder and predict action chunks in robot units — the same for every policy type.
+
+    policy = InferencePolicy.load("runs/pick_place", device="cpu", dtype="bf16")
+    policy.check_compatible(robot="ur5", action_dim=7, action_space="joint")
+    chunk = policy.predict({"state": state_window, "images/front": frames})   # (T_p, D_a)
+    execute = chunk[policy.action_start : policy.action_start + policy.shapes.T_a]
+
+``state_window`` is (T_o, D_o) float in robot units, oldest first; each ``images/<cam>`` is
+(T_o, H, W, 3) uint8. Row ``action_start = T_o - 1`` of the chunk is the action for the latest
+observation. ``dtype="bf16"`` stores the U-Net's convolution weights in bfloat16 (half the bytes
+read per step, which is what batch-1 latency on a CPU is bound by); activations, normalization and
+the sampler stay fp32.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dfmp.train import checkpoint as ckpt
+from dfmp.train.data.normalizer import MinMaxNormalizer
+from dfmp.train.errors import TrainError
+from dfmp.train.networks.unet1d import (
+    MatmulConv1d,
+    MatmulConvTranspose1d,
+    cast_conv_weights,
+    compile_networks,
+)
+from dfmp.train.policies import make_policy
+from dfmp.train.policies.base import Policy, PolicyShapes
+
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+AUTO_BF16_BYTES = 32 * 2**20
+"""``dtype="auto"`` picks bf16 on CPU when the fp32 convolution weights exceed this (paper size:
+~260 MB, where bf16 halves the time of a step; the small CPU size is faster in fp32)."""
+
+
+def conv_weight_bytes(policy: torch.nn.Module) -> int:
+    """Bytes of the U-Net convolution weights of ``policy`` (what a batch-1 step reads)."""
+    return sum(m.weight.numel() * m.weight.element_size() for m in policy.modules()
+               if isinstance(m, MatmulConv1d | MatmulConvTranspose1d))
+
+
+class InferencePolicy:
+    """A trained policy with its normalizers and checkpoint metadata, ready for batch-1 prediction."""
+
+    def __init__(self, policy: Policy, normalizers: dict[str, MinMaxNormalizer], config: dict,
+                 device: torch.device, dtype: str) -> None:
+        self.policy = policy.eval()
+        self.normalizers = normalizers
+        self.config = config
+        self.device = device
+        self.dtype = dtype
+        self.shapes: PolicyShapes = policy.shapes
+
+    @classmethod
+    def load(cls, run_dir: str | Path, device: str | None = None, dtype: str = "fp32",
+             compile: bool = False) -> InferencePolicy:
+        """Rebuild the policy from ``config.json`` and its EMA weights from ``model.safetensors``.
+
+        device: ``"cpu"``, ``"cuda"``… (default CUDA if available); dtype: ``"fp32"``, ``"bf16"`` or
+        ``"auto"`` (bf16 on CPU for large networks, see :data:`AUTO_BF16_BYTES`); compile:
+        ``torch.compile`` the U-Net (:func:`dfmp.train.networks.unet1d.compile_networks`): the first
+        prediction then takes tens of seconds, later ones are faster (see ``bench/train.py``).
+        """
+        if dtype not in (*DTYPES, "auto"):
+            raise TrainError(f"dtype must be one of {sorted(DTYPES) + ['auto']}, got {dtype!r}")
+        config = ckpt.load_config(run_dir)
+        dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        shapes = PolicyShapes.from_json(config["shapes"])
+        policy = make_policy(config["policy"], shapes, config["policy_config"])
+        tensors, _ = ckpt.load_weights(Path(run_dir) / ckpt.MODEL_FILE)
+        expected = policy.state_dict()
+        missing = sorted(set(expected) - set(tensors))
+        unexpected = sorted(set(tensors) - set(expected))
+        shapes_off = [f"{k} {tuple(tensors[k].shape)} vs {tuple(v.shape)}" for k, v in expected.items()
+                      if k in tensors and tensors[k].shape != v.shape]
+        if missing or unexpected or shapes_off:
+            raise ckpt.CheckpointError(
+                f"weights in {str(run_dir)!r} do not match policy {config['policy']!r} built for shapes "
+                f"{config['shapes']}: missing {missing[:3]}, unexpected {unexpected[:3]}, "
+                f"shape (saved vs built) {shapes_off[:3]}"
+            )
+        policy.load_state_dict(tensors)
+        policy = policy.to(dev)
+        if dtype == "auto":
+            dtype = "bf16" if dev.type == "cpu" and conv_weight_bytes(policy) >= AUTO_BF16_BYTES else "fp32"
+        if dtype != "fp32":
+            cast_conv_weights(policy, DTYPES[dtype])
+        if compile:
+            compile_networks(policy)
+        normalizers = {k: MinMaxNormalizer.from_json(v) for k, v in config["normalizer"].items()}
+        return cls(policy, normalizers, config, dev, dtype)
+
+    @property
+    def action_start(self) -> int:
+        """Row of the predicted chunk aligned with the latest observation (T_o - 1)."""
+        return self.shapes.action_start
+
+    @property
+    def robot(self) -> str | None:
+        return self.config.get("robot")
+
+    @property
+    def action_space(self) -> str | None:
+        return self.config.get("action_space")
+
+    def check_compatible(self, robot: str | None = None, action_dim: int | None = None,
+                         action_space: str | None = None, obs_dim: int | None = None,
+                         cameras: tuple[str, ...] | None = None) -> None:
+        """Raise TrainError naming every given property that differs from the checkpoint's."""
+        want = {"robot": robot, "action_dim": action_dim, "action_space": action_space, "obs_dim": obs_dim,
+                "cameras": None if cameras is None else tuple(cameras)}
+        have = {"robot": self.robot, "action_dim": self.shapes.action_dim, "action_space": self.action_space,
+                "obs_dim": self.shapes.obs_dim, "cameras": self.shapes.cameras}
+        bad = [f"{k}: checkpoint has {have[k]!r}, asked for {v!r}" for k, v in want.items()
+               if v is not None and v != have[k]]
+        if bad:
+            raise TrainError(f"checkpoint {self.config.get('policy')!r} does not fit: " + "; ".join(bad))
+
+    def obs_tensors(self, obs_window: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """Check and normalize one observation window -> batch-1 obs dict for the policy."""
+        s = self.shapes
+        state = np.asarray(obs_window.get("state")) if "state" in obs_window else None
+        if state is None or state.shape != (s.T_o, s.obs_dim):
+            raise TrainError(f"obs_window['state'] must be ({s.T_o}, {s.obs_dim}), got "
+                             f"{None if state is None else state.shape}")
+        if not np.isfinite(state).all():
+            raise TrainError("obs_window['state'] holds NaN or Inf")
+        norm = self.normalizers["state"].normalize(state.astype(np.float32))
+        obs = {"state": torch.from_numpy(norm)[None].to(self.device)}
+        for cam in s.cameras:
+            key = f"images/{cam}"
+            img = obs_window.get(key)
+            want = (s.T_o, *s.image_size, 3)
+            if img is None or img.shape != want or img.dtype != np.uint8:
+                got = None if img is None else (img.shape, img.dtype)
+                raise TrainError(f"obs_window[{key!r}] must be uint8 {want}, got {got}")
+            obs[key] = torch.from_numpy(np.ascontiguousarray(img))[None].to(self.device)
+        return obs
+
+    @torch.inference_mode()
+    def predict(self, obs_window: dict[str, np.ndarray], generator: torch.Generator | None = None,
+                **kw) -> np.ndarray:
+        """One observation window -> action chunk (T_p, D_a) float32 in robot units.
+
+        ``kw`` goes to the policy's sampler (e.g. ``steps=``; DFMP also ``prefix=``).
+        """
+        obs = self.obs_tensors(obs_window)
+        action = self.policy.predict_normalized(obs, generator=generator, **kw)[0]
+        return self.normalizers["action"].unnormalize(action.float().cpu().numpy())
+
+    def set_sampling(self, options: dict) -> None:
+        """Change inference-only settings of the loaded policy (its class's ``SAMPLING_KEYS``, e.g. DFMP's
+        ``samples``, ``temperature``); other keys and bad values raise TrainError naming what is allowed."""
+        policy = self.policy
+        allowed = sorted(policy.SAMPLING_KEYS)
+        bad = sorted(set(options) - set(allowed))
+        if bad:
+            raise TrainError(f"{bad} cannot be changed on a trained {self.config.get('policy')!r} checkpoint; "
+                             f"sampling settings: {allowed or 'none'}")
+        try:
+            policy.check_config({**policy.config, **options})
+        except (TypeError, ValueError) as e:
+            raise TrainError(f"bad sampling setting in {options}: {e}") from None
+        policy.config.update(options)
+
+    def neutral_state(self) -> np.ndarray:
+        """(D_o,) the middle of every state feature's training range (robot units): a valid observation."""
+        norm = self.normalizers["state"]
+        return ((norm.min + norm.max) / 2).cpu().numpy()
+
+    def warm_up(self) -> None:
+        """One prediction on the neutral observation (zero images), e.g. to compile before going live."""
+        s = self.shapes
+        window = {"state": np.tile(self.neutral_state(), (s.T_o, 1)).astype(np.float32)}
+        for cam in s.cameras:
+            window[f"images/{cam}"] = np.zeros((s.T_o, *s.image_size, 3), np.uint8)
+        self.predict(window, torch.Generator(device="cpu").manual_seed(0))
+
+    @torch.inference_mode()
+    def predict_batch(self, obs: dict[str, torch.Tensor], generator: torch.Generator | None = None,
+                      **kw) -> np.ndarray:
+        """Batched normalized obs dict (as from :meth:`obs_tensors`, B ≥ 1) -> (B, T_p, D_a) robot units."""
+        action = self.policy.predict_normalized(obs, generator=generator, **kw)
+        return self.normalizers["action"].unnormalize(action.float().cpu().numpy())

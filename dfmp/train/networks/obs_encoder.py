@@ -1,0 +1,151 @@
+"""Observation encoders: an observation window -> one flat condition vector (B, cond_dim).
+
+Observation dict (normalized state, raw images), as every policy receives it:
+    ``"state"``:         (B, T_o, D_o) float, normalized to [-1, 1]
+    ``"images/<cam>"``:  (B, T_o, H, W, 3) uint8, one entry per camera in ``PolicyShapes.cameras``
+
+Per step, the state goes through an identity or an MLP, each camera through its own ResNet-18
+(GroupNorm instead of BatchNorm, spatial-softmax keypoint head, random crop while training,
+centre crop at evaluation); the per-step features are concatenated over T_o.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from dfmp.train.errors import TrainError
+
+
+class SpatialSoftmax(nn.Module):
+    """Feature map (B, C, H, W) -> expected image coordinates of ``num_kp`` keypoints (B, 2·num_kp) in [-1, 1]."""
+
+    def __init__(self, in_channels: int, num_kp: int) -> None:
+        super().__init__()
+        self.keypoints = nn.Conv2d(in_channels, num_kp, 1)
+        self.num_kp = num_kp
+
+    def forward(self, feat: Tensor) -> Tensor:
+        b, _, h, w = feat.shape
+        logits = self.keypoints(feat).flatten(2)  # (B, K, H·W)
+        attn = logits.softmax(dim=-1)
+        ys = torch.linspace(-1.0, 1.0, h, device=feat.device, dtype=feat.dtype)
+        xs = torch.linspace(-1.0, 1.0, w, device=feat.device, dtype=feat.dtype)
+        grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+        ex = (attn * grid_x.reshape(1, 1, -1)).sum(-1)
+        ey = (attn * grid_y.reshape(1, 1, -1)).sum(-1)
+        return torch.stack([ex, ey], dim=-1).reshape(b, 2 * self.num_kp)
+
+
+def _group_norm(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(max(1, channels // 16), channels)
+
+
+class ResNet18Keypoints(nn.Module):
+    """One camera: uint8 (N, H, W, 3) -> features (N, out_dim).
+
+    ResNet-18 from torchvision (``weights=None``: nothing is downloaded) with GroupNorm, its
+    pooling/classifier replaced by a spatial-softmax keypoint head and a linear layer. Training mode
+    takes a random ``crop`` (per image), evaluation the centre crop.
+    """
+
+    def __init__(self, image_size: tuple[int, int], crop_ratio: float = 0.9, num_kp: int = 32, out_dim: int = 64):
+        super().__init__()
+        import torchvision
+
+        if not 0.5 <= crop_ratio <= 1.0:
+            raise TrainError(f"crop_ratio must be in [0.5, 1], got {crop_ratio}")
+        self.crop = (max(1, int(round(image_size[0] * crop_ratio))), max(1, int(round(image_size[1] * crop_ratio))))
+        self.image_size = tuple(image_size)
+        net = torchvision.models.resnet18(weights=None, norm_layer=_group_norm)
+        self.backbone = nn.Sequential(*list(net.children())[:-2])
+        self.head = nn.Sequential(SpatialSoftmax(512, num_kp), nn.Linear(2 * num_kp, out_dim), nn.ReLU())
+        self.out_dim = out_dim
+
+    def _crop(self, img: Tensor) -> Tensor:
+        n, _, h, w = img.shape
+        ch, cw = self.crop
+        if (ch, cw) == (h, w):
+            return img
+        if not self.training:
+            top, left = (h - ch) // 2, (w - cw) // 2
+            return img[:, :, top : top + ch, left : left + cw]
+        tops = torch.randint(0, h - ch + 1, (n,), device=img.device)
+        lefts = torch.randint(0, w - cw + 1, (n,), device=img.device)
+        rows = (tops[:, None] + torch.arange(ch, device=img.device)[None, :])[:, None, :, None]
+        cols = (lefts[:, None] + torch.arange(cw, device=img.device)[None, :])[:, None, None, :]
+        batch = torch.arange(n, device=img.device)[:, None, None, None]
+        chans = torch.arange(img.shape[1], device=img.device)[None, :, None, None]
+        return img[batch, chans, rows, cols]
+
+    def forward(self, images: Tensor) -> Tensor:
+        if images.ndim != 4 or images.shape[-1] != 3 or tuple(images.shape[1:3]) != self.image_size:
+            raise TrainError(f"images must be (N, {self.image_size[0]}, {self.image_size[1]}, 3), got {tuple(images.shape)}")
+        dtype = self.head[1].weight.dtype
+        img = images.permute(0, 3, 1, 2).to(dtype) * (2.0 / 255.0) - 1.0
+        return self.head(self.backbone(self._crop(img)))
+
+
+class StateEncoder(nn.Module):
+    """State (N, D_o) -> (N, out_dim): identity (``hidden=()``) or an MLP with Mish activations."""
+
+    def __init__(self, state_dim: int, hidden: tuple[int, ...] = ()) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        last = state_dim
+        for width in hidden:
+            layers += [nn.Linear(last, width), nn.Mish()]
+            last = width
+        self.net = nn.Sequential(*layers)
+        self.out_dim = last
+
+    def forward(self, state: Tensor) -> Tensor:
+        return self.net(state)
+
+
+class ObsEncoder(nn.Module):
+    """Observation dict (see module docstring) -> cond (B, out_dim), out_dim = T_o · per-step features.
+
+    Config keys (all optional): ``state_hidden`` (list of MLP widths, default none = identity),
+    ``crop_ratio`` (0.9), ``num_kp`` (32), ``image_feat`` (64).
+    """
+
+    ALLOWED = frozenset({"state_hidden", "crop_ratio", "num_kp", "image_feat"})
+
+    def __init__(self, obs_dim: int, T_o: int, cameras: tuple[str, ...], image_size: tuple[int, int], config: dict):
+        super().__init__()
+        unknown = set(config) - self.ALLOWED
+        if unknown:
+            raise TrainError(f"unknown obs_encoder config keys {sorted(unknown)}; allowed: {sorted(self.ALLOWED)}")
+        self.obs_dim, self.T_o, self.cameras = obs_dim, T_o, tuple(cameras)
+        self.state = StateEncoder(obs_dim, tuple(config.get("state_hidden", ())))
+        self.cams = nn.ModuleDict(
+            {
+                cam: ResNet18Keypoints(
+                    image_size,
+                    crop_ratio=float(config.get("crop_ratio", 0.9)),
+                    num_kp=int(config.get("num_kp", 32)),
+                    out_dim=int(config.get("image_feat", 64)),
+                )
+                for cam in self.cameras
+            }
+        )
+        per_step = self.state.out_dim + sum(c.out_dim for c in self.cams.values())
+        self.out_dim = T_o * per_step
+
+    def forward(self, obs: dict[str, Tensor]) -> Tensor:
+        state = obs.get("state")
+        if state is None or state.ndim != 3 or tuple(state.shape[1:]) != (self.T_o, self.obs_dim):
+            got = None if state is None else tuple(state.shape)
+            raise TrainError(f"obs['state'] must be (B, {self.T_o}, {self.obs_dim}), got {got}")
+        b = state.shape[0]
+        weight = next(self.state.parameters(), None)
+        if weight is not None:
+            state = state.to(weight.dtype)
+        feats = [self.state(state.reshape(b * self.T_o, self.obs_dim))]
+        for cam, enc in self.cams.items():
+            img = obs.get(f"images/{cam}")
+            if img is None:
+                raise TrainError(f"obs has no 'images/{cam}'; keys present: {sorted(obs)}")
+            feats.append(enc(img.reshape(b * self.T_o, *img.shape[2:])).to(feats[0].dtype))
+        return torch.cat(feats, dim=-1).reshape(b, self.out_dim)

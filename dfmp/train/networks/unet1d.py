@@ -1,0 +1,281 @@
+"""Diffusion Policy's conditional 1-D U-Net (Chi et al., 2023) with FiLM conditioning.
+
+Every residual block modulates its first convolution's output with a per-channel scale and bias
+(FiLM) computed from ``[time embedding; observation features]``. Since the linear map over the
+concatenation splits into a time part and an observation part, the observation part is computed
+once per chunk by :meth:`ConditionalUnet1D.encode_cond` and reused at every sampler step
+(:class:`CondCache`); only the small time part is recomputed per step.
+
+Shapes: B batch, T sequence length (T_p actions, or K tokens for DFMP), C channels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from dfmp.train.errors import TrainError
+
+TIME_SCALE = 1000.0
+"""Time t in [0, 1] is multiplied by this before the sinusoidal embedding (DDPM step indices)."""
+
+
+@dataclass(frozen=True)
+class CondCache:
+    """The observation's part of every FiLM layer, ``film[i]`` of shape (B, 2·C_i), in block order."""
+
+    film: tuple[Tensor, ...]
+
+    @property
+    def batch_size(self) -> int:
+        return self.film[0].shape[0]
+
+
+class SinusoidalEmbedding(nn.Module):
+    """t (B,) float -> (B, dim) sin/cos features of ``t · TIME_SCALE``."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        if dim < 2 or dim % 2:
+            raise TrainError(f"step embedding dim must be even and >= 2, got {dim}")
+        self.dim = dim
+
+    def forward(self, t: Tensor) -> Tensor:
+        # computed in fp32 every call (no buffer), so bf16 weights do not round the frequencies
+        half = self.dim // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=t.device) / (half - 1))
+        arg = (t.float() * TIME_SCALE)[:, None] * freqs[None, :]
+        return torch.cat([arg.sin(), arg.cos()], dim=-1)
+
+
+class MatmulConv1d(nn.Conv1d):
+    """``nn.Conv1d`` (same parameters and state dict) computed as im2col + one matrix product.
+
+    At batch 1 the U-Net reads every weight once per step; on CPU PyTorch's direct Conv1d kernels
+    reach a fraction of memory bandwidth (and get slower in bf16), while a GEMM over the unfolded
+    input streams the weights at full speed and uses AMX in bf16 (measured here: 1024->1024, k=5,
+    T=4: 5.8 ms Conv1d fp32, 6.3 ms bf16, 0.83 ms GEMM bf16). Used without autograd (inference);
+    training keeps PyTorch's kernels, which were ~10 % faster at batch 64. Weight (C_out, C_in, k) is
+    viewed as (C_out, C_in·k) without a copy; only the small activation is rearranged.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        # with autograd on (training) PyTorch's kernels are as fast or faster here: keep them
+        if torch.is_grad_enabled() or self.groups != 1 or self.dilation != (1,) or self.padding_mode != "zeros":
+            return super().forward(x)
+        return self.matmul_forward(x)
+
+    def matmul_forward(self, x: Tensor) -> Tensor:
+        """x (B, C_in, T) -> (B, C_out, T_out) by im2col + GEMM (differentiable)."""
+        k, stride, pad = self.kernel_size[0], self.stride[0], self.padding[0]
+        if pad:
+            x = F.pad(x, (pad, pad))
+        cols = x.unfold(2, k, stride)  # (B, C_in, T_out, k)
+        b, c, t_out, _ = cols.shape
+        cols = cols.permute(0, 2, 1, 3).reshape(b * t_out, c * k).to(self.weight.dtype)
+        out = F.linear(cols, self.weight.reshape(self.out_channels, c * k), self.bias).to(x.dtype)
+        return out.reshape(b, t_out, self.out_channels).transpose(1, 2)
+
+
+class MatmulConvTranspose1d(nn.ConvTranspose1d):
+    """``nn.ConvTranspose1d`` (same state dict) as one matrix product plus an overlap-add (``F.fold``).
+
+    Weight (C_in, C_out, k) is viewed as (C_in, C_out·k): each input step emits k output taps that
+    are added at stride ``s``, then ``padding`` steps are cropped from both ends.
+    """
+
+    def forward(self, x: Tensor, output_size: list[int] | None = None) -> Tensor:
+        if torch.is_grad_enabled() or self.groups != 1 or self.dilation != (1,) or self.output_padding != (0,) \
+                or output_size:
+            return super().forward(x, output_size)
+        return self.matmul_forward(x)
+
+    def matmul_forward(self, x: Tensor) -> Tensor:
+        """x (B, C_in, T) -> (B, C_out, stride·(T-1) + k - 2·padding) by GEMM + overlap-add."""
+        k, stride, pad = self.kernel_size[0], self.stride[0], self.padding[0]
+        b, c_in, t = x.shape
+        w = self.weight.reshape(c_in, self.out_channels * k).t()
+        taps = F.linear(x.transpose(1, 2).to(w.dtype), w).to(x.dtype)  # (B, T, C_out·k)
+        full = (t - 1) * stride + k
+        out = F.fold(taps.transpose(1, 2), output_size=(1, full), kernel_size=(1, k), stride=(1, stride))
+        out = out.reshape(b, self.out_channels, full)[:, :, pad : full - pad]
+        return out if self.bias is None else out + self.bias.to(x.dtype)[None, :, None]
+
+
+class Conv1dBlock(nn.Sequential):
+    """Conv1d -> GroupNorm -> Mish on (B, C, T)."""
+
+    def __init__(self, in_ch: int, out_ch: int, kernel_size: int, n_groups: int) -> None:
+        super().__init__(
+            MatmulConv1d(in_ch, out_ch, kernel_size, padding=kernel_size // 2),
+            nn.GroupNorm(n_groups, out_ch),
+            nn.Mish(),
+        )
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    """Two conv blocks; FiLM (scale, bias) after the first, from time and observation features."""
+
+    def __init__(self, in_ch: int, out_ch: int, step_dim: int, obs_dim: int, kernel_size: int, n_groups: int):
+        super().__init__()
+        self.out_ch = out_ch
+        self.blocks = nn.ModuleList(
+            [Conv1dBlock(in_ch, out_ch, kernel_size, n_groups), Conv1dBlock(out_ch, out_ch, kernel_size, n_groups)]
+        )
+        self.time_proj = nn.Linear(step_dim, 2 * out_ch, bias=False)
+        self.obs_proj = nn.Linear(obs_dim, 2 * out_ch) if obs_dim > 0 else None
+        self.obs_bias = None if obs_dim > 0 else nn.Parameter(torch.zeros(2 * out_ch))
+        self.residual = MatmulConv1d(in_ch, out_ch, 1) if in_ch != out_ch else nn.Identity()
+
+    def obs_film(self, cond_act: Tensor) -> Tensor:
+        """Mish-activated observation features (B, obs_dim) -> (B, 2·C)."""
+        if self.obs_proj is None:
+            return self.obs_bias[None, :].expand(cond_act.shape[0], -1)
+        return self.obs_proj(cond_act)
+
+    def forward(self, x: Tensor, time_act: Tensor, obs_film: Tensor) -> Tensor:
+        out = self.blocks[0](x)
+        film = (obs_film + self.time_proj(time_act)).unsqueeze(-1)
+        scale, bias = film[:, : self.out_ch], film[:, self.out_ch :]
+        out = self.blocks[1](scale * out + bias)
+        return out + self.residual(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """The conditional 1-D U-Net over a sequence (B, T, input_dim) -> (B, T, output_dim).
+
+    Args:
+        input_dim: channels per step of the input (D_a for actions, E for token embeddings).
+        output_dim: channels per step of the output (D_a, or V logits per token).
+        cond_dim: size of the flat observation feature vector (B, cond_dim); may be 0.
+        down_dims: channels per U-Net level (paper: 256, 512, 1024).
+        kernel_size: temporal convolution kernel (paper: 5).
+        n_groups: GroupNorm groups (paper: 8).
+        step_embed_dim: size of the time embedding (paper: 256).
+
+    T need not be a multiple of 2**(levels-1): the input is edge-padded and the output cropped.
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        output_dim: int,
+        cond_dim: int,
+        down_dims: tuple[int, ...] | list[int] = (256, 512, 1024),
+        kernel_size: int = 5,
+        n_groups: int = 8,
+        step_embed_dim: int = 256,
+    ) -> None:
+        super().__init__()
+        down_dims = tuple(int(d) for d in down_dims)
+        for name, value in (("input_dim", input_dim), ("output_dim", output_dim)):
+            if value < 1:
+                raise TrainError(f"{name} must be >= 1, got {value}")
+        if cond_dim < 0:
+            raise TrainError(f"cond_dim must be >= 0, got {cond_dim}")
+        if not down_dims or any(d < 1 or d % n_groups for d in down_dims):
+            raise TrainError(f"down_dims must be non-empty multiples of n_groups={n_groups}, got {list(down_dims)}")
+        if kernel_size < 1 or kernel_size % 2 == 0:
+            raise TrainError(f"kernel_size must be odd and >= 1, got {kernel_size}")
+        self.input_dim, self.output_dim, self.cond_dim = input_dim, output_dim, cond_dim
+        self.down_dims = down_dims
+        dsed = step_embed_dim
+        self.step_encoder = nn.Sequential(
+            SinusoidalEmbedding(dsed), nn.Linear(dsed, dsed * 4), nn.Mish(), nn.Linear(dsed * 4, dsed)
+        )
+
+        def block(i: int, o: int) -> ConditionalResidualBlock1D:
+            return ConditionalResidualBlock1D(i, o, dsed, cond_dim, kernel_size, n_groups)
+
+        all_dims = (input_dim, *down_dims)
+        in_out = list(zip(all_dims[:-1], all_dims[1:], strict=True))
+        self.down = nn.ModuleList()
+        for ind, (din, dout) in enumerate(in_out):
+            last = ind == len(in_out) - 1
+            down = nn.Identity() if last else MatmulConv1d(dout, dout, 3, 2, 1)
+            self.down.append(nn.ModuleList([block(din, dout), block(dout, dout), down]))
+        mid = down_dims[-1]
+        self.mid = nn.ModuleList([block(mid, mid), block(mid, mid)])
+        self.up = nn.ModuleList()
+        for din, dout in reversed(in_out[1:]):
+            up = MatmulConvTranspose1d(din, din, 4, 2, 1)
+            self.up.append(nn.ModuleList([block(dout * 2, din), block(din, din), up]))
+        start = down_dims[0]
+        self.final = nn.Sequential(Conv1dBlock(start, start, kernel_size, n_groups), MatmulConv1d(start, output_dim, 1))
+        self._blocks = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
+        self.stride = 2 ** (len(down_dims) - 1)
+
+    def encode_cond(self, cond: Tensor) -> CondCache:
+        """Observation features (B, cond_dim) -> the observation part of every FiLM layer."""
+        if cond.ndim != 2 or cond.shape[1] != self.cond_dim:
+            raise TrainError(f"cond must have shape (B, {self.cond_dim}), got {tuple(cond.shape)}")
+        act = F.mish(cond.float())
+        return CondCache(tuple(b.obs_film(act) for b in self._blocks))
+
+    def forward(self, x: Tensor, t: Tensor, cond: Tensor | CondCache) -> Tensor:
+        """x (B, T, input_dim), t (B,) in [0, 1] or scalar, cond (B, cond_dim) or its cache -> (B, T, output_dim).
+
+        Activations are fp32; convolution weights may be bf16 (:func:`cast_conv_weights`), in which
+        case each convolution's GEMM runs in bf16 and returns fp32.
+        """
+        if x.ndim != 3 or x.shape[2] != self.input_dim:
+            raise TrainError(f"x must have shape (B, T, {self.input_dim}), got {tuple(x.shape)}")
+        cache = cond if isinstance(cond, CondCache) else self.encode_cond(cond)
+        batch, length = x.shape[0], x.shape[1]
+        t = torch.as_tensor(t, device=x.device).float()
+        if t.ndim == 0:
+            t = t.expand(batch)
+        time_act = F.mish(self.step_encoder(t))
+        pad = (-length) % self.stride
+        h = x.float().transpose(1, 2)
+        if pad:
+            h = F.pad(h, (0, pad), mode="replicate")
+        films = iter(cache.film)
+        skips = []
+        for res1, res2, down in self.down:
+            h = res2(res1(h, time_act, next(films)), time_act, next(films))
+            skips.append(h)
+            h = down(h)
+        for res in self.mid:
+            h = res(h, time_act, next(films))
+        for res1, res2, up in self.up:
+            h = torch.cat([h, skips.pop()], dim=1)
+            h = up(res2(res1(h, time_act, next(films)), time_act, next(films)))
+        out = self.final(h)[:, :, :length]
+        return out.transpose(1, 2).to(x.dtype)
+
+
+def unet_from_config(input_dim: int, output_dim: int, cond_dim: int, config: dict) -> ConditionalUnet1D:
+    """Build a U-Net from a policy config's ``"unet"`` section (keys as the constructor's)."""
+    allowed = {"down_dims", "kernel_size", "n_groups", "step_embed_dim"}
+    section = dict(config.get("unet", {}))
+    unknown = set(section) - allowed
+    if unknown:
+        raise TrainError(f"unknown unet config keys {sorted(unknown)}; allowed: {sorted(allowed)}")
+    return ConditionalUnet1D(input_dim, output_dim, cond_dim, **section)
+
+
+def cast_conv_weights(module: nn.Module, dtype: torch.dtype) -> nn.Module:
+    """Store the U-Net convolution weights of ``module`` (any policy) in ``dtype``, e.g. bf16 for
+    batch-1 CPU inference: those weights are nearly all the bytes read per step, and the GEMMs run
+    in bf16 (AMX) while GroupNorm, Mish, FiLM and the sampler stay fp32. Returns ``module``."""
+    for m in module.modules():
+        if isinstance(m, MatmulConv1d | MatmulConvTranspose1d):
+            m.to(dtype)
+    return module
+
+
+def compile_networks(module: nn.Module) -> nn.Module:
+    """``torch.compile`` (inductor, static shapes) every :class:`ConditionalUnet1D` of ``module`` in place,
+    for batch-1 inference in a long-running process: at batch 1 a U-Net step is a few dozen GEMMs
+    wrapped in hundreds of small GroupNorm / Mish / FiLM / pad / dtype-copy kernels, and fusing
+    those is what the compiler buys (the first call then takes tens of seconds on a CPU; later
+    calls with the same shapes reuse the compiled code). Returns ``module``."""
+    for m in module.modules():
+        if isinstance(m, ConditionalUnet1D):
+            m.compile(dynamic=False)
+    return module

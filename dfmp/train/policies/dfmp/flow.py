@@ -1,0 +1,300 @@
+"""Discrete flow matching on a factorized mixture path: pure functions, no modules.
+
+Tokens x (B, K) take values in [0, V) (plus a mask token V with the mask source). Each token
+follows the mixture path with scheduler kappa(t) = t^2, independently given its endpoints:
+
+    p_t(x | x0, x1) = (1 - kappa(t)) delta(x, x0) + kappa(t) delta(x, x1),
+
+i.e. x_t = x1 with probability t^2, else x0. The conditional velocity (a CTMC rate matrix
+column; it sums to zero over y) is
+
+    u_t(y, x | x0, x1) = kappa'(t) / (1 - kappa(t)) [delta(y, x1) - delta(y, x)]
+                       = 2t / (1 - t^2)           [delta(y, x1) - delta(y, x)],
+
+and the marginal velocity replaces delta(y, x1) by the posterior p_{1|t}(y | x_t) the network
+predicts. Training minimises the generalized-KL (Bregman) loss of Gat et al. (2024) / Lipman et
+al. ("Flow Matching Guide and Code", 2024) for this path, whose minimiser is the true posterior;
+plain cross-entropy on x1 is the option. t is drawn in [0, 1 - eps) because the jump weight
+2t / (1 - t^2) diverges at t = 1. Sampling runs Euler steps of the CTMC from t = 0; the last
+step draws x1 from the posterior.
+
+Written from the papers; the public reference library (facebookresearch/flow_matching) is
+CC-BY-NC and is not used.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from dfmp.train.errors import TrainError
+
+LOSSES = ("kl", "ce")
+"""``kl``: generalized-KL / Bregman loss of the mixture path; ``ce``: cross-entropy on x1."""
+
+SOURCES = ("uniform", "mask")
+"""``uniform``: x0 uniform over [0, V); ``mask``: x0 is the extra mask token V everywhere."""
+
+JUMPS = ("euler", "exact")
+"""Per-step jump probability of the sampler, see :func:`jump_probability`."""
+
+
+def kappa(t: Tensor) -> Tensor:
+    """Scheduler kappa(t) = t^2: probability that a token has reached x1 by time t."""
+    return t * t
+
+
+def dkappa(t: Tensor) -> Tensor:
+    """kappa'(t) = 2t."""
+    return 2 * t
+
+
+def jump_rate(t: Tensor) -> Tensor:
+    """kappa'(t) / (1 - kappa(t)) = 2t / (1 - t^2), the rate of jumping to x1 at time t in [0, 1)."""
+    return dkappa(t) / (1 - kappa(t))
+
+
+def sample_time(batch: int, eps: float = 1e-3, generator: torch.Generator | None = None, device=None) -> Tensor:
+    """t ~ U[0, 1 - eps), shape (B,), float32."""
+    if not 0 < eps < 1:
+        raise TrainError(f"eps must lie in (0, 1), got {eps}")
+    gen_device = generator.device if generator is not None else device
+    t = torch.rand(batch, generator=generator, device=gen_device) * (1 - eps)
+    return t.to(device) if device is not None else t
+
+
+def sample_source(
+    shape: tuple[int, ...], vocab_size: int, source: str = "uniform", generator: torch.Generator | None = None, device=None
+) -> Tensor:
+    """Source tokens x0 of ``shape`` (B, K), int64: uniform in [0, V), or all mask token V."""
+    if source == "uniform":
+        gen_device = generator.device if generator is not None else device
+        x0 = torch.randint(vocab_size, shape, generator=generator, device=gen_device)
+        return x0.to(device) if device is not None else x0
+    if source == "mask":
+        return torch.full(shape, vocab_size, dtype=torch.long, device=device)
+    raise TrainError(f"unknown source {source!r}; allowed: {', '.join(SOURCES)}")
+
+
+def _expand_time(t: Tensor, like: Tensor) -> Tensor:
+    """t (B,) -> (B, 1, ..., 1) broadcastable against ``like`` (B, K, ...)."""
+    t = torch.as_tensor(t, dtype=torch.float32, device=like.device)
+    if t.ndim == 0:
+        t = t.expand(like.shape[0])
+    return t.reshape(-1, *([1] * (like.ndim - 1)))
+
+
+def sample_path(x0: Tensor, x1: Tensor, t: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """Draw x_t from the mixture path: per token x1 with probability kappa(t) = t^2, else x0.
+
+    Args:
+        x0, x1: (B, K) int64 source and target tokens.
+        t: (B,) times in [0, 1].
+    Returns:
+        x_t (B, K) int64.
+    """
+    if x0.shape != x1.shape:
+        raise TrainError(f"x0 and x1 must have the same shape, got {tuple(x0.shape)} and {tuple(x1.shape)}")
+    gen_device = generator.device if generator is not None else x1.device
+    u = torch.rand(x1.shape, generator=generator, device=gen_device).to(x1.device)
+    return torch.where(u < kappa(_expand_time(t, x1)), x1, x0)
+
+
+def conditional_velocity(x: Tensor, x1: Tensor, t: Tensor, num_states: int) -> Tensor:
+    """u_t(y, x | x1) = 2t / (1 - t^2) [delta(y, x1) - delta(y, x)] for every state y.
+
+    Args:
+        x, x1: (B, K) current and target tokens; t: (B,) in [0, 1); num_states: V (or V + 1 with mask).
+    Returns:
+        (B, K, num_states) rates; each row sums to zero (off-diagonal >= 0, diagonal <= 0).
+    """
+    rate = jump_rate(_expand_time(t, x1.unsqueeze(-1)))
+    return rate * (F.one_hot(x1, num_states).float() - F.one_hot(x, num_states).float())
+
+
+def posterior_velocity(x: Tensor, posterior: Tensor, t: Tensor, num_states: int | None = None) -> Tensor:
+    """Marginal velocity from the posterior p_{1|t}: 2t / (1 - t^2) [p(y) - delta(y, x)].
+
+    Args:
+        x: (B, K) current tokens in [0, S); posterior: (B, K, V) probabilities over [0, V), V <= S;
+        t: (B,) in [0, 1); num_states: S, default V (pass V + 1 with the mask token).
+    Returns:
+        (B, K, S) rates whose rows sum to zero.
+    """
+    num_states = posterior.shape[-1] if num_states is None else num_states
+    p = F.pad(posterior, (0, num_states - posterior.shape[-1]))
+    return jump_rate(_expand_time(t, x.unsqueeze(-1))) * (p - F.one_hot(x, num_states).to(p.dtype))
+
+
+def generalized_kl_loss(logits: Tensor, x1: Tensor, x_t: Tensor, t: Tensor) -> Tensor:
+    """Generalized-KL (Bregman) loss of the factorized mixture path, per token, (B, K).
+
+        l = -2t / (1 - t^2) [ p(x_t) - delta(x1, x_t) + (1 - delta(x1, x_t)) log p(x1) ]
+
+    with p = softmax(logits) the predicted posterior over [0, V). Its expectation over
+    x1 ~ q(. | x_t) is minimised exactly at p = q. A mask token x_t = V has p(x_t) = 0.
+
+    Args:
+        logits: (B, K, V); x1: (B, K) in [0, V); x_t: (B, K) in [0, V] ; t: (B,) in [0, 1).
+    """
+    log_p = F.log_softmax(logits.float(), dim=-1)
+    vocab = logits.shape[-1]
+    log_p_x1 = log_p.gather(-1, x1.unsqueeze(-1)).squeeze(-1)
+    in_vocab = x_t < vocab
+    p_xt = log_p.gather(-1, x_t.clamp(max=vocab - 1).unsqueeze(-1)).squeeze(-1).exp() * in_vocab
+    same = (x1 == x_t).float()
+    rate = jump_rate(_expand_time(t, x1))
+    return -rate * (p_xt - same + (1 - same) * log_p_x1)
+
+
+def cross_entropy_loss(logits: Tensor, x1: Tensor) -> Tensor:
+    """Cross-entropy -log p(x1) per token, (B, K), for logits (B, K, V) and x1 (B, K)."""
+    log_p = F.log_softmax(logits.float(), dim=-1)
+    return -log_p.gather(-1, x1.unsqueeze(-1)).squeeze(-1)
+
+
+def soft_cross_entropy_loss(logits: Tensor, target: Tensor) -> Tensor:
+    """Cross-entropy -Σ_j q_j log p_j per token, (B, K), for logits (B, K, V) and target distributions q (B, K, V)."""
+    return -(target * F.log_softmax(logits.float(), dim=-1)).sum(-1)
+
+
+def flow_loss(logits: Tensor, x1: Tensor, x_t: Tensor, t: Tensor, kind: str = "kl") -> Tensor:
+    """Mean token loss (scalar) of kind ``kl`` (generalized KL) or ``ce`` (cross-entropy)."""
+    if kind == "kl":
+        return generalized_kl_loss(logits, x1, x_t, t).mean()
+    if kind == "ce":
+        return cross_entropy_loss(logits, x1).mean()
+    raise TrainError(f"unknown loss {kind!r}; allowed: {', '.join(LOSSES)}")
+
+
+def _draw(logits: Tensor, temperature: float, generator: torch.Generator | None) -> Tensor:
+    """One draw per row of softmax(logits / temperature) (..., V) -> (...) int64; temperature 0 = argmax.
+
+    Gumbel-max: argmax(logits / T + G) with G = -log(-log U), U ~ U(0, 1), is an exact draw from the
+    softmax and costs a third of softmax + multinomial here (0.19 vs 0.64 ms for 112 x 256 logits).
+    """
+    if temperature == 0:
+        return logits.argmax(dim=-1)
+    gen_device = generator.device if generator is not None else logits.device
+    u = torch.rand(logits.shape, generator=generator, device=gen_device).to(logits.device)
+    gumbel = -torch.log(-torch.log(u.clamp_(min=1e-20, max=1.0 - 1e-7)))
+    return (logits.float() / temperature + gumbel).argmax(dim=-1)
+
+
+def _jumps(x: Tensor, p_jump: float, generator: torch.Generator | None) -> Tensor:
+    """Which tokens of x (B, K) jump in a step: bool (B, K), each True with probability ``p_jump``."""
+    gen_device = generator.device if generator is not None else x.device
+    return torch.rand(x.shape, generator=generator, device=gen_device).to(x.device) < p_jump
+
+
+def clamp_prefix(x: Tensor, prefix: tuple[Tensor, Tensor] | None) -> Tensor:
+    """Overwrite known tokens: x (B, K) where mask (B, K) bool is set takes prefix tokens (B, K)."""
+    if prefix is None:
+        return x
+    tokens, mask = prefix
+    if tokens.shape != x.shape or mask.shape != x.shape:
+        raise TrainError(
+            f"prefix tokens and mask must both be {tuple(x.shape)} = (B, K), "
+            f"got {tuple(tokens.shape)} and {tuple(mask.shape)}"
+        )
+    return torch.where(mask.to(torch.bool), tokens.to(x.dtype), x)
+
+
+def jump_probability(t: float, h: float, jump: str = "euler") -> float:
+    """Probability that a token jumps to its posterior draw in the step from t to t + h.
+
+    ``euler``: min(1, h kappa'(t) / (1 - kappa(t))), the Euler step of the CTMC.
+    ``exact``: (kappa(t + h) - kappa(t)) / (1 - kappa(t)), the probability that the conditional
+    path reaches x1 in (t, t + h] given it had not by t; with the true posterior, a token's
+    marginal then stays on the path at every grid time (Euler lags it by O(h)).
+    """
+    if jump == "euler":
+        return min(1.0, h * float(jump_rate(torch.tensor(t))))
+    if jump == "exact":
+        k0, k1 = float(kappa(torch.tensor(t))), float(kappa(torch.tensor(min(t + h, 1.0))))
+        return min(1.0, (k1 - k0) / (1.0 - k0))
+    raise TrainError(f"unknown jump {jump!r}; allowed: {', '.join(JUMPS)}")
+
+
+def euler_step(
+    x_t: Tensor,
+    logits: Tensor,
+    t: float,
+    h: float,
+    generator: torch.Generator | None = None,
+    last: bool = False,
+    jump: str = "euler",
+    temperature: float = 1.0,
+    last_argmax: bool = False,
+) -> Tensor:
+    """One Euler step of the CTMC from t to t + h, driven by posterior logits (B, K, V).
+
+    ``temperature`` divides the logits before the draw (1 = the learned posterior, 0 = its mode);
+    ``last_argmax`` takes the posterior's mode on the last step instead of a draw.
+
+    Euler: P(x_{t+h} = y) = delta(y, x_t) + h u_t(y, x_t) with u_t = 2t/(1 - t^2) [p(y) - delta(y, x_t)],
+    i.e. draw x1 ~ p and jump to it with probability min(1, h 2t / (1 - t^2)) (``jump="exact"``
+    uses the integrated probability instead, see :func:`jump_probability`). With ``last`` the
+    step returns the posterior draw itself (the last step samples the posterior).
+    """
+    if temperature < 0:
+        raise TrainError(f"temperature must be >= 0, got {temperature}")
+    x1 = _draw(logits, 0.0 if last and last_argmax else temperature, generator)
+    if last:
+        return x1
+    return torch.where(_jumps(x_t, jump_probability(t, h, jump), generator), x1, x_t)
+
+
+def sample_tokens(
+    posterior_logits,
+    x0: Tensor,
+    steps: int = 10,
+    generator: torch.Generator | None = None,
+    prefix: tuple[Tensor, Tensor] | None = None,
+    jump: str = "euler",
+    temperature: float = 1.0,
+    last_argmax: bool = False,
+) -> Tensor:
+    """Run ``steps`` Euler steps from x0 (B, K) at t = 0 to t = 1; returns x1 (B, K) in [0, V).
+
+    Args:
+        posterior_logits: callable (x_t (B, K), t (B,) float32) -> logits (B, K, V).
+        x0: source tokens (uniform or mask).
+        steps: Euler steps on the uniform grid t_i = i / steps; the last draws from the posterior.
+            Which tokens jump in a step is drawn *before* the network is asked for the posterior
+            (the jump does not depend on it), and a step in which no free token jumps makes no
+            call: x is unchanged, so the result has the same distribution. With ``euler`` the step
+            at t = 0 (rate kappa'(0) = 0) is always such a step, so ``steps`` steps cost at most
+            ``steps - 1`` calls of ``posterior_logits`` (1 when steps = 1); with few tokens per chunk
+            (kdtree: K = T_p = 16) the early steps are often skipped (about 2 of 9 calls).
+        prefix: optional (tokens (B, K), mask (B, K) bool) of known tokens, clamped before every
+            step and in the result (token-space inpainting).
+        jump: ``euler`` (default) or ``exact``, see :func:`jump_probability`.
+        temperature, last_argmax: see :func:`euler_step`.
+    """
+    if steps < 1:
+        raise TrainError(f"steps must be >= 1, got {steps}")
+    if temperature < 0:
+        raise TrainError(f"temperature must be >= 0, got {temperature}")
+    jump_probability(0.0, 1.0, jump)  # validates ``jump``
+    h = 1.0 / steps
+    x = clamp_prefix(x0, prefix)
+    free = None if prefix is None else ~prefix[1].to(torch.bool)
+    for i in range(steps):
+        t = i * h
+        t_batch = torch.full((x.shape[0],), t, device=x.device)
+        if i == steps - 1:  # the last step returns the posterior draw (or its mode) for every token
+            logits = posterior_logits(x, t_batch)
+            return clamp_prefix(_draw(logits, 0.0 if last_argmax else temperature, generator), prefix)
+        p_jump = jump_probability(t, h, jump)
+        if p_jump == 0.0:
+            continue  # e.g. Euler at t = 0 (kappa'(0) = 0): nothing moves, no network call
+        jumps = _jumps(x, p_jump, generator)
+        if free is not None:
+            jumps &= free
+        if not bool(jumps.any()):
+            continue  # no token jumps in this step: x stays, and the posterior is not needed
+        logits = posterior_logits(x, t_batch)
+        x = torch.where(jumps, _draw(logits, temperature, generator), x)
+    return x

@@ -1,0 +1,261 @@
+"""The DFMP policy: tokenized action chunks, a conditional 1-D U-Net over tokens, a CTMC sampler.
+
+Pipeline (B batch, K tokens per chunk, V vocabulary, E embedding size)::
+
+    action (B, T_p, D_a) --tokenizer.encode--> x1 (B, K) in [0, V)
+    x_t ~ mixture path(x0, x1, t)  --embed--> U-Net(t, cond) --> logits (B, K, V)
+    loss = generalized KL (or cross-entropy) against x1            (see dfmp.train.policies.dfmp.flow)
+
+    sample: x0 (uniform or mask) --10 Euler steps, last samples the posterior--> x1 --decode--> (B, T_p, D_a)
+
+Token layout on the U-Net's sequence axis (``token_layout``):
+
+* ``step``: the G tokens of one time step share a position (tokens time-major, k = t G + g; bin,
+  quantile, perdimvq have G = D_a, kdtree and vqvae G = 1). Token g has its own embedding table;
+  the U-Net runs over T_p positions with G E input channels and G V output logits per position,
+  as Diffusion Policy's U-Net runs over actions. Dimensions are told apart by channel, and a
+  per-dimension tokenizer costs no more than a per-step one (T_p positions, not T_p D_a).
+* ``sequence``: one position per token, plus a learned position embedding (K, E) so that the
+  network can tell tokens apart (chunkvq, chunkperdimvq, whose tokens are not per step).
+* ``auto`` (default): ``step`` where the tokenizer's tokens are grouped per step, else ``sequence``.
+
+Config keys (all optional; unknown keys are refused):
+    ``tokenizer`` ("bin"), ``vocab_size`` (256), ``tokenizer_options`` ({} e.g. {"steps": 400}),
+    ``embed_dim`` (128, per token), ``token_layout`` ("auto" | "step" | "sequence"),
+    ``loss`` ("kl" | "ce"), ``source`` ("uniform" | "mask"),
+    ``flow_steps`` (10), ``jump`` ("euler" | "exact", the sampler's per-step jump probability),
+    ``eps`` (1e-3, t ~ U[0, 1 - eps)), ``temperature`` (1.0: sampling temperature of every step,
+    0 = greedy), ``last_argmax`` (False: the last step takes the posterior's mode instead of a draw),
+    ``samples`` (1) and ``consensus`` (0 = samples // 2), see :func:`consensus_mean`, ``label_sigma`` (0:
+    one-hot labels; > 0: cross-entropy against a Gaussian of that many bins around the true value, for ordinal
+    tokenizers, so that a new input between two training inputs can land between their bins),
+    ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from dfmp.train.errors import TrainError
+from dfmp.train.networks.unet1d import unet_from_config
+from dfmp.train.policies import register_policy
+from dfmp.train.policies.base import Policy, PolicyShapes
+from dfmp.train.policies.dfmp import flow
+from dfmp.train.tokenizers import Tokenizer, make_tokenizer
+
+DEFAULTS: dict = {
+    "tokenizer": "bin",
+    "vocab_size": 256,
+    "tokenizer_options": {},
+    "embed_dim": 128,
+    "token_layout": "auto",
+    "loss": "kl",
+    "source": "uniform",
+    "flow_steps": 10,
+    "jump": "euler",
+    "eps": 1e-3,
+    "temperature": 1.0,
+    "last_argmax": False,
+    "samples": 1,
+    "consensus": 0,
+    "label_sigma": 0.0,
+}
+
+
+LAYOUTS = ("auto", "step", "sequence")
+
+
+def consensus_mean(chunks: Tensor, keep: int) -> Tensor:
+    """Mean of the ``keep`` chunks nearest the medoid of each group: (B, N, T_p, D_a) -> (B, T_p, D_a).
+
+    The factorized posterior draws every token on its own, so one DFMP chunk carries independent
+    per-token (per-bin) noise: jerky targets for the robot. N chunks for one observation cost little
+    more than one at batch 1 (the weights are read once per step for the whole batch). Their medoid
+    (least summed L2 distance to the others) lies in the mode most of them share, and averaging
+    the ``keep`` chunks nearest it removes the token noise without averaging two modes together
+    (a plain mean would). With a clamped prefix all N continue the same plan.
+    """
+    b, n = chunks.shape[:2]
+    if not 1 <= keep <= n:
+        raise TrainError(f"consensus must be in [1, samples = {n}], got {keep}")
+    flat = chunks.reshape(b, n, -1).float()
+    dist = torch.cdist(flat, flat)  # (B, N, N)
+    medoid = dist.sum(-1).argmin(-1)  # (B,)
+    near = dist[torch.arange(b), medoid].argsort(-1)[:, :keep]  # (B, keep), the medoid first
+    return chunks[torch.arange(b)[:, None], near].mean(1)
+
+
+def step_groups(tokenizer: Tokenizer) -> int | None:
+    """G when the tokenizer's K tokens are G per time step, time-major (token k describes step
+    k // G), else None."""
+    k, horizon = tokenizer.num_tokens, tokenizer.horizon
+    if k % horizon:
+        return None
+    groups = k // horizon
+    return groups if torch.equal(tokenizer.token_steps(), torch.arange(k) // groups) else None
+
+
+@register_policy("dfmp")
+class DFMPPolicy(Policy):
+    """Discrete Flow Matching Policy over the tokens of a fitted :class:`~dfmp.train.tokenizers.Tokenizer`."""
+
+    CONFIG_KEYS = frozenset(DEFAULTS)
+    SAMPLING_KEYS = frozenset({"flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus"})
+
+    def __init__(self, shapes: PolicyShapes, config: dict) -> None:
+        super().__init__(shapes, {**DEFAULTS, **config})
+        self.check_config(self.config)
+        cfg = self.config
+        self.tokenizer: Tokenizer = make_tokenizer(
+            cfg["tokenizer"], int(cfg["vocab_size"]), shapes.action_dim, shapes.T_p, **dict(cfg["tokenizer_options"])
+        )
+        self.vocab_size = self.tokenizer.vocab_size
+        self.num_tokens = self.tokenizer.num_tokens
+        self.mask_source = cfg["source"] == "mask"
+        self.layout = self._resolve_layout(cfg["token_layout"])
+        if float(cfg["label_sigma"]) > 0 and not (self.tokenizer.ordinal and cfg["loss"] == "ce"):
+            raise TrainError(f"label_sigma > 0 smooths cross-entropy labels over neighbouring bins: it needs loss 'ce' "
+                             f"and an ordinal tokenizer (bin, quantile), got loss {cfg['loss']!r} and tokenizer {cfg['tokenizer']!r}")
+        states = self.vocab_size + int(self.mask_source)
+        embed_dim = int(cfg["embed_dim"])
+        if self.layout == "step":
+            self.groups = step_groups(self.tokenizer)
+            self.embed = nn.Embedding(self.groups * states, embed_dim)  # one table per token of a step
+            self.register_buffer("group_offset", torch.arange(self.groups) * states, persistent=False)
+            self.net = unet_from_config(self.groups * embed_dim, self.groups * self.vocab_size, self.cond_dim, cfg)
+        else:
+            self.groups = 1
+            self.embed = nn.Embedding(states, embed_dim)
+            self.position = nn.Parameter(torch.randn(self.num_tokens, embed_dim) * 0.1)
+            self.net = unet_from_config(embed_dim, self.vocab_size, self.cond_dim, cfg)
+
+    @staticmethod
+    def check_config(cfg: dict) -> None:
+        """Raise TrainError for a config value out of range (also used when sampling keys change)."""
+        if cfg["loss"] not in flow.LOSSES:
+            raise TrainError(f"dfmp loss must be one of {flow.LOSSES}, got {cfg['loss']!r}")
+        if cfg["source"] not in flow.SOURCES:
+            raise TrainError(f"dfmp source must be one of {flow.SOURCES}, got {cfg['source']!r}")
+        if cfg["jump"] not in flow.JUMPS:
+            raise TrainError(f"dfmp jump must be one of {flow.JUMPS}, got {cfg['jump']!r}")
+        if int(cfg["flow_steps"]) < 1:
+            raise TrainError(f"dfmp flow_steps must be >= 1, got {cfg['flow_steps']!r}")
+        if float(cfg["temperature"]) < 0:
+            raise TrainError(f"dfmp temperature must be >= 0, got {cfg['temperature']!r}")
+        if not 0 < float(cfg["eps"]) < 1:
+            raise TrainError(f"dfmp eps must lie in (0, 1), got {cfg['eps']!r}")
+        if not float(cfg["label_sigma"]) >= 0:
+            raise TrainError(f"dfmp label_sigma [bins] must be >= 0, got {cfg['label_sigma']!r}")
+        if int(cfg["samples"]) < 1 or not 0 <= int(cfg["consensus"]) <= int(cfg["samples"]):
+            raise TrainError(f"dfmp needs samples >= 1 and 0 <= consensus <= samples, got samples={cfg['samples']!r}, "
+                             f"consensus={cfg['consensus']!r}")
+
+    def _resolve_layout(self, layout: str) -> str:
+        if layout not in LAYOUTS:
+            raise TrainError(f"dfmp token_layout must be one of {LAYOUTS}, got {layout!r}")
+        grouped = step_groups(self.tokenizer) is not None
+        if layout == "step" and not grouped:
+            raise TrainError(
+                f"dfmp token_layout 'step' needs tokens grouped per time step; {self.tokenizer.name}'s "
+                f"{self.num_tokens} tokens describe the whole chunk; use 'sequence' or 'auto'"
+            )
+        return "step" if layout == "auto" and grouped else ("sequence" if layout == "auto" else layout)
+
+    # --- training ------------------------------------------------------------------------------
+    def fit(self, actions: np.ndarray) -> None:
+        """Fit the tokenizer on normalized action chunks (N, T_p, D_a)."""
+        self.tokenizer.fit(actions)
+
+    def posterior_logits(self, x_t: Tensor, t: Tensor, cond) -> Tensor:
+        """Logits (B, K, V) of p_{1|t}(. | x_t) for tokens x_t (B, K), t (B,), cond (B, cond_dim) or its cache."""
+        b = x_t.shape[0]
+        if self.layout == "step":
+            steps = x_t.reshape(b, -1, self.groups) + self.group_offset  # (B, T_p, G) rows of the tables
+            h = self.embed(steps).reshape(b, steps.shape[1], -1)  # (B, T_p, G E)
+            return self.net(h, t, cond).reshape(b, self.num_tokens, self.vocab_size)
+        return self.net(self.embed(x_t) + self.position, t, cond)
+
+    def loss(self, cond: Tensor, action: Tensor) -> Tensor:
+        """Scalar DFMP loss for cond (B, cond_dim) and normalized action (B, T_p, D_a)."""
+        x1 = self.tokenizer.encode(action)
+        b = x1.shape[0]
+        t = flow.sample_time(b, float(self.config["eps"]), device=x1.device)
+        x0 = flow.sample_source(tuple(x1.shape), self.vocab_size, self.config["source"], device=x1.device)
+        x_t = flow.sample_path(x0, x1, t)
+        logits = self.posterior_logits(x_t, t, cond)
+        sigma = float(self.config["label_sigma"])
+        if sigma > 0:  # cross-entropy against smoothed labels (loss "ce", ordinal tokenizer: checked at construction)
+            return flow.soft_cross_entropy_loss(logits, self.tokenizer.soft_targets(action, sigma)).mean()
+        return flow.flow_loss(logits, x1, x_t, t, self.config["loss"])
+
+    # --- inference -----------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample_tokens(
+        self,
+        cond: Tensor,
+        generator: torch.Generator | None = None,
+        steps: int | None = None,
+        prefix: tuple[Tensor, Tensor] | None = None,
+        temperature: float | None = None,
+        last_argmax: bool | None = None,
+    ) -> Tensor:
+        """Draw tokens (B, K) in [0, V) for cond (B, cond_dim) with ``steps`` Euler steps (default config).
+
+        ``prefix`` = (tokens (B, K), mask (B, K) bool) clamps known tokens at every step;
+        ``temperature`` / ``last_argmax`` override the config's sampling settings.
+        """
+        cache = self.net.encode_cond(cond)
+        shape = (cond.shape[0], self.num_tokens)
+        x0 = flow.sample_source(shape, self.vocab_size, self.config["source"], generator, device=cond.device)
+        if prefix is not None:
+            prefix = (prefix[0].to(cond.device), prefix[1].to(cond.device))
+        n = int(steps or self.config["flow_steps"])
+        return flow.sample_tokens(
+            lambda x, t: self.posterior_logits(x, t, cache), x0, n, generator, prefix, jump=self.config["jump"],
+            temperature=float(self.config["temperature"] if temperature is None else temperature),
+            last_argmax=bool(self.config["last_argmax"] if last_argmax is None else last_argmax),
+        )
+
+    @torch.no_grad()
+    def sample(
+        self,
+        cond: Tensor,
+        generator: torch.Generator | None = None,
+        steps: int | None = None,
+        prefix: tuple[Tensor, Tensor] | None = None,
+        temperature: float | None = None,
+        last_argmax: bool | None = None,
+        **kw,
+    ) -> Tensor:
+        """Normalized actions (B, T_p, D_a) for cond (B, cond_dim); see :meth:`sample_tokens`.
+
+        With ``samples`` N > 1 (config or keyword) N chunks are drawn per observation in one batch and
+        reduced by :func:`consensus_mean` over ``consensus`` of them (0: N // 2).
+        """
+        n = int(kw.get("samples") or self.config["samples"])
+        if n == 1:
+            return self.tokenizer.decode(self.sample_tokens(cond, generator, steps, prefix, temperature, last_argmax))
+        keep = int(kw.get("consensus") or self.config["consensus"]) or max(1, n // 2)
+        rep = cond.repeat_interleave(n, dim=0)
+        if prefix is not None:
+            prefix = (prefix[0].repeat_interleave(n, dim=0), prefix[1].repeat_interleave(n, dim=0))
+        chunks = self.tokenizer.decode(self.sample_tokens(rep, generator, steps, prefix, temperature, last_argmax))
+        return consensus_mean(chunks.reshape(cond.shape[0], n, *chunks.shape[1:]), keep)
+
+    def prefix_from_actions(self, actions: Tensor, known_steps: int) -> tuple[Tensor, Tensor]:
+        """Token prefix for inpainting: the tokens of ``actions`` (B, T_p, D_a) that describe steps
+        [0, known_steps) -> (tokens (B, K), mask (B, K) bool). Chunk-level tokens (chunkvq,
+        chunkperdimvq) are never clamped.
+
+        ``actions`` must already be aligned with the new chunk: row t is the action planned for
+        the new chunk's step t (e.g. the previous chunk shifted by the steps executed since), in
+        normalized units. Pass the result as ``sample(cond, prefix=...)``.
+        """
+        if not 0 <= known_steps <= self.shapes.T_p:
+            raise TrainError(f"known_steps must lie in [0, {self.shapes.T_p}], got {known_steps}")
+        tokens = self.tokenizer.encode(actions)
+        steps = self.tokenizer.token_steps().to(tokens.device)
+        mask = ((steps >= 0) & (steps < known_steps)).expand_as(tokens)
+        return tokens, mask

@@ -1,0 +1,87 @@
+"""Task presets in one table: window sizes, network size and optimisation defaults.
+
+``paper`` is the seed paper's Table 3 (T_o=2, T_p=16, T_a=8, 10 flow steps, EMA power 0.75, AdamW
+lr 1e-4, weight decay 1e-6, U-Net [256, 512, 1024], kernel 5, step embedding 256). ``cpu_small``
+is a network small enough to train and run on a laptop CPU (tests, demos); the sim tasks use the
+paper's windows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+from dfmp.train.errors import TrainError
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Defaults for one task; every field can be overridden on the command line.
+
+    Window sizes in steps; lr per step of AdamW; warmup_steps and steps in optimizer steps;
+    ``obs_noise``: std of Gaussian noise added to the normalized state observation ([-1, 1] units) of
+    every training batch (0 = none), a smoothness prior for low-data runs.
+    """
+
+    T_o: int = 2
+    T_p: int = 16
+    T_a: int = 8
+    down_dims: tuple[int, ...] = (256, 512, 1024)
+    kernel_size: int = 5
+    n_groups: int = 8
+    step_embed_dim: int = 256
+    flow_steps: int = 10
+    ema_power: float = 0.75
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    warmup_steps: int = 500
+    steps: int = 100_000
+    batch_size: int = 64
+    grad_clip: float = 1.0
+    obs_noise: float = 0.0
+    tokenizer: str = "bin"
+    vocab: int = 256
+    cameras: tuple[str, ...] = ()
+    checkpoint_every: int = 5_000
+    val_every: int = 1_000
+    log_every: int = 50
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.obs_noise < 1.0:
+            raise TrainError(f"obs_noise is a std in normalized [-1, 1] units and must be in [0, 1), got {self.obs_noise}")
+
+    def with_overrides(self, **kw) -> Preset:
+        """A copy with the non-None keyword values replaced (unknown names raise)."""
+        fields = set(asdict(self))
+        unknown = set(kw) - fields
+        if unknown:
+            raise TrainError(f"unknown preset fields {sorted(unknown)}; allowed: {sorted(fields)}")
+        return replace(self, **{k: v for k, v in kw.items() if v is not None})
+
+    def unet_config(self) -> dict:
+        return {
+            "down_dims": list(self.down_dims),
+            "kernel_size": self.kernel_size,
+            "n_groups": self.n_groups,
+            "step_embed_dim": self.step_embed_dim,
+        }
+
+
+_PAPER = Preset()
+_CPU = Preset(down_dims=(64, 128), step_embed_dim=64, lr=1e-3, warmup_steps=50, steps=2_000,
+              checkpoint_every=500, val_every=250, log_every=20, vocab=64)
+
+PRESETS: dict[str, Preset] = {
+    "paper": _PAPER,
+    "cpu_small": _CPU,
+    "tiny": replace(_CPU, down_dims=(32, 64), step_embed_dim=32, steps=200, batch_size=32, warmup_steps=10,
+                    checkpoint_every=100, val_every=100, log_every=10),
+    "pick_place": replace(_PAPER, steps=50_000, cameras=("front",)),
+    "avoid": replace(_PAPER, steps=20_000),
+}
+
+
+def get_preset(name: str) -> Preset:
+    """The preset called ``name``; unknown names list the table."""
+    if name not in PRESETS:
+        raise TrainError(f"unknown preset {name!r}; available: {', '.join(PRESETS)}")
+    return PRESETS[name]

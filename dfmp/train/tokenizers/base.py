@@ -1,0 +1,236 @@
+"""The action-tokenizer contract and its registry.
+
+A tokenizer maps a chunk of normalized continuous actions to a short sequence of discrete tokens
+and back:
+
+    fit(actions (N, T_p, D_a))                  data-dependent state (bin edges, tree, codebook)
+    encode(actions (B, T_p, D_a)) -> (B, K)     int64 tokens in [0, V)
+    decode(tokens (B, K)) -> (B, T_p, D_a)      float32 actions
+
+Actions are normalized to [-1, 1] per dimension before they reach a tokenizer. K is
+``tokens_per_chunk(T_p)`` and depends on the tokenizer (T_p * D_a for per-dimension schemes,
+T_p for joint-space schemes, 1 for one token per chunk). A tokenizer is an ``nn.Module`` whose
+state lives in buffers of fixed shape, so a policy's safetensors file carries it and a freshly
+constructed tokenizer with the same ``config()`` loads it with ``load_state_dict``.
+
+Each tokenizer registers itself once with ``@register_tokenizer("name")`` (a
+:class:`dfmp.registry.Registry`); ``make_tokenizer`` reads the registry, which is filled lazily
+from the modules of this package.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from dfmp.registry import Registry
+from dfmp.train.errors import TokenizerError
+
+TOKENIZERS: Registry[type[Tokenizer]] = Registry(
+    "tokenizer", error=TokenizerError, package="dfmp.train.tokenizers", skip=("base", "vq", "compare")
+)
+"""Registered tokenizer classes by name (filled lazily from this package's modules)."""
+
+register_tokenizer = TOKENIZERS.register
+"""Class decorator: ``@register_tokenizer("bin")`` registers a :class:`Tokenizer` subclass (and sets its ``name``)."""
+
+
+def available_tokenizers() -> list[str]:
+    """Names of every registered tokenizer, sorted."""
+    return list(TOKENIZERS.names())
+
+
+def make_tokenizer(name: str, vocab_size: int, action_dim: int, horizon: int, **kw: Any) -> Tokenizer:
+    """Build an (unfitted) tokenizer by registry name.
+
+    Args:
+        name: registry name, e.g. ``"bin"``; see :func:`available_tokenizers`.
+        vocab_size: V, the number of distinct token values.
+        action_dim: D_a.
+        horizon: T_p, actions per chunk.
+        **kw: tokenizer-specific options (e.g. ``steps`` for the VQ tokenizers).
+    """
+    return TOKENIZERS.get(name)(vocab_size=vocab_size, action_dim=action_dim, horizon=horizon, **kw)
+
+
+def tokenizer_from_config(config: dict[str, Any]) -> Tokenizer:
+    """Rebuild an unfitted tokenizer from :meth:`Tokenizer.config`; load its state_dict next."""
+    cfg = dict(config)
+    name = cfg.pop("name", None)
+    if name is None:
+        raise TokenizerError(f"tokenizer config has no 'name': {config}")
+    return make_tokenizer(name, **cfg)
+
+
+def _positive_int(value: Any, what: str, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise TokenizerError(f"{what} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+class Tokenizer(nn.Module, ABC):
+    """Base of every action tokenizer (see the module docstring for the contract).
+
+    Subclasses implement ``tokens_per_chunk``, ``_fit``, ``_encode`` and ``_decode``; the base
+    validates shapes, dtypes, finiteness and token ranges, and tracks whether ``fit`` ran.
+    """
+
+    name: ClassVar[str] = ""
+
+    def __init__(self, vocab_size: int, action_dim: int, horizon: int, seed: int = 0) -> None:
+        super().__init__()
+        self.vocab_size = _positive_int(vocab_size, "vocab_size", minimum=2)
+        self.action_dim = _positive_int(action_dim, "action_dim")
+        self.horizon = _positive_int(horizon, "horizon (T_p)")
+        self.seed = _positive_int(seed, "seed", minimum=0)
+        self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
+
+    # --- what subclasses implement -------------------------------------------------------------
+    @abstractmethod
+    def tokens_per_chunk(self, horizon: int) -> int:
+        """K, the number of tokens for a chunk of ``horizon`` actions."""
+
+    @abstractmethod
+    def token_steps(self) -> torch.Tensor:
+        """(K,) int64: the time step in [0, T_p) each token describes, or -1 for a token that
+        describes the whole chunk (used to clamp tokens of already-known steps when inpainting)."""
+
+    @abstractmethod
+    def _fit(self, actions: torch.Tensor) -> None:
+        """Fit state to validated float32 actions (N, T_p, D_a) on this module's device."""
+
+    @abstractmethod
+    def _encode(self, actions: torch.Tensor) -> torch.Tensor:
+        """(B, T_p, D_a) float32 -> (B, K) int64 in [0, V)."""
+
+    @abstractmethod
+    def _decode(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, K) int64 in [0, V) -> (B, T_p, D_a) float32."""
+
+    def _extra_config(self) -> dict[str, Any]:
+        """Subclass options that ``config()`` must carry to rebuild this tokenizer."""
+        return {}
+
+    ordinal: ClassVar[bool] = False
+    """Whether token j of a scalar lies next to tokens j ± 1 in action space (then :meth:`soft_targets`)."""
+
+    def _bin_coordinate(self, actions: torch.Tensor) -> torch.Tensor:
+        """(B, T_p, D_a) -> (B, T_p, D_a) continuous bin position u in [0, V - 1] (bin j's centre at u = j).
+        Ordinal tokenizers override it; every other tokenizer refuses soft targets here."""
+        raise TokenizerError(f"tokenizer {self.name!r} has no ordinal bins; soft targets need a per-scalar bin "
+                             f"tokenizer (ordinal = True: bin, quantile)")
+
+    def soft_targets(self, actions: torch.Tensor, sigma_bins: float) -> torch.Tensor:
+        """Ordinal label smoothing: (B, T_p, D_a) actions -> (B, K, V) target distributions,
+        q_j ∝ exp(-(j - u)² / 2σ²) around each scalar's continuous bin coordinate u
+        (:meth:`_bin_coordinate`), σ = ``sigma_bins`` bins. Only ordinal tokenizers have it."""
+        actions = self._check_actions(actions, "soft_targets")
+        u = self._bin_coordinate(actions).clamp(0, self.vocab_size - 1)
+        j = torch.arange(self.vocab_size, device=actions.device, dtype=actions.dtype)
+        logq = -0.5 * ((j - u.reshape(actions.shape[0], -1, 1)) / sigma_bins) ** 2
+        return logq.softmax(dim=-1)
+
+    # --- the public contract -------------------------------------------------------------------
+    @property
+    def num_tokens(self) -> int:
+        """K for this tokenizer's own horizon T_p."""
+        return self.tokens_per_chunk(self.horizon)
+
+    @property
+    def is_fitted(self) -> bool:
+        """Whether ``fit`` ran (or a fitted state was loaded)."""
+        return bool(self.fitted.item())
+
+    def config(self) -> dict[str, Any]:
+        """JSON-able constructor arguments; ``tokenizer_from_config(config())`` rebuilds it unfitted."""
+        return {
+            "name": self.name,
+            "vocab_size": self.vocab_size,
+            "action_dim": self.action_dim,
+            "horizon": self.horizon,
+            "seed": self.seed,
+            **self._extra_config(),
+        }
+
+    def fit(self, actions: np.ndarray | torch.Tensor) -> Tokenizer:
+        """Fit to normalized action chunks (N, T_p, D_a); returns ``self``.
+
+        Raises:
+            TokenizerError: NaN/Inf, wrong shape, or a vocabulary the data cannot support.
+        """
+        data = torch.as_tensor(np.asarray(actions, dtype=np.float32) if not torch.is_tensor(actions) else actions)
+        data = self._check_actions(data.to(self.fitted.device, torch.float32), "fit")
+        if data.shape[0] == 0:
+            raise TokenizerError(f"{self.name}: fit needs at least one action chunk, got shape {tuple(data.shape)}")
+        self._fit(data)
+        self.fitted.fill_(True)
+        return self
+
+    def encode(self, actions: torch.Tensor) -> torch.Tensor:
+        """Tokenize normalized actions (B, T_p, D_a) -> int64 tokens (B, K) in [0, V)."""
+        self._check_fitted()
+        actions = self._check_actions(torch.as_tensor(actions), "encode")
+        with torch.no_grad():
+            return self._encode(actions.to(self.fitted.device, torch.float32))
+
+    def decode(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Map int64 tokens (B, K) in [0, V) back to normalized actions (B, T_p, D_a), float32."""
+        self._check_fitted()
+        tokens = torch.as_tensor(tokens)
+        if tokens.dim() != 2 or tokens.shape[1] != self.num_tokens:
+            raise TokenizerError(
+                f"{self.name}: decode expects tokens of shape (B, {self.num_tokens}), got {tuple(tokens.shape)}"
+            )
+        if tokens.dtype.is_floating_point or tokens.dtype == torch.bool:
+            raise TokenizerError(f"{self.name}: tokens must be an integer tensor, got {tokens.dtype}")
+        if tokens.numel() and (int(tokens.min()) < 0 or int(tokens.max()) >= self.vocab_size):
+            raise TokenizerError(
+                f"{self.name}: tokens must lie in [0, {self.vocab_size}), got range "
+                f"[{int(tokens.min())}, {int(tokens.max())}]"
+            )
+        with torch.no_grad():
+            return self._decode(tokens.to(self.fitted.device, torch.long))
+
+    def _apply(self, fn, recurse: bool = True):
+        """Keep the tokenizer's state in float32: a dtype cast of the enclosing policy (e.g.
+        ``policy.to(torch.bfloat16)`` for bf16 inference) only moves the tokenizer to the new
+        device, so bin edges, leaves and VQ weights keep their precision."""
+        probe = fn(torch.zeros((), device=self.fitted.device))
+        if isinstance(probe, torch.Tensor) and probe.is_floating_point() and probe.dtype != torch.float32:
+            device = probe.device
+            return super()._apply(lambda t: t.to(device), recurse)
+        return super()._apply(fn, recurse)
+
+    # --- helpers for subclasses ----------------------------------------------------------------
+    def _require_samples(self, count: int, what: str) -> None:
+        """Refuse a vocabulary larger than the number of ``what`` the data provides."""
+        if count < self.vocab_size:
+            raise TokenizerError(
+                f"{self.name}: vocab_size={self.vocab_size} needs at least {self.vocab_size} {what}, "
+                f"the data has {count}; use a smaller vocabulary or more data"
+            )
+
+    def _check_fitted(self) -> None:
+        if not self.is_fitted:
+            raise TokenizerError(f"{self.name}: call fit(actions) (or load a fitted state) before encode/decode")
+
+    def _check_actions(self, actions: torch.Tensor, where: str) -> torch.Tensor:
+        expected = (self.horizon, self.action_dim)
+        if actions.dim() != 3 or tuple(actions.shape[1:]) != expected:
+            raise TokenizerError(
+                f"{self.name}: {where} expects actions of shape (B, {expected[0]}, {expected[1]}) "
+                f"= (B, T_p, D_a), got {tuple(actions.shape)}"
+            )
+        if not actions.dtype.is_floating_point:
+            raise TokenizerError(f"{self.name}: {where} expects float actions, got {actions.dtype}")
+        if not bool(torch.isfinite(actions).all()):
+            bad = int((~torch.isfinite(actions)).sum())
+            raise TokenizerError(f"{self.name}: {where} got {bad} NaN/Inf values in the actions")
+        return actions
+
+    def extra_repr(self) -> str:
+        return f"V={self.vocab_size}, D_a={self.action_dim}, T_p={self.horizon}, K={self.num_tokens}"

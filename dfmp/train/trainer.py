@@ -1,0 +1,428 @@
+"""The training loop: AdamW, cosine schedule with warm-up, EMA, gradient clipping, checkpoints.
+
+One call, :func:`train`, takes a :class:`TrainConfig` and writes a run folder (see
+:mod:`dfmp.train.checkpoint`) plus ``metrics.jsonl`` (one JSON row per log interval, validation rows
+with ``val_loss`` and ``val_action_mse``) and ``loss.png``. ``resume=True`` continues a run from its
+last checkpoint with the same batches, noise and schedule, so the loss curve continues unchanged.
+
+Mixed precision (bf16 autocast) is used on CUDA only: on this CPU fp32 is faster. Under ``torchrun``
+(``WORLD_SIZE`` > 1) the policy is wrapped in DistributedDataParallel (NCCL on GPU, gloo on CPU);
+rank 0 writes the run folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from dfmp.train import checkpoint as ckpt
+from dfmp.train.data.dataset import SequenceDataset
+from dfmp.train.data.normalizer import MinMaxNormalizer
+from dfmp.train.errors import TrainError
+from dfmp.train.policies import POLICIES, make_policy
+from dfmp.train.policies.base import Policy, PolicyShapes
+from dfmp.train.presets import Preset, get_preset
+
+METRICS_FILE = "metrics.jsonl"
+PLOT_FILE = "loss.png"
+FIT_LIMIT = 20_000
+"""At most this many action windows are given to ``Policy.fit`` (tokenizer fitting)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """What to train. ``None`` fields take the preset's value.
+
+    dataset: zarr replay store; out: run folder; policy: registered name; preset: name in
+    :data:`dfmp.train.presets.PRESETS`; policy_overrides: extra keys merged into the policy config;
+    device: ``"cpu"``, ``"cuda"``, … (default: CUDA if available); val_fraction: share of episodes.
+    """
+
+    dataset: str
+    out: str
+    policy: str | None = None
+    preset: str = "cpu_small"
+    tokenizer: str | None = None
+    vocab: int | None = None
+    steps: int | None = None
+    batch_size: int | None = None
+    lr: float | None = None
+    device: str | None = None
+    seed: int = 0
+    val_fraction: float = 0.1
+    resume: bool = False
+    checkpoint_every: int | None = None
+    val_every: int | None = None
+    log_every: int | None = None
+    cameras: tuple[str, ...] | None = None
+    obs_noise: float | None = None
+    policy_overrides: dict = field(default_factory=dict)
+    progress: bool = True
+    until: int | None = None
+    """Stop (with a checkpoint) once this step is reached, keeping the schedule of ``steps``: lets a
+    long run be trained in slices with ``resume``."""
+
+    def resolved_preset(self) -> Preset:
+        return get_preset(self.preset).with_overrides(
+            tokenizer=self.tokenizer,
+            vocab=self.vocab,
+            steps=self.steps,
+            batch_size=self.batch_size,
+            lr=self.lr,
+            checkpoint_every=self.checkpoint_every,
+            val_every=self.val_every,
+            log_every=self.log_every,
+            cameras=self.cameras,
+            obs_noise=self.obs_noise,
+        )
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a run did: folder, steps reached, last logged training loss, last validation row."""
+
+    run_dir: Path
+    step: int
+    loss: float
+    val: dict | None
+    seconds: float
+
+
+class Ema:
+    """EMA of a policy's weights (Diffusion Policy's schedule): decay = 1 - (1 + step)^-power, ≤ 0.9999."""
+
+    def __init__(self, model: nn.Module, power: float = 0.75, max_decay: float = 0.9999) -> None:
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        self.power, self.max_decay, self.step = power, max_decay, 0
+
+    def decay(self) -> float:
+        return min(self.max_decay, max(0.0, 1.0 - (1.0 + self.step) ** -self.power))
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        d = self.decay()
+        for ema_t, t in zip(self.model.state_dict().values(), model.state_dict().values(), strict=True):
+            if ema_t.dtype.is_floating_point:
+                ema_t.mul_(d).add_(t.detach(), alpha=1.0 - d)
+            else:
+                ema_t.copy_(t)
+        self.step += 1
+
+
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay to 0 at ``total``."""
+    if step < warmup:
+        return (step + 1) / max(1, warmup)
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def preset_policy_config(policy: str, preset: Preset, overrides: dict | None = None) -> dict:
+    """Policy config from a preset: the U-Net, flow steps and tokenizer where the policy reads them."""
+    cls = POLICIES.get(policy)  # an unknown name raises TrainError listing the known ones
+    offered = {"flow_steps": preset.flow_steps, "tokenizer": preset.tokenizer, "vocab_size": preset.vocab}
+    keys = cls.CONFIG_KEYS
+    config = {"unet": preset.unet_config(), **{k: v for k, v in offered.items() if keys is None or k in keys}}
+    return {**config, **(overrides or {})}
+
+
+def _dist_info() -> tuple[int, int, int]:
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
+
+
+def _device(requested: str | None, local_rank: int) -> torch.device:
+    if requested is None:
+        requested = "cuda" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(requested)
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise TrainError("device 'cuda' requested but no CUDA device is available; use --device cpu")
+        if dev.index is None:
+            dev = torch.device("cuda", local_rank)
+    return dev
+
+
+def _tokenizer_config(policy: Policy) -> dict | None:
+    tok = getattr(policy, "tokenizer", None)
+    return tok.config() if tok is not None and hasattr(tok, "config") else None
+
+
+def _rng_bytes(gen: torch.Generator | None = None) -> torch.Tensor:
+    return (gen.get_state() if gen is not None else torch.get_rng_state()).clone()
+
+
+class _Run:
+    """State of one training run (kept out of the public API: call :func:`train`)."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cfg = cfg
+        self.rank, self.world, local = _dist_info()
+        self.main = self.rank == 0
+        if self.world > 1 and not torch.distributed.is_initialized():
+            backend = "nccl" if (cfg.device or "").startswith("cuda") or (
+                cfg.device is None and torch.cuda.is_available()) else "gloo"
+            torch.distributed.init_process_group(backend=backend)
+        self.device = _device(cfg.device, local)
+        self.run_dir = Path(cfg.out)
+        saved = ckpt.load_config(self.run_dir) if cfg.resume else None
+        if saved is None and (self.run_dir / ckpt.CONFIG_FILE).exists() and self.main:
+            raise TrainError(f"{str(self.run_dir)!r} already holds a run; pass --resume or choose another --out")
+        if saved is not None:
+            self._check_resume_matches(saved)
+            preset = Preset(**{**saved["train"]["preset"], "down_dims": tuple(saved["train"]["preset"]["down_dims"]),
+                               "cameras": tuple(saved["train"]["preset"]["cameras"])})
+            self.preset = preset.with_overrides(steps=cfg.steps)
+            norms = {k: MinMaxNormalizer.from_json(v) for k, v in saved["normalizer"].items()}
+            self.policy_name, seed, val_fraction = saved["policy"], saved["train"]["seed"], saved["train"]["val_fraction"]
+        else:
+            self.preset, norms = cfg.resolved_preset(), None
+            self.policy_name, seed, val_fraction = cfg.policy or "dfmp", cfg.seed, cfg.val_fraction
+        p = self.preset
+        self.seed, self.val_fraction = seed, val_fraction
+        self.data = SequenceDataset(cfg.dataset, p.T_o, p.T_p, p.T_a, p.cameras, val_fraction, seed, norms)
+        self.shapes = PolicyShapes(self.data.obs_dim, self.data.action_dim, p.T_o, p.T_p, p.T_a,
+                                   p.cameras, tuple(self.data.image_size))
+        torch.manual_seed(seed)
+        if saved is not None:
+            policy_config = saved["policy_config"]
+        else:
+            policy_config = preset_policy_config(self.policy_name, p, cfg.policy_overrides)
+        self.policy = make_policy(self.policy_name, self.shapes, policy_config).to(self.device)
+        if saved is None:
+            self.policy.fit(self.data.train.action_chunks(limit=FIT_LIMIT, seed=seed))
+        self.ema = Ema(self.policy, p.ema_power)
+        self.opt = torch.optim.AdamW(self.policy.parameters(), lr=p.lr, betas=(0.95, 0.999),
+                                     weight_decay=p.weight_decay)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt, lambda s: lr_factor(s, p.warmup_steps, p.steps))
+        self.batch_gen = torch.Generator().manual_seed(seed * 1000 + self.rank)
+        self.step = 0
+        if saved is not None:
+            self._restore()
+        self.model: nn.Module = self.policy
+        if self.world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model = nn.parallel.DistributedDataParallel(self.policy, device_ids=ids,
+                                                             find_unused_parameters=True)
+
+    # ---- checkpoints -------------------------------------------------------------------------
+    def _check_resume_matches(self, saved: dict) -> None:
+        """--resume continues the saved run as it was: an explicitly different policy, tokenizer or
+        vocabulary would silently be ignored, so it is refused."""
+        cfg, want = self.cfg, saved.get("policy_config", {})
+        asked = {"policy": (cfg.policy, saved["policy"]), "tokenizer": (cfg.tokenizer, want.get("tokenizer")),
+                 "vocab": (cfg.vocab, want.get("vocab_size"))}
+        bad = [f"--{k} {a!r} (the run has {h!r})" for k, (a, h) in asked.items() if a is not None and h is not None and a != h]
+        if bad:
+            raise TrainError(f"--resume continues the run in {str(self.run_dir)!r} as it was saved, but you asked for "
+                             f"{', '.join(bad)}; drop those options or train into another --out")
+
+    def _config_json(self) -> dict:
+        attrs = self.data.attrs
+        return {
+            "policy": self.policy_name,
+            "policy_config": self.policy.checkpoint_config(),
+            "tokenizer": _tokenizer_config(self.policy),
+            "shapes": self.shapes.to_json(),
+            "normalizer": {k: v.to_json() for k, v in self.data.normalizers.items()},
+            "robot": attrs.get("robot"),
+            "task": attrs.get("task"),
+            "action_space": attrs.get("action_space"),
+            "control_hz": attrs.get("control_hz"),
+            "dataset": str(self.cfg.dataset),
+            "step": self.step,
+            "train": {"preset": asdict(self.preset), "seed": self.seed, "val_fraction": self.val_fraction,
+                      "world_size": self.world, "device": str(self.device)},
+        }
+
+    def save(self) -> None:
+        if not self.main:
+            return
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        ckpt.save_weights(self.run_dir / ckpt.MODEL_FILE, self.ema.model.state_dict())
+        opt_t, opt_meta = ckpt.optimizer_tensors(self.opt)
+        tensors = {f"model.{k}": v for k, v in self.policy.state_dict().items()}
+        tensors.update({f"ema.{k}": v for k, v in self.ema.model.state_dict().items()})
+        tensors.update(opt_t)
+        tensors["rng.torch"] = _rng_bytes()
+        tensors["rng.batch"] = _rng_bytes(self.batch_gen)
+        if self.device.type == "cuda":
+            tensors["rng.cuda"] = torch.cuda.get_rng_state(self.device)
+        meta = {"step": self.step, "ema_step": self.ema.step, "optimizer": opt_meta,
+                "scheduler": self.sched.state_dict()}
+        ckpt.save_weights(self.run_dir / ckpt.TRAIN_STATE_FILE, tensors, meta)
+        ckpt.save_config(self.run_dir, self._config_json())
+
+    def _restore(self) -> None:
+        tensors, meta = ckpt.load_weights(self.run_dir / ckpt.TRAIN_STATE_FILE)
+
+        def part(prefix: str) -> dict:
+            return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+        self.policy.load_state_dict(part("model."))
+        self.ema.model.load_state_dict(part("ema."))
+        self.ema.step = int(meta["ema_step"])
+        ckpt.load_optimizer(self.opt, tensors, meta["optimizer"])
+        self.sched.load_state_dict(meta["scheduler"])
+        self.step = int(meta["step"])
+        if self.rank == 0:
+            torch.set_rng_state(tensors["rng.torch"])
+            self.batch_gen.set_state(tensors["rng.batch"])
+            if "rng.cuda" in tensors and self.device.type == "cuda":
+                torch.cuda.set_rng_state(tensors["rng.cuda"], self.device)
+        else:
+            torch.manual_seed(self.seed * 1000 + self.rank + self.step)
+            self.batch_gen.manual_seed(self.seed * 7919 + self.rank + self.step)
+        metrics = self.run_dir / METRICS_FILE
+        if self.main and metrics.exists():
+            rows = [r for r in metrics.read_text().splitlines() if r and json.loads(r)["step"] <= self.step]
+            metrics.write_text("".join(r + "\n" for r in rows))
+
+    # ---- one step, validation ----------------------------------------------------------------
+    def _autocast(self):
+        if self.device.type == "cuda":
+            return torch.autocast("cuda", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def train_step(self) -> float:
+        self.policy.train()
+        obs, action = self.data.train.random_batch(self.preset.batch_size, self.batch_gen, self.device)
+        if self.preset.obs_noise > 0:
+            obs["state"] = obs["state"] + self.preset.obs_noise * torch.randn_like(obs["state"])
+        with self._autocast():
+            loss = self.model(obs, action)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.preset.grad_clip > 0:
+            nn.utils.clip_grad_norm_(self.policy.parameters(), self.preset.grad_clip)
+        self.opt.step()
+        self.sched.step()
+        self.ema.update(self.policy)
+        self.step += 1
+        return float(loss.detach())
+
+    @torch.no_grad()
+    def validate(self, batches: int = 4, batch_size: int = 64) -> dict | None:
+        split = self.data.val if len(self.data.val) else None
+        if split is None:
+            return None
+        devices = [self.device] if self.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices):
+            torch.manual_seed(12345)
+            gen = torch.Generator().manual_seed(12345)
+            model = self.ema.model
+            losses, errors = [], []
+            for i in range(batches):
+                obs, action = split.random_batch(min(batch_size, len(split)), gen, self.device)
+                with self._autocast():
+                    losses.append(float(model.compute_loss(obs, action)))
+                if i == 0:  # sampling costs up to 100 network passes (DDPM): one batch for the action error
+                    pred = model.predict_normalized(obs)
+                    errors.append(float(((pred - action.float()) ** 2).mean()))
+        return {"step": self.step, "val_loss": float(np.mean(losses)), "val_action_mse": float(np.mean(errors))}
+
+    # ---- outputs --------------------------------------------------------------------------------
+    def log(self, row: dict) -> None:
+        if self.main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            with open(self.run_dir / METRICS_FILE, "a") as f:
+                f.write(json.dumps(row) + "\n")
+
+    def plot(self) -> None:
+        if self.main:
+            plot_metrics(self.run_dir / METRICS_FILE, self.run_dir / PLOT_FILE)
+
+    def ddp_in_sync(self) -> bool:
+        """All ranks hold identical parameters (checked with an all-gather of a checksum)."""
+        if self.world == 1:
+            return True
+        total = torch.stack([p.detach().double().sum() for p in self.policy.parameters()]).sum().reshape(1)
+        gathered = [torch.zeros_like(total) for _ in range(self.world)]
+        torch.distributed.all_gather(gathered, total)
+        return bool(all(torch.allclose(g, gathered[0], rtol=0, atol=1e-9) for g in gathered))
+
+
+def plot_metrics(metrics_path: Path, out_png: Path) -> None:
+    """Training loss (and validation loss where present) against step, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(r) for r in Path(metrics_path).read_text().splitlines() if r] if metrics_path.exists() else []
+    train_rows = [r for r in rows if "loss" in r]
+    val_rows = [r for r in rows if "val_loss" in r]
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    ax.plot([r["step"] for r in train_rows], [r["loss"] for r in train_rows], label="train loss")
+    if val_rows:
+        ax.plot([r["step"] for r in val_rows], [r["val_loss"] for r in val_rows], "o-", label="val loss")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    if train_rows and min(r["loss"] for r in train_rows) > 0:
+        ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out_png)
+    plt.close(fig)
+
+
+def _progress(enabled: bool):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    return Progress(
+        TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.2e}  {task.fields[its]:.1f} it/s"),
+        TimeRemainingColumn(), disable=not enabled, transient=False,
+    )
+
+
+def train(cfg: TrainConfig) -> TrainResult:
+    """Train (or resume) a run as configured; returns a :class:`TrainResult`. Raises TrainError."""
+    t0 = time.perf_counter()
+    run = _Run(cfg)
+    p = run.preset
+    if run.step >= p.steps:
+        raise TrainError(f"run {str(run.run_dir)!r} is already at step {run.step} >= --steps {p.steps}")
+    if run.step == 0:
+        run.save()  # the config exists from the start; a crash before the first checkpoint still names the run
+    stop = p.steps if cfg.until is None else min(p.steps, cfg.until)
+    if stop <= run.step:
+        raise TrainError(f"until={cfg.until} is not past the run's step {run.step}")
+    window: list[float] = []
+    last_loss, last_val, tick, tick_step = float("nan"), None, time.perf_counter(), run.step
+    with _progress(cfg.progress and run.main) as bar:
+        task = bar.add_task("train", total=p.steps, completed=run.step, loss=0.0, lr=0.0, its=0.0)
+        while run.step < stop:
+            window.append(run.train_step())
+            last = run.step == stop
+            if run.step % p.log_every == 0 or last:
+                now = time.perf_counter()
+                its = (run.step - tick_step) / max(now - tick, 1e-9)
+                last_loss = float(np.mean(window))
+                lr = run.opt.param_groups[0]["lr"]
+                run.log({"step": run.step, "loss": last_loss, "lr": lr, "it_s": its})
+                bar.update(task, completed=run.step, loss=last_loss, lr=lr, its=its)
+                window, tick, tick_step = [], now, run.step
+            if run.step % p.val_every == 0 or last:
+                last_val = run.validate()
+                if last_val is not None:
+                    run.log(last_val)
+            if run.step % p.checkpoint_every == 0 or last:
+                run.save()
+                run.plot()
+    in_sync = run.ddp_in_sync()
+    run.log({"step": run.step, "done": True, "world_size": run.world, "ddp_in_sync": in_sync})
+    if run.world > 1:
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
+    return TrainResult(run.run_dir, run.step, last_loss, last_val, time.perf_counter() - t0)
