@@ -70,3 +70,26 @@ def test_doctor_is_green_here():
     assert p.returncode == 0, p.stdout + p.stderr
     assert "all required checks passed" in p.stdout
     assert "Zenoh loopback self-test" in p.stdout and "EGL offscreen render" in p.stdout
+
+
+def test_packages_live_under_one_namespace(tmp_path):
+    """Only ``dfmp`` is installed: the sub-packages are ``dfmp.train`` etc., ``import train`` finds nothing."""
+    for name in ("train", "sim", "robots", "collect", "deploy", "bench"):
+        p = subprocess.run([sys.executable, "-c", f"import {name}"], capture_output=True, text=True, cwd=tmp_path)
+        assert p.returncode != 0 and "No module named" in p.stderr, name
+    p = subprocess.run([sys.executable, "-c", "import dfmp.train, dfmp.sim, dfmp.robots, dfmp.collect, dfmp.deploy, dfmp.bench"],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+
+
+def test_errors_are_one_unwrapped_line_at_any_terminal_width(tmp_path):
+    """A long path in an error survives copy-paste: no rich panel, no hard wrap, whatever COLUMNS says."""
+    missing = tmp_path / ("a-rather-long-folder-name-" * 4) / "dataset.zarr"
+    env = {"PATH": "/usr/bin:/bin", "COLUMNS": "40", "HOME": str(tmp_path)}
+    for args in (["train", "--dataset", str(missing), "--out", str(tmp_path / "r")],  # the command's own error
+                 ["nodes", "--bogus-option-with-a-long-name-" + "x" * 60]):  # a usage error from the parser
+        p = subprocess.run([*DFMP, *args], capture_output=True, text=True, timeout=120, env=env)
+        assert p.returncode == 2, p.stderr
+        errors = [ln for ln in p.stderr.splitlines() if ln.startswith("error: ")]
+        assert len(errors) == 1 and "Traceback" not in p.stderr, p.stderr
+        assert (str(missing) if args[0] == "train" else args[1]) in errors[0], p.stderr
