@@ -17,6 +17,7 @@ from typer import _click as click  # Typer >= 0.25 vendors click: its exceptions
 from typer.core import TyperGroup
 
 from dfmp import __version__
+from dfmp.errors import DfmpError
 
 ENTRY_POINT_GROUP = "dfmp.commands"
 
@@ -25,16 +26,28 @@ def parse_settings(items: list[str] | None, flag: str = "--set") -> dict:
     """``KEY=JSON`` strings (repeatable ``--set`` options) -> dict; a value that is not JSON stays a string
     (``loss=ce`` is ``{"loss": "ce"}``, ``samples=16`` is ``{"samples": 16}``)."""
     import json
+    import math
 
     out: dict = {}
     for item in items or []:
         if "=" not in item:
             raise typer.BadParameter(f"{flag} wants KEY=JSON, got {item!r}")
         key, raw = item.split("=", 1)
+        if not key:
+            raise typer.BadParameter(f"{flag} wants KEY=JSON, got {item!r} (no KEY)")
+
+        def finite(text: str, item: str = item) -> float:
+            value = float(text)
+            if not math.isfinite(value):
+                raise typer.BadParameter(f"{flag} {item!r}: settings must be finite numbers")
+            return value
+
         try:
-            out[key] = json.loads(raw)
+            out[key] = json.loads(raw, parse_constant=finite, parse_float=finite)
         except json.JSONDecodeError:
             out[key] = raw
+        if isinstance(out[key], str) and out[key].strip().lower() in ("nan", "inf", "+inf", "-inf", "infinity"):
+            raise typer.BadParameter(f"{flag} {item!r}: settings must be finite numbers")
     return out
 
 
@@ -59,9 +72,11 @@ class OneLineErrors(TyperGroup):
                 click.echo(f"Try '{ctx.command_path} {ctx.help_option_names[0]}' for help.", err=True)
             click.echo(f"error: {e.format_message()}", err=True)
             sys.exit(e.exit_code)
-        except click.Abort:
+        except typer.Abort:
             click.echo("Aborted.", err=True)
             sys.exit(1)
+        except DfmpError as e:  # a deliberate refusal that a command did not catch itself: still one line
+            sys.exit(fail(e).exit_code)
         sys.exit(rv if isinstance(rv, int) else 0)
 
 

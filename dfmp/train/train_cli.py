@@ -26,7 +26,7 @@ def train_command(
     tokenizer: str = typer.Option(None, "--tokenizer", help="DFMP tokenizer (bin, quantile, kdtree, vqvae, "
                                   "perdimvq, chunkvq, chunkperdimvq); default from the preset."),
     vocab: int = typer.Option(None, "--vocab", "-V", help="DFMP vocabulary size; default from the preset."),
-    preset: str = typer.Option("cpu_small", "--preset", help="paper | cpu_small | tiny | pick_place | avoid."),
+    preset: str = typer.Option(None, "--preset", help="paper | cpu_small | tiny | pick_place | avoid (default cpu_small; with --resume, the run's)."),
     steps: int = typer.Option(None, "--steps", "-n", help="Total optimizer steps (with --resume: the new total)."),
     batch_size: int = typer.Option(None, "--batch-size", "-b", help="Batch size per process."),
     lr: float = typer.Option(None, "--lr", help="Peak AdamW learning rate."),
@@ -55,19 +55,25 @@ def train_command(
 
         from dfmp.train.trainer import TrainConfig, train
 
-        if threads:
-            torch.set_num_threads(threads)
         cfg = TrainConfig(
             dataset=str(dataset), out=str(out), policy=policy, preset=preset, tokenizer=tokenizer, vocab=vocab,
             steps=steps, batch_size=batch_size, lr=lr, obs_noise=obs_noise, device=device, seed=seed, val_fraction=val_fraction,
             resume=resume, checkpoint_every=checkpoint_every, cameras=tuple(camera) if camera else None,
             policy_overrides=overrides, progress=progress, until=until,
         )
+        if threads is not None and threads < 1:
+            raise DfmpError(f"--threads must be >= 1, got {threads}")
+        if threads:
+            torch.set_num_threads(threads)
         result = train(cfg)
-    except DfmpError as exc:
+    except (DfmpError, OSError) as exc:  # OSError: the run folder could not be written (disk full, read-only)
         from dfmp.cli import fail
 
         raise fail(exc) from None
+    if result.interrupted:
+        console.print(f"[yellow]interrupted[/yellow] at step {result.step}: checkpoint saved in {result.run_dir}; "
+                      f"continue with: dfmp train --dataset {dataset} --out {out} --resume")
+        raise typer.Exit(130)
     val = result.val or {}
     console.print(
         f"[green]done[/green] step {result.step} loss {result.loss:.4f}"

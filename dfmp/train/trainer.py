@@ -37,6 +37,49 @@ METRICS_FILE = "metrics.jsonl"
 PLOT_FILE = "loss.png"
 FIT_LIMIT = 20_000
 """At most this many action windows are given to ``Policy.fit`` (tokenizer fitting)."""
+MAX_BATCH_SIZE = 8192
+"""Largest ``batch_size`` accepted: refused before anything is allocated (the paper uses 64-256)."""
+MAX_VOCAB = 65_536
+"""Largest tokenizer vocabulary accepted (the paper's sweep ends at 1024; one logit table is V wide)."""
+DEVICE_TYPES = ("cpu", "cuda", "mps")
+DEFAULT_PRESET = "cpu_small"
+
+
+def _check_range(name: str, value: float | int | None, low: float, high: float, unit: str = "") -> None:
+    """Raise TrainError unless ``value`` is None or a finite number in [low, high]."""
+    if value is None:
+        return
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not low <= value <= high:
+        hi = "" if math.isinf(high) else f" and <= {high:g}"
+        raise TrainError(f"{name} must be a finite number >= {low:g}{hi}{unit}, got {value!r}")
+
+
+def check_settings(settings: dict, flag: str = "--set") -> None:
+    """Raise TrainError for a non-finite number anywhere in ``settings`` (NaN would be written into config.json)."""
+    def walk(value: object, where: str) -> None:
+        if isinstance(value, float) and not math.isfinite(value):
+            raise TrainError(f"{flag} {where}={value!r}: settings must be finite numbers")
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(v, f"{where}.{k}" if where else str(k))
+        elif isinstance(value, list | tuple):
+            for i, v in enumerate(value):
+                walk(v, f"{where}[{i}]")
+
+    walk(settings, "")
+
+
+def check_device(device: str | None) -> None:
+    """Raise TrainError unless ``device`` is None or a torch device string of a type dfmp trains on."""
+    if device is None:
+        return
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        dev = None
+    if dev is None or dev.type not in DEVICE_TYPES:
+        raise TrainError(f"--device must be cpu, cuda, cuda:N or mps, got {device!r}")
 
 
 @dataclass(frozen=True)
@@ -51,7 +94,8 @@ class TrainConfig:
     dataset: str
     out: str
     policy: str | None = None
-    preset: str = "cpu_small"
+    preset: str | None = None
+    """Preset name (default ``cpu_small``; with ``resume``, the run's)."""
     tokenizer: str | None = None
     vocab: int | None = None
     steps: int | None = None
@@ -72,8 +116,28 @@ class TrainConfig:
     """Stop (with a checkpoint) once this step is reached, keeping the schedule of ``steps``: lets a
     long run be trained in slices with ``resume``."""
 
+    def __post_init__(self) -> None:
+        """Refuse every out-of-range value before a folder is created or a tensor allocated."""
+        if self.lr is not None and not (isinstance(self.lr, int | float) and math.isfinite(self.lr) and self.lr > 0):
+            raise TrainError(f"--lr must be a finite learning rate > 0 (e.g. 1e-4), got {self.lr!r}")
+        _check_range("--batch-size", self.batch_size, 1, MAX_BATCH_SIZE)
+        _check_range("--vocab", self.vocab, 2, MAX_VOCAB)
+        _check_range("--steps", self.steps, 0, math.inf)
+        _check_range("--until", self.until, 1, math.inf)
+        for name, every in (("--checkpoint-every", self.checkpoint_every), ("val_every", self.val_every),
+                            ("log_every", self.log_every)):
+            _check_range(name, every, 1, math.inf, " steps")
+        if not (math.isfinite(self.val_fraction) and 0 <= self.val_fraction < 1):
+            raise TrainError(f"--val-fraction is a share of episodes in [0, 1), got {self.val_fraction!r}")
+        if self.obs_noise is not None:
+            _check_range("--obs-noise", self.obs_noise, 0, 1, " (a std in normalized [-1, 1] units, < 1)")
+        check_device(self.device)
+        check_settings(self.policy_overrides, "--set")
+        if self.preset is not None:
+            get_preset(self.preset)  # an unknown name lists the table
+
     def resolved_preset(self) -> Preset:
-        return get_preset(self.preset).with_overrides(
+        return get_preset(self.preset or DEFAULT_PRESET).with_overrides(
             tokenizer=self.tokenizer,
             vocab=self.vocab,
             steps=self.steps,
@@ -96,6 +160,8 @@ class TrainResult:
     loss: float
     val: dict | None
     seconds: float
+    interrupted: bool = False
+    """True when Ctrl-C stopped the run early (its checkpoint is at ``step``)."""
 
 
 class Ema:
@@ -184,8 +250,10 @@ class _Run:
             self.preset = preset.with_overrides(steps=cfg.steps)
             norms = {k: MinMaxNormalizer.from_json(v) for k, v in saved["normalizer"].items()}
             self.policy_name, seed, val_fraction = saved["policy"], saved["train"]["seed"], saved["train"]["val_fraction"]
+            self.preset_name = saved["train"].get("preset_name")
         else:
             self.preset, norms = cfg.resolved_preset(), None
+            self.preset_name = cfg.preset or DEFAULT_PRESET
             self.policy_name, seed, val_fraction = cfg.policy or "dfmp", cfg.seed, cfg.val_fraction
         p = self.preset
         self.seed, self.val_fraction = seed, val_fraction
@@ -197,7 +265,13 @@ class _Run:
             policy_config = saved["policy_config"]
         else:
             policy_config = preset_policy_config(self.policy_name, p, cfg.policy_overrides)
-        self.policy = make_policy(self.policy_name, self.shapes, policy_config).to(self.device)
+        vocab = policy_config.get("vocab_size")
+        if isinstance(vocab, int | float) and not 2 <= vocab <= MAX_VOCAB:
+            raise TrainError(f"vocab_size must be >= 2 and <= {MAX_VOCAB}, got {vocab!r}")
+        try:
+            self.policy = make_policy(self.policy_name, self.shapes, policy_config).to(self.device)
+        except (TypeError, ValueError, KeyError) as exc:  # e.g. --set temperature=abc reaches float()
+            raise TrainError(f"bad {self.policy_name} setting in {cfg.policy_overrides or policy_config}: {exc}") from None
         if saved is None:
             self.policy.fit(self.data.train.action_chunks(limit=FIT_LIMIT, seed=seed))
         self.ema = Ema(self.policy, p.ema_power)
@@ -209,6 +283,8 @@ class _Run:
         self.step = 0
         if saved is not None:
             self._restore()
+        self.saved_step = self.step
+        """Step of the last checkpoint this run wrote or resumed from."""
         self.model: nn.Module = self.policy
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
@@ -223,6 +299,24 @@ class _Run:
         asked = {"policy": (cfg.policy, saved["policy"]), "tokenizer": (cfg.tokenizer, want.get("tokenizer")),
                  "vocab": (cfg.vocab, want.get("vocab_size"))}
         bad = [f"--{k} {a!r} (the run has {h!r})" for k, (a, h) in asked.items() if a is not None and h is not None and a != h]
+        bad += [f"--set {k}={v!r} (the run has {want.get(k)!r})" for k, v in cfg.policy_overrides.items()
+                if want.get(k) != v]
+        train = saved.get("train", {})
+        if cfg.preset is not None:
+            had = train.get("preset_name")
+            if had is None:  # runs saved before the name was kept: compare the architecture it fixes
+                arch = ("T_o", "T_p", "T_a", "down_dims", "kernel_size", "n_groups", "step_embed_dim")
+                mine = asdict(get_preset(cfg.preset))
+                if any((list(mine[k]) if isinstance(mine[k], tuple) else mine[k]) != train["preset"].get(k) for k in arch):
+                    bad.append(f"--preset {cfg.preset!r} (the run was trained with another)")
+            elif had != cfg.preset:
+                bad.append(f"--preset {cfg.preset!r} (the run has {had!r})")
+        fixed = {"batch-size": (cfg.batch_size, "batch_size"), "lr": (cfg.lr, "lr"),
+                 "obs-noise": (cfg.obs_noise, "obs_noise"), "checkpoint-every": (cfg.checkpoint_every, "checkpoint_every")}
+        bad += [f"--{flag} {a!r} (the run has {train['preset'].get(k)!r})" for flag, (a, k) in fixed.items()
+                if a is not None and train.get("preset", {}).get(k) not in (None, a)]
+        if cfg.cameras is not None and list(cfg.cameras) != list(train.get("preset", {}).get("cameras", [])):
+            bad.append(f"--camera {list(cfg.cameras)} (the run has {train.get('preset', {}).get('cameras')})")
         if bad:
             raise TrainError(f"--resume continues the run in {str(self.run_dir)!r} as it was saved, but you asked for "
                              f"{', '.join(bad)}; drop those options or train into another --out")
@@ -241,7 +335,7 @@ class _Run:
             "control_hz": attrs.get("control_hz"),
             "dataset": str(self.cfg.dataset),
             "step": self.step,
-            "train": {"preset": asdict(self.preset), "seed": self.seed, "val_fraction": self.val_fraction,
+            "train": {"preset": asdict(self.preset), "preset_name": self.preset_name, "seed": self.seed, "val_fraction": self.val_fraction,
                       "world_size": self.world, "device": str(self.device)},
         }
 
@@ -262,6 +356,7 @@ class _Run:
                 "scheduler": self.sched.state_dict()}
         ckpt.save_weights(self.run_dir / ckpt.TRAIN_STATE_FILE, tensors, meta)
         ckpt.save_config(self.run_dir, self._config_json())
+        self.saved_step = self.step
 
     def _restore(self) -> None:
         tensors, meta = ckpt.load_weights(self.run_dir / ckpt.TRAIN_STATE_FILE)
@@ -386,25 +481,107 @@ def _progress(enabled: bool):
     )
 
 
+def check_out(out: str | Path, dataset: str | Path) -> None:
+    """Raise TrainError unless ``out`` can be a run folder: not a file, not inside the dataset, writable."""
+    out_p, data_p = Path(out).absolute(), Path(dataset).absolute()
+    if out_p.exists() and not out_p.is_dir():
+        raise TrainError(f"--out {str(out)!r} is a file; a run folder is a directory: choose another --out")
+    if out_p == data_p or data_p in out_p.parents:
+        raise TrainError(f"--out {str(out)!r} lies inside the dataset {str(dataset)!r}: a run folder there would "
+                         "become part of the store; choose a folder outside it")
+    base = next(p for p in (out_p, *out_p.parents) if p.exists())
+    if not base.is_dir() or not os.access(base, os.W_OK | os.X_OK):
+        raise TrainError(f"cannot create the run folder {str(out)!r}: {str(base)!r} is not writable; choose another --out")
+
+
+class _StopOnSigint:
+    """While active (main thread, one process), the first Ctrl-C (SIGINT) asks the loop to stop after the
+    current step, so the run saves a checkpoint at the interrupt; a second Ctrl-C interrupts at once."""
+
+    def __init__(self, enabled: bool) -> None:
+        import threading
+
+        self.enabled = enabled and threading.current_thread() is threading.main_thread()
+        self.requested = False
+        self._old = None
+
+    def _handle(self, signum, frame) -> None:
+        import signal
+
+        self.requested = True
+        signal.signal(signal.SIGINT, self._old or signal.default_int_handler)
+
+    def __enter__(self) -> _StopOnSigint:
+        if self.enabled:
+            import signal
+
+            self._old = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.enabled:
+            import signal
+
+            signal.signal(signal.SIGINT, self._old or signal.default_int_handler)
+
+
+def _remove_fresh_run(run_dir: Path, existed: bool) -> None:
+    """Delete what a failed fresh run wrote, so the folder does not block the next try with the same --out."""
+    for name in (ckpt.CONFIG_FILE, ckpt.MODEL_FILE, ckpt.TRAIN_STATE_FILE, METRICS_FILE, PLOT_FILE):
+        for f in (run_dir / name, run_dir / (name + ".tmp")):
+            with contextlib.suppress(FileNotFoundError):
+                f.unlink()
+    if not existed:
+        with contextlib.suppress(OSError):
+            run_dir.rmdir()
+
+
 def train(cfg: TrainConfig) -> TrainResult:
-    """Train (or resume) a run as configured; returns a :class:`TrainResult`. Raises TrainError."""
+    """Train (or resume) a run as configured; returns a :class:`TrainResult`. Raises TrainError.
+
+    Ctrl-C (SIGINT) in a single-process run stops after the current step and saves a checkpoint there
+    (``TrainResult.interrupted``); continue with ``resume=True``. A fresh run that fails before its first
+    checkpoint past step 0 removes what it wrote, so the same ``out`` can be used again.
+    """
     t0 = time.perf_counter()
-    run = _Run(cfg)
+    check_out(cfg.out, cfg.dataset)
+    run_dir = Path(cfg.out)
+    dir_existed = run_dir.exists()
+    held_files = dir_existed and any(run_dir.iterdir())
+    fresh = not (cfg.resume and (run_dir / ckpt.CONFIG_FILE).exists())
+    if fresh and cfg.steps == 0:
+        raise TrainError("--steps 0 trains nothing: a fresh run needs --steps >= 1")
+    run: _Run | None = None
+    try:
+        run = _Run(cfg)
+        return _train_loop(run, cfg, t0)
+    except BaseException as exc:
+        if fresh and not held_files and (run is None or run.saved_step == 0) and _dist_info()[0] == 0:
+            _remove_fresh_run(run_dir, existed=dir_existed)
+        if isinstance(exc, torch.OutOfMemoryError):
+            size = run.preset.batch_size if run is not None else cfg.batch_size
+            raise TrainError(f"out of memory on {run.device if run else cfg.device} at batch size {size}: "
+                             "lower --batch-size (or use a smaller --preset)") from None
+        raise
+
+
+def _train_loop(run: _Run, cfg: TrainConfig, t0: float) -> TrainResult:
     p = run.preset
     if run.step >= p.steps:
-        raise TrainError(f"run {str(run.run_dir)!r} is already at step {run.step} >= --steps {p.steps}")
-    if run.step == 0:
-        run.save()  # the config exists from the start; a crash before the first checkpoint still names the run
+        raise TrainError(f"run {str(run.run_dir)!r} is already at step {run.step} >= --steps {p.steps}; "
+                         "pass a larger --steps to continue it")
     stop = p.steps if cfg.until is None else min(p.steps, cfg.until)
     if stop <= run.step:
         raise TrainError(f"until={cfg.until} is not past the run's step {run.step}")
+    if run.step == 0:
+        run.save()  # the config exists from the start; a crash before the first checkpoint still names the run
     window: list[float] = []
     last_loss, last_val, tick, tick_step = float("nan"), None, time.perf_counter(), run.step
-    with _progress(cfg.progress and run.main) as bar:
+    with _progress(cfg.progress and run.main) as bar, _StopOnSigint(run.world == 1) as sigint:
         task = bar.add_task("train", total=p.steps, completed=run.step, loss=0.0, lr=0.0, its=0.0)
         while run.step < stop:
             window.append(run.train_step())
-            last = run.step == stop
+            last = run.step == stop or sigint.requested
             if run.step % p.log_every == 0 or last:
                 now = time.perf_counter()
                 its = (run.step - tick_step) / max(now - tick, 1e-9)
@@ -413,6 +590,8 @@ def train(cfg: TrainConfig) -> TrainResult:
                 run.log({"step": run.step, "loss": last_loss, "lr": lr, "it_s": its})
                 bar.update(task, completed=run.step, loss=last_loss, lr=lr, its=its)
                 window, tick, tick_step = [], now, run.step
+            if sigint.requested:
+                break
             if run.step % p.val_every == 0 or last:
                 last_val = run.validate()
                 if last_val is not None:
@@ -420,6 +599,12 @@ def train(cfg: TrainConfig) -> TrainResult:
             if run.step % p.checkpoint_every == 0 or last:
                 run.save()
                 run.plot()
+    if sigint.requested:
+        if run.saved_step != run.step:
+            run.save()
+            run.plot()
+        run.log({"step": run.step, "interrupted": True})
+        return TrainResult(run.run_dir, run.step, last_loss, last_val, time.perf_counter() - t0, interrupted=True)
     in_sync = run.ddp_in_sync()
     run.log({"step": run.step, "done": True, "world_size": run.world, "ddp_in_sync": in_sync})
     if run.world > 1:

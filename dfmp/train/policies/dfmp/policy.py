@@ -34,6 +34,8 @@ Config keys (all optional; unknown keys are refused):
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch import Tensor, nn
@@ -65,6 +67,8 @@ DEFAULTS: dict = {
 
 
 LAYOUTS = ("auto", "step", "sequence")
+MAX_SAMPLES = 1024
+"""Largest ``samples`` (chunks drawn per inference and voted on): refused above, before allocating."""
 
 
 def consensus_mean(chunks: Tensor, keep: int) -> Tensor:
@@ -142,12 +146,14 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp jump must be one of {flow.JUMPS}, got {cfg['jump']!r}")
         if int(cfg["flow_steps"]) < 1:
             raise TrainError(f"dfmp flow_steps must be >= 1, got {cfg['flow_steps']!r}")
-        if float(cfg["temperature"]) < 0:
-            raise TrainError(f"dfmp temperature must be >= 0, got {cfg['temperature']!r}")
+        if not 0 <= float(cfg["temperature"]) < math.inf:  # NaN fails too
+            raise TrainError(f"dfmp temperature must be a finite number >= 0, got {cfg['temperature']!r}")
         if not 0 < float(cfg["eps"]) < 1:
             raise TrainError(f"dfmp eps must lie in (0, 1), got {cfg['eps']!r}")
         if not float(cfg["label_sigma"]) >= 0:
             raise TrainError(f"dfmp label_sigma [bins] must be >= 0, got {cfg['label_sigma']!r}")
+        if int(cfg["samples"]) > MAX_SAMPLES:
+            raise TrainError(f"dfmp samples must be <= {MAX_SAMPLES} (one network batch per chunk), got {cfg['samples']!r}")
         if int(cfg["samples"]) < 1 or not 0 <= int(cfg["consensus"]) <= int(cfg["samples"]):
             raise TrainError(f"dfmp needs samples >= 1 and 0 <= consensus <= samples, got samples={cfg['samples']!r}, "
                              f"consensus={cfg['consensus']!r}")
