@@ -24,6 +24,24 @@ from dfmp.errors import DfmpError
 SWITCH_HELP = "Chunk switching: prefix (DFMP inpainting, default), replace, or ensemble (ACT temporal ensembling)."
 
 
+def _load_checked(checkpoint: Path, device: str | None, dtype: str, compile_: bool = False):
+    """Load a run folder for inference after refusing what would fail later, or inside a child process:
+    a missing, cut or untrained checkpoint, a bad device or dtype. Raises DfmpError."""
+    from dfmp.train import checkpoint as ckpt
+    from dfmp.train.inference import InferencePolicy
+
+    ckpt.check_trained(checkpoint, ckpt.load_config(checkpoint))
+    return InferencePolicy.load(checkpoint, device=device, dtype=dtype, compile=compile_)
+
+
+def _check_finite(name: str, value: float, low: float, high: float = float("inf")) -> None:
+    import math
+
+    if not (math.isfinite(value) and low < value <= high):
+        raise DfmpError(f"{name} must be a finite number > {low:g}" + ("" if math.isinf(high) else f" and <= {high:g}")
+                        + f", got {value!r}")
+
+
 def eval_cmd(
     checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="Run folder (config.json + model.safetensors)."),
     episodes: int = typer.Option(50, "--episodes", "-n", min=1, help="Episodes to run."),
@@ -59,14 +77,15 @@ def eval_cmd(
         import torch
 
         from dfmp.deploy.eval import EvalConfig, evaluate
-        from dfmp.train.inference import InferencePolicy
 
         if threads:
             torch.set_num_threads(threads)
         cfg = EvalConfig(task=task, robot=robot, episodes=episodes, seed=seed, latency_steps=latency_steps,
                          switch=switch, max_steps=max_steps, video_dir=video, flow_steps=flow_steps,
                          infer_every=infer_every)
-        policy = InferencePolicy.load(checkpoint, device=device, dtype=dtype, compile=compile_)
+        if threads < 1:
+            raise DfmpError(f"--threads must be >= 1, got {threads}")
+        policy = _load_checked(checkpoint, device, dtype, compile_)
         policy.set_sampling(parse_settings(set_))
         with Progress(console=console, transient=True, disable=as_json) as bar:
             tid = bar.add_task("evaluating", total=episodes * (2 if compare else 1))
@@ -137,6 +156,21 @@ def deploy_cmd(
         SwitchMode(switch)
     except ValueError:
         raise fail(DfmpError(f"--switch must be one of {[m.value for m in SwitchMode]}, got {switch!r}")) from None
+    try:  # everything a child process would trip over is checked here, before any process starts
+        from dfmp.robots.spec import get_robot_spec
+
+        _check_finite("--hz", hz, 0.0, 1000.0)
+        _check_finite("--chunk-timeout", chunk_timeout, 0.0)
+        if duration != duration or duration == float("inf"):
+            raise DfmpError(f"--duration must be a finite number of seconds (0 = until Ctrl-C), got {duration!r}")
+        get_robot_spec(robot)
+        if sim:
+            from dfmp.sim.tasks import TASKS
+
+            TASKS.get(task)
+        _load_checked(checkpoint, device, dtype)  # the policy process loads it again; this copy is dropped
+    except DfmpError as e:
+        raise fail(e) from None
     try:
         with console.status("starting robot, policy and controller processes…"):
             dep = launch(rid, checkpoint, robot=robot, sim_task=task if sim else None, host=host, hz=hz,

@@ -56,14 +56,24 @@ def load_weights(path: Path) -> tuple[dict[str, Tensor], dict]:
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint file {str(path)!r} does not exist")
-    with safe_open(str(path), framework="pt") as f:
-        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - safe_open has no __iter__
-        meta = f.metadata() or {}
-    return tensors, json.loads(meta["json"]) if "json" in meta else {}
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - safe_open has no __iter__
+            meta = f.metadata() or {}
+        return tensors, json.loads(meta["json"]) if "json" in meta else {}
+    except Exception as exc:  # safetensors raises its own SafetensorError (and OSError) for a cut or garbled file
+        size = path.stat().st_size
+        raise CheckpointError(f"checkpoint file {str(path)!r} ({size} bytes) is truncated or not a safetensors file "
+                              f"({exc}); train the run again or copy the file anew") from None
 
 
 def save_config(run_dir: Path, config: dict) -> None:
-    text = json.dumps({"architecture_version": ARCHITECTURE_VERSION, **config}, indent=2, sort_keys=True)
+    """Write ``config.json`` (standard JSON only: a NaN or Inf anywhere raises CheckpointError)."""
+    try:
+        text = json.dumps({"architecture_version": ARCHITECTURE_VERSION, **config}, indent=2, sort_keys=True,
+                          allow_nan=False)
+    except ValueError as exc:
+        raise CheckpointError(f"config of {str(run_dir)!r} holds a non-finite number ({exc}); not written") from None
     _atomic(Path(run_dir) / CONFIG_FILE, lambda tmp: tmp.write_text(text + "\n"))
 
 
@@ -74,17 +84,28 @@ def load_config(run_dir: str | Path) -> dict:
         raise CheckpointError(f"{str(run_dir)!r} is not a run folder: no {CONFIG_FILE}")
     try:
         config = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{str(path)!r} is not valid JSON: {exc}") from exc
     version = config.get("architecture_version")
     if version != ARCHITECTURE_VERSION:
         raise CheckpointError(
             f"{str(path)!r} has architecture_version {version!r}; this dfmp reads {ARCHITECTURE_VERSION}"
         )
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{str(path)!r} is not a JSON object")
     for key in ("policy", "policy_config", "shapes", "normalizer"):
         if key not in config:
             raise CheckpointError(f"{str(path)!r} lacks {key!r}")
     return config
+
+
+def check_trained(run_dir: str | Path, config: dict) -> None:
+    """Raise CheckpointError when the run's weights are untrained (step 0: the checkpoint a fresh run writes
+    before its first step, or one whose training was cut before any checkpoint)."""
+    step = config.get("step")
+    if step == 0:
+        raise CheckpointError(f"{str(run_dir)!r} holds untrained step-0 weights; train it first "
+                              f"(dfmp train --dataset {config.get('dataset', 'D')} --out {run_dir} --resume)")
 
 
 def optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, Tensor], dict]:

@@ -43,6 +43,21 @@ def conv_weight_bytes(policy: torch.nn.Module) -> int:
                if isinstance(m, MatmulConv1d | MatmulConvTranspose1d))
 
 
+def inference_device(device: str | None) -> torch.device:
+    """``device`` (default CUDA when present) as a torch device; TrainError for a bad name or absent CUDA."""
+    try:
+        dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    except (RuntimeError, TypeError, ValueError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda", "mps"):
+        raise TrainError(f"--device must be cpu, cuda, cuda:N or mps, got {device!r}")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise TrainError(f"--device {device!r} asks for CUDA but no CUDA device is available; use --device cpu")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise TrainError(f"--device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return dev
+
+
 class InferencePolicy:
     """A trained policy with its normalizers and checkpoint metadata, ready for batch-1 prediction."""
 
@@ -68,7 +83,7 @@ class InferencePolicy:
         if dtype not in (*DTYPES, "auto"):
             raise TrainError(f"dtype must be one of {sorted(DTYPES) + ['auto']}, got {dtype!r}")
         config = ckpt.load_config(run_dir)
-        dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        dev = inference_device(device)
         shapes = PolicyShapes.from_json(config["shapes"])
         policy = make_policy(config["policy"], shapes, config["policy_config"])
         tensors, _ = ckpt.load_weights(Path(run_dir) / ckpt.MODEL_FILE)
