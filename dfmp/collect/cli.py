@@ -88,7 +88,10 @@ def recover_cmd(
     file: Path = typer.Argument(..., help="The crashed .mcap episode."),
     out: Path = typer.Option(None, "--out", help="Write the repaired file here (default: replace FILE)."),
 ) -> None:
-    """Rebuild a crashed episode's index: keep every completed chunk, write a valid MCAP.
+    """Rebuild a crashed or damaged episode: keep every readable chunk, write a valid MCAP.
+
+    A complete file is left as it is; in place, the original stays as FILE.orig until the
+    rebuilt file is verified; nothing is kept that holds fewer messages than a reader gets.
 
     Example: [bold]dfmp recover data/pick_place/episodes/episode_0003.mcap[/bold]
     """
@@ -98,8 +101,11 @@ def recover_cmd(
         r = recover(file, out)
     except DfmpError as e:
         raise fail(e) from None
-    state = "was already complete" if r.was_complete else f"stopped at: {r.stopped_because}"
-    typer.secho(f"{r.path}: {r.messages} messages, {r.metadata} metadata records kept ({state})", fg="green")
+    if r.was_complete:
+        typer.secho(f"{r.path}: complete ({r.messages} messages), left as it is", fg="green")
+        return
+    damage = f"; skipped {r.skipped_chunks} unreadable chunk(s), kept {r.crc_mismatch_chunks} with a bad CRC" if r.skipped_chunks or r.crc_mismatch_chunks else ""
+    typer.secho(f"{r.path}: {r.messages} messages, {r.metadata} metadata records kept (stopped at: {r.stopped_because}){damage}", fg="green")
 
 
 dataset_app = typer.Typer(help="Datasets: export MCAP episodes to zarr, inspect a dataset.", no_args_is_help=True)

@@ -28,6 +28,7 @@ RAW_PREFIX = "/raw"
 CAMERA_PREFIX = "/camera/"
 META_EPISODE = "dfmp.episode"
 META_EPISODE_END = "dfmp.episode_end"
+META_RECOVERY = "dfmp.recovery"
 PROFILE = "dfmp"
 
 

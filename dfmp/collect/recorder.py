@@ -204,11 +204,17 @@ class EpisodeRecorder:
         self.flushes += 1
 
     def close(self, outcome: dict[str, str] | None = None) -> RecordSummary:
-        """Write the ``dfmp.episode_end`` record and the index; the file is complete after this."""
+        """Write the last chunk, then the ``dfmp.episode_end`` record, then the index.
+
+        The end record comes after every message (the chunk in progress is closed first), so a
+        file cut anywhere before it has no end record; it counts the messages per topic, which
+        readers check against what they read.
+        """
         if self.closed:
             raise RecorderError(f"{self.path} is already closed")
         end = {"messages": json.dumps(dict(self.counts)), "first_ns": str(self.first_ns or 0), "last_ns": str(self.last_ns)}
         end.update(outcome or {})
+        self._w.flush()  # Writer.add_metadata would put the record before the unfinished chunk
         self._w.add_metadata(META_EPISODE_END, end)
         self._w.finish()
         self._file.close()
