@@ -52,7 +52,7 @@ def test_recover_and_dataset_commands(tmp_path: Path) -> None:
         rec.close()
     app = build_app()
     r = runner.invoke(app, ["recover", str(eps / "episode_0000.mcap")])
-    assert r.exit_code == 0 and "already complete" in r.output, r.output
+    assert r.exit_code == 0 and "left as it is" in r.output, r.output
     r = runner.invoke(app, ["dataset", "export", str(eps), "--out", str(tmp_path / "d.zarr"), "--image-size", "none"])
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["dataset", "info", str(tmp_path / "d.zarr"), "--plot", str(tmp_path / "a.png")])
