@@ -1,11 +1,12 @@
-"""One writer per folder: an advisory ``fcntl.flock`` on ``<folder>/.dfmp.lock``.
+"""One writer per folder: an advisory ``fcntl.flock`` on ``.<name>.dfmp.lock`` beside the folder.
 
 Every dfmp command that writes a dataset, an episode folder or a run folder holds
 :class:`WriterLock` on it for as long as it writes. A second writer is refused with a
 :class:`LockError` that names the holder (pid, command line, start time, read from the lock
 file). The kernel drops the lock when the holding process dies, however it dies, so a dead
 holder never blocks anyone; the lock file itself stays (removing it would let two writers lock
-two different files of the same name).
+two different files of the same name). It sits beside the folder, not in it, so the folder holds
+only what its format puts there and a refused or failed command creates no folder.
 
 May import only the standard library and :mod:`dfmp.errors` (spine).
 """
@@ -21,7 +22,11 @@ from pathlib import Path
 
 from dfmp.errors import DfmpError
 
-LOCK_NAME = ".dfmp.lock"
+
+def lock_path(folder: str | Path) -> Path:
+    """The lock file of ``folder``: ``<parent>/.<name>.dfmp.lock``."""
+    f = Path(folder).absolute()
+    return f.parent / f".{f.name}.dfmp.lock"
 
 
 class LockError(DfmpError):
@@ -29,7 +34,7 @@ class LockError(DfmpError):
 
 
 class WriterLock:
-    """Exclusive, non-blocking writer lock on a folder (created if missing).
+    """Exclusive, non-blocking writer lock on a folder (its parent is created if missing).
 
     Args:
         folder: the folder written (a dataset ``.zarr``, an ``episodes`` folder, a run folder).
@@ -44,8 +49,8 @@ class WriterLock:
         self.folder = Path(folder)
         self.what = what
         try:
-            self.folder.mkdir(parents=True, exist_ok=True)
-            self.path = self.folder / LOCK_NAME
+            self.path = lock_path(self.folder)
+            self.path.parent.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as e:
             raise LockError(f"cannot lock {what} {self.folder}: {e.strerror or e}") from None

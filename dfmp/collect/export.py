@@ -20,8 +20,11 @@ stamp jitter such as lock-step stamps on the 2 ms physics grid).
 Atomic episodes: data rows are appended first and ``meta/episode_ends`` last, so a crash leaves
 at most rows past ``episode_ends[-1]``, which readers ignore and the next writer truncates. zarr's
 ``append`` resizes an array's metadata before it writes the chunk, so a crash inside the commit
-itself leaves a trailing end at the fill value 0: only the strictly increasing prefix of
-``episode_ends`` that lies within the rows present counts as committed (:func:`committed_ends`).
+itself leaves a single trailing end at the fill value 0, which is dropped. Any other irregular
+``episode_ends`` (not increasing, past the rows present), a missing chunk file of a committed row, or
+widths that do not fit the robot is damage: every reader and this writer refuse the store with the
+reason (:func:`dfmp.replay_format.check_store`) and never "repair" it by dropping committed episodes.
+Every chunk is written, even one equal to the fill value, so a missing chunk file is always damage.
 
 Provenance: ``attrs["episode_sources"]`` holds one entry per episode, ``{"name", "size",
 "sha256"}`` of the MCAP file it came from (None when appended without one); an entry is written
@@ -45,7 +48,7 @@ from dfmp.clock import NS_PER_S
 from dfmp.collect.episode import Episode, read_episode
 from dfmp.collect.errors import ExportError
 from dfmp.collect.mcap_schemas import Stream
-from dfmp.replay_format import committed_ends
+from dfmp.replay_format import WRITE_EVERY_CHUNK, StoreError, check_store, committed_ends
 
 FORMAT_VERSION = 1
 IMAGE_PREFIX = "images_"
@@ -210,15 +213,39 @@ class DatasetWriter:
         path: the ``.zarr`` directory (created if missing; reopened to add episodes).
         attrs: root attributes for a new store (robot, task, control_hz, ...); on reopen the
             robot, task and control_hz must match.
+        lock: the :class:`dfmp.lock.WriterLock` the caller already holds on ``path`` (default:
+            take one; a second writer is refused with a message naming the holder).
     """
 
-    def __init__(self, path: str | Path, attrs: dict) -> None:
+    def __init__(self, path: str | Path, attrs: dict, lock=None) -> None:
         import zarr
+
+        from dfmp.lock import WriterLock
 
         self.path = Path(path)
         exists = (self.path / ".zgroup").exists()
+        if self.path.exists() and not self.path.is_dir():
+            raise ExportError(f"{self.path} is a file, not a dataset folder")
+        if self.path.is_dir() and not exists and any(self.path.iterdir()):
+            raise ExportError(f"{self.path} is a folder that is not a dfmp dataset; choose a new --out")
+        self._lock = lock if lock is not None else WriterLock(self.path, "dataset")
+        try:
+            with zarr.config.set(WRITE_EVERY_CHUNK):
+                self._open(attrs, exists)
+        except BaseException:
+            if lock is None:
+                self._lock.release()
+            raise
+
+    def _open(self, attrs: dict, exists: bool) -> None:
+        import zarr
+
         self.root = zarr.open_group(str(self.path), mode="a", zarr_format=2)
         if exists:
+            try:
+                check_store(self.path, self.root)
+            except StoreError as e:
+                raise ExportError(f"{e}; nothing was written (export never deletes committed episodes)") from None
             old = dict(self.root.attrs)
             for k in ("robot", "task", "control_hz"):
                 if k in attrs and k in old and old[k] != attrs[k]:
@@ -231,6 +258,16 @@ class DatasetWriter:
             meta.create_array("episode_ends", shape=(0,), chunks=(4096,), dtype="int64")
         self.episode_ends = meta["episode_ends"]
         self._repair()
+
+    def close(self) -> None:
+        """Give up the writer lock (the store stays as committed)."""
+        self._lock.release()
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     @property
     def n_steps(self) -> int:
@@ -255,7 +292,10 @@ class DatasetWriter:
         """
         rows = min((a.shape[0] for _, a in self.data.arrays()), default=0)
         raw = np.asarray(self.episode_ends[:], dtype=np.int64)
-        ends = committed_ends(raw, rows)
+        try:
+            ends = committed_ends(raw, rows, str(self.path))
+        except StoreError as e:
+            raise ExportError(f"{e}; nothing was changed (export never deletes committed episodes)") from None
         if ends.size < raw.size:
             log.warning("%s: dropping %d uncommitted episode_ends entries %s", self.path, raw.size - ends.size, raw[ends.size :][:8].tolist())
             self.episode_ends.resize((ends.size,))
@@ -292,6 +332,17 @@ class DatasetWriter:
             arr = have.get(k)
             if arr is not None and (arr.shape[1:] != v.shape[1:] or arr.dtype != v.dtype):
                 raise ExportError(f"key {k!r}: episode has {v.shape[1:]} {v.dtype}, dataset {arr.shape[1:]} {arr.dtype}")
+        import zarr
+
+        with zarr.config.set(WRITE_EVERY_CHUNK):
+            self._write(arrays, have, n_new, before_commit, source)
+        if "obs_keys" not in self.root.attrs:
+            self.root.attrs["obs_keys"] = sorted(k for k in arrays if k not in ("action", "timestamp_ns"))
+        return self.n_episodes - 1
+
+    def _write(self, arrays: dict[str, np.ndarray], have: dict, n_new: int, before_commit: Callable[[], None] | None, source: dict | None) -> None:
+        """Rows first, provenance next, the end last (see the module docstring); rolled back on any error."""
+        self.episode_ends = self.root["meta/episode_ends"]  # reopened under the write-every-chunk config
         try:
             for k in set(have) - set(arrays):  # left by an uncommitted first episode
                 del self.data[k]
@@ -308,9 +359,6 @@ class DatasetWriter:
         except BaseException:
             self._repair()
             raise
-        if "obs_keys" not in self.root.attrs:
-            self.root.attrs["obs_keys"] = sorted(k for k in arrays if k not in ("action", "timestamp_ns"))
-        return self.n_episodes - 1
 
 
 @dataclass(frozen=True)
@@ -346,50 +394,60 @@ def export_episodes(
     """Append the episode files ``paths`` (in order) to the dataset ``out``.
 
     Skips files the dataset already holds (by content hash, so a re-run is idempotent) and,
-    unless ``include_partial``, episodes that are partial (:attr:`Episode.partial`).
+    unless ``include_partial``, episodes that are partial (:attr:`Episode.partial`). Holds the
+    dataset's writer lock from the first read of its hashes to the end.
     """
     import time
 
+    from dfmp.lock import WriterLock
+
     t = time.perf_counter()
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ExportError(f"{out} is a file, not a dataset folder")
     writer: DatasetWriter | None = None
     n_ep = steps = 0
     partial: list[Path] = []
     done: list[Path] = []
-    exported = exported_hashes(out)
-    for k, p in enumerate(map(Path, paths)):
-        src = episode_source(p)
-        if src["sha256"] in exported:
-            done.append(p)
-        else:
-            ep = read_episode(p, cameras=config.image_hw is not None)
-            if ep.partial and not include_partial:
-                partial.append(p)
+    with WriterLock(out, "dataset") as lock:
+        exported = exported_hashes(out)
+        for k, p in enumerate(map(Path, paths)):
+            src = episode_source(p)
+            if src["sha256"] in exported:
+                done.append(p)
             else:
-                arrays = episode_arrays(ep, config)
-                if writer is None:
-                    m = ep.metadata
-                    writer = DatasetWriter(out, {"robot": m.robot, "task": m.task, "control_hz": config.control_hz, "joint_names": list(m.joint_names), "n_arms": m.n_arms})
-                writer.append(arrays, source=src)
-                exported.add(src["sha256"])
-                n_ep += 1
-                steps += arrays["action"].shape[0]
-        if progress is not None:
-            progress(k)
+                ep = read_episode(p, cameras=config.image_hw is not None)
+                if ep.partial and not include_partial:
+                    log.warning("%s: %s; skipped", p, ep.incomplete)
+                    partial.append(p)
+                else:
+                    arrays = episode_arrays(ep, config)
+                    if writer is None:
+                        m = ep.metadata
+                        attrs = {"robot": m.robot, "task": m.task, "control_hz": config.control_hz, "joint_names": list(m.joint_names), "n_arms": m.n_arms}
+                        writer = DatasetWriter(out, attrs, lock=lock)
+                    writer.append(arrays, source=src)
+                    exported.add(src["sha256"])
+                    n_ep += 1
+                    steps += arrays["action"].shape[0]
+            if progress is not None:
+                progress(k)
     repaired = writer.repaired if writer is not None else RepairReport()
-    return ExportReport(Path(out), n_ep, steps, time.perf_counter() - t, tuple(partial), tuple(done), repaired)
+    return ExportReport(out, n_ep, steps, time.perf_counter() - t, tuple(partial), tuple(done), repaired)
 
 
 def _open_committed(path: str | Path):
-    """(root group opened read-only, committed episode_ends (E,)) of a format-2 store."""
+    """(root group opened read-only, committed episode_ends (E,)) of a validated format-2 store."""
     import zarr
 
     p = Path(path)
     if not (p / ".zgroup").exists():
         raise ExportError(f"{p} is not a zarr (format 2) dataset")
     root = zarr.open_group(str(p), mode="r", zarr_format=2)
-    rows = min((a.shape[0] for _, a in root["data"].arrays()), default=0) if "data" in root else 0
-    raw = root["meta/episode_ends"][:] if "meta/episode_ends" in root else np.zeros(0, np.int64)
-    return root, committed_ends(raw, rows)
+    try:
+        return root, check_store(p, root)
+    except StoreError as e:
+        raise ExportError(str(e)) from None
 
 
 def exported_hashes(path: str | Path) -> set[str]:

@@ -508,6 +508,8 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
         keys_in.close()
         for p in reversed(procs):
             stop_process(p)
+        writer.close()  # the writer locks of episodes/ and dataset.zarr
+        files.close()
     return CollectReport(kept, failed, discarded, files.dir, writer.path, time.perf_counter() - t_start)
 
 

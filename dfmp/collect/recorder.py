@@ -281,11 +281,22 @@ _EPISODE_RE = re.compile(r"episode_(\d{4,})\.mcap$")
 
 
 class EpisodeFiles:
-    """``DIR/episode_NNNN.mcap`` numbering: the next index continues after existing files (resume)."""
+    """``DIR/episode_NNNN.mcap`` numbering: the next index continues after existing files (resume).
+
+    Holds the folder's writer lock (:class:`dfmp.lock.WriterLock`) until :meth:`close` or the
+    process ends: a second collect into the same folder is refused, naming this one.
+    """
 
     def __init__(self, directory: str | Path) -> None:
+        from dfmp.lock import WriterLock
+
         self.dir = Path(directory)
+        self._lock = WriterLock(self.dir, "episode folder")
         self.dir.mkdir(parents=True, exist_ok=True)
+
+    def close(self) -> None:
+        """Give up the folder's writer lock."""
+        self._lock.release()
 
     def existing(self) -> list[Path]:
         return sorted(p for p in self.dir.glob("episode_*.mcap") if _EPISODE_RE.search(p.name))

@@ -140,4 +140,6 @@ def run_collect(cfg: CollectConfig, progress: bool = True) -> CollectReport:
                 bar.update(job, description=f"episode {idx} seed {seed} {'ok' if outcome.success else 'failed'} ({outcome.steps} ticks)")
     finally:
         task.close()
+        writer.close()  # the writer locks of episodes/ and dataset.zarr
+        files.close()
     return CollectReport(kept, failed, discarded, files.dir, writer.path, time.perf_counter() - t0)

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dfmp.lock import WriterLock
 from dfmp.train import checkpoint as ckpt
 from dfmp.train.data.dataset import SequenceDataset
 from dfmp.train.data.normalizer import MinMaxNormalizer
@@ -387,7 +388,17 @@ def _progress(enabled: bool):
 
 
 def train(cfg: TrainConfig) -> TrainResult:
-    """Train (or resume) a run as configured; returns a :class:`TrainResult`. Raises TrainError."""
+    """Train (or resume) a run as configured; returns a :class:`TrainResult`. Raises TrainError.
+
+    Holds the run folder's writer lock throughout (rank 0): a second ``dfmp train --out`` on the
+    same folder is refused with a message naming this one.
+    """
+    lock = WriterLock(cfg.out, "run folder") if _dist_info()[0] == 0 else contextlib.nullcontext()
+    with lock:
+        return _train(cfg)
+
+
+def _train(cfg: TrainConfig) -> TrainResult:
     t0 = time.perf_counter()
     run = _Run(cfg)
     p = run.preset

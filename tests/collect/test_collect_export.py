@@ -121,6 +121,7 @@ def test_crash_mid_append_never_shows_half_an_episode(tmp_path: Path) -> None:
     info = dataset_info(out)
     assert info.lengths.tolist() == [10] and info.keys["action"] == (10, 3)
     assert float(info.action_max.max()) == 1.0  # the half-written episode is invisible
+    w.close()
     w2 = DatasetWriter(out, {"robot": "ur5", "task": "t"})  # reopen repairs the tail
     w2.append({k: v * 3 for k, v in ep.items()})
     import zarr
@@ -151,7 +152,7 @@ def test_torn_commit_keeps_every_committed_episode(tmp_path: Path) -> None:
     w.data["action"].append(np.full((6, 3), 3.0, np.float32), axis=0)
     w.root.attrs["episode_sources"] = [*w.sources, {"name": "torn.mcap", "sha256": "0" * 64}]
     w.episode_ends.resize((w.n_episodes + 1,))
-    del w
+    w.close()
     root = zarr.open_group(str(out), mode="r", zarr_format=2)
     assert root["meta/episode_ends"][:].tolist() == [5, 9, 0]  # the torn state on disk
     info = dataset_info(out)  # readers see only the committed episodes
@@ -164,11 +165,14 @@ def test_torn_commit_keeps_every_committed_episode(tmp_path: Path) -> None:
     assert len(w2.sources) == 2  # the torn episode's provenance entry is gone too
     w2.append({"action": np.full((2, 3), 4.0, np.float32)})
     assert zarr.open_group(str(out), mode="r", zarr_format=2)["meta/episode_ends"][:].tolist() == [5, 9, 11]
-    # an end past the rows present (rows lost, end kept) is not committed either
-    w2.episode_ends.append(np.array([50], np.int64))
-    assert DatasetWriter(out, {"robot": "ur5"}).n_episodes == 3
     with pytest.raises(ExportError, match="at least one row"):
         w2.append({"action": np.zeros((0, 3), np.float32)})
+    w2.close()
+    # an end past the rows present (rows lost, end kept) is damage, not a torn commit: refused, nothing dropped
+    zarr.open_group(str(out), mode="a", zarr_format=2)["meta/episode_ends"].append(np.array([50], np.int64))
+    with pytest.raises(ExportError, match="past the 11 rows"):
+        DatasetWriter(out, {"robot": "ur5"})
+    assert zarr.open_group(str(out), mode="r", zarr_format=2)["meta/episode_ends"][:].tolist() == [5, 9, 11, 50]
 
 
 def test_export_skips_partial_episodes_unless_asked(tmp_path: Path) -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dfmp.replay_format import committed_ends
+from dfmp.replay_format import WRITE_EVERY_CHUNK, StoreError, check_store
 from dfmp.train.errors import TrainError
 
 FORMAT_VERSION = 1
@@ -66,7 +66,11 @@ class ReplayBuffer:
 
 
 def load_replay(path: str | Path, keys: tuple[str, ...] | None = None) -> ReplayBuffer:
-    """Read a zarr replay buffer fully into memory (only ``keys`` of ``data/`` if given)."""
+    """Read a zarr replay buffer fully into memory (only ``keys`` of ``data/`` if given).
+
+    The store is validated first (:func:`dfmp.replay_format.check_store`): a damaged one is refused
+    with the reason, never read as zeros or cut short silently.
+    """
     import zarr
 
     path = Path(path)
@@ -76,8 +80,10 @@ def load_replay(path: str | Path, keys: tuple[str, ...] | None = None) -> Replay
         root = zarr.open_group(str(path), mode="r")
     except Exception as exc:  # zarr raises several types for a non-store
         raise DatasetError(f"{str(path)!r} is not a zarr store: {exc}") from exc
-    if "data" not in root or "meta" not in root or "episode_ends" not in root["meta"]:
-        raise DatasetError(f"{str(path)!r} lacks data/ or meta/episode_ends (Diffusion Policy replay layout)")
+    try:
+        ends = check_store(path, root)  # chunks present, ends increasing and within the data, widths fit the robot
+    except StoreError as exc:
+        raise DatasetError(str(exc)) from None
     data_group = root["data"]
     names = sorted(data_group.array_keys())
     if keys is not None:
@@ -86,8 +92,6 @@ def load_replay(path: str | Path, keys: tuple[str, ...] | None = None) -> Replay
             raise DatasetError(f"dataset {str(path)!r} has no data/{missing[0]}; keys present: {names}")
         names = list(keys)
     # rows past the last committed episode (a writer that crashed mid-append) are not part of the dataset
-    rows = min((data_group[k].shape[0] for k in data_group.array_keys()), default=0)
-    ends = committed_ends(np.asarray(root["meta"]["episode_ends"][...]), rows)
     if len(ends) == 0:
         raise DatasetError(f"dataset {str(path)!r} holds no committed episode")
     n = int(ends[-1])
@@ -100,6 +104,13 @@ def write_replay(path: str | Path, buffer: ReplayBuffer) -> Path:
     import zarr
 
     path = Path(path)
+    with zarr.config.set(WRITE_EVERY_CHUNK):  # a missing chunk file then always means damage
+        return _write(path, buffer)
+
+
+def _write(path: Path, buffer: ReplayBuffer) -> Path:
+    import zarr
+
     root = zarr.open_group(str(path), mode="w", zarr_format=2)
     data = root.require_group("data")
     for key, arr in buffer.data.items():
