@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dfmp.lock import WriterLock
 from dfmp.train import checkpoint as ckpt
 from dfmp.train.data.dataset import SequenceDataset
 from dfmp.train.data.normalizer import MinMaxNormalizer
@@ -542,9 +543,18 @@ def train(cfg: TrainConfig) -> TrainResult:
     Ctrl-C (SIGINT) in a single-process run stops after the current step and saves a checkpoint there
     (``TrainResult.interrupted``); continue with ``resume=True``. A fresh run that fails before its first
     checkpoint past step 0 removes what it wrote, so the same ``out`` can be used again.
+
+    Holds the run folder's writer lock throughout (rank 0): a second ``dfmp train --out`` on the
+    same folder is refused with a message naming this one.
     """
-    t0 = time.perf_counter()
     check_out(cfg.out, cfg.dataset)
+    lock = WriterLock(cfg.out, "run folder") if _dist_info()[0] == 0 else contextlib.nullcontext()
+    with lock:
+        return _train(cfg)
+
+
+def _train(cfg: TrainConfig) -> TrainResult:
+    t0 = time.perf_counter()
     run_dir = Path(cfg.out)
     dir_existed = run_dir.exists()
     held_files = dir_existed and any(run_dir.iterdir())
