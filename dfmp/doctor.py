@@ -157,7 +157,8 @@ def check_zenoh() -> list[Check]:
             "Zenoh loopback self-test",
             False,
             f"received {len(got)} messages in {dt:.1f} s",
-            "multicast on 'lo' may be off: set DFMP_ZENOH_LISTEN/DFMP_ZENOH_CONNECT to tcp/127.0.0.1:7447",
+            "the local bus folder (/tmp/dfmp-<uid> or $DFMP_RUNTIME_DIR) may be unusable: "
+            "check it is a directory owned by you, or set DFMP_ZENOH_LISTEN/DFMP_ZENOH_CONNECT to tcp/127.0.0.1:7447",
         )
     ]
 

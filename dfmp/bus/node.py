@@ -21,7 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from dfmp.bus import keys
+from dfmp.bus import keys, local
 from dfmp.bus.config import BusConfig
 from dfmp.messages import MessageError, decode, encode
 
@@ -93,12 +93,19 @@ class Node:
         self._declared: list[Any] = []
         self._session: Any = None
         self._old_handlers: dict[int, Any] = {}
+        self._local: local.LocalEndpoints | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> Node:
         import zenoh
 
-        self._session = zenoh.open(self.config.to_zenoh())
+        if self.config.local:
+            self._local = local.reserve(self.config.runtime_dir)
+        try:
+            self._session = zenoh.open(self.config.to_zenoh(self._local))
+        except BaseException:
+            self.close()
+            raise
         try:
             if self._liveliness:
                 key = keys.node(self.robot_id, self.kind, self.name)
@@ -129,6 +136,9 @@ class Node:
                 self._session.close()
             finally:
                 self._session = None
+        if self._local is not None:
+            local.release(self._local)
+            self._local = None
         for sig, old in self._old_handlers.items():
             try:
                 signal.signal(sig, old)

@@ -12,7 +12,7 @@ import numpy as np
 
 from dfmp.bus.config import BusConfig
 from dfmp.bus.node import Node
-from dfmp.messages import CameraFrame, JointState, decode, encode
+from dfmp.messages import CameraFrame, EpisodeEvent, EpisodeEventKind, JointState, decode, encode
 
 JOINTS = ("j1", "j2", "j3", "j4", "j5", "j6")
 
@@ -92,3 +92,25 @@ def wait_for(pred: Any, timeout_s: float = 10.0, poll_s: float = 0.01) -> bool:
             return True
         time.sleep(poll_s)
     return False
+
+
+
+def mesh_member_main(robot_id: str, name: str, names: tuple[str, ...], out: Any, seconds: float = 20.0,
+                     config: BusConfig | None = None) -> None:
+    """Announce ``name`` on ``dfmp/<rid>/mesh/<name>`` every 20 ms (an EpisodeEvent whose info is the
+    name) and put ``(name, sorted names heard)`` on the queue ``out`` once every one of ``names`` was
+    heard (or after ``seconds`` [s]); then keep announcing 1 s for members that started later."""
+    heard: set[str] = set()
+    with Node(name, kind="tool", robot_id=robot_id, config=config) as node:
+        node.subscribe(f"dfmp/{robot_id}/mesh/*", EpisodeEvent, lambda ev: heard.add(ev.info))
+        pub = node.publisher(f"dfmp/{robot_id}/mesh/{name}")
+        hello = EpisodeEvent(0, EpisodeEventKind.START, info=name)
+        t_end = time.monotonic() + seconds
+        while not node.stopping and time.monotonic() < t_end and not heard.issuperset(names):
+            pub.put(hello)
+            node.wait(0.02)
+        out.put((name, tuple(sorted(heard))))
+        t_end = time.monotonic() + 1.0
+        while not node.stopping and time.monotonic() < t_end:
+            pub.put(hello)
+            node.wait(0.02)

@@ -3,24 +3,87 @@
 import json
 import os
 import signal
+import socket
+import stat
+import subprocess
 import time
 
 import pytest
 
-from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
+from dfmp.bus import BusConfig, Node, keys, local, spawn_process, stop_process
 from dfmp.bus import process as bproc
-from dfmp.bus.selftest import echo_main, publisher_main, wait_for
+from dfmp.bus.selftest import demo_joint_state, echo_main, mesh_member_main, publisher_main, wait_for
 from dfmp.errors import ConfigError
 from dfmp.messages import CameraFrame, JointState, MessageError, decode
 
 
-def test_default_config_listens_on_loopback_only():
-    cfg = BusConfig()
+def test_default_config_is_the_local_unix_socket_folder(tmp_path):
+    cfg = BusConfig(runtime_dir=tmp_path / "rt")
+    assert cfg.local
     j = cfg.to_json5()
-    assert json.loads(j["listen/endpoints"]) == ["tcp/127.0.0.1:0"]
-    assert json.loads(j["scouting/multicast/interface"]) == "lo"
+    assert json.loads(j["listen/endpoints"]) == []  # without its reserved socket it listens nowhere
+    assert json.loads(j["scouting/multicast/enabled"]) is False
     assert json.loads(j["mode"]) == "peer"
-    cfg.to_zenoh()  # zenoh accepts it
+    loc = local.reserve(cfg.runtime_dir)
+    j = cfg.to_json5(loc)
+    assert json.loads(j["listen/endpoints"]) == [f"unixsock-stream/{loc.path}"]
+    cfg.to_zenoh(loc)  # zenoh accepts it
+    st = os.stat(tmp_path / "rt")
+    assert stat.S_IMODE(st.st_mode) == 0o700 and st.st_uid == os.geteuid()
+    assert BusConfig(connect=("tcp/10.0.0.1:7447",)).local  # a peer naming connect still joins the folder
+    assert not BusConfig(listen=("tcp/127.0.0.1:7447",)).local
+    assert not BusConfig(mode="client", connect=("tcp/127.0.0.1:7447",)).local
+
+
+def test_local_folder_refuses_a_planted_one_and_prunes_dead_sockets(tmp_path):
+    if os.geteuid() == 0:  # as root, plant a folder owned by "nobody"
+        planted = tmp_path / "planted"
+        planted.mkdir()
+        os.chown(planted, 65534, 65534)
+        with pytest.raises(ConfigError, match="belongs to uid 65534"):
+            local.reserve(planted)
+    link = tmp_path / "link"
+    link.symlink_to(tmp_path)
+    with pytest.raises(ConfigError, match="not a directory"):
+        local.reserve(link)
+    rt = tmp_path / "rt"
+    rt.mkdir(mode=0o755)
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = rt / f"{dead.pid}-0-abcdef.sock"
+    stale.touch()
+    loc = local.reserve(rt)
+    assert not stale.exists()
+    assert stat.S_IMODE(os.stat(rt).st_mode) == 0o700
+    assert loc.path.exists() and loc.connect == ()
+    other = local.reserve(rt)  # a live one (this process) is kept and connected to
+    assert other.connect == (loc.listen,)
+
+
+def test_three_processes_started_together_find_each_other():
+    names = ("m0", "m1", "m2")
+    out = bproc.queue()
+    procs = [spawn_process(mesh_member_main, "meshtest", n, names, out) for n in names]
+    try:
+        heard = dict(out.get(timeout=60) for _ in names)
+    finally:
+        codes = [stop_process(p) for p in procs]
+    assert heard == {n: names for n in names}
+    assert codes == [0, 0, 0]
+
+
+def test_configured_endpoints_still_work():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+    got = []
+    with Node("srv", kind="tool", robot_id="eptest", handle_signals=False, config=BusConfig(listen=(ep,))) as a, Node(
+        "cli", kind="tool", robot_id="eptest", handle_signals=False, config=BusConfig(mode="client", connect=(ep,))
+    ) as b:
+        a.subscribe(keys.state("eptest"), JointState, got.append)
+        pub = b.publisher(keys.state("eptest"))
+        assert wait_for(lambda: (pub.put(demo_joint_state()), len(got) > 0)[1])
 
 
 def test_config_errors_are_clear(tmp_path):
@@ -127,7 +190,8 @@ def test_watch_nodes_sees_a_node_come_and_go():
 
 def test_exposure_beyond_loopback_is_warned_about(tmp_path):
     assert BusConfig().exposure_warnings() == []
-    assert any("all interfaces" in w for w in BusConfig(multicast_interface=None).exposure_warnings())
+    assert any("UDP socket on all interfaces" in w for w in BusConfig(multicast=True).exposure_warnings())
+    assert any("LAN" in w for w in BusConfig(multicast=True, multicast_interface=None).exposure_warnings())
     assert any("reachable beyond loopback" in w for w in BusConfig(listen=("tcp/0.0.0.0:7447",)).exposure_warnings())
     f = tmp_path / "z.json5"
     f.write_text("{}")
