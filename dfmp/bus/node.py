@@ -10,6 +10,11 @@ subscriber still declared hangs — DESIGN.md).
 
 Callbacks run on Zenoh's threads: keep them short (copy the message into a slot, return).
 A malformed payload never reaches a callback: it is dropped and counted in ``node.counters``.
+
+Exact keys only: Zenoh delivers a put on ``dfmp/*/command`` or ``dfmp/**`` to every subscriber of
+``dfmp/ur5/command``. A subscription (or queryable) on a concrete key acts only on a sample (query)
+whose key *equals* it; one on a wildcard (``dfmp/ur5/camera/*``) only on concrete keys it matches.
+Anything else is dropped and counted by reason (``wrong_key``, ``wildcard_key``).
 """
 
 from __future__ import annotations
@@ -36,11 +41,18 @@ class Counters:
     sent: int = 0
     received: int = 0
     malformed: int = 0
+    wrong_key: int = 0  # a sample or query on a wildcard that covers the exact key subscribed
+    wildcard_key: int = 0  # a wildcard sample or query on a wildcard subscription
     callback_errors: int = 0
     queries: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
+
+
+def is_concrete(key: str) -> bool:
+    """True when ``key`` has no wildcard chunk (``*``, ``**``, ``$*``)."""
+    return "*" not in key
 
 
 class Publisher:
@@ -189,11 +201,15 @@ class Node:
     def subscribe(self, key: str, msg_type: type[M] | None, callback: Callable[[M], None]) -> None:
         """Subscribe to ``key``; ``callback(msg)`` gets decoded messages of ``msg_type`` (any type if None).
 
-        Malformed or wrong-type payloads are dropped and counted; an exception in the callback is
-        logged and counted, never propagated into Zenoh.
+        A sample whose key is not exactly ``key`` (see the module docstring), a malformed or a
+        wrong-type payload is dropped and counted; an exception in the callback is logged and counted,
+        never propagated into Zenoh.
         """
+        exact = self._key_filter(key)
 
         def _cb(sample: Any) -> None:
+            if not exact(str(sample.key_expr)):
+                return
             payload = sample.payload.to_bytes()
             try:
                 msg = decode(payload, expect=msg_type)
@@ -211,9 +227,12 @@ class Node:
         self._declared.append(self.session.declare_subscriber(key, _cb))
 
     def subscribe_raw(self, key: str, callback: Callable[[str, bytes], None]) -> None:
-        """Subscribe to raw payloads: ``callback(key, payload)`` (the recorder stores them verbatim)."""
+        """Subscribe to raw payloads: ``callback(key, payload)``; exact keys only, as :meth:`subscribe`."""
+        exact = self._key_filter(key)
 
         def _cb(sample: Any) -> None:
+            if not exact(str(sample.key_expr)):
+                return
             self.counters.received += 1
             try:
                 callback(str(sample.key_expr), sample.payload.to_bytes())
@@ -223,12 +242,35 @@ class Node:
 
         self._declared.append(self.session.declare_subscriber(key, _cb))
 
+    def _key_filter(self, key: str) -> Callable[[str], bool]:
+        """A predicate that counts and refuses a sample key that is not exactly ``key`` (or, for a
+        wildcard subscription, not concrete)."""
+        concrete = is_concrete(key)
+
+        def exact(got: str) -> bool:
+            if concrete and got != key:
+                self.counters.wrong_key += 1
+                log.debug("dropped a sample on %s (subscribed to exactly %s)", got, key)
+                return False
+            if not concrete and not is_concrete(got):
+                self.counters.wildcard_key += 1
+                log.debug("dropped a sample on the wildcard %s (subscribed to %s)", got, key)
+                return False
+            return True
+
+        return exact
+
     # ------------------------------------------------------------------ RPC
     def queryable(self, key: str, handler: Callable[[bytes], bytes]) -> None:
-        """Serve ``key``: ``handler(request_payload) -> reply_payload``. A handler exception becomes an error reply."""
+        """Serve ``key``: ``handler(request_payload) -> reply_payload``. A handler exception becomes an error reply;
+        a query on a wildcard that covers ``key`` (``dfmp/*/estop``) is refused and counted."""
+        exact = self._key_filter(key)
 
         def _cb(query: Any) -> None:
             self.counters.queries += 1
+            if not exact(str(query.key_expr)):
+                query.reply_err(f"{key} answers only queries on its exact key, not {query.key_expr}".encode())
+                return
             req = query.payload.to_bytes() if query.payload is not None else b""
             try:
                 rep = handler(req)

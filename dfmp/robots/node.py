@@ -1,6 +1,8 @@
 """The robot node: a driver (behind its safety layer and interpolator) on the Zenoh bus.
 
-    dfmp/<rid>/command   JointCommand in  — the only command input; other robots' keys are never read
+    dfmp/<rid>/command   JointCommand in  — the only command input: a sample on exactly this key (a put
+                                            on dfmp/*/command or dfmp/** is dropped and counted as
+                                            ``wrong_key`` in the bus counters)
     dfmp/<rid>/state     JointState out   — every driver cycle (``state_every`` = 1) or every k-th
     dfmp/<rid>/ee_pose   EndEffectorPose  — TCP poses from pin FK of the measured state, every
                                             ``ee_pose_every``-th cycle (0 = off)

@@ -7,13 +7,14 @@ import threading
 import time
 
 import numpy as np
+import pytest
 import typer
 from typer.testing import CliRunner
 
 from dfmp.bus import Node, keys, spawn_process, stop_process
 from dfmp.bus import process as bproc
 from dfmp.bus.selftest import wait_for
-from dfmp.messages import EndEffectorPose, JointCommand, JointState
+from dfmp.messages import EndEffectorPose, JointCommand, JointState, encode
 from dfmp.robots.cli_driver import register
 from dfmp.robots.kinematics import Kinematics
 from dfmp.robots.node import DriverFactory, run_robot_node
@@ -122,3 +123,33 @@ def test_robot_cli_lists_drivers_and_explains_mistakes() -> None:
     assert res.exit_code == 2 and "needs --host" in res.output
     res = runner.invoke(cli_app, ["robot", "estop", "nobodyhere", "--timeout-s", "0.3"])
     assert res.exit_code == 2 and "no robot node answered" in res.output
+
+
+def test_wildcard_commands_move_nothing_and_are_counted() -> None:
+    rid = "r2wildcard"
+    spec = get_robot_spec("ur5")
+    ready = bproc.event()
+    p = spawn_process(run_robot_node, rid, DriverFactory("kinematic", {"robot": "ur5"}), ready=ready)
+    states: list[JointState] = []
+    try:
+        assert ready.wait(60), "robot node did not come up"
+        with Node("tester", kind="tool", robot_id=rid, handle_signals=False) as node:
+            node.subscribe(keys.state(rid), JointState, states.append)
+            assert wait_for(lambda: len(states) > 10)
+            goal = encode(JointCommand(time.time_ns(), spec.q_home + 0.3, np.array([1.0]), source="intruder"))
+            for _ in range(30):  # 1 s at 30 Hz on each wildcard that covers dfmp/<rid>/command
+                for key in ("dfmp/*/command", "dfmp/**", f"dfmp/{rid}/*", f"dfmp/{rid}/**"):
+                    node.session.put(key, goal)
+                time.sleep(1 / 30)
+            time.sleep(0.2)
+            np.testing.assert_allclose(states[-1].position, spec.q_home, atol=1e-12)
+            st = json.loads(node.get(keys.estop(rid), b"status")[0])
+            assert st["bus"]["wrong_key"] == 120 and st["bus"]["received"] == 0, st["bus"]
+            assert st["safety"].get("ok", 0) == 0
+            # a status query on a wildcard is refused too (the e-stop queryable answers its exact key only)
+            from dfmp.bus import RpcError
+
+            with pytest.raises(RpcError, match="exact key"):
+                node.get("dfmp/*/estop", b"clear")
+    finally:
+        assert stop_process(p, timeout_s=5.0) == 0

@@ -10,11 +10,11 @@ import time
 
 import pytest
 
-from dfmp.bus import BusConfig, Node, keys, local, spawn_process, stop_process
+from dfmp.bus import BusConfig, Node, RpcError, keys, local, spawn_process, stop_process
 from dfmp.bus import process as bproc
 from dfmp.bus.selftest import demo_joint_state, echo_main, mesh_member_main, publisher_main, wait_for
 from dfmp.errors import ConfigError
-from dfmp.messages import CameraFrame, JointState, MessageError, decode
+from dfmp.messages import CameraFrame, JointState, MessageError, decode, encode
 
 
 def test_default_config_is_the_local_unix_socket_folder(tmp_path):
@@ -196,3 +196,25 @@ def test_exposure_beyond_loopback_is_warned_about(tmp_path):
     f = tmp_path / "z.json5"
     f.write_text("{}")
     assert any(str(f) in w for w in BusConfig(config_file=f).exposure_warnings())
+
+
+def test_subscribers_and_queryables_act_on_exact_keys_only():
+    exact, wild, answered = [], [], []
+    with Node("a", kind="tool", robot_id="exact", handle_signals=False) as a, Node(
+        "b", kind="tool", robot_id="exact", handle_signals=False
+    ) as b:
+        a.subscribe(keys.state("exact"), JointState, exact.append)
+        a.subscribe(keys.cameras("exact"), JointState, wild.append)
+        a.queryable("dfmp/exact/verb", lambda req: answered.append(req) or b"ok")
+        payload = encode(demo_joint_state())
+        assert wait_for(lambda: (b.session.put(keys.state("exact"), payload), len(exact) > 0)[1])
+        assert wait_for(lambda: (b.session.put(keys.camera("exact", "front"), payload), len(wild) > 0)[1])
+        n_exact, n_wild = len(exact), len(wild)
+        for key in ("dfmp/*/state", "dfmp/**", "dfmp/exact/*", "dfmp/exact/camera/*", "dfmp/exact/camera/**"):
+            b.session.put(key, payload)
+        with pytest.raises(RpcError, match="exact key"):
+            b.get("dfmp/exact/*", b"go", timeout_s=1.0)
+        assert b.get("dfmp/exact/verb", b"go") == [b"ok"]
+        # 3 puts and the query cover the exact keys; 3 wildcards fall under camera/*
+        assert wait_for(lambda: a.counters.wrong_key == 4 and a.counters.wildcard_key == 3)
+        assert (len(exact), len(wild), answered) == (n_exact, n_wild, [b"go"])
