@@ -59,6 +59,7 @@ class EpisodeEventKind(IntEnum):
     DISCARD = 3  # episode ended and is thrown away
     STOP = 4  # the session ends after this
     ESTOP = 5
+    SUCCESS = 6  # the sim task's monitor says the task is achieved (published by dfmp.sim.node)
 
 
 # --------------------------------------------------------------------------- helpers

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from dfmp.bench._util import pct, quick, row
+from dfmp.bus import BusConfig
 
 B = "collect"
 
@@ -214,9 +215,58 @@ def bench_gello() -> list[dict]:
     return rows
 
 
-def bench_teleop_latency() -> list[dict]:
-    from dfmp.collect.live import measure_teleop_latency
+def measure_teleop_latency(n: int = 1000, rate_hz: float = 200.0, bus: BusConfig | None = None) -> np.ndarray:
+    """Leader -> command latency through a teleop node in another process [s], (n,).
 
+    This process publishes leader readings (stamped at send) and a follower state; the spawned
+    teleop node turns each into a command; latency = command arrival − leader stamp.
+    """
+    import threading
+
+    from dfmp.bus import Node, keys, spawn_process, stop_process
+    from dfmp.bus import process as bproc
+    from dfmp.clock import NS_PER_S
+    from dfmp.collect.errors import CollectError
+    from dfmp.collect.nodes import TeleopNodeConfig, run_teleop_node
+    from dfmp.messages import JointCommand, JointState
+
+    rid = "benchteleop"
+    bus = bus or BusConfig.from_env()
+    ready = bproc.event()
+    p = spawn_process(run_teleop_node, TeleopNodeConfig(rid, start_active=True), bus=bus, ready=ready, name="dfmp-teleop-bench")
+    lat: list[float] = []
+    got = threading.Event()
+    try:
+        if not ready.wait(120.0):
+            raise CollectError("teleop node did not start")
+        with Node("bench", kind="tool", robot_id=rid, config=bus) as node:
+            def on_cmd(msg: JointCommand) -> None:
+                lat.append((time.time_ns() - msg.stamp_ns) / NS_PER_S)
+                got.set()
+
+            node.subscribe(keys.command(rid), JointCommand, on_cmd)
+            state_pub = node.publisher(keys.state(rid))
+            lead_pub = node.publisher(keys.leader(rid))
+            names = tuple(f"j{i}" for i in range(7))
+            q = np.zeros(7)
+            for _ in range(20):
+                state_pub.put(JointState(time.time_ns(), names, q, q, q, np.zeros(1)))
+                time.sleep(0.05)
+            period = 1.0 / rate_hz
+            warm = 50
+            for k in range(n + warm):
+                got.clear()
+                lead_pub.put(JointCommand(time.time_ns(), q, np.zeros(1), "leader:bench"))
+                got.wait(0.5)
+                if k == warm:
+                    lat.clear()
+                time.sleep(period)
+    finally:
+        stop_process(p)
+    return np.asarray(lat)
+
+
+def bench_teleop_latency() -> list[dict]:
     lat = measure_teleop_latency(n=300 if quick() else 2000)
     return [
         row(B, "leader -> command latency via Zenoh p50", pct(lat, 50), "ms"),

@@ -12,11 +12,52 @@ from typing import Any
 _CTX = mp.get_context("spawn")
 
 
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Ask the kernel for SIGTERM when the parent goes (Linux ``prctl(PR_SET_PDEATHSIG)``); exit now if it
+    is already gone. Elsewhere (no prctl) the child relies on its own shutdown paths."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)  # the running interpreter's symbols include libc's prctl
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _child_main(parent_pid: int, target: Callable[..., Any], args: tuple, kwargs: dict) -> None:
+    _die_with_parent(parent_pid)
+    target(*args, **kwargs)
+
+
 def spawn_process(target: Callable[..., Any], *args: Any, name: str | None = None, **kwargs: Any) -> BaseProcess:
-    """Start ``target(*args, **kwargs)`` in a fresh interpreter (spawn). ``target`` must be importable."""
-    p = _CTX.Process(target=target, args=args, kwargs=kwargs, name=name, daemon=False)
+    """Start ``target(*args, **kwargs)`` in a fresh interpreter (spawn). ``target`` must be importable.
+
+    The child gets SIGTERM when this process dies, even by SIGKILL (``PR_SET_PDEATHSIG``), so no node
+    keeps driving a robot after the command that started it is gone; a robot node then holds.
+    """
+    p = _CTX.Process(target=_child_main, args=(os.getpid(), target, args, kwargs), name=name, daemon=False)
     p.start()
     return p
+
+
+def wait_ready(processes: dict[str, BaseProcess], events: dict[str, Any], timeout_s: float,
+               error: type[Exception] = RuntimeError) -> None:
+    """Wait until every process set its ready event; raise ``error`` naming the first one that exited
+    (with its exit code) or was not ready within ``timeout_s`` [s] in all."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    for name, p in processes.items():
+        while not events[name].wait(0.2):
+            if not p.is_alive():
+                raise error(f"the {name} process exited with code {p.exitcode} before it was ready (its error is printed above)")
+            if time.monotonic() > deadline:
+                raise error(f"the {name} process was not ready within {timeout_s:.0f} s")
 
 
 def stop_process(p: BaseProcess, timeout_s: float = 3.0) -> int | None:

@@ -63,10 +63,9 @@ def collect(
     Live: keys [bold]n[/bold] keep, [bold]d[/bold] discard and re-record, [bold]q[/bold] stop (or query dfmp/<robot>/episode/keep|discard|stop).
     """
     try:
-        if leader not in ("scripted", "gello"):
-            raise DfmpError(f"--leader must be gello or scripted, got {leader!r}")
-        if fast and leader != "scripted":
-            raise DfmpError("--fast runs lock-step, which needs the scripted leader")
+        from dfmp.collect.leaders import LEADERS
+
+        LEADERS.get(leader)  # an unknown --leader: the registry's error names the known ones
         cams = _parse_cameras(cameras)
         hw = _parse_hw(image_size)
         sources = []
@@ -122,7 +121,7 @@ def replay(
             raise DfmpError(f"{file} was recorded on {m.robot!r}, not {rb!r}")
         seed = int(m.extra.get("seed", 0))
         if not sim:
-            from dfmp.collect.live import replay_on_robot
+            from dfmp.collect.replay_robot import replay_on_robot
 
             res = replay_on_robot(ep, driver or rb, {"host": host} if host else {})
             typer.echo(f"replayed {res.steps} commands of {file.name} on {driver or rb}: max joint error {res.max_joint_error_rad:.2e} rad (mean {res.mean_joint_error_rad:.2e})")

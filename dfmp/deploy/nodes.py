@@ -1,17 +1,20 @@
 """The live deployment: policy node and controller node over Zenoh (thin adapters over the components),
-the sim robot node, and :func:`launch`, which starts robot, policy and controller as
-separate spawned processes (``dfmp deploy``).
+and :func:`launch`, which starts robot (the sim node of :mod:`dfmp.sim.node`, or a real robot node),
+policy and controller as separate spawned processes (``dfmp deploy``).
 
-    robot node       (dfmp.robots.node)  dfmp/<rid>/state      JointState, 500 Hz      ← dfmp/<rid>/command
+    robot node       (dfmp.sim.node / dfmp.robots.node)  dfmp/<rid>/state  JointState, 500 Hz  ← dfmp/<rid>/command
                                     dfmp/<rid>/objects    JointState (sim only: the task's object state, same stamp)
+                                    dfmp/<rid>/camera/<c> CameraFrame (sim: the checkpoint's cameras at its size)
+                                    dfmp/<rid>/episode/events  EpisodeEvent START (reset) / SUCCESS (sim)
     policy node      (here)         dfmp/<rid>/policy/chunk ActionChunk, every T_a steps, inferred on a worker thread
+                                    dfmp/<rid>/policy/status  queryable -> JSON (waiting_for, streams, chunks)
     controller node  (here)         dfmp/<rid>/command    JointCommand, 30 Hz
                                     dfmp/<rid>/controller/status  queryable -> JSON (status, reason, policy_alive, timing)
 
 The controller watches the policy's liveliness token, so a dead policy is told from a slow one; in
 both cases no fresh chunk within the timeout makes it hold the last target (and the robot node's
-own watchdog holds if the controller dies too). Every stamp is wall-clock ``time.time_ns()``: the
-sim robot's states are restamped on the wall clock so the processes agree on time.
+own watchdog holds if the controller dies too). Every child dies with the launching process
+(``dfmp.bus.spawn_process``). Every stamp is wall-clock ``time.time_ns()``.
 """
 
 from __future__ import annotations
@@ -19,7 +22,6 @@ from __future__ import annotations
 import json
 import logging
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +37,7 @@ from dfmp.deploy.controller import Controller, ControllerConfig, ControlStatus, 
 from dfmp.deploy.errors import DeployError
 from dfmp.deploy.runner import AsyncRunner, ObservationBuffer, PolicyRunner, check_policy_fits, state_vector
 from dfmp.deploy.scheduler import ChunkScheduler, SchedulerConfig, SwitchMode
-from dfmp.messages import ActionChunk, ActionSpace, CameraFrame, JointState
+from dfmp.messages import ActionChunk, ActionSpace, CameraFrame, EpisodeEvent, EpisodeEventKind, JointState
 from dfmp.rate import RateLoop
 
 log = logging.getLogger("dfmp.deploy")
@@ -59,52 +61,6 @@ def status_key(robot_id: str) -> str:
     return f"{keys.ns(robot_id)}/controller/status"
 
 
-# --------------------------------------------------------------------------- the sim robot
-
-
-@dataclass(frozen=True)
-class SimTaskScene:
-    """Picklable recipe of the sim robot's world: the task's scene, reset with ``seed``."""
-
-    robot: str = "ur5"
-    task: str = "pick_place"
-    seed: int = 0
-
-    def make_task(self) -> Any:
-        from dfmp.sim.tasks import make_task
-
-        t = make_task(self.task, robot=self.robot)
-        t.reset(self.seed)
-        return t
-
-
-def run_sim_robot_node(robot_id: str, scene: SimTaskScene, safety: Any = None, bus: BusConfig | None = None,
-                       ready: Any = None) -> None:
-    """Process entry point: the sim robot node (``dfmp.robots.node``) that also publishes its task's object state
-    on ``dfmp/<rid>/objects`` with every state, stamped like it, so a checkpoint trained on robot + object
-    state (``dfmp collect --sim``) sees what it saw in training."""
-    from dfmp.robots.driver import SafeDriver
-    from dfmp.robots.drivers.sim import SimDriver
-    from dfmp.robots.node import RobotNode
-    from dfmp.sim.tasks.base import object_names
-
-    task = scene.make_task()
-    names = object_names(task)
-    robot = SafeDriver(SimDriver(task.world, spec=task.robot, clock=WallClock()), safety)  # processes share the wall clock
-    with robot, Node("driver", kind="robot", robot_id=robot_id, config=bus) as node:
-        pub = node.publisher(keys.objects(robot_id))
-        zero = np.zeros(len(names))
-
-        def objects(st: JointState) -> None:
-            pub.put(JointState(st.stamp_ns, names, task.object_state(), zero, zero))
-
-        adapter = RobotNode(robot, node, on_state=objects)
-        if ready is not None:
-            ready.set()
-        adapter.spin()
-    task.close()
-
-
 # --------------------------------------------------------------------------- policy node
 
 
@@ -123,6 +79,8 @@ class PolicyNodeConfig:
         threads: torch CPU threads (0: torch's choice).
         dtype: U-Net weight dtype, ``fp32`` / ``bf16`` / ``auto`` (see ``InferencePolicy.load``).
         compile: ``torch.compile`` the U-Net; the node compiles with one prediction before it reports ready.
+        stream_timeout_s: a needed stream silent this long is reported by name [s].
+        sampling: sampling settings (``InferencePolicy.set_sampling``) as (key, value) pairs.
     """
 
     run_dir: str
@@ -135,6 +93,8 @@ class PolicyNodeConfig:
     threads: int = 1
     dtype: str = "fp32"
     compile: bool = False
+    stream_timeout_s: float = 3.0
+    sampling: tuple[tuple[str, Any], ...] = ()
 
 
 class PolicyService:
@@ -157,11 +117,22 @@ class PolicyService:
         self.margin_ns = int(latency_margin_s * NS_PER_S)
         self.latency_ns = 0  # running estimate of one inference [ns]
         self._last_obs_ns: int | None = None
+        self._drop_next = False
+
+    def restart(self) -> None:
+        """A new episode: forget the observations and the mirrored plan (a running inference's chunk is dropped)."""
+        self.buffer.clear()
+        self.mirror = ChunkScheduler(SchedulerConfig(mode=self.switch), int(self.runner.shapes.action_dim))
+        self._last_obs_ns = None
+        self._drop_next = self.worker.busy
 
     def poll(self) -> ActionChunk | None:
         """The chunk that finished since the last call, if any."""
         res = self.worker.poll()
         if res is None:
+            return None
+        if self._drop_next:  # answered an observation of the episode before a restart
+            self._drop_next = False
             return None
         lat = int(res.latency_s * NS_PER_S)
         self.latency_ns = lat if self.latency_ns == 0 else int(0.8 * self.latency_ns + 0.2 * lat)
@@ -218,11 +189,75 @@ class ObjectStates:
         return np.concatenate([robot_state, latest[1]])
 
 
+def policy_status_key(robot_id: str) -> str:
+    """``dfmp/<rid>/policy/status``: the policy node's status queryable (JSON: streams, waiting_for, chunks)."""
+    return f"{keys.ns(robot_id)}/policy/status"
+
+
+class StreamWatch:
+    """Which of the streams a checkpoint needs have arrived, and which stopped: a stream is *missing*
+    when nothing came within ``timeout_s`` of the start, or for ``timeout_s`` since its last message.
+
+    Times are passed in [ns] (the node passes the wall clock), so the logic is tested without sleeping.
+    """
+
+    def __init__(self, streams: tuple[str, ...], start_ns: int, timeout_s: float = 3.0) -> None:
+        if not timeout_s > 0:
+            raise DeployError(f"stream timeout must be > 0 s, got {timeout_s!r}")
+        self.streams, self.start_ns, self.timeout_ns = tuple(streams), int(start_ns), int(timeout_s * NS_PER_S)
+        self.last_ns: dict[str, int | None] = {n: None for n in self.streams}
+        self.counts: dict[str, int] = dict.fromkeys(self.streams, 0)
+        self._reported: set[str] = set()
+
+    def seen(self, stream: str, now_ns: int) -> None:
+        self.last_ns[stream] = int(now_ns)
+        self.counts[stream] += 1
+
+    def missing(self, now_ns: int) -> list[str]:
+        """Streams not arrived within the timeout, or silent for it, in declaration order."""
+        out = []
+        for n in self.streams:
+            last = self.last_ns[n]
+            if now_ns - (self.start_ns if last is None else last) > self.timeout_ns:
+                out.append(n)
+        return out
+
+    def newly_missing(self, now_ns: int) -> tuple[list[str], list[str]]:
+        """(streams that went missing since the last call, streams that came back)."""
+        now = set(self.missing(now_ns))
+        gone, back = sorted(now - self._reported), sorted(self._reported - now)
+        self._reported = now
+        return gone, back
+
+    def status(self, now_ns: int) -> dict[str, Any]:
+        return {"waiting_for": self.missing(now_ns),
+                "streams": {n: {"count": self.counts[n],
+                                "age_s": None if self.last_ns[n] is None else (now_ns - self.last_ns[n]) / NS_PER_S}
+                            for n in self.streams}}
+
+
+def _fit_image(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """``rgb`` at (H, W) = ``hw``: resized as export resized the training images (cv2 INTER_AREA)."""
+    h, w = hw
+    if rgb.shape[:2] == (h, w):
+        return rgb
+    import cv2
+
+    return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+
+
 def run_policy_node(robot_id: str, config: PolicyNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
     """Process entry point: load the checkpoint (refusing one that does not fit), then infer on a worker
-    thread and publish chunks until SIGTERM."""
+    thread and publish chunks until SIGTERM.
+
+    It needs one stream per checkpoint feature (``state``, ``objects``, ``camera/<name>``); one that has not
+    arrived within ``stream_timeout_s``, or stops for that long, is logged by name and listed under
+    ``waiting_for`` in ``dfmp/<rid>/policy/status``. A sim episode START (``episode/events``) clears the
+    observation window, so no window mixes two episodes.
+    """
     import torch
 
+    from dfmp.deploy.features import checkpoint_features, stream_key_of
     from dfmp.robots.spec import get_robot_spec
     from dfmp.train.inference import InferencePolicy
 
@@ -230,20 +265,26 @@ def run_policy_node(robot_id: str, config: PolicyNodeConfig, bus: BusConfig | No
         torch.set_num_threads(config.threads)
     spec = get_robot_spec(config.robot)
     policy = InferencePolicy.load(config.run_dir, device=config.device, dtype=config.dtype, compile=config.compile)
+    policy.set_sampling(dict(config.sampling))
+    features = checkpoint_features(policy.config, spec)
     space = ActionSpace[(policy.action_space or "joint").upper()]
-    n_robot = spec.n_joints + spec.n_arms
-    n_objects = int(policy.shapes.obs_dim) - n_robot  # > 0: the checkpoint also observes the task's objects
+    objects_f = [f for f in features if f.source == "object_state"]
+    n_objects = objects_f[0].shape[0] if objects_f else 0
     check_policy_fits(policy, config.robot, space, action_dim(spec, space),
-                      obs_dim=None if policy.shapes.cameras or n_objects > 0 else n_robot)
+                      obs_dim=spec.n_joints + spec.n_arms + n_objects)
     if config.compile:
         policy.warm_up()  # compiles now (seconds to a minute), not on the first live observation
     runner = PolicyRunner(policy, int(round(NS_PER_S / config.hz)), space, seed=config.seed)
     clock = WallClock()
+    image_hw = tuple(policy.shapes.image_size)
     with Node("policy", kind="policy", robot_id=robot_id, config=bus) as node, AsyncRunner(runner) as worker:
         svc = PolicyService(worker, config.switch, config.latency_margin_s)
         objects = ObjectStates(n_objects) if n_objects > 0 else None
+        watch = StreamWatch(tuple(dict.fromkeys(stream_key_of(f) for f in features)), clock.now_ns(), config.stream_timeout_s)
+        lock = threading.Lock()
 
         def on_state(js: JointState) -> None:
+            watch.seen("state", clock.now_ns())
             state = state_vector(js)
             if objects is not None:
                 state = objects.complete(state)
@@ -251,22 +292,47 @@ def run_policy_node(robot_id: str, config: PolicyNodeConfig, bus: BusConfig | No
                     return
             svc.buffer.add_state(js.stamp_ns, state)
 
+        def on_objects(js: JointState) -> None:
+            watch.seen("objects", clock.now_ns())
+            objects.add(js)
+
+        def on_frame(cam: str, f: CameraFrame) -> None:
+            watch.seen(f"camera/{cam}", clock.now_ns())
+            svc.buffer.add_image(cam, f.stamp_ns, _fit_image(f.to_rgb(), image_hw))
+
+        def on_event(ev: EpisodeEvent) -> None:
+            if ev.kind is EpisodeEventKind.START:
+                with lock:
+                    svc.restart()
+
+        def on_status(_payload: bytes) -> bytes:
+            return json.dumps({**watch.status(clock.now_ns()), "chunks": runner.counters["chunks"],
+                               "features": [f.name for f in features]}).encode()
+
         if objects is not None:
-            node.subscribe(keys.objects(robot_id), JointState, objects.add)
+            node.subscribe(keys.objects(robot_id), JointState, on_objects)
         node.subscribe(keys.state(robot_id), JointState, on_state)
         for cam in policy.shapes.cameras:
-            node.subscribe(keys.camera(robot_id, cam), CameraFrame,
-                           lambda f, c=cam: svc.buffer.add_image(c, f.stamp_ns, f.to_rgb()))
+            node.subscribe(keys.camera(robot_id, cam), CameraFrame, lambda f, c=cam: on_frame(c, f))
+        node.subscribe(keys.episode_events(robot_id), EpisodeEvent, on_event)
+        node.queryable(policy_status_key(robot_id), on_status)
         pub = node.publisher(keys.chunk(robot_id), reliable=True)
         if ready is not None:
             ready.set()
         loop = RateLoop(config.hz * 4, clock)  # poll 4x per control step: a chunk goes out within ~8 ms
         while not node.stopping:
             loop.sleep()
-            chunk = svc.poll()
-            if chunk is not None:
-                pub.put(chunk)
-            svc.maybe_request(clock.now_ns())
+            now = clock.now_ns()
+            gone, back = watch.newly_missing(now)
+            for n in gone:
+                log.warning("policy %s: no %s stream for %.1f s (the checkpoint needs it)", robot_id, n, config.stream_timeout_s)
+            for n in back:
+                log.info("policy %s: the %s stream is back", robot_id, n)
+            with lock:
+                chunk = svc.poll()
+                if chunk is not None:
+                    pub.put(chunk)
+                svc.maybe_request(now)
         log.info("policy %s: %d chunks, inference p50 %.1f ms", robot_id, runner.counters["chunks"],
                  float(np.median(runner.latencies_s)) * 1e3 if runner.latencies_s else 0.0)
 
@@ -363,6 +429,8 @@ def run_controller_node(robot_id: str, config: ControllerNodeConfig, bus: BusCon
     with Node("controller", kind="controller", robot_id=robot_id, config=bus) as node:
         node.subscribe(keys.state(robot_id), JointState, on_state)
         node.subscribe(keys.chunk(robot_id), ActionChunk, lambda c: ctrl.on_chunk(c, clock.now_ns()))
+        node.subscribe(keys.episode_events(robot_id), EpisodeEvent,  # a sim reset: drop the old episode's plan
+                       lambda e: ctrl.reset() if e.kind is EpisodeEventKind.START else None)
         node.watch_nodes(keys.nodes_of(robot_id, "policy"), svc.on_policy)
         node.queryable(status_key(robot_id), on_status)
         pub = node.publisher(keys.command(robot_id))
@@ -393,7 +461,8 @@ class Deployment:
 
     def stop(self, name: str | None = None) -> None:
         """Stop one process (SIGTERM, then SIGKILL) or all of them, controller and policy first."""
-        names = [name] if name is not None else [n for n in ("controller", "policy", "robot") if n in self.processes]
+        names = [name] if name is not None else [n for n in ("controller", "policy", "robot", *self.processes) if n in self.processes]
+        names = list(dict.fromkeys(names))
         for n in names:
             stop_process(self.processes[n])
 
@@ -414,12 +483,19 @@ def launch(
     ready_timeout_s: float = 120.0,
     dtype: str = "fp32",
     compile: bool = False,
+    stream_timeout_s: float = 3.0,
+    sampling: dict[str, Any] | None = None,
 ) -> Deployment:
-    """Spawn robot node (sim task scene, or the real driver at ``host``), policy node and controller node.
+    """Spawn robot node (the sim node of ``sim_task``, or the real driver at ``host``), policy node and
+    controller node.
 
+    Before anything starts, the checkpoint's observation features are matched against what this graph
+    will publish (:mod:`dfmp.deploy.features`): a mismatch raises :class:`DeployError` naming the missing
+    feature and how to provide it. In sim the sim node renders the checkpoint's cameras at its size.
     Returns once all three serve the bus; raises :class:`DeployError` (after stopping what started)
     when one does not come up within ``ready_timeout_s``.
     """
+    from dfmp.deploy.features import GraphStreams, check_features, checkpoint_features
     from dfmp.robots.node import DriverFactory, run_robot_node
     from dfmp.robots.safety import SafetyConfig
     from dfmp.robots.spec import get_robot_spec
@@ -431,52 +507,52 @@ def launch(
         raise DeployError(f"checkpoint action space {space_name.lower()!r} is unknown")
     spec = get_robot_spec(robot)
     info = SimpleNamespace(robot=cfg.get("robot"), action_space=cfg.get("action_space"), shapes=SimpleNamespace(**cfg["shapes"]))
-    live_obs = spec.n_joints + spec.n_arms
     check_policy_fits(info, robot, ActionSpace[space_name], action_dim(spec, ActionSpace[space_name]))
-    sim_obs = live_obs
+    features = checkpoint_features(cfg, spec)
+    check_features(features, GraphStreams.of(spec, sim_task))
+    check_sampling(sampling or {})
+    cams = tuple(cfg["shapes"].get("cameras", ()))
     if sim_task is not None:
-        from dfmp.sim.tasks import make_task
+        from dfmp.sim.node import SimNodeConfig, run_sim_node
 
-        t = make_task(sim_task, robot=robot)
-        sim_obs = t.obs_dim  # the sim robot node also publishes the task's object state
-        t.close()
-    obs_dim = int(info.shapes.obs_dim)
-    if not info.shapes.cameras and obs_dim != live_obs and not (sim_task is not None and obs_dim == sim_obs):
-        where = (f"the sim {robot} with task {sim_task!r} publishes {sim_obs} (joints + gripper + object state)"
-                 if sim_task is not None else f"the real {robot} publishes {live_obs} (joints + gripper)")
-        raise DeployError(
-            f"the checkpoint observes a state of {obs_dim} values; {where}. Deploy it on the sim task it was "
-            f"trained on (--sim --task), or a checkpoint trained on robot state and cameras on the real robot."
-        )
-    if sim_task is not None:
-        robot_entry, source = run_sim_robot_node, SimTaskScene(robot, sim_task, seed)
+        hw = tuple(int(x) for x in cfg["shapes"].get("image_size", (96, 96)))
+        robot_entry, robot_args = run_sim_node, (SimNodeConfig(
+            robot_id, robot, sim_task, seed, cameras=cams, image_hw=hw, camera_hz=hz,
+            watchdog_timeout_s=watchdog_timeout_s, name="driver"),)
+        robot_kwargs: dict[str, Any] = {}
     else:
         if not host:
             raise DeployError("a real robot needs --host (or pass --sim)")
         # the real backend of each robot (robots' registry names drivers, not robots): panda runs on "franka"
-        robot_entry, source = run_robot_node, DriverFactory(REAL_DRIVER.get(robot, robot), {"host": host})
+        robot_entry, robot_args = run_robot_node, (robot_id, DriverFactory(REAL_DRIVER.get(robot, robot), {"host": host}))
+        robot_kwargs = {"safety": SafetyConfig(watchdog_timeout_s=watchdog_timeout_s)}
     readies = {n: bproc.event() for n in ("robot", "policy", "controller")}
     procs: dict[str, Any] = {}
     dep = Deployment(robot_id, procs)
     try:
-        procs["robot"] = spawn_process(robot_entry, robot_id, source, safety=SafetyConfig(watchdog_timeout_s=watchdog_timeout_s),
-                                       bus=bus, ready=readies["robot"], name=f"{robot_id}-robot")
+        procs["robot"] = spawn_process(robot_entry, *robot_args, bus=bus, ready=readies["robot"], name=f"{robot_id}-robot",
+                                       **robot_kwargs)
         procs["controller"] = spawn_process(
             run_controller_node, robot_id,
             ControllerNodeConfig(robot, hz, ActionSpace[space_name], SwitchMode(switch), chunk_timeout_s),
-            bus, readies["controller"], name=f"{robot_id}-controller")
+            bus=bus, ready=readies["controller"], name=f"{robot_id}-controller")
         procs["policy"] = spawn_process(
             run_policy_node, robot_id, PolicyNodeConfig(str(run_dir), robot, hz, SwitchMode(switch), seed, device,
-                                                     dtype=dtype, compile=compile),
-            bus, readies["policy"], name=f"{robot_id}-policy")
-        t_end = time.monotonic() + ready_timeout_s
-        for n, ev in readies.items():
-            while not ev.wait(0.2):
-                if not procs[n].is_alive():
-                    raise DeployError(f"the {n} process exited with code {procs[n].exitcode} before it was ready")
-                if time.monotonic() > t_end:
-                    raise DeployError(f"the {n} process was not ready within {ready_timeout_s:.0f} s")
+                                                     dtype=dtype, compile=compile, stream_timeout_s=stream_timeout_s,
+                                                     sampling=tuple(sorted((sampling or {}).items()))),
+            bus=bus, ready=readies["policy"], name=f"{robot_id}-policy")
+        bproc.wait_ready(procs, readies, ready_timeout_s, DeployError)
     except BaseException:
         dep.stop()
         raise
     return dep
+
+
+def check_sampling(options: dict[str, Any]) -> None:
+    """Refuse non-finite numeric sampling settings (a NaN temperature freezes the robot) before spawning."""
+    import math
+
+    bad = [f"{k}={v!r}" for k, v in options.items()
+           if isinstance(v, float) and not math.isfinite(v)]
+    if bad:
+        raise DeployError(f"sampling settings must be finite numbers: {', '.join(bad)}")

@@ -30,7 +30,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 import numpy as np
 
@@ -56,10 +56,13 @@ class Driver(ABC):
     Attributes:
         spec: the robot's spec (joint names, limits, ``driver_hz``).
         rate_hz: how often ``command`` is meant to be called [Hz].
+        stands_in: class flag: the backend stands in for any robot and is built with ``robot=<name>``
+            (the hardware-free ``kinematic`` backend); a real backend knows its robot.
     """
 
     spec: RobotSpec
     rate_hz: float
+    stands_in: ClassVar[bool] = False
 
     @abstractmethod
     def connect(self) -> None:

@@ -2,7 +2,8 @@
 
 A run folder holds
     ``config.json``              policy name and config, tokenizer config, shapes (T_o/T_p/T_a, D_o, D_a,
-                                 cameras), normalizer stats, robot, action space, architecture version,
+                                 cameras), the named observation ``features`` (:class:`ObservationFeature`),
+                                 normalizer stats, robot, action space, architecture version,
                                  training settings and the step reached;
     ``model.safetensors``        the EMA weights used for inference;
     ``train_state.safetensors``  raw weights, AdamW moments, RNG states (for ``--resume``), with the
@@ -14,7 +15,10 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -111,3 +115,83 @@ def load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, Tensor],
         idx, name = key.split(".", 1)
         slots.setdefault(int(idx), {})[name] = value
     optimizer.load_state_dict({"state": slots, "param_groups": meta["param_groups"]})
+
+
+# --------------------------------------------------------------------------- observation features
+
+
+@dataclass(frozen=True)
+class ObservationFeature:
+    """One named input of a policy: where it comes from and its shape.
+
+    Attributes:
+        name: ``state/<arm>`` (proprioception of one arm), ``state/objects`` (the sim task's object
+            state) or ``images/<camera>``.
+        source: ``proprioception``, ``object_state`` or ``camera``.
+        shape: (n,) for a state part; (H, W, 3) for a camera [px].
+        index: positions of a state part in the policy's state vector (D_o,).
+        privileged: only a simulator can publish it (object state): a real robot cannot provide it.
+    """
+
+    name: str
+    source: str
+    shape: tuple[int, ...]
+    index: tuple[int, ...] = ()
+    privileged: bool = False
+
+    def to_json(self) -> dict[str, Any]:
+        return {"name": self.name, "source": self.source, "shape": list(self.shape), "index": list(self.index),
+                "privileged": self.privileged}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> ObservationFeature:
+        try:
+            return cls(str(d["name"]), str(d["source"]), tuple(int(x) for x in d["shape"]),
+                       tuple(int(x) for x in d.get("index", ())), bool(d.get("privileged", False)))
+        except (KeyError, TypeError, ValueError) as e:
+            raise CheckpointError(f"malformed observation feature {d!r:.120}: {e}") from None
+
+    def describe(self) -> str:
+        """``images/front (96x96 camera)``, ``state/objects (3 values, privileged: sim only)``, ..."""
+        if self.source == "camera":
+            return f"{self.name} ({self.shape[0]}x{self.shape[1]} camera)"
+        what = "joints + gripper" if self.source == "proprioception" else "object state"
+        return f"{self.name} ({self.shape[0]} values of {what}{', privileged: sim only' if self.privileged else ''})"
+
+
+def derive_features(shapes: dict[str, Any], joints_per_arm: Sequence[int]) -> tuple[ObservationFeature, ...]:
+    """The features of a policy whose state is ``[q (all arms' joints), grippers (one per arm), objects]``
+    (what ``dfmp collect`` records) and whose images are ``shapes["cameras"]`` at ``shapes["image_size"]``.
+
+    ``joints_per_arm``: (n_arms,) joint counts in arm order. Raises CheckpointError when the state is
+    shorter than the robot's joints and grippers.
+    """
+    obs_dim, n_arms = int(shapes["obs_dim"]), len(joints_per_arm)
+    n_robot = sum(int(n) for n in joints_per_arm) + n_arms
+    if obs_dim < n_robot:
+        raise CheckpointError(f"a state of {obs_dim} values is shorter than the robot's {n_robot} joints and grippers")
+    out, j = [], 0
+    for a, n in enumerate(joints_per_arm):
+        idx = (*range(j, j + int(n)), n_robot - n_arms + a)
+        out.append(ObservationFeature(f"state/arm{a}" if n_arms > 1 else "state/arm", "proprioception", (int(n) + 1,), idx))
+        j += int(n)
+    if obs_dim > n_robot:
+        out.append(ObservationFeature("state/objects", "object_state", (obs_dim - n_robot,), tuple(range(n_robot, obs_dim)),
+                                      privileged=True))
+    h, w = (int(x) for x in shapes.get("image_size", (96, 96)))
+    out += [ObservationFeature(f"images/{c}", "camera", (h, w, 3)) for c in shapes.get("cameras", ())]
+    return tuple(out)
+
+
+def features_json(features: Sequence[ObservationFeature]) -> list[dict[str, Any]]:
+    return [f.to_json() for f in features]
+
+
+def observation_features(config: dict, joints_per_arm: Sequence[int] | None = None) -> tuple[ObservationFeature, ...]:
+    """The checkpoint's named observation features: the saved ``features``; for a checkpoint written before
+    they were saved, derived from its shapes and ``joints_per_arm`` (the robot's; required then)."""
+    if "features" in config:
+        return tuple(ObservationFeature.from_json(d) for d in config["features"])
+    if joints_per_arm is None:
+        raise CheckpointError("the checkpoint names no observation features; pass the robot's joints_per_arm to derive them")
+    return derive_features(config["shapes"], joints_per_arm)

@@ -227,6 +227,15 @@ class _Run:
             raise TrainError(f"--resume continues the run in {str(self.run_dir)!r} as it was saved, but you asked for "
                              f"{', '.join(bad)}; drop those options or train into another --out")
 
+    def _features_json(self, attrs: dict) -> dict:
+        """``{"features": [...]}`` when the dataset says its robot's layout (``joint_names``, ``n_arms``, as
+        ``dfmp collect`` writes); else {} (deploy then derives them from the robot's spec)."""
+        names, n_arms = attrs.get("joint_names"), attrs.get("n_arms")
+        if not names or not n_arms or len(names) % int(n_arms):
+            return {}
+        per_arm = [len(names) // int(n_arms)] * int(n_arms)
+        return {"features": ckpt.features_json(ckpt.derive_features(self.shapes.to_json(), per_arm))}
+
     def _config_json(self) -> dict:
         attrs = self.data.attrs
         return {
@@ -234,6 +243,7 @@ class _Run:
             "policy_config": self.policy.checkpoint_config(),
             "tokenizer": _tokenizer_config(self.policy),
             "shapes": self.shapes.to_json(),
+            **self._features_json(attrs),
             "normalizer": {k: v.to_json() for k, v in self.data.normalizers.items()},
             "robot": attrs.get("robot"),
             "task": attrs.get("task"),

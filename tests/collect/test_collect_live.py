@@ -47,12 +47,12 @@ def test_live_collect_one_short_episode(tmp_path: Path, private_bus) -> None:
 def test_teleop_node_refuses_misaligned_leader(private_bus) -> None:
     from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
     from dfmp.bus import process as bproc
-    from dfmp.collect.live import control_key, run_teleop_node
+    from dfmp.collect.nodes import TeleopNodeConfig, control_key, run_teleop_node
     from dfmp.messages import JointCommand, JointState
 
     rid = "teleoptest"
     ready = bproc.event()
-    p = spawn_process(run_teleop_node, rid, 0.8, 1.0, BusConfig.from_env(), ready, True)
+    p = spawn_process(run_teleop_node, TeleopNodeConfig(rid, start_active=True), bus=BusConfig.from_env(), ready=ready)
     got: list[JointCommand] = []
     try:
         assert ready.wait(120.0)
@@ -174,7 +174,8 @@ def test_control_queries_turn_handler_failures_and_bad_replies_into_collect_erro
 
     from dfmp.bus import BusConfig, Node
     from dfmp.collect.errors import CollectError
-    from dfmp.collect.live import _ask, control_key
+    from dfmp.collect.live import ask as _ask
+    from dfmp.collect.nodes import control_key
 
     rid = "asktest"
 
@@ -198,10 +199,10 @@ def test_control_queries_turn_handler_failures_and_bad_replies_into_collect_erro
             _ask(node, control_key(rid, "nobody"), timeout_s=0.3)
 
 
-def test_backend_kwargs_ask_the_driver_registry() -> None:
+def test_driver_options_ask_the_driver_registry() -> None:
     import pytest
 
-    from dfmp.collect.live import backend_kwargs
+    from dfmp.collect.nodes import driver_options as backend_kwargs
     from dfmp.errors import DfmpError
 
     assert backend_kwargs("kinematic", "panda", {}) == {"robot": "panda"}

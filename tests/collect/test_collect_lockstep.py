@@ -82,7 +82,7 @@ def test_replay_on_a_robot_node(tmp_path: Path, private_bus) -> None:
     assert float(r.output.split("max joint error ")[1].split(" rad")[0]) < 0.3
     from dfmp.collect.episode import read_episode
     from dfmp.collect.errors import CollectError
-    from dfmp.collect.live import replay_on_robot
+    from dfmp.collect.replay_robot import replay_on_robot
     from dfmp.robots.spec import get_robot_spec
 
     q0 = get_robot_spec("ur5").q_home.copy()

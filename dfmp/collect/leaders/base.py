@@ -12,7 +12,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
@@ -58,6 +58,28 @@ class Leader(ABC):
 
     n_joints: int
     n_grippers: int
+    lockstep: ClassVar[bool] = False
+    """It can drive a lock-step (``--fast``) sim collection in one process (a script, not a person)."""
+    needs_port: ClassVar[bool] = False
+    """It is a device on a serial port (``--port``)."""
+    needs_sim: ClassVar[bool] = False
+    """It plays a sim task's expert, so it follows only the sim robot (``--sim``)."""
+    streams_between_episodes: ClassVar[bool] = True
+    """Its readings stream before the first :meth:`start_episode` (a device); False: only after (a script)."""
+
+    @classmethod
+    def options(cls, robot: str, task: str, port: str) -> dict[str, Any]:
+        """Constructor keyword arguments for a live collection of ``task`` on ``robot`` (``port`` when a device)."""
+        return {}
+
+    @classmethod
+    def calibration_json(cls, robot: str) -> str:
+        """The calibration readings for ``robot`` depend on, as JSON for the episode metadata ("" when none)."""
+        return ""
+
+    def start_episode(self, seed: int) -> dict[str, Any]:
+        """A new episode with ``seed`` begins; returns its plan (``duration_s`` [s], ``mode``) when it knows one."""
+        return {}
 
     def connect(self) -> None:
         """Open the device; the default does nothing."""

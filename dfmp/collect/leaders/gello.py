@@ -58,6 +58,16 @@ class GelloLeader(Leader):
         self.errors = 0
         self.rejected = 0
 
+    needs_port = True
+
+    @classmethod
+    def options(cls, robot: str, task: str, port: str) -> dict:
+        return {"config": robot, "port": port}
+
+    @classmethod
+    def calibration_json(cls, robot: str) -> str:
+        return GelloConfig.load(robot).to_json()
+
     def connect(self) -> None:
         """Open the port, ping every servo, disable torque (the arm is moved by hand)."""
         sdk = _sdk()

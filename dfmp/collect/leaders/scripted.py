@@ -21,9 +21,13 @@ from dfmp.collect.leaders.base import Leader, LeaderReading, register_leader
 class ScriptedLeader(Leader):
     """Wraps an expert object with ``act(obs, t_s)``.
 
+    Built from a task name, it keeps its own copy of the task: :meth:`start_episode` resets it to the
+    episode's seed (the same placement as the sim robot's) and plays that episode's expert.
+
     Args:
         expert: the policy to play; or None with ``task`` given to build the task's expert.
         task: sim task name (used when ``expert`` is None); ``seed`` seeds its rng.
+        robot: the robot the task is built for (with ``task``).
         n_joints, n_grippers: sizes of the readings (checked on every read).
         clock: time base; ``t_s`` given to the expert is seconds since :meth:`reset`.
     """
@@ -36,13 +40,19 @@ class ScriptedLeader(Leader):
         n_joints: int | None = None,
         n_grippers: int = 1,
         clock: Clock | None = None,
+        robot: str = "ur5",
     ) -> None:
+        self.task = None
         if expert is None:
             if task is None:
                 raise LeaderError("ScriptedLeader needs an expert or a task name")
             from dfmp.sim.tasks import make_task
 
-            expert = make_task(task).expert(np.random.default_rng(seed))
+            self.task = make_task(task, robot=robot)
+            self.task.reset(seed)
+            expert = self.task.expert(np.random.default_rng(seed))
+            n_joints = self.task.robot.n_joints if n_joints is None else n_joints
+            n_grippers = self.task.robot.n_arms
         if not hasattr(expert, "act"):
             raise LeaderError(f"expert {expert!r} has no act(obs, t_s) method")
         self.expert = expert
@@ -58,6 +68,27 @@ class ScriptedLeader(Leader):
             self.expert = expert
         self._t0_ns = self.clock.now_ns()
         self._obs = None
+
+    lockstep = True
+    needs_sim = True
+    streams_between_episodes = False
+
+    @classmethod
+    def options(cls, robot: str, task: str, port: str) -> dict[str, Any]:
+        return {"task": task, "robot": robot}
+
+    def start_episode(self, seed: int) -> dict[str, Any]:
+        """Reset the own task copy to ``seed`` and play its expert (seeded ``[seed, 1]``); -> duration and mode."""
+        if self.task is None:
+            return {}
+        self.task.reset(seed)
+        expert = self.task.expert(np.random.default_rng([seed, 1]))
+        self.reset(expert)
+        return {"duration_s": float(getattr(expert, "duration_s", 0.0)), "mode": getattr(expert, "mode", None)}
+
+    def close(self) -> None:
+        if self.task is not None:
+            self.task.close()
 
     def observe(self, obs: Any) -> None:
         """Give the expert the latest observation (the sim's obs dict or whatever it expects)."""

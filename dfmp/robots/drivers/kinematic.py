@@ -26,6 +26,8 @@ class KinematicDriver(Driver):
         clock: stamps the states; :class:`WallClock` when None.
     """
 
+    stands_in = True
+
     def __init__(self, robot: str = "ur5", spec: RobotSpec | None = None, q0: np.ndarray | None = None, clock: Clock | None = None) -> None:
         self.spec = spec if spec is not None else get_robot_spec(robot)
         self.rate_hz = float(self.spec.driver_hz)

@@ -1,0 +1,220 @@
+"""The process bodies of a live collection (leader, camera, teleop), each with its typed frozen config.
+
+    leader node   (leader)   any registered leader read at ``rate_hz`` -> ``dfmp/<rid>/leader`` (JointCommand,
+                             source ``leader:<name>``); ``collect/leader`` ``{"seed": s}`` starts an episode
+                             (:meth:`Leader.start_episode`) and replies its plan
+    camera node   (camera)   an OpenCV device or file -> ``dfmp/<rid>/camera/<name>`` at ``fps``
+    teleop node   (teleop)   TeleopBridge: leader + state -> ``dfmp/<rid>/command``; ``collect/teleop``
+                             ``pause`` | ``resume`` | ``status``
+
+The sim robot is :mod:`dfmp.sim.node`, a real robot :mod:`dfmp.robots.node`. Every entry point is
+``run_*(config, bus=None, ready=None)``: ``ready`` is an Event set once the node serves the bus.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from dfmp.bus import BusConfig, Node, keys
+from dfmp.clock import WallClock
+from dfmp.collect.errors import CollectError, LeaderError
+from dfmp.messages import JointCommand, JointState
+
+log = logging.getLogger("dfmp.collect.nodes")
+
+
+def control_key(rid: str, verb: str) -> str:
+    """Private control keys of a live collection: ``dfmp/<rid>/collect/<verb>``."""
+    return f"{keys.ns(rid)}/collect/{keys.check_id(verb, 'verb')}"
+
+
+def driver_options(driver: str, robot: str, kwargs: dict) -> dict:
+    """``kwargs`` for the registered driver ``driver``, plus ``robot=<robot>`` when the backend stands in
+    for any robot (its class says so: ``Driver.stands_in``, the hardware-free ``kinematic`` backend);
+    ur5 and franka know their robot. Unknown names raise the registry's error listing the known ones."""
+    from dfmp.robots.driver import DRIVERS
+
+    out = dict(kwargs)
+    if DRIVERS.get(driver).stands_in:
+        out.setdefault("robot", robot)
+    return out
+
+
+@dataclass(frozen=True)
+class RobotNodeConfig:
+    """A real robot node: robot id, the driver recipe (``dfmp.robots.node.DriverFactory``), and the
+    end-effector pose period in driver cycles (0: off)."""
+
+    robot_id: str
+    factory: Any
+    ee_pose_every: int = 0
+
+
+def run_robot(config: RobotNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
+    """Process: :func:`dfmp.robots.node.run_robot_node` from a :class:`RobotNodeConfig`."""
+    from dfmp.robots.node import run_robot_node
+
+    run_robot_node(config.robot_id, config.factory, bus=bus, ready=ready, ee_pose_every=config.ee_pose_every)
+
+
+@dataclass(frozen=True)
+class LeaderNodeConfig:
+    """Leader node: robot id, the registered leader's name and constructor options, read rate [Hz]."""
+
+    robot_id: str
+    leader: str
+    options: dict[str, Any] = field(default_factory=dict)
+    rate_hz: float = 100.0
+
+
+@dataclass(frozen=True)
+class CameraNodeConfig:
+    """Camera node: robot id, camera name, source (V4L2 index or video file; files loop), rate [Hz],
+    size [px] (0: the source's)."""
+
+    robot_id: str
+    name: str
+    source: str
+    fps: float = 30.0
+    width: int = 0
+    height: int = 0
+
+
+@dataclass(frozen=True)
+class TeleopNodeConfig:
+    """Teleop node: robot id, the start alignment the leader must be within [rad], the ramp speed to
+    it [rad/s], and whether it commands from the start (else after ``resume``)."""
+
+    robot_id: str
+    max_start_gap_rad: float = 0.8
+    ramp_speed_rad_s: float = 1.0
+    start_active: bool = False
+
+
+def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
+    """Process: read a leader at ``rate_hz`` and publish its readings on ``leader`` (see the module docstring).
+
+    A leader that does not stream between episodes (the scripted expert) publishes only after its
+    first ``collect/leader`` query. One failed read is logged and counted; the loop goes on.
+    """
+    from dfmp.collect.leaders import LEADERS
+    from dfmp.rate import RateLoop
+
+    cls = LEADERS.get(config.leader)
+    lead = cls(**config.options)
+    rid = config.robot_id
+    active = [cls.streams_between_episodes]
+    errors = [0]
+    lock = threading.Lock()
+    with lead, Node(config.leader, kind="leader", robot_id=rid, config=bus) as node:
+        pub = node.publisher(keys.leader(rid))
+
+        def on_episode(payload: bytes) -> bytes:
+            seed = json.loads(bytes(payload) or b"{}").get("seed", 0)
+            if not isinstance(seed, int) or isinstance(seed, bool):
+                raise CollectError(f"episode seed must be an integer, got {seed!r}")
+            with lock:
+                plan = lead.start_episode(seed)
+                active[0] = True
+            return json.dumps(plan).encode()
+
+        node.queryable(control_key(rid, "leader"), on_episode)
+        if ready is not None:
+            ready.set()
+        loop = RateLoop(config.rate_hz, WallClock())
+        source = f"leader:{config.leader}"
+        while not node.stopping:
+            loop.sleep()
+            with lock:
+                if not active[0]:
+                    continue
+                try:
+                    r = lead.read()
+                except LeaderError as e:  # one failed bus read: skip the cycle, keep going
+                    errors[0] += 1
+                    log.warning("leader read failed (%d so far): %s", errors[0], e)
+                    continue
+            pub.put(JointCommand(r.stamp_ns, r.q, r.gripper, source))
+
+
+def run_camera_node(config: CameraNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
+    """Process: an OpenCV camera published at ``fps`` on ``camera/<name>``."""
+    from dfmp.collect.cameras import OpenCVCamera
+    from dfmp.rate import RateLoop
+
+    c = config
+    cam = OpenCVCamera(c.source, name=c.name, width=c.width or None, height=c.height or None, fps=c.fps,
+                       loop=not str(c.source).isdigit())
+    with cam, Node(c.name, kind="camera", robot_id=c.robot_id, config=bus) as node:
+        pub = node.publisher(keys.camera(c.robot_id, c.name))
+        if ready is not None:
+            ready.set()
+        loop = RateLoop(c.fps, WallClock())
+        while not node.stopping:
+            loop.sleep()
+            f = cam.grab()
+            if f is not None:
+                pub.put(f)
+
+
+def run_teleop_node(config: TeleopNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
+    """Process: the teleop bridge between ``leader`` and ``state`` -> ``command``.
+
+    ``collect/teleop`` with ``pause`` stops commanding; ``resume`` re-checks the alignment and ramps.
+    Refusals are logged (once a second) with the joints and gaps. A non-finite leader sample is
+    dropped and counted (``rejected`` in the status reply); the bridge carries on with the next.
+    """
+    from dfmp.collect.teleop import TeleopBridge, TeleopConfig, TeleopPhase
+
+    rid = config.robot_id
+    bridge = TeleopBridge(TeleopConfig(max_start_gap_rad=config.max_start_gap_rad, ramp_speed_rad_s=config.ramp_speed_rad_s))
+    st: dict[str, Any] = {"q": None, "active": config.start_active, "last_warn": 0.0, "phase": "paused", "message": ""}
+    lock = threading.Lock()
+    with Node("teleop", kind="teleop", robot_id=rid, config=bus) as node:
+        pub = node.publisher(keys.command(rid))
+
+        def on_state(msg: JointState) -> None:
+            st["q"] = msg.position
+
+        def on_leader(msg: JointCommand) -> None:
+            q = st["q"]
+            with lock:
+                if not st["active"] or q is None or q.shape != msg.position.shape:
+                    return
+                out = bridge.step_sample(msg.stamp_ns, msg.position, msg.gripper, q)
+                if out is not None:
+                    st["phase"], st["message"] = out.phase.value, out.message
+            if out is None:
+                if time.monotonic() - st["last_warn"] > 1.0:
+                    st["last_warn"] = time.monotonic()
+                    log.warning("dropped a non-finite leader sample (%d so far)", bridge.rejected)
+            elif out.command is not None:
+                pub.put(out.command)
+            elif out.phase is TeleopPhase.REFUSED and time.monotonic() - st["last_warn"] > 1.0:
+                st["last_warn"] = time.monotonic()
+                log.warning("%s", out.message)
+
+        def on_control(payload: bytes) -> bytes:
+            verb = bytes(payload).decode().strip()
+            with lock:
+                if verb == "pause":
+                    st["active"] = False
+                    st["phase"] = "paused"
+                elif verb == "resume":
+                    bridge.reset()
+                    st["active"] = True
+                elif verb != "status":
+                    raise CollectError(f"unknown teleop verb {verb!r}; allowed: pause, resume, status")
+                return json.dumps({"phase": st["phase"], "message": st["message"], "rejected": bridge.rejected}).encode()
+
+        node.subscribe(keys.state(rid), JointState, on_state)
+        node.subscribe(keys.leader(rid), JointCommand, on_leader)
+        node.queryable(control_key(rid, "teleop"), on_control)
+        if ready is not None:
+            ready.set()
+        node.wait()
