@@ -53,3 +53,27 @@ def avoid_run(tmp_path_factory):
     finally:
         torch.set_num_threads(threads)
     return res.run_dir
+
+
+@pytest.fixture(scope="session")
+def camera_run(tmp_path_factory):
+    """Run folder of a tiny camera DFMP (front camera 32x32 + robot and object state), trained 3 steps on 2
+    scripted pick_place episodes recorded lock-step by ``dfmp collect --fast`` (so the dataset names its joints)."""
+    import torch
+    import torchvision.models  # noqa: F401 - before MuJoCo's EGL context: importing triton after it segfaults
+
+    from dfmp.collect.session import CollectConfig, run_collect
+    from dfmp.train.trainer import TrainConfig, train
+
+    root = tmp_path_factory.mktemp("deploy_camera")
+    run_collect(CollectConfig(robot="ur5", task="pick_place", episodes=2, out=root / "data", fast=True, cameras=("front",),
+                              image_hw=(32, 32), max_seconds=1.5, keep_failures=True), progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        res = train(TrainConfig(dataset=str(root / "data" / "dataset.zarr"), out=str(root / "run"), policy="dfmp",
+                                preset="tiny", steps=3, batch_size=8, cameras=("front",), device="cpu",
+                                progress=False, val_fraction=0.0))
+    finally:
+        torch.set_num_threads(threads)
+    return res.run_dir

@@ -21,8 +21,6 @@ from dfmp.robots.spec import get_robot_spec
 RID = "deploye2e"
 
 
-
-
 def test_live_deploy_then_policy_killed(tiny_run):
     spec = get_robot_spec("ur5")
     chunks: list[ActionChunk] = []
@@ -41,17 +39,15 @@ def test_live_deploy_then_policy_killed(tiny_run):
         dep = launch(RID, tiny_run, robot="ur5", sim_task="avoid", chunk_timeout_s=0.4, device="cpu")
         try:
             assert wait_for(lambda: len(chunks) >= 3, 30.0), f"{len(chunks)} chunks arrived"
-            # 30 Hz commands from the controller, while chunks keep coming
+            # the controller keeps commanding while chunks keep coming (counts: the rate is bench's job)
             with lock:
-                n0 = len(commands)
-            time.sleep(1.5)
+                n0, c0 = len(commands), len(chunks)
+            assert wait_for(lambda: len(commands) >= n0 + 30 and len(chunks) >= c0 + 2, 30.0), (len(commands) - n0, len(chunks) - c0)
             with lock:
-                window = [t for t, _ in commands[n0:]]
-            rate = (len(window) - 1) / (window[-1] - window[0])
-            assert 24.0 < rate < 36.0, f"command rate {rate:.1f} Hz"
-            assert all(c.source == "controller" for _, c in commands)
+                assert all(c.source == "controller" for _, c in commands)
             st = json.loads(node.get(status_key(RID), timeout_s=3.0)[0])
             assert st["status"] == "ok" and st["policy_alive"], st
+            assert st["commands"] >= n0 + 30 and st["rate"]["cycles"] >= st["commands"]
 
             os.kill(dep.processes["policy"].pid, signal.SIGKILL)  # no goodbye: the token and chunks just stop
             assert wait_for(lambda: json.loads(node.get(status_key(RID), timeout_s=3.0)[0])["status"]
@@ -109,3 +105,82 @@ def test_live_deploy_of_a_checkpoint_that_observes_the_task_objects(avoid_run):
         finally:
             dep.stop()
     assert not any(dep.alive().values())
+
+
+def test_a_camera_checkpoint_deploys_live_in_sim_and_moves_the_arm(camera_run):
+    """The sim node renders the checkpoint's camera at its size; frames reach the policy, chunks flow, the arm moves."""
+    from dfmp.deploy.nodes import policy_status_key
+    from dfmp.messages import CameraFrame
+
+    rid = "deploycam"
+    frames: list[CameraFrame] = []
+    chunks: list[ActionChunk] = []
+    commands: list[JointCommand] = []
+    states: list[JointState] = []
+    with Node("e2e-watch-cam", kind="tool", robot_id=rid, handle_signals=False) as node:
+        node.subscribe(keys.camera(rid, "front"), CameraFrame, frames.append)
+        node.subscribe(keys.chunk(rid), ActionChunk, chunks.append)
+        node.subscribe(keys.command(rid), JointCommand, commands.append)
+        node.subscribe(keys.state(rid), JointState, states.append)
+        dep = launch(rid, camera_run, robot="ur5", sim_task="pick_place", chunk_timeout_s=0.5, device="cpu")
+        try:
+            assert wait_for(lambda: len(frames) >= 5 and len(chunks) >= 3 and len(commands) >= 20, 60.0), \
+                (len(frames), len(chunks), len(commands))
+            assert (frames[-1].width, frames[-1].height) == (32, 32)
+            st = json.loads(node.get(policy_status_key(rid), timeout_s=3.0)[0])
+            assert st["waiting_for"] == [] and st["streams"]["camera/front"]["count"] > 0 and st["chunks"] >= 3, st
+            assert st["features"] == ["state/arm", "state/objects", "images/front"]
+            q = np.stack([s.position for s in states[-200:]])
+            assert np.ptp(q, axis=0).max() > 1e-3  # commanded: the arm moved
+        finally:
+            dep.stop()
+    assert not any(dep.alive().values())
+
+
+def test_a_stream_that_stops_is_reported_by_name(camera_run):
+    """The policy node alone, fed by this test: once camera frames stop, its status names camera/front."""
+    from dfmp.bus import BusConfig, spawn_process, stop_process
+    from dfmp.bus import process as bproc
+    from dfmp.deploy.nodes import PolicyNodeConfig, policy_status_key, run_policy_node
+    from dfmp.messages import CameraFrame
+    from dfmp.train.checkpoint import load_config
+
+    rid = "deploystream"
+    spec = get_robot_spec("ur5")
+    ready = bproc.event()
+    p = spawn_process(run_policy_node, rid, PolicyNodeConfig(str(camera_run), "ur5", device="cpu", stream_timeout_s=1.0),
+                      bus=BusConfig.from_env(), ready=ready)
+    chunks: list[ActionChunk] = []
+    try:
+        assert ready.wait(120.0)
+        with Node("feeder", kind="tool", robot_id=rid, handle_signals=False) as node:
+            node.subscribe(keys.chunk(rid), ActionChunk, chunks.append)
+            sp, op, cp = node.publisher(keys.state(rid)), node.publisher(keys.objects(rid)), node.publisher(keys.camera(rid, "front"))
+            z, names = np.zeros(spec.n_joints), spec.joint_names
+            n_obj = load_config(camera_run)["shapes"]["obs_dim"] - spec.n_joints - spec.n_arms
+            img = np.zeros((32, 32, 3), np.uint8).tobytes()
+
+            def status() -> dict:
+                return json.loads(node.get(policy_status_key(rid), timeout_s=3.0)[0])
+
+            def feed(frames: bool) -> None:
+                t = time.time_ns()
+                sp.put(JointState(t, names, spec.q_home, z, z, np.zeros(1)))
+                op.put(JointState(t, tuple(f"o{i}" for i in range(n_obj)), np.zeros(n_obj), np.zeros(n_obj), np.zeros(n_obj)))
+                if frames:
+                    cp.put(CameraFrame(t, "front", 32, 32, "rgb8", img, 0))
+
+            k = 0
+            while not (chunks and status()["waiting_for"] == []):
+                feed(True)
+                k += 1
+                assert k < 3000, status()
+                time.sleep(0.01)
+            k = 0
+            while status()["waiting_for"] != ["camera/front"]:
+                feed(False)  # state and objects go on, frames stopped
+                k += 1
+                assert k < 3000, status()
+                time.sleep(0.01)
+    finally:
+        stop_process(p)
