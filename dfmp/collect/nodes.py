@@ -165,7 +165,9 @@ def run_camera_node(config: CameraNodeConfig, bus: BusConfig | None = None, read
 def run_teleop_node(config: TeleopNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
     """Process: the teleop bridge between ``leader`` and ``state`` -> ``command``.
 
-    ``collect/teleop`` with ``pause`` stops commanding; ``resume`` re-checks the alignment and ramps.
+    ``collect/teleop`` with ``pause`` stops commanding; ``resume`` re-checks the alignment and ramps; every
+    reply says the phase, its message, and the counts of leader ``samples`` seen, ``commands`` sent and
+    samples ``rejected``.
     Refusals are logged (once a second) with the joints and gaps. A non-finite leader sample is
     dropped and counted (``rejected`` in the status reply); the bridge carries on with the next.
     """
@@ -173,7 +175,8 @@ def run_teleop_node(config: TeleopNodeConfig, bus: BusConfig | None = None, read
 
     rid = config.robot_id
     bridge = TeleopBridge(TeleopConfig(max_start_gap_rad=config.max_start_gap_rad, ramp_speed_rad_s=config.ramp_speed_rad_s))
-    st: dict[str, Any] = {"q": None, "active": config.start_active, "last_warn": 0.0, "phase": "paused", "message": ""}
+    st: dict[str, Any] = {"q": None, "active": config.start_active, "last_warn": 0.0, "phase": "paused", "message": "",
+                          "samples": 0, "commands": 0}
     lock = threading.Lock()
     with Node("teleop", kind="teleop", robot_id=rid, config=bus) as node:
         pub = node.publisher(keys.command(rid))
@@ -187,8 +190,10 @@ def run_teleop_node(config: TeleopNodeConfig, bus: BusConfig | None = None, read
                 if not st["active"] or q is None or q.shape != msg.position.shape:
                     return
                 out = bridge.step_sample(msg.stamp_ns, msg.position, msg.gripper, q)
+                st["samples"] += 1
                 if out is not None:
                     st["phase"], st["message"] = out.phase.value, out.message
+                    st["commands"] += out.command is not None
             if out is None:
                 if time.monotonic() - st["last_warn"] > 1.0:
                     st["last_warn"] = time.monotonic()
@@ -210,7 +215,8 @@ def run_teleop_node(config: TeleopNodeConfig, bus: BusConfig | None = None, read
                     st["active"] = True
                 elif verb != "status":
                     raise CollectError(f"unknown teleop verb {verb!r}; allowed: pause, resume, status")
-                return json.dumps({"phase": st["phase"], "message": st["message"], "rejected": bridge.rejected}).encode()
+                return json.dumps({"phase": st["phase"], "message": st["message"], "rejected": bridge.rejected,
+                                   "samples": st["samples"], "commands": st["commands"]}).encode()
 
         node.subscribe(keys.state(rid), JointState, on_state)
         node.subscribe(keys.leader(rid), JointCommand, on_leader)

@@ -64,13 +64,18 @@ def test_teleop_node_refuses_misaligned_leader(private_bus) -> None:
             for _ in range(10):
                 sp.put(JointState(time.time_ns(), names, z, z, z, np.zeros(1)))
                 time.sleep(0.02)
-            for _ in range(10):  # joint b 1.2 rad away: refused
+            def status() -> dict:
+                return json.loads(node.get(control_key(rid, "teleop"), b"status")[0])
+
+            k = 0
+            while status()["samples"] < 10:  # joint b 1.2 rad away: refused (counted by the node, no sleep-and-hope)
                 lp.put(JointCommand(time.time_ns(), np.array([0.0, 1.2, 0.0]), np.zeros(1), "leader:t"))
+                k += 1
+                assert k < 500
                 time.sleep(0.02)
-            time.sleep(0.2)
-            assert got == []
-            status = json.loads(node.get(control_key(rid, "teleop"), b"status")[0])
-            assert status["phase"] == "refused" and "joint1 +1.200 rad" in status["message"]
+            st = status()
+            assert st["commands"] == 0 and got == []
+            assert st["phase"] == "refused" and "joint1 +1.200 rad" in st["message"]
             for _ in range(10):  # aligned: follows
                 lp.put(JointCommand(time.time_ns(), np.array([0.0, 0.005, 0.0]), np.zeros(1), "leader:t"))
                 time.sleep(0.02)
@@ -222,3 +227,46 @@ def test_rate_divider_fires_at_the_mean_rate_even_when_counts_are_skipped():
     skipping = RateDivider(30.0, 500.0)
     assert sum(skipping.due(k) for k in range(3, 5002, 3)) == 1 + 300  # catch-up cycles skip counts (k = 3 .. 5001)
     assert not any(RateDivider(0.0, 500.0).due(k) for k in range(100))
+
+
+def test_the_sim_node_serves_reset_status_objects_cameras_and_episode_events(private_bus) -> None:
+    """dfmp.sim.node (the one sim robot node of collect and deploy): counts and events, no rates."""
+    from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
+    from dfmp.bus import process as bproc
+    from dfmp.bus.selftest import wait_for
+    from dfmp.collect.live import process_plan
+    from dfmp.messages import CameraFrame, EndEffectorPose, EpisodeEvent, EpisodeEventKind, JointState
+    from dfmp.sim.node import SimNodeConfig, run_sim_node, sim_key
+
+    rid = "simnodetest"
+    assert process_plan(CollectConfig(robot="ur5", fast=False), 30.0)[0].target is run_sim_node
+    cfg = SimNodeConfig(rid, "ur5", "avoid", seed=0, cameras=("front", "wrist"), image_hw=(24, 32), camera_hz=30.0,
+                        objects_hz=0.0, ee_pose_hz=30.0)
+    got: dict[str, list] = {"state": [], "objects": [], "front": [], "wrist": [], "ee": [], "events": []}
+    with Node("t", kind="tool", robot_id=rid, config=BusConfig.from_env(), handle_signals=False) as node:
+        node.subscribe(keys.state(rid), JointState, got["state"].append)
+        node.subscribe(keys.objects(rid), JointState, got["objects"].append)
+        node.subscribe(keys.camera(rid, "front"), CameraFrame, got["front"].append)
+        node.subscribe(keys.camera(rid, "wrist"), CameraFrame, got["wrist"].append)
+        node.subscribe(keys.ee_pose(rid), EndEffectorPose, got["ee"].append)
+        node.subscribe(keys.episode_events(rid), EpisodeEvent, got["events"].append)
+        ready = bproc.event()
+        p = spawn_process(run_sim_node, cfg, bus=BusConfig.from_env(), ready=ready)
+        try:
+            assert ready.wait(120.0)
+            assert wait_for(lambda: len(got["front"]) >= 3 and len(got["wrist"]) >= 3 and len(got["ee"]) >= 3, 30.0)
+            f = got["front"][-1]
+            assert (f.width, f.height) == (32, 24) and f.to_rgb().shape == (24, 32, 3)
+            # objects go out with every state, stamped like it (what a state+objects checkpoint needs)
+            stamps = {s.stamp_ns for s in got["state"]}
+            assert got["objects"] and all(o.stamp_ns in stamps for o in got["objects"][:50])
+            assert got["objects"][-1].names == ("goal_x", "goal_y", "goal_z")
+            reply = json.loads(node.get(sim_key(rid, "reset"), json.dumps({"seed": 7}).encode(), timeout_s=15.0)[0])
+            assert reply["seed"] == 7 and len(reply["q"]) == 6
+            assert wait_for(lambda: any(e.kind is EpisodeEventKind.START and e.info == "seed=7" for e in got["events"]), 10.0)
+            st = json.loads(node.get(sim_key(rid, "status"), timeout_s=5.0)[0])
+            assert st["seed"] == 7 and st["success"] is False and st["cycles"] > 0
+            n_cycles = st["cycles"]
+            assert len(got["front"]) <= n_cycles * 30 / 500 + 2  # rendered at camera_hz of the physics rate
+        finally:
+            stop_process(p)
