@@ -1,7 +1,13 @@
 """One registry type for every "name → class" table (robots, drivers, leaders, tasks, tokenizers,
 policies): each name is written once, in a decorator on the thing it names; factories read the
 registry; built-in entries are discovered by importing a package's modules on first use (lazily,
-so nothing heavy is imported until someone asks for a name).
+so nothing heavy is imported until someone asks for a name). Entries from other distributions (or a
+module of your own) come through the registry's ``plugins`` entry-point group: each entry point names
+a module, which is imported at the same moment, so its decorators run::
+
+    # a plugin's pyproject.toml
+    [project.entry-points."dfmp.robots"]
+    xarm7 = "my_package.xarm7"
 
     TOKENIZERS = Registry("tokenizer", error=TokenizerError, package="dfmp.train.tokenizers")
 
@@ -17,6 +23,7 @@ from __future__ import annotations
 import importlib
 import pkgutil
 from collections.abc import Callable, Iterator, Mapping
+from importlib.metadata import entry_points
 from typing import Generic, TypeVar
 
 from dfmp.errors import DfmpError
@@ -32,17 +39,20 @@ class Registry(Mapping[str, T], Generic[T]):
         error: exception type raised for unknown or duplicate names (a :class:`DfmpError` subclass).
         package: dotted package whose modules (recursively) are imported on first lookup so that their decorators run.
         skip: module names of ``package`` not to import during discovery.
+        plugins: entry-point group whose entries (modules, ``name = "pkg.module"``) are imported on
+            first lookup, after ``package``; a plugin that fails to import raises ``error`` naming it.
     """
 
     def __init__(self, kind: str, error: type[DfmpError] = DfmpError, package: str | None = None,
-                 skip: tuple[str, ...] = ()) -> None:
+                 skip: tuple[str, ...] = (), plugins: str | None = None) -> None:
         self.kind = kind
         self.error = error
         self._package = package
         self._skip = set(skip)
+        self._plugins = plugins
         self._entries: dict[str, T] = {}
         self._aliases: dict[str, str] = {}
-        self._discovered = package is None
+        self._discovered = package is None and plugins is None
 
     def register(self, name: str, *aliases: str, name_attr: str | None = "name") -> Callable[[T], T]:
         """Decorator: register the decorated class/function under ``name`` (and ``aliases``).
@@ -69,11 +79,19 @@ class Registry(Mapping[str, T], Generic[T]):
         if self._discovered:
             return
         self._discovered = True
-        pkg = importlib.import_module(self._package)  # type: ignore[arg-type]
-        for info in pkgutil.walk_packages(pkg.__path__, prefix=f"{pkg.__name__}."):
-            leaf = info.name.rsplit(".", 1)[-1]
-            if leaf not in self._skip and not leaf.startswith("_"):
-                importlib.import_module(info.name)
+        if self._package is not None:
+            pkg = importlib.import_module(self._package)
+            for info in pkgutil.walk_packages(pkg.__path__, prefix=f"{pkg.__name__}."):
+                leaf = info.name.rsplit(".", 1)[-1]
+                if leaf not in self._skip and not leaf.startswith("_"):
+                    importlib.import_module(info.name)
+        if self._plugins is not None:
+            for ep in sorted(entry_points(group=self._plugins), key=lambda e: e.name):
+                try:
+                    importlib.import_module(ep.value.split(":", 1)[0])
+                except Exception as e:
+                    self._discovered = False
+                    raise self.error(f"{self.kind} plugin {ep.name!r} ({ep.value}) failed to import: {e}") from None
 
     def get(self, name: str) -> T:  # type: ignore[override]
         """The entry for ``name`` (or an alias); unknown names raise ``error`` listing the known ones."""

@@ -39,7 +39,6 @@ from dfmp.messages import ActionChunk, ActionSpace, CameraFrame, JointState
 from dfmp.rate import RateLoop
 
 log = logging.getLogger("dfmp.deploy")
-REAL_DRIVER = {"panda": "franka"}  # robot name -> registered real driver, where they differ
 
 
 def try_realtime(priority: int = 10) -> bool:
@@ -453,8 +452,8 @@ def launch(
     else:
         if not host:
             raise DeployError("a real robot needs --host (or pass --sim)")
-        # the real backend of each robot (robots' registry names drivers, not robots): panda runs on "franka"
-        robot_entry, source = run_robot_node, DriverFactory(REAL_DRIVER.get(robot, robot), {"host": host})
+        # a robot's real backend is the driver registered under its name (panda: an alias of franka)
+        robot_entry, source = run_robot_node, DriverFactory(robot, {"host": host})
     readies = {n: bproc.event() for n in ("robot", "policy", "controller")}
     procs: dict[str, Any] = {}
     dep = Deployment(robot_id, procs)

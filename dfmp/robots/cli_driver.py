@@ -60,7 +60,7 @@ def node_cmd(
     from dfmp.robots.driver import DRIVERS, driver_names
     from dfmp.robots.node import DriverFactory, run_robot_node
     from dfmp.robots.safety import SafetyConfig
-    from dfmp.robots.spec import get_robot_spec
+    from dfmp.robots.spec import get_robot_spec, robots_driven_by
 
     try:
         if driver == "sim":
@@ -77,7 +77,7 @@ def node_cmd(
             kwargs["host"] = host
             if robot:
                 kwargs["spec"] = get_robot_spec(robot)
-        default_robot = kwargs.get("robot") or {"ur5": "ur5", "franka": "panda"}.get(name, name)
+        default_robot = kwargs.get("robot") or next(iter(robots_driven_by(name)), name)
         rid = robot_id or robot or default_robot
         safety = SafetyConfig(watchdog_timeout_s=watchdog_s)
         console.print(f"robot node [bold]{rid}[/bold]: driver {driver}; Ctrl-C to stop")

@@ -1,8 +1,9 @@
 """Where each arm's URDF lives (example-robot-data, on disk) and how to load it with pin.
 
-Each arm name of :mod:`dfmp.robots.spec` has one :class:`ArmDescription`: the URDF inside
-example-robot-data, the tool-centre-point (TCP) frame and, where the URDF has none, the frame it
-hangs from and its offset, plus the URDF bodies replaced by our own parallel-jaw gripper.
+Each :class:`~dfmp.robots.spec.ArmSpec` carries its :class:`~dfmp.robots.spec.ArmDescription` (written
+in the robot's module under :mod:`dfmp.robots.models`): the URDF inside example-robot-data, the
+tool-centre-point (TCP) frame and, where the URDF has none, the frame it hangs from and its offset,
+plus the URDF bodies replaced by our own parallel-jaw gripper.
 
 The pin model returned by :func:`load_pin_model` holds exactly the arm's joints (others, such as the
 Panda's finger joints, are locked) and has the TCP frame ``ArmSpec.ee_frame``.
@@ -12,7 +13,6 @@ from __future__ import annotations
 
 import importlib.metadata
 import re
-from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
@@ -20,45 +20,6 @@ import numpy as np
 
 from dfmp.robots.errors import RobotError
 from dfmp.robots.spec import ArmSpec
-
-
-@dataclass(frozen=True)
-class ArmDescription:
-    """How an arm's model is made from its URDF.
-
-    Attributes:
-        urdf: path of the URDF relative to example-robot-data's ``robots/`` folder.
-        tcp_parent: frame/body the TCP hangs from when the URDF has no TCP frame, else None.
-        tcp_offset_m: (3,) TCP position in ``tcp_parent`` [m] (ignored when tcp_parent is None).
-        remove_bodies: URDF bodies removed from the MuJoCo model (replaced by our gripper).
-        mount_body: body the gripper housing is attached to in MuJoCo (None: no housing geom).
-    """
-
-    urdf: str
-    tcp_parent: str | None = None
-    tcp_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    remove_bodies: tuple[str, ...] = ()
-    mount_body: str | None = None
-
-
-DESCRIPTIONS: dict[str, ArmDescription] = {
-    # UR5 has no gripper in its URDF: a 2F-85-like gripper whose fingertip centre is 0.15 m past the flange.
-    "ur5": ArmDescription(
-        urdf="ur_description/urdf/ur5_robot.urdf", tcp_parent="tool0", tcp_offset_m=(0.0, 0.0, 0.15), mount_body="tool0"
-    ),
-    # Panda's URDF has the hand and its TCP; its mesh fingers are replaced by box fingers.
-    "panda": ArmDescription(
-        urdf="panda_description/urdf/panda.urdf", remove_bodies=("panda_leftfinger", "panda_rightfinger")
-    ),
-}
-
-
-def description(arm_name: str) -> ArmDescription:
-    """The :class:`ArmDescription` of an arm model name; unknown names list the known ones."""
-    try:
-        return DESCRIPTIONS[arm_name]
-    except KeyError:
-        raise RobotError(f"no description for arm {arm_name!r}; known: {', '.join(sorted(DESCRIPTIONS))}") from None
 
 
 @cache
@@ -74,28 +35,28 @@ def robots_dir() -> Path:
     return root
 
 
-def urdf_path(arm_name: str) -> Path:
+def urdf_path(arm: ArmSpec) -> Path:
     """Absolute path of the arm's URDF."""
-    p = robots_dir() / description(arm_name).urdf
+    p = robots_dir() / arm.description.urdf
     if not p.is_file():
-        raise RobotError(f"URDF for {arm_name!r} missing: {p}")
+        raise RobotError(f"URDF for {arm.name!r} missing: {p}")
     return p
 
 
-def urdf_for_mujoco(arm_name: str) -> str:
+def urdf_for_mujoco(arm: ArmSpec) -> str:
     """The arm's URDF text made loadable by MuJoCo.
 
     Visual (DAE) elements are dropped (MuJoCo cannot load DAE; the STL collision meshes are drawn
     instead), ``package://`` paths become absolute, and a ``<mujoco><compiler>`` block keeps static
     frames (``fusestatic="false"``) so tool frames survive.
     """
-    txt = urdf_path(arm_name).read_text()
+    txt = urdf_path(arm).read_text()
     txt = re.sub(r"<visual\b.*?</visual>", "", txt, flags=re.S)
     txt = txt.replace("package://example-robot-data/robots/", str(robots_dir()) + "/")
     block = '<mujoco><compiler strippath="false" fusestatic="false" discardvisual="false"/></mujoco>'
     txt, n = re.subn(r"(<robot\b[^>]*>)", r"\1" + block, txt, count=1)
     if n != 1:
-        raise RobotError(f"URDF for {arm_name!r} has no <robot> element")
+        raise RobotError(f"URDF for {arm.name!r} has no <robot> element")
     return txt
 
 
@@ -107,8 +68,8 @@ def load_pin_model(arm: ArmSpec):  # -> pinocchio.Model
     """
     import pinocchio as pin
 
-    desc = description(arm.name)
-    full = pin.buildModelFromUrdf(str(urdf_path(arm.name)))
+    desc = arm.description
+    full = pin.buildModelFromUrdf(str(urdf_path(arm)))
     missing = [j for j in arm.joint_names if not full.existJointName(j)]
     if missing:
         raise RobotError(f"joints {missing} not in {desc.urdf}; it has {list(full.names)[1:]}")

@@ -1,31 +1,22 @@
-"""``dfmp doctor`` checks contributed by ``robots``: are the robot descriptions installed?"""
+"""``dfmp doctor`` checks contributed by ``robots``: is every registered robot's URDF installed?"""
 
 from __future__ import annotations
 
-from pathlib import Path
-
-
-def _share_dir() -> Path | None:
-    from importlib.metadata import PackageNotFoundError, distribution
-
-    try:
-        dist = distribution("example-robot-data")
-    except PackageNotFoundError:
-        return None
-    for f in dist.files or ():
-        s = str(f)
-        if s.endswith("ur_description/urdf/ur5_robot.urdf"):
-            return Path(str(dist.locate_file(f))).parents[2]
-    return None
-
 
 def checks() -> list:
+    """One row per registered robot (built-in and plugin): its arms' URDFs are on disk."""
     from dfmp.doctor import Check
+    from dfmp.errors import DfmpError
+    from dfmp.robots.description import urdf_path
+    from dfmp.robots.spec import ROBOTS, get_robot_spec
 
-    root = _share_dir()
     out = []
-    for robot, rel in (("ur5", "ur_description/urdf/ur5_robot.urdf"), ("panda", "panda_description/urdf/panda.urdf")):
-        path = root / rel if root else None
-        ok = bool(path and path.is_file())
-        out.append(Check(f"robot description: {robot}", ok, str(path) if ok else "URDF not found", "pip install example-robot-data"))
+    for robot in ROBOTS:
+        try:
+            arms = get_robot_spec(robot).arms
+            for arm in arms:
+                urdf_path(arm)  # raises when the file is missing
+            out.append(Check(f"robot {robot}", True, ", ".join(sorted({a.description.urdf for a in arms}))))
+        except DfmpError as e:
+            out.append(Check(f"robot {robot}", False, str(e), "pip install example-robot-data"))
     return out

@@ -91,8 +91,10 @@ class Driver(ABC):
 
 # ---------------------------------------------------------------------- registry
 
-DRIVERS: Registry[type[Driver]] = Registry("driver", error=DriverError, package="dfmp.robots.drivers", skip=("gripper_worker",))
-"""Backends by name; the ``dfmp.robots.drivers`` modules register themselves on first lookup (no
+DRIVERS: Registry[type[Driver]] = Registry("driver", error=DriverError, package="dfmp.robots.drivers", skip=("gripper_worker",),
+                                           plugins="dfmp.robots")
+"""Backends by name; the ``dfmp.robots.drivers`` modules and the robot plugins (entry-point group
+``dfmp.robots``, see :data:`dfmp.robots.spec.PLUGIN_GROUP`) register themselves on first lookup (no
 hardware library is imported until a backend connects)."""
 D = TypeVar("D", bound=type[Driver])
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from dfmp.robots.description import description, urdf_for_mujoco
+from dfmp.robots.description import urdf_for_mujoco, urdf_path
 from dfmp.robots.errors import RobotError
 from dfmp.robots.spec import ArmSpec
 
@@ -46,8 +46,8 @@ def _body(spec: mujoco.MjSpec, name: str) -> mujoco.MjsBody:
 
 def arm_spec(arm: ArmSpec, *, gripper: bool = True, actuators: bool = True) -> mujoco.MjSpec:
     """``MjSpec`` of one arm (see the module docstring); compile with ``.compile()``."""
-    desc = description(arm.name)
-    spec = mujoco.MjSpec.from_string(urdf_for_mujoco(arm.name))
+    desc = arm.description
+    spec = mujoco.MjSpec.from_string(urdf_for_mujoco(arm))
     spec.modelname = arm.name
     for name in desc.remove_bodies:
         spec.delete(_body(spec, name))
@@ -99,9 +99,7 @@ def arm_spec(arm: ArmSpec, *, gripper: bool = True, actuators: bool = True) -> m
 def _urdf_efforts(arm: ArmSpec) -> np.ndarray:
     import re
 
-    from dfmp.robots.description import urdf_path
-
-    txt = urdf_path(arm.name).read_text()
+    txt = urdf_path(arm).read_text()
     out = []
     for name in arm.joint_names:
         m = re.search(rf'<joint name="{re.escape(name)}".*?<limit[^>]*effort="([0-9.eE+-]+)"', txt, flags=re.S)
@@ -117,7 +115,7 @@ def _add_gripper(spec: mujoco.MjSpec, arm: ArmSpec, tcp: mujoco.MjsBody, mount_b
     if mount_body is not None:
         # A housing from the flange to just behind the fingers (a 2F-85-like body).
         mount = _body(spec, mount_body)
-        depth = float(np.linalg.norm(description(arm.name).tcp_offset_m)) - 2 * hz + 0.01
+        depth = float(np.linalg.norm(arm.description.tcp_offset_m)) - 2 * hz + 0.01
         mount.add_geom(
             name="gripper_housing", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.035, depth / 2 - 0.01, 0],
             pos=[0, 0, depth / 2 - 0.01], rgba=list(FINGER_RGBA), contype=ROBOT_CONTYPE, conaffinity=ROBOT_CONAFFINITY,

@@ -14,13 +14,18 @@ Usage::
     spec = get_robot_spec("ur5")
     spec.n_joints, spec.q_min, spec.action_dim_joint     # 6, (6,) [rad], 7
 
-Limits are the manufacturers' figures; each one cites its source next to it.
+Each robot is one module of :mod:`dfmp.robots.models` (spec with the manufacturers' limits, each
+citing its source; URDF description; leader defaults), registered with :func:`register_robot`; its
+real driver is the backend registered under the robot's name (:mod:`dfmp.robots.driver`). A robot from another distribution is a module named in the ``dfmp.robots``
+entry-point group (:data:`PLUGIN_GROUP`); it is imported with the built-in ones on first lookup.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 
@@ -69,11 +74,30 @@ class GripperSpec:
 
 
 @dataclass(frozen=True)
+class ArmDescription:
+    """How an arm's models (pin, MuJoCo) are made from its URDF.
+
+    Attributes:
+        urdf: path of the URDF relative to example-robot-data's ``robots/`` folder.
+        tcp_parent: frame/body the TCP hangs from when the URDF has no TCP frame, else None.
+        tcp_offset_m: (3,) TCP position in ``tcp_parent`` [m] (ignored when tcp_parent is None).
+        remove_bodies: URDF bodies removed from the MuJoCo model (replaced by our gripper).
+        mount_body: body the gripper housing is attached to in MuJoCo (None: no housing geom).
+    """
+
+    urdf: str
+    tcp_parent: str | None = None
+    tcp_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    remove_bodies: tuple[str, ...] = ()
+    mount_body: str | None = None
+
+
+@dataclass(frozen=True)
 class ArmSpec:
     """One arm with its gripper.
 
     Attributes:
-        name: arm model name, "ur5" | "panda" (selects the URDF, see :mod:`dfmp.robots.description`).
+        name: arm model name ("ur5", "panda"); names the MuJoCo model.
         joint_names: (n,) names of the actuated joints in the URDF, base to tip.
         q_min, q_max: (n,) position limits [rad].
         v_max: (n,) velocity limits [rad/s].
@@ -84,6 +108,7 @@ class ArmSpec:
             in the MuJoCo model; z points along the approach direction.
         gripper: the parallel-jaw gripper on this arm.
         driver_hz: rate of the real driver [Hz] (UR5 servoJ 500, Franka 1000; the sim runs 500).
+        description: where the URDF is and how the TCP and gripper attach (:class:`ArmDescription`).
         mount_xyz: (3,) arm base position in the robot frame [m].
         mount_yaw_rad: arm base rotation about the robot frame's z axis [rad].
         prefix: name prefix of this arm's joints/frames inside a multi-arm model ("" for single arms).
@@ -100,6 +125,7 @@ class ArmSpec:
     ee_frame: str
     gripper: GripperSpec
     driver_hz: float
+    description: ArmDescription
     mount_xyz: np.ndarray = field(default_factory=lambda: np.zeros(3))
     mount_yaw_rad: float = 0.0
     prefix: str = ""
@@ -231,97 +257,68 @@ class RobotSpec:
         return np.concatenate(parts, axis=-1)
 
 
-# --------------------------------------------------------------------------- arm definitions
-
-
-def ur5_arm(prefix: str = "", mount_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0), mount_yaw_rad: float = 0.0) -> ArmSpec:
-    """Universal Robots UR5 (CB3) with a Robotiq 2F-85-like parallel gripper."""
-    return ArmSpec(
-        name="ur5",
-        joint_names=(
-            "shoulder_pan_joint",
-            "shoulder_lift_joint",
-            "elbow_joint",
-            "wrist_1_joint",
-            "wrist_2_joint",
-            "wrist_3_joint",
-        ),
-        # UR5 technical specifications (CB3, universal-robots.com "UR5 Technical specifications"):
-        # working range +-360 deg on all joints. The elbow is kept to +-180 deg as in ur_description's
-        # joint-limited URDF (beyond that the forearm hits the upper arm).
-        q_min=np.array([-2 * np.pi, -2 * np.pi, -np.pi, -2 * np.pi, -2 * np.pi, -2 * np.pi]),
-        q_max=np.array([2 * np.pi, 2 * np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * np.pi]),
-        # Same datasheet: joint speed 180 deg/s on all joints.
-        v_max=np.full(6, np.pi),
-        # The datasheet gives no joint acceleration; the URScript manual (movej/servoj) caps joint
-        # acceleration at 40 rad/s^2 in the controller; we use a teleop-safe 8 rad/s^2 and 80 rad/s^3.
-        a_max=np.full(6, 8.0),
-        j_max=np.full(6, 80.0),
-        q_home=np.array([0.0, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0]),
-        ee_frame="tcp",
-        # Robotiq 2F-85 datasheet: stroke 85 mm, closing speed 20-150 mm/s.
-        gripper=GripperSpec(open_m=0.085, closed_m=0.0, max_speed=0.15),
-        # ur-rtde servoJ streams at 500 Hz (CB3 controller cycle 125 Hz, e-Series 500 Hz).
-        driver_hz=500.0,
-        mount_xyz=np.array(mount_xyz, dtype=float),
-        mount_yaw_rad=mount_yaw_rad,
-        prefix=prefix,
-    )
-
-
-def panda_arm(prefix: str = "", mount_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0), mount_yaw_rad: float = 0.0) -> ArmSpec:
-    """Franka Emika Panda with the Franka Hand."""
-    return ArmSpec(
-        name="panda",
-        joint_names=tuple(f"panda_joint{i}" for i in range(1, 8)),
-        # Franka Control Interface documentation, "Robot and interface specifications"
-        # (frankaemika.github.io/docs/control_parameters.html), joint space limits:
-        q_min=np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973]),
-        q_max=np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973]),
-        v_max=np.array([2.1750, 2.1750, 2.1750, 2.1750, 2.6100, 2.6100, 2.6100]),
-        a_max=np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0]),
-        j_max=np.array([7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0]),
-        q_home=np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4]),
-        ee_frame="panda_hand_tcp",
-        # Franka Hand datasheet: stroke 80 mm (40 mm per finger), speed 50 mm/s per finger.
-        gripper=GripperSpec(open_m=0.08, closed_m=0.0, max_speed=0.1),
-        # libfranka real-time control loop: 1 kHz.
-        driver_hz=1000.0,
-        mount_xyz=np.array(mount_xyz, dtype=float),
-        mount_yaw_rad=mount_yaw_rad,
-        prefix=prefix,
-    )
-
-
 # --------------------------------------------------------------------------- registry
 
-_ROBOTS: Registry[Callable[[], RobotSpec]] = Registry("robot", error=UnknownRobotError)
-register_robot = _ROBOTS.register
-"""Decorator: register a zero-argument factory returning the :class:`RobotSpec` called ``name``."""
+PLUGIN_GROUP = "dfmp.robots"
+"""Entry-point group of robot modules from other distributions (``name = "pkg.module"``)."""
 
 
-@register_robot("ur5")
-def _ur5() -> RobotSpec:
-    return RobotSpec("ur5", (ur5_arm(),))
+@dataclass(frozen=True)
+class RobotEntry:
+    """One registered robot: how to build its spec and what else dfmp needs to know about it.
+
+    Attributes:
+        name: the registered robot name.
+        build: zero-argument factory returning the :class:`RobotSpec`.
+        leaders: per leader kind (``"gello"``), that leader's default configuration for this robot
+            as plain data (the leader package parses it).
+    """
+
+    name: str
+    build: Callable[[], RobotSpec]
+    leaders: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "leaders", MappingProxyType({k: MappingProxyType(dict(v)) for k, v in self.leaders.items()}))
 
 
-@register_robot("panda")
-def _panda() -> RobotSpec:
-    return RobotSpec("panda", (panda_arm(),))
+ROBOTS: Registry[RobotEntry] = Registry("robot", error=UnknownRobotError, package="dfmp.robots.models",
+                                        plugins=PLUGIN_GROUP)
+"""Robots by name: the :mod:`dfmp.robots.models` modules and the ``dfmp.robots`` plugins register on first lookup."""
 
 
-@register_robot("panda_bimanual")
-def _panda_bimanual() -> RobotSpec:
-    # Two Pandas 0.6 m apart along y, both facing +x (the seed paper's bimanual cup stacking setup).
-    return RobotSpec(
-        "panda_bimanual",
-        (panda_arm(prefix="left/", mount_xyz=(0.0, 0.3, 0.0)), panda_arm(prefix="right/", mount_xyz=(0.0, -0.3, 0.0))),
-    )
+def register_robot(name: str, *, leaders: Mapping[str, Mapping[str, Any]] | None = None
+                   ) -> Callable[[Callable[[], RobotSpec]], Callable[[], RobotSpec]]:
+    """Decorator on a zero-argument factory returning the :class:`RobotSpec` called ``name``.
+
+    ``leaders`` holds each leader's default configuration for it (see :class:`RobotEntry`). The real
+    robot's driver is the backend registered under the robot's name (``@register_driver("franka",
+    "panda")``: a driver names the robots it drives as aliases). Returns the factory unchanged.
+    """
+
+    def deco(build: Callable[[], RobotSpec]) -> Callable[[], RobotSpec]:
+        ROBOTS.register(name, name_attr=None)(RobotEntry(name, build, leaders or {}))
+        return build
+
+    return deco
 
 
-ROBOTS: tuple[str, ...] = _ROBOTS.names()
+def robot_entry(name: str) -> RobotEntry:
+    """The :class:`RobotEntry` registered as ``name``; unknown names raise :class:`UnknownRobotError`."""
+    return ROBOTS.get(name)
 
 
 def get_robot_spec(name: str) -> RobotSpec:
     """The registered :class:`RobotSpec` called `name`; unknown names raise :class:`UnknownRobotError`."""
-    return _ROBOTS.get(name)()
+    spec = ROBOTS.get(name).build()
+    if spec.name != name:
+        raise RobotError(f"robot {name!r} is registered with a factory that builds {spec.name!r}")
+    return spec
+
+
+def robots_driven_by(driver: str) -> tuple[str, ...]:
+    """Names of the robots whose real driver is the backend registered as ``driver`` (sorted)."""
+    from dfmp.robots.driver import DRIVERS
+
+    cls = DRIVERS.get(driver)
+    return tuple(n for n in ROBOTS if n in DRIVERS and DRIVERS.get(n) is cls)

@@ -34,7 +34,7 @@ def _parse_size(size: str) -> tuple[int, int]:
 @sim_app.command("expert")
 def expert_cmd(
     task: str = typer.Option("pick_place", "--task", "-t", help="Task name (pick_place, avoid)."),
-    robot: str = typer.Option("ur5", "--robot", "-r", help="Robot name (ur5, panda)."),
+    robot: str = typer.Option("ur5", "--robot", "-r", help="Robot name: any registered robot, e.g. ur5 or panda."),
     episodes: int = typer.Option(20, "--episodes", "-n", min=1, help="Number of episodes (seeds seed .. seed+n-1)."),
     seed: int = typer.Option(0, "--seed", "-s", help="First episode seed."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
@@ -80,7 +80,7 @@ def expert_cmd(
 def view_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="Output file: .mp4 (video) or .png (frame strip)."),
     task: str = typer.Option("pick_place", "--task", "-t", help="Task name (pick_place, avoid)."),
-    robot: str = typer.Option("ur5", "--robot", "-r", help="Robot name (ur5, panda)."),
+    robot: str = typer.Option("ur5", "--robot", "-r", help="Robot name: any registered robot, e.g. ur5 or panda."),
     seed: int = typer.Option(0, "--seed", "-s", help="Episode seed."),
     camera: str = typer.Option("front", "--camera", "-c", help="Camera: front, side or wrist."),
     size: str = typer.Option("320x240", "--size", help="Image size W x H [px]."),

@@ -92,7 +92,8 @@ def test_spec_validation_names_the_bad_value():
     import dataclasses
 
     from dfmp.robots.errors import RobotError
-    from dfmp.robots.spec import GripperSpec, ur5_arm
+    from dfmp.robots.models.ur5 import ur5_arm
+    from dfmp.robots.spec import GripperSpec
 
     arm = ur5_arm()
     with pytest.raises(RobotError, match="q_home"):
@@ -113,7 +114,7 @@ def test_limits_are_inside_the_urdf_limits():
 
     for name in ("ur5", "panda"):
         arm = get_robot_spec(name).arms[0]
-        full = pin.buildModelFromUrdf(str(urdf_path(name)))
+        full = pin.buildModelFromUrdf(str(urdf_path(arm)))
         for i, j in enumerate(arm.joint_names):
             jid = full.getJointId(j)
             lo, hi = full.lowerPositionLimit[full.idx_qs[jid]], full.upperPositionLimit[full.idx_qs[jid]]

@@ -15,8 +15,13 @@ from pathlib import Path
 
 from dfmp.bench.paper.errors import PaperBenchError
 
-POLICIES = ("dfmp", "flow", "diffusion", "imle")
-"""The four policies of the paper's comparison, DFMP first (ratios are taken to it)."""
+
+def registered_policies() -> tuple[str, ...]:
+    """Every registered policy (:data:`dfmp.train.policies.POLICIES`), DFMP first (ratios are taken to it)."""
+    from dfmp.train.policies import POLICIES
+
+    return ("dfmp", *(p for p in POLICIES if p != "dfmp"))
+
 
 TASKS = ("pick_place", "avoid")
 
@@ -66,6 +71,8 @@ class PaperConfig:
         threads: torch CPU threads for training (evaluation and latency use 1).
         workers: processes that train and evaluate runs side by side (1 = in this process).
         device: torch device for training and for the policy in lock-step evaluation and rollouts.
+        policies: the compared policies, DFMP first (default: every registered policy).
+        tasks: the sim tasks of the success and multimodality studies.
     """
 
     profile: str
@@ -95,7 +102,7 @@ class PaperConfig:
     threads: int = 1
     workers: int = 1
     device: str = "cpu"
-    policies: tuple[str, ...] = field(default=POLICIES)
+    policies: tuple[str, ...] = field(default_factory=registered_policies)
     tasks: tuple[str, ...] = field(default=TASKS)
 
     def __post_init__(self) -> None:
@@ -112,9 +119,9 @@ class PaperConfig:
             raise PaperBenchError(f"episodes must be >= 2 (one may be held out), got {self.episodes}")
         if len(self.token_vocabs) != 2:
             raise PaperBenchError(f"token_vocabs must hold two vocabulary sizes, got {self.token_vocabs}")
-        unknown = sorted(set(self.policies) - set(POLICIES))
-        if unknown or self.policies[:1] != ("dfmp",):
-            raise PaperBenchError(f"policies must start with 'dfmp' and come from {POLICIES}, got {self.policies}")
+        known = registered_policies()
+        if sorted(set(self.policies) - set(known)) or self.policies[:1] != ("dfmp",):
+            raise PaperBenchError(f"policies must start with 'dfmp' and come from {known}, got {self.policies}")
         if sorted(set(self.tasks) - set(TASKS)) or self.token_task not in TASKS:
             raise PaperBenchError(f"tasks must come from {TASKS}, got tasks={self.tasks}, token_task={self.token_task!r}")
         if self.eval_max_steps is not None and self.eval_max_steps < 1:

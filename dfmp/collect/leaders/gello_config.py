@@ -1,8 +1,9 @@
 """Gello leader configuration: servo ids, signs, offsets, gripper, calibration pose — per robot.
 
-Files are JSON. The package ships one per robot (``configs/<robot>.json``, offsets zero until
-calibrated); ``dfmp calibrate gello`` writes a calibrated copy to :func:`user_config_path`, which
-:meth:`GelloConfig.load` prefers when it exists.
+Files are JSON. Each robot's module (:mod:`dfmp.robots.models`) carries its default as plain data
+(``register_robot(..., leaders={"gello": {...}})``, offsets zero until calibrated); ``dfmp calibrate
+gello`` writes a calibrated copy to :func:`user_config_path`, which :meth:`GelloConfig.load` prefers
+when it exists.
 
 Joint convention (as GELLO): ``q = (raw - offset) · sign`` with ``raw = ticks · π / 2048`` [rad];
 offsets are multiples of π/2 found by :func:`calibrate_offsets`. The gripper servo maps linearly
@@ -11,6 +12,7 @@ from ``open_ticks`` (0) to ``closed_ticks`` (1), clipped to [0, 1].
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -22,7 +24,6 @@ import numpy as np
 from dfmp.collect.errors import LeaderError
 
 TICKS_PER_PI = 2048
-CONFIG_DIR = Path(__file__).parent / "configs"
 VALID_BAUDS = (9600, 57600, 115200, 1_000_000, 2_000_000, 3_000_000, 4_000_000)
 
 
@@ -141,15 +142,16 @@ class GelloConfig:
 
     @classmethod
     def load(cls, robot: str) -> GelloConfig:
-        """The calibrated config for ``robot`` if one was saved, else the shipped default."""
+        """The calibrated config for ``robot`` if one was saved, else the default in the robot's module."""
+        from dfmp.robots.spec import ROBOTS
+
         user = user_config_path(robot)
         if user.exists():
             return cls.from_file(user)
-        shipped = CONFIG_DIR / f"{robot}.json"
-        if not shipped.exists():
-            have = sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
-            raise LeaderError(f"no gello config for robot {robot!r}; shipped: {have}")
-        return cls.from_file(shipped)
+        if robot not in ROBOTS or "gello" not in ROBOTS[robot].leaders:
+            have = [r for r in ROBOTS if "gello" in ROBOTS[r].leaders]
+            raise LeaderError(f"no gello config for robot {robot!r}; robots with one: {have}")
+        return cls.from_dict({"robot": robot, **copy.deepcopy(dict(ROBOTS[robot].leaders["gello"]))})
 
     def save(self, path: str | Path | None = None) -> Path:
         """Write this config as JSON (default: :func:`user_config_path`) and return the path."""
