@@ -56,7 +56,6 @@ LIBRARIES: tuple[tuple[str, str, bool], ...] = (
     ("dynamixel-sdk", "dynamixel_sdk", False),
     ("ur-rtde", "rtde_control", False),
     ("panda-python", "panda_py", False),
-    ("franky-control", "franky", False),
 )
 
 
@@ -71,7 +70,7 @@ def check_libraries() -> list[Check]:
         try:
             ver = version(dist)
         except PackageNotFoundError:
-            extra = {"dynamixel-sdk": "gello", "ur-rtde": "ur5", "panda-python": "franka", "franky-control": "fr3"}.get(dist)
+            extra = {"dynamixel-sdk": "gello", "ur-rtde": "ur5", "panda-python": "franka"}.get(dist)
             fix = f"pip install -e '.[{extra}]'" if extra else "make setup"
             out.append(Check(dist, False, "not installed", fix, required))
             continue

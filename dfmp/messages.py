@@ -472,12 +472,3 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
         raise MessageError(f"malformed {cls.__name__}: {e}") from None
     r.end()
     return msg  # type: ignore[return-value]
-
-
-def type_of(payload: bytes | memoryview) -> type | None:
-    """The message class a payload claims to be, or None if the header is unreadable."""
-    try:
-        magic, ver, typ = _HEAD.unpack_from(payload, 0)
-        return MESSAGE_TYPES.get(MessageType(typ)) if magic == MAGIC and ver == WIRE_VERSION else None
-    except (struct.error, ValueError):
-        return None

@@ -71,7 +71,7 @@ def bench_inference(run_dir: Path, label: str, n: int) -> list[dict]:
 
 
 def run() -> list[dict]:
-    from dfmp.deploy.reach_data import train_reach_checkpoint
+    from dfmp.bench.reach_data import train_reach_checkpoint
 
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="dfmp-bench-deploy-") as tmp:

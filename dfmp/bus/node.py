@@ -1,6 +1,6 @@
 """The node base: one Zenoh session, a liveliness token, typed publish/subscribe, RPC, counters,
 and a shutdown that always undeclares and closes (a process that exits with a callback
-subscriber still declared hangs — DESIGN.md).
+subscriber still declared hangs in Zenoh's teardown).
 
     with Node("sim", kind="robot", robot_id="ur5") as node:
         pub = node.publisher(keys.state("ur5"))

@@ -63,10 +63,6 @@ def collect(
     Live: keys [bold]n[/bold] keep, [bold]d[/bold] discard and re-record, [bold]q[/bold] stop (or query dfmp/<robot>/episode/keep|discard|stop).
     """
     try:
-        if leader not in ("scripted", "gello"):
-            raise DfmpError(f"--leader must be gello or scripted, got {leader!r}")
-        if fast and leader != "scripted":
-            raise DfmpError("--fast runs lock-step, which needs the scripted leader")
         cams = _parse_cameras(cameras)
         hw = _parse_hw(image_size)
         sources = []

@@ -59,6 +59,12 @@ class CollectConfig:
                 raise CollectError(f"{name} must be a finite number {rule}{extra}, got {v!r}")
         if len(self.image_hw) != 2 or min(self.image_hw) < 1:
             raise CollectError(f"image_hw must be (H, W) with both >= 1 px, got {self.image_hw}")
+        from dfmp.collect.leaders import LEADERS
+
+        if self.leader not in LEADERS:
+            raise CollectError(f"--leader must be one of {', '.join(LEADERS)}, got {self.leader!r}")
+        if self.fast and self.leader != "scripted":
+            raise CollectError("--fast runs lock-step, which needs the scripted leader")
         if self.leader == "gello" and not self.port:
             raise CollectError("the gello leader needs --port (see `dfmp ports`)")
         if not self.sim and self.leader != "gello":

@@ -21,7 +21,8 @@ import typer
 from dfmp.cli import fail, parse_settings
 from dfmp.errors import DfmpError
 
-SWITCH_HELP = "Chunk switching: prefix (DFMP inpainting, default), replace, or ensemble (ACT temporal ensembling)."
+SWITCH_HELP = ("Chunk switching: auto (default: prefix for a policy that can continue a plan, DFMP; else replace), "
+               "prefix (DFMP inpainting), replace, or ensemble (ACT temporal ensembling).")
 
 
 def eval_cmd(
@@ -30,7 +31,7 @@ def eval_cmd(
     seed: int = typer.Option(0, "--seed", help="Master seed: same seed, same result."),
     task: str = typer.Option(None, "--task", help="Sim task (default: the checkpoint's)."),
     robot: str = typer.Option(None, "--robot", help="Robot (default: the checkpoint's)."),
-    switch: str = typer.Option("prefix", "--switch", help=SWITCH_HELP),
+    switch: str = typer.Option("auto", "--switch", help=SWITCH_HELP),
     latency_steps: int = typer.Option(0, "--latency-steps", min=0, help="Simulated inference latency [control steps]."),
     max_steps: int = typer.Option(None, "--max-steps", help="Control steps per episode (default: the task's)."),
     flow_steps: int = typer.Option(None, "--flow-steps", help="Sampler steps (default: the checkpoint's)."),
@@ -38,7 +39,7 @@ def eval_cmd(
                                     "fewer give --switch ensemble more chunks to average)."),
     as_json: bool = typer.Option(False, "--json", help='Print {"success_rate", "episodes", "ci95", "modes", ...} only.'),
     compare: bool = typer.Option(False, "--compare", help="Run the same episodes with prefix and with replace switching "
-                                 "(success and boundary jerk with and without prefix conditioning)."),
+                                 "(replace and ensemble for a policy without prefix support): success and boundary jerk."),
     video: Path = typer.Option(None, "--video", help="Write mp4s of the first episodes to this folder."),
     device: str = typer.Option("cpu", "--device", help="torch device for inference (cpu, cuda)."),
     threads: int = typer.Option(1, "--threads", help="torch CPU threads (batch-1 inference: 1 is fastest on a busy CPU)."),
@@ -112,7 +113,7 @@ def deploy_cmd(
     host: str = typer.Option(None, "--host", help="Robot address for the real driver (without --sim)."),
     robot_id: str = typer.Option(None, "--robot-id", help="Bus namespace (default: the robot name)."),
     hz: float = typer.Option(30.0, "--hz", help="Control rate [Hz]."),
-    switch: str = typer.Option("prefix", "--switch", help=SWITCH_HELP),
+    switch: str = typer.Option("auto", "--switch", help=SWITCH_HELP),
     chunk_timeout: float = typer.Option(0.5, "--chunk-timeout", help="Hold when no chunk arrived for this long [s]."),
     duration: float = typer.Option(0.0, "--duration", min=0.0, help="Stop after this many seconds (0 = until Ctrl-C)."),
     device: str = typer.Option(None, "--device", help="torch device of the policy (default: cuda when present)."),
@@ -129,21 +130,20 @@ def deploy_cmd(
 
     from dfmp.bus import Node
     from dfmp.deploy.nodes import launch, status_key
-    from dfmp.deploy.scheduler import SwitchMode
+    from dfmp.deploy.scheduler import AUTO, SwitchMode
 
     console = Console()
     rid = robot_id or robot
-    try:
-        SwitchMode(switch)
-    except ValueError:
-        raise fail(DfmpError(f"--switch must be one of {[m.value for m in SwitchMode]}, got {switch!r}")) from None
+    if switch != AUTO and switch not in {m.value for m in SwitchMode}:
+        raise fail(DfmpError(f"--switch must be one of {[AUTO, *(m.value for m in SwitchMode)]}, got {switch!r}"))
     try:
         with console.status("starting robot, policy and controller processes…"):
             dep = launch(rid, checkpoint, robot=robot, sim_task=task if sim else None, host=host, hz=hz,
-                         switch=SwitchMode(switch), seed=seed, chunk_timeout_s=chunk_timeout, device=device,
+                         switch=switch, seed=seed, chunk_timeout_s=chunk_timeout, device=device,
                          dtype=dtype, compile=compile_)
     except DfmpError as e:
         raise fail(e) from None
+    console.print(f"chunk switching: [bold]{dep.switch.value}[/bold]")
     t_end = time.monotonic() + duration if duration else None
     st: dict = {}
     try:

@@ -37,7 +37,7 @@ from dfmp.clock import NS_PER_S
 from dfmp.deploy.controller import Controller, ControllerConfig, ControlStatus, action_dim
 from dfmp.deploy.errors import DeployError
 from dfmp.deploy.runner import InferenceResult, ObservationBuffer, PolicyRunner, check_policy_fits
-from dfmp.deploy.scheduler import SchedulerConfig, SwitchMode
+from dfmp.deploy.scheduler import AUTO, SchedulerConfig, SwitchMode, resolve_switch
 from dfmp.messages import ActionSpace, JointState
 
 
@@ -64,7 +64,8 @@ class EvalConfig:
         episodes: episodes to run, >= 1.
         seed: master seed; episode i's seed is drawn from it (distinct from collection seeds 0..N).
         latency_steps: simulated inference latency [control ticks], >= 0.
-        switch: chunk switching (PREFIX is DFMP's default).
+        switch: chunk switching; None (or ``"auto"``): prefix for a policy that can continue a plan (DFMP),
+            else replace (:func:`~dfmp.deploy.scheduler.resolve_switch`).
         max_steps: control ticks per episode (None: the task's).
         video_dir: write ``episode_XXX.mp4`` for the first ``video_episodes`` episodes here.
         video_episodes: how many episodes to film.
@@ -80,7 +81,7 @@ class EvalConfig:
     episodes: int = 50
     seed: int = 0
     latency_steps: int = 0
-    switch: SwitchMode = SwitchMode.PREFIX
+    switch: SwitchMode | None = None
     max_steps: int | None = None
     video_dir: Path | None = None
     video_episodes: int = 4
@@ -96,10 +97,14 @@ class EvalConfig:
             raise DeployError(f"episodes must be >= 1, got {self.episodes}")
         if self.latency_steps < 0:
             raise DeployError(f"latency_steps must be >= 0 control ticks, got {self.latency_steps}")
-        try:
-            object.__setattr__(self, "switch", SwitchMode(self.switch))
-        except ValueError:
-            raise DeployError(f"unknown switch mode {self.switch!r}; allowed: {[m.value for m in SwitchMode]}") from None
+        if self.switch is not None and self.switch != AUTO:
+            try:
+                object.__setattr__(self, "switch", SwitchMode(self.switch))
+            except ValueError:
+                allowed = [AUTO, *(m.value for m in SwitchMode)]
+                raise DeployError(f"unknown switch mode {self.switch!r}; allowed: {allowed}") from None
+        else:
+            object.__setattr__(self, "switch", None)
 
     def episode_seeds(self) -> list[int]:
         return [int(s) for s in np.random.default_rng([self.seed, 6]).integers(1_000_000, 2**31 - 1, self.episodes)]
@@ -280,6 +285,7 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
     shapes = policy.shapes
     hz = float(pconf.get("control_hz") or 30.0)
     check_policy_fits(policy, robot, space, action_dim(spec, space))
+    switch = resolve_switch(config.switch, policy.supports_prefix, str(pconf.get("policy") or "this"))
     cams = tuple(shapes.cameras)
     task = make_task(task_name, robot=spec, cameras=cams, image_size=tuple(shapes.image_size))
     film_task = task
@@ -288,7 +294,7 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
     if task.obs_dim != shapes.obs_dim:
         raise DeployError(f"task {task_name!r} observes {task.obs_dim} state values, the checkpoint wants {shapes.obs_dim}")
     ctrl = Controller(spec, ControllerConfig(hz=hz, action_space=space, chunk_timeout_s=3600.0,
-                                             scheduler=SchedulerConfig(mode=config.switch, ensemble_decay=config.ensemble_decay,
+                                             scheduler=SchedulerConfig(mode=switch, ensemble_decay=config.ensemble_decay,
                                                                        max_chunks=16)), ik=task.ik)
     runner = PolicyRunner(policy, int(round(NS_PER_S / hz)), space, seed=config.seed, steps=config.flow_steps)
     actor = PolicyActor(runner, ctrl, spec, config.latency_steps, hz, config.infer_every)
@@ -318,16 +324,19 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
         jerk_boundary=float(np.mean([r.jerk_boundary for r in results])),
         jerk_interior=float(np.mean([r.jerk_interior for r in results])),
         inference_ms_p50=float(np.percentile(lat, 50)) if len(lat) else 0.0,
-        switch=config.switch.value,
+        switch=switch.value,
         latency_steps=config.latency_steps,
         per_episode=results,
     )
 
 
-def compare_switching(policy: Any, config: EvalConfig, modes: tuple[str, ...] = ("prefix", "replace"),
+def compare_switching(policy: Any, config: EvalConfig, modes: tuple[str, ...] | None = None,
                       progress: Any = None) -> dict[str, EvalResult]:
     """The same episodes (same seeds) under each switch mode: success and boundary jerk with and
-    without prefix conditioning."""
+    without prefix conditioning. ``modes`` None: prefix and replace for a policy that can continue a
+    plan, else replace and ensemble."""
+    if modes is None:
+        modes = ("prefix", "replace") if policy.supports_prefix else ("replace", "ensemble")
     return {m: evaluate(policy, dataclasses.replace(config, switch=SwitchMode(m), video_dir=None), progress) for m in modes}
 
 

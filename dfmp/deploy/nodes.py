@@ -34,7 +34,7 @@ from dfmp.clock import NS_PER_S, WallClock
 from dfmp.deploy.controller import Controller, ControllerConfig, ControlStatus, action_dim
 from dfmp.deploy.errors import DeployError
 from dfmp.deploy.runner import AsyncRunner, ObservationBuffer, PolicyRunner, check_policy_fits, state_vector
-from dfmp.deploy.scheduler import ChunkScheduler, SchedulerConfig, SwitchMode
+from dfmp.deploy.scheduler import ChunkScheduler, SchedulerConfig, SwitchMode, resolve_switch
 from dfmp.messages import ActionChunk, ActionSpace, CameraFrame, JointState
 from dfmp.rate import RateLoop
 
@@ -386,6 +386,7 @@ class Deployment:
 
     robot_id: str
     processes: dict[str, Any]
+    switch: SwitchMode = SwitchMode.REPLACE  # the chunk switching in effect (resolve_switch)
 
     def alive(self) -> dict[str, bool]:
         return {k: p.is_alive() for k, p in self.processes.items()}
@@ -404,7 +405,7 @@ def launch(
     sim_task: str | None = "pick_place",
     host: str | None = None,
     hz: float = 30.0,
-    switch: SwitchMode = SwitchMode.PREFIX,
+    switch: SwitchMode | str | None = None,
     seed: int = 0,
     chunk_timeout_s: float = 0.5,
     watchdog_timeout_s: float = 0.25,
@@ -416,15 +417,20 @@ def launch(
 ) -> Deployment:
     """Spawn robot node (sim task scene, or the real driver at ``host``), policy node and controller node.
 
-    Returns once all three serve the bus; raises :class:`DeployError` (after stopping what started)
-    when one does not come up within ``ready_timeout_s``.
+    ``switch`` None / ``"auto"``: prefix for a policy that can continue a plan, else replace
+    (:func:`~dfmp.deploy.scheduler.resolve_switch`; ``Deployment.switch`` says which runs). Returns once
+    all three serve the bus; raises :class:`DeployError` (after stopping what started) when one does not
+    come up within ``ready_timeout_s``.
     """
     from dfmp.robots.node import DriverFactory, run_robot_node
     from dfmp.robots.safety import SafetyConfig
     from dfmp.robots.spec import get_robot_spec
     from dfmp.train import checkpoint as ckpt
+    from dfmp.train.policies import POLICIES
 
     cfg = ckpt.load_config(run_dir)  # a missing, malformed or unfitting run fails here, before any process starts
+    switch = resolve_switch(switch, POLICIES.get(cfg["policy"]).SUPPORTS_PREFIX, cfg["policy"])
+    log.info("chunk switching: %s", switch.value)
     space_name = (cfg.get("action_space") or "joint").upper()
     if space_name not in ActionSpace.__members__:
         raise DeployError(f"checkpoint action space {space_name.lower()!r} is unknown")
@@ -456,7 +462,7 @@ def launch(
         robot_entry, source = run_robot_node, DriverFactory(robot, {"host": host})
     readies = {n: bproc.event() for n in ("robot", "policy", "controller")}
     procs: dict[str, Any] = {}
-    dep = Deployment(robot_id, procs)
+    dep = Deployment(robot_id, procs, switch)
     try:
         procs["robot"] = spawn_process(robot_entry, robot_id, source, safety=SafetyConfig(watchdog_timeout_s=watchdog_timeout_s),
                                        bus=bus, ready=readies["robot"], name=f"{robot_id}-robot")

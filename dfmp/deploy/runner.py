@@ -19,10 +19,12 @@ A chunk answers the window's newest stamp: ``stamp_ns = window.stamp_ns`` and
 latest observation — Diffusion Policy's timeline), so the controller executes each action at its
 own time, however long the inference took.
 
-Prefix conditioning (DFMP): the runner turns a :class:`~dfmp.deploy.scheduler.Prefix` (robot units) into
-the policy's token prefix — normalized with the checkpoint's action normalizer, tokenized by
-``prefix_from_actions`` — and the sampler clamps those tokens at every Euler step. A policy without
-``prefix_from_actions`` runs unconditioned (counted as ``prefix_unsupported``).
+Prefix conditioning: a policy says whether it can continue a plan (``Predictor.supports_prefix``,
+from the policy class's ``SUPPORTS_PREFIX``; DFMP can, the baselines cannot). The runner turns a
+:class:`~dfmp.deploy.scheduler.Prefix` (robot units) into the policy's prefix with ``Predictor.prefix``
+(DFMP: normalized, tokenized, and clamped at every Euler step). Which switching mode runs is chosen
+before the runner is built (:func:`dfmp.deploy.scheduler.resolve_switch`); a prefix handed to a
+policy without support is not used (counted as ``prefix_unsupported``).
 """
 
 from __future__ import annotations
@@ -31,8 +33,9 @@ import threading
 import time
 from bisect import bisect_right
 from collections import Counter, deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -41,14 +44,33 @@ from dfmp.deploy.scheduler import Prefix
 from dfmp.errors import DfmpError
 from dfmp.messages import ActionChunk, ActionSpace, JointState
 
+if TYPE_CHECKING:
+    import torch
+
+    from dfmp.train.policies.base import PolicyShapes
+
 
 class Predictor(Protocol):
-    """What the runner needs of a policy (``dfmp.train.inference.InferencePolicy`` has it)."""
+    """What the runner needs of a policy (``dfmp.train.inference.InferencePolicy`` has it).
 
-    shapes: Any  # T_o, T_p, T_a, obs_dim, action_dim, cameras, image_size
+    Attributes:
+        shapes: the sizes the policy was built for: ``T_o``, ``T_p``, ``T_a`` [steps], ``obs_dim`` (D_o),
+            ``action_dim`` (D_a), ``cameras``, ``image_size`` (H, W) [px].
+        supports_prefix: whether :meth:`prefix` and ``predict(..., prefix=...)`` continue a plan.
+    """
 
-    def predict(self, obs_window: dict[str, np.ndarray], generator: Any = None, **kw: Any) -> np.ndarray:
-        """(T_p, D_a) float32 actions in robot units for one window."""
+    shapes: PolicyShapes
+    supports_prefix: bool
+
+    def predict(self, obs_window: Mapping[str, np.ndarray], generator: torch.Generator | None = None,
+                **kw: Any) -> np.ndarray:
+        """One window — ``state`` (T_o, D_o) float in robot units, ``images/<cam>`` (T_o, H, W, 3) uint8 —
+        -> (T_p, D_a) float32 actions in robot units. ``kw``: ``steps=`` (sampler steps), ``prefix=``."""
+        ...
+
+    def prefix(self, actions: np.ndarray, known_steps: int) -> Any:
+        """The ``predict(prefix=...)`` argument continuing ``actions`` (T_p, D_a) [robot units] over the
+        first ``known_steps`` steps (only called when ``supports_prefix``)."""
         ...
 
 
@@ -239,17 +261,11 @@ class PolicyRunner:
     def start_offset(self) -> int:
         return -(int(self.shapes.T_o) - 1)
 
-    def _token_prefix(self, prefix: Prefix) -> tuple[Any, Any] | None:
-        inner = getattr(self.policy, "policy", None)
-        norms = getattr(self.policy, "normalizers", None)
-        if inner is None or norms is None or not hasattr(inner, "prefix_from_actions"):
+    def _token_prefix(self, prefix: Prefix) -> Any:
+        if not self.policy.supports_prefix:
             self.counters["prefix_unsupported"] += 1
             return None
-        import torch
-
-        norm = norms["action"].normalize(prefix.actions.astype(np.float32))
-        t = torch.from_numpy(np.ascontiguousarray(norm))[None].to(getattr(self.policy, "device", "cpu"))
-        return inner.prefix_from_actions(t, prefix.known_steps)
+        return self.policy.prefix(prefix.actions, prefix.known_steps)
 
     def infer(self, window: ObsWindow, prefix: Prefix | None = None) -> InferenceResult:
         """Predict the chunk answering ``window``; ``prefix`` (T_p rows) continues the current plan."""

@@ -16,10 +16,14 @@ Switching between chunks, :class:`SwitchMode`:
 - ``REPLACE``: the newest chunk that covers ``now`` wins (a jump at the boundary if it disagrees);
 - ``ENSEMBLE``: ACT's temporal ensembling, every chunk covering ``now`` contributes its action,
   weighted ``w_i = exp(-m·i)`` with ``i = 0`` the oldest chunk (m = ``ensemble_decay``);
-- ``PREFIX`` (default, for DFMP): the newest chunk wins, and there is no jump because the policy was
-  asked to *continue* the old chunk — :meth:`ChunkScheduler.prefix_for` gives the runner the actions
-  of the current plan that will already have been executed while the new chunk is inferred, which
-  DFMP clamps in token space during its Euler steps (inpainting).
+- ``PREFIX``: the newest chunk wins, and there is no jump because the policy was asked to *continue*
+  the old chunk — :meth:`ChunkScheduler.prefix_for` gives the runner the actions of the current plan
+  that will already have been executed while the new chunk is inferred, which DFMP clamps in token
+  space during its Euler steps (inpainting). Only for a policy that supports it (``SUPPORTS_PREFIX``).
+
+:func:`resolve_switch` picks the mode that runs: the one asked for, or by default ``PREFIX`` for a
+policy that can continue a plan (DFMP) and ``REPLACE`` for one that cannot (diffusion, flow, IMLE);
+``PREFIX`` asked of a policy that cannot is refused.
 
 A chunk covers ``[time_of(0), time_of(T - 1) + dt_ns)``; inside it the action is interpolated
 linearly between the two actions that bracket ``now`` (``interpolate=True``) or held from the
@@ -45,6 +49,34 @@ class SwitchMode(StrEnum):
     REPLACE = "replace"
     ENSEMBLE = "ensemble"
     PREFIX = "prefix"
+
+
+AUTO = "auto"
+"""The switch-mode request meaning "what the policy supports best" (see :func:`resolve_switch`)."""
+
+
+def resolve_switch(requested: SwitchMode | str | None, supports_prefix: bool, policy: str = "this") -> SwitchMode:
+    """The switching mode in effect for a policy.
+
+    Args:
+        requested: a :class:`SwitchMode` (or its value), or None / ``"auto"``: ``PREFIX`` when the policy
+            supports it, else ``REPLACE``.
+        supports_prefix: whether the policy can continue a plan (``Predictor.supports_prefix``).
+        policy: the policy's name, for the error message.
+
+    Raises:
+        DeployError: an unknown mode, or ``PREFIX`` for a policy that cannot continue a plan.
+    """
+    if requested is None or requested == AUTO:
+        return SwitchMode.PREFIX if supports_prefix else SwitchMode.REPLACE
+    try:
+        mode = SwitchMode(requested)
+    except ValueError:
+        raise DeployError(f"unknown switch mode {requested!r}; allowed: {[AUTO, *(m.value for m in SwitchMode)]}") from None
+    if mode is SwitchMode.PREFIX and not supports_prefix:
+        raise DeployError(f"the {policy} policy cannot continue a plan, so prefix switching is not available; "
+                          f"use --switch replace or ensemble (auto picks replace)")
+    return mode
 
 
 class ScheduleStatus(Enum):
@@ -194,11 +226,6 @@ class ChunkScheduler:
     @property
     def ever_received(self) -> bool:
         return self._newest_stamp_ns is not None
-
-    def plan_end_ns(self) -> int | None:
-        """End of the newest chunk's coverage [ns] (None when there is none)."""
-        c = self.newest
-        return None if c is None else c.time_of(c.actions.shape[0])
 
     # ------------------------------------------------------------------ output
 

@@ -152,6 +152,19 @@ class InferencePolicy:
         action = self.policy.predict_normalized(obs, generator=generator, **kw)[0]
         return self.normalizers["action"].unnormalize(action.float().cpu().numpy())
 
+    @property
+    def supports_prefix(self) -> bool:
+        """Whether this policy can continue a plan (:attr:`Policy.SUPPORTS_PREFIX`; DFMP can)."""
+        return bool(self.policy.SUPPORTS_PREFIX)
+
+    def prefix(self, actions: np.ndarray, known_steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The sampler prefix (``predict(..., prefix=...)``) that continues ``actions`` (T_p, D_a) in robot
+        units over the first ``known_steps`` steps: normalized, then :meth:`Policy.prefix_from_actions`
+        (DFMP: tokens (1, K) and their clamp mask (1, K)). A policy without prefix support raises TrainError."""
+        norm = self.normalizers["action"].normalize(np.asarray(actions, dtype=np.float32))
+        t = torch.from_numpy(np.ascontiguousarray(norm))[None].to(self.device)
+        return self.policy.prefix_from_actions(t, int(known_steps))
+
     def set_sampling(self, options: dict) -> None:
         """Change inference-only settings of the loaded policy (its class's ``SAMPLING_KEYS``, e.g. DFMP's
         ``samples``, ``temperature``); other keys and bad values raise TrainError naming what is allowed."""

@@ -9,7 +9,7 @@ import pytest
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
     """Run folder of a tiny DFMP (preset ``tiny``, 10 steps) on synthetic UR5 reach episodes (state = q + gripper)."""
-    from dfmp.deploy.reach_data import train_reach_checkpoint
+    from dfmp.bench.reach_data import train_reach_checkpoint
 
     return train_reach_checkpoint(tmp_path_factory.mktemp("deploy_ckpt"))
 
@@ -53,3 +53,19 @@ def avoid_run(tmp_path_factory):
     finally:
         torch.set_num_threads(threads)
     return res.run_dir
+
+
+@pytest.fixture(scope="session")
+def diffusion_run(tmp_path_factory):
+    """Run folder of a tiny diffusion baseline (10 steps) on the same reach episodes: a policy that cannot
+    continue a plan."""
+    from dfmp.bench.reach_data import train_reach_checkpoint
+
+    return train_reach_checkpoint(tmp_path_factory.mktemp("deploy_diffusion"), policy="diffusion")
+
+
+@pytest.fixture(scope="session")
+def diffusion_policy(diffusion_run):
+    from dfmp.train.inference import InferencePolicy
+
+    return InferencePolicy.load(diffusion_run, device="cpu")

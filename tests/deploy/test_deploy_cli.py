@@ -17,14 +17,17 @@ def test_eval_json(avoid_run):
                                       "--seed", "3", "--json"])
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout.strip().splitlines()[-1])
-    assert out["episodes"] == 1 and 0.0 <= out["success_rate"] <= 1.0 and len(out["ci95"]) == 2
+    assert out["episodes"] == 1 and out["success_rate"] in (0.0, 1.0) and len(out["ci95"]) == 2
     assert out["switch"] == "prefix" and isinstance(out["modes"], dict)
     res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--episodes", "1", "--max-steps", "12",
                                       "--seed", "3", "--json", "--compare"])
     assert res.exit_code == 0, res.output
     both = json.loads(res.stdout.strip().splitlines()[-1])
     assert set(both) == {"prefix", "replace"} and both["prefix"]["switch"] == "prefix"
-    assert both["prefix"]["success_rate"] == out["success_rate"]  # the same episodes as the plain run
+    # the same seeded episodes as the plain run: every figure equal but the wall-clock inference time
+    timing = "inference_ms_p50"
+    assert {k: v for k, v in both["prefix"].items() if k != timing} == {k: v for k, v in out.items() if k != timing}
+    assert both["replace"]["jerk_boundary_rad_s3"] != out["jerk_boundary_rad_s3"]  # another switching, another run
     res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--episodes", "1", "--max-steps", "12",
                                       "--switch", "ensemble", "--infer-every", "2", "--set", "samples=2", "--json"])
     assert res.exit_code == 0, res.output

@@ -101,3 +101,27 @@ def test_async_worker_computes_while_the_caller_goes_on(tiny_policy):
         assert worker.poll() is None
     sync = PolicyRunner(tiny_policy, DT, seed=1).infer(w)
     np.testing.assert_array_equal(res.chunk.actions, sync.chunk.actions)
+
+
+def test_policies_declare_prefix_support(tiny_policy, diffusion_policy):
+    """DFMP says it can continue a plan, the diffusion baseline says it cannot (no duck typing): handed a
+    prefix anyway, the runner does not use it and counts that; asking the baseline for one is refused."""
+    from dfmp.train.errors import TrainError
+
+    assert tiny_policy.supports_prefix and not diffusion_policy.supports_prefix
+    runner = PolicyRunner(diffusion_policy, DT, seed=0)
+    acts = np.zeros((16, 7), np.float32)
+    res = runner.infer(_window(), Prefix(acts, np.arange(16) < 4, 4))
+    assert res.prefix_steps == 0 and runner.counters["prefix_unsupported"] == 1
+    with pytest.raises(TrainError, match="the diffusion policy cannot continue a plan"):
+        diffusion_policy.prefix(acts, 4)
+    tokens, mask = tiny_policy.prefix(acts, 4)
+    assert tokens.shape == mask.shape and 0 < int(mask.sum()) < mask.numel()
+
+
+def test_launch_refuses_prefix_for_a_policy_without_it(diffusion_run):
+    """The mode is resolved from the checkpoint before any process starts."""
+    from dfmp.deploy.nodes import launch
+
+    with pytest.raises(DeployError, match="the diffusion policy cannot continue a plan"):
+        launch("t", diffusion_run, sim_task=None, host="127.0.0.1", switch="prefix")

@@ -118,3 +118,16 @@ def test_config_validation_names_bad_value():
         SchedulerConfig(mode="blend")
     with pytest.raises(DeployError, match="max_chunks"):
         SchedulerConfig(max_chunks=0)
+
+
+def test_resolve_switch_picks_what_the_policy_supports():
+    from dfmp.deploy.scheduler import resolve_switch
+
+    assert resolve_switch(None, supports_prefix=True) is SwitchMode.PREFIX
+    assert resolve_switch("auto", supports_prefix=False) is SwitchMode.REPLACE
+    assert resolve_switch("ensemble", supports_prefix=False) is SwitchMode.ENSEMBLE
+    assert resolve_switch(SwitchMode.PREFIX, supports_prefix=True) is SwitchMode.PREFIX
+    with pytest.raises(DeployError, match="the diffusion policy cannot continue a plan.*--switch replace or ensemble"):
+        resolve_switch("prefix", supports_prefix=False, policy="diffusion")
+    with pytest.raises(DeployError, match=r"unknown switch mode 'blend'; allowed: \['auto', 'replace', 'ensemble', 'prefix'\]"):
+        resolve_switch("blend", supports_prefix=True)

@@ -1,5 +1,5 @@
 """Discrete flow matching math, checked against the definitions: the mixture path's marginal,
-the CTMC velocity, the Euler sampler with an oracle posterior, the loss minimiser, clamping."""
+the Euler step against the CTMC velocity, the sampler with an oracle posterior, the loss minimiser, clamping."""
 
 from __future__ import annotations
 
@@ -40,31 +40,42 @@ def test_path_uses_each_rows_own_time():
         assert abs(x_t[row].float().mean().item() - t**2) <= binomial_tolerance(t**2, n)
 
 
-@settings(max_examples=20, deadline=None, derandomize=True)
-@given(
-    vocab=st.integers(2, 12),
-    t=st.floats(0.0, 0.999),
-    seed=st.integers(0, 2**31 - 1),
-)
-def test_velocity_rows_sum_to_zero_and_are_a_rate_matrix(vocab, t, seed):
-    g = torch.Generator().manual_seed(seed)
-    x = torch.randint(vocab, (3, 5), generator=g)
-    x1 = torch.randint(vocab, (3, 5), generator=g)
-    tt = torch.full((3,), t)
-    u = flow.conditional_velocity(x, x1, tt, vocab)
-    assert u.shape == (3, 5, vocab)
+def posterior_velocity(x: torch.Tensor, posterior: torch.Tensor, t: float) -> torch.Tensor:
+    """The marginal CTMC velocity of the module docstring, written out as the reference the sampler's
+    step is checked against: u_t(y, x) = 2t / (1 - t^2) [p(y) - delta(y, x)], (B, K, V)."""
     rate = 2 * t / (1 - t * t)
-    atol = 1e-5 * (1 + rate)  # float32 rounding scales with the rate
-    assert torch.allclose(u.sum(-1), torch.zeros(3, 5), atol=atol)
-    off = u.clone()
-    off.scatter_(-1, x.unsqueeze(-1), 0.0)
-    assert (off >= 0).all() and (u.gather(-1, x.unsqueeze(-1)) <= 0).all()
-    moved = x != x1
-    assert torch.allclose(u.gather(-1, x1.unsqueeze(-1)).squeeze(-1)[moved], torch.full_like(u[..., 0][moved], rate), rtol=1e-3)
-    post = torch.softmax(torch.randn(3, 5, vocab, generator=g), -1)
-    assert torch.allclose(flow.posterior_velocity(x, post, tt).sum(-1), torch.zeros(3, 5), atol=atol)
-    # The marginal velocity at the posterior delta(x1) is the conditional velocity.
-    assert torch.allclose(flow.posterior_velocity(x, torch.nn.functional.one_hot(x1, vocab).float(), tt), u)
+    return rate * (posterior - torch.nn.functional.one_hot(x, posterior.shape[-1]).float())
+
+
+@pytest.mark.parametrize("t,h", [(0.2, 0.1), (0.5, 0.05), (0.7, 0.1)])
+def test_the_euler_step_the_sampler_runs_follows_the_velocity(t, h):
+    """P(x_{t+h} = y | x_t) of :func:`flow.euler_step` (the step ``sample_tokens`` runs) is
+    delta(y, x_t) + h u_t(y, x_t), u_t the marginal velocity from the posterior; its rows sum to one."""
+    n, vocab = 60_000, 4
+    g = torch.Generator().manual_seed(1)
+    post = torch.tensor([0.1, 0.2, 0.3, 0.4])
+    x = torch.full((n, 1), 2, dtype=torch.long)
+    out = flow.euler_step(x, post.log().expand(n, 1, vocab), t, h, generator=g)
+    expected = torch.nn.functional.one_hot(x[:1, 0], vocab).float()[0] + h * posterior_velocity(x[:1], post[None, None], t)[0, 0]
+    assert expected.sum().item() == pytest.approx(1.0) and (expected >= 0).all()
+    for y in range(vocab):
+        p = expected[y].item()
+        assert abs((out == y).float().mean().item() - p) <= binomial_tolerance(p, n), (y, p)
+
+
+def test_sample_tokens_runs_euler_step(monkeypatch):
+    """One step function: the sampler's steps are :func:`flow.euler_step` calls (no second copy)."""
+    calls = []
+    real = flow.euler_step
+
+    def spy(*args, **kwargs):
+        calls.append(args[2])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(flow, "euler_step", spy)
+    x1 = torch.ones(2, 3, dtype=torch.long)
+    out = flow.sample_tokens(oracle(x1, 4), torch.zeros(2, 3, dtype=torch.long), 5, torch.Generator().manual_seed(0))
+    assert calls == pytest.approx([0.0, 0.2, 0.4, 0.6, 0.8]) and torch.equal(out, x1)
 
 
 def oracle(x1: torch.Tensor, vocab: int, calls: list | None = None):

@@ -62,7 +62,7 @@ def _policy_actor(ckpt: Checkpoint, task: Any, robot: str, device: str, sampling
     from dfmp.deploy.controller import Controller, ControllerConfig
     from dfmp.deploy.eval import PolicyActor
     from dfmp.deploy.runner import PolicyRunner
-    from dfmp.deploy.scheduler import SchedulerConfig, SwitchMode
+    from dfmp.deploy.scheduler import SchedulerConfig, resolve_switch
     from dfmp.messages import ActionSpace
     from dfmp.robots.spec import get_robot_spec
     from dfmp.train.inference import InferencePolicy
@@ -74,7 +74,7 @@ def _policy_actor(ckpt: Checkpoint, task: Any, robot: str, device: str, sampling
     hz = float(policy.config.get("control_hz") or 30.0)
     space = ActionSpace[(policy.action_space or "joint").upper()]
     ctrl = Controller(spec, ControllerConfig(hz=hz, action_space=space, chunk_timeout_s=3600.0,
-                                             scheduler=SchedulerConfig(mode=SwitchMode.PREFIX)), ik=task.ik)
+                                             scheduler=SchedulerConfig(mode=resolve_switch(None, policy.supports_prefix))), ik=task.ik)
     return PolicyActor(PolicyRunner(policy, int(round(NS_PER_S / hz)), space), ctrl, spec, 0, hz)
 
 

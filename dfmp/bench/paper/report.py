@@ -59,7 +59,8 @@ def _why(cfg: PaperConfig, results: dict[str, StudyResult]) -> list[str]:
     if speed is not None:
         cpu = speed.data["latency_ms"]["cpu"]
         flow_cmp = (f"Against Flow Matching, which also takes 10 steps, DFMP takes {cpu['dfmp'] / cpu['flow']:.1f}x the time: "
-                    "its U-Net runs over T_p·D_a token positions (an embedding per token) instead of T_p positions."
+                    "on the same T_p positions its U-Net reads an embedding per token and writes V logits for each of the "
+                    "D_a tokens of a step (D_a·V output channels, not D_a), and every step draws from them."
                     if cpu["dfmp"] > cpu["flow"] else
                     f"Against Flow Matching, which also takes 10 steps, DFMP is not slower ({cpu['dfmp'] / cpu['flow']:.2f}x).")
         out.append(f"DFMP's speed advantage over Diffusion Policy ({cpu['diffusion'] / cpu['dfmp']:.0f}x here) is the step "

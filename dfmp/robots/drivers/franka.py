@@ -13,7 +13,6 @@ module level. Tests pass a :class:`PandaApi` holding fakes of the three things u
 
 libfranka's gripper calls block until the motion ends, so they run on a :class:`GripperWorker`
 thread: closing (command >= 0.5) is a ``grasp`` (it holds an object with ``force_n``), opening a ``move``.
-(franky-control for the FR3 is not wired yet.)
 """
 
 from __future__ import annotations

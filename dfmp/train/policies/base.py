@@ -99,6 +99,10 @@ class Policy(nn.Module):
     SAMPLING_KEYS: ClassVar[frozenset[str]] = frozenset()
     """Config keys that only change inference (may be set on a loaded checkpoint, ``dfmp eval --set``)."""
     SHARED_KEYS: ClassVar[frozenset[str]] = frozenset({"unet", "obs_encoder"})
+    SUPPORTS_PREFIX: ClassVar[bool] = False
+    """True when the policy can continue a given plan: :meth:`prefix_from_actions` builds a prefix and
+    ``sample(cond, prefix=...)`` keeps it (DFMP: its tokens are clamped at every Euler step). Deploy's
+    ``prefix`` chunk switching needs it; a policy without it deploys with ``replace`` by default."""
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
         super().__init__()
@@ -146,6 +150,11 @@ class Policy(nn.Module):
     def forward(self, obs: dict[str, Tensor], action: Tensor) -> Tensor:
         """Same as :meth:`compute_loss` (so DistributedDataParallel can wrap a policy)."""
         return self.compute_loss(obs, action)
+
+    def prefix_from_actions(self, actions: Tensor, known_steps: int) -> tuple[Tensor, Tensor]:
+        """The prefix that makes :meth:`sample` continue ``actions`` (B, T_p, D_a, normalized) over its
+        first ``known_steps`` steps. Only for policies with ``SUPPORTS_PREFIX``; others raise TrainError."""
+        raise TrainError(f"the {self.name} policy cannot continue a plan (it has no prefix conditioning)")
 
     @torch.no_grad()
     def predict_normalized(self, obs: dict[str, Tensor], generator: torch.Generator | None = None, **kw) -> Tensor:

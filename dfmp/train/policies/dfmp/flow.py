@@ -24,6 +24,8 @@ CC-BY-NC and is not used.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -99,32 +101,6 @@ def sample_path(x0: Tensor, x1: Tensor, t: Tensor, generator: torch.Generator | 
     gen_device = generator.device if generator is not None else x1.device
     u = torch.rand(x1.shape, generator=generator, device=gen_device).to(x1.device)
     return torch.where(u < kappa(_expand_time(t, x1)), x1, x0)
-
-
-def conditional_velocity(x: Tensor, x1: Tensor, t: Tensor, num_states: int) -> Tensor:
-    """u_t(y, x | x1) = 2t / (1 - t^2) [delta(y, x1) - delta(y, x)] for every state y.
-
-    Args:
-        x, x1: (B, K) current and target tokens; t: (B,) in [0, 1); num_states: V (or V + 1 with mask).
-    Returns:
-        (B, K, num_states) rates; each row sums to zero (off-diagonal >= 0, diagonal <= 0).
-    """
-    rate = jump_rate(_expand_time(t, x1.unsqueeze(-1)))
-    return rate * (F.one_hot(x1, num_states).float() - F.one_hot(x, num_states).float())
-
-
-def posterior_velocity(x: Tensor, posterior: Tensor, t: Tensor, num_states: int | None = None) -> Tensor:
-    """Marginal velocity from the posterior p_{1|t}: 2t / (1 - t^2) [p(y) - delta(y, x)].
-
-    Args:
-        x: (B, K) current tokens in [0, S); posterior: (B, K, V) probabilities over [0, V), V <= S;
-        t: (B,) in [0, 1); num_states: S, default V (pass V + 1 with the mask token).
-    Returns:
-        (B, K, S) rates whose rows sum to zero.
-    """
-    num_states = posterior.shape[-1] if num_states is None else num_states
-    p = F.pad(posterior, (0, num_states - posterior.shape[-1]))
-    return jump_rate(_expand_time(t, x.unsqueeze(-1))) * (p - F.one_hot(x, num_states).to(p.dtype))
 
 
 def generalized_kl_loss(logits: Tensor, x1: Tensor, x_t: Tensor, t: Tensor) -> Tensor:
@@ -219,7 +195,7 @@ def jump_probability(t: float, h: float, jump: str = "euler") -> float:
 
 def euler_step(
     x_t: Tensor,
-    logits: Tensor,
+    posterior_logits: Tensor | Callable[[], Tensor],
     t: float,
     h: float,
     generator: torch.Generator | None = None,
@@ -227,27 +203,42 @@ def euler_step(
     jump: str = "euler",
     temperature: float = 1.0,
     last_argmax: bool = False,
+    free: Tensor | None = None,
 ) -> Tensor:
-    """One Euler step of the CTMC from t to t + h, driven by posterior logits (B, K, V).
-
-    ``temperature`` divides the logits before the draw (1 = the learned posterior, 0 = its mode);
-    ``last_argmax`` takes the posterior's mode on the last step instead of a draw.
+    """One Euler step of the CTMC from t to t + h for tokens x_t (B, K), driven by posterior logits (B, K, V).
 
     Euler: P(x_{t+h} = y) = delta(y, x_t) + h u_t(y, x_t) with u_t = 2t/(1 - t^2) [p(y) - delta(y, x_t)],
-    i.e. draw x1 ~ p and jump to it with probability min(1, h 2t / (1 - t^2)) (``jump="exact"``
-    uses the integrated probability instead, see :func:`jump_probability`). With ``last`` the
-    step returns the posterior draw itself (the last step samples the posterior).
+    i.e. each token jumps with probability min(1, h 2t / (1 - t^2)) to a draw x1 ~ p (``jump="exact"``
+    uses the integrated probability instead, see :func:`jump_probability`). Which tokens jump is drawn
+    first, then x1 for all tokens; a step in which no token jumps returns x_t without asking for the
+    posterior (the result has the same distribution). With ``last`` the step returns the posterior draw
+    itself for every token (the last step samples the posterior).
+
+    Args:
+        posterior_logits: the logits (B, K, V), or a zero-argument callable computing them (called at
+            most once, and only when needed).
+        temperature: divides the logits before the draw (1 = the learned posterior, 0 = its mode).
+        last_argmax: on the last step take the posterior's mode instead of a draw.
+        free: (B, K) bool, the tokens allowed to jump (None: all); the others keep their value.
     """
     if temperature < 0:
         raise TrainError(f"temperature must be >= 0, got {temperature}")
-    x1 = _draw(logits, 0.0 if last and last_argmax else temperature, generator)
+    logits_of = posterior_logits if callable(posterior_logits) else (lambda: posterior_logits)
     if last:
-        return x1
-    return torch.where(_jumps(x_t, jump_probability(t, h, jump), generator), x1, x_t)
+        return _draw(logits_of(), 0.0 if last_argmax else temperature, generator)
+    p_jump = jump_probability(t, h, jump)
+    if p_jump == 0.0:
+        return x_t  # e.g. Euler at t = 0 (kappa'(0) = 0): nothing moves, no network call
+    jumps = _jumps(x_t, p_jump, generator)
+    if free is not None:
+        jumps &= free
+    if not bool(jumps.any()):
+        return x_t  # no token jumps in this step: x stays, and the posterior is not needed
+    return torch.where(jumps, _draw(logits_of(), temperature, generator), x_t)
 
 
 def sample_tokens(
-    posterior_logits,
+    posterior_logits: Callable[[Tensor, Tensor], Tensor],
     x0: Tensor,
     steps: int = 10,
     generator: torch.Generator | None = None,
@@ -256,7 +247,7 @@ def sample_tokens(
     temperature: float = 1.0,
     last_argmax: bool = False,
 ) -> Tensor:
-    """Run ``steps`` Euler steps from x0 (B, K) at t = 0 to t = 1; returns x1 (B, K) in [0, V).
+    """Run ``steps`` :func:`euler_step` steps from x0 (B, K) at t = 0 to t = 1; returns x1 (B, K) in [0, V).
 
     Args:
         posterior_logits: callable (x_t (B, K), t (B,) float32) -> logits (B, K, V).
@@ -283,18 +274,9 @@ def sample_tokens(
     free = None if prefix is None else ~prefix[1].to(torch.bool)
     for i in range(steps):
         t = i * h
-        t_batch = torch.full((x.shape[0],), t, device=x.device)
-        if i == steps - 1:  # the last step returns the posterior draw (or its mode) for every token
-            logits = posterior_logits(x, t_batch)
-            return clamp_prefix(_draw(logits, 0.0 if last_argmax else temperature, generator), prefix)
-        p_jump = jump_probability(t, h, jump)
-        if p_jump == 0.0:
-            continue  # e.g. Euler at t = 0 (kappa'(0) = 0): nothing moves, no network call
-        jumps = _jumps(x, p_jump, generator)
-        if free is not None:
-            jumps &= free
-        if not bool(jumps.any()):
-            continue  # no token jumps in this step: x stays, and the posterior is not needed
-        logits = posterior_logits(x, t_batch)
-        x = torch.where(jumps, _draw(logits, temperature, generator), x)
-    return x
+
+        def logits(x: Tensor = x, t: float = t) -> Tensor:
+            return posterior_logits(x, torch.full((x.shape[0],), t, device=x.device))
+
+        x = euler_step(x, logits, t, h, generator, i == steps - 1, jump, temperature, last_argmax, free)
+    return clamp_prefix(x, prefix)

@@ -103,6 +103,7 @@ class DFMPPolicy(Policy):
 
     CONFIG_KEYS = frozenset(DEFAULTS)
     SAMPLING_KEYS = frozenset({"flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus"})
+    SUPPORTS_PREFIX = True
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
         super().__init__(shapes, {**DEFAULTS, **config})

@@ -3,7 +3,8 @@ whose checkpoint the *live* path can run (state = joints + grippers, as the robo
 
 Each episode starts at home and moves every joint to a per-episode offset along a smooth-step
 (3s² − 2s³) profile while the gripper closes over the second half; state_t = (q_t, g_t) and
-action_t = (q_{t+1}, g_{t+1}), 30 Hz. Used by the deploy tests and ``bench/deploy.py``.
+action_t = (q_{t+1}, g_{t+1}), 30 Hz. Benchmark and test material (``bench/deploy.py``, the deploy
+tests), not part of the product.
 """
 
 from __future__ import annotations
@@ -39,19 +40,22 @@ def reach_buffer(robot: str = "ur5", episodes: int = 12, length: int = 40, seed:
     return ReplayBuffer(data, np.arange(1, episodes + 1) * length, attrs)
 
 
-def train_reach_checkpoint(root: str | Path, robot: str = "ur5", steps: int = 10, preset: str = "tiny") -> Path:
-    """Write the reach dataset under ``root`` and train a DFMP on it (CPU, one thread); returns the run folder."""
+def train_reach_checkpoint(root: str | Path, robot: str = "ur5", steps: int = 10, preset: str = "tiny",
+                           policy: str = "dfmp") -> Path:
+    """Write the reach dataset under ``root`` and train ``policy`` on it (CPU, one thread); returns the run folder."""
     import torch
 
     from dfmp.train.data.replay import write_replay
     from dfmp.train.trainer import TrainConfig, train
 
     root = Path(root)
-    ds = write_replay(root / f"reach_{robot}.zarr", reach_buffer(robot))
+    ds = root / f"reach_{robot}.zarr"
+    if not ds.exists():  # one dataset for every policy trained under ``root``
+        ds = write_replay(ds, reach_buffer(robot))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # 2 shared cores: more threads only contend
     try:
-        res = train(TrainConfig(dataset=str(ds), out=str(root / f"run_{robot}"), policy="dfmp", preset=preset, steps=steps,
+        res = train(TrainConfig(dataset=str(ds), out=str(root / f"run_{robot}_{policy}"), policy=policy, preset=preset, steps=steps,
                                 device="cpu", progress=False, val_fraction=0.0))
     finally:
         torch.set_num_threads(threads)
