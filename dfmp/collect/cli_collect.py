@@ -118,7 +118,7 @@ def replay(
             raise DfmpError(f"{file} was recorded on {m.robot!r}, not {rb!r}")
         seed = int(m.extra.get("seed", 0))
         if not sim:
-            from dfmp.collect.live import replay_on_robot
+            from dfmp.collect.replay_robot import replay_on_robot
 
             res = replay_on_robot(ep, driver or rb, {"host": host} if host else {})
             typer.echo(f"replayed {res.steps} commands of {file.name} on {driver or rb}: max joint error {res.max_joint_error_rad:.2e} rad (mean {res.mean_joint_error_rad:.2e})")

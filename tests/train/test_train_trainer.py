@@ -107,7 +107,7 @@ def test_obs_noise_perturbs_the_training_states_and_is_validated(tmp_path, datas
     a, b, c = weights("a", 0.0), weights("b", 0.0), weights("c", 0.3)
     assert all(torch.equal(a[k], b[k]) for k in a)  # the runs are seeded ...
     assert any(not torch.equal(a[k], c[k]) for k in a)  # ... so only the noise changed these weights
-    with pytest.raises(TrainError, match="obs_noise"):
+    with pytest.raises(TrainError, match="obs-noise"):
         TrainConfig(dataset=dataset, out=str(tmp_path / "d"), obs_noise=-0.1).resolved_preset()
 
 
