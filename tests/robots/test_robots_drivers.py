@@ -27,13 +27,17 @@ from dfmp.robots.spec import get_robot_spec
 class FakeArm:
     """The simulated joint state both fake ur-rtde interfaces share; q follows each servo target."""
 
-    def __init__(self, q0: np.ndarray) -> None:
+    def __init__(self, q0: np.ndarray, clock: SimClock | None = None) -> None:
         self.q = np.array(q0, float)
         self.qd = np.zeros_like(self.q)
-        self.calls: list[tuple[int, str, tuple]] = []  # (perf_counter_ns, method, args)
+        self.clock = clock
+        self.calls: list[tuple[int, str, tuple]] = []  # (stamp [ns]: the clock's, else perf_counter, method, args)
 
     def record(self, name: str, *args: object) -> None:
-        self.calls.append((time.perf_counter_ns(), name, args))
+        self.calls.append((self.clock.now_ns() if self.clock else time.perf_counter_ns(), name, args))
+
+    def count(self, name: str) -> int:
+        return sum(c[1] == name for c in list(self.calls))
 
     def servo_targets(self) -> np.ndarray:
         return np.array([c[2][0] for c in self.calls if c[1] == "servoJ"])
@@ -246,25 +250,36 @@ def test_ur5_estop_latches(ur5) -> None:
     assert cycles[-1].safety.status is SafetyStatus.OK and not np.allclose(arm.servo_targets()[-1], targets[-1])
 
 
-def test_ur5_live_thread_calls_servoj_at_500hz() -> None:
+def test_ur5_live_thread_calls_servoj_once_per_period() -> None:
+    """The servo thread of ``start()``, paced by its clock: one servoJ per 2 ms tick (500 Hz), each
+    told ``time = 2 ms``, targets within limits, a clean stop. A SimClock paces it, so the test counts
+    ticks instead of timing the machine (the achieved wall-clock rate is measured by `make bench`)."""
     spec = get_robot_spec("ur5")
-    arm = FakeArm(spec.q_home)
-    robot = SafeDriver(UR5Driver("10.0.0.2", rtde=fake_ur_rtde(arm)))
+    clock = SimClock(0)
+    arm = FakeArm(spec.q_home, clock=clock)
+    robot = SafeDriver(UR5Driver("10.0.0.2", rtde=fake_ur_rtde(arm)), clock=clock)
+
+    def wait_servo(n: int) -> None:
+        deadline = time.monotonic() + 60
+        while arm.count("servoJ") < n:
+            assert time.monotonic() < deadline, f"{arm.count('servoJ')} servoJ calls, waiting for {n}"
+            time.sleep(0.001)
+
     with robot:
+        robot.command(spec.q_home + 0.2, np.array([1.0]))
         robot.start()
-        t_end = time.monotonic() + 0.6
-        k = 0
-        while time.monotonic() < t_end:  # a 30 Hz stream from this thread
-            robot.command(spec.q_home + 0.2 * np.sin(k / 30.0), np.array([0.0]))
-            k += 1
-            time.sleep(1 / 30)
+        wait_servo(500)
+        robot.command(spec.q_home - 0.2, np.array([0.0]))  # a new target while the thread runs
+        wait_servo(arm.count("servoJ") + 500)
         robot.stop()
         assert not robot.errors
-    stamps = np.array([c[0] for c in arm.calls if c[1] == "servoJ"])
-    period = np.diff(stamps) / 1e6
-    assert len(stamps) >= 0.8 * 0.6 * 500, len(stamps)
-    assert np.median(period) == pytest.approx(2.0, rel=0.05)
-    assert_within_limits(arm.servo_targets(), spec, 0.002)
+    servo = [c for c in arm.calls if c[1] == "servoJ"]
+    assert len(servo) >= 1000
+    np.testing.assert_array_equal(np.diff([c[0] for c in servo]), 2_000_000)  # one call per tick, none skipped
+    assert {c[2][3] for c in servo} == {0.002}  # servoJ(time=) is the cycle
+    targets = arm.servo_targets()
+    assert_within_limits(targets, spec, 0.002)
+    assert np.abs(targets[-1] - (spec.q_home - 0.2)).max() < np.abs(targets[0] - (spec.q_home - 0.2)).max()
     names = [c[1] for c in arm.calls]
     assert names[-3:] == ["stopScript", "disconnect_control", "disconnect_receive"] and "servoStop" in names
 

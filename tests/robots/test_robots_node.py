@@ -65,11 +65,15 @@ def test_robot_node_over_zenoh() -> None:
             assert poses[-1].frames == ("tcp",)
             np.testing.assert_allclose(poses[-1].pose, Kinematics(spec).fk(spec.q_home), atol=1e-9)
             assert (RID, "robot", "driver") in node.alive_nodes()
-            # state at the driver's rate (500 Hz; loose bound: two cores shared by many)
-            n0, t0 = len(states), time.monotonic()
-            time.sleep(0.5)
-            rate = (len(states) - n0) / (time.monotonic() - t0)
-            assert rate > 200, f"state rate {rate:.0f} Hz"
+            # one state per driver cycle (state_every=1), counted against the node's own cycle count: whatever
+            # rate this machine achieves (that is measured by `make bench`), every cycle publishes its state
+            def cycles() -> int:
+                return int(json.loads(node.get(keys.estop(RID), b"status")[0])["cycles"])
+
+            c0, n0 = cycles(), len(states)
+            assert wait_for(lambda: cycles() >= c0 + 200)
+            c1, n1 = cycles(), len(states)
+            assert abs((n1 - n0) - (c1 - c0)) <= 0.1 * (c1 - c0) + 10, (n1 - n0, c1 - c0)
             np.testing.assert_allclose(latest().position, spec.q_home, atol=1e-12)
             assert latest().names == spec.joint_names
 

@@ -1,4 +1,8 @@
-"""Synthetic datasets in the replay layout, for tests and demos.
+"""A toy dataset in the replay layout, to try training without collecting (a documented feature:
+``examples/02_train_from_python.py`` trains on it; the train tests use it too).
+
+    from dfmp.train.data.synthetic import write_bimodal, mode_shares
+    path = write_bimodal("data/bimodal.zarr")        # then: dfmp train --dataset data/bimodal.zarr ...
 
 ``bimodal``: 2-D point trajectories that all start at the origin and move right along x; half the
 episodes arc up (y > 0) and half arc down (y < 0). From the first observation both modes are
