@@ -80,8 +80,9 @@ class Leader(ABC):
 
 
 LEADERS: Registry[type[Leader]] = Registry("leader", error=LeaderError, package="dfmp.collect.leaders",
-                                           skip=("base", "dxl_emulator", "gello_config"))
-"""Leader classes by name (``gello``, ``scripted``), discovered on first read."""
+                                           skip=("base", "dxl_emulator", "gello_config"), plugins="dfmp.leaders")
+"""Leader classes by name (``gello``, ``scripted``), discovered on first read, with those of the modules
+listed in the ``dfmp.leaders`` entry-point group (leaders from other distributions)."""
 L = TypeVar("L", bound=type[Leader])
 
 
