@@ -36,7 +36,7 @@ def ports() -> None:
 
 
 def calibrate_gello_cmd(
-    robot: str = typer.Option(..., "--robot", help="Follower robot: ur5 or panda."),
+    robot: str = typer.Option(..., "--robot", help="Follower robot: any registered robot with Gello defaults, e.g. ur5 or panda."),
     port: str = typer.Option(..., "--port", help="Serial port of the Gello, e.g. /dev/ttyUSB0 (see `dfmp ports`)."),
     baud: int = typer.Option(0, "--baud", help="Bus rate [bit/s] (0 = the config's)."),
     config: Path = typer.Option(None, "--config", help="Start from this config JSON instead of the robot's."),

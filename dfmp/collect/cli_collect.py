@@ -31,7 +31,7 @@ def _parse_hw(size: str) -> tuple[int, int]:
 
 
 def collect(
-    robot: str = typer.Option("ur5", "--robot", help="ur5 or panda."),
+    robot: str = typer.Option("ur5", "--robot", help="Robot name: any registered robot, e.g. ur5 or panda."),
     sim: bool = typer.Option(False, "--sim", help="Use the MuJoCo sim robot and its task (else a real robot via --driver)."),
     task: str = typer.Option("pick_place", "--task", help="Sim task (pick_place, avoid)."),
     leader: str = typer.Option("scripted", "--leader", help="gello or scripted."),
@@ -47,7 +47,7 @@ def collect(
     max_seconds: float = typer.Option(0.0, "--max-seconds", min=0.0, help="Episode time limit in seconds (0 = the task's / 60 s for gello)."),
     port: str = typer.Option("", "--port", help="Serial port of the Gello leader (see `dfmp ports`)."),
     leader_hz: float = typer.Option(100.0, "--leader-hz", help="Leader read rate [Hz] (live)."),
-    driver: str = typer.Option("", "--driver", help="Real-robot backend: ur5, franka or kinematic (default: --robot)."),
+    driver: str = typer.Option("", "--driver", help="Real-robot backend, see `dfmp robot drivers` (default: the robot's own)."),
     host: str = typer.Option("", "--host", help="Robot controller address for the real driver, e.g. 192.168.1.10."),
     camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file); repeat for more."),
     reset_s: float = typer.Option(0.5, "--reset-s", min=0.0, help="Pause between live episodes, in seconds (time to reset the scene)."),
@@ -93,7 +93,7 @@ def replay(
     file: Path = typer.Argument(..., help="An episode .mcap file."),
     robot: str = typer.Option("", "--robot", help="Robot (default: the episode's)."),
     sim: bool = typer.Option(True, "--sim/--real", help="Replay in the MuJoCo sim (lock-step), or on a robot node in real time."),
-    driver: str = typer.Option("", "--driver", help="--real backend: ur5, franka or kinematic (default: the robot)."),
+    driver: str = typer.Option("", "--driver", help="--real backend, see `dfmp robot drivers` (default: the robot's own)."),
     host: str = typer.Option("", "--host", help="--real robot controller address."),
     video: Path = typer.Option(None, "--video", help="Write an MP4 of the replay from --camera."),
     camera: str = typer.Option("front", "--camera", help="Sim camera for --video."),

@@ -126,7 +126,7 @@ def eval_cmd(
 
 def deploy_cmd(
     checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="Run folder to deploy."),
-    robot: str = typer.Option("ur5", "--robot", help="ur5 or panda."),
+    robot: str = typer.Option("ur5", "--robot", help="Robot name: any registered robot, e.g. ur5 or panda."),
     sim: bool = typer.Option(False, "--sim", help="Drive the MuJoCo sim robot instead of the real one."),
     task: str = typer.Option("pick_place", "--task", help="Sim scene to load with --sim."),
     host: str = typer.Option(None, "--host", help="Robot address for the real driver (without --sim)."),
