@@ -28,7 +28,8 @@ from dfmp.bench.paper.workspace import Workspace
 
 ROLLOUT_TASK = "avoid"
 COST_RANK = {"dfmp": 0, "imle": 1, "diffusion": 2, "flow": 3}
-"""Longest training per step first (measured on this CPU: DFMP and IMLE cost ~5-10x a Flow step)."""
+"""Longest training per step first (measured on this CPU: DFMP and IMLE cost ~5-10x a Flow step); a
+policy not measured yet goes last."""
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,7 @@ def training_jobs(cfg: PaperConfig, study_name: str) -> list[Job]:
                 if not (tok == "bin" and v == cfg.vocab and cfg.token_task in cfg.tasks)]
     else:
         jobs = []
-    return sorted(jobs, key=lambda j: (COST_RANK[j.policy], j.task))
+    return sorted(jobs, key=lambda j: (COST_RANK.get(j.policy, len(COST_RANK)), j.policy, j.task))
 
 
 def run_job(cfg: PaperConfig, job: Job) -> str:
