@@ -259,6 +259,23 @@ class DatasetWriter:
         self.episode_ends = meta["episode_ends"]
         self._repair()
 
+    def check_images(self, cameras: Iterable[str], image_hw: tuple[int, int] | None) -> None:
+        """Refuse, before anything is recorded, a collect whose images would not fit the store.
+
+        ``cameras`` exported at ``image_hw`` (H, W) [px] (None: no images) must give exactly the
+        ``images_<cam>`` keys and (H, W, 3) shapes the committed episodes have.
+        """
+        if not self.n_episodes:
+            return
+        have = {k: tuple(a.shape[1:]) for k, a in self.data.arrays() if k.startswith(IMAGE_PREFIX)}
+        want = {IMAGE_PREFIX + c: (*image_hw, 3) for c in cameras} if image_hw is not None else {}
+        if have != want:
+            def fmt(d: dict) -> str:
+                return ", ".join(f"{k[len(IMAGE_PREFIX):]} {v[0]}x{v[1]}" for k, v in sorted(d.items())) or "no cameras"
+
+            raise ExportError(f"{self.path} holds images of {fmt(have)}; this collect would record {fmt(want)}: "
+                              "pass the same --cameras and --image-size, or choose another --out")
+
     def close(self) -> None:
         """Give up the writer lock (the store stays as committed)."""
         self._lock.release()
@@ -426,7 +443,10 @@ def export_episodes(
                         m = ep.metadata
                         attrs = {"robot": m.robot, "task": m.task, "control_hz": config.control_hz, "joint_names": list(m.joint_names), "n_arms": m.n_arms}
                         writer = DatasetWriter(out, attrs, lock=lock)
-                    writer.append(arrays, source=src)
+                    try:
+                        writer.append(arrays, source=src)
+                    except ExportError as e:
+                        raise ExportError(f"{p}: {e}") from None
                     exported.add(src["sha256"])
                     n_ep += 1
                     steps += arrays["action"].shape[0]

@@ -27,7 +27,7 @@ import numpy as np
 
 from dfmp.bus import BusConfig, Node, RpcError, keys
 from dfmp.clock import NS_PER_S, WallClock
-from dfmp.collect.errors import CollectError, LeaderError
+from dfmp.collect.errors import CollectError, ExportError, LeaderError
 from dfmp.messages import (
     CameraFrame,
     EndEffectorPose,
@@ -403,6 +403,7 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
     current: dict[str, Any] = {"rec": None, "gaps": None}
     control: list[str] = []
     try:
+        writer.check_images([n for n, _ in cfg.camera_sources] if not cfg.sim else cfg.cameras, export_cfg.image_hw)
         _wait_ready(procs, events, 120.0)
         with Node("recorder", kind="recorder", robot_id=rid, config=bus) as node:
 
@@ -494,7 +495,10 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                 if keep:
                     from dfmp.collect.episode import read_episode
 
-                    writer.append(episode_arrays(read_episode(path, cameras=export_cfg.image_hw is not None), export_cfg), source=episode_source(path))
+                    try:
+                        writer.append(episode_arrays(read_episode(path, cameras=export_cfg.image_hw is not None), export_cfg), source=episode_source(path))
+                    except ExportError as e:
+                        raise CollectError(f"{files.reject(path)}: the dataset refused it ({e})") from None
                     kept += 1
                     console.print(f"[green]kept[/green] {path.name}: {summary.duration_s:.1f} s, success={success}")
                 else:

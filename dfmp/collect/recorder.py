@@ -308,6 +308,13 @@ class EpisodeFiles:
     def path(self, index: int) -> Path:
         return self.dir / f"episode_{index:04d}.mcap"
 
+    def reject(self, path: str | Path) -> Path:
+        """Move an episode the dataset refused out of the export's way: ``episode_NNNN.mcap.rejected``."""
+        p = Path(path)
+        dst = p.with_name(p.name + ".rejected")
+        p.rename(dst)
+        return dst
+
     def discard(self, path: str | Path) -> None:
         """Delete a discarded episode's file."""
         Path(path).unlink(missing_ok=True)

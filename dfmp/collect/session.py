@@ -12,7 +12,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dfmp.collect.errors import CollectError
+from dfmp.collect.errors import CollectError, ExportError
 from dfmp.collect.export import DatasetWriter, ExportConfig, episode_arrays, episode_source
 from dfmp.collect.recorder import EpisodeFiles, EpisodeMetadata, EpisodeRecorder
 
@@ -102,6 +102,7 @@ def run_collect(cfg: CollectConfig, progress: bool = True) -> CollectReport:
     t0 = time.perf_counter()
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn())
     try:
+        writer.check_images(cfg.cameras, export_cfg.image_hw)  # a --resume that does not fit fails before recording
         with Progress(*columns, disable=not progress) as bar:
             job = bar.add_task("episodes", total=cfg.episodes)
             attempts = 0
@@ -131,7 +132,10 @@ def run_collect(cfg: CollectConfig, progress: bool = True) -> CollectReport:
                 if outcome.success or cfg.keep_failures:
                     from dfmp.collect.episode import read_episode
 
-                    writer.append(episode_arrays(read_episode(path, cameras=export_cfg.image_hw is not None), export_cfg), source=episode_source(path))
+                    try:
+                        writer.append(episode_arrays(read_episode(path, cameras=export_cfg.image_hw is not None), export_cfg), source=episode_source(path))
+                    except ExportError as e:
+                        raise CollectError(f"{files.reject(path)}: the dataset refused it ({e})") from None
                     kept += 1
                     bar.advance(job)
                 else:

@@ -117,3 +117,32 @@ def test_task_object_state_is_the_tail_of_the_observed_state() -> None:
         assert task.object_state().shape == (task.obs_dim - n,)
     finally:
         task.close()
+
+
+def test_a_resume_that_does_not_fit_fails_before_recording(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    base = ["collect", "--sim", "--fast", "--episodes", "1", "--out", str(out), "--max-seconds", "0.5", "--keep-failures", "--cameras", "front"]
+    assert runner.invoke(build_app(), [*base, "--image-size", "24x32"]).exit_code == 0
+    for change in (["--image-size", "16x16"], ["--cameras", "side", "--image-size", "24x32"]):
+        r = runner.invoke(build_app(), [*base, *change, "--resume"])
+        assert r.exit_code == 2 and "holds images of front 24x32; this collect would record" in r.output, r.output
+        assert sorted(p.name for p in (out / "episodes").iterdir()) == ["episode_0000.mcap"]  # nothing recorded
+    r = runner.invoke(build_app(), ["dataset", "export", str(out / "episodes"), "--out", str(out / "dataset.zarr"), "--image-size", "24x32"])
+    assert r.exit_code == 0 and "+0 episodes" in r.output, r.output  # later exports still work
+
+
+def test_an_episode_the_dataset_refuses_is_moved_aside_and_named(tmp_path: Path) -> None:
+    import numpy as np
+
+    from dfmp.collect.export import DatasetWriter
+
+    out = tmp_path / "run"
+    attrs = {"robot": "ur5", "task": "pick_place", "control_hz": 30.0}
+    with DatasetWriter(out / "dataset.zarr", attrs) as w:  # a store whose episodes hold only an action
+        w.append({"action": np.ones((4, 7), np.float32)})
+    r = runner.invoke(build_app(), ["collect", "--sim", "--fast", "--episodes", "1", "--out", str(out), "--max-seconds", "0.5",
+                                    "--keep-failures", "--cameras", "none", "--resume"])
+    assert r.exit_code == 2 and "episode_0000.mcap.rejected: the dataset refused it (episode keys" in r.output, r.output
+    assert [p.name for p in (out / "episodes").iterdir()] == ["episode_0000.mcap.rejected"]
+    r = runner.invoke(build_app(), ["dataset", "info", str(out / "dataset.zarr")])
+    assert r.exit_code == 0 and "episodes: 1" in r.output
