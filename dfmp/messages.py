@@ -59,6 +59,7 @@ class EpisodeEventKind(IntEnum):
     DISCARD = 3  # episode ended and is thrown away
     STOP = 4  # the session ends after this
     ESTOP = 5
+    REJECTED = 6  # the robot's safety layer refused a command (info: "<source>: <reason>")
 
 
 # --------------------------------------------------------------------------- helpers

@@ -53,6 +53,17 @@ def command(robot_id: str) -> str:
     return f"{ns(robot_id)}/command"
 
 
+def command_applied(robot_id: str) -> str:
+    """JointCommand: what the robot's safety layer passed of each fresh command (clamped target,
+    the command's stamp and source), published by the robot node; what the recorder stores."""
+    return f"{ns(robot_id)}/command/applied"
+
+
+def command_rejected(robot_id: str) -> str:
+    """EpisodeEvent (kind REJECTED, info "<source>: <reason>"): a command the safety layer refused."""
+    return f"{ns(robot_id)}/command/rejected"
+
+
 def leader(robot_id: str) -> str:
     return f"{ns(robot_id)}/leader"
 

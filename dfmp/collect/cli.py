@@ -184,6 +184,10 @@ def dataset_info_cmd(
         if info.action_min.size:
             typer.echo(f"action min: {np.round(info.action_min, 3).tolist()}")
             typer.echo(f"action max: {np.round(info.action_max, 3).tolist()}")
+        if info.flagged:
+            which = ", ".join(f"{i} ({n})" for i, n in info.flagged)
+            typer.secho(f"flagged: {len(info.flagged)} episode(s) had commands the robot's safety layer rejected "
+                        f"(episode (rejections)): {which}", fg="yellow")
         if plot is not None:
             typer.echo(f"plot: {plot_dataset(dataset, plot)}")
     except DfmpError as e:

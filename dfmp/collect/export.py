@@ -142,7 +142,33 @@ def episode_arrays(ep: Episode, config: ExportConfig = ExportConfig()) -> dict[s
     out["state"] = np.concatenate(parts, axis=1)
     for c, (s, frames) in cams.items():
         out[IMAGE_PREFIX + c] = _images([frames[i] for i in _hold(s, look)], config.image_hw)
+    for k, v in out.items():  # a dataset never holds a non-finite row
+        if v.dtype.kind == "f" and not np.isfinite(v).all():
+            rows = np.flatnonzero(~np.isfinite(v.reshape(v.shape[0], -1)).all(axis=1))
+            raise ExportError(f"{ep.path}: data/{k} would hold non-finite values in {rows.size} row(s), first {rows[:5].tolist()} "
+                              "(a recording from before commands were stored as the safety layer passed them?); not exported")
     return out
+
+
+def rejected_commands(ep: Episode) -> int:
+    """Commands the robot's safety layer refused during the episode (its end record's count)."""
+    try:
+        return int(ep.end.get("rejected_commands", 0))
+    except ValueError:
+        return 0
+
+
+def provenance(source: dict, ep: Episode) -> dict:
+    """An episode's provenance entry: its file's :func:`episode_source` plus ``rejected_commands``
+    when the robot's safety layer refused any (the episode is then flagged in ``dataset info``)."""
+    n = rejected_commands(ep)
+    return {**source, "rejected_commands": n} if n else dict(source)
+
+
+def append_episode(writer: DatasetWriter, path: str | Path, config: ExportConfig) -> int:
+    """Read, resample and append one episode file with its :func:`provenance`; returns its index."""
+    ep = read_episode(path, cameras=config.image_hw is not None)
+    return writer.append(episode_arrays(ep, config), source=provenance(episode_source(path), ep))
 
 
 def join_per_arm(q: np.ndarray, gripper: np.ndarray) -> np.ndarray:
@@ -444,7 +470,7 @@ def export_episodes(
                         attrs = {"robot": m.robot, "task": m.task, "control_hz": config.control_hz, "joint_names": list(m.joint_names), "n_arms": m.n_arms}
                         writer = DatasetWriter(out, attrs, lock=lock)
                     try:
-                        writer.append(arrays, source=src)
+                        writer.append(arrays, source=provenance(src, ep))
                     except ExportError as e:
                         raise ExportError(f"{p}: {e}") from None
                     exported.add(src["sha256"])
@@ -480,7 +506,8 @@ def exported_hashes(path: str | Path) -> set[str]:
 
 @dataclass(frozen=True)
 class DatasetInfo:
-    """Summary of a dataset: attrs, per-episode lengths, keys with shapes, action min/max (D_a,)."""
+    """Summary of a dataset: attrs, per-episode lengths, keys with shapes, action min/max (D_a,), and
+    ``flagged``: (episode index, commands the safety layer rejected during it) for every such episode."""
 
     path: Path
     attrs: dict
@@ -488,6 +515,7 @@ class DatasetInfo:
     keys: dict[str, tuple]
     action_min: np.ndarray
     action_max: np.ndarray
+    flagged: tuple[tuple[int, int], ...] = ()
 
 
 def dataset_info(path: str | Path) -> DatasetInfo:
@@ -501,7 +529,9 @@ def dataset_info(path: str | Path) -> DatasetInfo:
     lengths = np.diff(np.concatenate([[0], ends]))
     amin = act.min(axis=0) if act.size else np.zeros(0)
     amax = act.max(axis=0) if act.size else np.zeros(0)
-    return DatasetInfo(p, dict(root.attrs), lengths, keys, amin, amax)
+    sources = list(root.attrs.get(SOURCES_ATTR, []))[: ends.size]
+    flagged = tuple((i, int(s["rejected_commands"])) for i, s in enumerate(sources) if s and s.get("rejected_commands"))
+    return DatasetInfo(p, dict(root.attrs), lengths, keys, amin, amax, flagged)
 
 
 def plot_dataset(path: str | Path, out_png: str | Path, max_episodes: int = 20) -> Path:

@@ -355,7 +355,7 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
     from dfmp.bus import process as bproc
     from dfmp.bus import spawn_process, stop_process
     from dfmp.collect.cameras import FrameGapCounter
-    from dfmp.collect.export import DatasetWriter, ExportConfig, episode_arrays, episode_source
+    from dfmp.collect.export import DatasetWriter, ExportConfig, append_episode
     from dfmp.collect.mcap_schemas import Stream
     from dfmp.collect.recorder import EpisodeFiles, EpisodeMetadata, EpisodeRecorder, QueuedRecorder
     from dfmp.collect.session import CollectReport
@@ -418,7 +418,8 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                 return cb
 
             node.subscribe(keys.state(rid), JointState, sink(Stream.STATE))
-            node.subscribe(keys.command(rid), JointCommand, sink(Stream.COMMAND))
+            node.subscribe(keys.command_applied(rid), JointCommand, sink(Stream.COMMAND))  # what the safety layer passed
+            node.subscribe(keys.command_rejected(rid), EpisodeEvent, sink(Stream.EVENTS))  # counted, never data
             node.subscribe(keys.leader(rid), JointCommand, sink(Stream.LEADER))
             node.subscribe(keys.ee_pose(rid), EndEffectorPose, sink(Stream.EE_POSE))
             node.subscribe(keys.objects(rid), JointState, sink(Stream.OBJECTS))
@@ -493,10 +494,8 @@ def run_live_collect(cfg: Any, bus: BusConfig | None = None, camera_hz: float = 
                 if not success:
                     failed += 1
                 if keep:
-                    from dfmp.collect.episode import read_episode
-
                     try:
-                        writer.append(episode_arrays(read_episode(path, cameras=export_cfg.image_hw is not None), export_cfg), source=episode_source(path))
+                        append_episode(writer, path, export_cfg)
                     except ExportError as e:
                         raise CollectError(f"{files.reject(path)}: the dataset refused it ({e})") from None
                     kept += 1

@@ -5,9 +5,10 @@ Per control tick (``control_hz``, 30 Hz) of :func:`record_episode`::
     obs  = task.observation()                      state + camera renders
     read = scripted leader (the task's expert)     LeaderReading at sim time
     out  = teleop bridge (alignment, ramp, follow) JointCommand
-    record state, ee pose, object state, leader, command, camera frames (JPEG) at the tick's stamp
+    record state, ee pose, object state, leader, camera frames (JPEG) at the tick's stamp
     robot.command(out.command); robot.step() x k   SafeDriver(SimDriver(world)): safety + ruckig +
                                                    one 2 ms physics step per cycle, to the next tick
+    record the command as the first cycle's safety layer passed it (a rejection: an event only)
 
 The robot side is the live robot node's (``SafeDriver`` over the sim backend) on a clock that is
 the world's time; the messages go through the same :class:`~dfmp.collect.recorder.EpisodeRecorder`
@@ -29,6 +30,7 @@ from dfmp.collect.mcap_schemas import Stream
 from dfmp.collect.recorder import EpisodeRecorder
 from dfmp.collect.teleop import TeleopBridge, TeleopConfig, TeleopPhase
 from dfmp.messages import EndEffectorPose, EpisodeEvent, EpisodeEventKind, JointCommand, JointState
+from dfmp.robots.node import judged_command
 from dfmp.sim.tasks.base import object_names
 
 
@@ -113,8 +115,10 @@ def record_episode(
         out = bridge.step(reading, st.position)
         if out.phase is TeleopPhase.REFUSED:
             raise CollectError(f"seed {seed}: teleop refused to start: {out.message}")
-        recorder.write(out.command, Stream.COMMAND)
         robot.command(out.command.position, out.command.gripper, out.command.source)
+        judged = judged_command(out.command, robot.step().safety)  # the cycle that judges it
+        if judged is not None:  # what the safety layer passed is recorded; a rejection only as an event
+            recorder.write(judged, Stream.COMMAND if isinstance(judged, JointCommand) else Stream.EVENTS)
         _advance(robot, world, round((k + 1) * tick_ns))
         obs = task.observation()
         held = held + 1 if task.success() else 0

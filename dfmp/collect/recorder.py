@@ -33,7 +33,7 @@ from dfmp.collect.mcap_schemas import (
     foxglove_schema,
     to_foxglove,
 )
-from dfmp.messages import CameraFrame, Message, encode
+from dfmp.messages import CameraFrame, EpisodeEvent, EpisodeEventKind, Message, encode
 
 
 @dataclass(frozen=True)
@@ -139,6 +139,7 @@ class EpisodeRecorder:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self.counts: Counter[str] = Counter()
+        self.rejected = 0  # commands the robot's safety layer refused (REJECTED events)
         self.first_ns: int | None = None
         self.last_ns = 0
         self._w.add_metadata(META_EPISODE, metadata.to_record())
@@ -191,6 +192,8 @@ class EpisodeRecorder:
             rid = self._channel(stream.raw_topic, stream, raw=True)
             self._w.add_message(rid, log_t, encode(msg), stamp)
             self.counts[stream.value] += 1
+        if isinstance(msg, EpisodeEvent) and msg.kind is EpisodeEventKind.REJECTED:
+            self.rejected += 1
         if self.first_ns is None:
             self.first_ns = stamp
         self.last_ns = max(self.last_ns, stamp)
@@ -212,7 +215,8 @@ class EpisodeRecorder:
         """
         if self.closed:
             raise RecorderError(f"{self.path} is already closed")
-        end = {"messages": json.dumps(dict(self.counts)), "first_ns": str(self.first_ns or 0), "last_ns": str(self.last_ns)}
+        end = {"messages": json.dumps(dict(self.counts)), "first_ns": str(self.first_ns or 0), "last_ns": str(self.last_ns),
+               "rejected_commands": str(self.rejected)}
         end.update(outcome or {})
         self._w.flush()  # Writer.add_metadata would put the record before the unfinished chunk
         self._w.add_metadata(META_EPISODE_END, end)

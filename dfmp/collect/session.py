@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dfmp.collect.errors import CollectError, ExportError
-from dfmp.collect.export import DatasetWriter, ExportConfig, episode_arrays, episode_source
+from dfmp.collect.export import DatasetWriter, ExportConfig, append_episode
 from dfmp.collect.recorder import EpisodeFiles, EpisodeMetadata, EpisodeRecorder
 
 
@@ -130,10 +130,8 @@ def run_collect(cfg: CollectConfig, progress: bool = True) -> CollectReport:
                 if not outcome.success:
                     failed += 1
                 if outcome.success or cfg.keep_failures:
-                    from dfmp.collect.episode import read_episode
-
                     try:
-                        writer.append(episode_arrays(read_episode(path, cameras=export_cfg.image_hw is not None), export_cfg), source=episode_source(path))
+                        append_episode(writer, path, export_cfg)
                     except ExportError as e:
                         raise CollectError(f"{files.reject(path)}: the dataset refused it ({e})") from None
                     kept += 1

@@ -26,17 +26,18 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from dfmp.bus import BusConfig, Node, keys
 from dfmp.clock import WallClock
-from dfmp.messages import EndEffectorPose, JointCommand, JointState
+from dfmp.messages import EndEffectorPose, EpisodeEvent, EpisodeEventKind, JointCommand, JointState
 from dfmp.rate import RateLoop
 from dfmp.robots.driver import Driver, SafeDriver, make_driver
 from dfmp.robots.errors import RobotError
-from dfmp.robots.safety import SafetyConfig
+from dfmp.robots.safety import SafetyConfig, SafetyOutput, SafetyStatus
 
 log = logging.getLogger("dfmp.robots.node")
 
@@ -87,11 +88,18 @@ class RobotNode:
             self._fk = Kinematics(robot.spec)
             self._frames = tuple(a.prefix + a.ee_frame for a in robot.spec.arms)
             self._ee_pub = node.publisher(keys.ee_pose(self.rid))
+        # what the safety layer made of each fresh command: the applied one, or a counted rejection
+        self._applied_pub = node.publisher(keys.command_applied(self.rid))
+        self._rejected_pub = node.publisher(keys.command_rejected(self.rid))
+        self._last_cmd: JointCommand | None = None  # the message behind the driver's pending command
+        self._cmd_lock = threading.Lock()  # pairs a message with the cycle that judges it
         node.subscribe(keys.command(self.rid), JointCommand, self._on_command)
         node.queryable(keys.estop(self.rid), self._on_estop)
 
     def _on_command(self, msg: JointCommand) -> None:
-        self.robot.command(msg.position, msg.gripper, msg.source)
+        with self._cmd_lock:
+            self._last_cmd = msg
+            self.robot.command(msg.position, msg.gripper, msg.source)
 
     def _on_estop(self, payload: bytes) -> bytes:
         verb = bytes(payload).strip().lower()
@@ -119,7 +127,12 @@ class RobotNode:
 
     def cycle(self) -> None:
         """One driver cycle, then publish the state (every ``state_every`` cycles)."""
-        self.robot.step()
+        with self._cmd_lock:
+            verdict, msg = self.robot.step().safety, self._last_cmd
+        if msg is not None:
+            judged = judged_command(msg, verdict)
+            if judged is not None:
+                (self._applied_pub if isinstance(judged, JointCommand) else self._rejected_pub).put(judged)
         self.cycles += 1
         if self.cycles % self.state_every == 0:
             st = self.robot.read_state()
@@ -137,6 +150,20 @@ class RobotNode:
             loop.sleep()
             self.cycle()
         log.info("%s: stopped after %d cycles; %s", self.rid, self.cycles, loop.stats())
+
+
+def judged_command(msg: JointCommand, verdict: SafetyOutput) -> JointCommand | EpisodeEvent | None:
+    """What the safety layer made of ``msg`` in the cycle that judged it.
+
+    Returns the command it passed (the clamped target (n,) [rad] and grippers (g,), with ``msg``'s
+    stamp and source), a REJECTED :class:`EpisodeEvent` naming source and reason, or None when the
+    cycle judged no fresh command.
+    """
+    if verdict.status is SafetyStatus.REJECTED:
+        return EpisodeEvent(msg.stamp_ns, EpisodeEventKind.REJECTED, -1, f"{msg.source}: {verdict.reason}")
+    if verdict.new_target:
+        return JointCommand(msg.stamp_ns, verdict.q_target.copy(), verdict.gripper.copy(), msg.source)
+    return None
 
 
 def run_robot_node(
