@@ -285,6 +285,10 @@ class DatasetWriter:
         self.episode_ends = meta["episode_ends"]
         self._repair()
 
+    def _commit(self, end: int) -> None:
+        """Append one episode end [rows]: the step that makes an episode part of the dataset."""
+        self.episode_ends.append(np.array([end], dtype=np.int64))
+
     def check_images(self, cameras: Iterable[str], image_hw: tuple[int, int] | None) -> None:
         """Refuse, before anything is recorded, a collect whose images would not fit the store.
 
@@ -354,13 +358,12 @@ class DatasetWriter:
             self.root.attrs[SOURCES_ATTR] = fixed
         self.repaired = RepairReport(int(raw.size - ends.size), int(rows_dropped))
 
-    def append(self, arrays: dict[str, np.ndarray], before_commit: Callable[[], None] | None = None, source: dict | None = None) -> int:
+    def append(self, arrays: dict[str, np.ndarray], source: dict | None = None) -> int:
         """Append one episode's rows (every key the same length N >= 1) and commit it; returns its index.
 
         Everything is checked before the first row is written. ``source``: the episode file's
         provenance (:func:`episode_source`), recorded with the commit. If anything raises on the
-        way (``before_commit`` included: a test hook run just before the commit), the rows written
-        so far are dropped again and the store holds exactly its committed episodes.
+        way, the rows written so far are dropped again and the store holds exactly its committed episodes.
         """
         lengths = {k: v.shape[0] for k, v in arrays.items()}
         if len(set(lengths.values())) != 1:
@@ -378,12 +381,12 @@ class DatasetWriter:
         import zarr
 
         with zarr.config.set(WRITE_EVERY_CHUNK):
-            self._write(arrays, have, n_new, before_commit, source)
+            self._write(arrays, have, n_new, source)
         if "obs_keys" not in self.root.attrs:
             self.root.attrs["obs_keys"] = sorted(k for k in arrays if k not in ("action", "timestamp_ns"))
         return self.n_episodes - 1
 
-    def _write(self, arrays: dict[str, np.ndarray], have: dict, n_new: int, before_commit: Callable[[], None] | None, source: dict | None) -> None:
+    def _write(self, arrays: dict[str, np.ndarray], have: dict, n_new: int, source: dict | None) -> None:
         """Rows first, provenance next, the end last (see the module docstring); rolled back on any error."""
         self.episode_ends = self.root["meta/episode_ends"]  # reopened under the write-every-chunk config
         try:
@@ -396,9 +399,7 @@ class DatasetWriter:
                 self.data[k].append(v, axis=0)
             # provenance first: an entry past the committed episodes is dropped on reopen
             self.root.attrs[SOURCES_ATTR] = [*self.sources, source]
-            if before_commit is not None:
-                before_commit()
-            self.episode_ends.append(np.array([self.n_steps + n_new], dtype=np.int64))
+            self._commit(self.n_steps + n_new)
         except BaseException:
             self._repair()
             raise

@@ -106,23 +106,47 @@ def test_bimanual_action_is_per_arm() -> None:
         join_per_arm(q[:, :13], g)
 
 
-def test_crash_mid_append_never_shows_half_an_episode(tmp_path: Path) -> None:
+KILLED_BEFORE_COMMIT = """
+import os, signal, sys
+import numpy as np
+from dfmp.collect.export import DatasetWriter
+DatasetWriter._commit = lambda self, end: os.kill(os.getpid(), signal.SIGKILL)  # the process dies right there
+w = DatasetWriter(sys.argv[1], {"robot": "ur5", "task": "t"})
+w.append({"action": np.full((10, 3), 2.0, np.float32), "state": np.zeros((10, 2), np.float32)})
+"""
+
+
+def test_crash_mid_append_never_shows_half_an_episode(tmp_path: Path, monkeypatch) -> None:
+    import os
+    import subprocess
+
+    import zarr
+
     out = tmp_path / "d.zarr"
     ep = {"action": np.ones((10, 3), np.float32), "state": np.zeros((10, 2), np.float32)}
     w = DatasetWriter(out, {"robot": "ur5", "task": "t"})
     w.append(ep)
 
-    def crash() -> None:
-        raise KeyboardInterrupt("power cut")
+    def interrupted(self, end: int) -> None:
+        raise KeyboardInterrupt("Ctrl-C just before the commit")
 
+    monkeypatch.setattr(DatasetWriter, "_commit", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        w.append({k: v * 2 for k, v in ep.items()}, before_commit=crash)
-    assert w.data["action"].shape == (10, 3)  # rolled back in-process too
+        w.append({k: v * 2 for k, v in ep.items()})
+    monkeypatch.undo()
+    assert w.data["action"].shape == (10, 3)  # rolled back in-process
+    w.close()
+    # a process SIGKILLed just before the commit cannot roll back: its rows stay on disk, uncommitted
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    p = subprocess.run([sys.executable, "-c", KILLED_BEFORE_COMMIT, str(out)], env=env, capture_output=True, text=True)
+    assert p.returncode == -9, p.stderr
+    raw = zarr.open_group(str(out), mode="r", zarr_format=2)
+    assert raw["data/action"].shape == (20, 3) and raw["meta/episode_ends"][:].tolist() == [10]
     info = dataset_info(out)
     assert info.lengths.tolist() == [10] and info.keys["action"] == (10, 3)
     assert float(info.action_max.max()) == 1.0  # the half-written episode is invisible
-    w.close()
     w2 = DatasetWriter(out, {"robot": "ur5", "task": "t"})  # reopen repairs the tail
+    assert w2.repaired.rows_dropped == 10
     w2.append({k: v * 3 for k, v in ep.items()})
     import zarr
 
@@ -218,14 +242,16 @@ def test_export_rerun_after_a_failure_adds_no_duplicates(tmp_path: Path) -> None
     assert export_episodes(paths[:1], out, cfg).episodes == 1
 
 
-def test_a_failed_first_episode_leaves_no_keys_behind(tmp_path: Path) -> None:
+def test_a_failed_first_episode_leaves_no_keys_behind(tmp_path: Path, monkeypatch) -> None:
     w = DatasetWriter(tmp_path / "d.zarr", {"robot": "ur5"})
 
-    def fail() -> None:
+    def fail(self, end: int) -> None:
         raise OSError("disk full")
 
+    monkeypatch.setattr(DatasetWriter, "_commit", fail)
     with pytest.raises(OSError):
-        w.append({"action": np.ones((3, 2), np.float32), "state": np.ones((3, 1), np.float32)}, before_commit=fail)
+        w.append({"action": np.ones((3, 2), np.float32), "state": np.ones((3, 1), np.float32)})
+    monkeypatch.undo()
     assert w.n_episodes == 0 and all(a.shape[0] == 0 for _, a in w.data.arrays())
     w.append({"action": np.ones((4, 2), np.float32)})  # a different key set is fine for the real first episode
     info = dataset_info(tmp_path / "d.zarr")
