@@ -76,6 +76,30 @@ def bench_recorder() -> list[dict]:
     ]
 
 
+def bench_recorder_streams() -> list[dict]:
+    """The joint streams alone (no cameras, whose JPEG bytes dominate a file): 10 s of state + command
+    at 500 Hz through the synchronous recorder: its CPU and the file size they make."""
+    from dfmp.collect.recorder import EpisodeMetadata, EpisodeRecorder
+    from dfmp.messages import JointCommand, JointState
+
+    names = tuple(f"j{i}" for i in range(7))
+    with tempfile.TemporaryDirectory() as d:
+        rec = EpisodeRecorder(Path(d) / "e.mcap", EpisodeMetadata(robot="panda", task="bench", joint_names=names))
+        c0 = time.thread_time()
+        for k in range(5000):
+            t = 1_000_000_000 + k * 2_000_000
+            q = np.full(7, k * 1e-3)
+            rec.write(JointState(t, names, q, q, q, np.array([0.5])))
+            rec.write(JointCommand(t, q, np.array([0.5]), "teleop"))
+        rec.close()
+        cpu = time.thread_time() - c0
+        size = (Path(d) / "e.mcap").stat().st_size
+    return [
+        row(B, "recorder CPU, 10 s of state + command @500 Hz (no cameras)", cpu * 1e3, "ms"),
+        row(B, "recorder file size, 10 s of state + command @500 Hz (no cameras)", size / 1e3, "kB"),
+    ]
+
+
 def _stream_main(rid: str, seconds: float, ready, go, published) -> None:
     """Spawned publisher: three 640x480 JPEG cameras at 30 fps + state and command at 500 Hz; puts the
     number of camera frames it published on the ``published`` queue at the end."""
@@ -254,7 +278,7 @@ def bench_live_collect() -> list[dict]:
 
 
 def run() -> list[dict]:
-    out = bench_gello() + bench_export() + bench_recorder() + bench_recorder_node()
+    out = bench_gello() + bench_export() + bench_recorder() + bench_recorder_streams() + bench_recorder_node()
     try:
         out += bench_teleop_latency() + bench_live_collect()
     except ImportError:

@@ -1,4 +1,5 @@
-"""Reading an episode MCAP back into dfmp messages (the raw wire channels and the camera images)."""
+"""Reading an episode MCAP back into dfmp messages: each stream's protobuf channel, decoded through the
+schema in the file (the standard ``mcap_protobuf`` decoder); a format-1 file's ``/raw`` channels."""
 
 from __future__ import annotations
 
@@ -13,13 +14,17 @@ from dfmp.collect.mcap_schemas import (
     META_EPISODE,
     META_EPISODE_END,
     META_RECOVERY,
-    RAW_ENCODING,
-    RAW_PREFIX,
     Stream,
-    camera_frame_from_foxglove,
+    decode_record,
+    is_legacy_channel,
+    stream_of_topic,
 )
 from dfmp.collect.recorder import EpisodeMetadata
 from dfmp.messages import CameraFrame, MessageError, decode
+
+
+class _NoSummary:
+    channels: dict = {}
 
 
 @dataclass
@@ -72,8 +77,10 @@ class Episode:
 
 def read_episode(path: str | Path, cameras: bool = True) -> Episode:
     """Load an episode file (a finished one; run ``dfmp recover`` on a crashed one first)."""
+    from google.protobuf.message import DecodeError
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
 
     p = Path(path)
     try:
@@ -87,21 +94,32 @@ def read_episode(path: str | Path, cameras: bool = True) -> Episode:
             if META_EPISODE not in meta:
                 raise RecorderError(f"{p} has no {META_EPISODE} metadata; not a dfmp episode")
             ep = Episode(p, EpisodeMetadata.from_record(meta[META_EPISODE]), meta.get(META_EPISODE_END, {}), recovery=meta.get(META_RECOVERY, {}))
-            by_topic = {s.raw_topic: s for s in Stream}
             counts: Counter[str] = Counter()
-            for _, ch, msg in reader.iter_messages(log_time_order=False):
-                if ch.message_encoding == RAW_ENCODING and ch.topic.startswith(RAW_PREFIX):
-                    s = by_topic.get(ch.topic)
+            legacy = any(is_legacy_channel(c.message_encoding, c.topic) for c in (reader.get_summary() or _NoSummary()).channels.values())
+            raw_streams = {s.raw_topic: s for s in Stream}
+            decoders = DecoderFactory()
+            for schema, ch, msg in reader.iter_messages(log_time_order=False):
+                if legacy and not ch.topic.startswith(CAMERA_PREFIX):  # format 1: the /raw channels hold the data
+                    s = raw_streams.get(ch.topic) if is_legacy_channel(ch.message_encoding, ch.topic) else None
                     if s is not None:
                         ep.streams.setdefault(s, []).append(decode(msg.data))
                         counts[s.value] += 1
-                elif ch.topic.startswith(CAMERA_PREFIX):
-                    counts[ch.topic] += 1
-                    if cameras:
-                        md = ch.metadata
-                        frame = camera_frame_from_foxglove(msg.data, msg.sequence, int(md.get("width", 0)), int(md.get("height", 0)))
-                        ep.cameras.setdefault(md.get("camera", ch.topic[len(CAMERA_PREFIX) :]), []).append(frame)
+                    continue
+                s = stream_of_topic(ch.topic)
+                if s is None:
+                    continue
+                counts[ch.topic] += 1
+                if s is Stream.CAMERA and not cameras:
+                    continue
+                dec = decoders.decoder_for(ch.message_encoding, schema)
+                if dec is None:
+                    raise RecorderError(f"{p}: channel {ch.topic} ({ch.message_encoding}) has no protobuf schema")
+                m = decode_record(s, dec(msg.data), dict(ch.metadata), msg.sequence)
+                if s is Stream.CAMERA:
+                    ep.cameras.setdefault(ch.metadata.get("camera", ch.topic[len(CAMERA_PREFIX) :]), []).append(m)
+                else:
+                    ep.streams.setdefault(s, []).append(m)
             ep.read_counts = dict(counts)
-        except (McapError, MessageError, ValueError, EOFError) as e:
+        except (McapError, MessageError, DecodeError, ValueError, EOFError) as e:
             raise RecorderError(f"cannot read episode {p} ({type(e).__name__}: {e}); if it crashed, run `dfmp recover {p}`") from None
     return ep

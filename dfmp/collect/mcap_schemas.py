@@ -1,35 +1,64 @@
-"""What an episode MCAP file holds: topics, Foxglove schemas, and the conversions to them.
+"""What an episode MCAP file holds: one channel per stream, each protobuf with its schema in the file.
 
-Every stream is written twice, except cameras (written once, as images are large):
+Every stream is written once, in protobuf (``message_encoding = "protobuf"``), with the schema
+(a ``FileDescriptorSet``) in the file, so any MCAP tool (Foxglove, ``mcap`` + the protobuf decoder
+factory) decodes every channel, and ``recover`` / ``export`` / ``replay`` read the same channels::
 
-    /state, /command, /leader      foxglove.JointStates (protobuf)   — for Foxglove's plots
-    /ee_pose                       foxglove.PosesInFrame             — 3D panel
-    /objects                       foxglove.JointStates              — task object state vector
-    /events                        foxglove.Log
-    /camera/<name>                 foxglove.CompressedImage; MCAP ``sequence`` = frame seq,
-                                   channel metadata holds camera, width, height
-    /raw/<stream>                  dfmp wire bytes (``message_encoding = "dfmp"``), lossless —
-                                   what export reads
+    /state, /objects      foxglove.JointStates     joints: name, position [rad], velocity [rad/s],
+                                                   effort [N·m]; grippers last, named gripper<i>
+                                                   (position = opening in [0, 1])
+    /command, /leader     dfmp.JointCommand        timestamp, position (n,) [rad], gripper (g,), source
+    /ee_pose              foxglove.PosesInFrame    frame "world"; the frame names are the channel's
+                                                   ``frames`` metadata (JSON list)
+    /events               dfmp.EpisodeEvent        timestamp, kind (number), kind_name, episode, info
+    /camera/<name>        foxglove.CompressedImage MCAP ``sequence`` = frame seq; channel metadata
+                                                   holds camera, width, height
+
+dfmp's own schemas (where no Foxglove schema fits: a command's source, an event's kind)::
+
+    package dfmp;  import "google/protobuf/timestamp.proto";
+    message JointCommand { google.protobuf.Timestamp timestamp = 1; repeated double position = 2;
+                           repeated double gripper = 3; string source = 4; }
+    message EpisodeEvent { google.protobuf.Timestamp timestamp = 1; int32 kind = 2; string kind_name = 3;
+                           int32 episode = 4; string info = 5; }
 
 ``log_time`` is when the recorder received a message [ns], ``publish_time`` its capture stamp.
 Episode metadata is an MCAP Metadata record named ``dfmp.episode`` (written at open), and
-``dfmp.episode_end`` (written at close).
+``dfmp.episode_end`` (written last, at close).
+
+Older files (recording format 1) wrote each stream twice: Foxglove channels plus ``/raw/<stream>``
+channels of dfmp wire bytes (``message_encoding = "dfmp"``); readers take the ``/raw`` channels of
+such a file (:func:`is_legacy_channel`).
 """
 
 from __future__ import annotations
 
+import functools
+import json
+import re
 from enum import Enum
 
-from dfmp.clock import NS_PER_S
-from dfmp.messages import CameraFrame, EndEffectorPose, EpisodeEvent, JointCommand, JointState
+import numpy as np
 
-RAW_ENCODING = "dfmp"
-RAW_PREFIX = "/raw"
+from dfmp.clock import NS_PER_S
+from dfmp.messages import (
+    CameraFrame,
+    EndEffectorPose,
+    EpisodeEvent,
+    EpisodeEventKind,
+    JointCommand,
+    JointState,
+)
+
+RAW_ENCODING = "dfmp"  # format 1 only
+RAW_PREFIX = "/raw"  # format 1 only
 CAMERA_PREFIX = "/camera/"
 META_EPISODE = "dfmp.episode"
 META_EPISODE_END = "dfmp.episode_end"
 META_RECOVERY = "dfmp.recovery"
 PROFILE = "dfmp"
+RECORDING_FORMAT = 2  # 1: Foxglove + /raw dfmp channels; 2: one protobuf channel per stream
+_GRIPPER = re.compile(r"gripper\d+$")
 
 
 class Stream(Enum):
@@ -45,7 +74,20 @@ class Stream(Enum):
 
     @property
     def raw_topic(self) -> str:
+        """The stream's format-1 ``/raw`` channel."""
         return RAW_PREFIX + self.value
+
+
+SCHEMA_OF = {
+    Stream.STATE: "foxglove.JointStates",
+    Stream.OBJECTS: "foxglove.JointStates",
+    Stream.COMMAND: "dfmp.JointCommand",
+    Stream.LEADER: "dfmp.JointCommand",
+    Stream.EE_POSE: "foxglove.PosesInFrame",
+    Stream.EVENTS: "dfmp.EpisodeEvent",
+    Stream.CAMERA: "foxglove.CompressedImage",
+}
+"""Stream -> the protobuf message (schema) name its channel carries."""
 
 
 def default_stream(msg: object) -> Stream:
@@ -63,99 +105,159 @@ def default_stream(msg: object) -> Stream:
     raise TypeError(f"no recorder stream for {type(msg).__name__}")
 
 
-def _stamp(stamp_ns: int):
-    import foxglove.messages as fm
-
-    return fm.Timestamp(sec=int(stamp_ns // NS_PER_S), nsec=int(stamp_ns % NS_PER_S))
-
-
-def foxglove_schema(stream: Stream):
-    """The foxglove-sdk message class for a stream (its ``get_schema()`` gives name/encoding/data)."""
-    import foxglove.messages as fm
-
-    return {
-        Stream.STATE: fm.JointStates,
-        Stream.COMMAND: fm.JointStates,
-        Stream.LEADER: fm.JointStates,
-        Stream.OBJECTS: fm.JointStates,
-        Stream.EE_POSE: fm.PosesInFrame,
-        Stream.EVENTS: fm.Log,
-        Stream.CAMERA: fm.CompressedImage,
-    }[stream]
+def is_legacy_channel(message_encoding: str, topic: str) -> bool:
+    """True for a format-1 ``/raw`` channel of dfmp wire bytes."""
+    return message_encoding == RAW_ENCODING and topic.startswith(RAW_PREFIX)
 
 
-def to_foxglove(msg: object, names: tuple[str, ...] = ()) -> bytes:
-    """Protobuf bytes of a dfmp message in its Foxglove schema.
+# ---------------------------------------------------------------- schemas (FileDescriptorSets)
 
-    Joint vectors are named from ``msg.names`` (JointState) or ``names``; grippers are
-    appended as ``gripper<i>``.
+
+def _dfmp_file():
+    """The FileDescriptorProto of dfmp's own recording messages (see the module docstring)."""
+    from google.protobuf import descriptor_pb2 as d
+
+    F = d.FieldDescriptorProto  # noqa: N806
+    f = d.FileDescriptorProto(name="dfmp/recording.proto", package="dfmp", syntax="proto3",
+                              dependency=["google/protobuf/timestamp.proto"])
+
+    def add(msg, name: str, number: int, typ: int, repeated: bool = False, type_name: str = "") -> None:
+        label = F.LABEL_REPEATED if repeated else F.LABEL_OPTIONAL
+        msg.field.add(name=name, number=number, type=typ, label=label, **({"type_name": type_name} if type_name else {}))
+
+    m = f.message_type.add(name="JointCommand")
+    add(m, "timestamp", 1, F.TYPE_MESSAGE, type_name=".google.protobuf.Timestamp")
+    add(m, "position", 2, F.TYPE_DOUBLE, repeated=True)
+    add(m, "gripper", 3, F.TYPE_DOUBLE, repeated=True)
+    add(m, "source", 4, F.TYPE_STRING)
+    e = f.message_type.add(name="EpisodeEvent")
+    add(e, "timestamp", 1, F.TYPE_MESSAGE, type_name=".google.protobuf.Timestamp")
+    add(e, "kind", 2, F.TYPE_INT32)
+    add(e, "kind_name", 3, F.TYPE_STRING)
+    add(e, "episode", 4, F.TYPE_INT32)
+    add(e, "info", 5, F.TYPE_STRING)
+    return f
+
+
+@functools.cache
+def schema_data(name: str) -> bytes:
+    """The serialized ``FileDescriptorSet`` of message ``name`` (a Foxglove or a dfmp schema)."""
+    from google.protobuf import descriptor_pb2, timestamp_pb2
+
+    if name.startswith("foxglove."):
+        import foxglove.messages as fm
+
+        return bytes(getattr(fm, name.split(".", 1)[1]).get_schema().data)
+    ts = descriptor_pb2.FileDescriptorProto()
+    timestamp_pb2.DESCRIPTOR.CopyToProto(ts)
+    return descriptor_pb2.FileDescriptorSet(file=[ts, _dfmp_file()]).SerializeToString()
+
+
+@functools.cache
+def message_class(name: str) -> type:
+    """The protobuf runtime class of message ``name``, built from :func:`schema_data` (what a reader does)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    fds = descriptor_pb2.FileDescriptorSet.FromString(schema_data(name))
+    pool = descriptor_pool.DescriptorPool()
+    by_name = {f.name: f for f in fds.file}
+
+    def add(f) -> None:
+        for dep in f.dependency:
+            if dep in by_name:
+                add(by_name.pop(dep))
+        pool.Add(f)
+
+    while by_name:
+        add(by_name.popitem()[1])
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+
+
+# ---------------------------------------------------------------- dfmp message <-> protobuf
+
+
+def _stamp(pb, stamp_ns: int) -> None:
+    pb.timestamp.seconds, pb.timestamp.nanos = int(stamp_ns // NS_PER_S), int(stamp_ns % NS_PER_S)
+
+
+def _ns(pb) -> int:
+    return int(pb.timestamp.seconds) * NS_PER_S + int(pb.timestamp.nanos)
+
+
+def channel_metadata(msg: object, stream: Stream) -> dict[str, str]:
+    """What a stream's channel records once (camera name and size, end-effector frame names)."""
+    if stream is Stream.CAMERA and isinstance(msg, CameraFrame):
+        return {"camera": msg.camera, "width": str(msg.width), "height": str(msg.height)}
+    if stream is Stream.EE_POSE and isinstance(msg, EndEffectorPose):
+        return {"frames": json.dumps(list(msg.frames))}
+    return {}
+
+
+def encode_record(msg: object, stream: Stream, names: tuple[str, ...] = ()) -> bytes:
+    """Protobuf bytes of a dfmp message in its stream's schema (:data:`SCHEMA_OF`).
+
+    ``names``: joint names for a JointState stream whose message carries none of the right length.
     """
-    import foxglove.messages as fm
-
-    if isinstance(msg, JointState | JointCommand):
-        q = msg.position
-        jn = msg.names if isinstance(msg, JointState) else names
-        if len(jn) != len(q):
-            jn = tuple(f"joint{i}" for i in range(len(q)))
-        joints = [fm.JointState(name=n, position=float(v)) for n, v in zip(jn, q, strict=True)]
-        joints += [fm.JointState(name=f"gripper{i}", position=float(v)) for i, v in enumerate(msg.gripper)]
-        return fm.JointStates(timestamp=_stamp(msg.stamp_ns), joints=joints).encode()
-    if isinstance(msg, EndEffectorPose):
-        poses = [
-            fm.Pose(position=fm.Vector3(x=p[0], y=p[1], z=p[2]), orientation=fm.Quaternion(w=p[3], x=p[4], y=p[5], z=p[6]))
-            for p in msg.pose.tolist()
-        ]
-        return fm.PosesInFrame(timestamp=_stamp(msg.stamp_ns), frame_id="world", poses=poses).encode()
-    if isinstance(msg, CameraFrame):
-        return fm.CompressedImage(timestamp=_stamp(msg.stamp_ns), frame_id=msg.camera, data=msg.data, format=msg.encoding).encode()
-    if isinstance(msg, EpisodeEvent):
-        return fm.Log(timestamp=_stamp(msg.stamp_ns), level=fm.LogLevel.Info, message=f"{msg.kind.name} episode {msg.episode} {msg.info}".strip(), name="dfmp").encode()
-    raise TypeError(f"no Foxglove conversion for {type(msg).__name__}")
-
-
-# ---------------------------------------------------------------- reading CompressedImage back
-
-
-def _varint(buf: bytes, i: int) -> tuple[int, int]:
-    shift = v = 0
-    while True:
-        b = buf[i]
-        i += 1
-        v |= (b & 0x7F) << shift
-        if not b & 0x80:
-            return v, i
-        shift += 7
+    pb = message_class(SCHEMA_OF[stream])()
+    _stamp(pb, msg.stamp_ns)  # type: ignore[attr-defined]
+    if SCHEMA_OF[stream] == "foxglove.JointStates":
+        jn = msg.names if len(msg.names) == len(msg.position) else names  # type: ignore[attr-defined]
+        for n, q, qd, tau in zip(jn, msg.position, msg.velocity, msg.effort, strict=True):  # type: ignore[attr-defined]
+            pb.joints.add(name=n, position=q, velocity=qd, effort=tau)
+        for i, g in enumerate(msg.gripper):  # type: ignore[attr-defined]
+            pb.joints.add(name=f"gripper{i}", position=g)
+    elif stream in (Stream.COMMAND, Stream.LEADER):
+        pb.position.extend(msg.position.tolist())  # type: ignore[attr-defined]
+        pb.gripper.extend(msg.gripper.tolist())  # type: ignore[attr-defined]
+        pb.source = msg.source  # type: ignore[attr-defined]
+    elif stream is Stream.EE_POSE:
+        pb.frame_id = "world"
+        for p in msg.pose.tolist():  # type: ignore[attr-defined]
+            pose = pb.poses.add()
+            pose.position.x, pose.position.y, pose.position.z = p[0], p[1], p[2]
+            pose.orientation.w, pose.orientation.x, pose.orientation.y, pose.orientation.z = p[3], p[4], p[5], p[6]
+    elif stream is Stream.EVENTS:
+        pb.kind, pb.kind_name, pb.episode, pb.info = int(msg.kind), msg.kind.name, msg.episode, msg.info  # type: ignore[attr-defined]
+    elif stream is Stream.CAMERA:
+        pb.frame_id, pb.data, pb.format = msg.camera, msg.data, msg.encoding  # type: ignore[attr-defined]
+    return pb.SerializeToString()
 
 
-def protobuf_records(buf: bytes) -> list[tuple[int, int | bytes]]:
-    """Top-level fields of a protobuf message in order (varint, fixed and length-delimited)."""
-    out: list[tuple[int, int | bytes]] = []
-    i = 0
-    while i < len(buf):
-        key, i = _varint(buf, i)
-        num, wire = key >> 3, key & 7
-        if wire == 0:
-            v, i = _varint(buf, i)
-        elif wire == 2:
-            n, i = _varint(buf, i)
-            v, i = bytes(buf[i : i + n]), i + n
-        elif wire in (1, 5):
-            n = 8 if wire == 1 else 4
-            v, i = bytes(buf[i : i + n]), i + n
-        else:
-            raise ValueError(f"unsupported protobuf wire type {wire}")
-        out.append((num, v))
-    return out
+def decode_record(stream: Stream, pb, metadata: dict[str, str], sequence: int = 0):
+    """The dfmp message a decoded protobuf record (``pb``) of ``stream`` was written from.
+
+    ``metadata``: the channel's metadata; ``sequence``: the record's MCAP sequence (camera frame seq).
+    """
+    t = _ns(pb)
+    if SCHEMA_OF[stream] == "foxglove.JointStates":
+        joints = list(pb.joints)
+        k = len(joints)
+        while k and _GRIPPER.match(joints[k - 1].name):
+            k -= 1
+        arm, grip = joints[:k], joints[k:]
+        return JointState(t, tuple(j.name for j in arm), np.array([j.position for j in arm]), np.array([j.velocity for j in arm]),
+                          np.array([j.effort for j in arm]), np.array([j.position for j in grip]))
+    if stream in (Stream.COMMAND, Stream.LEADER):
+        return JointCommand(t, np.array(pb.position, dtype=float), np.array(pb.gripper, dtype=float), pb.source)
+    if stream is Stream.EE_POSE:
+        frames = tuple(json.loads(metadata.get("frames", "[]")))
+        pose = np.array([[p.position.x, p.position.y, p.position.z, p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z]
+                         for p in pb.poses]).reshape(-1, 7)
+        if len(frames) != pose.shape[0]:
+            frames = tuple(f"frame{i}" for i in range(pose.shape[0]))
+        return EndEffectorPose(t, frames, pose)
+    if stream is Stream.EVENTS:
+        return EpisodeEvent(t, EpisodeEventKind(pb.kind), pb.episode, pb.info)
+    return CameraFrame(t, pb.frame_id or metadata.get("camera", ""), int(metadata.get("width", 0)), int(metadata.get("height", 0)),
+                       pb.format, bytes(pb.data), sequence)
 
 
-def protobuf_fields(buf: bytes) -> dict[int, int | bytes]:
-    """Top-level fields as {number: value} (the last one wins, as protobuf does for scalars)."""
-    return dict(protobuf_records(buf))
-
-
-def camera_frame_from_foxglove(data: bytes, sequence: int, width: int, height: int) -> CameraFrame:
-    """Rebuild the :class:`CameraFrame` a ``foxglove.CompressedImage`` record was written from."""
-    f = protobuf_fields(data)  # 1 timestamp, 2 data, 3 format, 4 frame_id
-    ts = protobuf_fields(f.get(1, b""))  # type: ignore[arg-type]
-    stamp = int(ts.get(1, 0)) * NS_PER_S + int(ts.get(2, 0))
-    return CameraFrame(stamp, f.get(4, b"").decode(), width, height, f.get(3, b"").decode(), f.get(2, b""), sequence)  # type: ignore[union-attr]
+def stream_of_topic(topic: str) -> Stream | None:
+    """The stream a (format 2) channel topic carries; None for an unknown topic."""
+    if topic.startswith(CAMERA_PREFIX):
+        return Stream.CAMERA
+    try:
+        s = Stream(topic)
+    except ValueError:
+        return None
+    return None if s is Stream.CAMERA else s

@@ -27,13 +27,26 @@ from dfmp.collect.mcap_schemas import (
     META_EPISODE,
     META_EPISODE_END,
     PROFILE,
-    RAW_ENCODING,
+    RECORDING_FORMAT,
+    SCHEMA_OF,
     Stream,
+    channel_metadata,
     default_stream,
-    foxglove_schema,
-    to_foxglove,
+    encode_record,
+    schema_data,
 )
-from dfmp.messages import CameraFrame, EpisodeEvent, EpisodeEventKind, Message, encode
+from dfmp.messages import (
+    CameraFrame,
+    EndEffectorPose,
+    EpisodeEvent,
+    EpisodeEventKind,
+    JointCommand,
+    JointState,
+    Message,
+)
+
+_TYPES = {Stream.STATE: JointState, Stream.OBJECTS: JointState, Stream.COMMAND: JointCommand, Stream.LEADER: JointCommand,
+          Stream.EE_POSE: EndEffectorPose, Stream.EVENTS: EpisodeEvent, Stream.CAMERA: CameraFrame}
 
 
 @dataclass(frozen=True)
@@ -142,28 +155,20 @@ class EpisodeRecorder:
         self.rejected = 0  # commands the robot's safety layer refused (REJECTED events)
         self.first_ns: int | None = None
         self.last_ns = 0
-        self._w.add_metadata(META_EPISODE, metadata.to_record())
+        self._w.add_metadata(META_EPISODE, {**metadata.to_record(), "recording_format": str(RECORDING_FORMAT)})
         self._last_flush = time.monotonic()
         self.flushes = 0
         self.closed = False
         self.flush()
 
     # ------------------------------------------------------------------ channels
-    def _schema(self, stream: Stream) -> int:
-        cls = foxglove_schema(stream)
-        s = cls.get_schema()
-        if s.name not in self._schemas:
-            self._schemas[s.name] = self._w.register_schema(s.name, s.encoding, bytes(s.data))
-        return self._schemas[s.name]
-
-    def _channel(self, topic: str, stream: Stream, raw: bool, metadata: dict[str, str] | None = None) -> int:
+    def _channel(self, topic: str, stream: Stream, metadata: dict[str, str]) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            if raw:
-                cid = self._w.register_channel(topic, RAW_ENCODING, 0, metadata or {})
-            else:
-                cid = self._w.register_channel(topic, "protobuf", self._schema(stream), metadata or {})
-            self._channels[topic] = cid
+            name = SCHEMA_OF[stream]
+            if name not in self._schemas:
+                self._schemas[name] = self._w.register_schema(name, "protobuf", schema_data(name))
+            cid = self._channels[topic] = self._w.register_channel(topic, "protobuf", self._schemas[name], metadata)
         return cid
 
     # ------------------------------------------------------------------ writing
@@ -175,23 +180,19 @@ class EpisodeRecorder:
         if self.closed:
             raise RecorderError(f"{self.path} is closed")
         stream = stream or default_stream(msg)
+        if not isinstance(msg, _TYPES[stream]):
+            raise RecorderError(f"stream {stream.value} takes {_TYPES[stream].__name__}, got {type(msg).__name__}")
         stamp = msg.stamp_ns
         log_t = stamp if log_time_ns is None else int(log_time_ns)
+        seq = 0
+        topic = stream.value
         if stream is Stream.CAMERA:
-            if not isinstance(msg, CameraFrame) or msg.encoding not in ("jpeg", "png"):
-                raise RecorderError(f"camera streams take jpeg/png CameraFrames, got {type(msg).__name__}")
-            topic = CAMERA_PREFIX + msg.camera
-            meta = {"camera": msg.camera, "width": str(msg.width), "height": str(msg.height)}
-            cid = self._channel(topic, stream, raw=False, metadata=meta)
-            self._w.add_message(cid, log_t, to_foxglove(msg), stamp, sequence=msg.seq & 0xFFFFFFFF)
-            self.counts[topic] += 1
-        else:
-            names = self.metadata.joint_names
-            cid = self._channel(stream.value, stream, raw=False)
-            self._w.add_message(cid, log_t, to_foxglove(msg, names), stamp)
-            rid = self._channel(stream.raw_topic, stream, raw=True)
-            self._w.add_message(rid, log_t, encode(msg), stamp)
-            self.counts[stream.value] += 1
+            if msg.encoding not in ("jpeg", "png"):  # type: ignore[union-attr]
+                raise RecorderError(f"camera streams take jpeg/png CameraFrames, got {msg.encoding!r}")  # type: ignore[union-attr]
+            topic, seq = CAMERA_PREFIX + msg.camera, msg.seq & 0xFFFFFFFF  # type: ignore[union-attr]
+        cid = self._channel(topic, stream, channel_metadata(msg, stream))
+        self._w.add_message(cid, log_t, encode_record(msg, stream, self.metadata.joint_names), stamp, sequence=seq)
+        self.counts[topic] += 1
         if isinstance(msg, EpisodeEvent) and msg.kind is EpisodeEventKind.REJECTED:
             self.rejected += 1
         if self.first_ns is None:

@@ -1,4 +1,5 @@
-"""Recorder -> MCAP (Foxglove schemas + raw wire bytes), read back, crash + recover."""
+"""Recorder -> MCAP (one protobuf channel per stream, schemas in the file), read back, crash + recover;
+format-1 files (Foxglove + /raw dfmp channels) stay readable."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import pytest
 
 from dfmp.collect.episode import read_episode
 from dfmp.collect.errors import RecorderError
-from dfmp.collect.mcap_schemas import Stream, protobuf_fields, protobuf_records
+from dfmp.collect.mcap_schemas import Stream
 from dfmp.collect.recorder import EpisodeFiles, EpisodeMetadata, EpisodeRecorder, QueuedRecorder
 from dfmp.collect.recover import recover
 from dfmp.messages import EpisodeEvent, EpisodeEventKind
@@ -62,15 +63,62 @@ def test_episode_round_trip_and_foxglove_schemas(tmp_path: Path) -> None:
         r = make_reader(f)
         summ = r.get_summary()
         schemas = {s.name for s in summ.schemas.values()}
-        assert {"foxglove.JointStates", "foxglove.CompressedImage", "foxglove.PosesInFrame", "foxglove.Log"} <= schemas
+        assert schemas == {"foxglove.JointStates", "foxglove.CompressedImage", "foxglove.PosesInFrame", "dfmp.JointCommand", "dfmp.EpisodeEvent"}
         topics = {c.topic: c.message_encoding for c in summ.channels.values()}
-        assert topics["/camera/front"] == "protobuf" and topics["/raw/state"] == "dfmp"
-        # JointStates protobuf carries the joint names and positions
-        _, _, m = next(r.iter_messages(topics=["/state"]))
-        joints = [protobuf_fields(v) for num, v in protobuf_records(m.data) if num == 2]
-        assert [j[1] for j in joints] == [n.encode() for n in NAMES] + [b"gripper0"]
+        assert topics == dict.fromkeys(["/state", "/command", "/leader", "/ee_pose", "/events", "/camera/front"], "protobuf")  # each stream once
+    with pytest.raises(RecorderError, match="stream /state takes JointState"):
+        EpisodeRecorder(tmp_path / "x.mcap", META).write(command(1, np.zeros(6)), Stream.STATE)
     with pytest.raises(RecorderError, match="never overwritten"):
         EpisodeRecorder(path, META)
+
+
+def test_every_channel_decodes_with_the_plain_mcap_reader(tmp_path: Path) -> None:
+    """What any MCAP tool does: the protobuf decoder factory and the schema in the file, nothing of dfmp."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    path = tmp_path / "episode_0003.mcap"
+    _write_episode(path)
+    seen: dict[str, list] = {}
+    with open(path, "rb") as f:
+        for schema, channel, _, decoded in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            assert schema is not None and schema.encoding == "protobuf" and channel.message_encoding == "protobuf"
+            seen.setdefault(channel.topic, []).append(decoded)
+    assert sorted(seen) == ["/camera/front", "/command", "/ee_pose", "/events", "/leader", "/state"]
+    st = seen["/state"][5]
+    assert [j.name for j in st.joints] == [*NAMES, "gripper0"] and st.joints[0].position == pytest.approx(0.05)
+    assert st.timestamp.seconds == 1 and st.timestamp.nanos == 50_000_000
+    cmd = seen["/leader"][0]
+    assert cmd.source == "leader:scripted" and list(cmd.position) == pytest.approx([0.2] * 6) and list(cmd.gripper) == [0.3]
+    assert seen["/events"][0].kind_name == "KEEP" and seen["/events"][0].info == "success"
+    assert seen["/camera/front"][0].format == "jpeg" and seen["/camera/front"][0].data[:2] == b"\xff\xd8"
+    assert seen["/ee_pose"][1].poses[0].position.x == pytest.approx(0.001)
+
+
+def test_format_1_files_stay_readable(tmp_path: Path) -> None:
+    """A file as dfmp wrote it before: Foxglove channels for viewers, the data in /raw dfmp channels."""
+    import foxglove.messages as fm
+    from mcap.writer import Writer
+
+    from dfmp.messages import encode
+
+    path = tmp_path / "old.mcap"
+    sent = [state(1_000_000_000 + k, np.full(6, 0.1 * k), 0.5) for k in range(5)]
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="dfmp", library="dfmp 0.1")
+        w.add_metadata("dfmp.episode", META.to_record())
+        s = fm.JointStates.get_schema()
+        viewer = w.register_channel("/state", "protobuf", w.register_schema(s.name, s.encoding, bytes(s.data)))
+        raw = w.register_channel("/raw/state", "dfmp", 0)
+        for m in sent:
+            w.add_message(viewer, m.stamp_ns, fm.JointStates(joints=[]).encode(), m.stamp_ns)
+            w.add_message(raw, m.stamp_ns, encode(m), m.stamp_ns)
+        w.add_metadata("dfmp.episode_end", {"messages": '{"/state": 5}', "success": "true"})
+        w.finish()
+    ep = read_episode(path)
+    assert [m.stamp_ns for m in ep.streams[Stream.STATE]] == [m.stamp_ns for m in sent] and not ep.partial
+    np.testing.assert_array_equal(ep.streams[Stream.STATE][4].position, sent[4].position)
 
 
 def test_queued_recorder_drops_when_full_and_counts(tmp_path: Path) -> None:

@@ -21,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _collect_fixtures import NAMES, command, state  # noqa: E402
 
 META = EpisodeMetadata(robot="ur5", task="t", joint_names=NAMES)
+PER_CHUNK = 2 * 30  # messages per chunk: 30 states + 30 commands, each written once
 
 
 def _episode(path: Path, batches: int = 6, per: int = 30, extra_state: int = 0, flush_last: bool = True) -> None:
@@ -63,7 +64,7 @@ def test_a_flipped_byte_costs_one_chunk_not_the_file(tmp_path: Path) -> None:
     floor = readable_messages(path)
     rep = recover(path)
     assert rep.skipped_chunks == 1 and not rep.was_complete
-    assert rep.messages >= floor and rep.messages == 4 * 30 * 5  # every other chunk is kept
+    assert rep.messages >= floor and rep.messages == PER_CHUNK * 5  # every other chunk is kept
     assert not path.with_name(path.name + ".orig").exists()  # verified, so the copy went
     ep = read_episode(path, cameras=False)
     assert [m.stamp_ns for m in ep.streams[Stream.STATE]] == full[:30] + full[60:]
@@ -82,8 +83,8 @@ def test_a_bad_crc_chunk_is_kept_and_marks_the_episode(tmp_path: Path) -> None:
 
     with open(path, "rb") as f:
         plain = sum(1 for _ in make_reader(f).iter_messages())
-    assert plain == 4 * 30 * 6  # a reader that does not check CRCs returns every message (replay does)
-    assert readable_messages(path) == 4 * 30  # one that checks them stops at chunk 1
+    assert plain == PER_CHUNK * 6  # a reader that does not check CRCs returns every message (replay does)
+    assert readable_messages(path) == PER_CHUNK  # one that checks them stops at chunk 1
     rep = recover(path)
     assert rep.crc_mismatch_chunks == 1 and rep.messages == plain
     assert read_episode(path, cameras=False).partial
@@ -95,7 +96,7 @@ def test_a_complete_file_is_left_untouched(tmp_path: Path) -> None:
     before = path.read_bytes()
     ino = path.stat().st_ino
     rep = recover(path)
-    assert rep.was_complete and rep.messages == 4 * 30 * 6
+    assert rep.was_complete and rep.messages == PER_CHUNK * 6
     assert path.stat().st_ino == ino and path.read_bytes() == before
     out = tmp_path / "d.zarr"
     cfg = ExportConfig(image_hw=None)
@@ -137,7 +138,7 @@ def test_recover_never_keeps_fewer_messages_than_a_reader_gets(tmp_path: Path, m
         recover(path)
     path.with_name(path.name + ".orig").unlink()
     rep = recover(path)
-    assert rep.messages == 4 * 30 * 5 and read_episode(path, cameras=False).partial
+    assert rep.messages == PER_CHUNK * 5 and read_episode(path, cameras=False).partial
     with pytest.raises(RecorderError, match="never overwrites"):
         recover(path, tmp_path / "episode_0000.mcap")
 
