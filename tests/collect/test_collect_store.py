@@ -17,6 +17,7 @@ from dfmp.cli import build_app
 from dfmp.collect.errors import ExportError
 from dfmp.collect.export import DatasetWriter, dataset_info
 from dfmp.collect.recorder import EpisodeMetadata, EpisodeRecorder
+from dfmp.collect.recover import recover
 from dfmp.lock import LockError, WriterLock
 from dfmp.train.data.replay import DatasetError, load_replay
 
@@ -167,6 +168,9 @@ def test_collect_and_train_refuse_a_folder_another_process_writes(tmp_path: Path
         assert p.stdout.readline().strip() == "locked"
         r = CliRunner().invoke(build_app(), ["collect", "--sim", "--fast", "--episodes", "1", "--out", str(out), "--cameras", "none"])
         assert r.exit_code == 2 and f"episode folder {out / 'episodes'} is being written by pid {p.pid}" in r.output, r.output
+        (out / "episodes" / "episode_0000.mcap").write_bytes(b"\x89MCAP0\r\n")
+        with pytest.raises(LockError, match=f"episode folder {out / 'episodes'} is being written by pid {p.pid}"):
+            recover(out / "episodes" / "episode_0000.mcap")  # not while a collect writes the folder
         with pytest.raises(LockError, match=f"run folder {out / 'run'} is being written by pid {p.pid}"):
             train(TrainConfig(dataset=str(ds), out=str(out / "run"), policy="flow", preset="tiny", steps=1, progress=False))
     finally:
