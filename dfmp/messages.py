@@ -60,6 +60,7 @@ class EpisodeEventKind(IntEnum):
     STOP = 4  # the session ends after this
     ESTOP = 5
     SUCCESS = 6  # the sim task's monitor says the task is achieved (published by dfmp.sim.node)
+    REJECTED = 7  # the robot's safety layer refused a command (info: "<source>: <reason>")
 
 
 # --------------------------------------------------------------------------- helpers

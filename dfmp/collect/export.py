@@ -142,7 +142,33 @@ def episode_arrays(ep: Episode, config: ExportConfig = ExportConfig()) -> dict[s
     out["state"] = np.concatenate(parts, axis=1)
     for c, (s, frames) in cams.items():
         out[IMAGE_PREFIX + c] = _images([frames[i] for i in _hold(s, look)], config.image_hw)
+    for k, v in out.items():  # a dataset never holds a non-finite row
+        if v.dtype.kind == "f" and not np.isfinite(v).all():
+            rows = np.flatnonzero(~np.isfinite(v.reshape(v.shape[0], -1)).all(axis=1))
+            raise ExportError(f"{ep.path}: data/{k} would hold non-finite values in {rows.size} row(s), first {rows[:5].tolist()} "
+                              "(a recording from before commands were stored as the safety layer passed them?); not exported")
     return out
+
+
+def rejected_commands(ep: Episode) -> int:
+    """Commands the robot's safety layer refused during the episode (its end record's count)."""
+    try:
+        return int(ep.end.get("rejected_commands", 0))
+    except ValueError:
+        return 0
+
+
+def provenance(source: dict, ep: Episode) -> dict:
+    """An episode's provenance entry: its file's :func:`episode_source` plus ``rejected_commands``
+    when the robot's safety layer refused any (the episode is then flagged in ``dataset info``)."""
+    n = rejected_commands(ep)
+    return {**source, "rejected_commands": n} if n else dict(source)
+
+
+def append_episode(writer: DatasetWriter, path: str | Path, config: ExportConfig) -> int:
+    """Read, resample and append one episode file with its :func:`provenance`; returns its index."""
+    ep = read_episode(path, cameras=config.image_hw is not None)
+    return writer.append(episode_arrays(ep, config), source=provenance(episode_source(path), ep))
 
 
 def join_per_arm(q: np.ndarray, gripper: np.ndarray) -> np.ndarray:
@@ -259,6 +285,27 @@ class DatasetWriter:
         self.episode_ends = meta["episode_ends"]
         self._repair()
 
+    def _commit(self, end: int) -> None:
+        """Append one episode end [rows]: the step that makes an episode part of the dataset."""
+        self.episode_ends.append(np.array([end], dtype=np.int64))
+
+    def check_images(self, cameras: Iterable[str], image_hw: tuple[int, int] | None) -> None:
+        """Refuse, before anything is recorded, a collect whose images would not fit the store.
+
+        ``cameras`` exported at ``image_hw`` (H, W) [px] (None: no images) must give exactly the
+        ``images_<cam>`` keys and (H, W, 3) shapes the committed episodes have.
+        """
+        if not self.n_episodes:
+            return
+        have = {k: tuple(a.shape[1:]) for k, a in self.data.arrays() if k.startswith(IMAGE_PREFIX)}
+        want = {IMAGE_PREFIX + c: (*image_hw, 3) for c in cameras} if image_hw is not None else {}
+        if have != want:
+            def fmt(d: dict) -> str:
+                return ", ".join(f"{k[len(IMAGE_PREFIX):]} {v[0]}x{v[1]}" for k, v in sorted(d.items())) or "no cameras"
+
+            raise ExportError(f"{self.path} holds images of {fmt(have)}; this collect would record {fmt(want)}: "
+                              "pass the same --cameras and --image-size, or choose another --out")
+
     def close(self) -> None:
         """Give up the writer lock (the store stays as committed)."""
         self._lock.release()
@@ -311,13 +358,12 @@ class DatasetWriter:
             self.root.attrs[SOURCES_ATTR] = fixed
         self.repaired = RepairReport(int(raw.size - ends.size), int(rows_dropped))
 
-    def append(self, arrays: dict[str, np.ndarray], before_commit: Callable[[], None] | None = None, source: dict | None = None) -> int:
+    def append(self, arrays: dict[str, np.ndarray], source: dict | None = None) -> int:
         """Append one episode's rows (every key the same length N >= 1) and commit it; returns its index.
 
         Everything is checked before the first row is written. ``source``: the episode file's
         provenance (:func:`episode_source`), recorded with the commit. If anything raises on the
-        way (``before_commit`` included: a test hook run just before the commit), the rows written
-        so far are dropped again and the store holds exactly its committed episodes.
+        way, the rows written so far are dropped again and the store holds exactly its committed episodes.
         """
         lengths = {k: v.shape[0] for k, v in arrays.items()}
         if len(set(lengths.values())) != 1:
@@ -335,12 +381,12 @@ class DatasetWriter:
         import zarr
 
         with zarr.config.set(WRITE_EVERY_CHUNK):
-            self._write(arrays, have, n_new, before_commit, source)
+            self._write(arrays, have, n_new, source)
         if "obs_keys" not in self.root.attrs:
             self.root.attrs["obs_keys"] = sorted(k for k in arrays if k not in ("action", "timestamp_ns"))
         return self.n_episodes - 1
 
-    def _write(self, arrays: dict[str, np.ndarray], have: dict, n_new: int, before_commit: Callable[[], None] | None, source: dict | None) -> None:
+    def _write(self, arrays: dict[str, np.ndarray], have: dict, n_new: int, source: dict | None) -> None:
         """Rows first, provenance next, the end last (see the module docstring); rolled back on any error."""
         self.episode_ends = self.root["meta/episode_ends"]  # reopened under the write-every-chunk config
         try:
@@ -353,9 +399,7 @@ class DatasetWriter:
                 self.data[k].append(v, axis=0)
             # provenance first: an entry past the committed episodes is dropped on reopen
             self.root.attrs[SOURCES_ATTR] = [*self.sources, source]
-            if before_commit is not None:
-                before_commit()
-            self.episode_ends.append(np.array([self.n_steps + n_new], dtype=np.int64))
+            self._commit(self.n_steps + n_new)
         except BaseException:
             self._repair()
             raise
@@ -426,7 +470,10 @@ def export_episodes(
                         m = ep.metadata
                         attrs = {"robot": m.robot, "task": m.task, "control_hz": config.control_hz, "joint_names": list(m.joint_names), "n_arms": m.n_arms}
                         writer = DatasetWriter(out, attrs, lock=lock)
-                    writer.append(arrays, source=src)
+                    try:
+                        writer.append(arrays, source=provenance(src, ep))
+                    except ExportError as e:
+                        raise ExportError(f"{p}: {e}") from None
                     exported.add(src["sha256"])
                     n_ep += 1
                     steps += arrays["action"].shape[0]
@@ -460,7 +507,8 @@ def exported_hashes(path: str | Path) -> set[str]:
 
 @dataclass(frozen=True)
 class DatasetInfo:
-    """Summary of a dataset: attrs, per-episode lengths, keys with shapes, action min/max (D_a,)."""
+    """Summary of a dataset: attrs, per-episode lengths, keys with shapes, action min/max (D_a,), and
+    ``flagged``: (episode index, commands the safety layer rejected during it) for every such episode."""
 
     path: Path
     attrs: dict
@@ -468,6 +516,7 @@ class DatasetInfo:
     keys: dict[str, tuple]
     action_min: np.ndarray
     action_max: np.ndarray
+    flagged: tuple[tuple[int, int], ...] = ()
 
 
 def dataset_info(path: str | Path) -> DatasetInfo:
@@ -481,7 +530,9 @@ def dataset_info(path: str | Path) -> DatasetInfo:
     lengths = np.diff(np.concatenate([[0], ends]))
     amin = act.min(axis=0) if act.size else np.zeros(0)
     amax = act.max(axis=0) if act.size else np.zeros(0)
-    return DatasetInfo(p, dict(root.attrs), lengths, keys, amin, amax)
+    sources = list(root.attrs.get(SOURCES_ATTR, []))[: ends.size]
+    flagged = tuple((i, int(s["rejected_commands"])) for i, s in enumerate(sources) if s and s.get("rejected_commands"))
+    return DatasetInfo(p, dict(root.attrs), lengths, keys, amin, amax, flagged)
 
 
 def plot_dataset(path: str | Path, out_png: str | Path, max_episodes: int = 20) -> Path:

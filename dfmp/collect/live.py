@@ -130,7 +130,10 @@ class LiveRecorder:
         self.gaps: Any = None
         self.control: list[str] = []
         rid = cfg.robot
-        for key, typ, stream in ((keys.state(rid), JointState, Stream.STATE), (keys.command(rid), JointCommand, Stream.COMMAND),
+        # commands as the safety layer passed them (applied), rejections only as counted events, never as data
+        for key, typ, stream in ((keys.state(rid), JointState, Stream.STATE),
+                                 (keys.command_applied(rid), JointCommand, Stream.COMMAND),
+                                 (keys.command_rejected(rid), EpisodeEvent, Stream.EVENTS),
                                  (keys.leader(rid), JointCommand, Stream.LEADER), (keys.ee_pose(rid), EndEffectorPose, Stream.EE_POSE),
                                  (keys.objects(rid), JointState, Stream.OBJECTS), (keys.cameras(rid), CameraFrame, Stream.CAMERA)):
             node.subscribe(key, typ, self._sink(stream))
@@ -233,7 +236,8 @@ def run_live_collect(cfg: CollectConfig, bus: BusConfig | None = None, camera_hz
 
     bus = bus or BusConfig.from_env()
     spec = get_robot_spec(cfg.robot)
-    session = Session.open(cfg, spec.joint_names, spec.n_arms, cameras=bool(cfg.cameras if cfg.sim else cfg.camera_sources))
+    session = Session.open(cfg, spec.joint_names, spec.n_arms,
+                           cameras=tuple(cfg.cameras) if cfg.sim else tuple(n for n, _ in cfg.camera_sources))
     calibration = LEADERS.get(cfg.leader).calibration_json(cfg.robot)
     plans = process_plan(cfg, camera_hz)
     events = {p.name: bproc.event() for p in plans}

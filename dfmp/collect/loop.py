@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dfmp.collect.config import CollectConfig, CollectReport
-from dfmp.collect.errors import CollectError
-from dfmp.collect.export import DatasetWriter, ExportConfig, episode_arrays, episode_source
+from dfmp.collect.errors import CollectError, ExportError
+from dfmp.collect.export import DatasetWriter, ExportConfig, append_episode
 from dfmp.collect.recorder import EpisodeFiles
 
 
@@ -40,7 +40,7 @@ class Session:
     export: ExportConfig
 
     @classmethod
-    def open(cls, cfg: CollectConfig, joint_names: tuple[str, ...], n_arms: int, cameras: bool) -> Session:
+    def open(cls, cfg: CollectConfig, joint_names: tuple[str, ...], n_arms: int, cameras: tuple[str, ...]) -> Session:
         """Refuse an OUT holding episodes unless ``cfg.resume``; open (or create) its dataset."""
         out = Path(cfg.out)
         files = EpisodeFiles(out / "episodes")
@@ -49,7 +49,13 @@ class Session:
         export = ExportConfig(control_hz=cfg.control_hz, image_hw=tuple(cfg.image_hw) if cameras else None)
         writer = DatasetWriter(out / "dataset.zarr", {"robot": cfg.robot, "task": cfg.task, "control_hz": cfg.control_hz,
                                                       "joint_names": list(joint_names), "n_arms": n_arms})
-        return cls(cfg, files, writer, export)
+        session = cls(cfg, files, writer, export)
+        try:  # a --resume whose cameras or image size do not fit the dataset fails before anything is recorded
+            writer.check_images(cameras, export.image_hw)
+        except BaseException:
+            session.close()
+            raise
+        return session
 
     def close(self) -> None:
         """Release the writer locks of ``episodes/`` and ``dataset.zarr``."""
@@ -81,10 +87,10 @@ def run_episodes(session: Session, record: Callable[[int, int, Path], Take],
         if not take.success:
             failed += 1
         if take.keep:
-            from dfmp.collect.episode import read_episode
-
-            arrays = episode_arrays(read_episode(path, cameras=session.export.image_hw is not None), session.export)
-            session.writer.append(arrays, source=episode_source(path))
+            try:
+                append_episode(session.writer, path, session.export)
+            except ExportError as e:  # moved aside, so no later export trips over it
+                raise CollectError(f"{files.reject(path)}: the dataset refused it ({e})") from None
             kept += 1
         else:
             files.discard(path)

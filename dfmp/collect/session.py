@@ -37,7 +37,7 @@ def run_lockstep_collect(cfg: CollectConfig, progress: bool = True) -> CollectRe
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn())
     session = None
     try:
-        session = Session.open(cfg, task.robot.joint_names, task.robot.n_arms, cameras=bool(cfg.cameras))
+        session = Session.open(cfg, task.robot.joint_names, task.robot.n_arms, cameras=tuple(cfg.cameras))
         with Progress(*columns, disable=not progress) as bar:
             job = bar.add_task("episodes", total=cfg.episodes)
 
