@@ -4,3 +4,9 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+# torch's compiler stack (torch._dynamo -> triton, pulled in by torch.optim and torchvision) segfaults when it is
+# first imported after MuJoCo created an EGL context in the same process. The product never mixes the two in
+# that order (collect and train are separate processes); the test session does, so import it first.
+import torch._dynamo  # noqa: E402, F401
+import torchvision  # noqa: E402, F401
