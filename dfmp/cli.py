@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import sys
 from importlib.metadata import entry_points
+from pathlib import Path
 from typing import Any
 
 import typer
@@ -49,6 +50,32 @@ def parse_settings(items: list[str] | None, flag: str = "--set") -> dict:
         if isinstance(out[key], str) and out[key].strip().lower() in ("nan", "inf", "+inf", "-inf", "infinity"):
             raise typer.BadParameter(f"{flag} {item!r}: settings must be finite numbers")
     return out
+
+
+def png_out(path: Path, flag: str = "--plot", default_name: str = "plot.png") -> Path:
+    """The PNG file an output option such as ``--plot`` will write, checked before any work is done.
+
+    An existing folder gets ``default_name`` inside it; a name without a suffix gets ``.png`` (what
+    matplotlib would add silently). Raises :class:`DfmpError` for another format, a path whose parent is
+    a file, or one that cannot be written. The caller prints the returned path: the file actually written.
+    """
+    import os
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / default_name
+    elif not path.suffix:
+        path = path.with_suffix(".png")
+    if path.suffix.lower() != ".png":
+        raise DfmpError(f"{flag} writes a PNG image: end the name in .png, got {str(path)!r}")
+    if path.exists() and not path.is_file():
+        raise DfmpError(f"{flag} {str(path)!r} exists and is not a file")
+    base = next((p for p in path.absolute().parents if p.exists()), None)
+    if base is None or not base.is_dir():
+        raise DfmpError(f"{flag} {str(path)!r}: {str(base)!r} is a file, not a folder")
+    if not os.access(base, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise DfmpError(f"{flag} {str(path)!r} cannot be written ({str(base)!r} is read-only); choose another path")
+    return path
 
 
 class OneLineErrors(TyperGroup):

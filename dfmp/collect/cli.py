@@ -95,6 +95,8 @@ def recover_cmd(
     from dfmp.collect.recover import recover
 
     try:
+        if out is not None and out.exists() and out.absolute() != file.absolute():
+            raise DfmpError(f"--out {out} already exists; recover never overwrites a file: choose a new name or remove it")
         r = recover(file, out)
     except DfmpError as e:
         raise fail(e) from None
@@ -125,8 +127,11 @@ def dataset_export(
     from dfmp.collect.export import ExportConfig, export_episodes
 
     try:
-        hw = None if image_size.lower() == "none" else tuple(int(x) for x in image_size.lower().split("x"))
+        hw = None if image_size.lower() == "none" else _parse_hw(image_size)
         cfg = ExportConfig(control_hz=hz, image_hw=hw)  # type: ignore[arg-type]
+        if not episodes.exists():
+            raise DfmpError(f"{episodes} does not exist; pass a folder of episode_*.mcap files or one .mcap file")
+        _check_store_out(out)
         files = sorted(episodes.glob("episode_*.mcap")) if episodes.is_dir() else [episodes]
         if not files:
             raise DfmpError(f"no episode_*.mcap files in {episodes}")
@@ -146,6 +151,28 @@ def dataset_export(
     typer.secho(f"{rep.path}: +{rep.episodes} episodes, +{rep.steps} steps in {rep.seconds:.1f} s", fg="green")
 
 
+def _parse_hw(size: str) -> tuple[int, int]:
+    try:
+        h, w = (int(x) for x in size.lower().split("x"))
+    except ValueError:
+        raise DfmpError(f"--image-size must look like 96x96 (HxW) or 'none', got {size!r}") from None
+    return h, w
+
+
+def _check_store_out(out: Path) -> None:
+    """Refuse an ``--out`` that is a file, a non-empty folder that is not a zarr store, or not writable."""
+    import os
+
+    if out.exists() and not out.is_dir():
+        raise DfmpError(f"--out {out} is a file; a dataset is a .zarr folder: choose another --out")
+    if out.is_dir() and not (out / ".zgroup").exists() and any(out.iterdir()):
+        raise DfmpError(f"--out {out} is a folder that is not a dfmp dataset (no .zgroup); export never turns "
+                        "an existing folder into one: choose a new .zarr path")
+    base = next(p for p in (out.absolute(), *out.absolute().parents) if p.exists())
+    if not base.is_dir() or not os.access(base, os.W_OK | os.X_OK):
+        raise DfmpError(f"--out {out}: {base} is not writable; choose another --out")
+
+
 def _names(paths: tuple[Path, ...], most: int = 5) -> str:
     """``a.mcap, b.mcap, ... (+n more)``."""
     shown = ", ".join(p.name for p in paths[:most])
@@ -163,10 +190,18 @@ def dataset_info_cmd(
     """
     import numpy as np
 
+    from dfmp.cli import png_out
     from dfmp.collect.export import dataset_info, plot_dataset
 
     try:
-        info = dataset_info(dataset)
+        if plot is not None:
+            plot = png_out(plot, "--plot", "actions.png")
+        if not dataset.exists():
+            raise DfmpError(f"{dataset} does not exist")
+        try:
+            info = dataset_info(dataset)
+        except KeyError as e:  # a zarr group without data/ or meta/: nothing exported into it yet
+            raise DfmpError(f"{dataset} is an empty zarr group ({e.args[0]!r} missing): export episodes into it first") from None
         typer.echo(f"{info.path}: robot={info.attrs.get('robot')} task={info.attrs.get('task')} control_hz={info.attrs.get('control_hz')}")
         n = len(info.lengths)
         if n:
@@ -179,7 +214,13 @@ def dataset_info_cmd(
             typer.echo(f"action min: {np.round(info.action_min, 3).tolist()}")
             typer.echo(f"action max: {np.round(info.action_max, 3).tolist()}")
         if plot is not None:
-            typer.echo(f"plot: {plot_dataset(dataset, plot)}")
+            if not n:
+                raise DfmpError(f"{dataset} has no episodes to plot")
+            try:
+                written = plot_dataset(dataset, plot)
+            except OSError as e:
+                raise DfmpError(f"cannot write --plot {plot}: {e.strerror or e}") from None
+            typer.echo(f"plot: {written}")
     except DfmpError as e:
         raise fail(e) from None
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,6 +71,6 @@ def read_episode(path: str | Path, cameras: bool = True) -> Episode:
                     md = ch.metadata
                     frame = camera_frame_from_foxglove(msg.data, msg.sequence, int(md.get("width", 0)), int(md.get("height", 0)))
                     ep.cameras.setdefault(md.get("camera", ch.topic[len(CAMERA_PREFIX) :]), []).append(frame)
-        except (McapError, MessageError, ValueError, EOFError) as e:
+        except (McapError, MessageError, ValueError, EOFError, RuntimeError, struct.error) as e:  # RuntimeError: lz4
             raise RecorderError(f"cannot read episode {p} ({type(e).__name__}: {e}); if it crashed, run `dfmp recover {p}`") from None
     return ep

@@ -42,8 +42,17 @@ def echo(
 
     Examples: [bold]dfmp echo dfmp/ur5/state -n 5[/bold]   [bold]dfmp echo 'dfmp/ur5/camera/*' --hz[/bold]
     """
+    import zenoh
+
     from dfmp.bus import BusConfig, Node
+    from dfmp.cli import fail
     from dfmp.messages import MessageError, decode
+
+    try:
+        zenoh.KeyExpr(key)
+    except zenoh.ZError:
+        raise fail(f"{key!r} is not a key expression: chunks are separated by single '/', none empty, "
+                   "no leading or trailing '/' (e.g. dfmp/ur5/state or 'dfmp/ur5/**')") from None
 
     lock = threading.Lock()
     stamps: deque[float] = deque(maxlen=10_000)

@@ -50,6 +50,17 @@ def compare_command(
             sizes = [int(v) for v in _parse_list(vocab, "--vocab")]
         except ValueError:
             raise typer.BadParameter(f"--vocab must be comma-separated integers, got {vocab!r}") from None
+        from dfmp.cli import png_out
+        from dfmp.train.trainer import MAX_VOCAB
+
+        bad = [v for v in sizes if not 2 <= v <= MAX_VOCAB]
+        if bad:
+            raise typer.BadParameter(f"--vocab sizes must lie in 2..{MAX_VOCAB} (one token value is no code), got {bad}")
+        for flag, value, low in (("--horizon", horizon, 1), ("--max-chunks", max_chunks, 1), ("--vq-steps", vq_steps, 1)):
+            if value < low:
+                raise typer.BadParameter(f"{flag} must be >= {low}, got {value}")
+        if plot is not None:
+            plot = png_out(plot, "--plot", "tokenizers.png")
         import torch
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -80,6 +91,11 @@ def compare_command(
         from dfmp.cli import fail
 
         raise fail(exc) from None
+    if not any(e is not None for row in result.mse.values() for e in row.values()):
+        from dfmp.cli import fail
+
+        why = next((w for r in result.skipped.values() for w in r.values()), "no result")
+        raise fail(f"no tokenizer supports vocabulary sizes {sizes} on these chunks ({why}); try --vocab 16,64,256")
     for name, reasons in result.skipped.items():
         for v, why in reasons.items():
             err.print(f"[yellow]skipped[/yellow] {name} V={v}: {why}")

@@ -51,6 +51,10 @@ class Task(ABC):
         scene = build_scene(self.robot, self.cameras)
         self._add_objects(scene)
         self.world = SimWorld(scene.compile(), self.robot)
+        vis = self.world.model.vis.global_
+        if self.cameras and (self.image_size[0] > vis.offheight or self.image_size[1] > vis.offwidth):
+            raise SimError(f"image size {self.image_size[0]}x{self.image_size[1]} (HxW) exceeds MuJoCo's offscreen "
+                           f"framebuffer of {vis.offheight}x{vis.offwidth}; use at most that")
         self.ik = IKSolver(self.robot)
         self.world.add_monitor(lambda _w: self._monitor())
         self.world.reset()
