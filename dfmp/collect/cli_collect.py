@@ -30,6 +30,14 @@ def _parse_hw(size: str) -> tuple[int, int]:
     return h, w
 
 
+def _remove_if_nothing_recorded(out: Path, fresh: bool) -> None:
+    """A collect that failed before recording anything removes the ``out`` it created, so it blocks no retry."""
+    import shutil
+
+    if fresh and out.is_dir() and not any(out.rglob("*.mcap")):
+        shutil.rmtree(out, ignore_errors=True)
+
+
 def collect(
     robot: str = typer.Option("ur5", "--robot", help="ur5 or panda."),
     sim: bool = typer.Option(False, "--sim", help="Use the MuJoCo sim robot and its task (else a real robot via --driver)."),
@@ -83,7 +91,12 @@ def collect(
             max_seconds=max_seconds, port=port, leader_hz=leader_hz, reset_s=reset_s,
             sim=sim, driver=driver, driver_kwargs={"host": host} if host else {}, camera_sources=tuple(sources),
         )
-        report = run_collect(cfg)
+        fresh = not out.exists()
+        try:
+            report = run_collect(cfg)
+        except DfmpError:
+            _remove_if_nothing_recorded(out, fresh)
+            raise
     except DfmpError as e:
         raise fail(e) from None
     typer.secho(

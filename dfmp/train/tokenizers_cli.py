@@ -100,7 +100,13 @@ def compare_command(
         for v, why in reasons.items():
             err.print(f"[yellow]skipped[/yellow] {name} V={v}: {why}")
     if plot is not None:
-        err.print(f"plot -> {plot_comparison(result.mse, plot, title=f'{dataset.name}: T_p={horizon}')}")
+        try:
+            written = plot_comparison(result.mse, plot, title=f"{dataset.name}: T_p={horizon}")
+        except OSError as e:
+            from dfmp.cli import fail
+
+            raise fail(f"cannot write --plot {plot}: {e.strerror or e}") from None
+        err.print(f"plot -> {written}")
     if as_json:
         typer.echo(json.dumps(result.mse))
         return
