@@ -140,6 +140,8 @@ def dataset_export(
             rep = export_episodes(files, out, cfg, progress=lambda k: bar.advance(task), include_partial=include_partial)
     except (DfmpError, ValueError) as e:
         raise fail(e) from None
+    except OSError as e:  # e.g. --out on a read-only or virtual file system
+        raise fail(f"cannot write the dataset {out}: {e.strerror or e}; choose another --out") from None
     if rep.repaired.ends_dropped or rep.repaired.rows_dropped:
         typer.secho(f"repaired {rep.path} after an interrupted write: dropped {rep.repaired.ends_dropped} uncommitted episode end(s), "
                     f"{rep.repaired.rows_dropped} uncommitted row(s)", fg="yellow")
@@ -196,8 +198,6 @@ def dataset_info_cmd(
     try:
         if plot is not None:
             plot = png_out(plot, "--plot", "actions.png")
-        if not dataset.exists():
-            raise DfmpError(f"{dataset} does not exist")
         try:
             info = dataset_info(dataset)
         except KeyError as e:  # a zarr group without data/ or meta/: nothing exported into it yet

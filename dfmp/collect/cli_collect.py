@@ -91,6 +91,8 @@ def collect(
             max_seconds=max_seconds, port=port, leader_hz=leader_hz, reset_s=reset_s,
             sim=sim, driver=driver, driver_kwargs={"host": host} if host else {}, camera_sources=tuple(sources),
         )
+        if out.exists() and not out.is_dir():
+            raise DfmpError(f"--out {out} is a file; collect writes a folder (episodes/ and dataset.zarr): choose another --out")
         fresh = not out.exists()
         try:
             report = run_collect(cfg)

@@ -163,6 +163,9 @@ def deploy_cmd(
         _check_finite("--chunk-timeout", chunk_timeout, 0.0)
         if duration != duration or duration == float("inf"):
             raise DfmpError(f"--duration must be a finite number of seconds (0 = until Ctrl-C), got {duration!r}")
+        from dfmp.bus.keys import check_id
+
+        check_id(rid, "--robot-id")
         get_robot_spec(robot)
         if sim:
             from dfmp.sim.tasks import TASKS

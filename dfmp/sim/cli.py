@@ -108,8 +108,10 @@ def view_cmd(
             _write_mp4(out, frames, t.control_hz)
         else:
             _write_strip(out, frames)
-    except (DfmpError, OSError) as e:
+    except DfmpError as e:
         raise fail(e) from None
+    except OSError as e:
+        raise fail(f"cannot write --out {out}: {e.strerror or e}; choose another path") from None
     Console().print(f"wrote {out} ({len(frames)} frames, success={res.success}, mode={res.mode})")
 
 
