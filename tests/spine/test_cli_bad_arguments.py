@@ -55,17 +55,41 @@ def w(tmp_path_factory, app):
     (root / "eps").mkdir()
     (root / "eps" / "tiny.mcap").write_bytes(good[:40])  # under 60 bytes: not even a header and footer
     (root / "eps" / "zero.mcap").write_bytes(b"")
-    corrupt = bytearray(good)
-    corrupt[20000:20040] = bytes(b ^ 0xFF for b in corrupt[20000:20040])  # inside a compressed chunk
-    (root / "eps" / "corrupt.mcap").write_bytes(bytes(corrupt))
+    (root / "eps" / "corrupt.mcap").write_bytes(_corrupt_first_chunk(good))
     (root / "episode.mcap").write_bytes(good)
     (root / "a_file").write_text("keep me")
     (root / "not_a_store").mkdir()
     (root / "not_a_store" / "notes.txt").write_text("keep me")
     (root / "no_episodes").mkdir()
+    import zarr
+
+    empty = zarr.open_group(str(root / "no_episodes.zarr"), mode="w", zarr_format=2)
+    empty.create_group("data")
+    empty.create_group("meta").create_array("episode_ends", shape=(0,), dtype="i8")
     (root / "empty_group.zarr").mkdir()
     (root / "empty_group.zarr" / ".zgroup").write_text('{"zarr_format": 2}')
     return root
+
+
+def _corrupt_first_chunk(mcap: bytes) -> bytes:
+    """The file with the compressed data of its first compressed Chunk record garbled (frame header included)."""
+    import struct
+
+    pos = 8  # magic
+    while pos < len(mcap) - 9:
+        opcode, length = mcap[pos], struct.unpack_from("<Q", mcap, pos + 1)[0]
+        body = pos + 9
+        if opcode == 0x06:  # Chunk: start, end, uncompressed size (3 x u64), crc (u32), compression (str), records
+            k = body + 28
+            n = struct.unpack_from("<I", mcap, k)[0]
+            compression = mcap[k + 4 : k + 4 + n]
+            data = k + 4 + n + 8
+            if compression:
+                out = bytearray(mcap)
+                out[data : data + 64] = bytes(b ^ 0xFF for b in out[data : data + 64])
+                return bytes(out)
+        pos = body + length
+    raise AssertionError("no compressed chunk in the episode")
 
 
 # (args with {placeholders} under the fixture folder, words the error line must contain)
@@ -138,6 +162,8 @@ TABLE = [
     ("dataset export {episode.mcap} --out {new} --hz 0", "control_hz"),
     ("dataset info {nowhere}.zarr", "is not a zarr"),
     ("dataset info {empty_group.zarr}", "empty zarr group"),
+    ("dataset info {no_episodes.zarr} --plot {new}.png", "no episodes to plot"),
+    ("train -d {no_episodes.zarr} -o {new}", "no data/action"),
     ("dataset info {col}/dataset.zarr --plot {new}.jpg", "writes a PNG"),
     ("dataset info {col}/dataset.zarr --plot {a_file}/x.png", "is a file, not a folder"),
     ("recover {episode.mcap} --out {a_file}", "never overwrites"),

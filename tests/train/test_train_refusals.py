@@ -1,4 +1,5 @@
 """Ctrl-C during ``dfmp train`` saves a checkpoint at the interrupt; ``--resume`` refuses changed settings;
+non-finite or memory-sized settings and cut weight files are refused;
 a failed fresh run leaves nothing that blocks its ``--out``; untrained weights are refused by eval."""
 
 from __future__ import annotations
@@ -137,3 +138,41 @@ def test_out_inside_the_dataset_or_a_file_is_refused(dataset, tmp_path):
     with pytest.raises(TrainError, match="is a file"):
         train(TrainConfig(dataset=str(dataset), out=str(f), preset="tiny", steps=2))
     assert not (dataset / "runs").exists() and f.read_text() == "x"
+
+
+def test_config_json_is_never_written_with_nan(tmp_path):
+    with pytest.raises(ckpt.CheckpointError, match="non-finite"):
+        ckpt.save_config(tmp_path, {"policy_config": {"temperature": float("nan")}})
+    assert not (tmp_path / ckpt.CONFIG_FILE).exists()
+
+
+@pytest.mark.parametrize("setting, words", [
+    ({"temperature": float("nan")}, "finite"),
+    ({"temperature": "nan"}, "finite"),
+    ({"temperature": float("inf")}, "finite"),
+    ({"samples": 10**9}, "<= 1024"),
+])
+def test_sampling_settings_must_be_finite_and_bounded(short_run, setting, words):
+    from dfmp.train.inference import InferencePolicy
+
+    policy = InferencePolicy.load(short_run, device="cpu")
+    before = dict(policy.policy.config)
+    with pytest.raises(TrainError, match=words):
+        policy.set_sampling(setting)
+    assert policy.policy.config == before
+
+
+@pytest.mark.parametrize("overrides", [{"temperature": float("nan")}, {"eps": [1.0, float("inf")]}])
+def test_train_refuses_non_finite_overrides_before_writing(dataset, tmp_path, overrides):
+    with pytest.raises(TrainError, match="finite"):
+        TrainConfig(dataset=str(dataset), out=str(tmp_path / "r"), preset="tiny", steps=2, policy_overrides=overrides)
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_cut_weights_file_is_a_checkpoint_error(short_run, tmp_path):
+    blob = (short_run / ckpt.MODEL_FILE).read_bytes()
+    for n in (0, 7, 300, len(blob) // 2):
+        cut = tmp_path / f"cut{n}.safetensors"
+        cut.write_bytes(blob[:n])
+        with pytest.raises(ckpt.CheckpointError, match="truncated or not a safetensors file"):
+            ckpt.load_weights(cut)
