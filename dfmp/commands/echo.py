@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections import deque
@@ -79,7 +80,12 @@ def echo(
 
     cfg = BusConfig.from_env(connect=tuple(c for c in connect.split(",") if c) or None)
     t_end = time.monotonic() + duration if duration else float("inf")
-    with Node("echo-cli", kind="tool", robot_id="cli", config=cfg, liveliness=False) as node:
+    node = Node("echo-cli", kind="tool", robot_id="cli", config=cfg, liveliness=False)
+    try:
+        node.open()
+    except zenoh.ZError as e:  # e.g. an endpoint of an unknown protocol
+        raise fail(f"cannot open the bus: {str(e).split(' at /')[0]}; an endpoint looks like tcp/127.0.0.1:7447") from None
+    with contextlib.closing(node):
         node.subscribe_raw(key, on_raw)
         last = time.monotonic()
         while not node.stopping and not done.is_set() and time.monotonic() < t_end:

@@ -16,14 +16,19 @@ def nodes(
 
     Example: [bold]dfmp nodes[/bold]
     """
+    import zenoh
     from rich.console import Console
     from rich.table import Table
 
     from dfmp.bus import BusConfig, Node
+    from dfmp.cli import fail
 
     cfg = BusConfig.from_env(connect=tuple(c for c in connect.split(",") if c) or None)
-    with Node("nodes-cli", kind="tool", robot_id="cli", config=cfg, liveliness=False) as node:
-        found = node.alive_nodes(timeout_s=timeout)
+    try:
+        with Node("nodes-cli", kind="tool", robot_id="cli", config=cfg, liveliness=False) as node:
+            found = node.alive_nodes(timeout_s=timeout)
+    except zenoh.ZError as e:  # e.g. an endpoint of an unknown protocol
+        raise fail(f"cannot open the bus: {str(e).split(' at /')[0]}; an endpoint looks like tcp/127.0.0.1:7447") from None
     if as_json:
         typer.echo(json.dumps([{"robot_id": r, "kind": k, "name": n} for r, k, n in found]))
         return

@@ -221,6 +221,8 @@ def demo_cmd(
     Example: [bold]dfmp demo[/bold]  (writes runs/demo/report.json)
     """
     try:
+        if out.exists() and not out.is_dir():
+            raise DfmpError(f"--out {out} is a file; the demo writes a folder (data, run, report.json): choose another --out")
         from dfmp.deploy.demo import DemoConfig, run_demo
 
         kw = {"steps": steps} if steps else {}

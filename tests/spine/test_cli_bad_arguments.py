@@ -171,6 +171,10 @@ TABLE = [
     # echo, sim, collect, tokenizers
     ("echo", "Missing argument"),
     ("echo a//b", "not a key expression"),
+    ("echo dfmp/x --connect bogus://x -n 1", "cannot open the bus"),
+    ("nodes --connect bogus://x", "cannot open the bus"),
+    ("demo --out {a_file}", "is a file"),
+    ("demo --episodes 0 --out {new}", "episodes >= 2"),
     ("sim view --out {new}.png --size 800x600", "framebuffer"),
     ("sim view --out {new}.gif", "--out must end in"),
     ("sim view --out {new}.png --size 12", "size must look like"),
