@@ -56,7 +56,6 @@ LIBRARIES: tuple[tuple[str, str, bool], ...] = (
     ("dynamixel-sdk", "dynamixel_sdk", False),
     ("ur-rtde", "rtde_control", False),
     ("panda-python", "panda_py", False),
-    ("franky-control", "franky", False),
 )
 
 
@@ -71,7 +70,7 @@ def check_libraries() -> list[Check]:
         try:
             ver = version(dist)
         except PackageNotFoundError:
-            extra = {"dynamixel-sdk": "gello", "ur-rtde": "ur5", "panda-python": "franka", "franky-control": "fr3"}.get(dist)
+            extra = {"dynamixel-sdk": "gello", "ur-rtde": "ur5", "panda-python": "franka"}.get(dist)
             fix = f"pip install -e '.[{extra}]'" if extra else "make setup"
             out.append(Check(dist, False, "not installed", fix, required))
             continue
@@ -157,7 +156,8 @@ def check_zenoh() -> list[Check]:
             "Zenoh loopback self-test",
             False,
             f"received {len(got)} messages in {dt:.1f} s",
-            "multicast on 'lo' may be off: set DFMP_ZENOH_LISTEN/DFMP_ZENOH_CONNECT to tcp/127.0.0.1:7447",
+            "the local bus folder (/tmp/dfmp-<uid> or $DFMP_RUNTIME_DIR) may be unusable: "
+            "check it is a directory owned by you, or set DFMP_ZENOH_LISTEN/DFMP_ZENOH_CONNECT to tcp/127.0.0.1:7447",
         )
     ]
 

@@ -59,6 +59,7 @@ class EpisodeEventKind(IntEnum):
     DISCARD = 3  # episode ended and is thrown away
     STOP = 4  # the session ends after this
     ESTOP = 5
+    SUCCESS = 6  # the sim task's monitor says the task is achieved (published by dfmp.sim.node)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -472,12 +473,3 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
         raise MessageError(f"malformed {cls.__name__}: {e}") from None
     r.end()
     return msg  # type: ignore[return-value]
-
-
-def type_of(payload: bytes | memoryview) -> type | None:
-    """The message class a payload claims to be, or None if the header is unreadable."""
-    try:
-        magic, ver, typ = _HEAD.unpack_from(payload, 0)
-        return MESSAGE_TYPES.get(MessageType(typ)) if magic == MAGIC and ver == WIRE_VERSION else None
-    except (struct.error, ValueError):
-        return None

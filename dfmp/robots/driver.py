@@ -30,7 +30,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 import numpy as np
 
@@ -56,10 +56,13 @@ class Driver(ABC):
     Attributes:
         spec: the robot's spec (joint names, limits, ``driver_hz``).
         rate_hz: how often ``command`` is meant to be called [Hz].
+        stands_in: class flag: the backend stands in for any robot and is built with ``robot=<name>``
+            (the hardware-free ``kinematic`` backend); a real backend knows its robot.
     """
 
     spec: RobotSpec
     rate_hz: float
+    stands_in: ClassVar[bool] = False
 
     @abstractmethod
     def connect(self) -> None:
@@ -91,8 +94,10 @@ class Driver(ABC):
 
 # ---------------------------------------------------------------------- registry
 
-DRIVERS: Registry[type[Driver]] = Registry("driver", error=DriverError, package="dfmp.robots.drivers", skip=("gripper_worker",))
-"""Backends by name; the ``dfmp.robots.drivers`` modules register themselves on first lookup (no
+DRIVERS: Registry[type[Driver]] = Registry("driver", error=DriverError, package="dfmp.robots.drivers", skip=("gripper_worker",),
+                                           plugins="dfmp.robots")
+"""Backends by name; the ``dfmp.robots.drivers`` modules and the robot plugins (entry-point group
+``dfmp.robots``, see :data:`dfmp.robots.spec.PLUGIN_GROUP`) register themselves on first lookup (no
 hardware library is imported until a backend connects)."""
 D = TypeVar("D", bound=type[Driver])
 

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dfmp.lock import WriterLock
 from dfmp.train import checkpoint as ckpt
 from dfmp.train.data.dataset import SequenceDataset
 from dfmp.train.data.normalizer import MinMaxNormalizer
@@ -319,6 +320,15 @@ class _Run:
             raise TrainError(f"--resume continues the run in {str(self.run_dir)!r} as it was saved, but you asked for "
                              f"{', '.join(bad)}; drop those options or train into another --out")
 
+    def _features_json(self, attrs: dict) -> dict:
+        """``{"features": [...]}`` when the dataset says its robot's layout (``joint_names``, ``n_arms``, as
+        ``dfmp collect`` writes); else {} (deploy then derives them from the robot's spec)."""
+        names, n_arms = attrs.get("joint_names"), attrs.get("n_arms")
+        if not names or not n_arms or len(names) % int(n_arms):
+            return {}
+        per_arm = [len(names) // int(n_arms)] * int(n_arms)
+        return {"features": ckpt.features_json(ckpt.derive_features(self.shapes.to_json(), per_arm))}
+
     def _config_json(self) -> dict:
         attrs = self.data.attrs
         return {
@@ -326,6 +336,7 @@ class _Run:
             "policy_config": self.policy.checkpoint_config(),
             "tokenizer": _tokenizer_config(self.policy),
             "shapes": self.shapes.to_json(),
+            **self._features_json(attrs),
             "normalizer": {k: v.to_json() for k, v in self.data.normalizers.items()},
             "robot": attrs.get("robot"),
             "task": attrs.get("task"),
@@ -540,9 +551,18 @@ def train(cfg: TrainConfig) -> TrainResult:
     Ctrl-C (SIGINT) in a single-process run stops after the current step and saves a checkpoint there
     (``TrainResult.interrupted``); continue with ``resume=True``. A fresh run that fails before its first
     checkpoint past step 0 removes what it wrote, so the same ``out`` can be used again.
+
+    Holds the run folder's writer lock throughout (rank 0): a second ``dfmp train --out`` on the
+    same folder is refused with a message naming this one.
     """
-    t0 = time.perf_counter()
     check_out(cfg.out, cfg.dataset)
+    lock = WriterLock(cfg.out, "run folder") if _dist_info()[0] == 0 else contextlib.nullcontext()
+    with lock:
+        return _train(cfg)
+
+
+def _train(cfg: TrainConfig) -> TrainResult:
+    t0 = time.perf_counter()
     run_dir = Path(cfg.out)
     dir_existed = run_dir.exists()
     held_files = dir_existed and any(run_dir.iterdir())

@@ -17,14 +17,17 @@ def test_eval_json(avoid_run):
                                       "--seed", "3", "--json"])
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout.strip().splitlines()[-1])
-    assert out["episodes"] == 1 and 0.0 <= out["success_rate"] <= 1.0 and len(out["ci95"]) == 2
+    assert out["episodes"] == 1 and out["success_rate"] in (0.0, 1.0) and len(out["ci95"]) == 2
     assert out["switch"] == "prefix" and isinstance(out["modes"], dict)
     res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--episodes", "1", "--max-steps", "12",
                                       "--seed", "3", "--json", "--compare"])
     assert res.exit_code == 0, res.output
     both = json.loads(res.stdout.strip().splitlines()[-1])
     assert set(both) == {"prefix", "replace"} and both["prefix"]["switch"] == "prefix"
-    assert both["prefix"]["success_rate"] == out["success_rate"]  # the same episodes as the plain run
+    # the same seeded episodes as the plain run: every figure equal but the wall-clock inference time
+    timing = "inference_ms_p50"
+    assert {k: v for k, v in both["prefix"].items() if k != timing} == {k: v for k, v in out.items() if k != timing}
+    assert both["replace"]["jerk_boundary_rad_s3"] != out["jerk_boundary_rad_s3"]  # another switching, another run
     res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--episodes", "1", "--max-steps", "12",
                                       "--switch", "ensemble", "--infer-every", "2", "--set", "samples=2", "--json"])
     assert res.exit_code == 0, res.output
@@ -40,10 +43,10 @@ def test_errors_are_one_red_line(avoid_run, tmp_path):
     assert res.exit_code == 2 and "cannot be changed" in res.output and "Traceback" not in res.output
     # a checkpoint that needs a task's object state runs only on that sim task: refused before anything starts
     res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--sim", "--task", "pick_place"])
-    assert res.exit_code == 2 and "observes a state of 10 values; the sim ur5 with task 'pick_place' publishes 14" \
-        in " ".join(res.output.split()), res.output
+    assert res.exit_code == 2 and "observes state/objects (3 values of object state, privileged: sim only), but the sim task " \
+        "'pick_place' publishes 7" in res.output, res.output
     res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--host", "127.0.0.1"])
-    assert res.exit_code == 2 and "the real ur5 publishes 7" in " ".join(res.output.split()), res.output
+    assert res.exit_code == 2 and "which a real robot cannot publish" in res.output, res.output
     res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--robot", "panda", "--sim"])
     assert res.exit_code == 2 and "'ur5', this robot needs 'panda'" in res.output, res.output
 
