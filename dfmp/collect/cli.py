@@ -204,10 +204,7 @@ def dataset_info_cmd(
     try:
         if plot is not None:
             plot = png_out(plot, "--plot", "actions.png")
-        try:
-            info = dataset_info(dataset)
-        except KeyError as e:  # a zarr group without data/ or meta/: nothing exported into it yet
-            raise DfmpError(f"{dataset} is an empty zarr group ({e.args[0]!r} missing): export episodes into it first") from None
+        info = dataset_info(dataset)
         typer.echo(f"{info.path}: robot={info.attrs.get('robot')} task={info.attrs.get('task')} control_hz={info.attrs.get('control_hz')}")
         n = len(info.lengths)
         if n:

@@ -130,6 +130,8 @@ class TrainConfig:
             _check_range(name, every, 1, math.inf, " steps")
         if not (math.isfinite(self.val_fraction) and 0 <= self.val_fraction < 1):
             raise TrainError(f"--val-fraction is a share of episodes in [0, 1), got {self.val_fraction!r}")
+        if self.obs_noise is not None and not (math.isfinite(self.obs_noise) and 0 <= self.obs_noise < 1):
+            raise TrainError(f"--obs-noise is a std in normalized [-1, 1] units and must be in [0, 1), got {self.obs_noise!r}")
         check_device(self.device)
         check_settings(self.policy_overrides, "--set")
         if self.preset is not None:

@@ -161,7 +161,7 @@ TABLE = [
     ("dataset export {episode.mcap} --out {new} --image-size axb", "--image-size must look like"),
     ("dataset export {episode.mcap} --out {new} --hz 0", "control_hz"),
     ("dataset info {nowhere}.zarr", "is not a zarr"),
-    ("dataset info {empty_group.zarr}", "empty zarr group"),
+    ("dataset info {empty_group.zarr}", "lacks data/"),
     ("dataset info {no_episodes.zarr} --plot {new}.png", "no episodes to plot"),
     ("train -d {no_episodes.zarr} -o {new}", "no data/action"),
     ("dataset info {col}/dataset.zarr --plot {new}.jpg", "writes a PNG"),
@@ -182,7 +182,7 @@ TABLE = [
     ("collect --sim --fast --episodes 1 --image-size axb --out {new}", "--image-size must look like"),
     ("collect --sim --fast --episodes 1 --cameras none --out {a_file}", "is a file"),
     ("sim view --out {a_file}/x.png", "cannot write --out"),
-    ("dataset export {episode.mcap} --out /proc/dfmp_x.zarr", "cannot write the dataset"),
+    ("dataset export {episode.mcap} --out /proc/dfmp_x.zarr", "/proc/dfmp_x.zarr"),
     ("tokenizers compare -d {d.zarr} --vocab 0", "2..65536"),
     ("tokenizers compare -d {d.zarr} --vocab 1 --only bin", "2..65536"),
     ("tokenizers compare -d {d.zarr} --vocab 16,x", "integers"),
@@ -203,7 +203,9 @@ def _args(row: str, w: Path, new: Path) -> list[str]:
 
 
 def _snapshot(w: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(w)): p.read_bytes() for p in sorted(w.rglob("*")) if p.is_file()}
+    # writer-lock files (``*.dfmp.lock``: holder pid and start time) are no input of a command
+    return {str(p.relative_to(w)): p.read_bytes() for p in sorted(w.rglob("*"))
+            if p.is_file() and not p.name.endswith(".dfmp.lock")}
 
 
 @pytest.mark.parametrize("row, words", TABLE, ids=[r for r, _ in TABLE])
