@@ -98,6 +98,8 @@ def recover_cmd(
     from dfmp.collect.recover import recover
 
     try:
+        if out is not None and out.exists() and out.absolute() != file.absolute():
+            raise DfmpError(f"--out {out} already exists; recover never overwrites a file: choose a new name or remove it")
         r = recover(file, out)
     except DfmpError as e:
         raise fail(e) from None
@@ -131,8 +133,11 @@ def dataset_export(
     from dfmp.collect.export import ExportConfig, export_episodes
 
     try:
-        hw = None if image_size.lower() == "none" else tuple(int(x) for x in image_size.lower().split("x"))
+        hw = None if image_size.lower() == "none" else _parse_hw(image_size)
         cfg = ExportConfig(control_hz=hz, image_hw=hw)  # type: ignore[arg-type]
+        if not episodes.exists():
+            raise DfmpError(f"{episodes} does not exist; pass a folder of episode_*.mcap files or one .mcap file")
+        _check_store_out(out)
         files = sorted(episodes.glob("episode_*.mcap")) if episodes.is_dir() else [episodes]
         if not files:
             raise DfmpError(f"no episode_*.mcap files in {episodes}")
@@ -141,6 +146,8 @@ def dataset_export(
             rep = export_episodes(files, out, cfg, progress=lambda k: bar.advance(task), include_partial=include_partial)
     except (DfmpError, ValueError) as e:
         raise fail(e) from None
+    except OSError as e:  # e.g. --out on a read-only or virtual file system
+        raise fail(f"cannot write the dataset {out}: {e.strerror or e}; choose another --out") from None
     if rep.repaired.ends_dropped or rep.repaired.rows_dropped:
         typer.secho(f"repaired {rep.path} after an interrupted write: dropped {rep.repaired.ends_dropped} uncommitted episode end(s), "
                     f"{rep.repaired.rows_dropped} uncommitted row(s)", fg="yellow")
@@ -150,6 +157,28 @@ def dataset_export(
         typer.secho(f"skipped {len(rep.skipped_partial)} partial episode(s) (recovered or never ended): {_names(rep.skipped_partial)}; "
                     "pass --include-partial to export them", fg="yellow")
     typer.secho(f"{rep.path}: +{rep.episodes} episodes, +{rep.steps} steps in {rep.seconds:.1f} s", fg="green")
+
+
+def _parse_hw(size: str) -> tuple[int, int]:
+    try:
+        h, w = (int(x) for x in size.lower().split("x"))
+    except ValueError:
+        raise DfmpError(f"--image-size must look like 96x96 (HxW) or 'none', got {size!r}") from None
+    return h, w
+
+
+def _check_store_out(out: Path) -> None:
+    """Refuse an ``--out`` that is a file, a non-empty folder that is not a zarr store, or not writable."""
+    import os
+
+    if out.exists() and not out.is_dir():
+        raise DfmpError(f"--out {out} is a file; a dataset is a .zarr folder: choose another --out")
+    if out.is_dir() and not (out / ".zgroup").exists() and any(out.iterdir()):
+        raise DfmpError(f"--out {out} is a folder that is not a dfmp dataset (no .zgroup); export never turns "
+                        "an existing folder into one: choose a new .zarr path")
+    base = next(p for p in (out.absolute(), *out.absolute().parents) if p.exists())
+    if not base.is_dir() or not os.access(base, os.W_OK | os.X_OK):
+        raise DfmpError(f"--out {out}: {base} is not writable; choose another --out")
 
 
 def _names(paths: tuple[Path, ...], most: int = 5) -> str:
@@ -169,9 +198,12 @@ def dataset_info_cmd(
     """
     import numpy as np
 
+    from dfmp.cli import png_out
     from dfmp.collect.export import dataset_info, plot_dataset
 
     try:
+        if plot is not None:
+            plot = png_out(plot, "--plot", "actions.png")
         info = dataset_info(dataset)
         typer.echo(f"{info.path}: robot={info.attrs.get('robot')} task={info.attrs.get('task')} control_hz={info.attrs.get('control_hz')}")
         n = len(info.lengths)
@@ -189,7 +221,13 @@ def dataset_info_cmd(
             typer.secho(f"flagged: {len(info.flagged)} episode(s) had commands the robot's safety layer rejected "
                         f"(episode (rejections)): {which}", fg="yellow")
         if plot is not None:
-            typer.echo(f"plot: {plot_dataset(dataset, plot)}")
+            if not n:
+                raise DfmpError(f"{dataset} has no episodes to plot")
+            try:
+                written = plot_dataset(dataset, plot)
+            except OSError as e:
+                raise DfmpError(f"cannot write --plot {plot}: {e.strerror or e}") from None
+            typer.echo(f"plot: {written}")
     except DfmpError as e:
         raise fail(e) from None
 

@@ -4,6 +4,7 @@ schema in the file (the standard ``mcap_protobuf`` decoder); a format-1 file's `
 from __future__ import annotations
 
 import json
+import struct
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -120,6 +121,6 @@ def read_episode(path: str | Path, cameras: bool = True) -> Episode:
                 else:
                     ep.streams.setdefault(s, []).append(m)
             ep.read_counts = dict(counts)
-        except (McapError, MessageError, DecodeError, ValueError, EOFError) as e:
+        except (McapError, MessageError, DecodeError, ValueError, EOFError, RuntimeError, struct.error) as e:  # RuntimeError: lz4
             raise RecorderError(f"cannot read episode {p} ({type(e).__name__}: {e}); if it crashed, run `dfmp recover {p}`") from None
     return ep

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections import deque
@@ -42,8 +43,17 @@ def echo(
 
     Examples: [bold]dfmp echo dfmp/ur5/state -n 5[/bold]   [bold]dfmp echo 'dfmp/ur5/camera/*' --hz[/bold]
     """
+    import zenoh
+
     from dfmp.bus import BusConfig, Node
+    from dfmp.cli import fail
     from dfmp.messages import MessageError, decode
+
+    try:
+        zenoh.KeyExpr(key)
+    except zenoh.ZError:
+        raise fail(f"{key!r} is not a key expression: chunks are separated by single '/', none empty, "
+                   "no leading or trailing '/' (e.g. dfmp/ur5/state or 'dfmp/ur5/**')") from None
 
     lock = threading.Lock()
     stamps: deque[float] = deque(maxlen=10_000)
@@ -70,7 +80,12 @@ def echo(
 
     cfg = BusConfig.from_env(connect=tuple(c for c in connect.split(",") if c) or None)
     t_end = time.monotonic() + duration if duration else float("inf")
-    with Node("echo-cli", kind="tool", robot_id="cli", config=cfg, liveliness=False) as node:
+    node = Node("echo-cli", kind="tool", robot_id="cli", config=cfg, liveliness=False)
+    try:
+        node.open()
+    except zenoh.ZError as e:  # e.g. an endpoint of an unknown protocol
+        raise fail(f"cannot open the bus: {str(e).split(' at /')[0]}; an endpoint looks like tcp/127.0.0.1:7447") from None
+    with contextlib.closing(node):
         node.subscribe_raw(key, on_raw)
         last = time.monotonic()
         while not node.stopping and not done.is_set() and time.monotonic() < t_end:

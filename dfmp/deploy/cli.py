@@ -162,6 +162,9 @@ def deploy_cmd(
         _check_finite("--chunk-timeout", chunk_timeout, 0.0)
         if duration != duration or duration == float("inf"):
             raise DfmpError(f"--duration must be a finite number of seconds (0 = until Ctrl-C), got {duration!r}")
+        from dfmp.bus.keys import check_id
+
+        check_id(rid, "--robot-id")
         get_robot_spec(robot)
         if sim:
             from dfmp.sim.tasks import TASKS
@@ -218,6 +221,8 @@ def demo_cmd(
     Example: [bold]dfmp demo[/bold]  (writes runs/demo/report.json)
     """
     try:
+        if out.exists() and not out.is_dir():
+            raise DfmpError(f"--out {out} is a file; the demo writes a folder (data, run, report.json): choose another --out")
         from dfmp.deploy.demo import DemoConfig, run_demo
 
         kw = {"steps": steps} if steps else {}
