@@ -63,8 +63,12 @@ class Publisher:
         self._node = node
         self._pub = zpub
 
-    def put(self, msg: Any) -> None:
-        self._pub.put(encode(msg))
+    def put(self, msg: Any, attachment: bytes | None = None) -> None:
+        """Encode and send ``msg``; ``attachment`` rides beside the payload (a command lease token)."""
+        if attachment is None:
+            self._pub.put(encode(msg))
+        else:
+            self._pub.put(encode(msg), attachment=bytes(attachment))
         self._node.counters.sent += 1
 
     def put_bytes(self, payload: bytes) -> None:
@@ -198,8 +202,10 @@ class Node:
         self._declared.append(zpub)
         return Publisher(self, key, zpub)
 
-    def subscribe(self, key: str, msg_type: type[M] | None, callback: Callable[[M], None]) -> None:
-        """Subscribe to ``key``; ``callback(msg)`` gets decoded messages of ``msg_type`` (any type if None).
+    def subscribe(self, key: str, msg_type: type[M] | None, callback: Callable[..., None],
+                  with_attachment: bool = False) -> None:
+        """Subscribe to ``key``; ``callback(msg)`` gets decoded messages of ``msg_type`` (any type if None),
+        ``callback(msg, attachment)`` with ``with_attachment`` (bytes, or None when the sample has none).
 
         A sample whose key is not exactly ``key`` (see the module docstring), a malformed or a
         wrong-type payload is dropped and counted; an exception in the callback is logged and counted,
@@ -219,7 +225,11 @@ class Node:
                 return
             self.counters.received += 1
             try:
-                callback(msg)
+                if with_attachment:
+                    att = sample.attachment
+                    callback(msg, att.to_bytes() if att is not None else None)
+                else:
+                    callback(msg)
             except Exception:
                 self.counters.callback_errors += 1
                 log.exception("callback on %s failed", key)
@@ -300,6 +310,23 @@ class Node:
             if reply.ok is not None and (parsed := keys.parse_node(str(reply.ok.key_expr))):
                 found.append(parsed)
         return sorted(set(found))
+
+    def liveliness_token(self, key: str) -> None:
+        """Declare a liveliness token on ``key`` (undeclared on close), besides the node's own."""
+        self._declared.append(self.session.liveliness().declare_token(key))
+
+    def watch_liveliness(self, key: str, callback: Callable[[str, bool], None]) -> None:
+        """Call ``callback(token_key, alive)`` when a liveliness token matching ``key`` appears or goes."""
+        import zenoh
+
+        def _cb(sample: Any) -> None:
+            try:
+                callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                self.counters.callback_errors += 1
+                log.exception("liveliness callback failed")
+
+        self._declared.append(self.session.liveliness().declare_subscriber(key, _cb, history=True))
 
     def watch_nodes(self, key: str, callback: Callable[[tuple[str, str, str], bool], None]) -> None:
         """Call ``callback((robot_id, kind, name), alive)`` when a node matching the liveliness ``key``

@@ -36,6 +36,7 @@ from dfmp.messages import (
     JointCommand,
     JointState,
 )
+from dfmp.robots.lease import CommandLease, LeaseTable, serve_lease
 
 log = logging.getLogger("dfmp.collect.live")
 
@@ -209,7 +210,7 @@ def run_teleop_node(robot: str, max_start_gap_rad: float, ramp_speed_rad_s: floa
     st: dict[str, Any] = {"q": None, "active": start_active, "last_warn": 0.0, "phase": "paused", "message": ""}
     lock = threading.Lock()
     with Node("teleop", kind="teleop", robot_id=robot, config=bus) as node:
-        pub = node.publisher(keys.command(robot))
+        pub = CommandLease(node, robot, holder="teleop (collect)")  # commands only under the robot's lease
 
         def on_state(msg: JointState) -> None:
             st["q"] = msg.position
@@ -538,6 +539,7 @@ def measure_teleop_latency(n: int = 1000, rate_hz: float = 200.0, bus: BusConfig
                 got.set()
 
             node.subscribe(keys.command(rid), JointCommand, on_cmd)
+            serve_lease(node, rid, LeaseTable())  # this process stands for the robot: it grants the lease
             state_pub = node.publisher(keys.state(rid))
             lead_pub = node.publisher(keys.leader(rid))
             names = tuple(f"j{i}" for i in range(7))
@@ -590,7 +592,8 @@ def replay_on_robot(episode: Any, driver: str, driver_kwargs: dict | None = None
         _wait_ready([p], [ready], 120.0)
         with Node("replay", kind="tool", robot_id=rid, config=bus) as node:
             node.subscribe(keys.state(rid), JointState, lambda m: latest.__setitem__("q", m.position))
-            pub = node.publisher(keys.command(rid))
+            pub = CommandLease(node, rid, holder="replay")
+            pub.acquire()
             deadline = time.monotonic() + 5.0
             while "q" not in latest:
                 if time.monotonic() > deadline:

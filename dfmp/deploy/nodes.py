@@ -365,7 +365,9 @@ def run_controller_node(robot_id: str, config: ControllerNodeConfig, bus: BusCon
         node.subscribe(keys.chunk(robot_id), ActionChunk, lambda c: ctrl.on_chunk(c, clock.now_ns()))
         node.watch_nodes(keys.nodes_of(robot_id, "policy"), svc.on_policy)
         node.queryable(status_key(robot_id), on_status)
-        pub = node.publisher(keys.command(robot_id))
+        from dfmp.robots.lease import CommandLease
+
+        pub = CommandLease(node, robot_id, holder="controller (deploy)")  # commands only under the robot's lease
         svc.realtime = config.realtime and try_realtime()
         if ready is not None:
             ready.set()
@@ -420,12 +422,14 @@ def launch(
     Returns once all three serve the bus; raises :class:`DeployError` (after stopping what started)
     when one does not come up within ``ready_timeout_s``.
     """
+    from dfmp.robots.lease import check_free
     from dfmp.robots.node import DriverFactory, run_robot_node
     from dfmp.robots.safety import SafetyConfig
     from dfmp.robots.spec import get_robot_spec
     from dfmp.train import checkpoint as ckpt
 
     cfg = ckpt.load_config(run_dir)  # a missing, malformed or unfitting run fails here, before any process starts
+    check_free(robot_id, bus)  # a robot another commander holds: refused, naming it
     space_name = (cfg.get("action_space") or "joint").upper()
     if space_name not in ActionSpace.__members__:
         raise DeployError(f"checkpoint action space {space_name.lower()!r} is unknown")

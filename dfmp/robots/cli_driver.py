@@ -4,8 +4,9 @@
     dfmp robot node --driver ur5 --host 192.168.1.10      # the UR5 on the bus as robot id "ur5"
     dfmp robot node --driver kinematic --robot panda      # a hardware-free Panda, for dry runs
     dfmp robot estop ur5                                  # latch the e-stop of robot "ur5"
-    dfmp robot estop ur5 --clear                          # release it
+    dfmp robot estop ur5 --clear --reason "cell checked"  # release it (on the robot's own machine)
     dfmp robot estop ur5 --status                         # only report
+    dfmp robot status ur5                                 # e-stop, safety, and who holds the command lease
 
 The sim robot runs inside ``dfmp collect --sim`` / ``dfmp deploy --sim`` (the world comes from
 ``sim``, which ``robots`` does not import). Wire the group with one line in ``robots/cli.py``'s
@@ -50,6 +51,7 @@ def node_cmd(
     robot: str = typer.Option("", help="robot spec name (default: the driver's own robot)"),
     robot_id: str = typer.Option("", "--id", help="bus namespace dfmp/<id>/... (default: the robot name)"),
     watchdog_s: float = typer.Option(0.25, help="hold when no fresh command arrives within this [s]"),
+    lease_timeout_s: float = typer.Option(2.0, help="the command lease lapses after this long without a command [s]"),
     state_every: int = typer.Option(1, help="publish the state every k-th driver cycle"),
     ee_pose_every: int = typer.Option(0, help="publish FK end-effector poses every k-th cycle (0 = off)"),
 ) -> None:
@@ -79,45 +81,87 @@ def node_cmd(
                 kwargs["spec"] = get_robot_spec(robot)
         default_robot = kwargs.get("robot") or {"ur5": "ur5", "franka": "panda"}.get(name, name)
         rid = robot_id or robot or default_robot
+        if not lease_timeout_s > 0:
+            raise DfmpError(f"--lease-timeout-s must be > 0, got {lease_timeout_s:g}")
         safety = SafetyConfig(watchdog_timeout_s=watchdog_s)
         console.print(f"robot node [bold]{rid}[/bold]: driver {driver}; Ctrl-C to stop")
-        run_robot_node(str(rid), DriverFactory(driver, kwargs), safety=safety, state_every=state_every, ee_pose_every=ee_pose_every)
+        run_robot_node(str(rid), DriverFactory(driver, kwargs), safety=safety, state_every=state_every,
+                       ee_pose_every=ee_pose_every, lease_timeout_s=lease_timeout_s)
     except DfmpError as e:
         raise fail(e) from None
 
 
-@robot_app.command("estop")
-def estop_cmd(
-    robot_id: str = typer.Argument(..., help="the robot's bus id (dfmp/<id>/estop)"),
-    clear: bool = typer.Option(False, "--clear", help="release the e-stop instead"),
-    status: bool = typer.Option(False, "--status", help="only report the robot's safety status"),
-    timeout_s: float = typer.Option(2.0, help="how long to wait for the robot node [s]"),
-) -> None:
-    """Latch (default), release or query a robot node's e-stop over the bus.
-
-    Example: dfmp robot estop ur5
-    """
+def _query(robot_id: str, payload: bytes, timeout_s: float) -> dict:
+    """Ask robot ``robot_id``'s e-stop queryable (retrying while a fresh session finds its peers)."""
     import time
 
     from dfmp.bus import Node, RpcError, keys
 
-    verb = b"status" if status else b"clear" if clear else b"estop"
     replies: list[bytes] = []
     try:
         with Node("estop-cli", kind="tool", robot_id=robot_id, handle_signals=False, liveliness=False) as node:
             deadline = time.monotonic() + timeout_s
-            while not replies and time.monotonic() < deadline:  # a fresh session needs a moment to find peers
-                replies = node.get(keys.estop(robot_id), verb, timeout_s=max(0.05, min(0.5, deadline - time.monotonic())))
+            while not replies and time.monotonic() < deadline:
+                replies = node.get(keys.estop(robot_id), payload, timeout_s=max(0.05, min(0.5, deadline - time.monotonic())))
                 if not replies:
                     time.sleep(0.05)
     except (DfmpError, RpcError) as e:
         raise fail(e) from None
     if not replies:
         raise fail(DfmpError(f"no robot node answered on {keys.estop(robot_id)} within {timeout_s:g} s"))
-    st = json.loads(replies[0])
+    return json.loads(replies[0])
+
+
+def _print_status(st: dict) -> None:
     colour = "red" if st["estop"] else "green"
     console.print(f"[{colour}]e-stop {'LATCHED' if st['estop'] else 'released'}[/{colour}]  status {st['status']}  {st['reason']}")
-    console.print(json.dumps({"safety": st["safety"], "cycles": st["cycles"]}))
+    lease = st.get("lease") or {}
+    holder = lease.get("holder")
+    console.print(f"commanded by {holder} (for {lease.get('held_s', 0):.0f} s)" if holder else "commanded by nobody (lease free)")
+    console.print(json.dumps({"safety": st["safety"], "refused": lease.get("refused", {}), "cycles": st["cycles"]}))
+
+
+@robot_app.command("estop")
+def estop_cmd(
+    robot_id: str = typer.Argument(..., help="the robot's bus id (dfmp/<id>/estop)"),
+    clear: bool = typer.Option(False, "--clear", help="release the e-stop instead (only on the robot's own machine)"),
+    reason: str = typer.Option("", help="why it is cleared (logged by the robot node)"),
+    status: bool = typer.Option(False, "--status", help="only report the robot's safety status"),
+    timeout_s: float = typer.Option(2.0, help="how long to wait for the robot node [s]"),
+) -> None:
+    """Latch (default), release or query a robot node's e-stop over the bus.
+
+    Anyone may latch it. Clearing takes the commander holding the robot's lease, or this command on
+    the robot's own machine: it sends the key the robot node keeps in this user's private runtime folder.
+
+    Example: dfmp robot estop ur5
+    """
+    import getpass
+
+    from dfmp.robots.lease import read_local_key
+
+    if clear:
+        key = read_local_key(robot_id)
+        if not key:
+            raise fail(DfmpError(f"no local e-stop key for robot {robot_id!r} on this machine: clear it on the robot's own "
+                                 "machine (as the user running its node), or as the commander holding its lease"))
+        why = reason or f"cleared by {getpass.getuser()} at the robot's machine"
+        payload = json.dumps({"verb": "clear", "reason": why, "key": key}).encode()
+    else:
+        payload = b"status" if status else b"estop"
+    _print_status(_query(robot_id, payload, timeout_s))
+
+
+@robot_app.command("status")
+def status_cmd(
+    robot_id: str = typer.Argument(..., help="the robot's bus id"),
+    timeout_s: float = typer.Option(2.0, help="how long to wait for the robot node [s]"),
+) -> None:
+    """Show a robot node's e-stop, safety status and the commander holding its lease.
+
+    Example: dfmp robot status ur5
+    """
+    _print_status(_query(robot_id, b"status", timeout_s))
 
 
 def register(app: typer.Typer) -> None:

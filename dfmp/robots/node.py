@@ -6,8 +6,12 @@
     dfmp/<rid>/state     JointState out   — every driver cycle (``state_every`` = 1) or every k-th
     dfmp/<rid>/ee_pose   EndEffectorPose  — TCP poses from pin FK of the measured state, every
                                             ``ee_pose_every``-th cycle (0 = off)
-    dfmp/<rid>/estop     queryable        — ``b"estop"`` (or empty) latches, ``b"clear"`` releases,
-                                            ``b"status"`` only reports; the reply is JSON (see below)
+    dfmp/<rid>/estop     queryable        — ``b"estop"`` (or empty) latches (anyone may), ``b"status"``
+                                            only reports; clearing is JSON ``{"verb": "clear", "reason":
+                                            ..., "token": <lease token> | "key": <local key>}`` from the
+                                            lease holder or this machine (:mod:`dfmp.robots.lease`)
+    dfmp/<rid>/lease     queryable        — one commander at a time (:class:`LeaseTable`); a command
+                                            without the holder's token is dropped and counted
     dfmp/<rid>/node/robot/<name>          liveliness token (declared by :class:`dfmp.bus.Node`)
 
 A stale command stream (nothing fresh within the watchdog timeout) makes the driver decelerate
@@ -21,7 +25,8 @@ Start it in its own process with spawn (a picklable driver factory crosses the b
     p = spawn_process(run_robot_node, "ur5", DriverFactory("ur5", {"host": "192.168.1.10"}))
 
 The e-stop reply: ``{"estop": bool, "status": "ok|clamped|rejected|idle|stale|estop",
-"reason": str, "safety": {counter: n}, "bus": {counter: n}, "cycles": n}``.
+"reason": str, "safety": {counter: n}, "bus": {counter: n}, "lease": {"holder": str | None,
+"held_s", "timeout_s", "refused": {"no_lease": n, "not_holder": n}}, "cycles": n}``.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from dfmp.messages import EndEffectorPose, JointCommand, JointState
 from dfmp.rate import RateLoop
 from dfmp.robots.driver import Driver, SafeDriver, make_driver
 from dfmp.robots.errors import RobotError
+from dfmp.robots.lease import EstopKey, LeaseError, LeaseTable, serve_lease
 from dfmp.robots.safety import SafetyConfig
 
 log = logging.getLogger("dfmp.robots.node")
@@ -66,10 +72,11 @@ class RobotNode:
         ee_pose_every: publish FK end-effector poses every k-th cycle (0 = never; pin is imported only if > 0).
         on_state: called with every published state, after it went out (e.g. a sim node publishing its
             task's object state with the same stamp).
+        lease_timeout_s: the command lease lapses after this long without an admitted command [s].
     """
 
     def __init__(self, robot: SafeDriver, node: Node, state_every: int = 1, ee_pose_every: int = 0,
-                 on_state: Callable[[JointState], None] | None = None) -> None:
+                 on_state: Callable[[JointState], None] | None = None, lease_timeout_s: float = 2.0) -> None:
         if int(state_every) < 1:
             raise RobotError(f"state_every must be >= 1, got {state_every!r}")
         if int(ee_pose_every) < 0:
@@ -89,23 +96,48 @@ class RobotNode:
             self._fk = Kinematics(robot.spec)
             self._frames = tuple(a.prefix + a.ee_frame for a in robot.spec.arms)
             self._ee_pub = node.publisher(keys.ee_pose(self.rid))
-        node.subscribe(keys.command(self.rid), JointCommand, self._on_command)
+        self.lease = LeaseTable(lease_timeout_s)
+        self.estop_key = EstopKey(self.rid, node.config.runtime_dir)
+        node.subscribe(keys.command(self.rid), JointCommand, self._on_command, with_attachment=True)
         node.queryable(keys.estop(self.rid), self._on_estop)
+        serve_lease(node, self.rid, self.lease, self.robot.clock.now_ns)
 
-    def _on_command(self, msg: JointCommand) -> None:
-        self.robot.command(msg.position, msg.gripper, msg.source)
+    def _on_command(self, msg: JointCommand, token: bytes | None) -> None:
+        if self.lease.admit(token, self.robot.clock.now_ns()):
+            self.robot.command(msg.position, msg.gripper, msg.source)
 
     def _on_estop(self, payload: bytes) -> bytes:
-        verb = bytes(payload).strip().lower()
+        raw = bytes(payload).strip()
+        if raw.startswith(b"{"):
+            self._clear(raw)
+            return json.dumps(self.status()).encode()
+        verb = raw.lower()
+        if verb == b"clear":
+            raise LeaseError("clearing the e-stop takes the lease holder or `dfmp robot estop --clear` on the robot's machine")
         if verb not in ESTOP_VERBS:
-            raise RobotError(f"unknown e-stop verb {verb!r}; allowed: estop (or empty), clear, status")
+            raise RobotError(f"unknown e-stop verb {verb!r}; allowed: estop (or empty), status, or a JSON clear request")
         if verb in (b"", b"estop"):
             self.robot.estop("e-stop over the bus")
             log.warning("%s: e-stop latched over the bus", self.rid)
-        elif verb == b"clear":
-            self.robot.clear_estop()
-            log.warning("%s: e-stop cleared over the bus", self.rid)
         return json.dumps(self.status()).encode()
+
+    def _clear(self, raw: bytes) -> None:
+        """Clear the e-stop for the lease holder (its token) or this machine (its local key); log who and why."""
+        try:
+            req = json.loads(raw)
+            token, key, reason = str(req.get("token", "")), str(req.get("key", "")), str(req.get("reason", ""))
+        except (ValueError, AttributeError):
+            raise RobotError("an e-stop clear request is JSON {verb: clear, reason, token | key}") from None
+        if self.lease.is_holder(token, self.robot.clock.now_ns()):
+            who = "the lease holder"
+        elif self.estop_key.matches(key):
+            who = "this machine (dfmp robot estop --clear)"
+        else:
+            self.lease.refused["not_holder"] += 1
+            log.warning("%s: e-stop clear refused (not the lease holder, no local key); reason given: %s", self.rid, reason)
+            raise LeaseError("clearing the e-stop takes the lease holder or `dfmp robot estop --clear` on the robot's machine")
+        self.robot.clear_estop()
+        log.warning("%s: e-stop cleared by %s: %s", self.rid, who, reason or "no reason given")
 
     def status(self) -> dict[str, Any]:
         """The e-stop reply: latch, last safety status and reason, counters."""
@@ -116,6 +148,7 @@ class RobotNode:
             "reason": last.safety.reason if last is not None else "",
             "safety": self.robot.safety_counters(),
             "bus": self.node.counters.as_dict(),
+            "lease": self.lease.status(self.robot.clock.now_ns()),
             "cycles": self.cycles,
         }
 
@@ -150,6 +183,7 @@ def run_robot_node(
     state_every: int = 1,
     ee_pose_every: int = 0,
     ready: Any = None,
+    lease_timeout_s: float = 2.0,
 ) -> None:
     """Process entry point: build and connect the backend, join the bus, cycle until SIGTERM, hold, close.
 
@@ -162,10 +196,14 @@ def run_robot_node(
         state_every: publish the state every k-th cycle.
         ee_pose_every: publish FK end-effector poses every k-th cycle (0 = off).
         ready: an Event (``dfmp.bus.process.event()``) set once the node serves the bus.
+        lease_timeout_s: the command lease lapses after this long without an admitted command [s].
     """
     robot = SafeDriver(driver_factory(), safety)
     with robot, Node(name, kind="robot", robot_id=robot_id, config=bus) as node:
-        adapter = RobotNode(robot, node, state_every, ee_pose_every)
+        adapter = RobotNode(robot, node, state_every, ee_pose_every, lease_timeout_s=lease_timeout_s)
         if ready is not None:
             ready.set()
-        adapter.spin()
+        try:
+            adapter.spin()
+        finally:
+            adapter.estop_key.remove()

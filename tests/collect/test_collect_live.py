@@ -49,6 +49,7 @@ def test_teleop_node_refuses_misaligned_leader(private_bus) -> None:
     from dfmp.bus import process as bproc
     from dfmp.collect.live import control_key, run_teleop_node
     from dfmp.messages import JointCommand, JointState
+    from dfmp.robots.lease import LeaseTable, serve_lease
 
     rid = "teleoptest"
     ready = bproc.event()
@@ -58,6 +59,7 @@ def test_teleop_node_refuses_misaligned_leader(private_bus) -> None:
         assert ready.wait(120.0)
         with Node("t", kind="tool", robot_id=rid, config=BusConfig.from_env()) as node:
             node.subscribe(keys.command(rid), JointCommand, got.append)
+            serve_lease(node, rid, LeaseTable())  # this test stands for the robot: it grants the lease
             sp, lp = node.publisher(keys.state(rid)), node.publisher(keys.leader(rid))
             names = ("a", "b", "c")
             z = np.zeros(3)
