@@ -15,6 +15,10 @@ checked here (safety does that), sizes that do not add up. Nodes drop and count 
 Units: positions [rad] (or [m] for prismatic joints), velocities [rad/s], efforts [N·m], gripper
 opening in [0, 1] (0 = open, 1 = closed), poses as xyz [m] + quaternion wxyz, stamps [ns] from
 :class:`dfmp.clock.Clock`. Arrays are copies owned by the message (read-only views are fine).
+
+Each message class declares its body layout once, in ``WIRE`` (:class:`WireField` rows in wire
+order); ``docs/wire.md`` is rendered from it (``python -m dfmp.wire``) and a test decodes messages
+with nothing but the document, and checks each fixed header against the encoder's ``struct``.
 """
 
 from __future__ import annotations
@@ -59,6 +63,32 @@ class EpisodeEventKind(IntEnum):
     DISCARD = 3  # episode ended and is thrown away
     STOP = 4  # the session ends after this
     ESTOP = 5
+
+
+# --------------------------------------------------------------------------- wire layout
+
+
+@dataclass(frozen=True)
+class WireField:
+    """One field of a message body, in wire order (little-endian throughout).
+
+    Attributes:
+        name: the field (the message attribute of that name, or a count that sizes a later field).
+        type: ``i64``, ``i32``, ``u32``, ``u16``, ``u8`` (fixed); ``f64[<count>]``, ``f32[<count>]``
+            (raw IEEE-754 arrays; ``<count>`` names earlier fields, e.g. ``n`` or ``T*D``);
+            ``utf8[u16]`` (u16 byte length, then UTF-8), ``utf8[u16]*k`` (k of them), ``bytes[u32]``
+            (u32 length, then bytes), ``names[u32]`` (u32 byte length, then UTF-8 names joined by NUL).
+        unit: physical unit, or ``count``, ``enum`` ...
+        doc: what it means.
+    """
+
+    name: str
+    type: str
+    unit: str = ""
+    doc: str = ""
+
+
+FIXED_TYPES = {"i64": "q", "i32": "i", "u32": "I", "u16": "H", "u8": "B"}
 
 
 # --------------------------------------------------------------------------- helpers
@@ -162,6 +192,16 @@ class JointState:
         object.__setattr__(self, "gripper", _vec(self.gripper, "gripper"))
 
     _H = struct.Struct("<qHH")
+    WIRE: ClassVar[tuple[WireField, ...]] = (
+        WireField("stamp_ns", "i64", "ns", "capture time"),
+        WireField("n", "u16", "count", "number of joints"),
+        WireField("g", "u16", "count", "number of grippers (one per arm)"),
+        WireField("names", "names[u32]", "", "joint names"),
+        WireField("position", "f64[n]", "rad (m for prismatic)", "measured joint positions"),
+        WireField("velocity", "f64[n]", "rad/s", "zeros if unknown"),
+        WireField("effort", "f64[n]", "N·m", "zeros if unknown"),
+        WireField("gripper", "f64[g]", "[0, 1]", "opening, 0 open, 1 closed"),
+    )
 
     def _encode(self) -> bytes:
         names = "\x00".join(self.names).encode("utf-8")
@@ -213,6 +253,14 @@ class JointCommand:
         object.__setattr__(self, "gripper", _vec(self.gripper, "gripper"))
 
     _H = struct.Struct("<qHH")
+    WIRE: ClassVar[tuple[WireField, ...]] = (
+        WireField("stamp_ns", "i64", "ns", "when the command was made (the watchdog uses arrival time)"),
+        WireField("n", "u16", "count", "number of joints"),
+        WireField("g", "u16", "count", "number of grippers"),
+        WireField("position", "f64[n]", "rad (m for prismatic)", "joint targets"),
+        WireField("gripper", "f64[g]", "[0, 1]", "gripper targets, 0 open, 1 closed"),
+        WireField("source", "utf8[u16]", "", "who sent it: teleop, controller, replay, leader:<name>"),
+    )
 
     def _encode(self) -> bytes:
         return (
@@ -251,6 +299,12 @@ class EndEffectorPose:
         object.__setattr__(self, "pose", p)
 
     _H = struct.Struct("<qH")
+    WIRE: ClassVar[tuple[WireField, ...]] = (
+        WireField("stamp_ns", "i64", "ns", "stamp of the joint state the poses were computed from"),
+        WireField("k", "u16", "count", "number of frames (one per arm)"),
+        WireField("frames", "utf8[u16]*k", "", "frame names"),
+        WireField("pose", "f64[7*k]", "m, unit quaternion", "(k, 7) row-major: x, y, z, qw, qx, qy, qz"),
+    )
 
     def _encode(self) -> bytes:
         return self._H.pack(self.stamp_ns, len(self.frames)) + b"".join(_str(f) for f in self.frames) + self.pose.tobytes()
@@ -297,6 +351,15 @@ class CameraFrame:
             )
 
     _H = struct.Struct("<qIHHB")
+    WIRE: ClassVar[tuple[WireField, ...]] = (
+        WireField("stamp_ns", "i64", "ns", "capture time"),
+        WireField("seq", "u32", "count", "capture counter of this camera (gaps = dropped frames)"),
+        WireField("width", "u16", "px", ""),
+        WireField("height", "u16", "px", ""),
+        WireField("encoding", "u8", "enum", "0 jpeg, 1 png, 2 rgb8, 3 bgr8, 4 mono8 (raw: row-major, no padding)"),
+        WireField("camera", "utf8[u16]", "", "camera name (the last chunk of its key)"),
+        WireField("data", "bytes[u32]", "", "the encoded image"),
+    )
 
     def _encode(self) -> bytes:
         return (
@@ -372,6 +435,16 @@ class ActionChunk:
         return self.stamp_ns + (self.start_offset + i) * self.dt_ns
 
     _H = struct.Struct("<qqIHHBi")
+    WIRE: ClassVar[tuple[WireField, ...]] = (
+        WireField("stamp_ns", "i64", "ns", "stamp of the newest observation the chunk answers"),
+        WireField("dt_ns", "i64", "ns", "spacing of the actions (> 0; 33 333 333 at 30 Hz)"),
+        WireField("seq", "u32", "count", "chunk counter of the policy node"),
+        WireField("T", "u16", "count", "number of actions"),
+        WireField("D", "u16", "count", "action dimension"),
+        WireField("action_space", "u8", "enum", "1 joint (per arm: joints [rad] + gripper), 2 ee (per arm: xyz [m], wxyz, gripper)"),
+        WireField("start_offset", "i32", "count", "action i is meant for stamp_ns + (start_offset + i)·dt_ns"),
+        WireField("actions", "f32[T*D]", "robot units", "(T, D) row-major"),
+    )
 
     def _encode(self) -> bytes:
         t, d = self.actions.shape
@@ -413,6 +486,12 @@ class EpisodeEvent:
         object.__setattr__(self, "kind", EpisodeEventKind(self.kind))
 
     _H = struct.Struct("<qBi")
+    WIRE: ClassVar[tuple[WireField, ...]] = (
+        WireField("stamp_ns", "i64", "ns", "when it happened"),
+        WireField("kind", "u8", "enum", "1 start, 2 keep, 3 discard, 4 stop, 5 e-stop"),
+        WireField("episode", "i32", "count", "episode index (-1: not about one episode)"),
+        WireField("info", "utf8[u16]", "", "free text (task name, reason...)"),
+    )
 
     def _encode(self) -> bytes:
         return self._H.pack(self.stamp_ns, int(self.kind), self.episode) + _str(self.info)

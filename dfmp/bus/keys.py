@@ -1,17 +1,7 @@
 """Key expressions, in one place. Every robot has its own namespace ``dfmp/<robot_id>/...``.
 
-| key                                   | message            | publisher           |
-|---------------------------------------|--------------------|---------------------|
-| ``dfmp/<rid>/state``                  | JointState         | robot node          |
-| ``dfmp/<rid>/ee_pose``                | EndEffectorPose    | robot node          |
-| ``dfmp/<rid>/command``                | JointCommand       | teleop / controller |
-| ``dfmp/<rid>/leader``                 | JointState         | leader node         |
-| ``dfmp/<rid>/camera/<name>``          | CameraFrame        | camera node         |
-| ``dfmp/<rid>/policy/chunk``           | ActionChunk        | policy node         |
-| ``dfmp/<rid>/episode/events``         | EpisodeEvent       | recorder            |
-| ``dfmp/<rid>/episode/<verb>``         | queryable          | recorder            |
-| ``dfmp/<rid>/estop``                  | queryable          | robot node          |
-| ``dfmp/<rid>/node/<kind>/<name>``     | liveliness token   | every node          |
+:data:`TABLE` lists every key with what it carries and who publishes it; ``docs/wire.md`` is rendered
+from it and from the message layouts (``python -m dfmp.wire``).
 """
 
 from __future__ import annotations
@@ -23,6 +13,23 @@ from dfmp.errors import ConfigError
 ROOT = "dfmp"
 _ID = re.compile(r"^[A-Za-z0-9_\-]+$")
 EPISODE_VERBS = ("start", "keep", "discard", "stop")
+
+# (key expression, what it carries, who publishes / serves it). A message name is a dfmp.messages class.
+TABLE: tuple[tuple[str, str, str], ...] = (
+    ("dfmp/<rid>/state", "JointState", "robot node, every driver cycle"),
+    ("dfmp/<rid>/ee_pose", "EndEffectorPose", "robot node (pin FK), every k-th cycle"),
+    ("dfmp/<rid>/objects", "JointState", "sim robot node: task object state (names, values), stamped like the state"),
+    ("dfmp/<rid>/command", "JointCommand", "the lease holder: teleop bridge, deploy controller or replay"),
+    ("dfmp/<rid>/leader", "JointCommand", "leader node (source leader:<name>): the leader's joint readings"),
+    ("dfmp/<rid>/camera/<name>", "CameraFrame", "camera node, or the sim robot node"),
+    ("dfmp/<rid>/policy/chunk", "ActionChunk", "policy node"),
+    ("dfmp/<rid>/episode/events", "EpisodeEvent", "recorder"),
+    ("dfmp/<rid>/episode/{start,keep,discard,stop}", "queryable", "recorder"),
+    ("dfmp/<rid>/estop", "queryable", "robot node"),
+    ("dfmp/<rid>/lease", "queryable", "robot node"),
+    ("dfmp/<rid>/lease/holder/<id>", "liveliness token", "the command lease holder"),
+    ("dfmp/<rid>/node/<kind>/<name>", "liveliness token", "every node"),
+)
 
 
 def check_id(value: str, what: str = "robot id") -> str:
