@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -134,3 +136,26 @@ def test_emulator_errors_use_the_package_base() -> None:
             DynamixelEmulator(bad)
     with pytest.raises(LeaderError, match="baud must be > 0, got 0"):
         DynamixelEmulator({1: 0}, baud=0)
+
+
+def test_a_servo_that_vanishes_after_connect_is_named() -> None:
+    cfg = _config(4, gripper=False)
+    with DynamixelEmulator({i: 0 for i in cfg.ids}) as emu, GelloLeader(cfg, emu.port) as leader:
+        leader.read()
+        emu.unplug(3)
+        with pytest.raises(LeaderError, match=r"sync read failed on .*no answer from Dynamixel id\(s\) \[3\]"):
+            leader.read()
+        assert leader.errors == 1
+
+
+def test_a_calibrated_config_drops_the_uncalibrated_note(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("DFMP_CONFIG_DIR", str(tmp_path))
+    cfg = GelloConfig.load("ur5")
+    assert cfg.notes["status"].startswith("uncalibrated")
+    ticks = np.round(np.array(cfg.calibration_pose_rad) * np.array(cfg.signs) * 2048 / math.pi).astype(int)
+    servos = dict(zip(cfg.ids, map(int, ticks), strict=True)) | {cfg.gripper.id: cfg.gripper.open_ticks}
+    with DynamixelEmulator(servos) as emu, GelloLeader(cfg, emu.port, baud=1_000_000) as leader:
+        new_cfg, _ = calibrate_gello(leader, samples=1)
+    saved = json.loads(Path(new_cfg.save()).read_text())
+    assert "uncalibrated" not in json.dumps(saved["notes"]) and saved["notes"]["status"].startswith("calibrated")
+    assert GelloConfig.load("ur5").notes == saved["notes"]

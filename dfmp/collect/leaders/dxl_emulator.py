@@ -181,6 +181,11 @@ class DynamixelEmulator:
         for i, t in positions.items():
             self.set_position(i, t)
 
+    def unplug(self, dxl_id: int) -> None:
+        """Servo ``dxl_id`` stops answering (a cable pulled after connect)."""
+        with self._lock:
+            del self.servos[dxl_id]
+
     def read_u8(self, dxl_id: int, addr: int) -> int:
         return self.servos[dxl_id].table[addr]
 

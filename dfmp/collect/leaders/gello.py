@@ -101,16 +101,28 @@ class GelloLeader(Leader):
         result = self._sync.txRxPacket()
         if result != self._sdk.COMM_SUCCESS:
             self.errors += 1
-            raise LeaderError(f"sync read failed on {self.port}: {self._ph.getTxRxResult(result)}")
+            raise LeaderError(f"sync read failed on {self.port}: {self._silent_ids()} "
+                              f"({self._ph.getTxRxResult(result).strip()})")
         out = np.empty(len(self.config.all_ids), dtype=np.int64)
         for k, i in enumerate(self.config.all_ids):
             if not self._sync.isAvailable(i, ADDR_PRESENT_POSITION, LEN_PRESENT_POSITION):
                 self.errors += 1
-                raise LeaderError(f"no present position from Dynamixel id {i}")
+                raise LeaderError(f"no present position from Dynamixel id {i} on {self.port}")
             v = self._sync.getData(i, ADDR_PRESENT_POSITION, LEN_PRESENT_POSITION)
             out[k] = v - (1 << 32) if v >= 1 << 31 else v  # signed 32-bit
         self.reads += 1
         return out
+
+    def _silent_ids(self) -> str:
+        """After a failed sync read: which servos do not answer a ping (the SDK stops at the first gap)."""
+        silent = []
+        for i in self.config.all_ids:
+            if self._sync.isAvailable(i, ADDR_PRESENT_POSITION, LEN_PRESENT_POSITION):
+                continue
+            _, result, _ = self._ph.ping(self._port, i)
+            if result != self._sdk.COMM_SUCCESS:
+                silent.append(i)
+        return f"no answer from Dynamixel id(s) {silent}" if silent else "every servo answers a ping now"
 
     def read(self) -> LeaderReading:
         """One reading; a failed bus read or a non-finite result raises :class:`LeaderError` and is
@@ -136,7 +148,7 @@ def calibrate_gello(leader: GelloLeader, pose_rad: np.ndarray | None = None, sam
     pose = np.asarray(cfg.calibration_pose_rad if pose_rad is None else pose_rad, dtype=np.float64)
     ticks = np.mean([leader.read_ticks()[: cfg.n_joints] for _ in range(max(1, samples))], axis=0)
     cal = calibrate_offsets(ticks_to_rad(ticks), pose, np.asarray(cfg.signs))
-    return cfg.with_offsets(cal.offsets_rad), cal
+    return cfg.with_offsets(cal.offsets_rad).calibrated(cal), cal
 
 
 def gripper_from_readings(gripper_id: int, open_ticks: int, closed_ticks: int) -> GripperConfig:

@@ -113,6 +113,15 @@ class GelloConfig:
 
         return replace(self, offsets_rad=tuple(float(x) for x in offsets_rad))
 
+    def calibrated(self, cal: Calibration) -> GelloConfig:
+        """This config marked calibrated: the shipped ``"uncalibrated: run ..."`` status note is replaced
+        by the date and the worst residual of the fit ``cal``."""
+        import time
+        from dataclasses import replace
+
+        status = f"calibrated {time.strftime('%Y-%m-%d')}, worst residual {float(np.max(cal.residual_rad)):.3f} rad"
+        return replace(self, notes={**self.notes, "status": status})
+
     def with_gripper(self, gripper: GripperConfig | None) -> GelloConfig:
         from dataclasses import replace
 
