@@ -71,11 +71,6 @@ class Publisher:
             self._pub.put(encode(msg), attachment=bytes(attachment))
         self._node.counters.sent += 1
 
-    def put_bytes(self, payload: bytes) -> None:
-        """Send raw bytes (tests use it for malformed payloads; normal code calls ``put``)."""
-        self._pub.put(bytes(payload))
-        self._node.counters.sent += 1
-
 
 class Node:
     """A bus participant.

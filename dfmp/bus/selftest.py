@@ -55,7 +55,7 @@ def publisher_main(robot_id: str, hz: float, frames: bool, malformed_every: int,
             if cam is not None:
                 cam.put(CameraFrame(time.time_ns(), "front", 640, 480, "jpeg", jpg, seq=i))
             if malformed_every and i % malformed_every == 0:
-                pub.put_bytes(b"\x00garbage" + bytes([i % 256]))
+                node.session.put(pub.key, b"\x00garbage" + bytes([i % 256]))  # raw bytes: the session's own put
             i += 1
             node.wait(period)
 
