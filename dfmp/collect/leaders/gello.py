@@ -24,6 +24,7 @@ from dfmp.collect.leaders.gello_config import (
 ADDR_TORQUE_ENABLE = 64
 ADDR_PRESENT_POSITION = 132
 LEN_PRESENT_POSITION = 4
+PING_TRIES = 3
 
 
 def _sdk():
@@ -74,8 +75,11 @@ class GelloLeader(Leader):
         ph = sdk.PacketHandler(2.0)
         missing = []
         for i in self.config.all_ids:
-            _, result, _ = ph.ping(port, i)
-            if result != sdk.COMM_SUCCESS:
+            for _ in range(PING_TRIES):  # a late status packet (a busy host, a noisy bus) is not a missing servo
+                _, result, _ = ph.ping(port, i)
+                if result == sdk.COMM_SUCCESS:
+                    break
+            else:
                 missing.append(i)
         if missing:
             port.closePort()
