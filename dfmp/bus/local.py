@@ -1,7 +1,8 @@
 """The local bus: one unix socket per Zenoh session in a private per-user folder.
 
     /tmp/dfmp-<uid>/            mode 0700, owned by this user ($DFMP_RUNTIME_DIR overrides the place)
-        <pid>-<n>-<hex>.sock    one per open session (Zenoh listens on it, and removes it on close)
+        <pid>-<n>-<hex>.sock    one per open session (Zenoh listens on it, and removes it on close;
+                                its ``.sock.lock`` beside it may stay behind)
 
 A session reserves its file *before* it lists the folder (a socket bound and closed at once leaves
 the file), then connects to every other file there. Of two sessions that start at the same moment
@@ -105,13 +106,13 @@ def reserve(configured: Path | None = None) -> LocalEndpoints:
         placeholder.close()
     others = []
     for entry in sorted(folder.iterdir()):
-        if entry.name == path.name or not entry.name.endswith(SUFFIX):
+        if entry.name == path.name or not entry.name.endswith((SUFFIX, SUFFIX + ".lock")):
             continue
         pid = _pid_of(entry.name)
-        if pid is not None and not _alive(pid):
+        if pid is not None and not _alive(pid):  # a killed session's socket (and Zenoh's lock file beside it)
             entry.unlink(missing_ok=True)
-            continue
-        others.append(endpoint(entry))
+        elif entry.name.endswith(SUFFIX):
+            others.append(endpoint(entry))
     return LocalEndpoints(path, endpoint(path), tuple(others))
 
 

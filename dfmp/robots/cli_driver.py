@@ -113,12 +113,14 @@ def _query(robot_id: str, payload: bytes, timeout_s: float) -> dict:
 
 
 def _print_status(st: dict) -> None:
+    from rich.markup import escape
+
     colour = "red" if st["estop"] else "green"
-    console.print(f"[{colour}]e-stop {'LATCHED' if st['estop'] else 'released'}[/{colour}]  status {st['status']}  {st['reason']}")
+    console.print(f"[{colour}]e-stop {'LATCHED' if st['estop'] else 'released'}[/{colour}]  status {st['status']}  {escape(st['reason'])}")
     lease = st.get("lease") or {}
     holder = lease.get("holder")
-    console.print(f"commanded by {holder} (for {lease.get('held_s', 0):.0f} s)" if holder else "commanded by nobody (lease free)")
-    console.print(json.dumps({"safety": st["safety"], "refused": lease.get("refused", {}), "cycles": st["cycles"]}))
+    console.print(escape(f"commanded by {holder} (for {lease.get('held_s', 0):.0f} s)") if holder else "commanded by nobody (lease free)")
+    console.print(escape(json.dumps({"safety": st["safety"], "refused": lease.get("refused", {}), "cycles": st["cycles"]})))
 
 
 @robot_app.command("estop")

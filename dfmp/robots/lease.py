@@ -153,7 +153,7 @@ class LeaseTable:
             }
 
 
-def serve_lease(node: Node, robot_id: str, table: LeaseTable, now_ns: Callable[[], int] = time.time_ns) -> None:
+def serve_lease(node: Node, robot_id: str, table: LeaseTable, now_ns: Callable[[], int] = time.monotonic_ns) -> None:
     """Serve ``table`` on ``dfmp/<rid>/lease`` and drop a holder's lease when its liveliness token goes.
 
     The robot node does this; so does a process that stands in for a robot (a benchmark, a test).

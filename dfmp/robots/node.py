@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -100,10 +101,10 @@ class RobotNode:
         self.estop_key = EstopKey(self.rid, node.config.runtime_dir)
         node.subscribe(keys.command(self.rid), JointCommand, self._on_command, with_attachment=True)
         node.queryable(keys.estop(self.rid), self._on_estop)
-        serve_lease(node, self.rid, self.lease, self.robot.clock.now_ns)
+        serve_lease(node, self.rid, self.lease, time.monotonic_ns)  # wall time: a bus matter, even for a sim robot
 
     def _on_command(self, msg: JointCommand, token: bytes | None) -> None:
-        if self.lease.admit(token, self.robot.clock.now_ns()):
+        if self.lease.admit(token, time.monotonic_ns()):
             self.robot.command(msg.position, msg.gripper, msg.source)
 
     def _on_estop(self, payload: bytes) -> bytes:
@@ -128,7 +129,7 @@ class RobotNode:
             token, key, reason = str(req.get("token", "")), str(req.get("key", "")), str(req.get("reason", ""))
         except (ValueError, AttributeError):
             raise RobotError("an e-stop clear request is JSON {verb: clear, reason, token | key}") from None
-        if self.lease.is_holder(token, self.robot.clock.now_ns()):
+        if self.lease.is_holder(token, time.monotonic_ns()):
             who = "the lease holder"
         elif self.estop_key.matches(key):
             who = "this machine (dfmp robot estop --clear)"
@@ -148,7 +149,7 @@ class RobotNode:
             "reason": last.safety.reason if last is not None else "",
             "safety": self.robot.safety_counters(),
             "bus": self.node.counters.as_dict(),
-            "lease": self.lease.status(self.robot.clock.now_ns()),
+            "lease": self.lease.status(time.monotonic_ns()),
             "cycles": self.cycles,
         }
 

@@ -130,6 +130,8 @@ def test_robot_cli_lists_drivers_and_explains_mistakes() -> None:
 
 
 def test_wildcard_commands_move_nothing_and_are_counted() -> None:
+    import zenoh
+
     rid = "r2wildcard"
     spec = get_robot_spec("ur5")
     ready = bproc.event()
@@ -143,7 +145,7 @@ def test_wildcard_commands_move_nothing_and_are_counted() -> None:
             goal = encode(JointCommand(time.time_ns(), spec.q_home + 0.3, np.array([1.0]), source="intruder"))
             for _ in range(30):  # 1 s at 30 Hz on each wildcard that covers dfmp/<rid>/command
                 for key in ("dfmp/*/command", "dfmp/**", f"dfmp/{rid}/*", f"dfmp/{rid}/**"):
-                    node.session.put(key, goal)
+                    node.session.put(key, goal, congestion_control=zenoh.CongestionControl.BLOCK)  # none dropped
                 time.sleep(1 / 30)
             time.sleep(0.2)
             np.testing.assert_allclose(states[-1].position, spec.q_home, atol=1e-12)
@@ -197,7 +199,7 @@ def test_one_commander_at_a_time() -> None:
             with pytest.raises(LeaseError, match=r"leased by first-commander \[pid \d+\]"):
                 second.acquire(timeout_s=2.0)
             res = CliRunner().invoke(cli_app, ["robot", "status", rid])
-            assert res.exit_code == 0 and "commanded by first-commander" in res.output, res.output
+            assert res.exit_code == 0 and f"commanded by first-commander [pid {first.pid}]" in res.output, res.output
             with pytest.raises(LeaseError, match=r"already commanded by first-commander"):  # what `dfmp deploy` checks
                 check_free(rid)
             # a bare publisher (no lease token) and the refused commander's commands are dropped and counted

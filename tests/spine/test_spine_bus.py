@@ -52,8 +52,10 @@ def test_local_folder_refuses_a_planted_one_and_prunes_dead_sockets(tmp_path):
     dead.wait()
     stale = rt / f"{dead.pid}-0-abcdef.sock"
     stale.touch()
+    lock = rt / f"{dead.pid}-0-abcdef.sock.lock"
+    lock.touch()
     loc = local.reserve(rt)
-    assert not stale.exists()
+    assert not stale.exists() and not lock.exists()
     assert stat.S_IMODE(os.stat(rt).st_mode) == 0o700
     assert loc.path.exists() and loc.connect == ()
     other = local.reserve(rt)  # a live one (this process) is kept and connected to
@@ -209,9 +211,12 @@ def test_subscribers_and_queryables_act_on_exact_keys_only():
         payload = encode(demo_joint_state())
         assert wait_for(lambda: (b.session.put(keys.state("exact"), payload), len(exact) > 0)[1])
         assert wait_for(lambda: (b.session.put(keys.camera("exact", "front"), payload), len(wild) > 0)[1])
+        time.sleep(0.3)  # the retried puts of the two waits above have all landed
         n_exact, n_wild = len(exact), len(wild)
+        import zenoh
+
         for key in ("dfmp/*/state", "dfmp/**", "dfmp/exact/*", "dfmp/exact/camera/*", "dfmp/exact/camera/**"):
-            b.session.put(key, payload)
+            b.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)  # none dropped under load
         with pytest.raises(RpcError, match="exact key"):
             b.get("dfmp/exact/*", b"go", timeout_s=1.0)
         assert b.get("dfmp/exact/verb", b"go") == [b"ok"]
