@@ -203,6 +203,9 @@ class CommandLease:
         self._pub = node.publisher(keys.command(robot_id))
         node.liveliness_token(holder_key(robot_id, self.lease_id))
         self._acquiring = threading.Lock()
+        self._state = threading.Lock()
+        self._asking = False
+        self._retry_at = 0.0
 
     @property
     def held(self) -> bool:
@@ -233,6 +236,13 @@ class CommandLease:
             self.refusal = ""
 
     def _acquire_in_background(self) -> None:
+        """Ask for the lease on a worker thread: one at a time, and not again within 1 s of a refusal."""
+        now = time.monotonic()
+        with self._state:
+            if self._asking or now < self._retry_at:
+                return
+            self._asking = True
+
         def run() -> None:
             try:
                 self.acquire(timeout_s=2.0)
@@ -240,9 +250,12 @@ class CommandLease:
                 if str(e) != self.refusal:
                     log.warning("%s", e)
                 self.refusal = str(e)
+                self._retry_at = time.monotonic() + 1.0
+            finally:
+                with self._state:
+                    self._asking = False
 
-        if not self._acquiring.locked():
-            threading.Thread(target=run, daemon=True, name="lease-acquire").start()
+        threading.Thread(target=run, daemon=True, name="lease-acquire").start()
 
     def put(self, cmd: JointCommand) -> bool:
         """Send a command under the lease. Without one it is dropped (counted in :attr:`dropped`) and the

@@ -24,7 +24,7 @@ from dfmp.collect.leaders.gello_config import (
 ADDR_TORQUE_ENABLE = 64
 ADDR_PRESENT_POSITION = 132
 LEN_PRESENT_POSITION = 4
-PING_TRIES = 3
+PING_TRIES = 5
 
 
 def _sdk():
