@@ -7,6 +7,7 @@ import socket
 import stat
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 
@@ -223,3 +224,41 @@ def test_subscribers_and_queryables_act_on_exact_keys_only():
         # 3 puts and the query cover the exact keys; 3 wildcards fall under camera/*
         assert wait_for(lambda: a.counters.wrong_key == 4 and a.counters.wildcard_key == 3)
         assert (len(exact), len(wild), answered) == (n_exact, n_wild, [b"go"])
+
+
+def test_user_password_config_refuses_a_peer_without_the_right_user(tmp_path):
+    """docs/zenoh/{robot,commander}.json5 as shipped (on loopback, a free port, a temporary dictionary):
+    the commander with a listed user reaches the robot's subscriber; one with a wrong password does not."""
+    docs = Path(__file__).resolve().parents[2] / "docs" / "zenoh"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    users = tmp_path / "users.txt"
+    users.write_text("robot:change-me\nworkstation:change-me-too\n")
+
+    def local_copy(name: str, **swap: str) -> Path:
+        text = (docs / name).read_text().replace("192.168.1.20:7447", f"127.0.0.1:{port}")
+        text = text.replace("/etc/dfmp/zenoh-users.txt", str(users))
+        for old, new in swap.items():
+            text = text.replace(old, new)
+        out = tmp_path / f"{len(swap)}-{name}"
+        out.write_text(text)
+        return out
+
+    got = []
+    robot = BusConfig(config_file=local_copy("robot.json5"))
+    with Node("robot", kind="tool", robot_id="authtest", handle_signals=False, config=robot) as r:
+        r.subscribe(keys.state("authtest"), JointState, got.append)
+        good = BusConfig(config_file=local_copy("commander.json5"))
+        with Node("good", kind="tool", robot_id="authtest", handle_signals=False, config=good) as c:
+            pub = c.publisher(keys.state("authtest"))
+            assert wait_for(lambda: (pub.put(demo_joint_state()), len(got) > 0)[1], 10)
+        time.sleep(0.3)  # the good commander's retried puts have all landed
+        got.clear()
+        bad = BusConfig(config_file=local_copy("commander.json5", **{"change-me-too": "guessed"}))
+        with Node("bad", kind="tool", robot_id="authtest", handle_signals=False, config=bad) as c:
+            pub = c.publisher(keys.state("authtest"))
+            for _ in range(50):
+                pub.put(demo_joint_state())
+                time.sleep(0.02)
+            assert got == [] and list(c.session.info.peers_zid()) == []
