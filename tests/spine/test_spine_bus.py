@@ -262,3 +262,16 @@ def test_user_password_config_refuses_a_peer_without_the_right_user(tmp_path):
                 pub.put(demo_joint_state())
                 time.sleep(0.02)
             assert got == [] and list(c.session.info.peers_zid()) == []
+
+
+def test_environment_overrides_select_the_configured_setups(monkeypatch, tmp_path):
+    monkeypatch.setenv("DFMP_ZENOH_CONNECT", "tcp/10.0.0.5:7447, tcp/10.0.0.6:7447")
+    cfg = BusConfig.from_env()
+    assert cfg.connect == ("tcp/10.0.0.5:7447", "tcp/10.0.0.6:7447") and cfg.local  # still joins the local folder
+    loc = local.reserve(tmp_path / "rt")
+    assert json.loads(cfg.to_json5(loc)["connect/endpoints"])[:2] == list(cfg.connect)
+    monkeypatch.setenv("DFMP_ZENOH_LISTEN", "tcp/0.0.0.0:7447")
+    monkeypatch.setenv("DFMP_ZENOH_MODE", "router")
+    cfg = BusConfig.from_env()
+    assert not cfg.local and cfg.mode == "router" and cfg.listen == ("tcp/0.0.0.0:7447",)
+    assert any("reachable beyond loopback" in w for w in cfg.exposure_warnings())
