@@ -253,6 +253,7 @@ def measure_teleop_latency(n: int = 1000, rate_hz: float = 200.0, bus: BusConfig
     from dfmp.collect.errors import CollectError
     from dfmp.collect.nodes import TeleopNodeConfig, run_teleop_node
     from dfmp.messages import JointCommand, JointState
+    from dfmp.robots.lease import LeaseTable, serve_lease
 
     rid = "benchteleop"
     bus = bus or BusConfig.from_env()
@@ -269,6 +270,7 @@ def measure_teleop_latency(n: int = 1000, rate_hz: float = 200.0, bus: BusConfig
                 got.set()
 
             node.subscribe(keys.command(rid), JointCommand, on_cmd)
+            serve_lease(node, rid, LeaseTable())  # this process stands for the robot: it grants the lease
             state_pub = node.publisher(keys.state(rid))
             lead_pub = node.publisher(keys.leader(rid))
             names = tuple(f"j{i}" for i in range(7))

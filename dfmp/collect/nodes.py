@@ -24,6 +24,7 @@ from dfmp.bus import BusConfig, Node, keys
 from dfmp.clock import WallClock
 from dfmp.collect.errors import CollectError, LeaderError
 from dfmp.messages import JointCommand, JointState
+from dfmp.robots.lease import CommandLease
 
 log = logging.getLogger("dfmp.collect.nodes")
 
@@ -179,7 +180,7 @@ def run_teleop_node(config: TeleopNodeConfig, bus: BusConfig | None = None, read
                           "samples": 0, "commands": 0}
     lock = threading.Lock()
     with Node("teleop", kind="teleop", robot_id=rid, config=bus) as node:
-        pub = node.publisher(keys.command(rid))
+        pub = CommandLease(node, rid, holder="teleop (collect)")  # commands only under the robot's lease
 
         def on_state(msg: JointState) -> None:
             st["q"] = msg.position

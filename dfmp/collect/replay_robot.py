@@ -11,6 +11,7 @@ from dfmp.bus import BusConfig, Node, keys
 from dfmp.collect.errors import CollectError
 from dfmp.collect.nodes import driver_options
 from dfmp.messages import JointCommand, JointState
+from dfmp.robots.lease import CommandLease
 
 
 def replay_on_robot(episode: Any, driver: str, driver_kwargs: dict | None = None, bus: BusConfig | None = None, max_start_gap_rad: float = 0.8) -> Any:
@@ -42,7 +43,8 @@ def replay_on_robot(episode: Any, driver: str, driver_kwargs: dict | None = None
         wait_ready({"robot": p}, {"robot": ready}, 120.0, CollectError)
         with Node("replay", kind="tool", robot_id=rid, config=bus) as node:
             node.subscribe(keys.state(rid), JointState, lambda m: latest.__setitem__("q", m.position))
-            pub = node.publisher(keys.command(rid))
+            pub = CommandLease(node, rid, holder="replay")
+            pub.acquire()
             deadline = time.monotonic() + 5.0
             while "q" not in latest:
                 if time.monotonic() > deadline:

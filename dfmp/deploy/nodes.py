@@ -432,7 +432,9 @@ def run_controller_node(robot_id: str, config: ControllerNodeConfig, bus: BusCon
                        lambda e: ctrl.reset() if e.kind is EpisodeEventKind.START else None)
         node.watch_nodes(keys.nodes_of(robot_id, "policy"), svc.on_policy)
         node.queryable(status_key(robot_id), on_status)
-        pub = node.publisher(keys.command(robot_id))
+        from dfmp.robots.lease import CommandLease
+
+        pub = CommandLease(node, robot_id, holder="controller (deploy)")  # commands only under the robot's lease
         svc.realtime = config.realtime and try_realtime()
         if ready is not None:
             ready.set()
@@ -501,6 +503,7 @@ def launch(
     come up within ``ready_timeout_s``.
     """
     from dfmp.deploy.features import GraphStreams, check_features, checkpoint_features
+    from dfmp.robots.lease import check_free
     from dfmp.robots.node import DriverFactory, run_robot_node
     from dfmp.robots.safety import SafetyConfig
     from dfmp.robots.spec import get_robot_spec
@@ -510,6 +513,7 @@ def launch(
     cfg = ckpt.load_config(run_dir)  # a missing, malformed or unfitting run fails here, before any process starts
     switch = resolve_switch(switch, POLICIES.get(cfg["policy"]).SUPPORTS_PREFIX, cfg["policy"])
     log.info("chunk switching: %s", switch.value)
+    check_free(robot_id, bus)  # a robot another commander holds: refused, naming it
     space_name = (cfg.get("action_space") or "joint").upper()
     if space_name not in ActionSpace.__members__:
         raise DeployError(f"checkpoint action space {space_name.lower()!r} is unknown")
