@@ -115,61 +115,113 @@ def deploy_cmd(
     switch: str = typer.Option("prefix", "--switch", help=SWITCH_HELP),
     chunk_timeout: float = typer.Option(0.5, "--chunk-timeout", help="Hold when no chunk arrived for this long [s]."),
     duration: float = typer.Option(0.0, "--duration", min=0.0, help="Stop after this many seconds (0 = until Ctrl-C)."),
+    episodes: int = typer.Option(0, "--episodes", "-n", min=0, help="With --sim: run this many live episodes (reset between "
+                                 "them, success from the task) and report the live success rate; 0 = just run."),
+    as_json: bool = typer.Option(False, "--json", help="Print the final JSON line only."),
     device: str = typer.Option(None, "--device", help="torch device of the policy (default: cuda when present)."),
     dtype: str = typer.Option("fp32", "--dtype", help="U-Net weights: fp32, bf16 or auto (bf16 for paper-size networks on CPU)."),
     compile_: bool = typer.Option(False, "--compile", help="torch.compile the U-Net (the policy process compiles before it reports ready)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the sim scene and the sampling noise."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the sim scene and the sampling noise (and of the --episodes seeds, as dfmp eval's)."),
+    set_: list[str] = typer.Option(None, "--set", help="Sampling setting of the checkpoint's policy, KEY=JSON, repeatable (as dfmp eval)."),
 ) -> None:
     """Run robot node, policy node and 30 Hz controller as processes over Zenoh, in real time.
 
-    Example: [bold]dfmp deploy --robot ur5 --sim --checkpoint runs/reach --duration 30[/bold]
+    The checkpoint's observation features are checked against what the launched graph publishes before
+    anything starts. Exit code 1 (and ``"status": "process_died"``) when one of the processes died.
+
+    Examples: [bold]dfmp deploy --robot ur5 --sim --checkpoint runs/reach --duration 30[/bold]
+              [bold]dfmp deploy --robot ur5 --sim --task pick_place --checkpoint runs/demo/run --episodes 10 --json[/bold]
     """
     from rich.console import Console
-    from rich.live import Live
 
-    from dfmp.bus import Node
-    from dfmp.deploy.nodes import launch, status_key
+    from dfmp.deploy.nodes import check_sampling, launch
     from dfmp.deploy.scheduler import SwitchMode
 
-    console = Console()
+    console = Console(stderr=as_json, quiet=as_json)
     rid = robot_id or robot
     try:
         SwitchMode(switch)
     except ValueError:
         raise fail(DfmpError(f"--switch must be one of {[m.value for m in SwitchMode]}, got {switch!r}")) from None
+    if episodes and not sim:
+        raise fail(DfmpError("--episodes runs live sim episodes; pass --sim (a real robot has no task monitor)"))
     try:
+        sampling = parse_settings(set_)
+        check_sampling(sampling)
         with console.status("starting robot, policy and controller processes…"):
             dep = launch(rid, checkpoint, robot=robot, sim_task=task if sim else None, host=host, hz=hz,
                          switch=SwitchMode(switch), seed=seed, chunk_timeout_s=chunk_timeout, device=device,
-                         dtype=dtype, compile=compile_)
+                         dtype=dtype, compile=compile_, sampling=sampling)
     except DfmpError as e:
         raise fail(e) from None
-    t_end = time.monotonic() + duration if duration else None
-    st: dict = {}
     try:
-        with Node("deploy-cli", kind="tool", robot_id=rid) as node, Live(console=console, refresh_per_second=2) as live:
-            while not node.stopping and (t_end is None or time.monotonic() < t_end):
-                try:
-                    st = json.loads(node.get(status_key(rid), timeout_s=1.0)[0])
-                except Exception:  # the controller may be restarting; keep the last line
-                    pass
-                alive = dep.alive()
-                r = st.get("rate", {})
-                colour = "green" if st.get("status") == "ok" else "yellow"
-                live.update(
-                    f"[{colour}]{st.get('status', '?')}[/{colour}] {st.get('reason', '')}  "
-                    f"policy {'alive' if st.get('policy_alive') else 'GONE'}  commands {st.get('commands', 0)}  "
-                    f"jitter p99 {r.get('jitter_p99_ms', 0):.2f} ms  overruns {r.get('overruns', 0)}  "
-                    f"processes {', '.join(k for k, v in alive.items() if v)}"
-                )
-                if not all(alive.values()):
-                    console.print(f"[red]a process exited: {alive}[/red]")
-                    break
-                node.wait(0.5)
+        summary = _supervise(dep, rid, console, duration, episodes, task, seed)
     finally:
         dep.stop()
-    console.print()
-    console.print(json.dumps({k: st.get(k) for k in ("status", "commands", "rate", "obs_to_command_ms_p50", "realtime")}))
+    typer.echo(json.dumps(summary))
+    if summary["status"] == "process_died":
+        raise typer.Exit(1)
+
+
+def _supervise(dep, rid: str, console, duration: float, episodes: int, task: str, seed: int) -> dict:
+    """Watch the deployment (controller status line, process liveness); with ``episodes``, run them live.
+    Returns the final JSON summary; ``status`` is ``process_died`` (naming ``died``) when a child died."""
+    from rich.live import Live
+
+    from dfmp.bus import Node
+    from dfmp.deploy.errors import DeployError
+    from dfmp.deploy.nodes import policy_status_key, status_key
+
+    st: dict = {}
+    extra: dict = {}
+    t_end = time.monotonic() + duration if duration else None
+
+    def poll(node: Node) -> None:
+        try:
+            st.update(json.loads(node.get(status_key(rid), timeout_s=1.0)[0]))
+            pol = json.loads(node.get(policy_status_key(rid), timeout_s=1.0)[0])
+            st["waiting_for"] = pol.get("waiting_for", [])
+        except Exception:  # a process may be restarting or gone; keep the last line (liveness is checked apart)
+            pass
+
+    with Node("deploy-cli", kind="tool", robot_id=rid) as node:
+        if episodes:
+            from dfmp.deploy.eval import EvalConfig
+            from dfmp.deploy.live_episodes import run_live_episodes
+            from dfmp.sim.tasks.base import TASKS
+
+            t = TASKS.get(task)
+            seeds = EvalConfig(task=task, episodes=episodes, seed=seed).episode_seeds()
+            try:
+                res = run_live_episodes(node, rid, seeds, t.max_steps / t.control_hz, dep.alive,
+                                        progress=lambda i, e: console.print(
+                                            f"live episode {i + 1}/{episodes} seed {e.seed}: "
+                                            f"{'success' if e.success else 'failure'} ({e.sim_s:.1f} s sim, {e.wall_s:.1f} s wall)"))
+                extra = res.to_json()
+            except DeployError as e:
+                extra = {"error": str(e)}
+            poll(node)
+        else:
+            with Live(console=console, refresh_per_second=2) as live:
+                while not node.stopping and (t_end is None or time.monotonic() < t_end):
+                    poll(node)
+                    r = st.get("rate", {})
+                    colour = "green" if st.get("status") == "ok" else "yellow"
+                    waiting = f"  waiting for {', '.join(st['waiting_for'])}" if st.get("waiting_for") else ""
+                    live.update(
+                        f"[{colour}]{st.get('status', '?')}[/{colour}] {st.get('reason', '')}{waiting}  "
+                        f"policy {'alive' if st.get('policy_alive') else 'GONE'}  commands {st.get('commands', 0)}  "
+                        f"jitter p99 {r.get('jitter_p99_ms', 0):.2f} ms  overruns {r.get('overruns', 0)}"
+                    )
+                    if not all(dep.alive().values()):
+                        break
+                    node.wait(0.5)
+    died = [k for k, v in dep.alive().items() if not v]
+    out = {k: st.get(k) for k in ("status", "commands", "rate", "obs_to_command_ms_p50", "realtime", "waiting_for")}
+    if died:
+        out["status"], out["died"] = "process_died", died
+        console.print(f"[red]the {', '.join(died)} process died[/red]")
+    return {**out, **extra}
 
 
 def demo_cmd(

@@ -6,8 +6,9 @@
                                                  (0: with every state, same stamp)
     dfmp/<rid>/ee_pose          EndEffectorPose  at ``ee_pose_hz`` (0: off)
     dfmp/<rid>/camera/<name>    CameraFrame      every camera of ``cameras`` rendered at ``camera_hz`` (RateDivider)
-    dfmp/<rid>/episode/events   EpisodeEvent     START on every reset (info ``seed=<s>``), SUCCESS the first
-                                                 cycle the task's monitor says it is achieved
+    dfmp/<rid>/episode/events   EpisodeEvent     START on every reset (info ``seed=<s>``), SUCCESS once the
+                                                 task's monitor has said it is achieved for ``success_settle_s``
+                                                 of sim time (lock-step rollouts settle 10 ticks the same way)
     dfmp/<rid>/sim/reset        queryable        ``{"seed": s}`` -> reset the task, reply ``{"q": [...]}``
     dfmp/<rid>/sim/status       queryable        -> ``{"success", "mode", "seed", "episode_s", "cycles"}``
 
@@ -61,6 +62,7 @@ class SimNodeConfig:
         ee_pose_hz: end-effector pose rate [Hz]; 0: off.
         jpeg_quality: camera frames are JPEG at this quality (0: raw ``rgb8``).
         watchdog_timeout_s: the safety layer holds when no fresh command came for this long [s].
+        success_settle_s: sim time the task must stay achieved before SUCCESS goes out [s].
         name: node name (liveliness ``dfmp/<rid>/node/robot/<name>``).
     """
 
@@ -75,10 +77,11 @@ class SimNodeConfig:
     ee_pose_hz: float = 0.0
     jpeg_quality: int = 90
     watchdog_timeout_s: float = 0.25
+    success_settle_s: float = 10 / 30
     name: str = "sim"
 
     def __post_init__(self) -> None:
-        for k in ("camera_hz", "objects_hz", "ee_pose_hz", "watchdog_timeout_s"):
+        for k in ("camera_hz", "objects_hz", "ee_pose_hz", "watchdog_timeout_s", "success_settle_s"):
             v = getattr(self, k)
             if not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
                 raise SimError(f"{k} must be a finite number >= 0, got {v!r}")
@@ -140,6 +143,8 @@ class SimNode:
         self._pending: int | None = None
         self._done = threading.Event()
         self._succeeded = False
+        self._held = 0  # consecutive cycles the task has been achieved
+        self._settle_cycles = max(1, round(c.success_settle_s * rate))
         self._episode_cycle0 = 0
         self.adapter = RobotNode(self.driver, node, on_state=self._objects_with_state if self._obj_tick is None else None)
         node.queryable(sim_key(rid, "reset"), self._on_reset)
@@ -163,9 +168,10 @@ class SimNode:
         return json.dumps(self.status()).encode()
 
     def status(self) -> dict[str, Any]:
-        """Success and mode of the current episode, its seed, its sim duration [s], the cycle count."""
+        """Success now and whether SUCCESS went out (``settled``), the mode, the seed, the episode's sim
+        duration [s], the cycle count."""
         cycles = self.adapter.cycles
-        return {"success": bool(self.task.success()), "mode": self.task.mode(), "seed": self.seed,
+        return {"success": bool(self.task.success()), "settled": self._succeeded, "mode": self.task.mode(), "seed": self.seed,
                 "episode_s": (cycles - self._episode_cycle0) / self.driver.rate_hz, "cycles": cycles}
 
     # ---------------------------------------------------------------- loop side
@@ -180,7 +186,7 @@ class SimNode:
             return
         self.task.reset(seed)
         self.driver.connect()  # re-seat the interpolator and the safety layer on the reset pose
-        self.seed, self._succeeded, self._episode_cycle0 = seed, False, self.adapter.cycles
+        self.seed, self._succeeded, self._held, self._episode_cycle0 = seed, False, 0, self.adapter.cycles
         self._events.put(EpisodeEvent(time.time_ns(), EpisodeEventKind.START, -1, f"seed={seed}"))
         self._done.set()
 
@@ -200,7 +206,8 @@ class SimNode:
                 enc, data = _encode(self.task.world.render(cam, (h, w)), self.config.jpeg_quality)
                 pub.put(CameraFrame(time.time_ns(), cam, w, h, enc, data, self._seq[cam]))
                 self._seq[cam] += 1
-        if not self._succeeded and self.task.success():
+        self._held = self._held + 1 if self.task.success() else 0
+        if not self._succeeded and self._held >= self._settle_cycles:
             self._succeeded = True
             self._events.put(EpisodeEvent(time.time_ns(), EpisodeEventKind.SUCCESS, -1, f"seed={self.seed}"))
 

@@ -40,10 +40,15 @@ def test_errors_are_one_red_line(avoid_run, tmp_path):
     assert res.exit_code == 2 and "cannot be changed" in res.output and "Traceback" not in res.output
     # a checkpoint that needs a task's object state runs only on that sim task: refused before anything starts
     res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--sim", "--task", "pick_place"])
-    assert res.exit_code == 2 and "observes a state of 10 values; the sim ur5 with task 'pick_place' publishes 14" \
-        in " ".join(res.output.split()), res.output
+    assert res.exit_code == 2 and "observes state/objects (3 values of object state, privileged: sim only), but the sim " \
+        "task 'pick_place' publishes 7 object-state values" in res.output, res.output
     res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--host", "127.0.0.1"])
-    assert res.exit_code == 2 and "the real ur5 publishes 7" in " ".join(res.output.split()), res.output
+    assert res.exit_code == 2 and "which a real robot cannot publish" in res.output, res.output
+    # --episodes needs the sim's task monitor; a non-finite sampling setting is refused before anything starts
+    res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--host", "127.0.0.1", "--episodes", "2"])
+    assert res.exit_code == 2 and "--episodes runs live sim episodes" in res.output, res.output
+    res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--sim", "--task", "avoid", "--set", "temperature=NaN"])
+    assert res.exit_code == 2 and "temperature=nan" in res.output and "finite" in res.output, res.output
     res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--robot", "panda", "--sim"])
     assert res.exit_code == 2 and "'ur5', this robot needs 'panda'" in res.output, res.output
 

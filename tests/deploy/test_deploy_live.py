@@ -69,6 +69,13 @@ def test_live_deploy_then_policy_killed(tiny_run):
             # policy may have pushed the arm against the task's pillar, which stops it short.)
             spread = np.ptp(q, axis=0).max()
             assert spread < 0.01, f"the sim robot still moves {spread:.4f} rad while holding"
+            # dfmp deploy's supervisor says so: status process_died naming the policy (the CLI exits 1 on it)
+            from rich.console import Console
+
+            from dfmp.deploy.cli import _supervise
+
+            summary = _supervise(dep, RID, Console(quiet=True), 5.0, 0, "avoid", 0)
+            assert summary["status"] == "process_died" and summary["died"] == ["policy"], summary
         finally:
             dep.stop()
     assert not any(dep.alive().values())
@@ -187,3 +194,50 @@ def test_a_stream_that_stops_is_reported_by_name(camera_run):
                 time.sleep(0.01)
     finally:
         stop_process(p)
+
+
+def test_deploy_runs_live_sim_episodes_with_evals_seeds_and_reports_an_interval(avoid_run):
+    """`dfmp deploy --sim --episodes 2 --json`: two resets of the real graph, judged by the sim's task monitor."""
+    from typer.testing import CliRunner
+
+    from dfmp.cli import build_app
+    from dfmp.deploy.eval import EvalConfig, wilson_interval
+
+    res = CliRunner().invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--sim", "--task", "avoid",
+                                           "--robot-id", "deployeps", "--episodes", "2", "--json", "--device", "cpu"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output.strip().splitlines()[-1])
+    assert out["status"] in ("ok", "hold_timeout", "hold_stale", "waiting"), out
+    assert out["episodes"] == 2 and [e["seed"] for e in out["per_episode"]] == EvalConfig(task="avoid", episodes=2).episode_seeds()
+    assert out["successes"] == sum(e["success"] for e in out["per_episode"])
+    assert out["ci95"] == list(wilson_interval(out["successes"], 2))
+    # an episode that did not succeed ran its full sim time (avoid: 150 ticks at 30 Hz), judged on the sim clock
+    assert all(e["success"] or e["sim_s"] >= 5.0 for e in out["per_episode"])
+    assert out["commands"] > 0
+
+
+def _gone(pid: int) -> bool:
+    """The process exited (no /proc entry, or a zombie nobody reaped yet)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
+    except FileNotFoundError:
+        return True
+
+
+def test_children_die_with_their_parent_even_on_sigkill():
+    """spawn_process children get SIGTERM when the process that started them dies (PR_SET_PDEATHSIG)."""
+    import subprocess
+    import sys
+
+    script = ("import time\nfrom dfmp.bus import spawn_process\n"
+              "if __name__ == '__main__':\n    p = spawn_process(time.sleep, 120)\n    print(p.pid, flush=True)\n    time.sleep(120)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(parent.stdout.readline())
+        assert not _gone(child)
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(10)
+        assert wait_for(lambda: _gone(child), 20.0), f"child {child} outlived its SIGKILLed parent"
+    finally:
+        parent.kill()
