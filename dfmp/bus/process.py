@@ -39,8 +39,10 @@ def spawn_process(target: Callable[..., Any], *args: Any, name: str | None = Non
 
     The child gets SIGTERM when this process dies, even by SIGKILL (``PR_SET_PDEATHSIG``), so no node
     keeps driving a robot after the command that started it is gone; a robot node then holds.
+    ``p.entry_point`` names ``target`` (``module.qualname``).
     """
     p = _CTX.Process(target=_child_main, args=(os.getpid(), target, args, kwargs), name=name, daemon=False)
+    p.entry_point = f"{target.__module__}.{target.__qualname__}"  # what runs there (the Process forgets its target)
     p.start()
     return p
 

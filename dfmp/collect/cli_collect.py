@@ -68,12 +68,9 @@ def collect(
         LEADERS.get(leader)  # an unknown --leader: the registry's error names the known ones
         cams = _parse_cameras(cameras)
         hw = _parse_hw(image_size)
-        sources = []
-        for spec_ in camera:
-            name, sep, src = spec_.partition("=")
-            if not sep or not name or not src:
-                raise DfmpError(f"--camera must look like front=0 or front=clip.mp4, got {spec_!r}")
-            sources.append((name, src))
+        from dfmp.robots.cameras.node import parse_camera_option
+
+        sources = [parse_camera_option(c) for c in camera]
         from dfmp.collect.session import CollectConfig, run_collect
 
         cfg = CollectConfig(

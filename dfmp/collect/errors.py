@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 from dfmp.errors import DfmpError
+from dfmp.robots.errors import CameraError
+
+__all__ = ["AlignmentError", "CameraError", "CollectError", "ExportError", "LeaderError", "RecorderError"]
 
 
 class CollectError(DfmpError):
@@ -15,10 +18,6 @@ class LeaderError(CollectError):
 
 class AlignmentError(CollectError):
     """Leader and follower are too far apart to start following (names the joints and gaps)."""
-
-
-class CameraError(CollectError):
-    """A camera could not be opened or read."""
 
 
 class RecorderError(CollectError):

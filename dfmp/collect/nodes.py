@@ -3,7 +3,7 @@
     leader node   (leader)   any registered leader read at ``rate_hz`` -> ``dfmp/<rid>/leader`` (JointCommand,
                              source ``leader:<name>``); ``collect/leader`` ``{"seed": s}`` starts an episode
                              (:meth:`Leader.start_episode`) and replies its plan
-    camera node   (camera)   an OpenCV device or file -> ``dfmp/<rid>/camera/<name>`` at ``fps``
+    camera node   (camera)   :mod:`dfmp.robots.cameras.node` (shared with ``dfmp deploy``)
     teleop node   (teleop)   TeleopBridge: leader + state -> ``dfmp/<rid>/command``; ``collect/teleop``
                              ``pause`` | ``resume`` | ``status``
 
@@ -24,6 +24,10 @@ from dfmp.bus import BusConfig, Node, keys
 from dfmp.clock import WallClock
 from dfmp.collect.errors import CollectError, LeaderError
 from dfmp.messages import JointCommand, JointState
+from dfmp.robots.cameras.node import CameraNodeConfig, run_camera_node
+
+__all__ = ["CameraNodeConfig", "LeaderNodeConfig", "RobotNodeConfig", "TeleopNodeConfig", "control_key", "driver_options",
+           "run_camera_node", "run_leader_node", "run_robot", "run_teleop_node"]
 
 log = logging.getLogger("dfmp.collect.nodes")
 
@@ -70,19 +74,6 @@ class LeaderNodeConfig:
     leader: str
     options: dict[str, Any] = field(default_factory=dict)
     rate_hz: float = 100.0
-
-
-@dataclass(frozen=True)
-class CameraNodeConfig:
-    """Camera node: robot id, camera name, source (V4L2 index or video file; files loop), rate [Hz],
-    size [px] (0: the source's)."""
-
-    robot_id: str
-    name: str
-    source: str
-    fps: float = 30.0
-    width: int = 0
-    height: int = 0
 
 
 @dataclass(frozen=True)
@@ -140,26 +131,6 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
                     log.warning("leader read failed (%d so far): %s", errors[0], e)
                     continue
             pub.put(JointCommand(r.stamp_ns, r.q, r.gripper, source))
-
-
-def run_camera_node(config: CameraNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
-    """Process: an OpenCV camera published at ``fps`` on ``camera/<name>``."""
-    from dfmp.collect.cameras import OpenCVCamera
-    from dfmp.rate import RateLoop
-
-    c = config
-    cam = OpenCVCamera(c.source, name=c.name, width=c.width or None, height=c.height or None, fps=c.fps,
-                       loop=not str(c.source).isdigit())
-    with cam, Node(c.name, kind="camera", robot_id=c.robot_id, config=bus) as node:
-        pub = node.publisher(keys.camera(c.robot_id, c.name))
-        if ready is not None:
-            ready.set()
-        loop = RateLoop(c.fps, WallClock())
-        while not node.stopping:
-            loop.sleep()
-            f = cam.grab()
-            if f is not None:
-                pub.put(f)
 
 
 def run_teleop_node(config: TeleopNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:

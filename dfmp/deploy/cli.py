@@ -123,6 +123,8 @@ def deploy_cmd(
     compile_: bool = typer.Option(False, "--compile", help="torch.compile the U-Net (the policy process compiles before it reports ready)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the sim scene and the sampling noise (and of the --episodes seeds, as dfmp eval's)."),
     set_: list[str] = typer.Option(None, "--set", help="Sampling setting of the checkpoint's policy, KEY=JSON, repeatable (as dfmp eval)."),
+    camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file), as for dfmp collect; "
+                                     "repeat for more. With --sim the sim node renders the checkpoint's cameras."),
 ) -> None:
     """Run robot node, policy node and 30 Hz controller as processes over Zenoh, in real time.
 
@@ -146,12 +148,15 @@ def deploy_cmd(
     if episodes and not sim:
         raise fail(DfmpError("--episodes runs live sim episodes; pass --sim (a real robot has no task monitor)"))
     try:
+        from dfmp.robots.cameras.node import parse_camera_option
+
         sampling = parse_settings(set_)
         check_sampling(sampling)
+        cams = tuple(parse_camera_option(c) for c in camera)
         with console.status("starting robot, policy and controller processes…"):
             dep = launch(rid, checkpoint, robot=robot, sim_task=task if sim else None, host=host, hz=hz,
                          switch=SwitchMode(switch), seed=seed, chunk_timeout_s=chunk_timeout, device=device,
-                         dtype=dtype, compile=compile_, sampling=sampling)
+                         dtype=dtype, compile=compile_, sampling=sampling, cameras=cams)
     except DfmpError as e:
         raise fail(e) from None
     try:

@@ -451,7 +451,7 @@ def run_controller_node(robot_id: str, config: ControllerNodeConfig, bus: BusCon
 
 @dataclass
 class Deployment:
-    """The spawned processes of one deployment (robot, policy, controller)."""
+    """The spawned processes of one deployment (robot, camera nodes, policy, controller)."""
 
     robot_id: str
     processes: dict[str, Any]
@@ -460,8 +460,8 @@ class Deployment:
         return {k: p.is_alive() for k, p in self.processes.items()}
 
     def stop(self, name: str | None = None) -> None:
-        """Stop one process (SIGTERM, then SIGKILL) or all of them, controller and policy first."""
-        names = [name] if name is not None else [n for n in ("controller", "policy", "robot", *self.processes) if n in self.processes]
+        """Stop one process (SIGTERM, then SIGKILL) or all of them: controller and policy first, the robot last."""
+        names = [name] if name is not None else [n for n in ("controller", "policy", *self.processes, "robot") if n in self.processes]
         names = list(dict.fromkeys(names))
         for n in names:
             stop_process(self.processes[n])
@@ -485,13 +485,16 @@ def launch(
     compile: bool = False,
     stream_timeout_s: float = 3.0,
     sampling: dict[str, Any] | None = None,
+    cameras: tuple[tuple[str, str], ...] = (),
 ) -> Deployment:
     """Spawn robot node (the sim node of ``sim_task``, or the real driver at ``host``), policy node and
     controller node.
 
     Before anything starts, the checkpoint's observation features are matched against what this graph
     will publish (:mod:`dfmp.deploy.features`): a mismatch raises :class:`DeployError` naming the missing
-    feature and how to provide it. In sim the sim node renders the checkpoint's cameras at its size.
+    feature and how to provide it. In sim the sim node renders the checkpoint's cameras at its size; a real
+    robot's cameras are camera nodes (:mod:`dfmp.robots.cameras.node`) from ``cameras`` ((name, V4L2 index
+    or video file), ...: ``dfmp collect``'s ``--camera NAME=SOURCE``), publishing at ``hz``.
     Returns once all three serve the bus; raises :class:`DeployError` (after stopping what started)
     when one does not come up within ``ready_timeout_s``.
     """
@@ -508,8 +511,10 @@ def launch(
     spec = get_robot_spec(robot)
     info = SimpleNamespace(robot=cfg.get("robot"), action_space=cfg.get("action_space"), shapes=SimpleNamespace(**cfg["shapes"]))
     check_policy_fits(info, robot, ActionSpace[space_name], action_dim(spec, ActionSpace[space_name]))
+    if sim_task is not None and cameras:
+        raise DeployError("--camera is for a real robot; with --sim the sim node renders the checkpoint's cameras")
     features = checkpoint_features(cfg, spec)
-    check_features(features, GraphStreams.of(spec, sim_task))
+    check_features(features, GraphStreams.of(spec, sim_task, tuple(n for n, _ in cameras)))
     check_sampling(sampling or {})
     cams = tuple(cfg["shapes"].get("cameras", ()))
     if sim_task is not None:
@@ -526,12 +531,17 @@ def launch(
         # the real backend of each robot (robots' registry names drivers, not robots): panda runs on "franka"
         robot_entry, robot_args = run_robot_node, (robot_id, DriverFactory(REAL_DRIVER.get(robot, robot), {"host": host}))
         robot_kwargs = {"safety": SafetyConfig(watchdog_timeout_s=watchdog_timeout_s)}
-    readies = {n: bproc.event() for n in ("robot", "policy", "controller")}
+    from dfmp.robots.cameras.node import CameraNodeConfig, run_camera_node
+
+    camera_nodes = {f"camera-{n}": CameraNodeConfig(robot_id, n, src, hz) for n, src in cameras}
+    readies = {n: bproc.event() for n in ("robot", *camera_nodes, "policy", "controller")}
     procs: dict[str, Any] = {}
     dep = Deployment(robot_id, procs)
     try:
         procs["robot"] = spawn_process(robot_entry, *robot_args, bus=bus, ready=readies["robot"], name=f"{robot_id}-robot",
                                        **robot_kwargs)
+        for n, c in camera_nodes.items():
+            procs[n] = spawn_process(run_camera_node, c, bus=bus, ready=readies[n], name=f"{robot_id}-{n}")
         procs["controller"] = spawn_process(
             run_controller_node, robot_id,
             ControllerNodeConfig(robot, hz, ActionSpace[space_name], SwitchMode(switch), chunk_timeout_s),
@@ -541,7 +551,7 @@ def launch(
                                                      dtype=dtype, compile=compile, stream_timeout_s=stream_timeout_s,
                                                      sampling=tuple(sorted((sampling or {}).items()))),
             bus=bus, ready=readies["policy"], name=f"{robot_id}-policy")
-        bproc.wait_ready(procs, readies, ready_timeout_s, DeployError)
+        bproc.wait_ready({n: procs[n] for n in readies}, readies, ready_timeout_s, DeployError)
     except BaseException:
         dep.stop()
         raise

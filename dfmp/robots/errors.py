@@ -19,3 +19,7 @@ class KinematicsError(RobotError):
 
 class IKError(RobotError):
     """An IK request cannot be served: NaN/Inf in the target or the current configuration, or bad shape."""
+
+
+class CameraError(RobotError):
+    """A camera could not be opened or read (names the camera and the reason)."""

@@ -93,17 +93,6 @@ class SimNodeConfig:
             raise SimError(f"jpeg_quality must be in 0..100 (0 = raw rgb8), got {self.jpeg_quality!r}")
 
 
-def _encode(rgb: np.ndarray, quality: int) -> tuple[str, bytes]:
-    if quality <= 0:
-        return "rgb8", np.ascontiguousarray(rgb).tobytes()
-    import cv2
-
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise SimError("JPEG encoding of a sim camera frame failed")
-    return "jpeg", buf.tobytes()
-
-
 class SimNode:
     """The task world, its safe driver and what it publishes; :meth:`spin` runs it (see the module docstring).
 
@@ -130,6 +119,9 @@ class SimNode:
         self._names = object_names(self.task)
         self._zero = np.zeros(len(self._names))
         self._frames = tuple(a.ee_frame for a in self.task.robot.arms)
+        from dfmp.robots.cameras import JpegEncoder, RawEncoder
+
+        self._encoder = JpegEncoder(int(c.jpeg_quality)) if c.jpeg_quality > 0 else RawEncoder()
         self._seq = {cam: 0 for cam in c.cameras}
         self._obj_pub = node.publisher(keys.objects(rid))
         self._ee_pub = node.publisher(keys.ee_pose(rid))
@@ -203,8 +195,8 @@ class SimNode:
         if self._cam_tick.due(k):
             h, w = self.config.image_hw
             for cam, pub in self._cam_pubs.items():
-                enc, data = _encode(self.task.world.render(cam, (h, w)), self.config.jpeg_quality)
-                pub.put(CameraFrame(time.time_ns(), cam, w, h, enc, data, self._seq[cam]))
+                data = self._encoder(self.task.world.render(cam, (h, w)))
+                pub.put(CameraFrame(time.time_ns(), cam, w, h, self._encoder.encoding, data, self._seq[cam]))
                 self._seq[cam] += 1
         self._held = self._held + 1 if self.task.success() else 0
         if not self._succeeded and self._held >= self._settle_cycles:

@@ -45,6 +45,14 @@ def test_a_checkpoint_needing_what_nothing_publishes_is_refused_before_anything_
     msg = str(e.value)
     assert "images/front (32x32 camera)" in msg and "camera 'front'" in msg
     assert "state/objects" in msg and "privileged: sim only" in msg
+    # a real robot's camera node (--camera front=SOURCE, as for dfmp collect) provides images/front
+    from dfmp.deploy.features import missing_feature
+
+    front = next(f for f in feats if f.name == "images/front")
+    assert missing_feature(front, GraphStreams.of(spec, None, ("front",))) is None
+    assert "camera 'front'" in missing_feature(front, GraphStreams.of(spec, None, ("wrist",)))
+    with pytest.raises(DeployError, match="--camera is for a real robot"):
+        launch("refused", camera_run, robot="ur5", sim_task="pick_place", cameras=(("front", "0"),))
     with pytest.raises(DeployError, match="sim task 'avoid' publishes 3"):
         check_features(feats, GraphStreams.of(spec, "avoid"))
     # launch refuses it up front: no process is spawned (no --host is needed to get this far)

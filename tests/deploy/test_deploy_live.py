@@ -131,9 +131,7 @@ def test_a_camera_checkpoint_deploys_live_in_sim_and_moves_the_arm(camera_run):
         node.subscribe(keys.state(rid), JointState, states.append)
         dep = launch(rid, camera_run, robot="ur5", sim_task="pick_place", chunk_timeout_s=0.5, device="cpu")
         try:
-            from dfmp.sim.node import run_sim_node
-
-            assert dep.processes["robot"]._args[1] is run_sim_node  # the same sim node as dfmp collect's
+            assert dep.processes["robot"].entry_point == "dfmp.sim.node.run_sim_node"  # the same sim node as dfmp collect's
             assert wait_for(lambda: len(frames) >= 5 and len(chunks) >= 3 and len(commands) >= 20, 60.0), \
                 (len(frames), len(chunks), len(commands))
             assert (frames[-1].width, frames[-1].height) == (32, 32)

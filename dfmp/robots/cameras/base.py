@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from dfmp.clock import NS_PER_S, Clock, WallClock
-from dfmp.collect.errors import CameraError
 from dfmp.messages import CameraFrame
+from dfmp.robots.errors import CameraError
 
 
 @dataclass(frozen=True)

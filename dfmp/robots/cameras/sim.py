@@ -7,8 +7,8 @@ from collections.abc import Callable
 import numpy as np
 
 from dfmp.clock import Clock
-from dfmp.collect.cameras.base import Camera, Encoder
-from dfmp.collect.errors import CameraError
+from dfmp.robots.cameras.base import Camera, Encoder
+from dfmp.robots.errors import CameraError
 
 
 class SimCamera(Camera):

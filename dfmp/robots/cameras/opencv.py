@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from dfmp.clock import Clock
-from dfmp.collect.cameras.base import Camera, Encoder
-from dfmp.collect.errors import CameraError
+from dfmp.robots.cameras.base import Camera, Encoder
+from dfmp.robots.errors import CameraError
 
 
 class OpenCVCamera(Camera):
