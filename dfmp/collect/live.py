@@ -171,7 +171,7 @@ class LiveRecorder:
             "[n]ext/keep [d]iscard [q]uit", highlight=False, markup=False)
 
     def record(self, idx: int, seed: int, path: Path) -> Take:
-        from dfmp.collect.cameras import FrameGapCounter
+        from dfmp.robots.cameras import FrameGapCounter
         from dfmp.collect.recorder import EpisodeMetadata, EpisodeRecorder, QueuedRecorder
         from dfmp.sim.node import sim_key
 

@@ -207,14 +207,14 @@ def test_control_queries_turn_handler_failures_and_bad_replies_into_collect_erro
 def test_driver_options_ask_the_driver_registry() -> None:
     import pytest
 
-    from dfmp.collect.nodes import driver_options as backend_kwargs
+    from dfmp.collect.nodes import driver_options
     from dfmp.errors import DfmpError
 
-    assert backend_kwargs("kinematic", "panda", {}) == {"robot": "panda"}
-    assert backend_kwargs("kinematic", "panda", {"robot": "ur5"}) == {"robot": "ur5"}  # an explicit choice wins
-    assert backend_kwargs("ur5", "ur5", {"host": "10.0.0.2"}) == {"host": "10.0.0.2"}  # takes a spec, not a name
+    assert driver_options("kinematic", "panda", {}) == {"robot": "panda"}
+    assert driver_options("kinematic", "panda", {"robot": "ur5"}) == {"robot": "ur5"}  # an explicit choice wins
+    assert driver_options("ur5", "ur5", {"host": "10.0.0.2"}) == {"host": "10.0.0.2"}  # takes a spec, not a name
     with pytest.raises(DfmpError, match="unknown driver 'nope'"):
-        backend_kwargs("nope", "ur5", {})
+        driver_options("nope", "ur5", {})
 
 
 def test_rate_divider_fires_at_the_mean_rate_even_when_counts_are_skipped():
