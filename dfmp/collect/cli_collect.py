@@ -46,6 +46,8 @@ def collect(
     keep_failures: bool = typer.Option(False, "--keep-failures", help="Also keep episodes the task judged failed."),
     max_seconds: float = typer.Option(0.0, "--max-seconds", min=0.0, help="Episode time limit in seconds (0 = the task's / 60 s for gello)."),
     port: str = typer.Option("", "--port", help="Serial port of the Gello leader (see `dfmp ports`)."),
+    emulate: bool = typer.Option(False, "--emulate", help="With --leader gello: emulate the Gello's servos on a pseudo-terminal, "
+                                 "held at the robot's home pose (try the live pipeline without hardware; needs dynamixel-sdk)."),
     leader_hz: float = typer.Option(100.0, "--leader-hz", help="Leader read rate [Hz] (live)."),
     driver: str = typer.Option("", "--driver", help="Real-robot backend: ur5, franka or kinematic (default: --robot)."),
     host: str = typer.Option("", "--host", help="Robot controller address for the real driver, e.g. 192.168.1.10."),
@@ -58,6 +60,7 @@ def collect(
       [bold]dfmp collect --robot ur5 --sim --task pick_place --leader scripted --episodes 100 --out data/pp --fast[/bold]
       [bold]dfmp collect --robot ur5 --sim --leader scripted --episodes 5 --out data/pp5[/bold]
       [bold]dfmp collect --robot ur5 --sim --leader gello --port /dev/ttyUSB0 --episodes 20 --out data/gello[/bold]
+      [bold]dfmp collect --robot ur5 --sim --leader gello --emulate --episodes 1 --max-seconds 5 --out data/try[/bold]
       [bold]dfmp collect --robot ur5 --host 192.168.1.10 --leader gello --port /dev/ttyUSB0 --camera front=0 --out data/real[/bold]
 
     Live: keys [bold]n[/bold] keep, [bold]d[/bold] discard and re-record, [bold]q[/bold] stop (or query dfmp/<robot>/episode/keep|discard|stop).
@@ -71,15 +74,25 @@ def collect(
         from dfmp.robots.cameras.node import parse_camera_option
 
         sources = [parse_camera_option(c) for c in camera]
+        from contextlib import nullcontext
+
         from dfmp.collect.session import CollectConfig, run_collect
 
-        cfg = CollectConfig(
-            robot=robot, task=task, leader=leader, episodes=episodes, out=out, fast=fast, cameras=cams,
-            image_hw=hw, control_hz=hz, seed=seed, resume=resume, keep_failures=keep_failures,
-            max_seconds=max_seconds, port=port, leader_hz=leader_hz, reset_s=reset_s,
-            sim=sim, driver=driver, driver_kwargs={"host": host} if host else {}, camera_sources=tuple(sources),
-        )
-        report = run_collect(cfg)
+        if emulate and (not LEADERS.get(leader).needs_port or port):
+            raise DfmpError("--emulate emulates a serial leader's servos (--leader gello) in place of --port")
+        emulator = nullcontext()
+        if emulate:
+            from dfmp.collect.leaders.dxl_emulator import emulated_gello
+
+            emulator = emulated_gello(robot)
+        with emulator:
+            cfg = CollectConfig(
+                robot=robot, task=task, leader=leader, episodes=episodes, out=out, fast=fast, cameras=cams,
+                image_hw=hw, control_hz=hz, seed=seed, resume=resume, keep_failures=keep_failures,
+                max_seconds=max_seconds, port=emulator.port if emulate else port, leader_hz=leader_hz, reset_s=reset_s,
+                sim=sim, driver=driver, driver_kwargs={"host": host} if host else {}, camera_sources=tuple(sources),
+            )
+            report = run_collect(cfg)
     except DfmpError as e:
         raise fail(e) from None
     typer.secho(

@@ -171,8 +171,8 @@ class LiveRecorder:
             "[n]ext/keep [d]iscard [q]uit", highlight=False, markup=False)
 
     def record(self, idx: int, seed: int, path: Path) -> Take:
-        from dfmp.robots.cameras import FrameGapCounter
         from dfmp.collect.recorder import EpisodeMetadata, EpisodeRecorder, QueuedRecorder
+        from dfmp.robots.cameras import FrameGapCounter
         from dfmp.sim.node import sim_key
 
         cfg, node, rid = self.cfg, self.node, self.cfg.robot

@@ -270,3 +270,28 @@ def test_the_sim_node_serves_reset_status_objects_cameras_and_episode_events(pri
             assert len(got["front"]) <= n_cycles * 30 / 500 + 2  # rendered at camera_hz of the physics rate
         finally:
             stop_process(p)
+
+
+def test_collect_with_an_emulated_gello_from_the_cli(tmp_path: Path, monkeypatch, private_bus) -> None:
+    """`dfmp collect --leader gello --emulate`: the documented way to try the live pipeline without hardware."""
+    import pytest
+
+    pytest.importorskip("dynamixel_sdk")
+    from typer.testing import CliRunner
+
+    from dfmp.cli import build_app
+    from dfmp.collect.episode import read_episode
+    from dfmp.collect.mcap_schemas import Stream
+    from dfmp.robots.spec import get_robot_spec
+
+    monkeypatch.setenv("DFMP_CONFIG_DIR", str(tmp_path / "cfg"))  # the shipped ur5 Gello config, no user calibration
+    args = ["collect", "--robot", "ur5", "--sim", "--leader", "gello", "--emulate", "--episodes", "1", "--max-seconds", "1.5",
+            "--cameras", "none", "--keep-failures", "--out", str(tmp_path / "try")]
+    r = CliRunner().invoke(build_app(), args)
+    assert r.exit_code == 0, r.output
+    ep = read_episode(tmp_path / "try" / "episodes" / "episode_0000.mcap", cameras=False)
+    lead = ep.streams[Stream.LEADER]
+    assert len(lead) >= 5 and lead[0].source == "leader:gello"
+    np.testing.assert_allclose(lead[-1].position, get_robot_spec("ur5").q_home, atol=2e-3)  # held at home
+    r = CliRunner().invoke(build_app(), [*args[:5], "scripted", *args[6:]])
+    assert r.exit_code == 2 and "--emulate emulates a serial leader" in r.output

@@ -27,6 +27,7 @@ import threading
 import time
 import tty
 from dataclasses import dataclass
+from typing import Any
 
 from dfmp.collect.errors import LeaderError
 
@@ -316,3 +317,30 @@ class EmulatorProcess:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def gello_pose_ticks(config: Any, q_rad: Any) -> dict[int, int]:
+    """Servo readings [ticks] by id that make a Gello with ``config`` (a ``GelloConfig``) read joints
+    ``q_rad`` (n,) [rad], gripper open: the inverse of ``GelloConfig.joints_rad``."""
+    import numpy as np
+
+    from dfmp.collect.leaders.gello_config import TICKS_PER_PI
+
+    q = np.asarray(q_rad, dtype=np.float64)
+    raw = q * np.asarray(config.signs) + np.asarray(config.offsets_rad)
+    ticks = {i: int(round(r * TICKS_PER_PI / np.pi)) for i, r in zip(config.ids, raw, strict=True)}
+    if config.gripper is not None:
+        ticks[config.gripper.id] = config.gripper.open_ticks
+    return ticks
+
+
+def emulated_gello(robot: str) -> EmulatorProcess:
+    """``dfmp collect --leader gello --emulate``: the robot's Gello (its saved or shipped config) emulated on a
+    pseudo-terminal, held still at the follower's home pose, so the whole live pipeline (leader node,
+    dynamixel-sdk, teleop, robot, recorder) runs with no hardware. Use as a context manager; ``.port``
+    is the pty to pass as ``--port``. No wire time is emulated."""
+    from dfmp.collect.leaders.gello_config import GelloConfig
+    from dfmp.robots.spec import get_robot_spec
+
+    cfg = GelloConfig.load(robot)
+    return EmulatorProcess(gello_pose_ticks(cfg, get_robot_spec(robot).q_home), baud=cfg.baud, emulate_timing=False)
