@@ -60,7 +60,6 @@ def camera_run(tmp_path_factory):
     """Run folder of a tiny camera DFMP (front camera 32x32 + robot and object state), trained 3 steps on 2
     scripted pick_place episodes recorded lock-step by ``dfmp collect --fast`` (so the dataset names its joints)."""
     import torch
-    import torchvision.models  # noqa: F401 - before MuJoCo's EGL context: importing triton after it segfaults
 
     from dfmp.collect.session import CollectConfig, run_collect
     from dfmp.train.trainer import TrainConfig, train
