@@ -239,3 +239,32 @@ def test_children_die_with_their_parent_even_on_sigkill():
         assert wait_for(lambda: _gone(child), 20.0), f"child {child} outlived its SIGKILLed parent"
     finally:
         parent.kill()
+
+
+def test_the_robot_holds_when_its_controller_dies(tiny_run):
+    """SIGKILL of the controller: commands stop, the sim node's safety watchdog reports stale and the arm comes to rest."""
+    rid = "deployctrl"
+    commands: list[JointCommand] = []
+    states: list[JointState] = []
+    with Node("e2e-watch-ctrl", kind="tool", robot_id=rid, handle_signals=False) as node:
+        node.subscribe(keys.command(rid), JointCommand, commands.append)
+        node.subscribe(keys.state(rid), JointState, states.append)
+        dep = launch(rid, tiny_run, robot="ur5", sim_task="avoid", chunk_timeout_s=0.4, device="cpu")
+        try:
+            assert wait_for(lambda: len(commands) >= 10, 30.0), len(commands)
+
+            def safety() -> dict:
+                return json.loads(node.get(keys.estop(rid), b"status", timeout_s=3.0)[0])
+
+            os.kill(dep.processes["controller"].pid, signal.SIGKILL)
+            assert wait_for(lambda: safety()["status"] == "stale", 10.0), safety()
+            assert safety()["safety"]["stale"] >= 1
+            # decelerates within its limits and holds (the controller that commanded it is gone)
+            assert wait_for(lambda: np.abs(states[-1].velocity).max() < 0.01, 10.0), states[-1].velocity
+            n = len(states)
+            assert wait_for(lambda: len(states) >= n + 100, 10.0)
+            q = np.stack([s.position for s in states[n:n + 100]])
+            assert np.ptp(q, axis=0).max() < 1e-3
+        finally:
+            dep.stop()
+    assert not any(dep.alive().values())
