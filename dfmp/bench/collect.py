@@ -303,10 +303,41 @@ def bench_live_collect() -> list[dict]:
     ]
 
 
+def bench_sim_node_cameras() -> list[dict]:
+    """The sim node (``dfmp.sim.node``, what live collect and deploy run) in this process for a few seconds
+    with 0, 1 and 2 cameras at 96x96 / 30 fps: the physics rate it held on the wall clock, and the share
+    of 500 Hz ticks it skipped (the rate loop never bursts, so a skipped tick is sim time lost)."""
+    from dfmp.bus import Node
+    from dfmp.clock import WallClock
+    from dfmp.rate import RateLoop
+    from dfmp.sim.node import SimNode, SimNodeConfig
+
+    seconds = 2.0 if quick() else 6.0
+    rows = []
+    for cams in ((), ("front",), ("front", "wrist")):
+        with Node("bench-sim", kind="robot", robot_id="benchsim", handle_signals=False) as node:
+            sim = SimNode(SimNodeConfig("benchsim", "ur5", "pick_place", cameras=cams, image_hw=(96, 96)), node)
+            try:
+                with sim.driver:
+                    loop = RateLoop(sim.driver.rate_hz, WallClock())
+                    t0 = time.perf_counter()
+                    while time.perf_counter() - t0 < seconds:
+                        loop.sleep()
+                        sim.cycle()
+                    wall = time.perf_counter() - t0
+                    st = loop.stats()
+            finally:
+                sim.close()
+        what = "+".join(cams) or "no cameras"
+        rows.append(row(B, f"sim node physics rate ({what}, 96x96 @ 30 fps)", sim.adapter.cycles / wall, "Hz", "500"))
+        rows.append(row(B, f"sim node ticks skipped ({what})", 100.0 * st.skipped / max(1, st.cycles), "%", "<= 1"))
+    return rows
+
+
 def run() -> list[dict]:
     out = bench_gello() + bench_export() + bench_recorder() + bench_recorder_node()
     try:
-        out += bench_teleop_latency() + bench_live_collect()
+        out += bench_sim_node_cameras() + bench_teleop_latency() + bench_live_collect()
     except ImportError:
         pass
     return out
