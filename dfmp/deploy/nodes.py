@@ -560,9 +560,6 @@ def launch(
 
 def check_sampling(options: dict[str, Any]) -> None:
     """Refuse non-finite numeric sampling settings (a NaN temperature freezes the robot) before spawning."""
-    import math
+    from dfmp.train.inference import check_finite_settings
 
-    bad = [f"{k}={v!r}" for k, v in options.items()
-           if isinstance(v, float) and not math.isfinite(v)]
-    if bad:
-        raise DeployError(f"sampling settings must be finite numbers: {', '.join(bad)}")
+    check_finite_settings(options)

@@ -37,6 +37,15 @@ AUTO_BF16_BYTES = 32 * 2**20
 ~260 MB, where bf16 halves the time of a step; the small CPU size is faster in fp32)."""
 
 
+def check_finite_settings(options: dict) -> None:
+    """Refuse a non-finite number among sampling settings (a NaN temperature would freeze a robot): TrainError."""
+    import math
+
+    bad = [f"{k}={v!r}" for k, v in options.items() if isinstance(v, float) and not math.isfinite(v)]
+    if bad:
+        raise TrainError(f"sampling settings must be finite numbers: {', '.join(bad)}")
+
+
 def conv_weight_bytes(policy: torch.nn.Module) -> int:
     """Bytes of the U-Net convolution weights of ``policy`` (what a batch-1 step reads)."""
     return sum(m.weight.numel() * m.weight.element_size() for m in policy.modules()
@@ -155,6 +164,7 @@ class InferencePolicy:
     def set_sampling(self, options: dict) -> None:
         """Change inference-only settings of the loaded policy (its class's ``SAMPLING_KEYS``, e.g. DFMP's
         ``samples``, ``temperature``); other keys and bad values raise TrainError naming what is allowed."""
+        check_finite_settings(options)
         policy = self.policy
         allowed = sorted(policy.SAMPLING_KEYS)
         bad = sorted(set(options) - set(allowed))
@@ -166,6 +176,10 @@ class InferencePolicy:
         except (TypeError, ValueError) as e:
             raise TrainError(f"bad sampling setting in {options}: {e}") from None
         policy.config.update(options)
+
+    def features(self, joints_per_arm: tuple[int, ...] | None = None) -> tuple[ckpt.ObservationFeature, ...]:
+        """The named observation features (saved at train time; derived from ``joints_per_arm`` for older runs)."""
+        return ckpt.observation_features(self.config, joints_per_arm)
 
     def neutral_state(self) -> np.ndarray:
         """(D_o,) the middle of every state feature's training range (robot units): a valid observation."""

@@ -28,6 +28,12 @@ def test_features_are_written_at_train_time_and_round_trip(camera_run):
     assert checkpoint_features(old, get_robot_spec("ur5")) == feats
     with pytest.raises(Exception, match="names no observation features"):
         observation_features(old)
+    from dfmp.train.inference import InferencePolicy
+
+    policy = InferencePolicy.load(camera_run, device="cpu")
+    assert policy.features() == feats
+    with pytest.raises(Exception, match="finite numbers: temperature=nan"):
+        policy.set_sampling({"temperature": float("nan")})
 
 
 def test_derived_features_of_a_two_arm_state():
