@@ -10,7 +10,7 @@
                                                  task's monitor has said it is achieved for ``success_settle_s``
                                                  of sim time (lock-step rollouts settle 10 ticks the same way)
     dfmp/<rid>/sim/reset        queryable        ``{"seed": s}`` -> reset the task, reply ``{"q": [...]}``
-    dfmp/<rid>/sim/status       queryable        -> ``{"success", "mode", "seed", "episode_s", "cycles"}``
+    dfmp/<rid>/sim/status       queryable        -> ``{"success", "settled", "mode", "seed", "episode_s", "cycles"}``
 
 Pacing follows :class:`dfmp.rate.RateLoop`'s rule: one physics cycle per tick; when the process falls
 more than a period behind, the missed ticks are skipped and counted, never run in a burst (the
@@ -63,6 +63,8 @@ class SimNodeConfig:
         jpeg_quality: camera frames are JPEG at this quality (0: raw ``rgb8``).
         watchdog_timeout_s: the safety layer holds when no fresh command came for this long [s].
         success_settle_s: sim time the task must stay achieved before SUCCESS goes out [s].
+        success_hz: how often the task's success is checked [Hz] (lock-step checks once per 30 Hz tick;
+            one check costs ~0.3 ms, too much for every 2 ms physics cycle).
         name: node name (liveliness ``dfmp/<rid>/node/robot/<name>``).
     """
 
@@ -78,13 +80,16 @@ class SimNodeConfig:
     jpeg_quality: int = 90
     watchdog_timeout_s: float = 0.25
     success_settle_s: float = 10 / 30
+    success_hz: float = 30.0
     name: str = "sim"
 
     def __post_init__(self) -> None:
-        for k in ("camera_hz", "objects_hz", "ee_pose_hz", "watchdog_timeout_s", "success_settle_s"):
+        for k in ("camera_hz", "objects_hz", "ee_pose_hz", "watchdog_timeout_s", "success_settle_s", "success_hz"):
             v = getattr(self, k)
             if not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
                 raise SimError(f"{k} must be a finite number >= 0, got {v!r}")
+        if self.success_hz <= 0:
+            raise SimError(f"success_hz must be > 0, got {self.success_hz!r}")
         if self.cameras and self.camera_hz <= 0:
             raise SimError(f"cameras {list(self.cameras)} need camera_hz > 0")
         if len(self.image_hw) != 2 or min(self.image_hw) < 8:
@@ -135,8 +140,9 @@ class SimNode:
         self._pending: int | None = None
         self._done = threading.Event()
         self._succeeded = False
-        self._held = 0  # consecutive cycles the task has been achieved
-        self._settle_cycles = max(1, round(c.success_settle_s * rate))
+        self._held = 0  # consecutive success checks the task has been achieved
+        self._success_tick = RateDivider(c.success_hz, rate)
+        self._settle_checks = max(1, round(c.success_settle_s * c.success_hz))
         self._episode_cycle0 = 0
         self.adapter = RobotNode(self.driver, node, on_state=self._objects_with_state if self._obj_tick is None else None)
         node.queryable(sim_key(rid, "reset"), self._on_reset)
@@ -198,8 +204,9 @@ class SimNode:
                 data = self._encoder(self.task.world.render(cam, (h, w)))
                 pub.put(CameraFrame(time.time_ns(), cam, w, h, self._encoder.encoding, data, self._seq[cam]))
                 self._seq[cam] += 1
-        self._held = self._held + 1 if self.task.success() else 0
-        if not self._succeeded and self._held >= self._settle_cycles:
+        if not self._succeeded and self._success_tick.due(k):
+            self._held = self._held + 1 if self.task.success() else 0
+        if not self._succeeded and self._held >= self._settle_checks:
             self._succeeded = True
             self._events.put(EpisodeEvent(time.time_ns(), EpisodeEventKind.SUCCESS, -1, f"seed={self.seed}"))
 

@@ -295,3 +295,39 @@ def test_collect_with_an_emulated_gello_from_the_cli(tmp_path: Path, monkeypatch
     np.testing.assert_allclose(lead[-1].position, get_robot_spec("ur5").q_home, atol=2e-3)  # held at home
     r = CliRunner().invoke(build_app(), [*args[:5], "scripted", *args[6:]])
     assert r.exit_code == 2 and "--emulate emulates a serial leader" in r.output
+
+
+def test_the_sim_node_announces_success_once_the_task_settled(private_bus) -> None:
+    """Driven cycle by cycle in this process by the task's expert (no wall clock): SUCCESS goes out once, after
+    the task stayed achieved for the settle time, as a lock-step rollout would end."""
+    from dfmp.bus import BusConfig, Node, keys
+    from dfmp.bus.selftest import wait_for
+    from dfmp.messages import EpisodeEvent, EpisodeEventKind
+    from dfmp.sim.node import SimNode, SimNodeConfig
+
+    rid = "simsuccess"
+    events: list[EpisodeEvent] = []
+    with Node("watch", kind="tool", robot_id=rid, config=BusConfig.from_env(), handle_signals=False) as watch, \
+            Node("sim", kind="robot", robot_id=rid, config=BusConfig.from_env(), handle_signals=False) as node:
+        watch.subscribe(keys.episode_events(rid), EpisodeEvent, events.append)
+        sim = SimNode(SimNodeConfig(rid, "ur5", "avoid", seed=3), node)
+        try:
+            with sim.driver:
+                expert = sim.task.expert(np.random.default_rng([3, 1]))
+                settled_at = achieved = None
+                for k in range(150 * 500 // 30):
+                    if k % 16 == 0:  # ~30 Hz, like a leader
+                        q, g = expert.act(sim.task.observation(), k / 500)
+                        sim.driver.command(np.asarray(q), np.atleast_1d(g), "test")
+                    sim.cycle()
+                    if settled_at is None and sim.status()["settled"]:
+                        settled_at = k
+                    if achieved is None and sim.task.success():
+                        achieved = k
+                assert settled_at is not None and achieved is not None, sim.status()
+                # settled only after the task stayed achieved ~10 checks at 30 Hz (167 physics cycles)
+                assert settled_at - achieved >= 150, (achieved, settled_at)
+        finally:
+            sim.close()
+        assert wait_for(lambda: any(e.kind is EpisodeEventKind.SUCCESS for e in events), 10.0)
+        assert [e.info for e in events if e.kind is EpisodeEventKind.SUCCESS] == ["seed=3"]  # once
