@@ -264,7 +264,7 @@ def test_the_robot_holds_when_its_controller_dies(tiny_run):
             n = len(states)
             assert wait_for(lambda: len(states) >= n + 100, 10.0)
             q = np.stack([s.position for s in states[n:n + 100]])
-            assert np.ptp(q, axis=0).max() < 1e-3
+            assert np.ptp(q, axis=0).max() < 0.01  # as the policy-killed hold: contact with the scene may nudge it
         finally:
             dep.stop()
     assert not any(dep.alive().values())
