@@ -6,10 +6,11 @@
                                                  (0: with every state, same stamp)
     dfmp/<rid>/ee_pose          EndEffectorPose  at ``ee_pose_hz`` (0: off)
     dfmp/<rid>/camera/<name>    CameraFrame      every camera of ``cameras`` rendered at ``camera_hz`` (RateDivider)
-    dfmp/<rid>/episode/events   EpisodeEvent     START on every reset (info ``seed=<s>``), SUCCESS the first
-                                                 cycle the task's monitor says it is achieved
+    dfmp/<rid>/episode/events   EpisodeEvent     START on every reset (info ``seed=<s>``), SUCCESS once the
+                                                 task's monitor has said it is achieved for ``success_settle_s``
+                                                 of sim time (lock-step rollouts settle 10 ticks the same way)
     dfmp/<rid>/sim/reset        queryable        ``{"seed": s}`` -> reset the task, reply ``{"q": [...]}``
-    dfmp/<rid>/sim/status       queryable        -> ``{"success", "mode", "seed", "episode_s", "cycles"}``
+    dfmp/<rid>/sim/status       queryable        -> ``{"success", "settled", "mode", "seed", "episode_s", "cycles"}``
 
 Pacing follows :class:`dfmp.rate.RateLoop`'s rule: one physics cycle per tick; when the process falls
 more than a period behind, the missed ticks are skipped and counted, never run in a burst (the
@@ -61,6 +62,9 @@ class SimNodeConfig:
         ee_pose_hz: end-effector pose rate [Hz]; 0: off.
         jpeg_quality: camera frames are JPEG at this quality (0: raw ``rgb8``).
         watchdog_timeout_s: the safety layer holds when no fresh command came for this long [s].
+        success_settle_s: sim time the task must stay achieved before SUCCESS goes out [s].
+        success_hz: how often the task's success is checked [Hz] (lock-step checks once per 30 Hz tick;
+            one check costs ~0.3 ms, too much for every 2 ms physics cycle).
         name: node name (liveliness ``dfmp/<rid>/node/robot/<name>``).
     """
 
@@ -75,30 +79,23 @@ class SimNodeConfig:
     ee_pose_hz: float = 0.0
     jpeg_quality: int = 90
     watchdog_timeout_s: float = 0.25
+    success_settle_s: float = 10 / 30
+    success_hz: float = 30.0
     name: str = "sim"
 
     def __post_init__(self) -> None:
-        for k in ("camera_hz", "objects_hz", "ee_pose_hz", "watchdog_timeout_s"):
+        for k in ("camera_hz", "objects_hz", "ee_pose_hz", "watchdog_timeout_s", "success_settle_s", "success_hz"):
             v = getattr(self, k)
             if not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
                 raise SimError(f"{k} must be a finite number >= 0, got {v!r}")
+        if self.success_hz <= 0:
+            raise SimError(f"success_hz must be > 0, got {self.success_hz!r}")
         if self.cameras and self.camera_hz <= 0:
             raise SimError(f"cameras {list(self.cameras)} need camera_hz > 0")
         if len(self.image_hw) != 2 or min(self.image_hw) < 8:
             raise SimError(f"image_hw must be (H, W) with both >= 8 px, got {self.image_hw}")
         if not 0 <= int(self.jpeg_quality) <= 100:
             raise SimError(f"jpeg_quality must be in 0..100 (0 = raw rgb8), got {self.jpeg_quality!r}")
-
-
-def _encode(rgb: np.ndarray, quality: int) -> tuple[str, bytes]:
-    if quality <= 0:
-        return "rgb8", np.ascontiguousarray(rgb).tobytes()
-    import cv2
-
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise SimError("JPEG encoding of a sim camera frame failed")
-    return "jpeg", buf.tobytes()
 
 
 class SimNode:
@@ -127,6 +124,9 @@ class SimNode:
         self._names = object_names(self.task)
         self._zero = np.zeros(len(self._names))
         self._frames = tuple(a.ee_frame for a in self.task.robot.arms)
+        from dfmp.robots.cameras import JpegEncoder, RawEncoder
+
+        self._encoder = JpegEncoder(int(c.jpeg_quality)) if c.jpeg_quality > 0 else RawEncoder()
         self._seq = {cam: 0 for cam in c.cameras}
         self._obj_pub = node.publisher(keys.objects(rid))
         self._ee_pub = node.publisher(keys.ee_pose(rid))
@@ -140,6 +140,9 @@ class SimNode:
         self._pending: int | None = None
         self._done = threading.Event()
         self._succeeded = False
+        self._held = 0  # consecutive success checks the task has been achieved
+        self._success_tick = RateDivider(c.success_hz, rate)
+        self._settle_checks = max(1, round(c.success_settle_s * c.success_hz))
         self._episode_cycle0 = 0
         self.adapter = RobotNode(self.driver, node, on_state=self._objects_with_state if self._obj_tick is None else None)
         node.queryable(sim_key(rid, "reset"), self._on_reset)
@@ -163,9 +166,10 @@ class SimNode:
         return json.dumps(self.status()).encode()
 
     def status(self) -> dict[str, Any]:
-        """Success and mode of the current episode, its seed, its sim duration [s], the cycle count."""
+        """Success now and whether SUCCESS went out (``settled``), the mode, the seed, the episode's sim
+        duration [s], the cycle count."""
         cycles = self.adapter.cycles
-        return {"success": bool(self.task.success()), "mode": self.task.mode(), "seed": self.seed,
+        return {"success": bool(self.task.success()), "settled": self._succeeded, "mode": self.task.mode(), "seed": self.seed,
                 "episode_s": (cycles - self._episode_cycle0) / self.driver.rate_hz, "cycles": cycles}
 
     # ---------------------------------------------------------------- loop side
@@ -180,7 +184,7 @@ class SimNode:
             return
         self.task.reset(seed)
         self.driver.connect()  # re-seat the interpolator and the safety layer on the reset pose
-        self.seed, self._succeeded, self._episode_cycle0 = seed, False, self.adapter.cycles
+        self.seed, self._succeeded, self._held, self._episode_cycle0 = seed, False, 0, self.adapter.cycles
         self._events.put(EpisodeEvent(time.time_ns(), EpisodeEventKind.START, -1, f"seed={seed}"))
         self._done.set()
 
@@ -197,10 +201,12 @@ class SimNode:
         if self._cam_tick.due(k):
             h, w = self.config.image_hw
             for cam, pub in self._cam_pubs.items():
-                enc, data = _encode(self.task.world.render(cam, (h, w)), self.config.jpeg_quality)
-                pub.put(CameraFrame(time.time_ns(), cam, w, h, enc, data, self._seq[cam]))
+                data = self._encoder(self.task.world.render(cam, (h, w)))
+                pub.put(CameraFrame(time.time_ns(), cam, w, h, self._encoder.encoding, data, self._seq[cam]))
                 self._seq[cam] += 1
-        if not self._succeeded and self.task.success():
+        if not self._succeeded and self._success_tick.due(k):
+            self._held = self._held + 1 if self.task.success() else 0
+        if not self._succeeded and self._held >= self._settle_checks:
             self._succeeded = True
             self._events.put(EpisodeEvent(time.time_ns(), EpisodeEventKind.SUCCESS, -1, f"seed={self.seed}"))
 

@@ -209,14 +209,14 @@ def test_control_queries_turn_handler_failures_and_bad_replies_into_collect_erro
 def test_driver_options_ask_the_driver_registry() -> None:
     import pytest
 
-    from dfmp.collect.nodes import driver_options as backend_kwargs
+    from dfmp.collect.nodes import driver_options
     from dfmp.errors import DfmpError
 
-    assert backend_kwargs("kinematic", "panda", {}) == {"robot": "panda"}
-    assert backend_kwargs("kinematic", "panda", {"robot": "ur5"}) == {"robot": "ur5"}  # an explicit choice wins
-    assert backend_kwargs("ur5", "ur5", {"host": "10.0.0.2"}) == {"host": "10.0.0.2"}  # takes a spec, not a name
+    assert driver_options("kinematic", "panda", {}) == {"robot": "panda"}
+    assert driver_options("kinematic", "panda", {"robot": "ur5"}) == {"robot": "ur5"}  # an explicit choice wins
+    assert driver_options("ur5", "ur5", {"host": "10.0.0.2"}) == {"host": "10.0.0.2"}  # takes a spec, not a name
     with pytest.raises(DfmpError, match="unknown driver 'nope'"):
-        backend_kwargs("nope", "ur5", {})
+        driver_options("nope", "ur5", {})
 
 
 def test_rate_divider_fires_at_the_mean_rate_even_when_counts_are_skipped():
@@ -272,3 +272,64 @@ def test_the_sim_node_serves_reset_status_objects_cameras_and_episode_events(pri
             assert len(got["front"]) <= n_cycles * 30 / 500 + 2  # rendered at camera_hz of the physics rate
         finally:
             stop_process(p)
+
+
+def test_collect_with_an_emulated_gello_from_the_cli(tmp_path: Path, monkeypatch, private_bus) -> None:
+    """`dfmp collect --leader gello --emulate`: the documented way to try the live pipeline without hardware."""
+    import pytest
+
+    pytest.importorskip("dynamixel_sdk")
+    from typer.testing import CliRunner
+
+    from dfmp.cli import build_app
+    from dfmp.collect.episode import read_episode
+    from dfmp.collect.mcap_schemas import Stream
+    from dfmp.robots.spec import get_robot_spec
+
+    monkeypatch.setenv("DFMP_CONFIG_DIR", str(tmp_path / "cfg"))  # the shipped ur5 Gello config, no user calibration
+    args = ["collect", "--robot", "ur5", "--sim", "--leader", "gello", "--emulate", "--episodes", "1", "--max-seconds", "1.5",
+            "--cameras", "none", "--keep-failures", "--out", str(tmp_path / "try")]
+    r = CliRunner().invoke(build_app(), args)
+    assert r.exit_code == 0, r.output
+    ep = read_episode(tmp_path / "try" / "episodes" / "episode_0000.mcap", cameras=False)
+    lead = ep.streams[Stream.LEADER]
+    assert len(lead) >= 5 and lead[0].source == "leader:gello"
+    np.testing.assert_allclose(lead[-1].position, get_robot_spec("ur5").q_home, atol=2e-3)  # held at home
+    r = CliRunner().invoke(build_app(), [*args[:5], "scripted", *args[6:]])
+    assert r.exit_code == 2 and "--emulate emulates a serial leader" in r.output
+
+
+def test_the_sim_node_announces_success_once_the_task_settled(private_bus) -> None:
+    """Driven cycle by cycle in this process by the task's expert (no wall clock): SUCCESS goes out once, after
+    the task stayed achieved for the settle time, as a lock-step rollout would end."""
+    from dfmp.bus import BusConfig, Node, keys
+    from dfmp.bus.selftest import wait_for
+    from dfmp.messages import EpisodeEvent, EpisodeEventKind
+    from dfmp.sim.node import SimNode, SimNodeConfig
+
+    rid = "simsuccess"
+    events: list[EpisodeEvent] = []
+    with Node("watch", kind="tool", robot_id=rid, config=BusConfig.from_env(), handle_signals=False) as watch, \
+            Node("sim", kind="robot", robot_id=rid, config=BusConfig.from_env(), handle_signals=False) as node:
+        watch.subscribe(keys.episode_events(rid), EpisodeEvent, events.append)
+        sim = SimNode(SimNodeConfig(rid, "ur5", "avoid", seed=3), node)
+        try:
+            with sim.driver:
+                expert = sim.task.expert(np.random.default_rng([3, 1]))
+                settled_at = achieved = None
+                for k in range(150 * 500 // 30):
+                    if k % 16 == 0:  # ~30 Hz, like a leader
+                        q, g = expert.act(sim.task.observation(), k / 500)
+                        sim.driver.command(np.asarray(q), np.atleast_1d(g), "test")
+                    sim.cycle()
+                    if settled_at is None and sim.status()["settled"]:
+                        settled_at = k
+                    if achieved is None and sim.task.success():
+                        achieved = k
+                assert settled_at is not None and achieved is not None, sim.status()
+                # settled only after the task stayed achieved ~10 checks at 30 Hz (167 physics cycles)
+                assert settled_at - achieved >= 150, (achieved, settled_at)
+        finally:
+            sim.close()
+        assert wait_for(lambda: any(e.kind is EpisodeEventKind.SUCCESS for e in events), 10.0)
+        assert [e.info for e in events if e.kind is EpisodeEventKind.SUCCESS] == ["seed=3"]  # once

@@ -28,6 +28,12 @@ def test_features_are_written_at_train_time_and_round_trip(camera_run):
     assert checkpoint_features(old, get_robot_spec("ur5")) == feats
     with pytest.raises(Exception, match="names no observation features"):
         observation_features(old)
+    from dfmp.train.inference import InferencePolicy
+
+    policy = InferencePolicy.load(camera_run, device="cpu")
+    assert policy.features() == feats
+    with pytest.raises(Exception, match="finite numbers: temperature=nan"):
+        policy.set_sampling({"temperature": float("nan")})
 
 
 def test_derived_features_of_a_two_arm_state():
@@ -45,6 +51,14 @@ def test_a_checkpoint_needing_what_nothing_publishes_is_refused_before_anything_
     msg = str(e.value)
     assert "images/front (32x32 camera)" in msg and "camera 'front'" in msg
     assert "state/objects" in msg and "privileged: sim only" in msg
+    # a real robot's camera node (--camera front=SOURCE, as for dfmp collect) provides images/front
+    from dfmp.deploy.features import missing_feature
+
+    front = next(f for f in feats if f.name == "images/front")
+    assert missing_feature(front, GraphStreams.of(spec, None, ("front",))) is None
+    assert "camera 'front'" in missing_feature(front, GraphStreams.of(spec, None, ("wrist",)))
+    with pytest.raises(DeployError, match="--camera is for a real robot"):
+        launch("refused", camera_run, robot="ur5", sim_task="pick_place", cameras=(("front", "0"),))
     with pytest.raises(DeployError, match="sim task 'avoid' publishes 3"):
         check_features(feats, GraphStreams.of(spec, "avoid"))
     # launch refuses it up front: no process is spawned (no --host is needed to get this far)

@@ -69,6 +69,13 @@ def test_live_deploy_then_policy_killed(tiny_run):
             # policy may have pushed the arm against the task's pillar, which stops it short.)
             spread = np.ptp(q, axis=0).max()
             assert spread < 0.01, f"the sim robot still moves {spread:.4f} rad while holding"
+            # dfmp deploy's supervisor says so: status process_died naming the policy (the CLI exits 1 on it)
+            from rich.console import Console
+
+            from dfmp.deploy.cli import _supervise
+
+            summary = _supervise(dep, RID, Console(quiet=True), 5.0, 0, "avoid", 0)
+            assert summary["status"] == "process_died" and summary["died"] == ["policy"], summary
         finally:
             dep.stop()
     assert not any(dep.alive().values())
@@ -124,9 +131,7 @@ def test_a_camera_checkpoint_deploys_live_in_sim_and_moves_the_arm(camera_run):
         node.subscribe(keys.state(rid), JointState, states.append)
         dep = launch(rid, camera_run, robot="ur5", sim_task="pick_place", chunk_timeout_s=0.5, device="cpu")
         try:
-            from dfmp.sim.node import run_sim_node
-
-            assert dep.processes["robot"]._args[1] is run_sim_node  # the same sim node as dfmp collect's
+            assert dep.processes["robot"].entry_point == "dfmp.sim.node.run_sim_node"  # the same sim node as dfmp collect's
             assert wait_for(lambda: len(frames) >= 5 and len(chunks) >= 3 and len(commands) >= 20, 60.0), \
                 (len(frames), len(chunks), len(commands))
             assert (frames[-1].width, frames[-1].height) == (32, 32)
@@ -187,3 +192,79 @@ def test_a_stream_that_stops_is_reported_by_name(camera_run):
                 time.sleep(0.01)
     finally:
         stop_process(p)
+
+
+def test_deploy_runs_live_sim_episodes_with_evals_seeds_and_reports_an_interval(avoid_run):
+    """`dfmp deploy --sim --episodes 2 --json`: two resets of the real graph, judged by the sim's task monitor."""
+    from typer.testing import CliRunner
+
+    from dfmp.cli import build_app
+    from dfmp.deploy.eval import EvalConfig, wilson_interval
+
+    res = CliRunner().invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--sim", "--task", "avoid",
+                                           "--robot-id", "deployeps", "--episodes", "2", "--json", "--device", "cpu"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output.strip().splitlines()[-1])
+    assert out["status"] in ("ok", "hold_timeout", "hold_stale", "waiting"), out
+    assert out["episodes"] == 2 and [e["seed"] for e in out["per_episode"]] == EvalConfig(task="avoid", episodes=2).episode_seeds()
+    assert out["successes"] == sum(e["success"] for e in out["per_episode"])
+    assert out["ci95"] == list(wilson_interval(out["successes"], 2))
+    # an episode that did not succeed ran its full sim time (avoid: 150 ticks at 30 Hz), judged on the sim clock
+    assert all(e["success"] or e["sim_s"] >= 5.0 for e in out["per_episode"])
+    assert out["commands"] > 0
+
+
+def _gone(pid: int) -> bool:
+    """The process exited (no /proc entry, or a zombie nobody reaped yet)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
+    except FileNotFoundError:
+        return True
+
+
+def test_children_die_with_their_parent_even_on_sigkill():
+    """spawn_process children get SIGTERM when the process that started them dies (PR_SET_PDEATHSIG)."""
+    import subprocess
+    import sys
+
+    script = ("import time\nfrom dfmp.bus import spawn_process\n"
+              "if __name__ == '__main__':\n    p = spawn_process(time.sleep, 120)\n    print(p.pid, flush=True)\n    time.sleep(120)\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(parent.stdout.readline())
+        assert not _gone(child)
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(10)
+        assert wait_for(lambda: _gone(child), 20.0), f"child {child} outlived its SIGKILLed parent"
+    finally:
+        parent.kill()
+
+
+def test_the_robot_holds_when_its_controller_dies(tiny_run):
+    """SIGKILL of the controller: commands stop, the sim node's safety watchdog reports stale and the arm comes to rest."""
+    rid = "deployctrl"
+    commands: list[JointCommand] = []
+    states: list[JointState] = []
+    with Node("e2e-watch-ctrl", kind="tool", robot_id=rid, handle_signals=False) as node:
+        node.subscribe(keys.command(rid), JointCommand, commands.append)
+        node.subscribe(keys.state(rid), JointState, states.append)
+        dep = launch(rid, tiny_run, robot="ur5", sim_task="avoid", chunk_timeout_s=0.4, device="cpu")
+        try:
+            assert wait_for(lambda: len(commands) >= 10, 30.0), len(commands)
+
+            def safety() -> dict:
+                return json.loads(node.get(keys.estop(rid), b"status", timeout_s=3.0)[0])
+
+            os.kill(dep.processes["controller"].pid, signal.SIGKILL)
+            assert wait_for(lambda: safety()["status"] == "stale", 10.0), safety()
+            assert safety()["safety"]["stale"] >= 1
+            # decelerates within its limits and holds (the controller that commanded it is gone)
+            assert wait_for(lambda: np.abs(states[-1].velocity).max() < 0.01, 10.0), states[-1].velocity
+            n = len(states)
+            assert wait_for(lambda: len(states) >= n + 100, 10.0)
+            q = np.stack([s.position for s in states[n:n + 100]])
+            assert np.ptp(q, axis=0).max() < 0.01  # as the policy-killed hold: contact with the scene may nudge it
+        finally:
+            dep.stop()
+    assert not any(dep.alive().values())
