@@ -51,7 +51,7 @@ def test_errors_are_one_red_line(avoid_run, tmp_path):
     res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--host", "127.0.0.1", "--episodes", "2"])
     assert res.exit_code == 2 and "--episodes runs live sim episodes" in res.output, res.output
     res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--sim", "--task", "avoid", "--set", "temperature=NaN"])
-    assert res.exit_code == 2 and "temperature=nan" in res.output and "finite" in res.output, res.output
+    assert res.exit_code == 2 and "temperature=NaN" in res.output and "finite" in res.output, res.output
     res = runner.invoke(build_app(), ["deploy", "--checkpoint", str(avoid_run), "--robot", "panda", "--sim"])
     assert res.exit_code == 2 and "'ur5', this robot needs 'panda'" in res.output, res.output
 
