@@ -14,7 +14,10 @@
 
 Pacing follows :class:`dfmp.rate.RateLoop`'s rule: one physics cycle per tick; when the process falls
 more than a period behind, the missed ticks are skipped and counted, never run in a burst (the
-simulation then runs a little slower than the wall clock instead of jumping). Every stamp is wall
+simulation then runs a little slower than the wall clock instead of jumping). Cameras render on their
+own thread from a snapshot of the physics state taken on the due cycle (a 96x96 render costs ~6 ms
+here, three physics periods; MuJoCo releases the GIL while it renders), so rendering does not hold the
+physics back; a frame still rendering when the next is due makes that one skipped and counted. Every stamp is wall
 time (``time.time_ns``) so streams from different processes line up.
 
 May import: the spine, ``dfmp.robots`` and ``dfmp.sim``.
@@ -128,6 +131,20 @@ class SimNode:
 
         self._encoder = JpegEncoder(int(c.jpeg_quality)) if c.jpeg_quality > 0 else RawEncoder()
         self._seq = {cam: 0 for cam in c.cameras}
+        self.frames_skipped = 0
+        self._snap_stamp = 0
+        self._render_due = threading.Event()
+        self._render_idle = threading.Event()
+        self._render_idle.set()
+        self._render_stop = threading.Event()
+        self._snapshot = None
+        self._render_thread = None
+        if c.cameras:
+            import mujoco
+
+            self._snapshot = mujoco.MjData(self.task.world.model)
+            self._render_thread = threading.Thread(target=self._render_loop, name="sim-cameras", daemon=True)
+            self._render_thread.start()
         self._obj_pub = node.publisher(keys.objects(rid))
         self._ee_pub = node.publisher(keys.ee_pose(rid))
         self._cam_pubs = {cam: node.publisher(keys.camera(rid, cam)) for cam in c.cameras}
@@ -170,6 +187,7 @@ class SimNode:
         duration [s], the cycle count."""
         cycles = self.adapter.cycles
         return {"success": bool(self.task.success()), "settled": self._succeeded, "mode": self.task.mode(), "seed": self.seed,
+                "frames_skipped": self.frames_skipped,
                 "episode_s": (cycles - self._episode_cycle0) / self.driver.rate_hz, "cycles": cycles}
 
     # ---------------------------------------------------------------- loop side
@@ -199,16 +217,46 @@ class SimNode:
         if self._ee_tick.due(k):
             self._ee_pub.put(EndEffectorPose(t, self._frames, self.task.world.ee_pose()))
         if self._cam_tick.due(k):
-            h, w = self.config.image_hw
-            for cam, pub in self._cam_pubs.items():
-                data = self._encoder(self.task.world.render(cam, (h, w)))
-                pub.put(CameraFrame(time.time_ns(), cam, w, h, self._encoder.encoding, data, self._seq[cam]))
-                self._seq[cam] += 1
+            if self._render_idle.is_set():
+                import mujoco
+
+                mujoco.mj_copyData(self._snapshot, self.task.world.model, self.task.world.data)
+                self._snap_stamp = t
+                self._render_idle.clear()
+                self._render_due.set()
+            else:
+                self.frames_skipped += 1
         if not self._succeeded and self._success_tick.due(k):
             self._held = self._held + 1 if self.task.success() else 0
         if not self._succeeded and self._held >= self._settle_checks:
             self._succeeded = True
             self._events.put(EpisodeEvent(time.time_ns(), EpisodeEventKind.SUCCESS, -1, f"seed={self.seed}"))
+
+    def _render_loop(self) -> None:
+        """Render thread: every camera from the newest snapshot, published with the snapshot's stamp.
+
+        It owns its renderer (an EGL context is current on one thread only), made and freed here; the
+        render itself is ``SimWorld.render``'s: ``update_scene(data, camera)``, ``render()``.
+        """
+        import mujoco
+
+        h, w = self.config.image_hw
+        model = self.task.world.model
+        renderer = mujoco.Renderer(model, height=h, width=w)
+        ids = {cam: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam) for cam in self._cam_pubs}
+        try:
+            while not self._render_stop.is_set():
+                if not self._render_due.wait(0.1):
+                    continue
+                self._render_due.clear()
+                for cam, pub in self._cam_pubs.items():
+                    renderer.update_scene(self._snapshot, camera=ids[cam])
+                    data = self._encoder(renderer.render())
+                    pub.put(CameraFrame(self._snap_stamp, cam, w, h, self._encoder.encoding, data, self._seq[cam]))
+                    self._seq[cam] += 1
+                self._render_idle.set()
+        finally:
+            renderer.close()
 
     def spin(self) -> None:
         """Cycle at the driver's rate until the node stops (missed ticks skipped, see the module docstring)."""
@@ -223,6 +271,9 @@ class SimNode:
                  self.adapter.cycles, s.skipped, s.skipped * loop.period_ns / NS_PER_S, s)
 
     def close(self) -> None:
+        if self._render_thread is not None:
+            self._render_stop.set()
+            self._render_thread.join(5.0)
         self.task.close()
 
 
