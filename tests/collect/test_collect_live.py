@@ -69,6 +69,7 @@ def test_teleop_node_refuses_misaligned_leader(private_bus) -> None:
 
             k = 0
             while status()["samples"] < 10:  # joint b 1.2 rad away: refused (counted by the node, no sleep-and-hope)
+                sp.put(JointState(time.time_ns(), names, z, z, z, np.zeros(1)))  # until the node has a state
                 lp.put(JointCommand(time.time_ns(), np.array([0.0, 1.2, 0.0]), np.zeros(1), "leader:t"))
                 k += 1
                 assert k < 500
