@@ -8,6 +8,9 @@ Weights are random: latency does not depend on their values. Each of fp32 / bf16
 eagerly and, for DFMP and diffusion, after ``torch.compile`` (``InferencePolicy.load(compile=True)``).
 The speed-up rows divide 100-step DDPM in eager fp32 (Diffusion Policy's default) by DFMP in the
 given variant, and, like for like, DDPM by DFMP with the same optimizations, all in the same run.
+Vision: one DFMP training step (batch 64, the 7-value UR5 proprioception, front + wrist cameras) per
+camera preset, ``vision_paper`` (ResNet-18 GN at 96×96) and ``vision_cpu`` (small CNN at 64×64), and
+their ratio, measured in the same run; and batch-1 chunk inference of each.
 Run: ``python -m dfmp.bench train`` (``DFMP_BENCH_QUICK=1`` fewer repeats, ``DFMP_BENCH_THREADS=N``).
 """
 
@@ -132,6 +135,74 @@ def bench_train_step() -> list[dict]:
     return rows
 
 
+VISION_PRESETS = ("vision_paper", "vision_cpu")
+PROPRIO_DIM = 7
+"""UR5 proprioception: 6 joints + gripper (what a camera run conditions on besides the images)."""
+
+
+def _vision_policy(preset_name: str):
+    import torch
+
+    from dfmp.train.policies import make_policy
+    from dfmp.train.policies.base import PolicyShapes
+    from dfmp.train.presets import get_preset
+    from dfmp.train.trainer import preset_policy_config
+
+    preset = get_preset(preset_name)
+    shapes = PolicyShapes(PROPRIO_DIM, ACTION_DIM, preset.T_o, preset.T_p, preset.T_a, preset.cameras, preset.image_size)
+    torch.manual_seed(0)
+    policy = make_policy("dfmp", shapes, preset_policy_config("dfmp", preset))
+    rng = np.random.default_rng(0)
+    policy.fit(np.clip(rng.normal(0, 0.4, (2048, shapes.T_p, ACTION_DIM)), -1, 1).astype(np.float32))
+    return policy, shapes
+
+
+def _vision_obs(shapes, batch: int) -> dict:
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    obs = {"state": torch.rand(batch, shapes.T_o, shapes.obs_dim, generator=gen) * 2 - 1}
+    for cam in shapes.cameras:
+        obs[f"images/{cam}"] = torch.randint(0, 256, (batch, shapes.T_o, *shapes.image_size, 3), generator=gen,
+                                             dtype=torch.uint8)
+    return obs
+
+
+def bench_vision() -> list[dict]:
+    import torch
+
+    rows, step_ms = [], {}
+    batch = 64
+    for name in VISION_PRESETS:
+        policy, shapes = _vision_policy(name)
+        policy.train()
+        opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+        obs = _vision_obs(shapes, batch)
+        action = torch.rand(batch, shapes.T_p, ACTION_DIM) * 2 - 1
+
+        def step(p=policy, o=opt, ob=obs, a=action):
+            loss = p.compute_loss(ob, a)
+            o.zero_grad()
+            loss.backward()
+            o.step()
+
+        size = "x".join(map(str, shapes.image_size))
+        cams = "+".join(shapes.cameras)
+        step_ms[name] = _median_s(step, 1 if quick() else 3) * 1e3
+        rows.append(row("train", f"vision train step {name} ({policy.config['obs_encoder']['backbone']}, {cams} "
+                        f"{size}) fp32 B={batch}", step_ms[name], "ms"))
+        policy.eval()
+        one = _vision_obs(shapes, 1)
+        gen = torch.Generator().manual_seed(0)
+        with torch.inference_mode():
+            t = _median_s(lambda p=policy, o=one, g=gen: p.predict_normalized(o, generator=g), 3 if quick() else 10)
+        rows.append(row("train", f"vision chunk latency {name} fp32 B=1", t * 1e3, "ms",
+                        "<= 50 ms" if name == "vision_cpu" else ""))
+    rows.append(row("train", "vision train step speed-up vision_cpu vs vision_paper",
+                    step_ms["vision_paper"] / step_ms["vision_cpu"], "x", ">= 20x"))
+    return rows
+
+
 def run() -> list[dict]:
     import os
 
@@ -140,4 +211,4 @@ def run() -> list[dict]:
     if os.environ.get("DFMP_BENCH_THREADS"):
         torch.set_num_threads(int(os.environ["DFMP_BENCH_THREADS"]))
     rows = [row("train", "torch threads", torch.get_num_threads(), "threads")]
-    return rows + bench_latency() + bench_train_step()
+    return rows + bench_latency() + bench_train_step() + bench_vision()

@@ -207,21 +207,28 @@ def deploy_cmd(
 
 
 def demo_cmd(
-    out: Path = typer.Option(Path("runs/demo"), "--out", help="Folder for the data, the run and report.json."),
+    out: Path = typer.Option(None, "--out", help="Folder for the data, the run and report.json "
+                             "(default runs/demo, with --vision runs/demo-vision)."),
     episodes: int = typer.Option(100, "--episodes", help="Scripted pick_place episodes to collect."),
     eval_episodes: int = typer.Option(50, "--eval-episodes", help="Episodes to evaluate."),
     steps: int = typer.Option(None, "--steps", help="Training steps (default: the demo's preset)."),
     seed: int = typer.Option(0, "--seed", help="Seed of collection, training and evaluation."),
+    vision: bool = typer.Option(False, "--vision", help="Camera DFMP: collect with front + wrist cameras, train on "
+                                "cameras + proprioception (no object state), evaluate, then deploy live in sim."),
 ) -> None:
     """Collect 100 scripted pick_place episodes, train a small state-based DFMP on CPU, evaluate 50 episodes.
 
-    Example: [bold]dfmp demo[/bold]  (writes runs/demo/report.json)
+    Example: [bold]dfmp demo[/bold]  (writes runs/demo/report.json); [bold]dfmp demo --vision[/bold]
+    (runs/demo-vision/report.json)
     """
     try:
-        from dfmp.deploy.demo import DemoConfig, run_demo
+        from dfmp.deploy.demo import DemoConfig, run_demo, vision_config
 
         kw = {"steps": steps} if steps else {}
-        report = run_demo(DemoConfig(out=out, episodes=episodes, eval_episodes=eval_episodes, seed=seed, **kw))
+        if out is not None:
+            kw["out"] = out
+        make = vision_config if vision else DemoConfig
+        report = run_demo(make(episodes=episodes, eval_episodes=eval_episodes, seed=seed, **kw))
     except DfmpError as e:
         raise fail(e) from None
     typer.echo(json.dumps(report, indent=1))

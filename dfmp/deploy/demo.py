@@ -11,6 +11,13 @@
 
 An existing dataset with enough episodes, or a finished run with the requested steps, is reused,
 so a second ``make demo`` only evaluates.
+
+``dfmp demo --vision`` / ``make demo-vision`` (:func:`vision_config`) is the visuomotor variant: it
+collects with the front and wrist cameras at the ``vision_cpu`` preset's image size, trains that
+preset (a small CNN per camera, cameras + proprioception only: no object state) on the CPU,
+evaluates lock-step, then runs the live hook (:func:`live_deploy`) instead of steps 4 and 5, and
+writes ``runs/demo-vision/report.json``. Live figures come only from a live ``dfmp deploy --sim
+--episodes`` run; where that cannot run they are ``null`` with the reason in ``live.status``.
 """
 
 from __future__ import annotations
@@ -43,7 +50,9 @@ class DemoConfig:
     50 % success and a quarter of the interior jerk on the same 50 episodes of one 3000-step checkpoint
     without smoothing), seed, CPU threads for training (1: on a shared 2-core machine a second thread mostly
     waits), seconds of loop timing, and how many of the evaluated episodes are re-run with ``replace``
-    switching to compare. Sampling settings are applied to the loaded run, so they also hold for a reused one."""
+    switching to compare. Sampling settings are applied to the loaded run, so they also hold for a reused one.
+    ``vision``: the camera variant (build it with :func:`vision_config`); ``live_episodes``: episodes of
+    its live ``dfmp deploy --sim`` run."""
 
     out: Path = Path("runs/demo")
     episodes: int = 100
@@ -59,11 +68,27 @@ class DemoConfig:
     threads: int = 1
     loop_seconds: float = 5.0
     compare_episodes: int = 20
+    vision: bool = False
+    live_episodes: int = 10
 
     def __post_init__(self) -> None:
         if self.episodes < 2 or self.eval_episodes < 1 or self.steps < 1:
             raise DeployError(f"demo needs episodes >= 2, eval_episodes >= 1, steps >= 1; got {self.episodes}, "
                               f"{self.eval_episodes}, {self.steps}")
+
+
+VISION_PRESET = "vision_cpu"
+VISION_STEPS = 2400
+"""Training steps of the camera demo (see README / the report for the success they reach)."""
+
+
+def vision_config(**kw: Any) -> DemoConfig:
+    """The camera demo's settings: ``vision_cpu`` preset, one CPU thread (on the shared 2-core machine two
+    threads ran the CNN 10x slower than one: each step waits for the thread that was preempted), no
+    replace comparison, out ``runs/demo-vision``; ``kw`` overrides any field."""
+    base = {"out": Path("runs/demo-vision"), "preset": VISION_PRESET, "steps": VISION_STEPS, "threads": 1,
+            "compare_episodes": 0, "vision": True}
+    return DemoConfig(**{**base, **kw})
 
 
 def _say(msg: str) -> None:
@@ -87,9 +112,16 @@ def collect(cfg: DemoConfig) -> Path:
     if have >= cfg.episodes:
         _say(f"reusing {dataset} ({have} episodes)")
         return dataset
+    if cfg.vision:
+        from dfmp.train.presets import get_preset
+
+        p = get_preset(cfg.preset)
+        cams = ["--cameras", ",".join(p.cameras), "--image-size", "x".join(map(str, p.image_size))]
+    else:
+        cams = ["--cameras", "none"]
     cmd = [sys.executable, "-m", "dfmp", "collect", "--robot", DEMO_ROBOT, "--sim", "--task", DEMO_TASK,
            "--leader", "scripted", "--episodes", str(cfg.episodes - have), "--out", str(data), "--fast",
-           "--cameras", "none", "--seed", str(cfg.seed + have), *(["--resume"] if have else [])]
+           *cams, "--seed", str(cfg.seed + have), *(["--resume"] if have else [])]
     _say(" ".join(cmd[2:]))
     r = subprocess.run(cmd, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
     if r.returncode != 0:
@@ -191,6 +223,36 @@ def compare_replace(policy: Any, prefix_result: Any, cfg: DemoConfig) -> dict[st
     return {"episodes": n, "prefix": summary(pre), "replace": summary(rep.per_episode)}
 
 
+LIVE_KEYS = ("live_success_rate", "obs_to_command_ms_p50", "loop_jitter_p99_ms")
+"""Report fields that only a live ``dfmp deploy --sim --episodes`` run may fill."""
+
+
+def live_deploy(cfg: DemoConfig, run: Path) -> dict[str, Any]:
+    """THE LIVE HOOK: ``dfmp deploy --robot ur5 --sim --task pick_place --checkpoint RUN --episodes N --json``
+    through the real process graph (issue 14 item 4), as a subprocess. Returns ``{"status", **LIVE_KEYS}``:
+    the figures it printed, or ``None`` for each with the reason in ``status`` when this ``dfmp deploy``
+    has no live-episodes mode or the run fails. Nothing is estimated in its place."""
+    none = dict.fromkeys(LIVE_KEYS)
+    base = [sys.executable, "-m", "dfmp", "deploy"]
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    helptext = subprocess.run([*base, "--help"], capture_output=True, text=True, env=env).stdout
+    if "--episodes" not in helptext:
+        return {"status": "not run: this `dfmp deploy` has no --episodes (live sim episodes, issue 14 item 4)", **none}
+    cmd = [*base, "--robot", DEMO_ROBOT, "--sim", "--task", DEMO_TASK, "--checkpoint", str(run),
+           "--episodes", str(cfg.live_episodes), "--json"]
+    _say(" ".join(cmd[2:]))
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    lines = [ln for ln in r.stdout.splitlines() if ln.strip().startswith("{")]
+    if r.returncode != 0 or not lines:
+        tail = (r.stderr.strip().splitlines() or ["no output"])[-1]
+        return {"status": f"failed: `dfmp deploy` exit {r.returncode}: {tail}", **none}
+    got = json.loads(lines[-1])
+    live = {k: got.get(k) for k in LIVE_KEYS}
+    if live["live_success_rate"] is None:
+        live["live_success_rate"] = got.get("success_rate")
+    return {"status": "ran", "episodes": cfg.live_episodes, **live, "deploy": got}
+
+
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """The whole demo (module docstring); returns the report that is also written to ``OUT/report.json``."""
     import torch
@@ -212,6 +274,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     res = evaluate(policy, EvalConfig(task=DEMO_TASK, robot=DEMO_ROBOT, episodes=cfg.eval_episodes, seed=cfg.seed))
     eval_s = time.perf_counter() - t0
+    if cfg.vision:
+        return _vision_report(cfg, res, run, dataset, train_s, collect_s, eval_s, t_start)
     switching = compare_replace(policy, res, cfg)
     _say(f"measuring the 30 Hz loop for {cfg.loop_seconds:g} s with inference on a worker thread")
     loop = measure_loop(policy, cfg.loop_seconds)
@@ -241,5 +305,43 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     _say(f"success {res.success_rate:.0%} of {res.episodes} (95% CI {lo:.0%}–{hi:.0%}); inference p50 "
          f"{report['inference_ms_p50']:.1f} ms; loop jitter p99 {loop['jitter_p99_ms']:.2f} ms, {loop['overruns']} overruns; "
          f"train {train_s:.0f} s; total {report['total_wall_s']:.0f} s")
+    _say(f"files: dataset {dataset}, checkpoint {run}, report {out / 'report.json'}")
+    return report
+
+
+def _vision_report(cfg: DemoConfig, res: Any, run: Path, dataset: Path, train_s: float, collect_s: float,
+                   eval_s: float, t_start: float) -> dict[str, Any]:
+    """Steps 4-6 of the camera demo: the live hook, then ``OUT/report.json``."""
+    _say(f"live: dfmp deploy --sim --episodes {cfg.live_episodes}")
+    t0 = time.perf_counter()
+    live = live_deploy(cfg, run)
+    saved = json.loads((run / "config.json").read_text())
+    report = {
+        **res.to_json(),
+        "inference_ms_p50": res.inference_ms_p50,
+        "train_wall_s": round(train_s, 1),
+        **{k: live[k] for k in LIVE_KEYS},
+        "live": {**live, "wall_s": round(time.perf_counter() - t0, 1)},
+        "train_steps": cfg.steps,
+        "preset": cfg.preset,
+        "features": saved.get("features"),
+        "cameras": saved["shapes"]["cameras"],
+        "image_size": saved["shapes"]["image_size"],
+        "train_threads": cfg.threads,
+        "dfmp": {"loss": cfg.loss, "label_sigma": cfg.label_sigma, **sampling(cfg)},
+        "collect_wall_s": round(collect_s, 1),
+        "eval_wall_s": round(eval_s, 1),
+        "total_wall_s": round(time.perf_counter() - t_start, 1),
+        "dataset": str(dataset),
+        "run": str(run),
+        "task": DEMO_TASK,
+        "robot": DEMO_ROBOT,
+    }
+    out = Path(cfg.out)
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    lo, hi = res.ci95
+    _say(f"camera DFMP (cameras + proprioception): success {res.success_rate:.0%} of {res.episodes} (95% CI "
+         f"{lo:.0%}–{hi:.0%}); inference p50 {res.inference_ms_p50:.1f} ms; train {train_s:.0f} s; live: "
+         f"{live['status']}; total {report['total_wall_s']:.0f} s")
     _say(f"files: dataset {dataset}, checkpoint {run}, report {out / 'report.json'}")
     return report

@@ -194,6 +194,7 @@ class PolicyActor:
         self.T_a = int(infer_every or shapes.T_a)
         self.T_p = int(shapes.T_p)
         self.cameras = tuple(shapes.cameras)
+        self.state_dim = int(shapes.obs_dim)
         self.buffer = ObservationBuffer(int(shapes.T_o), self.period_ns, self.cameras, capacity=8)
         self.reset(0)
 
@@ -218,7 +219,7 @@ class PolicyActor:
         """Joint targets (n,) [rad] and grippers (g,) for tick ``k`` (``t_s`` is k / control_hz)."""
         k, now = self._k, self._k * self.period_ns
         state = np.asarray(obs["state"], dtype=np.float64)
-        self.buffer.add_state(now, state)
+        self.buffer.add_state(now, state[: self.state_dim])  # proprioception first: a camera run's prefix
         for cam in self.cameras:
             self.buffer.add_image(cam, now, obs[f"images/{cam}"])
         if self._pending is not None and self._pending[1] <= now:
@@ -271,6 +272,7 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
 
     ``progress(i, n)`` is called after each episode when given.
     """
+    from dfmp.deploy.features import checkpoint_features
     from dfmp.robots.spec import get_robot_spec
     from dfmp.sim.rollout import rollout
     from dfmp.sim.tasks import make_task
@@ -291,8 +293,13 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
     film_task = task
     if config.video_dir is not None and config.video_camera not in cams:  # film on a twin that also renders it
         film_task = make_task(task_name, robot=spec, cameras=(*cams, config.video_camera), image_size=tuple(shapes.image_size))
-    if task.obs_dim != shapes.obs_dim:
-        raise DeployError(f"task {task_name!r} observes {task.obs_dim} state values, the checkpoint wants {shapes.obs_dim}")
+    # a checkpoint without the object-state feature (a camera run trained without --privileged) is fed
+    # proprioception only: the prefix of the task's state
+    privileged = any(f.source == "object_state" for f in checkpoint_features(pconf, spec))
+    want_dim = task.obs_dim if privileged else spec.n_joints + spec.n_arms
+    if want_dim != shapes.obs_dim:
+        raise DeployError(f"task {task_name!r} observes {want_dim} {'state' if privileged else 'proprioception'} "
+                          f"values, the checkpoint wants {shapes.obs_dim}")
     ctrl = Controller(spec, ControllerConfig(hz=hz, action_space=space, chunk_timeout_s=3600.0,
                                              scheduler=SchedulerConfig(mode=switch, ensemble_decay=config.ensemble_decay,
                                                                        max_chunks=16)), ik=task.ik)

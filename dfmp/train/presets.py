@@ -4,6 +4,11 @@
 lr 1e-4, weight decay 1e-6, U-Net [256, 512, 1024], kernel 5, step embedding 256). ``cpu_small``
 is a network small enough to train and run on a laptop CPU (tests, demos); the sim tasks use the
 paper's windows.
+
+Camera presets: ``vision_paper`` is the paper's visuomotor configuration (ResNet-18 with GroupNorm
+and a spatial-softmax head per camera, front + wrist at 96×96, random crop to 84×84, for a GPU);
+``vision_cpu`` trains on a 2-core CPU: the small U-Net and a three-layer CNN with spatial softmax
+per camera at 64×64 (``python -m dfmp.bench train`` times one step of each).
 """
 
 from __future__ import annotations
@@ -20,6 +25,11 @@ class Preset:
     Window sizes in steps; lr per step of AdamW; warmup_steps and steps in optimizer steps;
     ``obs_noise``: std of Gaussian noise added to the normalized state observation ([-1, 1] units) of
     every training batch (0 = none), a smoothness prior for low-data runs.
+
+    Cameras: ``backbone`` per camera (``resnet18`` or ``small_cnn``, see
+    :mod:`dfmp.train.networks.obs_encoder`), ``image_size`` (H, W) [pixels] the preset is meant for
+    (what ``dfmp demo --vision`` collects; training takes the dataset's size), ``crop_ratio`` of the
+    random training crop, ``cnn_width`` the small CNN's first-layer channels.
     """
 
     T_o: int = 2
@@ -41,6 +51,10 @@ class Preset:
     tokenizer: str = "bin"
     vocab: int = 256
     cameras: tuple[str, ...] = ()
+    backbone: str = "resnet18"
+    image_size: tuple[int, int] = (96, 96)
+    crop_ratio: float = 0.9
+    cnn_width: int = 16
     checkpoint_every: int = 5_000
     val_every: int = 1_000
     log_every: int = 50
@@ -56,6 +70,15 @@ class Preset:
         if unknown:
             raise TrainError(f"unknown preset fields {sorted(unknown)}; allowed: {sorted(fields)}")
         return replace(self, **{k: v for k, v in kw.items() if v is not None})
+
+    def obs_encoder_config(self) -> dict:
+        """The policy's ``obs_encoder`` config for this preset's cameras (empty without cameras)."""
+        if not self.cameras:
+            return {}
+        config = {"backbone": self.backbone, "crop_ratio": self.crop_ratio}
+        if self.backbone == "small_cnn":
+            config["cnn_width"] = self.cnn_width
+        return config
 
     def unet_config(self) -> dict:
         return {
@@ -77,6 +100,10 @@ PRESETS: dict[str, Preset] = {
                     checkpoint_every=100, val_every=100, log_every=10),
     "pick_place": replace(_PAPER, steps=50_000, cameras=("front",)),
     "avoid": replace(_PAPER, steps=20_000),
+    "vision_paper": replace(_PAPER, steps=50_000, cameras=("front", "wrist"), backbone="resnet18",
+                            image_size=(96, 96), crop_ratio=0.875),
+    "vision_cpu": replace(_CPU, steps=3_000, cameras=("front", "wrist"), backbone="small_cnn",
+                          image_size=(64, 64), crop_ratio=0.9, cnn_width=16),
 }
 
 

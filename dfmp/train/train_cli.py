@@ -38,6 +38,8 @@ def train_command(
     val_fraction: float = typer.Option(0.1, "--val-fraction", help="Share of episodes held out."),
     checkpoint_every: int = typer.Option(None, "--checkpoint-every", help="Steps between checkpoints."),
     set_: list[str] = typer.Option(None, "--set", help='Extra policy config, KEY=JSON (e.g. --set loss=\'"ce"\').'),
+    privileged: bool = typer.Option(False, "--privileged", help="Camera runs: also condition on the sim's object "
+                                    "state (no real robot has it); default cameras + proprioception only."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     until: int = typer.Option(None, "--until", help="Stop at this step (checkpointed); continue later with --resume."),
     threads: int = typer.Option(None, "--threads", help="torch CPU threads (default: torch's choice)."),
@@ -59,7 +61,7 @@ def train_command(
             dataset=str(dataset), out=str(out), policy=policy, preset=preset, tokenizer=tokenizer, vocab=vocab,
             steps=steps, batch_size=batch_size, lr=lr, obs_noise=obs_noise, device=device, seed=seed, val_fraction=val_fraction,
             resume=resume, checkpoint_every=checkpoint_every, cameras=tuple(camera) if camera else None,
-            policy_overrides=overrides, progress=progress, until=until,
+            policy_overrides=overrides, progress=progress, until=until, privileged=privileged,
         )
         if threads is not None and threads < 1:
             raise DfmpError(f"--threads must be >= 1, got {threads}")

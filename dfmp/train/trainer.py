@@ -116,6 +116,10 @@ class TrainConfig:
     until: int | None = None
     """Stop (with a checkpoint) once this step is reached, keeping the schedule of ``steps``: lets a
     long run be trained in slices with ``resume``."""
+    privileged: bool = False
+    """Camera runs: also condition on the sim's object state (``data/object_state``), which no real
+    robot has. By default a camera run sees its cameras and proprioception only; a run without
+    cameras always takes the object state (see :mod:`dfmp.train.data.dataset`)."""
 
     def __post_init__(self) -> None:
         """Refuse every out-of-range value before a folder is created or a tensor allocated."""
@@ -200,6 +204,8 @@ def preset_policy_config(policy: str, preset: Preset, overrides: dict | None = N
     offered = {"flow_steps": preset.flow_steps, "tokenizer": preset.tokenizer, "vocab_size": preset.vocab}
     keys = cls.CONFIG_KEYS
     config = {"unet": preset.unet_config(), **{k: v for k, v in offered.items() if keys is None or k in keys}}
+    if preset.cameras:
+        config["obs_encoder"] = preset.obs_encoder_config()
     return {**config, **(overrides or {})}
 
 
@@ -246,19 +252,24 @@ class _Run:
             raise TrainError(f"{str(self.run_dir)!r} already holds a run; pass --resume or choose another --out")
         if saved is not None:
             self._check_resume_matches(saved)
-            preset = Preset(**{**saved["train"]["preset"], "down_dims": tuple(saved["train"]["preset"]["down_dims"]),
-                               "cameras": tuple(saved["train"]["preset"]["cameras"])})
+            sp = saved["train"]["preset"]
+            preset = Preset(**{**sp, "down_dims": tuple(sp["down_dims"]), "cameras": tuple(sp["cameras"]),
+                               **({"image_size": tuple(sp["image_size"])} if "image_size" in sp else {})})
             self.preset = preset.with_overrides(steps=cfg.steps)
             norms = {k: MinMaxNormalizer.from_json(v) for k, v in saved["normalizer"].items()}
             self.policy_name, seed, val_fraction = saved["policy"], saved["train"]["seed"], saved["train"]["val_fraction"]
             self.preset_name = saved["train"].get("preset_name")
+            # runs saved before the "observation" section trained on the whole data/state
+            privileged = bool(saved.get("observation", {}).get("privileged", True))
         else:
             self.preset, norms = cfg.resolved_preset(), None
             self.preset_name = cfg.preset or DEFAULT_PRESET
             self.policy_name, seed, val_fraction = cfg.policy or "dfmp", cfg.seed, cfg.val_fraction
+            privileged = cfg.privileged
         p = self.preset
         self.seed, self.val_fraction = seed, val_fraction
-        self.data = SequenceDataset(cfg.dataset, p.T_o, p.T_p, p.T_a, p.cameras, val_fraction, seed, norms)
+        self.data = SequenceDataset(cfg.dataset, p.T_o, p.T_p, p.T_a, p.cameras, val_fraction, seed, norms,
+                                    privileged=privileged)
         self.shapes = PolicyShapes(self.data.obs_dim, self.data.action_dim, p.T_o, p.T_p, p.T_a,
                                    p.cameras, tuple(self.data.image_size))
         torch.manual_seed(seed)

@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from dfmp.train.errors import TrainError
-from dfmp.train.networks.obs_encoder import ObsEncoder, ResNet18Keypoints, SpatialSoftmax
+from dfmp.train.networks.obs_encoder import ObsEncoder, SpatialSoftmax, make_camera_encoder
 from dfmp.train.networks.unet1d import ConditionalUnet1D, cast_conv_weights, unet_from_config
 
 torch.set_num_threads(1)
@@ -89,8 +89,9 @@ def test_spatial_softmax_finds_a_bright_spot():
     assert y == pytest.approx(-1 + 2 * 2 / 8, abs=1e-3)
 
 
-def test_resnet_uses_group_norm_and_crops_randomly_only_in_training():
-    enc = ResNet18Keypoints((32, 32), crop_ratio=0.75, num_kp=4, out_dim=8)
+@pytest.mark.parametrize("backbone", ["resnet18", "small_cnn"])
+def test_camera_encoders_use_group_norm_and_crop_randomly_only_in_training(backbone):
+    enc = make_camera_encoder((32, 32), {"backbone": backbone, "crop_ratio": 0.75, "num_kp": 4, "image_feat": 8})
     assert not any(isinstance(m, nn.BatchNorm2d) for m in enc.modules())
     assert any(isinstance(m, nn.GroupNorm) for m in enc.modules())
     img = torch.arange(32 * 32, dtype=torch.float32).reshape(1, 1, 32, 32).expand(64, 3, 32, 32)
@@ -103,6 +104,11 @@ def test_resnet_uses_group_norm_and_crops_randomly_only_in_training():
     assert float(centre[0, 0, 0, 0]) == 4 * 32 + 4
     out = enc(torch.randint(0, 255, (2, 32, 32, 3), dtype=torch.uint8))
     assert out.shape == (2, 8)
+
+
+def test_unknown_image_backbone_is_refused_with_the_choices():
+    with pytest.raises(TrainError, match="small_cnn"):
+        make_camera_encoder((32, 32), {"backbone": "vit"})
 
 
 def test_obs_encoder_concatenates_state_and_cameras_over_steps():

@@ -4,8 +4,15 @@ A batch is ``(obs, action)`` with
     ``obs["state"]``         (B, T_o, D_o) float32 normalized,
     ``obs["images/<cam>"]``  (B, T_o, H, W, 3) uint8 (augmented inside the encoder, on the device),
     ``action``               (B, T_p, D_a) float32 normalized.
-Arrays stay in memory as stored; a batch is one vectorized gather, so images (uint8, converted to
-float on the training device) do not become the bottleneck.
+Arrays are read (and their zarr chunks decompressed) once, when the dataset is built, and stay in
+memory as stored; a batch is one vectorized gather, so images (uint8, converted to float on the
+training device) do not become the bottleneck.
+
+State: the store's ``data/state`` is robot proprioception (joints ``data/robot_q`` [rad], then the
+grippers) followed by the sim task's object state (``data/object_state``) where the store has one.
+Object state exists only in simulation, so a camera run conditions on proprioception alone unless
+asked for it (``privileged=True``); a run without cameras needs the object state to see the task
+and always takes the whole ``data/state``. :func:`state_columns` does the split and checks it.
 """
 
 from __future__ import annotations
@@ -21,6 +28,15 @@ from dfmp.train.data.replay import DatasetError, ReplayBuffer, load_replay
 from dfmp.train.data.sampler import SequenceSampler
 
 
+def _data_keys(path: str | Path) -> set[str]:
+    import zarr
+
+    try:
+        return set(zarr.open_group(str(path), mode="r")["data"].array_keys())
+    except Exception:  # load_replay reports a missing or malformed store with its own message
+        return set()
+
+
 def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Shuffle episode indices with ``seed`` and hold out ``val_fraction`` of them (at least one
     when there are two or more episodes and val_fraction > 0). Returns (train, val) sorted."""
@@ -29,6 +45,35 @@ def split_episodes(n_episodes: int, val_fraction: float, seed: int) -> tuple[np.
     order = np.random.default_rng(seed).permutation(n_episodes)
     n_val = 0 if val_fraction == 0 or n_episodes < 2 else max(1, int(round(n_episodes * val_fraction)))
     return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+
+PROPRIO = ("robot_q", "gripper")
+"""Names of the proprioceptive state features, in ``data/state`` column order."""
+PRIVILEGED = "object_state"
+"""Name of the sim-only object-state feature (the last columns of ``data/state``)."""
+
+
+def state_columns(buffer: ReplayBuffer, privileged: bool) -> tuple[int, tuple[str, ...]]:
+    """How many leading columns of ``data/state`` to train on, and their feature names.
+
+    ``privileged=False``: proprioception only (``data/state`` less its trailing ``data/object_state``
+    columns); ``True``: all of it. Checks that ``data/state`` really starts with ``data/robot_q`` and
+    ends with ``data/object_state``, so a store of another layout is refused rather than cut wrongly.
+    """
+    state = buffer.require("state")
+    d = state.shape[1]
+    n_obj = buffer.data[PRIVILEGED].shape[1] if PRIVILEGED in buffer.data else 0
+    if "robot_q" in buffer.data:
+        q = buffer.data["robot_q"]
+        if q.shape[1] + n_obj > d or not np.array_equal(state[:, : q.shape[1]], q):
+            raise DatasetError(f"data/state {state.shape} does not start with data/robot_q {q.shape}: cannot tell "
+                               f"proprioception from object state")
+    if n_obj and not np.array_equal(state[:, d - n_obj :], buffer.data[PRIVILEGED]):
+        raise DatasetError(f"data/state {state.shape} does not end with data/{PRIVILEGED} "
+                           f"{buffer.data[PRIVILEGED].shape}: cannot tell proprioception from object state")
+    if privileged or n_obj == 0:
+        return d, (*PROPRIO, PRIVILEGED) if n_obj else PROPRIO
+    return d - n_obj, PROPRIO
 
 
 @dataclass(frozen=True)
@@ -76,6 +121,8 @@ class SequenceDataset:
         val_fraction: share of episodes held out for validation.
         seed: the split's seed.
         normalizers: reuse saved stats (resume) instead of fitting them.
+        privileged: also condition a camera run on the sim's object state (see the module doc); runs
+            without cameras always do.
     """
 
     def __init__(
@@ -88,12 +135,15 @@ class SequenceDataset:
         val_fraction: float = 0.1,
         seed: int = 0,
         normalizers: dict[str, MinMaxNormalizer] | None = None,
+        privileged: bool = False,
     ) -> None:
-        keys = ("action", "state", *(f"images_{c}" for c in cameras))
         self.path = Path(path)
-        self.buffer: ReplayBuffer = load_replay(path, keys)
+        with_keys = [k for k in ("robot_q", PRIVILEGED) if k in _data_keys(path)]
+        self.buffer: ReplayBuffer = load_replay(path, ("action", "state", *with_keys, *(f"images_{c}" for c in cameras)))
+        self.privileged = bool(privileged or not cameras)
+        n_state, self.state_features = state_columns(self.buffer, self.privileged)
         action = self.buffer.require("action").astype(np.float32)
-        state = self.buffer.require("state").astype(np.float32)
+        state = self.buffer.require("state")[:, :n_state].astype(np.float32)
         if action.ndim != 2 or state.ndim != 2:
             raise DatasetError(f"data/action and data/state must be (N, D), got {action.shape} and {state.shape}")
         self.normalizers = normalizers or {

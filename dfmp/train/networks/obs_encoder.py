@@ -4,9 +4,10 @@ Observation dict (normalized state, raw images), as every policy receives it:
     ``"state"``:         (B, T_o, D_o) float, normalized to [-1, 1]
     ``"images/<cam>"``:  (B, T_o, H, W, 3) uint8, one entry per camera in ``PolicyShapes.cameras``
 
-Per step, the state goes through an identity or an MLP, each camera through its own ResNet-18
-(GroupNorm instead of BatchNorm, spatial-softmax keypoint head, random crop while training,
-centre crop at evaluation); the per-step features are concatenated over T_o.
+Per step, the state goes through an identity or an MLP, each camera through its own conv backbone
+(the paper's ResNet-18 with GroupNorm instead of BatchNorm, or a three-layer CNN that trains on a
+CPU), a spatial-softmax keypoint head, random crop while training and centre crop at evaluation;
+the per-step features are concatenated over T_o.
 """
 
 from __future__ import annotations
@@ -41,25 +42,23 @@ def _group_norm(channels: int) -> nn.GroupNorm:
     return nn.GroupNorm(max(1, channels // 16), channels)
 
 
-class ResNet18Keypoints(nn.Module):
-    """One camera: uint8 (N, H, W, 3) -> features (N, out_dim).
+class CameraEncoder(nn.Module):
+    """One camera: uint8 (N, H, W, 3) -> features (N, out_dim), through ``backbone`` (a conv net giving a
+    (N, C, h, w) feature map), a spatial-softmax keypoint head and a linear layer.
 
-    ResNet-18 from torchvision (``weights=None``: nothing is downloaded) with GroupNorm, its
-    pooling/classifier replaced by a spatial-softmax keypoint head and a linear layer. Training mode
-    takes a random ``crop`` (per image), evaluation the centre crop.
+    Training mode takes a random ``crop`` (per image), evaluation the centre crop; pixels are scaled
+    to [-1, 1] on the encoder's device.
     """
 
-    def __init__(self, image_size: tuple[int, int], crop_ratio: float = 0.9, num_kp: int = 32, out_dim: int = 64):
+    def __init__(self, backbone: nn.Module, channels: int, image_size: tuple[int, int], crop_ratio: float = 0.9,
+                 num_kp: int = 32, out_dim: int = 64) -> None:
         super().__init__()
-        import torchvision
-
         if not 0.5 <= crop_ratio <= 1.0:
             raise TrainError(f"crop_ratio must be in [0.5, 1], got {crop_ratio}")
         self.crop = (max(1, int(round(image_size[0] * crop_ratio))), max(1, int(round(image_size[1] * crop_ratio))))
         self.image_size = tuple(image_size)
-        net = torchvision.models.resnet18(weights=None, norm_layer=_group_norm)
-        self.backbone = nn.Sequential(*list(net.children())[:-2])
-        self.head = nn.Sequential(SpatialSoftmax(512, num_kp), nn.Linear(2 * num_kp, out_dim), nn.ReLU())
+        self.backbone = backbone
+        self.head = nn.Sequential(SpatialSoftmax(channels, num_kp), nn.Linear(2 * num_kp, out_dim), nn.ReLU())
         self.out_dim = out_dim
 
     def _crop(self, img: Tensor) -> Tensor:
@@ -86,6 +85,47 @@ class ResNet18Keypoints(nn.Module):
         return self.head(self.backbone(self._crop(img)))
 
 
+def resnet18_backbone() -> tuple[nn.Module, int]:
+    """ResNet-18 from torchvision (``weights=None``: nothing is downloaded) with GroupNorm instead of
+    BatchNorm, without its pooling and classifier: (N, 3, H, W) -> (N, 512, H/32, W/32)."""
+    import torchvision
+
+    net = torchvision.models.resnet18(weights=None, norm_layer=_group_norm)
+    return nn.Sequential(*list(net.children())[:-2]), 512
+
+
+def small_cnn_backbone(width: int = 16) -> tuple[nn.Module, int]:
+    """A three-layer conv net with GroupNorm, small enough to train on a 2-core CPU:
+    (N, 3, H, W) -> (N, 2·width, H/4, W/4) (5×5 stride 2 to ``width`` channels, 3×3 stride 2 and 3×3
+    stride 1 to ``2·width``)."""
+    if width < 8 or width % 8:
+        raise TrainError(f"cnn_width must be a multiple of 8 and >= 8, got {width}")
+    w2 = 2 * width
+
+    def block(cin: int, cout: int, k: int, stride: int) -> list[nn.Module]:
+        return [nn.Conv2d(cin, cout, k, stride, k // 2), _group_norm(cout), nn.ReLU(inplace=True)]
+
+    layers = [*block(3, width, 5, 2), *block(width, w2, 3, 2), *block(w2, w2, 3, 1)]
+    return nn.Sequential(*layers), w2
+
+
+BACKBONES = ("resnet18", "small_cnn")
+"""Image backbones an ``obs_encoder`` config may name (``"backbone"``)."""
+
+
+def make_camera_encoder(image_size: tuple[int, int], config: dict) -> CameraEncoder:
+    """The per-camera encoder an ``obs_encoder`` config describes (see :class:`ObsEncoder`)."""
+    name = config.get("backbone", "resnet18")
+    if name == "resnet18":
+        backbone, channels = resnet18_backbone()
+    elif name == "small_cnn":
+        backbone, channels = small_cnn_backbone(int(config.get("cnn_width", 16)))
+    else:
+        raise TrainError(f"unknown image backbone {name!r}; available: {', '.join(BACKBONES)}")
+    return CameraEncoder(backbone, channels, image_size, crop_ratio=float(config.get("crop_ratio", 0.9)),
+                         num_kp=int(config.get("num_kp", 32)), out_dim=int(config.get("image_feat", 64)))
+
+
 class StateEncoder(nn.Module):
     """State (N, D_o) -> (N, out_dim): identity (``hidden=()``) or an MLP with Mish activations."""
 
@@ -107,10 +147,11 @@ class ObsEncoder(nn.Module):
     """Observation dict (see module docstring) -> cond (B, out_dim), out_dim = T_o · per-step features.
 
     Config keys (all optional): ``state_hidden`` (list of MLP widths, default none = identity),
-    ``crop_ratio`` (0.9), ``num_kp`` (32), ``image_feat`` (64).
+    ``backbone`` (``"resnet18"``, the paper's, or ``"small_cnn"``, the CPU one), ``cnn_width`` (16, the
+    small CNN's first layer), ``crop_ratio`` (0.9), ``num_kp`` (32), ``image_feat`` (64).
     """
 
-    ALLOWED = frozenset({"state_hidden", "crop_ratio", "num_kp", "image_feat"})
+    ALLOWED = frozenset({"state_hidden", "backbone", "cnn_width", "crop_ratio", "num_kp", "image_feat"})
 
     def __init__(self, obs_dim: int, T_o: int, cameras: tuple[str, ...], image_size: tuple[int, int], config: dict):
         super().__init__()
@@ -119,17 +160,7 @@ class ObsEncoder(nn.Module):
             raise TrainError(f"unknown obs_encoder config keys {sorted(unknown)}; allowed: {sorted(self.ALLOWED)}")
         self.obs_dim, self.T_o, self.cameras = obs_dim, T_o, tuple(cameras)
         self.state = StateEncoder(obs_dim, tuple(config.get("state_hidden", ())))
-        self.cams = nn.ModuleDict(
-            {
-                cam: ResNet18Keypoints(
-                    image_size,
-                    crop_ratio=float(config.get("crop_ratio", 0.9)),
-                    num_kp=int(config.get("num_kp", 32)),
-                    out_dim=int(config.get("image_feat", 64)),
-                )
-                for cam in self.cameras
-            }
-        )
+        self.cams = nn.ModuleDict({cam: make_camera_encoder(image_size, config) for cam in self.cameras})
         per_step = self.state.out_dim + sum(c.out_dim for c in self.cams.values())
         self.out_dim = T_o * per_step
 

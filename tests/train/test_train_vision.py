@@ -1,0 +1,106 @@
+"""Camera runs: proprioception-only state by default (object state only with ``privileged``), images read
+once per dataset, and the CPU camera preset trains into a checkpoint that predicts and evaluates in sim."""
+
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from dfmp.train.data.dataset import PROPRIO, SequenceDataset
+from dfmp.train.data.replay import DatasetError, ReplayBuffer, write_replay
+from dfmp.train.presets import get_preset
+from dfmp.train.trainer import TrainConfig, train
+
+N_JOINTS, N_OBJ, SIZE = 6, 7, 32
+
+
+def sim_like_buffer(episodes: int = 4, length: int = 24, seed: int = 0, size: int = SIZE) -> ReplayBuffer:
+    """A store in the layout ``dfmp collect`` exports for the sim UR5 (state = q, gripper, object state),
+    with front and wrist images in which a bright square sits where the object is."""
+    rng = np.random.default_rng(seed)
+    n = episodes * length
+    q = rng.uniform(-1, 1, (n, N_JOINTS)).astype(np.float32)
+    g = rng.uniform(0, 1, (n, 1)).astype(np.float32)
+    obj = rng.uniform(-0.5, 0.5, (n, N_OBJ)).astype(np.float32)
+    images = {}
+    for cam in ("front", "wrist"):
+        img = np.zeros((n, size, size, 3), np.uint8)
+        rows = ((obj[:, 0] + 0.5) * (size - 4)).astype(int)
+        cols = ((obj[:, 1] + 0.5) * (size - 4)).astype(int)
+        for i in range(n):
+            img[i, rows[i] : rows[i] + 4, cols[i] : cols[i] + 4] = 255
+        images[f"images_{cam}"] = img
+    data = {"state": np.concatenate([q, g, obj], axis=1), "robot_q": q, "object_state": obj,
+            "action": np.concatenate([q, g], axis=1) + 0.01, **images}
+    attrs = {"robot": "ur5", "task": "pick_place", "action_space": "joint", "control_hz": 30}
+    return ReplayBuffer(data, np.arange(1, episodes + 1, dtype=np.int64) * length, attrs)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    return str(write_replay(tmp_path_factory.mktemp("vision") / "sim.zarr", sim_like_buffer()))
+
+
+def test_camera_runs_see_proprioception_only_unless_privileged(store):
+    cams = ("front", "wrist")
+    plain = SequenceDataset(store, 2, 8, 4, cameras=cams)
+    assert plain.obs_dim == N_JOINTS + 1 and plain.state_features == PROPRIO and not plain.privileged
+    obs, _ = plain.train.random_batch(4, torch.Generator().manual_seed(0))
+    assert obs["state"].shape == (4, 2, N_JOINTS + 1)
+    # the kept columns are exactly q and gripper: unnormalized, they match data/robot_q
+    buf = plain.buffer
+    np.testing.assert_allclose(plain.normalizers["state"].max.numpy()[:N_JOINTS], buf.data["robot_q"].max(0), atol=1e-5)
+    privileged = SequenceDataset(store, 2, 8, 4, cameras=cams, privileged=True)
+    assert privileged.obs_dim == N_JOINTS + 1 + N_OBJ and privileged.state_features[-1] == "object_state"
+    state_only = SequenceDataset(store, 2, 8, 4)  # no cameras: the object state is the only view of the task
+    assert state_only.obs_dim == N_JOINTS + 1 + N_OBJ
+
+
+def test_a_state_that_does_not_end_with_the_object_state_is_refused(tmp_path):
+    buf = sim_like_buffer(episodes=2, length=12)
+    buf.data["object_state"] = buf.data["object_state"][:, ::-1].copy()
+    path = write_replay(tmp_path / "bad.zarr", buf)
+    with pytest.raises(DatasetError, match="does not end with data/object_state"):
+        SequenceDataset(path, 2, 8, 4, cameras=("front",))
+
+
+def test_images_are_read_from_the_store_once_per_dataset_not_per_batch(store, monkeypatch):
+    reads: dict[str, int] = {}
+    original = zarr.Array.__getitem__
+
+    def counting(self, key):
+        reads[self.basename] = reads.get(self.basename, 0) + 1
+        return original(self, key)
+
+    monkeypatch.setattr(zarr.Array, "__getitem__", counting)
+    ds = SequenceDataset(store, 2, 8, 4, cameras=("front", "wrist"))
+    before = dict(reads)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        obs, _ = ds.train.random_batch(8, gen)
+        assert obs["images/front"].shape == (8, 2, SIZE, SIZE, 3)
+    assert reads == before  # batches never touch the store
+    assert before["images_front"] == 1 and before["images_wrist"] == 1
+
+
+def test_cpu_camera_preset_trains_and_its_checkpoint_predicts_and_evaluates(store, tmp_path):
+    from dfmp.deploy.eval import EvalConfig, evaluate
+    from dfmp.train.checkpoint import load_config
+    from dfmp.train.inference import InferencePolicy
+
+    preset = get_preset("vision_cpu")
+    assert preset.cameras == ("front", "wrist") and preset.backbone == "small_cnn"
+    res = train(TrainConfig(dataset=store, out=str(tmp_path / "run"), preset="vision_cpu", steps=3, batch_size=8,
+                            device="cpu", log_every=1, val_every=3, checkpoint_every=3, progress=False))
+    assert res.step == 3 and np.isfinite(res.loss)
+    cfg = load_config(tmp_path / "run")
+    assert cfg["observation"] == {"state": list(PROPRIO), "privileged": False, "state_dim": N_JOINTS + 1}
+    assert cfg["policy_config"]["obs_encoder"]["backbone"] == "small_cnn"
+    policy = InferencePolicy.load(tmp_path / "run", device="cpu")
+    window = {"state": np.zeros((2, N_JOINTS + 1)),
+              **{f"images/{c}": np.zeros((2, SIZE, SIZE, 3), np.uint8) for c in ("front", "wrist")}}
+    chunk = policy.predict(window)
+    assert chunk.shape == (16, 7) and np.isfinite(chunk).all()
+    # lock-step in the sim: the task's state carries the object, the policy gets the proprioception prefix
+    out = evaluate(policy, EvalConfig(task="pick_place", robot="ur5", episodes=1, seed=0, max_steps=12))
+    assert out.episodes == 1
