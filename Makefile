@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup test lint bench bench-paper demo clean
+.PHONY: setup test lint bench bench-paper demo demo-vision clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -32,6 +32,11 @@ bench-paper: $(STAMP)
 # evaluate 50 episodes; prints a report and writes runs/demo/report.json
 demo: $(STAMP)
 	$(BIN)/dfmp demo --out runs/demo
+
+# the same with cameras: front + wrist at 64x64, a camera DFMP trained on cameras + proprioception only
+# (no object state), 50 lock-step episodes, then live sim episodes; writes runs/demo-vision/report.json
+demo-vision: $(STAMP)
+	$(BIN)/dfmp demo --vision --out runs/demo-vision
 
 clean:
 	rm -rf $(VENV) build *.egg-info

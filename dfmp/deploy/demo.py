@@ -134,8 +134,13 @@ def sampling(cfg: DemoConfig) -> dict[str, Any]:
     return {"temperature": cfg.temperature, "samples": cfg.samples, "consensus": cfg.consensus}
 
 
+TRAIN_WALL_FILE = "train_wall.json"
+"""In the run folder: ``{"train_wall_s": s}``, the training wall time summed over every (resumed) part."""
+
+
 def train_policy(cfg: DemoConfig, dataset: Path) -> tuple[Path, float]:
-    """Train (or reuse) the demo DFMP; returns (run folder, training wall time [s])."""
+    """Train, resume or reuse the demo DFMP; returns (run folder, training wall time [s], all parts of a
+    resumed run together, from ``run/train_wall.json``)."""
     import torch
 
     from dfmp.train.trainer import TrainConfig, train
@@ -150,11 +155,14 @@ def train_policy(cfg: DemoConfig, dataset: Path) -> tuple[Path, float]:
         if have != want:
             raise DeployError(f"{run} was trained with {have}, the demo trains with {want}: remove {run} "
                               f"(or pass another --out) to train it again")
+    wall_file = run / TRAIN_WALL_FILE
+    before = float(json.loads(wall_file.read_text())["train_wall_s"]) if wall_file.exists() else 0.0
     if saved is not None and saved.get("step") == cfg.steps:
         prev = Path(cfg.out) / "report.json"
-        wall = json.loads(prev.read_text()).get("train_wall_s", 0.0) if prev.exists() else 0.0
+        if not wall_file.exists() and prev.exists():  # runs from before train_wall.json
+            before = float(json.loads(prev.read_text()).get("train_wall_s", 0.0))
         _say(f"reusing {run} (trained {cfg.steps} steps)")
-        return run, float(wall)
+        return run, before
     torch.set_num_threads(cfg.threads)
     _say(f"training DFMP ({cfg.preset}, {cfg.steps} steps) on {dataset}")
     t0 = time.perf_counter()
@@ -162,7 +170,9 @@ def train_policy(cfg: DemoConfig, dataset: Path) -> tuple[Path, float]:
                       device="cpu", seed=cfg.seed, val_fraction=0.05, resume=saved is not None,
                       policy_overrides={"loss": cfg.loss, "label_sigma": cfg.label_sigma, **sampling(cfg)},
                       progress=sys.stderr.isatty()))
-    return run, time.perf_counter() - t0
+    total = before + time.perf_counter() - t0
+    wall_file.write_text(json.dumps({"train_wall_s": round(total, 1)}))
+    return run, total
 
 
 def measure_loop(policy: Any, seconds: float, hz: float = 30.0) -> dict[str, float]:
