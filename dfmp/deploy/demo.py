@@ -322,6 +322,10 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 def _vision_report(cfg: DemoConfig, res: Any, run: Path, dataset: Path, train_s: float, collect_s: float,
                    eval_s: float, t_start: float) -> dict[str, Any]:
     """Steps 4-6 of the camera demo: the live hook, then ``OUT/report.json``."""
+    from dfmp.deploy.features import checkpoint_features
+    from dfmp.robots.spec import get_robot_spec
+    from dfmp.train.checkpoint import features_json
+
     _say(f"live: dfmp deploy --sim --episodes {cfg.live_episodes}")
     t0 = time.perf_counter()
     live = live_deploy(cfg, run)
@@ -334,7 +338,7 @@ def _vision_report(cfg: DemoConfig, res: Any, run: Path, dataset: Path, train_s:
         "live": {**live, "wall_s": round(time.perf_counter() - t0, 1)},
         "train_steps": cfg.steps,
         "preset": cfg.preset,
-        "features": saved.get("features"),
+        "features": features_json(checkpoint_features(saved, get_robot_spec(DEMO_ROBOT))),
         "cameras": saved["shapes"]["cameras"],
         "image_size": saved["shapes"]["image_size"],
         "train_threads": cfg.threads,

@@ -259,8 +259,8 @@ class _Run:
             norms = {k: MinMaxNormalizer.from_json(v) for k, v in saved["normalizer"].items()}
             self.policy_name, seed, val_fraction = saved["policy"], saved["train"]["seed"], saved["train"]["val_fraction"]
             self.preset_name = saved["train"].get("preset_name")
-            # runs saved before the "observation" section trained on the whole data/state
-            privileged = bool(saved.get("observation", {}).get("privileged", True))
+            # runs saved before the flag trained on the whole data/state
+            privileged = bool(saved["train"].get("privileged", True))
         else:
             self.preset, norms = cfg.resolved_preset(), None
             self.preset_name = cfg.preset or DEFAULT_PRESET
@@ -358,6 +358,7 @@ class _Run:
             "dataset": str(self.cfg.dataset),
             "step": self.step,
             "train": {"preset": asdict(self.preset), "preset_name": self.preset_name, "seed": self.seed, "val_fraction": self.val_fraction,
+                      "privileged": self.data.privileged,
                       "world_size": self.world, "device": str(self.device)},
         }
 

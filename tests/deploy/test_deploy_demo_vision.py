@@ -19,7 +19,7 @@ def test_vision_demo_collects_cameras_trains_without_object_state_and_reports(tm
     for cam in preset.cameras:
         assert data["data"][f"images_{cam}"].shape[1:] == (*preset.image_size, 3)
     assert report == json.loads((tmp_path / "report.json").read_text())
-    assert report["observation"] == {"state": ["robot_q", "gripper"], "privileged": False, "state_dim": 7}
+    assert [f["source"] for f in report["features"]] == ["proprioception", "camera", "camera"]  # no object state
     assert report["cameras"] == list(preset.cameras) and report["preset"] == "vision_cpu"
     assert report["episodes"] == 1 and 0.0 <= report["success_rate"] <= 1.0
     assert report["train_wall_s"] > 0 and report["inference_ms_p50"] > 0

@@ -32,7 +32,8 @@ def sim_like_buffer(episodes: int = 4, length: int = 24, seed: int = 0, size: in
         images[f"images_{cam}"] = img
     data = {"state": np.concatenate([q, g, obj], axis=1), "robot_q": q, "object_state": obj,
             "action": np.concatenate([q, g], axis=1) + 0.01, **images}
-    attrs = {"robot": "ur5", "task": "pick_place", "action_space": "joint", "control_hz": 30}
+    attrs = {"robot": "ur5", "task": "pick_place", "action_space": "joint", "control_hz": 30,
+             "joint_names": [f"j{i}" for i in range(N_JOINTS)], "n_arms": 1}
     return ReplayBuffer(data, np.arange(1, episodes + 1, dtype=np.int64) * length, attrs)
 
 
@@ -94,7 +95,9 @@ def test_cpu_camera_preset_trains_and_its_checkpoint_predicts_and_evaluates(stor
                             device="cpu", log_every=1, val_every=3, checkpoint_every=3, progress=False))
     assert res.step == 3 and np.isfinite(res.loss)
     cfg = load_config(tmp_path / "run")
-    assert cfg["observation"] == {"state": list(PROPRIO), "privileged": False, "state_dim": N_JOINTS + 1}
+    assert [(f["name"], f["source"]) for f in cfg["features"]] == [
+        ("state/arm", "proprioception"), ("images/front", "camera"), ("images/wrist", "camera")]
+    assert cfg["train"]["privileged"] is False
     assert cfg["policy_config"]["obs_encoder"]["backbone"] == "small_cnn"
     policy = InferencePolicy.load(tmp_path / "run", device="cpu")
     window = {"state": np.zeros((2, N_JOINTS + 1)),
