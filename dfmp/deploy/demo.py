@@ -78,7 +78,7 @@ class DemoConfig:
 
 
 VISION_PRESET = "vision_cpu"
-VISION_STEPS = 2400
+VISION_STEPS = 1600
 """Training steps of the camera demo (see README / the report for the success they reach)."""
 
 
