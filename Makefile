@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup test lint bench bench-paper demo clean
+.PHONY: setup setup-lerobot test lint bench bench-paper demo clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -16,7 +16,24 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-test: $(STAMP)
+# LeRobot datasets (dfmp dataset export/import --format lerobot). lerobot 0.4.4 pins an older torch, so it
+# goes in --no-deps beside the `lerobot` extra (its dataset dependencies); torchcodec, its video decoder,
+# needs FFmpeg's shared libraries (installed from Debian's packages when root and missing).
+LEROBOT_STAMP := $(VENV)/.lerobot-installed
+FFMPEG_LIBS_RE := '^lib(avcodec|avformat|avdevice|avfilter|avutil|swscale|swresample)[0-9]+$$'
+$(LEROBOT_STAMP): $(STAMP)
+	$(BIN)/pip install -e '.[dev,lerobot]'
+	$(BIN)/pip install --no-deps 'lerobot==0.4.4'
+	@if ! $(BIN)/python -c 'import torch, torchcodec.decoders' 2>/dev/null; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+	      $$(apt-cache search --names-only $(FFMPEG_LIBS_RE) | cut -d' ' -f1 | grep -E $(FFMPEG_LIBS_RE)); \
+	  else echo "torchcodec needs FFmpeg's shared libraries (libavcodec...): install them with your package manager"; fi; fi
+	touch $(LEROBOT_STAMP)
+
+setup-lerobot: $(LEROBOT_STAMP)
+
+test: $(STAMP) $(LEROBOT_STAMP)
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)

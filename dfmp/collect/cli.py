@@ -112,6 +112,7 @@ def dataset_export(
     hz: float = typer.Option(30.0, "--hz", help="Control rate to resample to [Hz]."),
     image_size: str = typer.Option("96x96", "--image-size", help="HxW of exported images, or 'none'."),
     include_partial: bool = typer.Option(False, "--include-partial", help="Also export partial episodes (recovered after a crash, or never ended)."),
+    fmt: str = typer.Option("zarr", "--format", help="zarr, or lerobot: a LeRobotDataset v3.0 folder at --out (EPISODES may then also be a .zarr)."),
 ) -> None:
     """Resample episodes to the control rate and append them to a zarr (format 2) dataset.
 
@@ -120,6 +121,10 @@ def dataset_export(
 
     Example: [bold]dfmp dataset export data/pick_place/episodes --out data/pick_place.zarr[/bold]
     """
+    if fmt != "zarr":  # other formats: dfmp.collect.cli_lerobot
+        from dfmp.collect.cli_lerobot import export_other
+
+        return export_other(fmt, episodes, out, hz, image_size, include_partial)
     from rich.progress import Progress
 
     from dfmp.collect.export import ExportConfig, export_episodes
@@ -192,6 +197,9 @@ def register(app: typer.Typer) -> None:
     app.add_typer(calibrate, name="calibrate")
     app.command("recover")(recover_cmd)
     app.add_typer(dataset_app, name="dataset")
+    from dfmp.collect import cli_lerobot
+
+    cli_lerobot.register(dataset_app)
     from dfmp.collect import cli_collect
 
     cli_collect.register(app)
