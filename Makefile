@@ -39,7 +39,7 @@ test: $(STAMP) $(LEROBOT_STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-bench: $(STAMP)
+bench: $(STAMP) $(LEROBOT_STAMP)
 	$(BIN)/python -m dfmp.bench
 
 bench-paper: $(STAMP)

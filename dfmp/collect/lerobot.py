@@ -45,6 +45,7 @@ import logging
 import os
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -299,6 +300,8 @@ def export_lerobot(
     videos = {lerobot_key(k): _VideoFiles(tmp, lerobot_key(k), meta, video_utils, utils) for k in buf.data if k.startswith("images_")}
     meta.save_episode_tasks([task])
     task_index = meta.get_task_index(task)
+    # cameras encode, and their statistics are computed, on threads (PyAV and numpy release the GIL)
+    pool = ThreadPoolExecutor(max_workers=max(1, 2 * len(videos)))
     try:
         for ep, (s, e) in enumerate(zip(buf.episode_starts, buf.episode_ends, strict=True)):
             n = int(e - s)
@@ -309,14 +312,17 @@ def export_lerobot(
             stats = compute_stats.compute_episode_stats(cols, all_features)
             ep_meta = data_files.add_episode({k: _column(v, all_features[k]) for k, v in cols.items()}, n)
             ep_meta.update({"dataset_from_index": int(s), "dataset_to_index": int(e)})
-            for key, vf in videos.items():
-                frames = buf.data["images_" + key[len(IMAGES) :]][s:e]
-                ep_meta.update(vf.add_episode(frames))
-                stats[key] = _image_stats(frames, compute_stats)
+            frames = {key: buf.data["images_" + key[len(IMAGES) :]][s:e] for key in videos}
+            jobs = {key: pool.submit(vf.add_episode, frames[key]) for key, vf in videos.items()}
+            image_stats = {key: pool.submit(_image_stats, frames[key], compute_stats) for key in videos}
+            for key in videos:
+                ep_meta.update(jobs[key].result())
+                stats[key] = image_stats[key].result()
             meta.save_episode(ep, n, [task], stats, ep_meta)
             if progress is not None:
                 progress(1)
     finally:
+        pool.shutdown()
         data_files.close()
         for vf in videos.values():
             vf.close()
