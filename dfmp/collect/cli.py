@@ -200,6 +200,9 @@ def register(app: typer.Typer) -> None:
     from dfmp.collect import cli_lerobot
 
     cli_lerobot.register(dataset_app)
+    from dfmp.collect import cli_view
+
+    cli_view.register(app)
     from dfmp.collect import cli_collect
 
     cli_collect.register(app)

@@ -1,0 +1,197 @@
+"""A live view in Foxglove: the bus of one robot, re-published on a Foxglove WebSocket server.
+
+``dfmp view --robot ur5`` starts a foxglove-sdk WebSocket server (127.0.0.1:8765 by default; nothing
+listens beyond loopback unless ``--host`` says so) and streams, as they arrive on ``dfmp/<rid>/...``:
+
+    /state, /command, /leader, /objects   foxglove.JointStates  (the recorder's conversion, one source)
+    /ee_pose                              foxglove.PosesInFrame
+    /camera/<name>                        foxglove.CompressedImage (jpeg/png) or foxglove.RawImage (rgb8, ...)
+    /policy/chunk                         JSON: the current action chunk as a trajectory
+                                          (``t`` [s from its stamp], ``actions`` (T, D), one array per dim)
+    /events                               foxglove.Log (episode start / keep / discard)
+    /controller/status                    JSON, polled from the controller's status queryable (deploy)
+
+Open Foxglove, "Open connection" -> ``ws://127.0.0.1:8765``, and import the layout ``dfmp/collect/foxglove_layout.json``.
+
+:class:`LiveView` is the component (bus payloads in, channel messages out, no I/O of its own beyond the
+foxglove context it logs to); :func:`run_view` is the node that wires it to Zenoh and a server.
+May import: ``dfmp`` (bus, messages), ``dfmp.collect.mcap_schemas``, ``foxglove``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dfmp.bus import keys
+from dfmp.collect.mcap_schemas import Stream, foxglove_schema, to_foxglove
+from dfmp.messages import (
+    ActionChunk,
+    CameraFrame,
+    EndEffectorPose,
+    EpisodeEvent,
+    JointCommand,
+    JointState,
+    MessageError,
+    decode,
+)
+
+log = logging.getLogger("dfmp.collect.view")
+
+DEFAULT_PORT = 8765
+RAW_IMAGE_ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
+_STREAMS = {"state": Stream.STATE, "command": Stream.COMMAND, "leader": Stream.LEADER, "objects": Stream.OBJECTS,
+            "ee_pose": Stream.EE_POSE, "episode/events": Stream.EVENTS}
+
+
+def controller_status_key(robot_id: str) -> str:
+    """The controller's status queryable (served by ``dfmp deploy``; the view only asks it)."""
+    return f"{keys.ns(robot_id)}/controller/status"
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    """Attributes: robot_id; host/port of the WebSocket server (loopback by default); status_hz: how often
+    the controller's status is asked for [Hz] (0 = never)."""
+
+    robot_id: str = "ur5"
+    host: str = "127.0.0.1"
+    port: int = DEFAULT_PORT
+    status_hz: float = 2.0
+
+
+class LiveView:
+    """Bus payloads -> Foxglove channels of ``context`` (one channel per topic, made on first use).
+
+    ``counters``: messages forwarded per topic, and ``malformed`` payloads dropped.
+    """
+
+    def __init__(self, robot_id: str, context: Any) -> None:
+        self.prefix = keys.ns(robot_id) + "/"
+        self.context = context
+        self._channels: dict[str, Any] = {}
+        self._lock = threading.Lock()
+        self.counters: dict[str, int] = {"malformed": 0}
+
+    def _channel(self, topic: str, kind: str) -> Any:
+        import foxglove
+
+        with self._lock:
+            ch = self._channels.get(topic)
+            if ch is None:
+                if kind == "json":
+                    ch = foxglove.Channel(topic, schema={"type": "object"}, message_encoding="json", context=self.context)
+                else:
+                    cls = self._schema_class(kind)
+                    s = cls.get_schema()
+                    ch = foxglove.Channel(topic, schema=foxglove.Schema(name=s.name, encoding=s.encoding, data=s.data),
+                                          message_encoding="protobuf", context=self.context)
+                self._channels[topic] = ch
+            return ch
+
+    @staticmethod
+    def _schema_class(kind: str) -> Any:
+        import foxglove.messages as fm
+
+        if kind == "raw_image":
+            return fm.RawImage
+        return foxglove_schema(Stream(kind))
+
+    def _log(self, topic: str, kind: str, data: Any, stamp_ns: int) -> None:
+        self._channel(topic, kind).log(data, log_time=int(stamp_ns))
+        self.counters[topic] = self.counters.get(topic, 0) + 1
+
+    def on_payload(self, key: str, payload: bytes) -> str | None:
+        """Forward one bus sample; returns the topic it went to (None: not a viewed key, or dropped)."""
+        if not key.startswith(self.prefix):
+            return None
+        sub = key[len(self.prefix) :]
+        try:
+            msg = decode(payload)
+        except MessageError:
+            self.counters["malformed"] += 1
+            return None
+        if sub in _STREAMS and isinstance(msg, JointState | JointCommand | EndEffectorPose | EpisodeEvent):
+            stream = _STREAMS[sub]
+            self._log(stream.value, stream.value, to_foxglove(msg), msg.stamp_ns)
+            return stream.value
+        if sub.startswith("camera/") and isinstance(msg, CameraFrame):
+            topic = "/camera/" + sub[len("camera/") :]
+            if msg.encoding in RAW_IMAGE_ENCODINGS:
+                self._log(topic, "raw_image", _raw_image(msg), msg.stamp_ns)
+            else:
+                self._log(topic, Stream.CAMERA.value, to_foxglove(msg), msg.stamp_ns)
+            return topic
+        if sub == "policy/chunk" and isinstance(msg, ActionChunk):
+            self._log("/policy/chunk", "json", chunk_json(msg), msg.stamp_ns)
+            return "/policy/chunk"
+        return None
+
+    def on_status(self, reply: bytes, stamp_ns: int) -> None:
+        """Forward one controller status reply (JSON bytes); a reply that is not JSON is dropped and counted."""
+        try:
+            status = json.loads(reply)
+        except ValueError:
+            self.counters["malformed"] += 1
+            return
+        self._log("/controller/status", "json", status if isinstance(status, dict) else {"status": status}, stamp_ns)
+
+
+def _raw_image(msg: CameraFrame) -> bytes:
+    import foxglove.messages as fm
+
+    from dfmp.collect.mcap_schemas import _stamp
+
+    ch = RAW_IMAGE_ENCODINGS[msg.encoding]
+    return fm.RawImage(timestamp=_stamp(msg.stamp_ns), frame_id=msg.camera, width=msg.width, height=msg.height,
+                       encoding=msg.encoding, step=msg.width * ch, data=msg.data).encode()
+
+
+def chunk_json(msg: ActionChunk) -> dict:
+    """An action chunk as a plottable trajectory: ``t`` [s after the observation it answers] (T,), the
+    chunk's ``start_offset`` included,
+    ``actions`` (T, D), and ``dim<i>`` (T,) per action dimension."""
+    a = np.asarray(msg.actions, dtype=np.float64)
+    t = ((msg.start_offset + np.arange(a.shape[0])) * msg.dt_ns / 1e9).round(6).tolist()
+    out: dict[str, Any] = {"stamp_ns": int(msg.stamp_ns), "t": t, "actions": a.round(6).tolist()}
+    out.update({f"dim{i}": a[:, i].round(6).tolist() for i in range(a.shape[1])})
+    return out
+
+
+def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any = None) -> dict[str, int]:
+    """Serve the live view until SIGINT/SIGTERM (or ``stop``); returns the per-topic counters.
+
+    ``ready(port)`` is called once the server listens (the port is the one bound: 0 picks a free one).
+    """
+    import foxglove
+
+    from dfmp.bus.node import Node, RpcError
+
+    ctx = foxglove.Context()
+    server = foxglove.start_server(name=f"dfmp {config.robot_id}", host=config.host, port=config.port, context=ctx)
+    view = LiveView(config.robot_id, ctx)
+    node = Node("view", "tool", config.robot_id).open()
+    try:
+        node.subscribe_raw(f"{keys.ns(config.robot_id)}/**", view.on_payload)
+        if ready is not None:
+            ready(server.port)
+        stop = stop or threading.Event()
+        period = 1.0 / config.status_hz if config.status_hz > 0 else 0.5
+        while not (stop.is_set() or node.stopping):
+            if config.status_hz > 0:
+                try:
+                    for reply in node.get(controller_status_key(config.robot_id), timeout_s=period):
+                        view.on_status(reply, time.time_ns())
+                except RpcError as e:
+                    log.debug("controller status: %s", e)
+            stop.wait(period)
+    finally:
+        node.close()
+        server.stop()
+    return dict(view.counters)
