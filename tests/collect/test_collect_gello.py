@@ -110,7 +110,7 @@ def test_config_files_round_trip(tmp_path, monkeypatch) -> None:
     with pytest.raises(LeaderError, match="signs must be"):
         GelloConfig("x", (1,), (2,), (0,), (0,))
     with pytest.raises(LeaderError, match="unknown leader"):
-        make_leader("spacemouse")
+        make_leader("no_such_leader")
 
 
 def test_non_finite_config_is_refused_and_a_non_finite_reading_is_dropped_and_counted(monkeypatch) -> None:

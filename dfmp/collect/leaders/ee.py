@@ -1,0 +1,137 @@
+"""End-effector leaders: an input device moves a TCP target, mink IK turns it into joint targets.
+
+The follower copies joint positions (like a Gello's), so a device without joints — a keyboard, a
+SpaceMouse — drives a target pose instead: each :meth:`read` takes the device's motions since the last
+read from its :class:`MotionSource` (translations [m] and rotations [rad] in the robot's base frame,
+rotations about the TCP's own origin), moves the target, and solves ``IKSolver(spec).solve`` warm-started
+from the previous joint target, so the reading is always inside the joint limits. A target the arm cannot
+reach is pulled back to the pose IK reached (it never runs away beyond the workspace). Safety, episode keys
+and recording are the teleop bridge's and the robot node's, exactly as for Gello.
+
+:meth:`EndEffectorLeader.align` starts from the follower's joints (so the bridge's start-up check passes).
+One arm only.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from dfmp.clock import Clock, WallClock
+from dfmp.collect.errors import LeaderError
+from dfmp.collect.leaders.base import Leader, LeaderReading
+
+
+@dataclass(frozen=True)
+class Motion:
+    """One input event: ``translate`` (3,) [m] and ``rotate`` (3,) [rad, axis·angle] in the robot base
+    frame, and ``gripper``: None (unchanged), a target in [0, 1], or ``"toggle"``."""
+
+    translate: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotate: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gripper: float | str | None = None
+
+
+class MotionSource(ABC):
+    """Where the motions come from (a terminal, a SpaceMouse). No robot knowledge."""
+
+    def connect(self) -> None:
+        return None
+
+    @abstractmethod
+    def poll(self, now_ns: int) -> list[Motion]:
+        """The motions since the last poll (never blocks)."""
+
+    def close(self) -> None:
+        return None
+
+
+def _rotvec_matrix(r: np.ndarray) -> np.ndarray:
+    """Rotation matrix of an axis·angle vector (3,) [rad] (Rodrigues)."""
+    angle = float(np.linalg.norm(r))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = r / angle
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+
+
+class EndEffectorLeader(Leader):
+    """A :class:`MotionSource` driving the TCP of ``robot`` through mink IK.
+
+    Args:
+        robot: robot spec name (one arm).
+        source: the input device.
+        q_start: (n,) joints to start from [rad] (default the spec's home; see :meth:`align`).
+        max_step_m, max_step_rad: the most one read moves the target (a burst of events is capped) [m], [rad].
+        clock: time base of the readings' stamps.
+    """
+
+    def __init__(self, robot: str, source: MotionSource, q_start: np.ndarray | None = None,
+                 max_step_m: float = 0.05, max_step_rad: float = 0.3, clock: Clock | None = None) -> None:
+        from dfmp.robots.ik import IKSolver
+        from dfmp.robots.kinematics import Kinematics
+        from dfmp.robots.spec import get_robot_spec
+
+        self.spec = get_robot_spec(robot)
+        if self.spec.n_arms != 1:
+            raise LeaderError(f"end-effector leaders drive one arm; {robot} has {self.spec.n_arms}")
+        self.source = source
+        self.clock = clock or WallClock()
+        self.ik = IKSolver(self.spec)
+        self.kin = Kinematics(self.spec)
+        self.n_joints, self.n_grippers = self.spec.n_joints, 1
+        self.max_step_m, self.max_step_rad = max_step_m, max_step_rad
+        self.gripper = 0.0
+        self.unreachable = 0  # reads whose target IK could not reach (the target was pulled back)
+        self.align(self.spec.q_home if q_start is None else q_start)
+
+    def align(self, q: np.ndarray) -> None:
+        """Start from joints ``q`` (n,) [rad], e.g. the follower's: the target becomes their TCP pose."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (self.n_joints,) or not np.all(np.isfinite(q)):
+            raise LeaderError(f"align needs {self.n_joints} finite joint positions, got {q.tolist()}")
+        self.q = np.clip(q, self.spec.q_min, self.spec.q_max)
+        self.target = self.kin.fk(self.q)[0]
+
+    def connect(self) -> None:
+        self.source.connect()
+
+    def close(self) -> None:
+        self.source.close()
+
+    def _move(self, motions: list[Motion]) -> bool:
+        from dfmp.robots.kinematics import mat_to_quat_wxyz, quat_wxyz_to_mat
+
+        dp, dr = np.zeros(3), np.zeros(3)
+        for m in motions:
+            dp += np.asarray(m.translate, dtype=np.float64)
+            dr += np.asarray(m.rotate, dtype=np.float64)
+            if m.gripper == "toggle":
+                self.gripper = 0.0 if self.gripper >= 0.5 else 1.0
+            elif m.gripper is not None:
+                self.gripper = float(np.clip(float(m.gripper), 0.0, 1.0))
+        if not (np.all(np.isfinite(dp)) and np.all(np.isfinite(dr))):
+            raise LeaderError(f"non-finite motion from {type(self.source).__name__}: translate {dp.tolist()}, rotate {dr.tolist()}")
+        n_p, n_r = np.linalg.norm(dp), np.linalg.norm(dr)
+        if n_p > self.max_step_m:
+            dp *= self.max_step_m / n_p
+        if n_r > self.max_step_rad:
+            dr *= self.max_step_rad / n_r
+        if n_p == 0 and n_r == 0:
+            return False
+        R = _rotvec_matrix(dr) @ quat_wxyz_to_mat(self.target[3:])
+        self.target = np.concatenate([self.target[:3] + dp, mat_to_quat_wxyz(R)])
+        return True
+
+    def read(self) -> LeaderReading:
+        now = self.clock.now_ns()
+        if self._move(self.source.poll(now)):
+            res = self.ik.solve_full(self.q, self.target)
+            self.q = res.q
+            if not res.converged:
+                self.unreachable += 1
+                self.target = self.kin.fk(self.q)[0]  # pull the target back to what the arm reached
+        return LeaderReading(now, self.q.copy(), np.array([self.gripper]))
