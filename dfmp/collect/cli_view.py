@@ -23,16 +23,21 @@ def view(
     host: str = typer.Option("127.0.0.1", "--host", help="Address the WebSocket server binds (loopback by default)."),
     port: int = typer.Option(8765, "--port", help="WebSocket port (0 = a free one, printed)."),
     status_hz: float = typer.Option(2.0, "--status-hz", help="How often to ask the controller's status [Hz] (0 = never)."),
+    episode: Path = typer.Option(None, "--episode", help="Play this recorded episode (.mcap) into the view instead of the live bus."),
+    speed: float = typer.Option(1.0, "--speed", help="Playback speed of --episode (1 = as recorded)."),
+    once: bool = typer.Option(False, "--once", help="Play --episode once, then exit (default: loop until Ctrl-C)."),
 ) -> None:
     """Stream joint states, commands, the policy's chunk, cameras and controller status to Foxglove.
 
     Open Foxglove -> Open connection -> Foxglove WebSocket -> ws://127.0.0.1:8765, then
     Layout -> Import from file -> the layout path printed (dfmp/collect/foxglove_layout.json). Stop with Ctrl-C.
 
-    Example: [bold]dfmp view --robot ur5[/bold]
+    Examples:
+      [bold]dfmp view --robot ur5[/bold]
+      [bold]dfmp view --episode data/pp/episodes/episode_0003.mcap --speed 2[/bold]
     """
     from dfmp.bus.keys import check_id
-    from dfmp.collect.view import ViewConfig, run_view
+    from dfmp.collect.view import ViewConfig, run_view, serve_episode
 
     try:
         check_id(robot)
@@ -40,10 +45,19 @@ def view(
             raise DfmpError(f"--port must be in 0..65535, got {port}")
         if status_hz < 0:
             raise DfmpError(f"--status-hz must be >= 0, got {status_hz}")
+        if not speed > 0:
+            raise DfmpError(f"--speed must be > 0, got {speed}")
+        what = f"episode {episode}" if episode is not None else f"live view of dfmp/{robot}/**"
 
         def ready(bound: int) -> None:
-            typer.secho(f"live view of dfmp/{robot}/** on ws://{host}:{bound} (layout: {LAYOUT}); Ctrl-C stops", fg="green")
+            typer.secho(f"{what} on ws://{host}:{bound} (layout: {LAYOUT}); Ctrl-C stops", fg="green")
 
+        if episode is not None:
+            if not episode.is_file():
+                raise DfmpError(f"{episode} does not exist")
+            sent = serve_episode(episode, host=host, port=port, speed=speed, loop=not once, ready=ready)
+            typer.echo(f"sent {sent} messages")
+            return
         counts = run_view(ViewConfig(robot_id=robot, host=host, port=port, status_hz=status_hz), ready=ready)
     except (DfmpError, ValueError, OSError, RuntimeError) as e:
         raise fail(e) from None

@@ -11,7 +11,8 @@ listens beyond loopback unless ``--host`` says so) and streams, as they arrive o
     /events                               foxglove.Log (episode start / keep / discard)
     /controller/status                    JSON, polled from the controller's status queryable (deploy)
 
-Open Foxglove, "Open connection" -> ``ws://127.0.0.1:8765``, and import the layout ``dfmp/collect/foxglove_layout.json``.
+``dfmp view --episode FILE.mcap`` plays a recorded episode into the same topics (looping, at its recorded
+pace or ``--speed``). Open Foxglove, "Open connection" -> ``ws://127.0.0.1:8765``, and import the layout ``dfmp/collect/foxglove_layout.json``.
 
 :class:`LiveView` is the component (bus payloads in, channel messages out, no I/O of its own beyond the
 foxglove context it logs to); :func:`run_view` is the node that wires it to Zenoh and a server.
@@ -111,12 +112,15 @@ class LiveView:
         """Forward one bus sample; returns the topic it went to (None: not a viewed key, or dropped)."""
         if not key.startswith(self.prefix):
             return None
-        sub = key[len(self.prefix) :]
         try:
             msg = decode(payload)
         except MessageError:
             self.counters["malformed"] += 1
             return None
+        return self.on_message(key[len(self.prefix) :], msg)
+
+    def on_message(self, sub: str, msg: Any) -> str | None:
+        """Forward one decoded message from key ``dfmp/<rid>/<sub>``; returns its topic (None: not viewed)."""
         if sub in _STREAMS and isinstance(msg, JointState | JointCommand | EndEffectorPose | EpisodeEvent):
             stream = _STREAMS[sub]
             self._log(stream.value, stream.value, to_foxglove(msg), msg.stamp_ns)
@@ -164,6 +168,43 @@ def chunk_json(msg: ActionChunk) -> dict:
     return out
 
 
+def episode_messages(path: Any) -> list[tuple[int, str, Any]]:
+    """A recorded episode (MCAP) as ``(stamp_ns, sub-key, message)`` in stamp order, sub-keys as on the bus."""
+    from dfmp.collect.episode import read_episode
+
+    ep = read_episode(path)
+    subs = {stream: sub for sub, stream in _STREAMS.items()}
+    out = [(m.stamp_ns, subs[stream], m) for stream, msgs in ep.streams.items() if stream in subs for m in msgs]
+    out += [(f.stamp_ns, f"camera/{name}", f) for name, frames in ep.cameras.items() for f in frames]
+    return sorted(out, key=lambda x: x[0])
+
+
+def play_episode(view: LiveView, path: Any, speed: float = 1.0, stop: threading.Event | None = None,
+                 clock: Any = None) -> int:
+    """Play a recorded episode (a path, or :func:`episode_messages` of one) into ``view`` at ``speed`` x its
+    recorded pace; returns the messages sent.
+
+    Messages keep their recorded stamps (Foxglove plots show the episode's own time axis).
+    """
+    from dfmp.clock import NS_PER_S, WallClock
+
+    if not speed > 0:
+        raise ValueError(f"playback speed must be > 0, got {speed}")
+    clock = clock or WallClock()
+    msgs = episode_messages(path) if not isinstance(path, list) else path
+    if not msgs:
+        return 0
+    t0, s0 = clock.now_ns(), msgs[0][0]
+    sent = 0
+    for stamp, sub, msg in msgs:
+        if stop is not None and stop.is_set():
+            break
+        clock.sleep_until_ns(t0 + int((stamp - s0) / speed))
+        sent += view.on_message(sub, msg) is not None
+    log.info("played %d messages (%.1f s recorded)", sent, (msgs[-1][0] - s0) / NS_PER_S)
+    return sent
+
+
 def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any = None) -> dict[str, int]:
     """Serve the live view until SIGINT/SIGTERM (or ``stop``); returns the per-topic counters.
 
@@ -195,3 +236,39 @@ def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any
         node.close()
         server.stop()
     return dict(view.counters)
+
+
+def serve_episode(path: Any, host: str = "127.0.0.1", port: int = DEFAULT_PORT, speed: float = 1.0, loop: bool = True,
+                  stop: threading.Event | None = None, ready: Any = None) -> int:
+    """Play a recorded episode into the same view (the same topics as live) on a WebSocket server, again
+    and again while ``loop`` (a client that connects late sees the next pass), until SIGINT/SIGTERM or
+    ``stop``. Returns the messages sent."""
+    import signal
+
+    import foxglove
+
+    msgs = episode_messages(path)  # read (and fail) before binding anything
+    if not msgs:
+        raise ValueError(f"{path} holds no viewable messages")
+    stop = stop or threading.Event()
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, lambda *_: stop.set())
+    ctx = foxglove.Context()
+    server = foxglove.start_server(name=f"dfmp episode {path}", host=host, port=port, context=ctx)
+    view = LiveView("episode", ctx)
+    sent = 0
+    try:
+        if ready is not None:
+            ready(server.port)
+        while not stop.is_set():
+            sent += play_episode(view, msgs, speed=speed, stop=stop)
+            if not loop:
+                break
+            stop.wait(0.5)
+    finally:
+        server.stop()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    return sent

@@ -65,30 +65,37 @@ def _env() -> dict:
 
 
 async def _receive(port: int, want: set[str], deadline_s: float) -> dict[str, bytes]:
+    """The first message of each topic in ``want`` (Foxglove WebSocket protocol: advertise, subscribe, binary
+    message data). A subscription the server did not take yet (it can answer "unknown channel" right
+    after advertising one) is sent again each second until a message arrives."""
     import websockets
 
     got: dict[str, bytes] = {}
     async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, max_size=None) as ws:
-        channels: dict[int, str] = {}
+        channels: dict[str, int] = {}
         subs: dict[int, str] = {}
         end = time.monotonic() + deadline_s
+        next_try = 0.0
         while time.monotonic() < end and not want <= set(got):
+            if time.monotonic() >= next_try:
+                new = []
+                for topic, cid in channels.items():
+                    if topic in want and topic not in got:
+                        sid = len(subs) + 1
+                        subs[sid] = topic
+                        new.append({"id": sid, "channelId": cid})
+                if new:
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                next_try = time.monotonic() + 1.0
             try:
-                msg = await asyncio.wait_for(ws.recv(), timeout=max(0.1, end - time.monotonic()))
+                msg = await asyncio.wait_for(ws.recv(), timeout=0.2)
             except TimeoutError:
-                break
+                continue
             if isinstance(msg, str):
                 m = json.loads(msg)
                 if m.get("op") == "advertise":
-                    new = []
-                    for ch in m["channels"]:
-                        channels[ch["id"]] = ch["topic"]
-                        if ch["topic"] in want and ch["topic"] not in subs.values():
-                            sid = len(subs) + 1
-                            subs[sid] = ch["topic"]
-                            new.append({"id": sid, "channelId": ch["id"]})
-                    if new:
-                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                    channels.update({ch["topic"]: ch["id"] for ch in m["channels"]})
+                    next_try = 0.0
             elif msg[0] == MESSAGE_DATA:
                 sid, _log_time = struct.unpack_from("<IQ", msg, 1)
                 got.setdefault(subs[sid], bytes(msg[13:]))
@@ -124,3 +131,43 @@ def test_a_websocket_client_gets_state_and_a_camera_frame_during_a_live_sim_coll
     assert joints[:2] == ["shoulder_pan_joint", "shoulder_lift_joint"]
     image = protobuf_fields(got["/camera/front"])  # CompressedImage: 2 data, 3 format, 4 frame_id
     assert image[4] == b"front" and image[3] in (b"jpeg", b"png") and len(image[2]) > 100
+
+
+def _start_view(args: list[str]) -> tuple[subprocess.Popen, int]:
+    view = subprocess.Popen([sys.executable, "-m", "dfmp", "view", *args], env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    seen = []
+    while (line := view.stdout.readline()) and not (m := re.search(r"ws://127\.0\.0\.1:(\d+)", line)) and len(seen) < 50:
+        seen.append(line)
+    assert m, seen
+    return view, int(m.group(1))
+
+
+@pytest.mark.timeout(240)
+def test_a_recorded_episode_plays_back_into_the_same_view(tmp_path):
+    from dfmp.collect.session import CollectConfig, run_collect
+
+    run_collect(CollectConfig(episodes=1, out=tmp_path / "c", cameras=("front",), max_seconds=1.0, keep_failures=True), progress=False)
+    ep = next((tmp_path / "c" / "episodes").glob("episode_*.mcap"))
+    view, port = _start_view(["--episode", str(ep), "--speed", "2", "--port", "0"])
+    try:
+        got = asyncio.run(_receive(port, {"/state", "/command", "/camera/front"}, deadline_s=120))
+    finally:
+        view.terminate()
+        view.wait(timeout=20)
+    assert {"/state", "/command", "/camera/front"} <= set(got), got.keys()
+    assert protobuf_fields(got["/camera/front"])[4] == b"front"
+
+
+def test_view_arguments_are_checked_in_one_line(tmp_path):
+    from typer.testing import CliRunner
+
+    from dfmp.cli import build_app
+
+    runner = CliRunner()
+    for args, msg in ((["view", "--port", "70000"], "--port must be in 0..65535"),
+                      (["view", "--robot", "a/b"], "robot id"),
+                      (["view", "--episode", str(tmp_path / "none.mcap")], "does not exist"),
+                      (["view", "--episode", str(tmp_path), "--speed", "0"], "--speed must be > 0")):
+        res = runner.invoke(build_app(), args)
+        assert res.exit_code == 2 and msg in res.output and "Traceback" not in res.output, res.output
