@@ -415,10 +415,10 @@ def import_lerobot(
     if ACTION not in feats or STATE not in feats:
         raise ExportError(f"{root} needs 'action' and '{STATE}' features to train on; it has {sorted(feats)}")
     fps = int(ds.meta.fps)
-    hf = ds.hf_dataset.with_format("numpy")
-    order = np.argsort(np.asarray(hf["index"]), kind="stable")
-    ep_index = np.asarray(hf["episode_index"])[order]
-    episodes = ds.meta.episodes
+    table = ds.hf_dataset.with_format("arrow")[:]  # columnar: a row-wise read costs ~100x more
+    order = np.argsort(_arrow_numpy(table["index"]), kind="stable")
+    ep_index = _arrow_numpy(table["episode_index"])[order]
+    episodes = ds.meta.episodes.to_pandas()
     ep_ids = [int(i) for i in episodes["episode_index"]]
     lengths = {int(i): int(n) for i, n in zip(ep_ids, episodes["length"], strict=True)}
     starts = {int(i): int(a) for i, a in zip(ep_ids, episodes["dataset_from_index"], strict=True)}
@@ -434,26 +434,26 @@ def import_lerobot(
         if key is None or ft["dtype"] not in ("float32", "float64", "int64", "int32", "bool"):
             skipped.append(name)
             continue
-        col = np.asarray(hf[name])[order]
+        col = _arrow_numpy(table[name])[order]
         data[key] = col.astype(np.float32) if key in ("state", "action") or col.dtype == np.float64 else col
     if "timestamp_ns" not in data:  # keep a stamp column: LeRobot's per-episode grid, in ns
-        data["timestamp_ns"] = np.round(np.asarray(hf["timestamp"])[order].astype(np.float64) * 1e9).astype(np.int64)
+        data["timestamp_ns"] = np.round(_arrow_numpy(table["timestamp"])[order].astype(np.float64) * 1e9).astype(np.int64)
     n = len(order)
     for name, ft in feats.items():
         if ft["dtype"] == "image":
-            data[_dfmp_key(name) or name] = _image_column(hf, name, order, image_hw)
+            data[_dfmp_key(name) or name] = _image_column(ds.hf_dataset, name, order, image_hw)
         if ft["dtype"] != "video":
             continue
         h, w = image_hw or (int(ft["shape"][0]), int(ft["shape"][1]))
         arr = np.zeros((n, h, w, 3), np.uint8)
         by_file: dict[tuple[int, int], list[int]] = {}
         for row in range(len(ep_ids)):
-            by_file.setdefault((int(episodes[f"videos/{name}/chunk_index"][row]), int(episodes[f"videos/{name}/file_index"][row])), []).append(row)
+            by_file.setdefault((int(episodes[f"videos/{name}/chunk_index"].iloc[row]), int(episodes[f"videos/{name}/file_index"].iloc[row])), []).append(row)
         for (chunk, file), rows in sorted(by_file.items()):
             frames = _decode_video(root / ds.meta.video_path.format(video_key=name, chunk_index=chunk, file_index=file), fps, image_hw)
             for row in rows:
                 i = ep_ids[row]
-                first = int(round(float(episodes[f"videos/{name}/from_timestamp"][row]) * fps))
+                first = int(round(float(episodes[f"videos/{name}/from_timestamp"].iloc[row]) * fps))
                 try:
                     arr[starts[i] : starts[i] + lengths[i]] = np.stack([frames[first + k] for k in range(lengths[i])])
                 except KeyError as exc:
@@ -475,6 +475,18 @@ def import_lerobot(
     attrs["imported_from"] = {"format": "lerobot", "codebase_version": info.get("codebase_version"), "repo_id": ds.repo_id, "root": str(root)}
     write_replay(out, ReplayBuffer(data, ends, attrs))
     return ImportReport(Path(out), len(ends), int(ends[-1]), tuple(sorted(data)), tuple(skipped), time.perf_counter() - t0, attrs)
+
+
+def _arrow_numpy(col: Any) -> np.ndarray:
+    """An arrow column of scalars (N,) or fixed-size lists (N, D) as a numpy array."""
+    import pyarrow as pa
+
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if pa.types.is_fixed_size_list(arr.type):
+        return np.asarray(arr.flatten().to_numpy(zero_copy_only=False)).reshape(len(arr), arr.type.list_size)
+    if pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type):
+        return np.stack([np.asarray(v) for v in arr.to_pylist()])
+    return np.asarray(arr.to_numpy(zero_copy_only=False))
 
 
 def _image_column(hf: Any, name: str, order: np.ndarray, hw: tuple[int, int] | None) -> np.ndarray:
