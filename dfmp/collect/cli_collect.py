@@ -51,6 +51,7 @@ def collect(
     host: str = typer.Option("", "--host", help="Robot controller address for the real driver, e.g. 192.168.1.10."),
     camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file); repeat for more."),
     reset_s: float = typer.Option(0.5, "--reset-s", min=0.0, help="Pause between live episodes, in seconds (time to reset the scene)."),
+    view: bool = typer.Option(False, "--view", help="Also serve the live view for Foxglove on ws://127.0.0.1:8765 (see `dfmp view`)."),
 ) -> None:
     """Record teleoperated episodes to MCAP and export them to a zarr dataset.
 
@@ -83,7 +84,10 @@ def collect(
             max_seconds=max_seconds, port=port, leader_hz=leader_hz, reset_s=reset_s,
             sim=sim, driver=driver, driver_kwargs={"host": host} if host else {}, camera_sources=tuple(sources),
         )
-        report = run_collect(cfg)
+        from dfmp.collect.view import background_view
+
+        with background_view(robot if view and not fast else None):  # lock-step (--fast) has no bus to view
+            report = run_collect(cfg)
     except DfmpError as e:
         raise fail(e) from None
     typer.secho(

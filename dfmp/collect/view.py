@@ -25,12 +25,15 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from dfmp.bus import keys
+from dfmp.collect.errors import CollectError
 from dfmp.collect.mcap_schemas import Stream, foxglove_schema, to_foxglove
 from dfmp.messages import (
     ActionChunk,
@@ -46,6 +49,10 @@ from dfmp.messages import (
 log = logging.getLogger("dfmp.collect.view")
 
 DEFAULT_PORT = 8765
+
+
+class ViewError(CollectError):
+    """The live view could not start (a port in use, ...)."""
 RAW_IMAGE_ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
 _STREAMS = {"state": Stream.STATE, "command": Stream.COMMAND, "leader": Stream.LEADER, "objects": Stream.OBJECTS,
             "ee_pose": Stream.EE_POSE, "episode/events": Stream.EVENTS}
@@ -272,3 +279,33 @@ def serve_episode(path: Any, host: str = "127.0.0.1", port: int = DEFAULT_PORT, 
         for sig, handler in old.items():
             signal.signal(sig, handler)
     return sent
+
+
+@contextmanager
+def background_view(robot_id: str | None, port: int = DEFAULT_PORT, host: str = "127.0.0.1") -> Iterator[int | None]:
+    """``with background_view("ur5"):`` serves the live view on a thread for the block (what ``--view`` on a
+    command does); yields the bound port (None, and nothing started, when ``robot_id`` is None)."""
+    if robot_id is None:
+        yield None
+        return
+    stop, bound, failed = threading.Event(), threading.Event(), []
+    port_box: list[int] = []
+
+    def target() -> None:
+        try:
+            run_view(ViewConfig(robot_id=robot_id, host=host, port=port), stop=stop, ready=lambda p: (port_box.append(p), bound.set()))
+        except Exception as exc:  # reported to the caller below
+            failed.append(exc)
+            bound.set()
+
+    th = threading.Thread(target=target, name="dfmp-view", daemon=True)
+    th.start()
+    bound.wait(30.0)
+    if failed:
+        raise ViewError(f"the live view could not start: {failed[0]}")
+    log.warning("live view on ws://%s:%d", host, port_box[0] if port_box else port)
+    try:
+        yield port_box[0] if port_box else None
+    finally:
+        stop.set()
+        th.join(10.0)

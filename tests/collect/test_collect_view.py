@@ -171,3 +171,19 @@ def test_view_arguments_are_checked_in_one_line(tmp_path):
                       (["view", "--episode", str(tmp_path), "--speed", "0"], "--speed must be > 0")):
         res = runner.invoke(build_app(), args)
         assert res.exit_code == 2 and msg in res.output and "Traceback" not in res.output, res.output
+
+
+@pytest.mark.timeout(240)
+def test_background_view_behind_collect_view_serves_the_live_bus(tmp_path, private_bus):
+    from dfmp.collect.view import background_view
+
+    with background_view("ur5", port=0) as port:
+        collect = subprocess.Popen([sys.executable, "-m", "dfmp", "collect", "--robot", "ur5", "--sim", "--episodes", "1",
+                                    "--max-seconds", "3", "--keep-failures", "--cameras", "none", "--out", str(tmp_path / "c")],
+                                   env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+        try:
+            got = asyncio.run(_receive(port, {"/state", "/command"}, deadline_s=180))
+        finally:
+            collect.terminate()
+            collect.wait(timeout=30)
+    assert {"/state", "/command"} <= set(got), got.keys()
