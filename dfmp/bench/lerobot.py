@@ -63,7 +63,8 @@ def run() -> list[dict]:
         big = ReplayBuffer({k: np.concatenate([v] * repeat) for k, v in rec.data.items()},
                            np.cumsum(np.tile(lengths, repeat)), rec.attrs)
         write_replay(tmp / "big.zarr", big)
-        n = big.n_episodes
+        n, n_steps, keys = big.n_episodes, big.n_steps, sorted(big.data)
+        del big  # the export reads the store itself; keep one copy of 1 GiB of frames in memory at a time
         c0, t0 = time.process_time(), time.perf_counter()
         rep = export_lerobot(tmp / "big.zarr", tmp / "lerobot")
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -74,17 +75,21 @@ def run() -> list[dict]:
         rows.append(row("lerobot", "frames exported", rep.frames, "frames"))
         size = sum(p.stat().st_size for p in (tmp / "lerobot").rglob("*") if p.is_file())
         rows.append(row("lerobot", "dataset size", size / 2**20, "MiB"))
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         import_lerobot(tmp / "lerobot", tmp / "back.zarr")
         rows.append(row("lerobot", f"import {n} episodes (decode + zarr)", time.perf_counter() - t0, "s"))
-        back = load_replay(tmp / "back.zarr")
-        exact = all(np.array_equal(back.data[k], big.data[k]) for k in big.data if not k.startswith("images_"))
-        exact = exact and np.array_equal(back.episode_ends, big.episode_ends)
+        rows.append(row("lerobot", f"import {n} episodes: CPU", time.process_time() - c0, "s"))
+        exact = True
+        for key in keys:  # one key at a time
+            a, b = load_replay(tmp / "big.zarr", (key,)), load_replay(tmp / "back.zarr", (key,))
+            exact = exact and np.array_equal(a.episode_ends, b.episode_ends) and a.n_steps == n_steps
+            if not key.startswith("images_"):
+                exact = exact and b.data[key].dtype == a.data[key].dtype and np.array_equal(b.data[key], a.data[key])
+                continue
+            rows.append(row("lerobot", f"round trip PSNR {key}", _psnr(b.data[key], a.data[key]), "dB", ">= 35 dB"))
+            per_frame = [_psnr(b.data[key][i], a.data[key][i]) for i in range(0, n_steps, 7)]
+            rows.append(row("lerobot", f"round trip PSNR {key}, worst frame", min(per_frame), "dB"))
         rows.append(row("lerobot", "round trip state/action/stamps exact", float(exact), "bool", "1"))
-        for c in CAMERAS:
-            rows.append(row("lerobot", f"round trip PSNR images_{c}", _psnr(back.data[f"images_{c}"], big.data[f"images_{c}"]), "dB", ">= 35 dB"))
-            per_frame = [_psnr(back.data[f"images_{c}"][i], big.data[f"images_{c}"][i]) for i in range(0, big.n_steps, 7)]
-            rows.append(row("lerobot", f"round trip PSNR images_{c}, worst frame", min(per_frame), "dB"))
         rows.append(row("lerobot", "lerobot's own recorder (add_frame/save_episode) per episode",
                         _library_writer_s_per_episode(rec, tmp / "library"), "s"))
     return rows

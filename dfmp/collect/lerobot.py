@@ -364,12 +364,12 @@ def _dfmp_key(name: str) -> str | None:
     return None
 
 
-def _decode_video(path: Path, fps: int, hw: tuple[int, int] | None) -> dict[int, np.ndarray]:
-    """Every frame of a video file by frame number (round(t · fps)) as (H, W, 3) uint8."""
+def _decode_video(path: Path, fps: int, hw: tuple[int, int] | None, put: Any) -> None:
+    """Decode every frame of a video file once; ``put(frame_number, img)`` gets each as (H, W, 3) uint8, its
+    number round(t · fps) (so no file's frames are held in memory at once)."""
     import av
     import cv2
 
-    frames: dict[int, np.ndarray] = {}
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
@@ -377,8 +377,7 @@ def _decode_video(path: Path, fps: int, hw: tuple[int, int] | None) -> dict[int,
             img = frame.to_ndarray(format="rgb24")
             if hw is not None and img.shape[:2] != hw:
                 img = cv2.resize(img, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
-            frames[int(round(frame.time * fps))] = img
-    return frames
+            put(int(round(frame.time * fps)), img)
 
 
 def import_lerobot(
@@ -450,14 +449,23 @@ def import_lerobot(
         for row in range(len(ep_ids)):
             by_file.setdefault((int(episodes[f"videos/{name}/chunk_index"].iloc[row]), int(episodes[f"videos/{name}/file_index"].iloc[row])), []).append(row)
         for (chunk, file), rows in sorted(by_file.items()):
-            frames = _decode_video(root / ds.meta.video_path.format(video_key=name, chunk_index=chunk, file_index=file), fps, image_hw)
+            where: dict[int, int] = {}  # frame number in the file -> row of the dataset
             for row in rows:
                 i = ep_ids[row]
                 first = int(round(float(episodes[f"videos/{name}/from_timestamp"].iloc[row]) * fps))
-                try:
-                    arr[starts[i] : starts[i] + lengths[i]] = np.stack([frames[first + k] for k in range(lengths[i])])
-                except KeyError as exc:
-                    raise ExportError(f"{root}: {name} has no frame {exc} for episode {i}") from None
+                where.update({first + k: starts[i] + k for k in range(lengths[i])})
+            filled = np.zeros(n, bool)
+
+            def put(num: int, img: np.ndarray, arr=arr, where=where, filled=filled) -> None:
+                r = where.get(num)
+                if r is not None:
+                    arr[r] = img
+                    filled[r] = True
+
+            _decode_video(root / ds.meta.video_path.format(video_key=name, chunk_index=chunk, file_index=file), fps, image_hw, put)
+            missing = [r for r in where.values() if not filled[r]]
+            if missing:
+                raise ExportError(f"{root}: {name} chunk {chunk} file {file} lacks the frames of {len(missing)} rows (first: row {missing[0]})")
             if progress is not None:
                 progress(1)
         data[_dfmp_key(name) or name] = arr
