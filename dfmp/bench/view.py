@@ -2,7 +2,7 @@
 
 Runs ``dfmp view`` (its own process) with a Foxglove WebSocket client subscribed to every topic, and a
 live sim ``dfmp collect`` (UR5, pick_place, cameras front/side/wrist at 96x96, one 20 s episode; 8 s in
-quick mode) on a private Zenoh namespace. Reports the view process's CPU time over the collect as % of one
+quick mode) on a private Zenoh namespace, after the same collect without the view. Reports the view process's CPU time over the collect as % of one
 core (from /proc, from the first message the client receives to the end of the collect), the messages the client received, and the frames the collect lost and its recorder
 dropped (from its own status lines).
 """
@@ -60,6 +60,17 @@ async def _client(port: int, stop: threading.Event, counts: dict, first: list, p
                 counts[sid] = counts.get(sid, 0) + 1
 
 
+def _collect(env: dict, out: Path, seconds: int) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "dfmp", "collect", "--robot", "ur5", "--sim", "--episodes", "1",
+                           "--max-seconds", str(seconds), "--keep-failures", "--cameras", CAMERAS, "--out", str(out)],
+                          env=env, capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=600)
+
+
+def _last(pattern: str, text: str) -> int:
+    found = re.findall(pattern, text)
+    return int(found[-1]) if found else -1
+
+
 def run() -> list[dict]:
     seconds = 8 if quick() else 20
     with tempfile.TemporaryDirectory(prefix="dfmp-bench-view-") as tmp:
@@ -69,6 +80,7 @@ def run() -> list[dict]:
         cfg.write_text('{ mode: "peer", namespace: "' + ns + '", listen: { endpoints: ["tcp/127.0.0.1:0"] }, '
                        'scouting: { multicast: { enabled: true, interface: "lo" } } }')
         env = {**os.environ, "DFMP_ZENOH_CONFIG": str(cfg)}
+        base = _collect(env, tmp / "base", seconds)  # the same collect without the view, for comparison
         view = subprocess.Popen([sys.executable, "-m", "dfmp", "view", "--robot", "ur5", "--port", "0", "--status-hz", "0"],
                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
@@ -84,9 +96,7 @@ def run() -> list[dict]:
             stop, counts, first = threading.Event(), {}, []
             client = threading.Thread(target=lambda: asyncio.run(_client(port, stop, counts, first, view.pid)), daemon=True)
             client.start()
-            out = subprocess.run([sys.executable, "-m", "dfmp", "collect", "--robot", "ur5", "--sim", "--episodes", "1",
-                                  "--max-seconds", str(seconds), "--keep-failures", "--cameras", CAMERAS, "--out", str(tmp / "c")],
-                                 env=env, capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=600)
+            out = _collect(env, tmp / "c", seconds)
             if not first:
                 raise RuntimeError(f"the view forwarded nothing; collect said: {(out.stdout + out.stderr)[-500:]}")
             cpu, wall = _cpu_s(view.pid) - first[0][1], time.perf_counter() - first[0][0]
@@ -95,13 +105,13 @@ def run() -> list[dict]:
         finally:
             view.terminate()
             view.wait(20)
-    text = out.stdout + out.stderr
-    lost = [int(x) for x in re.findall(r"frames lost (\d+)", text)]
-    drops = [int(x) for x in re.findall(r"recorder drops (\d+)", text)]
+    text, btext = out.stdout + out.stderr, base.stdout + base.stderr
     return [
         row("view", f"view process CPU beside a live collect, 3 cams, {seconds} s episode", 100 * cpu / wall, "% of one core", "<= 5 %"),
         row("view", "messages received by the Foxglove client", sum(counts.values()), "msgs"),
-        row("view", "collect: camera frames lost", lost[-1] if lost else -1, "frames", "0"),
-        row("view", "collect: recorder drops", drops[-1] if drops else -1, "msgs", "0"),
+        row("view", "collect with the view: camera frames lost", _last(r"frames lost (\d+)", text), "frames", "0"),
+        row("view", "collect with the view: recorder drops", _last(r"recorder drops (\d+)", text), "msgs", "0"),
+        row("view", "collect without the view: camera frames lost", _last(r"frames lost (\d+)", btext), "frames"),
+        row("view", "collect without the view: recorder drops", _last(r"recorder drops (\d+)", btext), "msgs"),
         row("view", "collect exit code", out.returncode, "", "0"),
     ]

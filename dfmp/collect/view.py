@@ -66,26 +66,33 @@ def controller_status_key(robot_id: str) -> str:
 @dataclass(frozen=True)
 class ViewConfig:
     """Attributes: robot_id; host/port of the WebSocket server (loopback by default); status_hz: how often
-    the controller's status is asked for [Hz] (0 = never)."""
+    the controller's status is asked for [Hz] (0 = never); max_hz: per-key forwarding cap (see LiveView)."""
 
     robot_id: str = "ur5"
     host: str = "127.0.0.1"
     port: int = DEFAULT_PORT
     status_hz: float = 2.0
+    max_hz: float = 60.0
 
 
 class LiveView:
     """Bus payloads -> Foxglove channels of ``context`` (one channel per topic, made on first use).
 
-    ``counters``: messages forwarded per topic, and ``malformed`` payloads dropped.
+    ``max_hz``: the most messages per second forwarded per key (the robot state comes at the driver's
+    500 Hz; a screen needs far fewer): a sample that arrives sooner after the last one forwarded on its key
+    is skipped before it is decoded. 0 forwards everything.
+    ``counters``: messages forwarded per topic, ``malformed`` payloads dropped, ``skipped`` by max_hz.
     """
 
-    def __init__(self, robot_id: str, context: Any) -> None:
+    def __init__(self, robot_id: str, context: Any, max_hz: float = 60.0, now_ns: Any = time.monotonic_ns) -> None:
+        self.now_ns = now_ns  # arrival clock of the max_hz cap [ns]
         self.prefix = keys.ns(robot_id) + "/"
         self.context = context
+        self.min_gap_ns = int(1e9 / max_hz) if max_hz > 0 else 0
+        self._last_ns: dict[str, int] = {}
         self._channels: dict[str, Any] = {}
         self._lock = threading.Lock()
-        self.counters: dict[str, int] = {"malformed": 0}
+        self.counters: dict[str, int] = {"malformed": 0, "skipped": 0}
 
     def _channel(self, topic: str, kind: str) -> Any:
         import foxglove
@@ -119,6 +126,12 @@ class LiveView:
         """Forward one bus sample; returns the topic it went to (None: not a viewed key, or dropped)."""
         if not key.startswith(self.prefix):
             return None
+        if self.min_gap_ns:
+            now = self.now_ns()
+            if now - self._last_ns.get(key, -self.min_gap_ns) < self.min_gap_ns:
+                self.counters["skipped"] += 1
+                return None
+            self._last_ns[key] = now
         try:
             msg = decode(payload)
         except MessageError:
@@ -223,7 +236,7 @@ def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any
 
     ctx = foxglove.Context()
     server = foxglove.start_server(name=f"dfmp {config.robot_id}", host=config.host, port=config.port, context=ctx)
-    view = LiveView(config.robot_id, ctx)
+    view = LiveView(config.robot_id, ctx, max_hz=config.max_hz)
     node = Node("view", "tool", config.robot_id).open()
     try:
         node.subscribe_raw(f"{keys.ns(config.robot_id)}/**", view.on_payload)

@@ -29,7 +29,7 @@ def test_live_view_component_forwards_each_stream_and_drops_malformed():
     from dfmp.collect.view import LiveView
 
     ctx = foxglove.Context()
-    view = LiveView("arm1", ctx)
+    view = LiveView("arm1", ctx, max_hz=0)
     st = JointState(5, ("a", "b"), np.array([0.1, 0.2]), np.zeros(2), np.zeros(2), np.array([0.5]))
     assert view.on_payload("dfmp/arm1/state", encode(st)) == "/state"
     cam = CameraFrame(6, "front", 2, 1, "rgb8", bytes(6), 3)
@@ -40,7 +40,13 @@ def test_live_view_component_forwards_each_stream_and_drops_malformed():
     assert view.on_payload("dfmp/arm1/state", b"garbage") is None
     view.on_status(b"{not json", 8)
     view.on_status(json.dumps({"status": "hold"}).encode(), 9)
-    assert view.counters == {"/state": 1, "/camera/front": 1, "/policy/chunk": 1, "/controller/status": 1, "malformed": 2}
+    assert view.counters == {"/state": 1, "/camera/front": 1, "/policy/chunk": 1, "/controller/status": 1, "malformed": 2, "skipped": 0}
+
+    arrival = iter(range(0, 3_000_000_000, 250_000_000))  # samples arriving 0.25 s apart
+    capped = LiveView("arm1", ctx, max_hz=1.0, now_ns=lambda: next(arrival))  # at most one a second per key
+    results = [capped.on_payload("dfmp/arm1/state", encode(st)) for _ in range(5)]
+    assert results == ["/state", None, None, None, "/state"] and capped.counters["skipped"] == 3
+    assert capped.on_payload("dfmp/arm1/camera/front", encode(cam)) == "/camera/front"  # each key on its own
 
     from dfmp.collect.view import chunk_json
 
