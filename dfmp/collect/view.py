@@ -34,7 +34,7 @@ import numpy as np
 
 from dfmp.bus import keys
 from dfmp.collect.errors import CollectError
-from dfmp.collect.mcap_schemas import Stream, foxglove_schema, to_foxglove
+from dfmp.collect.mcap_schemas import SCHEMA_OF, Stream, encode_record, schema_data
 from dfmp.messages import (
     ActionChunk,
     CameraFrame,
@@ -103,20 +103,23 @@ class LiveView:
                 if kind == "json":
                     ch = foxglove.Channel(topic, schema={"type": "object"}, message_encoding="json", context=self.context)
                 else:
-                    cls = self._schema_class(kind)
-                    s = cls.get_schema()
-                    ch = foxglove.Channel(topic, schema=foxglove.Schema(name=s.name, encoding=s.encoding, data=s.data),
+                    name, data = self._schema(kind)
+                    ch = foxglove.Channel(topic, schema=foxglove.Schema(name=name, encoding="protobuf", data=data),
                                           message_encoding="protobuf", context=self.context)
                 self._channels[topic] = ch
             return ch
 
     @staticmethod
-    def _schema_class(kind: str) -> Any:
-        import foxglove.messages as fm
-
+    def _schema(kind: str) -> tuple[str, bytes]:
+        """(schema name, FileDescriptorSet) of a channel: the recorder's own schema for a stream, so the view
+        and a recorded episode carry the same bytes."""
         if kind == "raw_image":
-            return fm.RawImage
-        return foxglove_schema(Stream(kind))
+            import foxglove.messages as fm
+
+            sch = fm.RawImage.get_schema()
+            return sch.name, bytes(sch.data)
+        name = SCHEMA_OF[Stream(kind)]
+        return name, schema_data(name)
 
     def _log(self, topic: str, kind: str, data: Any, stamp_ns: int) -> None:
         self._channel(topic, kind).log(data, log_time=int(stamp_ns))
@@ -143,14 +146,14 @@ class LiveView:
         """Forward one decoded message from key ``dfmp/<rid>/<sub>``; returns its topic (None: not viewed)."""
         if sub in _STREAMS and isinstance(msg, JointState | JointCommand | EndEffectorPose | EpisodeEvent):
             stream = _STREAMS[sub]
-            self._log(stream.value, stream.value, to_foxglove(msg), msg.stamp_ns)
+            self._log(stream.value, stream.value, encode_record(msg, stream), msg.stamp_ns)
             return stream.value
         if sub.startswith("camera/") and isinstance(msg, CameraFrame):
             topic = "/camera/" + sub[len("camera/") :]
             if msg.encoding in RAW_IMAGE_ENCODINGS:
                 self._log(topic, "raw_image", _raw_image(msg), msg.stamp_ns)
             else:
-                self._log(topic, Stream.CAMERA.value, to_foxglove(msg), msg.stamp_ns)
+                self._log(topic, Stream.CAMERA.value, encode_record(msg, Stream.CAMERA), msg.stamp_ns)
             return topic
         if sub == "policy/chunk" and isinstance(msg, ActionChunk):
             self._log("/policy/chunk", "json", chunk_json(msg), msg.stamp_ns)
@@ -170,10 +173,9 @@ class LiveView:
 def _raw_image(msg: CameraFrame) -> bytes:
     import foxglove.messages as fm
 
-    from dfmp.collect.mcap_schemas import _stamp
-
     ch = RAW_IMAGE_ENCODINGS[msg.encoding]
-    return fm.RawImage(timestamp=_stamp(msg.stamp_ns), frame_id=msg.camera, width=msg.width, height=msg.height,
+    stamp = fm.Timestamp(sec=int(msg.stamp_ns // 1_000_000_000), nsec=int(msg.stamp_ns % 1_000_000_000))
+    return fm.RawImage(timestamp=stamp, frame_id=msg.camera, width=msg.width, height=msg.height,
                        encoding=msg.encoding, step=msg.width * ch, data=msg.data).encode()
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dfmp.collect.mcap_schemas import protobuf_fields, protobuf_records
+from dfmp.collect.mcap_schemas import message_class
 from dfmp.messages import ActionChunk, CameraFrame, JointState, encode
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
@@ -133,10 +133,10 @@ def test_a_websocket_client_gets_state_and_a_camera_frame_during_a_live_sim_coll
                 except subprocess.TimeoutExpired:
                     p.kill()
     assert {"/state", "/camera/front"} <= set(got), got.keys()
-    joints = [protobuf_fields(v)[1].decode() for k, v in protobuf_records(got["/state"]) if k == 2]  # JointStates.joints[].name
+    joints = [j.name for j in message_class("foxglove.JointStates").FromString(got["/state"]).joints]
     assert joints[:2] == ["shoulder_pan_joint", "shoulder_lift_joint"]
-    image = protobuf_fields(got["/camera/front"])  # CompressedImage: 2 data, 3 format, 4 frame_id
-    assert image[4] == b"front" and image[3] in (b"jpeg", b"png") and len(image[2]) > 100
+    image = message_class("foxglove.CompressedImage").FromString(got["/camera/front"])
+    assert image.frame_id == "front" and image.format in ("jpeg", "png") and len(image.data) > 100
 
 
 def _start_view(args: list[str]) -> tuple[subprocess.Popen, int]:
@@ -162,7 +162,7 @@ def test_a_recorded_episode_plays_back_into_the_same_view(tmp_path):
         view.terminate()
         view.wait(timeout=20)
     assert {"/state", "/command", "/camera/front"} <= set(got), got.keys()
-    assert protobuf_fields(got["/camera/front"])[4] == b"front"
+    assert message_class("foxglove.CompressedImage").FromString(got["/camera/front"]).frame_id == "front"
 
 
 def test_view_arguments_are_checked_in_one_line(tmp_path):
