@@ -137,10 +137,10 @@ def bench_recorder_node() -> list[dict]:
     another process; CPU = this process's CPU time over the window."""
     from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
     from dfmp.bus import process as bproc
-    from dfmp.collect.cameras import FrameGapCounter
     from dfmp.collect.mcap_schemas import Stream
     from dfmp.collect.recorder import EpisodeMetadata, EpisodeRecorder, QueuedRecorder
     from dfmp.messages import CameraFrame, JointCommand, JointState
+    from dfmp.robots.cameras import FrameGapCounter
 
     rid = "benchrec"
     seconds = 3.0 if quick() else 10.0

@@ -2,7 +2,7 @@
 replay, recovery.
 
 Components (plain classes, no I/O of their own): ``leaders`` (:class:`~dfmp.collect.leaders.Leader`),
-``teleop.TeleopBridge``, cameras (:mod:`dfmp.robots.cameras`, re-exported as ``cameras``), ``recorder.EpisodeRecorder``,
+``teleop.TeleopBridge``, cameras (:mod:`dfmp.robots.cameras`), ``recorder.EpisodeRecorder``,
 ``export`` (``episode_arrays``, ``DatasetWriter``), ``recover.recover``. Ways to run them:
 ``lockstep`` (one process on sim time), ``nodes`` + ``live`` (processes over Zenoh, with the sim node of
 :mod:`dfmp.sim.node`), both through the one episode loop of ``loop``; ``session.run_collect``

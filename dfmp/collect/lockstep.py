@@ -23,13 +23,13 @@ from typing import Any
 import numpy as np
 
 from dfmp.clock import NS_PER_S
-from dfmp.collect.cameras import JpegEncoder, SimCamera
 from dfmp.collect.errors import CollectError
 from dfmp.collect.leaders.scripted import ScriptedLeader
 from dfmp.collect.mcap_schemas import Stream
 from dfmp.collect.recorder import EpisodeRecorder
 from dfmp.collect.teleop import TeleopBridge, TeleopConfig, TeleopPhase
 from dfmp.messages import EndEffectorPose, EpisodeEvent, EpisodeEventKind, JointCommand, JointState
+from dfmp.robots.cameras import JpegEncoder, SimCamera
 from dfmp.robots.node import judged_command
 from dfmp.sim.tasks.base import object_names
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from dfmp.clock import SimClock
-from dfmp.collect.cameras import (
+from dfmp.collect.errors import CameraError
+from dfmp.robots.cameras import (
     FrameGapCounter,
     JpegEncoder,
     OpenCVCamera,
@@ -16,7 +17,6 @@ from dfmp.collect.cameras import (
     RealSenseCamera,
     SimCamera,
 )
-from dfmp.collect.errors import CameraError
 
 
 def _video(path: Path, n: int = 6, w: int = 64, h: int = 48) -> None:
