@@ -107,7 +107,10 @@ class SimNode:
     Resets are requested from the bus thread and applied between two physics cycles in the loop thread.
     """
 
-    def __init__(self, config: SimNodeConfig, node: Node) -> None:
+    def __init__(self, config: SimNodeConfig, node: Node, clock: Any = None) -> None:
+        """``clock``: what the driver, its safety layer and interpolator read (default the wall clock, which
+        :meth:`spin` paces the physics to); a test that calls :meth:`cycle` itself passes a
+        :class:`~dfmp.clock.SimClock` and advances it one driver period per cycle."""
         from dfmp.rate import RateDivider
         from dfmp.robots.driver import SafeDriver
         from dfmp.robots.drivers.sim import SimDriver
@@ -120,8 +123,9 @@ class SimNode:
         rid = c.robot_id
         self.task = make_task(c.task, robot=c.robot, cameras=c.cameras, image_size=c.image_hw)
         self.task.reset(c.seed)
-        self.driver = SafeDriver(SimDriver(self.task.world, spec=self.task.robot, clock=WallClock()),
-                                 SafetyConfig(watchdog_timeout_s=c.watchdog_timeout_s))
+        clock = clock or WallClock()
+        self.driver = SafeDriver(SimDriver(self.task.world, spec=self.task.robot, clock=clock),
+                                 SafetyConfig(watchdog_timeout_s=c.watchdog_timeout_s), clock=clock)
         self.node = node
         self.seed = c.seed
         self._names = object_names(self.task)
@@ -144,7 +148,6 @@ class SimNode:
 
             self._snapshot = mujoco.MjData(self.task.world.model)
             self._render_thread = threading.Thread(target=self._render_loop, name="sim-cameras", daemon=True)
-            self._render_thread.start()
         self._obj_pub = node.publisher(keys.objects(rid))
         self._ee_pub = node.publisher(keys.ee_pose(rid))
         self._cam_pubs = {cam: node.publisher(keys.camera(rid, cam)) for cam in c.cameras}
@@ -164,6 +167,8 @@ class SimNode:
         self.adapter = RobotNode(self.driver, node, on_state=self._objects_with_state if self._obj_tick is None else None)
         node.queryable(sim_key(rid, "reset"), self._on_reset)
         node.queryable(sim_key(rid, "status"), self._on_status)
+        if self._render_thread is not None:  # last: the thread reads the publishers and ticks set above
+            self._render_thread.start()
 
     # ---------------------------------------------------------------- bus side
 

@@ -305,6 +305,7 @@ def test_the_sim_node_announces_success_once_the_task_settled(private_bus) -> No
     the task stayed achieved for the settle time, as a lock-step rollout would end."""
     from dfmp.bus import BusConfig, Node, keys
     from dfmp.bus.selftest import wait_for
+    from dfmp.clock import SimClock
     from dfmp.messages import EpisodeEvent, EpisodeEventKind
     from dfmp.sim.node import SimNode, SimNodeConfig
 
@@ -313,7 +314,8 @@ def test_the_sim_node_announces_success_once_the_task_settled(private_bus) -> No
     with Node("watch", kind="tool", robot_id=rid, config=BusConfig.from_env(), handle_signals=False) as watch, \
             Node("sim", kind="robot", robot_id=rid, config=BusConfig.from_env(), handle_signals=False) as node:
         watch.subscribe(keys.episode_events(rid), EpisodeEvent, events.append)
-        sim = SimNode(SimNodeConfig(rid, "ur5", "avoid", seed=3), node)
+        clock = SimClock(time.time_ns())  # starts now (stamps line up with the bus), then moves 2 ms a cycle
+        sim = SimNode(SimNodeConfig(rid, "ur5", "avoid", seed=3), node, clock=clock)
         try:
             with sim.driver:
                 expert = sim.task.expert(np.random.default_rng([3, 1]))
@@ -323,6 +325,7 @@ def test_the_sim_node_announces_success_once_the_task_settled(private_bus) -> No
                         q, g = expert.act(sim.task.observation(), k / 500)
                         sim.driver.command(np.asarray(q), np.atleast_1d(g), "test")
                     sim.cycle()
+                    clock.advance_ns(2_000_000)  # one 500 Hz driver period
                     if settled_at is None and sim.status()["settled"]:
                         settled_at = k
                     if achieved is None and sim.task.success():

@@ -71,7 +71,7 @@ def camera_run(tmp_path_factory):
     torch.set_num_threads(1)
     try:
         res = train(TrainConfig(dataset=str(root / "data" / "dataset.zarr"), out=str(root / "run"), policy="dfmp",
-                                preset="tiny", steps=3, batch_size=8, cameras=("front",), device="cpu",
+                                preset="tiny", steps=3, batch_size=8, cameras=("front",), privileged=True, device="cpu",
                                 progress=False, val_fraction=0.0))
     finally:
         torch.set_num_threads(threads)
