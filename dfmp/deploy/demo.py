@@ -257,9 +257,11 @@ def live_deploy(cfg: DemoConfig, run: Path) -> dict[str, Any]:
         tail = (r.stderr.strip().splitlines() or ["no output"])[-1]
         return {"status": f"failed: `dfmp deploy` exit {r.returncode}: {tail}", **none}
     got = json.loads(lines[-1])
+    if "error" in got:
+        return {"status": f"failed: {got['error']}", **none, "deploy": got}
     live = {k: got.get(k) for k in LIVE_KEYS}
-    if live["live_success_rate"] is None:
-        live["live_success_rate"] = got.get("success_rate")
+    if live["loop_jitter_p99_ms"] is None:  # the controller's rate stats: {"jitter_p99_ms", ...}
+        live["loop_jitter_p99_ms"] = (got.get("rate") or {}).get("jitter_p99_ms")
     return {"status": "ran", "episodes": cfg.live_episodes, **live, "deploy": got}
 
 

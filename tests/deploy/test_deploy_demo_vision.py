@@ -14,7 +14,7 @@ def test_vision_demo_collects_cameras_trains_without_object_state_and_reports(tm
     from dfmp.train.presets import get_preset
 
     preset = get_preset("vision_cpu")
-    report = run_demo(vision_config(out=tmp_path, episodes=2, eval_episodes=1, steps=2))
+    report = run_demo(vision_config(out=tmp_path, episodes=2, eval_episodes=1, steps=2, live_episodes=1))
     data = zarr.open_group(str(tmp_path / "data" / "dataset.zarr"), mode="r")
     for cam in preset.cameras:
         assert data["data"][f"images_{cam}"].shape[1:] == (*preset.image_size, 3)
