@@ -282,7 +282,7 @@ def demo_cmd(
     (runs/demo-vision/report.json)
     """
     try:
-        if out.exists() and not out.is_dir():
+        if out is not None and out.exists() and not out.is_dir():
             raise DfmpError(f"--out {out} is a file; the demo writes a folder (data, run, report.json): choose another --out")
         from dfmp.deploy.demo import DemoConfig, run_demo, vision_config
 
