@@ -10,3 +10,11 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 # that order (collect and train are separate processes); the test session does, so import it first.
 import torch._dynamo  # noqa: E402, F401
 import torchvision  # noqa: E402, F401
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """Run the LeRobot interop tests last. Once the `lerobot` library (datasets, torchcodec, av) is imported into
+    the test process, a Gello leader node spawned from it no longer hears the emulated Dynamixel bus on its
+    pseudo-terminal (seen in tests/collect/test_collect_live.py; cause not found yet, the product never has both
+    in one process). Running them last keeps every other test independent of that."""
+    items.sort(key=lambda item: "test_collect_lerobot" in item.nodeid)
