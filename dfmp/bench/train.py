@@ -65,6 +65,22 @@ COMPILED = ("dfmp/bin", "dfmp/kdtree", "diffusion")
 """Variants also timed after ``torch.compile`` (the baseline too, for a like-for-like ratio)."""
 
 
+def _train_step(policy, obs: dict, action):
+    """One AdamW step of ``policy`` (put in train mode) on a fixed batch, as a zero-argument callable to time."""
+    import torch
+
+    policy.train()
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+
+    def step() -> None:
+        loss = policy.compute_loss(obs, action)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    return step
+
+
 def bench_latency() -> list[dict]:
     import torch
 
@@ -119,16 +135,8 @@ def bench_train_step() -> list[dict]:
             if size == "paper" and name == "imle":
                 continue  # 20 generator passes per sample: tens of seconds per step at paper size here
             policy, shapes = _policy(name, preset, overrides)
-            policy.train()
-            opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
             obs = {"state": torch.randn(batch, shapes.T_o, OBS_DIM)}
-            action = torch.rand(batch, shapes.T_p, ACTION_DIM) * 2 - 1
-
-            def step(p=policy, o=opt, ob=obs, a=action):
-                loss = p.compute_loss(ob, a)
-                o.zero_grad()
-                loss.backward()
-                o.step()
+            step = _train_step(policy, obs, torch.rand(batch, shapes.T_p, ACTION_DIM) * 2 - 1)
 
             repeats = 1 if quick() or size == "paper" else 3
             rows.append(row("train", f"train step {label} {size} fp32 B={batch}", _median_s(step, repeats) * 1e3, "ms"))
@@ -175,16 +183,7 @@ def bench_vision() -> list[dict]:
     batch = 64
     for name in VISION_PRESETS:
         policy, shapes = _vision_policy(name)
-        policy.train()
-        opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
-        obs = _vision_obs(shapes, batch)
-        action = torch.rand(batch, shapes.T_p, ACTION_DIM) * 2 - 1
-
-        def step(p=policy, o=opt, ob=obs, a=action):
-            loss = p.compute_loss(ob, a)
-            o.zero_grad()
-            loss.backward()
-            o.step()
+        step = _train_step(policy, _vision_obs(shapes, batch), torch.rand(batch, shapes.T_p, ACTION_DIM) * 2 - 1)
 
         size = "x".join(map(str, shapes.image_size))
         cams = "+".join(shapes.cameras)

@@ -213,17 +213,7 @@ class CommandLease:
 
     def _ask(self, op: str, timeout_s: float, **extra: Any) -> dict[str, Any]:
         req = json.dumps({"op": op, "holder": self.holder, "lease_id": self.lease_id, **extra}).encode()
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                got = self.node.get(lease_key(self.robot_id), req, timeout_s=max(0.05, min(0.5, deadline - time.monotonic())))
-            except RpcError as e:
-                raise LeaseError(f"robot {self.robot_id}: {str(e).split(': ', 1)[-1]}") from None
-            if got:
-                return json.loads(got[0])
-            if time.monotonic() >= deadline:
-                raise LeaseError(f"no robot node answered on {lease_key(self.robot_id)} within {timeout_s:g} s")
-            time.sleep(0.05)
+        return _query(self.node, self.robot_id, lease_key(self.robot_id), req, timeout_s)
 
     def acquire(self, timeout_s: float = 10.0) -> None:
         """Take the lease (waiting up to ``timeout_s`` [s] for the robot node to answer).
@@ -285,16 +275,22 @@ def clear_estop(node: Node, robot_id: str, reason: str, token: str = "", local_k
                 timeout_s: float = 2.0) -> dict[str, Any]:
     """Ask robot ``robot_id`` to clear its e-stop with the holder's ``token`` or the machine's ``local_key``."""
     req = json.dumps({"verb": "clear", "reason": reason, "token": token, "key": local_key}).encode()
+    return _query(node, robot_id, keys.estop(robot_id), req, timeout_s)
+
+
+def _query(node: Node, robot_id: str, key: str, req: bytes, timeout_s: float) -> dict[str, Any]:
+    """Ask the robot node's queryable ``key`` until it answers or ``timeout_s`` [s] pass; its JSON reply.
+    A handler error or no answer in time raises :class:`LeaseError`."""
     deadline = time.monotonic() + timeout_s
     while True:
         try:
-            got = node.get(keys.estop(robot_id), req, timeout_s=max(0.05, min(0.5, deadline - time.monotonic())))
+            got = node.get(key, req, timeout_s=max(0.05, min(0.5, deadline - time.monotonic())))
         except RpcError as e:
             raise LeaseError(f"robot {robot_id}: {str(e).split(': ', 1)[-1]}") from None
         if got:
             return json.loads(got[0])
         if time.monotonic() >= deadline:
-            raise LeaseError(f"no robot node answered on {keys.estop(robot_id)} within {timeout_s:g} s")
+            raise LeaseError(f"no robot node answered on {key} within {timeout_s:g} s")
         time.sleep(0.05)
 
 
