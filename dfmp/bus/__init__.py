@@ -5,7 +5,7 @@ May import: ``dfmp.messages``, ``dfmp.errors``, zenoh (lazily, when a session op
 
 from dfmp.bus import keys
 from dfmp.bus.config import BusConfig
-from dfmp.bus.node import Counters, Node, Publisher, RpcError
+from dfmp.bus.node import Counters, Node, NodeConflict, Publisher, RpcError
 from dfmp.bus.process import spawn_process, stop_process
 
-__all__ = ["BusConfig", "Counters", "Node", "Publisher", "RpcError", "keys", "spawn_process", "stop_process"]
+__all__ = ["BusConfig", "Counters", "Node", "NodeConflict", "Publisher", "RpcError", "keys", "spawn_process", "stop_process"]

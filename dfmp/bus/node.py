@@ -28,6 +28,7 @@ from typing import Any, TypeVar
 
 from dfmp.bus import keys, local
 from dfmp.bus.config import BusConfig
+from dfmp.errors import DfmpError
 from dfmp.messages import MessageError, decode, encode
 
 log = logging.getLogger("dfmp.bus")
@@ -82,6 +83,8 @@ class Node:
         config: bus configuration; :meth:`BusConfig.from_env` when None.
         handle_signals: on SIGINT/SIGTERM set :attr:`stopping` (main thread only).
         liveliness: declare ``dfmp/<rid>/node/<kind>/<name>`` so ``dfmp nodes`` lists it.
+        exclusive: refuse to open (:class:`NodeConflict`) while another node of the same ``kind`` serves
+            ``robot_id`` on the bus: a robot has one robot node, whichever process (sim or driver) it is.
     """
 
     def __init__(
@@ -92,6 +95,7 @@ class Node:
         config: BusConfig | None = None,
         handle_signals: bool = True,
         liveliness: bool = True,
+        exclusive: bool = False,
     ) -> None:
         self.name = keys.check_id(name, "node name")
         self.kind = keys.check_id(kind, "node kind")
@@ -101,6 +105,7 @@ class Node:
         self._stop = threading.Event()
         self._handle_signals = handle_signals
         self._liveliness = liveliness
+        self._exclusive = exclusive
         self._declared: list[Any] = []
         self._session: Any = None
         self._old_handlers: dict[int, Any] = {}
@@ -118,6 +123,8 @@ class Node:
             self.close()
             raise
         try:
+            if self._exclusive:
+                self._refuse_if_taken()
             if self._liveliness:
                 key = keys.node(self.robot_id, self.kind, self.name)
                 self._declared.append(self._session.liveliness().declare_token(key))
@@ -128,6 +135,16 @@ class Node:
             self.close()
             raise
         return self
+
+    def _refuse_if_taken(self, timeout_s: float = 1.0) -> None:
+        """Raise :class:`NodeConflict` when a ``kind`` node of this robot already holds a liveliness token."""
+        for reply in self._session.liveliness().get(keys.nodes_of(self.robot_id, self.kind), timeout=timeout_s):
+            if reply.ok is not None:
+                other = str(reply.ok.key_expr)
+                raise NodeConflict(
+                    f"robot '{self.robot_id}' is already served on this bus by {other}: stop that process first "
+                    f"(`dfmp nodes` lists the nodes), or give this robot another id"
+                )
 
     def _on_signal(self, signum: int, frame: Any) -> None:
         log.info("%s/%s: signal %d, stopping", self.kind, self.name, signum)
@@ -343,6 +360,10 @@ class Node:
 
     def __repr__(self) -> str:
         return f"Node({self.kind}/{self.name} @ {self.robot_id}, {self.counters.as_dict()})"
+
+
+class NodeConflict(DfmpError):
+    """Another node already serves this (robot id, kind) on the bus."""
 
 
 class RpcError(RuntimeError):

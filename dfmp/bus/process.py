@@ -5,9 +5,12 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import sys
 from collections.abc import Callable
 from multiprocessing.process import BaseProcess
 from typing import Any
+
+from dfmp.errors import DfmpError
 
 _CTX = mp.get_context("spawn")
 
@@ -31,7 +34,11 @@ def _die_with_parent(parent_pid: int) -> None:
 
 def _child_main(parent_pid: int, target: Callable[..., Any], args: tuple, kwargs: dict) -> None:
     _die_with_parent(parent_pid)
-    target(*args, **kwargs)
+    try:
+        target(*args, **kwargs)
+    except DfmpError as e:  # refused on purpose (bad config, robot already served): one line, no traceback
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        sys.exit(2)
 
 
 def spawn_process(target: Callable[..., Any], *args: Any, name: str | None = None, **kwargs: Any) -> BaseProcess:

@@ -228,7 +228,8 @@ def run_robot_node(
         lease_timeout_s: the command lease lapses after this long without an admitted command [s].
     """
     robot = SafeDriver(driver_factory(), safety)
-    with robot, Node(name, kind="robot", robot_id=robot_id, config=bus) as node:
+    # The bus first: a second process for a robot that is already served is refused before it connects.
+    with Node(name, kind="robot", robot_id=robot_id, config=bus, exclusive=True) as node, robot:
         adapter = RobotNode(robot, node, state_every, ee_pose_every, lease_timeout_s=lease_timeout_s)
         if ready is not None:
             ready.set()

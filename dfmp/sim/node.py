@@ -284,7 +284,7 @@ class SimNode:
 
 def run_sim_node(config: SimNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
     """Process entry point: the sim robot node (see the module docstring) until SIGTERM; then hold and close."""
-    with Node(config.name, kind="robot", robot_id=config.robot_id, config=bus) as node:
+    with Node(config.name, kind="robot", robot_id=config.robot_id, config=bus, exclusive=True) as node:
         sim = SimNode(config, node)
         try:
             with sim.driver:

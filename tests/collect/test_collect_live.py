@@ -257,6 +257,11 @@ def test_the_sim_node_serves_reset_status_objects_cameras_and_episode_events(pri
         p = spawn_process(run_sim_node, cfg, bus=BusConfig.from_env(), ready=ready)
         try:
             assert ready.wait(120.0)
+            # a second robot node for the same robot id is refused (one line, exit 2) and the first keeps serving
+            second_ready = bproc.event()
+            second = spawn_process(run_sim_node, cfg, bus=BusConfig.from_env(), ready=second_ready)
+            second.join(120.0)
+            assert second.exitcode == 2 and not second_ready.is_set() and p.is_alive()
             assert wait_for(lambda: len(got["front"]) >= 3 and len(got["wrist"]) >= 3 and len(got["ee"]) >= 3, 30.0)
             f = got["front"][-1]
             assert (f.width, f.height) == (32, 24) and f.to_rgb().shape == (24, 32, 3)
