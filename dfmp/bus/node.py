@@ -19,9 +19,11 @@ Anything else is dropped and counted by reason (``wrong_key``, ``wildcard_key``)
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -33,6 +35,14 @@ from dfmp.messages import MessageError, decode, encode
 
 log = logging.getLogger("dfmp.bus")
 M = TypeVar("M")
+
+
+class NodeConflict(DfmpError):
+    """Another node already serves this (robot id, kind) on the bus."""
+
+
+class RpcError(RuntimeError):
+    """A queryable answered with an error."""
 
 
 @dataclass
@@ -315,6 +325,36 @@ class Node:
                 raise RpcError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
         return out
 
+    def ask(self, key: str, payload: bytes = b"", timeout_s: float = 15.0,
+            error: type[Exception] = RpcError, who: str = "the node") -> dict[str, Any]:
+        """Query ``key`` until a queryable answers or ``timeout_s`` [s] pass, and return its JSON object.
+
+        Every failure raises ``error`` (the caller's package error) with one line: the handler failed or Zenoh
+        refused the query, the reply is not a JSON object, or nobody answered in time (``who`` names the node
+        the message asks about). A node that has just started may not be routed yet, hence the retries.
+        """
+        import zenoh
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                got = self.get(key, payload, timeout_s=max(0.05, min(5.0, deadline - time.monotonic())))
+            except RpcError as e:  # the handler failed: its message already names the key
+                raise error(str(e)) from None
+            except zenoh.ZError as e:
+                raise error(f"{key}: {e}") from None
+            if got:
+                try:
+                    reply = json.loads(got[0] or b"{}")
+                except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+                    raise error(f"{key}: the reply is not JSON ({e}): {bytes(got[0][:80])!r}") from None
+                if not isinstance(reply, dict):
+                    raise error(f"{key}: expected a JSON object, got {reply!r:.80}")
+                return reply
+            if time.monotonic() >= deadline:
+                raise error(f"no answer from {key} within {timeout_s:g} s (is {who} running?)")
+            time.sleep(0.05)
+
     def alive_nodes(self, timeout_s: float = 1.0) -> list[tuple[str, str, str]]:
         """(robot_id, kind, name) of every node whose liveliness token is visible."""
         found = []
@@ -360,11 +400,3 @@ class Node:
 
     def __repr__(self) -> str:
         return f"Node({self.kind}/{self.name} @ {self.robot_id}, {self.counters.as_dict()})"
-
-
-class NodeConflict(DfmpError):
-    """Another node already serves this (robot id, kind) on the bus."""
-
-
-class RpcError(RuntimeError):
-    """A queryable answered with an error."""

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dfmp.bus import BusConfig, Node, RpcError, keys
+from dfmp.bus import BusConfig, Node, keys
 from dfmp.collect.config import CollectConfig, CollectReport
 from dfmp.collect.errors import CollectError
 from dfmp.collect.keyboard import KeyReader
@@ -48,30 +48,8 @@ __all__ = ["ask", "control_key", "run_live_collect"]
 
 
 def ask(node: Node, key: str, payload: bytes = b"", timeout_s: float = 15.0) -> dict:
-    """Query a control queryable and return its JSON reply; retries until one answers or ``timeout_s`` [s].
-
-    Raises :class:`CollectError` when the handler fails (``RpcError``), Zenoh refuses the query
-    (``zenoh.ZError``), the reply is not a JSON object, or nobody answers in time.
-    """
-    import zenoh
-
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            got = node.get(key, payload, timeout_s=min(5.0, timeout_s))
-        except (RpcError, zenoh.ZError) as e:
-            raise CollectError(f"{key}: {e}") from None
-        if got:
-            try:
-                reply = json.loads(got[0] or b"{}")
-            except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
-                raise CollectError(f"{key}: the reply is not JSON ({e}): {bytes(got[0][:80])!r}") from None
-            if not isinstance(reply, dict):
-                raise CollectError(f"{key}: expected a JSON object, got {reply!r:.80}")
-            return reply
-        if time.monotonic() > deadline:
-            raise CollectError(f"no answer from {key} (is the node running?)")
-        time.sleep(0.2)
+    """A control queryable's JSON reply (:meth:`Node.ask`); every failure is a :class:`CollectError`."""
+    return node.ask(key, payload, timeout_s, error=CollectError)
 
 
 @dataclass(frozen=True)

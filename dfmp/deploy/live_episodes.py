@@ -56,15 +56,8 @@ class LiveResult:
 
 
 def _ask(node: Node, key: str, payload: bytes = b"", timeout_s: float = 15.0) -> dict:
-    from dfmp.bus import RpcError
-
-    try:
-        got = node.get(key, payload, timeout_s=timeout_s)
-    except RpcError as e:  # a timeout or an error reply: the episode loop cannot go on, say why in one line
-        raise DeployError(f"the sim node did not answer {key}: {e}") from None
-    if not got:
-        raise DeployError(f"no answer from {key} (is the sim node running?)")
-    return json.loads(got[0])
+    """The sim node's JSON reply; a failure ends the live episodes with one :class:`DeployError` line."""
+    return node.ask(key, payload, timeout_s, error=DeployError, who="the sim node")
 
 
 def run_live_episodes(node: Node, robot_id: str, seeds: list[int], max_sim_s: float,

@@ -92,24 +92,14 @@ def node_cmd(
 
 
 def _query(robot_id: str, payload: bytes, timeout_s: float) -> dict:
-    """Ask robot ``robot_id``'s e-stop queryable (retrying while a fresh session finds its peers)."""
-    import time
+    """Ask robot ``robot_id``'s e-stop queryable (:meth:`Node.ask`); a failure is one error line."""
+    from dfmp.bus import Node, keys
 
-    from dfmp.bus import Node, RpcError, keys
-
-    replies: list[bytes] = []
     try:
         with Node("estop-cli", kind="tool", robot_id=robot_id, handle_signals=False, liveliness=False) as node:
-            deadline = time.monotonic() + timeout_s
-            while not replies and time.monotonic() < deadline:
-                replies = node.get(keys.estop(robot_id), payload, timeout_s=max(0.05, min(0.5, deadline - time.monotonic())))
-                if not replies:
-                    time.sleep(0.05)
-    except (DfmpError, RpcError) as e:
+            return node.ask(keys.estop(robot_id), payload, timeout_s, error=DfmpError, who=f"a robot node for {robot_id!r}")
+    except DfmpError as e:
         raise fail(e) from None
-    if not replies:
-        raise fail(DfmpError(f"no robot node answered on {keys.estop(robot_id)} within {timeout_s:g} s"))
-    return json.loads(replies[0])
 
 
 def _print_status(st: dict) -> None:

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dfmp.bus import Node, RpcError, keys
+from dfmp.bus import Node, keys
 from dfmp.bus.local import ensure_private_dir, runtime_dir
 from dfmp.messages import JointCommand
 from dfmp.robots.errors import RobotError
@@ -279,19 +279,8 @@ def clear_estop(node: Node, robot_id: str, reason: str, token: str = "", local_k
 
 
 def _query(node: Node, robot_id: str, key: str, req: bytes, timeout_s: float) -> dict[str, Any]:
-    """Ask the robot node's queryable ``key`` until it answers or ``timeout_s`` [s] pass; its JSON reply.
-    A handler error or no answer in time raises :class:`LeaseError`."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            got = node.get(key, req, timeout_s=max(0.05, min(0.5, deadline - time.monotonic())))
-        except RpcError as e:
-            raise LeaseError(f"robot {robot_id}: {str(e).split(': ', 1)[-1]}") from None
-        if got:
-            return json.loads(got[0])
-        if time.monotonic() >= deadline:
-            raise LeaseError(f"no robot node answered on {key} within {timeout_s:g} s")
-        time.sleep(0.05)
+    """The robot node's JSON reply on ``key`` (:meth:`Node.ask`); every failure is a :class:`LeaseError`."""
+    return node.ask(key, req, timeout_s, error=LeaseError, who=f"a robot node for {robot_id!r}")
 
 
 def lease_status(node: Node, robot_id: str, timeout_s: float = 0.5) -> dict[str, Any] | None:

@@ -130,7 +130,7 @@ def test_robot_cli_lists_drivers_and_explains_mistakes() -> None:
     res = runner.invoke(cli_app, ["robot", "node", "--driver", "ur5"])
     assert res.exit_code == 2 and "needs --host" in res.output
     res = runner.invoke(cli_app, ["robot", "estop", "nobodyhere", "--timeout-s", "0.3"])
-    assert res.exit_code == 2 and "no robot node answered" in res.output
+    assert res.exit_code == 2 and "no answer from dfmp/nobodyhere/estop" in res.output
 
 
 def test_wildcard_commands_move_nothing_and_are_counted() -> None:
