@@ -7,7 +7,9 @@
     teleop node   (teleop)   TeleopBridge: leader + state -> ``command``
     this process  (recorder) subscribes to everything into a QueuedRecorder; the episodes go through the
                              one episode loop (:mod:`dfmp.collect.loop`); episode control from the
-                             terminal (n keep, d discard, q stop) or the ``episode/<verb>`` queryables
+                             terminal (n keep, d discard, q stop) or the ``episode/<verb>`` queryables.
+                             It is the one reader of the terminal: for a keyboard leader it hands every
+                             other key to the leader node (``collect/keys``)
 
 Every stamp is wall time (``time.time_ns``), so streams from different processes line up.
 """
@@ -23,7 +25,7 @@ from typing import Any
 from dfmp.bus import BusConfig, Node, RpcError, keys
 from dfmp.collect.config import CollectConfig, CollectReport
 from dfmp.collect.errors import CollectError
-from dfmp.collect.keyboard import KeyReader
+from dfmp.collect.keyboard import KeyReader, stdin_tty_fd
 from dfmp.collect.loop import Session, Take, run_episodes
 from dfmp.collect.nodes import (
     CameraNodeConfig,
@@ -44,7 +46,7 @@ from dfmp.messages import (
     JointState,
 )
 
-__all__ = ["ask", "control_key", "run_live_collect"]
+__all__ = ["ask", "control_key", "leader_options", "run_live_collect"]
 
 
 def ask(node: Node, key: str, payload: bytes = b"", timeout_s: float = 15.0) -> dict:
@@ -83,9 +85,15 @@ class Plan:
     config: Any
 
 
+def leader_options(cfg: CollectConfig) -> dict[str, Any]:
+    """The constructor options of ``cfg``'s leader."""
+    from dfmp.collect.leaders import LEADERS
+
+    return LEADERS.get(cfg.leader).options(cfg.robot, cfg.task, cfg.port)
+
+
 def process_plan(cfg: CollectConfig, camera_hz: float) -> list[Plan]:
     """The processes of a live collection of ``cfg``, robot first."""
-    from dfmp.collect.leaders import LEADERS
     from dfmp.robots.spec import get_robot_spec
 
     rid = cfg.robot
@@ -104,7 +112,7 @@ def process_plan(cfg: CollectConfig, camera_hz: float) -> list[Plan]:
         robot = Plan("robot", run_robot, RobotNodeConfig(
             rid, DriverFactory(driver, driver_options(driver, rid, cfg.driver_kwargs)),
             ee_pose_every=max(1, round(spec.driver_hz / cfg.control_hz))))
-    options = LEADERS.get(cfg.leader).options(rid, cfg.task, cfg.port)
+    options = leader_options(cfg)
     plans = [robot, Plan("leader", run_leader_node, LeaderNodeConfig(rid, cfg.leader, options, cfg.leader_hz)),
              Plan("teleop", run_teleop_node, TeleopNodeConfig(rid))]
     plans += [Plan(f"camera-{name}", run_camera_node, CameraNodeConfig(rid, name, src, camera_hz)) for name, src in cfg.camera_sources]
@@ -153,13 +161,9 @@ class LiveRecorder:
         return cb
 
     def _verdict(self, t0: float, limit_s: float, idx: int) -> str | None:
-        k = self.keys_in.take() or (self.control.pop(0)[0] if self.control else None)
-        if k in ("n", "k"):
-            return "keep"
-        if k == "d":
-            return "discard"
-        if k in ("q", "s"):
-            return "stop"
+        verdict = self.keys_in.take() or (self.control.pop(0) if self.control else None)
+        if verdict is not None:
+            return verdict
         if time.monotonic() - t0 >= limit_s:
             return "auto"
         return None
@@ -196,6 +200,8 @@ class LiveRecorder:
         self.gaps = FrameGapCounter()
         self.rec = rec
         ask(node, control_key(rid, "teleop"), b"resume")
+        self.console.print(f"episode {idx} (seed {seed}): recording, up to {limit_s:.0f} s; [n]ext/keep [d]iscard [q]uit",
+                           highlight=False, markup=False)
         t0 = last_print = time.monotonic()
         verdict = None
         while verdict is None and not node.stopping:
@@ -236,9 +242,14 @@ def run_live_collect(cfg: CollectConfig, bus: BusConfig | None = None, camera_hz
 
     bus = bus or BusConfig.from_env()
     spec = get_robot_spec(cfg.robot)
+    leader, options = LEADERS.get(cfg.leader), leader_options(cfg)
+    if leader.terminal_keys and stdin_tty_fd() is None:
+        raise CollectError(f"--leader {cfg.leader} reads the keys typed in this terminal, but standard input is not a terminal: "
+                           "run dfmp collect in one (over SSH: ssh -t HOST dfmp collect ...)")
+    leader.preflight(options)
     session = Session.open(cfg, spec.joint_names, spec.n_arms,
                            cameras=tuple(cfg.cameras) if cfg.sim else tuple(n for n, _ in cfg.camera_sources))
-    calibration = LEADERS.get(cfg.leader).calibration_json(cfg.robot)
+    calibration = leader.calibration_json(cfg.robot)
     plans = process_plan(cfg, camera_hz)
     events = {p.name: bproc.event() for p in plans}
     procs: dict[str, Any] = {}
@@ -246,9 +257,16 @@ def run_live_collect(cfg: CollectConfig, bus: BusConfig | None = None, camera_hz
         for p in plans:
             procs[p.name] = spawn_process(p.target, p.config, bus=bus, ready=events[p.name], name=f"dfmp-{p.name}")
         bproc.wait_ready(procs, events, 120.0, CollectError)
-        with KeyReader() as keys_in, Node("recorder", kind="recorder", robot_id=cfg.robot, config=bus) as node:
-            live = LiveRecorder(cfg, node, keys_in, camera_hz, settle_s, calibration)
-            return run_episodes(session, live.record, live.done, stopping=lambda: node.stopping)
+        with Node("recorder", kind="recorder", robot_id=cfg.robot, config=bus) as node:
+            def to_leader(text: str) -> None:
+                ask(node, control_key(cfg.robot, "keys"), text.encode(), timeout_s=1.0)
+
+            with KeyReader(on_keys=to_leader if leader.terminal_keys else None) as keys_in:
+                live = LiveRecorder(cfg, node, keys_in, camera_hz, settle_s, calibration)
+                usage = leader.usage(options)
+                if usage:
+                    live.console.print(usage, highlight=False, markup=False)
+                return run_episodes(session, live.record, live.done, stopping=lambda: node.stopping)
     finally:
         for p in reversed(list(procs.values())):
             stop_process(p)

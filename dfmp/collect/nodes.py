@@ -2,7 +2,9 @@
 
     leader node   (leader)   any registered leader read at ``rate_hz`` -> ``dfmp/<rid>/leader`` (JointCommand,
                              source ``leader:<name>``); ``collect/leader`` ``{"seed": s}`` starts an episode
-                             (:meth:`Leader.start_episode`) and replies its plan
+                             (:meth:`Leader.start_episode`, after :meth:`Leader.align` on the follower's state
+                             for a leader without joints) and replies its plan; ``collect/keys`` (UTF-8 keys
+                             typed in collect's terminal) feeds a keyboard leader and replies ``{"bound": n}``
     camera node   (camera)   :mod:`dfmp.robots.cameras.node` (shared with ``dfmp deploy``)
     teleop node   (teleop)   TeleopBridge: leader + state -> ``dfmp/<rid>/command``; ``collect/teleop``
                              ``pause`` | ``resume`` | ``status``
@@ -13,6 +15,7 @@ The sim robot is :mod:`dfmp.sim.node`, a real robot :mod:`dfmp.robots.node`. Eve
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
@@ -92,7 +95,8 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
     """Process: read a leader at ``rate_hz`` and publish its readings on ``leader`` (see the module docstring).
 
     A leader that does not stream between episodes (the scripted expert) publishes only after its
-    first ``collect/leader`` query. One failed read is logged and counted; the loop goes on.
+    first ``collect/leader`` query. One failed read is logged and counted; the loop goes on. A leader
+    that cannot connect ends the process with its one-line error (exit code 2).
     """
     from dfmp.collect.leaders import LEADERS
     from dfmp.rate import RateLoop
@@ -103,19 +107,39 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
     active = [cls.streams_between_episodes]
     errors = [0]
     lock = threading.Lock()
-    with lead, Node(config.leader, kind="leader", robot_id=rid, config=bus) as node:
+    try:
+        lead.connect()
+    except LeaderError as e:
+        log.error("%s", e)
+        raise SystemExit(2) from None
+    with contextlib.closing(lead), Node(config.leader, kind="leader", robot_id=rid, config=bus) as node:
         pub = node.publisher(keys.leader(rid))
+        follower = LatestState()
+        if cls.starts_from_follower:
+            node.subscribe(keys.state(rid), JointState, follower.put)
 
         def on_episode(payload: bytes) -> bytes:
             seed = json.loads(bytes(payload) or b"{}").get("seed", 0)
             if not isinstance(seed, int) or isinstance(seed, bool):
                 raise CollectError(f"episode seed must be an integer, got {seed!r}")
+            if cls.starts_from_follower:  # from the state after the sim's reset, which came before this query
+                st = follower.newer_than(time.time_ns(), timeout_s=5.0)
+                if st is None:
+                    raise CollectError(f"no state from robot {rid!r} within 5 s: the {config.leader} leader starts from it")
             with lock:
+                if cls.starts_from_follower:
+                    lead.align(st.position, st.gripper)
                 plan = lead.start_episode(seed)
                 active[0] = True
             return json.dumps(plan).encode()
 
+        def on_keys(payload: bytes) -> bytes:
+            with lock:
+                return json.dumps({"bound": lead.feed_keys(bytes(payload).decode("utf-8", errors="replace"))}).encode()
+
         node.queryable(control_key(rid, "leader"), on_episode)
+        if cls.terminal_keys:
+            node.queryable(control_key(rid, "keys"), on_keys)
         if ready is not None:
             ready.set()
         loop = RateLoop(config.rate_hz, WallClock())
@@ -132,6 +156,25 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
                     log.warning("leader read failed (%d so far): %s", errors[0], e)
                     continue
             pub.put(JointCommand(r.stamp_ns, r.q, r.gripper, source))
+
+
+class LatestState:
+    """The latest :class:`JointState` from a subscription, and a wait for one stamped after a given time."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._msg: JointState | None = None
+
+    def put(self, msg: JointState) -> None:
+        with self._cond:
+            self._msg = msg
+            self._cond.notify_all()
+
+    def newer_than(self, stamp_ns: int, timeout_s: float) -> JointState | None:
+        """The first state stamped at or after ``stamp_ns`` [ns] (wall time), waiting up to ``timeout_s`` [s]; None if none came."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._msg is not None and self._msg.stamp_ns >= stamp_ns, timeout_s)
+            return self._msg if self._msg is not None and self._msg.stamp_ns >= stamp_ns else None
 
 
 def run_teleop_node(config: TeleopNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:

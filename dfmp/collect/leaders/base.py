@@ -66,6 +66,12 @@ class Leader(ABC):
     """It plays a sim task's expert, so it follows only the sim robot (``--sim``)."""
     streams_between_episodes: ClassVar[bool] = True
     """Its readings stream before the first :meth:`start_episode` (a device); False: only after (a script)."""
+    starts_from_follower: ClassVar[bool] = False
+    """It has no joints of its own (an end-effector device): each episode starts from the follower's joints
+    and gripper, handed to :meth:`align` by the leader node right before :meth:`start_episode`."""
+    terminal_keys: ClassVar[bool] = False
+    """It is driven by keys typed in collect's terminal: collect's one reader of the terminal hands it every
+    key that is not an episode key (:meth:`feed_keys`); collect refuses to start it without a terminal."""
 
     @classmethod
     def options(cls, robot: str, task: str, port: str) -> dict[str, Any]:
@@ -76,6 +82,26 @@ class Leader(ABC):
     def calibration_json(cls, robot: str) -> str:
         """The calibration readings for ``robot`` depend on, as JSON for the episode metadata ("" when none)."""
         return ""
+
+    @classmethod
+    def usage(cls, options: dict[str, Any]) -> str:
+        """What the operator does with it (its keys, speeds), printed once when a live collect starts ("" none)."""
+        return ""
+
+    @classmethod
+    def preflight(cls, options: dict[str, Any]) -> None:
+        """Fail fast in collect's own process, before any node starts, with a one-line :class:`LeaderError`
+        when the device cannot be used (library, device or permission missing); the default checks nothing."""
+        return None
+
+    def align(self, q: np.ndarray, gripper: np.ndarray) -> None:
+        """Start from the follower's joints ``q`` (n,) [rad] and ``gripper`` (g,) in [0, 1]; only called when
+        :attr:`starts_from_follower` (the default does nothing)."""
+        return None
+
+    def feed_keys(self, keys: str) -> int:
+        """Keys typed in collect's terminal (only when :attr:`terminal_keys`); returns how many it bound."""
+        raise LeaderError(f"the {type(self).__name__} leader takes no keys")
 
     def start_episode(self, seed: int) -> dict[str, Any]:
         """A new episode with ``seed`` begins; returns its plan (``duration_s`` [s], ``mode``) when it knows one."""

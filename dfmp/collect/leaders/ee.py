@@ -8,14 +8,15 @@ from the previous joint target, so the reading is always inside the joint limits
 reach is pulled back to the pose IK reached (it never runs away beyond the workspace). Safety, episode keys
 and recording are the teleop bridge's and the robot node's, exactly as for Gello.
 
-:meth:`EndEffectorLeader.align` starts from the follower's joints (so the bridge's start-up check passes).
-One arm only.
+:meth:`EndEffectorLeader.align` starts from the follower's joints and gripper (``starts_from_follower``: the
+leader node aligns it at every episode start, so the bridge's start-up check passes at once). One arm only.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -69,6 +70,12 @@ class EndEffectorLeader(Leader):
         clock: time base of the readings' stamps.
     """
 
+    starts_from_follower: ClassVar[bool] = True
+
+    @classmethod
+    def options(cls, robot: str, task: str, port: str) -> dict[str, Any]:
+        return {"robot": robot}
+
     def __init__(self, robot: str, source: MotionSource, q_start: np.ndarray | None = None,
                  max_step_m: float = 0.05, max_step_rad: float = 0.3, clock: Clock | None = None) -> None:
         from dfmp.robots.ik import IKSolver
@@ -88,13 +95,19 @@ class EndEffectorLeader(Leader):
         self.unreachable = 0  # reads whose target IK could not reach (the target was pulled back)
         self.align(self.spec.q_home if q_start is None else q_start)
 
-    def align(self, q: np.ndarray) -> None:
-        """Start from joints ``q`` (n,) [rad], e.g. the follower's: the target becomes their TCP pose."""
+    def align(self, q: np.ndarray, gripper: np.ndarray | None = None) -> None:
+        """Start from joints ``q`` (n,) [rad], e.g. the follower's: the target becomes their TCP pose; the
+        gripper starts at ``gripper`` (1,) in [0, 1] when given (else it keeps its value)."""
         q = np.asarray(q, dtype=np.float64)
         if q.shape != (self.n_joints,) or not np.all(np.isfinite(q)):
             raise LeaderError(f"align needs {self.n_joints} finite joint positions, got {q.tolist()}")
         self.q = np.clip(q, self.spec.q_min, self.spec.q_max)
         self.target = self.kin.fk(self.q)[0]
+        if gripper is not None:
+            g = np.asarray(gripper, dtype=np.float64).reshape(-1)
+            if g.shape != (1,) or not np.isfinite(g[0]):
+                raise LeaderError(f"align needs one finite gripper value, got {g.tolist()}")
+            self.gripper = float(np.clip(g[0], 0.0, 1.0))
 
     def connect(self) -> None:
         self.source.connect()

@@ -1,16 +1,23 @@
 """SpaceMouse leader: a 3Dconnexion SpaceMouse's 6 axes move the TCP at a speed; mink IK follows.
 
-The device is read through ``pyspacemouse`` (optional extra ``dfmp[spacemouse]``; it needs the system's
-hidapi library), opened with its ROS axis convention (x forward, y left, z up, like a robot's base frame);
-its device's ``read()`` gives the latest ``SpaceMouseState`` (``t, x, y, z, roll, pitch, yaw, buttons``) with
-axes in [-1, 1]. Each leader read turns the state into a motion over the time since the last one:
-translation = axes · ``speed_mps`` · dt, rotation = axes · ``speed_rps`` · dt (axes below ``deadband`` count
-as 0). Button 0 closes the gripper, button 1 opens it. ``axis_map`` maps device axes to the robot base
-frame (default: device x, y, z, roll, pitch, yaw -> base x, y, z, roll, pitch, yaw).
+The device is read through ``pyspacemouse`` 2.x (optional extra ``dfmp[spacemouse]``), which reads its HID
+reports through ``easyhid`` and the system's hidapi library (Debian/Ubuntu: ``libhidapi-hidraw0``). It is
+opened with the ROS axis convention (x forward, away from the operator; y left; z up — like a robot's base
+frame); each ``read()`` takes one HID report and returns the device's state (``t, x, y, z, roll, pitch, yaw,
+buttons``, axes in [-1, 1]). Each leader read drains the reports that arrived since the last one (so a
+100 Hz leader never lags a 125 Hz device) and turns the latest state into a motion over the time since the
+last read: translation = axes · ``speed_mps`` · dt, rotation = axes · ``speed_rps`` · dt (axes below
+``deadband`` count as 0). Button 0 closes the gripper, button 1 opens it. ``axis_map`` maps device axes to
+the robot base frame (default: device x, y, z, roll, pitch, yaw -> base x, y, z, roll, pitch, yaw).
+
+Opening fails with one line that says what to fix: pyspacemouse or the hidapi library missing, no
+SpaceMouse plugged in, or one this user may not open (a udev rule, see the README).
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 from typing import Any
 
 import numpy as np
@@ -21,14 +28,41 @@ from dfmp.collect.leaders.base import register_leader
 from dfmp.collect.leaders.ee import EndEffectorLeader, Motion, MotionSource
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
+SPEED_MPS, SPEED_RPS = 0.10, 0.6
+"""Default TCP speed at full deflection [m/s], [rad/s]."""
+MAX_REPORTS = 32
+"""The most HID reports one leader read drains."""
+
+
+def open_spacemouse() -> Any:
+    """Open the first SpaceMouse through pyspacemouse (ROS axes); a :class:`LeaderError` says what to fix."""
+    try:
+        import pyspacemouse
+    except ImportError as exc:
+        raise LeaderError(f"the spacemouse leader needs pyspacemouse 2.x: pip install 'dfmp[spacemouse]' ({exc})") from None
+    try:
+        found = pyspacemouse.get_connected_devices_by_path()
+    except (RuntimeError, OSError, AttributeError) as exc:
+        raise LeaderError(f"the system's hidapi library is missing ({exc}): install it (Debian/Ubuntu: "
+                          "sudo apt install libhidapi-hidraw0)") from None
+    if not found:
+        raise LeaderError("no SpaceMouse found: plug it in (`lsusb` lists it as 3Dconnexion, vendor 046d or 256f); "
+                          "pyspacemouse lists the models it knows with pyspacemouse.get_supported_devices()")
+    path, name = sorted(found.items())[0]
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):  # pyspacemouse prints "<name> found" on open
+            return pyspacemouse.open(device=name, axis_convention=pyspacemouse.AxisConvention.ROS)
+    except (RuntimeError, OSError, ValueError) as exc:
+        raise LeaderError(f"{name} at {path} cannot be opened ({exc}): this user may not read it; add the udev rule "
+                          f"of the README ('Leaders without a Gello') and replug, or `sudo chmod a+rw {path}` for now") from None
 
 
 class SpaceMouseSource(MotionSource):
-    """Motions from a pyspacemouse-style ``device`` (anything with ``read()`` returning such a state);
-    None opens the first SpaceMouse through ``pyspacemouse`` on connect."""
+    """Motions from a pyspacemouse device (anything whose ``read()`` returns such a state, ``close()`` ends it);
+    None opens the first SpaceMouse on connect (:func:`open_spacemouse`)."""
 
-    def __init__(self, device: Any = None, speed_mps: float = 0.10, speed_rps: float = 0.6, deadband: float = 0.05,
-                 axis_map: tuple[tuple[int, float], ...] = tuple((i, 1.0) for i in range(6))) -> None:
+    def __init__(self, device: Any = None, speed_mps: float = SPEED_MPS, speed_rps: float = SPEED_RPS,
+                 deadband: float = 0.05, axis_map: tuple[tuple[int, float], ...] = tuple((i, 1.0) for i in range(6))) -> None:
         if not (speed_mps > 0 and speed_rps > 0 and 0 <= deadband < 1):
             raise LeaderError(f"spacemouse needs speeds > 0 and a deadband in [0, 1); got {speed_mps}, {speed_rps}, {deadband}")
         if len(axis_map) != 6:
@@ -37,44 +71,44 @@ class SpaceMouseSource(MotionSource):
         self.speed = np.array([speed_mps] * 3 + [speed_rps] * 3)
         self.deadband = deadband
         self.axis_map = axis_map
+        self.reports = 0  # reads that brought a new HID report
         self._last_ns: int | None = None
+        self._t: float | None = None  # the stamp of the last state read
         self._buttons: tuple[int, ...] = ()
         self._opened = False
 
     def connect(self) -> None:
         if self.device is None:
-            try:
-                import pyspacemouse
-            except ImportError as exc:
-                raise LeaderError(f"the spacemouse leader needs pyspacemouse (pip install 'dfmp[spacemouse]'): {exc}") from None
-            conv = getattr(pyspacemouse, "AxisConvention", None)  # 2.x: ask for ROS axes (x forward, y left, z up)
-            try:
-                dev = pyspacemouse.open(axis_convention=conv.ROS) if conv is not None else pyspacemouse.open()
-            except (RuntimeError, ValueError, OSError) as exc:
-                raise LeaderError(f"no SpaceMouse could be opened: {exc}") from None
-            if not dev:
-                raise LeaderError("no SpaceMouse found (is it plugged in, and may this user read its hidraw device?)")
-            self.device, self._opened = (dev if hasattr(dev, "read") else pyspacemouse), True
+            self.device, self._opened = open_spacemouse(), True
 
     def close(self) -> None:
         if self._opened:
             self.device.close()
-            self._opened = False
+            self.device, self._opened = None, False
+
+    def _latest(self) -> tuple[np.ndarray, tuple[int, ...]]:
+        """Drain the reports that arrived (up to :data:`MAX_REPORTS`): the latest axes (6,) and buttons."""
+        for _ in range(MAX_REPORTS):
+            state = self.device.read()  # one report, or none: then the state is current (its stamp t is unchanged)
+            if state.t == self._t:
+                break
+            self._t = state.t
+            self.reports += state.t >= 0  # pyspacemouse stamps its state -1 until the first report
+        raw = np.array([float(getattr(state, a)) for a in AXES])
+        return raw, tuple(int(b) for b in getattr(state, "buttons", ()))
 
     def poll(self, now_ns: int) -> list[Motion]:
         if self.device is None:
             raise LeaderError("spacemouse read before connect")
-        state = self.device.read()
+        raw, buttons = self._latest()
         dt = 0.0 if self._last_ns is None else max(0.0, (now_ns - self._last_ns) / NS_PER_S)
         self._last_ns = now_ns
-        raw = np.array([float(getattr(state, a)) for a in AXES])
         if not np.all(np.isfinite(raw)):
             raise LeaderError(f"spacemouse gave non-finite axes {raw.tolist()}")
         raw = np.where(np.abs(raw) < self.deadband, 0.0, np.clip(raw, -1.0, 1.0))
         axes = np.array([sign * raw[i] for i, sign in self.axis_map])
         step = axes * self.speed * dt
         out = [Motion(translate=tuple(step[:3]), rotate=tuple(step[3:]))]
-        buttons = tuple(int(b) for b in getattr(state, "buttons", ()))
         pressed = [i for i, b in enumerate(buttons) if b and (i >= len(self._buttons) or not self._buttons[i])]
         self._buttons = buttons
         if 0 in pressed:
@@ -89,11 +123,24 @@ class SpaceMouseLeader(EndEffectorLeader):
     """The TCP of ``robot`` driven by a SpaceMouse (see the module docstring).
 
     Args:
-        robot: robot spec name (one arm). device: a pyspacemouse-style device (None: open one on connect).
+        robot: robot spec name (one arm). device: an open pyspacemouse device (None: open one on connect).
         speed_mps, speed_rps: speed at full deflection [m/s], [rad/s]. deadband: axis magnitude ignored.
         q_start, clock: see :class:`EndEffectorLeader`.
     """
 
-    def __init__(self, robot: str = "ur5", device: Any = None, speed_mps: float = 0.10, speed_rps: float = 0.6,
+    @classmethod
+    def usage(cls, options: dict[str, Any]) -> str:
+        return "\n".join([
+            "SpaceMouse: push / tilt the cap: move / turn the gripper (x away, y left, z up)",
+            f"  {options.get('speed_mps', SPEED_MPS):g} m/s and {options.get('speed_rps', SPEED_RPS):g} rad/s at full deflection",
+            "  the left button closes the gripper, the right one opens it",
+        ])
+
+    @classmethod
+    def preflight(cls, options: dict[str, Any]) -> None:
+        if options.get("device") is None:
+            open_spacemouse().close()
+
+    def __init__(self, robot: str = "ur5", device: Any = None, speed_mps: float = SPEED_MPS, speed_rps: float = SPEED_RPS,
                  deadband: float = 0.05, q_start: np.ndarray | None = None, clock: Clock | None = None) -> None:
         super().__init__(robot, SpaceMouseSource(device, speed_mps, speed_rps, deadband), q_start=q_start, clock=clock)
