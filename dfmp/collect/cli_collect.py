@@ -42,7 +42,7 @@ def collect(
     robot: str = typer.Option("ur5", "--robot", help="Robot name: any registered robot, e.g. ur5 or panda."),
     sim: bool = typer.Option(False, "--sim", help="Use the MuJoCo sim robot and its task (else a real robot via --driver)."),
     task: str = typer.Option("pick_place", "--task", help="Sim task (pick_place, avoid)."),
-    leader: str = typer.Option("scripted", "--leader", help="gello or scripted."),
+    leader: str = typer.Option("scripted", "--leader", help="scripted (the sim task's expert), gello (--port), keyboard (keys typed here, also over ssh -t) or spacemouse."),
     episodes: int = typer.Option(5, "--episodes", min=1, help="Episodes to keep."),
     out: Path = typer.Option(Path("data/run"), "--out", help="Output directory (episodes/ and dataset.zarr)."),
     fast: bool = typer.Option(False, "--fast", help="Lock-step, as fast as the CPU allows (scripted leader only)."),
@@ -52,7 +52,7 @@ def collect(
     seed: int = typer.Option(0, "--seed", help="Seed of the first episode (episode i uses seed + i)."),
     resume: bool = typer.Option(False, "--resume", help="Add episodes to an existing OUT."),
     keep_failures: bool = typer.Option(False, "--keep-failures", help="Also keep episodes the task judged failed."),
-    max_seconds: float = typer.Option(0.0, "--max-seconds", min=0.0, help="Episode time limit in seconds (0 = the task's / 60 s for gello)."),
+    max_seconds: float = typer.Option(0.0, "--max-seconds", min=0.0, help="Episode time limit in seconds (0 = the task's / 60 s for a device leader)."),
     port: str = typer.Option("", "--port", help="Serial port of the Gello leader (see `dfmp ports`)."),
     emulate: bool = typer.Option(False, "--emulate", help="With --leader gello: emulate the Gello's servos on a pseudo-terminal, "
                                  "held at the robot's home pose (try the live pipeline without hardware; needs dynamixel-sdk)."),
@@ -70,6 +70,8 @@ def collect(
       [bold]dfmp collect --robot ur5 --sim --leader scripted --episodes 5 --out data/pp5[/bold]
       [bold]dfmp collect --robot ur5 --sim --leader gello --port /dev/ttyUSB0 --episodes 20 --out data/gello[/bold]
       [bold]dfmp collect --robot ur5 --sim --leader gello --emulate --episodes 1 --max-seconds 5 --out data/try[/bold]
+      [bold]dfmp collect --robot ur5 --sim --leader keyboard --episodes 5 --out data/kb[/bold]   (the key map is printed)
+      [bold]dfmp collect --robot ur5 --sim --leader spacemouse --episodes 5 --out data/sm[/bold]
       [bold]dfmp collect --robot ur5 --host 192.168.1.10 --leader gello --port /dev/ttyUSB0 --camera front=0 --out data/real[/bold]
 
     Live: keys [bold]n[/bold] keep, [bold]d[/bold] discard and re-record, [bold]q[/bold] stop (or query dfmp/<robot>/episode/keep|discard|stop).
