@@ -95,7 +95,8 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
     """Process: read a leader at ``rate_hz`` and publish its readings on ``leader`` (see the module docstring).
 
     A leader that does not stream between episodes (the scripted expert) publishes only after its
-    first ``collect/leader`` query. One failed read is logged and counted; the loop goes on. A leader
+    first ``collect/leader`` query. A failed read is counted (logged the first time and every 100th) and the
+    cycle skipped; the loop goes on, and without fresh commands the robot's watchdog holds. A leader
     that cannot connect ends the process with its one-line error (exit code 2).
     """
     from dfmp.collect.leaders import LEADERS
@@ -153,7 +154,8 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
                     r = lead.read()
                 except LeaderError as e:  # one failed bus read: skip the cycle, keep going
                     errors[0] += 1
-                    log.warning("leader read failed (%d so far): %s", errors[0], e)
+                    if errors[0] == 1 or errors[0] % 100 == 0:  # an unplugged device fails every cycle: one line a second
+                        log.warning("leader read failed (%d so far): %s", errors[0], e)
                     continue
             pub.put(JointCommand(r.stamp_ns, r.q, r.gripper, source))
 

@@ -191,6 +191,9 @@ def test_bad_inputs_are_refused_with_a_reason(sim, hid):
     assert src.poll(0)[0].translate == (0.0, 0.0, 0.0)  # the first poll has no dt yet
     with pytest.raises(LeaderError, match="non-finite axes"):
         SpaceMouseSource(device=type("Dev", (), {"read": lambda self: type("S", (), dict(t=1.0, x=float("nan"), y=0, z=0, roll=0, pitch=0, yaw=0))()})()).poll(0)
+    hid.paths[0].unlink()  # unplugged: every read fails with a LeaderError (the node counts it and goes on)
+    with pytest.raises(LeaderError, match="SpaceMouse read failed .*was it unplugged"):
+        src.poll(1)
+    src.close()
     with pytest.raises(LeaderError, match="drive one arm"):
         make_leader("keyboard", robot="panda_bimanual")
-    src.close()

@@ -20,7 +20,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from dfmp.clock import Clock, WallClock
+from dfmp.clock import NS_PER_S, Clock, WallClock
 from dfmp.collect.errors import LeaderError
 from dfmp.collect.leaders.base import Leader, LeaderReading
 
@@ -36,7 +36,7 @@ class Motion:
 
 
 class MotionSource(ABC):
-    """Where the motions come from (a terminal, a SpaceMouse). No robot knowledge."""
+    """Where the motions come from (a terminal, a SpaceMouse, a gamepad). No robot knowledge."""
 
     def connect(self) -> None:
         return None
@@ -47,6 +47,57 @@ class MotionSource(ABC):
 
     def close(self) -> None:
         return None
+
+
+AxisMap = tuple[tuple[int, float], ...]
+"""For the base axes x, y, z, roll, pitch, yaw in turn: (device axis index, sign)."""
+
+
+class DeflectionSource(MotionSource):
+    """A device whose deflection sets the TCP's speed (a SpaceMouse, a gamepad's sticks).
+
+    A subclass reads the device in :meth:`latest`: its raw axes (m,) in [-1, 1] and buttons (0/1) now. Each
+    :meth:`poll` turns them into one motion over the time since the last poll: base axis k moves by
+    ``sign_k · raw[a_k] · speed_k · dt`` with ``(a_k, sign_k) = axis_map[k]`` (speed [m/s] for x, y, z,
+    [rad/s] for roll, pitch, yaw; |raw| below ``deadband`` counts as 0); a press (0 -> 1) of button
+    ``close_button`` closes the gripper, of ``open_button`` opens it.
+    """
+
+    def __init__(self, axis_map: AxisMap, speed_mps: float, speed_rps: float, deadband: float,
+                 close_button: int = 0, open_button: int = 1) -> None:
+        if not (speed_mps > 0 and speed_rps > 0 and 0 <= deadband < 1):
+            raise LeaderError(f"{type(self).__name__} needs speeds > 0 and a deadband in [0, 1); got {speed_mps}, {speed_rps}, {deadband}")
+        if len(axis_map) != 6 or any(a < 0 for a, _ in axis_map):
+            raise LeaderError(f"axis_map needs 6 (device axis >= 0, sign) pairs, got {axis_map}")
+        self.axis_map = tuple((int(a), float(sign)) for a, sign in axis_map)
+        self.speed = np.array([speed_mps] * 3 + [speed_rps] * 3)
+        self.deadband = deadband
+        self.close_button, self.open_button = close_button, open_button
+        self._last_ns: int | None = None
+        self._buttons: tuple[int, ...] = ()
+
+    @abstractmethod
+    def latest(self) -> tuple[np.ndarray, tuple[int, ...]]:
+        """The device now: raw axes (m,) in [-1, 1] and buttons (0 or 1 each)."""
+
+    def poll(self, now_ns: int) -> list[Motion]:
+        raw, buttons = self.latest()
+        raw = np.asarray(raw, dtype=np.float64)
+        dt = 0.0 if self._last_ns is None else max(0.0, (now_ns - self._last_ns) / NS_PER_S)
+        self._last_ns = now_ns
+        if not np.all(np.isfinite(raw)):
+            raise LeaderError(f"{type(self).__name__} gave non-finite axes {raw.tolist()}")
+        raw = np.where(np.abs(raw) < self.deadband, 0.0, np.clip(raw, -1.0, 1.0))
+        axes = np.array([sign * raw[a] if a < raw.size else 0.0 for a, sign in self.axis_map])
+        step = axes * self.speed * dt
+        out = [Motion(translate=tuple(step[:3]), rotate=tuple(step[3:]))]
+        pressed = {i for i, b in enumerate(buttons) if b and (i >= len(self._buttons) or not self._buttons[i])}
+        self._buttons = buttons
+        if self.close_button in pressed:
+            out.append(Motion(gripper=1.0))
+        if self.open_button in pressed:
+            out.append(Motion(gripper=0.0))
+        return out
 
 
 def _rotvec_matrix(r: np.ndarray) -> np.ndarray:

@@ -5,10 +5,11 @@ reports through ``easyhid`` and the system's hidapi library (Debian/Ubuntu: ``li
 opened with the ROS axis convention (x forward, away from the operator; y left; z up — like a robot's base
 frame); each ``read()`` takes one HID report and returns the device's state (``t, x, y, z, roll, pitch, yaw,
 buttons``, axes in [-1, 1]). Each leader read drains the reports that arrived since the last one (so a
-100 Hz leader never lags a 125 Hz device) and turns the latest state into a motion over the time since the
-last read: translation = axes · ``speed_mps`` · dt, rotation = axes · ``speed_rps`` · dt (axes below
-``deadband`` count as 0). Button 0 closes the gripper, button 1 opens it. ``axis_map`` maps device axes to
-the robot base frame (default: device x, y, z, roll, pitch, yaw -> base x, y, z, roll, pitch, yaw).
+100 Hz leader never lags a 125 Hz device); the latest state sets the TCP's speed
+(:class:`~dfmp.collect.leaders.ee.DeflectionSource`: ``speed_mps``, ``speed_rps`` at full deflection, a
+``deadband``). Button 0 closes the gripper, button 1 opens it. ``axis_map`` maps device axes to the robot
+base frame (default: device x, y, z, roll, pitch, yaw -> base x, y, z, roll, pitch, yaw). A read that fails
+(the device unplugged) is a :class:`LeaderError`: the leader node counts it and the robot's watchdog holds.
 
 Opening fails with one line that says what to fix: pyspacemouse or the hidapi library missing, no
 SpaceMouse plugged in, or one this user may not open (a udev rule, see the README).
@@ -22,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from dfmp.clock import NS_PER_S, Clock
+from dfmp.clock import Clock
 from dfmp.collect.errors import LeaderError
 from dfmp.collect.leaders.base import register_leader
-from dfmp.collect.leaders.ee import EndEffectorLeader, Motion, MotionSource
+from dfmp.collect.leaders.ee import AxisMap, DeflectionSource, EndEffectorLeader
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 SPEED_MPS, SPEED_RPS = 0.10, 0.6
@@ -57,25 +58,28 @@ def open_spacemouse() -> Any:
                           f"of the README ('Leaders without a Gello') and replug, or `sudo chmod a+rw {path}` for now") from None
 
 
-class SpaceMouseSource(MotionSource):
+def _hid_errors() -> tuple[type[BaseException], ...]:
+    """What a HID read raises when the device goes away (easyhid's HIDException, hidapi's OSError)."""
+    try:
+        from easyhid import HIDException
+    except ImportError:  # a device handed in by the caller, not read through easyhid
+        return (OSError, RuntimeError)
+    return (OSError, RuntimeError, HIDException)
+
+
+class SpaceMouseSource(DeflectionSource):
     """Motions from a pyspacemouse device (anything whose ``read()`` returns such a state, ``close()`` ends it);
-    None opens the first SpaceMouse on connect (:func:`open_spacemouse`)."""
+    None opens the first SpaceMouse on connect (:func:`open_spacemouse`). Attributes: ``reports``: HID
+    reports read."""
 
     def __init__(self, device: Any = None, speed_mps: float = SPEED_MPS, speed_rps: float = SPEED_RPS,
-                 deadband: float = 0.05, axis_map: tuple[tuple[int, float], ...] = tuple((i, 1.0) for i in range(6))) -> None:
-        if not (speed_mps > 0 and speed_rps > 0 and 0 <= deadband < 1):
-            raise LeaderError(f"spacemouse needs speeds > 0 and a deadband in [0, 1); got {speed_mps}, {speed_rps}, {deadband}")
-        if len(axis_map) != 6:
-            raise LeaderError(f"axis_map needs 6 (device axis, sign) pairs, got {len(axis_map)}")
+                 deadband: float = 0.05, axis_map: AxisMap = tuple((i, 1.0) for i in range(6))) -> None:
+        super().__init__(axis_map, speed_mps, speed_rps, deadband, close_button=0, open_button=1)
         self.device = device
-        self.speed = np.array([speed_mps] * 3 + [speed_rps] * 3)
-        self.deadband = deadband
-        self.axis_map = axis_map
-        self.reports = 0  # reads that brought a new HID report
-        self._last_ns: int | None = None
+        self.reports = 0
         self._t: float | None = None  # the stamp of the last state read
-        self._buttons: tuple[int, ...] = ()
         self._opened = False
+        self._errors = _hid_errors()
 
     def connect(self) -> None:
         if self.device is None:
@@ -86,36 +90,21 @@ class SpaceMouseSource(MotionSource):
             self.device.close()
             self.device, self._opened = None, False
 
-    def _latest(self) -> tuple[np.ndarray, tuple[int, ...]]:
+    def latest(self) -> tuple[np.ndarray, tuple[int, ...]]:
         """Drain the reports that arrived (up to :data:`MAX_REPORTS`): the latest axes (6,) and buttons."""
+        if self.device is None:
+            raise LeaderError("spacemouse read before connect")
         for _ in range(MAX_REPORTS):
-            state = self.device.read()  # one report, or none: then the state is current (its stamp t is unchanged)
+            try:
+                state = self.device.read()  # one report, or none: then the state is current (its stamp t is unchanged)
+            except self._errors as exc:
+                raise LeaderError(f"SpaceMouse read failed ({exc}): was it unplugged?") from None
             if state.t == self._t:
                 break
             self._t = state.t
             self.reports += state.t >= 0  # pyspacemouse stamps its state -1 until the first report
         raw = np.array([float(getattr(state, a)) for a in AXES])
         return raw, tuple(int(b) for b in getattr(state, "buttons", ()))
-
-    def poll(self, now_ns: int) -> list[Motion]:
-        if self.device is None:
-            raise LeaderError("spacemouse read before connect")
-        raw, buttons = self._latest()
-        dt = 0.0 if self._last_ns is None else max(0.0, (now_ns - self._last_ns) / NS_PER_S)
-        self._last_ns = now_ns
-        if not np.all(np.isfinite(raw)):
-            raise LeaderError(f"spacemouse gave non-finite axes {raw.tolist()}")
-        raw = np.where(np.abs(raw) < self.deadband, 0.0, np.clip(raw, -1.0, 1.0))
-        axes = np.array([sign * raw[i] for i, sign in self.axis_map])
-        step = axes * self.speed * dt
-        out = [Motion(translate=tuple(step[:3]), rotate=tuple(step[3:]))]
-        pressed = [i for i, b in enumerate(buttons) if b and (i >= len(self._buttons) or not self._buttons[i])]
-        self._buttons = buttons
-        if 0 in pressed:
-            out.append(Motion(gripper=1.0))
-        if 1 in pressed:
-            out.append(Motion(gripper=0.0))
-        return out
 
 
 @register_leader("spacemouse")

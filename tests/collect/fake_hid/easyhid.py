@@ -9,7 +9,7 @@ replaced. ``DFMP_FAKE_HID`` names a JSON file listing the devices plugged in::
 Each device's ``path`` is a file of recorded HID reports, one hex line each, which a test appends to as it goes:
 ``read()`` returns the next whole line as bytes (one report, as a hidraw read does) or an empty bytearray when no
 new one has arrived (a non-blocking read). ``"deny": true`` makes ``open()`` fail as hidapi does for a device this
-user may not read.
+user may not read; a device whose file is removed fails its reads as an unplugged one does.
 """
 
 from __future__ import annotations
@@ -48,6 +48,8 @@ class HIDDevice:
     def read(self, size: int = 64, timeout: int | None = None) -> bytearray:
         if not self._is_open:
             raise HIDException("HIDDevice not open")
+        if not os.path.exists(self.path):  # unplugged
+            raise HIDException("Failed to read from HID device: -1")
         with open(self.path, "rb") as f:
             f.seek(self._offset)
             line = f.readline()
