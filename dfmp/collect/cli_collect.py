@@ -42,7 +42,7 @@ def collect(
     robot: str = typer.Option("ur5", "--robot", help="Robot name: any registered robot, e.g. ur5 or panda."),
     sim: bool = typer.Option(False, "--sim", help="Use the MuJoCo sim robot and its task (else a real robot via --driver)."),
     task: str = typer.Option("pick_place", "--task", help="Sim task (pick_place, avoid)."),
-    leader: str = typer.Option("scripted", "--leader", help="scripted (the sim task's expert), gello (--port), keyboard (keys typed here, also over ssh -t) or spacemouse."),
+    leader: str = typer.Option("scripted", "--leader", help="scripted (the sim task's expert), gello (--port), keyboard (keys typed here, also over ssh -t), spacemouse or gamepad."),
     episodes: int = typer.Option(5, "--episodes", min=1, help="Episodes to keep."),
     out: Path = typer.Option(Path("data/run"), "--out", help="Output directory (episodes/ and dataset.zarr)."),
     fast: bool = typer.Option(False, "--fast", help="Lock-step, as fast as the CPU allows (scripted leader only)."),
@@ -53,7 +53,7 @@ def collect(
     resume: bool = typer.Option(False, "--resume", help="Add episodes to an existing OUT."),
     keep_failures: bool = typer.Option(False, "--keep-failures", help="Also keep episodes the task judged failed."),
     max_seconds: float = typer.Option(0.0, "--max-seconds", min=0.0, help="Episode time limit in seconds (0 = the task's / 60 s for a device leader)."),
-    port: str = typer.Option("", "--port", help="Serial port of the Gello leader (see `dfmp ports`)."),
+    port: str = typer.Option("", "--port", help="Serial port of the Gello leader (see `dfmp ports`), or the gamepad's joystick device (default /dev/input/js0)."),
     emulate: bool = typer.Option(False, "--emulate", help="With --leader gello: emulate the Gello's servos on a pseudo-terminal, "
                                  "held at the robot's home pose (try the live pipeline without hardware; needs dynamixel-sdk)."),
     leader_hz: float = typer.Option(100.0, "--leader-hz", help="Leader read rate [Hz] (live)."),

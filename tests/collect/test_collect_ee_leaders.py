@@ -23,6 +23,7 @@ from dfmp.sim.tasks import make_task
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _fake_hid import HidRecording, use_fake_hid  # noqa: E402
+from _fake_joystick import JoystickRecording  # noqa: E402
 
 TICK_NS = 33_333_333
 
@@ -68,8 +69,8 @@ def drive(task, robot, leader, ticks: int, before_tick=None) -> dict:
     return {"start": start, "end": end, "gripper": float(world.joint_state().gripper[0])}
 
 
-def test_both_leaders_are_registered():
-    assert {"keyboard", "spacemouse"} <= set(LEADERS.names())
+def test_the_end_effector_leaders_are_registered():
+    assert {"keyboard", "spacemouse", "gamepad"} <= set(LEADERS.names())
 
 
 def test_keys_map_to_steps_and_episode_keys_stay_free():
@@ -168,6 +169,32 @@ def test_an_unreachable_target_is_pulled_back_and_the_reading_stays_in_the_limit
             assert np.all(reading.q >= leader.spec.q_min) and np.all(reading.q <= leader.spec.q_max)
     reach = np.linalg.norm(leader.target[:3])
     assert leader.unreachable > 0 and reach < 1.2  # the UR5 reaches ~0.85 m; the target stayed near the arm
+
+
+def test_gamepad_sticks_move_the_tcp_at_their_speed_and_a_works_the_gripper(sim, tmp_path):
+    task, robot = sim
+    pad = JoystickRecording(tmp_path / "js0")
+    leader = make_leader("gamepad", robot="ur5", device=str(pad.path), speed_mps=0.1, clock=_WorldClock(task.world))
+
+    def events(k):
+        if k == 2:
+            pad.send(pad.stick(1, -0.5), pad.stick(4, 0.1))  # left stick half up (+x); the right one inside the deadband
+        if k == 32:
+            pad.send(pad.stick(1, 0.0), pad.button(0, True))  # released; A closes the gripper
+        if k == 34:
+            pad.send(pad.button(0, False), (0x10, 0, 0))  # and an event of no known type (counted)
+    run = drive(task, robot, leader, ticks=56, before_tick=events)
+    moved = run["end"][:3] - run["start"][:3]
+    assert moved == pytest.approx([0.050, 0.0, 0.0], abs=0.004)  # 0.5 x 0.1 m/s x 30 ticks / 30 Hz
+    assert leader.gripper == 1.0 and run["gripper"] > 0.5
+    js = leader.source.joystick
+    assert js.events == 19 + 6 and js.unknown == 1 and js.axes.size == 8 and len(js.buttons) == 11
+
+
+def test_a_missing_gamepad_is_one_line_that_says_what_to_fix(tmp_path):
+    with pytest.raises(LeaderError, match=r"no gamepad at .*js9: plug it in .*or name it with --port"):
+        LEADERS.get("gamepad").preflight(LEADERS.get("gamepad").options("ur5", "pick_place", str(tmp_path / "js9")))
+    assert LEADERS.get("gamepad").options("ur5", "pick_place", "")["device"] == "/dev/input/js0"
 
 
 @pytest.mark.parametrize(("plugged", "deny", "error"), [

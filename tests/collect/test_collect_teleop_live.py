@@ -1,9 +1,9 @@
-"""``dfmp collect --leader keyboard|spacemouse`` live: real Zenoh, the real sim node, a real terminal.
+"""``dfmp collect --leader keyboard|spacemouse|gamepad`` live: real Zenoh, the real sim node, a real terminal.
 
 The collect command runs on a pseudo-terminal (python's ``pty``), as it does for a person at a terminal or over
 ``ssh -t``; the test types into it. The keyboard's motion keys and the episode key ``n`` go through collect's one
 reader of the terminal; the SpaceMouse is read through the real pyspacemouse over recorded HID reports
-(``_fake_hid.py``). The test waits on the robot's state on the bus (events, not sleeps) before the next input,
+(``_fake_hid.py``); the gamepad's joystick device is a file of recorded kernel events (``_fake_joystick.py``). The test waits on the robot's state on the bus (events, not sleeps) before the next input,
 then checks the recorded episode: the TCP (forward kinematics of the recorded joint states, robot base frame)
 moved in the commanded direction, the gripper closed, and the episode was kept.
 """
@@ -24,6 +24,7 @@ from dfmp.collect.session import CollectConfig, run_collect
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _fake_hid import FAKE_HID_DIR, HidRecording, use_fake_hid  # noqa: E402
+from _fake_joystick import JoystickRecording  # noqa: E402
 
 WAIT_S = 180.0  # a failure bound only (startup of four processes on a loaded machine); nothing is timed
 
@@ -107,9 +108,9 @@ class Follower:
         self.node.__exit__(None, None, None)
 
 
-def collect_args(out: Path, leader: str) -> list[str]:
+def collect_args(out: Path, leader: str, *extra: str) -> list[str]:
     return ["--robot", "ur5", "--sim", "--leader", leader, "--episodes", "1", "--out", str(out), "--cameras", "none",
-            "--max-seconds", "600", "--keep-failures"]
+            "--max-seconds", "600", "--keep-failures", *extra]
 
 
 def recorded_motion(out: Path) -> tuple[np.ndarray, float, object]:
@@ -126,10 +127,10 @@ def recorded_motion(out: Path) -> tuple[np.ndarray, float, object]:
     return moved, float(states[-1].gripper[0]), ep
 
 
-def drive(tmp_path: Path, leader: str, env: dict[str, str], steps) -> tuple[np.ndarray, float, object, Terminal]:
+def drive(tmp_path: Path, leader: str, env: dict[str, str], steps, *extra: str) -> tuple[np.ndarray, float, object, Terminal]:
     """Run the live collect on a terminal, play ``steps(term, follower, start)`` once recording, keep with ``n``."""
     out = tmp_path / "out"
-    term = Terminal(collect_args(out, leader), env)
+    term = Terminal(collect_args(out, leader, *extra), env)
     follower = None
     try:
         term.wait_for(b"recording")
@@ -184,9 +185,26 @@ def test_spacemouse_hid_reports_drive_the_sim_arm_in_a_live_collect(tmp_path, pr
     assert ep.metadata.leader == "spacemouse" and ep.end["verdict"] == "keep"
 
 
+def test_gamepad_joystick_events_drive_the_sim_arm_in_a_live_collect(tmp_path, private_bus):
+    pad = JoystickRecording(tmp_path / "js0")
+
+    def steps(term: Terminal, f: Follower, start: np.ndarray) -> None:
+        pad.send(pad.stick(4, -0.5))  # right stick half up: +z at 0.05 m/s
+        f.wait_until(term, "rose 40 mm", lambda f: f.tcp()[2] - start[2] > 0.040)
+        pad.send(pad.stick(4, 0.0), pad.button(0, True))  # released; A closes the gripper
+        f.wait_until(term, "closed the gripper", lambda f: f.last.gripper[0] > 0.5)
+
+    moved, gripper, ep, term = drive(tmp_path, "gamepad", dict(os.environ), steps, "--port", str(pad.path))
+    assert b"left stick x / y, right stick z / yaw" in term.out
+    assert moved[2] > 0.040 and abs(moved[0]) < 0.01 and abs(moved[1]) < 0.01
+    assert gripper > 0.5
+    assert ep.metadata.leader == "gamepad" and ep.end["verdict"] == "keep"
+
+
 @pytest.mark.parametrize(("leader", "error"), [
     ("keyboard", "standard input is not a terminal: run dfmp collect in one .over SSH: ssh -t"),
     ("spacemouse", "no SpaceMouse found: plug it in"),
+    ("gamepad", "no gamepad at .*/js9: plug it in"),
 ])
 def test_a_leader_that_cannot_run_is_refused_up_front_in_one_line(tmp_path, private_bus, monkeypatch, leader, error):
     from dfmp.collect.errors import CollectError
@@ -194,7 +212,8 @@ def test_a_leader_that_cannot_run_is_refused_up_front_in_one_line(tmp_path, priv
     if leader == "spacemouse":
         pytest.importorskip("pyspacemouse")
         use_fake_hid(monkeypatch, HidRecording(tmp_path, devices=0))
-    cfg = CollectConfig(robot="ur5", leader=leader, episodes=1, out=tmp_path / "out", fast=False, cameras=())
+    port = str(tmp_path / "js9") if leader == "gamepad" else ""  # a device path that is surely not there
+    cfg = CollectConfig(robot="ur5", leader=leader, episodes=1, out=tmp_path / "out", fast=False, cameras=(), port=port)
     with pytest.raises(CollectError, match=error) as e:  # pytest's stdin is no terminal; no process was started
         run_collect(cfg)
     assert "\n" not in str(e.value) and not (tmp_path / "out").exists()

@@ -49,6 +49,8 @@ class MotionSource(ABC):
         return None
 
 
+SPEED_MPS, SPEED_RPS = 0.10, 0.6
+"""Default TCP speed of a deflection device at full deflection [m/s], [rad/s]."""
 AxisMap = tuple[tuple[int, float], ...]
 """For the base axes x, y, z, roll, pitch, yaw in turn: (device axis index, sign)."""
 

@@ -26,11 +26,9 @@ import numpy as np
 from dfmp.clock import Clock
 from dfmp.collect.errors import LeaderError
 from dfmp.collect.leaders.base import register_leader
-from dfmp.collect.leaders.ee import AxisMap, DeflectionSource, EndEffectorLeader
+from dfmp.collect.leaders.ee import SPEED_MPS, SPEED_RPS, AxisMap, DeflectionSource, EndEffectorLeader
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
-SPEED_MPS, SPEED_RPS = 0.10, 0.6
-"""Default TCP speed at full deflection [m/s], [rad/s]."""
 MAX_REPORTS = 32
 """The most HID reports one leader read drains."""
 
