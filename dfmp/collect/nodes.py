@@ -15,7 +15,6 @@ The sim robot is :mod:`dfmp.sim.node`, a real robot :mod:`dfmp.robots.node`. Eve
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import threading
@@ -97,7 +96,7 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
     A leader that does not stream between episodes (the scripted expert) publishes only after its
     first ``collect/leader`` query. A failed read is counted (logged the first time and every 100th) and the
     cycle skipped; the loop goes on, and without fresh commands the robot's watchdog holds. A leader
-    that cannot connect ends the process with its one-line error (exit code 2).
+    that cannot connect ends the process with its one-line error (``spawn_process``: exit code 2).
     """
     from dfmp.collect.leaders import LEADERS
     from dfmp.rate import RateLoop
@@ -108,12 +107,7 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
     active = [cls.streams_between_episodes]
     errors = [0]
     lock = threading.Lock()
-    try:
-        lead.connect()
-    except LeaderError as e:
-        log.error("%s", e)
-        raise SystemExit(2) from None
-    with contextlib.closing(lead), Node(config.leader, kind="leader", robot_id=rid, config=bus) as node:
+    with lead, Node(config.leader, kind="leader", robot_id=rid, config=bus) as node:
         pub = node.publisher(keys.leader(rid))
         follower = LatestState()
         if cls.starts_from_follower:
