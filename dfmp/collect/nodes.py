@@ -118,7 +118,7 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
             if not isinstance(seed, int) or isinstance(seed, bool):
                 raise CollectError(f"episode seed must be an integer, got {seed!r}")
             if cls.starts_from_follower:  # from the state after the sim's reset, which came before this query
-                st = follower.newer_than(time.time_ns(), timeout_s=5.0)
+                st = follower.fresh(timeout_s=5.0)
                 if st is None:
                     raise CollectError(f"no state from robot {rid!r} within 5 s: the {config.leader} leader starts from it")
             with lock:
@@ -155,22 +155,27 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
 
 
 class LatestState:
-    """The latest :class:`JointState` from a subscription, and a wait for one stamped after a given time."""
+    """The latest :class:`JointState` from a subscription, and a wait for a fresh one."""
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
         self._msg: JointState | None = None
+        self.received = 0
 
     def put(self, msg: JointState) -> None:
         with self._cond:
-            self._msg = msg
+            self._msg, self.received = msg, self.received + 1
             self._cond.notify_all()
 
-    def newer_than(self, stamp_ns: int, timeout_s: float) -> JointState | None:
-        """The first state stamped at or after ``stamp_ns`` [ns] (wall time), waiting up to ``timeout_s`` [s]; None if none came."""
+    def fresh(self, timeout_s: float, skip: int = 1) -> JointState | None:
+        """The latest state once ``skip + 1`` more have arrived since this call (``skip`` covers one already in
+        flight, e.g. sent before a reset that this call follows), waiting up to ``timeout_s`` [s]; None if they
+        did not come. Arrivals are counted, not stamps compared, so a robot's clock need not match this one."""
         with self._cond:
-            self._cond.wait_for(lambda: self._msg is not None and self._msg.stamp_ns >= stamp_ns, timeout_s)
-            return self._msg if self._msg is not None and self._msg.stamp_ns >= stamp_ns else None
+            want = self.received + skip + 1
+            if not self._cond.wait_for(lambda: self.received >= want, timeout_s):
+                return None
+            return self._msg
 
 
 def run_teleop_node(config: TeleopNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:

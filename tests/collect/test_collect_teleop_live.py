@@ -109,61 +109,70 @@ class Follower:
 
 
 def collect_args(out: Path, leader: str, *extra: str) -> list[str]:
-    return ["--robot", "ur5", "--sim", "--leader", leader, "--episodes", "1", "--out", str(out), "--cameras", "none",
+    return ["--robot", "ur5", "--sim", "--leader", leader, "--out", str(out), "--cameras", "none",
             "--max-seconds", "600", "--keep-failures", *extra]
 
 
-def recorded_motion(out: Path) -> tuple[np.ndarray, float, object]:
-    """The kept episode's TCP displacement (3,) [m] (first to last recorded state), its last gripper, the episode."""
+def recorded_motion(out: Path, index: int = 0) -> tuple[np.ndarray, float, object]:
+    """Kept episode ``index``'s TCP displacement (3,) [m] (first to last recorded state), its last gripper, the episode."""
     from dfmp.collect.episode import read_episode
     from dfmp.collect.mcap_schemas import Stream
     from dfmp.robots.kinematics import Kinematics
     from dfmp.robots.spec import get_robot_spec
 
-    ep = read_episode(out / "episodes" / "episode_0000.mcap", cameras=False)
+    ep = read_episode(out / "episodes" / f"episode_{index:04d}.mcap", cameras=False)
     states = ep.streams[Stream.STATE]
     kin = Kinematics(get_robot_spec("ur5"))
     moved = kin.fk(states[-1].position)[0][:3] - kin.fk(states[0].position)[0][:3]
     return moved, float(states[-1].gripper[0]), ep
 
 
-def drive(tmp_path: Path, leader: str, env: dict[str, str], steps, *extra: str) -> tuple[np.ndarray, float, object, Terminal]:
-    """Run the live collect on a terminal, play ``steps(term, follower, start)`` once recording, keep with ``n``."""
+def drive(tmp_path: Path, leader: str, env: dict[str, str], steps, *extra: str, episodes: int = 1) -> tuple[list, Terminal]:
+    """Run the live collect on a terminal; in each episode, once recording, play ``steps(term, follower, start, i)``
+    and keep it with ``n``. Returns each episode's :func:`recorded_motion` and the terminal."""
     out = tmp_path / "out"
-    term = Terminal(collect_args(out, leader, *extra), env)
+    term = Terminal(collect_args(out, leader, "--episodes", str(episodes), *extra), env)
     follower = None
     try:
-        term.wait_for(b"recording")
-        follower = Follower()
-        follower.wait_until(term, "published a state", lambda f: True)
-        steps(term, follower, follower.tcp())
-        term.type(b"n")  # keep: an episode key, through the same reader of the terminal
+        for i in range(episodes):
+            term.wait_for(f"episode {i} (seed {i}): recording".encode())
+            if follower is None:
+                follower = Follower()
+            seen = follower.node.counters.received
+            follower.wait_until(term, "published a state", lambda f, seen=seen: f.node.counters.received > seen + 2)
+            steps(term, follower, follower.tcp(), i)
+            term.type(b"n")  # keep: an episode key, through the same reader of the terminal
         assert term.finish() == 0, term.text()
     finally:
         if follower is not None:
             follower.close()
         term.close()
-    moved, gripper, ep = recorded_motion(out)
-    return moved, gripper, ep, term
+    return [recorded_motion(out, i) for i in range(episodes)], term
 
 
 def test_keyboard_keys_typed_in_the_collect_terminal_drive_the_sim_arm_and_n_keeps_the_episode(tmp_path, private_bus):
-    def steps(term: Terminal, f: Follower, start: np.ndarray) -> None:
-        term.type(b"i" * 10)  # 10 x 5 mm along +x
-        f.wait_until(term, "moved 45 mm along +x", lambda f: f.tcp()[0] - start[0] > 0.045)
-        term.type(b"\x1b[D uu")  # an arrow key (dropped whole: its final byte is no "d"), the gripper, 2 x 5 mm up
-        f.wait_until(term, "closed the gripper and rose", lambda f: f.last.gripper[0] > 0.5 and f.tcp()[2] - start[2] > 0.008)
+    def steps(term: Terminal, f: Follower, start: np.ndarray, episode: int) -> None:
+        if episode == 0:
+            term.type(b"i" * 10)  # 10 x 5 mm along +x
+            f.wait_until(term, "moved 45 mm along +x", lambda f: f.tcp()[0] - start[0] > 0.045)
+            term.type(b"\x1b[D uu")  # an arrow key (dropped whole: its final byte is no "d"), the gripper, 2 x 5 mm up
+            f.wait_until(term, "closed the gripper and rose", lambda f: f.last.gripper[0] > 0.5 and f.tcp()[2] - start[2] > 0.008)
+        else:  # the sim reset the arm; the leader starts from there, not from where episode 0 left it
+            term.type(b"llll")  # 4 x 5 mm along -y
+            f.wait_until(term, "moved 15 mm along -y", lambda f: start[1] - f.tcp()[1] > 0.015)
 
-    moved, gripper, ep, term = drive(tmp_path, "keyboard", dict(os.environ), steps)
+    runs, term = drive(tmp_path, "keyboard", dict(os.environ), steps, episodes=2)
     assert b"i/k +x/-x   j/l +y/-y   u/o +z/-z      5 mm a press" in term.out  # the key map, printed at the start
+    (moved, gripper, ep), (moved1, gripper1, ep1) = runs
     assert moved == pytest.approx([0.050, 0.0, 0.010], abs=0.006)
     assert gripper > 0.5
-    assert ep.metadata.leader == "keyboard" and ep.end["verdict"] == "keep"
+    assert moved1 == pytest.approx([0.0, -0.020, 0.0], abs=0.006) and gripper1 < 0.5  # aligned to the reset follower
+    assert ep.metadata.leader == "keyboard" and ep.end["verdict"] == ep1.end["verdict"] == "keep"
     from dfmp.collect.mcap_schemas import Stream
 
     assert {c.source for c in ep.streams[Stream.COMMAND]} == {"teleop"}  # through the teleop bridge and the lease
     assert {m.source for m in ep.streams[Stream.LEADER]} == {"leader:keyboard"}
-    assert b"kept 1 episodes" in term.out
+    assert b"kept 2 episodes" in term.out
 
 
 def test_spacemouse_hid_reports_drive_the_sim_arm_in_a_live_collect(tmp_path, private_bus, monkeypatch):
@@ -172,13 +181,13 @@ def test_spacemouse_hid_reports_drive_the_sim_arm_in_a_live_collect(tmp_path, pr
     use_fake_hid(monkeypatch, hid)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(FAKE_HID_DIR), *sys.path]))
 
-    def steps(term: Terminal, f: Follower, start: np.ndarray) -> None:
+    def steps(term: Terminal, f: Follower, start: np.ndarray, episode: int) -> None:
         hid.send(hid.push(left=0.5))  # half deflection to the left: +y at 0.05 m/s
         f.wait_until(term, "moved 40 mm along +y", lambda f: f.tcp()[1] - start[1] > 0.040)
         hid.send(hid.push(), hid.buttons(left=True))  # released; the left button closes the gripper
         f.wait_until(term, "closed the gripper", lambda f: f.last.gripper[0] > 0.5)
 
-    moved, gripper, ep, term = drive(tmp_path, "spacemouse", env, steps)
+    [(moved, gripper, ep)], term = drive(tmp_path, "spacemouse", env, steps)
     assert b"0.1 m/s and 0.6 rad/s at full deflection" in term.out
     assert moved[1] > 0.040 and abs(moved[0]) < 0.01 and abs(moved[2]) < 0.01
     assert gripper > 0.5
@@ -188,13 +197,13 @@ def test_spacemouse_hid_reports_drive_the_sim_arm_in_a_live_collect(tmp_path, pr
 def test_gamepad_joystick_events_drive_the_sim_arm_in_a_live_collect(tmp_path, private_bus):
     pad = JoystickRecording(tmp_path / "js0")
 
-    def steps(term: Terminal, f: Follower, start: np.ndarray) -> None:
+    def steps(term: Terminal, f: Follower, start: np.ndarray, episode: int) -> None:
         pad.send(pad.stick(4, -0.5))  # right stick half up: +z at 0.05 m/s
         f.wait_until(term, "rose 40 mm", lambda f: f.tcp()[2] - start[2] > 0.040)
         pad.send(pad.stick(4, 0.0), pad.button(0, True))  # released; A closes the gripper
         f.wait_until(term, "closed the gripper", lambda f: f.last.gripper[0] > 0.5)
 
-    moved, gripper, ep, term = drive(tmp_path, "gamepad", dict(os.environ), steps, "--port", str(pad.path))
+    [(moved, gripper, ep)], term = drive(tmp_path, "gamepad", dict(os.environ), steps, "--port", str(pad.path))
     assert b"left stick x / y, right stick z / yaw" in term.out
     assert moved[2] > 0.040 and abs(moved[0]) < 0.01 and abs(moved[1]) < 0.01
     assert gripper > 0.5
