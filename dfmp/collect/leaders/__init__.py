@@ -1,6 +1,7 @@
 """Leaders: devices (or scripts) whose joint positions a follower robot copies.
 
-Importing this package registers the built-in leaders (``gello``, ``scripted``); none of them
+Importing this package registers ``gello`` and ``scripted``; the registry finds the others (``keyboard``,
+``spacemouse``, ``gamepad``: end-effector devices through mink IK, ``ee.py``) on first read. None of them
 imports its hardware library or the simulator until it connects.
 """
 
