@@ -8,10 +8,10 @@ at ~0.15 m/s with the default 5 mm step)::
     space   toggle the gripper            c / v   close / open it
 
 Either case. The episode keys (``n`` keep, ``d`` discard, ``q`` stop: :data:`dfmp.collect.keyboard.EPISODE_KEYS`)
-are not bound (a test checks the tables never overlap). The leader reads no terminal itself: in ``dfmp collect`` the foreground process is the one
-reader of the terminal (:class:`dfmp.collect.keyboard.KeyReader`) and hands the other keys to the leader
-node over the bus (``collect/keys``), which calls :meth:`KeyboardLeader.feed_keys`. Elsewhere, feed it from
-a ``KeyReader(on_keys=leader.feed_keys)``.
+are not bound (a test checks the tables never overlap). The leader reads no terminal itself: in ``dfmp collect``
+the foreground process is the one reader of the terminal (:class:`dfmp.collect.keyboard.KeyReader`) and hands
+the other keys to the leader node over the bus (``collect/keys``), which calls :meth:`KeyboardLeader.feed_keys`.
+Elsewhere, feed it from a ``KeyReader(on_keys=leader.feed_keys)``.
 """
 
 from __future__ import annotations
