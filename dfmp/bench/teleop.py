@@ -47,7 +47,13 @@ def measure_key_to_command(n: int, bus: BusConfig | None = None) -> np.ndarray:
     from dfmp.collect.errors import CollectError
     from dfmp.collect.keyboard import KeyReader
     from dfmp.collect.live import ask
-    from dfmp.collect.nodes import LeaderNodeConfig, TeleopNodeConfig, control_key, run_leader_node, run_teleop_node
+    from dfmp.collect.nodes import (
+        LeaderNodeConfig,
+        TeleopNodeConfig,
+        control_key,
+        run_leader_node,
+        run_teleop_node,
+    )
     from dfmp.messages import JointCommand, JointState
     from dfmp.robots.lease import LeaseTable, serve_lease
     from dfmp.robots.spec import get_robot_spec
