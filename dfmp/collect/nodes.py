@@ -2,7 +2,9 @@
 
     leader node   (leader)   any registered leader read at ``rate_hz`` -> ``dfmp/<rid>/leader`` (JointCommand,
                              source ``leader:<name>``); ``collect/leader`` ``{"seed": s}`` starts an episode
-                             (:meth:`Leader.start_episode`) and replies its plan
+                             (:meth:`Leader.start_episode`, after :meth:`Leader.align` on the follower's state
+                             for a leader without joints) and replies its plan; ``collect/keys`` (UTF-8 keys
+                             typed in collect's terminal) feeds a keyboard leader and replies ``{"bound": n}``
     camera node   (camera)   :mod:`dfmp.robots.cameras.node` (shared with ``dfmp deploy``)
     teleop node   (teleop)   TeleopBridge: leader + state -> ``dfmp/<rid>/command``; ``collect/teleop``
                              ``pause`` | ``resume`` | ``status``
@@ -92,7 +94,9 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
     """Process: read a leader at ``rate_hz`` and publish its readings on ``leader`` (see the module docstring).
 
     A leader that does not stream between episodes (the scripted expert) publishes only after its
-    first ``collect/leader`` query. One failed read is logged and counted; the loop goes on.
+    first ``collect/leader`` query. A failed read is counted (logged the first time and every 100th) and the
+    cycle skipped; the loop goes on, and without fresh commands the robot's watchdog holds. A leader
+    that cannot connect ends the process with its one-line error (``spawn_process``: exit code 2).
     """
     from dfmp.collect.leaders import LEADERS
     from dfmp.rate import RateLoop
@@ -105,17 +109,32 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
     lock = threading.Lock()
     with lead, Node(config.leader, kind="leader", robot_id=rid, config=bus) as node:
         pub = node.publisher(keys.leader(rid))
+        follower = LatestState()
+        if cls.starts_from_follower:
+            node.subscribe(keys.state(rid), JointState, follower.put)
 
         def on_episode(payload: bytes) -> bytes:
             seed = json.loads(bytes(payload) or b"{}").get("seed", 0)
             if not isinstance(seed, int) or isinstance(seed, bool):
                 raise CollectError(f"episode seed must be an integer, got {seed!r}")
+            if cls.starts_from_follower:  # from the state after the sim's reset, which came before this query
+                st = follower.fresh(timeout_s=5.0)
+                if st is None:
+                    raise CollectError(f"no state from robot {rid!r} within 5 s: the {config.leader} leader starts from it")
             with lock:
+                if cls.starts_from_follower:
+                    lead.align(st.position, st.gripper)
                 plan = lead.start_episode(seed)
                 active[0] = True
             return json.dumps(plan).encode()
 
+        def on_keys(payload: bytes) -> bytes:
+            with lock:
+                return json.dumps({"bound": lead.feed_keys(bytes(payload).decode("utf-8", errors="replace"))}).encode()
+
         node.queryable(control_key(rid, "leader"), on_episode)
+        if cls.terminal_keys:
+            node.queryable(control_key(rid, "keys"), on_keys)
         if ready is not None:
             ready.set()
         loop = RateLoop(config.rate_hz, WallClock())
@@ -129,9 +148,34 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
                     r = lead.read()
                 except LeaderError as e:  # one failed bus read: skip the cycle, keep going
                     errors[0] += 1
-                    log.warning("leader read failed (%d so far): %s", errors[0], e)
+                    if errors[0] == 1 or errors[0] % 100 == 0:  # an unplugged device fails every cycle: one line a second
+                        log.warning("leader read failed (%d so far): %s", errors[0], e)
                     continue
             pub.put(JointCommand(r.stamp_ns, r.q, r.gripper, source))
+
+
+class LatestState:
+    """The latest :class:`JointState` from a subscription, and a wait for a fresh one."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._msg: JointState | None = None
+        self.received = 0
+
+    def put(self, msg: JointState) -> None:
+        with self._cond:
+            self._msg, self.received = msg, self.received + 1
+            self._cond.notify_all()
+
+    def fresh(self, timeout_s: float, skip: int = 1) -> JointState | None:
+        """The latest state once ``skip + 1`` more have arrived since this call (``skip`` covers one already in
+        flight, e.g. sent before a reset that this call follows), waiting up to ``timeout_s`` [s]; None if they
+        did not come. Arrivals are counted, not stamps compared, so a robot's clock need not match this one."""
+        with self._cond:
+            want = self.received + skip + 1
+            if not self._cond.wait_for(lambda: self.received >= want, timeout_s):
+                return None
+            return self._msg
 
 
 def run_teleop_node(config: TeleopNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
