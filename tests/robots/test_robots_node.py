@@ -96,14 +96,20 @@ def test_robot_node_over_zenoh() -> None:
             assert latest().gripper[0] > 0.9
 
             # a stream that stops: the watchdog holds (status says so)
-            stream(own, spec.q_home - 0.3, 0.2)  # moving back...
-            time.sleep(0.5)  # ...and silence
-            st = json.loads(node.get(keys.estop(RID), b"status")[0])
-            assert st["status"] == "stale" and st["safety"]["stale"] >= 1 and not st["estop"]
-            assert st["bus"]["malformed"] == 1
+            stream(own, spec.q_home - 0.3, 0.2)  # moving back... and silence (events and cycle counts, no sleeps)
+            def status() -> dict:
+                return json.loads(node.get(keys.estop(RID), b"status")[0])
+
+            assert wait_for(lambda: status()["status"] == "stale", 10.0)
+            st = status()
+            assert st["safety"]["stale"] >= 1 and not st["estop"] and st["bus"]["malformed"] == 1
+
+            def at_rest() -> bool:  # unchanged over 100 driver cycles
+                q, c = latest().position.copy(), cycles()
+                return wait_for(lambda: cycles() >= c + 100, 10.0) and np.allclose(latest().position, q, atol=1e-12)
+
+            assert wait_for(at_rest, 10.0)
             q_held = latest().position.copy()
-            time.sleep(0.2)
-            np.testing.assert_allclose(latest().position, q_held, atol=1e-12)  # at rest
 
             # e-stop over the bus (the `dfmp robot estop` command) latches: commands are ignored until cleared
             res = CliRunner().invoke(cli_app, ["robot", "estop", RID])
