@@ -1,16 +1,18 @@
 """The live view's cost beside a live collect with 3 cameras.
 
-Runs ``dfmp view`` (its own process) with a Foxglove WebSocket client subscribed to every topic, and a
-live sim ``dfmp collect`` (UR5, pick_place, cameras front/side/wrist at 96x96, one 20 s episode; 8 s in
-quick mode) on a private Zenoh namespace, after the same collect without the view. Reports the view process's CPU time over the collect as % of one
-core (from /proc, from the first message the client receives to the end of the collect), the messages the client received, and the frames the collect lost and its recorder
-dropped (from its own status lines).
+Runs ``dfmp view`` (its own process, default settings: state 30 Hz, cameras 10 Hz) with a Foxglove
+WebSocket client subscribed to every topic, and a live sim ``dfmp collect`` (UR5, pick_place, cameras
+front/side/wrist at 96x96, one 20 s episode; 8 s in quick mode) on a private Zenoh namespace, after the
+same collect without the view. Reports the view process's CPU time over the collect as % of one core
+(from /proc, from the first message the client receives to the end of the collect), split by its
+threads (Zenoh's receive threads, its other runtime threads, the Python callback threads, foxglove's
+WebSocket server), the messages the client received, and the frames the collect lost and its recorder
+dropped (from its own status lines). The machine's load moves every figure: compare runs made back to back.
 """
 
 from __future__ import annotations
 
 import asyncio
-import json
 import os
 import re
 import subprocess
@@ -31,33 +33,38 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def _client(port: int, stop: threading.Event, counts: dict, first: list, pid: int) -> None:
-    import websockets
+# thread name (Linux comm) -> part of the view: Zenoh's runtime, the Python callbacks (zenoh-python runs
+# each subscriber's callback on its own Python thread), foxglove's WebSocket server (tokio)
+_PARTS = {"rx": "zenoh receive", "tx": "zenoh runtime", "acc": "zenoh runtime", "net": "zenoh runtime", "app": "zenoh runtime",
+          "python": "python (callbacks, main)", "tokio": "websocket server"}
 
-    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
-        subscribed: set[int] = set()
-        known: set[int] = set()
-        last = 0.0
-        while not stop.is_set():
-            if time.monotonic() - last > 1.0 and known - subscribed:  # (re)subscribe what is not flowing yet
-                new = sorted(known - subscribed)
-                await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": c, "channelId": c} for c in new]}))
-                last = time.monotonic()
-            try:
-                msg = await asyncio.wait_for(ws.recv(), timeout=0.2)
-            except TimeoutError:
-                continue
-            if isinstance(msg, str):
-                m = json.loads(msg)
-                if m.get("op") == "advertise":
-                    known.update(ch["id"] for ch in m["channels"])
-                    last = 0.0
-            elif msg[0] == 0x01:
-                if not first:  # streaming starts: measure from here
-                    first.append((time.perf_counter(), _cpu_s(pid)))
-                sid = int.from_bytes(msg[1:5], "little")
-                subscribed.add(sid)
-                counts[sid] = counts.get(sid, 0) + 1
+
+def _cpu_by_part(pid: int) -> dict[str, float]:
+    """CPU time so far [s] of each part of a process, from its threads' names (Linux /proc/<pid>/task)."""
+    out: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            text = (task / "stat").read_text()
+        except OSError:  # the thread ended
+            continue
+        name = text[text.index("(") + 1 : text.rindex(")")]
+        fields = text.rsplit(")", 1)[1].split()
+        part = next((v for k, v in _PARTS.items() if name.startswith(k)), "other")
+        out[part] = out.get(part, 0.0) + (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return out
+
+
+def _client(port: int, stop: threading.Event, counts: dict, first: list, pid: int) -> None:
+    """Watch every topic of the view on ``port`` (as Foxglove would) until ``stop``, counting messages per
+    topic; the first message stamps the start of the measurement into ``first``."""
+    from dfmp.collect.view_client import watch
+
+    def on_message(topic: str, _t: int, _payload: bytes) -> None:
+        if not first:  # streaming starts: measure from here
+            first.append((time.perf_counter(), _cpu_s(pid), _cpu_by_part(pid)))
+        counts[topic] = counts.get(topic, 0) + 1
+
+    asyncio.run(watch(port, on_message, None, deadline_s=3600, stop=stop))
 
 
 def _collect(env: dict, out: Path, seconds: int) -> subprocess.CompletedProcess:
@@ -94,12 +101,13 @@ def run() -> list[dict]:
                 raise RuntimeError("dfmp view did not report its port")
             threading.Thread(target=lambda: [_ for _ in iter(view.stdout.readline, "")], daemon=True).start()  # keep the pipe drained
             stop, counts, first = threading.Event(), {}, []
-            client = threading.Thread(target=lambda: asyncio.run(_client(port, stop, counts, first, view.pid)), daemon=True)
+            client = threading.Thread(target=_client, args=(port, stop, counts, first, view.pid), daemon=True)
             client.start()
             out = _collect(env, tmp / "c", seconds)
             if not first:
                 raise RuntimeError(f"the view forwarded nothing; collect said: {(out.stdout + out.stderr)[-500:]}")
             cpu, wall = _cpu_s(view.pid) - first[0][1], time.perf_counter() - first[0][0]
+            parts = {k: v - first[0][2].get(k, 0.0) for k, v in _cpu_by_part(view.pid).items()}
             stop.set()
             client.join(5)
         finally:
@@ -108,6 +116,7 @@ def run() -> list[dict]:
     text, btext = out.stdout + out.stderr, base.stdout + base.stderr
     return [
         row("view", f"view process CPU beside a live collect, 3 cams, {seconds} s episode", 100 * cpu / wall, "% of one core", "<= 5 %"),
+        *(row("view", f"  of which {part}", 100 * v / wall, "% of one core") for part, v in sorted(parts.items())),
         row("view", "messages received by the Foxglove client", sum(counts.values()), "msgs"),
         row("view", "collect with the view: camera frames lost", _last(r"frames lost (\d+)", text), "frames", "0"),
         row("view", "collect with the view: recorder drops", _last(r"recorder drops (\d+)", text), "msgs", "0"),

@@ -49,6 +49,8 @@ class BusConfig:
         config_file: a Zenoh JSON5 config (TLS, ACL, ...) used as the base.
         shm: allow shared-memory transport for large payloads between local processes.
         runtime_dir: the local folder; None = ``$DFMP_RUNTIME_DIR`` or ``/tmp/dfmp-<uid>``.
+        settings: more Zenoh settings of this one session, ``(path, json5)`` pairs inserted last (e.g. the
+            live view's ingress ``downsampling``); never read from the environment.
     """
 
     mode: str = "peer"
@@ -59,6 +61,7 @@ class BusConfig:
     config_file: Path | None = None
     shm: bool = True
     runtime_dir: Path | None = None
+    settings: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -118,6 +121,7 @@ class BusConfig:
             out["scouting/multicast/interface"] = json.dumps(self.multicast_interface)
         if not self.shm:
             out["transport/shared_memory/enabled"] = "false"
+        out.update(dict(self.settings))
         return out
 
     def exposure_warnings(self) -> list[str]:

@@ -23,7 +23,9 @@ def view(
     host: str = typer.Option("127.0.0.1", "--host", help="Address the WebSocket server binds (loopback by default)."),
     port: int = typer.Option(8765, "--port", help="WebSocket port (0 = a free one, printed)."),
     status_hz: float = typer.Option(2.0, "--status-hz", help="How often to ask the controller's status [Hz] (0 = never)."),
-    max_hz: float = typer.Option(60.0, "--max-hz", help="Forward at most this many messages per second per key (0 = all; the state comes at 500 Hz)."),
+    state_hz: float = typer.Option(30.0, "--state-hz", help="Forward at most this many joint state / command / pose messages per second per key [Hz] (0 = all; the state comes at 500 Hz)."),
+    camera_hz: float = typer.Option(10.0, "--camera-hz", help="Forward at most this many frames per second per camera [Hz] (0 = all)."),
+    all_streams: bool = typer.Option(False, "--all-streams", help="Also view the leader, the task objects and the end-effector poses."),
     episode: Path = typer.Option(None, "--episode", help="Play this recorded episode (.mcap) into the view instead of the live bus."),
     speed: float = typer.Option(1.0, "--speed", help="Playback speed of --episode (1 = as recorded)."),
     once: bool = typer.Option(False, "--once", help="Play --episode once, then exit (default: loop until Ctrl-C)."),
@@ -44,10 +46,9 @@ def view(
         check_id(robot)
         if not 0 <= port <= 65535:
             raise DfmpError(f"--port must be in 0..65535, got {port}")
-        if status_hz < 0:
-            raise DfmpError(f"--status-hz must be >= 0, got {status_hz}")
-        if max_hz < 0:
-            raise DfmpError(f"--max-hz must be >= 0, got {max_hz}")
+        for name, v in (("--status-hz", status_hz), ("--state-hz", state_hz), ("--camera-hz", camera_hz)):
+            if not 0 <= v < float("inf"):
+                raise DfmpError(f"{name} must be a finite number >= 0, got {v}")
         if not speed > 0:
             raise DfmpError(f"--speed must be > 0, got {speed}")
         what = f"episode {episode}" if episode is not None else f"live view of dfmp/{robot}/**"
@@ -61,7 +62,8 @@ def view(
             sent = serve_episode(episode, host=host, port=port, speed=speed, loop=not once, ready=ready)
             typer.echo(f"sent {sent} messages")
             return
-        counts = run_view(ViewConfig(robot_id=robot, host=host, port=port, status_hz=status_hz, max_hz=max_hz), ready=ready)
+        counts = run_view(ViewConfig(robot_id=robot, host=host, port=port, status_hz=status_hz,
+                                    state_hz=state_hz, camera_hz=camera_hz, all_streams=all_streams), ready=ready)
     except (DfmpError, ValueError, OSError, RuntimeError) as e:
         raise fail(e) from None
     typer.echo("forwarded: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))

@@ -202,10 +202,11 @@ def encode_record(msg: object, stream: Stream, names: tuple[str, ...] = ()) -> b
     _stamp(pb, msg.stamp_ns)  # type: ignore[attr-defined]
     if SCHEMA_OF[stream] == "foxglove.JointStates":
         jn = msg.names if len(msg.names) == len(msg.position) else names  # type: ignore[attr-defined]
-        for n, q, qd, tau in zip(jn, msg.position, msg.velocity, msg.effort, strict=True):  # type: ignore[attr-defined]
-            pb.joints.add(name=n, position=q, velocity=qd, effort=tau)
-        for i, g in enumerate(msg.gripper):  # type: ignore[attr-defined]
-            pb.joints.add(name=f"gripper{i}", position=g)
+        add = pb.joints.add  # Python floats (.tolist()): a numpy scalar per field costs protobuf 3x the time
+        for n, q, qd, tau in zip(jn, msg.position.tolist(), msg.velocity.tolist(), msg.effort.tolist(), strict=True):  # type: ignore[attr-defined]
+            add(name=n, position=q, velocity=qd, effort=tau)
+        for i, g in enumerate(msg.gripper.tolist()):  # type: ignore[attr-defined]
+            add(name=f"gripper{i}", position=g)
     elif stream in (Stream.COMMAND, Stream.LEADER):
         pb.position.extend(msg.position.tolist())  # type: ignore[attr-defined]
         pb.gripper.extend(msg.gripper.tolist())  # type: ignore[attr-defined]

@@ -3,16 +3,25 @@
 ``dfmp view --robot ur5`` starts a foxglove-sdk WebSocket server (127.0.0.1:8765 by default; nothing
 listens beyond loopback unless ``--host`` says so) and streams, as they arrive on ``dfmp/<rid>/...``:
 
-    /state, /command, /leader, /objects   foxglove.JointStates  (the recorder's conversion, one source)
-    /ee_pose                              foxglove.PosesInFrame
-    /camera/<name>                        foxglove.CompressedImage (jpeg/png) or foxglove.RawImage (rgb8, ...)
+    /state                                foxglove.JointStates  (the recorder's schemas and conversion, one source)
+    /command                              dfmp.JointCommand (position [rad], gripper [0, 1], source)
+    /leader, /objects, /ee_pose           with ``--all-streams``: dfmp.JointCommand, foxglove.JointStates,
+                                          foxglove.PosesInFrame
+    /camera/<name>                        foxglove.CompressedImage (the bus's jpeg/png bytes, not re-encoded)
+                                          or foxglove.RawImage (rgb8, ...)
     /policy/chunk                         JSON: the current action chunk as a trajectory
                                           (``t`` [s from its stamp], ``actions`` (T, D), one array per dim)
-    /events                               foxglove.Log (episode start / keep / discard)
+    /events, /safety/rejected             dfmp.EpisodeEvent (episode start / keep / discard; refused commands)
     /controller/status                    JSON, polled from the controller's status queryable (deploy)
+    /safety/status                        JSON, polled from the robot node's e-stop queryable (verb ``status``)
+
+Its cost stays small beside a 500 Hz robot: the view's own Zenoh session downsamples on ingress (in Zenoh,
+before any Python runs) the joint streams to ``state_hz`` (30 Hz) and each camera to ``camera_hz``
+(10 Hz), and a message no client subscribed to is neither decoded nor encoded.
 
 ``dfmp view --episode FILE.mcap`` plays a recorded episode into the same topics (looping, at its recorded
-pace or ``--speed``). Open Foxglove, "Open connection" -> ``ws://127.0.0.1:8765``, and import the layout ``dfmp/collect/foxglove_layout.json``.
+pace or ``--speed``). Open Foxglove, "Open connection" -> ``ws://127.0.0.1:8765``, and import the layout
+``dfmp/collect/foxglove_layout.json``.
 
 :class:`LiveView` is the component (bus payloads in, channel messages out, no I/O of its own beyond the
 foxglove context it logs to); :func:`run_view` is the node that wires it to Zenoh and a server.
@@ -25,7 +34,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
@@ -53,9 +62,17 @@ DEFAULT_PORT = 8765
 
 class ViewError(CollectError):
     """The live view could not start (a port in use, ...)."""
+
+
 RAW_IMAGE_ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
+# bus sub-key -> the recorder stream (its schema and topic) a viewed message goes out as
 _STREAMS = {"state": Stream.STATE, "command": Stream.COMMAND, "leader": Stream.LEADER, "objects": Stream.OBJECTS,
             "ee_pose": Stream.EE_POSE, "episode/events": Stream.EVENTS}
+_TOPIC_OF = {sub: stream.value for sub, stream in _STREAMS.items()} | {"policy/chunk": "/policy/chunk",
+                                                                     "command/rejected": "/safety/rejected"}
+VIEWED = ("state", "command", "camera/*", "policy/chunk", "episode/events", "command/rejected")  # sub-keys subscribed to
+EXTRA_STREAMS = ("leader", "objects", "ee_pose")  # also with ViewConfig.all_streams (each adds one 100-500 Hz stream)
+DISPLAY_RATE_KEYS = ("state", "command", "leader", "objects", "ee_pose")  # downsampled to state_hz
 
 
 def controller_status_key(robot_id: str) -> str:
@@ -66,33 +83,58 @@ def controller_status_key(robot_id: str) -> str:
 @dataclass(frozen=True)
 class ViewConfig:
     """Attributes: robot_id; host/port of the WebSocket server (loopback by default); status_hz: how often
-    the controller's status is asked for [Hz] (0 = never); max_hz: per-key forwarding cap (see LiveView)."""
+    the controller's and the robot's safety status are asked for [Hz] (0 = never); state_hz: the most joint
+    state / command / leader / object / pose messages per second forwarded per key [Hz]; camera_hz: the
+    most frames per second forwarded per camera [Hz] (0 = every message, for either); all_streams: also
+    view the leader, the task objects and the end-effector poses (:data:`EXTRA_STREAMS`; each is another
+    stream of up to the driver's rate that this session receives before it downsamples)."""
 
     robot_id: str = "ur5"
     host: str = "127.0.0.1"
     port: int = DEFAULT_PORT
     status_hz: float = 2.0
-    max_hz: float = 60.0
+    state_hz: float = 30.0
+    camera_hz: float = 10.0
+    all_streams: bool = False
+
+    def __post_init__(self) -> None:
+        keys.check_id(self.robot_id)
+        if not 0 <= self.port <= 65535:
+            raise ViewError(f"view port must be in 0..65535, got {self.port}")
+        for name in ("status_hz", "state_hz", "camera_hz"):
+            v = getattr(self, name)
+            if not 0 <= v < float("inf"):
+                raise ViewError(f"{name} must be a finite number >= 0, got {v}")
+
+
+def downsampling(robot_id: str, state_hz: float, camera_hz: float) -> list[dict]:
+    """Zenoh ``downsampling`` settings of the view's own session: on ingress, each display-rate key of
+    ``robot_id`` at most ``state_hz`` and each camera at most ``camera_hz`` [Hz] (0 = not limited).
+
+    Zenoh drops a sample that comes sooner than 1/freq after the last one it let through on that key,
+    before any Python runs. The rules start with ``**/`` so they also match under a Zenoh ``namespace``.
+    """
+    ns = keys.ns(robot_id)
+    rules = [{"key_expr": f"**/{ns}/{sub}", "freq": float(state_hz)} for sub in DISPLAY_RATE_KEYS] if state_hz > 0 else []
+    if camera_hz > 0:
+        rules.append({"key_expr": f"**/{ns}/camera/*", "freq": float(camera_hz)})
+    return [{"messages": ["put"], "flows": ["ingress"], "rules": rules}] if rules else []
 
 
 class LiveView:
     """Bus payloads -> Foxglove channels of ``context`` (one channel per topic, made on first use).
 
-    ``max_hz``: the most messages per second forwarded per key (the robot state comes at the driver's
-    500 Hz; a screen needs far fewer): a sample that arrives sooner after the last one forwarded on its key
-    is skipped before it is decoded. 0 forwards everything.
-    ``counters``: messages forwarded per topic, ``malformed`` payloads dropped, ``skipped`` by max_hz.
+    A message for a channel no sink (client, MCAP writer) subscribes to is counted ``unwatched`` and
+    neither decoded nor encoded. ``counters``: messages logged per topic, ``malformed`` payloads dropped,
+    ``unwatched``.
     """
 
-    def __init__(self, robot_id: str, context: Any, max_hz: float = 60.0, now_ns: Any = time.monotonic_ns) -> None:
-        self.now_ns = now_ns  # arrival clock of the max_hz cap [ns]
+    def __init__(self, robot_id: str, context: Any) -> None:
         self.prefix = keys.ns(robot_id) + "/"
         self.context = context
-        self.min_gap_ns = int(1e9 / max_hz) if max_hz > 0 else 0
-        self._last_ns: dict[str, int] = {}
         self._channels: dict[str, Any] = {}
         self._lock = threading.Lock()
-        self.counters: dict[str, int] = {"malformed": 0, "skipped": 0}
+        self.counters: dict[str, int] = {"malformed": 0, "unwatched": 0}
 
     def _channel(self, topic: str, kind: str) -> Any:
         import foxglove
@@ -121,53 +163,65 @@ class LiveView:
         name = SCHEMA_OF[Stream(kind)]
         return name, schema_data(name)
 
-    def _log(self, topic: str, kind: str, data: Any, stamp_ns: int) -> None:
-        self._channel(topic, kind).log(data, log_time=int(stamp_ns))
+    def _log(self, topic: str, kind: str, make: Callable[[], Any], stamp_ns: int) -> bool:
+        """Log ``make()`` on ``topic`` if anyone watches it (True); else count it unwatched (False)."""
+        ch = self._channel(topic, kind)
+        if not ch.has_sinks():
+            self.counters["unwatched"] += 1
+            return False
+        ch.log(make(), log_time=int(stamp_ns))
         self.counters[topic] = self.counters.get(topic, 0) + 1
+        return True
+
+    def _unwatched(self, sub: str) -> bool:
+        """True when ``sub``'s channel exists and nobody subscribes to it (checked before decoding)."""
+        topic = _TOPIC_OF.get(sub) or ("/" + sub if sub.startswith("camera/") else None)
+        ch = self._channels.get(topic) if topic else None
+        return ch is not None and not ch.has_sinks()
 
     def on_payload(self, key: str, payload: bytes) -> str | None:
-        """Forward one bus sample; returns the topic it went to (None: not a viewed key, or dropped)."""
+        """Forward one bus sample; returns the topic it went to (None: not a viewed key, unwatched, or dropped)."""
         if not key.startswith(self.prefix):
             return None
-        if self.min_gap_ns:
-            now = self.now_ns()
-            if now - self._last_ns.get(key, -self.min_gap_ns) < self.min_gap_ns:
-                self.counters["skipped"] += 1
-                return None
-            self._last_ns[key] = now
+        sub = key[len(self.prefix) :]
+        if self._unwatched(sub):
+            self.counters["unwatched"] += 1
+            return None
         try:
             msg = decode(payload)
         except MessageError:
             self.counters["malformed"] += 1
             return None
-        return self.on_message(key[len(self.prefix) :], msg)
+        return self.on_message(sub, msg)
 
     def on_message(self, sub: str, msg: Any) -> str | None:
-        """Forward one decoded message from key ``dfmp/<rid>/<sub>``; returns its topic (None: not viewed)."""
+        """Forward one decoded message from key ``dfmp/<rid>/<sub>``; returns its topic (None: not viewed, or
+        nobody watches it)."""
         if sub in _STREAMS and isinstance(msg, JointState | JointCommand | EndEffectorPose | EpisodeEvent):
             stream = _STREAMS[sub]
-            self._log(stream.value, stream.value, encode_record(msg, stream), msg.stamp_ns)
-            return stream.value
-        if sub.startswith("camera/") and isinstance(msg, CameraFrame):
-            topic = "/camera/" + sub[len("camera/") :]
+            topic, kind, make = stream.value, stream.value, lambda: encode_record(msg, stream)
+        elif sub == "command/rejected" and isinstance(msg, EpisodeEvent):
+            topic, kind, make = "/safety/rejected", Stream.EVENTS.value, lambda: encode_record(msg, Stream.EVENTS)
+        elif sub.startswith("camera/") and isinstance(msg, CameraFrame):
+            topic = "/" + sub
             if msg.encoding in RAW_IMAGE_ENCODINGS:
-                self._log(topic, "raw_image", _raw_image(msg), msg.stamp_ns)
-            else:
-                self._log(topic, Stream.CAMERA.value, encode_record(msg, Stream.CAMERA), msg.stamp_ns)
-            return topic
-        if sub == "policy/chunk" and isinstance(msg, ActionChunk):
-            self._log("/policy/chunk", "json", chunk_json(msg), msg.stamp_ns)
-            return "/policy/chunk"
-        return None
+                kind, make = "raw_image", lambda: _raw_image(msg)
+            else:  # the camera's own compressed bytes, passed through
+                kind, make = Stream.CAMERA.value, lambda: encode_record(msg, Stream.CAMERA)
+        elif sub == "policy/chunk" and isinstance(msg, ActionChunk):
+            topic, kind, make = "/policy/chunk", "json", lambda: chunk_json(msg)
+        else:
+            return None
+        return topic if self._log(topic, kind, make, msg.stamp_ns) else None
 
-    def on_status(self, reply: bytes, stamp_ns: int) -> None:
-        """Forward one controller status reply (JSON bytes); a reply that is not JSON is dropped and counted."""
+    def on_status(self, topic: str, reply: bytes, stamp_ns: int) -> None:
+        """Forward one status reply (JSON bytes) on ``topic``; a reply that is not JSON is dropped and counted."""
         try:
             status = json.loads(reply)
         except ValueError:
             self.counters["malformed"] += 1
             return
-        self._log("/controller/status", "json", status if isinstance(status, dict) else {"status": status}, stamp_ns)
+        self._log(topic, "json", lambda: status if isinstance(status, dict) else {"status": status}, stamp_ns)
 
 
 def _raw_image(msg: CameraFrame) -> bytes:
@@ -227,6 +281,16 @@ def play_episode(view: LiveView, path: Any, speed: float = 1.0, stop: threading.
     return sent
 
 
+def start_server(name: str, host: str, port: int, context: Any) -> Any:
+    """A foxglove WebSocket server on ``host:port`` for ``context``; a port in use is a :class:`ViewError`."""
+    import foxglove
+
+    try:
+        return foxglove.start_server(name=name, host=host, port=port, context=context)
+    except RuntimeError as e:
+        raise ViewError(f"the live view cannot listen on {host}:{port} ({e}); pass another --port, or 0 for a free one") from None
+
+
 def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any = None) -> dict[str, int]:
     """Serve the live view until SIGINT/SIGTERM (or ``stop``); returns the per-topic counters.
 
@@ -234,25 +298,35 @@ def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any
     """
     import foxglove
 
+    from dfmp.bus import BusConfig
     from dfmp.bus.node import Node, RpcError
 
+    rid = config.robot_id
+    bus = BusConfig.from_env(settings=(("downsampling", json.dumps(downsampling(rid, config.state_hz, config.camera_hz))),))
     ctx = foxglove.Context()
-    server = foxglove.start_server(name=f"dfmp {config.robot_id}", host=config.host, port=config.port, context=ctx)
-    view = LiveView(config.robot_id, ctx, max_hz=config.max_hz)
-    node = Node("view", "tool", config.robot_id).open()
+    server = start_server(f"dfmp {rid}", config.host, config.port, ctx)
+    view = LiveView(rid, ctx)
     try:
-        node.subscribe_raw(f"{keys.ns(config.robot_id)}/**", view.on_payload)
+        node = Node("view", "tool", rid, config=bus).open()
+    except BaseException:
+        server.stop()
+        raise
+    try:
+        for sub in (*VIEWED, *(EXTRA_STREAMS if config.all_streams else ())):  # only these keys travel here
+            node.subscribe_raw(f"{keys.ns(rid)}/{sub}", view.on_payload)
         if ready is not None:
             ready(server.port)
         stop = stop or threading.Event()
         period = 1.0 / config.status_hz if config.status_hz > 0 else 0.5
+        polled = (("/controller/status", controller_status_key(rid), b""), ("/safety/status", keys.estop(rid), b"status"))
         while not (stop.is_set() or node.stopping):
             if config.status_hz > 0:
-                try:
-                    for reply in node.get(controller_status_key(config.robot_id), timeout_s=period):
-                        view.on_status(reply, time.time_ns())
-                except RpcError as e:
-                    log.debug("controller status: %s", e)
+                for topic, key, payload in polled:  # "status" asks the e-stop queryable, never latches it
+                    try:
+                        for reply in node.get(key, payload=payload, timeout_s=period / 2):
+                            view.on_status(topic, reply, time.time_ns())
+                    except RpcError as e:
+                        log.debug("%s: %s", key, e)
             stop.wait(period)
     finally:
         node.close()
@@ -267,8 +341,6 @@ def serve_episode(path: Any, host: str = "127.0.0.1", port: int = DEFAULT_PORT, 
     ``stop``. Returns the messages sent."""
     import signal
 
-    import foxglove
-
     msgs = episode_messages(path)  # read (and fail) before binding anything
     if not msgs:
         raise ValueError(f"{path} holds no viewable messages")
@@ -278,7 +350,7 @@ def serve_episode(path: Any, host: str = "127.0.0.1", port: int = DEFAULT_PORT, 
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, lambda *_: stop.set())
     ctx = foxglove.Context()
-    server = foxglove.start_server(name=f"dfmp episode {path}", host=host, port=port, context=ctx)
+    server = start_server(f"dfmp episode {path}", host, port, ctx)
     view = LiveView("episode", ctx)
     sent = 0
     try:
@@ -315,12 +387,15 @@ def background_view(robot_id: str | None, port: int = DEFAULT_PORT, host: str = 
 
     th = threading.Thread(target=target, name="dfmp-view", daemon=True)
     th.start()
-    bound.wait(30.0)
+    if not bound.wait(30.0):
+        stop.set()
+        raise ViewError("the live view did not start within 30 s")
     if failed:
-        raise ViewError(f"the live view could not start: {failed[0]}")
-    log.warning("live view on ws://%s:%d", host, port_box[0] if port_box else port)
+        err = failed[0]
+        raise err if isinstance(err, ViewError) else ViewError(f"the live view could not start: {err}")
+    log.warning("live view on ws://%s:%d", host, port_box[0])
     try:
-        yield port_box[0] if port_box else None
+        yield port_box[0]
     finally:
         stop.set()
         th.join(10.0)

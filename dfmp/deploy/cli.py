@@ -5,6 +5,7 @@ Examples::
     dfmp eval --checkpoint runs/demo/run --episodes 50 --seed 0 --json
     dfmp eval --checkpoint runs/demo/run --episodes 20 --switch replace --latency-steps 2 --video runs/demo/videos
     dfmp deploy --robot ur5 --sim --task avoid --checkpoint runs/reach --duration 30
+    dfmp deploy --robot ur5 --sim --task avoid --checkpoint runs/reach --view      (then Foxglove: ws://127.0.0.1:8765)
     dfmp demo
 
 Heavy libraries (torch, mujoco) are imported inside the command bodies, so `dfmp --help` stays fast.
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import json
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 import typer
@@ -145,6 +147,9 @@ def deploy_cmd(
     set_: list[str] = typer.Option(None, "--set", help="Sampling setting of the checkpoint's policy, KEY=JSON, repeatable (as dfmp eval)."),
     camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file), as for dfmp collect; "
                                      "repeat for more. With --sim the sim node renders the checkpoint's cameras."),
+    view: bool = typer.Option(False, "--view", help="Also serve the live view for Foxglove (state, commands, the policy's chunk, "
+                              "cameras, controller and safety status; see `dfmp view`)."),
+    view_port: int = typer.Option(8765, "--view-port", help="Port of the --view WebSocket server on 127.0.0.1 (0 = a free one, printed)."),
 ) -> None:
     """Run robot node, policy node and 30 Hz controller as processes over Zenoh, in real time.
 
@@ -183,23 +188,31 @@ def deploy_cmd(
             raise DfmpError("--episodes runs live sim episodes; pass --sim (a real robot has no task monitor)")
     except DfmpError as e:
         raise fail(e) from None
-    try:
-        from dfmp.robots.cameras.node import parse_camera_option
+    from dfmp.collect.view import background_view
 
-        sampling = parse_settings(set_)
-        check_sampling(sampling)
-        cams = tuple(parse_camera_option(c) for c in camera)
-        with console.status("starting robot, policy and controller processes…"):
-            dep = launch(rid, checkpoint, robot=robot, sim_task=task if sim else None, host=host, hz=hz,
-                         switch=switch, seed=seed, chunk_timeout_s=chunk_timeout, device=device,
-                         dtype=dtype, compile=compile_, sampling=sampling, cameras=cams)
-    except DfmpError as e:
-        raise fail(e) from None
-    console.print(f"chunk switching: [bold]{dep.switch.value}[/bold]")
-    try:
-        summary = _supervise(dep, rid, console, duration, episodes, task, seed)
-    finally:
-        dep.stop()
+    with ExitStack() as stack:  # the live view (--view) starts before the graph and stops after it
+        try:
+            from dfmp.robots.cameras.node import parse_camera_option
+
+            sampling = parse_settings(set_)
+            check_sampling(sampling)
+            cams = tuple(parse_camera_option(c) for c in camera)
+            if view:
+                if not 0 <= view_port <= 65535:
+                    raise DfmpError(f"--view-port must be in 0..65535, got {view_port}")
+                bound = stack.enter_context(background_view(rid, port=view_port))
+                console.print(f"live view on ws://127.0.0.1:{bound}")
+            with console.status("starting robot, policy and controller processes…"):
+                dep = launch(rid, checkpoint, robot=robot, sim_task=task if sim else None, host=host, hz=hz,
+                             switch=switch, seed=seed, chunk_timeout_s=chunk_timeout, device=device,
+                             dtype=dtype, compile=compile_, sampling=sampling, cameras=cams)
+        except DfmpError as e:
+            raise fail(e) from None
+        console.print(f"chunk switching: [bold]{dep.switch.value}[/bold]")
+        try:
+            summary = _supervise(dep, rid, console, duration, episodes, task, seed)
+        finally:
+            dep.stop()
     typer.echo(json.dumps(summary))
     if summary["status"] == "process_died":
         raise typer.Exit(1)

@@ -3,11 +3,9 @@ frame while a live sim collect runs; the component converts every viewed message
 
 from __future__ import annotations
 
-import asyncio
 import json
 import os
 import re
-import struct
 import subprocess
 import sys
 import time
@@ -17,50 +15,103 @@ import numpy as np
 import pytest
 
 from dfmp.collect.mcap_schemas import message_class
-from dfmp.messages import ActionChunk, CameraFrame, JointState, encode
-
-SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
-MESSAGE_DATA = 0x01
+from dfmp.collect.view_client import first_messages
+from dfmp.messages import ActionChunk, CameraFrame, EpisodeEvent, EpisodeEventKind, JointState, encode
 
 
-def test_live_view_component_forwards_each_stream_and_drops_malformed():
+
+def test_live_view_component_forwards_each_stream_and_drops_malformed(tmp_path):
     import foxglove
+    from mcap.reader import make_reader
 
-    from dfmp.collect.view import LiveView
+    from dfmp.collect.view import LiveView, chunk_json
 
     ctx = foxglove.Context()
-    view = LiveView("arm1", ctx, max_hz=0)
+    view = LiveView("arm1", ctx)
     st = JointState(5, ("a", "b"), np.array([0.1, 0.2]), np.zeros(2), np.zeros(2), np.array([0.5]))
+    assert view.on_payload("dfmp/arm1/state", encode(st)) is None  # no sink watches /state yet
+    assert view.on_payload("dfmp/arm1/state", b"garbage") is None  # nor decoded: not counted malformed
+    assert view.counters == {"unwatched": 2, "malformed": 0}
+    writer = foxglove.open_mcap(tmp_path / "view.mcap", context=ctx)  # a sink on every channel
     assert view.on_payload("dfmp/arm1/state", encode(st)) == "/state"
-    cam = CameraFrame(6, "front", 2, 1, "rgb8", bytes(6), 3)
+    cam = CameraFrame(6, "front", 2, 1, "jpeg", b"\xff\xd8jpeg", 3)
     assert view.on_payload("dfmp/arm1/camera/front", encode(cam)) == "/camera/front"
+    raw = CameraFrame(6, "side", 2, 1, "rgb8", bytes(range(6)), 4)
+    assert view.on_payload("dfmp/arm1/camera/side", encode(raw)) == "/camera/side"
     chunk = ActionChunk(7, 33_333_333, np.arange(6, dtype=np.float32).reshape(3, 2), start_offset=1)
     assert view.on_payload("dfmp/arm1/policy/chunk", encode(chunk)) == "/policy/chunk"
+    rejected = EpisodeEvent(8, EpisodeEventKind.REJECTED, 0, "controller: NaN in the target")
+    assert view.on_payload("dfmp/arm1/command/rejected", encode(rejected)) == "/safety/rejected"
     assert view.on_payload("dfmp/arm2/state", encode(st)) is None  # another robot's namespace
     assert view.on_payload("dfmp/arm1/state", b"garbage") is None
-    view.on_status(b"{not json", 8)
-    view.on_status(json.dumps({"status": "hold"}).encode(), 9)
-    assert view.counters == {"/state": 1, "/camera/front": 1, "/policy/chunk": 1, "/controller/status": 1, "malformed": 2, "skipped": 0}
+    view.on_status("/controller/status", b"{not json", 8)
+    view.on_status("/controller/status", json.dumps({"status": "hold"}).encode(), 9)
+    view.on_status("/safety/status", json.dumps({"estop": False}).encode(), 9)
+    writer.close()
+    assert view.counters == {"/state": 1, "/camera/front": 1, "/camera/side": 1, "/policy/chunk": 1, "/safety/rejected": 1,
+                             "/controller/status": 1, "/safety/status": 1, "malformed": 2, "unwatched": 2}
 
-    arrival = iter(range(0, 3_000_000_000, 250_000_000))  # samples arriving 0.25 s apart
-    capped = LiveView("arm1", ctx, max_hz=1.0, now_ns=lambda: next(arrival))  # at most one a second per key
-    results = [capped.on_payload("dfmp/arm1/state", encode(st)) for _ in range(5)]
-    assert results == ["/state", None, None, None, "/state"] and capped.counters["skipped"] == 3
-    assert capped.on_payload("dfmp/arm1/camera/front", encode(cam)) == "/camera/front"  # each key on its own
-
-    from dfmp.collect.view import chunk_json
+    with open(tmp_path / "view.mcap", "rb") as f:  # what a sink got: the recorder's schemas, the bus's bytes
+        logged = {ch.topic: (sch.name, msg.data) for sch, ch, msg in make_reader(f).iter_messages()}
+    name, data = logged["/state"]
+    joints = message_class(name).FromString(data).joints
+    assert [(j.name, j.position) for j in joints] == [("a", 0.1), ("b", 0.2), ("gripper0", 0.5)]
+    name, data = logged["/camera/front"]
+    image = message_class(name).FromString(data)
+    assert name == "foxglove.CompressedImage" and image.data == cam.data and image.format == "jpeg"  # passed through
+    assert logged["/camera/side"][0] == "foxglove.RawImage"
+    name, data = logged["/safety/rejected"]
+    assert message_class(name).FromString(data).info == rejected.info
+    assert json.loads(logged["/policy/chunk"][1]) == chunk_json(chunk)
+    assert json.loads(logged["/safety/status"][1]) == {"estop": False}
 
     got = chunk_json(chunk)
     assert got["t"] == pytest.approx([1 / 30, 2 / 30, 3 / 30], abs=1e-6) and got["dim1"] == [1.0, 3.0, 5.0]
 
 
-def test_layout_file_names_the_view_topics():
+def test_the_views_own_session_downsamples_the_display_keys_in_zenoh(private_bus):
+    from dfmp.bus import BusConfig, Node
+    from dfmp.bus.selftest import wait_for
+    from dfmp.collect.view import downsampling
+
+    assert downsampling("arm1", 0, 0) == []
+    bus = BusConfig.from_env(settings=(("downsampling", json.dumps(downsampling("arm1", 30.0, 10.0))),))
+    got: dict[str, int] = {}
+    with Node("pub", "tool", "arm1", handle_signals=False) as pub, Node("view", "tool", "arm1", config=bus, handle_signals=False) as view:
+        for sub in ("state", "camera/front", "policy/chunk"):
+            view.subscribe_raw(f"dfmp/arm1/{sub}", lambda k, _p: got.__setitem__(k, got.get(k, 0) + 1))
+        pubs = {sub: pub.publisher(f"dfmp/arm1/{sub}") for sub in ("state", "camera/front", "policy/chunk")}
+        st = JointState(5, ("a",), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(0))
+        assert wait_for(lambda: (pubs["policy/chunk"].put(st), got.get("dfmp/arm1/policy/chunk", 0) > 0)[1], 30.0, 0.2)
+        got.clear()
+        for _ in range(50):  # a burst of a few ms, far shorter than 10 / 10 Hz
+            for p in pubs.values():
+                p.put(st)
+        # policy/chunk is not limited: most of its 50 arrive (best effort may drop a few of a burst)
+        assert wait_for(lambda: got.get("dfmp/arm1/policy/chunk", 0) >= 25, 10.0), got
+        time.sleep(0.5)  # let the rest of the burst arrive (or not)
+    assert 1 <= got.get("dfmp/arm1/state", 0) < 10 and 1 <= got.get("dfmp/arm1/camera/front", 0) < 10, got
+
+
+def test_layout_plots_fields_that_the_view_topics_have():
+    import re
+
     from dfmp.collect.cli_view import LAYOUT
+    from dfmp.collect.mcap_schemas import SCHEMA_OF, Stream
+    from dfmp.collect.view import chunk_json
 
     doc = json.loads(LAYOUT.read_text())
-    text = json.dumps(doc["configById"])
-    for topic in ("/camera/front", "/state.joints", "/command.joints", "/policy/chunk", "/controller/status"):
-        assert topic in text
+    chunk = set(chunk_json(ActionChunk(0, 33_333_333, np.zeros((2, 7), dtype=np.float32))))
+    fields = {"/state": set(message_class(SCHEMA_OF[Stream.STATE]).DESCRIPTOR.fields_by_name),
+              "/command": set(message_class(SCHEMA_OF[Stream.COMMAND]).DESCRIPTOR.fields_by_name), "/policy/chunk": chunk}
+    paths = [p["value"] for panel in doc["configById"].values() for p in panel.get("paths", [])]
+    paths += [panel["xAxisPath"]["value"] for panel in doc["configById"].values() if "xAxisPath" in panel]
+    assert len(paths) >= 20
+    for path in paths:  # "/topic.field[i]..." names a field the topic's messages carry
+        topic, field = re.match(r"(/[a-z/_]+)\.([a-z_0-9]+)", path).groups()
+        assert field in fields[topic], path
+    shown = {panel.get("topicPath") or panel.get("imageMode", {}).get("imageTopic") for panel in doc["configById"].values()}
+    assert {"/camera/front", "/camera/side", "/camera/wrist", "/controller/status", "/safety/status"} <= shown
 
 
 def _env() -> dict:
@@ -68,44 +119,6 @@ def _env() -> dict:
     env["PYTHONPATH"] = str(Path(__file__).resolve().parents[2]) + os.pathsep + env.get("PYTHONPATH", "")
     env.setdefault("MUJOCO_GL", "egl")
     return env
-
-
-async def _receive(port: int, want: set[str], deadline_s: float) -> dict[str, bytes]:
-    """The first message of each topic in ``want`` (Foxglove WebSocket protocol: advertise, subscribe, binary
-    message data). A subscription the server did not take yet (it can answer "unknown channel" right
-    after advertising one) is sent again each second until a message arrives."""
-    import websockets
-
-    got: dict[str, bytes] = {}
-    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, max_size=None) as ws:
-        channels: dict[str, int] = {}
-        subs: dict[int, str] = {}
-        end = time.monotonic() + deadline_s
-        next_try = 0.0
-        while time.monotonic() < end and not want <= set(got):
-            if time.monotonic() >= next_try:
-                new = []
-                for topic, cid in channels.items():
-                    if topic in want and topic not in got:
-                        sid = len(subs) + 1
-                        subs[sid] = topic
-                        new.append({"id": sid, "channelId": cid})
-                if new:
-                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
-                next_try = time.monotonic() + 1.0
-            try:
-                msg = await asyncio.wait_for(ws.recv(), timeout=0.2)
-            except TimeoutError:
-                continue
-            if isinstance(msg, str):
-                m = json.loads(msg)
-                if m.get("op") == "advertise":
-                    channels.update({ch["topic"]: ch["id"] for ch in m["channels"]})
-                    next_try = 0.0
-            elif msg[0] == MESSAGE_DATA:
-                sid, _log_time = struct.unpack_from("<IQ", msg, 1)
-                got.setdefault(subs[sid], bytes(msg[13:]))
-    return got
 
 
 @pytest.mark.timeout(240)
@@ -123,7 +136,7 @@ def test_a_websocket_client_gets_state_and_a_camera_frame_during_a_live_sim_coll
         collect = subprocess.Popen([*dfmp, "collect", "--robot", "ur5", "--sim", "--leader", "scripted", "--episodes", "1",
                                     "--max-seconds", "4", "--keep-failures", "--cameras", "front", "--out", str(tmp_path / "c")],
                                    env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
-        got = asyncio.run(_receive(port, {"/state", "/camera/front"}, deadline_s=180))
+        got = first_messages(port, {"/state", "/camera/front"}, deadline_s=180)
     finally:
         for p in (collect, view):
             if p is not None and p.poll() is None:
@@ -157,7 +170,7 @@ def test_a_recorded_episode_plays_back_into_the_same_view(tmp_path):
     ep = next((tmp_path / "c" / "episodes").glob("episode_*.mcap"))
     view, port = _start_view(["--episode", str(ep), "--speed", "2", "--port", "0"])
     try:
-        got = asyncio.run(_receive(port, {"/state", "/command", "/camera/front"}, deadline_s=120))
+        got = first_messages(port, {"/state", "/command", "/camera/front"}, deadline_s=120)
     finally:
         view.terminate()
         view.wait(timeout=20)
@@ -174,7 +187,9 @@ def test_view_arguments_are_checked_in_one_line(tmp_path):
     for args, msg in ((["view", "--port", "70000"], "--port must be in 0..65535"),
                       (["view", "--robot", "a/b"], "robot id"),
                       (["view", "--episode", str(tmp_path / "none.mcap")], "does not exist"),
-                      (["view", "--episode", str(tmp_path), "--speed", "0"], "--speed must be > 0")):
+                      (["view", "--episode", str(tmp_path), "--speed", "0"], "--speed must be > 0"),
+                      (["view", "--state-hz", "-1"], "--state-hz must be a finite number >= 0"),
+                      (["view", "--camera-hz", "inf"], "--camera-hz must be a finite number >= 0")):
         res = runner.invoke(build_app(), args)
         assert res.exit_code == 2 and msg in res.output and "Traceback" not in res.output, res.output
 
@@ -188,7 +203,7 @@ def test_background_view_behind_collect_view_serves_the_live_bus(tmp_path, priva
                                     "--max-seconds", "3", "--keep-failures", "--cameras", "none", "--out", str(tmp_path / "c")],
                                    env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
         try:
-            got = asyncio.run(_receive(port, {"/state", "/command"}, deadline_s=180))
+            got = first_messages(port, {"/state", "/command"}, deadline_s=180)
         finally:
             collect.terminate()
             collect.wait(timeout=30)
