@@ -10,6 +10,7 @@ an existing OUT.
 
 from __future__ import annotations
 
+from contextlib import ExitStack
 from pathlib import Path
 
 import typer
@@ -62,6 +63,7 @@ def collect(
     camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file); repeat for more."),
     reset_s: float = typer.Option(0.5, "--reset-s", min=0.0, help="Pause between live episodes, in seconds (time to reset the scene)."),
     view: bool = typer.Option(False, "--view", help="Also serve the live view for Foxglove on ws://127.0.0.1:8765 (see `dfmp view`)."),
+    view_port: int = typer.Option(8765, "--view-port", help="Port of the --view WebSocket server on 127.0.0.1 (0 = a free one, printed)."),
 ) -> None:
     """Record teleoperated episodes to MCAP and export them to a zarr dataset.
 
@@ -107,7 +109,9 @@ def collect(
             from dfmp.collect.view import background_view
 
             try:
-                with background_view(robot if view and not fast else None):  # lock-step (--fast) has no bus to view
+                with background_view(robot if view and not fast else None, port=view_port) as bound:  # lock-step (--fast) has no bus to view
+                    if bound is not None:
+                        typer.echo(f"live view on ws://127.0.0.1:{bound}")
                     report = run_collect(cfg)
             except DfmpError:
                 _remove_if_nothing_recorded(out, fresh)
@@ -128,7 +132,10 @@ def replay(
     driver: str = typer.Option("", "--driver", help="--real backend, see `dfmp robot drivers` (default: the robot's own)."),
     host: str = typer.Option("", "--host", help="--real robot controller address."),
     video: Path = typer.Option(None, "--video", help="Write an MP4 of the replay from --camera."),
-    camera: str = typer.Option("front", "--camera", help="Sim camera for --video."),
+    camera: str = typer.Option("front", "--camera", help="Sim camera for --video (and for --view with --sim)."),
+    view: bool = typer.Option(False, "--view", help="Show the replay live in Foxglove (see `dfmp view`): --sim paces the "
+                              "lock-step replay at the recorded rate and shows the sim's state, the commands and --camera."),
+    view_port: int = typer.Option(8765, "--view-port", help="Port of the --view WebSocket server on 127.0.0.1 (0 = a free one, printed)."),
 ) -> None:
     """Play an episode's recorded commands back through the robot's safety layer; report the max joint error.
 
@@ -136,6 +143,7 @@ def replay(
     is within 0.8 rad of the episode's start on every joint.
 
     Examples: [bold]dfmp replay data/pp/episodes/episode_0003.mcap --robot ur5 --sim --video ep3.mp4[/bold]
+              [bold]dfmp replay data/pp/episodes/episode_0003.mcap --view[/bold]   (Foxglove: ws://127.0.0.1:8765)
               [bold]dfmp replay data/real/episodes/episode_0000.mcap --real --host 192.168.1.10[/bold]
     """
     try:
@@ -151,13 +159,26 @@ def replay(
         seed = int(m.extra.get("seed", 0))
         if not sim:
             from dfmp.collect.replay_robot import replay_on_robot
+            from dfmp.collect.view import background_view
 
-            res = replay_on_robot(ep, driver or rb, {"host": host} if host else {})
+            with background_view(rb if view else None, port=view_port) as bound:  # the robot node's bus, live
+                if view:
+                    typer.echo(f"live view on ws://127.0.0.1:{bound}")
+                res = replay_on_robot(ep, driver or rb, {"host": host} if host else {})
             typer.echo(f"replayed {res.steps} commands of {file.name} on {driver or rb}: max joint error {res.max_joint_error_rad:.2e} rad (mean {res.mean_joint_error_rad:.2e})")
             return
-        task = make_task(m.task, robot=rb, cameras=(camera,) if video else ())
+        task = make_task(m.task, robot=rb, cameras=(camera,) if video or view else ())
         try:
-            res = replay_episode(ep, task, seed, video_camera=camera if video else None)
+            with ExitStack() as stack:
+                observer = None
+                if view:  # no bus in a lock-step replay: the view is fed in-process, at the recorded pace
+                    from dfmp.collect.view import PacedFeed, served_view
+                    from dfmp.robots.cameras import SimCamera
+
+                    live, bound = stack.enter_context(served_view(f"dfmp replay {file.name}", port=view_port))
+                    typer.echo(f"live view on ws://127.0.0.1:{bound}")
+                    observer = PacedFeed(live, cameras=(SimCamera(camera, lambda: task.world.render(camera, (96, 128))),))
+                res = replay_episode(ep, task, seed, video_camera=camera if video else None, observer=observer)
         finally:
             task.close()
         if video is not None and res.frames is not None:

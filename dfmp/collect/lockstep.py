@@ -17,6 +17,7 @@ as a live session, and the files through the same export. Stamps are sim time [n
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -142,7 +143,8 @@ class ReplayResult:
 
 
 def replay_episode(
-    episode: Any, task: Any, seed: int, video_camera: str | None = None, video_hw: tuple[int, int] = (240, 320)
+    episode: Any, task: Any, seed: int, video_camera: str | None = None, video_hw: tuple[int, int] = (240, 320),
+    observer: Callable[[JointState, JointCommand], None] | None = None,
 ) -> ReplayResult:
     """Play ``episode``'s recorded commands into a fresh ``task`` (reset with ``seed``) through the
     robot node's path (``SafeDriver``: safety layer + ruckig, over the sim backend) and compare the
@@ -152,6 +154,8 @@ def replay_episode(
     ``stamp_k − origin``. The error is max |q_sim − q_recorded| over joints, at every command time,
     against the recorded state within 3 ms of it [rad]. Lock-step recordings replay exactly; live
     ones differ by the live loop's timing (a loaded machine runs the 500 Hz loop late).
+    ``observer(state, command)``, when given, sees the sim's state and each recorded command as it is
+    handed in (``dfmp replay --view`` paces and shows them).
     """
     cmds = sorted(episode.streams.get(Stream.COMMAND, []), key=lambda m: m.stamp_ns)
     states = sorted(episode.streams.get(Stream.STATE, []), key=lambda m: m.stamp_ns)
@@ -175,6 +179,8 @@ def replay_episode(
         if video_camera is not None:
             frames.append(world.render(video_camera, video_hw))
         robot.command(c.position, c.gripper, "replay")
+        if observer is not None:
+            observer(robot.read_state(), c)
     _advance(robot, world, world.time_ns + 33_333_333)
     safety = robot.safety_counters()
     if safety.get("rejected", 0):

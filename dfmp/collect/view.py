@@ -285,10 +285,12 @@ def start_server(name: str, host: str, port: int, context: Any) -> Any:
     """A foxglove WebSocket server on ``host:port`` for ``context``; a port in use is a :class:`ViewError`."""
     import foxglove
 
+    if not 0 <= port <= 65535:
+        raise ViewError(f"the live view's port must be in 0..65535, got {port}")
     try:
         return foxglove.start_server(name=name, host=host, port=port, context=context)
     except RuntimeError as e:
-        raise ViewError(f"the live view cannot listen on {host}:{port} ({e}); pass another --port, or 0 for a free one") from None
+        raise ViewError(f"the live view cannot listen on {host}:{port} ({e}); choose another port (0 = a free one)") from None
 
 
 def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any = None) -> dict[str, int]:
@@ -334,6 +336,20 @@ def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any
     return dict(view.counters)
 
 
+@contextmanager
+def served_view(name: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> Iterator[tuple[LiveView, int]]:
+    """``with served_view("dfmp replay") as (view, port):`` a :class:`LiveView` on its own WebSocket server for
+    the block, fed by the caller (no bus); ``port`` is the one bound (0 picks a free one)."""
+    import foxglove
+
+    ctx = foxglove.Context()
+    server = start_server(name, host, port, ctx)
+    try:
+        yield LiveView("episode", ctx), server.port
+    finally:
+        server.stop()
+
+
 def serve_episode(path: Any, host: str = "127.0.0.1", port: int = DEFAULT_PORT, speed: float = 1.0, loop: bool = True,
                   stop: threading.Event | None = None, ready: Any = None) -> int:
     """Play a recorded episode into the same view (the same topics as live) on a WebSocket server, again
@@ -349,23 +365,54 @@ def serve_episode(path: Any, host: str = "127.0.0.1", port: int = DEFAULT_PORT, 
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, lambda *_: stop.set())
-    ctx = foxglove.Context()
-    server = start_server(f"dfmp episode {path}", host, port, ctx)
-    view = LiveView("episode", ctx)
     sent = 0
     try:
-        if ready is not None:
-            ready(server.port)
-        while not stop.is_set():
-            sent += play_episode(view, msgs, speed=speed, stop=stop)
-            if not loop:
-                break
-            stop.wait(0.5)
+        with served_view(f"dfmp episode {path}", host, port) as (view, bound):
+            if ready is not None:
+                ready(bound)
+            while not stop.is_set():
+                sent += play_episode(view, msgs, speed=speed, stop=stop)
+                if not loop:
+                    break
+                stop.wait(0.5)
     finally:
-        server.stop()
         for sig, handler in old.items():
             signal.signal(sig, handler)
     return sent
+
+
+class PacedFeed:
+    """A lock-step replay shown live: the ``observer`` of :func:`dfmp.collect.lockstep.replay_episode` that
+    holds each step until its recorded time (``speed`` x the recorded pace, on ``clock``) and logs the
+    sim's state and the recorded command into ``view``, and every ``1 / camera_hz`` s a frame of each of
+    ``cameras`` (:class:`dfmp.robots.cameras.Camera`), all stamped with the command's recorded time."""
+
+    def __init__(self, view: LiveView, cameras: tuple[Any, ...] = (), camera_hz: float = 10.0, speed: float = 1.0,
+                 clock: Any = None) -> None:
+        from dfmp.clock import WallClock
+
+        if not speed > 0 or not camera_hz > 0:
+            raise ViewError(f"speed and camera_hz must be > 0, got {speed} and {camera_hz}")
+        self.view, self.cameras, self.speed = view, cameras, speed
+        self.camera_gap_ns = int(1e9 / camera_hz)
+        self.clock = clock or WallClock()
+        self._t0: tuple[int, int] | None = None  # (clock, recorded) time of the first command [ns]
+        self._last_frame_ns: int | None = None
+
+    def __call__(self, state: JointState, command: JointCommand) -> None:
+        from dataclasses import replace
+
+        if self._t0 is None:
+            self._t0 = (self.clock.now_ns(), command.stamp_ns)
+        self.clock.sleep_until_ns(self._t0[0] + int((command.stamp_ns - self._t0[1]) / self.speed))
+        stamp = command.stamp_ns
+        self.view.on_message("state", replace(state, stamp_ns=stamp))
+        self.view.on_message("command", command)
+        if self.cameras and (self._last_frame_ns is None or stamp - self._last_frame_ns >= self.camera_gap_ns):
+            self._last_frame_ns = stamp
+            for cam in self.cameras:
+                if (frame := cam.grab()) is not None:
+                    self.view.on_message(f"camera/{cam.name}", replace(frame, stamp_ns=stamp))
 
 
 @contextmanager
@@ -393,7 +440,6 @@ def background_view(robot_id: str | None, port: int = DEFAULT_PORT, host: str = 
     if failed:
         err = failed[0]
         raise err if isinstance(err, ViewError) else ViewError(f"the live view could not start: {err}")
-    log.warning("live view on ws://%s:%d", host, port_box[0])
     try:
         yield port_box[0]
     finally:

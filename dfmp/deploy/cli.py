@@ -198,8 +198,6 @@ def deploy_cmd(
             check_sampling(sampling)
             cams = tuple(parse_camera_option(c) for c in camera)
             if view:
-                if not 0 <= view_port <= 65535:
-                    raise DfmpError(f"--view-port must be in 0..65535, got {view_port}")
                 bound = stack.enter_context(background_view(rid, port=view_port))
                 console.print(f"live view on ws://127.0.0.1:{bound}")
             with console.status("starting robot, policy and controller processes…"):

@@ -208,3 +208,29 @@ def test_background_view_behind_collect_view_serves_the_live_bus(tmp_path, priva
             collect.terminate()
             collect.wait(timeout=30)
     assert {"/state", "/command"} <= set(got), got.keys()
+
+
+@pytest.mark.timeout(240)
+def test_a_sim_replay_with_view_shows_the_replayed_state_commands_and_camera(tmp_path):
+    from dfmp.collect.session import CollectConfig, run_collect
+
+    run_collect(CollectConfig(episodes=1, out=tmp_path / "c", fast=True, cameras=(), max_seconds=6.0, keep_failures=True), progress=False)
+    ep = next((tmp_path / "c" / "episodes").glob("episode_*.mcap"))
+    replay = subprocess.Popen([sys.executable, "-m", "dfmp", "replay", str(ep), "--view", "--view-port", "0"], env=_env(),
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = replay.stdout.readline()
+        m = re.search(r"live view on ws://127\.0\.0\.1:(\d+)", line)
+        assert m, line
+        got = first_messages(int(m.group(1)), {"/state", "/command", "/camera/front"}, deadline_s=60)
+        rest = replay.communicate(timeout=120)[0]
+    finally:
+        if replay.poll() is None:
+            replay.kill()
+    assert replay.returncode == 0 and "replayed" in rest, rest
+    assert {"/state", "/command", "/camera/front"} <= set(got), got.keys()
+    joints = message_class("foxglove.JointStates").FromString(got["/state"]).joints
+    assert joints[0].name == "shoulder_pan_joint"
+    assert len(message_class("dfmp.JointCommand").FromString(got["/command"]).position) == 6
+    image = message_class("foxglove.CompressedImage").FromString(got["/camera/front"])
+    assert image.format == "jpeg" and image.data[:2] == b"\xff\xd8"
