@@ -23,8 +23,8 @@ def view(
     host: str = typer.Option("127.0.0.1", "--host", help="Address the WebSocket server binds (loopback by default)."),
     port: int = typer.Option(8765, "--port", help="WebSocket port (0 = a free one, printed)."),
     status_hz: float = typer.Option(2.0, "--status-hz", help="How often to ask the controller's status [Hz] (0 = never)."),
-    state_hz: float = typer.Option(30.0, "--state-hz", help="Forward at most this many joint state / command / pose messages per second per key [Hz] (0 = all; the state comes at 500 Hz)."),
-    camera_hz: float = typer.Option(10.0, "--camera-hz", help="Forward at most this many frames per second per camera [Hz] (0 = all)."),
+    state_hz: float = typer.Option(30.0, "--state-hz", help="Forward at most this many joint state / command / pose messages per second per key [Hz] (the state comes at 500 Hz)."),
+    camera_hz: float = typer.Option(10.0, "--camera-hz", help="Forward at most this many frames per second per camera [Hz]."),
     all_streams: bool = typer.Option(False, "--all-streams", help="Also view the leader, the task objects and the end-effector poses."),
     episode: Path = typer.Option(None, "--episode", help="Play this recorded episode (.mcap) into the view instead of the live bus."),
     speed: float = typer.Option(1.0, "--speed", help="Playback speed of --episode (1 = as recorded)."),
@@ -46,9 +46,11 @@ def view(
         check_id(robot)
         if not 0 <= port <= 65535:
             raise DfmpError(f"--port must be in 0..65535, got {port}")
-        for name, v in (("--status-hz", status_hz), ("--state-hz", state_hz), ("--camera-hz", camera_hz)):
-            if not 0 <= v < float("inf"):
-                raise DfmpError(f"{name} must be a finite number >= 0, got {v}")
+        if not 0 <= status_hz <= 1000:
+            raise DfmpError(f"--status-hz must be in [0, 1000] Hz, got {status_hz}")
+        for name, v in (("--state-hz", state_hz), ("--camera-hz", camera_hz)):
+            if not 0 < v <= 1000:
+                raise DfmpError(f"{name} must be in (0, 1000] Hz, got {v}")
         if not speed > 0:
             raise DfmpError(f"--speed must be > 0, got {speed}")
         what = f"episode {episode}" if episode is not None else f"live view of dfmp/{robot}/**"

@@ -16,8 +16,11 @@ listens beyond loopback unless ``--host`` says so) and streams, as they arrive o
     /safety/status                        JSON, polled from the robot node's e-stop queryable (verb ``status``)
 
 Its cost stays small beside a 500 Hz robot: the view's own Zenoh session downsamples on ingress (in Zenoh,
-before any Python runs) the joint streams to ``state_hz`` (30 Hz) and each camera to ``camera_hz``
-(10 Hz), and a message no client subscribed to is neither decoded nor encoded.
+before any Python runs) the display streams to ``state_hz`` (30 Hz) and each camera to ``camera_hz``
+(10 Hz); what passes waits in a ring of one sample per key (of 16 for the cameras) that one Python thread
+reads at the display rate, so Python wakes 30 times a second however fast the robot publishes; a
+message no client subscribed to is neither decoded nor encoded. Chunks, episode events and safety
+rejections come each through a callback (every one counts).
 
 ``dfmp view --episode FILE.mcap`` plays a recorded episode into the same topics (looping, at its recorded
 pace or ``--speed``). Open Foxglove, "Open connection" -> ``ws://127.0.0.1:8765``, and import the layout
@@ -70,7 +73,8 @@ _STREAMS = {"state": Stream.STATE, "command": Stream.COMMAND, "leader": Stream.L
             "ee_pose": Stream.EE_POSE, "episode/events": Stream.EVENTS}
 _TOPIC_OF = {sub: stream.value for sub, stream in _STREAMS.items()} | {"policy/chunk": "/policy/chunk",
                                                                      "command/rejected": "/safety/rejected"}
-VIEWED = ("state", "command", "camera/*", "policy/chunk", "episode/events", "command/rejected")  # sub-keys subscribed to
+RINGED = ("state", "command", "camera/*")  # sub-keys viewed at a display rate: only the latest sample counts
+EVERY = ("policy/chunk", "episode/events", "command/rejected")  # sub-keys of which every sample is viewed
 EXTRA_STREAMS = ("leader", "objects", "ee_pose")  # also with ViewConfig.all_streams (each adds one 100-500 Hz stream)
 DISPLAY_RATE_KEYS = ("state", "command", "leader", "objects", "ee_pose")  # downsampled to state_hz
 
@@ -85,7 +89,7 @@ class ViewConfig:
     """Attributes: robot_id; host/port of the WebSocket server (loopback by default); status_hz: how often
     the controller's and the robot's safety status are asked for [Hz] (0 = never); state_hz: the most joint
     state / command / leader / object / pose messages per second forwarded per key [Hz]; camera_hz: the
-    most frames per second forwarded per camera [Hz] (0 = every message, for either); all_streams: also
+    most frames per second forwarded per camera [Hz] (both > 0); all_streams: also
     view the leader, the task objects and the end-effector poses (:data:`EXTRA_STREAMS`; each is another
     stream of up to the driver's rate that this session receives before it downsamples)."""
 
@@ -103,8 +107,9 @@ class ViewConfig:
             raise ViewError(f"view port must be in 0..65535, got {self.port}")
         for name in ("status_hz", "state_hz", "camera_hz"):
             v = getattr(self, name)
-            if not 0 <= v < float("inf"):
-                raise ViewError(f"{name} must be a finite number >= 0, got {v}")
+            low = 0.0 if name == "status_hz" else 1e-3  # the display rates pace the view's poll thread
+            if not low <= v <= 1000.0:
+                raise ViewError(f"{name} must be in [{low:g}, 1000] Hz, got {v}")
 
 
 def downsampling(robot_id: str, state_hz: float, camera_hz: float) -> list[dict]:
@@ -313,12 +318,21 @@ def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any
     except BaseException:
         server.stop()
         raise
+    stop = stop or threading.Event()
+    rings: list[Any] = []
+    poller = threading.Thread(target=_poll_rings, args=(rings, view, stop, node, max(config.state_hz, config.camera_hz)),
+                              name="dfmp-view-poll", daemon=True)
     try:
-        for sub in (*VIEWED, *(EXTRA_STREAMS if config.all_streams else ())):  # only these keys travel here
+        import zenoh
+
+        for sub in (*RINGED, *(EXTRA_STREAMS if config.all_streams else ())):  # only these keys travel here
+            capacity = 16 if sub.endswith("*") else 1  # the latest sample (of each camera): Rust keeps it, no Python runs
+            rings.append(node.session.declare_subscriber(f"{keys.ns(rid)}/{sub}", zenoh.handlers.RingChannel(capacity)))
+        for sub in EVERY:  # each of these matters: a callback per sample
             node.subscribe_raw(f"{keys.ns(rid)}/{sub}", view.on_payload)
+        poller.start()
         if ready is not None:
             ready(server.port)
-        stop = stop or threading.Event()
         period = 1.0 / config.status_hz if config.status_hz > 0 else 0.5
         polled = (("/controller/status", controller_status_key(rid), b""), ("/safety/status", keys.estop(rid), b"status"))
         while not (stop.is_set() or node.stopping):
@@ -331,9 +345,28 @@ def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any
                         log.debug("%s: %s", key, e)
             stop.wait(period)
     finally:
+        stop.set()
+        if poller.is_alive():
+            poller.join(5.0)
+        for ring in rings:
+            ring.undeclare()
         node.close()
         server.stop()
     return dict(view.counters)
+
+
+def _poll_rings(rings: list[Any], view: LiveView, stop: threading.Event, node: Any, hz: float) -> None:
+    """Forward the latest sample of each ring subscriber ``hz`` times a second [Hz] until ``stop``: one
+    Python wake-up per tick, however fast the robot publishes."""
+    gap_s = 1.0 / hz
+    while not (stop.wait(gap_s) or node.stopping):
+        for ring in rings:
+            while (sample := ring.try_recv()) is not None:
+                try:
+                    view.on_payload(str(sample.key_expr), sample.payload.to_bytes())
+                except Exception:
+                    view.counters["errors"] = view.counters.get("errors", 0) + 1
+                    log.exception("live view: forwarding %s failed", sample.key_expr)
 
 
 @contextmanager

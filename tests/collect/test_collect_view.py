@@ -188,8 +188,9 @@ def test_view_arguments_are_checked_in_one_line(tmp_path):
                       (["view", "--robot", "a/b"], "robot id"),
                       (["view", "--episode", str(tmp_path / "none.mcap")], "does not exist"),
                       (["view", "--episode", str(tmp_path), "--speed", "0"], "--speed must be > 0"),
-                      (["view", "--state-hz", "-1"], "--state-hz must be a finite number >= 0"),
-                      (["view", "--camera-hz", "inf"], "--camera-hz must be a finite number >= 0")):
+                      (["view", "--state-hz", "0"], "--state-hz must be in (0, 1000] Hz"),
+                      (["view", "--camera-hz", "inf"], "--camera-hz must be in (0, 1000] Hz"),
+                      (["view", "--status-hz", "nan"], "--status-hz must be in [0, 1000] Hz")):
         res = runner.invoke(build_app(), args)
         assert res.exit_code == 2 and msg in res.output and "Traceback" not in res.output, res.output
 
