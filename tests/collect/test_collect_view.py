@@ -235,3 +235,27 @@ def test_a_sim_replay_with_view_shows_the_replayed_state_commands_and_camera(tmp
     assert len(message_class("dfmp.JointCommand").FromString(got["/command"]).position) == 6
     image = message_class("foxglove.CompressedImage").FromString(got["/camera/front"])
     assert image.format == "jpeg" and image.data[:2] == b"\xff\xd8"
+
+
+@pytest.mark.timeout(240)
+def test_a_replay_on_a_robot_node_with_view_shows_its_bus(tmp_path, private_bus):
+    from dfmp.collect.session import CollectConfig, run_collect
+
+    run_collect(CollectConfig(episodes=1, out=tmp_path / "c", fast=True, cameras=(), max_seconds=6.0, keep_failures=True), progress=False)
+    ep = next((tmp_path / "c" / "episodes").glob("episode_*.mcap"))
+    replay = subprocess.Popen([sys.executable, "-m", "dfmp", "replay", str(ep), "--real", "--driver", "kinematic", "--view",
+                               "--view-port", "0"], env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        seen = []
+        while (line := replay.stdout.readline()) and not (m := re.search(r"live view on ws://127\.0\.0\.1:(\d+)", line)) and len(seen) < 50:
+            seen.append(line)
+        assert m, seen
+        got = first_messages(int(m.group(1)), {"/state", "/command", "/safety/status"}, deadline_s=120)
+        rest = replay.communicate(timeout=120)[0]
+    finally:
+        if replay.poll() is None:
+            replay.kill()
+    assert replay.returncode == 0 and "replayed" in rest, rest
+    assert {"/state", "/command", "/safety/status"} <= set(got), got.keys()
+    assert message_class("dfmp.JointCommand").FromString(got["/command"]).source == "replay"
+    assert json.loads(got["/safety/status"])["estop"] is False
