@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from dfmp.bus import keys
+from dfmp.bus.node import is_concrete
 from dfmp.collect.errors import CollectError
 from dfmp.collect.mcap_schemas import SCHEMA_OF, Stream, encode_record, schema_data
 from dfmp.messages import (
@@ -73,10 +74,10 @@ _STREAMS = {"state": Stream.STATE, "command": Stream.COMMAND, "leader": Stream.L
             "ee_pose": Stream.EE_POSE, "episode/events": Stream.EVENTS}
 _TOPIC_OF = {sub: stream.value for sub, stream in _STREAMS.items()} | {"policy/chunk": "/policy/chunk",
                                                                      "command/rejected": "/safety/rejected"}
-RINGED = ("state", "command", "camera/*")  # sub-keys viewed at a display rate: only the latest sample counts
+DISPLAY = ("state", "command")  # sub-keys viewed at state_hz: only the latest sample counts
+EXTRA_STREAMS = ("leader", "objects", "ee_pose")  # also, with ViewConfig.all_streams (each one more 100-500 Hz stream)
+CAMERAS = "camera/*"  # each camera at camera_hz
 EVERY = ("policy/chunk", "episode/events", "command/rejected")  # sub-keys of which every sample is viewed
-EXTRA_STREAMS = ("leader", "objects", "ee_pose")  # also with ViewConfig.all_streams (each adds one 100-500 Hz stream)
-DISPLAY_RATE_KEYS = ("state", "command", "leader", "objects", "ee_pose")  # downsampled to state_hz
 
 
 def controller_status_key(robot_id: str) -> str:
@@ -120,9 +121,9 @@ def downsampling(robot_id: str, state_hz: float, camera_hz: float) -> list[dict]
     before any Python runs. The rules start with ``**/`` so they also match under a Zenoh ``namespace``.
     """
     ns = keys.ns(robot_id)
-    rules = [{"key_expr": f"**/{ns}/{sub}", "freq": float(state_hz)} for sub in DISPLAY_RATE_KEYS] if state_hz > 0 else []
+    rules = [{"key_expr": f"**/{ns}/{sub}", "freq": float(state_hz)} for sub in (*DISPLAY, *EXTRA_STREAMS)] if state_hz > 0 else []
     if camera_hz > 0:
-        rules.append({"key_expr": f"**/{ns}/camera/*", "freq": float(camera_hz)})
+        rules.append({"key_expr": f"**/{ns}/{CAMERAS}", "freq": float(camera_hz)})
     return [{"messages": ["put"], "flows": ["ingress"], "rules": rules}] if rules else []
 
 
@@ -325,8 +326,8 @@ def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any
     try:
         import zenoh
 
-        for sub in (*RINGED, *(EXTRA_STREAMS if config.all_streams else ())):  # only these keys travel here
-            capacity = 16 if sub.endswith("*") else 1  # the latest sample (of each camera): Rust keeps it, no Python runs
+        for sub in (*DISPLAY, CAMERAS, *(EXTRA_STREAMS if config.all_streams else ())):  # only these keys travel here
+            capacity = 16 if sub == CAMERAS else 1  # the latest sample (of each camera): Rust keeps it, no Python runs
             rings.append(node.session.declare_subscriber(f"{keys.ns(rid)}/{sub}", zenoh.handlers.RingChannel(capacity)))
         for sub in EVERY:  # each of these matters: a callback per sample
             node.subscribe_raw(f"{keys.ns(rid)}/{sub}", view.on_payload)
@@ -362,8 +363,12 @@ def _poll_rings(rings: list[Any], view: LiveView, stop: threading.Event, node: A
     while not (stop.wait(gap_s) or node.stopping):
         for ring in rings:
             while (sample := ring.try_recv()) is not None:
+                key = str(sample.key_expr)
+                if not is_concrete(key):  # a put on a wildcard key names no one stream: dropped, as Node does
+                    view.counters["malformed"] += 1
+                    continue
                 try:
-                    view.on_payload(str(sample.key_expr), sample.payload.to_bytes())
+                    view.on_payload(key, sample.payload.to_bytes())
                 except Exception:
                     view.counters["errors"] = view.counters.get("errors", 0) + 1
                     log.exception("live view: forwarding %s failed", sample.key_expr)
