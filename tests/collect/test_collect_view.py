@@ -19,7 +19,6 @@ from dfmp.collect.view_client import first_messages
 from dfmp.messages import ActionChunk, CameraFrame, EpisodeEvent, EpisodeEventKind, JointState, encode
 
 
-
 def test_live_view_component_forwards_each_stream_and_drops_malformed(tmp_path):
     import foxglove
     from mcap.reader import make_reader
