@@ -3,16 +3,28 @@
 ``dfmp view --robot ur5`` starts a foxglove-sdk WebSocket server (127.0.0.1:8765 by default; nothing
 listens beyond loopback unless ``--host`` says so) and streams, as they arrive on ``dfmp/<rid>/...``:
 
-    /state, /command, /leader, /objects   foxglove.JointStates  (the recorder's conversion, one source)
-    /ee_pose                              foxglove.PosesInFrame
-    /camera/<name>                        foxglove.CompressedImage (jpeg/png) or foxglove.RawImage (rgb8, ...)
+    /state                                foxglove.JointStates  (the recorder's schemas and conversion, one source)
+    /command                              dfmp.JointCommand (position [rad], gripper [0, 1], source)
+    /leader, /objects, /ee_pose           with ``--all-streams``: dfmp.JointCommand, foxglove.JointStates,
+                                          foxglove.PosesInFrame
+    /camera/<name>                        foxglove.CompressedImage (the bus's jpeg/png bytes, not re-encoded)
+                                          or foxglove.RawImage (rgb8, ...)
     /policy/chunk                         JSON: the current action chunk as a trajectory
                                           (``t`` [s from its stamp], ``actions`` (T, D), one array per dim)
-    /events                               foxglove.Log (episode start / keep / discard)
+    /events, /safety/rejected             dfmp.EpisodeEvent (episode start / keep / discard; refused commands)
     /controller/status                    JSON, polled from the controller's status queryable (deploy)
+    /safety/status                        JSON, polled from the robot node's e-stop queryable (verb ``status``)
+
+Its cost stays small beside a 500 Hz robot: the view's own Zenoh session downsamples on ingress (in Zenoh,
+before any Python runs) the display streams to ``state_hz`` (30 Hz) and each camera to ``camera_hz``
+(10 Hz); what passes waits in a ring of one sample per key (of 16 for the cameras) that one Python thread
+reads at the display rate, so Python wakes 30 times a second however fast the robot publishes; a
+message no client subscribed to is neither decoded nor encoded. Chunks, episode events and safety
+rejections come each through a callback (every one counts).
 
 ``dfmp view --episode FILE.mcap`` plays a recorded episode into the same topics (looping, at its recorded
-pace or ``--speed``). Open Foxglove, "Open connection" -> ``ws://127.0.0.1:8765``, and import the layout ``dfmp/collect/foxglove_layout.json``.
+pace or ``--speed``). Open Foxglove, "Open connection" -> ``ws://127.0.0.1:8765``, and import the layout
+``dfmp/collect/foxglove_layout.json``.
 
 :class:`LiveView` is the component (bus payloads in, channel messages out, no I/O of its own beyond the
 foxglove context it logs to); :func:`run_view` is the node that wires it to Zenoh and a server.
@@ -25,7 +37,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
@@ -33,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from dfmp.bus import keys
+from dfmp.bus.node import is_concrete
 from dfmp.collect.errors import CollectError
 from dfmp.collect.mcap_schemas import SCHEMA_OF, Stream, encode_record, schema_data
 from dfmp.messages import (
@@ -53,9 +66,18 @@ DEFAULT_PORT = 8765
 
 class ViewError(CollectError):
     """The live view could not start (a port in use, ...)."""
+
+
 RAW_IMAGE_ENCODINGS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
+# bus sub-key -> the recorder stream (its schema and topic) a viewed message goes out as
 _STREAMS = {"state": Stream.STATE, "command": Stream.COMMAND, "leader": Stream.LEADER, "objects": Stream.OBJECTS,
             "ee_pose": Stream.EE_POSE, "episode/events": Stream.EVENTS}
+_TOPIC_OF = {sub: stream.value for sub, stream in _STREAMS.items()} | {"policy/chunk": "/policy/chunk",
+                                                                     "command/rejected": "/safety/rejected"}
+DISPLAY = ("state", "command")  # sub-keys viewed at state_hz: only the latest sample counts
+EXTRA_STREAMS = ("leader", "objects", "ee_pose")  # also, with ViewConfig.all_streams (each one more 100-500 Hz stream)
+CAMERAS = "camera/*"  # each camera at camera_hz
+EVERY = ("policy/chunk", "episode/events", "command/rejected")  # sub-keys of which every sample is viewed
 
 
 def controller_status_key(robot_id: str) -> str:
@@ -66,33 +88,59 @@ def controller_status_key(robot_id: str) -> str:
 @dataclass(frozen=True)
 class ViewConfig:
     """Attributes: robot_id; host/port of the WebSocket server (loopback by default); status_hz: how often
-    the controller's status is asked for [Hz] (0 = never); max_hz: per-key forwarding cap (see LiveView)."""
+    the controller's and the robot's safety status are asked for [Hz] (0 = never); state_hz: the most joint
+    state / command / leader / object / pose messages per second forwarded per key [Hz]; camera_hz: the
+    most frames per second forwarded per camera [Hz] (both > 0); all_streams: also
+    view the leader, the task objects and the end-effector poses (:data:`EXTRA_STREAMS`; each is another
+    stream of up to the driver's rate that this session receives before it downsamples)."""
 
     robot_id: str = "ur5"
     host: str = "127.0.0.1"
     port: int = DEFAULT_PORT
     status_hz: float = 2.0
-    max_hz: float = 60.0
+    state_hz: float = 30.0
+    camera_hz: float = 10.0
+    all_streams: bool = False
+
+    def __post_init__(self) -> None:
+        keys.check_id(self.robot_id)
+        if not 0 <= self.port <= 65535:
+            raise ViewError(f"view port must be in 0..65535, got {self.port}")
+        for name in ("status_hz", "state_hz", "camera_hz"):
+            v = getattr(self, name)
+            low = 0.0 if name == "status_hz" else 1e-3  # the display rates pace the view's poll thread
+            if not low <= v <= 1000.0:
+                raise ViewError(f"{name} must be in [{low:g}, 1000] Hz, got {v}")
+
+
+def downsampling(robot_id: str, state_hz: float, camera_hz: float) -> list[dict]:
+    """Zenoh ``downsampling`` settings of the view's own session: on ingress, each display-rate key of
+    ``robot_id`` at most ``state_hz`` and each camera at most ``camera_hz`` [Hz] (0 = not limited).
+
+    Zenoh drops a sample that comes sooner than 1/freq after the last one it let through on that key,
+    before any Python runs. The rules start with ``**/`` so they also match under a Zenoh ``namespace``.
+    """
+    ns = keys.ns(robot_id)
+    rules = [{"key_expr": f"**/{ns}/{sub}", "freq": float(state_hz)} for sub in (*DISPLAY, *EXTRA_STREAMS)] if state_hz > 0 else []
+    if camera_hz > 0:
+        rules.append({"key_expr": f"**/{ns}/{CAMERAS}", "freq": float(camera_hz)})
+    return [{"messages": ["put"], "flows": ["ingress"], "rules": rules}] if rules else []
 
 
 class LiveView:
     """Bus payloads -> Foxglove channels of ``context`` (one channel per topic, made on first use).
 
-    ``max_hz``: the most messages per second forwarded per key (the robot state comes at the driver's
-    500 Hz; a screen needs far fewer): a sample that arrives sooner after the last one forwarded on its key
-    is skipped before it is decoded. 0 forwards everything.
-    ``counters``: messages forwarded per topic, ``malformed`` payloads dropped, ``skipped`` by max_hz.
+    A message for a channel no sink (client, MCAP writer) subscribes to is counted ``unwatched`` and
+    neither decoded nor encoded. ``counters``: messages logged per topic, ``malformed`` payloads dropped,
+    ``unwatched``.
     """
 
-    def __init__(self, robot_id: str, context: Any, max_hz: float = 60.0, now_ns: Any = time.monotonic_ns) -> None:
-        self.now_ns = now_ns  # arrival clock of the max_hz cap [ns]
+    def __init__(self, robot_id: str, context: Any) -> None:
         self.prefix = keys.ns(robot_id) + "/"
         self.context = context
-        self.min_gap_ns = int(1e9 / max_hz) if max_hz > 0 else 0
-        self._last_ns: dict[str, int] = {}
         self._channels: dict[str, Any] = {}
         self._lock = threading.Lock()
-        self.counters: dict[str, int] = {"malformed": 0, "skipped": 0}
+        self.counters: dict[str, int] = {"malformed": 0, "unwatched": 0}
 
     def _channel(self, topic: str, kind: str) -> Any:
         import foxglove
@@ -121,53 +169,65 @@ class LiveView:
         name = SCHEMA_OF[Stream(kind)]
         return name, schema_data(name)
 
-    def _log(self, topic: str, kind: str, data: Any, stamp_ns: int) -> None:
-        self._channel(topic, kind).log(data, log_time=int(stamp_ns))
+    def _log(self, topic: str, kind: str, make: Callable[[], Any], stamp_ns: int) -> bool:
+        """Log ``make()`` on ``topic`` if anyone watches it (True); else count it unwatched (False)."""
+        ch = self._channel(topic, kind)
+        if not ch.has_sinks():
+            self.counters["unwatched"] += 1
+            return False
+        ch.log(make(), log_time=int(stamp_ns))
         self.counters[topic] = self.counters.get(topic, 0) + 1
+        return True
+
+    def _unwatched(self, sub: str) -> bool:
+        """True when ``sub``'s channel exists and nobody subscribes to it (checked before decoding)."""
+        topic = _TOPIC_OF.get(sub) or ("/" + sub if sub.startswith("camera/") else None)
+        ch = self._channels.get(topic) if topic else None
+        return ch is not None and not ch.has_sinks()
 
     def on_payload(self, key: str, payload: bytes) -> str | None:
-        """Forward one bus sample; returns the topic it went to (None: not a viewed key, or dropped)."""
+        """Forward one bus sample; returns the topic it went to (None: not a viewed key, unwatched, or dropped)."""
         if not key.startswith(self.prefix):
             return None
-        if self.min_gap_ns:
-            now = self.now_ns()
-            if now - self._last_ns.get(key, -self.min_gap_ns) < self.min_gap_ns:
-                self.counters["skipped"] += 1
-                return None
-            self._last_ns[key] = now
+        sub = key[len(self.prefix) :]
+        if self._unwatched(sub):
+            self.counters["unwatched"] += 1
+            return None
         try:
             msg = decode(payload)
         except MessageError:
             self.counters["malformed"] += 1
             return None
-        return self.on_message(key[len(self.prefix) :], msg)
+        return self.on_message(sub, msg)
 
     def on_message(self, sub: str, msg: Any) -> str | None:
-        """Forward one decoded message from key ``dfmp/<rid>/<sub>``; returns its topic (None: not viewed)."""
+        """Forward one decoded message from key ``dfmp/<rid>/<sub>``; returns its topic (None: not viewed, or
+        nobody watches it)."""
         if sub in _STREAMS and isinstance(msg, JointState | JointCommand | EndEffectorPose | EpisodeEvent):
             stream = _STREAMS[sub]
-            self._log(stream.value, stream.value, encode_record(msg, stream), msg.stamp_ns)
-            return stream.value
-        if sub.startswith("camera/") and isinstance(msg, CameraFrame):
-            topic = "/camera/" + sub[len("camera/") :]
+            topic, kind, make = stream.value, stream.value, lambda: encode_record(msg, stream)
+        elif sub == "command/rejected" and isinstance(msg, EpisodeEvent):
+            topic, kind, make = "/safety/rejected", Stream.EVENTS.value, lambda: encode_record(msg, Stream.EVENTS)
+        elif sub.startswith("camera/") and isinstance(msg, CameraFrame):
+            topic = "/" + sub
             if msg.encoding in RAW_IMAGE_ENCODINGS:
-                self._log(topic, "raw_image", _raw_image(msg), msg.stamp_ns)
-            else:
-                self._log(topic, Stream.CAMERA.value, encode_record(msg, Stream.CAMERA), msg.stamp_ns)
-            return topic
-        if sub == "policy/chunk" and isinstance(msg, ActionChunk):
-            self._log("/policy/chunk", "json", chunk_json(msg), msg.stamp_ns)
-            return "/policy/chunk"
-        return None
+                kind, make = "raw_image", lambda: _raw_image(msg)
+            else:  # the camera's own compressed bytes, passed through
+                kind, make = Stream.CAMERA.value, lambda: encode_record(msg, Stream.CAMERA)
+        elif sub == "policy/chunk" and isinstance(msg, ActionChunk):
+            topic, kind, make = "/policy/chunk", "json", lambda: chunk_json(msg)
+        else:
+            return None
+        return topic if self._log(topic, kind, make, msg.stamp_ns) else None
 
-    def on_status(self, reply: bytes, stamp_ns: int) -> None:
-        """Forward one controller status reply (JSON bytes); a reply that is not JSON is dropped and counted."""
+    def on_status(self, topic: str, reply: bytes, stamp_ns: int) -> None:
+        """Forward one status reply (JSON bytes) on ``topic``; a reply that is not JSON is dropped and counted."""
         try:
             status = json.loads(reply)
         except ValueError:
             self.counters["malformed"] += 1
             return
-        self._log("/controller/status", "json", status if isinstance(status, dict) else {"status": status}, stamp_ns)
+        self._log(topic, "json", lambda: status if isinstance(status, dict) else {"status": status}, stamp_ns)
 
 
 def _raw_image(msg: CameraFrame) -> bytes:
@@ -227,6 +287,18 @@ def play_episode(view: LiveView, path: Any, speed: float = 1.0, stop: threading.
     return sent
 
 
+def start_server(name: str, host: str, port: int, context: Any) -> Any:
+    """A foxglove WebSocket server on ``host:port`` for ``context``; a port in use is a :class:`ViewError`."""
+    import foxglove
+
+    if not 0 <= port <= 65535:
+        raise ViewError(f"the live view's port must be in 0..65535, got {port}")
+    try:
+        return foxglove.start_server(name=name, host=host, port=port, context=context)
+    except RuntimeError as e:
+        raise ViewError(f"the live view cannot listen on {host}:{port} ({e}); choose another port (0 = a free one)") from None
+
+
 def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any = None) -> dict[str, int]:
     """Serve the live view until SIGINT/SIGTERM (or ``stop``); returns the per-topic counters.
 
@@ -234,30 +306,86 @@ def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any
     """
     import foxglove
 
+    from dfmp.bus import BusConfig
     from dfmp.bus.node import Node, RpcError
 
+    rid = config.robot_id
+    bus = BusConfig.from_env(settings=(("downsampling", json.dumps(downsampling(rid, config.state_hz, config.camera_hz))),))
     ctx = foxglove.Context()
-    server = foxglove.start_server(name=f"dfmp {config.robot_id}", host=config.host, port=config.port, context=ctx)
-    view = LiveView(config.robot_id, ctx, max_hz=config.max_hz)
-    node = Node("view", "tool", config.robot_id).open()
+    server = start_server(f"dfmp {rid}", config.host, config.port, ctx)
+    view = LiveView(rid, ctx)
     try:
-        node.subscribe_raw(f"{keys.ns(config.robot_id)}/**", view.on_payload)
+        node = Node("view", "tool", rid, config=bus).open()
+    except BaseException:
+        server.stop()
+        raise
+    stop = stop or threading.Event()
+    rings: list[Any] = []
+    poller = threading.Thread(target=_poll_rings, args=(rings, view, stop, node, max(config.state_hz, config.camera_hz)),
+                              name="dfmp-view-poll", daemon=True)
+    try:
+        import zenoh
+
+        for sub in (*DISPLAY, CAMERAS, *(EXTRA_STREAMS if config.all_streams else ())):  # only these keys travel here
+            capacity = 16 if sub == CAMERAS else 1  # the latest sample (of each camera): Rust keeps it, no Python runs
+            rings.append(node.session.declare_subscriber(f"{keys.ns(rid)}/{sub}", zenoh.handlers.RingChannel(capacity)))
+        for sub in EVERY:  # each of these matters: a callback per sample
+            node.subscribe_raw(f"{keys.ns(rid)}/{sub}", view.on_payload)
+        poller.start()
         if ready is not None:
             ready(server.port)
-        stop = stop or threading.Event()
         period = 1.0 / config.status_hz if config.status_hz > 0 else 0.5
+        polled = (("/controller/status", controller_status_key(rid), b""), ("/safety/status", keys.estop(rid), b"status"))
         while not (stop.is_set() or node.stopping):
             if config.status_hz > 0:
-                try:
-                    for reply in node.get(controller_status_key(config.robot_id), timeout_s=period):
-                        view.on_status(reply, time.time_ns())
-                except RpcError as e:
-                    log.debug("controller status: %s", e)
+                for topic, key, payload in polled:  # "status" asks the e-stop queryable, never latches it
+                    try:
+                        for reply in node.get(key, payload=payload, timeout_s=period / 2):
+                            view.on_status(topic, reply, time.time_ns())
+                    except RpcError as e:
+                        log.debug("%s: %s", key, e)
             stop.wait(period)
     finally:
+        stop.set()
+        if poller.is_alive():
+            poller.join(5.0)
+        for ring in rings:
+            ring.undeclare()
         node.close()
         server.stop()
     return dict(view.counters)
+
+
+def _poll_rings(rings: list[Any], view: LiveView, stop: threading.Event, node: Any, hz: float) -> None:
+    """Forward the latest sample of each ring subscriber ``hz`` times a second [Hz] until ``stop``: one
+    Python wake-up per tick, however fast the robot publishes."""
+    gap_s = 1.0 / hz
+    while not (stop.wait(gap_s) or node.stopping):
+        for ring in rings:
+            while (sample := ring.try_recv()) is not None:
+                key = str(sample.key_expr)
+                if not is_concrete(key):  # a put on a wildcard key names no one stream: dropped, as Node does
+                    view.counters["malformed"] += 1
+                    continue
+                try:
+                    view.on_payload(key, sample.payload.to_bytes())
+                except Exception:
+                    view.counters["errors"] = view.counters.get("errors", 0) + 1
+                    log.exception("live view: forwarding %s failed", sample.key_expr)
+
+
+@contextmanager
+def served_view(name: str, host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> Iterator[tuple[LiveView, int]]:
+    """``with served_view("dfmp replay") as (view, port):`` a :class:`LiveView` on its own WebSocket server for
+    the block, fed by the caller (no bus); ``port`` is the one bound (0 picks a free one)."""
+    import foxglove
+
+    ctx = foxglove.Context()
+    server = start_server(name, host, port, ctx)
+    try:
+        yield LiveView("episode", ctx), server.port
+    finally:
+        server.stop()
 
 
 def serve_episode(path: Any, host: str = "127.0.0.1", port: int = DEFAULT_PORT, speed: float = 1.0, loop: bool = True,
@@ -267,8 +395,6 @@ def serve_episode(path: Any, host: str = "127.0.0.1", port: int = DEFAULT_PORT, 
     ``stop``. Returns the messages sent."""
     import signal
 
-    import foxglove
-
     msgs = episode_messages(path)  # read (and fail) before binding anything
     if not msgs:
         raise ValueError(f"{path} holds no viewable messages")
@@ -277,23 +403,54 @@ def serve_episode(path: Any, host: str = "127.0.0.1", port: int = DEFAULT_PORT, 
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, lambda *_: stop.set())
-    ctx = foxglove.Context()
-    server = foxglove.start_server(name=f"dfmp episode {path}", host=host, port=port, context=ctx)
-    view = LiveView("episode", ctx)
     sent = 0
     try:
-        if ready is not None:
-            ready(server.port)
-        while not stop.is_set():
-            sent += play_episode(view, msgs, speed=speed, stop=stop)
-            if not loop:
-                break
-            stop.wait(0.5)
+        with served_view(f"dfmp episode {path}", host, port) as (view, bound):
+            if ready is not None:
+                ready(bound)
+            while not stop.is_set():
+                sent += play_episode(view, msgs, speed=speed, stop=stop)
+                if not loop:
+                    break
+                stop.wait(0.5)
     finally:
-        server.stop()
         for sig, handler in old.items():
             signal.signal(sig, handler)
     return sent
+
+
+class PacedFeed:
+    """A lock-step replay shown live: the ``observer`` of :func:`dfmp.collect.lockstep.replay_episode` that
+    holds each step until its recorded time (``speed`` x the recorded pace, on ``clock``) and logs the
+    sim's state and the recorded command into ``view``, and every ``1 / camera_hz`` s a frame of each of
+    ``cameras`` (:class:`dfmp.robots.cameras.Camera`), all stamped with the command's recorded time."""
+
+    def __init__(self, view: LiveView, cameras: tuple[Any, ...] = (), camera_hz: float = 10.0, speed: float = 1.0,
+                 clock: Any = None) -> None:
+        from dfmp.clock import WallClock
+
+        if not speed > 0 or not camera_hz > 0:
+            raise ViewError(f"speed and camera_hz must be > 0, got {speed} and {camera_hz}")
+        self.view, self.cameras, self.speed = view, cameras, speed
+        self.camera_gap_ns = int(1e9 / camera_hz)
+        self.clock = clock or WallClock()
+        self._t0: tuple[int, int] | None = None  # (clock, recorded) time of the first command [ns]
+        self._last_frame_ns: int | None = None
+
+    def __call__(self, state: JointState, command: JointCommand) -> None:
+        from dataclasses import replace
+
+        if self._t0 is None:
+            self._t0 = (self.clock.now_ns(), command.stamp_ns)
+        self.clock.sleep_until_ns(self._t0[0] + int((command.stamp_ns - self._t0[1]) / self.speed))
+        stamp = command.stamp_ns
+        self.view.on_message("state", replace(state, stamp_ns=stamp))
+        self.view.on_message("command", command)
+        if self.cameras and (self._last_frame_ns is None or stamp - self._last_frame_ns >= self.camera_gap_ns):
+            self._last_frame_ns = stamp
+            for cam in self.cameras:
+                if (frame := cam.grab()) is not None:
+                    self.view.on_message(f"camera/{cam.name}", replace(frame, stamp_ns=stamp))
 
 
 @contextmanager
@@ -315,12 +472,14 @@ def background_view(robot_id: str | None, port: int = DEFAULT_PORT, host: str = 
 
     th = threading.Thread(target=target, name="dfmp-view", daemon=True)
     th.start()
-    bound.wait(30.0)
+    if not bound.wait(30.0):
+        stop.set()
+        raise ViewError("the live view did not start within 30 s")
     if failed:
-        raise ViewError(f"the live view could not start: {failed[0]}")
-    log.warning("live view on ws://%s:%d", host, port_box[0] if port_box else port)
+        err = failed[0]
+        raise err if isinstance(err, ViewError) else ViewError(f"the live view could not start: {err}")
     try:
-        yield port_box[0] if port_box else None
+        yield port_box[0]
     finally:
         stop.set()
         th.join(10.0)
