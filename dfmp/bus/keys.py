@@ -104,6 +104,16 @@ def episode(robot_id: str, verb: str) -> str:
     return f"{ns(robot_id)}/episode/{verb}"
 
 
+def policy_status(robot_id: str) -> str:
+    """The policy node's status queryable (JSON: streams, waiting_for, chunks)."""
+    return f"{ns(robot_id)}/policy/status"
+
+
+def controller_status(robot_id: str) -> str:
+    """The deploy controller's status queryable (JSON reply)."""
+    return f"{ns(robot_id)}/controller/status"
+
+
 def estop(robot_id: str) -> str:
     return f"{ns(robot_id)}/estop"
 

@@ -80,11 +80,6 @@ CAMERAS = "camera/*"  # each camera at camera_hz
 EVERY = ("policy/chunk", "episode/events", "command/rejected")  # sub-keys of which every sample is viewed
 
 
-def controller_status_key(robot_id: str) -> str:
-    """The controller's status queryable (served by ``dfmp deploy``; the view only asks it)."""
-    return f"{keys.ns(robot_id)}/controller/status"
-
-
 @dataclass(frozen=True)
 class ViewConfig:
     """Attributes: robot_id; host/port of the WebSocket server (loopback by default); status_hz: how often
@@ -335,7 +330,7 @@ def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any
         if ready is not None:
             ready(server.port)
         period = 1.0 / config.status_hz if config.status_hz > 0 else 0.5
-        polled = (("/controller/status", controller_status_key(rid), b""), ("/safety/status", keys.estop(rid), b"status"))
+        polled = (("/controller/status", keys.controller_status(rid), b""), ("/safety/status", keys.estop(rid), b"status"))
         while not (stop.is_set() or node.stopping):
             if config.status_hz > 0:
                 for topic, key, payload in polled:  # "status" asks the e-stop queryable, never latches it

@@ -55,9 +55,7 @@ def try_realtime(priority: int = 10) -> bool:
         return False
 
 
-def status_key(robot_id: str) -> str:
-    """``dfmp/<rid>/controller/status``: the controller's status queryable (JSON reply)."""
-    return f"{keys.ns(robot_id)}/controller/status"
+status_key = keys.controller_status  # the controller's status queryable
 
 
 # --------------------------------------------------------------------------- policy node
@@ -188,9 +186,7 @@ class ObjectStates:
         return np.concatenate([robot_state, latest[1]])
 
 
-def policy_status_key(robot_id: str) -> str:
-    """``dfmp/<rid>/policy/status``: the policy node's status queryable (JSON: streams, waiting_for, chunks)."""
-    return f"{keys.ns(robot_id)}/policy/status"
+policy_status_key = keys.policy_status  # the policy node's status queryable
 
 
 class StreamWatch:
