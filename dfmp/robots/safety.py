@@ -9,6 +9,12 @@ It sits in the robot node, in front of every driver (sim, UR5, Franka), not in t
   ``v_max · Δt`` (Δt = time since that target, at least one cycle), so a jump in the stream
   is clamped rather than replayed as a lurch (the first target after a reset is bounded by the
   position limits only: ruckig turns it into a v/a/j-limited move); the gripper is clamped into [0, 1];
+- **collision** — on a robot with several arms (or when asked), the straight joint-space move from the
+  last accepted target to the new one is swept in steps of ``sweep_step_rad``
+  (:meth:`dfmp.robots.collision.CollisionChecker.sweep`): links of different arms must stay
+  ``arm_margin_m`` apart and arm links ``table_margin_m`` above the table; the target is clamped to the
+  furthest clear point of the move, or refused when not even its first step is clear (counted as
+  ``collision``, with the pair and its distance in the reason);
 - **watchdog** — no fresh accepted command within ``watchdog_timeout_s`` → decelerate and hold;
 - **e-stop** — a latch: once set, every cycle holds until :meth:`SafetyLayer.clear_estop`, and
   tracking resumes only with a command that arrives after the clear;
@@ -22,6 +28,7 @@ happened (a status and a reason) and what to do (a new target, or hold).
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass
 from enum import Enum
@@ -32,6 +39,7 @@ import numpy as np
 from dfmp.robots.errors import RobotError
 
 if TYPE_CHECKING:
+    from dfmp.robots.collision import CollisionChecker
     from dfmp.robots.spec import RobotSpec
 
 
@@ -61,12 +69,23 @@ class SafetyConfig:
         feedforward_gap_s: the stream's velocity (difference of the last two accepted targets over
             their arrival gap) is passed on as ``qd_target`` when that gap is at most this [s];
             0 turns the feed-forward off (every target is then reached at rest).
+        collision: check arm–arm and arm–table clearance of every new target (None: when the robot has
+            more than one arm).
+        arm_margin_m: smallest allowed distance between links of different arms [m].
+        table_z_m: table top height in the robot frame [m] (None: no table check).
+        table_margin_m: smallest allowed height of an arm link above the table [m].
+        sweep_step_rad: largest per-joint step between the clearance checks of one move [rad].
     """
 
     watchdog_timeout_s: float = 0.25
     position_margin_rad: float = 0.0
     rate_scale: float = 1.0
     feedforward_gap_s: float = 0.1
+    collision: bool | None = None
+    arm_margin_m: float = 0.03
+    table_z_m: float | None = 0.0
+    table_margin_m: float = 0.01
+    sweep_step_rad: float = 0.05
 
     def __post_init__(self) -> None:
         if not (0.0 < self.watchdog_timeout_s <= 10.0):
@@ -77,6 +96,17 @@ class SafetyConfig:
             raise SafetyError(f"rate_scale must be in (0, 1], got {self.rate_scale!r}")
         if not (0.0 <= self.feedforward_gap_s <= 1.0):
             raise SafetyError(f"feedforward_gap_s must be in [0, 1] s (0 = off), got {self.feedforward_gap_s!r}")
+        for name in ("arm_margin_m", "table_margin_m"):
+            if not (0.0 <= getattr(self, name) < 0.5):
+                raise SafetyError(f"{name} must be in [0, 0.5) m, got {getattr(self, name)!r}")
+        if self.table_z_m is not None and not math.isfinite(self.table_z_m):
+            raise SafetyError(f"table_z_m must be finite (None: no table check), got {self.table_z_m!r}")
+        if not (0.0 < self.sweep_step_rad <= 0.5):
+            raise SafetyError(f"sweep_step_rad must be in (0, 0.5] rad, got {self.sweep_step_rad!r}")
+
+    def checks_collision(self, n_arms: int) -> bool:
+        """Whether a robot with ``n_arms`` arms gets the clearance check under this config."""
+        return n_arms > 1 if self.collision is None else bool(self.collision)
 
 
 @dataclass(frozen=True, eq=False)
@@ -145,6 +175,12 @@ class SafetyLayer:
         self._estop_reason: str | None = None
         self._estop_ns = -1
         self._stale = False
+        self.collision: CollisionChecker | None = None
+        if self.config.checks_collision(spec.n_arms):
+            from dfmp.robots.collision import CollisionChecker
+
+            c = self.config
+            self.collision = CollisionChecker(spec, c.arm_margin_m, c.table_z_m, c.table_margin_m)
 
     # ------------------------------------------------------------------ state
 
@@ -213,7 +249,41 @@ class SafetyLayer:
         grc = self._gripper if gr.size == 0 else np.clip(gr, 0.0, 1.0)
         if gr.size and not np.array_equal(grc, gr):
             reasons.append("gripper outside [0, 1]")
+        if self.collision is not None:
+            checked = self._clear_move(qc)
+            if isinstance(checked, str):
+                return checked
+            qc, why = checked
+            if why:
+                reasons.append(why)
         return qc, grc, "; ".join(reasons)
+
+    def _clear_move(self, q: np.ndarray) -> tuple[np.ndarray, str] | str:
+        """The clear part of the move to ``q`` (n,) [rad] and why it was cut ("" if it was not), or why it is refused.
+
+        The move is cut at its first unsafe step; when not even that step is clear, each arm in turn is
+        held at its target while the others move (the arm that heads into the other is held, the rest
+        follows); when that is not clear either, the target is refused.
+        """
+        cc, step = self.collision, self.config.sweep_step_rad
+        if cc is None:
+            return q, ""
+        q_ok, hit = cc.sweep(self._q_target, q, step)
+        if hit is None:
+            return q, ""
+        self.counters["collision"] += 1
+        why = f"collision: {hit.what} {hit.distance_m * 1e3:.0f} mm apart (margin {hit.margin_m * 1e3:.0f} mm)"
+        if not np.array_equal(q_ok, self._q_target):
+            return q_ok, why
+        for arm, sl in zip(self.spec.arms, self.spec.joint_slices(), strict=True):
+            if len(self.spec.arms) < 2 or np.array_equal(q[sl], self._q_target[sl]):
+                continue
+            q_alt = q.copy()
+            q_alt[sl] = self._q_target[sl]
+            if not np.array_equal(q_alt, self._q_target) and cc.sweep(self._q_target, q_alt, step)[1] is None:
+                return q_alt, f"{why}; {arm.prefix.rstrip('/') or arm.name} held"
+        return why
+
 
     def _out(self, status: SafetyStatus, reason: str, hold: bool, new: bool = False) -> SafetyOutput:
         return SafetyOutput(status, reason, hold, new, self._q_target.copy(), self._gripper.copy(), self._qd_target.copy())
