@@ -42,10 +42,10 @@ def driver_options(driver: str, robot: str, kwargs: dict) -> dict:
     """``kwargs`` for the registered driver ``driver``, plus ``robot=<robot>`` when the backend stands in
     for any robot (its class says so: ``Driver.stands_in``, the hardware-free ``kinematic`` backend);
     ur5 and franka know their robot. Unknown names raise the registry's error listing the known ones."""
-    from dfmp.robots.driver import DRIVERS
+    from dfmp.robots.driver import driver_class
 
     out = dict(kwargs)
-    if DRIVERS.get(driver).stands_in:
+    if driver_class(driver).stands_in:
         out.setdefault("robot", robot)
     return out
 

@@ -18,7 +18,9 @@ yourself, e.g. with a :class:`~dfmp.clock.SimClock` advanced by one period per s
         robot.command(q_target, gripper)         # from the 30 Hz teleop / policy stream
         robot.read_state()                       # newest JointState
 
-Registry: ``@register_driver("ur5")`` on a backend class; :func:`make_driver` reads the registry.
+Registry: ``@register_driver("ur5")`` on a backend class; :func:`make_driver` reads the registry. A robot
+of several arms is driven by the composite backend (one backend per arm, its own host each), so
+``make_driver("panda_bimanual", host={"left": ..., "right": ...})`` needs no registration of its own.
 The backends live in :mod:`dfmp.robots.drivers` (imported on first use of the registry; their
 hardware client libraries are imported only in ``connect()``).
 """
@@ -113,9 +115,24 @@ def driver_names() -> tuple[str, ...]:
     return DRIVERS.names(aliases=True)
 
 
+def driver_class(name: str) -> type[Driver]:
+    """The backend registered as ``name``; for a registered robot of several arms with no backend of its
+    own, the composite driver (one backend per arm, :mod:`dfmp.robots.drivers.composite`)."""
+    if name not in DRIVERS:
+        from dfmp.robots.spec import ROBOTS, get_robot_spec
+
+        if name in ROBOTS and get_robot_spec(name).n_arms > 1:
+            return DRIVERS.get("composite")
+    return DRIVERS.get(name)
+
+
 def make_driver(name: str, **kwargs: Any) -> Driver:
-    """Build the backend registered as ``name`` with its keyword arguments (not yet connected)."""
-    return DRIVERS.get(name)(**kwargs)
+    """Build the backend for ``name`` (:func:`driver_class`) with its keyword arguments (not yet connected);
+    a backend that stands in for any robot, reached by a robot's name, is built for that robot."""
+    cls = driver_class(name)
+    if cls.stands_in and name != cls.driver_name:
+        kwargs.setdefault("robot", name)
+    return cls(**kwargs)
 
 
 # ---------------------------------------------------------------------- the safe wrapper
