@@ -2,6 +2,7 @@
 
     dfmp ports                                           serial ports (Gello's U2D2)
     dfmp calibrate gello --robot ur5 --port /dev/ttyUSB0 offsets from the calibration pose
+    dfmp calibrate gello --robot panda_bimanual --arm left --port /dev/ttyUSB0   one arm's Gello of several
     dfmp recover data/episodes/episode_0003.mcap        rebuild a crashed file's index
     dfmp dataset export data/episodes --out data/d.zarr  MCAP episodes -> zarr
     dfmp dataset info data/d.zarr --plot actions.png
@@ -38,9 +39,10 @@ def ports() -> None:
 def calibrate_gello_cmd(
     robot: str = typer.Option(..., "--robot", help="Follower robot: any registered robot with Gello defaults, e.g. ur5 or panda."),
     port: str = typer.Option(..., "--port", help="Serial port of the Gello, e.g. /dev/ttyUSB0 (see `dfmp ports`)."),
+    arm: str = typer.Option("", "--arm", help="Which arm's Gello, for a robot of several arms (e.g. left); one at a time."),
     baud: int = typer.Option(0, "--baud", help="Bus rate [bit/s] (0 = the config's)."),
     config: Path = typer.Option(None, "--config", help="Start from this config JSON instead of the robot's."),
-    out: Path = typer.Option(None, "--out", help="Where to save (default ~/.config/dfmp/gello/<robot>.json)."),
+    out: Path = typer.Option(None, "--out", help="Where to save (default ~/.config/dfmp/gello/<robot>[.<arm>].json)."),
     gripper: bool = typer.Option(True, "--gripper/--no-gripper", help="Also record the trigger's open/closed readings."),
     yes: bool = typer.Option(False, "--yes", "-y", help="Do not wait for Enter before reading."),
 ) -> None:
@@ -48,7 +50,8 @@ def calibrate_gello_cmd(
 
     Hold the leader in the robot's calibration pose (printed first), then press Enter.
 
-    Example: [bold]dfmp calibrate gello --robot ur5 --port /dev/ttyUSB0[/bold]
+    Examples: [bold]dfmp calibrate gello --robot ur5 --port /dev/ttyUSB0[/bold]
+              [bold]dfmp calibrate gello --robot panda_bimanual --arm left --port /dev/ttyUSB0[/bold]
     """
     import numpy as np
 
@@ -56,9 +59,10 @@ def calibrate_gello_cmd(
     from dfmp.collect.leaders.gello_config import GelloConfig
 
     try:
-        cfg = GelloConfig.from_file(config) if config else GelloConfig.load(robot)
+        cfg = GelloConfig.from_file(config) if config else GelloConfig.load(robot, arm)
         with GelloLeader(cfg, port, baud=baud or None) as leader:  # open the port first: fail before asking
-            typer.echo(f"hold the {robot} Gello in the pose {np.round(cfg.calibration_pose_rad, 3).tolist()} rad")
+            which = f"{robot} {cfg.arm}" if cfg.arm else robot
+            typer.echo(f"hold the {which} Gello in the pose {np.round(cfg.calibration_pose_rad, 3).tolist()} rad")
             if not yes:
                 typer.prompt("press Enter when it is there", default="", show_default=False)
             new, cal = calibrate_gello(leader)

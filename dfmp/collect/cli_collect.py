@@ -53,12 +53,14 @@ def collect(
     resume: bool = typer.Option(False, "--resume", help="Add episodes to an existing OUT."),
     keep_failures: bool = typer.Option(False, "--keep-failures", help="Also keep episodes the task judged failed."),
     max_seconds: float = typer.Option(0.0, "--max-seconds", min=0.0, help="Episode time limit in seconds (0 = the task's / 60 s for gello)."),
-    port: str = typer.Option("", "--port", help="Serial port of the Gello leader (see `dfmp ports`)."),
+    port: list[str] = typer.Option([], "--port", help="Serial port of the Gello leader (see `dfmp ports`); a robot of several "
+                                   "arms takes ARM=PORT per arm: --port left=/dev/ttyUSB0 --port right=/dev/ttyUSB1."),
     emulate: bool = typer.Option(False, "--emulate", help="With --leader gello: emulate the Gello's servos on a pseudo-terminal, "
                                  "held at the robot's home pose (try the live pipeline without hardware; needs dynamixel-sdk)."),
     leader_hz: float = typer.Option(100.0, "--leader-hz", help="Leader read rate [Hz] (live)."),
     driver: str = typer.Option("", "--driver", help="Real-robot backend, see `dfmp robot drivers` (default: the robot's own)."),
-    host: str = typer.Option("", "--host", help="Robot controller address for the real driver, e.g. 192.168.1.10."),
+    host: list[str] = typer.Option([], "--host", help="Robot controller address for the real driver, e.g. 192.168.1.10; a robot "
+                                   "of several arms takes ARM=ADDRESS per arm: --host left=172.16.0.2 --host right=172.16.1.2."),
     camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file); repeat for more."),
     reset_s: float = typer.Option(0.5, "--reset-s", min=0.0, help="Pause between live episodes, in seconds (time to reset the scene)."),
     view: bool = typer.Option(False, "--view", help="Also serve the live view for Foxglove on ws://127.0.0.1:8765 (see `dfmp view`)."),
@@ -71,6 +73,7 @@ def collect(
       [bold]dfmp collect --robot ur5 --sim --leader gello --port /dev/ttyUSB0 --episodes 20 --out data/gello[/bold]
       [bold]dfmp collect --robot ur5 --sim --leader gello --emulate --episodes 1 --max-seconds 5 --out data/try[/bold]
       [bold]dfmp collect --robot ur5 --host 192.168.1.10 --leader gello --port /dev/ttyUSB0 --camera front=0 --out data/real[/bold]
+      [bold]dfmp collect --robot panda_bimanual --host left=172.16.0.2 --host right=172.16.1.2 --leader gello --port left=/dev/ttyUSB0 --port right=/dev/ttyUSB1 --out data/bi[/bold]
 
     Live: keys [bold]n[/bold] keep, [bold]d[/bold] discard and re-record, [bold]q[/bold] stop (or query dfmp/<robot>/episode/keep|discard|stop).
     """
@@ -90,6 +93,11 @@ def collect(
         if out.exists() and not out.is_dir():
             raise DfmpError(f"--out {out} is a file; collect writes a folder (episodes/ and dataset.zarr): choose another --out")
         fresh = not out.exists()
+        from dfmp.robots.drivers.composite import host_option
+        from dfmp.robots.spec import get_robot_spec
+
+        hosts = host_option(host, get_robot_spec(robot))
+        port_arg = ",".join(port)
         if emulate and (not LEADERS.get(leader).needs_port or port):
             raise DfmpError("--emulate emulates a serial leader's servos (--leader gello) in place of --port")
         emulator = nullcontext()
@@ -101,8 +109,8 @@ def collect(
             cfg = CollectConfig(
                 robot=robot, task=task, leader=leader, episodes=episodes, out=out, fast=fast, cameras=cams,
                 image_hw=hw, control_hz=hz, seed=seed, resume=resume, keep_failures=keep_failures,
-                max_seconds=max_seconds, port=emulator.port if emulate else port, leader_hz=leader_hz, reset_s=reset_s,
-                sim=sim, driver=driver, driver_kwargs={"host": host} if host else {}, camera_sources=tuple(sources),
+                max_seconds=max_seconds, port=emulator.port if emulate else port_arg, leader_hz=leader_hz, reset_s=reset_s,
+                sim=sim, driver=driver, driver_kwargs={"host": hosts} if hosts else {}, camera_sources=tuple(sources),
             )
             from dfmp.collect.view import background_view
 

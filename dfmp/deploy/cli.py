@@ -129,7 +129,8 @@ def deploy_cmd(
     robot: str = typer.Option("ur5", "--robot", help="Robot name: any registered robot, e.g. ur5 or panda."),
     sim: bool = typer.Option(False, "--sim", help="Drive the MuJoCo sim robot instead of the real one."),
     task: str = typer.Option("pick_place", "--task", help="Sim scene to load with --sim."),
-    host: str = typer.Option(None, "--host", help="Robot address for the real driver (without --sim)."),
+    host: list[str] = typer.Option([], "--host", help="Robot address for the real driver (without --sim); a robot of several "
+                                   "arms takes ARM=ADDRESS per arm: --host left=172.16.0.2 --host right=172.16.1.2."),
     robot_id: str = typer.Option(None, "--robot-id", help="Bus namespace (default: the robot name)."),
     hz: float = typer.Option(30.0, "--hz", help="Control rate [Hz]."),
     switch: str = typer.Option("auto", "--switch", help=SWITCH_HELP),
@@ -173,7 +174,9 @@ def deploy_cmd(
         from dfmp.bus.keys import check_id
 
         check_id(rid, "--robot-id")
-        get_robot_spec(robot)
+        from dfmp.robots.drivers.composite import host_option
+
+        hosts = host_option(host, get_robot_spec(robot))
         if sim:
             from dfmp.sim.tasks import TASKS
 
@@ -190,7 +193,7 @@ def deploy_cmd(
         check_sampling(sampling)
         cams = tuple(parse_camera_option(c) for c in camera)
         with console.status("starting robot, policy and controller processes…"):
-            dep = launch(rid, checkpoint, robot=robot, sim_task=task if sim else None, host=host, hz=hz,
+            dep = launch(rid, checkpoint, robot=robot, sim_task=task if sim else None, host=hosts, hz=hz,
                          switch=switch, seed=seed, chunk_timeout_s=chunk_timeout, device=device,
                          dtype=dtype, compile=compile_, sampling=sampling, cameras=cams)
     except DfmpError as e:

@@ -474,7 +474,7 @@ def launch(
     run_dir: str | Path,
     robot: str = "ur5",
     sim_task: str | None = "pick_place",
-    host: str | None = None,
+    host: str | dict[str, str] | None = None,
     hz: float = 30.0,
     switch: SwitchMode | str | None = None,
     seed: int = 0,
@@ -489,8 +489,8 @@ def launch(
     sampling: dict[str, Any] | None = None,
     cameras: tuple[tuple[str, str], ...] = (),
 ) -> Deployment:
-    """Spawn robot node (the sim node of ``sim_task``, or the real driver at ``host``), policy node and
-    controller node.
+    """Spawn robot node (the sim node of ``sim_task``, or the real driver at ``host``: one address, or
+    ``{arm: address}`` for a robot of several arms), policy node and controller node.
 
     Before anything starts, the checkpoint's observation features are matched against what this graph
     will publish (:mod:`dfmp.deploy.features`): a mismatch raises :class:`DeployError` naming the missing

@@ -3,6 +3,7 @@
     dfmp robot drivers                                    # registered backends
     dfmp robot node --driver ur5 --host 192.168.1.10      # the UR5 on the bus as robot id "ur5"
     dfmp robot node --driver kinematic --robot panda      # a hardware-free Panda, for dry runs
+    dfmp robot node --robot panda_bimanual --host left=172.16.0.2 --host right=172.16.1.2   # one backend per arm
     dfmp robot estop ur5                                  # latch the e-stop of robot "ur5"
     dfmp robot estop ur5 --clear --reason "cell checked"  # release it (on the robot's own machine)
     dfmp robot estop ur5 --status                         # only report
@@ -46,8 +47,10 @@ def drivers_cmd() -> None:
 
 @robot_app.command("node")
 def node_cmd(
-    driver: str = typer.Option(..., help="backend: ur5, franka (= panda) or kinematic (no hardware)"),
-    host: str = typer.Option("", help="robot controller address (ur5, franka)"),
+    driver: str = typer.Option("", help="backend: ur5, franka (= panda), composite (a robot of several arms, one backend per "
+                               "arm) or kinematic (no hardware); default: the --robot's own"),
+    host: list[str] = typer.Option([], help="robot controller address (ur5, franka); a robot of several arms takes one "
+                                   "ARM=ADDRESS per arm: --host left=172.16.0.2 --host right=172.16.1.2"),
     robot: str = typer.Option("", help="robot spec name (default: the driver's own robot)"),
     robot_id: str = typer.Option("", "--id", help="bus namespace dfmp/<id>/... (default: the robot name)"),
     watchdog_s: float = typer.Option(0.25, help="hold when no fresh command arrives within this [s]"),
@@ -57,34 +60,44 @@ def node_cmd(
 ) -> None:
     """Run a robot node in the foreground until Ctrl-C: state out, commands in, e-stop queryable.
 
-    Example: dfmp robot node --driver ur5 --host 192.168.1.10
+    Examples: dfmp robot node --driver ur5 --host 192.168.1.10
+              dfmp robot node --robot panda_bimanual --host left=172.16.0.2 --host right=172.16.1.2
     """
-    from dfmp.robots.driver import DRIVERS, driver_names
+    from dfmp.robots.driver import driver_class
+    from dfmp.robots.drivers.composite import host_option
     from dfmp.robots.node import DriverFactory, run_robot_node
     from dfmp.robots.safety import SafetyConfig
     from dfmp.robots.spec import get_robot_spec, robots_driven_by
 
     try:
+        if not driver and not robot:
+            raise DfmpError("give --driver or --robot (its own driver is used)")
+        driver = driver or robot
         if driver == "sim":
             raise DfmpError("the sim robot runs inside `dfmp collect --sim` or `dfmp deploy --sim`")
-        if driver not in driver_names():
-            raise DfmpError(f"unknown driver {driver!r}; known drivers: {', '.join(driver_names())}")
+        cls = driver_class(driver)  # an unknown name: the registry's error lists the known ones
         kwargs: dict[str, object] = {}
-        name = DRIVERS[driver].driver_name
+        name = cls.driver_name
         if name == "kinematic":
             kwargs["robot"] = robot or "ur5"
+        elif cls.stands_in:  # the composite: one backend per arm of a multi-arm robot, each on its own host
+            spec = get_robot_spec(robot or driver)
+            kwargs["robot"] = spec.name
+            if not host:
+                raise DfmpError(f"{spec.name} needs --host ARM=ADDRESS for each of its arms")
+            kwargs["host"] = host_option(host, spec)
         else:
             if not host:
                 raise DfmpError(f"the {driver} driver needs --host (the robot controller's address)")
-            kwargs["host"] = host
             if robot:
                 kwargs["spec"] = get_robot_spec(robot)
+            kwargs["host"] = host_option(host, kwargs.get("spec") or get_robot_spec(next(iter(robots_driven_by(name)), name)))
         default_robot = kwargs.get("robot") or next(iter(robots_driven_by(name)), name)
         rid = robot_id or robot or default_robot
         if not lease_timeout_s > 0:
             raise DfmpError(f"--lease-timeout-s must be > 0, got {lease_timeout_s:g}")
         safety = SafetyConfig(watchdog_timeout_s=watchdog_s)
-        console.print(f"robot node [bold]{rid}[/bold]: driver {driver}; Ctrl-C to stop")
+        console.print(f"robot node [bold]{rid}[/bold]: driver {name}; Ctrl-C to stop")
         run_robot_node(str(rid), DriverFactory(driver, kwargs), safety=safety, state_every=state_every,
                        ee_pose_every=ee_pose_every, lease_timeout_s=lease_timeout_s)
     except DfmpError as e:

@@ -149,7 +149,7 @@ def test_hosts_are_one_per_arm() -> None:
     assert parse_hosts(["left=1.1.1.1", "right=2.2.2.2"], spec) == {"left": "1.1.1.1", "right": "2.2.2.2"}
     assert parse_hosts("right=2.2.2.2, left=1.1.1.1", spec) == {"left": "1.1.1.1", "right": "2.2.2.2"}
     for bad, msg in ((["left=1.1.1.1"], r"no --host for \['right'\]"), (["left=1", "right=2", "middle=3"], "unknown arm"),
-                     (["left=1.1.1.1", "right=1.1.1.1"], "same host"), (["1.1.1.1"], "ARM=ADDRESS"),
+                     (["left=1.1.1.1", "right=1.1.1.1"], "same --host"), (["1.1.1.1"], "ARM=VALUE"),
                      (["left=1", "left=2"], "two --host")):
         with pytest.raises(DriverError, match=msg):
             parse_hosts(bad, spec)

@@ -418,7 +418,7 @@ def test_registry_builds_backends_by_name_and_lists_them_on_error() -> None:
     drv = make_driver("ur5", host="10.0.0.2", rtde=fake_ur_rtde(FakeArm(spec.q_home)))
     assert isinstance(drv, UR5Driver) and DRIVERS["ur5"] is UR5Driver
     assert DRIVERS["panda"] is FrankaDriver  # robot names work as driver names: make_driver(spec.name)
-    with pytest.raises(DriverError, match="unknown driver 'kuka'; known: franka, kinematic, panda, sim, ur5"):
+    with pytest.raises(DriverError, match="unknown driver 'kuka'; known: composite, franka, kinematic, panda, sim, ur5"):
         make_driver("kuka")
 
 

@@ -339,13 +339,46 @@ def gello_pose_ticks(config: Any, q_rad: Any) -> dict[int, int]:
     return ticks
 
 
-def emulated_gello(robot: str) -> EmulatorProcess:
-    """``dfmp collect --leader gello --emulate``: the robot's Gello (its saved or shipped config) emulated on a
-    pseudo-terminal, held still at the follower's home pose, so the whole live pipeline (leader node,
-    dynamixel-sdk, teleop, robot, recorder) runs with no hardware. Use as a context manager; ``.port``
-    is the pty to pass as ``--port``. No wire time is emulated."""
-    from dfmp.collect.leaders.gello_config import GelloConfig
+class EmulatedGellos:
+    """One :class:`EmulatorProcess` per arm's Gello: ``.port`` is ``"left=/dev/pts/3,right=/dev/pts/4"`` for a
+    robot of several arms (what ``--port`` takes), the single pty for a one-arm robot.
+
+    Args:
+        buses: per arm key ("" for a one-arm robot), the servo readings [ticks] by id of that Gello.
+        baud: emulated bus rate [bit/s].
+        emulate_timing: sleep each request's and answer's wire time (as a real half-duplex bus).
+    """
+
+    def __init__(self, buses: dict[str, dict[int, int]], baud: int = 1_000_000, emulate_timing: bool = False) -> None:
+        self.emulators: dict[str, EmulatorProcess] = {}
+        try:
+            for arm, positions in buses.items():
+                self.emulators[arm] = EmulatorProcess(positions, baud=baud, emulate_timing=emulate_timing)
+        except BaseException:
+            self.stop()
+            raise
+        self.port = ",".join(f"{a}={e.port}" if a else e.port for a, e in self.emulators.items())
+
+    def stop(self) -> None:
+        for e in self.emulators.values():
+            e.stop()
+
+    def __enter__(self) -> EmulatedGellos:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def emulated_gello(robot: str, emulate_timing: bool = False) -> EmulatedGellos:
+    """``dfmp collect --leader gello --emulate``: the robot's Gello (one per arm, each with its saved or shipped
+    config) emulated on pseudo-terminals, held still at the follower's home pose, so the whole live pipeline
+    (leader node, dynamixel-sdk, teleop, robot, recorder) runs with no hardware. Use as a context manager;
+    ``.port`` is what to pass as ``--port``. No wire time is emulated unless ``emulate_timing``."""
+    from dfmp.collect.leaders.gello import arm_configs
     from dfmp.robots.spec import get_robot_spec
 
-    cfg = GelloConfig.load(robot)
-    return EmulatorProcess(gello_pose_ticks(cfg, get_robot_spec(robot).q_home), baud=cfg.baud, emulate_timing=False)
+    spec = get_robot_spec(robot)
+    configs = arm_configs(robot)
+    buses = {c.arm: gello_pose_ticks(c, spec.q_home[sl]) for c, sl in zip(configs, spec.joint_slices(), strict=True)}
+    return EmulatedGellos(buses, baud=configs[0].baud, emulate_timing=emulate_timing)

@@ -3,7 +3,9 @@
 Files are JSON. Each robot's module (:mod:`dfmp.robots.models`) carries its default as plain data
 (``register_robot(..., leaders={"gello": {...}})``, offsets zero until calibrated); ``dfmp calibrate
 gello`` writes a calibrated copy to :func:`user_config_path`, which :meth:`GelloConfig.load` prefers
-when it exists.
+when it exists. A robot of several arms has one Gello (one bus, one file) per arm: ``load(robot, arm)``
+reads ``gello/<robot>.<arm>.json``, else the robot's own per-arm default (``leaders={"gello": {"left":
+{...}}}``), else the default of the single-arm robot named after the arm model (``panda``).
 
 Joint convention (as GELLO): ``q = (raw - offset) · sign`` with ``raw = ticks · π / 2048`` [rad];
 offsets are multiples of π/2 found by :func:`calibrate_offsets`. The gripper servo maps linearly
@@ -32,10 +34,11 @@ def ticks_to_rad(ticks: np.ndarray | int) -> np.ndarray:
     return np.asarray(ticks, dtype=np.float64) * (math.pi / TICKS_PER_PI)
 
 
-def user_config_path(robot: str) -> Path:
-    """Where a calibrated configuration for ``robot`` is saved: ``$DFMP_CONFIG_DIR`` or ~/.config/dfmp."""
+def user_config_path(robot: str, arm: str = "") -> Path:
+    """Where a calibrated configuration for ``robot`` (its arm ``arm`` when it has several) is saved:
+    ``$DFMP_CONFIG_DIR`` or ~/.config/dfmp, then ``gello/<robot>[.<arm>].json``."""
     base = Path(os.environ.get("DFMP_CONFIG_DIR", Path.home() / ".config" / "dfmp"))
-    return base / "gello" / f"{robot}.json"
+    return base / "gello" / (f"{robot}.{arm}.json" if arm else f"{robot}.json")
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,7 @@ class GelloConfig:
         calibration_pose_rad: (n,) the follower's joint pose to hold the leader in for calibration.
         gripper: the gripper servo, or None.
         baud: bus rate [bit/s].
+        arm: the follower arm's key (``left``) when the robot has several arms, else "".
     """
 
     robot: str
@@ -77,6 +81,7 @@ class GelloConfig:
     gripper: GripperConfig | None = None
     baud: int = 57600
     notes: dict[str, str] = field(default_factory=dict)
+    arm: str = ""
 
     def __post_init__(self) -> None:
         n = len(self.ids)
@@ -150,21 +155,39 @@ class GelloConfig:
             raise LeaderError(f"cannot read gello config {p}: {e}") from None
 
     @classmethod
-    def load(cls, robot: str) -> GelloConfig:
-        """The calibrated config for ``robot`` if one was saved, else the default in the robot's module."""
-        from dfmp.robots.spec import ROBOTS
+    def load(cls, robot: str, arm: str = "") -> GelloConfig:
+        """The calibrated config for ``robot`` (its arm ``arm`` if it has several) if one was saved, else the default."""
+        from dfmp.robots.spec import ROBOTS, get_robot_spec
 
-        user = user_config_path(robot)
+        user = user_config_path(robot, arm)
         if user.exists():
             return cls.from_file(user)
-        if robot not in ROBOTS or "gello" not in ROBOTS[robot].leaders:
+        if robot not in ROBOTS:
+            have = [r for r in ROBOTS if "gello" in ROBOTS[r].leaders]
+            raise LeaderError(f"no gello config for robot {robot!r}; robots with one: {have}")
+        arms = get_robot_spec(robot).arms
+        keys = [a.prefix.rstrip("/") or a.name for a in arms]
+        if len(arms) > 1 or arm:
+            if arm not in keys:
+                raise LeaderError(f"robot {robot!r} has arms {keys}: pick one Gello per arm (--arm {keys[0]}), got {arm!r}")
+            own = ROBOTS[robot].leaders.get("gello", {})
+            model = arms[keys.index(arm)].name
+            if arm in own:
+                default = dict(own[arm])
+            elif model in ROBOTS and "gello" in ROBOTS[model].leaders:
+                default = dict(ROBOTS[model].leaders["gello"])
+            else:
+                raise LeaderError(f"no gello config for arm {arm!r} of {robot!r} (nor for its arm model {model!r})")
+            default["notes"] = {"status": f"uncalibrated: run `dfmp calibrate gello --robot {robot} --arm {arm} --port PORT`"}
+            return cls.from_dict({**copy.deepcopy(default), "robot": robot, "arm": arm})
+        if "gello" not in ROBOTS[robot].leaders:
             have = [r for r in ROBOTS if "gello" in ROBOTS[r].leaders]
             raise LeaderError(f"no gello config for robot {robot!r}; robots with one: {have}")
         return cls.from_dict({"robot": robot, **copy.deepcopy(dict(ROBOTS[robot].leaders["gello"]))})
 
     def save(self, path: str | Path | None = None) -> Path:
         """Write this config as JSON (default: :func:`user_config_path`) and return the path."""
-        p = Path(path) if path is not None else user_config_path(self.robot)
+        p = Path(path) if path is not None else user_config_path(self.robot, self.arm)
         p.parent.mkdir(parents=True, exist_ok=True)
         tmp = p.with_suffix(".json.tmp")
         tmp.write_text(self.to_json())

@@ -57,38 +57,45 @@ def host_option(values: Iterable[str], spec: RobotSpec) -> str | dict[str, str] 
     return parse_hosts(values, spec)
 
 
-def parse_hosts(values: str | Iterable[str] | Mapping[str, str], spec: RobotSpec) -> dict[str, str]:
-    """Per-arm hosts from ``{"left": ip, ...}``, ``["left=IP", "right=IP"]`` or ``"left=IP,right=IP"``.
+def parse_per_arm(values: str | Iterable[str] | Mapping[str, str], spec: RobotSpec, option: str = "--host",
+                  unique: bool = True, error: type[Exception] = DriverError) -> dict[str, str]:
+    """One value per arm of ``spec`` from ``{"left": v, ...}``, ``["left=V", "right=V"]`` or ``"left=V,right=V"``.
 
-    Every arm of ``spec`` needs exactly one host, and no two arms share one; a bad value raises
-    :class:`DriverError` naming the arms.
+    Every arm needs exactly one value (and, with ``unique``, no two arms share one); a bad value raises
+    ``error`` naming the arms and ``option`` (the command-line option it came from). Returns them in arm order.
     """
     keys = [arm_key(a) for a in spec.arms]
     if isinstance(values, Mapping):
-        hosts = {str(k): str(v) for k, v in values.items()}
+        got = {str(k): str(v) for k, v in values.items()}
     else:
         items = [values] if isinstance(values, str) else list(values)
-        hosts = {}
+        got = {}
         for item in (p.strip() for v in items for p in str(v).split(",")):
             if not item:
                 continue
-            arm, sep, host = item.partition("=")
-            if not sep or not arm.strip() or not host.strip():
-                raise DriverError(f"--host for {spec.name} is ARM=ADDRESS per arm ({', '.join(f'{k}=...' for k in keys)}), got {item!r}")
-            if arm.strip() in hosts:
-                raise DriverError(f"arm {arm.strip()!r} has two --host values")
-            hosts[arm.strip()] = host.strip()
-    unknown = sorted(set(hosts) - set(keys))
-    missing = [k for k in keys if k not in hosts]
+            arm, sep, val = item.partition("=")
+            if not sep or not arm.strip() or not val.strip():
+                raise error(f"{option} for {spec.name} is ARM=VALUE per arm ({', '.join(f'{k}=...' for k in keys)}), got {item!r}")
+            if arm.strip() in got:
+                raise error(f"arm {arm.strip()!r} has two {option} values")
+            got[arm.strip()] = val.strip()
+    unknown = sorted(set(got) - set(keys))
+    missing = [k for k in keys if k not in got]
     if unknown or missing:
-        raise DriverError(f"{spec.name} has arms {keys}: " + "; ".join(
-            ([f"unknown arm(s) {unknown}"] if unknown else []) + ([f"no --host for {missing}"] if missing else [])))
-    seen: dict[str, str] = {}
-    for k in keys:
-        if hosts[k] in seen:
-            raise DriverError(f"arms {seen[hosts[k]]!r} and {k!r} have the same host {hosts[k]!r}; each arm has its own controller")
-        seen[hosts[k]] = k
-    return {k: hosts[k] for k in keys}
+        raise error(f"{spec.name} has arms {keys}: " + "; ".join(
+            ([f"unknown arm(s) {unknown}"] if unknown else []) + ([f"no {option} for {missing}"] if missing else [])))
+    if unique:
+        seen: dict[str, str] = {}
+        for k in keys:
+            if got[k] in seen:
+                raise error(f"arms {seen[got[k]]!r} and {k!r} have the same {option} {got[k]!r}; each arm has its own")
+            seen[got[k]] = k
+    return {k: got[k] for k in keys}
+
+
+def parse_hosts(values: str | Iterable[str] | Mapping[str, str], spec: RobotSpec) -> dict[str, str]:
+    """Per-arm controller addresses (:func:`parse_per_arm` of ``--host``): one each, no two alike."""
+    return parse_per_arm(values, spec, "--host")
 
 
 @register_driver("composite")
