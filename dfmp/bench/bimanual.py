@@ -87,9 +87,11 @@ def bench_live_leader() -> list[dict]:
     from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
     from dfmp.bus import process as bproc
     from dfmp.clock import NS_PER_S
-    from dfmp.collect.errors import CollectError
-    from dfmp.collect.leaders.dxl_emulator import emulated_gello
-    from dfmp.collect.leaders.gello import GelloLeader
+    from dfmp.collect.errors import CollectError, LeaderError
+    from dataclasses import replace
+
+    from dfmp.collect.leaders.dxl_emulator import EmulatedGellos, gello_pose_ticks
+    from dfmp.collect.leaders.gello import GelloLeader, arm_configs
     from dfmp.collect.nodes import LeaderNodeConfig, TeleopNodeConfig, run_leader_node, run_teleop_node
     from dfmp.messages import JointCommand, JointState
     from dfmp.robots.lease import LeaseTable, serve_lease
@@ -100,17 +102,28 @@ def bench_live_leader() -> list[dict]:
     spec = get_robot_spec(ROBOT)
     bus = BusConfig.from_env()
     rows = []
-    with emulated_gello(ROBOT, emulate_timing=True) as emu:
+    configs = tuple(replace(c, baud=1_000_000) for c in arm_configs(ROBOT))  # each U2D2 bus at 1 Mbaud
+    buses = {c.arm: gello_pose_ticks(c, spec.q_home[sl]) for c, sl in zip(configs, spec.joint_slices(), strict=True)}
+    with EmulatedGellos(buses, baud=1_000_000, emulate_timing=True) as emu:
         # the leader alone, as fast as the buses answer (both read at once per reading)
-        with GelloLeader(ROBOT, emu.port) as leader:
-            for _ in range(20):
-                leader.read()
-            n0, t0 = leader.reads, time.perf_counter()
-            while time.perf_counter() - t0 < min(seconds, 3.0):
-                leader.read()
-            free_hz = (leader.reads - n0) / (time.perf_counter() - t0)
+        with GelloLeader(configs, emu.port) as leader:
+            failed = 0
+            dts = []
+            t0 = time.perf_counter()
+            k = 0
+            while time.perf_counter() - t0 < min(seconds, 3.0) + 0.1:
+                t = time.perf_counter()
+                try:
+                    leader.read()
+                except LeaderError:  # a timed-out sync read on either bus: counted, the loop goes on (as the node)
+                    failed += 1
+                k += 1
+                if k > 20:  # after warm-up
+                    dts.append(time.perf_counter() - t)
         rows.append(row(B, "two Gello buses read together, 8 servos each @1 Mbaud (wire time emulated), free-running",
-                        free_hz, "Hz per bus", ">= 200"))
+                        1.0 / float(np.mean(dts)), "Hz per bus", ">= 200"))
+        rows.append(row(B, "two Gello buses: one reading (both buses) p99", pct(dts, 99), "ms"))
+        rows.append(row(B, "two Gello buses: failed readings", failed, "reads", "0"))
         ready = {n: bproc.event() for n in ("leader", "teleop")}
         procs = {}
         lat: list[float] = []
@@ -146,7 +159,7 @@ def bench_live_leader() -> list[dict]:
 
                 th = threading.Thread(target=states, daemon=True)
                 th.start()
-                procs["leader"] = spawn_process(run_leader_node, LeaderNodeConfig(rid, "gello", GelloLeader.options(ROBOT, "", emu.port), rate_hz),
+                procs["leader"] = spawn_process(run_leader_node, LeaderNodeConfig(rid, "gello", {"config": configs, "port": emu.port}, rate_hz),
                                                 bus=bus, ready=ready["leader"], name="dfmp-leader-bench")
                 bproc.wait_ready(procs, ready, 120.0, CollectError)
                 time.sleep(1.5)  # discovery, alignment check, ramp

@@ -1,8 +1,9 @@
 """Arm–arm and arm–table clearance of a robot, with coal (the collision library pin brings) on capsules.
 
 Each URDF link's collision geometry (the STL meshes and boxes pin reads through coal) is wrapped in one
-bounding **capsule** (:func:`bounding_capsule`: the vertices' principal axis, the radius their largest
-distance from it, end points pulled in as far as the hemispherical caps still hold every vertex). Fingers
+or two bounding **capsules** (:func:`bounding_capsule`: the vertices' principal axis, the radius their
+largest distance from it, end points pulled in as far as the hemispherical caps still hold every vertex;
+:func:`fit_capsules` splits an L-shaped link in two when that saves a quarter of the volume). Fingers
 on joints the reduced model locks are inflated by half the gripper stroke (they open); an arm whose URDF
 has no gripper (UR5) gets a tool capsule from the flange to the TCP as wide as the open gripper.
 
@@ -84,6 +85,33 @@ def bounding_capsule(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]
     return c + lo * u, c + hi * u, r
 
 
+def _volume(r: float, a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.pi * r * r * np.linalg.norm(b - a) + 4.0 / 3.0 * np.pi * r**3)
+
+
+def fit_capsules(points: np.ndarray, max_capsules: int = 2) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """One or two bounding capsules for ``points`` (k, 3) [m]: an L-shaped link (a joint housing beside
+    its tube) is split in two (by the best of 9 planes across each principal axis) when that cuts the
+    enclosed volume by a quarter or more; every point lies in one of the capsules returned."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    one = bounding_capsule(p)
+    if max_capsules < 2 or len(p) < 8:
+        return [one]
+    c = p.mean(axis=0)
+    best, best_vol = [one], 0.75 * _volume(one[2], one[0], one[1])
+    for u in np.linalg.svd(p - c, full_matrices=False)[2]:  # cut planes across each principal axis
+        t = (p - c) @ u
+        for cut in np.quantile(t, np.linspace(0.1, 0.9, 9)):
+            side = t <= cut
+            if side.sum() < 4 or (~side).sum() < 4:
+                continue
+            two = [bounding_capsule(p[side]), bounding_capsule(p[~side])]
+            vol = sum(_volume(r, a, b) for a, b, r in two)
+            if vol < best_vol:
+                best, best_vol = two, vol
+    return best
+
+
 def _vertices(go) -> np.ndarray:
     """A geometry object's vertices (k, 3) [m] in its parent joint's frame (meshes and boxes)."""
     g = go.geometry
@@ -145,9 +173,10 @@ def arm_geometry(arm: ArmSpec, geometry: Literal["capsule", "mesh"] = "capsule")
             joint, pts, lk = links.get(link, (int(go.parentJoint), [], False))
             links[link] = (joint, [*pts, _vertices(go)], lk or go.name in locked_geoms)
         for link, (joint, pts, lk) in links.items():
-            a, b, r = bounding_capsule(np.concatenate(pts))
-            # a finger on a locked joint moves by up to half the stroke when it opens
-            out.addGeometryObject(_capsule_object(link, joint, a, b, r + (0.5 * arm.gripper.open_m if lk else 0.0)))
+            for i, (a, b, r) in enumerate(fit_capsules(np.concatenate(pts))):
+                # a finger on a locked joint moves by up to half the stroke when it opens
+                out.addGeometryObject(_capsule_object(link if i == 0 else f"{link}#{i + 1}", joint, a, b,
+                                                      r + (0.5 * arm.gripper.open_m if lk else 0.0)))
     else:
         raise RobotError(f"geometry must be 'capsule' or 'mesh', got {geometry!r}")
     if arm.description.tcp_parent is not None:  # the URDF has no gripper: the flange-to-TCP tool

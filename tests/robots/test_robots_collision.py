@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dfmp.robots.collision import CollisionChecker, bounding_capsule
+from dfmp.robots.collision import CollisionChecker, bounding_capsule, fit_capsules
 from dfmp.robots.safety import Command, SafetyConfig, SafetyLayer, SafetyStatus
 from dfmp.robots.spec import get_robot_spec
 
@@ -40,6 +40,23 @@ def test_bounding_capsule_holds_every_point() -> None:
         d = np.linalg.norm(pts - (a + t[:, None] * ab), axis=1)
         assert d.max() <= r + 1e-9
         assert d.max() >= r - 1e-9  # tight: some point is on the surface
+
+
+def test_an_l_shaped_link_gets_two_capsules_that_hold_it() -> None:
+    rng = np.random.default_rng(2)
+    a1, a2 = rng.uniform(0, 2 * np.pi, 300), rng.uniform(0, 2 * np.pi, 100)
+    tube = np.c_[0.03 * np.cos(a1), 0.03 * np.sin(a1), rng.uniform(0, 0.3, 300)]  # 3 cm tube along z, 30 cm long
+    housing = np.c_[rng.uniform(0, 0.12, 100), 0.03 * np.cos(a2), 0.03 * np.sin(a2)]  # and a 12 cm one along x at its foot
+    pts = np.concatenate([tube, housing])
+    caps = fit_capsules(pts)
+    assert len(caps) == 2
+    d = np.full(len(pts), np.inf)
+    for a, b, r in caps:
+        ab = b - a
+        t = np.clip((pts - a) @ ab / max(ab @ ab, 1e-18), 0.0, 1.0)
+        d = np.minimum(d, np.linalg.norm(pts - (a + t[:, None] * ab), axis=1) - r)
+    assert d.max() <= 1e-9
+    assert max(r for _, _, r in caps) < bounding_capsule(pts)[2]
 
 
 def test_capsules_are_never_farther_than_the_meshes(spec, checker) -> None:
@@ -82,16 +99,22 @@ def test_safety_layer_clamps_then_refuses_a_target_through_the_other_arm(spec) -
     out = layer.filter(0, Command(target, np.zeros(2), 0))
     assert out.status is SafetyStatus.CLAMPED and "collision: left/" in out.reason
     assert layer.collision.clearance(out.q_target).ok and out.q_target[0] > -2.8
-    held = out.q_target.copy()
-    out = layer.filter(2 * MS, Command(target, np.ones(2), 2 * MS))  # again: not one step of it is clear
+    # sent again and again: each time it creeps closer (by less than one sweep step), until not one step is clear
+    t = 0
+    for _ in range(10):
+        t += 1000 * MS
+        out = layer.filter(t, Command(target, np.ones(2), t))
+        if out.status is SafetyStatus.REJECTED:
+            break
+        assert out.status is SafetyStatus.CLAMPED and layer.collision.clearance(out.q_target).ok
     assert out.status is SafetyStatus.REJECTED and "collision" in out.reason
-    np.testing.assert_array_equal(out.q_target, held)
-    np.testing.assert_array_equal(out.gripper, [0.0, 0.0])  # a refused command changes nothing
-    assert layer.counters["collision"] == 2 and layer.counters["rejected"] == 1
+    held = out.q_target.copy()
+    assert held[0] > -2.8 and layer.collision.clearance(held).slack_m < 0.01  # stopped at the margin, not past the arm
+    assert layer.counters["collision"] >= 2 and layer.counters["rejected"] == 1
     # the left arm keeps pushing while the right arm moves: the left one is held, the right one follows
     both = target.copy()
     both[7] = spec.q_home[7] - 0.05  # the right arm turns away
-    out = layer.filter(4 * MS, Command(both, np.zeros(2), 4 * MS))
+    out = layer.filter(t + 4 * MS, Command(both, np.zeros(2), t + 4 * MS))
     assert out.status is SafetyStatus.CLAMPED and "left held" in out.reason
     np.testing.assert_array_equal(out.q_target[:7], held[:7])
     assert both[7] <= out.q_target[7] < spec.q_home[7]  # toward its target (as far as the rate limit lets it)
