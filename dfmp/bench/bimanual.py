@@ -33,6 +33,23 @@ def _timed(fn, n: int) -> np.ndarray:
     return out
 
 
+def _free_run(leader, seconds: float, error: type[Exception]) -> tuple[float, float, int]:
+    """Read ``leader`` back to back for ``seconds``: (readings/s, p99 of one reading [ms], failed readings).
+    A timed-out sync read is counted and the loop goes on, as in the leader node."""
+    failed, dts, k = 0, [], 0
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds + 0.1:
+        t = time.perf_counter()
+        try:
+            leader.read()
+        except error:
+            failed += 1
+        k += 1
+        if k > 20:  # after warm-up
+            dts.append(time.perf_counter() - t)
+    return 1.0 / float(np.mean(dts)), pct(dts, 99), failed
+
+
 def bench_clearance() -> list[dict]:
     from dfmp.robots.collision import CollisionChecker
     from dfmp.robots.spec import get_robot_spec
@@ -66,12 +83,11 @@ def bench_safety_filter() -> list[dict]:
     for on in (False, True):
         layer = SafetyLayer(spec, SafetyConfig(watchdog_timeout_s=1.0, collision=on))
         layer.reset(spec.q_home, np.zeros(2))
-        t_ns = [0]
 
-        def one(i: int) -> None:
-            t_ns[0] += 33_333_333
+        def one(i: int, layer: SafetyLayer = layer) -> None:
+            t_ns = (i + 1) * 33_333_333
             q = spec.q_home + 0.3 * np.sin(0.05 * i + np.arange(spec.n_joints))  # a smooth 30 Hz teleop stream
-            layer.filter(t_ns[0], Command(q, np.zeros(2), t_ns[0]))
+            layer.filter(t_ns, Command(q, np.zeros(2), t_ns))
 
         dts = _timed(one, n)
         what = "with" if on else "without"
@@ -84,12 +100,12 @@ def bench_safety_filter() -> list[dict]:
 
 def bench_live_leader() -> list[dict]:
     """Two emulated Gello buses -> one leader node (250 Hz) -> teleop node -> here."""
+    from dataclasses import replace
+
     from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
     from dfmp.bus import process as bproc
     from dfmp.clock import NS_PER_S
     from dfmp.collect.errors import CollectError, LeaderError
-    from dataclasses import replace
-
     from dfmp.collect.leaders.dxl_emulator import EmulatedGellos, gello_pose_ticks
     from dfmp.collect.leaders.gello import GelloLeader, arm_configs
     from dfmp.collect.nodes import LeaderNodeConfig, TeleopNodeConfig, run_leader_node, run_teleop_node
@@ -105,25 +121,14 @@ def bench_live_leader() -> list[dict]:
     configs = tuple(replace(c, baud=1_000_000) for c in arm_configs(ROBOT))  # each U2D2 bus at 1 Mbaud
     buses = {c.arm: gello_pose_ticks(c, spec.q_home[sl]) for c, sl in zip(configs, spec.joint_slices(), strict=True)}
     with EmulatedGellos(buses, baud=1_000_000, emulate_timing=True) as emu:
-        # the leader alone, as fast as the buses answer (both read at once per reading)
-        with GelloLeader(configs, emu.port) as leader:
-            failed = 0
-            dts = []
-            t0 = time.perf_counter()
-            k = 0
-            while time.perf_counter() - t0 < min(seconds, 3.0) + 0.1:
-                t = time.perf_counter()
-                try:
-                    leader.read()
-                except LeaderError:  # a timed-out sync read on either bus: counted, the loop goes on (as the node)
-                    failed += 1
-                k += 1
-                if k > 20:  # after warm-up
-                    dts.append(time.perf_counter() - t)
-        rows.append(row(B, "two Gello buses read together, 8 servos each @1 Mbaud (wire time emulated), free-running",
-                        1.0 / float(np.mean(dts)), "Hz per bus", ">= 200"))
-        rows.append(row(B, "two Gello buses: one reading (both buses) p99", pct(dts, 99), "ms"))
-        rows.append(row(B, "two Gello buses: failed readings", failed, "reads", "0"))
+        # the leader alone, as fast as the buses answer: one arm's bus, then both (read at once per reading)
+        for what, cfg, port in (("one Gello bus (the left arm's)", configs[0], emu.emulators["left"].port),
+                                ("two Gello buses read together", configs, emu.port)):
+            with GelloLeader(cfg, port) as leader:
+                hz, p99, failed = _free_run(leader, min(seconds, 3.0), LeaderError)
+            rows.append(row(B, f"{what}, 8 servos each @1 Mbaud (wire time emulated), free-running", hz, "Hz per bus", ">= 200"))
+            rows.append(row(B, f"{what}: one reading p99", p99, "ms"))
+            rows.append(row(B, f"{what}: failed readings", failed, "reads", "0"))
         ready = {n: bproc.event() for n in ("leader", "teleop")}
         procs = {}
         lat: list[float] = []

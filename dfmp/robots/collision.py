@@ -143,6 +143,10 @@ def _capsule_object(name: str, joint: int, a: np.ndarray, b: np.ndarray, radius:
     return pin.GeometryObject(name, joint, 0, pin.SE3(R, 0.5 * (a + b)), coal.Capsule(radius, length))
 
 
+_FITTED: dict[tuple, tuple] = {}
+"""Fitted capsules (name, joint, a, b, radius) per arm description, joints, prefix and gripper stroke."""
+
+
 def arm_geometry(arm: ArmSpec, geometry: Literal["capsule", "mesh"] = "capsule"):  # -> (Model, GeometryModel)
     """The arm's reduced pin model (its joints free, in spec order) and one collision object per URDF link:
     a bounding capsule, or (``"mesh"``) the URDF's own meshes and boxes. Names carry ``arm.prefix``."""
@@ -167,16 +171,21 @@ def arm_geometry(arm: ArmSpec, geometry: Literal["capsule", "mesh"] = "capsule")
             go.name = arm.prefix + go.name
             out.addGeometryObject(go)
     elif geometry == "capsule":
-        links: dict[str, tuple[int, list[np.ndarray], bool]] = {}
-        for go in geom.geometryObjects:
-            link = model.frames[go.parentFrame].name
-            joint, pts, lk = links.get(link, (int(go.parentJoint), [], False))
-            links[link] = (joint, [*pts, _vertices(go)], lk or go.name in locked_geoms)
-        for link, (joint, pts, lk) in links.items():
-            for i, (a, b, r) in enumerate(fit_capsules(np.concatenate(pts))):
-                # a finger on a locked joint moves by up to half the stroke when it opens
-                out.addGeometryObject(_capsule_object(link if i == 0 else f"{link}#{i + 1}", joint, a, b,
-                                                      r + (0.5 * arm.gripper.open_m if lk else 0.0)))
+        key = (arm.description, arm.joint_names, arm.prefix, arm.gripper.open_m)
+        if key not in _FITTED:  # the fit (~0.4 s an arm) is done once per process
+            links: dict[str, tuple[int, list[np.ndarray], bool]] = {}
+            for go in geom.geometryObjects:
+                link = model.frames[go.parentFrame].name
+                joint, pts, lk = links.get(link, (int(go.parentJoint), [], False))
+                links[link] = (joint, [*pts, _vertices(go)], lk or go.name in locked_geoms)
+            fitted = []
+            for link, (joint, pts, lk) in links.items():
+                for i, (a, b, r) in enumerate(fit_capsules(np.concatenate(pts))):
+                    # a finger on a locked joint moves by up to half the stroke when it opens
+                    fitted.append((link if i == 0 else f"{link}#{i + 1}", joint, a, b, r + (0.5 * arm.gripper.open_m if lk else 0.0)))
+            _FITTED[key] = tuple(fitted)
+        for name, joint, a, b, r in _FITTED[key]:
+            out.addGeometryObject(_capsule_object(name, joint, a, b, r))
     else:
         raise RobotError(f"geometry must be 'capsule' or 'mesh', got {geometry!r}")
     if arm.description.tcp_parent is not None:  # the URDF has no gripper: the flange-to-TCP tool
