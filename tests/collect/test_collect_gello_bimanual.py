@@ -109,3 +109,28 @@ def test_calibrate_one_arm_into_its_own_file(config_dir) -> None:
     assert GelloConfig.load(ROBOT, "right").offsets_rad == cr.offsets_rad  # the right arm keeps its own file (none yet)
     r = runner.invoke(build_app(), ["calibrate", "gello", "--robot", ROBOT, "--port", "/dev/null", "--yes"])
     assert r.exit_code == 2 and "has arms ['left', 'right']" in r.output
+
+
+def test_live_bimanual_collect_with_two_emulated_gellos(tmp_path, config_dir, monkeypatch) -> None:
+    """Two Gello buses (emulator processes) -> one leader node -> teleop -> a kinematic panda_bimanual robot node
+    (the composite's layout: 14 joints, 2 grippers) -> a recorded 16-D episode."""
+    from dfmp.collect.episode import read_episode
+    from dfmp.collect.leaders.dxl_emulator import emulated_gello
+    from dfmp.collect.mcap_schemas import Stream
+    from dfmp.collect.session import CollectConfig, run_collect
+
+    monkeypatch.setenv("DFMP_RUNTIME_DIR", str(tmp_path / "bus"))  # a private bus
+    (tmp_path / "bus").mkdir(mode=0o700)
+    spec = get_robot_spec(ROBOT)
+    with emulated_gello(ROBOT) as emu:  # both Gellos held at the follower's home pose
+        assert emu.port.startswith("left=/dev/") and ",right=/dev/" in emu.port
+        c = CollectConfig(robot=ROBOT, leader="gello", port=emu.port, episodes=1, out=tmp_path / "run", fast=False,
+                          sim=False, driver="kinematic", cameras=(), max_seconds=1.5)
+        rep = run_collect(c)
+    assert rep.kept == 1
+    ep = read_episode(tmp_path / "run" / "episodes" / "episode_0000.mcap", cameras=False)
+    lead = ep.streams[Stream.LEADER]
+    assert len(lead) >= 5 and lead[-1].position.shape == (14,) and lead[-1].gripper.shape == (2,)
+    np.testing.assert_allclose(lead[-1].position, spec.q_home, atol=2e-3)
+    assert len(ep.streams[Stream.COMMAND]) >= 5 and ep.streams[Stream.STATE][-1].names == spec.joint_names
+    assert set(json.loads(ep.metadata.calibration)) == {"left", "right"}  # one calibration per arm
