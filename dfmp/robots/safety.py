@@ -13,7 +13,8 @@ It sits in the robot node, in front of every driver (sim, UR5, Franka), not in t
   last accepted target to the new one is swept in steps of ``sweep_step_rad``
   (:meth:`dfmp.robots.collision.CollisionChecker.sweep`): links of different arms must stay
   ``arm_margin_m`` apart and arm links ``table_margin_m`` above the table; the target is clamped to the
-  furthest clear point of the move, or refused when not even its first step is clear (counted as
+  furthest clear point of the move; when not even its first step is clear, the arm heading in is held
+  while the others move, and when that is not clear either the target is refused (each counted as
   ``collision``, with the pair and its distance in the reason);
 - **watchdog** — no fresh accepted command within ``watchdog_timeout_s`` → decelerate and hold;
 - **e-stop** — a latch: once set, every cycle holds until :meth:`SafetyLayer.clear_estop`, and
