@@ -19,19 +19,30 @@ Anything else is dropped and counted by reason (``wrong_key``, ``wildcard_key``)
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
 from dfmp.bus import keys, local
 from dfmp.bus.config import BusConfig
+from dfmp.errors import DfmpError
 from dfmp.messages import MessageError, decode, encode
 
 log = logging.getLogger("dfmp.bus")
 M = TypeVar("M")
+
+
+class NodeConflict(DfmpError):
+    """Another node already serves this (robot id, kind) on the bus."""
+
+
+class RpcError(RuntimeError):
+    """A queryable answered with an error."""
 
 
 @dataclass
@@ -82,6 +93,8 @@ class Node:
         config: bus configuration; :meth:`BusConfig.from_env` when None.
         handle_signals: on SIGINT/SIGTERM set :attr:`stopping` (main thread only).
         liveliness: declare ``dfmp/<rid>/node/<kind>/<name>`` so ``dfmp nodes`` lists it.
+        exclusive: refuse to open (:class:`NodeConflict`) while another node of the same ``kind`` serves
+            ``robot_id`` on the bus: a robot has one robot node, whichever process (sim or driver) it is.
     """
 
     def __init__(
@@ -92,6 +105,7 @@ class Node:
         config: BusConfig | None = None,
         handle_signals: bool = True,
         liveliness: bool = True,
+        exclusive: bool = False,
     ) -> None:
         self.name = keys.check_id(name, "node name")
         self.kind = keys.check_id(kind, "node kind")
@@ -101,6 +115,7 @@ class Node:
         self._stop = threading.Event()
         self._handle_signals = handle_signals
         self._liveliness = liveliness
+        self._exclusive = exclusive
         self._declared: list[Any] = []
         self._session: Any = None
         self._old_handlers: dict[int, Any] = {}
@@ -118,6 +133,8 @@ class Node:
             self.close()
             raise
         try:
+            if self._exclusive:
+                self._refuse_if_taken()
             if self._liveliness:
                 key = keys.node(self.robot_id, self.kind, self.name)
                 self._declared.append(self._session.liveliness().declare_token(key))
@@ -128,6 +145,16 @@ class Node:
             self.close()
             raise
         return self
+
+    def _refuse_if_taken(self, timeout_s: float = 1.0) -> None:
+        """Raise :class:`NodeConflict` when a ``kind`` node of this robot already holds a liveliness token."""
+        for reply in self._session.liveliness().get(keys.nodes_of(self.robot_id, self.kind), timeout=timeout_s):
+            if reply.ok is not None:
+                other = str(reply.ok.key_expr)
+                raise NodeConflict(
+                    f"robot '{self.robot_id}' is already served on this bus by {other}: stop that process first "
+                    f"(`dfmp nodes` lists the nodes), or give this robot another id"
+                )
 
     def _on_signal(self, signum: int, frame: Any) -> None:
         log.info("%s/%s: signal %d, stopping", self.kind, self.name, signum)
@@ -298,6 +325,36 @@ class Node:
                 raise RpcError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
         return out
 
+    def ask(self, key: str, payload: bytes = b"", timeout_s: float = 15.0,
+            error: type[Exception] = RpcError, who: str = "the node") -> dict[str, Any]:
+        """Query ``key`` until a queryable answers or ``timeout_s`` [s] pass, and return its JSON object.
+
+        Every failure raises ``error`` (the caller's package error) with one line: the handler failed or Zenoh
+        refused the query, the reply is not a JSON object, or nobody answered in time (``who`` names the node
+        the message asks about). A node that has just started may not be routed yet, hence the retries.
+        """
+        import zenoh
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                got = self.get(key, payload, timeout_s=max(0.05, min(5.0, deadline - time.monotonic())))
+            except RpcError as e:  # the handler failed: its message already names the key
+                raise error(str(e)) from None
+            except zenoh.ZError as e:
+                raise error(f"{key}: {e}") from None
+            if got:
+                try:
+                    reply = json.loads(got[0] or b"{}")
+                except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+                    raise error(f"{key}: the reply is not JSON ({e}): {bytes(got[0][:80])!r}") from None
+                if not isinstance(reply, dict):
+                    raise error(f"{key}: expected a JSON object, got {reply!r:.80}")
+                return reply
+            if time.monotonic() >= deadline:
+                raise error(f"no answer from {key} within {timeout_s:g} s (is {who} running?)")
+            time.sleep(0.05)
+
     def alive_nodes(self, timeout_s: float = 1.0) -> list[tuple[str, str, str]]:
         """(robot_id, kind, name) of every node whose liveliness token is visible."""
         found = []
@@ -343,7 +400,3 @@ class Node:
 
     def __repr__(self) -> str:
         return f"Node({self.kind}/{self.name} @ {self.robot_id}, {self.counters.as_dict()})"
-
-
-class RpcError(RuntimeError):
-    """A queryable answered with an error."""
