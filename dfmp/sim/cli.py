@@ -3,6 +3,7 @@
 Examples::
 
     dfmp sim expert --task pick_place --robot ur5 --episodes 100 --seed 0 --json
+    dfmp sim expert --task cup_stack --robot panda_bimanual --episodes 100 --json
     dfmp sim view --task avoid --robot panda --out avoid.mp4 --camera front
 
 Keep imports of heavy libraries (torch, mujoco, pinocchio) inside the command functions.
@@ -33,13 +34,13 @@ def _parse_size(size: str) -> tuple[int, int]:
 
 @sim_app.command("expert")
 def expert_cmd(
-    task: str = typer.Option("pick_place", "--task", "-t", help="Task name (pick_place, avoid)."),
-    robot: str = typer.Option("ur5", "--robot", "-r", help="Robot name: any registered robot, e.g. ur5 or panda."),
+    task: str = typer.Option("pick_place", "--task", "-t", help="Task name (pick_place, avoid, cup_stack)."),
+    robot: str = typer.Option("ur5", "--robot", "-r", help="Robot name: any registered robot, e.g. ur5, panda or (cup_stack) panda_bimanual."),
     episodes: int = typer.Option(20, "--episodes", "-n", min=1, help="Number of episodes (seeds seed .. seed+n-1)."),
     seed: int = typer.Option(0, "--seed", "-s", help="First episode seed."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
-    """Run the scripted expert lock-step and print the success rate and mode counts.
+    """Run the scripted expert lock-step and print the success rate and mode counts (JSON: also mode fractions).
 
     Example: dfmp sim expert --task avoid --robot panda --episodes 100 --json
     """
@@ -65,7 +66,8 @@ def expert_cmd(
         modes["none"] = undecided
     rate = sum(r.success for r in results) / episodes
     if as_json:
-        typer.echo(json.dumps({"success_rate": round(rate, 4), "episodes": episodes, "modes": modes}))
+        fractions = {m: round(c / episodes, 4) for m, c in modes.items()}
+        typer.echo(json.dumps({"success_rate": round(rate, 4), "episodes": episodes, "modes": modes, "mode_fractions": fractions}))
         return
     con = Console()
     con.print(f"[bold]{task}[/bold] on [bold]{robot}[/bold]: success {rate:.1%} over {episodes} episodes (seeds {seed}..{seed + episodes - 1})")
@@ -79,8 +81,8 @@ def expert_cmd(
 @sim_app.command("view")
 def view_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="Output file: .mp4 (video) or .png (frame strip)."),
-    task: str = typer.Option("pick_place", "--task", "-t", help="Task name (pick_place, avoid)."),
-    robot: str = typer.Option("ur5", "--robot", "-r", help="Robot name: any registered robot, e.g. ur5 or panda."),
+    task: str = typer.Option("pick_place", "--task", "-t", help="Task name (pick_place, avoid, cup_stack)."),
+    robot: str = typer.Option("ur5", "--robot", "-r", help="Robot name: any registered robot, e.g. ur5, panda or (cup_stack) panda_bimanual."),
     seed: int = typer.Option(0, "--seed", "-s", help="Episode seed."),
     camera: str = typer.Option("front", "--camera", "-c", help="Camera: front, side or wrist."),
     size: str = typer.Option("320x240", "--size", help="Image size W x H [px]."),

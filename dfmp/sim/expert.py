@@ -1,7 +1,8 @@
 """Scripted experts: a top-down TCP path through waypoints, turned into joint targets by IK at 30 Hz.
 
 An expert acts through the same interface as a human leader: at each control tick it returns joint
-targets (n,) [rad] and gripper commands (g,) in [0, 1]. Its plan is fixed when it is built (from
+targets (n_total,) [rad] and gripper commands (n_arms,) in [0, 1]; a multi-arm expert follows one
+:class:`WaypointPath` per arm and solves IK for all arms at once. Its plan is fixed when it is built (from
 the task state after ``reset``); :meth:`WaypointExpert.act` looks up the TCP pose for time ``t_s``
 on a minimum-jerk path and solves IK warm-started from its previous answer, so its targets are
 smooth and deterministic.
@@ -79,19 +80,18 @@ class Waypoint:
             raise SimError(f"waypoint gripper must be in [0, 1], got {self.gripper}")
 
 
-class WaypointExpert:
-    """Follows a minimum-jerk top-down path through waypoints, one IK solve per tick (single arm)."""
+class WaypointPath:
+    """One arm's path: a start and the waypoints after it, minimum-jerk in position and yaw between them.
 
-    def __init__(self, ik: IKSolver, q_start: np.ndarray, start: Waypoint, waypoints: Sequence[Waypoint], mode: str) -> None:
-        if ik.spec.n_arms != 1:
-            raise SimError(f"WaypointExpert drives one arm, robot {ik.spec.name!r} has {ik.spec.n_arms}")
+    After its last waypoint the path holds that pose (so arms whose paths end at different times
+    simply wait).
+    """
+
+    def __init__(self, start: Waypoint, waypoints: Sequence[Waypoint]) -> None:
         if not waypoints:
-            raise SimError("WaypointExpert needs at least one waypoint")
-        self.ik = ik
-        self.mode = mode
+            raise SimError("a waypoint path needs at least one waypoint after its start")
         self._points = [start, *waypoints]
         self._t_end = np.cumsum([0.0] + [w.duration_s for w in waypoints])
-        self._q = np.asarray(q_start, dtype=np.float64).copy()
 
     @property
     def duration_s(self) -> float:
@@ -111,9 +111,48 @@ class WaypointExpert:
         g = a.gripper + min(max(tau, 0.0), 1.0) * (b.gripper - a.gripper)
         return xyz, (1 - s) * a.yaw_rad + s * b.yaw_rad, g
 
+
+class WaypointExpert:
+    """Follows one minimum-jerk top-down path per arm, one IK solve (all arms) per tick.
+
+    ``WaypointExpert(ik, q, start, waypoints, mode)`` drives a single arm;
+    :meth:`from_paths` takes one :class:`WaypointPath` per arm of ``ik.spec`` (in the spec's arm order).
+    """
+
+    def __init__(self, ik: IKSolver, q_start: np.ndarray, start: Waypoint, waypoints: Sequence[Waypoint], mode: str) -> None:
+        if ik.spec.n_arms != 1:
+            raise SimError(f"WaypointExpert(start, waypoints) drives one arm, robot {ik.spec.name!r} has "
+                           f"{ik.spec.n_arms}; use WaypointExpert.from_paths with one path per arm")
+        self._setup(ik, q_start, (WaypointPath(start, waypoints),), mode)
+
+    @classmethod
+    def from_paths(cls, ik: IKSolver, q_start: np.ndarray, paths: Sequence[WaypointPath], mode: str) -> WaypointExpert:
+        """An expert with one path per arm (``len(paths) == ik.spec.n_arms``); q_start (n_total,) [rad]."""
+        if len(paths) != ik.spec.n_arms:
+            raise SimError(f"robot {ik.spec.name!r} has {ik.spec.n_arms} arms, got {len(paths)} waypoint paths")
+        self = cls.__new__(cls)
+        self._setup(ik, q_start, tuple(paths), mode)
+        return self
+
+    def _setup(self, ik: IKSolver, q_start: np.ndarray, paths: tuple[WaypointPath, ...], mode: str) -> None:
+        self.ik = ik
+        self.mode = mode
+        self.paths = paths
+        self._q = np.asarray(q_start, dtype=np.float64).copy()
+
+    @property
+    def duration_s(self) -> float:
+        """Time [s] at which the last arm reaches its last waypoint."""
+        return max(p.duration_s for p in self.paths)
+
+    def reference(self, t_s: float, arm: int = 0) -> tuple[np.ndarray, float, float]:
+        """Arm `arm`'s TCP position (3,) [m], yaw [rad] and gripper command at time `t_s` [s]."""
+        return self.paths[arm].reference(t_s)
+
     def act(self, obs: dict[str, np.ndarray], t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """Joint targets (n,) [rad] and gripper (1,) for time `t_s` [s]."""
+        """Joint targets (n_total,) [rad] and grippers (n_arms,) for time `t_s` [s]."""
         del obs  # the plan is fixed at construction; the tick time selects the pose
-        xyz, yaw, g = self.reference(t_s)
-        self._q = self.ik.solve(self._q, top_down_pose(xyz, yaw))
-        return self._q.copy(), np.array([g])
+        refs = [p.reference(t_s) for p in self.paths]
+        targets = np.stack([top_down_pose(xyz, yaw) for xyz, yaw, _ in refs])
+        self._q = self.ik.solve(self._q, targets)
+        return self._q.copy(), np.array([g for _, _, g in refs])

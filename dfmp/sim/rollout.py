@@ -40,7 +40,8 @@ class RolloutResult:
         expert_mode: the mode the actor said it chose, if it has a ``mode`` attribute.
         frames: per camera, (T, H, W, 3) uint8 (only with ``record=True`` and cameras).
         states: (T, D_o) observed ``state`` per tick (only with ``record=True``).
-        actions: (T, n + 1) joint targets [rad] + gripper per tick (only with ``record=True``).
+        actions: (T, D_a) per tick in the spec's joint-space action layout, per arm
+            ``[q_arm (n_arm,) [rad], gripper]`` concatenated over arms (only with ``record=True``).
     """
 
     success: bool
@@ -83,7 +84,7 @@ def rollout(
         q, g = actor.act(obs, t_s)
         if record:
             states.append(obs["state"])
-            actions.append(np.concatenate([q, g]))
+            actions.append(task.robot.join_action(q, g))
             for c in frames:
                 frames[c].append(obs[f"images/{c}"])
         n = round((k + 1) * ratio) - round(k * ratio)

@@ -12,30 +12,34 @@ from dfmp.sim.rollout import rollout
 from dfmp.sim.tasks import TASKS, make_task
 
 SEEDS = range(6)
+BIMANUAL_SEEDS = range(4)  # the two-arm episodes are twice the cost
+PAIRS = [(t, r) for t in ("pick_place", "avoid") for r in ("ur5", "panda")] + [
+    ("cup_stack", r) for r in ("ur5_bimanual", "panda_bimanual")
+]
 
 
-@pytest.fixture(scope="module", params=[(t, r) for t in ("pick_place", "avoid") for r in ("ur5", "panda")], ids=str)
+@pytest.fixture(scope="module", params=PAIRS, ids=str)
 def task(request):
     name, robot = request.param
     return make_task(name, robot=robot)
 
 
 class Hold:
-    """Keeps the arm where it starts, gripper open."""
+    """Keeps the arms where they start, grippers open."""
 
     def __init__(self, task):
         self.task = task
 
     def act(self, obs, t_s):
-        return obs["state"][: self.task.robot.n_joints], np.zeros(1)
+        return obs["state"][: self.task.robot.n_joints], np.zeros(self.task.robot.n_arms)
 
 
 def test_expert_succeeds_and_mode_is_measured(task):
-    results = [rollout(task, task.expert, seed=s) for s in SEEDS]
+    results = [rollout(task, task.expert, seed=s) for s in (SEEDS if task.n_arms == 1 else BIMANUAL_SEEDS)]
     assert all(r.success for r in results), [(r.seed, r.mode) for r in results]
     # The mode the task measured from the physics is the one the expert chose.
     assert all(r.mode == r.expert_mode for r in results)
-    assert {r.mode for r in results} == set(task.modes)  # both modes show within 6 seeds
+    assert {r.mode for r in results} == set(task.modes)  # both modes show within 6 (bimanual: 4) seeds
 
 
 def test_doing_nothing_fails(task):
@@ -48,14 +52,15 @@ def test_rollout_is_deterministic(task):
     b = rollout(task, task.expert, seed=3, max_steps=40, record=True)
     np.testing.assert_array_equal(a.states, b.states)
     np.testing.assert_array_equal(a.actions, b.actions)
-    assert a.states.shape == (40, task.obs_dim) and a.actions.shape == (40, task.robot.n_joints + 1)
+    assert a.states.shape == (40, task.obs_dim) and a.actions.shape == (40, task.robot.action_dim_joint)
 
 
 def test_reset_randomises_objects_from_the_seed(task):
-    s0 = task.reset(0)["state"][task.robot.n_joints + 1 :]
-    s1 = task.reset(1)["state"][task.robot.n_joints + 1 :]
+    proprio = task.robot.n_joints + task.robot.n_arms
+    s0 = task.reset(0)["state"][proprio:]
+    s1 = task.reset(1)["state"][proprio:]
     assert not np.allclose(s0, s1)
-    np.testing.assert_array_equal(task.reset(0)["state"][task.robot.n_joints + 1 :], s0)
+    np.testing.assert_array_equal(task.reset(0)["state"][proprio:], s0)
 
 
 def test_avoid_touching_the_obstacle_fails():
@@ -98,11 +103,13 @@ def test_images_in_observation():
 
 
 def test_registry_and_bad_inputs():
-    assert set(TASKS) == {"pick_place", "avoid"}
+    assert set(TASKS) == {"pick_place", "avoid", "cup_stack"}
     with pytest.raises(UnknownTaskError, match="pick_place"):
         make_task("stack")
     with pytest.raises(SimError, match="single-arm"):
         make_task("avoid", robot="panda_bimanual")
+    with pytest.raises(SimError, match="2-arm; robot 'ur5' has 1 arms"):
+        make_task("cup_stack", robot="ur5")
 
 
 def test_cli_expert_json():
@@ -113,7 +120,8 @@ def test_cli_expert_json():
     res = CliRunner().invoke(build_app(), ["sim", "expert", "--task", "avoid", "--robot", "ur5", "--episodes", "2", "--json"])
     assert res.exit_code == 0, res.output
     out = json.loads(res.output.strip().splitlines()[-1])
-    assert set(out) == {"success_rate", "episodes", "modes"}
+    assert set(out) == {"success_rate", "episodes", "modes", "mode_fractions"}
     assert out["episodes"] == 2 and out["success_rate"] == 1.0 and sum(out["modes"].values()) == 2
+    assert out["mode_fractions"] == {m: c / 2 for m, c in out["modes"].items()}
     bad = CliRunner().invoke(build_app(), ["sim", "expert", "--task", "nope", "--episodes", "1"])
     assert bad.exit_code == 2 and "unknown task" in bad.output

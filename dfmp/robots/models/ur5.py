@@ -63,3 +63,12 @@ def ur5_arm(prefix: str = "", mount_xyz: tuple[float, float, float] = (0.0, 0.0,
 def ur5() -> RobotSpec:
     """A single UR5 on ur-rtde (:mod:`dfmp.robots.drivers.ur5`)."""
     return RobotSpec("ur5", (ur5_arm(),))
+
+
+@register_robot("ur5_bimanual")
+def ur5_bimanual() -> RobotSpec:
+    """Two UR5s 0.6 m apart along y, both facing +x (the bimanual cup stacking setup on UR5s); sim only."""
+    return RobotSpec(
+        "ur5_bimanual",
+        (ur5_arm(prefix="left/", mount_xyz=(0.0, 0.3, 0.0)), ur5_arm(prefix="right/", mount_xyz=(0.0, -0.3, 0.0))),
+    )

@@ -5,8 +5,8 @@ after every step call) to record what happened: touches, grasps, which way the a
 
 Observation dict (numpy, float64 unless noted):
 
-- ``"state"``: (D_o,) = joint positions (n,) [rad], gripper closure (1,) in [0, 1], then the task's
-  object state (see each task's ``state_layout``);
+- ``"state"``: (D_o,) = joint positions (n_total,) [rad] (arms in spec order), gripper closures
+  (n_arms,) in [0, 1], then the task's object state (see each task's ``state_layout``);
 - ``"images/<camera>"``: (H, W, 3) uint8 for each camera asked for at construction.
 """
 
@@ -33,17 +33,23 @@ register_task = TASKS.register
 
 
 class Task(ABC):
-    """One task for one single-arm robot. Subclasses set ``name``, ``modes``, ``max_steps`` and the hooks."""
+    """One task for a robot with ``n_arms`` arms. Subclasses set ``name``, ``modes``, ``max_steps`` and the hooks.
+
+    ``n_arms`` (1 by default) is how many arms the task is written for; a robot with another count is
+    refused at construction. Per-arm helpers take the arm's index in the spec (``tcp_xyz(1)``).
+    """
 
     name: ClassVar[str]
     modes: ClassVar[tuple[str, ...]]
     max_steps: ClassVar[int]  # control ticks per episode at control_hz
     control_hz: ClassVar[float] = 30.0
+    n_arms: ClassVar[int] = 1
 
     def __init__(self, robot: str | RobotSpec = "ur5", cameras: Sequence[str] = (), image_size: tuple[int, int] = (96, 96)) -> None:
         self.robot = get_robot_spec(robot) if isinstance(robot, str) else robot
-        if self.robot.n_arms != 1:
-            raise SimError(f"task {self.name!r} is single-arm; robot {self.robot.name!r} has {self.robot.n_arms} arms")
+        if self.robot.n_arms != self.n_arms:
+            kind = "single-arm" if self.n_arms == 1 else f"{self.n_arms}-arm"
+            raise SimError(f"task {self.name!r} is {kind}; robot {self.robot.name!r} has {self.robot.n_arms} arms")
         if len(image_size) != 2 or min(image_size) < 8:
             raise SimError(f"image_size must be (H, W) with both >= 8 px, got {image_size}")
         self.cameras = tuple(cameras)
@@ -58,7 +64,8 @@ class Task(ABC):
         self.ik = IKSolver(self.robot)
         self.world.add_monitor(lambda _w: self._monitor())
         self.world.reset()
-        self.home_yaw = self.tcp_yaw()
+        self.home_yaws = tuple(self.tcp_yaw(k) for k in range(self.n_arms))
+        self.home_yaw = self.home_yaws[0]
         self._mode: str | None = None
         self._bind()
 
@@ -91,17 +98,15 @@ class Task(ABC):
     @property
     def obs_dim(self) -> int:
         """D_o, the length of ``observation()["state"]``."""
-        return self.robot.n_joints + 1 + len(self._object_state())
+        return self.robot.n_joints + self.robot.n_arms + len(self._object_state())
 
-    @property
-    def tcp_site(self) -> int:
-        return int(self.world.ee_site_ids[0])
+    def tcp_xyz(self, arm: int = 0) -> np.ndarray:
+        """(3,) TCP position [m] of arm `arm` in the world frame."""
+        return self.world.data.site_xpos[self.world.ee_site_ids[arm]].copy()
 
-    def tcp_xyz(self) -> np.ndarray:
-        return self.world.data.site_xpos[self.tcp_site].copy()
-
-    def tcp_yaw(self) -> float:
-        return yaw_of(self.world.data.site_xmat[self.tcp_site].reshape(3, 3))
+    def tcp_yaw(self, arm: int = 0) -> float:
+        """Top-down yaw [rad] of arm `arm`'s TCP (see :func:`dfmp.sim.expert.yaw_of`)."""
+        return yaw_of(self.world.data.site_xmat[self.world.ee_site_ids[arm]].reshape(3, 3))
 
     def close(self) -> None:
         self.world.close()
@@ -139,7 +144,7 @@ class Task(ABC):
 
 def object_names(task: Any) -> tuple[str, ...]:
     """Names of the task's object-state entries, from its ``state_layout`` (e.g. block_xyz -> 3 names)."""
-    n_obj = task.obs_dim - task.robot.n_joints - 1
+    n_obj = task.obs_dim - task.robot.n_joints - task.robot.n_arms
     names: list[str] = []
     for part in getattr(task, "state_layout", ())[2:]:
         if part.endswith("wxyz"):

@@ -1,0 +1,206 @@
+"""cup_stack: two arms each grasp a cup; one cup is set down in the middle and the other placed into it.
+
+Modelled on the seed paper's bimanual Cup Stacking. Needs a two-arm robot (``panda_bimanual``,
+``ur5_bimanual``): arm 0 ("left", +y) and arm 1 ("right", −y), bases 0.6 m apart facing +x.
+
+Layout (world = robot frame, table top z = 0): two identical tapered cups (open top, outer radius
+2.0 cm at the base and 3.0 cm at the rim, 7 cm tall, 4 mm walls; a 12-sided ring of wall slabs on
+a round floor, so one nests in the other). The left cup stands uniformly in x ∈ [0.40, 0.55],
+y ∈ [0.13, 0.28] m with a random yaw, the right cup at the mirror range y ∈ [−0.28, −0.13].
+The cups are stacked on a meeting point at (0.50, 0.0) m.
+
+``state`` = q (n_total,), gripper (2,), left cup xyz (3,) [m] + wxyz (4,), right cup xyz + wxyz
+(the cup pose is its base centre).
+
+Success: one cup stands upright on the table and the other rests nested inside it (bases within
+1 cm in xy, the upper base 2–5 cm above the lower one, both upright within 15°), and no finger
+touches either cup (released). Modes (which cup ends on top): ``left_on_top`` / ``right_on_top``,
+measured from the physics — the upper cup the first time the two cups are nested. The expert picks
+either with probability 1/2: the arm holding the bottom cup sets it down on the meeting point and
+backs away, then the other arm lowers its cup into it and lets go.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import mujoco
+import numpy as np
+
+from dfmp.robots.mjcf import FINGER_JOINTS, WORLD_CONAFFINITY, WORLD_CONTYPE
+from dfmp.sim.expert import Waypoint, WaypointExpert, WaypointPath
+from dfmp.sim.scene import add_box
+from dfmp.sim.tasks.base import Task, register_task
+
+CUP_BASE_RADIUS_M = 0.020
+CUP_RIM_RADIUS_M = 0.030
+CUP_HEIGHT_M = 0.070
+CUP_WALL_M = 0.004
+CUP_SIDES = 12
+CUP_MASS_KG = 0.05
+CUP_X_RANGE_M = (0.40, 0.55)
+CUP_Y_RANGE_M = (0.13, 0.28)  # the left cup; the right cup's range is its mirror image
+MEET_XY_M = (0.50, 0.0)
+CUPS = ("cup_left", "cup_right")
+ARMS = ("left", "right")
+CUP_RGBA = ((0.85, 0.2, 0.15, 1.0), (0.15, 0.35, 0.85, 1.0))
+
+GRASP_DEPTH_M = 0.015  # TCP below the rim when grasping (the pads reach 1 cm past the TCP)
+HOVER_Z_M = 0.16
+CARRY_Z_M = 0.21
+INSERT_DEPTH_M = 0.012  # the upper cup's base below the lower cup's rim when it is let go
+
+NEST_XY_TOL_M = 0.01
+NEST_DZ_M = (0.02, 0.05)
+UPRIGHT_COS = float(np.cos(np.radians(15.0)))
+ON_TABLE_Z_M = 0.01
+
+
+def add_cup(worldbody: mujoco.MjsBody, name: str, rgba: tuple[float, ...]) -> None:
+    """A free tapered cup named `name` (body origin = base centre): a floor disc and a ring of wall slabs.
+
+    Geoms are world-class (see :func:`dfmp.sim.scene.add_box`), named ``<name>_floor`` and ``<name>_wall<k>``.
+    """
+    body = worldbody.add_body(name=name, pos=[0.0, 0.0, 0.0])
+    body.add_freejoint(name=f"{name}_free")
+    m = CUP_MASS_KG / (CUP_SIDES + 1)
+    t = CUP_WALL_M
+    body.add_geom(
+        name=f"{name}_floor", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[CUP_BASE_RADIUS_M, t / 2, 0], pos=[0, 0, t / 2],
+        rgba=list(rgba), mass=m, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY, condim=4,
+    )
+    taper = np.arctan2(CUP_RIM_RADIUS_M - CUP_BASE_RADIUS_M, CUP_HEIGHT_M)
+    slant = CUP_HEIGHT_M / np.cos(taper)
+    r_mid = (CUP_BASE_RADIUS_M + CUP_RIM_RADIUS_M) / 2 - t / 2 * np.cos(taper)  # slab centre: outer face on the cone
+    half_width = CUP_RIM_RADIUS_M * np.tan(np.pi / CUP_SIDES)  # the ring is closed at the rim, overlapping below
+    for k in range(CUP_SIDES):
+        th = 2 * np.pi * k / CUP_SIDES
+        # slab frame: x radial (thickness), y tangential (width), z along the wall, leaning out by `taper`
+        g = add_box(
+            body, f"{name}_wall{k}", (t / 2, half_width, slant / 2),
+            (r_mid * np.cos(th), r_mid * np.sin(th), CUP_HEIGHT_M / 2), rgba, mass=m, condim=4,
+        )
+        g.quat = list(_quat(_rot_z(th) @ _rot_y(taper)))
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rot_y(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, R.reshape(-1))
+    return q
+
+
+@register_task("cup_stack")
+class CupStack(Task):
+    modes: ClassVar[tuple[str, ...]] = ("left_on_top", "right_on_top")
+    max_steps: ClassVar[int] = 360
+    n_arms: ClassVar[int] = 2
+    state_layout: ClassVar[tuple[str, ...]] = (
+        "q", "gripper", "cup_left_xyz", "cup_left_quat_wxyz", "cup_right_xyz", "cup_right_quat_wxyz",
+    )
+
+    def _add_objects(self, scene: mujoco.MjSpec) -> None:
+        for name, rgba in zip(CUPS, CUP_RGBA, strict=True):
+            add_cup(scene.worldbody, name, rgba)
+
+    def _bind(self) -> None:
+        w, m = self.world, self.world.model
+        self._cup_body = [m.body(c).id for c in CUPS]
+        self._cup_qadr = [m.jnt_qposadr[m.joint(f"{c}_free").id] for c in CUPS]
+        self._cup_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in self._cup_body])
+        self._finger_geoms = np.concatenate(
+            [w.geom_ids([f"{a.prefix}{f}_pad" for f in FINGER_JOINTS]) for a in self.robot.arms]
+        )
+
+    def _reset(self, rng: np.random.Generator) -> None:
+        self.world.reset()
+        for k, side in enumerate((1.0, -1.0)):
+            x = rng.uniform(*CUP_X_RANGE_M)
+            y = side * rng.uniform(*CUP_Y_RANGE_M)
+            yaw = rng.uniform(-np.pi, np.pi)
+            a = self._cup_qadr[k]
+            self.world.data.qpos[a : a + 7] = [x, y, 0.0, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+
+    def cup_pose(self, k: int) -> np.ndarray:
+        """(7,) base centre xyz [m] + wxyz of cup `k` (0 left, 1 right)."""
+        d = self.world.data
+        return np.concatenate([d.xpos[self._cup_body[k]], d.xquat[self._cup_body[k]]])
+
+    def _object_state(self) -> np.ndarray:
+        return np.concatenate([self.cup_pose(0), self.cup_pose(1)])
+
+    def _upright(self, k: int) -> bool:
+        return bool(self.world.data.xmat[self._cup_body[k]][8] > UPRIGHT_COS)  # the cup axis' z component
+
+    def upper_cup(self) -> int | None:
+        """Index of the cup nested inside the other (0 left, 1 right), or None when they are not nested."""
+        p = [self.world.data.xpos[b] for b in self._cup_body]
+        if not (self._upright(0) and self._upright(1)) or np.linalg.norm(p[0][:2] - p[1][:2]) >= NEST_XY_TOL_M:
+            return None
+        dz = float(p[0][2] - p[1][2])
+        for upper, d in ((0, dz), (1, -dz)):
+            if NEST_DZ_M[0] <= d <= NEST_DZ_M[1]:
+                return upper
+        return None
+
+    def _monitor(self) -> None:
+        if self._mode is None:
+            upper = self.upper_cup()
+            if upper is not None:
+                self._mode = self.modes[upper]
+
+    def success(self) -> bool:
+        upper = self.upper_cup()
+        if upper is None or self.world.data.xpos[self._cup_body[1 - upper]][2] > ON_TABLE_Z_M:
+            return False
+        return not self.world.in_contact(self._finger_geoms, self._cup_geoms)
+
+    def expert(self, rng: np.random.Generator) -> WaypointExpert:
+        top = int(rng.integers(2))
+        bottom = 1 - top
+        grasp_z = CUP_HEIGHT_M - GRASP_DEPTH_M
+        mx, my = MEET_XY_M
+        paths: list[WaypointPath] = []
+        for k in range(2):
+            yaw = self.home_yaws[k]
+            x, y = self.cup_pose(k)[:2]
+            home = tuple(self.tcp_xyz(k))
+            side = 1.0 if k == 0 else -1.0
+            grasp = [
+                Waypoint((x, y, HOVER_Z_M), yaw, 0.0, 1.5),
+                Waypoint((x, y, grasp_z), yaw, 0.0, 1.0),
+                Waypoint((x, y, grasp_z), yaw, 1.0, 0.5),
+                Waypoint((x, y, grasp_z), yaw, 1.0, 0.3),
+                Waypoint((x, y, CARRY_Z_M), yaw, 1.0, 0.8),
+            ]
+            if k == bottom:  # set the cup down on the meeting point, let go, back away
+                rest = [
+                    Waypoint((mx, my, CARRY_Z_M), yaw, 1.0, 1.2),
+                    Waypoint((mx, my, grasp_z + 0.004), yaw, 1.0, 0.8),
+                    Waypoint((mx, my, grasp_z + 0.004), yaw, 0.0, 0.4),
+                    Waypoint((mx, my, grasp_z + 0.004), yaw, 0.0, 0.2),
+                    Waypoint((mx, my, HOVER_Z_M), yaw, 0.0, 0.5),
+                    Waypoint((home[0], home[1], 0.3), yaw, 0.0, 1.0),
+                ]
+            else:  # wait beside the meeting point, then lower the cup into the other one and let go
+                insert_z = 2 * CUP_HEIGHT_M - INSERT_DEPTH_M - GRASP_DEPTH_M
+                rest = [
+                    Waypoint((mx, my + side * 0.18, CARRY_Z_M), yaw, 1.0, 1.2),
+                    Waypoint((mx, my + side * 0.18, CARRY_Z_M), yaw, 1.0, 1.9),
+                    Waypoint((mx, my, CARRY_Z_M), yaw, 1.0, 0.8),
+                    Waypoint((mx, my, insert_z), yaw, 1.0, 0.8),
+                    Waypoint((mx, my, insert_z), yaw, 0.0, 0.4),
+                    Waypoint((mx, my, insert_z), yaw, 0.0, 0.3),
+                    Waypoint((mx, my, CARRY_Z_M), yaw, 0.0, 0.6),
+                ]
+            paths.append(WaypointPath(Waypoint(home, yaw, 0.0, 1.0), grasp + rest))
+        return WaypointExpert.from_paths(self.ik, self.world.q(), paths, self.modes[top])
