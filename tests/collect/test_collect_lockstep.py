@@ -66,6 +66,7 @@ def test_object_names(layout) -> None:
 
         class robot:  # noqa: N801
             n_joints = 6
+            n_arms = 1
 
     assert object_names(T()) == ("block_x", "block_y", "block_z", "block_quat_w", "block_quat_x", "block_quat_y", "block_quat_z")
 
