@@ -95,11 +95,12 @@ class _ReplayPolicy:
     """Stand-in with the policy's predict signature: answers a window with the recorded expert actions
     from the window's first step on (a0 aligned with o0, as trained) — an oracle for the timeline."""
 
-    def __init__(self, actions: np.ndarray) -> None:
+    def __init__(self, actions: np.ndarray, obs_dim: int = 10) -> None:
         from types import SimpleNamespace
 
         self.actions = actions
-        self.shapes = SimpleNamespace(T_o=2, T_p=16, T_a=8, obs_dim=10, action_dim=7, cameras=(), image_size=(96, 96))
+        self.shapes = SimpleNamespace(T_o=2, T_p=16, T_a=8, obs_dim=obs_dim, action_dim=actions.shape[1], cameras=(),
+                                      image_size=(96, 96))
 
     def predict(self, obs_window, generator=None, **kw):
         k = int(round(self.stamp_ns / 33_333_333))
@@ -107,9 +108,11 @@ class _ReplayPolicy:
         return self.actions[idx].astype(np.float32)
 
 
-def test_recorded_expert_replayed_as_chunks_succeeds_smoothly():
+@pytest.mark.parametrize("task_name, robot", [("avoid", "ur5"), ("cup_stack", "panda_bimanual")])
+def test_recorded_expert_replayed_as_chunks_succeeds_smoothly(task_name, robot):
     """The timeline end to end: the expert's own actions, cut into chunks stamped by observation time,
-    scheduled and commanded by the deploy components, redo the expert's success with its smoothness."""
+    scheduled and commanded by the deploy components, redo the expert's success with its smoothness
+    (two arms: 16-D actions in per-arm blocks, split back per arm by the controller)."""
     from dfmp.deploy.controller import Controller, ControllerConfig
     from dfmp.deploy.eval import PolicyActor
     from dfmp.deploy.runner import PolicyRunner
@@ -117,10 +120,10 @@ def test_recorded_expert_replayed_as_chunks_succeeds_smoothly():
     from dfmp.sim.rollout import rollout
     from dfmp.sim.tasks import make_task
 
-    task = make_task("avoid", robot="ur5")
+    task = make_task(task_name, robot=robot)
     expert = rollout(task, task.expert, seed=2, record=True)
     assert expert.success
-    oracle = _ReplayPolicy(expert.actions)
+    oracle = _ReplayPolicy(expert.actions, task.obs_dim)
     runner = PolicyRunner(oracle, 33_333_333)
     infer = runner.infer
 
@@ -135,6 +138,6 @@ def test_recorded_expert_replayed_as_chunks_succeeds_smoothly():
     task.close()
     assert res.success and res.mode == expert.mode
     q = np.stack(actor.q_log)
-    np.testing.assert_allclose(q[: len(expert.actions)], expert.actions[: len(q), :6], atol=1e-5)
+    np.testing.assert_allclose(q[: len(expert.actions)], task.robot.split_action(expert.actions[: len(q)])[0], atol=1e-5)
     b, i = _jerk(q, actor.boundaries, 1 / 30)
     assert len(actor.boundaries) >= 3 and b < 5 * max(i, 1.0)  # no step at chunk boundaries
