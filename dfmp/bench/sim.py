@@ -4,6 +4,9 @@
   30 Hz tick), state only, targets changing every tick — simulated time / wall time.
 - "driver-style stepping": one ``step()`` call per 2 ms physics step (what the sim driver does).
 - "expert rollout": a whole scripted pick_place episode, IK and task monitors included.
+- "bimanual expert": scripted cup_stack episodes on the two-arm robots (IK for both arms): simulated
+  time / wall time, success and the rarer mode's share (20 seeds; the issue's 100-seed figure is
+  ``dfmp sim expert --task cup_stack --robot panda_bimanual --episodes 100 --json``).
 - "IK solve (tracking)": one ``IKSolver.solve`` for a target 3-5 mm / ≤ 0.6° from the last answer
   (the 30 Hz expert / EE-space controller case); "IK solve (cold)": targets from random
   configurations ±0.6 rad around home, started from home.
@@ -51,6 +54,24 @@ def _speed(robot: str) -> list[dict]:
         row("sim", f"lock-step sim speed, {robot} pick_place, state only", sim_s / wall, "x real time", ">= 20"),
         row("sim", f"driver-style stepping (1 step/call), {robot}", steps * w.dt_s / wall_step, "x real time"),
         row("sim", f"expert rollout incl. IK, {robot} pick_place", sim_ep / wall_ep, "x real time"),
+    ]
+
+
+def _bimanual(robot: str) -> list[dict]:
+    from dfmp.sim.rollout import rollout
+    from dfmp.sim.tasks import make_task
+
+    task = make_task("cup_stack", robot=robot)
+    n_ep = 2 if quick() else 20
+    t0 = time.perf_counter()
+    eps = [rollout(task, task.expert, seed=s) for s in range(n_ep)]
+    wall = time.perf_counter() - t0
+    task.close()
+    rare = min(sum(r.mode == m for r in eps) for m in task.modes) / n_ep
+    return [
+        row("sim", f"expert rollout incl. IK, {robot} cup_stack", sum(r.steps for r in eps) / 30.0 / wall, "x real time"),
+        row("sim", f"expert success, {robot} cup_stack, {n_ep} seeds", 100.0 * sum(r.success for r in eps) / n_ep, "%", ">= 95"),
+        row("sim", f"rarer mode's share, {robot} cup_stack, {n_ep} seeds", 100.0 * rare, "%", ">= 30"),
     ]
 
 
@@ -114,6 +135,8 @@ def run() -> list[dict]:
     rows: list[dict] = []
     for robot in ("ur5", "panda"):
         rows += _speed(robot)
+    for robot in ("ur5_bimanual", "panda_bimanual"):
+        rows += _bimanual(robot)
     for robot in ("ur5", "panda"):
         rows += _ik(robot)
     rows += _render()
