@@ -105,6 +105,28 @@ def test_ee_actions_go_through_ik():
     np.testing.assert_allclose(out.command.gripper, [1.0])
 
 
+def test_bimanual_ee_actions_are_8_per_arm_and_solved_per_arm():
+    from dfmp.robots.kinematics import Kinematics
+
+    spec = get_robot_spec("panda_bimanual")
+    kin = Kinematics(spec)
+    rng = np.random.default_rng(4)
+    q_goal = spec.q_home + rng.uniform(-0.2, 0.2, spec.n_joints)
+    poses = kin.fk(q_goal)  # (2, 7) in the robot frame, one per arm
+    grips = [0.2, 0.9]
+    acts = np.tile(np.concatenate([poses[0], [grips[0]], poses[1], [grips[1]]]), (16, 1))  # (16, 16): [pose, g] per arm
+    ctrl = Controller(spec, ControllerConfig(action_space=ActionSpace.EE))
+    ctrl.on_chunk(ActionChunk(0, DT, acts, ActionSpace.EE, start_offset=-1), 0)
+    n = spec.n_joints
+    out = None
+    for k in range(4):
+        out = ctrl.step(k * DT, JointState(k * DT, spec.joint_names, q_goal + 0.05, np.zeros(n), np.zeros(n), np.zeros(2)))
+    assert out.status is ControlStatus.OK
+    reached = kin.fk(out.command.position)
+    np.testing.assert_allclose(reached[:, :3], poses[:, :3], atol=1e-3)  # each arm at its own target
+    np.testing.assert_allclose(out.command.gripper, grips)
+
+
 def test_counts_overruns_from_the_rate_loop():
     clock = SimClock()
     loop = RateLoop(30.0, clock)

@@ -27,6 +27,7 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
+from dfmp.robots.kinematics import mat_to_quat_wxyz
 from dfmp.robots.mjcf import FINGER_JOINTS, WORLD_CONAFFINITY, WORLD_CONTYPE
 from dfmp.sim.expert import Waypoint, WaypointExpert, WaypointPath
 from dfmp.sim.scene import add_box
@@ -42,7 +43,6 @@ CUP_X_RANGE_M = (0.40, 0.55)
 CUP_Y_RANGE_M = (0.13, 0.28)  # the left cup; the right cup's range is its mirror image
 MEET_XY_M = (0.50, 0.0)
 CUPS = ("cup_left", "cup_right")
-ARMS = ("left", "right")
 CUP_RGBA = ((0.85, 0.2, 0.15, 1.0), (0.15, 0.35, 0.85, 1.0))
 
 GRASP_DEPTH_M = 0.015  # TCP below the rim when grasping (the pads reach 1 cm past the TCP)
@@ -80,7 +80,7 @@ def add_cup(worldbody: mujoco.MjsBody, name: str, rgba: tuple[float, ...]) -> No
             body, f"{name}_wall{k}", (t / 2, half_width, slant / 2),
             (r_mid * np.cos(th), r_mid * np.sin(th), CUP_HEIGHT_M / 2), rgba, mass=m, condim=4,
         )
-        g.quat = list(_quat(_rot_z(th) @ _rot_y(taper)))
+        g.quat = list(mat_to_quat_wxyz(_rot_z(th) @ _rot_y(taper)))
 
 
 def _rot_z(a: float) -> np.ndarray:
@@ -91,12 +91,6 @@ def _rot_z(a: float) -> np.ndarray:
 def _rot_y(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _quat(R: np.ndarray) -> np.ndarray:
-    q = np.empty(4)
-    mujoco.mju_mat2Quat(q, R.reshape(-1))
-    return q
 
 
 @register_task("cup_stack")
