@@ -74,6 +74,13 @@ def test_jacobian_matches_finite_differences(robot):
             np.testing.assert_allclose(J[k, 3:, i], w, atol=1e-5)
 
 
+def test_ur5_bimanual_is_two_prefixed_ur5s():
+    s = get_robot_spec("ur5_bimanual")
+    assert s.n_joints == 12 and s.n_arms == 2 and s.action_dim_joint == 14
+    assert s.joint_names[0] == "left/shoulder_pan_joint" and s.joint_names[6] == "right/shoulder_pan_joint"
+    np.testing.assert_array_equal(s.q_home, np.tile(get_robot_spec("ur5").q_home, 2))
+
+
 def test_bimanual_arms_are_mounted_apart():
     spec = get_robot_spec("panda_bimanual")
     pose = Kinematics(spec).fk(spec.q_home)

@@ -68,7 +68,7 @@ def test_plugin_robot_is_in_the_registries(plugin_env):
     p = subprocess.run([sys.executable, "-c", code], env=plugin_env, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     got = json.loads(p.stdout)
-    assert got == {"robots": ["panda", "panda_bimanual", "ur5", "ur5_copy"], "n": 6, "driver_spec": "ur5_copy",
+    assert got == {"robots": ["panda", "panda_bimanual", "ur5", "ur5_bimanual", "ur5_copy"], "n": 6, "driver_spec": "ur5_copy",
                    "driven": ["ur5_copy"], "gello_ids": [1, 2, 3, 4, 5, 6]}
 
 

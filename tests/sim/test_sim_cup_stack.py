@@ -33,6 +33,14 @@ def test_scene_builds_with_both_arms_and_two_cups(robot):
     assert left[1] > 0.1 and right[1] < -0.1  # each cup starts on its arm's side
     # both arms at home: their TCPs differ by exactly the mounts' offset (0.6 m along y)
     np.testing.assert_allclose(task.tcp_xyz(0) - task.tcp_xyz(1), spec.arms[0].mount_xyz - spec.arms[1].mount_xyz, atol=1e-9)
+    # the scene puts each arm where pin's kinematics (mount transform included) says, at random joints
+    from dfmp.robots.kinematics import Kinematics
+
+    kin, rng = Kinematics(spec), np.random.default_rng(0)
+    for _ in range(5):
+        q = rng.uniform(np.maximum(spec.q_min, -np.pi), np.minimum(spec.q_max, np.pi))
+        task.world.reset(q=q)
+        np.testing.assert_allclose(task.world.ee_pose()[:, :3], kin.fk(q)[:, :3], atol=1e-6)
 
 
 def _place(task, k, xyz):
