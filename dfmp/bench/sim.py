@@ -62,7 +62,7 @@ def _bimanual(robot: str) -> list[dict]:
     from dfmp.sim.tasks import make_task
 
     task = make_task("cup_stack", robot=robot)
-    n_ep = 2 if quick() else 20
+    n_ep = 4 if quick() else 20  # seeds 0-3 already show both modes
     t0 = time.perf_counter()
     eps = [rollout(task, task.expert, seed=s) for s in range(n_ep)]
     wall = time.perf_counter() - t0
