@@ -18,13 +18,14 @@ setup: $(STAMP)
 
 # LeRobot datasets (dfmp dataset export/import --format lerobot). lerobot 0.4.4 pins an older torch, so it
 # goes in --no-deps beside the `lerobot` extra (its dataset dependencies); torchcodec, its video decoder,
-# needs FFmpeg's shared libraries (installed from Debian's packages when root and missing).
+# needs FFmpeg's shared libraries (installed from Debian's packages when root and missing: the check loads them, as
+# `import torchcodec` alone does not).
 LEROBOT_STAMP := $(VENV)/.lerobot-installed
 FFMPEG_LIBS_RE := '^lib(avcodec|avformat|avdevice|avfilter|avutil|swscale|swresample)[0-9]+$$'
 $(LEROBOT_STAMP): $(STAMP)
 	$(BIN)/pip install -e '.[dev,lerobot]'
 	$(BIN)/pip install --no-deps 'lerobot==0.4.4'
-	@if ! $(BIN)/python -c 'import torch, torchcodec.decoders' 2>/dev/null; then \
+	@if ! $(BIN)/python -c 'import torch; from torchcodec._core import ops; ops.load_core_libraries()' >/dev/null 2>&1; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
 	      $$(apt-cache search --names-only $(FFMPEG_LIBS_RE) | cut -d' ' -f1 | grep -E $(FFMPEG_LIBS_RE)); \
