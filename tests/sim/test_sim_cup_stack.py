@@ -139,3 +139,20 @@ def test_cli_expert_json_bimanual():
     assert set(out["mode_fractions"]) <= {"left_on_top", "right_on_top"} and sum(out["mode_fractions"].values()) == 1.0
     bad = CliRunner().invoke(build_app(), ["sim", "expert", "--task", "cup_stack", "--robot", "panda", "--episodes", "1"])
     assert bad.exit_code != 0 and "2-arm" in bad.output
+
+
+@pytest.mark.parametrize("robot", ["panda_bimanual", "ur5_bimanual"])
+def test_the_expert_keeps_the_hands_clear_of_the_safety_margin(robot):
+    """Every target of the expert passes the safety layer's arm-arm check (robots/collision.py) with its default
+    margin: an expert that brushes the other hand is clamped there and fails live and lock-step collect."""
+    from dfmp.robots.collision import CollisionChecker
+    from dfmp.robots.safety import SafetyConfig
+
+    task = make_task("cup_stack", robot)
+    cfg = SafetyConfig()
+    checker = CollisionChecker(task.robot, cfg.arm_margin_m, cfg.table_z_m, cfg.table_margin_m)
+    res = rollout(task, task.expert, seed=0, record=True)
+    assert res.success
+    q_all, _ = task.robot.split_action(res.actions)  # (T, n_total) [rad]
+    tight = min(checker.clearance(q).slack_m for q in q_all)
+    assert tight >= 0.0, f"the expert comes {-tight * 1e3:.0f} mm inside the {cfg.arm_margin_m * 1e3:.0f} mm margin"

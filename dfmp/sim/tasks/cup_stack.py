@@ -42,6 +42,10 @@ CUP_MASS_KG = 0.05
 CUP_X_RANGE_M = (0.40, 0.55)
 CUP_Y_RANGE_M = (0.13, 0.28)  # the left cup; the right cup's range is its mirror image
 MEET_XY_M = (0.50, 0.0)
+# Where the top arm waits while the other sets its cup down: (beside the meeting point, above the carry height) [m]
+# per arm model, so the hands keep the safety layer's arm-arm margin (robots/collision.py; a Panda's wrist rises
+# above its hand, a UR5's does not).
+WAIT_OFFSET_M = {"panda": (0.30, 0.0), "ur5": (0.18, 0.12)}
 CUPS = ("cup_left", "cup_right")
 CUP_RGBA = ((0.85, 0.2, 0.15, 1.0), (0.15, 0.35, 0.85, 1.0))
 
@@ -182,15 +186,16 @@ class CupStack(Task):
                     Waypoint((mx, my, grasp_z + 0.004), yaw, 1.0, 0.8),
                     Waypoint((mx, my, grasp_z + 0.004), yaw, 0.0, 0.4),
                     Waypoint((mx, my, grasp_z + 0.004), yaw, 0.0, 0.2),
-                    Waypoint((mx, my, HOVER_Z_M), yaw, 0.0, 0.5),
-                    Waypoint((home[0], home[1], 0.3), yaw, 0.0, 1.0),
+                    Waypoint((mx, my, HOVER_Z_M), yaw, 0.0, 0.4),
+                    Waypoint((home[0], home[1], 0.3), yaw, 0.0, 0.8),
                 ]
             else:  # wait beside the meeting point, then lower the cup into the other one and let go
                 insert_z = 2 * CUP_HEIGHT_M - INSERT_DEPTH_M - GRASP_DEPTH_M
+                wait_y, wait_dz = WAIT_OFFSET_M[self.robot.arms[k].name]
                 rest = [
-                    Waypoint((mx, my + side * 0.18, CARRY_Z_M), yaw, 1.0, 1.2),
-                    Waypoint((mx, my + side * 0.18, CARRY_Z_M), yaw, 1.0, 1.9),
-                    Waypoint((mx, my, CARRY_Z_M), yaw, 1.0, 0.8),
+                    Waypoint((mx, my + side * wait_y, CARRY_Z_M + wait_dz), yaw, 1.0, 1.2),
+                    Waypoint((mx, my + side * wait_y, CARRY_Z_M + wait_dz), yaw, 1.0, 2.6),  # until the other hand is gone
+                    Waypoint((mx, my, CARRY_Z_M), yaw, 1.0, 1.1),
                     Waypoint((mx, my, insert_z), yaw, 1.0, 0.8),
                     Waypoint((mx, my, insert_z), yaw, 0.0, 0.4),
                     Waypoint((mx, my, insert_z), yaw, 0.0, 0.3),
