@@ -21,18 +21,24 @@ import typer
 from dfmp.cli import fail, parse_settings
 from dfmp.errors import DfmpError
 
+DTYPE_HELP = ("U-Net weights: auto (default: bf16 GEMMs for a paper-size network on a CPU with native bf16, "
+              "else fp32), fp32 (the exact reference) or bf16.")
+COMPILE_HELP = ("torch.compile the U-Net (default: on for a CPU device, off on a GPU; --no-compile for eager): "
+                "faster chunks after a warm-up of seconds to minutes.")
 SWITCH_HELP = ("Chunk switching: auto (default: prefix for a policy that can continue a plan, DFMP; else replace), "
                "prefix (DFMP inpainting), replace, or ensemble (ACT temporal ensembling).")
 
 
-def _load_checked(checkpoint: Path, device: str | None, dtype: str, compile_: bool = False):
+def _load_checked(checkpoint: Path, device: str | None, dtype: str | None, compile_: bool | None = False):
     """Load a run folder for inference after refusing what would fail later, or inside a child process:
-    a missing, cut or untrained checkpoint, a bad device or dtype. Raises DfmpError."""
+    a missing, cut or untrained checkpoint, a bad device or dtype. ``dtype`` None: the fast path's
+    (:data:`~dfmp.train.inference.FAST_DTYPE`); ``compile_`` None: :func:`~dfmp.train.inference.resolve_compile`.
+    Raises DfmpError."""
     from dfmp.train import checkpoint as ckpt
-    from dfmp.train.inference import InferencePolicy
+    from dfmp.train.inference import FAST_DTYPE, InferencePolicy
 
     ckpt.check_trained(checkpoint, ckpt.load_config(checkpoint))
-    return InferencePolicy.load(checkpoint, device=device, dtype=dtype, compile=compile_)
+    return InferencePolicy.load(checkpoint, device=device, dtype=dtype or FAST_DTYPE, compile=compile_)
 
 
 def _check_finite(name: str, value: float, low: float, high: float = float("inf")) -> None:
@@ -61,8 +67,8 @@ def eval_cmd(
     video: Path = typer.Option(None, "--video", help="Write mp4s of the first episodes to this folder."),
     device: str = typer.Option("cpu", "--device", help="torch device for inference (cpu, cuda)."),
     threads: int = typer.Option(1, "--threads", help="torch CPU threads (batch-1 inference: 1 is fastest on a busy CPU)."),
-    dtype: str = typer.Option("fp32", "--dtype", help="U-Net weights: fp32, bf16 or auto (bf16 for paper-size networks on CPU)."),
-    compile_: bool = typer.Option(False, "--compile", help="torch.compile the U-Net: faster chunks after a first call of seconds to a minute."),
+    dtype: str | None = typer.Option(None, "--dtype", show_default=False, help=DTYPE_HELP),
+    compile_: bool | None = typer.Option(None, "--compile/--no-compile", show_default=False, help=COMPILE_HELP + " Done before the first episode."),
     set_: list[str] = typer.Option(None, "--set", help="Sampling setting of the checkpoint's policy, KEY=JSON, repeatable "
                                    "(DFMP: samples, consensus, temperature, last_argmax, flow_steps, jump; e.g. --set samples=16)."),
 ) -> None:
@@ -139,8 +145,8 @@ def deploy_cmd(
                                  "them, success from the task) and report the live success rate; 0 = just run."),
     as_json: bool = typer.Option(False, "--json", help="Print the final JSON line only."),
     device: str = typer.Option(None, "--device", help="torch device of the policy (default: cuda when present)."),
-    dtype: str = typer.Option("fp32", "--dtype", help="U-Net weights: fp32, bf16 or auto (bf16 for paper-size networks on CPU)."),
-    compile_: bool = typer.Option(False, "--compile", help="torch.compile the U-Net (the policy process compiles before it reports ready)."),
+    dtype: str | None = typer.Option(None, "--dtype", show_default=False, help=DTYPE_HELP),
+    compile_: bool | None = typer.Option(None, "--compile/--no-compile", show_default=False, help=COMPILE_HELP + " The policy process compiles before it reports ready."),
     seed: int = typer.Option(0, "--seed", help="Seed of the sim scene and the sampling noise (and of the --episodes seeds, as dfmp eval's)."),
     set_: list[str] = typer.Option(None, "--set", help="Sampling setting of the checkpoint's policy, KEY=JSON, repeatable (as dfmp eval)."),
     camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file), as for dfmp collect; "
@@ -189,10 +195,12 @@ def deploy_cmd(
         sampling = parse_settings(set_)
         check_sampling(sampling)
         cams = tuple(parse_camera_option(c) for c in camera)
-        with console.status("starting robot, policy and controller processes…"):
+        from dfmp.train.inference import FAST_DTYPE
+
+        with console.status("starting robot, policy and controller processes (a compiled policy warms up first)…"):
             dep = launch(rid, checkpoint, robot=robot, sim_task=task if sim else None, host=host, hz=hz,
                          switch=switch, seed=seed, chunk_timeout_s=chunk_timeout, device=device,
-                         dtype=dtype, compile=compile_, sampling=sampling, cameras=cams)
+                         dtype=dtype or FAST_DTYPE, compile=compile_, sampling=sampling, cameras=cams)
     except DfmpError as e:
         raise fail(e) from None
     console.print(f"chunk switching: [bold]{dep.switch.value}[/bold]")

@@ -288,6 +288,10 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
     hz = float(pconf.get("control_hz") or 30.0)
     check_policy_fits(policy, robot, space, action_dim(spec, space))
     switch = resolve_switch(config.switch, policy.supports_prefix, str(pconf.get("policy") or "this"))
+    if getattr(policy, "compiled", False):
+        # compile now, before the task makes a MuJoCo (EGL) context in this process: the compiler stack
+        # crashes when first imported after one, and the first episode's chunks are not the compile's
+        policy.warm_up()
     cams = tuple(shapes.cameras)
     task = make_task(task_name, robot=spec, cameras=cams, image_size=tuple(shapes.image_size))
     film_task = task

@@ -77,7 +77,8 @@ class PolicyNodeConfig:
         latency_margin_s: added to the measured inference latency when predicting when a chunk lands [s].
         threads: torch CPU threads (0: torch's choice).
         dtype: U-Net weight dtype, ``fp32`` / ``bf16`` / ``auto`` (see ``InferencePolicy.load``).
-        compile: ``torch.compile`` the U-Net; the node compiles with one prediction before it reports ready.
+        compile: ``torch.compile`` the U-Net (None: on for a CPU device, ``resolve_compile``); a compiled
+            policy warms up (``InferencePolicy.warm_up``) before the node reports ready.
         stream_timeout_s: a needed stream silent this long is reported by name [s].
         sampling: sampling settings (``InferencePolicy.set_sampling``) as (key, value) pairs.
     """
@@ -91,7 +92,7 @@ class PolicyNodeConfig:
     latency_margin_s: float = 0.01
     threads: int = 1
     dtype: str = "fp32"
-    compile: bool = False
+    compile: bool | None = False
     stream_timeout_s: float = 3.0
     sampling: tuple[tuple[str, Any], ...] = ()
 
@@ -271,8 +272,8 @@ def run_policy_node(robot_id: str, config: PolicyNodeConfig, bus: BusConfig | No
     n_objects = objects_f[0].shape[0] if objects_f else 0
     check_policy_fits(policy, config.robot, space, action_dim(spec, space),
                       obs_dim=spec.n_joints + spec.n_arms + n_objects)
-    if config.compile:
-        policy.warm_up()  # compiles now (seconds to a minute), not on the first live observation
+    if policy.compiled:  # compile now (seconds to minutes), with the live sampling settings, not on the first observation
+        log.info("policy %s: warmed up (%s, compiled) in %.1f s", robot_id, policy.dtype, policy.warm_up())
     runner = PolicyRunner(policy, int(round(NS_PER_S / config.hz)), space, seed=config.seed)
     clock = WallClock()
     image_hw = tuple(policy.shapes.image_size)
@@ -469,6 +470,13 @@ class Deployment:
             stop_process(self.processes[n])
 
 
+READY_TIMEOUT_S = 120.0
+"""How long :func:`launch` waits for every process to serve the bus [s]."""
+COMPILE_READY_TIMEOUT_S = 900.0
+"""The same when the policy compiles before it reports ready [s]: a cold compile of the small CPU network took
+3 min on the shared 2-core machine (12 s with the compiler's on-disk cache warm)."""
+
+
 def launch(
     robot_id: str,
     run_dir: str | Path,
@@ -482,9 +490,9 @@ def launch(
     watchdog_timeout_s: float = 0.25,
     device: str | None = None,
     bus: BusConfig | None = None,
-    ready_timeout_s: float = 120.0,
+    ready_timeout_s: float | None = None,
     dtype: str = "fp32",
-    compile: bool = False,
+    compile: bool | None = False,
     stream_timeout_s: float = 3.0,
     sampling: dict[str, Any] | None = None,
     cameras: tuple[tuple[str, str], ...] = (),
@@ -498,12 +506,11 @@ def launch(
     robot's cameras are camera nodes (:mod:`dfmp.robots.cameras.node`) from ``cameras`` ((name, V4L2 index
     or video file), ...: ``dfmp collect``'s ``--camera NAME=SOURCE``), publishing at ``hz``.
     Returns once all three serve the bus; raises :class:`DeployError` (after stopping what started)
-    when one does not come up within ``ready_timeout_s``.
+    when one does not come up within ``ready_timeout_s`` (None: :data:`READY_TIMEOUT_S`, or
+    :data:`COMPILE_READY_TIMEOUT_S` when the policy compiles: ``compile`` True, or None on a CPU device).
 
     ``switch`` None / ``"auto"``: prefix for a policy that can continue a plan, else replace
-    (:func:`~dfmp.deploy.scheduler.resolve_switch`; ``Deployment.switch`` says which runs). Returns once
-    all three serve the bus; raises :class:`DeployError` (after stopping what started) when one does not
-    come up within ``ready_timeout_s``.
+    (:func:`~dfmp.deploy.scheduler.resolve_switch`; ``Deployment.switch`` says which runs).
     """
     from dfmp.deploy.features import GraphStreams, check_features, checkpoint_features
     from dfmp.robots.lease import check_free
@@ -529,6 +536,10 @@ def launch(
     check_features(features, GraphStreams.of(spec, sim_task, tuple(n for n, _ in cameras)))
     check_sampling(sampling or {})
     cams = tuple(cfg["shapes"].get("cameras", ()))
+    if ready_timeout_s is None:
+        from dfmp.train.inference import inference_device, resolve_compile
+
+        ready_timeout_s = COMPILE_READY_TIMEOUT_S if resolve_compile(compile, inference_device(device)) else READY_TIMEOUT_S
     if sim_task is not None:
         from dfmp.sim.node import SimNodeConfig, run_sim_node
 

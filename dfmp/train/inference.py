@@ -10,6 +10,12 @@
 observation. ``dtype="bf16"`` stores the U-Net's convolution weights in bfloat16 (half the bytes
 read per step, which is what batch-1 latency on a CPU is bound by); activations, normalization and
 the sampler stay fp32.
+
+The fast path: ``dfmp eval`` / ``dfmp deploy`` load with :data:`FAST_DTYPE` and :data:`FAST_COMPILE`
+(``InferencePolicy.load``'s own defaults stay eager fp32): ``dtype="auto"`` (bf16 GEMMs only where the
+CPU has native bf16 and the network is large, see :func:`resolve_dtype`) and ``compile=None`` (compile on
+CPU, see :func:`resolve_compile`); :meth:`InferencePolicy.warm_up` compiles before the first real
+observation. ``python -m dfmp.bench train`` times it against eager fp32 and states its action error.
 """
 
 from __future__ import annotations
@@ -33,8 +39,56 @@ from dfmp.train.policies.base import Policy, PolicyShapes
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 AUTO_BF16_BYTES = 32 * 2**20
-"""``dtype="auto"`` picks bf16 on CPU when the fp32 convolution weights exceed this (paper size:
-~260 MB, where bf16 halves the time of a step; the small CPU size is faster in fp32)."""
+"""``dtype="auto"`` picks bf16 on a CPU with native bf16 GEMMs when the fp32 convolution weights exceed
+this (paper size: ~260 MB, where bf16 halved the time of a step on an AMX CPU; the small CPU size is
+faster in fp32)."""
+FAST_DTYPE = "auto"
+"""The dtype ``dfmp eval`` / ``dfmp deploy`` load with unless told otherwise (``--dtype fp32`` opts out)."""
+FAST_COMPILE: bool | None = None
+"""``compile`` of ``dfmp eval`` / ``dfmp deploy`` unless told otherwise: None = :func:`resolve_compile`
+(``--no-compile`` opts out)."""
+
+
+def native_bf16_cpu() -> bool:
+    """Whether this CPU runs bf16 GEMMs fast (oneDNN's bf16 check: AVX-512 or AMX). Without it a bf16 GEMM
+    is emulated: an AVX2-only CPU (AMD Zen 2) ran the paper-size DFMP chunk 1.6x *slower* with bf16
+    weights than in fp32."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def resolve_dtype(dtype: str, policy: torch.nn.Module, device: torch.device) -> str:
+    """``"auto"`` -> ``"bf16"`` on a CPU with :func:`native_bf16_cpu` for a network whose convolution weights
+    reach :data:`AUTO_BF16_BYTES`, else ``"fp32"``; other names are returned (TrainError for an unknown one)."""
+    if dtype not in (*DTYPES, "auto"):
+        raise TrainError(f"dtype must be one of {sorted(DTYPES) + ['auto']}, got {dtype!r}")
+    if dtype != "auto":
+        return dtype
+    big = conv_weight_bytes(policy) >= AUTO_BF16_BYTES
+    return "bf16" if device.type == "cpu" and big and native_bf16_cpu() else "fp32"
+
+
+def resolve_compile(compile: bool | None, device: torch.device) -> bool:
+    """``compile`` None -> True on CPU (measured there: 1.2-1.5x faster DFMP chunks at batch 1, same tokens up
+    to float rounding), False elsewhere (not measured on a GPU yet); a bool is returned as is."""
+    return device.type == "cpu" if compile is None else bool(compile)
+
+
+def prepare_for_inference(policy: torch.nn.Module, device: torch.device, dtype: str = "fp32",
+                          compile: bool | None = False) -> tuple[str, bool]:
+    """Put an eval-mode ``policy`` (on ``device``) on the inference path in place: resolve and apply ``dtype``
+    (:func:`resolve_dtype`, :func:`~dfmp.train.networks.unet1d.cast_conv_weights`) and ``compile``
+    (:func:`resolve_compile`, :func:`~dfmp.train.networks.unet1d.compile_networks`). Returns the
+    (dtype, compiled) applied. The benchmarks time exactly this."""
+    dtype = resolve_dtype(dtype, policy, device)
+    if dtype != "fp32":
+        cast_conv_weights(policy, DTYPES[dtype])
+    compiled = resolve_compile(compile, device)
+    if compiled:
+        compile_networks(policy)
+    return dtype, compiled
 
 
 def check_finite_settings(options: dict) -> None:
@@ -71,23 +125,25 @@ class InferencePolicy:
     """A trained policy with its normalizers and checkpoint metadata, ready for batch-1 prediction."""
 
     def __init__(self, policy: Policy, normalizers: dict[str, MinMaxNormalizer], config: dict,
-                 device: torch.device, dtype: str) -> None:
+                 device: torch.device, dtype: str, compiled: bool = False) -> None:
         self.policy = policy.eval()
         self.normalizers = normalizers
         self.config = config
         self.device = device
         self.dtype = dtype
+        self.compiled = compiled
         self.shapes: PolicyShapes = policy.shapes
 
     @classmethod
     def load(cls, run_dir: str | Path, device: str | None = None, dtype: str = "fp32",
-             compile: bool = False) -> InferencePolicy:
+             compile: bool | None = False) -> InferencePolicy:
         """Rebuild the policy from ``config.json`` and its EMA weights from ``model.safetensors``.
 
         device: ``"cpu"``, ``"cuda"``… (default CUDA if available); dtype: ``"fp32"``, ``"bf16"`` or
-        ``"auto"`` (bf16 on CPU for large networks, see :data:`AUTO_BF16_BYTES`); compile:
-        ``torch.compile`` the U-Net (:func:`dfmp.train.networks.unet1d.compile_networks`): the first
-        prediction then takes tens of seconds, later ones are faster (see ``bench/train.py``).
+        ``"auto"`` (:func:`resolve_dtype`); compile: ``torch.compile`` the U-Net
+        (:func:`dfmp.train.networks.unet1d.compile_networks`; None: :func:`resolve_compile`): the first
+        prediction then takes seconds to minutes (:meth:`warm_up`), later ones are faster (``bench/train.py``).
+        ``dfmp eval`` / ``deploy`` pass :data:`FAST_DTYPE` and :data:`FAST_COMPILE`.
         """
         if dtype not in (*DTYPES, "auto"):
             raise TrainError(f"dtype must be one of {sorted(DTYPES) + ['auto']}, got {dtype!r}")
@@ -108,15 +164,10 @@ class InferencePolicy:
                 f"shape (saved vs built) {shapes_off[:3]}"
             )
         policy.load_state_dict(tensors)
-        policy = policy.to(dev)
-        if dtype == "auto":
-            dtype = "bf16" if dev.type == "cpu" and conv_weight_bytes(policy) >= AUTO_BF16_BYTES else "fp32"
-        if dtype != "fp32":
-            cast_conv_weights(policy, DTYPES[dtype])
-        if compile:
-            compile_networks(policy)
+        policy = policy.to(dev).eval()
+        dtype, compiled = prepare_for_inference(policy, dev, dtype, compile)
         normalizers = {k: MinMaxNormalizer.from_json(v) for k, v in config["normalizer"].items()}
-        return cls(policy, normalizers, config, dev, dtype)
+        return cls(policy, normalizers, config, dev, dtype, compiled)
 
     @property
     def action_start(self) -> int:
@@ -214,13 +265,22 @@ class InferencePolicy:
         norm = self.normalizers["state"]
         return ((norm.min + norm.max) / 2).cpu().numpy()
 
-    def warm_up(self) -> None:
-        """One prediction on the neutral observation (zero images), e.g. to compile before going live."""
+    def warm_up(self, runs: int = 2) -> float:
+        """``runs`` predictions on the neutral observation (zero images) with the current sampling settings
+        (``samples`` sets the network's batch, which a compiled U-Net is specialized to): compiles, and fills
+        the allocator, before the first real observation. Call it after :meth:`set_sampling`; before any
+        MuJoCo EGL context exists in the process (the compiler stack must be imported first). Returns the
+        time taken [s]."""
+        import time
+
+        t0 = time.perf_counter()
         s = self.shapes
         window = {"state": np.tile(self.neutral_state(), (s.T_o, 1)).astype(np.float32)}
         for cam in s.cameras:
             window[f"images/{cam}"] = np.zeros((s.T_o, *s.image_size, 3), np.uint8)
-        self.predict(window, torch.Generator(device="cpu").manual_seed(0))
+        for i in range(runs):
+            self.predict(window, torch.Generator(device="cpu").manual_seed(i))
+        return time.perf_counter() - t0
 
     @torch.inference_mode()
     def predict_batch(self, obs: dict[str, torch.Tensor], generator: torch.Generator | None = None,

@@ -29,7 +29,8 @@ def test_eval_json(avoid_run):
     assert {k: v for k, v in both["prefix"].items() if k != timing} == {k: v for k, v in out.items() if k != timing}
     assert both["replace"]["jerk_boundary_rad_s3"] != out["jerk_boundary_rad_s3"]  # another switching, another run
     res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--episodes", "1", "--max-steps", "12",
-                                      "--switch", "ensemble", "--infer-every", "2", "--set", "samples=2", "--json"])
+                                      "--switch", "ensemble", "--infer-every", "2", "--set", "samples=2", "--json",
+                                      "--no-compile", "--dtype", "fp32"])  # the opt-out of the fast path
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout.strip().splitlines()[-1])["switch"] == "ensemble"
 
@@ -60,6 +61,13 @@ def test_help_names_an_example():
     for cmd in ("eval", "deploy", "demo"):
         res = runner.invoke(build_app(), [cmd, "--help"])
         assert res.exit_code == 0 and "Example" in res.output
+    import typer
+
+    group = typer.main.get_command(build_app())
+    for cmd in ("eval", "deploy"):  # the fast path is the default; its opt-outs are documented (read unwrapped)
+        params = {p.name: p for p in group.commands[cmd].params}
+        assert params["compile_"].default is None and "--no-compile" in params["compile_"].secondary_opts
+        assert params["dtype"].default is None and "fp32 (the exact reference)" in params["dtype"].help
 
 
 def test_demo_loop_measurement_runs_the_controller_with_async_inference(tiny_policy):

@@ -62,6 +62,22 @@ def test_same_seed_same_result_and_json_shape(avoid_policy):
     assert [r.seed for r in other.per_episode] != [r.seed for r in a.per_episode]
 
 
+def test_fast_path_eval_same_seed_same_episodes(avoid_run):
+    """The eval default (``FAST_DTYPE``, ``FAST_COMPILE``: a compiled U-Net on a CPU) warms up before the task
+    and gives the same episodes for the same seed, twice."""
+    import torch
+
+    from dfmp.train.inference import FAST_COMPILE, FAST_DTYPE, InferencePolicy
+
+    torch.set_num_threads(1)
+    policy = InferencePolicy.load(avoid_run, device="cpu", dtype=FAST_DTYPE, compile=FAST_COMPILE)
+    assert policy.compiled and policy.dtype == "fp32"  # a tiny network stays fp32 on any CPU
+    cfg = EvalConfig(episodes=2, seed=5, max_steps=24)
+    a, b = evaluate(policy, cfg), evaluate(policy, cfg)
+    assert a.per_episode == b.per_episode and a.success_rate == b.success_rate
+    assert all(r.chunks == 3 for r in a.per_episode)
+
+
 def test_latency_and_switch_modes_run(avoid_policy):
     for switch in ("prefix", "replace", "ensemble"):
         r = evaluate(avoid_policy, EvalConfig(episodes=1, seed=1, max_steps=20, latency_steps=2, switch=switch))

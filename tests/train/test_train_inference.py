@@ -73,6 +73,24 @@ def test_compiled_dfmp_predicts_what_the_eager_one_does(tmp_path, dataset):
     assert b.shape == (16, 2) and np.mean(np.abs(a - b) <= width + 1e-6) >= 0.95
 
 
+def test_fast_path_settings_resolve_per_device_and_cpu(monkeypatch, tmp_path, dataset):
+    """``dtype="auto"``: bf16 only for a large network on a CPU with native bf16 GEMMs; ``compile=None``: on for a CPU."""
+    from dfmp.train import inference
+
+    cpu, gpu = torch.device("cpu"), torch.device("cuda")
+    assert inference.resolve_compile(None, cpu) and not inference.resolve_compile(None, gpu)
+    assert not inference.resolve_compile(False, cpu) and inference.resolve_compile(True, gpu)
+    policy = InferencePolicy.load(tiny_run(dataset, tmp_path / "a", "dfmp"), device="cpu").policy
+    assert inference.resolve_dtype("auto", policy, cpu) == "fp32"  # tiny: below AUTO_BF16_BYTES on any CPU
+    monkeypatch.setattr(inference, "AUTO_BF16_BYTES", 0)
+    for native, want in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(inference, "native_bf16_cpu", lambda n=native: n)
+        assert inference.resolve_dtype("auto", policy, cpu) == want
+        assert inference.resolve_dtype("auto", policy, gpu) == "fp32" and inference.resolve_dtype("bf16", policy, cpu) == "bf16"
+    with pytest.raises(TrainError, match="dtype must be one of"):
+        inference.resolve_dtype("fp16", policy, cpu)
+
+
 def test_sampling_settings_change_on_a_loaded_checkpoint_and_bad_ones_are_refused(tmp_path, dataset):
     policy = InferencePolicy.load(tiny_run(dataset, tmp_path / "s", "dfmp"), device="cpu")
     window = {"state": np.zeros((2, 2), np.float32)}
