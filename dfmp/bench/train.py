@@ -84,7 +84,7 @@ def _train_step(policy, obs: dict, action):
 def bench_latency() -> list[dict]:
     import torch
 
-    from dfmp.train.networks.unet1d import cast_conv_weights, compile_networks
+    from dfmp.train.inference import prepare_for_inference
 
     rows = []
     for size, preset in SIZES.items():
@@ -96,10 +96,7 @@ def bench_latency() -> list[dict]:
                         continue
                     policy, shapes = _policy(name, preset, overrides)
                     policy = policy.eval()
-                    if dtype == "bf16":
-                        cast_conv_weights(policy, torch.bfloat16)  # what InferencePolicy.load(dtype="bf16") does
-                    if compiled:
-                        compile_networks(policy)  # what InferencePolicy.load(compile=True) does
+                    prepare_for_inference(policy, torch.device("cpu"), dtype, compiled)  # what InferencePolicy.load does
                     obs = {"state": torch.zeros(1, shapes.T_o, OBS_DIM)}
                     gen = torch.Generator().manual_seed(0)
                     slow = name == "diffusion"
