@@ -59,7 +59,7 @@ def collect(
     leader_hz: float = typer.Option(100.0, "--leader-hz", help="Leader read rate [Hz] (live)."),
     driver: str = typer.Option("", "--driver", help="Real-robot backend, see `dfmp robot drivers` (default: the robot's own)."),
     host: str = typer.Option("", "--host", help="Robot controller address for the real driver, e.g. 192.168.1.10."),
-    camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file); repeat for more."),
+    camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index, video file, realsense or realsense:SERIAL); repeat for more."),
     reset_s: float = typer.Option(0.5, "--reset-s", min=0.0, help="Pause between live episodes, in seconds (time to reset the scene)."),
     view: bool = typer.Option(False, "--view", help="Also serve the live view for Foxglove on ws://127.0.0.1:8765 (see `dfmp view`)."),
 ) -> None:

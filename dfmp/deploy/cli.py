@@ -143,7 +143,7 @@ def deploy_cmd(
     compile_: bool = typer.Option(False, "--compile", help="torch.compile the U-Net (the policy process compiles before it reports ready)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the sim scene and the sampling noise (and of the --episodes seeds, as dfmp eval's)."),
     set_: list[str] = typer.Option(None, "--set", help="Sampling setting of the checkpoint's policy, KEY=JSON, repeatable (as dfmp eval)."),
-    camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file), as for dfmp collect; "
+    camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index, video file, realsense or realsense:SERIAL), as for dfmp collect; "
                                      "repeat for more. With --sim the sim node renders the checkpoint's cameras."),
 ) -> None:
     """Run robot node, policy node and 30 Hz controller as processes over Zenoh, in real time.

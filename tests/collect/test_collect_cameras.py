@@ -86,3 +86,81 @@ def test_each_camera_builds_its_own_default_encoder() -> None:
     assert b.encoder.quality == 90 and OpenCVCamera("x.avi").encoder.quality == 90
     with pytest.raises(CameraError, match="uint8"):
         RawEncoder()(np.zeros((2, 2, 3), np.float32))
+
+
+class _FakeRealSense:
+    """pyrealsense2's API as RealSenseCamera uses it (config, pipeline, stream/format enums, frames), with
+    one connected device of serial ``SERIAL`` whose colour stream yields ``image``."""
+
+    SERIAL = "123622270802"
+
+    def __init__(self, image: np.ndarray) -> None:
+        fake = self
+        self.image, self.started = image, []
+        self.stream = type("stream", (), {"color": "color"})
+        self.format = type("format", (), {"rgb8": "rgb8"})
+
+        class config:
+            def __init__(self) -> None:
+                self.serial, self.streams = None, []
+
+            def enable_device(self, serial: str) -> None:
+                self.serial = serial
+
+            def enable_stream(self, *args) -> None:
+                self.streams.append(args)
+
+        class _Color:
+            def get_data(self):
+                return fake.image
+
+            def __bool__(self) -> bool:
+                return True
+
+        class _Frames:
+            def get_color_frame(self):
+                return _Color()
+
+        class pipeline:
+            def start(self, cfg: config) -> None:
+                if cfg.serial not in (None, fake.SERIAL):
+                    raise RuntimeError(f"No device connected with serial {cfg.serial}")
+                fake.started.append((cfg.serial, cfg.streams))
+
+            def poll_for_frames(self):
+                return _Frames()
+
+            def stop(self) -> None:
+                pass
+
+        self.config, self.pipeline = config, pipeline
+
+
+def test_camera_option_takes_a_realsense_serial(monkeypatch) -> None:
+    import sys
+
+    from dfmp.robots.cameras.node import open_camera, parse_camera_option
+
+    yy, xx = np.mgrid[0:48, 0:64]
+    img = np.stack([xx * 4, yy * 5, 255 - xx * 4], axis=-1).astype(np.uint8)  # smooth: JPEG keeps it closely
+    fake = _FakeRealSense(img)
+    monkeypatch.setitem(sys.modules, "pyrealsense2", fake)
+    name, src = parse_camera_option(f"wrist=realsense:{fake.SERIAL}")
+    assert (name, src) == ("wrist", f"realsense:{fake.SERIAL}")
+    cam = open_camera(name, src, width=64, height=48, fps=30)
+    assert isinstance(cam, RealSenseCamera) and cam.serial == fake.SERIAL
+    with cam:
+        frame = cam.grab()
+    assert fake.started == [(fake.SERIAL, [("color", 64, 48, "rgb8", 30)])]
+    assert frame.camera == "wrist" and (frame.width, frame.height) == (64, 48)
+    assert np.abs(frame.to_rgb().astype(int) - img).mean() < 3  # the fake device's image, through JPEG
+    first = open_camera("front", parse_camera_option("front=realsense")[1])
+    assert isinstance(first, RealSenseCamera) and first.serial is None  # the first device
+    first.open()
+    assert fake.started[-1][0] is None
+    with pytest.raises(CameraError, match="cannot start RealSense 999"):
+        open_camera("wrist", "realsense:999").open()
+    assert isinstance(open_camera("front", parse_camera_option("front=0")[1]), OpenCVCamera)
+    for bad in ("wrist=realsense:", "wrist=realsense:12-34", "wrist"):
+        with pytest.raises(CameraError, match="--camera"):
+            parse_camera_option(bad)
