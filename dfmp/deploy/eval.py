@@ -74,6 +74,9 @@ class EvalConfig:
         infer_every: control ticks between inferences (None: the checkpoint's T_a); fewer ticks give
             temporal ensembling more overlapping chunks to average.
         ensemble_decay: ACT's m for ``switch=ensemble``.
+        jpeg_quality: camera frames reach the policy through a JPEG round trip at this quality, as
+            ``dfmp collect`` records them and the live sim camera node sends them (0: raw renders, a
+            view the policy never had in training: 2-3 grey levels off on average at 64×64).
     """
 
     task: str | None = None
@@ -89,8 +92,11 @@ class EvalConfig:
     flow_steps: int | None = None
     infer_every: int | None = None
     ensemble_decay: float = 0.01
+    jpeg_quality: int = 90
 
     def __post_init__(self) -> None:
+        if not 0 <= self.jpeg_quality <= 100:
+            raise DeployError(f"jpeg_quality must be in 0..100 (0 = raw renders), got {self.jpeg_quality}")
         if self.infer_every is not None and self.infer_every < 1:
             raise DeployError(f"infer_every must be >= 1 control ticks, got {self.infer_every}")
         if self.episodes < 1:
@@ -183,10 +189,12 @@ class PolicyActor:
         latency_steps: simulated inference latency [control ticks].
         control_hz: the tick rate [Hz].
         infer_every: ticks between inferences (None: T_a).
+        jpeg_quality: camera frames are JPEG-encoded at this quality and decoded (the camera path of
+            collect and of a live deploy) before the policy sees them; 0 passes the raw renders.
     """
 
     def __init__(self, runner: PolicyRunner, controller: Controller, spec: Any, latency_steps: int = 0,
-                 control_hz: float = 30.0, infer_every: int | None = None) -> None:
+                 control_hz: float = 30.0, infer_every: int | None = None, jpeg_quality: int = 90) -> None:
         self.runner, self.controller, self.spec = runner, controller, spec
         self.latency_steps = int(latency_steps)
         self.period_ns = int(round(NS_PER_S / control_hz))
@@ -196,7 +204,21 @@ class PolicyActor:
         self.cameras = tuple(shapes.cameras)
         self.state_dim = int(shapes.obs_dim)
         self.buffer = ObservationBuffer(int(shapes.T_o), self.period_ns, self.cameras, capacity=8)
+        self._frame: np.ndarray | None = None
+        self._cams = {}
+        if jpeg_quality > 0:
+            from dfmp.robots.cameras import JpegEncoder, SimCamera
+
+            enc = JpegEncoder(int(jpeg_quality))
+            self._cams = {c: SimCamera(c, lambda: self._frame, encoder=enc) for c in self.cameras}
         self.reset(0)
+
+    def _seen(self, cam: str, rgb: np.ndarray) -> np.ndarray:
+        """The frame as the policy gets it: through the camera's encoder and the deploy decoder, or raw."""
+        if cam not in self._cams:
+            return rgb
+        self._frame = rgb
+        return self._cams[cam].grab().to_rgb()
 
     def reset(self, seed: int) -> None:
         self.controller.reset()
@@ -221,7 +243,7 @@ class PolicyActor:
         state = np.asarray(obs["state"], dtype=np.float64)
         self.buffer.add_state(now, state[: self.state_dim])  # proprioception first: a camera run's prefix
         for cam in self.cameras:
-            self.buffer.add_image(cam, now, obs[f"images/{cam}"])
+            self.buffer.add_image(cam, now, self._seen(cam, obs[f"images/{cam}"]))
         if self._pending is not None and self._pending[1] <= now:
             self.controller.on_chunk(self._pending[0].chunk, now)
             self._pending = None
@@ -267,6 +289,14 @@ def _space(policy: Any) -> ActionSpace:
         raise DeployError(f"checkpoint action space {name.lower()!r} is not one of {[a.name.lower() for a in ActionSpace]}") from None
 
 
+def policy_task(task_name: str, spec: Any, shapes: Any, extra_cameras: tuple[str, ...] = ()) -> Any:
+    """The sim task a policy of ``shapes`` is evaluated on: it renders the policy's cameras (and
+    ``extra_cameras``) at the policy's image size, the frames the policy sees."""
+    from dfmp.sim.tasks import make_task
+
+    return make_task(task_name, robot=spec, cameras=(*shapes.cameras, *extra_cameras), image_size=tuple(shapes.image_size))
+
+
 def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResult:
     """Run ``config.episodes`` lock-step episodes of ``policy`` (an InferencePolicy) on its sim task.
 
@@ -275,7 +305,6 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
     from dfmp.deploy.features import checkpoint_features
     from dfmp.robots.spec import get_robot_spec
     from dfmp.sim.rollout import rollout
-    from dfmp.sim.tasks import make_task
 
     pconf = getattr(policy, "config", {}) or {}
     robot = config.robot or getattr(policy, "robot", None) or pconf.get("robot")
@@ -289,10 +318,10 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
     check_policy_fits(policy, robot, space, action_dim(spec, space))
     switch = resolve_switch(config.switch, policy.supports_prefix, str(pconf.get("policy") or "this"))
     cams = tuple(shapes.cameras)
-    task = make_task(task_name, robot=spec, cameras=cams, image_size=tuple(shapes.image_size))
+    task = policy_task(task_name, spec, shapes)
     film_task = task
     if config.video_dir is not None and config.video_camera not in cams:  # film on a twin that also renders it
-        film_task = make_task(task_name, robot=spec, cameras=(*cams, config.video_camera), image_size=tuple(shapes.image_size))
+        film_task = policy_task(task_name, spec, shapes, (config.video_camera,))
     # a checkpoint without the object-state feature (a camera run trained without --privileged) is fed
     # proprioception only: the prefix of the task's state
     privileged = any(f.source == "object_state" for f in checkpoint_features(pconf, spec))
@@ -304,7 +333,7 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
                                              scheduler=SchedulerConfig(mode=switch, ensemble_decay=config.ensemble_decay,
                                                                        max_chunks=16)), ik=task.ik)
     runner = PolicyRunner(policy, int(round(NS_PER_S / hz)), space, seed=config.seed, steps=config.flow_steps)
-    actor = PolicyActor(runner, ctrl, spec, config.latency_steps, hz, config.infer_every)
+    actor = PolicyActor(runner, ctrl, spec, config.latency_steps, hz, config.infer_every, config.jpeg_quality)
     results: list[EpisodeResult] = []
     try:
         for i, seed in enumerate(config.episode_seeds()):

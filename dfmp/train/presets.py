@@ -29,7 +29,9 @@ class Preset:
     Cameras: ``backbone`` per camera (``resnet18`` or ``small_cnn``, see
     :mod:`dfmp.train.networks.obs_encoder`), ``image_size`` (H, W) [pixels] the preset is meant for
     (what ``dfmp demo --vision`` collects; training takes the dataset's size), ``crop_ratio`` of the
-    random training crop, ``cnn_width`` the small CNN's first-layer channels.
+    random training crop, ``cnn_width`` the small CNN's first-layer channels; ``aux_object`` > 0 adds an
+    auxiliary loss of that weight: the image features regress the sim's object state (a training-only target
+    from ``data/object_state``; the policy is still conditioned on cameras + proprioception alone).
     """
 
     T_o: int = 2
@@ -55,11 +57,14 @@ class Preset:
     image_size: tuple[int, int] = (96, 96)
     crop_ratio: float = 0.9
     cnn_width: int = 16
+    aux_object: float = 0.0
     checkpoint_every: int = 5_000
     val_every: int = 1_000
     log_every: int = 50
 
     def __post_init__(self) -> None:
+        if not self.aux_object >= 0.0:
+            raise TrainError(f"aux_object is a loss weight and must be >= 0, got {self.aux_object}")
         if not 0.0 <= self.obs_noise < 1.0:
             raise TrainError(f"obs_noise is a std in normalized [-1, 1] units and must be in [0, 1), got {self.obs_noise}")
 
@@ -71,11 +76,14 @@ class Preset:
             raise TrainError(f"unknown preset fields {sorted(unknown)}; allowed: {sorted(fields)}")
         return replace(self, **{k: v for k, v in kw.items() if v is not None})
 
-    def obs_encoder_config(self) -> dict:
-        """The policy's ``obs_encoder`` config for this preset's cameras (empty without cameras)."""
+    def obs_encoder_config(self, aux_dim: int = 0) -> dict:
+        """The policy's ``obs_encoder`` config for this preset's cameras (empty without cameras); ``aux_dim``:
+        width of the auxiliary object-state target (used when ``aux_object`` > 0)."""
         if not self.cameras:
             return {}
         config = {"backbone": self.backbone, "crop_ratio": self.crop_ratio}
+        if self.aux_object > 0 and aux_dim > 0:
+            config.update(aux_dim=int(aux_dim), aux_weight=float(self.aux_object))
         if self.backbone == "small_cnn":
             config["cnn_width"] = self.cnn_width
         return config

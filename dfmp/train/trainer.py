@@ -198,14 +198,15 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
 
-def preset_policy_config(policy: str, preset: Preset, overrides: dict | None = None) -> dict:
-    """Policy config from a preset: the U-Net, flow steps and tokenizer where the policy reads them."""
+def preset_policy_config(policy: str, preset: Preset, overrides: dict | None = None, aux_dim: int = 0) -> dict:
+    """Policy config from a preset: the U-Net, flow steps and tokenizer where the policy reads them;
+    ``aux_dim``: the dataset's auxiliary object-state width (see ``Preset.aux_object``)."""
     cls = POLICIES.get(policy)  # an unknown name raises TrainError listing the known ones
     offered = {"flow_steps": preset.flow_steps, "tokenizer": preset.tokenizer, "vocab_size": preset.vocab}
     keys = cls.CONFIG_KEYS
     config = {"unet": preset.unet_config(), **{k: v for k, v in offered.items() if keys is None or k in keys}}
     if preset.cameras:
-        config["obs_encoder"] = preset.obs_encoder_config()
+        config["obs_encoder"] = preset.obs_encoder_config(aux_dim)
     return {**config, **(overrides or {})}
 
 
@@ -269,14 +270,14 @@ class _Run:
         p = self.preset
         self.seed, self.val_fraction = seed, val_fraction
         self.data = SequenceDataset(cfg.dataset, p.T_o, p.T_p, p.T_a, p.cameras, val_fraction, seed, norms,
-                                    privileged=privileged)
+                                    privileged=privileged, aux_object=bool(p.cameras) and p.aux_object > 0)
         self.shapes = PolicyShapes(self.data.obs_dim, self.data.action_dim, p.T_o, p.T_p, p.T_a,
                                    p.cameras, tuple(self.data.image_size))
         torch.manual_seed(seed)
         if saved is not None:
             policy_config = saved["policy_config"]
         else:
-            policy_config = preset_policy_config(self.policy_name, p, cfg.policy_overrides)
+            policy_config = preset_policy_config(self.policy_name, p, cfg.policy_overrides, self.data.aux_dim)
         vocab = policy_config.get("vocab_size")
         if isinstance(vocab, int | float) and not 2 <= vocab <= MAX_VOCAB:
             raise TrainError(f"vocab_size must be >= 2 and <= {MAX_VOCAB}, got {vocab!r}")

@@ -107,3 +107,56 @@ def test_cpu_camera_preset_trains_and_its_checkpoint_predicts_and_evaluates(stor
     # lock-step in the sim: the task's state carries the object, the policy gets the proprioception prefix
     out = evaluate(policy, EvalConfig(task="pick_place", robot="ur5", episodes=1, seed=0, max_steps=12))
     assert out.episodes == 1
+
+
+def test_aux_object_target_is_the_normalized_object_state_and_only_trains(store, tmp_path):
+    """``aux_object``: batches carry the normalized object state as a target, the encoder's head adds its
+    loss in training, and the run is still conditioned on cameras + proprioception alone."""
+    from dfmp.train.checkpoint import load_config
+    from dfmp.train.inference import InferencePolicy
+    from dfmp.train.networks.obs_encoder import ObsEncoder
+    from dfmp.train.policies import make_policy
+    from dfmp.train.policies.base import PolicyShapes
+
+    ds = SequenceDataset(store, 2, 8, 4, cameras=("front",), aux_object=True)
+    assert ds.obs_dim == N_JOINTS + 1 and ds.aux_dim == N_OBJ  # the target is not an input
+    obs, _ = ds.train.batch(np.array([0, 5]))
+    win = ds.train.sampler.windows(np.array([0, 5]))[:, :2]
+    want = ds.normalizers["object_state"].normalize(ds.buffer.data["object_state"][win])
+    np.testing.assert_allclose(obs[ObsEncoder.AUX_KEY].numpy(), want, atol=1e-6)
+    assert float(obs[ObsEncoder.AUX_KEY].abs().max()) <= 1.0 + 1e-6
+
+    shapes = PolicyShapes(N_JOINTS + 1, N_JOINTS + 1, 2, 8, 4, ("front",), (SIZE, SIZE))
+    enc = {"backbone": "small_cnn", "crop_ratio": 1.0, "aux_dim": N_OBJ, "aux_weight": 2.0}
+    policy = make_policy("dfmp", shapes, {"unet": {"down_dims": [16, 32]}, "vocab_size": 16, "obs_encoder": enc})
+    policy.fit(ds.train.action_chunks())
+    obs, action = ds.train.batch(np.arange(4))
+    torch.manual_seed(0)
+    with_aux = policy.compute_loss(obs, action)
+    torch.manual_seed(0)
+    without = policy.compute_loss({k: v for k, v in obs.items() if k != ObsEncoder.AUX_KEY}, action)
+    cond, feats = policy.obs_encoder.encode(obs)
+    head = float(2.0 * ((policy.obs_encoder.aux(feats) - obs[ObsEncoder.AUX_KEY].reshape(-1, N_OBJ)) ** 2).mean())
+    assert head > 0 and float(with_aux) == pytest.approx(float(without) + head, rel=1e-5)
+
+    plain = SequenceDataset(store, 2, 8, 4, cameras=("front",))
+    with pytest.raises(DatasetError, match="object_state"):
+        SequenceDataset(write_replay(tmp_path / "noobj.zarr", ReplayBuffer(
+            {k: v for k, v in plain.buffer.data.items() if k != "object_state"} | {"state": plain.buffer.data["state"][:, :7]},
+            plain.buffer.episode_ends, plain.buffer.attrs)), 2, 8, 4, cameras=("front",), aux_object=True)
+
+    from dataclasses import replace
+
+    from dfmp.train import presets
+    presets.PRESETS["_aux_test"] = replace(get_preset("vision_cpu"), aux_object=1.0, cameras=("front",))
+    try:
+        res = train(TrainConfig(dataset=store, out=str(tmp_path / "run"), preset="_aux_test", steps=2, batch_size=4,
+                                device="cpu", progress=False, val_fraction=0.0))
+    finally:
+        del presets.PRESETS["_aux_test"]
+    cfg = load_config(res.run_dir)
+    assert cfg["policy_config"]["obs_encoder"]["aux_dim"] == N_OBJ and cfg["train"]["privileged"] is False
+    assert [f["source"] for f in cfg["features"]] == ["proprioception", "camera"]
+    chunk = InferencePolicy.load(res.run_dir, device="cpu").predict(
+        {"state": np.zeros((2, N_JOINTS + 1)), "images/front": np.zeros((2, SIZE, SIZE, 3), np.uint8)})
+    assert chunk.shape == (16, N_JOINTS + 1) and np.isfinite(chunk).all()

@@ -13,6 +13,10 @@ grippers) followed by the sim task's object state (``data/object_state``) where 
 Object state exists only in simulation, so a camera run conditions on proprioception alone unless
 asked for it (``privileged=True``); a run without cameras needs the object state to see the task
 and always takes the whole ``data/state``. :func:`state_columns` does the split and checks it.
+
+``aux_object=True`` adds ``obs["aux/object_state"]`` (B, T_o, D_obj) float32, the normalized object state,
+to every batch: a training-only target for the image encoder's auxiliary head (the policy is not
+conditioned on it; see :mod:`dfmp.train.networks.obs_encoder`).
 """
 
 from __future__ import annotations
@@ -51,6 +55,8 @@ PROPRIO = ("robot_q", "gripper")
 """Names of the proprioceptive state features, in ``data/state`` column order."""
 PRIVILEGED = "object_state"
 """Name of the sim-only object-state feature (the last columns of ``data/state``)."""
+AUX_KEY = "aux/object_state"
+"""Batch key of the auxiliary object-state target (``ObsEncoder.AUX_KEY``)."""
 
 
 def state_columns(buffer: ReplayBuffer, privileged: bool) -> tuple[int, tuple[str, ...]]:
@@ -85,6 +91,7 @@ class Split:
     action: np.ndarray
     images: dict[str, np.ndarray]
     T_o: int
+    aux: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.sampler)
@@ -96,6 +103,8 @@ class Split:
         obs = {"state": torch.from_numpy(self.state[obs_win]).to(device)}
         for cam, arr in self.images.items():
             obs[f"images/{cam}"] = torch.from_numpy(arr[obs_win]).to(device)
+        if self.aux is not None:
+            obs[AUX_KEY] = torch.from_numpy(self.aux[obs_win]).to(device)
         return obs, torch.from_numpy(self.action[win]).to(device)
 
     def random_batch(self, batch_size: int, generator: torch.Generator, device: torch.device | str = "cpu"):
@@ -123,6 +132,7 @@ class SequenceDataset:
         normalizers: reuse saved stats (resume) instead of fitting them.
         privileged: also condition a camera run on the sim's object state (see the module doc); runs
             without cameras always do.
+        aux_object: give batches the normalized object state as an auxiliary training target (module doc).
     """
 
     def __init__(
@@ -136,6 +146,7 @@ class SequenceDataset:
         seed: int = 0,
         normalizers: dict[str, MinMaxNormalizer] | None = None,
         privileged: bool = False,
+        aux_object: bool = False,
     ) -> None:
         self.path = Path(path)
         with_keys = [k for k in ("robot_q", PRIVILEGED) if k in _data_keys(path)]
@@ -146,10 +157,20 @@ class SequenceDataset:
         state = self.buffer.require("state")[:, :n_state].astype(np.float32)
         if action.ndim != 2 or state.ndim != 2:
             raise DatasetError(f"data/action and data/state must be (N, D), got {action.shape} and {state.shape}")
-        self.normalizers = normalizers or {
+        self.normalizers = dict(normalizers or {
             "action": MinMaxNormalizer.fit(action),
             "state": MinMaxNormalizer.fit(state),
-        }
+        })
+        aux = None
+        if aux_object:
+            if PRIVILEGED not in self.buffer.data:
+                raise DatasetError(f"an auxiliary object-state target needs data/{PRIVILEGED} (a sim dataset); "
+                                   f"{str(path)!r} has none")
+            obj = self.buffer.data[PRIVILEGED].astype(np.float32)
+            if PRIVILEGED not in self.normalizers:
+                self.normalizers[PRIVILEGED] = MinMaxNormalizer.fit(obj)
+            aux = self.normalizers[PRIVILEGED].normalize(obj).astype(np.float32)
+        self.aux_dim = 0 if aux is None else aux.shape[1]
         images = {c: self.buffer.require(f"images_{c}") for c in cameras}
         for cam, arr in images.items():
             if arr.dtype != np.uint8 or arr.ndim != 4 or arr.shape[-1] != 3:
@@ -162,7 +183,7 @@ class SequenceDataset:
         ends = self.buffer.episode_ends
 
         def split(eps: np.ndarray) -> Split:
-            return Split(SequenceSampler(ends, eps, T_o, T_p, T_a), norm_state, norm_action, images, T_o)
+            return Split(SequenceSampler(ends, eps, T_o, T_p, T_a), norm_state, norm_action, images, T_o, aux)
 
         self.train, self.val = split(train_eps), split(val_eps)
         if len(self.train) == 0:

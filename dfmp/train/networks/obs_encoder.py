@@ -8,6 +8,12 @@ Per step, the state goes through an identity or an MLP, each camera through its 
 (the paper's ResNet-18 with GroupNorm instead of BatchNorm, or a three-layer CNN that trains on a
 CPU), a spatial-softmax keypoint head, random crop while training and centre crop at evaluation;
 the per-step features are concatenated over T_o.
+
+Auxiliary target (``aux_dim`` > 0, training only): a small MLP head regresses a privileged target
+(the sim's normalized object state, ``"aux/object_state"`` (B, T_o, aux_dim)) from each step's camera
+features, and :meth:`ObsEncoder.aux_loss` adds its mean squared error (weighted ``aux_weight``) to the
+policy's loss. It teaches the image encoder where the object is; the deployed policy still sees only
+images and proprioception (the head is never run at inference).
 """
 
 from __future__ import annotations
@@ -148,10 +154,14 @@ class ObsEncoder(nn.Module):
 
     Config keys (all optional): ``state_hidden`` (list of MLP widths, default none = identity),
     ``backbone`` (``"resnet18"``, the paper's, or ``"small_cnn"``, the CPU one), ``cnn_width`` (16, the
-    small CNN's first layer), ``crop_ratio`` (0.9), ``num_kp`` (32), ``image_feat`` (64).
+    small CNN's first layer), ``crop_ratio`` (0.9), ``num_kp`` (32), ``image_feat`` (64), ``aux_dim`` (0:
+    none; else the width of the auxiliary target, see the module docstring) and ``aux_weight`` (1.0).
     """
 
-    ALLOWED = frozenset({"state_hidden", "backbone", "cnn_width", "crop_ratio", "num_kp", "image_feat"})
+    ALLOWED = frozenset({"state_hidden", "backbone", "cnn_width", "crop_ratio", "num_kp", "image_feat", "aux_dim",
+                         "aux_weight"})
+    AUX_KEY = "aux/object_state"
+    """Observation key of the auxiliary target, (B, T_o, aux_dim) normalized; only training batches carry it."""
 
     def __init__(self, obs_dim: int, T_o: int, cameras: tuple[str, ...], image_size: tuple[int, int], config: dict):
         super().__init__()
@@ -163,8 +173,30 @@ class ObsEncoder(nn.Module):
         self.cams = nn.ModuleDict({cam: make_camera_encoder(image_size, config) for cam in self.cameras})
         per_step = self.state.out_dim + sum(c.out_dim for c in self.cams.values())
         self.out_dim = T_o * per_step
+        self.aux_dim = int(config.get("aux_dim", 0))
+        self.aux_weight = float(config.get("aux_weight", 1.0))
+        if self.aux_dim < 0 or not self.aux_weight >= 0:
+            raise TrainError(f"aux_dim must be >= 0 and aux_weight >= 0, got {self.aux_dim} and {self.aux_weight}")
+        if self.aux_dim and not self.cameras:
+            raise TrainError("an auxiliary object-state target (aux_dim > 0) needs cameras to read it from")
+        image_dim = per_step - self.state.out_dim
+        self.aux = (nn.Sequential(nn.Linear(image_dim, 128), nn.ReLU(), nn.Linear(128, self.aux_dim))
+                    if self.aux_dim else None)
 
     def forward(self, obs: dict[str, Tensor]) -> Tensor:
+        return self.encode(obs)[0]
+
+    def aux_loss(self, obs: dict[str, Tensor], image_feats: Tensor) -> Tensor | None:
+        """Weighted MSE of the auxiliary head on ``image_feats`` (B·T_o, F) against ``obs[AUX_KEY]``;
+        None when this encoder has no head or the batch no target (inference, validation of old runs)."""
+        target = obs.get(self.AUX_KEY)
+        if self.aux is None or target is None:
+            return None
+        target = target.reshape(-1, self.aux_dim).to(image_feats.dtype)
+        return self.aux_weight * ((self.aux(image_feats) - target) ** 2).mean()
+
+    def encode(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
+        """(cond (B, out_dim), camera features (B·T_o, F) or None without cameras)."""
         state = obs.get("state")
         if state is None or state.ndim != 3 or tuple(state.shape[1:]) != (self.T_o, self.obs_dim):
             got = None if state is None else tuple(state.shape)
@@ -179,4 +211,5 @@ class ObsEncoder(nn.Module):
             if img is None:
                 raise TrainError(f"obs has no 'images/{cam}'; keys present: {sorted(obs)}")
             feats.append(enc(img.reshape(b * self.T_o, *img.shape[2:])).to(feats[0].dtype))
-        return torch.cat(feats, dim=-1).reshape(b, self.out_dim)
+        image_feats = torch.cat(feats[1:], dim=-1) if len(feats) > 1 else None
+        return torch.cat(feats, dim=-1).reshape(b, self.out_dim), image_feats

@@ -143,9 +143,13 @@ class Policy(nn.Module):
             raise TrainError(f"action must be (B, {expect[0]}, {expect[1]}), got {tuple(action.shape)}")
 
     def compute_loss(self, obs: dict[str, Tensor], action: Tensor) -> Tensor:
-        """Scalar loss of a batch: obs dict, action (B, T_p, D_a) normalized."""
+        """Scalar loss of a batch: obs dict, action (B, T_p, D_a) normalized; plus the encoder's auxiliary
+        object-state loss where it has a head and the batch a target (see :mod:`~dfmp.train.networks.obs_encoder`)."""
         self.check_action(action)
-        return self.loss(self.obs_encoder(obs), action)
+        cond, image_feats = self.obs_encoder.encode(obs)
+        loss = self.loss(cond, action)
+        aux = self.obs_encoder.aux_loss(obs, image_feats) if image_feats is not None else None
+        return loss if aux is None else loss + aux
 
     def forward(self, obs: dict[str, Tensor], action: Tensor) -> Tensor:
         """Same as :meth:`compute_loss` (so DistributedDataParallel can wrap a policy)."""
