@@ -16,7 +16,6 @@ from dfmp.bus import BusConfig, Node, keys
 from dfmp.clock import WallClock
 from dfmp.robots.errors import CameraError
 
-
 REALSENSE = "realsense"
 """SOURCE prefix of an Intel RealSense: ``realsense`` (first device) or ``realsense:SERIAL``."""
 
