@@ -62,7 +62,7 @@ def collect(
     driver: str = typer.Option("", "--driver", help="Real-robot backend, see `dfmp robot drivers` (default: the robot's own)."),
     host: list[str] = typer.Option([], "--host", help="Robot controller address for the real driver, e.g. 192.168.1.10; a robot "
                                    "of several arms takes ARM=ADDRESS per arm: --host left=172.16.0.2 --host right=172.16.1.2."),
-    camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file); repeat for more."),
+    camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index, video file, realsense or realsense:SERIAL); repeat for more."),
     reset_s: float = typer.Option(0.5, "--reset-s", min=0.0, help="Pause between live episodes, in seconds (time to reset the scene)."),
     view: bool = typer.Option(False, "--view", help="Also serve the live view for Foxglove on ws://127.0.0.1:8765 (see `dfmp view`)."),
     view_port: int = typer.Option(8765, "--view-port", help="Port of the --view WebSocket server on 127.0.0.1 (0 = a free one, printed)."),

@@ -152,7 +152,7 @@ def deploy_cmd(
     compile_: bool | None = typer.Option(None, "--compile/--no-compile", show_default=False, help=COMPILE_HELP + " The policy process compiles before it reports ready."),
     seed: int = typer.Option(0, "--seed", help="Seed of the sim scene and the sampling noise (and of the --episodes seeds, as dfmp eval's)."),
     set_: list[str] = typer.Option(None, "--set", help="Sampling setting of the checkpoint's policy, KEY=JSON, repeatable (as dfmp eval)."),
-    camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index or video file), as for dfmp collect; "
+    camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index, video file, realsense or realsense:SERIAL), as for dfmp collect; "
                                      "repeat for more. With --sim the sim node renders the checkpoint's cameras."),
     view: bool = typer.Option(False, "--view", help="Also serve the live view for Foxglove (state, commands, the policy's chunk, "
                               "cameras, controller and safety status; see `dfmp view`)."),
