@@ -290,8 +290,10 @@ def _supervise(dep, rid: str, console, duration: float, episodes: int, task: str
 
 def demo_cmd(
     out: Path = typer.Option(None, "--out", help="Folder for the data, the run and report.json "
-                             "(default runs/demo, with --vision runs/demo-vision)."),
-    episodes: int = typer.Option(100, "--episodes", help="Scripted pick_place episodes to collect."),
+                             "(default runs/demo, with --vision runs/demo-vision, else runs/demo-ROBOT-TASK)."),
+    robot: str = typer.Option("ur5", "--robot", help="Sim robot (a two-arm task needs a two-arm robot: panda_bimanual, ur5_bimanual)."),
+    task: str = typer.Option("pick_place", "--task", help="Sim task (pick_place, avoid; cup_stack on two arms)."),
+    episodes: int = typer.Option(100, "--episodes", help="Scripted episodes of the task to collect."),
     eval_episodes: int = typer.Option(50, "--eval-episodes", help="Episodes to evaluate."),
     steps: int = typer.Option(None, "--steps", help="Training steps (default: the demo's preset)."),
     seed: int = typer.Option(0, "--seed", help="Seed of collection, training and evaluation."),
@@ -301,14 +303,23 @@ def demo_cmd(
     """Collect 100 scripted pick_place episodes, train a small state-based DFMP on CPU, evaluate 50 episodes.
 
     Example: [bold]dfmp demo[/bold]  (writes runs/demo/report.json); [bold]dfmp demo --vision[/bold]
-    (runs/demo-vision/report.json)
+    (runs/demo-vision/report.json); [bold]dfmp demo --robot panda_bimanual --task cup_stack --out runs/demo-bi[/bold]
+    (the state demo on two arms, 16-D actions)
     """
     try:
         if out is not None and out.exists() and not out.is_dir():
             raise DfmpError(f"--out {out} is a file; the demo writes a folder (data, run, report.json): choose another --out")
         from dfmp.deploy.demo import DemoConfig, run_demo, vision_config
+        from dfmp.robots.spec import get_robot_spec
+        from dfmp.sim.tasks import make_task
 
-        kw = {"steps": steps} if steps else {}
+        get_robot_spec(robot)  # unknown names list the known ones
+        make_task(task, robot).close()  # a task refuses a robot with the wrong number of arms, in one line
+        if vision and (robot, task) != ("ur5", "pick_place"):
+            raise DfmpError("--vision is the camera demo of pick_place on the ur5; drop --robot/--task")
+        kw = {"steps": steps, "robot": robot, "task": task} if steps else {"robot": robot, "task": task}
+        if out is None and (robot, task) != ("ur5", "pick_place"):
+            out = Path(f"runs/demo-{robot}-{task}")  # never reuse the default demo's data for another task
         if out is not None:
             kw["out"] = out
         make = vision_config if vision else DemoConfig

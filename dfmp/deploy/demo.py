@@ -36,7 +36,7 @@ import numpy as np
 from dfmp.deploy.errors import DeployError
 
 DEMO_TASK = "pick_place"
-DEMO_ROBOT = "ur5"
+DEMO_ROBOT = "ur5"  # the defaults; `dfmp demo --robot panda_bimanual --task cup_stack` is the state demo on two arms
 
 
 @dataclass(frozen=True)
@@ -52,9 +52,12 @@ class DemoConfig:
     waits), seconds of loop timing, and how many of the evaluated episodes are re-run with ``replace``
     switching to compare. Sampling settings are applied to the loaded run, so they also hold for a reused one.
     ``vision``: the camera variant (build it with :func:`vision_config`); ``live_episodes``: episodes of
-    its live ``dfmp deploy --sim`` run."""
+    its live ``dfmp deploy --sim`` run; ``robot`` / ``task``: the sim robot and task (a two-arm task needs a
+    two-arm robot)."""
 
     out: Path = Path("runs/demo")
+    robot: str = DEMO_ROBOT
+    task: str = DEMO_TASK
     episodes: int = 100
     eval_episodes: int = 50
     preset: str = "cpu_small"
@@ -119,7 +122,7 @@ def collect(cfg: DemoConfig) -> Path:
         cams = ["--cameras", ",".join(p.cameras), "--image-size", "x".join(map(str, p.image_size))]
     else:
         cams = ["--cameras", "none"]
-    cmd = [sys.executable, "-m", "dfmp", "collect", "--robot", DEMO_ROBOT, "--sim", "--task", DEMO_TASK,
+    cmd = [sys.executable, "-m", "dfmp", "collect", "--robot", cfg.robot, "--sim", "--task", cfg.task,
            "--leader", "scripted", "--episodes", str(cfg.episodes - have), "--out", str(data), "--fast",
            *cams, "--seed", str(cfg.seed + have), *(["--resume"] if have else [])]
     _say(" ".join(cmd[2:]))
@@ -175,7 +178,7 @@ def train_policy(cfg: DemoConfig, dataset: Path) -> tuple[Path, float]:
     return run, total
 
 
-def measure_loop(policy: Any, seconds: float, hz: float = 30.0) -> dict[str, float]:
+def measure_loop(policy: Any, seconds: float, hz: float = 30.0, robot: str = DEMO_ROBOT) -> dict[str, float]:
     """The 30 Hz controller loop on the wall clock while chunks are inferred on a worker thread
     (the deploy loop without the bus): jitter p50/p99 [ms], overruns, inference p50 [ms]."""
     from dfmp.clock import NS_PER_S, WallClock
@@ -185,7 +188,7 @@ def measure_loop(policy: Any, seconds: float, hz: float = 30.0) -> dict[str, flo
     from dfmp.rate import RateLoop
     from dfmp.robots.spec import get_robot_spec
 
-    spec = get_robot_spec(DEMO_ROBOT)
+    spec = get_robot_spec(robot)
     dt_ns = int(round(NS_PER_S / hz))
     clock = WallClock()
     ctrl = Controller(spec, ControllerConfig(hz=hz, chunk_timeout_s=5.0))
@@ -205,7 +208,7 @@ def measure_loop(policy: Any, seconds: float, hz: float = 30.0) -> dict[str, flo
                 ctrl.on_chunk(res.chunk, clock.now_ns())
             if not worker.busy and (w := buf.window()) is not None:
                 worker.submit(w)
-            ctrl.step(now, JointState(now, spec.joint_names, state[:n], np.zeros(n), np.zeros(n), state[n : n + 1]), rep)
+            ctrl.step(now, JointState(now, spec.joint_names, state[:n], np.zeros(n), np.zeros(n), state[n : n + spec.n_arms]), rep)
     s = loop.stats()
     lat = np.asarray(runner.latencies_s) * 1e3
     return {"jitter_p50_ms": s.jitter_p50_ms, "jitter_p99_ms": s.jitter_p99_ms, "overruns": s.overruns,
@@ -220,7 +223,7 @@ def compare_replace(policy: Any, prefix_result: Any, cfg: DemoConfig) -> dict[st
     n = min(cfg.compare_episodes, len(prefix_result.per_episode))
     if n < 1:
         return {}
-    rep = evaluate(policy, EvalConfig(task=DEMO_TASK, robot=DEMO_ROBOT, episodes=n, seed=cfg.seed, switch="replace"))
+    rep = evaluate(policy, EvalConfig(task=cfg.task, robot=cfg.robot, episodes=n, seed=cfg.seed, switch="replace"))
     pre = prefix_result.per_episode[:n]
     if [e.seed for e in pre] != [e.seed for e in rep.per_episode]:
         raise DeployError("the comparison episodes do not share seeds with the evaluation")
@@ -248,7 +251,7 @@ def live_deploy(cfg: DemoConfig, run: Path) -> dict[str, Any]:
     helptext = subprocess.run([*base, "--help"], capture_output=True, text=True, env=env).stdout
     if "--episodes" not in helptext:
         return {"status": "not run: this `dfmp deploy` has no --episodes (live sim episodes, issue 14 item 4)", **none}
-    cmd = [*base, "--robot", DEMO_ROBOT, "--sim", "--task", DEMO_TASK, "--checkpoint", str(run),
+    cmd = [*base, "--robot", cfg.robot, "--sim", "--task", cfg.task, "--checkpoint", str(run),
            "--episodes", str(cfg.live_episodes), "--json"]
     _say(" ".join(cmd[2:]))
     r = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -284,13 +287,13 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     policy.set_sampling(sampling(cfg))
     _say(f"evaluating {cfg.eval_episodes} episodes")
     t0 = time.perf_counter()
-    res = evaluate(policy, EvalConfig(task=DEMO_TASK, robot=DEMO_ROBOT, episodes=cfg.eval_episodes, seed=cfg.seed))
+    res = evaluate(policy, EvalConfig(task=cfg.task, robot=cfg.robot, episodes=cfg.eval_episodes, seed=cfg.seed))
     eval_s = time.perf_counter() - t0
     if cfg.vision:
         return _vision_report(cfg, res, run, dataset, train_s, collect_s, eval_s, t_start)
     switching = compare_replace(policy, res, cfg)
     _say(f"measuring the 30 Hz loop for {cfg.loop_seconds:g} s with inference on a worker thread")
-    loop = measure_loop(policy, cfg.loop_seconds)
+    loop = measure_loop(policy, cfg.loop_seconds, robot=cfg.robot)
     report = {
         **res.to_json(),
         "inference_ms_p50": loop["inference_ms_p50"] or res.inference_ms_p50,
@@ -309,8 +312,8 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "switching": switching,
         "dataset": str(dataset),
         "run": str(run),
-        "task": DEMO_TASK,
-        "robot": DEMO_ROBOT,
+        "task": cfg.task,
+        "robot": cfg.robot,
     }
     (out / "report.json").write_text(json.dumps(report, indent=1))
     lo, hi = res.ci95
@@ -340,7 +343,7 @@ def _vision_report(cfg: DemoConfig, res: Any, run: Path, dataset: Path, train_s:
         "live": {**live, "wall_s": round(time.perf_counter() - t0, 1)},
         "train_steps": cfg.steps,
         "preset": cfg.preset,
-        "features": features_json(checkpoint_features(saved, get_robot_spec(DEMO_ROBOT))),
+        "features": features_json(checkpoint_features(saved, get_robot_spec(cfg.robot))),
         "cameras": saved["shapes"]["cameras"],
         "image_size": saved["shapes"]["image_size"],
         "train_threads": cfg.threads,
@@ -350,8 +353,8 @@ def _vision_report(cfg: DemoConfig, res: Any, run: Path, dataset: Path, train_s:
         "total_wall_s": round(time.perf_counter() - t_start, 1),
         "dataset": str(dataset),
         "run": str(run),
-        "task": DEMO_TASK,
-        "robot": DEMO_ROBOT,
+        "task": cfg.task,
+        "robot": cfg.robot,
     }
     out = Path(cfg.out)
     (out / "report.json").write_text(json.dumps(report, indent=1))
