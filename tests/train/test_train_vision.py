@@ -136,8 +136,8 @@ def test_aux_object_target_is_the_normalized_object_state_and_only_trains(store,
     torch.manual_seed(0)
     without = policy.compute_loss({k: v for k, v in obs.items() if k != ObsEncoder.AUX_KEY}, action)
     cond, feats = policy.obs_encoder.encode(obs)
-    head = float(2.0 * ((policy.obs_encoder.aux(feats) - obs[ObsEncoder.AUX_KEY].reshape(-1, N_OBJ)) ** 2).mean())
-    assert head > 0 and float(with_aux) == pytest.approx(float(without) + head, rel=1e-5)
+    head = float(2.0 * ((policy.obs_encoder.aux(feats).detach() - obs[ObsEncoder.AUX_KEY].reshape(-1, N_OBJ)) ** 2).mean())
+    assert head > 0 and float(with_aux.detach()) == pytest.approx(float(without.detach()) + head, rel=1e-5)
 
     plain = SequenceDataset(store, 2, 8, 4, cameras=("front",))
     with pytest.raises(DatasetError, match="object_state"):
