@@ -1,6 +1,8 @@
 """The one episode loop of ``dfmp collect``, lock-step and live alike.
 
-:func:`run_episodes` numbers the episodes, seeds them (``cfg.seed + index``), asks a ``record``
+:func:`run_episodes` numbers the episodes, seeds them (``cfg.seed + index``, plus one for every failed take
+discarded before it in this session: a scripted expert is deterministic, so retrying the seed it failed would
+fail again until the attempt limit), asks a ``record``
 callable for each one, appends every kept episode to ``OUT/dataset.zarr`` right after it is written
 (so the dataset always holds whole episodes), discards the rest, and gives up after
 ``3 · episodes + 10`` attempts. Lock-step (:mod:`dfmp.collect.session`) and live
@@ -74,14 +76,14 @@ def run_episodes(session: Session, record: Callable[[int, int, Path], Take],
         stopping: polled before each episode (a live session stopping on SIGINT).
     """
     cfg, files = session.cfg, session.files
-    kept = failed = discarded = attempts = 0
+    kept = failed = discarded = attempts = skipped = 0
     t0 = time.perf_counter()
     while kept < cfg.episodes and not stopping():
         if attempts >= 3 * cfg.episodes + 10:
             raise CollectError(f"gave up after {attempts} attempts: only {kept} episodes kept")
         attempts += 1
         idx = files.next_index()
-        seed = cfg.seed + idx
+        seed = cfg.seed + idx + skipped
         path = files.path(idx)
         take = record(idx, seed, path)
         if not take.success:
@@ -95,6 +97,7 @@ def run_episodes(session: Session, record: Callable[[int, int, Path], Take],
         else:
             files.discard(path)
             discarded += 1
+            skipped += not take.success  # a failed take moves on to the next scene; an operator's discard retries it
         if done is not None:
             done(idx, seed, take, take.keep)
         if take.stop:

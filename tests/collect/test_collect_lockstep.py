@@ -147,3 +147,30 @@ def test_an_episode_the_dataset_refuses_is_moved_aside_and_named(tmp_path: Path)
     assert [p.name for p in (out / "episodes").iterdir()] == ["episode_0000.mcap.rejected"]
     r = runner.invoke(build_app(), ["dataset", "info", str(out / "dataset.zarr")])
     assert r.exit_code == 0 and "episodes: 1" in r.output
+
+
+def test_a_failed_take_moves_on_to_the_next_seed_and_an_operator_discard_retries_it(tmp_path) -> None:
+    """A scripted expert is deterministic: retrying the seed it failed on fails until the attempt limit (a
+    cup_stack demo collect spent its whole attempt budget on one seed). Failed takes advance the seed; an
+    operator's discard of a good take re-records the same scene."""
+    import pytest
+
+    from dfmp.collect.config import CollectConfig
+    from dfmp.collect.errors import CollectError
+    from dfmp.collect.loop import Session, Take, run_episodes
+
+    session = Session.open(CollectConfig(episodes=2, out=tmp_path / "out", fast=True, cameras=()), ("j",), 1, ())
+    seeds: list[int] = []
+
+    def record(idx: int, seed: int, path) -> Take:
+        seeds.append(seed)
+        if len(seeds) == 2:
+            return Take(success=True, keep=False)  # the operator discards a good take
+        return Take(success=False, keep=False)  # the task judged it failed (not kept without --keep-failures)
+
+    try:
+        with pytest.raises(CollectError, match="gave up after 16 attempts"):
+            run_episodes(session, record)
+    finally:
+        session.close()
+    assert seeds[:5] == [0, 1, 1, 2, 3] and seeds[-1] == 14
