@@ -4,7 +4,7 @@ Frames: the world frame is the robot frame. The table top is the plane z = 0 [m]
 stands on it at ``ArmSpec.mount_xyz``, facing +x. Tasks add their objects to the returned spec
 (:func:`add_box`) before compiling. Cameras (all offscreen, see :data:`CAMERAS`):
 
-- ``front``: 1.3 m in front of the workspace, looking back at the robot;
+- ``front``: 0.6 m in front of and 0.95 m above the workspace, looking down and back at the robot;
 - ``side``: to the robot's right, looking at the workspace;
 - ``wrist``: on the first arm's TCP body, looking along the approach direction.
 
@@ -109,8 +109,10 @@ def build_scene(robot: RobotSpec, cameras: Sequence[str] = ()) -> mujoco.MjSpec:
             spec.attach(arm_spec(arm), prefix=arm.prefix, frame=frame)
     cx, cy, cz = WORKSPACE_CENTER_M
     if "front" in cameras:
-        pos = (cx + 1.05, cy, 0.85)
-        wb.add_camera(name="front", pos=list(pos), quat=list(look_at_quat(pos, (cx - 0.1, cy, cz + 0.1))), fovy=55)
+        # Close and high enough that a 4 cm block is ~4 px at 64x64 (from 1.35 m away it was ~2 px, and the
+        # small CPU encoder took 500 steps instead of 100 to start localising it from reset frames).
+        pos = (cx + 0.6, cy, 0.95)
+        wb.add_camera(name="front", pos=list(pos), quat=list(look_at_quat(pos, (cx - 0.05, cy + 0.02, 0.0))), fovy=45)
     if "side" in cameras:
         pos = (cx - 0.05, cy - 1.2, 0.75)
         wb.add_camera(name="side", pos=list(pos), quat=list(look_at_quat(pos, (cx - 0.1, cy, cz + 0.1))), fovy=55)

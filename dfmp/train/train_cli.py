@@ -17,6 +17,7 @@ from pathlib import Path
 import typer
 
 from dfmp.errors import DfmpError
+from dfmp.train.presets import PRESETS
 
 
 def train_command(
@@ -26,7 +27,7 @@ def train_command(
     tokenizer: str = typer.Option(None, "--tokenizer", help="DFMP tokenizer (bin, quantile, kdtree, vqvae, "
                                   "perdimvq, chunkvq, chunkperdimvq); default from the preset."),
     vocab: int = typer.Option(None, "--vocab", "-V", help="DFMP vocabulary size; default from the preset."),
-    preset: str = typer.Option(None, "--preset", help="paper | cpu_small | tiny | pick_place | avoid (default cpu_small; with --resume, the run's)."),
+    preset: str = typer.Option(None, "--preset", help=f"{' | '.join(PRESETS)} (default cpu_small; with --resume, the run's)."),
     steps: int = typer.Option(None, "--steps", "-n", help="Total optimizer steps (with --resume: the new total)."),
     batch_size: int = typer.Option(None, "--batch-size", "-b", help="Batch size per process."),
     lr: float = typer.Option(None, "--lr", help="Peak AdamW learning rate."),
