@@ -1,6 +1,9 @@
 """Test-wide settings: offscreen MuJoCo rendering, and a fixed seed for hypothesis."""
 
 import os
+import sys
+
+import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -18,3 +21,10 @@ def pytest_collection_modifyitems(session, config, items):
     pseudo-terminal (seen in tests/collect/test_collect_live.py; cause not found yet, the product never has both
     in one process). Running them last keeps every other test independent of that."""
     items.sort(key=lambda item: "test_collect_lerobot" in item.nodeid)
+
+
+@pytest.fixture
+def child_env() -> dict[str, str]:
+    """Environment for a ``python -m dfmp ...`` child process: this checkout and the test's imports on
+    PYTHONPATH, offscreen MuJoCo rendering."""
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}

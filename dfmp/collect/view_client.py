@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 MESSAGE_DATA = 0x01
@@ -72,3 +73,20 @@ def first_messages(port: int, want: set[str], deadline_s: float = 60.0) -> dict[
 
     asyncio.run(watch(port, keep, want, deadline_s))
     return got
+
+
+VIEW_URL = re.compile(r"ws://127\.0\.0\.1:(\d+)")
+"""How a ``dfmp view`` / ``--view`` process announces its port on its output (``live view on ws://127.0.0.1:PORT``)."""
+
+
+def read_view_port(lines: Iterable[str], max_lines: int = 200) -> int:
+    """The port a starting view process announces: read ``lines`` (e.g. a child's text stdout) until the
+    ``ws://127.0.0.1:PORT`` line; raises ``RuntimeError`` with what it read when none comes in ``max_lines``."""
+    seen: list[str] = []
+    for line in lines:
+        if m := VIEW_URL.search(line):
+            return int(m.group(1))
+        seen.append(line)
+        if len(seen) >= max_lines:
+            break
+    raise RuntimeError(f"no view port announced in {len(seen)} lines: {''.join(seen)[-2000:]}")

@@ -116,8 +116,7 @@ w.append({"action": np.full((10, 3), 2.0, np.float32), "state": np.zeros((10, 2)
 """
 
 
-def test_crash_mid_append_never_shows_half_an_episode(tmp_path: Path, monkeypatch) -> None:
-    import os
+def test_crash_mid_append_never_shows_half_an_episode(tmp_path: Path, monkeypatch, child_env: dict) -> None:
     import subprocess
 
     import zarr
@@ -137,7 +136,7 @@ def test_crash_mid_append_never_shows_half_an_episode(tmp_path: Path, monkeypatc
     assert w.data["action"].shape == (10, 3)  # rolled back in-process
     w.close()
     # a process SIGKILLed just before the commit cannot roll back: its rows stay on disk, uncommitted
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    env = child_env
     p = subprocess.run([sys.executable, "-c", KILLED_BEFORE_COMMIT, str(out)], env=env, capture_output=True, text=True)
     assert p.returncode == -9, p.stderr
     raw = zarr.open_group(str(out), mode="r", zarr_format=2)

@@ -160,10 +160,10 @@ CHILD = textwrap.dedent(
 )
 
 
-def test_sigkill_mid_episode_then_recover(tmp_path: Path) -> None:
+def test_sigkill_mid_episode_then_recover(tmp_path: Path, child_env: dict) -> None:
     path = tmp_path / "episode_0000.mcap"
     code = CHILD.format(here=str(Path(__file__).parent), path=str(path))
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    env = child_env
     p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env)
     flushed = 0
     try:

@@ -113,12 +113,12 @@ HOLDER = textwrap.dedent(
 )
 
 
-def test_a_second_writer_is_refused_naming_the_holder_and_a_dead_one_blocks_nobody(tmp_path: Path) -> None:
+def test_a_second_writer_is_refused_naming_the_holder_and_a_dead_one_blocks_nobody(tmp_path: Path, child_env: dict) -> None:
     import os
     import signal
 
     path = tmp_path / "d.zarr"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    env = child_env
     p = subprocess.Popen([sys.executable, "-c", HOLDER, str(path)], stdout=subprocess.PIPE, text=True, env=env)
     try:
         assert p.stdout.readline().strip() == "locked"
@@ -154,7 +154,7 @@ HOLD_EPISODES = textwrap.dedent(
 )
 
 
-def test_collect_and_train_refuse_a_folder_another_process_writes(tmp_path: Path) -> None:
+def test_collect_and_train_refuse_a_folder_another_process_writes(tmp_path: Path, child_env: dict) -> None:
     import os
     import signal
 
@@ -162,7 +162,7 @@ def test_collect_and_train_refuse_a_folder_another_process_writes(tmp_path: Path
 
     out = tmp_path / "x"
     ds = _store(tmp_path / "d.zarr")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    env = child_env
     p = subprocess.Popen([sys.executable, "-c", HOLD_EPISODES, str(out)], stdout=subprocess.PIPE, text=True, env=env)
     try:
         assert p.stdout.readline().strip() == "locked"

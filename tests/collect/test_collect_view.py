@@ -4,18 +4,16 @@ frame while a live sim collect runs; the component converts every viewed message
 from __future__ import annotations
 
 import json
-import os
 import re
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dfmp.collect.mcap_schemas import message_class
-from dfmp.collect.view_client import first_messages
+from dfmp.collect.view_client import first_messages, read_view_port
 from dfmp.messages import ActionChunk, CameraFrame, EpisodeEvent, EpisodeEventKind, JointState, encode
 
 
@@ -93,7 +91,6 @@ def test_the_views_own_session_downsamples_the_display_keys_in_zenoh(private_bus
 
 
 def test_layout_plots_fields_that_the_view_topics_have():
-    import re
 
     from dfmp.collect.cli_view import LAYOUT
     from dfmp.collect.mcap_schemas import SCHEMA_OF, Stream
@@ -113,28 +110,17 @@ def test_layout_plots_fields_that_the_view_topics_have():
     assert {"/camera/front", "/camera/side", "/camera/wrist", "/controller/status", "/safety/status"} <= shown
 
 
-def _env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[2]) + os.pathsep + env.get("PYTHONPATH", "")
-    env.setdefault("MUJOCO_GL", "egl")
-    return env
-
-
 @pytest.mark.timeout(240)
-def test_a_websocket_client_gets_state_and_a_camera_frame_during_a_live_sim_collect(tmp_path, private_bus):
+def test_a_websocket_client_gets_state_and_a_camera_frame_during_a_live_sim_collect(tmp_path, private_bus, child_env):
     dfmp = [sys.executable, "-m", "dfmp"]
-    view = subprocess.Popen([*dfmp, "view", "--robot", "ur5", "--port", "0", "--status-hz", "0"], env=_env(),
+    view = subprocess.Popen([*dfmp, "view", "--robot", "ur5", "--port", "0", "--status-hz", "0"], env=child_env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     collect = None
     try:
-        seen = []
-        while (line := view.stdout.readline()) and not (m := re.search(r"ws://127\.0\.0\.1:(\d+)", line)) and len(seen) < 50:
-            seen.append(line)
-        assert m, seen
-        port = int(m.group(1))
+        port = read_view_port(view.stdout)
         collect = subprocess.Popen([*dfmp, "collect", "--robot", "ur5", "--sim", "--leader", "scripted", "--episodes", "1",
                                     "--max-seconds", "4", "--keep-failures", "--cameras", "front", "--out", str(tmp_path / "c")],
-                                   env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+                                   env=child_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
         got = first_messages(port, {"/state", "/camera/front"}, deadline_s=180)
     finally:
         for p in (collect, view):
@@ -151,23 +137,19 @@ def test_a_websocket_client_gets_state_and_a_camera_frame_during_a_live_sim_coll
     assert image.frame_id == "front" and image.format in ("jpeg", "png") and len(image.data) > 100
 
 
-def _start_view(args: list[str]) -> tuple[subprocess.Popen, int]:
-    view = subprocess.Popen([sys.executable, "-m", "dfmp", "view", *args], env=_env(),
+def _start_view(args: list[str], env: dict[str, str]) -> tuple[subprocess.Popen, int]:
+    view = subprocess.Popen([sys.executable, "-m", "dfmp", "view", *args], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    seen = []
-    while (line := view.stdout.readline()) and not (m := re.search(r"ws://127\.0\.0\.1:(\d+)", line)) and len(seen) < 50:
-        seen.append(line)
-    assert m, seen
-    return view, int(m.group(1))
+    return view, read_view_port(view.stdout)
 
 
 @pytest.mark.timeout(240)
-def test_a_recorded_episode_plays_back_into_the_same_view(tmp_path):
+def test_a_recorded_episode_plays_back_into_the_same_view(tmp_path, child_env):
     from dfmp.collect.session import CollectConfig, run_collect
 
     run_collect(CollectConfig(episodes=1, out=tmp_path / "c", cameras=("front",), max_seconds=1.0, keep_failures=True), progress=False)
     ep = next((tmp_path / "c" / "episodes").glob("episode_*.mcap"))
-    view, port = _start_view(["--episode", str(ep), "--speed", "2", "--port", "0"])
+    view, port = _start_view(["--episode", str(ep), "--speed", "2", "--port", "0"], child_env)
     try:
         got = first_messages(port, {"/state", "/command", "/camera/front"}, deadline_s=120)
     finally:
@@ -195,13 +177,13 @@ def test_view_arguments_are_checked_in_one_line(tmp_path):
 
 
 @pytest.mark.timeout(240)
-def test_background_view_behind_collect_view_serves_the_live_bus(tmp_path, private_bus):
+def test_background_view_behind_collect_view_serves_the_live_bus(tmp_path, private_bus, child_env):
     from dfmp.collect.view import background_view
 
     with background_view("ur5", port=0) as port:
         collect = subprocess.Popen([sys.executable, "-m", "dfmp", "collect", "--robot", "ur5", "--sim", "--episodes", "1",
                                     "--max-seconds", "3", "--keep-failures", "--cameras", "none", "--out", str(tmp_path / "c")],
-                                   env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+                                   env=child_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
         try:
             got = first_messages(port, {"/state", "/command"}, deadline_s=180)
         finally:
@@ -211,18 +193,15 @@ def test_background_view_behind_collect_view_serves_the_live_bus(tmp_path, priva
 
 
 @pytest.mark.timeout(240)
-def test_a_sim_replay_with_view_shows_the_replayed_state_commands_and_camera(tmp_path):
+def test_a_sim_replay_with_view_shows_the_replayed_state_commands_and_camera(tmp_path, child_env):
     from dfmp.collect.session import CollectConfig, run_collect
 
     run_collect(CollectConfig(episodes=1, out=tmp_path / "c", fast=True, cameras=(), max_seconds=6.0, keep_failures=True), progress=False)
     ep = next((tmp_path / "c" / "episodes").glob("episode_*.mcap"))
-    replay = subprocess.Popen([sys.executable, "-m", "dfmp", "replay", str(ep), "--view", "--view-port", "0"], env=_env(),
+    replay = subprocess.Popen([sys.executable, "-m", "dfmp", "replay", str(ep), "--view", "--view-port", "0"], env=child_env,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        line = replay.stdout.readline()
-        m = re.search(r"live view on ws://127\.0\.0\.1:(\d+)", line)
-        assert m, line
-        got = first_messages(int(m.group(1)), {"/state", "/command", "/camera/front"}, deadline_s=60)
+        got = first_messages(read_view_port(replay.stdout, max_lines=1), {"/state", "/command", "/camera/front"}, deadline_s=60)
         rest = replay.communicate(timeout=120)[0]
     finally:
         if replay.poll() is None:
@@ -237,19 +216,15 @@ def test_a_sim_replay_with_view_shows_the_replayed_state_commands_and_camera(tmp
 
 
 @pytest.mark.timeout(240)
-def test_a_replay_on_a_robot_node_with_view_shows_its_bus(tmp_path, private_bus):
+def test_a_replay_on_a_robot_node_with_view_shows_its_bus(tmp_path, private_bus, child_env):
     from dfmp.collect.session import CollectConfig, run_collect
 
     run_collect(CollectConfig(episodes=1, out=tmp_path / "c", fast=True, cameras=(), max_seconds=6.0, keep_failures=True), progress=False)
     ep = next((tmp_path / "c" / "episodes").glob("episode_*.mcap"))
     replay = subprocess.Popen([sys.executable, "-m", "dfmp", "replay", str(ep), "--real", "--driver", "kinematic", "--view",
-                               "--view-port", "0"], env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                               "--view-port", "0"], env=child_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        seen = []
-        while (line := replay.stdout.readline()) and not (m := re.search(r"live view on ws://127\.0\.0\.1:(\d+)", line)) and len(seen) < 50:
-            seen.append(line)
-        assert m, seen
-        got = first_messages(int(m.group(1)), {"/state", "/command", "/safety/status"}, deadline_s=120)
+        got = first_messages(read_view_port(replay.stdout), {"/state", "/command", "/safety/status"}, deadline_s=120)
         rest = replay.communicate(timeout=120)[0]
     finally:
         if replay.poll() is None:

@@ -5,38 +5,24 @@ robot's safety status; a busy view port is refused in one line."""
 from __future__ import annotations
 
 import json
-import os
-import re
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 from dfmp.collect.mcap_schemas import message_class
-from dfmp.collect.view_client import first_messages
-
-
-def _env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[2]) + os.pathsep + env.get("PYTHONPATH", "")
-    env.setdefault("MUJOCO_GL", "egl")
-    return env
+from dfmp.collect.view_client import first_messages, read_view_port
 
 
 @pytest.mark.timeout(300)
-def test_deploy_sim_view_streams_the_state_the_chunk_and_the_status(tiny_run):
+def test_deploy_sim_view_streams_the_state_the_chunk_and_the_status(tiny_run, child_env):
     deploy = subprocess.Popen([sys.executable, "-m", "dfmp", "deploy", "--checkpoint", str(tiny_run), "--sim", "--task", "avoid",
                                "--robot-id", "deployview", "--device", "cpu", "--duration", "240", "--view", "--view-port", "0"],
-                              env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, stdin=subprocess.DEVNULL)
+                              env=child_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, stdin=subprocess.DEVNULL)
     want = {"/state", "/policy/chunk", "/controller/status", "/safety/status"}
     try:
-        seen = []
-        while (line := deploy.stdout.readline()) and not (m := re.search(r"live view on ws://127\.0\.0\.1:(\d+)", line)) and len(seen) < 200:
-            seen.append(line)
-        assert m, seen
-        got = first_messages(int(m.group(1)), want, deadline_s=180)
+        got = first_messages(read_view_port(deploy.stdout), want, deadline_s=180)
     finally:
         deploy.terminate()
         try:

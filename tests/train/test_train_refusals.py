@@ -5,7 +5,6 @@ a failed fresh run leaves nothing that blocks its ``--out``; untrained weights a
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -40,9 +39,9 @@ def _rows(run_dir):
     return [json.loads(r) for r in path.read_text().splitlines() if r] if path.exists() else []
 
 
-def test_sigint_saves_the_interrupted_step_and_resume_continues(dataset, tmp_path):
+def test_sigint_saves_the_interrupted_step_and_resume_continues(dataset, tmp_path, child_env):
     out = tmp_path / "run"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    env = child_env
     # checkpoints every 1000 steps of 2000: any checkpoint at a step below 1000 was written by the interrupt
     cmd = [*DFMP, "train", "--dataset", str(dataset), "--out", str(out), "--preset", "tiny", "--steps", "2000",
            "--checkpoint-every", "1000", "--device", "cpu", "--threads", "1", "--no-progress", "--val-fraction", "0"]
