@@ -81,7 +81,7 @@ class Preset:
         width of the auxiliary object-state target (used when ``aux_object`` > 0)."""
         if not self.cameras:
             return {}
-        config = {"backbone": self.backbone, "crop_ratio": self.crop_ratio}
+        config = {"backbone": self.backbone, "crop_ratio": self.crop_ratio, "keypoint_head": "linear"}
         if self.aux_object > 0 and aux_dim > 0:
             config.update(aux_dim=int(aux_dim), aux_weight=float(self.aux_object))
         if self.backbone == "small_cnn":

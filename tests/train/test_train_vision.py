@@ -160,3 +160,39 @@ def test_aux_object_target_is_the_normalized_object_state_and_only_trains(store,
     chunk = InferencePolicy.load(res.run_dir, device="cpu").predict(
         {"state": np.zeros((2, N_JOINTS + 1)), "images/front": np.zeros((2, SIZE, SIZE, 3), np.uint8)})
     assert chunk.shape == (16, N_JOINTS + 1) and np.isfinite(chunk).all()
+
+
+def test_spatial_softmax_temperature_sharpens_onto_the_strongest_cell():
+    """τ → 0 puts each keypoint on its argmax cell (coordinates in [-1, 1], x then y); τ = 1 keeps the blur."""
+    from dfmp.train.networks.obs_encoder import SpatialSoftmax
+
+    ss = SpatialSoftmax(1, 1, learn_temperature=True)
+    with torch.no_grad():
+        ss.keypoints.weight.fill_(1.0)
+        ss.keypoints.bias.zero_()
+    feat = torch.zeros(1, 1, 5, 9)
+    feat[0, 0, 1, 7] = 3.0  # row 1 of 5 -> y = -0.5, column 7 of 9 -> x = 0.75
+    blur = ss(feat)[0].detach()
+    with torch.no_grad():
+        ss.log_temperature.fill_(-5.0)
+    sharp = ss(feat)[0]
+    assert sharp.tolist() == pytest.approx([0.75, -0.5], abs=1e-4)
+    assert abs(float(blur[0])) < 0.5 and abs(float(blur[1])) < 0.5
+    sharp.sum().backward()
+    assert ss.log_temperature.grad is not None
+
+
+def test_presets_use_the_linear_keypoint_head_and_older_configs_keep_theirs():
+    """New camera runs: keypoints -> Linear with a learned temperature. A config without ``keypoint_head`` (a
+    checkpoint from before it) builds the ReLU head with a fixed temperature, so its weights load as saved."""
+    from dfmp.train.networks.obs_encoder import make_camera_encoder
+
+    cfg = get_preset("vision_cpu").obs_encoder_config()
+    assert cfg["keypoint_head"] == "linear"
+    new = make_camera_encoder((SIZE, SIZE), cfg)
+    old = make_camera_encoder((SIZE, SIZE), {k: v for k, v in cfg.items() if k != "keypoint_head"})
+    assert "head.0.log_temperature" in new.state_dict() and "head.0.log_temperature" not in old.state_dict()
+    assert isinstance(old.head[-1], torch.nn.ReLU) and not isinstance(new.head[-1], torch.nn.ReLU)
+    assert set(old.state_dict()) == set(new.state_dict()) - {"head.0.log_temperature"}
+    with pytest.raises(Exception, match="keypoint_head"):
+        make_camera_encoder((SIZE, SIZE), {**cfg, "keypoint_head": "mlp"})

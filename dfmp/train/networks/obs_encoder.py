@@ -25,16 +25,24 @@ from dfmp.train.errors import TrainError
 
 
 class SpatialSoftmax(nn.Module):
-    """Feature map (B, C, H, W) -> expected image coordinates of ``num_kp`` keypoints (B, 2·num_kp) in [-1, 1]."""
+    """Feature map (B, C, H, W) -> expected image coordinates of ``num_kp`` keypoints (B, 2·num_kp) in [-1, 1].
 
-    def __init__(self, in_channels: int, num_kp: int) -> None:
+    Keypoint k's attention is ``softmax(l_k / τ)`` over the H·W cells, l_k a 1×1 convolution of the map;
+    with ``learn_temperature`` τ = exp(log_τ) is learned (one per encoder, initialised to 1), so the
+    attention can sharpen onto a small object instead of staying a blur that barely moves with it.
+    """
+
+    def __init__(self, in_channels: int, num_kp: int, learn_temperature: bool = False) -> None:
         super().__init__()
         self.keypoints = nn.Conv2d(in_channels, num_kp, 1)
         self.num_kp = num_kp
+        self.log_temperature = nn.Parameter(torch.zeros(())) if learn_temperature else None
 
     def forward(self, feat: Tensor) -> Tensor:
         b, _, h, w = feat.shape
         logits = self.keypoints(feat).flatten(2)  # (B, K, H·W)
+        if self.log_temperature is not None:
+            logits = logits * torch.exp(-self.log_temperature)
         attn = logits.softmax(dim=-1)
         ys = torch.linspace(-1.0, 1.0, h, device=feat.device, dtype=feat.dtype)
         xs = torch.linspace(-1.0, 1.0, w, device=feat.device, dtype=feat.dtype)
@@ -53,18 +61,27 @@ class CameraEncoder(nn.Module):
     (N, C, h, w) feature map), a spatial-softmax keypoint head and a linear layer.
 
     Training mode takes a random ``crop`` (per image), evaluation the centre crop; pixels are scaled
-    to [-1, 1] on the encoder's device.
+    to [-1, 1] on the encoder's device. ``keypoint_head``: ``"linear"`` (keypoints -> Linear, as
+    robomimic's visual core; with a learned softmax temperature) or ``"linear_relu"`` (a ReLU after the
+    Linear and a fixed temperature: what checkpoints from before that choice use; in a trained pick_place
+    policy it left the block's position a ~1e-3 wiggle in the features, which the U-Net ignored).
     """
 
+    HEADS = ("linear", "linear_relu")
+
     def __init__(self, backbone: nn.Module, channels: int, image_size: tuple[int, int], crop_ratio: float = 0.9,
-                 num_kp: int = 32, out_dim: int = 64) -> None:
+                 num_kp: int = 32, out_dim: int = 64, keypoint_head: str = "linear_relu") -> None:
         super().__init__()
         if not 0.5 <= crop_ratio <= 1.0:
             raise TrainError(f"crop_ratio must be in [0.5, 1], got {crop_ratio}")
         self.crop = (max(1, int(round(image_size[0] * crop_ratio))), max(1, int(round(image_size[1] * crop_ratio))))
         self.image_size = tuple(image_size)
         self.backbone = backbone
-        self.head = nn.Sequential(SpatialSoftmax(channels, num_kp), nn.Linear(2 * num_kp, out_dim), nn.ReLU())
+        if keypoint_head not in self.HEADS:
+            raise TrainError(f"unknown keypoint_head {keypoint_head!r}; available: {', '.join(self.HEADS)}")
+        relu = keypoint_head == "linear_relu"
+        layers: list[nn.Module] = [SpatialSoftmax(channels, num_kp, learn_temperature=not relu), nn.Linear(2 * num_kp, out_dim)]
+        self.head = nn.Sequential(*layers, *([nn.ReLU()] if relu else []))
         self.out_dim = out_dim
 
     def _crop(self, img: Tensor) -> Tensor:
@@ -129,7 +146,8 @@ def make_camera_encoder(image_size: tuple[int, int], config: dict) -> CameraEnco
     else:
         raise TrainError(f"unknown image backbone {name!r}; available: {', '.join(BACKBONES)}")
     return CameraEncoder(backbone, channels, image_size, crop_ratio=float(config.get("crop_ratio", 0.9)),
-                         num_kp=int(config.get("num_kp", 32)), out_dim=int(config.get("image_feat", 64)))
+                         num_kp=int(config.get("num_kp", 32)), out_dim=int(config.get("image_feat", 64)),
+                         keypoint_head=str(config.get("keypoint_head", "linear_relu")))
 
 
 class StateEncoder(nn.Module):
@@ -154,12 +172,13 @@ class ObsEncoder(nn.Module):
 
     Config keys (all optional): ``state_hidden`` (list of MLP widths, default none = identity),
     ``backbone`` (``"resnet18"``, the paper's, or ``"small_cnn"``, the CPU one), ``cnn_width`` (16, the
-    small CNN's first layer), ``crop_ratio`` (0.9), ``num_kp`` (32), ``image_feat`` (64), ``aux_dim`` (0:
+    small CNN's first layer), ``crop_ratio`` (0.9), ``num_kp`` (32), ``image_feat`` (64), ``keypoint_head`` (``"linear_relu"`` when
+    absent, as older checkpoints; presets write ``"linear"``, see :class:`CameraEncoder`), ``aux_dim`` (0:
     none; else the width of the auxiliary target, see the module docstring) and ``aux_weight`` (1.0).
     """
 
     ALLOWED = frozenset({"state_hidden", "backbone", "cnn_width", "crop_ratio", "num_kp", "image_feat", "aux_dim",
-                         "aux_weight"})
+                         "aux_weight", "keypoint_head"})
     AUX_KEY = "aux/object_state"
     """Observation key of the auxiliary target, (B, T_o, aux_dim) normalized; only training batches carry it."""
 
