@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from dfmp.deploy.errors import DeployError
+from dfmp.train.presets import PRESETS
 
 DEMO_TASK = "pick_place"
 DEMO_ROBOT = "ur5"  # the defaults; `dfmp demo --robot panda_bimanual --task cup_stack` is the state demo on two arms
@@ -81,14 +82,14 @@ class DemoConfig:
 
 
 VISION_PRESET = "vision_cpu"
-VISION_STEPS = 1600
-"""Training steps of the camera demo (see README / the report for the success they reach)."""
+VISION_STEPS = PRESETS[VISION_PRESET].steps
+"""Training steps of the camera demo, the preset's (3000: 41 of 50 lock-step; 1600 reached 10-20 %)."""
 
 
 def vision_config(**kw: Any) -> DemoConfig:
-    """The camera demo's settings: ``vision_cpu`` preset, one CPU thread (on the shared 2-core machine two
-    threads ran the CNN 10x slower than one: each step waits for the thread that was preempted), no
-    replace comparison, out ``runs/demo-vision``; ``kw`` overrides any field."""
+    """The camera demo's settings: ``vision_cpu`` preset, one CPU thread (a quiet 2-core machine: 271 ms per
+    step with one, 212 ms with two; a loaded one ran two threads 10x slower than one, each step waiting for
+    the thread that was preempted), no replace comparison, out ``runs/demo-vision``; ``kw`` overrides any field."""
     base = {"out": Path("runs/demo-vision"), "preset": VISION_PRESET, "steps": VISION_STEPS, "threads": 1,
             "compare_episodes": 0, "vision": True}
     return DemoConfig(**{**base, **kw})
