@@ -209,17 +209,20 @@ class Node:
         return self._stop.wait(timeout_s)
 
     # ------------------------------------------------------------------ pub/sub
-    def publisher(self, key: str, express: bool = True, reliable: bool = False) -> Publisher:
+    def publisher(self, key: str, express: bool = True, reliable: bool = False, block: bool = False) -> Publisher:
         """Declare a publisher. ``express`` sends at once (no batching): lowest latency for small messages.
 
         Congestion control is DROP (Zenoh's default): a slow subscriber never blocks a control loop.
+        ``block`` (implies ``reliable``): BLOCK instead, ``put`` waits while a subscriber's queue is full, so
+        no sample is lost between processes; only for a thread that may wait (a camera's, never a control loop).
         """
         import zenoh
 
         zpub = self.session.declare_publisher(
             key,
             express=express,
-            reliability=zenoh.Reliability.RELIABLE if reliable else zenoh.Reliability.BEST_EFFORT,
+            reliability=zenoh.Reliability.RELIABLE if reliable or block else zenoh.Reliability.BEST_EFFORT,
+            congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
         )
         self._declared.append(zpub)
         return Publisher(self, key, zpub)

@@ -150,7 +150,7 @@ class SimNode:
             self._render_thread = threading.Thread(target=self._render_loop, name="sim-cameras", daemon=True)
         self._obj_pub = node.publisher(keys.objects(rid))
         self._ee_pub = node.publisher(keys.ee_pose(rid))
-        self._cam_pubs = {cam: node.publisher(keys.camera(rid, cam)) for cam in c.cameras}
+        self._cam_pubs = {cam: node.publisher(keys.camera(rid, cam), block=True) for cam in c.cameras}  # the render thread may wait: no frame lost
         self._events = node.publisher(keys.episode_events(rid), reliable=True)
         rate = self.driver.rate_hz
         self._cam_tick = RateDivider(c.camera_hz if c.cameras else 0.0, rate)

@@ -75,7 +75,7 @@ def run_camera_node(config: CameraNodeConfig, bus: BusConfig | None = None, read
     c = config
     cam = open_camera(c.name, c.source, c.width, c.height, c.fps)
     with cam, Node(c.name, kind="camera", robot_id=c.robot_id, config=bus) as node:
-        pub = node.publisher(keys.camera(c.robot_id, c.name))
+        pub = node.publisher(keys.camera(c.robot_id, c.name), block=True)  # this thread may wait: no frame lost
         if ready is not None:
             ready.set()
         loop = RateLoop(c.fps, WallClock())
