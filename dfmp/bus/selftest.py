@@ -60,6 +60,23 @@ def publisher_main(robot_id: str, hz: float, frames: bool, malformed_every: int,
             node.wait(period)
 
 
+def burst_main(robot_id: str, n: int, width: int, height: int, block: bool, go: Any, config: BusConfig | None = None) -> None:
+    """Once ``go`` is set and a subscriber matches: ``n`` raw ``width`` x ``height`` camera frames (seq 0..n-1) on
+    ``camera/front`` as fast as ``put`` returns, with ``Node.publisher(block=block)``; then exit."""
+    from dfmp.bus import keys
+
+    raw = np.zeros((height, width, 3), np.uint8).tobytes()
+    with Node("selftest-burst", kind="tool", robot_id=robot_id, config=config) as node:
+        pub = node.publisher(keys.camera(robot_id, "front"), block=block)
+        go.wait(30)
+        t0 = time.monotonic()
+        while not pub._pub.matching_status.matching and time.monotonic() - t0 < 10:
+            time.sleep(0.01)
+        for i in range(n):
+            pub.put(CameraFrame(time.time_ns(), "front", width, height, "rgb8", raw, seq=i))
+        time.sleep(0.5)  # the last frames leave before the session closes
+
+
 def echo_main(robot_id: str, ready: Any = None, config: BusConfig | None = None) -> None:
     """Echo server: re-publishes every payload of ``dfmp/<rid>/ping/**`` on ``dfmp/<rid>/pong/<same>``."""
     with Node("selftest-echo", kind="tool", robot_id=robot_id, config=config) as node:

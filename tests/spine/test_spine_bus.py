@@ -13,7 +13,14 @@ import pytest
 
 from dfmp.bus import BusConfig, Node, RpcError, keys, local, spawn_process, stop_process
 from dfmp.bus import process as bproc
-from dfmp.bus.selftest import demo_joint_state, echo_main, mesh_member_main, publisher_main, wait_for
+from dfmp.bus.selftest import (
+    burst_main,
+    demo_joint_state,
+    echo_main,
+    mesh_member_main,
+    publisher_main,
+    wait_for,
+)
 from dfmp.errors import ConfigError
 from dfmp.messages import CameraFrame, JointState, MessageError, decode, encode
 
@@ -130,6 +137,33 @@ def test_two_processes_states_frames_and_malformed():
         elapsed = time.monotonic() - t0
     assert code == 0, f"publisher exit code {code}"
     assert elapsed < 1.0, f"SIGTERM to exit took {elapsed:.2f} s"
+
+
+N_BURST = 1000
+
+
+def test_a_blocking_publisher_loses_no_frame_to_a_slow_subscriber():
+    # 1000 raw 96x96 frames (27 KB each, 27 MB: more than the loopback socket buffers hold) as fast as the
+    # publisher can put them, to a subscriber that takes 2 ms per frame: once the buffers and Zenoh's queue
+    # are full, block=True makes the publisher wait (DROP, the default, lost 595, 720 and 920 of the 1000 in 3 of 3 runs)
+    from dfmp.robots.cameras import FrameGapCounter
+
+    go, gaps, seqs = bproc.event(), FrameGapCounter(), []
+
+    def slow(frame: CameraFrame) -> None:
+        time.sleep(0.002)
+        gaps.update(frame)
+        seqs.append(frame.seq)
+
+    with Node("slow-sub", kind="tool", robot_id="bursttest", handle_signals=False) as node:
+        node.subscribe(keys.camera("bursttest", "front"), CameraFrame, slow)
+        p = spawn_process(burst_main, "bursttest", N_BURST, 96, 96, True, go)
+        go.set()
+        try:
+            assert wait_for(lambda: len(seqs) >= N_BURST, 60.0), f"{len(seqs)} of {N_BURST} frames arrived, gaps {gaps.dropped}"
+        finally:
+            stop_process(p, timeout_s=5.0)
+    assert seqs == list(range(N_BURST)) and gaps.dropped == {"front": 0}
 
 
 def test_node_disappears_from_liveliness_after_sigterm():
