@@ -83,7 +83,7 @@ class DemoConfig:
 
 VISION_PRESET = "vision_cpu"
 VISION_STEPS = PRESETS[VISION_PRESET].steps
-"""Training steps of the camera demo, the preset's (3000: 41 of 50 lock-step; 1600 reached 10-20 %)."""
+"""Training steps of the camera demo, the preset's (lock-step on 50 episodes: 5000 steps 92 %, 3000 76-82 %, 1600 10-20 %)."""
 
 
 def vision_config(**kw: Any) -> DemoConfig:

@@ -110,7 +110,7 @@ PRESETS: dict[str, Preset] = {
     "avoid": replace(_PAPER, steps=20_000),
     "vision_paper": replace(_PAPER, steps=50_000, cameras=("front", "wrist"), backbone="resnet18",
                             image_size=(96, 96), crop_ratio=0.875),
-    "vision_cpu": replace(_CPU, steps=3_000, cameras=("front", "wrist"), backbone="small_cnn",
+    "vision_cpu": replace(_CPU, steps=5_000, cameras=("front", "wrist"), backbone="small_cnn",
                           image_size=(64, 64), crop_ratio=0.9, cnn_width=16),
 }
 
