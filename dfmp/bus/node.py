@@ -82,6 +82,11 @@ class Publisher:
             self._pub.put(encode(msg), attachment=bytes(attachment))
         self._node.counters.sent += 1
 
+    @property
+    def has_subscribers(self) -> bool:
+        """True while at least one subscriber on the bus matches this publisher's key (Zenoh's matching status)."""
+        return bool(self._pub.matching_status.matching)
+
 
 class Node:
     """A bus participant.

@@ -70,7 +70,7 @@ def burst_main(robot_id: str, n: int, width: int, height: int, block: bool, go: 
         pub = node.publisher(keys.camera(robot_id, "front"), block=block)
         go.wait(30)
         t0 = time.monotonic()
-        while not pub._pub.matching_status.matching and time.monotonic() - t0 < 10:
+        while not pub.has_subscribers and time.monotonic() - t0 < 10:
             time.sleep(0.01)
         for i in range(n):
             pub.put(CameraFrame(time.time_ns(), "front", width, height, "rgb8", raw, seq=i))

@@ -82,15 +82,14 @@ class DemoConfig:
 
 
 VISION_PRESET = "vision_cpu"
-VISION_STEPS = PRESETS[VISION_PRESET].steps
-"""Training steps of the camera demo, the preset's (lock-step on 50 episodes: 5000 steps 92 %, 3000 76-82 %, 1600 10-20 %)."""
 
 
 def vision_config(**kw: Any) -> DemoConfig:
     """The camera demo's settings: ``vision_cpu`` preset, one CPU thread (a quiet 2-core machine: 271 ms per
     step with one, 212 ms with two; a loaded one ran two threads 10x slower than one, each step waiting for
-    the thread that was preempted), no replace comparison, out ``runs/demo-vision``; ``kw`` overrides any field."""
-    base = {"out": Path("runs/demo-vision"), "preset": VISION_PRESET, "steps": VISION_STEPS, "threads": 1,
+    the thread that was preempted), the preset's training steps (lock-step on 50 episodes: 5000 steps 92 %, 3000
+    76-82 %, 1600 10-20 %), no replace comparison, out ``runs/demo-vision``; ``kw`` overrides any field."""
+    base = {"out": Path("runs/demo-vision"), "preset": VISION_PRESET, "steps": PRESETS[VISION_PRESET].steps, "threads": 1,
             "compare_episodes": 0, "vision": True}
     return DemoConfig(**{**base, **kw})
 
