@@ -225,3 +225,21 @@ def _train_bimodal_and_sample() -> tuple[float, float]:
     first = ((mean[:, 0] > 0.4) & (mean[:, 1] < -0.4)).float().mean().item()
     second = ((mean[:, 0] < -0.4) & (mean[:, 1] > 0.4)).float().mean().item()
     return first, second
+
+
+def test_sampling_folds_the_embedding_into_the_first_layer_without_changing_the_result(monkeypatch):
+    from dfmp.train.policies.dfmp.policy import DFMPPolicy
+
+    policy = small_policy("bin", temperature=0.5).eval()
+    policy.fit(chunks(32))
+    cond = policy.obs_encoder({"state": torch.randn(4, 1, 2)})
+    x_t, t = torch.randint(16, (4, policy.num_tokens)), torch.rand(4)
+    table = policy.input_table()
+    assert table is not None
+    torch.testing.assert_close(policy.posterior_logits(x_t, t, cond, table), policy.posterior_logits(x_t, t, cond),
+                               atol=1e-5, rtol=1e-5)
+    fast = policy.sample_tokens(cond, torch.Generator().manual_seed(3))
+    monkeypatch.setattr(DFMPPolicy, "input_table", lambda self: None)  # the embedding, then the U-Net
+    assert torch.equal(policy.sample_tokens(cond, torch.Generator().manual_seed(3)), fast)
+    monkeypatch.undo()
+    assert small_policy("bin", token_layout="sequence").input_table() is None  # position embedding: no table

@@ -151,3 +151,27 @@ def test_matmul_transposed_conv_equals_torch(length):
     with torch.no_grad():
         torch.testing.assert_close(ours(x), ref(x), rtol=1e-5, atol=1e-5)
         assert ours(x).shape == (2, 5, 2 * length)
+
+
+@pytest.mark.parametrize(("groups", "states", "embed", "length", "kernel", "dims"), [
+    (7, 65, 16, 16, 5, (32, 64)),   # a UR5 step: 6 joints + gripper, 64 bins + mask
+    (3, 10, 8, 7, 3, (16, 32, 64)),  # length not a multiple of the stride: edge-padded
+    (2, 5, 8, 9, 5, (16,)),          # G·E = C_0: the skip is the identity
+    (1, 20, 16, 1, 5, (16, 32)),
+])
+def test_token_input_table_gives_the_embedded_input_s_output(groups, states, embed, length, kernel, dims):
+    torch.manual_seed(0)
+    net = ConditionalUnet1D(groups * embed, 4, 6, down_dims=dims, kernel_size=kernel, n_groups=4, step_embed_dim=16).eval()
+    table_e = torch.randn(groups, states, embed)
+    tokens = torch.randint(0, states, (3, length, groups))
+    x = table_e[torch.arange(groups), tokens].reshape(3, length, groups * embed)  # concat_g E_g[tok[b, t, g]]
+    t, cond = torch.rand(3), torch.randn(3, 6)
+    with torch.no_grad():
+        direct = net(x, t, cond)
+        looked_up = net(net.token_input_table(table_e).first_layer(tokens), t, cond)
+        other = net(net.token_input_table(table_e).first_layer((tokens + 1) % states), t, cond)
+    assert looked_up.shape == direct.shape
+    torch.testing.assert_close(looked_up, direct, atol=1e-5, rtol=1e-5)
+    assert (other - direct).abs().max() > 1e-3  # the tokens matter
+    with pytest.raises(TrainError, match="G·E = input_dim"):
+        net.token_input_table(torch.randn(groups, states, embed + 1))

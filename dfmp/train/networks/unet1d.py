@@ -35,6 +35,58 @@ class CondCache:
         return self.film[0].shape[0]
 
 
+@dataclass(frozen=True)
+class FirstLayerInput:
+    """The U-Net input with the first residual block's two linear maps already applied: ``conv`` (B, C_0, T')
+    the first convolution's output (before its GroupNorm) and ``residual`` (B, C_0, T') the block's skip, for
+    the input padded to T' (a multiple of the stride); ``length`` T, the output's length. Built by
+    :meth:`TokenInputTable.first_layer` for token inputs, where both maps are table lookups."""
+
+    conv: Tensor
+    residual: Tensor
+    length: int
+
+
+@dataclass(frozen=True)
+class TokenInputTable:
+    """``embed -> first convolution`` (and its skip) of a U-Net whose input is G concatenated embeddings.
+
+    For an input ``x[b, t] = concat_g E_g[tok[b, t, g]]`` (E_g of shape (S, E)) the first convolution is
+
+        conv[b, :, t] = bias + sum_{j < k} sum_{g < G} W_j[:, g] E_g[tok[b, t + j - k // 2, g]]
+
+    (zero outside the sequence), so with ``table[g, j, v] = W_j[:, g] E_g[v]`` it is a sum of G·k rows of a
+    lookup table (one ``embedding_bag``) instead of a (G·E·k)-deep product per step; the 1×1 skip is the
+    same with k = 1. Exact up to float rounding. ``rows`` (G·k·(S + 1), 2·C_0): per (group, tap, token) the
+    [convolution, skip] contributions (row S of each block is the zero padding); ``bias`` (2·C_0,).
+    Build once per chunk with :meth:`ConditionalUnet1D.token_input_table` (weights change in training).
+    """
+
+    rows: Tensor
+    bias: Tensor
+    offsets: Tensor  # (G, k) first row of each (group, tap) block
+    states: int  # S: token values per group; index S is the zero padding row
+    kernel_size: int
+    stride: int
+
+    def first_layer(self, tokens: Tensor) -> FirstLayerInput:
+        """tokens (B, T, G) int in [0, S) -> the first block's inputs (:class:`FirstLayerInput`)."""
+        b, length, groups = tokens.shape
+        k, half = self.kernel_size, self.kernel_size // 2
+        pad = (-length) % self.stride
+        tok = tokens.long()
+        if pad:  # the U-Net edge-pads its input: repeat the last step's tokens
+            tok = torch.cat([tok, tok[:, -1:].expand(b, pad, groups)], dim=1)
+        tok = F.pad(tok.transpose(1, 2), (half, half), value=self.states)  # (B, G, T' + k - 1)
+        idx = tok.unfold(2, k, 1) + self.offsets[None, :, None, :]  # (B, G, T', k)
+        t_pad = idx.shape[2]
+        idx = idx.permute(0, 2, 1, 3).reshape(b * t_pad, groups * k)
+        out = F.embedding_bag(idx, self.rows, mode="sum") + self.bias  # (B·T', 2·C_0)
+        out = out.reshape(b, t_pad, -1).transpose(1, 2)
+        c = out.shape[1] // 2
+        return FirstLayerInput(out[:, :c], out[:, c:], length)
+
+
 class SinusoidalEmbedding(nn.Module):
     """t (B,) float -> (B, dim) sin/cos features of ``t · TIME_SCALE``."""
 
@@ -138,11 +190,27 @@ class ConditionalResidualBlock1D(nn.Module):
         return self.obs_proj(cond_act)
 
     def forward(self, x: Tensor, time_act: Tensor, obs_film: Tensor) -> Tensor:
-        out = self.blocks[0](x)
+        return self.forward_projected(self.blocks[0][0](x), self.residual(x), time_act, obs_film)
+
+    def forward_projected(self, conv: Tensor, residual: Tensor, time_act: Tensor, obs_film: Tensor) -> Tensor:
+        """The block from its first convolution's output ``conv`` and its skip ``residual`` (both (B, C, T))."""
+        first = self.blocks[0]
+        out = first[2](first[1](conv))  # GroupNorm, Mish
         film = (obs_film + self.time_proj(time_act)).unsqueeze(-1)
         scale, bias = film[:, : self.out_ch], film[:, self.out_ch :]
         out = self.blocks[1](scale * out + bias)
-        return out + self.residual(x)
+        return out + residual
+
+    def input_maps(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The two linear maps of the input, fp32: convolution weight (C, C_in, k) and bias (C,), skip weight
+        (C, C_in) and bias (C,) (the identity when C_in = C)."""
+        conv = self.blocks[0][0]
+        w, b = conv.weight.float(), conv.bias.float()
+        if isinstance(self.residual, nn.Identity):
+            rw, rb = torch.eye(self.out_ch, device=w.device), torch.zeros(self.out_ch, device=w.device)
+        else:
+            rw, rb = self.residual.weight.float()[:, :, 0], self.residual.bias.float()
+        return w, b, rw, rb
 
 
 class ConditionalUnet1D(nn.Module):
@@ -216,28 +284,56 @@ class ConditionalUnet1D(nn.Module):
         act = F.mish(cond.float())
         return CondCache(tuple(b.obs_film(act) for b in self._blocks))
 
-    def forward(self, x: Tensor, t: Tensor, cond: Tensor | CondCache) -> Tensor:
-        """x (B, T, input_dim), t (B,) in [0, 1] or scalar, cond (B, cond_dim) or its cache -> (B, T, output_dim).
+    def token_input_table(self, embed: Tensor) -> TokenInputTable:
+        """The first layer as lookup tables for an input of G concatenated embeddings, ``embed`` (G, S, E) with
+        G·E = input_dim (:class:`TokenInputTable`); computed in fp32 from the current weights."""
+        groups, states, dim = embed.shape
+        if groups * dim != self.input_dim:
+            raise TrainError(f"embed (G, S, E) must have G·E = input_dim = {self.input_dim}, got {tuple(embed.shape)}")
+        w, b, rw, rb = self.down[0][0].input_maps()
+        k, c = w.shape[2], w.shape[0]
+        emb = embed.float()
+        wg = w.reshape(c, groups, dim, k)
+        conv = torch.einsum("cgek,gse->gksc", wg, emb)  # (G, k, S, C)
+        skip = torch.einsum("cge,gse->gsc", rw.reshape(c, groups, dim), emb)  # (G, S, C)
+        rows = emb.new_zeros(groups, k, states + 1, 2 * c)  # row S of each block: zero padding
+        rows[:, :, :states, :c] = conv
+        rows[:, k // 2, :states, c:] = skip  # the skip reads the centre tap's step
+        offsets = torch.arange(groups * k, device=emb.device).reshape(groups, k) * (states + 1)
+        return TokenInputTable(rows.reshape(-1, 2 * c), torch.cat([b, rb]), offsets, states, k, self.stride)
+
+    def forward(self, x: Tensor | FirstLayerInput, t: Tensor, cond: Tensor | CondCache) -> Tensor:
+        """x (B, T, input_dim) or its :class:`FirstLayerInput`, t (B,) in [0, 1] or scalar, cond (B, cond_dim)
+        or its cache -> (B, T, output_dim).
 
         Activations are fp32; convolution weights may be bf16 (:func:`cast_conv_weights`), in which
         case each convolution's GEMM runs in bf16 and returns fp32.
         """
-        if x.ndim != 3 or x.shape[2] != self.input_dim:
+        projected = isinstance(x, FirstLayerInput)
+        if not projected and (x.ndim != 3 or x.shape[2] != self.input_dim):
             raise TrainError(f"x must have shape (B, T, {self.input_dim}), got {tuple(x.shape)}")
         cache = cond if isinstance(cond, CondCache) else self.encode_cond(cond)
-        batch, length = x.shape[0], x.shape[1]
-        t = torch.as_tensor(t, device=x.device).float()
+        device = x.conv.device if projected else x.device
+        batch, length = (x.conv.shape[0], x.length) if projected else (x.shape[0], x.shape[1])
+        t = torch.as_tensor(t, device=device).float()
         if t.ndim == 0:
             t = t.expand(batch)
         time_act = F.mish(self.step_encoder(t))
-        pad = (-length) % self.stride
-        h = x.float().transpose(1, 2)
-        if pad:
-            h = F.pad(h, (0, pad), mode="replicate")
         films = iter(cache.film)
         skips = []
-        for res1, res2, down in self.down:
-            h = res2(res1(h, time_act, next(films)), time_act, next(films))
+        if projected:
+            h = None
+        else:
+            pad = (-length) % self.stride
+            h = x.float().transpose(1, 2)
+            if pad:
+                h = F.pad(h, (0, pad), mode="replicate")
+        for level, (res1, res2, down) in enumerate(self.down):
+            if level == 0 and projected:
+                h = res1.forward_projected(x.conv, x.residual, time_act, next(films))
+            else:
+                h = res1(h, time_act, next(films))
+            h = res2(h, time_act, next(films))
             skips.append(h)
             h = down(h)
         for res in self.mid:
@@ -246,7 +342,7 @@ class ConditionalUnet1D(nn.Module):
             h = torch.cat([h, skips.pop()], dim=1)
             h = up(res2(res1(h, time_act, next(films)), time_act, next(films)))
         out = self.final(h)[:, :, :length]
-        return out.transpose(1, 2).to(x.dtype)
+        return out.transpose(1, 2) if projected else out.transpose(1, 2).to(x.dtype)
 
 
 def unet_from_config(input_dim: int, output_dim: int, cond_dim: int, config: dict) -> ConditionalUnet1D:
