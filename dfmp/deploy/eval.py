@@ -37,7 +37,7 @@ from dfmp.clock import NS_PER_S
 from dfmp.deploy.controller import Controller, ControllerConfig, ControlStatus, action_dim
 from dfmp.deploy.errors import DeployError
 from dfmp.deploy.runner import InferenceResult, ObservationBuffer, PolicyRunner, check_policy_fits
-from dfmp.deploy.scheduler import AUTO, SchedulerConfig, SwitchMode, resolve_switch
+from dfmp.deploy.scheduler import AUTO, SchedulerConfig, SwitchMode, request_period_steps, resolve_switch
 from dfmp.messages import ActionSpace, JointState
 
 
@@ -72,7 +72,8 @@ class EvalConfig:
         video_camera: the camera filmed.
         flow_steps: sampler steps (None: the checkpoint's).
         infer_every: control ticks between inferences (None: the checkpoint's T_a); fewer ticks give
-            temporal ensembling more overlapping chunks to average.
+            temporal ensembling more overlapping chunks to average. Fewer still when ``latency_steps`` would
+            let the plan run out first (:func:`~dfmp.deploy.scheduler.request_period_steps`, as live).
         ensemble_decay: ACT's m for ``switch=ensemble``.
         jpeg_quality: camera frames reach the policy through a JPEG round trip at this quality, as
             ``dfmp collect`` records them and the live sim camera node sends them (0: raw renders, a
@@ -188,7 +189,7 @@ class PolicyActor:
         spec: the robot (splits the observed state into joints and grippers).
         latency_steps: simulated inference latency [control ticks].
         control_hz: the tick rate [Hz].
-        infer_every: ticks between inferences (None: T_a).
+        infer_every: ticks between inferences (None: T_a), at most ``request_period_steps`` of the latency.
         jpeg_quality: camera frames are JPEG-encoded at this quality and decoded (the camera path of
             collect and of a live deploy) before the policy sees them; 0 passes the raw renders.
     """
@@ -249,7 +250,8 @@ class PolicyActor:
             self._pending = None
         if self._pending is None and k >= self._next_infer:
             self._infer(now)
-            self._next_infer = k + self.T_a
+            self._next_infer = k + request_period_steps(self.T_a, self.T_p, self.runner.start_offset(),
+                                                        self.latency_steps * self.period_ns, 0, self.period_ns)
         out = self.controller.step(now, self._state(now, state))
         if out.command is not None:
             q, g = out.command.position, out.command.gripper

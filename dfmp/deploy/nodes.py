@@ -6,7 +6,7 @@ policy and controller as separate spawned processes (``dfmp deploy``).
                                     dfmp/<rid>/objects    JointState (sim only: the task's object state, same stamp)
                                     dfmp/<rid>/camera/<c> CameraFrame (sim: the checkpoint's cameras at its size)
                                     dfmp/<rid>/episode/events  EpisodeEvent START (reset) / SUCCESS (sim)
-    policy node      (here)         dfmp/<rid>/policy/chunk ActionChunk, every T_a steps, inferred on a worker thread
+    policy node      (here)         dfmp/<rid>/policy/chunk ActionChunk, every T_a steps (fewer when chunks land late), inferred on a worker thread
                                     dfmp/<rid>/policy/status  queryable -> JSON (waiting_for, streams, chunks)
     controller node  (here)         dfmp/<rid>/command    JointCommand, 30 Hz
                                     dfmp/<rid>/controller/status  queryable -> JSON (status, reason, policy_alive, timing)
@@ -36,7 +36,13 @@ from dfmp.clock import NS_PER_S, WallClock
 from dfmp.deploy.controller import Controller, ControllerConfig, ControlStatus, action_dim
 from dfmp.deploy.errors import DeployError
 from dfmp.deploy.runner import AsyncRunner, ObservationBuffer, PolicyRunner, check_policy_fits, state_vector
-from dfmp.deploy.scheduler import ChunkScheduler, SchedulerConfig, SwitchMode, resolve_switch
+from dfmp.deploy.scheduler import (
+    ChunkScheduler,
+    SchedulerConfig,
+    SwitchMode,
+    request_period_steps,
+    resolve_switch,
+)
 from dfmp.messages import ActionChunk, ActionSpace, CameraFrame, EpisodeEvent, EpisodeEventKind, JointState
 from dfmp.rate import RateLoop
 
@@ -98,9 +104,9 @@ class PolicyNodeConfig:
 class PolicyService:
     """When to infer, and with which prefix: no I/O (the node feeds states and publishes chunks).
 
-    A new inference starts once the newest observation is ``T_a`` steps past the one the last chunk
-    answered (and none is running). The service mirrors the chunks it published in a scheduler, so
-    its prefixes are the plan the controller is executing.
+    A new inference starts once the newest observation is :func:`request_period_steps` (``T_a``, fewer when
+    chunks land late) past the one the last chunk answered, and none is running. The service mirrors the
+    chunks it published in a scheduler, so its prefixes are the plan the controller is executing.
     """
 
     def __init__(self, worker: AsyncRunner, switch: SwitchMode = SwitchMode.PREFIX, latency_margin_s: float = 0.01) -> None:
@@ -114,6 +120,7 @@ class PolicyService:
         self.mirror = ChunkScheduler(SchedulerConfig(mode=self.switch), int(s.action_dim))
         self.margin_ns = int(latency_margin_s * NS_PER_S)
         self.latency_ns = 0  # running estimate of one inference [ns]
+        self.delay_ns = 0  # running estimate of observation stamp -> chunk out [ns]
         self._last_obs_ns: int | None = None
         self._drop_next = False
 
@@ -124,8 +131,9 @@ class PolicyService:
         self._last_obs_ns = None
         self._drop_next = self.worker.busy
 
-    def poll(self) -> ActionChunk | None:
-        """The chunk that finished since the last call, if any."""
+    def poll(self, now_ns: int | None = None) -> ActionChunk | None:
+        """The chunk that finished since the last call, if any; ``now_ns`` (same clock as the stamps) updates
+        the observation-to-chunk delay estimate."""
         res = self.worker.poll()
         if res is None:
             return None
@@ -134,15 +142,25 @@ class PolicyService:
             return None
         lat = int(res.latency_s * NS_PER_S)
         self.latency_ns = lat if self.latency_ns == 0 else int(0.8 * self.latency_ns + 0.2 * lat)
+        if now_ns is not None:
+            delay = max(0, int(now_ns) - int(res.chunk.stamp_ns))
+            self.delay_ns = delay if self.delay_ns == 0 else int(0.8 * self.delay_ns + 0.2 * delay)
         self.mirror.add(res.chunk)
         return res.chunk
+
+    @property
+    def period_steps(self) -> int:
+        """Steps between the observations of successive requests now (:func:`request_period_steps`)."""
+        return request_period_steps(self.T_a, self.T_p, self.runner.start_offset(), self.delay_ns, self.margin_ns,
+                                    self.dt_ns)
 
     def maybe_request(self, now_ns: int) -> bool:
         """Start an inference if it is time; True when one started."""
         if self.worker.busy:
             return False
         newest = self.buffer.latest_stamp_ns
-        if newest is None or (self._last_obs_ns is not None and newest < self._last_obs_ns + self.T_a * self.dt_ns):
+        if newest is None or (self._last_obs_ns is not None
+                              and newest < self._last_obs_ns + self.period_steps * self.dt_ns):
             return False
         window = self.buffer.window()
         if window is None:
@@ -325,7 +343,7 @@ def run_policy_node(robot_id: str, config: PolicyNodeConfig, bus: BusConfig | No
             for n in back:
                 log.info("policy %s: the %s stream is back", robot_id, n)
             with lock:
-                chunk = svc.poll()
+                chunk = svc.poll(now)
                 if chunk is not None:
                     pub.put(chunk)
                 svc.maybe_request(now)

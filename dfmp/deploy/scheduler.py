@@ -79,6 +79,22 @@ def resolve_switch(requested: SwitchMode | str | None, supports_prefix: bool, po
     return mode
 
 
+def request_period_steps(T_a: int, T_p: int, start_offset: int, delay_ns: int, margin_ns: int, dt_ns: int) -> int:
+    """Control steps between the observations two successive chunks answer: ``T_a``, or fewer when the next
+    chunk would otherwise land after the current one runs out.
+
+    A chunk answering the observation at ``s`` plans the steps up to ``s + (T_p - 1 + start_offset)·dt``;
+    the next one, asked ``r`` steps later, lands ``delay`` after its observation (observation age at the
+    request + inference + transport) and must land a step before that plan ends:
+    ``r·dt + delay + margin <= (T_p - 1 + start_offset)·dt``. With the paper's windows (T_p 16, T_o 2,
+    T_a 8) and a 10 ms margin that is ``r = 8`` up to a ~190 ms delay and one step less per 33 ms beyond
+    (a camera policy beside the sim on a 2-core CPU answers in ~220 ms). At least 1. The live policy node
+    (``dfmp.deploy.nodes.PolicyService``, measured delay) and lock-step eval (``latency_steps``) both ask by it.
+    """
+    spare = T_p - 1 + start_offset - -(-(delay_ns + margin_ns) // dt_ns)  # - ceil((delay + margin) / dt)
+    return max(1, min(int(T_a), int(spare)))
+
+
 class ScheduleStatus(Enum):
     """What :meth:`ChunkScheduler.action_at` found."""
 
