@@ -40,7 +40,7 @@ def calibrate_gello_cmd(
     robot: str = typer.Option(..., "--robot", help="Follower robot: any registered robot with Gello defaults, e.g. ur5 or panda."),
     port: str = typer.Option(..., "--port", help="Serial port of the Gello, e.g. /dev/ttyUSB0 (see `dfmp ports`)."),
     arm: str = typer.Option("", "--arm", help="Which arm's Gello, for a robot of several arms (e.g. left); one at a time."),
-    baud: int = typer.Option(0, "--baud", help="Bus rate [bit/s] (0 = the config's)."),
+    baud: int = typer.Option(0, "--baud", help="Bus rate \\[bit/s] (0 = the config's)."),
     config: Path = typer.Option(None, "--config", help="Start from this config JSON instead of the robot's."),
     out: Path = typer.Option(None, "--out", help="Where to save (default ~/.config/dfmp/gello/<robot>[.<arm>].json)."),
     gripper: bool = typer.Option(True, "--gripper/--no-gripper", help="Also record the trigger's open/closed readings."),

@@ -8,7 +8,7 @@ import typer
 
 
 def nodes(
-    timeout: float = typer.Option(1.0, "--timeout", min=0.05, help="How long to wait for replies [s]."),
+    timeout: float = typer.Option(1.0, "--timeout", min=0.05, help="How long to wait for replies \\[s]."),
     as_json: bool = typer.Option(False, "--json", help="Print a JSON list instead of a table."),
     connect: str = typer.Option("", "--connect", help="Zenoh endpoint(s) to connect to, comma-separated."),
 ) -> None:

@@ -58,7 +58,7 @@ def eval_cmd(
     task: str = typer.Option(None, "--task", help="Sim task (default: the checkpoint's)."),
     robot: str = typer.Option(None, "--robot", help="Robot (default: the checkpoint's)."),
     switch: str = typer.Option("auto", "--switch", help=SWITCH_HELP),
-    latency_steps: int = typer.Option(0, "--latency-steps", min=0, help="Simulated inference latency [control steps]."),
+    latency_steps: int = typer.Option(0, "--latency-steps", min=0, help="Simulated inference latency \\[control steps]."),
     max_steps: int = typer.Option(None, "--max-steps", help="Control steps per episode (default: the task's)."),
     flow_steps: int = typer.Option(None, "--flow-steps", help="Sampler steps (default: the checkpoint's)."),
     infer_every: int = typer.Option(None, "--infer-every", min=1, help="Control steps between inferences (default: the checkpoint's T_a; "
@@ -142,7 +142,7 @@ def deploy_cmd(
     robot_id: str = typer.Option(None, "--robot-id", help="Bus namespace (default: the robot name)."),
     hz: float = typer.Option(30.0, "--hz", help="Control rate [Hz]."),
     switch: str = typer.Option("auto", "--switch", help=SWITCH_HELP),
-    chunk_timeout: float = typer.Option(0.5, "--chunk-timeout", help="Hold when no chunk arrived for this long [s]."),
+    chunk_timeout: float = typer.Option(0.5, "--chunk-timeout", help="Hold when no chunk arrived for this long \\[s]."),
     duration: float = typer.Option(0.0, "--duration", min=0.0, help="Stop after this many seconds (0 = until Ctrl-C)."),
     episodes: int = typer.Option(0, "--episodes", "-n", min=0, help="With --sim: run this many live episodes (reset between "
                                  "them, success from the task) and report the live success rate; 0 = just run."),

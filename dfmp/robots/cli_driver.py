@@ -53,8 +53,8 @@ def node_cmd(
                                    "ARM=ADDRESS per arm: --host left=172.16.0.2 --host right=172.16.1.2"),
     robot: str = typer.Option("", help="robot spec name (default: the driver's own robot)"),
     robot_id: str = typer.Option("", "--id", help="bus namespace dfmp/<id>/... (default: the robot name)"),
-    watchdog_s: float = typer.Option(0.25, help="hold when no fresh command arrives within this [s]"),
-    lease_timeout_s: float = typer.Option(2.0, help="the command lease lapses after this long without a command [s]"),
+    watchdog_s: float = typer.Option(0.25, help="hold when no fresh command arrives within this \\[s]"),
+    lease_timeout_s: float = typer.Option(2.0, help="the command lease lapses after this long without a command \\[s]"),
     state_every: int = typer.Option(1, help="publish the state every k-th driver cycle"),
     ee_pose_every: int = typer.Option(0, help="publish FK end-effector poses every k-th cycle (0 = off)"),
 ) -> None:
@@ -132,7 +132,7 @@ def estop_cmd(
     clear: bool = typer.Option(False, "--clear", help="release the e-stop instead (only on the robot's own machine)"),
     reason: str = typer.Option("", help="why it is cleared (logged by the robot node)"),
     status: bool = typer.Option(False, "--status", help="only report the robot's safety status"),
-    timeout_s: float = typer.Option(2.0, help="how long to wait for the robot node [s]"),
+    timeout_s: float = typer.Option(2.0, help="how long to wait for the robot node \\[s]"),
 ) -> None:
     """Latch (default), release or query a robot node's e-stop over the bus.
 
@@ -160,7 +160,7 @@ def estop_cmd(
 @robot_app.command("status")
 def status_cmd(
     robot_id: str = typer.Argument(..., help="the robot's bus id"),
-    timeout_s: float = typer.Option(2.0, help="how long to wait for the robot node [s]"),
+    timeout_s: float = typer.Option(2.0, help="how long to wait for the robot node \\[s]"),
 ) -> None:
     """Show a robot node's e-stop, safety status and the commander holding its lease.
 

@@ -85,7 +85,7 @@ def view_cmd(
     robot: str = typer.Option("ur5", "--robot", "-r", help="Robot name: any registered robot, e.g. ur5, panda or (cup_stack) panda_bimanual."),
     seed: int = typer.Option(0, "--seed", "-s", help="Episode seed."),
     camera: str = typer.Option("front", "--camera", "-c", help="Camera: front, side or wrist."),
-    size: str = typer.Option("320x240", "--size", help="Image size W x H [px]."),
+    size: str = typer.Option("320x240", "--size", help="Image size W x H \\[px]."),
 ) -> None:
     """Render one scripted-expert rollout for a person to look at.
 

@@ -98,3 +98,27 @@ def test_errors_are_one_unwrapped_line_at_any_terminal_width(tmp_path):
         errors = [ln for ln in p.stderr.splitlines() if ln.startswith("error: ")]
         assert len(errors) == 1 and "Traceback" not in p.stderr, p.stderr
         assert (str(missing) if args[0] == "train" else args[1]) in errors[0], p.stderr
+
+
+def _walk(cmd, path=()):
+    yield path, cmd
+    for name, sub in getattr(cmd, "commands", {}).items():  # groups (the root is a Typer group, not click.Group)
+        yield from _walk(sub, (*path, name))
+
+
+def test_help_texts_survive_rich_markup():
+    """``--help`` renders option help as Rich markup, where ``[s]`` means strike-through and any other
+    bracketed word is a tag: a unit written ``[s]`` or ``[control steps]`` would vanish from the page."""
+    import typer.main as tm
+    from rich.text import Text
+
+    from dfmp.cli import build_app
+
+    lost = []
+    for path, cmd in _walk(tm.get_command(build_app())):
+        for p in cmd.params:
+            text = getattr(p, "help", None) or ""
+            if Text.from_markup(text).plain != text.replace("\\[", "["):
+                lost.append(f"dfmp {' '.join(path)} {p.opts[0] if p.opts else p.name}: {text!r}")
+    assert sum(len(c.params) for _, c in _walk(tm.get_command(build_app()))) > 100  # it walked the commands
+    assert not lost, "help text eaten by Rich markup (write \\[s]):\n" + "\n".join(lost)
