@@ -251,7 +251,7 @@ def _supervise(dep, rid: str, console, duration: float, episodes: int, task: str
     with Node("deploy-cli", kind="tool", robot_id=rid) as node:
         if episodes:
             from dfmp.deploy.eval import EvalConfig
-            from dfmp.deploy.live_episodes import run_live_episodes
+            from dfmp.deploy.live_episodes import SLOW_SIM, run_live_episodes
             from dfmp.sim.tasks.base import TASKS
 
             t = TASKS.get(task)
@@ -260,8 +260,13 @@ def _supervise(dep, rid: str, console, duration: float, episodes: int, task: str
                 res = run_live_episodes(node, rid, seeds, t.max_steps / t.control_hz, dep.alive,
                                         progress=lambda i, e: console.print(
                                             f"live episode {i + 1}/{episodes} seed {e.seed}: "
-                                            f"{'success' if e.success else 'failure'} ({e.sim_s:.1f} s sim, {e.wall_s:.1f} s wall)"))
+                                            f"{'success' if e.success else 'failure'} ({e.sim_s:.1f} s sim, {e.wall_s:.1f} s wall, "
+                                            f"sim at {e.realtime:.0%} of real time)"))
                 extra = res.to_json()
+                if res.realtime_factor is not None and res.realtime_factor < SLOW_SIM:
+                    console.print(f"[yellow]the sim kept only {res.realtime_factor:.0%} of real time (this machine could not "
+                                  "run physics, cameras, policy and controller at speed): the live success rate measures "
+                                  "the machine as much as the policy[/yellow]")
             except DeployError as e:
                 extra = {"error": str(e)}
             poll(node)

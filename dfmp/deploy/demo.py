@@ -236,7 +236,7 @@ def compare_replace(policy: Any, prefix_result: Any, cfg: DemoConfig) -> dict[st
     return {"episodes": n, "prefix": summary(pre), "replace": summary(rep.per_episode)}
 
 
-LIVE_KEYS = ("live_success_rate", "obs_to_command_ms_p50", "loop_jitter_p99_ms")
+LIVE_KEYS = ("live_success_rate", "obs_to_command_ms_p50", "loop_jitter_p99_ms", "sim_realtime_factor")
 """Report fields that only a live ``dfmp deploy --sim --episodes`` run may fill."""
 
 

@@ -6,6 +6,10 @@ both run the same scenes; the reset's START event makes the policy drop its obse
 controller its plan. An episode succeeds when the sim node's SUCCESS event arrives (the task held achieved
 for its settle time, as a lock-step rollout ends); else it ends when the episode's *sim* time reaches the
 task's ``max_steps / control_hz`` and is judged by the task's ``success()`` then, like lock-step.
+
+The sim node keeps real time only while the machine has the CPU for physics, rendering, policy and
+controller together; when it falls behind it skips physics ticks (counted), and each episode reports the
+share that ran (``realtime``), so a slowed run is told apart from a weaker policy.
 """
 
 from __future__ import annotations
@@ -22,16 +26,22 @@ from dfmp.deploy.errors import DeployError
 from dfmp.deploy.eval import wilson_interval
 from dfmp.messages import EpisodeEvent, EpisodeEventKind
 
+SLOW_SIM = 0.95
+"""A live run whose sim kept less than this share of real time is reported as slowed (``dfmp deploy`` warns)."""
+
 
 @dataclass(frozen=True)
 class LiveEpisode:
-    """One live episode: seed, success, the mode the task saw, its sim time [s] and wall time [s]."""
+    """One live episode: seed, success, the mode the task saw, its sim time [s] and wall time [s] (from the
+    reset request), and ``realtime``: the share of its wall-clock physics ticks the sim node ran (1.0 = real
+    time; below, the process fell behind and skipped ticks, so the world moved slower than the policy's clock)."""
 
     seed: int
     success: bool
     mode: str | None
     sim_s: float
     wall_s: float
+    realtime: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -48,9 +58,16 @@ class LiveResult:
     def success_rate(self) -> float:
         return self.successes / len(self.episodes) if self.episodes else 0.0
 
+    @property
+    def realtime_factor(self) -> float | None:
+        """Mean of the episodes' ``realtime`` (None without episodes): below :data:`SLOW_SIM` the machine did not run the
+        graph in real time and the live figure measures the machine as much as the policy."""
+        return sum(e.realtime for e in self.episodes) / len(self.episodes) if self.episodes else None
+
     def to_json(self) -> dict[str, Any]:
         n = len(self.episodes)
         return {"live_success_rate": self.success_rate, "episodes": n, "successes": self.successes,
+                "sim_realtime_factor": self.realtime_factor,
                 "ci95": list(wilson_interval(self.successes, n)) if n else None,
                 "per_episode": [e.__dict__ for e in self.episodes]}
 
@@ -95,7 +112,8 @@ def run_live_episodes(node: Node, robot_id: str, seeds: list[int], max_sim_s: fl
             node.wait(poll_s)
             if node.stopping:
                 raise DeployError(f"stopped during live episode {i} (seed {seed})")
-        ep = LiveEpisode(int(seed), success, st.get("mode"), float(st["episode_s"]), time.monotonic() - t0)
+        ep = LiveEpisode(int(seed), success, st.get("mode"), float(st["episode_s"]), time.monotonic() - t0,
+                         float(st.get("episode_realtime", 1.0)))
         out.append(ep)
         if progress is not None:
             progress(i, ep)

@@ -10,7 +10,8 @@
                                                  task's monitor has said it is achieved for ``success_settle_s``
                                                  of sim time (lock-step rollouts settle 10 ticks the same way)
     dfmp/<rid>/sim/reset        queryable        ``{"seed": s}`` -> reset the task, reply ``{"q": [...]}``
-    dfmp/<rid>/sim/status       queryable        -> ``{"success", "settled", "mode", "seed", "episode_s", "cycles"}``
+    dfmp/<rid>/sim/status       queryable        -> ``{"success", "settled", "mode", "seed", "episode_s", "cycles",
+                                                 "ticks_skipped", "episode_realtime", "frames_skipped"}``
 
 Pacing follows :class:`dfmp.rate.RateLoop`'s rule: one physics cycle per tick; when the process falls
 more than a period behind, the missed ticks are skipped and counted, never run in a burst (the
@@ -164,6 +165,8 @@ class SimNode:
         self._success_tick = RateDivider(c.success_hz, rate)
         self._settle_checks = max(1, round(c.success_settle_s * c.success_hz))
         self._episode_cycle0 = 0
+        self.ticks_skipped = 0  # physics ticks the pacing skipped (the process fell behind the wall clock)
+        self._episode_skipped0 = 0
         self.adapter = RobotNode(self.driver, node, on_state=self._objects_with_state if self._obj_tick is None else None)
         node.queryable(sim_key(rid, "reset"), self._on_reset)
         node.queryable(sim_key(rid, "status"), self._on_status)
@@ -189,11 +192,15 @@ class SimNode:
 
     def status(self) -> dict[str, Any]:
         """Success now and whether SUCCESS went out (``settled``), the mode, the seed, the episode's sim
-        duration [s], the cycle count."""
+        duration [s], the cycle count, the physics ticks skipped so far, and ``episode_realtime``: the share of
+        the episode's wall-clock ticks that ran (1.0: the sim kept real time; 0.6: it ran at 60 % speed, so
+        the policy and controller, on wall time, saw a slowed world)."""
         cycles = self.adapter.cycles
+        ran, skipped = cycles - self._episode_cycle0, self.ticks_skipped - self._episode_skipped0
         return {"success": bool(self.task.success()), "settled": self._succeeded, "mode": self.task.mode(), "seed": self.seed,
-                "frames_skipped": self.frames_skipped,
-                "episode_s": (cycles - self._episode_cycle0) / self.driver.rate_hz, "cycles": cycles}
+                "frames_skipped": self.frames_skipped, "ticks_skipped": self.ticks_skipped,
+                "episode_realtime": ran / (ran + skipped) if ran + skipped else 1.0,
+                "episode_s": ran / self.driver.rate_hz, "cycles": cycles}
 
     # ---------------------------------------------------------------- loop side
 
@@ -208,6 +215,7 @@ class SimNode:
         self.task.reset(seed)
         self.driver.connect()  # re-seat the interpolator and the safety layer on the reset pose
         self.seed, self._succeeded, self._held, self._episode_cycle0 = seed, False, 0, self.adapter.cycles
+        self._episode_skipped0 = self.ticks_skipped
         self._events.put(EpisodeEvent(time.time_ns(), EpisodeEventKind.START, -1, f"seed={seed}"))
         self._done.set()
 
@@ -269,7 +277,7 @@ class SimNode:
 
         loop = RateLoop(self.driver.rate_hz, WallClock())
         while not self.node.stopping:
-            loop.sleep()
+            self.ticks_skipped += loop.sleep().skipped
             self.cycle()
         s = loop.stats()
         log.info("%s: %d cycles, %d ticks skipped (%.1f s of sim time lost); %s", self.config.robot_id,

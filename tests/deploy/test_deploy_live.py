@@ -212,6 +212,9 @@ def test_deploy_runs_live_sim_episodes_with_evals_seeds_and_reports_an_interval(
     # an episode that did not succeed ran its full sim time (avoid: 150 ticks at 30 Hz), judged on the sim clock
     assert all(e["success"] or e["sim_s"] >= 5.0 for e in out["per_episode"])
     assert out["commands"] > 0
+    # the share of real time the sim kept, from its own skipped-tick count (a loaded CI machine may skip some)
+    assert all(0.0 < e["realtime"] <= 1.0 for e in out["per_episode"])
+    assert abs(out["sim_realtime_factor"] - sum(e["realtime"] for e in out["per_episode"]) / 2) < 1e-9
 
 
 def _gone(pid: int) -> bool:
