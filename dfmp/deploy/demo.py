@@ -49,7 +49,7 @@ class DemoConfig:
     temperature (0.3: 84 % vs 76 % at 0.5 and 60 % at 1.0 on those episodes and that checkpoint), chunks drawn
     per inference and how many of them are averaged (``samples`` / ``consensus`` of the DFMP config: 62 % vs
     50 % success and a quarter of the interior jerk on the same 50 episodes of one 3000-step checkpoint
-    without smoothing), seed, CPU threads for training (1: on a shared 2-core machine a second thread mostly
+    without smoothing), Euler steps of the sampler (``flow_steps``), seed, CPU threads for training (1: on a shared 2-core machine a second thread mostly
     waits), seconds of loop timing, and how many of the evaluated episodes are re-run with ``replace``
     switching to compare. Sampling settings are applied to the loaded run, so they also hold for a reused one.
     ``vision``: the camera variant (build it with :func:`vision_config`); ``live_episodes``: episodes of
@@ -68,6 +68,7 @@ class DemoConfig:
     temperature: float = 0.3
     samples: int = 16
     consensus: int = 8
+    flow_steps: int = 10
     seed: int = 0
     threads: int = 1
     loop_seconds: float = 5.0
@@ -88,9 +89,12 @@ def vision_config(**kw: Any) -> DemoConfig:
     """The camera demo's settings: ``vision_cpu`` preset, one CPU thread (a quiet 2-core machine: 271 ms per
     step with one, 212 ms with two; a loaded one ran two threads 10x slower than one, each step waiting for
     the thread that was preempted), the preset's training steps (lock-step on 50 episodes: 5000 steps 92 %, 3000
-    76-82 %, 1600 10-20 %), no replace comparison, out ``runs/demo-vision``; ``kw`` overrides any field."""
+    76-82 %, 1600 10-20 %), 8 chunks per inference averaging 4, over 6 Euler steps (on one 5000-step checkpoint,
+    the same 50 lock-step episodes: 16/8 over 10 steps 92 %, 16/8 over 5 88 %, 8/4 over 10 90 %, 8/4 over 6 90 %,
+    at 2.3-2.8x less compute than 16/8 over 10: the live policy then leaves the sim node the CPU it needs to keep
+    real time), no replace comparison, out ``runs/demo-vision``; ``kw`` overrides any field."""
     base = {"out": Path("runs/demo-vision"), "preset": VISION_PRESET, "steps": PRESETS[VISION_PRESET].steps, "threads": 1,
-            "compare_episodes": 0, "vision": True}
+            "compare_episodes": 0, "vision": True, "samples": 8, "consensus": 4, "flow_steps": 6}
     return DemoConfig(**{**base, **kw})
 
 
@@ -134,7 +138,8 @@ def collect(cfg: DemoConfig) -> Path:
 
 def sampling(cfg: DemoConfig) -> dict[str, Any]:
     """The demo's DFMP sampling settings (inference-only keys, applied to a loaded run)."""
-    return {"temperature": cfg.temperature, "samples": cfg.samples, "consensus": cfg.consensus}
+    return {"temperature": cfg.temperature, "samples": cfg.samples, "consensus": cfg.consensus,
+            "flow_steps": cfg.flow_steps}
 
 
 TRAIN_WALL_FILE = "train_wall.json"
@@ -251,8 +256,9 @@ def live_deploy(cfg: DemoConfig, run: Path) -> dict[str, Any]:
     helptext = subprocess.run([*base, "--help"], capture_output=True, text=True, env=env).stdout
     if "--episodes" not in helptext:
         return {"status": "not run: this `dfmp deploy` has no --episodes (live sim episodes, issue 14 item 4)", **none}
+    sets = [arg for k, v in sampling(cfg).items() for arg in ("--set", f"{k}={json.dumps(v)}")]  # as eval ran it
     cmd = [*base, "--robot", cfg.robot, "--sim", "--task", cfg.task, "--checkpoint", str(run),
-           "--episodes", str(cfg.live_episodes), "--json"]
+           "--episodes", str(cfg.live_episodes), "--json", *sets]
     _say(" ".join(cmd[2:]))
     r = subprocess.run(cmd, capture_output=True, text=True, env=env)
     lines = [ln for ln in r.stdout.splitlines() if ln.strip().startswith("{")]
