@@ -173,6 +173,31 @@ def _vision_obs(shapes, batch: int) -> dict:
     return obs
 
 
+def _vision_demo_latency(policy, one: dict) -> list[dict]:
+    """Chunk latency of ``policy`` (eval mode) at ``make demo-vision``'s sampling settings against the 16-chunk
+    consensus over 10 steps it used before, both compiled fp32 on this thread count, B=1."""
+    import torch
+
+    from dfmp.deploy.demo import sampling, vision_config
+    from dfmp.train.inference import prepare_for_inference
+
+    prepare_for_inference(policy, torch.device("cpu"), "fp32", True)
+    demo = sampling(vision_config())
+    label = f"{demo['samples']} chunks / {demo['consensus']} averaged, {demo['flow_steps']} steps"
+    out, ms = [], {}
+    for key, settings in (("demo", demo), ("16/8, 10 steps", {**demo, "samples": 16, "consensus": 8, "flow_steps": 10})):
+        policy.config.update(settings)
+        gen = torch.Generator().manual_seed(0)
+        with torch.inference_mode():
+            policy.predict_normalized(one, generator=gen)  # compiles this batch size (seconds, once)
+            ms[key] = _median_s(lambda p=policy, o=one, g=gen: p.predict_normalized(o, generator=g), 3 if quick() else 10) * 1e3
+        name = label if key == "demo" else key
+        out.append(row("train", f"vision chunk latency vision_cpu, {name}, compiled B=1", ms[key], "ms",
+                       "<= 50 ms" if key == "demo" else ""))
+    out.append(row("train", "vision demo sampling speed-up vs 16/8 over 10 steps", ms["16/8, 10 steps"] / ms["demo"], "x"))
+    return out
+
+
 def bench_vision() -> list[dict]:
     import torch
 
@@ -194,6 +219,8 @@ def bench_vision() -> list[dict]:
             t = _median_s(lambda p=policy, o=one, g=gen: p.predict_normalized(o, generator=g), 3 if quick() else 10)
         rows.append(row("train", f"vision chunk latency {name} fp32 B=1", t * 1e3, "ms",
                         "<= 50 ms" if name == "vision_cpu" else ""))
+        if name == "vision_cpu":  # what `make demo-vision` deploys: its consensus sampling, compiled as deploy runs it
+            rows += _vision_demo_latency(policy, one)
     rows.append(row("train", "vision train step speed-up vision_cpu vs vision_paper",
                     step_ms["vision_paper"] / step_ms["vision_cpu"], "x", ">= 20x"))
     return rows
