@@ -365,8 +365,13 @@ def _vision_report(cfg: DemoConfig, res: Any, run: Path, dataset: Path, train_s:
     out = Path(cfg.out)
     (out / "report.json").write_text(json.dumps(report, indent=1))
     lo, hi = res.ci95
+    ran = live["status"]
+    if live.get("live_success_rate") is not None:
+        ran = f"{live['live_success_rate']:.0%} of {cfg.live_episodes}"
+        if live.get("sim_realtime_factor") is not None:
+            ran += f", the sim at {live['sim_realtime_factor']:.0%} of real time"
     _say(f"camera DFMP (cameras + proprioception): success {res.success_rate:.0%} of {res.episodes} (95% CI "
          f"{lo:.0%}–{hi:.0%}); inference p50 {res.inference_ms_p50:.1f} ms; train {train_s:.0f} s; live: "
-         f"{live['status']}; total {report['total_wall_s']:.0f} s")
+         f"{ran}; total {report['total_wall_s']:.0f} s")
     _say(f"files: dataset {dataset}, checkpoint {run}, report {out / 'report.json'}")
     return report
