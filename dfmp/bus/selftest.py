@@ -60,9 +60,12 @@ def publisher_main(robot_id: str, hz: float, frames: bool, malformed_every: int,
             node.wait(period)
 
 
-def burst_main(robot_id: str, n: int, width: int, height: int, block: bool, go: Any, config: BusConfig | None = None) -> None:
+def burst_main(robot_id: str, n: int, width: int, height: int, block: bool, go: Any, done: Any = None,
+               config: BusConfig | None = None) -> None:
     """Once ``go`` is set and a subscriber matches: ``n`` raw ``width`` x ``height`` camera frames (seq 0..n-1) on
-    ``camera/front`` as fast as ``put`` returns, with ``Node.publisher(block=block)``; then exit."""
+    ``camera/front`` as fast as ``put`` returns, with ``Node.publisher(block=block)``; then keep the session open
+    until ``done`` is set (at most 120 s; without ``done``: 0.5 s), as a camera node stays up: closing it drops
+    what Zenoh still queues for a slow subscriber."""
     from dfmp.bus import keys
 
     raw = np.zeros((height, width, 3), np.uint8).tobytes()
@@ -74,7 +77,10 @@ def burst_main(robot_id: str, n: int, width: int, height: int, block: bool, go: 
             time.sleep(0.01)
         for i in range(n):
             pub.put(CameraFrame(time.time_ns(), "front", width, height, "rgb8", raw, seq=i))
-        time.sleep(0.5)  # the last frames leave before the session closes
+        if done is None:
+            time.sleep(0.5)  # the last frames leave before the session closes
+        else:
+            done.wait(120)
 
 
 def echo_main(robot_id: str, ready: Any = None, config: BusConfig | None = None) -> None:

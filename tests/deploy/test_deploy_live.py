@@ -52,18 +52,23 @@ def test_live_deploy_then_policy_killed(tiny_run):
             os.kill(dep.processes["policy"].pid, signal.SIGKILL)  # no goodbye: the token and chunks just stop
             assert wait_for(lambda: json.loads(node.get(status_key(RID), timeout_s=3.0)[0])["status"]
                             in ("hold_timeout", "hold_stale"), 5.0)
-            time.sleep(1.0)
             st = json.loads(node.get(status_key(RID), timeout_s=3.0)[0])
             assert st["status"] in ("hold_timeout", "hold_stale"), st
             assert "no fresh chunk" in st["reason"] or "plan ended" in st["reason"], st
             assert not st["policy_alive"], st
+
+            def settled() -> bool:  # 50 states at rest: the arm stopped on the hold (a slowed sim takes longer)
+                with lock:
+                    tail = states[-50:]
+                return len(tail) == 50 and all(np.abs(x.velocity).max() < 0.05 for x in tail)
+
+            assert wait_for(settled, 20.0), states[-1].velocity
             with lock:
                 held = [c.position for _, c in commands[-5:]]
                 last_states = states[-50:]
             assert all(np.array_equal(h, held[0]) for h in held)  # the same hold target, again and again
             q = np.stack([s.position for s in last_states])
             assert np.all(q >= spec.q_min) and np.all(q <= spec.q_max)
-            assert np.abs(last_states[-1].velocity).max() < 0.05  # at rest
             assert np.all(np.isfinite(q))
             # it holds: no motion over the last 50 states. (Not "at the held target": the tiny
             # policy may have pushed the arm against the task's pillar, which stops it short.)

@@ -148,7 +148,7 @@ def test_a_blocking_publisher_loses_no_frame_to_a_slow_subscriber():
     # are full, block=True makes the publisher wait (DROP, the default, lost 595, 720 and 920 of the 1000 in 3 of 3 runs)
     from dfmp.robots.cameras import FrameGapCounter
 
-    go, gaps, seqs = bproc.event(), FrameGapCounter(), []
+    go, done, gaps, seqs = bproc.event(), bproc.event(), FrameGapCounter(), []
 
     def slow(frame: CameraFrame) -> None:
         time.sleep(0.002)
@@ -157,11 +157,12 @@ def test_a_blocking_publisher_loses_no_frame_to_a_slow_subscriber():
 
     with Node("slow-sub", kind="tool", robot_id="bursttest", handle_signals=False) as node:
         node.subscribe(keys.camera("bursttest", "front"), CameraFrame, slow)
-        p = spawn_process(burst_main, "bursttest", N_BURST, 96, 96, True, go)
+        p = spawn_process(burst_main, "bursttest", N_BURST, 96, 96, True, go, done)
         go.set()
-        try:
-            assert wait_for(lambda: len(seqs) >= N_BURST, 60.0), f"{len(seqs)} of {N_BURST} frames arrived, gaps {gaps.dropped}"
+        try:  # the publisher stays up until every frame is in (a slowed host may take tens of seconds)
+            assert wait_for(lambda: len(seqs) >= N_BURST, 120.0), f"{len(seqs)} of {N_BURST} frames arrived, gaps {gaps.dropped}"
         finally:
+            done.set()
             stop_process(p, timeout_s=5.0)
     assert seqs == list(range(N_BURST)) and gaps.dropped == {"front": 0}
 
