@@ -32,20 +32,8 @@ from dfmp.collect.teleop import TeleopBridge, TeleopConfig, TeleopPhase
 from dfmp.messages import EndEffectorPose, EpisodeEvent, EpisodeEventKind, JointCommand, JointState
 from dfmp.robots.cameras import JpegEncoder, SimCamera
 from dfmp.robots.node import judged_command
+from dfmp.sim.rollout import WorldClock, sim_robot
 from dfmp.sim.tasks.base import object_names
-
-
-class _WorldClock:
-    """The sim world's time as a :class:`dfmp.clock.Clock` (sleeping is not possible)."""
-
-    def __init__(self, world: Any) -> None:
-        self.world = world
-
-    def now_ns(self) -> int:
-        return int(self.world.time_ns)
-
-    def sleep_until_ns(self, t_ns: int) -> None:
-        raise CollectError("lock-step time moves with the physics, not by sleeping")
 
 
 @dataclass(frozen=True)
@@ -56,14 +44,6 @@ class EpisodeOutcome:
     steps: int
     mode: str | None
     expert_mode: str | None
-
-
-def sim_robot(task: Any) -> Any:
-    """The task's world behind ``SafeDriver(SimDriver(world))`` on the world's clock (connect after reset)."""
-    from dfmp.robots.driver import SafeDriver
-    from dfmp.robots.drivers.sim import SimDriver
-
-    return SafeDriver(SimDriver(task.world), clock=_WorldClock(task.world))
 
 
 def _advance(robot: Any, world: Any, until_ns: int) -> None:
@@ -84,7 +64,7 @@ def record_episode(
     """Run one scripted episode of ``task`` lock-step and write it to ``recorder`` (not closed)."""
     world = task.world
     obs = task.reset(seed)
-    clock = _WorldClock(world)
+    clock = WorldClock(world)
     robot = sim_robot(task)
     robot.connect()
     expert = task.expert(np.random.default_rng([seed, 1]))

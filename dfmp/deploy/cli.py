@@ -61,6 +61,9 @@ def eval_cmd(
     latency_steps: int = typer.Option(0, "--latency-steps", min=0, help="Simulated inference latency \\[control steps]."),
     max_steps: int = typer.Option(None, "--max-steps", help="Control steps per episode (default: the task's)."),
     flow_steps: int = typer.Option(None, "--flow-steps", help="Sampler steps (default: the checkpoint's)."),
+    robot_path: bool = typer.Option(False, "--robot-path", help="Drive the sim arm through the robot node's safety "
+                                    "layer and jerk-limited interpolator, as dfmp collect --fast records and a live "
+                                    "dfmp deploy --sim drives it (default: each target straight to the actuators)."),
     infer_every: int = typer.Option(None, "--infer-every", min=1, help="Control steps between inferences (default: the checkpoint's T_a; "
                                     "fewer give --switch ensemble more chunks to average)."),
     as_json: bool = typer.Option(False, "--json", help='Print {"success_rate", "episodes", "ci95", "modes", ...} only.'),
@@ -91,7 +94,7 @@ def eval_cmd(
             torch.set_num_threads(threads)
         cfg = EvalConfig(task=task, robot=robot, episodes=episodes, seed=seed, latency_steps=latency_steps,
                          switch=switch, max_steps=max_steps, video_dir=video, flow_steps=flow_steps,
-                         infer_every=infer_every)
+                         infer_every=infer_every, robot_path=robot_path)
         if threads < 1:
             raise DfmpError(f"--threads must be >= 1, got {threads}")
         policy = _load_checked(checkpoint, device, dtype, compile_)

@@ -78,6 +78,10 @@ class EvalConfig:
         jpeg_quality: camera frames reach the policy through a JPEG round trip at this quality, as
             ``dfmp collect`` records them and the live sim camera node sends them (0: raw renders, a
             view the policy never had in training: 2-3 grey levels off on average at 64×64).
+        robot_path: drive the arm through the live robot node's safety layer and ruckig interpolator
+            (:func:`dfmp.sim.rollout.sim_robot`, what ``dfmp collect --fast`` records through and a live
+            ``dfmp deploy --sim`` drives) instead of handing each tick's target to the actuators; see
+            :func:`dfmp.sim.rollout.rollout`.
     """
 
     task: str | None = None
@@ -94,6 +98,7 @@ class EvalConfig:
     infer_every: int | None = None
     ensemble_decay: float = 0.01
     jpeg_quality: int = 90
+    robot_path: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.jpeg_quality <= 100:
@@ -145,6 +150,7 @@ class EvalResult:
     switch: str
     latency_steps: int
     per_episode: list[EpisodeResult] = field(default_factory=list)
+    robot_path: bool = False
 
     def to_json(self) -> dict[str, Any]:
         """``{"success_rate", "episodes", "ci95", "modes", ...}``; exact floats so runs can be compared."""
@@ -157,6 +163,7 @@ class EvalResult:
             "jerk_interior_rad_s3": self.jerk_interior,
             "switch": self.switch,
             "latency_steps": self.latency_steps,
+            "robot_path": self.robot_path,
             "inference_ms_p50": self.inference_ms_p50,
         }
 
@@ -344,7 +351,8 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
     try:
         for i, seed in enumerate(config.episode_seeds()):
             film = config.video_dir is not None and i < config.video_episodes
-            r = rollout(film_task if film else task, actor, seed, config.max_steps, hz, record=film)
+            r = rollout(film_task if film else task, actor, seed, config.max_steps, hz, record=film,
+                        robot_path=config.robot_path)
             jb, ji = _jerk(np.stack(actor.q_log), actor.boundaries, 1.0 / hz)
             results.append(EpisodeResult(seed, bool(r.success), r.mode, r.steps, actor.chunks, jb, ji, actor.holds))
             if film and config.video_camera in r.frames:
@@ -369,6 +377,7 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
         switch=switch.value,
         latency_steps=config.latency_steps,
         per_episode=results,
+        robot_path=config.robot_path,
     )
 
 

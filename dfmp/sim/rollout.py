@@ -11,6 +11,12 @@ then advance the physics to the tick's end (500 Hz steps; 16 or 17 per tick so t
 exactly round((k + 1) · 500 / 30) steps). The episode ends after `max_steps` ticks, or earlier once
 ``task.success()`` has held for `settle_ticks` consecutive ticks.
 
+With ``robot_path=True`` the tick's target does not go to the actuators directly: it goes through the
+robot node's :class:`~dfmp.robots.driver.SafeDriver` over the sim backend (:func:`sim_robot`: safety layer +
+ruckig interpolation within the spec's velocity / acceleration / jerk limits, one physics step per driver
+cycle), the path ``dfmp collect --fast`` records through and a live ``dfmp deploy --sim`` drives. Without it
+the arm follows each target at the PD actuators' speed, faster than the interpolated arm the data shows.
+
 `actor` is either an object with ``act(obs, t_s)`` (see :class:`dfmp.sim.expert.Actor`) or a factory
 ``f(rng) -> actor`` called after ``task.reset(seed)`` with ``np.random.default_rng([seed, 1])``
 (``task.expert`` is such a factory). An actor with a ``reset(seed)`` method has it called.
@@ -20,12 +26,35 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from dfmp.sim.errors import SimError
 from dfmp.sim.expert import Actor
 from dfmp.sim.tasks.base import Task
+
+
+class WorldClock:
+    """The sim world's time as a :class:`dfmp.clock.Clock` (sleeping is not possible: time moves with the physics)."""
+
+    def __init__(self, world: Any) -> None:
+        self.world = world
+
+    def now_ns(self) -> int:
+        return int(self.world.time_ns)
+
+    def sleep_until_ns(self, t_ns: int) -> None:
+        raise SimError("lock-step time moves with the physics, not by sleeping")
+
+
+def sim_robot(task: Task) -> Any:
+    """The task's world behind ``SafeDriver(SimDriver(world))`` on the world's clock, as the live sim node
+    drives it (connect after each reset)."""
+    from dfmp.robots.driver import SafeDriver
+    from dfmp.robots.drivers.sim import SimDriver
+
+    return SafeDriver(SimDriver(task.world), clock=WorldClock(task.world))
 
 
 @dataclass(frozen=True)
@@ -63,6 +92,7 @@ def rollout(
     *,
     record: bool = False,
     settle_ticks: int = 10,
+    robot_path: bool = False,
 ) -> RolloutResult:
     """Run one lock-step episode (see the module docstring)."""
     max_steps = task.max_steps if max_steps is None else int(max_steps)
@@ -71,6 +101,10 @@ def rollout(
     if not 0 < control_hz <= task.world.physics_hz:
         raise SimError(f"control_hz must be in (0, {task.world.physics_hz}], got {control_hz}")
     obs = task.reset(seed)
+    robot = None
+    if robot_path:
+        robot = sim_robot(task)
+        robot.connect()
     if not hasattr(actor, "act"):
         actor = actor(np.random.default_rng([seed, 1]))
     if hasattr(actor, "reset"):
@@ -88,7 +122,12 @@ def rollout(
             for c in frames:
                 frames[c].append(obs[f"images/{c}"])
         n = round((k + 1) * ratio) - round(k * ratio)
-        task.world.step_control(q, g, n)
+        if robot is None:
+            task.world.step_control(q, g, n)
+        else:
+            robot.command(q, g, source="rollout")
+            for _ in range(n):
+                robot.step()
         obs = task.observation()
         held = held + 1 if task.success() else 0
         if held >= settle_ticks:

@@ -16,9 +16,12 @@ from dfmp.collect.keyboard import EPISODE_KEYS, KeyDecoder
 from dfmp.collect.leaders import LEADERS, make_leader
 from dfmp.collect.leaders.keyboard import GRIPPER_KEYS, KEYMAP, KeyboardSource, key_motion
 from dfmp.collect.leaders.spacemouse import SpaceMouseSource
-from dfmp.collect.lockstep import _WorldClock, sim_robot  # the lock-step collector's own sim wiring
 from dfmp.collect.teleop import TeleopBridge, TeleopConfig, TeleopPhase
 from dfmp.robots.kinematics import Kinematics
+from dfmp.sim.rollout import (  # the lock-step sim wiring (collect --fast, eval --robot-path)
+    WorldClock,
+    sim_robot,
+)
 from dfmp.sim.tasks import make_task
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -92,7 +95,7 @@ def test_the_terminal_decoder_drops_escape_sequences_whole_even_split_across_rea
 
 def test_keyboard_key_presses_move_the_sim_tcp_by_their_steps(sim):
     task, robot = sim
-    leader = make_leader("keyboard", robot="ur5", step_m=0.005, clock=_WorldClock(task.world))
+    leader = make_leader("keyboard", robot="ur5", step_m=0.005, clock=WorldClock(task.world))
 
     def keys(k):
         if k == 3:
@@ -116,7 +119,7 @@ def Rotation(wxyz):  # noqa: N802  a quaternion as its matrix
 
 def test_rotation_keys_turn_the_tcp_about_its_own_origin(sim):
     task, robot = sim
-    leader = make_leader("keyboard", robot="ur5", step_rad=0.05, clock=_WorldClock(task.world))
+    leader = make_leader("keyboard", robot="ur5", step_rad=0.05, clock=WorldClock(task.world))
     leader.feed_keys("rrrr")  # 4 x 0.05 rad about the base z axis
     run = drive(task, robot, leader, ticks=40)
     R0, R1 = Rotation(run["start"][3:]), Rotation(run["end"][3:])
@@ -127,7 +130,7 @@ def test_rotation_keys_turn_the_tcp_about_its_own_origin(sim):
 
 def test_spacemouse_deflection_moves_the_tcp_at_its_speed_and_buttons_work_the_gripper(sim, hid):
     task, robot = sim
-    leader = make_leader("spacemouse", robot="ur5", speed_mps=0.1, clock=_WorldClock(task.world))
+    leader = make_leader("spacemouse", robot="ur5", speed_mps=0.1, clock=WorldClock(task.world))
 
     def reports(k):  # what the device sends before each control tick
         if k == 2:
@@ -174,7 +177,7 @@ def test_an_unreachable_target_is_pulled_back_and_the_reading_stays_in_the_limit
 def test_gamepad_sticks_move_the_tcp_at_their_speed_and_a_works_the_gripper(sim, tmp_path):
     task, robot = sim
     pad = JoystickRecording(tmp_path / "js0")
-    leader = make_leader("gamepad", robot="ur5", device=str(pad.path), speed_mps=0.1, clock=_WorldClock(task.world))
+    leader = make_leader("gamepad", robot="ur5", device=str(pad.path), speed_mps=0.1, clock=WorldClock(task.world))
 
     def events(k):
         if k == 2:

@@ -125,3 +125,21 @@ def test_cli_expert_json():
     assert out["mode_fractions"] == {m: c / 2 for m, c in out["modes"].items()}
     bad = CliRunner().invoke(build_app(), ["sim", "expert", "--task", "nope", "--episodes", "1"])
     assert bad.exit_code == 2 and "unknown task" in bad.output
+
+
+def test_robot_path_runs_the_targets_through_the_robot_nodes_interpolator():
+    """``robot_path=True``: each tick's target goes through SafeDriver (safety + ruckig), as collect --fast and a
+    live deploy drive the arm: deterministic, and the arm trails its targets more than the bare actuators do."""
+    task = make_task("pick_place", robot="ur5")
+    n = task.robot.n_joints
+    a = rollout(task, task.expert, seed=3, max_steps=40, record=True, robot_path=True)
+    b = rollout(task, task.expert, seed=3, max_steps=40, record=True, robot_path=True)
+    np.testing.assert_array_equal(a.states, b.states)
+    direct = rollout(task, task.expert, seed=3, max_steps=40, record=True)
+
+    def lag(r):  # mean distance between a tick's target and where the arm is one tick later [rad]
+        return float(np.abs(r.states[1:, :n] - r.actions[:-1, :n]).mean())
+
+    assert lag(a) > 1.5 * lag(direct), (lag(a), lag(direct))
+    q = a.states[:, :n]
+    assert np.all(q >= task.robot.q_min - 1e-6) and np.all(q <= task.robot.q_max + 1e-6)
