@@ -42,6 +42,14 @@ if TYPE_CHECKING:
 
 EE_DIM_PER_ARM = 8  # xyz [m], quaternion wxyz, gripper [0, 1]
 SOURCE = "controller"
+FEEDFORWARD_GAP_S = 0.0
+"""The robot node's ``SafetyConfig.feedforward_gap_s`` under a policy (``dfmp deploy``, ``dfmp eval --robot-path``):
+off. The safety layer's feed-forward passes the stream's velocity (difference of the last two targets) to the
+jerk-limited interpolator; a teleop stream is smooth and gains from it, but a policy's stream steps at chunk
+boundaries, and each step became a velocity target the UR5's interpolator (jerk limit 80 rad/s^3) overshot.
+Measured on one camera ``pick_place`` checkpoint (8 chunks / 4, 6 Euler steps), the same seeds: live 10 of 20 with
+the feed-forward, 16 of 20 without; lock-step through the robot path 16 % of 50 with it, 16 of 20 without (lock-step
+with the targets straight to the actuators: 90 % of 50)."""
 
 
 class ControlStatus(Enum):

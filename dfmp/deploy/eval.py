@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from dfmp.clock import NS_PER_S
-from dfmp.deploy.controller import Controller, ControllerConfig, ControlStatus, action_dim
+from dfmp.deploy.controller import FEEDFORWARD_GAP_S, Controller, ControllerConfig, ControlStatus, action_dim
 from dfmp.deploy.errors import DeployError
 from dfmp.deploy.runner import InferenceResult, ObservationBuffer, PolicyRunner, check_policy_fits
 from dfmp.deploy.scheduler import AUTO, SchedulerConfig, SwitchMode, request_period_steps, resolve_switch
@@ -80,8 +80,8 @@ class EvalConfig:
             view the policy never had in training: 2-3 grey levels off on average at 64×64).
         robot_path: drive the arm through the live robot node's safety layer and ruckig interpolator
             (:func:`dfmp.sim.rollout.sim_robot`, what ``dfmp collect --fast`` records through and a live
-            ``dfmp deploy --sim`` drives) instead of handing each tick's target to the actuators; see
-            :func:`dfmp.sim.rollout.rollout`.
+            ``dfmp deploy --sim`` drives, with deploy's safety settings: ``controller.FEEDFORWARD_GAP_S``) instead
+            of handing each tick's target to the actuators; see :func:`dfmp.sim.rollout.rollout`.
     """
 
     task: str | None = None
@@ -349,10 +349,13 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
     actor = PolicyActor(runner, ctrl, spec, config.latency_steps, hz, config.infer_every, config.jpeg_quality)
     results: list[EpisodeResult] = []
     try:
+        from dfmp.robots.safety import SafetyConfig
+
+        safety = SafetyConfig(feedforward_gap_s=FEEDFORWARD_GAP_S)  # the robot path as dfmp deploy runs it
         for i, seed in enumerate(config.episode_seeds()):
             film = config.video_dir is not None and i < config.video_episodes
             r = rollout(film_task if film else task, actor, seed, config.max_steps, hz, record=film,
-                        robot_path=config.robot_path)
+                        robot_path=config.robot_path, safety=safety)
             jb, ji = _jerk(np.stack(actor.q_log), actor.boundaries, 1.0 / hz)
             results.append(EpisodeResult(seed, bool(r.success), r.mode, r.steps, actor.chunks, jb, ji, actor.holds))
             if film and config.video_camera in r.frames:

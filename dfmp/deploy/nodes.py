@@ -33,7 +33,7 @@ import numpy as np
 from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
 from dfmp.bus import process as bproc
 from dfmp.clock import NS_PER_S, WallClock
-from dfmp.deploy.controller import Controller, ControllerConfig, ControlStatus, action_dim
+from dfmp.deploy.controller import FEEDFORWARD_GAP_S, Controller, ControllerConfig, ControlStatus, action_dim
 from dfmp.deploy.errors import DeployError
 from dfmp.deploy.runner import AsyncRunner, ObservationBuffer, PolicyRunner, check_policy_fits, state_vector
 from dfmp.deploy.scheduler import (
@@ -560,14 +560,14 @@ def launch(
         hw = tuple(int(x) for x in cfg["shapes"].get("image_size", (96, 96)))
         robot_entry, robot_args = run_sim_node, (SimNodeConfig(
             robot_id, robot, sim_task, seed, cameras=cams, image_hw=hw, camera_hz=hz,
-            watchdog_timeout_s=watchdog_timeout_s, name="driver"),)
+            watchdog_timeout_s=watchdog_timeout_s, feedforward_gap_s=FEEDFORWARD_GAP_S, name="driver"),)
         robot_kwargs: dict[str, Any] = {}
     else:
         if not host:
             raise DeployError("a real robot needs --host (or pass --sim)")
         # a robot's real backend is the driver registered under its name (panda: an alias of franka)
         robot_entry, robot_args = run_robot_node, (robot_id, DriverFactory(robot, {"host": host}))
-        robot_kwargs = {"safety": SafetyConfig(watchdog_timeout_s=watchdog_timeout_s)}
+        robot_kwargs = {"safety": SafetyConfig(watchdog_timeout_s=watchdog_timeout_s, feedforward_gap_s=FEEDFORWARD_GAP_S)}
     from dfmp.robots.cameras.node import CameraNodeConfig, run_camera_node
 
     camera_nodes = {f"camera-{n}": CameraNodeConfig(robot_id, n, src, hz) for n, src in cameras}

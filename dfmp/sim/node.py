@@ -66,6 +66,8 @@ class SimNodeConfig:
         ee_pose_hz: end-effector pose rate [Hz]; 0: off.
         jpeg_quality: camera frames are JPEG at this quality (0: raw ``rgb8``).
         watchdog_timeout_s: the safety layer holds when no fresh command came for this long [s].
+        feedforward_gap_s: the safety layer's stream-velocity feed-forward (``SafetyConfig``; 0 = off, as
+            ``dfmp deploy`` runs it under a policy: ``dfmp.deploy.controller.FEEDFORWARD_GAP_S``).
         success_settle_s: sim time the task must stay achieved before SUCCESS goes out [s].
         success_hz: how often the task's success is checked [Hz] (lock-step checks once per 30 Hz tick;
             one check costs ~0.3 ms, too much for every 2 ms physics cycle).
@@ -83,6 +85,7 @@ class SimNodeConfig:
     ee_pose_hz: float = 0.0
     jpeg_quality: int = 90
     watchdog_timeout_s: float = 0.25
+    feedforward_gap_s: float = 0.1
     success_settle_s: float = 10 / 30
     success_hz: float = 30.0
     name: str = "sim"
@@ -126,7 +129,8 @@ class SimNode:
         self.task.reset(c.seed)
         clock = clock or WallClock()
         self.driver = SafeDriver(SimDriver(self.task.world, spec=self.task.robot, clock=clock),
-                                 SafetyConfig(watchdog_timeout_s=c.watchdog_timeout_s), clock=clock)
+                                 SafetyConfig(watchdog_timeout_s=c.watchdog_timeout_s, feedforward_gap_s=c.feedforward_gap_s),
+                                 clock=clock)
         self.node = node
         self.seed = c.seed
         self._names = object_names(self.task)

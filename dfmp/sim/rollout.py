@@ -48,13 +48,13 @@ class WorldClock:
         raise SimError("lock-step time moves with the physics, not by sleeping")
 
 
-def sim_robot(task: Task) -> Any:
-    """The task's world behind ``SafeDriver(SimDriver(world))`` on the world's clock, as the live sim node
-    drives it (connect after each reset)."""
+def sim_robot(task: Task, safety: Any = None) -> Any:
+    """The task's world behind ``SafeDriver(SimDriver(world), safety)`` on the world's clock, as the live sim
+    node drives it (connect after each reset); ``safety``: a ``SafetyConfig`` (None: its defaults)."""
     from dfmp.robots.driver import SafeDriver
     from dfmp.robots.drivers.sim import SimDriver
 
-    return SafeDriver(SimDriver(task.world), clock=WorldClock(task.world))
+    return SafeDriver(SimDriver(task.world), safety, clock=WorldClock(task.world))
 
 
 @dataclass(frozen=True)
@@ -93,8 +93,9 @@ def rollout(
     record: bool = False,
     settle_ticks: int = 10,
     robot_path: bool = False,
+    safety: Any = None,
 ) -> RolloutResult:
-    """Run one lock-step episode (see the module docstring)."""
+    """Run one lock-step episode (see the module docstring); ``safety``: the robot path's ``SafetyConfig``."""
     max_steps = task.max_steps if max_steps is None else int(max_steps)
     if max_steps < 1:
         raise SimError(f"max_steps must be >= 1, got {max_steps}")
@@ -103,7 +104,7 @@ def rollout(
     obs = task.reset(seed)
     robot = None
     if robot_path:
-        robot = sim_robot(task)
+        robot = sim_robot(task, safety)
         robot.connect()
     if not hasattr(actor, "act"):
         actor = actor(np.random.default_rng([seed, 1]))

@@ -62,6 +62,25 @@ def test_same_seed_same_result_and_json_shape(avoid_policy):
     assert [r.seed for r in other.per_episode] != [r.seed for r in a.per_episode]
 
 
+def test_robot_path_eval_is_deterministic_and_moves_the_arm_differently(avoid_policy, monkeypatch):
+    """``robot_path``: the same episodes through the robot node's safety layer and interpolator, with deploy's
+    safety settings (no stream feed-forward under a policy), the same seed twice the same result."""
+    import dfmp.sim.rollout as ro
+    from dfmp.deploy.controller import FEEDFORWARD_GAP_S
+
+    seen = []
+    make = ro.sim_robot
+    monkeypatch.setattr(ro, "sim_robot", lambda task, safety=None: seen.append(safety) or make(task, safety))
+    cfg = EvalConfig(episodes=2, seed=5, max_steps=24, robot_path=True)
+    a, b = evaluate(avoid_policy, cfg), evaluate(avoid_policy, cfg)
+    assert a.per_episode == b.per_episode and a.to_json()["robot_path"] is True
+    assert len(seen) == 4 and all(s.feedforward_gap_s == FEEDFORWARD_GAP_S == 0.0 for s in seen)
+    direct = evaluate(avoid_policy, EvalConfig(episodes=2, seed=5, max_steps=24))
+    assert direct.to_json()["robot_path"] is False
+    assert [r.seed for r in direct.per_episode] == [r.seed for r in a.per_episode]
+    assert a.jerk_interior != direct.jerk_interior  # the arm (so the observations and the chunks) moved otherwise
+
+
 def test_fast_path_eval_same_seed_same_episodes(avoid_run):
     """The eval default (``FAST_DTYPE``, ``FAST_COMPILE``: a compiled U-Net on a CPU) warms up before the task
     and gives the same episodes for the same seed, twice."""
