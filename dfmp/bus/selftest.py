@@ -60,11 +60,11 @@ def publisher_main(robot_id: str, hz: float, frames: bool, malformed_every: int,
             node.wait(period)
 
 
-def burst_main(robot_id: str, n: int, width: int, height: int, block: bool, go: Any, done: Any = None,
+def burst_main(robot_id: str, n: int, width: int, height: int, block: bool, go: Any, done: Any,
                config: BusConfig | None = None) -> None:
     """Once ``go`` is set and a subscriber matches: ``n`` raw ``width`` x ``height`` camera frames (seq 0..n-1) on
     ``camera/front`` as fast as ``put`` returns, with ``Node.publisher(block=block)``; then keep the session open
-    until ``done`` is set (at most 120 s; without ``done``: 0.5 s), as a camera node stays up: closing it drops
+    until ``done`` is set (at most 120 s), as a camera node stays up: closing it drops
     what Zenoh still queues for a slow subscriber."""
     from dfmp.bus import keys
 
@@ -77,10 +77,7 @@ def burst_main(robot_id: str, n: int, width: int, height: int, block: bool, go: 
             time.sleep(0.01)
         for i in range(n):
             pub.put(CameraFrame(time.time_ns(), "front", width, height, "rgb8", raw, seq=i))
-        if done is None:
-            time.sleep(0.5)  # the last frames leave before the session closes
-        else:
-            done.wait(120)
+        done.wait(120)
 
 
 def echo_main(robot_id: str, ready: Any = None, config: BusConfig | None = None) -> None:

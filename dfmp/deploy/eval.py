@@ -39,6 +39,7 @@ from dfmp.deploy.errors import DeployError
 from dfmp.deploy.runner import InferenceResult, ObservationBuffer, PolicyRunner, check_policy_fits
 from dfmp.deploy.scheduler import AUTO, SchedulerConfig, SwitchMode, request_period_steps, resolve_switch
 from dfmp.messages import ActionSpace, JointState
+from dfmp.robots.safety import SafetyConfig
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -349,8 +350,6 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
     actor = PolicyActor(runner, ctrl, spec, config.latency_steps, hz, config.infer_every, config.jpeg_quality)
     results: list[EpisodeResult] = []
     try:
-        from dfmp.robots.safety import SafetyConfig
-
         safety = SafetyConfig(feedforward_gap_s=FEEDFORWARD_GAP_S)  # the robot path as dfmp deploy runs it
         for i, seed in enumerate(config.episode_seeds()):
             film = config.video_dir is not None and i < config.video_episodes

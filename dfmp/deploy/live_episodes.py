@@ -41,7 +41,7 @@ class LiveEpisode:
     mode: str | None
     sim_s: float
     wall_s: float
-    realtime: float = 1.0
+    realtime: float
 
 
 @dataclass(frozen=True)
@@ -113,7 +113,7 @@ def run_live_episodes(node: Node, robot_id: str, seeds: list[int], max_sim_s: fl
             if node.stopping:
                 raise DeployError(f"stopped during live episode {i} (seed {seed})")
         ep = LiveEpisode(int(seed), success, st.get("mode"), float(st["episode_s"]), time.monotonic() - t0,
-                         float(st.get("episode_realtime", 1.0)))
+                         float(st["episode_realtime"]))
         out.append(ep)
         if progress is not None:
             progress(i, ep)

@@ -131,7 +131,7 @@ class PolicyService:
         self._last_obs_ns = None
         self._drop_next = self.worker.busy
 
-    def poll(self, now_ns: int | None = None) -> ActionChunk | None:
+    def poll(self, now_ns: int) -> ActionChunk | None:
         """The chunk that finished since the last call, if any; ``now_ns`` (same clock as the stamps) updates
         the observation-to-chunk delay estimate."""
         res = self.worker.poll()
@@ -142,9 +142,8 @@ class PolicyService:
             return None
         lat = int(res.latency_s * NS_PER_S)
         self.latency_ns = lat if self.latency_ns == 0 else int(0.8 * self.latency_ns + 0.2 * lat)
-        if now_ns is not None:
-            delay = max(0, int(now_ns) - int(res.chunk.stamp_ns))
-            self.delay_ns = delay if self.delay_ns == 0 else int(0.8 * self.delay_ns + 0.2 * delay)
+        delay = max(0, int(now_ns) - int(res.chunk.stamp_ns))
+        self.delay_ns = delay if self.delay_ns == 0 else int(0.8 * self.delay_ns + 0.2 * delay)
         self.mirror.add(res.chunk)
         return res.chunk
 

@@ -38,6 +38,7 @@ import numpy as np
 from dfmp.bus import BusConfig, Node, keys
 from dfmp.clock import NS_PER_S, WallClock
 from dfmp.messages import CameraFrame, EndEffectorPose, EpisodeEvent, EpisodeEventKind, JointState
+from dfmp.robots.safety import SafetyConfig
 from dfmp.sim.errors import SimError
 
 log = logging.getLogger("dfmp.sim.node")
@@ -85,7 +86,7 @@ class SimNodeConfig:
     ee_pose_hz: float = 0.0
     jpeg_quality: int = 90
     watchdog_timeout_s: float = 0.25
-    feedforward_gap_s: float = 0.1
+    feedforward_gap_s: float = SafetyConfig.feedforward_gap_s
     success_settle_s: float = 10 / 30
     success_hz: float = 30.0
     name: str = "sim"
@@ -119,7 +120,6 @@ class SimNode:
         from dfmp.robots.driver import SafeDriver
         from dfmp.robots.drivers.sim import SimDriver
         from dfmp.robots.node import RobotNode
-        from dfmp.robots.safety import SafetyConfig
         from dfmp.sim.tasks import make_task
         from dfmp.sim.tasks.base import object_names
 

@@ -284,6 +284,19 @@ class ConditionalUnet1D(nn.Module):
         act = F.mish(cond.float())
         return CondCache(tuple(b.obs_film(act) for b in self._blocks))
 
+    def first_layer(self, x: Tensor) -> FirstLayerInput:
+        """x (B, T, input_dim) -> the first block's convolution and skip applied to it, edge-padded to a
+        multiple of the stride (what :meth:`TokenInputTable.first_layer` gives for token inputs)."""
+        if x.ndim != 3 or x.shape[2] != self.input_dim:
+            raise TrainError(f"x must have shape (B, T, {self.input_dim}), got {tuple(x.shape)}")
+        length = x.shape[1]
+        h = x.float().transpose(1, 2)
+        pad = (-length) % self.stride
+        if pad:
+            h = F.pad(h, (0, pad), mode="replicate")
+        first = self.down[0][0]
+        return FirstLayerInput(first.blocks[0][0](h), first.residual(h), length)
+
     def token_input_table(self, embed: Tensor) -> TokenInputTable:
         """The first layer as lookup tables for an input of G concatenated embeddings, ``embed`` (G, S, E) with
         G·E = input_dim (:class:`TokenInputTable`); computed in fp32 from the current weights."""
@@ -309,27 +322,18 @@ class ConditionalUnet1D(nn.Module):
         Activations are fp32; convolution weights may be bf16 (:func:`cast_conv_weights`), in which
         case each convolution's GEMM runs in bf16 and returns fp32.
         """
-        projected = isinstance(x, FirstLayerInput)
-        if not projected and (x.ndim != 3 or x.shape[2] != self.input_dim):
-            raise TrainError(f"x must have shape (B, T, {self.input_dim}), got {tuple(x.shape)}")
+        out_dtype = torch.float32 if isinstance(x, FirstLayerInput) else x.dtype
+        if not isinstance(x, FirstLayerInput):
+            x = self.first_layer(x)
         cache = cond if isinstance(cond, CondCache) else self.encode_cond(cond)
-        device = x.conv.device if projected else x.device
-        batch, length = (x.conv.shape[0], x.length) if projected else (x.shape[0], x.shape[1])
-        t = torch.as_tensor(t, device=device).float()
+        t = torch.as_tensor(t, device=x.conv.device).float()
         if t.ndim == 0:
-            t = t.expand(batch)
+            t = t.expand(x.conv.shape[0])
         time_act = F.mish(self.step_encoder(t))
         films = iter(cache.film)
         skips = []
-        if projected:
-            h = None
-        else:
-            pad = (-length) % self.stride
-            h = x.float().transpose(1, 2)
-            if pad:
-                h = F.pad(h, (0, pad), mode="replicate")
         for level, (res1, res2, down) in enumerate(self.down):
-            if level == 0 and projected:
+            if level == 0:
                 h = res1.forward_projected(x.conv, x.residual, time_act, next(films))
             else:
                 h = res1(h, time_act, next(films))
@@ -341,8 +345,8 @@ class ConditionalUnet1D(nn.Module):
         for res1, res2, up in self.up:
             h = torch.cat([h, skips.pop()], dim=1)
             h = up(res2(res1(h, time_act, next(films)), time_act, next(films)))
-        out = self.final(h)[:, :, :length]
-        return out.transpose(1, 2) if projected else out.transpose(1, 2).to(x.dtype)
+        out = self.final(h)[:, :, : x.length]
+        return out.transpose(1, 2).to(out_dtype)
 
 
 def unet_from_config(input_dim: int, output_dim: int, cond_dim: int, config: dict) -> ConditionalUnet1D:
