@@ -24,6 +24,8 @@ TABLE: tuple[tuple[str, str, str], ...] = (
     ("dfmp/<rid>/command/rejected", "EpisodeEvent", "robot node: kind REJECTED, info \"<source>: <reason>\""),
     ("dfmp/<rid>/leader", "JointCommand", "leader node (source leader:<name>): the leader's joint readings"),
     ("dfmp/<rid>/camera/<name>", "CameraFrame", "camera node, or the sim robot node"),
+    ("dfmp/<rid>/display/state", "JointState", "robot node: a copy of the state at about 30 Hz for viewers (best effort, never waits)"),
+    ("dfmp/<rid>/display/camera/<name>", "CameraFrame", "camera node, or the sim robot node: a copy of the frames at about 10 Hz for viewers (best effort, never waits)"),
     ("dfmp/<rid>/policy/chunk", "ActionChunk", "policy node"),
     ("dfmp/<rid>/policy/status", "queryable", "policy node: JSON status, names a promised stream that does not arrive"),
     ("dfmp/<rid>/controller/status", "queryable", "controller node: JSON status"),
@@ -47,6 +49,20 @@ def check_id(value: str, what: str = "robot id") -> str:
 
 def ns(robot_id: str) -> str:
     return f"{ROOT}/{check_id(robot_id)}"
+
+
+DISPLAY_STATE_HZ = 30.0
+"""Rate of the state's display copy [Hz]: what a viewer draws, so a 500 Hz state never reaches it."""
+DISPLAY_CAMERA_HZ = 10.0
+"""Rate of each camera's display copy [Hz]."""
+
+
+def display(key: str) -> str:
+    """The display-rate copy of a stream: ``dfmp/<rid>/<sub>`` -> ``dfmp/<rid>/display/<sub>``."""
+    root, rid, sub = key.split("/", 2)
+    if root != ROOT or not sub or sub.startswith("display/"):
+        raise ConfigError(f"no display copy for key {key!r}: expected dfmp/<robot id>/<stream>")
+    return f"{root}/{check_id(rid)}/display/{sub}"
 
 
 def state(robot_id: str) -> str:

@@ -67,20 +67,33 @@ def is_concrete(key: str) -> bool:
 
 
 class Publisher:
-    """A typed publisher: ``put(msg)`` encodes and sends, counting in the node's counters."""
+    """A typed publisher: ``put(msg)`` encodes and sends, counting in the node's counters.
 
-    def __init__(self, node: Node, key: str, zpub: Any) -> None:
+    With a ``display`` publisher (:meth:`Node.publisher` ``display_hz``), a message whose ``stamp_ns`` is at
+    least ``display_gap_ns`` after the last copied one also goes out there, the same bytes, encoded once.
+    """
+
+    def __init__(self, node: Node, key: str, zpub: Any, display: Any = None, display_gap_ns: int = 0) -> None:
         self.key = key
         self._node = node
         self._pub = zpub
+        self._display = display
+        self._display_gap_ns = int(display_gap_ns)
+        self._display_last_ns: int | None = None
 
     def put(self, msg: Any, attachment: bytes | None = None) -> None:
         """Encode and send ``msg``; ``attachment`` rides beside the payload (a command lease token)."""
+        data = encode(msg)
         if attachment is None:
-            self._pub.put(encode(msg))
+            self._pub.put(data)
         else:
-            self._pub.put(encode(msg), attachment=bytes(attachment))
+            self._pub.put(data, attachment=bytes(attachment))
         self._node.counters.sent += 1
+        if self._display is not None:
+            stamp, last = int(msg.stamp_ns), self._display_last_ns
+            if last is None or stamp - last >= self._display_gap_ns or stamp < last:  # stamp < last: the clock went back
+                self._display_last_ns = stamp
+                self._display.put(data)
 
     @property
     def has_subscribers(self) -> bool:
@@ -214,12 +227,16 @@ class Node:
         return self._stop.wait(timeout_s)
 
     # ------------------------------------------------------------------ pub/sub
-    def publisher(self, key: str, express: bool = True, reliable: bool = False, block: bool = False) -> Publisher:
+    def publisher(self, key: str, express: bool = True, reliable: bool = False, block: bool = False,
+                  display_hz: float = 0.0) -> Publisher:
         """Declare a publisher. ``express`` sends at once (no batching): lowest latency for small messages.
 
         Congestion control is DROP (Zenoh's default): a slow subscriber never blocks a control loop.
         ``block`` (implies ``reliable``): BLOCK instead, ``put`` waits while a subscriber's queue is full, so
         no sample is lost between processes; only for a thread that may wait (a camera's, never a control loop).
+        ``display_hz`` > 0: also put about ``display_hz`` messages a second [Hz, by their stamps] on
+        :func:`keys.display` of ``key``, best effort and DROP whatever ``block`` says: a viewer subscribes there, so a
+        500 Hz stream never reaches it and a slow viewer never makes a camera wait.
         """
         import zenoh
 
@@ -230,7 +247,14 @@ class Node:
             congestion_control=zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP,
         )
         self._declared.append(zpub)
-        return Publisher(self, key, zpub)
+        display = None
+        if display_hz > 0:
+            display = self.session.declare_publisher(keys.display(key), express=express,
+                                                     reliability=zenoh.Reliability.BEST_EFFORT,
+                                                     congestion_control=zenoh.CongestionControl.DROP)
+            self._declared.append(display)
+        # 0.9 of the period: a copy is not lost to jitter of the source's stamps (30 of 30 Hz frames, 3 gaps of 33.3 ms)
+        return Publisher(self, key, zpub, display, int(0.9e9 / display_hz) if display_hz > 0 else 0)
 
     def subscribe(self, key: str, msg_type: type[M] | None, callback: Callable[..., None],
                   with_attachment: bool = False) -> None:

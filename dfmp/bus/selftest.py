@@ -80,6 +80,23 @@ def burst_main(robot_id: str, n: int, width: int, height: int, block: bool, go: 
         done.wait(120)
 
 
+def display_main(robot_id: str, period_ns: int, go: Any, done: Any, config: BusConfig | None = None) -> None:
+    """Once ``go`` is set: joint states stamped ``k * period_ns`` (k = 0, 1, ...; synthetic stamps, about one
+    per ms of wall time) on ``state`` with a display copy (``display_hz`` = :data:`keys.DISPLAY_STATE_HZ`),
+    until ``done`` is set (at most 120 s)."""
+    from dfmp.bus import keys
+
+    with Node("selftest-display", kind="tool", robot_id=robot_id, config=config) as node:
+        pub = node.publisher(keys.state(robot_id), display_hz=keys.DISPLAY_STATE_HZ)
+        go.wait(30)
+        t0, k = time.monotonic(), 0
+        while not done.is_set() and time.monotonic() - t0 < 120:
+            st = demo_joint_state(k)
+            pub.put(JointState(k * period_ns, st.names, st.position, st.velocity, st.effort, st.gripper))
+            k += 1
+            time.sleep(0.001)
+
+
 def echo_main(robot_id: str, ready: Any = None, config: BusConfig | None = None) -> None:
     """Echo server: re-publishes every payload of ``dfmp/<rid>/ping/**`` on ``dfmp/<rid>/pong/<same>``."""
     with Node("selftest-echo", kind="tool", robot_id=robot_id, config=config) as node:

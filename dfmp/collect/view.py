@@ -15,9 +15,12 @@ listens beyond loopback unless ``--host`` says so) and streams, as they arrive o
     /controller/status                    JSON, polled from the controller's status queryable (deploy)
     /safety/status                        JSON, polled from the robot node's e-stop queryable (verb ``status``)
 
-Its cost stays small beside a 500 Hz robot: the view's own Zenoh session downsamples on ingress (in Zenoh,
-before any Python runs) the display streams to ``state_hz`` (30 Hz) and each camera to ``camera_hz``
-(10 Hz); what passes waits in a ring of one sample per key (of 16 for the cameras) that one Python thread
+Its cost stays small beside a 500 Hz robot: it subscribes to the display copies of the state (about 30 Hz)
+and of each camera (about 10 Hz) that their publishers put beside the full streams (``dfmp/<rid>/display/...``,
+best effort: a slow view never makes a camera wait), so the full-rate streams never reach its session; asked for
+more than those rates (``state_hz`` > 30, ``camera_hz`` > 10) it subscribes to the full streams instead. Its own
+Zenoh session downsamples on ingress (in Zenoh, before any Python runs) the display streams to ``state_hz``
+(30 Hz) and each camera to ``camera_hz`` (10 Hz); what passes waits in a ring of one sample per key (of 16 for the cameras) that one Python thread
 reads at the display rate, so Python wakes 30 times a second however fast the robot publishes; a
 message no client subscribed to is neither decoded nor encoded. Chunks, episode events and safety
 rejections come each through a callback (every one counts).
@@ -85,7 +88,9 @@ class ViewConfig:
     """Attributes: robot_id; host/port of the WebSocket server (loopback by default); status_hz: how often
     the controller's and the robot's safety status are asked for [Hz] (0 = never); state_hz: the most joint
     state / command / leader / object / pose messages per second forwarded per key [Hz]; camera_hz: the
-    most frames per second forwarded per camera [Hz] (both > 0); all_streams: also
+    most frames per second forwarded per camera [Hz] (both > 0; up to :data:`keys.DISPLAY_STATE_HZ` and
+    :data:`keys.DISPLAY_CAMERA_HZ` the view reads the publishers' display copies, above them the full
+    streams, :func:`viewed_key`); all_streams: also
     view the leader, the task objects and the end-effector poses (:data:`EXTRA_STREAMS`; each is another
     stream of up to the driver's rate that this session receives before it downsamples)."""
 
@@ -116,10 +121,20 @@ def downsampling(robot_id: str, state_hz: float, camera_hz: float) -> list[dict]
     before any Python runs. The rules start with ``**/`` so they also match under a Zenoh ``namespace``.
     """
     ns = keys.ns(robot_id)
-    rules = [{"key_expr": f"**/{ns}/{sub}", "freq": float(state_hz)} for sub in (*DISPLAY, *EXTRA_STREAMS)] if state_hz > 0 else []
+    subs = (*DISPLAY, *EXTRA_STREAMS)
+    rules = [{"key_expr": f"**/{ns}/{p}{sub}", "freq": float(state_hz)} for p in ("", "display/") for sub in subs] if state_hz > 0 else []
     if camera_hz > 0:
-        rules.append({"key_expr": f"**/{ns}/{CAMERAS}", "freq": float(camera_hz)})
+        rules += [{"key_expr": f"**/{ns}/{p}{CAMERAS}", "freq": float(camera_hz)} for p in ("", "display/")]
     return [{"messages": ["put"], "flows": ["ingress"], "rules": rules}] if rules else []
+
+
+def viewed_key(robot_id: str, sub: str, config: ViewConfig) -> str:
+    """The key the view subscribes to for stream ``sub``: the publisher's display copy (:func:`keys.display`) of
+    the state and the cameras when the view's rate is at most the copy's, else the full stream."""
+    key = f"{keys.ns(robot_id)}/{sub}"
+    if (sub == "state" and config.state_hz <= keys.DISPLAY_STATE_HZ) or (sub == CAMERAS and config.camera_hz <= keys.DISPLAY_CAMERA_HZ):
+        return keys.display(key)
+    return key
 
 
 class LiveView:
@@ -184,7 +199,7 @@ class LiveView:
         """Forward one bus sample; returns the topic it went to (None: not a viewed key, unwatched, or dropped)."""
         if not key.startswith(self.prefix):
             return None
-        sub = key[len(self.prefix) :]
+        sub = key[len(self.prefix) :].removeprefix("display/")  # a display copy is viewed as its stream
         if self._unwatched(sub):
             self.counters["unwatched"] += 1
             return None
@@ -323,7 +338,7 @@ def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any
 
         for sub in (*DISPLAY, CAMERAS, *(EXTRA_STREAMS if config.all_streams else ())):  # only these keys travel here
             capacity = 16 if sub == CAMERAS else 1  # the latest sample (of each camera): Rust keeps it, no Python runs
-            rings.append(node.session.declare_subscriber(f"{keys.ns(rid)}/{sub}", zenoh.handlers.RingChannel(capacity)))
+            rings.append(node.session.declare_subscriber(viewed_key(rid, sub, config), zenoh.handlers.RingChannel(capacity)))
         for sub in EVERY:  # each of these matters: a callback per sample
             node.subscribe_raw(f"{keys.ns(rid)}/{sub}", view.on_payload)
         poller.start()

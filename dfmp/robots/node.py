@@ -90,7 +90,7 @@ class RobotNode:
         self.ee_pose_every = int(ee_pose_every)
         self.cycles = 0
         self.on_state = on_state
-        self._pub = node.publisher(keys.state(self.rid))
+        self._pub = node.publisher(keys.state(self.rid), display_hz=keys.DISPLAY_STATE_HZ)  # and a copy for viewers
         self._fk = None
         if self.ee_pose_every:
             from dfmp.robots.kinematics import Kinematics

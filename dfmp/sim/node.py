@@ -155,7 +155,9 @@ class SimNode:
             self._render_thread = threading.Thread(target=self._render_loop, name="sim-cameras", daemon=True)
         self._obj_pub = node.publisher(keys.objects(rid))
         self._ee_pub = node.publisher(keys.ee_pose(rid))
-        self._cam_pubs = {cam: node.publisher(keys.camera(rid, cam), block=True) for cam in c.cameras}  # the render thread may wait: no frame lost
+        # the render thread may wait on a slow subscriber (no frame lost); viewers get a copy that never waits
+        self._cam_pubs = {cam: node.publisher(keys.camera(rid, cam), block=True, display_hz=keys.DISPLAY_CAMERA_HZ)
+                          for cam in c.cameras}
         self._events = node.publisher(keys.episode_events(rid), reliable=True)
         rate = self.driver.rate_hz
         self._cam_tick = RateDivider(c.camera_hz if c.cameras else 0.0, rate)

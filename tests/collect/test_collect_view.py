@@ -69,9 +69,14 @@ def test_live_view_component_forwards_each_stream_and_drops_malformed(tmp_path):
 def test_the_views_own_session_downsamples_the_display_keys_in_zenoh(private_bus):
     from dfmp.bus import BusConfig, Node
     from dfmp.bus.selftest import wait_for
-    from dfmp.collect.view import downsampling
+    from dfmp.collect.view import ViewConfig, downsampling, viewed_key
 
     assert downsampling("arm1", 0, 0) == []
+    # up to the display copies' rates the view reads them (a 500 Hz state never reaches it), above them the full stream
+    slow, fast = ViewConfig("arm1"), ViewConfig("arm1", state_hz=60.0, camera_hz=30.0)
+    assert [viewed_key("arm1", s, slow) for s in ("state", "command", "camera/*")] == \
+        ["dfmp/arm1/display/state", "dfmp/arm1/command", "dfmp/arm1/display/camera/*"]
+    assert [viewed_key("arm1", s, fast) for s in ("state", "camera/*")] == ["dfmp/arm1/state", "dfmp/arm1/camera/*"]
     bus = BusConfig.from_env(settings=(("downsampling", json.dumps(downsampling("arm1", 30.0, 10.0))),))
     got: dict[str, int] = {}
     with Node("pub", "tool", "arm1", handle_signals=False) as pub, Node("view", "tool", "arm1", config=bus, handle_signals=False) as view:

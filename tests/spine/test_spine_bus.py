@@ -9,6 +9,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dfmp.bus import BusConfig, Node, RpcError, keys, local, spawn_process, stop_process
@@ -16,6 +17,7 @@ from dfmp.bus import process as bproc
 from dfmp.bus.selftest import (
     burst_main,
     demo_joint_state,
+    display_main,
     echo_main,
     mesh_member_main,
     publisher_main,
@@ -165,6 +167,31 @@ def test_a_blocking_publisher_loses_no_frame_to_a_slow_subscriber():
             done.set()
             stop_process(p, timeout_s=5.0)
     assert seqs == list(range(N_BURST)) and gaps.dropped == {"front": 0}
+
+
+def test_a_display_copy_carries_every_fifteenth_of_a_500_hz_state_by_its_stamps():
+    # a 500 Hz state (stamps 2 ms apart) with a 30 Hz display copy: the copy goes out when a stamp is >= 0.9 / 30 s
+    # after the last copied one, i.e. every 15th state (33 Hz), the same bytes on dfmp/<rid>/display/state
+    go, done, full, copies = bproc.event(), bproc.event(), [], []
+    assert keys.display(keys.state("disptest")) == "dfmp/disptest/display/state"
+    with pytest.raises(ConfigError, match="no display copy"):
+        keys.display("dfmp/disptest/display/state")
+    with Node("display-sub", kind="tool", robot_id="disptest", handle_signals=False) as node:
+        node.subscribe(keys.state("disptest"), JointState, full.append)
+        node.subscribe(keys.display(keys.state("disptest")), JointState, copies.append)
+        p = spawn_process(display_main, "disptest", 2_000_000, go, done)
+        go.set()
+        try:
+            assert wait_for(lambda: len(copies) >= 20, 60.0), f"{len(copies)} display copies, {len(full)} states"
+        finally:
+            done.set()
+            stop_process(p, timeout_s=5.0)
+    ticks = [c.stamp_ns // 2_000_000 for c in copies]
+    assert all(b - a == 15 for a, b in zip(ticks[:-1], ticks[1:], strict=True)), ticks  # none lost, none extra
+    by_stamp = {s.stamp_ns: s for s in full}
+    same = [c for c in copies if c.stamp_ns in by_stamp]
+    assert same and all(np.array_equal(c.position, by_stamp[c.stamp_ns].position) for c in same)
+    assert len(full) > 10 * len(copies)
 
 
 def test_node_disappears_from_liveliness_after_sigterm():

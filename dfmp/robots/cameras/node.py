@@ -75,7 +75,8 @@ def run_camera_node(config: CameraNodeConfig, bus: BusConfig | None = None, read
     c = config
     cam = open_camera(c.name, c.source, c.width, c.height, c.fps)
     with cam, Node(c.name, kind="camera", robot_id=c.robot_id, config=bus) as node:
-        pub = node.publisher(keys.camera(c.robot_id, c.name), block=True)  # this thread may wait: no frame lost
+        # this thread may wait on a slow subscriber (no frame lost); viewers get a copy that never waits
+        pub = node.publisher(keys.camera(c.robot_id, c.name), block=True, display_hz=keys.DISPLAY_CAMERA_HZ)
         if ready is not None:
             ready.set()
         loop = RateLoop(c.fps, WallClock())
