@@ -16,7 +16,7 @@ from dfmp.bench.paper.result import StudyResult, Table
 from dfmp.bench.paper.study import STUDIES, select
 from dfmp.bench.paper.systems import meets
 
-SECTIONS = ("tokenizers", "multimodality", "success", "convergence", "speed", "systems")
+SECTIONS = ("tokenizers", "multimodality", "success", "convergence", "speed", "systems", "vision")
 
 
 def test_profiles_validate_and_name_their_command():

@@ -73,6 +73,11 @@ class PaperConfig:
         device: torch device for training and for the policy in lock-step evaluation and rollouts.
         policies: the compared policies, DFMP first (default: every registered policy).
         tasks: the sim tasks of the success and multimodality studies.
+        vision_preset: camera preset of the camera row (``vision_cpu``: a small CNN that trains on a CPU;
+            ``vision_paper``: ResNet-18 GroupNorm, for a GPU), trained on ``pick_place`` from cameras and
+            proprioception only.
+        vision_steps: its training steps (None: the preset's).
+        vision_trials: evaluation episodes of the camera row and of the state run beside it.
     """
 
     profile: str
@@ -104,12 +109,15 @@ class PaperConfig:
     device: str = "cpu"
     policies: tuple[str, ...] = field(default_factory=registered_policies)
     tasks: tuple[str, ...] = field(default=TASKS)
+    vision_preset: str = "vision_cpu"
+    vision_steps: int | None = None
+    vision_trials: int = 50
 
     def __post_init__(self) -> None:
         positive = {"steps": self.steps, "checkpoints": self.checkpoints, "episodes": self.episodes,
                     "trials": self.trials, "rollouts": self.rollouts, "vocab": self.vocab,
                     "recon_chunks": self.recon_chunks, "speed_repeats": self.speed_repeats, "threads": self.threads,
-                    "workers": self.workers}
+                    "workers": self.workers, "vision_trials": self.vision_trials}
         bad = {k: v for k, v in positive.items() if int(v) < 1}
         if bad:
             raise PaperBenchError(f"these PaperConfig fields must be >= 1: {bad}")
@@ -124,6 +132,8 @@ class PaperConfig:
             raise PaperBenchError(f"policies must start with 'dfmp' and come from {known}, got {self.policies}")
         if sorted(set(self.tasks) - set(TASKS)) or self.token_task not in TASKS:
             raise PaperBenchError(f"tasks must come from {TASKS}, got tasks={self.tasks}, token_task={self.token_task!r}")
+        if self.vision_steps is not None and self.vision_steps < 1:
+            raise PaperBenchError(f"vision_steps must be >= 1 or None, got {self.vision_steps}")
         if self.eval_max_steps is not None and self.eval_max_steps < 1:
             raise PaperBenchError(f"eval_max_steps must be >= 1 or None, got {self.eval_max_steps}")
 
@@ -150,7 +160,7 @@ PROFILES: dict[str, PaperConfig] = {
     "tiny": PaperConfig(
         profile="tiny", preset="tiny", steps=2, batch_size=8, checkpoints=2, episodes=3, trials=1, eval_max_steps=8,
         rollouts=2, vocab=16, token_vocabs=(8, 16), recon_vocabs=(8, 16), recon_chunks=256, vq_steps=10,
-        speed_preset="tiny", speed_repeats=1, systems=("control",), systems_quick=True,
+        speed_preset="tiny", speed_repeats=1, systems=("control",), systems_quick=True, vision_steps=2, vision_trials=1,
     ),
     "quick": PaperConfig(
         profile="quick", preset="cpu_small", steps=2000, checkpoints=3, episodes=100, trials=10, rollouts=20, vocab=64,
@@ -159,7 +169,7 @@ PROFILES: dict[str, PaperConfig] = {
     ),
     "full": PaperConfig(
         profile="full", preset="paper", steps=20_000, checkpoints=5, episodes=100, trials=50, rollouts=100,
-        vocab=256, token_vocabs=(64, 256), device="cuda",
+        vocab=256, token_vocabs=(64, 256), device="cuda", vision_preset="vision_paper",
     ),
 }
 

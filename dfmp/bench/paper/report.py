@@ -162,7 +162,7 @@ def render(cfg: PaperConfig, specs: list[StudySpec], results: dict[str, StudyRes
         f"min of wall time (this invocation: {total_wall_s / 60:.1f} min, the rest from the cache).",
         f"Hardware: {hw}.",
         "",
-        f"Sizes: robot `{cfg.robot}` (sim, lock-step, state observations — no cameras), training preset `{cfg.preset}` "
+        f"Sizes: robot `{cfg.robot}` (sim, lock-step, state observations — no cameras, except the camera row of section 7), training preset `{cfg.preset}` "
         f"(U-Net {list(preset.down_dims)}, T_o={preset.T_o}, T_p={preset.T_p}, T_a={preset.T_a}), {cfg.steps} steps, "
         f"batch {cfg.batch_size or preset.batch_size}, {cfg.episodes} scripted demonstrations per task, checkpoints at steps "
         f"{cfg.checkpoint_steps()}, {cfg.trials} evaluation episodes per checkpoint"

@@ -127,28 +127,35 @@ class Workspace:
         return value
 
     # ---- data -------------------------------------------------------------------------------
-    def dataset(self, task: str) -> Path:
-        """The zarr dataset of ``cfg.episodes`` scripted ``task`` demonstrations (collected once)."""
+    def dataset(self, task: str, cameras: tuple[str, ...] = (), image_size: tuple[int, int] | None = None) -> Path:
+        """The zarr dataset of ``cfg.episodes`` scripted ``task`` demonstrations (collected once), state only or
+        with ``cameras`` rendered at ``image_size`` (H, W) [px] (its own folder ``<task>-<cams>-<H>x<W>``)."""
         import zarr
 
         from dfmp.collect.session import CollectConfig, run_collect
 
-        out = self.root / "data" / task
+        if cameras and image_size is None:
+            raise PaperBenchError("a camera dataset needs its image size")
+        name = task if not cameras else f"{task}-{'-'.join(cameras)}-{image_size[0]}x{image_size[1]}"
+        out = self.root / "data" / name
         store = out / "dataset.zarr"
         have = int(zarr.open(str(store), mode="r")["meta/episode_ends"].shape[0]) if (store / "meta").exists() else 0
         if have >= self.cfg.episodes:
             return store
-        self.log(f"collecting {self.cfg.episodes - have} scripted {task} episodes (lock-step, state only) -> {out}")
+        what = f"cameras {', '.join(cameras)} at {image_size[0]}x{image_size[1]}" if cameras else "state only"
+        self.log(f"collecting {self.cfg.episodes - have} scripted {task} episodes (lock-step, {what}) -> {out}")
         run_collect(CollectConfig(robot=self.cfg.robot, task=task, episodes=self.cfg.episodes - have, out=out, fast=True,
-                                  cameras=(), seed=self.cfg.seed + have, resume=have > 0), progress=False)
+                                  cameras=tuple(cameras), **({"image_hw": tuple(image_size)} if cameras else {}),
+                                  seed=self.cfg.seed + have, resume=have > 0), progress=False)
         return store
 
     # ---- training ---------------------------------------------------------------------------
-    def _spec(self, task: str, policy: str, tokenizer: str | None, vocab: int | None) -> dict[str, Any]:
+    def _spec(self, task: str, policy: str, tokenizer: str | None, vocab: int | None, preset: str | None,
+              steps: int | None) -> dict[str, Any]:
         c = self.cfg
-        return {"task": task, "policy": policy, "tokenizer": tokenizer, "vocab": vocab, "preset": c.preset,
-                "steps": c.steps, "batch_size": c.batch_size, "seed": c.seed, "episodes": c.episodes, "robot": c.robot,
-                "overrides": self.policy_overrides(policy, tokenizer)}
+        return {"task": task, "policy": policy, "tokenizer": tokenizer, "vocab": vocab, "preset": preset or c.preset,
+                "steps": int(steps or c.steps), "batch_size": c.batch_size, "seed": c.seed, "episodes": c.episodes,
+                "robot": c.robot, "overrides": self.policy_overrides(policy, tokenizer)}
 
     def policy_overrides(self, policy: str, tokenizer: str | None) -> dict[str, Any]:
         """Policy config keys of a run: ``cfg.dfmp`` for DFMP (without ``label_sigma`` where ``tokenizer``
@@ -162,23 +169,28 @@ class Workspace:
             keys.pop("label_sigma", None)
         return keys
 
-    def train(self, task: str, policy: str, tokenizer: str | None = None, vocab: int | None = None) -> TrainedRun:
+    def train(self, task: str, policy: str, tokenizer: str | None = None, vocab: int | None = None,
+              preset: str | None = None, steps: int | None = None) -> TrainedRun:
         """``policy`` trained on ``task`` with snapshots at ``cfg.checkpoint_steps()`` (trained once).
 
-        ``tokenizer`` / ``vocab`` apply to DFMP (None: bin at ``cfg.vocab``).
+        ``tokenizer`` / ``vocab`` apply to DFMP (None: bin at ``cfg.vocab``). ``preset`` / ``steps``: another
+        preset than ``cfg.preset`` (a camera preset trains on a dataset with its cameras), trained ``steps``
+        with one snapshot at the end (None: the profile's steps and checkpoints).
         """
         if policy == "dfmp":
             tokenizer, vocab = tokenizer or "bin", int(vocab or self.cfg.vocab)
         elif tokenizer is not None or vocab is not None:
             raise PaperBenchError(f"tokenizer/vocab apply to dfmp only, not to {policy!r}")
-        spec = self._spec(task, policy, tokenizer, vocab)
+        spec = self._spec(task, policy, tokenizer, vocab, preset, steps)
         digest = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:8]
         label = policy if tokenizer in (None, "bin") and vocab in (None, self.cfg.vocab) else f"{policy}-{tokenizer}{vocab}"
+        label += f"-{preset}" if preset not in (None, self.cfg.preset) else ""
         home = self.root / "runs" / task / f"{label}-{digest}"
         timing_file = home / "timing.json"
         timing: dict[str, float] = json.loads(timing_file.read_text()) if timing_file.exists() else {}
         checkpoints = []
-        for step in self.cfg.checkpoint_steps():
+        snapshots = self.cfg.checkpoint_steps() if steps is None else [int(steps)]
+        for step in snapshots:
             snap = home / f"step_{step:06d}"
             if not (snap / "model.safetensors").exists():
                 timing[str(step)] = self._train_slice(spec, home, step, label)
@@ -188,10 +200,11 @@ class Workspace:
                     shutil.copy2(home / "train" / f, snap / f)
             checkpoints.append(Checkpoint(step, snap))
         _write_json(home / "spec.json", spec)
-        walls = tuple(float(timing.get(str(s), float("nan"))) for s in self.cfg.checkpoint_steps())
+        walls = tuple(float(timing.get(str(s), float("nan"))) for s in snapshots)
         return TrainedRun(task, policy, label, home, tuple(checkpoints), walls)
 
     def _train_slice(self, spec: dict[str, Any], home: Path, until: int, label: str) -> float:
+        from dfmp.train.presets import get_preset
         from dfmp.train.trainer import TrainConfig, train
 
         c = self.cfg
@@ -199,13 +212,14 @@ class Workspace:
         resume = (run_dir / "config.json").exists()
         if resume and json.loads((run_dir / "config.json").read_text()).get("step", 0) >= until:
             return 0.0  # trained past this step already (a snapshot was lost): reuse the newest weights
-        dataset = self.dataset(spec["task"])
-        self.log(f"training {label} on {spec['task']} to step {until}/{c.steps} ({c.preset}, {c.device})")
+        p = get_preset(spec["preset"])
+        dataset = self.dataset(spec["task"], p.cameras, p.image_size if p.cameras else None)
+        self.log(f"training {label} on {spec['task']} to step {until}/{spec['steps']} ({spec['preset']}, {c.device})")
         t0 = time.perf_counter()
         with torch_threads(c.threads):
             train(TrainConfig(
-                dataset=str(dataset), out=str(run_dir), policy=spec["policy"], preset=c.preset,
-                tokenizer=spec["tokenizer"], vocab=spec["vocab"], steps=c.steps, until=until, batch_size=c.batch_size,
+                dataset=str(dataset), out=str(run_dir), policy=spec["policy"], preset=spec["preset"],
+                tokenizer=spec["tokenizer"], vocab=spec["vocab"], steps=spec["steps"], until=until, batch_size=c.batch_size,
                 device=c.device, seed=c.seed, val_fraction=0.0, val_every=10**9, checkpoint_every=10**9,
                 log_every=max(1, min(50, c.steps // 10)), resume=resume, progress=False,
                 policy_overrides=spec["overrides"],
@@ -213,24 +227,30 @@ class Workspace:
         return time.perf_counter() - t0
 
     # ---- evaluation -------------------------------------------------------------------------
-    def evaluate(self, ckpt: Checkpoint, task: str, trials: int | None = None) -> dict[str, Any]:
+    def evaluate(self, ckpt: Checkpoint, task: str, trials: int | None = None,
+                 sampling: dict[str, Any] | None = None) -> dict[str, Any]:
         """Lock-step success of ``ckpt`` on ``task`` over ``trials`` episodes (``dfmp.deploy.eval``), cached.
 
         Returns ``EvalResult.to_json()`` plus ``successes`` (int) and ``per_episode`` success flags.
-        Every checkpoint is evaluated on the same episode seeds (paired comparison).
+        Every checkpoint is evaluated on the same episode seeds (paired comparison). ``sampling``: DFMP
+        sampling settings applied to the loaded checkpoint (``InferencePolicy.set_sampling``; None: as saved).
         """
         n = int(trials or self.cfg.trials)
         seed = self.cfg.seed + EVAL_SEED_OFFSET
-        path = ckpt.path / f"eval-{task}-n{n}-s{seed}-t{self.cfg.eval_max_steps or 'task'}.json"
+        tag = "".join(f"-{k}{v}" for k, v in sorted((sampling or {}).items()))
+        path = ckpt.path / f"eval-{task}-n{n}-s{seed}-t{self.cfg.eval_max_steps or 'task'}{tag}.json"
         if path.exists():
             return json.loads(path.read_text())
         from dfmp.deploy.eval import EvalConfig, evaluate
         from dfmp.train.inference import InferencePolicy
 
-        self.log(f"evaluating {ckpt.path.parent.name}@{ckpt.step} on {task}: {n} episodes")
+        self.log(f"evaluating {ckpt.path.parent.name}@{ckpt.step} on {task}: {n} episodes{tag.replace('-', ' ')}")
+        policy = InferencePolicy.load(ckpt.path, device=self.cfg.device)
+        if sampling:
+            policy.set_sampling(dict(sampling))
         with torch_threads(1):
-            res = evaluate(InferencePolicy.load(ckpt.path, device=self.cfg.device),
-                           EvalConfig(task=task, robot=self.cfg.robot, episodes=n, seed=seed, max_steps=self.cfg.eval_max_steps))
+            res = evaluate(policy, EvalConfig(task=task, robot=self.cfg.robot, episodes=n, seed=seed,
+                                              max_steps=self.cfg.eval_max_steps))
         out = {**res.to_json(), "successes": sum(e.success for e in res.per_episode),
                "per_episode": [bool(e.success) for e in res.per_episode], "seed": seed, "step": ckpt.step}
         _write_json(path, out)
