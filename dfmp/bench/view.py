@@ -25,6 +25,8 @@ from pathlib import Path
 from dfmp.bench._util import quick, row
 
 CAMERAS = "front,side,wrist"
+# what a client should see at the view's defaults (--state-hz 30, --camera-hz 10) [Hz]
+_RATE_TARGETS = {"/state": "~30", "/command": "~30", **{f"/camera/{c}": "~10" for c in CAMERAS.split(",")}}
 
 
 def _cpu_s(pid: int) -> float:
@@ -54,15 +56,18 @@ def _cpu_by_part(pid: int) -> dict[str, float]:
     return out
 
 
-def _client(port: int, stop: threading.Event, counts: dict, first: list, pid: int) -> None:
+def _client(port: int, stop: threading.Event, counts: dict, first: list, pid: int, spans: dict) -> None:
     """Watch every topic of the view on ``port`` (as Foxglove would) until ``stop``, counting messages per
-    topic; the first message stamps the start of the measurement into ``first``."""
+    topic and the arrival times of each topic's first and last message (``spans``, perf_counter [s]); the first
+    message stamps the start of the measurement into ``first``."""
     from dfmp.collect.view_client import watch
 
     def on_message(topic: str, _t: int, _payload: bytes) -> None:
         if not first:  # streaming starts: measure from here
             first.append((time.perf_counter(), _cpu_s(pid), _cpu_by_part(pid)))
         counts[topic] = counts.get(topic, 0) + 1
+        now = time.perf_counter()
+        spans[topic] = (spans.get(topic, (now, now))[0], now)
 
     asyncio.run(watch(port, on_message, None, deadline_s=3600, stop=stop))
 
@@ -100,8 +105,8 @@ def run() -> list[dict]:
             if port is None:
                 raise RuntimeError("dfmp view did not report its port")
             threading.Thread(target=lambda: [_ for _ in iter(view.stdout.readline, "")], daemon=True).start()  # keep the pipe drained
-            stop, counts, first = threading.Event(), {}, []
-            client = threading.Thread(target=_client, args=(port, stop, counts, first, view.pid), daemon=True)
+            stop, counts, first, spans = threading.Event(), {}, [], {}
+            client = threading.Thread(target=_client, args=(port, stop, counts, first, view.pid, spans), daemon=True)
             client.start()
             out = _collect(env, tmp / "c", seconds)
             if not first:
@@ -118,6 +123,8 @@ def run() -> list[dict]:
         row("view", f"view process CPU beside a live collect, 3 cams, {seconds} s episode", 100 * cpu / wall, "% of one core", "<= 5 %"),
         *(row("view", f"  of which {part}", 100 * v / wall, "% of one core") for part, v in sorted(parts.items())),
         row("view", "messages received by the Foxglove client", sum(counts.values()), "msgs"),
+        *(row("view", f"  {topic} at the client (first to last message)", (n - 1) / (spans[topic][1] - spans[topic][0]), "Hz",
+              _RATE_TARGETS[topic]) for topic, n in sorted(counts.items()) if topic in _RATE_TARGETS and n > 1),
         row("view", "collect with the view: camera frames lost", _last(r"frames lost (\d+)", text), "frames", "0"),
         row("view", "collect with the view: recorder drops", _last(r"recorder drops (\d+)", text), "msgs", "0"),
         row("view", "collect without the view: camera frames lost", _last(r"frames lost (\d+)", btext), "frames"),

@@ -55,6 +55,10 @@ DISPLAY_STATE_HZ = 30.0
 """Rate of the state's display copy [Hz]: what a viewer draws, so a 500 Hz state never reaches it."""
 DISPLAY_CAMERA_HZ = 10.0
 """Rate of each camera's display copy [Hz]."""
+DISPLAY_GAP = 0.9
+"""A message goes out as a display copy once its stamp is this share of the copy's period after the last copy's:
+a copy is not lost to jitter of the source's stamps (30 Hz frames -> every 3rd at 10 Hz; 500 Hz states -> every
+15th, 33 Hz, at 30 Hz)."""
 
 
 def display(key: str) -> str:

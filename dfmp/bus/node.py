@@ -253,8 +253,7 @@ class Node:
                                                      reliability=zenoh.Reliability.BEST_EFFORT,
                                                      congestion_control=zenoh.CongestionControl.DROP)
             self._declared.append(display)
-        # 0.9 of the period: a copy is not lost to jitter of the source's stamps (30 of 30 Hz frames, 3 gaps of 33.3 ms)
-        return Publisher(self, key, zpub, display, int(0.9e9 / display_hz) if display_hz > 0 else 0)
+        return Publisher(self, key, zpub, display, int(keys.DISPLAY_GAP * 1e9 / display_hz) if display_hz > 0 else 0)
 
     def subscribe(self, key: str, msg_type: type[M] | None, callback: Callable[..., None],
                   with_attachment: bool = False) -> None:

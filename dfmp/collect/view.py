@@ -20,7 +20,7 @@ and of each camera (about 10 Hz) that their publishers put beside the full strea
 best effort: a slow view never makes a camera wait), so the full-rate streams never reach its session; asked for
 more than those rates (``state_hz`` > 30, ``camera_hz`` > 10) it subscribes to the full streams instead. Its own
 Zenoh session downsamples on ingress (in Zenoh, before any Python runs) the display streams to ``state_hz``
-(30 Hz) and each camera to ``camera_hz`` (10 Hz); what passes waits in a ring of one sample per key (of 16 for the cameras) that one Python thread
+(30 Hz) and each camera to ``camera_hz`` (10 Hz); what passes waits in a ring of 4 samples per key (16 for the cameras) that one Python thread
 reads at the display rate, so Python wakes 30 times a second however fast the robot publishes; a
 message no client subscribed to is neither decoded nor encoded. Chunks, episode events and safety
 rejections come each through a callback (every one counts).
@@ -119,12 +119,21 @@ def downsampling(robot_id: str, state_hz: float, camera_hz: float) -> list[dict]
 
     Zenoh drops a sample that comes sooner than 1/freq after the last one it let through on that key,
     before any Python runs. The rules start with ``**/`` so they also match under a Zenoh ``namespace``.
+    Every rule has the display copies' slack (:data:`keys.DISPLAY_GAP`: a sample may come 0.9/freq after the last):
+    a rule at exactly a source's rate drops each sample that arrives a little early (measured: 30 Hz commands
+    reached the client at 23 Hz, 30 Hz frames thinned to 10 Hz at 2.3-3.7 Hz). The publishers' display copies
+    (state, cameras) come at about their own rate already: they are thinned only below it.
     """
     ns = keys.ns(robot_id)
-    subs = (*DISPLAY, *EXTRA_STREAMS)
-    rules = [{"key_expr": f"**/{ns}/{p}{sub}", "freq": float(state_hz)} for p in ("", "display/") for sub in subs] if state_hz > 0 else []
-    if camera_hz > 0:
-        rules += [{"key_expr": f"**/{ns}/{p}{CAMERAS}", "freq": float(camera_hz)} for p in ("", "display/")]
+    rules = []
+    for subs, hz, copy_hz in (((*DISPLAY, *EXTRA_STREAMS), state_hz, keys.DISPLAY_STATE_HZ),
+                              ((CAMERAS,), camera_hz, keys.DISPLAY_CAMERA_HZ)):
+        if hz <= 0:
+            continue
+        rules += [{"key_expr": f"**/{ns}/{sub}", "freq": float(hz) / keys.DISPLAY_GAP} for sub in subs]
+        if hz < copy_hz:
+            rules += [{"key_expr": f"**/{ns}/display/{sub}", "freq": float(hz) / keys.DISPLAY_GAP}
+                      for sub in subs if sub in ("state", CAMERAS)]
     return [{"messages": ["put"], "flows": ["ingress"], "rules": rules}] if rules else []
 
 
@@ -337,7 +346,9 @@ def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any
         import zenoh
 
         for sub in (*DISPLAY, CAMERAS, *(EXTRA_STREAMS if config.all_streams else ())):  # only these keys travel here
-            capacity = 16 if sub == CAMERAS else 1  # the latest sample (of each camera): Rust keeps it, no Python runs
+            # what came since the last poll (ingress already thinned it): Rust keeps it, no Python runs; with one
+            # slot a 30 Hz stream polled at 30 Hz lost a sample whenever two arrived between polls
+            capacity = 16 if sub == CAMERAS else 4
             rings.append(node.session.declare_subscriber(viewed_key(rid, sub, config), zenoh.handlers.RingChannel(capacity)))
         for sub in EVERY:  # each of these matters: a callback per sample
             node.subscribe_raw(f"{keys.ns(rid)}/{sub}", view.on_payload)

@@ -77,6 +77,13 @@ def test_the_views_own_session_downsamples_the_display_keys_in_zenoh(private_bus
     assert [viewed_key("arm1", s, slow) for s in ("state", "command", "camera/*")] == \
         ["dfmp/arm1/display/state", "dfmp/arm1/command", "dfmp/arm1/display/camera/*"]
     assert [viewed_key("arm1", s, fast) for s in ("state", "camera/*")] == ["dfmp/arm1/state", "dfmp/arm1/camera/*"]
+    # the display copies come at 30 / 10 Hz already: thinned only below that, with the copies' slack
+    def display_rules(hz: float, cam_hz: float) -> dict:
+        return {r["key_expr"]: r["freq"] for r in downsampling("arm1", hz, cam_hz)[0]["rules"] if "/display/" in r["key_expr"]}
+
+    assert display_rules(30.0, 10.0) == {}
+    assert display_rules(10.0, 5.0) == pytest.approx({"**/dfmp/arm1/display/state": 10 / 0.9,
+                                                      "**/dfmp/arm1/display/camera/*": 5 / 0.9})
     bus = BusConfig.from_env(settings=(("downsampling", json.dumps(downsampling("arm1", 30.0, 10.0))),))
     got: dict[str, int] = {}
     with Node("pub", "tool", "arm1", handle_signals=False) as pub, Node("view", "tool", "arm1", config=bus, handle_signals=False) as view:
