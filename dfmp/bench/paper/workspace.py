@@ -144,9 +144,21 @@ class Workspace:
             return store
         what = f"cameras {', '.join(cameras)} at {image_size[0]}x{image_size[1]}" if cameras else "state only"
         self.log(f"collecting {self.cfg.episodes - have} scripted {task} episodes (lock-step, {what}) -> {out}")
-        run_collect(CollectConfig(robot=self.cfg.robot, task=task, episodes=self.cfg.episodes - have, out=out, fast=True,
-                                  cameras=tuple(cameras), **({"image_hw": tuple(image_size)} if cameras else {}),
-                                  seed=self.cfg.seed + have, resume=have > 0), progress=False)
+        cc = CollectConfig(robot=self.cfg.robot, task=task, episodes=self.cfg.episodes - have, out=out, fast=True,
+                           cameras=tuple(cameras), **({"image_hw": tuple(image_size)} if cameras else {}),
+                           seed=self.cfg.seed + have, resume=have > 0)
+        if not cameras:
+            run_collect(cc, progress=False)
+            return store
+        # renders in a process of their own: with the collect's EGL contexts left in this process, the training that
+        # followed died in a segfault (libc, 100 camera episodes, the quick profile)
+        import multiprocessing
+
+        p = multiprocessing.get_context("spawn").Process(target=run_collect, args=(cc,), kwargs={"progress": False})
+        p.start()
+        p.join()
+        if p.exitcode != 0:
+            raise PaperBenchError(f"collecting the {task} camera dataset into {out} failed (exit code {p.exitcode})")
         return store
 
     # ---- training ---------------------------------------------------------------------------
