@@ -2,7 +2,8 @@
 
 ``tiny`` checks the whole pipeline in about a minute of CPU time (its numbers mean nothing);
 ``quick`` fits in about an hour on 2 shared CPU cores (the demo's ``cpu_small`` U-Net [64, 128] at
-batch 64, 2000 steps, 100 demonstrations, 10 trials per checkpoint, 20 rollouts, two worker processes); ``full`` follows the paper (its
+batch 64, 2000 steps, 100 demonstrations, 10 trials per checkpoint, 20 rollouts, two worker processes; its camera row, study ``vision``, adds ~35 min: a camera
+collect and 5000 ``vision_cpu`` steps); ``full`` follows the paper (its
 network, 20k steps, 50 trials, 100 rollouts) and is sized for a GPU. Every field can be
 replaced with :meth:`PaperConfig.replace` (the CLI's ``--device``, ``--root``).
 """

@@ -55,8 +55,11 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
                                "inference_ms_p50": [one["inference_ms_p50"], demo["inference_ms_p50"]]}
     cam, st = data[vision.label], data[state.label]
     findings = (f"from cameras DFMP succeeds in {pct(cam['demo'], n)} of {TASK} with the demo's sampling and "
-                f"{pct(cam['one_chunk'], n)} with one chunk per inference; the state policy, which reads the object "
-                f"poses, {pct(st['demo'], n)} and {pct(st['one_chunk'], n)} on the same episodes.",)
+                f"{pct(cam['one_chunk'], n)} with one chunk per inference ({cfg.vision_preset}, {cam['step']} steps, "
+                f"{cam['train_s']:.0f} s of training); the state policy, which reads the object poses, "
+                f"{pct(st['demo'], n)} and {pct(st['one_chunk'], n)} on the same episodes ({cfg.preset}, the success "
+                f"table's run: {st['step']} steps, {st['train_s']:.0f} s) — unequal budgets, so this row says that "
+                "cameras suffice, not which observation is better.",)
     return StudyResult(
         name="vision",
         tables=(Table(f"{TASK}, lock-step, the same {n} episodes for every cell (Wilson 95 % interval); one chunk per "
