@@ -178,14 +178,14 @@ def _vision_demo_latency(policy, one: dict) -> list[dict]:
     consensus over 10 steps it used before, both compiled fp32 on this thread count, B=1."""
     import torch
 
-    from dfmp.deploy.demo import sampling, vision_config
+    from dfmp.deploy.demo import DemoConfig, sampling, vision_config
     from dfmp.train.inference import prepare_for_inference
 
     prepare_for_inference(policy, torch.device("cpu"), "fp32", True)
     demo = sampling(vision_config())
     label = f"{demo['samples']} chunks / {demo['consensus']} averaged, {demo['flow_steps']} steps"
     out, ms = [], {}
-    for key, settings in (("demo", demo), ("16/8, 10 steps", {**demo, "samples": 16, "consensus": 8, "flow_steps": 10})):
+    for key, settings in (("demo", demo), ("16/8, 10 steps", sampling(DemoConfig()))):  # the state demo's, used before
         policy.config.update(settings)
         gen = torch.Generator().manual_seed(0)
         with torch.inference_mode():

@@ -25,8 +25,6 @@ from pathlib import Path
 from dfmp.bench._util import quick, row
 
 CAMERAS = "front,side,wrist"
-# what a client should see at the view's defaults (--state-hz 30, --camera-hz 10) [Hz]
-_RATE_TARGETS = {"/state": "~30", "/command": "~30", **{f"/camera/{c}": "~10" for c in CAMERAS.split(",")}}
 
 
 def _cpu_s(pid: int) -> float:
@@ -119,12 +117,17 @@ def run() -> list[dict]:
             view.terminate()
             view.wait(20)
     text, btext = out.stdout + out.stderr, base.stdout + base.stderr
+    from dfmp.collect.view import ViewConfig
+
+    view_cfg = ViewConfig()  # what a client should see at the view's defaults (--state-hz, --camera-hz) [Hz]
+    rate_targets = {"/state": f"~{view_cfg.state_hz:g}", "/command": f"~{view_cfg.state_hz:g}",
+                    **{f"/camera/{c}": f"~{view_cfg.camera_hz:g}" for c in CAMERAS.split(",")}}
     return [
         row("view", f"view process CPU beside a live collect, 3 cams, {seconds} s episode", 100 * cpu / wall, "% of one core", "<= 5 %"),
         *(row("view", f"  of which {part}", 100 * v / wall, "% of one core") for part, v in sorted(parts.items())),
         row("view", "messages received by the Foxglove client", sum(counts.values()), "msgs"),
         *(row("view", f"  {topic} at the client (first to last message)", (n - 1) / (spans[topic][1] - spans[topic][0]), "Hz",
-              _RATE_TARGETS[topic]) for topic, n in sorted(counts.items()) if topic in _RATE_TARGETS and n > 1),
+              rate_targets[topic]) for topic, n in sorted(counts.items()) if topic in rate_targets and n > 1),
         row("view", "collect with the view: camera frames lost", _last(r"frames lost (\d+)", text), "frames", "0"),
         row("view", "collect with the view: recorder drops", _last(r"recorder drops (\d+)", text), "msgs", "0"),
         row("view", "collect without the view: camera frames lost", _last(r"frames lost (\d+)", btext), "frames"),

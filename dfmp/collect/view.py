@@ -81,6 +81,7 @@ DISPLAY = ("state", "command")  # sub-keys viewed at state_hz: only the latest s
 EXTRA_STREAMS = ("leader", "objects", "ee_pose")  # also, with ViewConfig.all_streams (each one more 100-500 Hz stream)
 CAMERAS = "camera/*"  # each camera at camera_hz
 EVERY = ("policy/chunk", "episode/events", "command/rejected")  # sub-keys of which every sample is viewed
+COPIES = {"state": keys.DISPLAY_STATE_HZ, CAMERAS: keys.DISPLAY_CAMERA_HZ}  # streams whose publishers put a display copy, its rate [Hz]
 
 
 @dataclass(frozen=True)
@@ -126,14 +127,12 @@ def downsampling(robot_id: str, state_hz: float, camera_hz: float) -> list[dict]
     """
     ns = keys.ns(robot_id)
     rules = []
-    for subs, hz, copy_hz in (((*DISPLAY, *EXTRA_STREAMS), state_hz, keys.DISPLAY_STATE_HZ),
-                              ((CAMERAS,), camera_hz, keys.DISPLAY_CAMERA_HZ)):
+    for subs, hz in (((*DISPLAY, *EXTRA_STREAMS), state_hz), ((CAMERAS,), camera_hz)):
         if hz <= 0:
             continue
         rules += [{"key_expr": f"**/{ns}/{sub}", "freq": float(hz) / keys.DISPLAY_GAP} for sub in subs]
-        if hz < copy_hz:
-            rules += [{"key_expr": f"**/{ns}/display/{sub}", "freq": float(hz) / keys.DISPLAY_GAP}
-                      for sub in subs if sub in ("state", CAMERAS)]
+        rules += [{"key_expr": f"**/{ns}/display/{sub}", "freq": float(hz) / keys.DISPLAY_GAP}
+                  for sub in subs if sub in COPIES and hz < COPIES[sub]]
     return [{"messages": ["put"], "flows": ["ingress"], "rules": rules}] if rules else []
 
 
@@ -141,9 +140,8 @@ def viewed_key(robot_id: str, sub: str, config: ViewConfig) -> str:
     """The key the view subscribes to for stream ``sub``: the publisher's display copy (:func:`keys.display`) of
     the state and the cameras when the view's rate is at most the copy's, else the full stream."""
     key = f"{keys.ns(robot_id)}/{sub}"
-    if (sub == "state" and config.state_hz <= keys.DISPLAY_STATE_HZ) or (sub == CAMERAS and config.camera_hz <= keys.DISPLAY_CAMERA_HZ):
-        return keys.display(key)
-    return key
+    hz = config.camera_hz if sub == CAMERAS else config.state_hz
+    return keys.display(key) if sub in COPIES and hz <= COPIES[sub] else key
 
 
 class LiveView:

@@ -147,10 +147,7 @@ class Workspace:
         cc = CollectConfig(robot=self.cfg.robot, task=task, episodes=self.cfg.episodes - have, out=out, fast=True,
                            cameras=tuple(cameras), **({"image_hw": tuple(image_size)} if cameras else {}),
                            seed=self.cfg.seed + have, resume=have > 0)
-        if not cameras:
-            run_collect(cc, progress=False)
-            return store
-        # renders in a process of their own: with the collect's EGL contexts left in this process, the training that
+        # in a process of its own: with a camera collect's EGL contexts left in this process, the training that
         # followed died in a segfault (libc, 100 camera episodes, the quick profile)
         import multiprocessing
 
@@ -158,7 +155,7 @@ class Workspace:
         p.start()
         p.join()
         if p.exitcode != 0:
-            raise PaperBenchError(f"collecting the {task} camera dataset into {out} failed (exit code {p.exitcode})")
+            raise PaperBenchError(f"collecting the {task} dataset into {out} failed (exit code {p.exitcode})")
         return store
 
     # ---- training ---------------------------------------------------------------------------
@@ -233,7 +230,7 @@ class Workspace:
                 dataset=str(dataset), out=str(run_dir), policy=spec["policy"], preset=spec["preset"],
                 tokenizer=spec["tokenizer"], vocab=spec["vocab"], steps=spec["steps"], until=until, batch_size=c.batch_size,
                 device=c.device, seed=c.seed, val_fraction=0.0, val_every=10**9, checkpoint_every=10**9,
-                log_every=max(1, min(50, c.steps // 10)), resume=resume, progress=False,
+                log_every=max(1, min(50, spec["steps"] // 10)), resume=resume, progress=False,
                 policy_overrides=spec["overrides"],
             ))
         return time.perf_counter() - t0
