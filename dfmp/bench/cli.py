@@ -25,10 +25,13 @@ bench_app = typer.Typer(help="Benchmarks: reproduce the paper's claims (speed fi
 def paper_cmd(
     quick: bool = typer.Option(False, "--quick", help="Small networks, fewer steps and trials: about an hour on 2 CPU cores."),
     tiny: bool = typer.Option(False, "--tiny", help="Pipeline check in under a minute (numbers mean nothing)."),
+    rank: bool = typer.Option(False, "--rank", help="The quick networks with 50 episodes per figure and baselines trained "
+                              "for DFMP's wall time, so intervals can rank the policies (cached, resumable; its headline "
+                              "study: --only ablation, about 1.5 h on 2 CPU cores)."),
     out: Path = typer.Option(Path("BENCHMARKS.md"), "--out", help="Markdown file to write."),
     figures: Path = typer.Option(None, "--figures", help="Folder of the PNGs (default: docs/bench next to --out)."),
     only: str = typer.Option(None, "--only", help="Comma-separated studies: tokenizers, multimodality, success, "
-                             "convergence, speed, systems (default: all)."),
+                             "convergence, speed, systems, vision, ablation (default: all)."),
     root: Path = typer.Option(Path("runs/paper"), "--root", help="Cache of datasets, checkpoints and evaluations."),
     device: str = typer.Option(None, "--device", help="torch device for training and evaluation (default: the profile's; "
                                "full uses cuda)."),
@@ -38,7 +41,7 @@ def paper_cmd(
     """Reproduce the paper's claims on the sim tasks and write BENCHMARKS.md with tables and plots.
 
     Studies: tokenizers (Fig. 6), multimodality (Fig. 5), success (Table 1), convergence (Fig. 7),
-    speed (Fig. 9), systems. Datasets, checkpoints and evaluations are cached under --root, so a
+    speed (Fig. 9), systems, vision (Table 1's camera row), ablation (what makes one DFMP chunk coherent). Datasets, checkpoints and evaluations are cached under --root, so a
     re-run reuses them and the Markdown is rewritten after every study.
 
     Example: [bold]dfmp bench paper --quick[/bold]
@@ -47,15 +50,15 @@ def paper_cmd(
 
     console = Console(stderr=True)
     try:
-        if quick and tiny:
-            raise DfmpError("choose one of --quick and --tiny")
+        if quick + tiny + rank > 1:
+            raise DfmpError("choose one of --quick, --tiny and --rank")
         from dfmp.bench.paper.config import get_profile
         from dfmp.bench.paper.runner import run_paper
         from dfmp.bench.paper.study import select
 
         names = [s.strip() for s in only.split(",") if s.strip()] if only else None
         select(names)  # unknown names fail here, before any work
-        cfg = get_profile("tiny" if tiny else "quick" if quick else "full")
+        cfg = get_profile("tiny" if tiny else "quick" if quick else "rank" if rank else "full")
         changes = {"root": root, **({"device": device} if device else {}), **({"workers": workers} if workers else {})}
         import torch
 

@@ -326,7 +326,8 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
     shapes = policy.shapes
     hz = float(pconf.get("control_hz") or 30.0)
     check_policy_fits(policy, robot, space, action_dim(spec, space))
-    switch = resolve_switch(config.switch, policy.supports_prefix, str(pconf.get("policy") or "this"))
+    switch = resolve_switch(config.switch, policy.supports_prefix, str(pconf.get("policy") or "this"),
+                            getattr(policy, "prefix_by_default", None))
     if getattr(policy, "compiled", False):
         # compile now, before the task makes a MuJoCo (EGL) context in this process: the compiler stack
         # crashes when first imported after one, and the first episode's chunks are not the compile's

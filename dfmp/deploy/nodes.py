@@ -534,7 +534,9 @@ def launch(
     from dfmp.train.policies import POLICIES
 
     cfg = ckpt.load_config(run_dir)  # a missing, malformed or unfitting run fails here, before any process starts
-    switch = resolve_switch(switch, POLICIES.get(cfg["policy"]).SUPPORTS_PREFIX, cfg["policy"])
+    policy_cls = POLICIES.get(cfg["policy"])
+    switch = resolve_switch(switch, policy_cls.continues_plans(cfg["policy_config"], cfg["shapes"]), cfg["policy"],
+                            policy_cls.PREFIX_BY_DEFAULT)
     log.info("chunk switching: %s", switch.value)
     check_free(robot_id, bus)  # a robot another commander holds: refused, naming it
     space_name = (cfg.get("action_space") or "joint").upper()

@@ -22,7 +22,8 @@ Switching between chunks, :class:`SwitchMode`:
   space during its Euler steps (inpainting). Only for a policy that supports it (``SUPPORTS_PREFIX``).
 
 :func:`resolve_switch` picks the mode that runs: the one asked for, or by default ``PREFIX`` for a
-policy that can continue a plan (DFMP) and ``REPLACE`` for one that cannot (diffusion, flow, IMLE);
+policy that can continue a plan (DFMP) and ``REPLACE`` for one that cannot (diffusion, IMLE) or does so only
+when asked (flow: its real-time-chunking inpainting, compared in the paper bench's ``continuation`` study);
 ``PREFIX`` asked of a policy that cannot is refused.
 
 A chunk covers ``[time_of(0), time_of(T - 1) + dt_ns)``; inside it the action is interpolated
@@ -55,20 +56,23 @@ AUTO = "auto"
 """The switch-mode request meaning "what the policy supports best" (see :func:`resolve_switch`)."""
 
 
-def resolve_switch(requested: SwitchMode | str | None, supports_prefix: bool, policy: str = "this") -> SwitchMode:
+def resolve_switch(requested: SwitchMode | str | None, supports_prefix: bool, policy: str = "this",
+                   auto_prefix: bool | None = None) -> SwitchMode:
     """The switching mode in effect for a policy.
 
     Args:
         requested: a :class:`SwitchMode` (or its value), or None / ``"auto"``: ``PREFIX`` when the policy
-            supports it, else ``REPLACE``.
+            supports it (and ``auto_prefix``), else ``REPLACE``.
         supports_prefix: whether the policy can continue a plan (``Predictor.supports_prefix``).
         policy: the policy's name, for the error message.
+        auto_prefix: whether ``auto`` picks ``PREFIX`` for a policy that supports it (None: yes; the flow
+            baseline's inpainting is there to be compared, ``Policy.PREFIX_BY_DEFAULT``, and it deploys with replace).
 
     Raises:
         DeployError: an unknown mode, or ``PREFIX`` for a policy that cannot continue a plan.
     """
     if requested is None or requested == AUTO:
-        return SwitchMode.PREFIX if supports_prefix else SwitchMode.REPLACE
+        return SwitchMode.PREFIX if supports_prefix and auto_prefix is not False else SwitchMode.REPLACE
     try:
         mode = SwitchMode(requested)
     except ValueError:

@@ -230,7 +230,12 @@ class InferencePolicy:
     @property
     def supports_prefix(self) -> bool:
         """Whether this policy can continue a plan (:attr:`Policy.SUPPORTS_PREFIX`; DFMP can)."""
-        return bool(self.policy.SUPPORTS_PREFIX)
+        return bool(getattr(self.policy, "supports_prefix", self.policy.SUPPORTS_PREFIX))
+
+    @property
+    def prefix_by_default(self) -> bool:
+        """Whether ``--switch auto`` continues plans with this policy (:attr:`Policy.PREFIX_BY_DEFAULT`)."""
+        return bool(self.policy.PREFIX_BY_DEFAULT)
 
     def prefix(self, actions: np.ndarray, known_steps: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The sampler prefix (``predict(..., prefix=...)``) that continues ``actions`` (T_p, D_a) in robot

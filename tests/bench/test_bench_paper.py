@@ -16,15 +16,18 @@ from dfmp.bench.paper.result import StudyResult, Table
 from dfmp.bench.paper.study import STUDIES, select
 from dfmp.bench.paper.systems import meets
 
-SECTIONS = ("tokenizers", "multimodality", "success", "convergence", "speed", "systems", "vision")
+SECTIONS = ("tokenizers", "multimodality", "success", "convergence", "speed", "systems", "vision", "ablation", "continuation")
 
 
 def test_profiles_validate_and_name_their_command():
-    assert set(PROFILES) == {"tiny", "quick", "full"}
+    assert set(PROFILES) == {"tiny", "quick", "rank", "full"}
     assert get_profile("quick").command() == "dfmp bench paper --quick"
+    rank = get_profile("rank")  # a profile that can rank: 50 episodes per figure, baselines at DFMP's wall time
+    assert rank.command() == "dfmp bench paper --rank" and rank.trials >= 50 and rank.ablation_trials >= 50
+    assert rank.rollouts >= 50 and rank.steps_of("dfmp") == rank.steps and rank.steps_of("imle") < rank.steps
     assert get_profile("full").command() == "dfmp bench paper"
     assert get_profile("quick").checkpoint_steps()[-1] == get_profile("quick").steps
-    with pytest.raises(PaperBenchError, match="available: tiny, quick, full"):
+    with pytest.raises(PaperBenchError, match="available: tiny, quick, rank, full"):
         get_profile("huge")
     with pytest.raises(PaperBenchError, match="checkpoints"):
         PaperConfig(profile="x", steps=2, checkpoints=3)
@@ -32,7 +35,7 @@ def test_profiles_validate_and_name_their_command():
         PaperConfig(profile="x", policies=("flow", "dfmp"))
 
 
-def test_registry_holds_the_six_studies_and_refuses_unknown_names():
+def test_registry_holds_the_nine_studies_and_refuses_unknown_names():
     assert sorted(STUDIES) == sorted(SECTIONS)
     assert [s.section for s in select(None)] != sorted(s.section for s in select(None))  # cheap studies run first
     with pytest.raises(PaperBenchError, match="unknown paper study 'nope'"):
@@ -82,11 +85,11 @@ def test_tiny_run_fills_every_section(tmp_path: Path):
     assert "<sub>Produced by `dfmp bench paper --tiny`" in md and "seeds:" in md and "hardware:" in md
     for png in re.findall(r"\]\((docs/bench/[^)]+\.png)\)", md):
         assert (tmp_path / png).stat().st_size > 1000
-    assert len(re.findall(r"\]\((docs/bench/[^)]+\.png)\)", md)) == 6
+    assert len(re.findall(r"\]\((docs/bench/[^)]+\.png)\)", md)) == 7
     cache = tmp_path / "runs" / "tiny"
     # real artifacts behind the numbers: datasets, checkpoints per step, evaluations, systems JSON
     assert (cache / "data" / "pick_place" / "dataset.zarr").exists()
-    steps = sorted(p.name for p in (cache / "runs" / "avoid").glob("dfmp-*/step_*"))
+    steps = sorted(p.name for p in (cache / "runs" / "avoid").glob("dfmp-[0-9a-f]*/step_*"))
     assert steps == ["step_000001", "step_000002"]
     # DFMP runs use the demo's settings; label smoothing only where the tokenizer has ordinal bins
     pc = {p.parent.parent.name.rsplit("-", 1)[0]: json.loads(p.read_text())["policy_config"]
@@ -94,6 +97,13 @@ def test_tiny_run_fills_every_section(tmp_path: Path):
     assert {"dfmp", "dfmp-quantile8", "dfmp-kdtree8"} <= set(pc)
     assert (pc["dfmp"]["loss"], pc["dfmp"]["label_sigma"], pc["dfmp"]["temperature"], pc["dfmp"]["samples"]) == ("ce", 1.0, 0.3, 1)
     assert pc["dfmp-quantile8"]["label_sigma"] == 1.0 and pc["dfmp-kdtree8"]["label_sigma"] == 0.0
+    # the ablation trains its levers as runs of their own and samples them as asked; the continuation study's
+    # cells ran with the latency and the chunk switching they name
+    assert "| dct, mask, confidence, T 1 |" in md and "| bin, mask, confidence, T 1 |" in md
+    dct = json.loads(next((cache / "runs" / "avoid").glob("dfmp-tokenizerdct-sourcemask-*/step_000002/config.json")).read_text())
+    assert (dct["policy_config"]["tokenizer"], dct["policy_config"]["source"]) == ("dct", "mask")
+    cell = json.loads(next((cache / "runs" / "pick_place").glob("flow-*/step_*/eval-*-lat6-prefix.json")).read_text())
+    assert (cell["switch"], cell["latency_steps"]) == ("prefix", 6)
     evals = list(cache.glob("runs/*/*/step_*/eval-*.json"))
     assert len(evals) >= 16
     assert all(json.loads(e.read_text())["episodes"] == 1 for e in evals)

@@ -127,6 +127,9 @@ def test_resolve_switch_picks_what_the_policy_supports():
     assert resolve_switch("auto", supports_prefix=False) is SwitchMode.REPLACE
     assert resolve_switch("ensemble", supports_prefix=False) is SwitchMode.ENSEMBLE
     assert resolve_switch(SwitchMode.PREFIX, supports_prefix=True) is SwitchMode.PREFIX
+    # flow can inpaint a prefix (RTC) but deploys with replace unless asked
+    assert resolve_switch(None, supports_prefix=True, auto_prefix=False) is SwitchMode.REPLACE
+    assert resolve_switch("prefix", supports_prefix=True, auto_prefix=False) is SwitchMode.PREFIX
     with pytest.raises(DeployError, match="the diffusion policy cannot continue a plan.*--switch replace or ensemble"):
         resolve_switch("prefix", supports_prefix=False, policy="diffusion")
     with pytest.raises(DeployError, match=r"unknown switch mode 'blend'; allowed: \['auto', 'replace', 'ensemble', 'prefix'\]"):

@@ -97,3 +97,21 @@ def test_bimodal_dataset_gives_both_modes(tmp_path, name):
     shares = mode_shares(policy.predict_batch(obs, generator=torch.Generator().manual_seed(0)))
     print(f"\nmode shares {name}: {shares}")
     assert shares["up"] >= run["min_share"] and shares["down"] >= run["min_share"], shares
+
+
+def test_flow_inpaints_a_frozen_prefix_during_its_ode_solve():
+    """Real-time chunking for the flow baseline: the frozen steps come out exactly, and the steps after them are
+    integrated from states whose frozen part lay on the prefix's own path (so they differ from a free draw)."""
+    torch.manual_seed(0)
+    policy = make_policy("flow", SHAPES, UNET)
+    assert policy.SUPPORTS_PREFIX and not policy.PREFIX_BY_DEFAULT
+    cond = torch.randn(2, policy.cond_dim)
+    plan = torch.rand(2, 16, 2) * 2 - 1
+    prefix = policy.prefix_from_actions(plan, 5)
+    assert prefix[1][:, :5].all() and not prefix[1][:, 5:].any()
+    out = policy.sample(cond, torch.Generator().manual_seed(1), prefix=prefix)
+    free = policy.sample(cond, torch.Generator().manual_seed(1))
+    assert torch.equal(out[:, :5], plan[:, :5])
+    assert not torch.allclose(out[:, 5:], free[:, 5:])
+    with pytest.raises(TrainError, match="known_steps must lie in"):
+        policy.prefix_from_actions(plan, 17)

@@ -243,3 +243,57 @@ def test_sampling_folds_the_embedding_into_the_first_layer_without_changing_the_
     assert torch.equal(policy.sample_tokens(cond, torch.Generator().manual_seed(3)), fast)
     monkeypatch.undo()
     assert small_policy("bin", token_layout="sequence").input_table() is None  # position embedding: no table
+
+
+def test_prefix_train_clamps_a_random_prefix_to_the_truth_and_leaves_it_out_of_the_loss(monkeypatch):
+    data = torch.from_numpy(chunks(64))
+    policy = small_policy(vocab=16, prefix_train=1.0)
+    policy.fit(data.numpy())
+    steps = policy.tokenizer.token_steps()
+    known = policy._training_prefix(64, torch.device("cpu"))
+    for row in known:  # p = 1: every row knows the tokens of its first k in [1, T_p) steps, exactly those
+        k = int(steps[row].max()) + 1
+        assert 1 <= k < 8 and torch.equal(row, steps < k)
+    fixed = torch.zeros(64, 16, dtype=torch.bool)
+    fixed[:, :6] = True  # the first 3 steps of every row
+    monkeypatch.setattr(policy, "_training_prefix", lambda b, device: fixed)
+    real, seen = policy.posterior_logits, {}
+
+    def spy(x_t, t, cond, table=None, spoil=False):
+        seen["x_t"] = x_t
+        logits = real(x_t, t, cond, table)
+        return torch.where(fixed[..., None], -logits * 100, logits) if spoil else logits
+
+    cond = torch.randn(64, policy.cond_dim)
+    losses = []
+    for spoil in (False, True):
+        monkeypatch.setattr(policy, "posterior_logits", lambda *a, spoil=spoil, **k: spy(*a, spoil=spoil, **k))
+        torch.manual_seed(0)
+        losses.append(float(policy.loss(cond, data)))
+    x1 = policy.tokenizer.encode(data)
+    assert torch.equal(seen["x_t"][fixed], x1[fixed])  # the known tokens are the truth in x_t
+    assert losses[0] == pytest.approx(losses[1], rel=1e-6)  # and their logits do not enter the loss
+
+
+def test_prefix_train_and_confidence_unmasking_refuse_what_they_cannot_do():
+    with pytest.raises(TrainError, match="prefix_train is a probability"):
+        small_policy(prefix_train=1.5)
+    with pytest.raises(TrainError, match="no per-step tokens"):
+        small_policy(tokenizer="dct", prefix_train=0.5)
+    with pytest.raises(TrainError, match="needs source 'mask'"):
+        small_policy(unmask="confidence")
+    with pytest.raises(TrainError, match="unmask must be one of"):
+        small_policy(unmask="sorted")
+
+
+def test_a_dct_policy_cannot_continue_plans_and_says_so_before_loading_weights():
+    from dfmp.train.policies import POLICIES
+
+    cls, shapes = POLICIES.get("dfmp"), {"action_dim": 2, "T_p": 8}
+    assert cls.continues_plans({"tokenizer": "bin", "vocab_size": 16}, shapes)
+    assert not cls.continues_plans({"tokenizer": "dct", "vocab_size": 16}, shapes)
+    assert not small_policy(tokenizer="dct").supports_prefix
+    policy = small_policy(tokenizer="dct", source="mask", unmask="confidence")
+    policy.fit(chunks(64))
+    out = policy.sample(torch.randn(3, policy.cond_dim), generator=torch.Generator().manual_seed(0))
+    assert out.shape == (3, 8, 2) and bool(out.isfinite().all())

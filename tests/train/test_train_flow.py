@@ -297,3 +297,51 @@ def test_temperature_zero_and_last_argmax_take_the_posterior_mode():
     assert abs((cold == 2).float().mean().item() - 0.25 / 0.305) < 0.02
     with pytest.raises(TrainError, match="temperature must be >= 0"):
         flow.euler_step(x0, logits, 0.5, 0.1, temperature=-1.0)
+
+
+@pytest.mark.parametrize("steps", [1, 3, 10])
+def test_confident_unmasking_follows_the_schedule_and_never_changes_a_kept_token(steps):
+    """With an oracle posterior it returns x1; after step i exactly round(F t_{i+1}^2) free tokens are unmasked,
+    a kept token never changes, and a step that unmasks nothing asks the network for nothing."""
+    vocab, shape = 9, (6, 20)
+    g = torch.Generator().manual_seed(steps)
+    x1 = torch.randint(vocab, shape, generator=g)
+    seen: list[torch.Tensor] = []
+
+    def posterior(x, t):
+        seen.append(x.clone())
+        return torch.nn.functional.one_hot(x1, vocab).float() * 50.0
+
+    out = flow.sample_tokens_confident(posterior, vocab, shape, steps, generator=g)
+    assert torch.equal(out, x1)
+    target = flow.unmask_schedule(torch.ones(shape, dtype=torch.bool), steps)
+    assert target[-1].tolist() == [20] * 6
+    before = [0] + target[:-1, 0].tolist()  # unmasked tokens when step i starts
+    calls = [before[i] for i in range(steps) if target[i, 0] > before[i]]  # only steps that unmask something call
+    assert [int((x[0] != vocab).sum()) for x in seen] == calls
+    for a, b in zip(seen, seen[1:], strict=False):
+        kept = a != vocab
+        assert torch.equal(b[kept], a[kept])
+
+
+def test_confident_unmasking_keeps_the_surest_draws_first_and_the_prefix():
+    """Tokens whose posterior is sharp are unmasked before flat ones; prefix tokens are never redrawn."""
+    vocab, k = 8, 10
+    sharp = torch.zeros(k, dtype=torch.bool)
+    sharp[::2] = True
+    logits = torch.where(sharp[:, None], torch.nn.functional.one_hot(torch.arange(k) % vocab, vocab) * 20.0,
+                         torch.zeros(k, vocab))[None]
+    first: list[torch.Tensor] = []
+
+    def posterior(x, t):
+        first.append(x.clone())
+        return logits.expand(x.shape[0], -1, -1)
+
+    flow.sample_tokens_confident(posterior, vocab, (1, k), steps=2, generator=torch.Generator().manual_seed(0))
+    after_first = first[1][0] != vocab  # round(10 * 0.5^2) = 2 unmasked after the first step: sharp ones
+    assert bool(sharp[after_first].all()) and int(after_first.sum()) == round(k * 0.25)
+    known = torch.zeros(1, k, dtype=torch.bool)
+    known[0, :3] = True
+    tokens = torch.full((1, k), 7)
+    out = flow.sample_tokens_confident(posterior, vocab, (1, k), 4, prefix=(tokens, known))
+    assert out[0, :3].tolist() == [7, 7, 7] and int(out.max()) < vocab

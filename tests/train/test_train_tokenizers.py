@@ -13,7 +13,7 @@ from safetensors.torch import load_file, save_file
 from dfmp.train.errors import TokenizerError
 from dfmp.train.tokenizers import TOKENIZERS, available_tokenizers, make_tokenizer, tokenizer_from_config
 
-SEVEN = ["bin", "quantile", "kdtree", "vqvae", "perdimvq", "chunkvq", "chunkperdimvq"]
+ALL = ["bin", "quantile", "dct", "kdtree", "vqvae", "perdimvq", "chunkvq", "chunkperdimvq"]
 VQ = ["vqvae", "perdimvq", "chunkvq", "chunkperdimvq"]
 FAST_VQ = {"steps": 60, "batch_size": 128}
 
@@ -28,21 +28,21 @@ def smooth_chunks(n: int, horizon: int, dim: int, seed: int = 0) -> np.ndarray:
     return np.clip(x, -1, 1).astype(np.float32)
 
 
-def test_registry_holds_the_seven_and_refuses_unknown_names():
-    assert sorted(available_tokenizers()) == sorted(SEVEN)
+def test_registry_holds_the_eight_and_refuses_unknown_names():
+    assert sorted(available_tokenizers()) == sorted(ALL)
     with pytest.raises(TokenizerError, match="unknown tokenizer 'nope'; known: .*kdtree"):
         make_tokenizer("nope", 16, 2, 8)
 
 
 def test_tokens_per_chunk_and_token_steps():
     horizon, dim = 8, 3
-    expected_k = {"bin": 24, "quantile": 24, "kdtree": 8, "vqvae": 8, "perdimvq": 24, "chunkvq": 1, "chunkperdimvq": 3}
+    expected_k = {"bin": 24, "quantile": 24, "dct": 24, "kdtree": 8, "vqvae": 8, "perdimvq": 24, "chunkvq": 1, "chunkperdimvq": 3}
     for name, k in expected_k.items():
         tok = make_tokenizer(name, 16, dim, horizon)
         assert tok.tokens_per_chunk(horizon) == k == tok.num_tokens, name
         steps = tok.token_steps()
         assert steps.shape == (k,)
-        if name.startswith("chunk"):
+        if name.startswith("chunk") or name == "dct":
             assert (steps == -1).all()
         else:
             assert steps.min() == 0 and steps.max() == horizon - 1 and (steps.diff() >= 0).all()
@@ -171,7 +171,7 @@ def test_vq_fit_is_seeded_and_leaves_weights_frozen(name):
     assert all(not p.requires_grad for p in a.parameters())
 
 
-@pytest.mark.parametrize("name", SEVEN)
+@pytest.mark.parametrize("name", ALL)
 def test_state_round_trips_through_safetensors(name, tmp_path):
     horizon, dim = 4, 2
     data = smooth_chunks(64, horizon, dim)
@@ -187,7 +187,7 @@ def test_state_round_trips_through_safetensors(name, tmp_path):
     assert torch.allclose(fresh.decode(tok.encode(x)), tok.decode(tok.encode(x)))
 
 
-@pytest.mark.parametrize("name", SEVEN)
+@pytest.mark.parametrize("name", ALL)
 def test_bad_input_gets_a_clear_error(name):
     horizon, dim = 4, 2
     tok = make_tokenizer(name, 8, dim, horizon, **(FAST_VQ if name in VQ else {}))
@@ -236,3 +236,38 @@ def test_a_dtype_cast_leaves_the_state_in_float32(name):
     tok.to(torch.bfloat16)
     assert all(t.dtype in (torch.float32, torch.bool, torch.long) for t in [*tok.parameters(), *tok.buffers()])
     assert torch.equal(tok.decode(tok.encode(x)), before)
+
+
+def test_dct_round_trip_error_is_the_sum_of_its_coefficients_quantization_errors():
+    """The DCT is orthonormal: the squared error in time equals the squared error of the coefficients, each at
+    most half a bin."""
+    from dfmp.train.tokenizers.dct import dct_matrix
+
+    m = dct_matrix(16)
+    assert torch.allclose(m @ m.T, torch.eye(16), atol=1e-5)
+    data = torch.from_numpy(smooth_chunks(400, 16, 3))
+    tok = make_tokenizer("dct", 64, 3, 16).fit(data)
+    back = tok.decode(tok.encode(data))
+    c_err = tok.coefficients(back) - tok.coefficients(data)
+    assert torch.allclose(((back - data) ** 2).sum((1, 2)), (c_err**2).sum((1, 2)), rtol=1e-3, atol=1e-7)
+    assert bool((c_err.abs() <= tok.bin_width / 2 + 1e-5).all())
+    assert torch.equal(tok.encode(back), tok.encode(data))  # decode lands inside each coefficient's bin
+    assert torch.equal(tok.token_positions(), torch.arange(48) // 3)  # frequency-major, D_a per frequency
+
+
+def test_dct_token_noise_is_smooth_in_time_where_bin_token_noise_is_not():
+    """One token off by one bin everywhere (the independent per-token noise of a factorized draw): the chunk's
+    jerk (third difference) stays far smaller with dct than with per-step bins, at the same round-trip error."""
+    rng = np.random.default_rng(3)  # smooth motions like demonstrations (no white noise: it fills every frequency)
+    t = np.linspace(0.0, 1.0, 16)[None, :, None]
+    data = torch.from_numpy((0.8 * np.sin(2 * np.pi * rng.uniform(0.2, 1.0, (2000, 1, 2)) * t
+                                          + rng.uniform(0, 2 * np.pi, (2000, 1, 2)))).astype(np.float32))
+    gen = torch.Generator().manual_seed(0)
+    jerk = {}
+    for name in ("bin", "dct"):
+        tok = make_tokenizer(name, 64, 2, 16).fit(data)
+        x = tok.encode(data[:200])
+        noisy = (x + torch.randint(-1, 2, x.shape, generator=gen)).clamp(0, 63)
+        a = tok.decode(noisy)
+        jerk[name] = float((a[:, 3:] - 3 * a[:, 2:-1] + 3 * a[:, 1:-2] - a[:, :-3]).abs().mean())
+    assert jerk["dct"] < 0.25 * jerk["bin"], jerk

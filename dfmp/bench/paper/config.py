@@ -1,7 +1,10 @@
 """How big a paper run is: one frozen :class:`PaperConfig` per profile (``tiny``, ``quick``, ``full``).
 
 ``tiny`` checks the whole pipeline in about a minute of CPU time (its numbers mean nothing);
-``quick`` fits in about an hour on 2 shared CPU cores (the demo's ``cpu_small`` U-Net [64, 128] at
+``rank`` sits between them so that a figure can rank policies: the same networks and steps as ``quick``,
+but 50 evaluation episodes (and 50 rollouts) per reported figure with Wilson intervals, baselines trained for
+DFMP's wall time, one checkpoint per run, cached and resumable (about 2 h on 2 cores; ``--only ablation`` is
+its headline); ``quick`` fits in about an hour on 2 shared CPU cores (the demo's ``cpu_small`` U-Net [64, 128] at
 batch 64, 2000 steps, 100 demonstrations, 10 trials per checkpoint, 20 rollouts, two worker processes; its camera row, study ``vision``, adds ~35 min: a camera
 collect and 5000 ``vision_cpu`` steps); ``full`` follows the paper (its
 network, 20k steps, 50 trials, 100 rollouts) and is sized for a GPU. Every field can be
@@ -43,7 +46,7 @@ class PaperConfig:
     """Sizes of every study.
 
     Attributes:
-        profile: ``tiny``, ``quick`` or ``full`` (names the cache folder and the command).
+        profile: ``tiny``, ``quick``, ``rank`` or ``full`` (names the cache folder and the command).
         root: cache root; datasets, runs and evaluations live under ``root / profile``.
         robot: the sim robot.
         preset: training preset (:data:`dfmp.train.presets.PRESETS`) of every trained policy.
@@ -79,6 +82,9 @@ class PaperConfig:
             proprioception only.
         vision_steps: its training steps (None: the preset's).
         vision_trials: evaluation episodes of the camera row and of the state run beside it.
+        baseline_steps: (policy, steps) pairs: a baseline trained for other than ``steps`` optimizer steps
+            (``rank``: the steps that cost DFMP's training wall time, so that the ablation compares at equal time).
+        ablation_trials: evaluation episodes per task and setting of the DFMP ablation (study ``ablation``).
     """
 
     profile: str
@@ -113,12 +119,15 @@ class PaperConfig:
     vision_preset: str = "vision_cpu"
     vision_steps: int | None = None
     vision_trials: int = 50
+    baseline_steps: tuple[tuple[str, int], ...] = ()
+    ablation_trials: int = 50
 
     def __post_init__(self) -> None:
         positive = {"steps": self.steps, "checkpoints": self.checkpoints, "episodes": self.episodes,
                     "trials": self.trials, "rollouts": self.rollouts, "vocab": self.vocab,
                     "recon_chunks": self.recon_chunks, "speed_repeats": self.speed_repeats, "threads": self.threads,
-                    "workers": self.workers, "vision_trials": self.vision_trials}
+                    "workers": self.workers, "vision_trials": self.vision_trials,
+                    "ablation_trials": self.ablation_trials, **{f"baseline_steps[{p}]": n for p, n in self.baseline_steps}}
         bad = {k: v for k, v in positive.items() if int(v) < 1}
         if bad:
             raise PaperBenchError(f"these PaperConfig fields must be >= 1: {bad}")
@@ -147,6 +156,10 @@ class PaperConfig:
         """The evaluated training steps, evenly spaced, ending at ``steps``."""
         return sorted({max(1, round(self.steps * (i + 1) / self.checkpoints)) for i in range(self.checkpoints)})
 
+    def steps_of(self, policy: str) -> int:
+        """Optimizer steps of ``policy``'s runs: ``baseline_steps`` where it names the policy, else ``steps``."""
+        return int(dict(self.baseline_steps).get(policy, self.steps))
+
     def command(self) -> str:
         """The command line that produces this profile."""
         flag = {"full": ""}.get(self.profile, f" --{self.profile}")
@@ -162,11 +175,20 @@ PROFILES: dict[str, PaperConfig] = {
         profile="tiny", preset="tiny", steps=2, batch_size=8, checkpoints=2, episodes=3, trials=1, eval_max_steps=8,
         rollouts=2, vocab=16, token_vocabs=(8, 16), recon_vocabs=(8, 16), recon_chunks=256, vq_steps=10,
         speed_preset="tiny", speed_repeats=1, systems=("control",), systems_quick=True, vision_steps=2, vision_trials=1,
+        ablation_trials=1,
     ),
     "quick": PaperConfig(
         profile="quick", preset="cpu_small", steps=2000, checkpoints=3, episodes=100, trials=10, rollouts=20, vocab=64,
         token_vocabs=(16, 64), recon_vocabs=(16, 64, 256), recon_chunks=4000, vq_steps=100, speed_preset="paper",
         speed_repeats=3, systems_quick=True, workers=2,
+    ),
+    "rank": PaperConfig(
+        profile="rank", preset="cpu_small", steps=2000, checkpoints=1, episodes=100, trials=50, rollouts=50, vocab=64,
+        token_vocabs=(16, 64), recon_vocabs=(16, 64, 256), recon_chunks=4000, vq_steps=100, speed_preset="paper",
+        speed_repeats=3, systems_quick=True, workers=2, ablation_trials=50,
+        # DFMP's 2000 steps took 270 s on this CPU (quick profile); flow and diffusion 162 s, imle 2061 s: these
+        # are the steps that cost them the same training wall time (the ablation table prints what they took)
+        baseline_steps=(("flow", 3300), ("diffusion", 3300), ("imle", 260)),
     ),
     "full": PaperConfig(
         profile="full", preset="paper", steps=20_000, checkpoints=5, episodes=100, trials=50, rollouts=100,

@@ -10,6 +10,7 @@ or ``failed``. The TCP path (x, y) [m] of every rollout is plotted from above.
 
 from __future__ import annotations
 
+import json
 import time
 from collections import Counter
 from typing import Any
@@ -55,9 +56,11 @@ def sampling_label(opts: dict[str, float]) -> str:
     return ", ".join(f"{k} {x:g}" for k, x in opts.items())
 
 
-def _policy_actor(ckpt: Checkpoint, task: Any, robot: str, device: str, sampling: dict[str, float] | None = None) -> Any:
+def _policy_actor(ckpt: Checkpoint, task: Any, robot: str, device: str, sampling: dict[str, float] | None = None,
+                  latency_steps: int = 0, switch: str | None = None) -> Any:
     """The deploy components for ``ckpt`` as a lock-step actor, exactly as ``dfmp.deploy.eval.evaluate`` builds them
-    (``sampling``: :meth:`InferencePolicy.set_sampling` options)."""
+    (``sampling``: :meth:`InferencePolicy.set_sampling` options; ``latency_steps`` [ticks] and ``switch`` (None:
+    auto) as ``dfmp eval --latency-steps --switch``)."""
     from dfmp.clock import NS_PER_S
     from dfmp.deploy.controller import Controller, ControllerConfig
     from dfmp.deploy.eval import PolicyActor
@@ -74,8 +77,9 @@ def _policy_actor(ckpt: Checkpoint, task: Any, robot: str, device: str, sampling
     hz = float(policy.config.get("control_hz") or 30.0)
     space = ActionSpace[(policy.action_space or "joint").upper()]
     ctrl = Controller(spec, ControllerConfig(hz=hz, action_space=space, chunk_timeout_s=3600.0,
-                                             scheduler=SchedulerConfig(mode=resolve_switch(None, policy.supports_prefix))), ik=task.ik)
-    return PolicyActor(PolicyRunner(policy, int(round(NS_PER_S / hz)), space), ctrl, spec, 0, hz)
+                                             scheduler=SchedulerConfig(mode=resolve_switch(switch, policy.supports_prefix, auto_prefix=policy.prefix_by_default),
+                                                                       max_chunks=16)), ik=task.ik)
+    return PolicyActor(PolicyRunner(policy, int(round(NS_PER_S / hz)), space), ctrl, spec, int(latency_steps), hz)
 
 
 class _Expert:
@@ -183,6 +187,38 @@ def _entropy_bits(c: Counter) -> float:
         return 0.0
     q = k[k > 0] / k.sum()
     return abs(float(-(q * np.log2(q)).sum()))
+
+
+def checkpoint_rollouts(cfg: PaperConfig, ws: Workspace, ckpt: Checkpoint, sampling: dict[str, Any] | None = None,
+                        n: int | None = None, latency_steps: int = 0, switch: str | None = None) -> dict[str, Any]:
+    """``n`` (default ``cfg.rollouts``) rollouts of ``ckpt`` with ``sampling`` (and ``latency_steps`` [ticks], chunk
+    ``switch``) from the fixed ``avoid`` start, cached beside the checkpoint: ``{"outcomes", "sides", "paths"}``."""
+    from dfmp.sim.tasks import make_task
+
+    n = int(n or cfg.rollouts)
+    tag = "".join(f"-{k}{v}" for k, v in sorted((sampling or {}).items()))
+    tag += (f"-lat{latency_steps}" if latency_steps else "") + (f"-{switch}" if switch else "")
+    path = ckpt.path / f"modes-n{n}-s{START_SEED}-t{cfg.eval_max_steps or 'task'}{tag}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    task = make_task(TASK, robot=cfg.robot)
+    try:
+        actor = _policy_actor(ckpt, task, cfg.robot, cfg.device, sampling, latency_steps, switch)
+        ws.log(f"multimodality: {n} rollouts of {ckpt.path.parent.name}@{ckpt.step}{tag.replace('-', ' ')} from one {TASK} state")
+        with torch_threads(1):
+            out = rollouts(actor, task, n, cfg.eval_max_steps)
+    finally:
+        task.close()
+    path.write_text(json.dumps(out))
+    return out
+
+
+def mode_summary(res: dict[str, Any]) -> dict[str, Any]:
+    """Successes, sides passed (L/R/none), side entropy [bits] and switches of :func:`rollouts`' output."""
+    sides, outcomes = Counter(res["sides"]), Counter(res["outcomes"])
+    return {"n": len(res["sides"]), "successes": outcomes["left"] + outcomes["right"], "left": sides["left"],
+            "right": sides["right"], "none": sides["none"], "side_entropy": _entropy_bits(sides),
+            "switched": sum(switched_sides(p) for p in res["paths"])}
 
 
 def actor_rollouts(cfg: PaperConfig, ws: Workspace, name: str) -> dict[str, Any]:

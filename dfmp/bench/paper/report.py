@@ -27,6 +27,9 @@ BANNERS = {
              "[256, 512, 1024] U-Net for far longer and evaluates 50 trials; here the networks are the `{preset}` "
              "preset, {steps} optimizer steps, {trials} trials per checkpoint and {rollouts} rollouts. Read the "
              "ratios and the trends, not the absolute success rates.",
+    "rank": "**RANK run — small networks, 50 episodes per figure (2 CPU cores).** The `{preset}` preset and {steps} "
+            "optimizer steps as in the quick profile, but {trials} evaluation episodes per figure and {rollouts} rollouts, "
+            "so that Wilson intervals can separate policies; baselines trained for DFMP's training wall time.",
     "full": "**FULL run** — the paper's network ({preset} preset), {steps} steps, {trials} trials, {rollouts} rollouts.",
 }
 

@@ -41,6 +41,10 @@ class Job:
     tokenizer: str | None = None
     vocab: int | None = None
     eval_all: bool = True
+    ablation: tuple[str, ...] = ()
+    """Labels of :data:`dfmp.bench.paper.ablation.SETTINGS` that share this run: measured as that study does."""
+    continuation: tuple[str, int] | None = None
+    """(scheme, latency ticks) of the ``continuation`` study: that cell is measured (its runs trained first)."""
 
 
 MAIN_RUN_STUDIES = ("success", "convergence", "multimodality")
@@ -53,17 +57,41 @@ def training_jobs(cfg: PaperConfig, study_name: str) -> list[Job]:
     evaluated; the one equal to a main run is not repeated) for ``tokenizers``, none otherwise."""
     if study_name in MAIN_RUN_STUDIES:
         jobs = [Job(t, p) for t in cfg.tasks for p in cfg.policies]
+    elif study_name == "ablation":
+        from dfmp.bench.paper.ablation import groups
+
+        jobs = [Job(t, g[0].policy, ablation=tuple(s.label for s in g)) for t in cfg.tasks for g in groups(cfg)]
+    elif study_name == "continuation":
+        from dfmp.bench.paper.ablation import groups
+        from dfmp.bench.paper.continuation import LATENCIES, schemes
+
+        # the runs first (one job per run and task, as the ablation trains them), then the cells, longest delay first
+        need = {s.setting for s in schemes(cfg)}
+        jobs = [Job(t, g[0].policy, ablation=tuple(s.label for s in g)) for t in cfg.tasks for g in groups(cfg)
+                if need & {s.label for s in g}]
+        cells = [Job("avoid", "dfmp" if s.setting != "flow" else "flow", continuation=(s.label, lat))
+                 for lat in sorted(LATENCIES, reverse=True) for s in schemes(cfg)]
+        return jobs + cells
     elif study_name == "tokenizers":
         jobs = [Job(cfg.token_task, "dfmp", tok, v, eval_all=False) for tok in cfg.token_success for v in cfg.token_vocabs
                 if not (tok == "bin" and v == cfg.vocab and cfg.token_task in cfg.tasks)]
     else:
         jobs = []
-    return sorted(jobs, key=lambda j: (COST_RANK.get(j.policy, len(COST_RANK)), j.policy, j.task))
+    return sorted(jobs, key=lambda j: (COST_RANK.get(j.policy, len(COST_RANK)), j.policy, j.task, j.ablation))
 
 
 def run_job(cfg: PaperConfig, job: Job) -> str:
     """Train ``job``'s run and evaluate its checkpoints (in this process; all results land in the cache)."""
     ws = Workspace(cfg, cfg.cache / "figures")
+    if job.continuation is not None:
+        from dfmp.bench.paper.continuation import measure as measure_cell
+
+        measure_cell(cfg, ws, *job.continuation)
+        return f"{job.continuation[0]} at {job.continuation[1]} ticks"
+    if job.ablation:
+        from dfmp.bench.paper.ablation import SETTINGS, measure
+
+        return measure(cfg, ws, job.task, tuple(s for s in SETTINGS if s.label in job.ablation))
     run = ws.train(job.task, job.policy, job.tokenizer, job.vocab)
     for ck in run.checkpoints if job.eval_all else run.checkpoints[-1:]:
         ws.evaluate(ck, job.task)
@@ -75,6 +103,10 @@ def prefetch(cfg: PaperConfig, jobs: list[Job], rollouts: bool, log: Callable[[s
     the expert and of each avoid run once it is trained) in ``cfg.workers`` spawned processes."""
     if not jobs:
         return
+    cells = [j for j in jobs if j.continuation is not None]
+    if cells and len(cells) < len(jobs):  # the cells read trained runs: train (and measure) those first
+        prefetch(cfg, [j for j in jobs if j.continuation is None], rollouts, log)
+        jobs, rollouts = cells, False
     ws = Workspace(cfg, cfg.cache / "figures", log)
     for task in sorted({j.task for j in jobs}):
         ws.dataset(task)

@@ -160,11 +160,11 @@ class Workspace:
 
     # ---- training ---------------------------------------------------------------------------
     def _spec(self, task: str, policy: str, tokenizer: str | None, vocab: int | None, preset: str | None,
-              steps: int | None) -> dict[str, Any]:
+              steps: int | None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
         c = self.cfg
         return {"task": task, "policy": policy, "tokenizer": tokenizer, "vocab": vocab, "preset": preset or c.preset,
                 "steps": int(steps or c.steps), "batch_size": c.batch_size, "seed": c.seed, "episodes": c.episodes,
-                "robot": c.robot, "overrides": self.policy_overrides(policy, tokenizer)}
+                "robot": c.robot, "overrides": {**self.policy_overrides(policy, tokenizer), **(overrides or {})}}
 
     def policy_overrides(self, policy: str, tokenizer: str | None) -> dict[str, Any]:
         """Policy config keys of a run: ``cfg.dfmp`` for DFMP (without ``label_sigma`` where ``tokenizer``
@@ -179,21 +179,26 @@ class Workspace:
         return keys
 
     def train(self, task: str, policy: str, tokenizer: str | None = None, vocab: int | None = None,
-              preset: str | None = None, steps: int | None = None) -> TrainedRun:
+              preset: str | None = None, steps: int | None = None, overrides: dict[str, Any] | None = None,
+              name: str | None = None) -> TrainedRun:
         """``policy`` trained on ``task`` with snapshots at ``cfg.checkpoint_steps()`` (trained once).
 
         ``tokenizer`` / ``vocab`` apply to DFMP (None: bin at ``cfg.vocab``). ``preset`` / ``steps``: another
         preset than ``cfg.preset`` (a camera preset trains on a dataset with its cameras), trained ``steps``
-        with one snapshot at the end (None: the profile's steps and checkpoints).
+        with one snapshot at the end (None: the profile's steps and checkpoints). ``overrides``: more policy
+        config keys (over :meth:`policy_overrides`), e.g. DFMP's ``source``; ``name`` labels such a run.
         """
         if policy == "dfmp":
             tokenizer, vocab = tokenizer or "bin", int(vocab or self.cfg.vocab)
         elif tokenizer is not None or vocab is not None:
             raise PaperBenchError(f"tokenizer/vocab apply to dfmp only, not to {policy!r}")
-        spec = self._spec(task, policy, tokenizer, vocab, preset, steps)
+        if steps is None and self.cfg.steps_of(policy) != self.cfg.steps:
+            steps = self.cfg.steps_of(policy)  # a baseline trained for DFMP's wall time (cfg.baseline_steps)
+        spec = self._spec(task, policy, tokenizer, vocab, preset, steps, overrides)
         digest = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:8]
         label = policy if tokenizer in (None, "bin") and vocab in (None, self.cfg.vocab) else f"{policy}-{tokenizer}{vocab}"
         label += f"-{preset}" if preset not in (None, self.cfg.preset) else ""
+        label = name or label
         home = self.root / "runs" / task / f"{label}-{digest}"
         timing_file = home / "timing.json"
         timing: dict[str, float] = json.loads(timing_file.read_text()) if timing_file.exists() else {}
@@ -237,16 +242,18 @@ class Workspace:
 
     # ---- evaluation -------------------------------------------------------------------------
     def evaluate(self, ckpt: Checkpoint, task: str, trials: int | None = None,
-                 sampling: dict[str, Any] | None = None) -> dict[str, Any]:
+                 sampling: dict[str, Any] | None = None, latency_steps: int = 0, switch: str | None = None) -> dict[str, Any]:
         """Lock-step success of ``ckpt`` on ``task`` over ``trials`` episodes (``dfmp.deploy.eval``), cached.
 
         Returns ``EvalResult.to_json()`` plus ``successes`` (int) and ``per_episode`` success flags.
         Every checkpoint is evaluated on the same episode seeds (paired comparison). ``sampling``: DFMP
         sampling settings applied to the loaded checkpoint (``InferencePolicy.set_sampling``; None: as saved).
+        ``latency_steps`` / ``switch``: simulated inference delay [ticks] and chunk switching (None: auto).
         """
         n = int(trials or self.cfg.trials)
         seed = self.cfg.seed + EVAL_SEED_OFFSET
         tag = "".join(f"-{k}{v}" for k, v in sorted((sampling or {}).items()))
+        tag += (f"-lat{latency_steps}" if latency_steps else "") + (f"-{switch}" if switch else "")
         path = ckpt.path / f"eval-{task}-n{n}-s{seed}-t{self.cfg.eval_max_steps or 'task'}{tag}.json"
         if path.exists():
             return json.loads(path.read_text())
@@ -259,7 +266,8 @@ class Workspace:
             policy.set_sampling(dict(sampling))
         with torch_threads(1):
             res = evaluate(policy, EvalConfig(task=task, robot=self.cfg.robot, episodes=n, seed=seed,
-                                              max_steps=self.cfg.eval_max_steps))
+                                              max_steps=self.cfg.eval_max_steps, latency_steps=int(latency_steps),
+                                              switch=switch))
         out = {**res.to_json(), "successes": sum(e.success for e in res.per_episode),
                "per_episode": [bool(e.success) for e in res.per_episode], "seed": seed, "step": ckpt.step}
         _write_json(path, out)

@@ -103,6 +103,15 @@ class Policy(nn.Module):
     """True when the policy can continue a given plan: :meth:`prefix_from_actions` builds a prefix and
     ``sample(cond, prefix=...)`` keeps it (DFMP: its tokens are clamped at every Euler step). Deploy's
     ``prefix`` chunk switching needs it; a policy without it deploys with ``replace`` by default."""
+    PREFIX_BY_DEFAULT: ClassVar[bool] = True
+    """Whether ``--switch auto`` picks ``prefix`` for this policy when it supports it (flow: False)."""
+
+    @classmethod
+    def continues_plans(cls, config: dict, shapes: dict) -> bool:
+        """Whether a checkpoint with this saved ``policy_config`` and ``shapes`` (``config.json``) can continue a
+        plan, known before its weights load (deploy picks its chunk switching from it): :attr:`SUPPORTS_PREFIX`
+        unless a subclass knows better (DFMP: not with a tokenizer whose tokens all describe the whole chunk)."""
+        return bool(cls.SUPPORTS_PREFIX)
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
         super().__init__()

@@ -1,7 +1,7 @@
 """Action tokenizers: continuous action chunks (B, T_p, D_a) <-> discrete tokens (B, K) in [0, V).
 
-Seven, one module each: ``bin``, ``quantile``, ``kdtree``, ``vqvae``, ``perdimvq``, ``chunkvq``,
-``chunkperdimvq``. Build one with :func:`make_tokenizer`; the registry fills itself lazily.
+Eight, one module each: ``bin``, ``quantile``, ``dct`` (bins over the chunk's DCT coefficients),
+``kdtree``, ``vqvae``, ``perdimvq``, ``chunkvq``, ``chunkperdimvq``. Build one with :func:`make_tokenizer`; the registry fills itself lazily.
 """
 
 from dfmp.train.tokenizers.base import (

@@ -99,6 +99,12 @@ class Tokenizer(nn.Module, ABC):
         """(K,) int64: the time step in [0, T_p) each token describes, or -1 for a token that
         describes the whole chunk (used to clamp tokens of already-known steps when inpainting)."""
 
+    def token_positions(self) -> torch.Tensor:
+        """(K,) int64: the position on the policy network's sequence axis each token belongs to (tokens that
+        share a position are read together, e.g. the D_a tokens of one step). Default: :meth:`token_steps`;
+        a tokenizer whose tokens describe the whole chunk may still group them (DCT: by frequency)."""
+        return self.token_steps()
+
     @abstractmethod
     def _fit(self, actions: torch.Tensor) -> None:
         """Fit state to validated float32 actions (N, T_p, D_a) on this module's device."""

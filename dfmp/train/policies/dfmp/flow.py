@@ -24,6 +24,7 @@ CC-BY-NC and is not used.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
@@ -40,6 +41,10 @@ SOURCES = ("uniform", "mask")
 
 JUMPS = ("euler", "exact")
 """Per-step jump probability of the sampler, see :func:`jump_probability`."""
+
+UNMASKS = ("random", "confidence")
+"""Which tokens leave the mask in a step: ``random`` (the CTMC's Euler jumps) or ``confidence`` (the ones whose
+draw the posterior is surest of, :func:`sample_tokens_confident`; mask source only)."""
 
 
 def kappa(t: Tensor) -> Tensor:
@@ -135,13 +140,18 @@ def soft_cross_entropy_loss(logits: Tensor, target: Tensor) -> Tensor:
     return -(target * F.log_softmax(logits.float(), dim=-1)).sum(-1)
 
 
+def token_loss(logits: Tensor, x1: Tensor, x_t: Tensor, t: Tensor, kind: str = "kl") -> Tensor:
+    """Per-token loss (B, K) of kind ``kl`` (generalized KL) or ``ce`` (cross-entropy)."""
+    if kind == "kl":
+        return generalized_kl_loss(logits, x1, x_t, t)
+    if kind == "ce":
+        return cross_entropy_loss(logits, x1)
+    raise TrainError(f"unknown loss {kind!r}; allowed: {', '.join(LOSSES)}")
+
+
 def flow_loss(logits: Tensor, x1: Tensor, x_t: Tensor, t: Tensor, kind: str = "kl") -> Tensor:
     """Mean token loss (scalar) of kind ``kl`` (generalized KL) or ``ce`` (cross-entropy)."""
-    if kind == "kl":
-        return generalized_kl_loss(logits, x1, x_t, t).mean()
-    if kind == "ce":
-        return cross_entropy_loss(logits, x1).mean()
-    raise TrainError(f"unknown loss {kind!r}; allowed: {', '.join(LOSSES)}")
+    return token_loss(logits, x1, x_t, t, kind).mean()
 
 
 def _draw(logits: Tensor, temperature: float, generator: torch.Generator | None) -> Tensor:
@@ -290,4 +300,69 @@ def sample_tokens(
             return posterior_logits(x, torch.full((x.shape[0],), t, device=x.device))
 
         x = euler_step(x, logits, t, h, generator, i == steps - 1, jump, temperature, last_argmax, free)
+    return clamp_prefix(x, prefix)
+
+
+def unmask_schedule(free: Tensor, steps: int) -> Tensor:
+    """(steps, B) int64: how many of each row's ``free`` (B, K) tokens are unmasked after step i,
+    round(F kappa(t_{i+1})) with F free tokens per row and t_i = i / steps (all F after the last step)."""
+    f = free.sum(-1).to(torch.float64)  # (B,)
+    t = torch.arange(1, steps + 1, dtype=torch.float64) / steps
+    return torch.round(kappa(t)[:, None] * f[None, :]).long().to(free.device)
+
+
+def sample_tokens_confident(
+    posterior_logits: Callable[[Tensor, Tensor], Tensor],
+    mask_token: int,
+    shape: tuple[int, int],
+    steps: int = 10,
+    generator: torch.Generator | None = None,
+    prefix: tuple[Tensor, Tensor] | None = None,
+    temperature: float = 1.0,
+    last_argmax: bool = False,
+    device=None,
+) -> Tensor:
+    """Confidence-ordered unmasking from the mask source (MaskGIT's order on the mixture path's schedule).
+
+    Start from every free token masked (x0 = ``mask_token`` = V). In step i every masked token gets a draw
+    x̂ ~ softmax(logits / T); the posterior's own probability p(x̂) (at temperature 1) is its confidence, and
+    the most confident draws are kept until round(F kappa(t_{i+1})) of the F free tokens are unmasked (the
+    number the CTMC would have unmasked on average, see :func:`unmask_schedule`); the rest stay masked and
+    are drawn again next step, now conditioned on what was kept. Unmasked tokens never change. A step that
+    unmasks nothing makes no network call (with kappa = t^2 and K = 112 the first step unmasks 1 token).
+
+    Where the Euler sampler unmasks a random subset, this one commits first to the tokens the network is
+    surest of, and later tokens are drawn given them: one chunk follows one plan rather than K independent
+    draws of whatever each token's marginal allows.
+
+    Args:
+        posterior_logits: callable (x_t (B, K) in [0, V], t (B,) float32) -> logits (B, K, V).
+        mask_token: V, the mask token's id.
+        shape: (B, K).
+        prefix: optional (tokens (B, K), mask (B, K) bool), known from the start and never redrawn.
+    Returns:
+        x1 (B, K) int64 in [0, V).
+    """
+    if steps < 1:
+        raise TrainError(f"steps must be >= 1, got {steps}")
+    if temperature < 0:
+        raise TrainError(f"temperature must be >= 0, got {temperature}")
+    x = torch.full(shape, mask_token, dtype=torch.long, device=device)
+    x = clamp_prefix(x, prefix)
+    free = torch.ones(shape, dtype=torch.bool, device=x.device) if prefix is None else ~prefix[1].to(torch.bool)
+    target = unmask_schedule(free, steps)
+    for i in range(steps):
+        masked = x == mask_token
+        need = target[i] - (free & ~masked).sum(-1)  # (B,) tokens to unmask in this step
+        if not bool((need > 0).any()):
+            continue
+        t = torch.full((shape[0],), i / steps, device=x.device)
+        logits = posterior_logits(x, t).float()
+        last = i == steps - 1
+        draw = _draw(logits, 0.0 if (last and last_argmax) else temperature, generator)  # (B, K)
+        conf = F.log_softmax(logits, dim=-1).gather(-1, draw.unsqueeze(-1)).squeeze(-1)
+        conf = conf.masked_fill(~masked, -math.inf)
+        rank = conf.argsort(dim=-1, descending=True).argsort(dim=-1)  # 0 = the most confident masked draw
+        keep = masked & (rank < need[:, None])
+        x = torch.where(keep, draw, x)
     return clamp_prefix(x, prefix)

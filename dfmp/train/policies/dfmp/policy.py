@@ -29,6 +29,10 @@ Config keys (all optional; unknown keys are refused):
     ``samples`` (1) and ``consensus`` (0 = samples // 2), see :func:`consensus_mean`, ``label_sigma`` (0:
     one-hot labels; > 0: cross-entropy against a Gaussian of that many bins around the true value, for ordinal
     tokenizers, so that a new input between two training inputs can land between their bins),
+    ``unmask`` ("random": the CTMC's Euler jumps | "confidence": the surest draws first, mask source only,
+    :func:`~dfmp.train.policies.dfmp.flow.sample_tokens_confident`), ``prefix_train`` (0: probability that a
+    training row has the tokens of a random prefix of k in [1, T_p) steps clamped to the truth, as inpainting
+    clamps the executed steps at inference; the loss then covers the other tokens only),
     ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
 """
 
@@ -63,6 +67,8 @@ DEFAULTS: dict = {
     "samples": 1,
     "consensus": 0,
     "label_sigma": 0.0,
+    "unmask": "random",
+    "prefix_train": 0.0,
 }
 
 
@@ -92,13 +98,13 @@ def consensus_mean(chunks: Tensor, keep: int) -> Tensor:
 
 
 def step_groups(tokenizer: Tokenizer) -> int | None:
-    """G when the tokenizer's K tokens are G per time step, time-major (token k describes step
-    k // G), else None."""
+    """G when the tokenizer's K tokens are G per position of T_p, position-major (token k sits at position
+    k // G: the step it describes for bin, its frequency for dct), else None."""
     k, horizon = tokenizer.num_tokens, tokenizer.horizon
     if k % horizon:
         return None
     groups = k // horizon
-    return groups if torch.equal(tokenizer.token_steps(), torch.arange(k) // groups) else None
+    return groups if torch.equal(tokenizer.token_positions(), torch.arange(k) // groups) else None
 
 
 @register_policy("dfmp")
@@ -106,7 +112,7 @@ class DFMPPolicy(Policy):
     """Discrete Flow Matching Policy over the tokens of a fitted :class:`~dfmp.train.tokenizers.Tokenizer`."""
 
     CONFIG_KEYS = frozenset(DEFAULTS)
-    SAMPLING_KEYS = frozenset({"flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus"})
+    SAMPLING_KEYS = frozenset({"flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus", "unmask"})
     SUPPORTS_PREFIX = True
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
@@ -120,6 +126,11 @@ class DFMPPolicy(Policy):
         self.num_tokens = self.tokenizer.num_tokens
         self.mask_source = cfg["source"] == "mask"
         self.layout = self._resolve_layout(cfg["token_layout"])
+        self.supports_prefix = bool((self.tokenizer.token_steps() >= 0).any())
+        """Whether inpainting can clamp anything: False for a tokenizer whose tokens all describe the whole chunk."""
+        if float(cfg["prefix_train"]) > 0 and not self.supports_prefix:
+            raise TrainError(f"prefix_train > 0 clamps the tokens of a chunk's first steps; tokenizer {cfg['tokenizer']!r} "
+                             "has no per-step tokens (every token describes the whole chunk)")
         if float(cfg["label_sigma"]) > 0 and not (self.tokenizer.ordinal and cfg["loss"] == "ce"):
             raise TrainError(f"label_sigma > 0 smooths cross-entropy labels over neighbouring bins: it needs loss 'ce' "
                              f"and an ordinal tokenizer (bin, quantile), got loss {cfg['loss']!r} and tokenizer {cfg['tokenizer']!r}")
@@ -136,6 +147,14 @@ class DFMPPolicy(Policy):
             self.position = nn.Parameter(torch.randn(self.num_tokens, embed_dim) * 0.1)
             self.net = unet_from_config(embed_dim, self.vocab_size, self.cond_dim, cfg)
 
+    @classmethod
+    def continues_plans(cls, config: dict, shapes: dict) -> bool:
+        """Whether its tokenizer has per-step tokens to clamp (bin, quantile, kdtree, ...; not dct or chunkvq)."""
+        cfg = {**DEFAULTS, **config}
+        tok = make_tokenizer(cfg["tokenizer"], int(cfg["vocab_size"]), int(shapes["action_dim"]), int(shapes["T_p"]),
+                             **dict(cfg["tokenizer_options"]))
+        return bool((tok.token_steps() >= 0).any())
+
     @staticmethod
     def check_config(cfg: dict) -> None:
         """Raise TrainError for a config value out of range (also used when sampling keys change)."""
@@ -151,6 +170,13 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp temperature must be a finite number >= 0, got {cfg['temperature']!r}")
         if not 0 < float(cfg["eps"]) < 1:
             raise TrainError(f"dfmp eps must lie in (0, 1), got {cfg['eps']!r}")
+        if cfg["unmask"] not in flow.UNMASKS:
+            raise TrainError(f"dfmp unmask must be one of {flow.UNMASKS}, got {cfg['unmask']!r}")
+        if cfg["unmask"] == "confidence" and cfg["source"] != "mask":
+            raise TrainError(f"dfmp unmask 'confidence' orders the unmasking of mask tokens: it needs source 'mask', "
+                             f"got {cfg['source']!r}")
+        if not 0 <= float(cfg["prefix_train"]) <= 1:
+            raise TrainError(f"dfmp prefix_train is a probability in [0, 1], got {cfg['prefix_train']!r}")
         if not float(cfg["label_sigma"]) >= 0:
             raise TrainError(f"dfmp label_sigma [bins] must be >= 0, got {cfg['label_sigma']!r}")
         if int(cfg["samples"]) > MAX_SAMPLES:
@@ -205,11 +231,30 @@ class DFMPPolicy(Policy):
         t = flow.sample_time(b, float(self.config["eps"]), device=x1.device)
         x0 = flow.sample_source(tuple(x1.shape), self.vocab_size, self.config["source"], device=x1.device)
         x_t = flow.sample_path(x0, x1, t)
+        known = self._training_prefix(b, x1.device)
+        if known is not None:
+            x_t = torch.where(known, x1, x_t)
         logits = self.posterior_logits(x_t, t, cond)
         sigma = float(self.config["label_sigma"])
         if sigma > 0:  # cross-entropy against smoothed labels (loss "ce", ordinal tokenizer: checked at construction)
-            return flow.soft_cross_entropy_loss(logits, self.tokenizer.soft_targets(action, sigma)).mean()
-        return flow.flow_loss(logits, x1, x_t, t, self.config["loss"])
+            per_token = flow.soft_cross_entropy_loss(logits, self.tokenizer.soft_targets(action, sigma))
+        else:
+            per_token = flow.token_loss(logits, x1, x_t, t, self.config["loss"])
+        if known is None:
+            return per_token.mean()
+        free = (~known).float()
+        return (per_token * free).sum() / free.sum().clamp_min(1.0)
+
+    def _training_prefix(self, batch: int, device) -> Tensor | None:
+        """(B, K) bool, the tokens clamped to the truth in training (``prefix_train``), or None: each row with
+        probability ``prefix_train`` gets the tokens of its first k ~ U{1, ..., T_p - 1} steps."""
+        p = float(self.config["prefix_train"])
+        if p <= 0 or self.shapes.T_p < 2:
+            return None
+        rows = torch.rand(batch, device=device) < p
+        k = torch.randint(1, self.shapes.T_p, (batch,), device=device)
+        steps = self.tokenizer.token_steps().to(device)
+        return rows[:, None] & (steps[None, :] >= 0) & (steps[None, :] < k[:, None])
 
     # --- inference -----------------------------------------------------------------------------
     @torch.no_grad()
@@ -234,10 +279,15 @@ class DFMPPolicy(Policy):
         if prefix is not None:
             prefix = (prefix[0].to(cond.device), prefix[1].to(cond.device))
         n = int(steps or self.config["flow_steps"])
+        temperature = float(self.config["temperature"] if temperature is None else temperature)
+        last_argmax = bool(self.config["last_argmax"] if last_argmax is None else last_argmax)
+        if self.config["unmask"] == "confidence":
+            return flow.sample_tokens_confident(
+                lambda x, t: self.posterior_logits(x, t, cache, table), self.vocab_size, shape, n, generator, prefix,
+                temperature, last_argmax, device=cond.device)
         return flow.sample_tokens(
             lambda x, t: self.posterior_logits(x, t, cache, table), x0, n, generator, prefix, jump=self.config["jump"],
-            temperature=float(self.config["temperature"] if temperature is None else temperature),
-            last_argmax=bool(self.config["last_argmax"] if last_argmax is None else last_argmax),
+            temperature=temperature, last_argmax=last_argmax,
         )
 
     @torch.no_grad()

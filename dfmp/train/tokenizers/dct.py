@@ -1,0 +1,89 @@
+"""DCT-bin: V uniform bins per DCT coefficient of the chunk, low frequencies first (K = T_p * D_a).
+
+Each action dimension's chunk a[:, d] (T_p,) goes through the orthonormal DCT-II along time,
+
+    c[f, d] = sum_t a[t, d] w_f cos(pi (t + 1/2) f / T_p),   w_0 = sqrt(1 / T_p), w_f = sqrt(2 / T_p),
+
+and every coefficient (f, d) gets V uniform bins over its fitted [min, max] (as :mod:`bin` does for a
+scalar; FAST's DCT without its rounding and variable-length BPE, so K is fixed). A token decodes to its
+bin's centre and the inverse DCT (the transpose: the basis is orthonormal) gives the actions, so the
+squared round-trip error in time equals the sum over coefficients of each one's quantization error.
+
+Why this tokenizer: DFMP draws every token of a chunk from its own categorical, so with per-step bins a
+sample at temperature 1 carries independent per-step noise (a jerky chunk). Here a token's noise moves one
+cosine over the whole chunk, and the bins of the high frequencies, whose fitted range is small, are fine:
+token noise becomes smooth in time. Tokens are frequency-major, k = f * D_a + d; they describe the whole
+chunk (``token_steps`` = -1, so a prefix of executed steps cannot be clamped token by token), and they are
+grouped D_a per frequency (``token_positions``), so DFMP's ``step`` layout runs its U-Net over the T_p
+frequencies.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from dfmp.train.tokenizers.base import Tokenizer, register_tokenizer
+
+_MIN_WIDTH = 1e-6
+"""A constant coefficient gets this range so that its bins stay well defined."""
+
+
+def dct_matrix(horizon: int) -> torch.Tensor:
+    """(T_p, T_p) orthonormal DCT-II matrix M: c = M a for a chunk a (T_p,), a = M^T c."""
+    t = torch.arange(horizon, dtype=torch.float64)
+    f = t[:, None]
+    m = torch.cos(math.pi * (t[None, :] + 0.5) * f / horizon) * math.sqrt(2.0 / horizon)
+    m[0] /= math.sqrt(2.0)
+    return m.float()
+
+
+@register_tokenizer("dct")
+class DCTTokenizer(Tokenizer):
+    """Uniform bins over each fitted DCT coefficient (frequency f, dimension d) of the chunk."""
+
+    ordinal = True
+
+    def __init__(self, vocab_size: int, action_dim: int, horizon: int, seed: int = 0) -> None:
+        super().__init__(vocab_size, action_dim, horizon, seed)
+        self.register_buffer("basis", dct_matrix(horizon))
+        self.register_buffer("low", -torch.ones(horizon, action_dim))
+        self.register_buffer("high", torch.ones(horizon, action_dim))
+
+    def tokens_per_chunk(self, horizon: int) -> int:
+        return horizon * self.action_dim
+
+    def token_steps(self) -> torch.Tensor:
+        return torch.full((self.num_tokens,), -1, dtype=torch.long)
+
+    def token_positions(self) -> torch.Tensor:
+        return torch.arange(self.num_tokens) // self.action_dim
+
+    def coefficients(self, actions: torch.Tensor) -> torch.Tensor:
+        """(B, T_p, D_a) actions -> (B, T_p, D_a) DCT coefficients (row f = frequency f)."""
+        return torch.einsum("ft,btd->bfd", self.basis, actions)
+
+    @property
+    def bin_width(self) -> torch.Tensor:
+        """(T_p, D_a) width of one bin of each coefficient, normalized action units."""
+        return (self.high - self.low) / self.vocab_size
+
+    def _fit(self, actions: torch.Tensor) -> None:
+        c = self.coefficients(actions)
+        low, high = c.amin(dim=0), c.amax(dim=0)
+        self.low.copy_(low)
+        self.high.copy_(torch.maximum(high, low + _MIN_WIDTH))
+
+    def _encode(self, actions: torch.Tensor) -> torch.Tensor:
+        u = (self.coefficients(actions) - self.low) / self.bin_width
+        return torch.floor(u).long().clamp_(0, self.vocab_size - 1).reshape(actions.shape[0], -1)
+
+    def _decode(self, tokens: torch.Tensor) -> torch.Tensor:
+        idx = tokens.reshape(tokens.shape[0], self.horizon, self.action_dim).float()
+        c = self.low + (idx + 0.5) * self.bin_width
+        return torch.einsum("ft,bfd->btd", self.basis, c)
+
+    def _bin_coordinate(self, actions: torch.Tensor) -> torch.Tensor:
+        """Coefficient (f, d)'s bin coordinate u = (c - low) / width - 1/2, laid out (B, T_p, D_a) like the tokens."""
+        return (self.coefficients(actions) - self.low) / self.bin_width - 0.5
