@@ -286,14 +286,35 @@ def test_prefix_train_and_confidence_unmasking_refuse_what_they_cannot_do():
         small_policy(unmask="sorted")
 
 
-def test_a_dct_policy_cannot_continue_plans_and_says_so_before_loading_weights():
+def test_which_checkpoints_continue_plans_is_known_before_loading_weights():
     from dfmp.train.policies import POLICIES
 
     cls, shapes = POLICIES.get("dfmp"), {"action_dim": 2, "T_p": 8}
     assert cls.continues_plans({"tokenizer": "bin", "vocab_size": 16}, shapes)
-    assert not cls.continues_plans({"tokenizer": "dct", "vocab_size": 16}, shapes)
-    assert not small_policy(tokenizer="dct").supports_prefix
+    assert cls.continues_plans({"tokenizer": "dct", "vocab_size": 16}, shapes)  # by guidance
+    assert not cls.continues_plans({"tokenizer": "chunkvq", "vocab_size": 16}, shapes)
+    assert small_policy(tokenizer="dct").prefix_mode == "guide" and small_policy().prefix_mode == "clamp"
     policy = small_policy(tokenizer="dct", source="mask", unmask="confidence")
     policy.fit(chunks(64))
     out = policy.sample(torch.randn(3, policy.cond_dim), generator=torch.Generator().manual_seed(0))
     assert out.shape == (3, 8, 2) and bool(out.isfinite().all())
+
+
+def test_a_dct_policy_continues_a_plan_by_guidance():
+    """The dct tokenizer has no per-step tokens to clamp: the sampler is steered towards the plan's executed
+    steps instead, so the chunk's first rows come out near them (an untrained network: the guidance alone)."""
+    policy = small_policy(tokenizer="dct", vocab=64, horizon=16, source="mask", unmask="confidence")
+    data = chunks(400, horizon=16)
+    policy.fit(data)
+    assert policy.prefix_mode == "guide" and policy.supports_prefix
+    cond = torch.randn(16, policy.cond_dim)
+    plan = torch.from_numpy(data[:16])
+    free = policy.sample(cond, generator=torch.Generator().manual_seed(0))
+    prefix = policy.prefix_from_actions(plan, 4)
+    assert prefix[0].shape == (16, 16, 2) and prefix[1][:, :4].all() and not prefix[1][:, 4:].any()
+    guided = policy.sample(cond, generator=torch.Generator().manual_seed(0), prefix=prefix)
+    err_free = float((free[:, :4] - plan[:, :4]).abs().mean())
+    err_guided = float((guided[:, :4] - plan[:, :4]).abs().mean())
+    assert err_guided < 0.25 * err_free, (err_guided, err_free)
+    with pytest.raises(TrainError, match="prefix_sigma"):
+        small_policy(tokenizer="dct", prefix_sigma=0.0)

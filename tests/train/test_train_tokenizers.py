@@ -271,3 +271,33 @@ def test_dct_token_noise_is_smooth_in_time_where_bin_token_noise_is_not():
         a = tok.decode(noisy)
         jerk[name] = float((a[:, 3:] - 3 * a[:, 2:-1] + 3 * a[:, 1:-2] - a[:, :-3]).abs().mean())
     assert jerk["dct"] < 0.25 * jerk["bin"], jerk
+
+
+def test_dct_prefix_guidance_is_the_change_in_the_prefix_log_likelihood():
+    """g(f, d, v) = log N(a_known | chunk with coefficient (f, d) at token v, sigma) - the same at mu, checked by
+    brute force: decoding with that one coefficient replaced, every other at its current value or posterior mean."""
+    torch.manual_seed(0)
+    horizon, dim, vocab, sigma = 8, 2, 16, 0.1
+    data = torch.from_numpy(smooth_chunks(300, horizon, dim))
+    tok = make_tokenizer("dct", vocab, dim, horizon).fit(data)
+    x = tok.encode(data[:2])
+    x[:, ::3] = vocab  # some tokens still masked
+    logits = torch.randn(2, horizon * dim, vocab)
+    known = torch.zeros(2, horizon, dtype=torch.bool)
+    known[:, :3] = True
+    target = data[2:4]
+    g = tok.prefix_guidance(x, logits, target, known, sigma)
+    centres = tok.centres()
+    p = logits.softmax(-1).reshape(2, horizon, dim, vocab)
+    xs = x.reshape(2, horizon, dim)
+    mu = torch.where(xs >= vocab, (p * centres).sum(-1), centres.expand(2, -1, -1, -1).gather(-1, xs.clamp(max=vocab - 1)[..., None])[..., 0])
+
+    def loglik(c):
+        a = torch.einsum("ft,bfd->btd", tok.basis, c)
+        return -(((target - a) ** 2) * known[..., None]).sum((1, 2)) / (2 * sigma**2)
+
+    base = loglik(mu)
+    for f, d, v in [(0, 0, 3), (2, 1, 15), (7, 0, 0), (3, 1, 8)]:
+        c = mu.clone()
+        c[:, f, d] = centres[f, d, v]
+        assert torch.allclose(g[:, f * dim + d, v], loglik(c) - base, rtol=1e-3, atol=1e-3)

@@ -6,7 +6,9 @@ for the ``pick_place`` shapes (D_o = 14 state values, D_a = 7, T_o = 2, T_p = 16
 batch 1 on one CPU thread (median of ``cfg.speed_repeats`` after a warm-up): DFMP 10 Euler steps
 (bin tokens, V = ``cfg.vocab``), Flow 10 Euler steps, Diffusion 100 DDPM steps (and 10 DDIM steps,
 the usual fast setting, as an extra row), IMLE one pass. The CUDA figures are added when a GPU
-is present.
+is present. One more DFMP row times the path ``dfmp eval`` / ``dfmp deploy`` take by default
+(:func:`~dfmp.train.inference.prepare_for_inference` with dtype ``auto`` and compile on: ``torch.compile`` and,
+on a CPU with native bf16 GEMMs, bf16 weights), with its action error against fp32 eager on the same noise.
 """
 
 from __future__ import annotations
@@ -73,6 +75,39 @@ def latency_s(policy: Any, shapes: Any, device: str, repeats: int, **kw: Any) ->
     return statistics.median(times)
 
 
+DEFAULT_PATH = "dfmp (eval/deploy default path)"
+ERROR_SEEDS = 8
+"""Noise seeds on which the default path's chunks are compared with fp32 eager."""
+
+
+def default_path(cfg: PaperConfig, device: str) -> dict[str, Any]:
+    """Latency [ms] of DFMP on the inference path ``dfmp eval`` / ``deploy`` use by default, the dtype and compile it
+    resolved to, and its chunks' error against fp32 eager on :data:`ERROR_SEEDS` noise seeds (same observation):
+    the share of identical tokens and the mean / max |Δa| in normalized action units ([-1, 1] per dimension)."""
+    import torch
+
+    from dfmp.train.inference import prepare_for_inference
+
+    ref, shapes = _build("dfmp", cfg)
+    fast, _ = _build("dfmp", cfg)
+    ref, fast = ref.to(device), fast.to(device)
+    dtype, compiled = prepare_for_inference(fast, torch.device(device), "auto", None)
+    obs = {"state": torch.zeros(1, shapes.T_o, OBS_DIM, device=device)}
+    same, diffs = [], []
+    with torch.inference_mode():
+        for seed in range(ERROR_SEEDS):
+            chunks = []
+            for p in (ref, fast):
+                gen = torch.Generator(device=device).manual_seed(seed)
+                chunks.append(p.predict_normalized(obs, generator=gen))
+            tok = [ref.tokenizer.encode(c.float()) for c in chunks]
+            same.append(float((tok[0] == tok[1]).float().mean()))
+            diffs.append((chunks[0].float() - chunks[1].float()).abs())
+    d = torch.cat([x.flatten() for x in diffs])
+    return {"ms": 1e3 * latency_s(fast, shapes, device, cfg.speed_repeats), "dtype": dtype, "compiled": compiled,
+            "same_tokens": float(np.mean(same)), "mean_abs_err": float(d.mean()), "max_abs_err": float(d.max())}
+
+
 def measure(cfg: PaperConfig, ws: Workspace) -> dict[str, dict[str, float]]:
     """``{device: {variant: latency_ms}}`` for cpu (1 thread) and cuda when available (cached)."""
     import torch
@@ -87,9 +122,13 @@ def measure(cfg: PaperConfig, ws: Workspace) -> dict[str, dict[str, float]]:
                 policy, shapes = _build(name, cfg)
                 for d in devices:
                     out[d][label] = 1e3 * latency_s(policy, shapes, d, cfg.speed_repeats, **kw)
+            ws.log(f"speed: dfmp on the eval/deploy default path at the {cfg.speed_preset} network size (compiles first)")
+            for d in devices:
+                out.setdefault("default_path", {})[d] = default_path(cfg, d)
+                out[d][DEFAULT_PATH] = out["default_path"][d]["ms"]
         return out
 
-    return ws.cached(f"speed-{cfg.speed_preset}-V{cfg.vocab}-r{cfg.speed_repeats}-{'-'.join(devices)}", compute)
+    return ws.cached(f"speed-{cfg.speed_preset}-V{cfg.vocab}-r{cfg.speed_repeats}-{'-'.join(devices)}-default", compute)
 
 
 def plot(lat: dict[str, dict[str, float]], path, title: str) -> None:
@@ -120,11 +159,12 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
 
     t0 = time.perf_counter()
     lat = measure(cfg, ws)
+    fast = lat.pop("default_path", {})
     preset = get_preset(cfg.speed_preset)
     png = figure_path(ws.figures_dir, "speed.png")
     plot(lat, png, f"U-Net {list(preset.down_dims)}, T_p={preset.T_p}, D_a={ACTION_DIM}, batch 1")
     rows = []
-    for label, name, _ in VARIANTS:
+    for label, name, _ in (*VARIANTS, *(((DEFAULT_PATH, "dfmp", {}),) if fast else ())):
         sampler = "10 DDIM steps" if "DDIM" in label else SAMPLER[name]
         cells = [label, sampler]
         for by in lat.values():
@@ -135,6 +175,13 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
     findings = [f"CPU, batch 1: Diffusion (100 DDPM steps) takes {cpu['diffusion'] / cpu['dfmp']:.1f}x DFMP's time "
                 f"({cpu['diffusion']:.0f} vs {cpu['dfmp']:.0f} ms); Flow, with the same 10 steps, "
                 f"{cpu['flow'] / cpu['dfmp']:.2f}x; IMLE (one pass) {cpu['imle'] / cpu['dfmp']:.2f}x."]
+    if "cpu" in fast:
+        f = fast["cpu"]
+        findings.append(f"CPU, the path dfmp eval / deploy take by default ({f['dtype']}, "
+                        f"{'compiled' if f['compiled'] else 'eager'}): {f['ms']:.0f} ms per chunk, "
+                        f"{cpu['diffusion'] / f['ms']:.1f}x faster than Diffusion's 100 DDPM steps on fp32 eager; against fp32 "
+                        f"eager on the same noise {100 * f['same_tokens']:.1f} % of the tokens are identical, action error "
+                        f"mean {f['mean_abs_err']:.1e} / max {f['max_abs_err']:.1e} (normalized units, range 2).")
     if "cuda" in lat:
         g = lat["cuda"]
         findings.append(f"CUDA: Diffusion/DFMP {g['diffusion'] / g['dfmp']:.1f}x, Flow/DFMP {g['flow'] / g['dfmp']:.2f}x.")
@@ -154,5 +201,5 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         provenance=Provenance(cfg.command(), f"torch seed {cfg.seed} (weights), generator seed 0 (noise)",
                               f"{cfg.speed_repeats} timed chunks per policy after one warm-up", ws.hardware,
                               time.perf_counter() - t0),
-        data={"latency_ms": lat},
+        data={"latency_ms": lat, "default_path": fast},
     )

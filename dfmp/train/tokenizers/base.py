@@ -238,5 +238,16 @@ class Tokenizer(nn.Module, ABC):
             raise TokenizerError(f"{self.name}: {where} got {bad} NaN/Inf values in the actions")
         return actions
 
+    guides_prefix: ClassVar[bool] = False
+    """Whether :meth:`prefix_guidance` exists: a tokenizer whose tokens describe the whole chunk, so that a plan's
+    executed steps cannot be clamped token by token, can still steer a sampler towards them (dct)."""
+
+    def prefix_guidance(self, x: torch.Tensor, logits: torch.Tensor, actions: torch.Tensor, known: torch.Tensor,
+                        sigma: float) -> torch.Tensor:
+        """Logit offsets (B, K, V) that steer a draw towards chunks whose ``known`` rows (B, T_p) bool match
+        ``actions`` (B, T_p, D_a): the log of a Gaussian likelihood of std ``sigma`` of the match. Only where
+        :attr:`guides_prefix`."""
+        raise TokenizerError(f"tokenizer {self.name!r} cannot guide a sampler towards a prefix")
+
     def extra_repr(self) -> str:
         return f"V={self.vocab_size}, D_a={self.action_dim}, T_p={self.horizon}, K={self.num_tokens}"

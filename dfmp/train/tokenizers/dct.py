@@ -13,9 +13,9 @@ Why this tokenizer: DFMP draws every token of a chunk from its own categorical, 
 sample at temperature 1 carries independent per-step noise (a jerky chunk). Here a token's noise moves one
 cosine over the whole chunk, and the bins of the high frequencies, whose fitted range is small, are fine:
 token noise becomes smooth in time. Tokens are frequency-major, k = f * D_a + d; they describe the whole
-chunk (``token_steps`` = -1, so a prefix of executed steps cannot be clamped token by token), and they are
-grouped D_a per frequency (``token_positions``), so DFMP's ``step`` layout runs its U-Net over the T_p
-frequencies.
+chunk (``token_steps`` = -1, so a prefix of executed steps cannot be clamped token by token: DFMP steers its
+draws towards the prefix instead, :meth:`DCTTokenizer.prefix_guidance`), and they are grouped D_a per frequency
+(``token_positions``), so DFMP's ``step`` layout runs its U-Net over the T_p frequencies.
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ class DCTTokenizer(Tokenizer):
     """Uniform bins over each fitted DCT coefficient (frequency f, dimension d) of the chunk."""
 
     ordinal = True
+    guides_prefix = True
 
     def __init__(self, vocab_size: int, action_dim: int, horizon: int, seed: int = 0) -> None:
         super().__init__(vocab_size, action_dim, horizon, seed)
@@ -83,6 +84,41 @@ class DCTTokenizer(Tokenizer):
         idx = tokens.reshape(tokens.shape[0], self.horizon, self.action_dim).float()
         c = self.low + (idx + 0.5) * self.bin_width
         return torch.einsum("ft,bfd->btd", self.basis, c)
+
+    def centres(self) -> torch.Tensor:
+        """(T_p, D_a, V) the coefficient value each token decodes to."""
+        j = torch.arange(self.vocab_size, device=self.low.device, dtype=self.low.dtype)
+        return self.low[..., None] + (j + 0.5) * self.bin_width[..., None]
+
+    def prefix_guidance(self, x: torch.Tensor, logits: torch.Tensor, actions: torch.Tensor, known: torch.Tensor,
+                        sigma: float) -> torch.Tensor:
+        """Inpainting a plan's executed steps into a draw of DCT tokens (soft, as a likelihood).
+
+        Every coefficient is taken at its current value (a drawn token) or, still masked (x = V), at its
+        posterior mean under ``logits``: mu (B, T_p, D_a). The known rows' residual r = a - M^T mu (zero on the
+        other rows) changes by -m_f delta when coefficient (f, d) alone moves by delta = c_v - mu_fd to token v
+        (m_f: basis vector f on the known rows), so the Gaussian log-likelihood of the match changes by
+
+            g(f, d, v) = (2 delta <m_f, r_d> - delta^2 |m_f|^2) / (2 sigma^2),
+
+        which is added to token (f, d)'s logit for value v. Args: x (B, K) in [0, V]; logits (B, K, V);
+        actions (B, T_p, D_a) normalized; known (B, T_p) bool; sigma [normalized action units]. Returns (B, K, V).
+        """
+        b, v = x.shape[0], self.vocab_size
+        shape = (b, self.horizon, self.action_dim)
+        centres = self.centres()  # (F, D, V)
+        xs = x.reshape(shape)
+        masked = xs >= v
+        mean = (logits.float().reshape(*shape, v).softmax(-1) * centres).sum(-1)
+        current = centres.expand(b, -1, -1, -1).gather(-1, xs.clamp(max=v - 1).unsqueeze(-1)).squeeze(-1)
+        mu = torch.where(masked, mean, current)
+        w = known.to(mu.dtype)  # (B, T_p)
+        r = (actions.to(mu.dtype) - torch.einsum("ft,bfd->btd", self.basis, mu)) * w[..., None]
+        mr = torch.einsum("ft,btd->bfd", self.basis, r)  # <m_f, r_d> over the known rows
+        mm = torch.einsum("ft,bt->bf", self.basis**2, w)  # |m_f|^2 over the known rows
+        delta = centres - mu[..., None]  # (B, F, D, V)
+        g = (2 * delta * mr[..., None] - delta**2 * mm[:, :, None, None]) / (2 * sigma**2)
+        return g.reshape(b, -1, v)
 
     def _bin_coordinate(self, actions: torch.Tensor) -> torch.Tensor:
         """Coefficient (f, d)'s bin coordinate u = (c - low) / width - 1/2, laid out (B, T_p, D_a) like the tokens."""

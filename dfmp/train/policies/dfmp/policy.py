@@ -33,6 +33,8 @@ Config keys (all optional; unknown keys are refused):
     :func:`~dfmp.train.policies.dfmp.flow.sample_tokens_confident`), ``prefix_train`` (0: probability that a
     training row has the tokens of a random prefix of k in [1, T_p) steps clamped to the truth, as inpainting
     clamps the executed steps at inference; the loss then covers the other tokens only),
+    ``prefix_sigma`` (0.05, normalized action units: how closely a draw of a tokenizer without per-step tokens, dct,
+    is steered to match the plan's executed steps, :meth:`~dfmp.train.tokenizers.Tokenizer.prefix_guidance`),
     ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
 """
 
@@ -69,6 +71,7 @@ DEFAULTS: dict = {
     "label_sigma": 0.0,
     "unmask": "random",
     "prefix_train": 0.0,
+    "prefix_sigma": 0.05,
 }
 
 
@@ -107,12 +110,21 @@ def step_groups(tokenizer: Tokenizer) -> int | None:
     return groups if torch.equal(tokenizer.token_positions(), torch.arange(k) // groups) else None
 
 
+def prefix_mode(tokenizer: Tokenizer) -> str | None:
+    """``clamp`` when some tokens describe single steps (inpainting clamps them), ``guide`` when the tokenizer
+    steers draws towards a prefix instead (:attr:`~dfmp.train.tokenizers.Tokenizer.guides_prefix`), else None."""
+    if bool((tokenizer.token_steps() >= 0).any()):
+        return "clamp"
+    return "guide" if tokenizer.guides_prefix else None
+
+
 @register_policy("dfmp")
 class DFMPPolicy(Policy):
     """Discrete Flow Matching Policy over the tokens of a fitted :class:`~dfmp.train.tokenizers.Tokenizer`."""
 
     CONFIG_KEYS = frozenset(DEFAULTS)
-    SAMPLING_KEYS = frozenset({"flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus", "unmask"})
+    SAMPLING_KEYS = frozenset({"flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus", "unmask",
+                               "prefix_sigma"})
     SUPPORTS_PREFIX = True
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
@@ -126,9 +138,10 @@ class DFMPPolicy(Policy):
         self.num_tokens = self.tokenizer.num_tokens
         self.mask_source = cfg["source"] == "mask"
         self.layout = self._resolve_layout(cfg["token_layout"])
-        self.supports_prefix = bool((self.tokenizer.token_steps() >= 0).any())
-        """Whether inpainting can clamp anything: False for a tokenizer whose tokens all describe the whole chunk."""
-        if float(cfg["prefix_train"]) > 0 and not self.supports_prefix:
+        self.prefix_mode = prefix_mode(self.tokenizer)
+        """How a plan is continued: ``clamp`` (per-step tokens), ``guide`` (dct), or None (cannot)."""
+        self.supports_prefix = self.prefix_mode is not None
+        if float(cfg["prefix_train"]) > 0 and self.prefix_mode != "clamp":
             raise TrainError(f"prefix_train > 0 clamps the tokens of a chunk's first steps; tokenizer {cfg['tokenizer']!r} "
                              "has no per-step tokens (every token describes the whole chunk)")
         if float(cfg["label_sigma"]) > 0 and not (self.tokenizer.ordinal and cfg["loss"] == "ce"):
@@ -153,7 +166,7 @@ class DFMPPolicy(Policy):
         cfg = {**DEFAULTS, **config}
         tok = make_tokenizer(cfg["tokenizer"], int(cfg["vocab_size"]), int(shapes["action_dim"]), int(shapes["T_p"]),
                              **dict(cfg["tokenizer_options"]))
-        return bool((tok.token_steps() >= 0).any())
+        return prefix_mode(tok) is not None
 
     @staticmethod
     def check_config(cfg: dict) -> None:
@@ -175,6 +188,8 @@ class DFMPPolicy(Policy):
         if cfg["unmask"] == "confidence" and cfg["source"] != "mask":
             raise TrainError(f"dfmp unmask 'confidence' orders the unmasking of mask tokens: it needs source 'mask', "
                              f"got {cfg['source']!r}")
+        if not 0 < float(cfg["prefix_sigma"]) < math.inf:
+            raise TrainError(f"dfmp prefix_sigma must be a finite number > 0 [normalized action units], got {cfg['prefix_sigma']!r}")
         if not 0 <= float(cfg["prefix_train"]) <= 1:
             raise TrainError(f"dfmp prefix_train is a probability in [0, 1], got {cfg['prefix_train']!r}")
         if not float(cfg["label_sigma"]) >= 0:
@@ -269,24 +284,33 @@ class DFMPPolicy(Policy):
     ) -> Tensor:
         """Draw tokens (B, K) in [0, V) for cond (B, cond_dim) with ``steps`` Euler steps (default config).
 
-        ``prefix`` = (tokens (B, K), mask (B, K) bool) clamps known tokens at every step;
+        ``prefix`` (from :meth:`prefix_from_actions`) = (tokens (B, K), mask (B, K) bool) clamps known tokens at
+        every step; for a ``guide`` tokenizer (actions (B, T_p, D_a), known rows (B, T_p) bool) it adds the
+        tokenizer's :meth:`~dfmp.train.tokenizers.Tokenizer.prefix_guidance` to every step's logits instead.
         ``temperature`` / ``last_argmax`` override the config's sampling settings.
         """
         cache = self.net.encode_cond(cond)
         table = self.input_table()  # once per chunk: ~1 % of a 16-sample chunk, saves ~40 % of every step
         shape = (cond.shape[0], self.num_tokens)
         x0 = flow.sample_source(shape, self.vocab_size, self.config["source"], generator, device=cond.device)
+        logits_of = lambda x, t: self.posterior_logits(x, t, cache, table)  # noqa: E731
         if prefix is not None:
             prefix = (prefix[0].to(cond.device), prefix[1].to(cond.device))
+            if self.prefix_mode == "guide":
+                actions, known, sigma = prefix[0], prefix[1], float(self.config["prefix_sigma"])
+                prefix = None
+
+                def logits_of(x: Tensor, t: Tensor) -> Tensor:
+                    lg = self.posterior_logits(x, t, cache, table).float()
+                    return lg + self.tokenizer.prefix_guidance(x, lg, actions, known, sigma)
         n = int(steps or self.config["flow_steps"])
         temperature = float(self.config["temperature"] if temperature is None else temperature)
         last_argmax = bool(self.config["last_argmax"] if last_argmax is None else last_argmax)
         if self.config["unmask"] == "confidence":
-            return flow.sample_tokens_confident(
-                lambda x, t: self.posterior_logits(x, t, cache, table), self.vocab_size, shape, n, generator, prefix,
-                temperature, last_argmax, device=cond.device)
+            return flow.sample_tokens_confident(logits_of, self.vocab_size, shape, n, generator, prefix, temperature,
+                                                last_argmax, device=cond.device)
         return flow.sample_tokens(
-            lambda x, t: self.posterior_logits(x, t, cache, table), x0, n, generator, prefix, jump=self.config["jump"],
+            logits_of, x0, n, generator, prefix, jump=self.config["jump"],
             temperature=temperature, last_argmax=last_argmax,
         )
 
@@ -319,7 +343,8 @@ class DFMPPolicy(Policy):
     def prefix_from_actions(self, actions: Tensor, known_steps: int) -> tuple[Tensor, Tensor]:
         """Token prefix for inpainting: the tokens of ``actions`` (B, T_p, D_a) that describe steps
         [0, known_steps) -> (tokens (B, K), mask (B, K) bool). Chunk-level tokens (chunkvq,
-        chunkperdimvq) are never clamped.
+        chunkperdimvq) are never clamped. A ``guide`` tokenizer (dct) gets (actions (B, T_p, D_a), known
+        rows (B, T_p) bool) for its guidance instead.
 
         ``actions`` must already be aligned with the new chunk: row t is the action planned for
         the new chunk's step t (e.g. the previous chunk shifted by the steps executed since), in
@@ -327,6 +352,9 @@ class DFMPPolicy(Policy):
         """
         if not 0 <= known_steps <= self.shapes.T_p:
             raise TrainError(f"known_steps must lie in [0, {self.shapes.T_p}], got {known_steps}")
+        if self.prefix_mode == "guide":
+            known = (torch.arange(self.shapes.T_p, device=actions.device) < known_steps).expand(actions.shape[0], -1)
+            return actions.float(), known
         tokens = self.tokenizer.encode(actions)
         steps = self.tokenizer.token_steps().to(tokens.device)
         mask = ((steps >= 0) & (steps < known_steps)).expand_as(tokens)
