@@ -318,3 +318,26 @@ def test_a_dct_policy_continues_a_plan_by_guidance():
     assert err_guided < 0.25 * err_free, (err_guided, err_free)
     with pytest.raises(TrainError, match="prefix_sigma"):
         small_policy(tokenizer="dct", prefix_sigma=0.0)
+
+
+def test_the_spectral_layout_runs_the_unet_in_time_and_needs_a_transform_of_time():
+    """dct tokens in the ``spectral`` layout: per-frequency embeddings go to time through the DCT basis (the
+    U-Net sees T_p time rows of G E channels), and the logits come back per frequency token."""
+    policy = small_policy(tokenizer="dct", vocab=16, token_layout="spectral", source="mask", unmask="confidence")
+    policy.fit(chunks(200))
+    assert policy.layout == "spectral" and policy.input_table() is None
+    seen = {}
+    real = policy.net.forward
+
+    def spy(h, t, cond):
+        seen["h"] = h
+        return real(h, t, cond)
+
+    policy.net.forward = spy
+    x = torch.full((2, 16), 16)  # every token masked: each frequency row embeds the mask token of its group
+    logits = policy.posterior_logits(x, torch.zeros(2), torch.randn(2, policy.cond_dim))
+    assert logits.shape == (2, 16, 16) and seen["h"].shape == (2, 8, 2 * 16)
+    out = policy.sample(torch.randn(3, policy.cond_dim), generator=torch.Generator().manual_seed(0))
+    assert out.shape == (3, 8, 2) and bool(out.isfinite().all())
+    with pytest.raises(TrainError, match="'spectral' needs a tokenizer whose positions are a transform of time"):
+        small_policy(tokenizer="bin", token_layout="spectral")

@@ -6,7 +6,8 @@ temperature 1 carries independent per-token noise, which the demo hides with tem
 seed; DFMP's loss and label smoothing as in :func:`~dfmp.bench.paper.config.dfmp_settings`) and draws one chunk
 per inference, as the baselines do. Levers: the sampling temperature; the exact jump and more Euler steps; the
 mask source; confidence-ordered unmasking (:func:`~dfmp.train.policies.dfmp.flow.sample_tokens_confident`); a
-tokenizer whose tokens are smooth in time (``dct``, :mod:`dfmp.train.tokenizers.dct`). The baselines are trained
+tokenizer whose tokens are smooth in time (``dct``, :mod:`dfmp.train.tokenizers.dct`), with the U-Net over its
+frequencies (``step`` layout) or in time (``spectral``). The baselines are trained
 for DFMP's wall time (``cfg.baseline_steps``) and measured beside it.
 
 Per setting: lock-step success on ``pick_place`` and ``avoid`` over ``cfg.ablation_trials`` episodes each (the same
@@ -54,6 +55,8 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("bin, mask, confidence, T 1", train=(("source", "mask"),), sampling=(*T1, ("unmask", "confidence"))),
     Setting("dct, uniform, T 1", train=(("tokenizer", "dct"),), sampling=T1),
     Setting("dct, mask, confidence, T 1", train=(("tokenizer", "dct"), ("source", "mask")),
+            sampling=(*T1, ("unmask", "confidence"))),
+    Setting("dct spectral, mask, confidence, T 1", train=(("tokenizer", "dct"), ("source", "mask"), ("token_layout", "spectral")),
             sampling=(*T1, ("unmask", "confidence"))),
     Setting("flow", policy="flow"),
     Setting("diffusion", policy="diffusion"),
@@ -121,7 +124,7 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
             r = train(ws, task, s)
             ev = ws.evaluate(r.final, task, n, sampling=dict(s.sampling) or None)
             cell[task] = {k: ev[k] for k in ("successes", "episodes", "ci95", "jerk_boundary_rad_s3",
-                                             "jerk_interior_rad_s3", "inference_ms_p50")}
+                                             "jerk_interior_rad_s3", "inference_ms_p50", "switch")}
             cell[task]["train_s"] = float(sum(r.slice_wall_s))
             cell[task]["steps"] = r.final.step
             train_s.append(cell[task]["train_s"])
@@ -134,15 +137,18 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         rows.append((s.label, pct(pp["successes"], n), _ci(pp), pct(av["successes"], n), _ci(av),
                      f"{m['left']}/{m['right']}/{m['none']}", f"{m['side_entropy']:.2f}", f"{m['switched']}/{m['n']}",
                      f"{pp['jerk_boundary_rad_s3']:.0f} / {pp['jerk_interior_rad_s3']:.0f}",
-                     f"{pp['steps']} / {av['steps']}", f"{train_s[0]:.0f} / {train_s[1]:.0f}", f"{pp['inference_ms_p50']:.1f}"))
+                     pp["switch"], f"{pp['steps']} / {av['steps']}", f"{train_s[0]:.0f} / {train_s[1]:.0f}",
+                     f"{pp['inference_ms_p50']:.1f}"))
     return StudyResult(
         name="ablation",
         tables=(Table(f"One chunk per inference, lock-step, the same {n} episode seeds per task for every row (Wilson 95 % "
                       f"interval, %); sides L/R/none, side entropy and mode switches of {cfg.rollouts} rollouts from the one "
                       "avoid state; jerk of the commanded joint targets on pick_place at chunk boundaries / inside chunks "
-                      "[rad/s³]; training steps and wall time pick_place / avoid; median chunk inference",
+                      "[rad/s³]; chunk switching (auto: prefix where the policy continues plans); training steps and wall time "
+                      "pick_place / avoid; median chunk inference",
                       ("setting", "pick_place", "95 % CI", "avoid", "95 % CI", "sides L/R/none", "side entropy",
-                       "switched", "jerk boundary / interior", "steps", "train s", "inference ms"), tuple(rows)),),
+                       "switched", "jerk boundary / interior", "switching", "steps", "train s", "inference ms"),
+                      tuple(rows)),),
         findings=tuple(findings(cfg, data)),
         notes=("DFMP rows: bin or dct tokenizer at V = the profile's vocabulary, uniform or mask source, trained with the "
                "profile's DFMP loss and label smoothing; T = sampling temperature of every Euler step (1 = the learned "

@@ -238,6 +238,12 @@ class Tokenizer(nn.Module, ABC):
             raise TokenizerError(f"{self.name}: {where} got {bad} NaN/Inf values in the actions")
         return actions
 
+    def time_basis(self) -> torch.Tensor | None:
+        """(P, T_p) linear map from the token positions (:meth:`token_positions`) to time steps when the
+        positions are a transform of time (dct: its DCT-II matrix, rows = frequencies), else None. DFMP's
+        ``spectral`` layout runs its U-Net in time through it."""
+        return None
+
     guides_prefix: ClassVar[bool] = False
     """Whether :meth:`prefix_guidance` exists: a tokenizer whose tokens describe the whole chunk, so that a plan's
     executed steps cannot be clamped token by token, can still steer a sampler towards them (dct)."""

@@ -61,6 +61,9 @@ class DCTTokenizer(Tokenizer):
     def token_positions(self) -> torch.Tensor:
         return torch.arange(self.num_tokens) // self.action_dim
 
+    def time_basis(self) -> torch.Tensor:
+        return self.basis
+
     def coefficients(self, actions: torch.Tensor) -> torch.Tensor:
         """(B, T_p, D_a) actions -> (B, T_p, D_a) DCT coefficients (row f = frequency f)."""
         return torch.einsum("ft,btd->bfd", self.basis, actions)

@@ -17,11 +17,17 @@ Token layout on the U-Net's sequence axis (``token_layout``):
   per-dimension tokenizer costs no more than a per-step one (T_p positions, not T_p D_a).
 * ``sequence``: one position per token, plus a learned position embedding (K, E) so that the
   network can tell tokens apart (chunkvq, chunkperdimvq, whose tokens are not per step).
-* ``auto`` (default): ``step`` where the tokenizer's tokens are grouped per step, else ``sequence``.
+* ``spectral``: for a tokenizer whose positions are a transform of time (dct: frequencies), the ``step``
+  layout's per-frequency embeddings are mapped to time by the transform's inverse (the DCT basis, fixed), the
+  U-Net runs over the T_p time steps, as it does for actions, and its output is mapped back to frequencies
+  for the logits. The U-Net's convolutions then see a smooth signal in time rather than neighbouring
+  frequencies, which the ``step`` layout would convolve.
+* ``auto`` (default): ``step`` where the tokenizer's tokens are grouped per position, else ``sequence``
+  (``spectral`` only when asked; a checkpoint saves the layout it resolved to).
 
 Config keys (all optional; unknown keys are refused):
     ``tokenizer`` ("bin"), ``vocab_size`` (256), ``tokenizer_options`` ({} e.g. {"steps": 400}),
-    ``embed_dim`` (128, per token), ``token_layout`` ("auto" | "step" | "sequence"),
+    ``embed_dim`` (128, per token), ``token_layout`` ("auto" | "step" | "spectral" | "sequence"),
     ``loss`` ("kl" | "ce"), ``source`` ("uniform" | "mask"),
     ``flow_steps`` (10), ``jump`` ("euler" | "exact", the sampler's per-step jump probability),
     ``eps`` (1e-3, t ~ U[0, 1 - eps)), ``temperature`` (1.0: sampling temperature of every step,
@@ -75,7 +81,7 @@ DEFAULTS: dict = {
 }
 
 
-LAYOUTS = ("auto", "step", "sequence")
+LAYOUTS = ("auto", "step", "spectral", "sequence")
 MAX_SAMPLES = 1024
 """Largest ``samples`` (chunks drawn per inference and voted on): refused above, before allocating."""
 
@@ -149,7 +155,7 @@ class DFMPPolicy(Policy):
                              f"and an ordinal tokenizer (bin, quantile), got loss {cfg['loss']!r} and tokenizer {cfg['tokenizer']!r}")
         states = self.vocab_size + int(self.mask_source)
         embed_dim = int(cfg["embed_dim"])
-        if self.layout == "step":
+        if self.layout in ("step", "spectral"):
             self.groups = step_groups(self.tokenizer)
             self.embed = nn.Embedding(self.groups * states, embed_dim)  # one table per token of a step
             self.register_buffer("group_offset", torch.arange(self.groups) * states, persistent=False)
@@ -204,6 +210,12 @@ class DFMPPolicy(Policy):
         if layout not in LAYOUTS:
             raise TrainError(f"dfmp token_layout must be one of {LAYOUTS}, got {layout!r}")
         grouped = step_groups(self.tokenizer) is not None
+        if layout == "spectral":
+            basis = self.tokenizer.time_basis()
+            if basis is None or not grouped or tuple(basis.shape) != (self.tokenizer.horizon, self.tokenizer.horizon):
+                raise TrainError(f"dfmp token_layout 'spectral' needs a tokenizer whose positions are a transform of "
+                                 f"time (dct); {self.tokenizer.name!r} has none")
+            return layout
         if layout == "step" and not grouped:
             raise TrainError(
                 f"dfmp token_layout 'step' needs tokens grouped per time step; {self.tokenizer.name}'s "
@@ -222,6 +234,12 @@ class DFMPPolicy(Policy):
         ``table`` (``step`` layout, from :meth:`input_table`): the embedding and the U-Net's first layer
         as table lookups (same logits up to float rounding, far fewer operations per step)."""
         b = x_t.shape[0]
+        if self.layout == "spectral":
+            steps = x_t.reshape(b, -1, self.groups) + self.group_offset  # (B, F, G) rows of the tables
+            h = self.embed(steps).reshape(b, steps.shape[1], -1)  # (B, F, G E) per frequency
+            basis = self.tokenizer.time_basis().to(h.dtype)  # (F, T_p)
+            out = self.net(torch.einsum("ft,bfc->btc", basis, h), t, cond)  # (B, T_p, G V) in time
+            return torch.einsum("ft,btc->bfc", basis.to(out.dtype), out).reshape(b, self.num_tokens, self.vocab_size)
         if self.layout == "step":
             if table is not None:
                 h = table.first_layer(x_t.reshape(b, -1, self.groups))
