@@ -129,3 +129,31 @@ def test_cli_refuses_bad_input_without_traceback(tmp_path: Path):
     assert res.exit_code == 2 and "choose one" in res.output
     res = CliRunner().invoke(app, ["bench", "paper", "--tiny", "--device", "bogus", "--root", str(tmp_path)])
     assert res.exit_code == 2 and "unknown torch device 'bogus'" in res.output and "Traceback" not in res.output
+
+
+def test_a_profile_borrows_the_studies_it_has_not_run_from_another_profiles_cache(tmp_path: Path):
+    """``--quick`` and ``--rank --only ...`` write one BENCHMARKS.md: a section the quick cache lacks comes from
+    the rank cache under the same root and says so; tiny never borrows."""
+    from dfmp.bench.paper.report import render
+    from dfmp.bench.paper.result import Provenance
+    from dfmp.bench.paper.runner import merged_results
+    from dfmp.bench.paper.study import studies_in_section_order
+
+    def store(profile: str, name: str, finding: str) -> None:
+        r = StudyResult(name, "T", "c", tables=(Table("t", ("a",), (("1",),)),), findings=(finding,),
+                        provenance=Provenance(f"dfmp bench paper --{profile} --only {name}", "s", "e", "hw", 60.0))
+        path = tmp_path / profile / "studies" / f"result-{name}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(r.to_json()))
+
+    store("quick", "vision", "quick vision")
+    store("rank", "ablation", "rank ablation")
+    store("rank", "vision", "rank vision")  # the quick profile's own vision result wins
+    store("tiny", "continuation", "tiny continuation")
+    quick = get_profile("quick").replace(root=tmp_path)
+    results, origin = merged_results(quick)
+    assert origin == {"vision": "quick", "ablation": "rank"} and results["vision"].findings == ("quick vision",)
+    md = render(quick, studies_in_section_order(), results, tmp_path / "B.md", 0.0, "now", origin)
+    assert "From the `rank` profile" in md and "rank ablation" in md and "tiny continuation" not in md
+    assert "Sections 8 (ablation) come from other profiles' caches" in md
+    assert merged_results(get_profile("tiny").replace(root=tmp_path))[1] == {"continuation": "tiny"}

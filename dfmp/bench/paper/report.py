@@ -146,8 +146,12 @@ def _why(cfg: PaperConfig, results: dict[str, StudyResult]) -> list[str]:
 
 
 def render(cfg: PaperConfig, specs: list[StudySpec], results: dict[str, StudyResult], md_path: Path,
-           total_wall_s: float, started: str) -> str:
-    """The whole Markdown document (see the module docstring)."""
+           total_wall_s: float, started: str, origin: dict[str, str] | None = None) -> str:
+    """The whole Markdown document (see the module docstring). ``origin``: the profile each result came from
+    (a section from another profile's cache says so)."""
+    origin = origin or {}
+    borrowed = [s for s in specs if origin.get(s.name, cfg.profile) != cfg.profile]
+    own = {k: r for k, r in results.items() if origin.get(k, cfg.profile) == cfg.profile}
     from dfmp.train.presets import get_preset
 
     preset = get_preset(cfg.preset)
@@ -161,8 +165,11 @@ def render(cfg: PaperConfig, specs: list[StudySpec], results: dict[str, StudyRes
         f"> {banner}",
         "",
         f"Produced by `{cfg.command()}` (cache `{cfg.cache}`), commit `{_git_commit()}`, written {started}; computing the "
-        f"{len(done)}/{len(specs)} studies present took {sum(r.provenance.wall_s for r in results.values() if r.provenance) / 60:.1f} "
+        f"{len(done) - len(borrowed)}/{len(specs)} studies of this profile took "
+        f"{sum(r.provenance.wall_s for r in own.values() if r.provenance) / 60:.1f} "
         f"min of wall time (this invocation: {total_wall_s / 60:.1f} min, the rest from the cache).",
+        *([f"Sections {', '.join(f'{s.section} ({s.name})' for s in borrowed)} come from other profiles' caches under "
+           f"`{cfg.root}`, each named in its section with the command that produced it."] if borrowed else []),
         f"Hardware: {hw}.",
         "",
         f"Sizes: robot `{cfg.robot}` (sim, lock-step, state observations — no cameras, except the camera row of section 7), training preset `{cfg.preset}` "
@@ -181,13 +188,15 @@ def render(cfg: PaperConfig, specs: list[StudySpec], results: dict[str, StudyRes
     for s in specs:
         if s.name in results:
             lines += [f"- **{s.title}** — {f}" for f in results[s.name].findings]
-    why = _why(cfg, results)
+    why = _why(cfg, own)
     if why:
         lines += ["", "Why:", ""] + [f"- {w}" for w in why]
     lines.append("")
     for s in specs:
         lines += [f"## {s.section}. {s.title}", "", f"*Paper's claim:* {s.claim}", ""]
         r = results.get(s.name)
+        if r is not None and s in borrowed:
+            lines += [f"*From the `{origin[s.name]}` profile ({BANNERS[origin[s.name]].split('—')[0].strip('* ')}).*", ""]
         if r is None:
             lines += ["_Not run yet in this profile (run the command above; `--only " + s.name + "` runs just this study)._", ""]
             continue
@@ -208,11 +217,12 @@ def render(cfg: PaperConfig, specs: list[StudySpec], results: dict[str, StudyRes
 
 
 def write_markdown(cfg: PaperConfig, specs: list[StudySpec], results: dict[str, StudyResult], md_path: Path,
-                   total_wall_s: float, started: str | None = None) -> Path:
+                   total_wall_s: float, started: str | None = None, origin: dict[str, str] | None = None) -> Path:
     """Write :func:`render`'s document to ``md_path`` (atomically) and return the path."""
     md_path = Path(md_path)
     md_path.parent.mkdir(parents=True, exist_ok=True)
-    text = render(cfg, specs, results, md_path, total_wall_s, started or time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+    text = render(cfg, specs, results, md_path, total_wall_s, started or time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                  origin)
     tmp = md_path.with_name(md_path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, md_path)

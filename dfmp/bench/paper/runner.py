@@ -159,6 +159,29 @@ def stored_results(cfg: PaperConfig) -> dict[str, StudyResult]:
     return out
 
 
+MERGE_ORDER = ("rank", "quick", "full")
+"""Where :func:`merged_results` looks for a study this profile has not run (``tiny`` never borrows or lends)."""
+
+
+def merged_results(cfg: PaperConfig) -> tuple[dict[str, StudyResult], dict[str, str]]:
+    """This profile's stored results, plus, for every study it has not run, the result another profile under the
+    same root has (first in :data:`MERGE_ORDER`): ``(results, profile each came from)``. So ``--quick`` and
+    ``--rank --only ablation,continuation`` write one ``BENCHMARKS.md`` between them, each section naming its profile."""
+    from dfmp.bench.paper.config import PROFILES
+
+    results = stored_results(cfg)
+    origin = dict.fromkeys(results, cfg.profile)
+    if cfg.profile == "tiny":
+        return results, origin
+    for other in MERGE_ORDER:
+        if other == cfg.profile:
+            continue
+        for name, r in stored_results(PROFILES[other].replace(root=cfg.root)).items():
+            if name not in results:
+                results[name], origin[name] = r, other
+    return results, origin
+
+
 def run_paper(
     cfg: PaperConfig,
     md_path: Path,
@@ -194,7 +217,8 @@ def run_paper(
                 res = dataclasses.replace(res, provenance=dataclasses.replace(res.provenance, wall_s=before.wall_s))
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(res.to_json(), indent=1))
-        write_markdown(cfg, studies_in_section_order(), stored_results(cfg), md_path, time.perf_counter() - t0, started)
+        results, origin = merged_results(cfg)
+        write_markdown(cfg, studies_in_section_order(), results, md_path, time.perf_counter() - t0, started, origin)
     if on_study is not None:
         on_study(specs[-1], len(specs), len(specs))
     return stored_results(cfg)
