@@ -51,7 +51,8 @@ class DemoConfig:
     50 % success and a quarter of the interior jerk on the same 50 episodes of one 3000-step checkpoint
     without smoothing), Euler steps of the sampler (``flow_steps``), seed, CPU threads for training (1: on a shared 2-core machine a second thread mostly
     waits), seconds of loop timing, and how many of the evaluated episodes are re-run with ``replace``
-    switching to compare. Sampling settings are applied to the loaded run, so they also hold for a reused one.
+    switching to compare; ``source``: DFMP's source distribution (``mask``: with confidence-ordered unmasking,
+    the best single-chunk setting of the paper bench's ablation at temperature 1). Sampling settings are applied to the loaded run, so they also hold for a reused one.
     ``vision``: the camera variant (build it with :func:`vision_config`); ``live_episodes``: episodes of
     its live ``dfmp deploy --sim`` run; ``robot`` / ``task``: the sim robot and task (a two-arm task needs a
     two-arm robot)."""
@@ -65,6 +66,7 @@ class DemoConfig:
     steps: int = 3000
     loss: str = "ce"
     label_sigma: float = 1.0
+    source: str = "mask"
     temperature: float = 0.3
     samples: int = 16
     consensus: int = 8
@@ -94,7 +96,8 @@ def vision_config(**kw: Any) -> DemoConfig:
     at 2.3-2.8x less compute than 16/8 over 10: the live policy then leaves the sim node the CPU it needs to keep
     real time), no replace comparison, out ``runs/demo-vision``; ``kw`` overrides any field."""
     base = {"out": Path("runs/demo-vision"), "preset": VISION_PRESET, "steps": PRESETS[VISION_PRESET].steps, "threads": 1,
-            "compare_episodes": 0, "vision": True, "samples": 8, "consensus": 4, "flow_steps": 6}
+            "compare_episodes": 0, "vision": True, "samples": 8, "consensus": 4, "flow_steps": 6,
+            "source": "uniform"}  # the camera demo's measured figures are with the uniform source
     return DemoConfig(**{**base, **kw})
 
 
@@ -158,8 +161,9 @@ def train_policy(cfg: DemoConfig, dataset: Path) -> tuple[Path, float]:
     saved = json.loads(cfg_file.read_text()) if cfg_file.exists() else None
     if saved is not None:
         pc = saved.get("policy_config", {})
-        want = {"loss": cfg.loss, "label_sigma": cfg.label_sigma}
-        have = {"loss": pc.get("loss"), "label_sigma": pc.get("label_sigma", 0.0)}  # runs from before label_sigma: 0
+        want = {"loss": cfg.loss, "label_sigma": cfg.label_sigma, "source": cfg.source}
+        # runs from before label_sigma / source: 0 / uniform
+        have = {"loss": pc.get("loss"), "label_sigma": pc.get("label_sigma", 0.0), "source": pc.get("source", "uniform")}
         if have != want:
             raise DeployError(f"{run} was trained with {have}, the demo trains with {want}: remove {run} "
                               f"(or pass another --out) to train it again")
@@ -176,7 +180,8 @@ def train_policy(cfg: DemoConfig, dataset: Path) -> tuple[Path, float]:
     t0 = time.perf_counter()
     train(TrainConfig(dataset=str(dataset), out=str(run), policy="dfmp", preset=cfg.preset, steps=cfg.steps,
                       device="cpu", seed=cfg.seed, val_fraction=0.05, resume=saved is not None,
-                      policy_overrides={"loss": cfg.loss, "label_sigma": cfg.label_sigma, **sampling(cfg)},
+                      policy_overrides={"loss": cfg.loss, "label_sigma": cfg.label_sigma, "source": cfg.source,
+                                        **sampling(cfg)},
                       progress=sys.stderr.isatty()))
     total = before + time.perf_counter() - t0
     wall_file.write_text(json.dumps({"train_wall_s": round(total, 1)}))
@@ -307,7 +312,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "train_wall_s": round(train_s, 1),
         "train_steps": cfg.steps,
         "preset": cfg.preset,
-        "dfmp": {"loss": cfg.loss, "label_sigma": cfg.label_sigma, **sampling(cfg)},
+        "dfmp": {"loss": cfg.loss, "label_sigma": cfg.label_sigma, "source": cfg.source, **sampling(cfg)},
         "collect_wall_s": round(collect_s, 1),
         "eval_wall_s": round(eval_s, 1),
         "total_wall_s": round(time.perf_counter() - t_start, 1),
@@ -353,7 +358,7 @@ def _vision_report(cfg: DemoConfig, res: Any, run: Path, dataset: Path, train_s:
         "cameras": saved["shapes"]["cameras"],
         "image_size": saved["shapes"]["image_size"],
         "train_threads": cfg.threads,
-        "dfmp": {"loss": cfg.loss, "label_sigma": cfg.label_sigma, **sampling(cfg)},
+        "dfmp": {"loss": cfg.loss, "label_sigma": cfg.label_sigma, "source": cfg.source, **sampling(cfg)},
         "collect_wall_s": round(collect_s, 1),
         "eval_wall_s": round(eval_s, 1),
         "total_wall_s": round(time.perf_counter() - t_start, 1),

@@ -190,14 +190,23 @@ def test_logits_have_one_row_per_token(layout):
 
 def test_a_tiny_dfmp_finds_both_modes_of_a_bimodal_target():
     """One observation, two equally likely chunks, (+0.6, -0.6) or (-0.6, +0.6) at every step: a
-    trained DFMP (bin tokens, step layout) must produce both (each >= 30% of 200 samples) with
-    the two dimensions matched, and few chunks anywhere else."""
-    first, second = _train_bimodal_and_sample()
-    assert first >= 0.3 and second >= 0.3, (first, second)
-    assert 1 - first - second <= 0.15, (first, second)
+    trained DFMP (bin tokens, step layout, the default mask source) must produce both (each >= 30% of 200
+    samples) with the two dimensions matched, and few chunks anywhere else, when it unmasks in random order
+    (the CTMC's own jumps). Confidence-ordered unmasking (the default sampler) keeps both too, but favours the
+    mode the network rates higher: each unmasking step keeps draws in proportion to their probability, so the
+    first tokens lean to the likelier mode and the rest follow them (measured 44 / 55 and, with another thread
+    count in training, 30 / 70, where random order gave 48 / 48; without the Gumbel noise on the confidence,
+    MaskGIT's greedy order, 0 / 98)."""
+    policy = _train_bimodal()
+    shares = {u: _mode_shares(policy, u) for u in ("random", "confidence")}
+    first, second = shares["random"]
+    assert first >= 0.3 and second >= 0.3, shares
+    assert 1 - first - second <= 0.15, shares
+    first, second = shares["confidence"]
+    assert first >= 0.2 and second >= 0.2 and 1 - first - second <= 0.15, shares
 
 
-def _train_bimodal_and_sample() -> tuple[float, float]:
+def _train_bimodal():
     torch.manual_seed(0)
     shapes = PolicyShapes(obs_dim=1, action_dim=2, T_o=1, T_p=4, T_a=2)
     policy = make_policy("dfmp", shapes, {"tokenizer": "bin", "vocab_size": 8, "embed_dim": 16,
@@ -219,7 +228,11 @@ def _train_bimodal_and_sample() -> tuple[float, float]:
         opt.zero_grad()
         loss.backward()
         opt.step()
-    policy.eval()
+    return policy.eval()
+
+
+def _mode_shares(policy, unmask: str) -> tuple[float, float]:
+    policy.config["unmask"] = unmask
     out = policy.predict_normalized({"state": torch.zeros(200, 1, 1)}, generator=torch.Generator().manual_seed(1))
     mean = out.mean(dim=1)  # (200, D_a)
     first = ((mean[:, 0] > 0.4) & (mean[:, 1] < -0.4)).float().mean().item()
@@ -281,7 +294,7 @@ def test_prefix_train_and_confidence_unmasking_refuse_what_they_cannot_do():
     with pytest.raises(TrainError, match="no per-step tokens"):
         small_policy(tokenizer="dct", prefix_train=0.5)
     with pytest.raises(TrainError, match="needs source 'mask'"):
-        small_policy(unmask="confidence")
+        small_policy(source="uniform", unmask="confidence")
     with pytest.raises(TrainError, match="unmask must be one of"):
         small_policy(unmask="sorted")
 

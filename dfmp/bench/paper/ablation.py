@@ -51,7 +51,7 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("bin, uniform, T 0.3", sampling=(("temperature", 0.3),)),
     Setting("bin, uniform, T 1", sampling=T1),
     Setting("bin, uniform, T 1, exact jump, 20 steps", sampling=(*T1, ("jump", "exact"), ("flow_steps", 20))),
-    Setting("bin, mask, T 1", train=(("source", "mask"),), sampling=T1),
+    Setting("bin, mask, T 1", train=(("source", "mask"),), sampling=(*T1, ("unmask", "random"))),
     Setting("bin, mask, confidence, T 1", train=(("source", "mask"),), sampling=(*T1, ("unmask", "confidence"))),
     Setting("dct, uniform, T 1", train=(("tokenizer", "dct"),), sampling=T1),
     Setting("dct, mask, confidence, T 1", train=(("tokenizer", "dct"), ("source", "mask")),

@@ -8,6 +8,11 @@ and every coefficient (f, d) gets V uniform bins over its fitted [min, max] (as 
 scalar; FAST's DCT without its rounding and variable-length BPE, so K is fixed). A token decodes to its
 bin's centre and the inverse DCT (the transpose: the basis is orthonormal) gives the actions, so the
 squared round-trip error in time equals the sum over coefficients of each one's quantization error.
+``width="shared"`` gives every coefficient of a dimension the DC coefficient's bin width instead (FAST's single
+quantization step): the high frequencies, which in demonstrations are small and noise-like, then fall in a few
+bins, so their tokens are nearly deterministic and do not dominate the loss (with per-coefficient ranges their
+tokens spread over ~3.6 nats each on pick_place, 12 of 16 frequencies of noise to learn); it needs a larger V
+for the same round-trip error (V = 256 shared is about V = 64 per-step bins).
 
 Why this tokenizer: DFMP draws every token of a chunk from its own categorical, so with per-step bins a
 sample at temperature 1 carries independent per-step noise (a jerky chunk). Here a token's noise moves one
@@ -24,7 +29,12 @@ import math
 
 import torch
 
+from dfmp.train.errors import TokenizerError
 from dfmp.train.tokenizers.base import Tokenizer, register_tokenizer
+
+WIDTHS = ("coefficient", "shared")
+"""``coefficient``: each coefficient's bins span its own fitted [min, max]; ``shared``: every coefficient of a
+dimension gets the bin width of its DC coefficient (FAST's one quantization step), centred on its fitted mean."""
 
 _MIN_WIDTH = 1e-6
 """A constant coefficient gets this range so that its bins stay well defined."""
@@ -46,8 +56,11 @@ class DCTTokenizer(Tokenizer):
     ordinal = True
     guides_prefix = True
 
-    def __init__(self, vocab_size: int, action_dim: int, horizon: int, seed: int = 0) -> None:
+    def __init__(self, vocab_size: int, action_dim: int, horizon: int, seed: int = 0, width: str = "coefficient") -> None:
         super().__init__(vocab_size, action_dim, horizon, seed)
+        if width not in WIDTHS:
+            raise TokenizerError(f"dct width must be one of {WIDTHS}, got {width!r}")
+        self.width = width
         self.register_buffer("basis", dct_matrix(horizon))
         self.register_buffer("low", -torch.ones(horizon, action_dim))
         self.register_buffer("high", torch.ones(horizon, action_dim))
@@ -73,11 +86,20 @@ class DCTTokenizer(Tokenizer):
         """(T_p, D_a) width of one bin of each coefficient, normalized action units."""
         return (self.high - self.low) / self.vocab_size
 
+    def _extra_config(self) -> dict:
+        return {"width": self.width}
+
     def _fit(self, actions: torch.Tensor) -> None:
         c = self.coefficients(actions)
         low, high = c.amin(dim=0), c.amax(dim=0)
+        high = torch.maximum(high, low + _MIN_WIDTH)
+        if self.width == "shared":  # the DC's range for every frequency, centred on each coefficient's mean
+            span = (high[0] - low[0]).expand_as(high)
+            mid = c.mean(dim=0)
+            mid[0] = (high[0] + low[0]) / 2
+            low, high = mid - span / 2, mid + span / 2
         self.low.copy_(low)
-        self.high.copy_(torch.maximum(high, low + _MIN_WIDTH))
+        self.high.copy_(high)
 
     def _encode(self, actions: torch.Tensor) -> torch.Tensor:
         u = (self.coefficients(actions) - self.low) / self.bin_width

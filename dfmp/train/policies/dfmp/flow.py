@@ -168,6 +168,13 @@ def _draw(logits: Tensor, temperature: float, generator: torch.Generator | None)
     return (logits.float() / temperature + gumbel).argmax(dim=-1)
 
 
+def _gumbel(shape: tuple[int, ...], generator: torch.Generator | None, device) -> Tensor:
+    """Standard Gumbel noise of ``shape``: -log(-log U), U ~ U(0, 1)."""
+    gen_device = generator.device if generator is not None else device
+    u = torch.rand(shape, generator=generator, device=gen_device).to(device)
+    return -torch.log(-torch.log(u.clamp_(min=1e-20, max=1.0 - 1e-7)))
+
+
 def _jumps(x: Tensor, p_jump: float, generator: torch.Generator | None) -> Tensor:
     """Which tokens of x (B, K) jump in a step: bool (B, K), each True with probability ``p_jump``."""
     gen_device = generator.device if generator is not None else x.device
@@ -361,7 +368,7 @@ def sample_tokens_confident(
         last = i == steps - 1
         draw = _draw(logits, 0.0 if (last and last_argmax) else temperature, generator)  # (B, K)
         conf = F.log_softmax(logits, dim=-1).gather(-1, draw.unsqueeze(-1)).squeeze(-1)
-        conf = conf.masked_fill(~masked, -math.inf)
+        conf = (conf + _gumbel(conf.shape, generator, conf.device)).masked_fill(~masked, -math.inf)
         rank = conf.argsort(dim=-1, descending=True).argsort(dim=-1)  # 0 = the most confident masked draw
         keep = masked & (rank < need[:, None])
         x = torch.where(keep, draw, x)

@@ -28,14 +28,15 @@ Token layout on the U-Net's sequence axis (``token_layout``):
 Config keys (all optional; unknown keys are refused):
     ``tokenizer`` ("bin"), ``vocab_size`` (256), ``tokenizer_options`` ({} e.g. {"steps": 400}),
     ``embed_dim`` (128, per token), ``token_layout`` ("auto" | "step" | "spectral" | "sequence"),
-    ``loss`` ("kl" | "ce"), ``source`` ("uniform" | "mask"),
+    ``loss`` ("kl" | "ce"), ``source`` ("mask" | "uniform"; mask: the best single chunks in the paper bench's ablation),
     ``flow_steps`` (10), ``jump`` ("euler" | "exact", the sampler's per-step jump probability),
     ``eps`` (1e-3, t ~ U[0, 1 - eps)), ``temperature`` (1.0: sampling temperature of every step,
     0 = greedy), ``last_argmax`` (False: the last step takes the posterior's mode instead of a draw),
     ``samples`` (1) and ``consensus`` (0 = samples // 2), see :func:`consensus_mean`, ``label_sigma`` (0:
     one-hot labels; > 0: cross-entropy against a Gaussian of that many bins around the true value, for ordinal
     tokenizers, so that a new input between two training inputs can land between their bins),
-    ``unmask`` ("random": the CTMC's Euler jumps | "confidence": the surest draws first, mask source only,
+    ``unmask`` ("auto": confidence from the mask source, else random | "random": the CTMC's Euler jumps |
+    "confidence": the surest draws first, mask source only,
     :func:`~dfmp.train.policies.dfmp.flow.sample_tokens_confident`), ``prefix_train`` (0: probability that a
     training row has the tokens of a random prefix of k in [1, T_p) steps clamped to the truth, as inpainting
     clamps the executed steps at inference; the loss then covers the other tokens only),
@@ -66,7 +67,7 @@ DEFAULTS: dict = {
     "embed_dim": 128,
     "token_layout": "auto",
     "loss": "kl",
-    "source": "uniform",
+    "source": "mask",
     "flow_steps": 10,
     "jump": "euler",
     "eps": 1e-3,
@@ -75,7 +76,7 @@ DEFAULTS: dict = {
     "samples": 1,
     "consensus": 0,
     "label_sigma": 0.0,
-    "unmask": "random",
+    "unmask": "auto",
     "prefix_train": 0.0,
     "prefix_sigma": 0.05,
 }
@@ -189,8 +190,8 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp temperature must be a finite number >= 0, got {cfg['temperature']!r}")
         if not 0 < float(cfg["eps"]) < 1:
             raise TrainError(f"dfmp eps must lie in (0, 1), got {cfg['eps']!r}")
-        if cfg["unmask"] not in flow.UNMASKS:
-            raise TrainError(f"dfmp unmask must be one of {flow.UNMASKS}, got {cfg['unmask']!r}")
+        if cfg["unmask"] not in ("auto", *flow.UNMASKS):
+            raise TrainError(f"dfmp unmask must be one of {('auto', *flow.UNMASKS)}, got {cfg['unmask']!r}")
         if cfg["unmask"] == "confidence" and cfg["source"] != "mask":
             raise TrainError(f"dfmp unmask 'confidence' orders the unmasking of mask tokens: it needs source 'mask', "
                              f"got {cfg['source']!r}")
@@ -205,6 +206,12 @@ class DFMPPolicy(Policy):
         if int(cfg["samples"]) < 1 or not 0 <= int(cfg["consensus"]) <= int(cfg["samples"]):
             raise TrainError(f"dfmp needs samples >= 1 and 0 <= consensus <= samples, got samples={cfg['samples']!r}, "
                              f"consensus={cfg['consensus']!r}")
+
+    @property
+    def unmask(self) -> str:
+        """The sampler in effect: ``unmask``, with ``auto`` = ``confidence`` from the mask source, else ``random``."""
+        u = self.config["unmask"]
+        return u if u != "auto" else ("confidence" if self.config["source"] == "mask" else "random")
 
     def _resolve_layout(self, layout: str) -> str:
         if layout not in LAYOUTS:
@@ -324,7 +331,7 @@ class DFMPPolicy(Policy):
         n = int(steps or self.config["flow_steps"])
         temperature = float(self.config["temperature"] if temperature is None else temperature)
         last_argmax = bool(self.config["last_argmax"] if last_argmax is None else last_argmax)
-        if self.config["unmask"] == "confidence":
+        if self.unmask == "confidence":
             return flow.sample_tokens_confident(logits_of, self.vocab_size, shape, n, generator, prefix, temperature,
                                                 last_argmax, device=cond.device)
         return flow.sample_tokens(
