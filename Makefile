@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup setup-lerobot test lint bench bench-paper demo demo-vision clean
+.PHONY: setup setup-lerobot test lint bench bench-paper bench-rank demo demo-vision clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -45,6 +45,11 @@ bench: $(STAMP) $(LEROBOT_STAMP)
 
 bench-paper: $(STAMP)
 	$(BIN)/dfmp bench paper --quick
+
+# the studies that rank: DFMP's single-chunk ablation and continuation under latency, 50 episodes per figure,
+# baselines trained for DFMP's wall time; cached under runs/paper/rank, merged into BENCHMARKS.md
+bench-rank: $(STAMP)
+	$(BIN)/dfmp bench paper --rank --only ablation,continuation
 
 # collect 100 scripted pick_place episodes (sim UR5, lock-step), train a small DFMP on CPU,
 # evaluate 50 episodes; prints a report and writes runs/demo/report.json

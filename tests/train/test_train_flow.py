@@ -324,9 +324,12 @@ def test_confident_unmasking_follows_the_schedule_and_never_changes_a_kept_token
         assert torch.equal(b[kept], a[kept])
 
 
-def test_confident_unmasking_keeps_the_surest_draws_first_and_the_prefix():
-    """Tokens whose posterior is sharp are unmasked before flat ones; prefix tokens are never redrawn."""
-    vocab, k = 8, 10
+def test_confident_unmasking_keeps_the_surer_draws_first_and_the_prefix():
+    """Draws are kept in proportion to their probability: with 5 sharp tokens (p = 1) and 5 flat ones (p = 1/8
+    for any draw), the 2 tokens unmasked in the first step are sharp ones 5 / (5 + 5/8) = 89 % of the time each
+    (random order: 50 %), and a flat one still gets chosen sometimes (the greedy order never would). Prefix
+    tokens are never redrawn."""
+    vocab, k, rows = 8, 10, 1000
     sharp = torch.zeros(k, dtype=torch.bool)
     sharp[::2] = True
     logits = torch.where(sharp[:, None], torch.nn.functional.one_hot(torch.arange(k) % vocab, vocab) * 20.0,
@@ -337,9 +340,11 @@ def test_confident_unmasking_keeps_the_surest_draws_first_and_the_prefix():
         first.append(x.clone())
         return logits.expand(x.shape[0], -1, -1)
 
-    flow.sample_tokens_confident(posterior, vocab, (1, k), steps=2, generator=torch.Generator().manual_seed(0))
-    after_first = first[1][0] != vocab  # round(10 * 0.5^2) = 2 unmasked after the first step: sharp ones
-    assert bool(sharp[after_first].all()) and int(after_first.sum()) == round(k * 0.25)
+    flow.sample_tokens_confident(posterior, vocab, (rows, k), steps=2, generator=torch.Generator().manual_seed(0))
+    after_first = first[1] != vocab  # round(10 * 0.5^2) = 2 unmasked after the first step
+    assert (after_first.sum(-1) == 2).all()
+    share = float(after_first[:, sharp].sum()) / (2 * rows)
+    assert 0.8 < share < 0.97, share
     known = torch.zeros(1, k, dtype=torch.bool)
     known[0, :3] = True
     tokens = torch.full((1, k), 7)

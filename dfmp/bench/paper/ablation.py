@@ -30,6 +30,7 @@ from dfmp.bench.paper.workspace import EVAL_SEED_OFFSET, TrainedRun, Workspace
 
 Pairs = tuple[tuple[str, Any], ...]
 T1: Pairs = (("temperature", 1.0),)
+UNIFORM: Pairs = (("source", "uniform"),)
 
 
 @dataclass(frozen=True)
@@ -48,12 +49,12 @@ class Setting:
 
 
 SETTINGS: tuple[Setting, ...] = (
-    Setting("bin, uniform, T 0.3", sampling=(("temperature", 0.3),)),
-    Setting("bin, uniform, T 1", sampling=T1),
-    Setting("bin, uniform, T 1, exact jump, 20 steps", sampling=(*T1, ("jump", "exact"), ("flow_steps", 20))),
+    Setting("bin, uniform, T 0.3", train=UNIFORM, sampling=(("temperature", 0.3),)),
+    Setting("bin, uniform, T 1", train=UNIFORM, sampling=T1),
+    Setting("bin, uniform, T 1, exact jump, 20 steps", train=UNIFORM, sampling=(*T1, ("jump", "exact"), ("flow_steps", 20))),
     Setting("bin, mask, T 1", train=(("source", "mask"),), sampling=(*T1, ("unmask", "random"))),
     Setting("bin, mask, confidence, T 1", train=(("source", "mask"),), sampling=(*T1, ("unmask", "confidence"))),
-    Setting("dct, uniform, T 1", train=(("tokenizer", "dct"),), sampling=T1),
+    Setting("bin, mask, confidence, T 0.3", train=(("source", "mask"),), sampling=(("temperature", 0.3), ("unmask", "confidence"))),
     Setting("dct, mask, confidence, T 1", train=(("tokenizer", "dct"), ("source", "mask")),
             sampling=(*T1, ("unmask", "confidence"))),
     Setting("dct spectral, mask, confidence, T 1", train=(("tokenizer", "dct"), ("source", "mask"), ("token_layout", "spectral")),

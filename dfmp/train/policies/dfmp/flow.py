@@ -333,8 +333,10 @@ def sample_tokens_confident(
 
     Start from every free token masked (x0 = ``mask_token`` = V). In step i every masked token gets a draw
     x̂ ~ softmax(logits / T); the posterior's own probability p(x̂) (at temperature 1) is its confidence, and
-    the most confident draws are kept until round(F kappa(t_{i+1})) of the F free tokens are unmasked (the
-    number the CTMC would have unmasked on average, see :func:`unmask_schedule`); the rest stay masked and
+    draws are kept until round(F kappa(t_{i+1})) of the F free tokens are unmasked (the number the CTMC would
+    have unmasked on average, see :func:`unmask_schedule`), chosen without replacement in proportion to p(x̂)
+    (the top of log p(x̂) + Gumbel noise): MaskGIT's greedy order (the top of log p alone) collapsed a toy
+    bimodal target to one mode, 0 / 98 of 200 chunks, where this keeps both, 44 / 55. The rest stay masked and
     are drawn again next step, now conditioned on what was kept. Unmasked tokens never change. A step that
     unmasks nothing makes no network call (with kappa = t^2 and K = 112 the first step unmasks 1 token).
 
