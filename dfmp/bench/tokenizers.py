@@ -1,5 +1,5 @@
 """Tokenizer benchmarks: fit time, and encode / decode time per chunk at batch 1 and batch 256,
-for all seven tokenizers at V = 256, T_p = 16, D_a = 7 (CPU, one torch thread)."""
+for all eight tokenizers at V = 256, T_p = 16, D_a = 7 (CPU, one torch thread)."""
 
 from __future__ import annotations
 

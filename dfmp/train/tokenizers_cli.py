@@ -29,7 +29,7 @@ def _parse_list(text: str, what: str) -> list[str]:
 def compare_command(
     dataset: Path = typer.Option(..., "--dataset", "-d", help="zarr replay store with data/action and meta/episode_ends."),
     vocab: str = typer.Option("16,64,256,1024", "--vocab", "-V", help="Comma-separated vocabulary sizes."),
-    only: str = typer.Option(None, "--only", help="Comma-separated tokenizer names (default: all seven)."),
+    only: str = typer.Option(None, "--only", help="Comma-separated tokenizer names (default: all eight)."),
     horizon: int = typer.Option(16, "--horizon", help="T_p, actions per chunk."),
     max_chunks: int = typer.Option(20_000, "--max-chunks", help="Fit and score on at most this many chunks (seeded subset)."),
     vq_steps: int = typer.Option(400, "--vq-steps", help="Adam steps for the VQ tokenizers' fit."),

@@ -1,6 +1,6 @@
 """Study 1, the paper's Fig. 6: which action tokenizer, at which vocabulary size?
 
-(a) Reconstruction MSE (normalized action units, [-1, 1] per dimension) of all seven tokenizers
+(a) Reconstruction MSE (normalized action units, [-1, 1] per dimension) of all eight tokenizers
     against vocabulary size V, on the collected ``pick_place`` action chunks (T_p steps each),
     with ``dfmp.train.tokenizers.compare``. Combinations a tokenizer cannot represent are marked "—".
 (b) Success of DFMP with Bin, Quantile and KD-Tree tokens at two vocabulary sizes on
@@ -119,7 +119,7 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
                       f"and that tokenizer's reconstruction MSE on the {RECON_TASK} chunks of the table above",
                       ("tokenizer", *(f"success V={v}" for v in cfg.token_vocabs), *(f"MSE V={v} ({RECON_TASK})" for v in cfg.token_vocabs)),
                       tuple(succ_rows))),
-        figures=(Figure(str(recon_png), "Reconstruction MSE against vocabulary size, all seven tokenizers."),
+        figures=(Figure(str(recon_png), "Reconstruction MSE against vocabulary size, all eight tokenizers."),
                  Figure(str(succ_png), f"DFMP success by tokenizer and vocabulary on {task}.")),
         findings=tuple(findings),
         notes=tuple(f"not representable: {s}" for s in skipped[:8]) + (
