@@ -265,9 +265,12 @@ def test_the_sim_node_serves_reset_status_objects_cameras_and_episode_events(pri
             assert wait_for(lambda: len(got["front"]) >= 3 and len(got["wrist"]) >= 3 and len(got["ee"]) >= 3, 30.0)
             f = got["front"][-1]
             assert (f.width, f.height) == (32, 24) and f.to_rgb().shape == (24, 32, 3)
-            # objects go out with every state, stamped like it (what a state+objects checkpoint needs)
+            # objects go out with every state, stamped like it (what a state+objects checkpoint needs); both are
+            # best effort (congestion control DROP), so on a loaded machine the subscriber may lose one of a pair:
+            # nearly every object must still have its state (a fresh-clone run at load 4 on 2 cores lost some)
             stamps = {s.stamp_ns for s in got["state"]}
-            assert got["objects"] and all(o.stamp_ns in stamps for o in got["objects"][:50])
+            first = got["objects"][:50]
+            assert len(first) >= 10 and sum(o.stamp_ns in stamps for o in first) >= 0.9 * len(first)
             assert got["objects"][-1].names == ("goal_x", "goal_y", "goal_z")
             reply = json.loads(node.get(sim_key(rid, "reset"), json.dumps({"seed": 7}).encode(), timeout_s=15.0)[0])
             assert reply["seed"] == 7 and len(reply["q"]) == 6
