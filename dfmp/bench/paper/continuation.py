@@ -142,7 +142,8 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
                "flow run. RTC here is the hard-mask inpainting of real-time chunking (the frozen steps put on their own "
                "path at every ODE step), without RTC's guidance term and soft mask.",
                "The chunk is asked for every T_a = 8 ticks, or sooner where the delay would let the plan run out "
-               "(request_period_steps, as live): at 10 ticks every 3 ticks."),
+               "(request_period_steps, as live): at 10 ticks every 3 ticks, so that each chunk lands as the previous one "
+               "runs out: no two chunks cover a tick, and temporal ensembling is then the same as replace."),
         provenance=Provenance(cfg.command() + " --only continuation", f"training seed {cfg.seed}, evaluation master seed "
                               f"{cfg.seed + EVAL_SEED_OFFSET}", f"{n} evaluation episodes per task, scheme and latency; "
                               f"{cfg.rollouts} avoid rollouts each", ws.hardware, time.perf_counter() - t0),
