@@ -350,3 +350,32 @@ def test_confident_unmasking_keeps_the_surer_draws_first_and_the_prefix():
     tokens = torch.full((1, k), 7)
     out = flow.sample_tokens_confident(posterior, vocab, (1, k), 4, prefix=(tokens, known))
     assert out[0, :3].tolist() == [7, 7, 7] and int(out.max()) < vocab
+
+
+def test_annealed_choice_gets_greedier_step_by_step():
+    """``choice_anneal`` scales step i's choice noise by 1 - i / steps: the first step chooses in proportion to
+    probability exactly as without it (same draws), a later one prefers the sure tokens more strongly. 5 sharp and
+    5 flat tokens, 4 steps (unmasked after each: 1, 2, 6, 10): the share of sharp tokens among the ones the third
+    step (noise x 0.5) keeps is higher with annealing, over 2000 rows."""
+    vocab, k, rows = 8, 10, 2000
+    sharp = torch.zeros(k, dtype=torch.bool)
+    sharp[::2] = True
+    logits = torch.where(sharp[:, None], torch.nn.functional.one_hot(torch.arange(k) % vocab, vocab) * 20.0,
+                         torch.zeros(k, vocab))[None]
+
+    def shares(anneal: bool) -> tuple[float, float]:
+        seen: list[torch.Tensor] = []
+
+        def posterior(x, t):
+            seen.append(x.clone())
+            return logits.expand(x.shape[0], -1, -1)
+
+        flow.sample_tokens_confident(posterior, vocab, (rows, k), steps=4, generator=torch.Generator().manual_seed(0),
+                                     choice_anneal=anneal)
+        first = seen[1] != vocab
+        third = (seen[3] != vocab) & (seen[2] == vocab)
+        return float(first[:, sharp].sum()) / float(first.sum()), float(third[:, sharp].sum()) / float(third.sum())
+
+    plain, annealed = shares(False), shares(True)
+    assert plain[0] == annealed[0]  # step 0: noise x 1 either way, the same draws
+    assert annealed[1] > plain[1] + 0.03, (plain, annealed)

@@ -54,6 +54,8 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("bin, uniform, T 1, exact jump, 20 steps", train=UNIFORM, sampling=(*T1, ("jump", "exact"), ("flow_steps", 20))),
     Setting("bin, mask, T 1", train=(("source", "mask"),), sampling=(*T1, ("unmask", "random"))),
     Setting("bin, mask, confidence, T 1", train=(("source", "mask"),), sampling=(*T1, ("unmask", "confidence"))),
+    Setting("bin, mask, confidence annealed, T 1", train=(("source", "mask"),),
+            sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True))),
     Setting("bin, mask, confidence, T 0.3", train=(("source", "mask"),), sampling=(("temperature", 0.3), ("unmask", "confidence"))),
     Setting("dct, mask, confidence, T 1", train=(("tokenizer", "dct"), ("source", "mask")),
             sampling=(*T1, ("unmask", "confidence"))),

@@ -328,6 +328,7 @@ def sample_tokens_confident(
     temperature: float = 1.0,
     last_argmax: bool = False,
     device=None,
+    choice_anneal: bool = False,
 ) -> Tensor:
     """Confidence-ordered unmasking from the mask source (MaskGIT's order on the mixture path's schedule).
 
@@ -349,6 +350,9 @@ def sample_tokens_confident(
         mask_token: V, the mask token's id.
         shape: (B, K).
         prefix: optional (tokens (B, K), mask (B, K) bool), known from the start and never redrawn.
+        choice_anneal: scale the Gumbel noise of step i by 1 - i / steps (MaskGIT's annealed choice temperature):
+            the first tokens, which commit the chunk to a mode, are chosen in proportion to their probability,
+            the last ones greedily.
     Returns:
         x1 (B, K) int64 in [0, V).
     """
@@ -370,7 +374,8 @@ def sample_tokens_confident(
         last = i == steps - 1
         draw = _draw(logits, 0.0 if (last and last_argmax) else temperature, generator)  # (B, K)
         conf = F.log_softmax(logits, dim=-1).gather(-1, draw.unsqueeze(-1)).squeeze(-1)
-        conf = (conf + _gumbel(conf.shape, generator, conf.device)).masked_fill(~masked, -math.inf)
+        noise = _gumbel(conf.shape, generator, conf.device) * ((1.0 - i / steps) if choice_anneal else 1.0)
+        conf = (conf + noise).masked_fill(~masked, -math.inf)
         rank = conf.argsort(dim=-1, descending=True).argsort(dim=-1)  # 0 = the most confident masked draw
         keep = masked & (rank < need[:, None])
         x = torch.where(keep, draw, x)

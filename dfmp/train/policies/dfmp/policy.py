@@ -40,6 +40,7 @@ Config keys (all optional; unknown keys are refused):
     :func:`~dfmp.train.policies.dfmp.flow.sample_tokens_confident`), ``prefix_train`` (0: probability that a
     training row has the tokens of a random prefix of k in [1, T_p) steps clamped to the truth, as inpainting
     clamps the executed steps at inference; the loss then covers the other tokens only),
+    ``choice_anneal`` (False: with confidence unmasking, anneal the choice noise to zero over the steps),
     ``prefix_sigma`` (0.05, normalized action units: how closely a draw of a tokenizer without per-step tokens, dct,
     is steered to match the plan's executed steps, :meth:`~dfmp.train.tokenizers.Tokenizer.prefix_guidance`),
     ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
@@ -79,6 +80,7 @@ DEFAULTS: dict = {
     "unmask": "auto",
     "prefix_train": 0.0,
     "prefix_sigma": 0.05,
+    "choice_anneal": False,
 }
 
 
@@ -131,7 +133,7 @@ class DFMPPolicy(Policy):
 
     CONFIG_KEYS = frozenset(DEFAULTS)
     SAMPLING_KEYS = frozenset({"flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus", "unmask",
-                               "prefix_sigma"})
+                               "prefix_sigma", "choice_anneal"})
     SUPPORTS_PREFIX = True
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
@@ -333,7 +335,8 @@ class DFMPPolicy(Policy):
         last_argmax = bool(self.config["last_argmax"] if last_argmax is None else last_argmax)
         if self.unmask == "confidence":
             return flow.sample_tokens_confident(logits_of, self.vocab_size, shape, n, generator, prefix, temperature,
-                                                last_argmax, device=cond.device)
+                                                last_argmax, device=cond.device,
+                                                choice_anneal=bool(self.config["choice_anneal"]))
         return flow.sample_tokens(
             logits_of, x0, n, generator, prefix, jump=self.config["jump"],
             temperature=temperature, last_argmax=last_argmax,
