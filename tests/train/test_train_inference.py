@@ -97,7 +97,7 @@ def test_sampling_settings_change_on_a_loaded_checkpoint_and_bad_ones_are_refuse
     policy.set_sampling({"samples": 4, "consensus": 2, "temperature": 0.5})
     assert policy.policy.config["samples"] == 4
     assert policy.predict(window, generator=torch.Generator().manual_seed(0)).shape == (16, 2)
-    with pytest.raises(TrainError, match=r"\['vocab_size'\] cannot be changed.*sampling settings: \['consensus'"):
+    with pytest.raises(TrainError, match=r"\['vocab_size'\] cannot be changed.*sampling settings: \[.*'consensus'.*'unmask'"):
         policy.set_sampling({"vocab_size": 8})
     with pytest.raises(TrainError, match="consensus <= samples"):
         policy.set_sampling({"consensus": 9})
