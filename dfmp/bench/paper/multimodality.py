@@ -20,7 +20,7 @@ import numpy as np
 from dfmp.bench.paper.config import PaperConfig
 from dfmp.bench.paper.result import Figure, Provenance, StudyResult, Table, figure_path
 from dfmp.bench.paper.study import study
-from dfmp.bench.paper.workspace import Checkpoint, Workspace, torch_threads
+from dfmp.bench.paper.workspace import Checkpoint, Workspace, run_tag, torch_threads
 
 TASK = "avoid"
 START_SEED = 424_242
@@ -196,8 +196,7 @@ def checkpoint_rollouts(cfg: PaperConfig, ws: Workspace, ckpt: Checkpoint, sampl
     from dfmp.sim.tasks import make_task
 
     n = int(n or cfg.rollouts)
-    tag = "".join(f"-{k}{v}" for k, v in sorted((sampling or {}).items()))
-    tag += (f"-lat{latency_steps}" if latency_steps else "") + (f"-{switch}" if switch else "")
+    tag = run_tag(sampling, latency_steps, switch)
     path = ckpt.path / f"modes-n{n}-s{START_SEED}-t{cfg.eval_max_steps or 'task'}{tag}.json"
     if path.exists():
         return json.loads(path.read_text())

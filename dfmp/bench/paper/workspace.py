@@ -92,6 +92,13 @@ def hardware() -> str:
     return f"{platform.node()}: {model}, {os.cpu_count()} cores (load {load} at start){gpu}, torch {torch.__version__}"
 
 
+def run_tag(sampling: dict[str, Any] | None, latency_steps: int = 0, switch: str | None = None) -> str:
+    """The part of a cached evaluation's file name that names how it ran: ``-k<v>`` per sampling setting (sorted),
+    ``-lat<L>`` for a latency, ``-<switch>`` for a chunk switching; empty for the checkpoint as saved."""
+    tag = "".join(f"-{k}{v}" for k, v in sorted((sampling or {}).items()))
+    return tag + (f"-lat{latency_steps}" if latency_steps else "") + (f"-{switch}" if switch else "")
+
+
 def _write_json(path: Path, obj: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -252,8 +259,7 @@ class Workspace:
         """
         n = int(trials or self.cfg.trials)
         seed = self.cfg.seed + EVAL_SEED_OFFSET
-        tag = "".join(f"-{k}{v}" for k, v in sorted((sampling or {}).items()))
-        tag += (f"-lat{latency_steps}" if latency_steps else "") + (f"-{switch}" if switch else "")
+        tag = run_tag(sampling, latency_steps, switch)
         path = ckpt.path / f"eval-{task}-n{n}-s{seed}-t{self.cfg.eval_max_steps or 'task'}{tag}.json"
         if path.exists():
             return json.loads(path.read_text())

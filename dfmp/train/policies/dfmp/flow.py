@@ -162,10 +162,7 @@ def _draw(logits: Tensor, temperature: float, generator: torch.Generator | None)
     """
     if temperature == 0:
         return logits.argmax(dim=-1)
-    gen_device = generator.device if generator is not None else logits.device
-    u = torch.rand(logits.shape, generator=generator, device=gen_device).to(logits.device)
-    gumbel = -torch.log(-torch.log(u.clamp_(min=1e-20, max=1.0 - 1e-7)))
-    return (logits.float() / temperature + gumbel).argmax(dim=-1)
+    return (logits.float() / temperature + _gumbel(logits.shape, generator, logits.device)).argmax(dim=-1)
 
 
 def _gumbel(shape: tuple[int, ...], generator: torch.Generator | None, device) -> Tensor:
