@@ -80,6 +80,25 @@ def stop_process(p: BaseProcess, timeout_s: float = 3.0) -> int | None:
     return p.exitcode
 
 
+def stop_processes(procs: list[BaseProcess], timeout_s: float = 10.0) -> list[int | None]:
+    """Stop peers together: SIGTERM to all, wait until ``timeout_s`` [s] has passed in all, then SIGKILL
+    the ones still alive. Returns the exit codes in the order given. (:func:`stop_process` one after the
+    other gives each its own wait; use it where the order matters, as deploy's robot-last shutdown.)"""
+    import time
+
+    for p in procs:
+        if p.is_alive() and p.pid is not None:
+            os.kill(p.pid, signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        p.join(max(0.0, deadline - time.monotonic()))
+    for p in procs:
+        if p.is_alive():
+            p.kill()
+            p.join(2.0)
+    return [p.exitcode for p in procs]
+
+
 def event() -> Any:
     """A spawn-context Event (to tell a parent a child is ready)."""
     return _CTX.Event()

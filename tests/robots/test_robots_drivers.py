@@ -17,6 +17,7 @@ import pytest
 from dfmp.clock import SimClock
 from dfmp.robots.driver import DRIVERS, DriverError, SafeDriver, make_driver, period_ns
 from dfmp.robots.drivers.franka import FrankaDriver, PandaApi
+from dfmp.robots.drivers.gripper_worker import GripperWorker
 from dfmp.robots.drivers.ur5 import RobotiqGripper, RtdeApi, UR5Driver
 from dfmp.robots.safety import SafetyConfig, SafetyStatus
 from dfmp.robots.spec import get_robot_spec
@@ -334,6 +335,39 @@ class RobotiqEmulator:
 
     def close(self) -> None:
         self.srv.close()
+
+
+def test_gripper_worker_ends_a_ramp_at_its_end_even_after_a_call_within_the_deadband() -> None:
+    """A slow gripper call (the CI failure: the last call sent 0.992 and the 1.0 after it fell inside the
+    deadband, so the jaw stopped at 253 of 255): the worker still sends the end of the range."""
+    sent: list[float] = []
+    release = threading.Event()
+    busy = threading.Event()
+
+    def send(c: float) -> None:
+        busy.set()
+        release.wait(5.0)
+        sent.append(c)
+
+    worker = GripperWorker(send, deadband=0.02)
+    try:
+        worker.set(0.5)
+        assert busy.wait(5.0)  # the worker is inside its call for 0.5
+        worker.set(0.992)  # queued while it is busy
+        release.set()
+        deadline = time.monotonic() + 5.0
+        while worker.calls < 2 and time.monotonic() < deadline:  # 0.992 sent and recorded as sent
+            time.sleep(0.005)
+        worker.set(1.0)  # within the deadband of 0.992, but the end of the range
+        while (not sent or sent[-1] != 1.0) and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert sent == [0.5, 0.992, 1.0]
+        worker.set(1.0)  # already there: no call
+        worker.set(1.7)  # clipped to 1.0: no call
+        time.sleep(0.05)
+        assert sent == [0.5, 0.992, 1.0] and worker.calls == 3 and not worker.errors
+    finally:
+        worker.close()
 
 
 def test_ur5_with_robotiq_gripper_over_its_socket(ur5) -> None:

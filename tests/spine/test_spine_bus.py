@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dfmp.bus import BusConfig, Node, RpcError, keys, local, spawn_process, stop_process
+from dfmp.bus import BusConfig, Node, RpcError, keys, local, spawn_process, stop_process, stop_processes
 from dfmp.bus import process as bproc
 from dfmp.bus.selftest import (
     burst_main,
@@ -79,9 +79,9 @@ def test_three_processes_started_together_find_each_other():
     try:
         heard = dict(out.get(timeout=60) for _ in names)
     finally:
-        codes = [stop_process(p) for p in procs]
+        codes = stop_processes(procs, timeout_s=20.0)  # SIGTERM to all; 3 s each in turn was too short on a loaded CI host
     assert heard == {n: names for n in names}
-    assert codes == [0, 0, 0]
+    assert codes == [0, 0, 0]  # each left the bus on SIGTERM, none needed SIGKILL
 
 
 def test_configured_endpoints_still_work():

@@ -2,8 +2,9 @@
 
 The servo loop must never wait on a gripper: it calls :meth:`GripperWorker.set` with the newest
 command in [0, 1] at its own rate; the worker thread sends a command only when the target moved
-by more than ``deadband`` since the last one sent, and always sends the newest (older targets
-are dropped, never queued).
+by more than ``deadband`` since the last one sent, or when it reached fully open (0) or fully
+closed (1) (so a closing ramp always ends at 1, even when the last call it sent was within the
+deadband of it), and always sends the newest (older targets are dropped, never queued).
 """
 
 from __future__ import annotations
@@ -36,10 +37,18 @@ class GripperWorker:
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
+    def _worth_sending(self, command: float) -> bool:
+        if self._sent is None:
+            return True
+        if command <= 0.0 or command >= 1.0:
+            return command != self._sent
+        return abs(command - self._sent) >= self._deadband
+
     def set(self, command: float) -> None:
         """Ask for ``command`` in [0, 1]; returns at once."""
+        command = min(max(float(command), 0.0), 1.0)
         with self._cv:
-            if self._sent is not None and abs(command - self._sent) < self._deadband and self._target is None:
+            if self._target is None and not self._worth_sending(command):
                 return
             self._target = float(command)
             self._cv.notify()
@@ -52,7 +61,7 @@ class GripperWorker:
                 if self._stop:
                     return
                 target, self._target = self._target, None
-            if self._sent is not None and abs(target - self._sent) < self._deadband:
+            if not self._worth_sending(target):
                 continue
             try:
                 self._send(target)
