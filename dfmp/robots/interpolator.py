@@ -26,22 +26,31 @@ stopping distance at full speed would cross a position limit from ``q`` gets ``q
 the limits every target is reached at rest), and coasting stops early when its stopping point
 would leave the limits.
 
+ruckig's open-source solver has numerical edge cases (its issues #90, #160: "error in step 1" for a
+target a few µrad from a state that is still accelerating; a cup_stack rollout on the Panda pair hit one).
+A plan that fails is replaced by a hold from the same state (the velocity interface, which solves where
+the position one did not) and counted in ``failed_plans``; the next target plans again from rest. Only a
+hold that fails too raises :class:`InterpolatorError`.
+
 The gripper is not a ruckig degree of freedom: :func:`slew_gripper` moves it toward its target
 at the gripper's maximum speed.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError
 
 from dfmp.robots.errors import RobotError
 
 if TYPE_CHECKING:
     from dfmp.robots.spec import RobotSpec
+
+log = logging.getLogger("dfmp.robots")
 
 
 class InterpolatorError(RobotError):
@@ -111,6 +120,8 @@ class JointInterpolator:
         self._moving_target = False
         self._coast_cycles = 0
         self._ready = False
+        self.failed_plans = 0
+        """Plans ruckig could not compute, each replaced by a hold (module docstring)."""
         self._q = np.zeros(self.n)
         self._qd = np.zeros(self.n)
         self._qdd = np.zeros(self.n)
@@ -203,11 +214,22 @@ class JointInterpolator:
 
     # ------------------------------------------------------------------ the cycle
 
+    def _plan(self) -> Result | str:
+        try:
+            return self._otg.update(self._inp, self._out)
+        except RuckigError as e:  # the Python build raises where the C++ API returns an error result
+            return str(e).strip().splitlines()[0]
+
     def update(self) -> InterpolatorOutput:
         """Advance one cycle of ``dt_s`` and return the new sample."""
         if not self._ready:
             raise InterpolatorError("update before reset(q)")
-        result = self._otg.update(self._inp, self._out)
+        result = self._plan()
+        if result not in (Result.Working, Result.Finished) and not self._holding:
+            self.failed_plans += 1  # ruckig's numerics (module docstring): brake within the limits instead
+            log.warning("ruckig could not plan to the target (%s); holding until the next target", result)
+            self.hold()
+            result = self._plan()
         if result not in (Result.Working, Result.Finished):
             raise InterpolatorError(f"ruckig failed with {result!r} (input: {self._inp!r})")
         self._out.pass_to_input(self._inp)

@@ -180,3 +180,47 @@ def test_feedforward_toward_a_limit_is_dropped() -> None:
     interp.set_target(at_limit, np.full(6, 1.0))
     tv = np.asarray(interp._inp.target_velocity)
     assert tv[2] == 0.0 and np.all(np.delete(tv, 2) == 1.0)
+
+
+# A state ruckig 0.19.4 cannot plan from ("error in step 1, dof: 4"): a cup_stack rollout on the Panda pair,
+# the target a few µrad away while the arm still accelerates.
+_FAILING_STATE = {
+    "q": [-0.1054793058039413, 0.1861939713460924, -0.1958947190294635, -2.317346040537051, 0.06017915243337941,
+          2.499188638477373, 0.4391227835951753, 0.1143170537570228, 0.2030726565926127, 0.2040953392151251,
+          -2.29334798834624, -0.06756269802357302, 2.491216254496395, 1.153528538389696],
+    "qd": [-0.03469813167190416, 0.02651290754463095, 0.03121555155654704, 0.01510803499170941, -0.001113896649182712,
+           0.01039280549833062, -0.002369785841744161, 0.03746669243620526, 0.02650244855609545, -0.03378597653381164,
+           0.01593296887567603, 0.002421358104101544, 0.009819956808249874, 0.001573849733078225],
+    "qdd": [-3.882629825736755, 1.941314912868354, 2.588419883824506, 3.235524854780589, 3.882629825736727,
+            5.176839767648979, -5.176839767648924, 3.882629825736732, 1.941314912868354, -2.588419883824471,
+            3.235524854780589, -3.882629825736687, 5.176839767648906, 5.176839767649006],
+    "target": [-0.1054976153147248, 0.1862078700755023, -0.1958783280092679, -2.317337930312755, 0.06017892263092563,
+               2.499194481124912, 0.4391210943363589, 0.1143367965073527, 0.2030865499075718, 0.2040776175271053,
+               -2.293339451066889, -0.0675617913692738, 2.491221800589345, 1.153529815605143],
+}
+
+
+def test_a_plan_ruckig_cannot_compute_becomes_a_counted_hold_and_the_next_target_plans_again() -> None:
+    import ruckig
+
+    spec = get_robot_spec("panda_bimanual")
+    it = JointInterpolator(spec)
+    s = _FAILING_STATE
+    it.reset(np.array(s["q"]))
+    it._inp.current_velocity, it._inp.current_acceleration = s["qd"], s["qdd"]  # the kinematic state of the rollout
+    it.set_target(np.array(s["target"]))
+    raw = ruckig.Ruckig(spec.n_joints, it.dt_s)
+    with pytest.raises(ruckig.RuckigError, match="error in step 1"):  # the library itself fails on this input
+        raw.update(it._inp, ruckig.OutputParameter(spec.n_joints))
+    out = it.update()  # ... the interpolator brakes instead of raising
+    assert it.failed_plans == 1 and out.holding
+    qd_prev = np.abs(np.array(s["qd"]))
+    for _ in range(200):
+        out = it.update()
+        assert np.all(np.abs(out.qdd) <= spec.a_max + 1e-9)
+    assert out.finished and np.abs(out.qd).max() < 1e-9 and qd_prev.max() > 0.03
+    it.set_target(np.array(s["target"]))  # from rest the same target plans
+    for _ in range(50):
+        out = it.update()
+    assert it.failed_plans == 1 and not out.holding
+    np.testing.assert_allclose(out.q, s["target"], atol=1e-9)
