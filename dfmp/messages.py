@@ -57,6 +57,10 @@ class ActionSpace(IntEnum):
     EE = 2  # 8 per arm: xyz [m], quaternion wxyz, gripper [0, 1]
 
 
+EE_DIM_PER_ARM = 8
+"""Width of one arm's end-effector action (:attr:`ActionSpace.EE`): xyz [m], quaternion wxyz, gripper [0, 1]."""
+
+
 class EpisodeEventKind(IntEnum):
     START = 1
     KEEP = 2  # episode ended and is kept

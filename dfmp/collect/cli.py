@@ -125,6 +125,8 @@ def dataset_export(
     image_size: str = typer.Option("96x96", "--image-size", help="HxW of exported images, or 'none'."),
     include_partial: bool = typer.Option(False, "--include-partial", help="Also export partial episodes (recovered after a crash, or never ended)."),
     fmt: str = typer.Option("zarr", "--format", help="zarr, or lerobot: a LeRobotDataset v3.0 folder at --out (EPISODES may then also be a .zarr)."),
+    action_space: str = typer.Option("joint", "--action-space", help="joint (the commanded joint targets) or ee (the TCP pose each "
+                                     "target reaches, per arm: xyz, wxyz, gripper); a dataset holds one of them."),
 ) -> None:
     """Resample episodes to the control rate and append them to a zarr (format 2) dataset.
 
@@ -136,6 +138,9 @@ def dataset_export(
     if fmt != "zarr":  # other formats: dfmp.collect.cli_lerobot
         from dfmp.collect.cli_lerobot import export_other
 
+        if action_space != "joint":
+            raise fail(f"--action-space {action_space} is for --format zarr; a LeRobot dataset holds the joint commands")
+
         return export_other(fmt, episodes, out, hz, image_size, include_partial)
     from rich.progress import Progress
 
@@ -143,7 +148,7 @@ def dataset_export(
 
     try:
         hw = None if image_size.lower() == "none" else _parse_hw(image_size)
-        cfg = ExportConfig(control_hz=hz, image_hw=hw)  # type: ignore[arg-type]
+        cfg = ExportConfig(control_hz=hz, image_hw=hw, action_space=action_space)  # type: ignore[arg-type]
         if not episodes.exists():
             raise DfmpError(f"{episodes} does not exist; pass a folder of episode_*.mcap files or one .mcap file")
         _check_store_out(out)

@@ -66,6 +66,8 @@ def collect(
     reset_s: float = typer.Option(0.5, "--reset-s", min=0.0, help="Pause between live episodes, in seconds (time to reset the scene)."),
     view: bool = typer.Option(False, "--view", help="Also serve the live view for Foxglove on ws://127.0.0.1:8765 (see `dfmp view`)."),
     view_port: int = typer.Option(8765, "--view-port", help="Port of the --view WebSocket server on 127.0.0.1 (0 = a free one, printed)."),
+    action_space: str = typer.Option("joint", "--action-space", help="What the dataset's actions are: joint (the commanded joint targets) "
+                                     "or ee (the TCP pose each target reaches, per arm: xyz, wxyz, gripper; the policy deploys through IK)."),
 ) -> None:
     """Record teleoperated episodes to MCAP and export them to a zarr dataset.
 
@@ -115,6 +117,7 @@ def collect(
                 image_hw=hw, control_hz=hz, seed=seed, resume=resume, keep_failures=keep_failures,
                 max_seconds=max_seconds, port=emulator.port if emulate else port_arg, leader_hz=leader_hz, reset_s=reset_s,
                 sim=sim, driver=driver, driver_kwargs={"host": hosts} if hosts else {}, camera_sources=tuple(sources),
+                action_space=action_space,
             )
             from dfmp.collect.view import background_view
 
@@ -146,6 +149,8 @@ def replay(
     view: bool = typer.Option(False, "--view", help="Show the replay live in Foxglove (see `dfmp view`): --sim paces the "
                               "lock-step replay at the recorded rate and shows the sim's state, the commands and --camera."),
     view_port: int = typer.Option(8765, "--view-port", help="Port of the --view WebSocket server on 127.0.0.1 (0 = a free one, printed)."),
+    action_space: str = typer.Option("joint", "--action-space", help="What the dataset's actions are: joint (the commanded joint targets) "
+                                     "or ee (the TCP pose each target reaches, per arm: xyz, wxyz, gripper; the policy deploys through IK)."),
 ) -> None:
     """Play an episode's recorded commands back through the robot's safety layer; report the max joint error.
 

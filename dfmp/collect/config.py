@@ -16,6 +16,8 @@ class CollectConfig:
     ``sim=False`` drives a real robot: ``driver`` (``ur5``, ``franka``, ``kinematic``) with
     ``driver_kwargs`` (e.g. ``{"host": "192.168.1.10"}``), cameras from ``camera_sources``
     ((name, V4L2 index or file), ...), a gello leader, and episodes ended by the operator.
+    ``action_space``: what the dataset's ``data/action`` holds, ``joint`` or ``ee`` (see
+    :class:`dfmp.collect.export.ExportConfig`; the MCAP episodes always hold the joint commands).
     """
 
     robot: str = "ur5"
@@ -38,6 +40,7 @@ class CollectConfig:
     driver: str = ""
     driver_kwargs: dict = field(default_factory=dict)
     camera_sources: tuple[tuple[str, str], ...] = ()
+    action_space: str = "joint"
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -51,6 +54,8 @@ class CollectConfig:
                 raise CollectError(f"{name} must be a finite number {rule}{extra}, got {v!r}")
         if len(self.image_hw) != 2 or min(self.image_hw) < 1:
             raise CollectError(f"image_hw must be (H, W) with both >= 1 px, got {self.image_hw}")
+        if self.action_space not in ("joint", "ee"):
+            raise CollectError(f"--action-space must be joint or ee, got {self.action_space!r}")
         from dfmp.collect.leaders import LEADERS
 
         leader = LEADERS.get(self.leader)  # an unknown name: the registry's error lists the known ones

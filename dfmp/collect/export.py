@@ -2,8 +2,10 @@
 
 Layout::
 
-    /data/action        (N, D_a) float32   per arm [joint targets, gripper], arms concatenated
-                                           (``RobotSpec.join_action``'s layout; arms split equally)
+    /data/action        (N, D_a) float32   per arm [joint targets [rad], gripper], arms concatenated
+                                           (``RobotSpec.join_action``'s layout; arms split equally);
+                                           with ``action_space="ee"`` per arm [TCP xyz [m], wxyz,
+                                           gripper] of those joint targets (``Kinematics.ee_actions``)
     /data/state         (N, D_o) float32   robot q + gripper [+ task object state]
     /data/robot_q       (N, n)   float32   robot joint positions [rad]
     /data/ee_pose       (N, 7k)  float32   end-effector poses xyz [m] + wxyz (if recorded)
@@ -36,6 +38,7 @@ unless asked to include them.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 from collections.abc import Callable, Iterable
@@ -53,6 +56,7 @@ from dfmp.replay_format import WRITE_EVERY_CHUNK, StoreError, check_store, commi
 FORMAT_VERSION = 1
 IMAGE_PREFIX = "images_"
 SOURCES_ATTR = "episode_sources"
+ACTION_SPACES = ("joint", "ee")
 
 log = logging.getLogger("dfmp.collect.export")
 
@@ -66,6 +70,8 @@ class ExportConfig:
     action_source: ``command`` (what the robot was told), ``leader``, or ``auto`` (command if recorded).
     hold_tolerance_s: a sample stamped up to this much after a tick still counts as "at" the tick
         (lock-step stamps sit on the 2 ms physics grid, up to 1 ms off the ideal tick) [s].
+    action_space: ``joint`` (the commanded joint targets) or ``ee`` (the TCP pose each of them reaches,
+        by the robot's forward kinematics, per arm; a policy trained on it deploys through IK per arm).
     """
 
     control_hz: float = 30.0
@@ -73,8 +79,11 @@ class ExportConfig:
     cameras: tuple[str, ...] | None = None
     action_source: str = "auto"
     hold_tolerance_s: float = 0.002
+    action_space: str = "joint"
 
     def __post_init__(self) -> None:
+        if self.action_space not in ACTION_SPACES:
+            raise ExportError(f"action_space must be one of {', '.join(ACTION_SPACES)}; got {self.action_space!r}")
         if not self.control_hz > 0:
             raise ExportError(f"control_hz must be > 0, got {self.control_hz}")
         if self.action_source not in ("auto", "command", "leader"):
@@ -128,7 +137,10 @@ def episode_arrays(ep: Episode, config: ExportConfig = ExportConfig()) -> dict[s
     si, ai = _hold(ts, look), _hold(ta, look)
     q = np.stack([states[i].position for i in si]).astype(np.float32)
     g = np.stack([states[i].gripper for i in si]).astype(np.float32)
-    act = join_per_arm(np.stack([actions[i].position for i in ai]), np.stack([actions[i].gripper for i in ai])).astype(np.float32)
+    act = join_per_arm(np.stack([actions[i].position for i in ai]), np.stack([actions[i].gripper for i in ai]))
+    if config.action_space == "ee":
+        act = _kinematics(ep.metadata.robot).ee_actions(act)
+    act = act.astype(np.float32)
     parts = [q, g]
     out: dict[str, np.ndarray] = {"action": act, "robot_q": q, "timestamp_ns": ticks}
     if "ee" in sorted_held:
@@ -169,6 +181,14 @@ def append_episode(writer: DatasetWriter, path: str | Path, config: ExportConfig
     """Read, resample and append one episode file with its :func:`provenance`; returns its index."""
     ep = read_episode(path, cameras=config.image_hw is not None)
     return writer.append(episode_arrays(ep, config), source=provenance(episode_source(path), ep))
+
+
+@functools.lru_cache(maxsize=4)
+def _kinematics(robot: str):
+    from dfmp.robots.kinematics import Kinematics
+    from dfmp.robots.spec import get_robot_spec
+
+    return Kinematics(get_robot_spec(robot))
 
 
 def join_per_arm(q: np.ndarray, gripper: np.ndarray) -> np.ndarray:
@@ -238,7 +258,7 @@ class DatasetWriter:
     Args:
         path: the ``.zarr`` directory (created if missing; reopened to add episodes).
         attrs: root attributes for a new store (robot, task, control_hz, ...); on reopen the
-            robot, task and control_hz must match.
+            robot, task, control_hz and action_space must match.
         lock: the :class:`dfmp.lock.WriterLock` the caller already holds on ``path`` (default:
             take one; a second writer is refused with a message naming the holder).
     """
@@ -273,8 +293,8 @@ class DatasetWriter:
             except StoreError as e:
                 raise ExportError(f"{e}; nothing was written (export never deletes committed episodes)") from None
             old = dict(self.root.attrs)
-            for k in ("robot", "task", "control_hz"):
-                if k in attrs and k in old and old[k] != attrs[k]:
+            for k in ("robot", "task", "control_hz", "action_space"):
+                if k in attrs and old.get(k, "joint" if k == "action_space" else None) not in (None, attrs[k]):
                     raise ExportError(f"{self.path} holds {k}={old[k]!r}; cannot add episodes with {k}={attrs[k]!r}")
         else:
             self.root.attrs.update({"format_version": FORMAT_VERSION, "action_space": "joint", **attrs})
@@ -468,7 +488,8 @@ def export_episodes(
                     arrays = episode_arrays(ep, config)
                     if writer is None:
                         m = ep.metadata
-                        attrs = {"robot": m.robot, "task": m.task, "control_hz": config.control_hz, "joint_names": list(m.joint_names), "n_arms": m.n_arms}
+                        attrs = {"robot": m.robot, "task": m.task, "control_hz": config.control_hz, "joint_names": list(m.joint_names),
+                                 "n_arms": m.n_arms, "action_space": config.action_space}
                         writer = DatasetWriter(out, attrs, lock=lock)
                     try:
                         writer.append(arrays, source=provenance(src, ep))

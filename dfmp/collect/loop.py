@@ -48,9 +48,11 @@ class Session:
         files = EpisodeFiles(out / "episodes")
         if files.existing() and not cfg.resume:
             raise CollectError(f"{files.dir} already holds {len(files.existing())} episodes; pass --resume to add to them")
-        export = ExportConfig(control_hz=cfg.control_hz, image_hw=tuple(cfg.image_hw) if cameras else None)
+        export = ExportConfig(control_hz=cfg.control_hz, image_hw=tuple(cfg.image_hw) if cameras else None,
+                              action_space=cfg.action_space)
         writer = DatasetWriter(out / "dataset.zarr", {"robot": cfg.robot, "task": cfg.task, "control_hz": cfg.control_hz,
-                                                      "joint_names": list(joint_names), "n_arms": n_arms})
+                                                      "joint_names": list(joint_names), "n_arms": n_arms,
+                                                      "action_space": cfg.action_space})
         session = cls(cfg, files, writer, export)
         try:  # a --resume whose cameras or image size do not fit the dataset fails before anything is recorded
             writer.check_images(cameras, export.image_hw)

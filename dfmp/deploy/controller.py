@@ -33,14 +33,13 @@ from dfmp.clock import NS_PER_S
 from dfmp.deploy.errors import DeployError
 from dfmp.deploy.scheduler import ChunkScheduler, SchedulerConfig, ScheduleStatus
 from dfmp.errors import DfmpError
-from dfmp.messages import ActionChunk, ActionSpace, JointCommand, JointState
+from dfmp.messages import EE_DIM_PER_ARM, ActionChunk, ActionSpace, JointCommand, JointState
 from dfmp.rate import CycleReport
 
 if TYPE_CHECKING:
     from dfmp.robots.ik import IKSolver
     from dfmp.robots.spec import RobotSpec
 
-EE_DIM_PER_ARM = 8  # xyz [m], quaternion wxyz, gripper [0, 1]
 SOURCE = "controller"
 FEEDFORWARD_GAP_S = 0.0
 """The robot node's ``SafetyConfig.feedforward_gap_s`` under a policy (``dfmp deploy``, ``dfmp eval --robot-path``):

@@ -7,12 +7,20 @@ written as xyz [m] + quaternion wxyz, one row per arm::
     pose = kin.fk(q)            # q (n_total,) [rad]  ->  (n_arms, 7)
     J = kin.jacobian(q)         # (n_arms, 6, n_total): rows vx vy vz wx wy wz of each TCP,
                                 # world-aligned at the TCP origin ([m/s], [rad/s] per [rad/s])
+    ee = kin.ee_actions(a)      # joint actions (N, n_total + n_arms) -> EE actions (N, 8 n_arms)
+
+End-effector actions (the EE action space of datasets, policies and the deploy controller) are per arm
+``[x, y, z [m], qw, qx, qy, qz, gripper [0, 1]]`` (:data:`EE_DIM_PER_ARM` = 8), arms concatenated in the
+spec's order. A quaternion and its negative are one rotation; a policy learns each of its components,
+so every quaternion is put on the side of its arm's TCP orientation at ``q_home`` (a top-down hand has
+w ≈ 0, where ``w >= 0`` would flip the sign back and forth).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from dfmp.messages import EE_DIM_PER_ARM
 from dfmp.robots.description import load_pin_model
 from dfmp.robots.errors import KinematicsError
 from dfmp.robots.spec import ArmSpec, RobotSpec
@@ -105,4 +113,21 @@ class Kinematics:
             R = M[:3, :3]
             out[k, :3, sl] = R @ J[:3]
             out[k, 3:, sl] = R @ J[3:]
+        return out
+
+    def ee_actions(self, joint_actions: np.ndarray) -> np.ndarray:
+        """Joint actions (N, n_total + n_arms) in :meth:`RobotSpec.join_action`'s layout (per arm: joint
+        targets [rad], gripper) -> end-effector actions (N, 8 n_arms): the TCP pose each joint target
+        reaches, with the arm's gripper command (module docstring; quaternions on the q_home side)."""
+        a = np.asarray(joint_actions, dtype=np.float64)
+        if a.ndim != 2 or a.shape[1] != self.spec.action_dim_joint:
+            raise KinematicsError(f"joint actions must be (N, {self.spec.action_dim_joint}) for {self.spec.name}, got {a.shape}")
+        ref = self.fk(self.spec.q_home)[:, 3:]  # (n_arms, 4)
+        out = np.empty((a.shape[0], EE_DIM_PER_ARM * self.spec.n_arms))
+        for i, row in enumerate(a):
+            q, g = self.spec.split_action(row)
+            pose = self.fk(q)
+            flip = np.sum(pose[:, 3:] * ref, axis=1) < 0
+            pose[flip, 3:] *= -1.0
+            out[i] = np.concatenate([pose, np.asarray(g, dtype=np.float64).reshape(-1, 1)], axis=1).reshape(-1)
         return out

@@ -2,10 +2,12 @@
 
 An expert acts through the same interface as a human leader: at each control tick it returns joint
 targets (n_total,) [rad] and gripper commands (n_arms,) in [0, 1]; a multi-arm expert follows one
-:class:`WaypointPath` per arm and solves IK for all arms at once. Its plan is fixed when it is built (from
+:class:`WaypointPath` per arm and solves IK for all arms at once. Its plan is made when it is built (from
 the task state after ``reset``); :meth:`WaypointExpert.act` looks up the TCP pose for time ``t_s``
 on a minimum-jerk path and solves IK warm-started from its previous answer, so its targets are
-smooth and deterministic.
+smooth and deterministic. A :class:`Replan` looks once more: at its time the expert hands the
+observation to a function that returns new paths (the same up to that time, so the motion stays
+smooth), as a person would look where a placed object actually ended up before reaching for it.
 
 TCP orientations are "top-down": the approach axis (TCP z) points to -z of the world, rotated by a
 yaw [rad] about the vertical: ``R = diag(1, -1, -1) @ Rz(yaw)``.
@@ -13,7 +15,7 @@ yaw [rad] about the vertical: ``R = diag(1, -1, -1) @ Rz(yaw)``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -112,6 +114,19 @@ class WaypointPath:
         return xyz, (1 - s) * a.yaw_rad + s * b.yaw_rad, g
 
 
+@dataclass(frozen=True)
+class Replan:
+    """At ``at_s`` [s] (the first tick at or after it) replace the paths by ``paths(obs)``.
+
+    ``paths`` gets the observation dict of that tick and returns one :class:`WaypointPath` per arm, each
+    equal to the old one before ``at_s``; it returns None (the plan is kept) when the observation does
+    not hold what it needs (a live leader that sees no state).
+    """
+
+    at_s: float
+    paths: Callable[[dict[str, np.ndarray]], Sequence[WaypointPath] | None]
+
+
 class WaypointExpert:
     """Follows one minimum-jerk top-down path per arm, one IK solve (all arms) per tick.
 
@@ -126,18 +141,23 @@ class WaypointExpert:
         self._setup(ik, q_start, (WaypointPath(start, waypoints),), mode)
 
     @classmethod
-    def from_paths(cls, ik: IKSolver, q_start: np.ndarray, paths: Sequence[WaypointPath], mode: str) -> WaypointExpert:
+    def from_paths(cls, ik: IKSolver, q_start: np.ndarray, paths: Sequence[WaypointPath], mode: str,
+                   replan: Replan | None = None) -> WaypointExpert:
         """An expert with one path per arm (``len(paths) == ik.spec.n_arms``); q_start (n_total,) [rad]."""
         if len(paths) != ik.spec.n_arms:
             raise SimError(f"robot {ik.spec.name!r} has {ik.spec.n_arms} arms, got {len(paths)} waypoint paths")
         self = cls.__new__(cls)
-        self._setup(ik, q_start, tuple(paths), mode)
+        self._setup(ik, q_start, tuple(paths), mode, replan)
         return self
 
-    def _setup(self, ik: IKSolver, q_start: np.ndarray, paths: tuple[WaypointPath, ...], mode: str) -> None:
+    def _setup(self, ik: IKSolver, q_start: np.ndarray, paths: tuple[WaypointPath, ...], mode: str,
+               replan: Replan | None = None) -> None:
         self.ik = ik
         self.mode = mode
         self.paths = paths
+        self.replan = replan
+        self.replanned = False
+        """Whether the :class:`Replan` ran on an observation (False while pending, or when it kept the plan)."""
         self._q = np.asarray(q_start, dtype=np.float64).copy()
 
     @property
@@ -151,7 +171,13 @@ class WaypointExpert:
 
     def act(self, obs: dict[str, np.ndarray], t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Joint targets (n_total,) [rad] and grippers (n_arms,) for time `t_s` [s]."""
-        del obs  # the plan is fixed at construction; the tick time selects the pose
+        if self.replan is not None and t_s >= self.replan.at_s:
+            new = self.replan.paths(obs) if obs is not None else None
+            self.replan = None  # once
+            if new is not None:
+                if len(new) != len(self.paths):
+                    raise SimError(f"a replan returned {len(new)} paths for {len(self.paths)} arms")
+                self.paths, self.replanned = tuple(new), True
         refs = [p.reference(t_s) for p in self.paths]
         targets = np.stack([top_down_pose(xyz, yaw) for xyz, yaw, _ in refs])
         self._q = self.ik.solve(self._q, targets)

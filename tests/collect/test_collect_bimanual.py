@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from dfmp.cli import build_app
@@ -38,3 +39,33 @@ def test_bimanual_fast_collect_export_and_replay(tmp_path: Path) -> None:
     r = runner.invoke(build_app(), ["replay", str(ep), "--robot", "panda_bimanual", "--sim"])
     assert r.exit_code == 0, r.output
     assert float(r.output.split("max joint error ")[1].split(" rad")[0]) < 1e-3
+
+    # the same episode as end-effector actions: per arm the TCP pose its joint target reaches, and its gripper
+    ee = tmp_path / "ee.zarr"
+    r = runner.invoke(build_app(), ["dataset", "export", str(out / "episodes"), "--out", str(ee), "--image-size", "none",
+                                    "--action-space", "ee"])
+    assert r.exit_code == 0, r.output
+    eroot = zarr.open_group(str(ee), mode="r", zarr_format=2)
+    a_ee = eroot["data/action"][:]
+    assert eroot.attrs["action_space"] == "ee" and root.attrs["action_space"] == "joint" and a_ee.shape == (102, 16)
+    from dfmp.robots.kinematics import Kinematics
+
+    kin = Kinematics(spec)
+    for i in (0, 50, 101):
+        pose = kin.fk(q_cmd[i].astype(np.float64))
+        for k in range(2):
+            block = a_ee[i, 8 * k : 8 * k + 8]
+            np.testing.assert_allclose(block[:3], pose[k, :3], atol=1e-5)
+            assert abs(abs(float(np.dot(block[3:7], pose[k, 3:]))) - 1.0) < 1e-5  # the same rotation
+            assert block[7] == g_cmd[i, k]
+    home = kin.fk(spec.q_home)[:, 3:]
+    for k in range(2):  # every quaternion on its arm's home side: no sign flips for a policy to learn
+        assert np.all(a_ee[:, 8 * k + 3 : 8 * k + 7] @ home[k] > 0)
+    r = runner.invoke(build_app(), ["dataset", "export", str(out / "episodes"), "--out", str(tmp_path / "mixed.zarr"),
+                                    "--image-size", "none", "--action-space", "nope"])
+    assert r.exit_code == 2 and "action_space must be one of joint, ee" in r.output
+    from dfmp.collect.errors import ExportError
+    from dfmp.collect.export import DatasetWriter
+
+    with pytest.raises(ExportError, match="holds action_space='joint'; cannot add episodes with action_space='ee'"):
+        DatasetWriter(out / "dataset.zarr", {"robot": "panda_bimanual", "action_space": "ee"})

@@ -276,3 +276,34 @@ def test_the_robot_holds_when_its_controller_dies(tiny_run):
         finally:
             dep.stop()
     assert not any(dep.alive().values())
+
+
+def test_a_bimanual_ee_checkpoint_deploys_live_in_sim_and_moves_both_arms(bimanual_ee_run):
+    """Two Pandas, end-effector actions: 16-D EE chunks (8 per arm) flow, the controller solves IK per arm, and
+    both arms of the sim node move."""
+    from dfmp.messages import ActionSpace
+
+    cfg = json.loads((bimanual_ee_run / "config.json").read_text())
+    assert cfg["action_space"] == "ee" and cfg["robot"] == "panda_bimanual" and cfg["shapes"]["action_dim"] == 16
+    rid = "deploybi"
+    chunks: list[ActionChunk] = []
+    commands: list[JointCommand] = []
+    states: list[JointState] = []
+    spec = get_robot_spec("panda_bimanual")
+    with Node("e2e-watch-bi", kind="tool", robot_id=rid, handle_signals=False) as node:
+        node.subscribe(keys.chunk(rid), ActionChunk, chunks.append)
+        node.subscribe(keys.command(rid), JointCommand, commands.append)
+        node.subscribe(keys.state(rid), JointState, states.append)
+        dep = launch(rid, bimanual_ee_run, robot="panda_bimanual", sim_task="cup_stack", chunk_timeout_s=0.5, device="cpu")
+        try:
+            assert wait_for(lambda: len(chunks) >= 3 and len(commands) >= 20, 60.0), (len(chunks), len(commands))
+            assert chunks[-1].action_space is ActionSpace.EE and chunks[-1].actions.shape[1] == 16
+            assert commands[-1].position.shape == (14,) and commands[-1].gripper.shape == (2,)
+            q = np.stack([s.position for s in states[-200:]])
+            for sl in spec.joint_slices():  # each arm moved
+                assert np.ptp(q[:, sl], axis=0).max() > 1e-3
+            st = json.loads(node.get(status_key(rid), timeout_s=3.0)[0])
+            assert st["status"] == "ok" and st["policy_alive"], st
+        finally:
+            dep.stop()
+    assert not any(dep.alive().values())

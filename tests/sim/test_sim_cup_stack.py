@@ -156,3 +156,43 @@ def test_the_expert_keeps_the_hands_clear_of_the_safety_margin(robot):
     q_all, _ = task.robot.split_action(res.actions)  # (T, n_total) [rad]
     tight = min(checker.clearance(q).slack_m for q in q_all)
     assert tight >= 0.0, f"the expert comes {-tight * 1e3:.0f} mm inside the {cfg.arm_margin_m * 1e3:.0f} mm margin"
+
+
+class _NudgeBottomCup:
+    """The expert, with the bottom cup pushed 2 cm along +x after it was set down (before the top arm looks)."""
+
+    def __init__(self, task, seed: int, blind: bool) -> None:
+        task.reset(seed)  # the expert plans from the episode's cups (rollout resets to the same seed)
+        self.task, self.expert = task, task.expert(np.random.default_rng([seed, 1]))
+        self.t_nudge = self.expert.replan.at_s - 0.2
+        self.bottom = 1 - task.modes.index(self.expert.mode)
+        if blind:
+            self.expert.replan = None
+        self.nudged = False
+
+    def act(self, obs, t_s):
+        if not self.nudged and t_s >= self.t_nudge:
+            a = self.task._cup_qadr[self.bottom]
+            self.task.world.data.qpos[a] += 0.02
+            mujoco.mj_forward(self.task.world.model, self.task.world.data)
+            obs = self.task.observation()
+            self.nudged = True
+        return self.expert.act(obs, t_s)
+
+
+def test_the_expert_looks_where_the_bottom_cup_stands_before_it_lowers_the_other(panda_task):
+    seed = 3
+    looking = _NudgeBottomCup(panda_task, seed, blind=False)
+    res = rollout(panda_task, looking, seed=seed)
+    assert looking.nudged and looking.expert.replanned and res.success
+    blind = _NudgeBottomCup(panda_task, seed, blind=True)  # the plan made at reset: lowered 2 cm beside it
+    res = rollout(panda_task, blind, seed=seed)
+    assert blind.nudged and not blind.expert.replanned and not res.success
+
+
+def test_a_replan_without_a_state_keeps_the_plan(panda_task):
+    panda_task.reset(0)
+    expert = panda_task.expert(np.random.default_rng([0, 1]))
+    before = expert.paths
+    expert.act({}, expert.replan.at_s)  # a live leader sees no state: the plan made at reset goes on
+    assert expert.paths is before and not expert.replanned and expert.replan is None

@@ -18,6 +18,13 @@ touches either cup (released). Modes (which cup ends on top): ``left_on_top`` / 
 measured from the physics — the upper cup the first time the two cups are nested. The expert picks
 either with probability 1/2: the arm holding the bottom cup sets it down on the meeting point and
 backs away, then the other arm lowers its cup into it and lets go.
+
+The expert varies what a policy must react to and looks before the one precise move: its meeting point
+is drawn within ±3 cm of (0.50, 0.0) m and each grasp within ±4 mm of its cup's centre, and when the
+top arm leaves its wait it reads the observed cup positions and lowers its cup's base over the bottom
+cup's (the walls leave ~6 mm of play). Without that, every demonstration met at one fixed point with a
+centred grasp, and a policy, whose own grasp and set-down are off by a few millimetres, learned to
+lower its cup over the point rather than over the cup.
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ import numpy as np
 
 from dfmp.robots.kinematics import mat_to_quat_wxyz
 from dfmp.robots.mjcf import FINGER_JOINTS, WORLD_CONAFFINITY, WORLD_CONTYPE
-from dfmp.sim.expert import Waypoint, WaypointExpert, WaypointPath
+from dfmp.sim.expert import Replan, Waypoint, WaypointExpert, WaypointPath
 from dfmp.sim.scene import add_box
 from dfmp.sim.tasks.base import Task, register_task
 
@@ -42,6 +49,8 @@ CUP_MASS_KG = 0.05
 CUP_X_RANGE_M = (0.40, 0.55)
 CUP_Y_RANGE_M = (0.13, 0.28)  # the left cup; the right cup's range is its mirror image
 MEET_XY_M = (0.50, 0.0)
+MEET_JITTER_M = 0.03  # the expert's meeting point is drawn within this of MEET_XY_M, per axis
+GRASP_JITTER_M = 0.004  # and each grasp within this of its cup's centre, per axis
 # Where the top arm waits while the other sets its cup down: (beside the meeting point, above the carry height) [m]
 # per arm model, so the hands keep the safety layer's arm-arm margin (robots/collision.py; a Panda's wrist rises
 # above its hand, a UR5's does not).
@@ -163,17 +172,44 @@ class CupStack(Task):
         return not self.world.in_contact(self._finger_geoms, self._cup_geoms)
 
     def expert(self, rng: np.random.Generator) -> WaypointExpert:
+        """The scripted expert (module docstring), with the variation a policy needs to learn from: the
+        meeting point is drawn within ``MEET_JITTER_M`` of ``MEET_XY_M`` and each grasp lands within
+        ``GRASP_JITTER_M`` of its cup's centre; when the top arm leaves its wait it looks (a
+        :class:`~dfmp.sim.expert.Replan` on the observed state) where the bottom cup stands and where
+        its own cup hangs in the hand, and lowers it over the bottom cup."""
         top = int(rng.integers(2))
+        meet = np.asarray(MEET_XY_M) + rng.uniform(-MEET_JITTER_M, MEET_JITTER_M, 2)
+        grasp = [self.cup_pose(k)[:2] + rng.uniform(-GRASP_JITTER_M, GRASP_JITTER_M, 2) for k in range(2)]
+        homes = [tuple(self.tcp_xyz(k)) for k in range(2)]
+        paths, t_look = self._paths(top, meet, grasp, homes, meet)
+        n = self.robot.n_joints + self.n_arms  # the object state's offset in obs["state"]
+
+        def look(obs: dict[str, np.ndarray]) -> list[WaypointPath] | None:
+            state = obs.get("state")
+            if state is None or len(state) < n + 14:
+                return None
+            cups = [np.asarray(state[n + 7 * k : n + 7 * k + 2], dtype=np.float64) for k in range(2)]
+            hand = np.asarray(paths[top].reference(t_look)[0][:2])  # where the top arm's TCP is told to be
+            insert = cups[1 - top] - (cups[top] - hand)  # the top cup's base over the bottom cup's
+            return self._paths(top, meet, grasp, homes, insert)[0]
+
+        return WaypointExpert.from_paths(self.ik, self.world.q(), paths, self.modes[top], replan=Replan(t_look, look))
+
+    def _paths(self, top: int, meet: np.ndarray, grasp: list[np.ndarray], homes: list[tuple[float, ...]],
+               insert_xy: np.ndarray) -> tuple[list[WaypointPath], float]:
+        """Both arms' paths, and the time [s] the top arm leaves its wait (from then on it heads for ``insert_xy``)."""
         bottom = 1 - top
         grasp_z = CUP_HEIGHT_M - GRASP_DEPTH_M
-        mx, my = MEET_XY_M
+        mx, my = (float(v) for v in meet)
+        ix, iy = (float(v) for v in insert_xy)
         paths: list[WaypointPath] = []
+        t_look = 0.0
         for k in range(2):
             yaw = self.home_yaws[k]
-            x, y = self.cup_pose(k)[:2]
-            home = tuple(self.tcp_xyz(k))
+            x, y = (float(v) for v in grasp[k])
+            home = homes[k]
             side = 1.0 if k == 0 else -1.0
-            grasp = [
+            points = [
                 Waypoint((x, y, HOVER_Z_M), yaw, 0.0, 1.5),
                 Waypoint((x, y, grasp_z), yaw, 0.0, 1.0),
                 Waypoint((x, y, grasp_z), yaw, 1.0, 0.5),
@@ -181,7 +217,7 @@ class CupStack(Task):
                 Waypoint((x, y, CARRY_Z_M), yaw, 1.0, 0.8),
             ]
             if k == bottom:  # set the cup down on the meeting point, let go, back away
-                rest = [
+                points += [
                     Waypoint((mx, my, CARRY_Z_M), yaw, 1.0, 1.2),
                     Waypoint((mx, my, grasp_z + 0.004), yaw, 1.0, 0.8),
                     Waypoint((mx, my, grasp_z + 0.004), yaw, 0.0, 0.4),
@@ -192,14 +228,17 @@ class CupStack(Task):
             else:  # wait beside the meeting point, then lower the cup into the other one and let go
                 insert_z = 2 * CUP_HEIGHT_M - INSERT_DEPTH_M - GRASP_DEPTH_M
                 wait_y, wait_dz = WAIT_OFFSET_M[self.robot.arms[k].name]
-                rest = [
+                points += [
                     Waypoint((mx, my + side * wait_y, CARRY_Z_M + wait_dz), yaw, 1.0, 1.2),
                     Waypoint((mx, my + side * wait_y, CARRY_Z_M + wait_dz), yaw, 1.0, 2.6),  # until the other hand is gone
-                    Waypoint((mx, my, CARRY_Z_M), yaw, 1.0, 1.1),
-                    Waypoint((mx, my, insert_z), yaw, 1.0, 0.8),
-                    Waypoint((mx, my, insert_z), yaw, 0.0, 0.4),
-                    Waypoint((mx, my, insert_z), yaw, 0.0, 0.3),
-                    Waypoint((mx, my, CARRY_Z_M), yaw, 0.0, 0.6),
                 ]
-            paths.append(WaypointPath(Waypoint(home, yaw, 0.0, 1.0), grasp + rest))
-        return WaypointExpert.from_paths(self.ik, self.world.q(), paths, self.modes[top])
+                t_look = sum(w.duration_s for w in points)
+                points += [
+                    Waypoint((ix, iy, CARRY_Z_M), yaw, 1.0, 1.1),
+                    Waypoint((ix, iy, insert_z), yaw, 1.0, 0.8),
+                    Waypoint((ix, iy, insert_z), yaw, 0.0, 0.4),
+                    Waypoint((ix, iy, insert_z), yaw, 0.0, 0.3),
+                    Waypoint((ix, iy, CARRY_Z_M), yaw, 0.0, 0.6),
+                ]
+            paths.append(WaypointPath(Waypoint(home, yaw, 0.0, 1.0), points))
+        return paths, t_look
