@@ -298,7 +298,7 @@ def _supervise(dep, rid: str, console, duration: float, episodes: int, task: str
 
 def demo_cmd(
     out: Path = typer.Option(None, "--out", help="Folder for the data, the run and report.json "
-                             "(default runs/demo, with --vision runs/demo-vision, else runs/demo-ROBOT-TASK)."),
+                             "(default runs/demo, with --vision runs/demo-vision, else runs/demo-ROBOT-TASK, with -ee for --action-space ee)."),
     robot: str = typer.Option("ur5", "--robot", help="Sim robot (a two-arm task needs a two-arm robot: panda_bimanual, ur5_bimanual)."),
     task: str = typer.Option("pick_place", "--task", help="Sim task (pick_place, avoid; cup_stack on two arms)."),
     episodes: int = typer.Option(100, "--episodes", help="Scripted episodes of the task to collect."),
@@ -307,6 +307,8 @@ def demo_cmd(
     seed: int = typer.Option(0, "--seed", help="Seed of collection, training and evaluation."),
     vision: bool = typer.Option(False, "--vision", help="Camera DFMP: collect with front + wrist cameras, train on "
                                 "cameras + proprioception (no object state), evaluate, then deploy live in sim."),
+    action_space: str = typer.Option("joint", "--action-space", help="joint, or ee: end-effector actions per arm (xyz, wxyz, "
+                                     "gripper), deployed through IK per arm."),
 ) -> None:
     """Collect 100 scripted pick_place episodes, train a small state-based DFMP on CPU, evaluate 50 episodes.
 
@@ -325,9 +327,12 @@ def demo_cmd(
         make_task(task, robot).close()  # a task refuses a robot with the wrong number of arms, in one line
         if vision and (robot, task) != ("ur5", "pick_place"):
             raise DfmpError("--vision is the camera demo of pick_place on the ur5; drop --robot/--task")
-        kw = {"steps": steps, "robot": robot, "task": task} if steps else {"robot": robot, "task": task}
-        if out is None and (robot, task) != ("ur5", "pick_place"):
-            out = Path(f"runs/demo-{robot}-{task}")  # never reuse the default demo's data for another task
+        kw = {"robot": robot, "task": task, "action_space": action_space, **({"steps": steps} if steps else {})}
+        if vision and action_space != "joint":
+            raise DfmpError("--vision is the camera demo with joint actions; drop --action-space")
+        if out is None and (robot, task, action_space) != ("ur5", "pick_place", "joint"):
+            # never reuse the default demo's data for another task or action space
+            out = Path(f"runs/demo-{robot}-{task}" + ("" if action_space == "joint" else f"-{action_space}"))
         if out is not None:
             kw["out"] = out
         make = vision_config if vision else DemoConfig

@@ -55,7 +55,7 @@ class DemoConfig:
     the best single-chunk setting of the paper bench's ablation at temperature 1). Sampling settings are applied to the loaded run, so they also hold for a reused one.
     ``vision``: the camera variant (build it with :func:`vision_config`); ``live_episodes``: episodes of
     its live ``dfmp deploy --sim`` run; ``robot`` / ``task``: the sim robot and task (a two-arm task needs a
-    two-arm robot)."""
+    two-arm robot); ``action_space``: ``joint`` or ``ee`` (end-effector actions per arm, deployed through IK)."""
 
     out: Path = Path("runs/demo")
     robot: str = DEMO_ROBOT
@@ -77,8 +77,11 @@ class DemoConfig:
     compare_episodes: int = 20
     vision: bool = False
     live_episodes: int = 10
+    action_space: str = "joint"
 
     def __post_init__(self) -> None:
+        if self.action_space not in ("joint", "ee"):
+            raise DeployError(f"the demo's action space must be joint or ee, got {self.action_space!r}")
         if self.episodes < 2 or self.eval_episodes < 1 or self.steps < 1:
             raise DeployError(f"demo needs episodes >= 2, eval_episodes >= 1, steps >= 1; got {self.episodes}, "
                               f"{self.eval_episodes}, {self.steps}")
@@ -119,6 +122,13 @@ def collect(cfg: DemoConfig) -> Path:
     data = Path(cfg.out) / "data"
     dataset = data / "dataset.zarr"
     have = _episodes_in(dataset)
+    if have:
+        import zarr
+
+        space = zarr.open_group(str(dataset), mode="r", zarr_format=2).attrs.get("action_space", "joint")
+        if space != cfg.action_space:
+            raise DeployError(f"{dataset} holds {space} actions, the demo asks for {cfg.action_space}: pass another --out "
+                              f"(or remove {Path(cfg.out) / 'data'})")
     if have >= cfg.episodes:
         _say(f"reusing {dataset} ({have} episodes)")
         return dataset
@@ -131,7 +141,7 @@ def collect(cfg: DemoConfig) -> Path:
         cams = ["--cameras", "none"]
     cmd = [sys.executable, "-m", "dfmp", "collect", "--robot", cfg.robot, "--sim", "--task", cfg.task,
            "--leader", "scripted", "--episodes", str(cfg.episodes - have), "--out", str(data), "--fast",
-           *cams, "--seed", str(cfg.seed + have), *(["--resume"] if have else [])]
+           *cams, "--seed", str(cfg.seed + have), "--action-space", cfg.action_space, *(["--resume"] if have else [])]
     _say(" ".join(cmd[2:]))
     r = subprocess.run(cmd, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
     if r.returncode != 0:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -92,3 +93,18 @@ def test_demo_refuses_to_reuse_a_run_trained_with_other_settings(tmp_path):
     (run / "config.json").write_text(json.dumps({"step": 3000, "policy_config": {"loss": "ce"}}))
     with pytest.raises(DeployError, match="trained with .*'label_sigma': 0.0.* remove"):
         train_policy(DemoConfig(out=tmp_path), tmp_path / "data" / "dataset.zarr")
+
+
+def test_demo_action_space_is_checked_and_a_dataset_of_the_other_is_not_reused(tmp_path):
+    from dfmp.deploy.demo import DemoConfig, collect
+    from dfmp.deploy.errors import DeployError
+    from dfmp.train.data.replay import ReplayBuffer, write_replay
+
+    res = runner.invoke(build_app(), ["demo", "--action-space", "nope", "--out", str(tmp_path / "a")])
+    assert res.exit_code == 2 and "action space must be joint or ee, got 'nope'" in res.output
+    res = runner.invoke(build_app(), ["demo", "--vision", "--action-space", "ee", "--out", str(tmp_path / "b")])
+    assert res.exit_code == 2 and "drop --action-space" in res.output
+    data = {"state": np.zeros((4, 2), np.float32), "action": np.zeros((4, 3), np.float32)}
+    write_replay(tmp_path / "c" / "data" / "dataset.zarr", ReplayBuffer(data, np.array([4]), {"robot": "ur5", "action_space": "joint"}))
+    with pytest.raises(DeployError, match="holds joint actions, the demo asks for ee"):
+        collect(DemoConfig(out=tmp_path / "c", action_space="ee"))
