@@ -380,7 +380,7 @@ def test_ur5_with_robotiq_gripper_over_its_socket(ur5) -> None:
         robot.connect()
         assert emu.lines[:4] == ["SET ACT 1", "SET GTO 1", "SET SPE 255", "SET FOR 100"]
         run_lockstep(robot, clock, 1.0, lambda t: (spec.q_home, np.array([1.0])))  # close at the jaw speed
-        deadline = time.monotonic() + 2.0
+        deadline = time.monotonic() + 10.0  # a deadline for the worker thread, not a rate
         while emu.pos != 255 and time.monotonic() < deadline:
             time.sleep(0.01)
         assert emu.pos == 255

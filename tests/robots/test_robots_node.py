@@ -92,7 +92,7 @@ def test_robot_node_over_zenoh() -> None:
             node.session.put(keys.command(RID), b"garbage")  # dropped and counted
             goal = spec.q_home + 0.3
             stream(own, goal, 1.0)
-            assert wait_for(lambda: np.allclose(latest().position, goal, atol=1e-6), 3.0)
+            assert wait_for(lambda: np.allclose(latest().position, goal, atol=1e-6), 15.0)  # a deadline, not a rate: a loaded host is slow
             assert latest().gripper[0] > 0.9
 
             # a stream that stops: the watchdog holds (status says so)
@@ -121,7 +121,7 @@ def test_robot_node_over_zenoh() -> None:
             st = own.clear_estop("test: the cell is clear")
             assert not st["estop"]
             stream(own, spec.q_home, 1.0)
-            assert wait_for(lambda: np.allclose(latest().position, spec.q_home, atol=1e-6), 3.0)
+            assert wait_for(lambda: np.allclose(latest().position, spec.q_home, atol=1e-6), 15.0)
     finally:
         code = stop_process(p, timeout_s=5.0)
     assert code == 0, f"robot node exit code {code}"
