@@ -57,6 +57,9 @@ class ActionSpace(IntEnum):
     EE = 2  # 8 per arm: xyz [m], quaternion wxyz, gripper [0, 1]
 
 
+ACTION_SPACE_NAMES = tuple(a.name.lower() for a in ActionSpace)
+"""``("joint", "ee")``: how datasets, checkpoints and the command line name an :class:`ActionSpace`."""
+
 EE_DIM_PER_ARM = 8
 """Width of one arm's end-effector action (:attr:`ActionSpace.EE`): xyz [m], quaternion wxyz, gripper [0, 1]."""
 

@@ -71,13 +71,7 @@ def wait_ready(processes: dict[str, BaseProcess], events: dict[str, Any], timeou
 
 def stop_process(p: BaseProcess, timeout_s: float = 3.0) -> int | None:
     """SIGTERM, wait ``timeout_s``, then SIGKILL. Returns the exit code."""
-    if p.is_alive() and p.pid is not None:
-        os.kill(p.pid, signal.SIGTERM)
-        p.join(timeout_s)
-    if p.is_alive():
-        p.kill()
-        p.join(2.0)
-    return p.exitcode
+    return stop_processes([p], timeout_s)[0]
 
 
 def stop_processes(procs: list[BaseProcess], timeout_s: float = 10.0) -> list[int | None]:

@@ -149,8 +149,6 @@ def replay(
     view: bool = typer.Option(False, "--view", help="Show the replay live in Foxglove (see `dfmp view`): --sim paces the "
                               "lock-step replay at the recorded rate and shows the sim's state, the commands and --camera."),
     view_port: int = typer.Option(8765, "--view-port", help="Port of the --view WebSocket server on 127.0.0.1 (0 = a free one, printed)."),
-    action_space: str = typer.Option("joint", "--action-space", help="What the dataset's actions are: joint (the commanded joint targets) "
-                                     "or ee (the TCP pose each target reaches, per arm: xyz, wxyz, gripper; the policy deploys through IK)."),
 ) -> None:
     """Play an episode's recorded commands back through the robot's safety layer; report the max joint error.
 

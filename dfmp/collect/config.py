@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dfmp.collect.errors import CollectError
+from dfmp.messages import ACTION_SPACE_NAMES
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,7 @@ class CollectConfig:
                 raise CollectError(f"{name} must be a finite number {rule}{extra}, got {v!r}")
         if len(self.image_hw) != 2 or min(self.image_hw) < 1:
             raise CollectError(f"image_hw must be (H, W) with both >= 1 px, got {self.image_hw}")
-        if self.action_space not in ("joint", "ee"):
+        if self.action_space not in ACTION_SPACE_NAMES:
             raise CollectError(f"--action-space must be joint or ee, got {self.action_space!r}")
         from dfmp.collect.leaders import LEADERS
 

@@ -51,12 +51,12 @@ from dfmp.clock import NS_PER_S
 from dfmp.collect.episode import Episode, read_episode
 from dfmp.collect.errors import ExportError
 from dfmp.collect.mcap_schemas import Stream
+from dfmp.messages import ACTION_SPACE_NAMES
 from dfmp.replay_format import WRITE_EVERY_CHUNK, StoreError, check_store, committed_ends
 
 FORMAT_VERSION = 1
 IMAGE_PREFIX = "images_"
 SOURCES_ATTR = "episode_sources"
-ACTION_SPACES = ("joint", "ee")
 
 log = logging.getLogger("dfmp.collect.export")
 
@@ -82,8 +82,8 @@ class ExportConfig:
     action_space: str = "joint"
 
     def __post_init__(self) -> None:
-        if self.action_space not in ACTION_SPACES:
-            raise ExportError(f"action_space must be one of {', '.join(ACTION_SPACES)}; got {self.action_space!r}")
+        if self.action_space not in ACTION_SPACE_NAMES:
+            raise ExportError(f"action_space must be one of {', '.join(ACTION_SPACE_NAMES)}; got {self.action_space!r}")
         if not self.control_hz > 0:
             raise ExportError(f"control_hz must be > 0, got {self.control_hz}")
         if self.action_source not in ("auto", "command", "leader"):
@@ -294,7 +294,7 @@ class DatasetWriter:
                 raise ExportError(f"{e}; nothing was written (export never deletes committed episodes)") from None
             old = dict(self.root.attrs)
             for k in ("robot", "task", "control_hz", "action_space"):
-                if k in attrs and old.get(k, "joint" if k == "action_space" else None) not in (None, attrs[k]):
+                if k in attrs and k in old and old[k] != attrs[k]:
                     raise ExportError(f"{self.path} holds {k}={old[k]!r}; cannot add episodes with {k}={attrs[k]!r}")
         else:
             self.root.attrs.update({"format_version": FORMAT_VERSION, "action_space": "joint", **attrs})

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from dfmp.deploy.errors import DeployError
+from dfmp.messages import ACTION_SPACE_NAMES
 from dfmp.train.presets import PRESETS
 
 DEMO_TASK = "pick_place"
@@ -80,7 +81,7 @@ class DemoConfig:
     action_space: str = "joint"
 
     def __post_init__(self) -> None:
-        if self.action_space not in ("joint", "ee"):
+        if self.action_space not in ACTION_SPACE_NAMES:
             raise DeployError(f"the demo's action space must be joint or ee, got {self.action_space!r}")
         if self.episodes < 2 or self.eval_episodes < 1 or self.steps < 1:
             raise DeployError(f"demo needs episodes >= 2, eval_episodes >= 1, steps >= 1; got {self.episodes}, "
@@ -108,27 +109,25 @@ def _say(msg: str) -> None:
     print(f"[demo] {msg}", file=sys.stderr, flush=True)
 
 
-def _episodes_in(dataset: Path) -> int:
+def _episodes_in(dataset: Path) -> tuple[int, str | None]:
+    """(episodes, action space) of the demo's dataset; (0, None) before it exists."""
     ends = dataset / "meta" / "episode_ends"
     if not ends.exists():
-        return 0
+        return 0, None
     import zarr
 
-    return int(zarr.open(str(dataset), mode="r")["meta/episode_ends"].shape[0])
+    root = zarr.open(str(dataset), mode="r")
+    return int(root["meta/episode_ends"].shape[0]), root.attrs.get("action_space", "joint")
 
 
 def collect(cfg: DemoConfig) -> Path:
     """Scripted episodes via ``dfmp collect --fast`` (subprocess); returns the zarr dataset."""
     data = Path(cfg.out) / "data"
     dataset = data / "dataset.zarr"
-    have = _episodes_in(dataset)
-    if have:
-        import zarr
-
-        space = zarr.open_group(str(dataset), mode="r", zarr_format=2).attrs.get("action_space", "joint")
-        if space != cfg.action_space:
-            raise DeployError(f"{dataset} holds {space} actions, the demo asks for {cfg.action_space}: pass another --out "
-                              f"(or remove {Path(cfg.out) / 'data'})")
+    have, space = _episodes_in(dataset)
+    if have and space != cfg.action_space:
+        raise DeployError(f"{dataset} holds {space} actions, the demo asks for {cfg.action_space}: pass another --out "
+                          f"(or remove {Path(cfg.out) / 'data'})")
     if have >= cfg.episodes:
         _say(f"reusing {dataset} ({have} episodes)")
         return dataset

@@ -186,7 +186,7 @@ class CupStack(Task):
 
         def look(obs: dict[str, np.ndarray]) -> list[WaypointPath] | None:
             state = obs.get("state")
-            if state is None or len(state) < n + 14:
+            if state is None or len(state) < self.obs_dim:
                 return None
             cups = [np.asarray(state[n + 7 * k : n + 7 * k + 2], dtype=np.float64) for k in range(2)]
             hand = np.asarray(paths[top].reference(t_look)[0][:2])  # where the top arm's TCP is told to be
