@@ -80,14 +80,14 @@ def prepare_for_inference(policy: torch.nn.Module, device: torch.device, dtype: 
                           compile: bool | None = False) -> tuple[str, bool]:
     """Put an eval-mode ``policy`` (on ``device``) on the inference path in place: resolve and apply ``dtype``
     (:func:`resolve_dtype`, :func:`~dfmp.train.networks.unet1d.cast_conv_weights`) and ``compile``
-    (:func:`resolve_compile`, :func:`~dfmp.train.networks.unet1d.compile_networks`). Returns the
-    (dtype, compiled) applied. The benchmarks time exactly this."""
+    (:func:`resolve_compile`, :func:`~dfmp.train.networks.unet1d.compile_networks`, frozen for bf16 weights,
+    where freezing was measured to pay). Returns the (dtype, compiled) applied. The benchmarks time exactly this."""
     dtype = resolve_dtype(dtype, policy, device)
     if dtype != "fp32":
         cast_conv_weights(policy, DTYPES[dtype])
     compiled = resolve_compile(compile, device)
     if compiled:
-        compile_networks(policy)
+        compile_networks(policy, freeze=dtype == "bf16")
     return dtype, compiled
 
 

@@ -258,6 +258,19 @@ def test_sampling_folds_the_embedding_into_the_first_layer_without_changing_the_
     assert small_policy("bin", token_layout="sequence").input_table() is None  # position embedding: no table
 
 
+def test_the_input_table_is_kept_at_inference_until_the_weights_change():
+    policy = small_policy("bin").eval()
+    policy.fit(chunks(32))
+    with torch.no_grad():
+        table = policy.input_table()
+        assert policy.input_table() is table  # kept across chunks
+        policy.embed.weight.add_(0.1)  # an optimizer step
+        moved = policy.input_table()
+    assert moved is not table and not torch.allclose(moved.rows, table.rows)
+    torch.testing.assert_close(moved.rows, policy.input_table().rows)  # autograd on: computed afresh, the same
+    assert policy.input_table() is not policy.input_table()
+
+
 def test_prefix_train_clamps_a_random_prefix_to_the_truth_and_leaves_it_out_of_the_loss(monkeypatch):
     data = torch.from_numpy(chunks(64))
     policy = small_policy(vocab=16, prefix_train=1.0)

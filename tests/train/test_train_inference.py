@@ -73,6 +73,25 @@ def test_compiled_dfmp_predicts_what_the_eager_one_does(tmp_path, dataset):
     assert b.shape == (16, 2) and np.mean(np.abs(a - b) <= width + 1e-6) >= 0.95
 
 
+def test_frozen_compile_of_bf16_weights_computes_with_each_policys_own_weights(tmp_path, dataset):
+    """bf16 weights compile frozen (the weights folded into the compiled code): two loaded policies with
+    different weights each give their own eager logits, not the first one's."""
+    run = tiny_run(dataset, tmp_path / "d", "dfmp")
+    loaded = {k: InferencePolicy.load(run, device="cpu", dtype="bf16", compile=k.startswith("compiled"))
+              for k in ("compiled a", "compiled b", "eager a", "eager b")}
+    with torch.no_grad():
+        for k in ("compiled b", "eager b"):  # before the first call, when the compile happens: b is another net
+            for w in loaded[k].policy.net.parameters():
+                w.mul_(1.5)
+    x = torch.randint(0, loaded["eager a"].policy.vocab_size, (1, loaded["eager a"].policy.num_tokens))
+    t, cond = torch.full((1,), 0.4), torch.randn(1, loaded["eager a"].policy.cond_dim)
+    with torch.inference_mode():
+        out = {k: p.policy.posterior_logits(x, t, cond, p.policy.input_table()) for k, p in loaded.items()}
+    for net in ("a", "b"):
+        torch.testing.assert_close(out[f"compiled {net}"], out[f"eager {net}"], atol=2e-2, rtol=2e-2)
+    assert (out["eager a"] - out["eager b"]).abs().max() > 0.1
+
+
 def test_fast_path_settings_resolve_per_device_and_cpu(monkeypatch, tmp_path, dataset):
     """``dtype="auto"``: bf16 only for a large network on a CPU with native bf16 GEMMs; ``compile=None``: on for a CPU."""
     from dfmp.train import inference

@@ -34,6 +34,30 @@ def test_cached_film_equals_direct_condition_and_condition_matters():
     assert (net(x, t * 0.5, cond) - direct).abs().max() > 1e-4
 
 
+def test_time_film_is_kept_per_t_at_inference_until_the_weights_change():
+    """At inference the time part of FiLM is computed once per t value; an optimizer step (an in-place
+    update) or new weights recompute it, and training never keeps it."""
+    net = small_unet().eval()
+    x, cond = torch.randn(2, 16, 3), torch.randn(2, 6)
+    calls = []
+    original = net.time_films
+    net.time_films = lambda t: calls.append(t.shape) or original(t)
+    with torch.no_grad():
+        first = net(x, torch.full((2,), 0.3), cond)
+        again = net(x, torch.full((2,), 0.3), cond)
+        assert len(calls) == 1 and calls[0] == (1,)  # one row for the whole batch, once
+        torch.testing.assert_close(again, first)
+        mixed = net(x, torch.tensor([0.3, 0.7]), cond)  # rows at different t: computed, not kept
+        assert len(calls) == 2 and calls[1] == (2,)
+        torch.testing.assert_close(mixed[0], first[0])
+        net.mid[0].time_proj.weight.add_(0.5)  # what an optimizer step does
+        moved = net(x, torch.full((2,), 0.3), cond)
+    assert len(calls) == 3 and (moved - first).abs().max() > 1e-4
+    fresh = net(x, torch.full((2,), 0.3), cond)  # autograd on: computed every call
+    assert len(calls) == 4
+    torch.testing.assert_close(fresh, moved)
+
+
 def test_film_split_is_the_linear_map_of_the_concatenation():
     """Diffusion Policy applies Linear(Mish([t_emb; cond])); our split time/obs projections are that map."""
     net = small_unet()

@@ -4,7 +4,8 @@ The factorized posterior draws every token of a chunk from its own categorical: 
 temperature 1 carries independent per-token noise, which the demo hides with temperature 0.3 and by averaging
 8 of 16 chunks. Each setting below changes one lever at a fixed budget (the profile's preset, steps, batch and
 seed; DFMP's loss and label smoothing as in :func:`~dfmp.bench.paper.config.dfmp_settings`) and draws one chunk
-per inference, as the baselines do. Levers: the sampling temperature; the exact jump and more Euler steps; the
+per inference, as the baselines do. Levers: the sampling temperature; the exact jump and more Euler steps, or
+fewer (each is one network call: the paper-size chunk's cost); the
 mask source; confidence-ordered unmasking (:func:`~dfmp.train.policies.dfmp.flow.sample_tokens_confident`); a
 tokenizer whose tokens are smooth in time (``dct``, :mod:`dfmp.train.tokenizers.dct`), with the U-Net over its
 frequencies (``step`` layout) or in time (``spectral``). The baselines are trained
@@ -56,6 +57,10 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("bin, mask, confidence, T 1", train=(("source", "mask"),), sampling=(*T1, ("unmask", "confidence"))),
     Setting("bin, mask, confidence annealed, T 1", train=(("source", "mask"),),
             sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True))),
+    Setting("bin, mask, confidence annealed, T 1, 8 steps", train=(("source", "mask"),),
+            sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True), ("flow_steps", 8))),
+    Setting("bin, mask, confidence annealed, T 1, 6 steps", train=(("source", "mask"),),
+            sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True), ("flow_steps", 6))),
     Setting("bin, mask, confidence, T 0.3", train=(("source", "mask"),), sampling=(("temperature", 0.3), ("unmask", "confidence"))),
     Setting("dct, mask, confidence, T 1", train=(("tokenizer", "dct"), ("source", "mask")),
             sampling=(*T1, ("unmask", "confidence"))),

@@ -4,7 +4,9 @@ Every residual block modulates its first convolution's output with a per-channel
 (FiLM) computed from ``[time embedding; observation features]``. Since the linear map over the
 concatenation splits into a time part and an observation part, the observation part is computed
 once per chunk by :meth:`ConditionalUnet1D.encode_cond` and reused at every sampler step
-(:class:`CondCache`); only the small time part is recomputed per step.
+(:class:`CondCache`). The time part depends on t alone, and a sampler visits the same few t every chunk
+(t = i / n), so at inference it is computed once per t and kept (:class:`WeightMemo`) until the weights
+change: a step then reads only the convolution weights.
 
 Shapes: B batch, T sequence length (T_p actions, or K tokens for DFMP), C channels.
 """
@@ -22,6 +24,34 @@ from dfmp.train.errors import TrainError
 
 TIME_SCALE = 1000.0
 """Time t in [0, 1] is multiplied by this before the sinusoidal embedding (DDPM step indices)."""
+
+
+class WeightMemo:
+    """Values computed from weights alone, kept while those weights are unchanged, at inference only.
+
+    ``get(key, weights, compute)`` returns what ``compute()`` returned for ``key`` while every tensor of
+    ``weights`` keeps its storage and version: an optimizer step or ``load_state_dict`` bumps a tensor's
+    version and ``.to()`` gives it new storage, and either empties the memo. With autograd on (training)
+    nothing is kept. At most ``capacity`` values (then it starts over).
+    """
+
+    def __init__(self, capacity: int = 256) -> None:
+        self.capacity = capacity
+        self._weights: tuple = ()
+        self._values: dict = {}
+
+    def get(self, key, weights, compute):
+        if torch.is_grad_enabled():
+            return compute()
+        state = tuple((w.data_ptr(), w._version) for w in weights)
+        if state != self._weights:
+            self._values.clear()
+            self._weights = state
+        if key not in self._values:
+            if len(self._values) >= self.capacity:
+                self._values.clear()
+            self._values[key] = compute()
+        return self._values[key]
 
 
 @dataclass(frozen=True)
@@ -189,14 +219,15 @@ class ConditionalResidualBlock1D(nn.Module):
             return self.obs_bias[None, :].expand(cond_act.shape[0], -1)
         return self.obs_proj(cond_act)
 
-    def forward(self, x: Tensor, time_act: Tensor, obs_film: Tensor) -> Tensor:
-        return self.forward_projected(self.blocks[0][0](x), self.residual(x), time_act, obs_film)
+    def forward(self, x: Tensor, time_film: Tensor, obs_film: Tensor) -> Tensor:
+        """x (B, C_in, T), the time and observation parts of FiLM (B, 2·C) each -> (B, C, T)."""
+        return self.forward_projected(self.blocks[0][0](x), self.residual(x), time_film, obs_film)
 
-    def forward_projected(self, conv: Tensor, residual: Tensor, time_act: Tensor, obs_film: Tensor) -> Tensor:
+    def forward_projected(self, conv: Tensor, residual: Tensor, time_film: Tensor, obs_film: Tensor) -> Tensor:
         """The block from its first convolution's output ``conv`` and its skip ``residual`` (both (B, C, T))."""
         first = self.blocks[0]
         out = first[2](first[1](conv))  # GroupNorm, Mish
-        film = (obs_film + self.time_proj(time_act)).unsqueeze(-1)
+        film = (obs_film + time_film).unsqueeze(-1)
         scale, bias = film[:, : self.out_ch], film[:, self.out_ch :]
         out = self.blocks[1](scale * out + bias)
         return out + residual
@@ -276,6 +307,8 @@ class ConditionalUnet1D(nn.Module):
         self.final = nn.Sequential(Conv1dBlock(start, start, kernel_size, n_groups), MatmulConv1d(start, output_dim, 1))
         self._blocks = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
         self.stride = 2 ** (len(down_dims) - 1)
+        self._time_memo = WeightMemo()
+        self._compiled_trunk = None  # set by compile_networks
 
     def encode_cond(self, cond: Tensor) -> CondCache:
         """Observation features (B, cond_dim) -> the observation part of every FiLM layer."""
@@ -283,6 +316,19 @@ class ConditionalUnet1D(nn.Module):
             raise TrainError(f"cond must have shape (B, {self.cond_dim}), got {tuple(cond.shape)}")
         act = F.mish(cond.float())
         return CondCache(tuple(b.obs_film(act) for b in self._blocks))
+
+    def time_films(self, t: Tensor) -> tuple[Tensor, ...]:
+        """t (B,) in [0, 1] -> the time part of every FiLM layer, ``(B, 2·C_i)`` each in block order (fp32)."""
+        act = F.mish(self.step_encoder(t.float()))
+        return tuple(b.time_proj(act) for b in self._blocks)
+
+    def _time_films_of(self, t: Tensor) -> tuple[Tensor, ...]:
+        """:meth:`time_films`, kept per t value at inference when every row of the batch has the same t."""
+        if torch.is_grad_enabled() or t.numel() == 0 or not bool((t == t[0]).all()):
+            return self.time_films(t)
+        weights = [p for m in (self.step_encoder, *(b.time_proj for b in self._blocks)) for p in m.parameters()]
+        films = self._time_memo.get((float(t[0]), t.device), weights, lambda: self.time_films(t[:1]))
+        return tuple(f.expand(t.shape[0], -1) for f in films)
 
     def first_layer(self, x: Tensor) -> FirstLayerInput:
         """x (B, T, input_dim) -> the first block's convolution and skip applied to it, edge-padded to a
@@ -329,24 +375,30 @@ class ConditionalUnet1D(nn.Module):
         t = torch.as_tensor(t, device=x.conv.device).float()
         if t.ndim == 0:
             t = t.expand(x.conv.shape[0])
-        time_act = F.mish(self.step_encoder(t))
-        films = iter(cache.film)
+        trunk = self._compiled_trunk or self.trunk
+        return trunk(x, self._time_films_of(t), cache.film).to(out_dtype)
+
+    def trunk(self, x: FirstLayerInput, time_films: tuple[Tensor, ...], obs_films: tuple[Tensor, ...]) -> Tensor:
+        """The U-Net after its first layer: x, both parts of every FiLM layer ((B, 2·C_i) each, block order)
+        -> (B, T, output_dim) fp32. What :func:`compile_networks` compiles."""
+        films = zip(time_films, obs_films, strict=True)
         skips = []
         for level, (res1, res2, down) in enumerate(self.down):
             if level == 0:
-                h = res1.forward_projected(x.conv, x.residual, time_act, next(films))
+                h = res1.forward_projected(x.conv, x.residual, *next(films))
             else:
-                h = res1(h, time_act, next(films))
-            h = res2(h, time_act, next(films))
+                h = res1(h, *next(films))
+            h = res2(h, *next(films))
             skips.append(h)
             h = down(h)
         for res in self.mid:
-            h = res(h, time_act, next(films))
+            h = res(h, *next(films))
         for res1, res2, up in self.up:
             h = torch.cat([h, skips.pop()], dim=1)
-            h = up(res2(res1(h, time_act, next(films)), time_act, next(films)))
+            h = res1(h, *next(films))
+            h = up(res2(h, *next(films)))
         out = self.final(h)[:, :, : x.length]
-        return out.transpose(1, 2).to(out_dtype)
+        return out.transpose(1, 2)
 
 
 def unet_from_config(input_dim: int, output_dim: int, cond_dim: int, config: dict) -> ConditionalUnet1D:
@@ -369,13 +421,34 @@ def cast_conv_weights(module: nn.Module, dtype: torch.dtype) -> nn.Module:
     return module
 
 
-def compile_networks(module: nn.Module) -> nn.Module:
-    """``torch.compile`` (inductor, static shapes) every :class:`ConditionalUnet1D` of ``module`` in place,
-    for batch-1 inference in a long-running process: at batch 1 a U-Net step is a few dozen GEMMs
-    wrapped in hundreds of small GroupNorm / Mish / FiLM / pad / dtype-copy kernels, and fusing
-    those is what the compiler buys (the first call then takes tens of seconds on a CPU; later
-    calls with the same shapes reuse the compiled code). Returns ``module``."""
+def compile_networks(module: nn.Module, freeze: bool = False) -> nn.Module:
+    """``torch.compile`` (inductor, static shapes) the trunk of every :class:`ConditionalUnet1D` of ``module``
+    in place, for batch-1 inference in a long-running process: at batch 1 a U-Net step is a few dozen
+    GEMMs wrapped in hundreds of small GroupNorm / Mish / FiLM / pad / dtype-copy kernels, and fusing
+    those is what the compiler buys (the first call then takes tens of seconds on a CPU; later calls
+    with the same shapes reuse the compiled code). The time part of FiLM stays eager (it is looked up,
+    :meth:`ConditionalUnet1D.time_films`).
+
+    ``freeze``: inductor's freezing, which folds the weights into the compiled code as constants and
+    repacks them into oneDNN's blocked layout once; the weights must not change afterwards (inference).
+    A batch-1 step streams every weight once, and the packed layout streams faster: measured on the
+    paper-size U-Net with bf16 weights (AVX-512 CPU, one thread) 1.25-1.3x faster chunks, with a compile
+    of ~25 s instead of ~5 s; on the small CPU network in fp32 no measurable change. Returns ``module``."""
     for m in module.modules():
         if isinstance(m, ConditionalUnet1D):
-            m.compile(dynamic=False)
+            trunk = torch.compile(m.trunk, dynamic=False)
+            m._compiled_trunk = _frozen(trunk) if freeze else trunk
     return module
+
+
+def _frozen(compiled):
+    """``compiled`` called with inductor's freezing on, which the compiler reads when a call traces (the
+    first one, or a new shape): dynamo then treats the weights as constants, guarded by identity (so
+    another network recompiles instead of reusing these weights), and inductor folds and repacks them."""
+    import torch._inductor.config as inductor_config
+
+    def call(*args):
+        with inductor_config.patch(freezing=True):
+            return compiled(*args)
+
+    return call

@@ -55,7 +55,7 @@ import torch
 from torch import Tensor, nn
 
 from dfmp.train.errors import TrainError
-from dfmp.train.networks.unet1d import TokenInputTable, unet_from_config
+from dfmp.train.networks.unet1d import TokenInputTable, WeightMemo, unet_from_config
 from dfmp.train.policies import register_policy
 from dfmp.train.policies.base import Policy, PolicyShapes
 from dfmp.train.policies.dfmp import flow
@@ -168,6 +168,7 @@ class DFMPPolicy(Policy):
             self.embed = nn.Embedding(states, embed_dim)
             self.position = nn.Parameter(torch.randn(self.num_tokens, embed_dim) * 0.1)
             self.net = unet_from_config(embed_dim, self.vocab_size, self.cond_dim, cfg)
+        self._table_memo = WeightMemo(capacity=1)  # input_table at inference, while the weights stay
 
     @classmethod
     def continues_plans(cls, config: dict, shapes: dict) -> bool:
@@ -261,10 +262,14 @@ class DFMPPolicy(Policy):
     def input_table(self) -> TokenInputTable | None:
         """The ``step`` layout's token embeddings folded into the U-Net's first layer
         (:meth:`~dfmp.train.networks.unet1d.ConditionalUnet1D.token_input_table`), None for ``sequence``
-        (its position embedding makes the input depend on more than the token)."""
+        (its position embedding makes the input depend on more than the token). At inference (autograd off)
+        it is kept until the embedding or first-layer weights change (:class:`WeightMemo`)."""
         if self.layout != "step":
             return None
-        return self.net.token_input_table(self.embed.weight.reshape(self.groups, -1, self.embed.embedding_dim))
+        first = self.net.down[0][0]
+        weights = (self.embed.weight, *first.blocks[0][0].parameters(), *first.residual.parameters())
+        return self._table_memo.get(None, weights, lambda: self.net.token_input_table(
+            self.embed.weight.reshape(self.groups, -1, self.embed.embedding_dim)))
 
     def loss(self, cond: Tensor, action: Tensor) -> Tensor:
         """Scalar DFMP loss for cond (B, cond_dim) and normalized action (B, T_p, D_a)."""
@@ -317,7 +322,7 @@ class DFMPPolicy(Policy):
         ``temperature`` / ``last_argmax`` override the config's sampling settings.
         """
         cache = self.net.encode_cond(cond)
-        table = self.input_table()  # once per chunk: ~1 % of a 16-sample chunk, saves ~40 % of every step
+        table = self.input_table()  # kept while the weights stay (inference): saves ~40 % of every step
         shape = (cond.shape[0], self.num_tokens)
         x0 = flow.sample_source(shape, self.vocab_size, self.config["source"], generator, device=cond.device)
         logits_of = lambda x, t: self.posterior_logits(x, t, cache, table)  # noqa: E731
