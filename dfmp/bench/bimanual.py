@@ -132,6 +132,7 @@ def bench_live_leader() -> list[dict]:
         ready = {n: bproc.event() for n in ("leader", "teleop")}
         procs = {}
         lat: list[float] = []
+        leader_lat: list[float] = []  # the leader's own message, here: the first hop alone
         leader_stamps: list[int] = []
         try:
             procs["teleop"] = spawn_process(run_teleop_node, TeleopNodeConfig(rid, start_active=True), bus=bus,
@@ -149,6 +150,7 @@ def bench_live_leader() -> list[dict]:
                     if window[0]:
                         with lock:
                             leader_stamps.append(msg.stamp_ns)
+                            leader_lat.append((time.time_ns() - msg.stamp_ns) / NS_PER_S)
 
                 node.subscribe(keys.command(rid), JointCommand, on_cmd)
                 node.subscribe(keys.leader(rid), JointCommand, on_leader)
@@ -182,6 +184,8 @@ def bench_live_leader() -> list[dict]:
         row(B, f"live bimanual leader node rate ({rate_hz:g} Hz asked, two buses)", live_hz, "Hz per bus", ">= 200"),
         row(B, "live bimanual leader -> command latency p50", pct(lat, 50) if lat else float("nan"), "ms"),
         row(B, "live bimanual leader -> command latency p99", pct(lat, 99) if lat else float("nan"), "ms", "<= 2"),
+        row(B, "of which the first hop: leader read -> its leader message here, p50", pct(leader_lat, 50) if leader_lat else float("nan"), "ms"),
+        row(B, "of which the first hop: leader read -> its leader message here, p99", pct(leader_lat, 99) if leader_lat else float("nan"), "ms"),
         row(B, "live bimanual commands received", len(lat), "msgs", f"~{int(rate_hz * seconds)}"),
     ]
     return rows

@@ -19,13 +19,16 @@ import typer
 from dfmp.errors import DfmpError
 from dfmp.train.presets import PRESETS
 
+TOKENIZER_NAMES = ("bin", "quantile", "kdtree", "dct", "vqvae", "perdimvq", "chunkvq", "chunkperdimvq")
+"""The registered DFMP tokenizers, for ``--help`` without importing torch (a test keeps it equal to the registry)."""
+
 
 def train_command(
     dataset: Path = typer.Option(..., "--dataset", "-d", help="zarr replay store (data/<key>, meta/episode_ends)."),
     out: Path = typer.Option(..., "--out", "-o", help="Run folder for checkpoints, metrics.jsonl and loss.png."),
     policy: str = typer.Option(None, "--policy", "-p", help="dfmp | diffusion | flow | imle (default dfmp; with --resume, the run's)."),
-    tokenizer: str = typer.Option(None, "--tokenizer", help="DFMP tokenizer (bin, quantile, kdtree, vqvae, "
-                                  "perdimvq, chunkvq, chunkperdimvq); default from the preset."),
+    tokenizer: str = typer.Option(None, "--tokenizer", help=f"DFMP tokenizer ({', '.join(TOKENIZER_NAMES)}); "
+                                  "default from the preset."),
     vocab: int = typer.Option(None, "--vocab", "-V", help="DFMP vocabulary size; default from the preset."),
     preset: str = typer.Option(None, "--preset", help=f"{' | '.join(PRESETS)} (default cpu_small; with --resume, the run's)."),
     steps: int = typer.Option(None, "--steps", "-n", help="Total optimizer steps (with --resume: the new total)."),

@@ -301,3 +301,10 @@ def test_dct_prefix_guidance_is_the_change_in_the_prefix_log_likelihood():
         c = mu.clone()
         c[:, f, d] = centres[f, d, v]
         assert torch.allclose(g[:, f * dim + d, v], loglik(c) - base, rtol=1e-3, atol=1e-3)
+
+
+def test_dfmp_train_help_names_every_registered_tokenizer():
+    """``dfmp train --help`` lists the tokenizers without importing torch: the list must be the registry's."""
+    from dfmp.train.train_cli import TOKENIZER_NAMES
+
+    assert sorted(TOKENIZER_NAMES) == sorted(TOKENIZERS)
