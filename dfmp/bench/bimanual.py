@@ -6,9 +6,10 @@
 - **safety filter per fresh command** with and without the check (a 30 Hz teleop stream, rate-limited:
   each target is swept in one or two steps);
 - **live bimanual leader**: two emulated Gello buses (Dynamixel protocol 2.0 emulators in their own
-  processes, wire time at 1 Mbaud emulated) read by one Gello leader node at 250 Hz, a teleop node, and
-  this process standing for the robot (state + lease): each bus's read rate and leader → command
-  latency (the leader's read stamp to the command's arrival here), p50 / p99.
+  processes, wire time at 1 Mbaud emulated) read by one Gello leader node at 250 Hz and this process
+  standing for the robot (state + lease): each bus's read rate and leader → command latency (the
+  leader's read stamp to the command's arrival here), p50 / p99, with the teleop bridge in the leader's
+  process (``dfmp collect``: one bus hop) and in a teleop node of its own (two hops), in the same run.
 """
 
 from __future__ import annotations
@@ -99,18 +100,14 @@ def bench_safety_filter() -> list[dict]:
 
 
 def bench_live_leader() -> list[dict]:
-    """Two emulated Gello buses -> one leader node (250 Hz) -> teleop node -> here."""
+    """Two emulated Gello buses -> one leader node (250 Hz) -> here, the teleop bridge in the leader's process
+    (as ``dfmp collect`` runs it) and, in the same run, in a teleop node of its own."""
     from dataclasses import replace
 
-    from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
-    from dfmp.bus import process as bproc
-    from dfmp.clock import NS_PER_S
-    from dfmp.collect.errors import CollectError, LeaderError
+    from dfmp.bus import BusConfig
+    from dfmp.collect.errors import LeaderError
     from dfmp.collect.leaders.dxl_emulator import EmulatedGellos, gello_pose_ticks
     from dfmp.collect.leaders.gello import GelloLeader, arm_configs
-    from dfmp.collect.nodes import LeaderNodeConfig, TeleopNodeConfig, run_leader_node, run_teleop_node
-    from dfmp.messages import JointCommand, JointState
-    from dfmp.robots.lease import LeaseTable, serve_lease
     from dfmp.robots.spec import get_robot_spec
 
     rid, rate_hz = "benchbi", 250.0
@@ -129,66 +126,86 @@ def bench_live_leader() -> list[dict]:
             rows.append(row(B, f"{what}, 8 servos each @1 Mbaud (wire time emulated), free-running", hz, "Hz per bus", ">= 200"))
             rows.append(row(B, f"{what}: one reading p99", p99, "ms"))
             rows.append(row(B, f"{what}: failed readings", failed, "reads", "0"))
-        ready = {n: bproc.event() for n in ("leader", "teleop")}
-        procs = {}
-        lat: list[float] = []
-        leader_lat: list[float] = []  # the leader's own message, here: the first hop alone
-        leader_stamps: list[int] = []
-        try:
-            procs["teleop"] = spawn_process(run_teleop_node, TeleopNodeConfig(rid, start_active=True), bus=bus,
-                                            ready=ready["teleop"], name="dfmp-teleop-bench")
-            with Node("bench", kind="tool", robot_id=rid, config=bus) as node:
-                lock = threading.Lock()
-                window = [False]
+        for in_process in (True, False):
+            rows += _live_path(emu, configs, spec, rid, rate_hz, seconds, bus, in_process)
+    return rows
 
-                def on_cmd(msg: JointCommand) -> None:
-                    if window[0]:
-                        with lock:
-                            lat.append((time.time_ns() - msg.stamp_ns) / NS_PER_S)
 
-                def on_leader(msg: JointCommand) -> None:
-                    if window[0]:
-                        with lock:
-                            leader_stamps.append(msg.stamp_ns)
-                            leader_lat.append((time.time_ns() - msg.stamp_ns) / NS_PER_S)
+def _live_path(emu, configs, spec, rid: str, rate_hz: float, seconds: float, bus, in_process: bool) -> list[dict]:
+    """The live leader -> command path over Zenoh: the leader node with the teleop bridge in its process (what
+    ``dfmp collect`` runs) or beside it in a teleop node (two bus hops)."""
+    from dfmp.bus import Node, keys, spawn_process, stop_processes
+    from dfmp.bus import process as bproc
+    from dfmp.clock import NS_PER_S
+    from dfmp.collect.errors import CollectError
+    from dfmp.collect.nodes import LeaderNodeConfig, TeleopNodeConfig, run_leader_node, run_teleop_node
+    from dfmp.messages import JointCommand, JointState
+    from dfmp.robots.lease import LeaseTable, serve_lease
 
-                node.subscribe(keys.command(rid), JointCommand, on_cmd)
-                node.subscribe(keys.leader(rid), JointCommand, on_leader)
-                serve_lease(node, rid, LeaseTable())  # this process stands for the robot: it grants the lease
-                state_pub = node.publisher(keys.state(rid))
-                q = spec.q_home
-                stop = threading.Event()
+    names = ("leader",) if in_process else ("leader", "teleop")
+    ready = {n: bproc.event() for n in names}
+    procs = {}
+    lat: list[float] = []
+    leader_lat: list[float] = []  # the leader's own message, here: the leader's hop alone
+    leader_stamps: list[int] = []
+    teleop = TeleopNodeConfig(rid, start_active=True)
+    try:
+        if not in_process:
+            procs["teleop"] = spawn_process(run_teleop_node, teleop, bus=bus, ready=ready["teleop"], name="dfmp-teleop-bench")
+        with Node("bench", kind="tool", robot_id=rid, config=bus) as node:
+            lock = threading.Lock()
+            window = [False]
 
-                def states() -> None:  # the follower at home, where the emulated Gellos are held (aligned)
-                    while not stop.is_set():
-                        state_pub.put(JointState(time.time_ns(), spec.joint_names, q, np.zeros_like(q), np.zeros_like(q), np.zeros(2)))
-                        time.sleep(0.01)
+            def on_cmd(msg: JointCommand) -> None:
+                if window[0]:
+                    with lock:
+                        lat.append((time.time_ns() - msg.stamp_ns) / NS_PER_S)
 
-                th = threading.Thread(target=states, daemon=True)
-                th.start()
-                procs["leader"] = spawn_process(run_leader_node, LeaderNodeConfig(rid, "gello", {"config": configs, "port": emu.port}, rate_hz),
-                                                bus=bus, ready=ready["leader"], name="dfmp-leader-bench")
-                bproc.wait_ready(procs, ready, 120.0, CollectError)
-                time.sleep(1.5)  # discovery, alignment check, ramp
-                window[0] = True
-                time.sleep(seconds)
-                window[0] = False
-                stop.set()
-                th.join(1.0)
-        finally:
-            for p in procs.values():
-                stop_process(p)
+            def on_leader(msg: JointCommand) -> None:
+                if window[0]:
+                    with lock:
+                        leader_stamps.append(msg.stamp_ns)
+                        leader_lat.append((time.time_ns() - msg.stamp_ns) / NS_PER_S)
+
+            node.subscribe(keys.command(rid), JointCommand, on_cmd)
+            node.subscribe(keys.leader(rid), JointCommand, on_leader)
+            serve_lease(node, rid, LeaseTable())  # this process stands for the robot: it grants the lease
+            state_pub = node.publisher(keys.state(rid))
+            q = spec.q_home
+            stop = threading.Event()
+
+            def states() -> None:  # the follower at home, where the emulated Gellos are held (aligned)
+                while not stop.is_set():
+                    state_pub.put(JointState(time.time_ns(), spec.joint_names, q, np.zeros_like(q), np.zeros_like(q), np.zeros(2)))
+                    time.sleep(0.01)
+
+            th = threading.Thread(target=states, daemon=True)
+            th.start()
+            leader_cfg = LeaderNodeConfig(rid, "gello", {"config": configs, "port": emu.port}, rate_hz,
+                                          teleop=teleop if in_process else None)
+            procs["leader"] = spawn_process(run_leader_node, leader_cfg, bus=bus, ready=ready["leader"], name="dfmp-leader-bench")
+            bproc.wait_ready(procs, ready, 120.0, CollectError)
+            time.sleep(1.5)  # discovery, alignment check, ramp
+            window[0] = True
+            time.sleep(seconds)
+            window[0] = False
+            stop.set()
+            th.join(1.0)
+    finally:
+        stop_processes(list(procs.values()))
     st = np.sort(np.asarray(leader_stamps))
     live_hz = (len(st) - 1) * 1e9 / (st[-1] - st[0]) if len(st) > 1 else 0.0
-    rows += [
-        row(B, f"live bimanual leader node rate ({rate_hz:g} Hz asked, two buses)", live_hz, "Hz per bus", ">= 200"),
-        row(B, "live bimanual leader -> command latency p50", pct(lat, 50) if lat else float("nan"), "ms"),
-        row(B, "live bimanual leader -> command latency p99", pct(lat, 99) if lat else float("nan"), "ms", "<= 2"),
-        row(B, "of which the first hop: leader read -> its leader message here, p50", pct(leader_lat, 50) if leader_lat else float("nan"), "ms"),
-        row(B, "of which the first hop: leader read -> its leader message here, p99", pct(leader_lat, 99) if leader_lat else float("nan"), "ms"),
-        row(B, "live bimanual commands received", len(lat), "msgs", f"~{int(rate_hz * seconds)}"),
+    how = "bridge in the leader process (dfmp collect)" if in_process else "leader node -> teleop node (two hops)"
+    nan = float("nan")
+    return [
+        row(B, f"live bimanual leader node rate ({rate_hz:g} Hz asked, two buses), {how}", live_hz, "Hz per bus", ">= 200"),
+        row(B, f"live bimanual leader -> command latency p50, {how}", pct(lat, 50) if lat else nan, "ms"),
+        row(B, f"live bimanual leader -> command latency p99, {how}", pct(lat, 99) if lat else nan, "ms",
+            "<= 2" if in_process else ""),
+        row(B, f"leader read -> its leader message here p50, {how}", pct(leader_lat, 50) if leader_lat else nan, "ms"),
+        row(B, f"leader read -> its leader message here p99, {how}", pct(leader_lat, 99) if leader_lat else nan, "ms"),
+        row(B, f"live bimanual commands received, {how}", len(lat), "msgs", f"~{int(rate_hz * seconds)}"),
     ]
-    return rows
 
 
 def run() -> list[dict]:

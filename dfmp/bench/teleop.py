@@ -4,8 +4,8 @@
   last joint target), p50 / p99, against the 10 ms period of the 100 Hz leader loop;
 - key press -> command: a key typed on a pseudo-terminal, read by collect's terminal reader (``KeyReader``,
   this process), handed to a keyboard leader node (``collect/keys``), read at 100 Hz, turned into a command
-  by the teleop node; this process stands for the robot (lease, state) and times the first command that
-  moved. The leader loop's period adds 0-10 ms by itself.
+  by the teleop bridge in the leader's process (as ``dfmp collect`` runs it); this process stands for the
+  robot (lease, state) and times the first command that moved. The leader loop's period adds 0-10 ms by itself.
 """
 
 from __future__ import annotations
@@ -47,13 +47,7 @@ def measure_key_to_command(n: int, bus: BusConfig | None = None) -> np.ndarray:
     from dfmp.collect.errors import CollectError
     from dfmp.collect.keyboard import KeyReader
     from dfmp.collect.live import ask
-    from dfmp.collect.nodes import (
-        LeaderNodeConfig,
-        TeleopNodeConfig,
-        control_key,
-        run_leader_node,
-        run_teleop_node,
-    )
+    from dfmp.collect.nodes import LeaderNodeConfig, TeleopNodeConfig, control_key, run_leader_node
     from dfmp.messages import JointCommand, JointState
     from dfmp.robots.lease import LeaseTable, serve_lease
     from dfmp.robots.spec import get_robot_spec
@@ -61,8 +55,8 @@ def measure_key_to_command(n: int, bus: BusConfig | None = None) -> np.ndarray:
     rid = "benchkeys"
     spec = get_robot_spec("ur5")
     bus = bus or BusConfig.from_env()
-    plans = {"leader": (run_leader_node, LeaderNodeConfig(rid, "keyboard", {"robot": "ur5"}, 100.0)),
-             "teleop": (run_teleop_node, TeleopNodeConfig(rid, start_active=True))}
+    teleop = TeleopNodeConfig(rid, start_active=True)  # the bridge in the leader's process, as dfmp collect runs it
+    plans = {"leader": (run_leader_node, LeaderNodeConfig(rid, "keyboard", {"robot": "ur5"}, 100.0, teleop=teleop))}
     events = {name: bproc.event() for name in plans}
     procs = {name: spawn_process(t, c, bus=bus, ready=events[name], name=f"dfmp-{name}-bench") for name, (t, c) in plans.items()}
     master, slave = os.openpty()
@@ -104,7 +98,7 @@ def bench_key_to_command() -> list[dict]:
     n = 60 if quick() else 300
     lat = measure_key_to_command(n)
     return [
-        row(B, "key press -> command (terminal reader, leader node at 100 Hz, teleop node) p50", pct(lat, 50), "ms"),
+        row(B, "key press -> command (terminal reader, leader node at 100 Hz with the teleop bridge) p50", pct(lat, 50), "ms"),
         row(B, "key press -> command p99", pct(lat, 99), "ms", "<= 20"),
         row(B, "key presses that moved the command", len(lat) / n * 100, "%", "100"),
     ]

@@ -3,8 +3,10 @@
     sim node      (robot)    :mod:`dfmp.sim.node` — the task world at 500 Hz, its objects, cameras, reset
       or robot node (robot)  a real driver (:func:`dfmp.robots.node.run_robot_node`: ur5, franka, kinematic)
     camera nodes  (camera)   OpenCV devices or files (real robots; sim cameras render in the sim node)
-    leader node   (leader)   any registered leader (:mod:`dfmp.collect.nodes`)
-    teleop node   (teleop)   TeleopBridge: leader + state -> ``command``
+    leader node   (leader)   any registered leader (:mod:`dfmp.collect.nodes`), with the teleop bridge in the
+                             same process (TeleopService: each reading + state -> ``command`` under the
+                             lease, one bus hop from the reading to the robot); it still publishes every
+                             reading on ``leader`` for the recording
     this process  (recorder) subscribes to everything into a QueuedRecorder; the episodes go through the
                              one episode loop (:mod:`dfmp.collect.loop`); episode control from the
                              terminal (n keep, d discard, q stop) or the ``episode/<verb>`` queryables.
@@ -35,7 +37,6 @@ from dfmp.collect.nodes import (
     driver_options,
     run_camera_node,
     run_leader_node,
-    run_teleop_node,
 )
 from dfmp.messages import (
     CameraFrame,
@@ -91,8 +92,8 @@ def process_plan(cfg: CollectConfig, camera_hz: float) -> list[Plan]:
             rid, DriverFactory(driver, driver_options(driver, rid, cfg.driver_kwargs)),
             ee_pose_every=max(1, round(spec.driver_hz / cfg.control_hz))))
     options = leader_options(cfg)
-    plans = [robot, Plan("leader", run_leader_node, LeaderNodeConfig(rid, cfg.leader, options, cfg.leader_hz)),
-             Plan("teleop", run_teleop_node, TeleopNodeConfig(rid))]
+    plans = [robot, Plan("leader", run_leader_node,
+                         LeaderNodeConfig(rid, cfg.leader, options, cfg.leader_hz, teleop=TeleopNodeConfig(rid)))]
     plans += [Plan(f"camera-{name}", run_camera_node, CameraNodeConfig(rid, name, src, camera_hz)) for name, src in cfg.camera_sources]
     return plans
 

@@ -6,8 +6,10 @@
                              for a leader without joints) and replies its plan; ``collect/keys`` (UTF-8 keys
                              typed in collect's terminal) feeds a keyboard leader and replies ``{"bound": n}``
     camera node   (camera)   :mod:`dfmp.robots.cameras.node` (shared with ``dfmp deploy``)
-    teleop node   (teleop)   TeleopBridge: leader + state -> ``dfmp/<rid>/command``; ``collect/teleop``
-                             ``pause`` | ``resume`` | ``status``
+    teleop        (teleop)   TeleopService (TeleopBridge): leader + state -> ``dfmp/<rid>/command`` under the lease;
+                             ``collect/teleop`` ``pause`` | ``resume`` | ``status``. ``dfmp collect`` runs it inside
+                             the leader node (``LeaderNodeConfig.teleop``: one bus hop from a reading to its
+                             command); the teleop node runs it on its own for any ``leader`` publisher
 
 The sim robot is :mod:`dfmp.sim.node`, a real robot :mod:`dfmp.robots.node`. Every entry point is
 ``run_*(config, bus=None, ready=None)``: ``ready`` is an Event set once the node serves the bus.
@@ -28,8 +30,8 @@ from dfmp.collect.errors import CollectError, LeaderError
 from dfmp.messages import JointCommand, JointState
 from dfmp.robots.cameras.node import CameraNodeConfig, run_camera_node
 
-__all__ = ["CameraNodeConfig", "LeaderNodeConfig", "RobotNodeConfig", "TeleopNodeConfig", "control_key", "driver_options",
-           "run_camera_node", "run_leader_node", "run_robot", "run_teleop_node"]
+__all__ = ["CameraNodeConfig", "LeaderNodeConfig", "RobotNodeConfig", "TeleopNodeConfig", "TeleopService", "control_key",
+           "driver_options", "run_camera_node", "run_leader_node", "run_robot", "run_teleop_node"]
 from dfmp.robots.lease import CommandLease
 
 log = logging.getLogger("dfmp.collect.nodes")
@@ -70,16 +72,6 @@ def run_robot(config: RobotNodeConfig, bus: BusConfig | None = None, ready: Any 
 
 
 @dataclass(frozen=True)
-class LeaderNodeConfig:
-    """Leader node: robot id, the registered leader's name and constructor options, read rate [Hz]."""
-
-    robot_id: str
-    leader: str
-    options: dict[str, Any] = field(default_factory=dict)
-    rate_hz: float = 100.0
-
-
-@dataclass(frozen=True)
 class TeleopNodeConfig:
     """Teleop node: robot id, the start alignment the leader must be within [rad], the ramp speed to
     it [rad/s], and whether it commands from the start (else after ``resume``)."""
@@ -88,6 +80,19 @@ class TeleopNodeConfig:
     max_start_gap_rad: float = 0.8
     ramp_speed_rad_s: float = 1.0
     start_active: bool = False
+
+
+@dataclass(frozen=True)
+class LeaderNodeConfig:
+    """Leader node: robot id, the registered leader's name and constructor options, read rate [Hz], and
+    ``teleop``: run the teleop bridge in this process on every reading (what ``dfmp collect`` does: the
+    command leaves one bus hop after the reading instead of two), or None to leave it to a teleop node."""
+
+    robot_id: str
+    leader: str
+    options: dict[str, Any] = field(default_factory=dict)
+    rate_hz: float = 100.0
+    teleop: TeleopNodeConfig | None = None
 
 
 def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
@@ -109,6 +114,7 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
     lock = threading.Lock()
     with lead, Node(config.leader, kind="leader", robot_id=rid, config=bus) as node:
         pub = node.publisher(keys.leader(rid))
+        teleop = TeleopService(node, config.teleop) if config.teleop is not None else None
         follower = LatestState()
         if cls.starts_from_follower:
             node.subscribe(keys.state(rid), JointState, follower.put)
@@ -151,7 +157,10 @@ def run_leader_node(config: LeaderNodeConfig, bus: BusConfig | None = None, read
                     if errors[0] == 1 or errors[0] % 100 == 0:  # an unplugged device fails every cycle: one line a second
                         log.warning("leader read failed (%d so far): %s", errors[0], e)
                     continue
-            pub.put(JointCommand(r.stamp_ns, r.q, r.gripper, source))
+            sample = JointCommand(r.stamp_ns, r.q, r.gripper, source)
+            if teleop is not None:  # the command first: it is what the robot waits for
+                teleop.on_leader(sample)
+            pub.put(sample)
 
 
 class LatestState:
@@ -178,65 +187,80 @@ class LatestState:
             return self._msg
 
 
-def run_teleop_node(config: TeleopNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
-    """Process: the teleop bridge between ``leader`` and ``state`` -> ``command``.
+class TeleopService:
+    """The teleop bridge on a node: the follower's state in, each leader sample through
+    :class:`~dfmp.collect.teleop.TeleopBridge` to a command out under the robot's lease, and the
+    ``collect/teleop`` control (``pause`` | ``resume`` | ``status``). A teleop node feeds it from the ``leader``
+    stream; a leader node with ``teleop`` set calls :meth:`on_leader` on every reading (no bus hop).
 
-    ``collect/teleop`` with ``pause`` stops commanding; ``resume`` re-checks the alignment and ramps; every
-    reply says the phase, its message, and the counts of leader ``samples`` seen, ``commands`` sent and
-    samples ``rejected``.
-    Refusals are logged (once a second) with the joints and gaps. A non-finite leader sample is
-    dropped and counted (``rejected`` in the status reply); the bridge carries on with the next.
-    """
-    from dfmp.collect.teleop import TeleopBridge, TeleopConfig, TeleopPhase
+    Every ``status`` reply says the phase, its message, and the counts of leader ``samples`` seen, ``commands``
+    sent and samples ``rejected``. Refusals are logged (once a second) with the joints and gaps. A non-finite
+    leader sample is dropped and counted; the bridge carries on with the next."""
 
-    rid = config.robot_id
-    bridge = TeleopBridge(TeleopConfig(max_start_gap_rad=config.max_start_gap_rad, ramp_speed_rad_s=config.ramp_speed_rad_s))
-    st: dict[str, Any] = {"q": None, "active": config.start_active, "last_warn": 0.0, "phase": "paused", "message": "",
-                          "samples": 0, "commands": 0}
-    lock = threading.Lock()
-    with Node("teleop", kind="teleop", robot_id=rid, config=bus) as node:
-        pub = CommandLease(node, rid, holder="teleop (collect)")  # commands only under the robot's lease
+    def __init__(self, node: Node, config: TeleopNodeConfig) -> None:
+        from dfmp.collect.teleop import TeleopBridge, TeleopConfig
 
-        def on_state(msg: JointState) -> None:
-            st["q"] = msg.position
+        rid = config.robot_id
+        self.bridge = TeleopBridge(TeleopConfig(max_start_gap_rad=config.max_start_gap_rad,
+                                                ramp_speed_rad_s=config.ramp_speed_rad_s))
+        self.st: dict[str, Any] = {"q": None, "active": config.start_active, "last_warn": 0.0, "phase": "paused",
+                                   "message": "", "samples": 0, "commands": 0}
+        self._lock = threading.Lock()
+        self._lease = CommandLease(node, rid, holder="teleop (collect)")  # commands only under the robot's lease
+        node.subscribe(keys.state(rid), JointState, self._on_state)
+        node.queryable(control_key(rid, "teleop"), self._on_control)
 
-        def on_leader(msg: JointCommand) -> None:
-            q = st["q"]
-            with lock:
-                if not st["active"] or q is None or q.shape != msg.position.shape:
-                    return
-                out = bridge.step_sample(msg.stamp_ns, msg.position, msg.gripper, q)
-                st["samples"] += 1
-                if out is not None:
-                    st["phase"], st["message"] = out.phase.value, out.message
-                    st["commands"] += out.command is not None
-            if out is None:
-                if time.monotonic() - st["last_warn"] > 1.0:
-                    st["last_warn"] = time.monotonic()
-                    log.warning("dropped a non-finite leader sample (%d so far)", bridge.rejected)
-            elif out.command is not None:
-                pub.put(out.command)
-            elif out.phase is TeleopPhase.REFUSED and time.monotonic() - st["last_warn"] > 1.0:
+    def _on_state(self, msg: JointState) -> None:
+        self.st["q"] = msg.position
+
+    def on_leader(self, msg: JointCommand) -> None:
+        """One leader sample: a command under the lease, a counted drop, or a (logged) refusal."""
+        from dfmp.collect.teleop import TeleopPhase
+
+        st, q = self.st, self.st["q"]
+        with self._lock:
+            if not st["active"] or q is None or q.shape != msg.position.shape:
+                return
+            out = self.bridge.step_sample(msg.stamp_ns, msg.position, msg.gripper, q)
+            st["samples"] += 1
+            if out is not None:
+                st["phase"], st["message"] = out.phase.value, out.message
+                st["commands"] += out.command is not None
+        if out is None:
+            if time.monotonic() - st["last_warn"] > 1.0:
                 st["last_warn"] = time.monotonic()
-                log.warning("%s", out.message)
+                log.warning("dropped a non-finite leader sample (%d so far)", self.bridge.rejected)
+        elif out.command is not None:
+            self._lease.put(out.command)
+        elif out.phase is TeleopPhase.REFUSED and time.monotonic() - st["last_warn"] > 1.0:
+            st["last_warn"] = time.monotonic()
+            log.warning("%s", out.message)
 
-        def on_control(payload: bytes) -> bytes:
-            verb = bytes(payload).decode().strip()
-            with lock:
-                if verb == "pause":
-                    st["active"] = False
-                    st["phase"] = "paused"
-                elif verb == "resume":
-                    bridge.reset()
-                    st["active"] = True
-                elif verb != "status":
-                    raise CollectError(f"unknown teleop verb {verb!r}; allowed: pause, resume, status")
-                return json.dumps({"phase": st["phase"], "message": st["message"], "rejected": bridge.rejected,
-                                   "samples": st["samples"], "commands": st["commands"]}).encode()
+    def _on_control(self, payload: bytes) -> bytes:
+        st = self.st
+        verb = bytes(payload).decode().strip()
+        with self._lock:
+            if verb == "pause":
+                st["active"] = False
+                st["phase"] = "paused"
+            elif verb == "resume":
+                self.bridge.reset()
+                st["active"] = True
+            elif verb != "status":
+                raise CollectError(f"unknown teleop verb {verb!r}; allowed: pause, resume, status")
+            return json.dumps({"phase": st["phase"], "message": st["message"], "rejected": self.bridge.rejected,
+                               "samples": st["samples"], "commands": st["commands"]}).encode()
 
-        node.subscribe(keys.state(rid), JointState, on_state)
-        node.subscribe(keys.leader(rid), JointCommand, on_leader)
-        node.queryable(control_key(rid, "teleop"), on_control)
+
+def run_teleop_node(config: TeleopNodeConfig, bus: BusConfig | None = None, ready: Any = None) -> None:
+    """Process: the teleop bridge between ``leader`` and ``state`` -> ``command`` (:class:`TeleopService`).
+
+    ``dfmp collect`` runs the bridge inside the leader node instead (``LeaderNodeConfig.teleop``); this node
+    bridges any process that publishes ``leader`` samples.
+    """
+    with Node("teleop", kind="teleop", robot_id=config.robot_id, config=bus) as node:
+        service = TeleopService(node, config)
+        node.subscribe(keys.leader(config.robot_id), JointCommand, service.on_leader)
         if ready is not None:
             ready.set()
         node.wait()

@@ -177,6 +177,63 @@ def test_live_collect_with_an_emulated_gello(tmp_path: Path, monkeypatch, privat
     assert GelloConfig.from_dict(json.loads(ep.metadata.calibration)).baud == 1_000_000
 
 
+def test_the_leader_node_bridges_its_own_gello_and_a_forged_leader_stream_moves_nothing(tmp_path: Path, monkeypatch,
+                                                                                      private_bus) -> None:
+    """``dfmp collect``'s layout: the teleop bridge runs in the leader node on every reading (one bus hop to the
+    robot), so a stray process publishing on the ``leader`` key reaches the recording's leader stream at most,
+    never the robot: every command stays on the emulated Gello's pose while forged samples 0.3 rad away flow."""
+    import pytest
+
+    pytest.importorskip("dynamixel_sdk")
+    from dfmp.bus import BusConfig, Node, keys, spawn_process, stop_process
+    from dfmp.bus import process as bproc
+    from dfmp.collect.leaders.dxl_emulator import EmulatorProcess
+    from dfmp.collect.nodes import LeaderNodeConfig, TeleopNodeConfig, control_key, run_leader_node
+    from dfmp.messages import JointCommand, JointState
+    from dfmp.robots.lease import LeaseTable, serve_lease
+    from dfmp.robots.spec import get_robot_spec
+
+    cfg, ticks, home = _home_gello(tmp_path, monkeypatch)
+    rid, names = "ur5", get_robot_spec("ur5").joint_names
+    got: list[JointCommand] = []
+    with EmulatorProcess(ticks, baud=cfg.baud, emulate_timing=False) as emu:
+        ready = bproc.event()
+        config = LeaderNodeConfig(rid, "gello", {"config": "ur5", "port": emu.port}, 100.0,
+                                  teleop=TeleopNodeConfig(rid, start_active=True))
+        p = spawn_process(run_leader_node, config, bus=BusConfig.from_env(), ready=ready)
+        try:
+            assert ready.wait(120.0)
+            with Node("t", kind="tool", robot_id=rid, config=BusConfig.from_env()) as node:
+                node.subscribe(keys.command(rid), JointCommand, got.append)
+                serve_lease(node, rid, LeaseTable())  # this test stands for the robot: state and lease
+                sp, forged = node.publisher(keys.state(rid)), node.publisher(keys.leader(rid))
+                z = np.zeros(len(home))
+
+                def status() -> dict:
+                    return json.loads(node.get(control_key(rid, "teleop"), b"status")[0])
+
+                deadline = time.monotonic() + 60
+                while len(got) < 10:  # aligned at home: the bridge follows the Gello
+                    sp.put(JointState(time.time_ns(), names, home, z, z, np.zeros(1)))
+                    assert time.monotonic() < deadline, f"no commands from the leader node: {status()}"
+                    time.sleep(0.02)
+                assert {c.source for c in got} == {"teleop"}
+                before, samples = len(got), status()["samples"]
+                for _ in range(30):
+                    sp.put(JointState(time.time_ns(), names, home, z, z, np.zeros(1)))
+                    forged.put(JointCommand(time.time_ns(), home + 0.3, np.zeros(1), "leader:gello"))
+                    time.sleep(0.02)
+                while len(got) < before + 20:  # the bridge goes on with the Gello's own readings
+                    sp.put(JointState(time.time_ns(), names, home, z, z, np.zeros(1)))
+                    assert time.monotonic() < deadline + 60, f"the bridge stopped: {status()}"
+                    time.sleep(0.02)
+                assert status()["samples"] > samples
+        finally:
+            stop_process(p)
+    positions = np.array([c.position for c in got])
+    np.testing.assert_allclose(positions, np.tile(home, (len(got), 1)), atol=2e-3)  # tick quantisation: pi/2048
+
+
 def test_control_queries_turn_handler_failures_and_bad_replies_into_collect_errors(private_bus) -> None:
     import pytest
 
