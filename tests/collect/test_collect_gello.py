@@ -75,6 +75,28 @@ def test_reads_emulated_servos_with_offsets_signs_and_gripper() -> None:
         assert emu.crc_errors == 0
 
 
+def test_the_sdk_waits_for_an_answer_on_the_wire_instead_of_polling_the_port() -> None:
+    """dynamixel-sdk opens its port non-blocking and loops on ``readPort`` until a packet is in; with wire
+    time emulated (an answer takes ~0.2 ms at 1 Mbaud) that loop used to spin thousands of times per reading.
+    The leader makes each read wait for its bytes: a handful of port reads per servo answer, counted."""
+    cfg = _config()
+    positions = {i: 100 * i for i in cfg.all_ids}
+    with DynamixelEmulator(positions, baud=cfg.baud, emulate_timing=True) as emu, GelloLeader(cfg, emu.port) as leader:
+        port = leader.buses[0]._port
+        calls = [0]
+        read = port.readPort
+
+        def counted(length: int):
+            calls[0] += 1
+            return read(length)
+
+        port.readPort = counted
+        for _ in range(20):
+            leader.read()
+    answers = 20 * len(cfg.all_ids)
+    assert calls[0] <= 4 * answers, f"{calls[0]} port reads for {answers} servo answers: the receive loop polls"
+
+
 def test_missing_servo_is_named() -> None:
     cfg = _config(3, gripper=False)
     with DynamixelEmulator({1: 0, 3: 0}) as emu:

@@ -35,6 +35,12 @@ ADDR_TORQUE_ENABLE = 64
 ADDR_PRESENT_POSITION = 132
 LEN_PRESENT_POSITION = 4
 PING_TRIES = 5
+READ_WAIT_S = 0.002
+"""Blocking wait of one serial read [s]. dynamixel-sdk opens the port non-blocking (pyserial ``timeout=0``),
+so its receive loop polls without pause and a reader takes a whole CPU core while an answer is on the
+wire (measured: the bimanual leader node at 100 % of a core). With a short blocking read the thread sleeps
+until the bytes it asked for are there; the SDK's own packet timeout still ends a read that gets no answer,
+at most this much later."""
 
 
 def _sdk():
@@ -76,6 +82,7 @@ class GelloBus:
         if not port.setBaudRate(self.baud):
             port.closePort()
             raise LeaderError(f"serial port {self.port!r} refuses baud rate {self.baud}")
+        port.ser.timeout = READ_WAIT_S  # the SDK's receive loop waits for bytes instead of polling
         ph = sdk.PacketHandler(2.0)
         missing = []
         for i in self.config.all_ids:
