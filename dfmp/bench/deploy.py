@@ -5,12 +5,15 @@ observation → command latency, and chunk inference latency (batch 1, one CPU t
 The live checkpoint is ``runs/demo/run`` on the sim ``pick_place`` scene when the demo has been run
 (16 chunks drawn per inference: the heaviest load the demo puts on the CPU), else a tiny DFMP trained
 here on synthetic reach episodes; the inference figures cover both. The live run lasts 600 s (the
-issue's "0 overruns in 10 minutes"); ``DFMP_BENCH_QUICK=1`` shortens it to 15 s.
+issue's "0 overruns in 10 minutes"); ``DFMP_BENCH_QUICK=1`` shortens it to 15 s. A second live run drives
+``panda_bimanual`` on ``cup_stack`` with 16-D chunks (120 s; 15 s quick): ``DFMP_BENCH_BIMANUAL_RUN=<run>``
+names its checkpoint, else a tiny one is trained here on one scripted episode.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -22,12 +25,12 @@ from dfmp.bench._util import quick, row
 DEMO_RUN = Path("runs/demo/run")
 
 
-def bench_live(run_dir: Path, seconds: float, task: str = "avoid", label: str = "tiny DFMP") -> list[dict]:
+def bench_live(run_dir: Path, seconds: float, task: str = "avoid", label: str = "tiny DFMP", robot: str = "ur5") -> list[dict]:
     from dfmp.bus import Node
     from dfmp.deploy.nodes import launch, status_key
 
     rid = "benchdeploy"
-    dep = launch(rid, run_dir, robot="ur5", sim_task=task, device="cpu")
+    dep = launch(rid, run_dir, robot=robot, sim_task=task, device="cpu")
     try:
         with Node("bench-deploy", kind="tool", robot_id=rid, handle_signals=False) as node:
             time.sleep(seconds)
@@ -35,13 +38,15 @@ def bench_live(run_dir: Path, seconds: float, task: str = "avoid", label: str = 
     finally:
         dep.stop()
     r = st["rate"]
+    what = label.rstrip(",")
     return [
         row("deploy", f"controller 30 Hz jitter p50 ({label} inferring in its own process)", r["jitter_p50_ms"], "ms"),
         row("deploy", f"controller 30 Hz jitter p99 ({label} inferring in its own process)", r["jitter_p99_ms"], "ms", "≤ 1 ms"),
-        row("deploy", f"controller overruns in {r['cycles'] / r['hz']:.0f} s ({r['cycles']} cycles)", r["overruns"], "count", "0"),
-        row("deploy", "observation → first command of its chunk p50", st["obs_to_command_ms_p50"] or float("nan"), "ms"),
-        row("deploy", "observation → first command of its chunk p99", st["obs_to_command_ms_p99"] or float("nan"), "ms"),
-        row("deploy", "controller status at the end", 1.0 if st["status"] == "ok" else 0.0, "1 = ok"),
+        row("deploy", f"controller overruns in {r['cycles'] / r['hz']:.0f} s ({r['cycles']} cycles, {what})", r["overruns"],
+            "count", "0"),
+        row("deploy", f"observation → first command of its chunk p50 ({what})", st["obs_to_command_ms_p50"] or float("nan"), "ms"),
+        row("deploy", f"observation → first command of its chunk p99 ({what})", st["obs_to_command_ms_p99"] or float("nan"), "ms"),
+        row("deploy", f"controller status at the end ({what})", 1.0 if st["status"] == "ok" else 0.0, "1 = ok"),
     ]
 
 
@@ -83,4 +88,33 @@ def run() -> list[dict]:
             rows += bench_live(DEMO_RUN, seconds, task="pick_place", label="demo DFMP, 16 samples,")
         else:
             rows += bench_live(tiny, seconds)
+        bimanual = Path(os.environ.get("DFMP_BENCH_BIMANUAL_RUN") or _tiny_bimanual_run(Path(tmp)))
+        rows += bench_live(bimanual, 15.0 if quick() else 120.0, task="cup_stack", robot="panda_bimanual",
+                           label=f"16-D panda_bimanual chunks, {_size(bimanual)},")
     return rows
+
+
+def _size(run_dir: Path) -> str:
+    cfg = json.loads((run_dir / "config.json").read_text())
+    return f"U-Net {cfg['policy_config']['unet']['down_dims']}, {cfg.get('action_space') or 'joint'} actions"
+
+
+def _tiny_bimanual_run(tmp: Path) -> Path:
+    """A tiny DFMP on 16-D joint actions of two Pandas (one short scripted cup_stack episode, 3 steps): the
+    controller's load is the chunk's width and the bus, not the network (``DFMP_BENCH_BIMANUAL_RUN`` names a
+    real run instead)."""
+    import torch
+
+    from dfmp.collect.session import CollectConfig, run_collect
+    from dfmp.train.trainer import TrainConfig, train
+
+    run_collect(CollectConfig(robot="panda_bimanual", task="cup_stack", episodes=1, out=tmp / "bimanual", fast=True,
+                              cameras=(), max_seconds=1.5, keep_failures=True), progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        res = train(TrainConfig(dataset=str(tmp / "bimanual" / "dataset.zarr"), out=str(tmp / "bimanual-run"), policy="dfmp",
+                                preset="tiny", steps=3, batch_size=8, device="cpu", progress=False, val_fraction=0.0))
+    finally:
+        torch.set_num_threads(threads)
+    return Path(res.run_dir)
