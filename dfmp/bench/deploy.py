@@ -76,7 +76,7 @@ def bench_inference(run_dir: Path, label: str, n: int) -> list[dict]:
 
 
 def run() -> list[dict]:
-    from dfmp.bench.reach_data import train_reach_checkpoint
+    from dfmp.bench.reach_data import train_cup_stack_checkpoint, train_reach_checkpoint
 
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="dfmp-bench-deploy-") as tmp:
@@ -88,7 +88,7 @@ def run() -> list[dict]:
             rows += bench_live(DEMO_RUN, seconds, task="pick_place", label="demo DFMP, 16 samples,")
         else:
             rows += bench_live(tiny, seconds)
-        bimanual = Path(os.environ.get("DFMP_BENCH_BIMANUAL_RUN") or _tiny_bimanual_run(Path(tmp)))
+        bimanual = Path(os.environ.get("DFMP_BENCH_BIMANUAL_RUN") or train_cup_stack_checkpoint(Path(tmp) / "bimanual"))
         rows += bench_live(bimanual, 15.0 if quick() else 120.0, task="cup_stack", robot="panda_bimanual",
                            label=f"16-D panda_bimanual chunks, {_size(bimanual)},")
     return rows
@@ -97,24 +97,3 @@ def run() -> list[dict]:
 def _size(run_dir: Path) -> str:
     cfg = json.loads((run_dir / "config.json").read_text())
     return f"U-Net {cfg['policy_config']['unet']['down_dims']}, {cfg.get('action_space') or 'joint'} actions"
-
-
-def _tiny_bimanual_run(tmp: Path) -> Path:
-    """A tiny DFMP on 16-D joint actions of two Pandas (one short scripted cup_stack episode, 3 steps): the
-    controller's load is the chunk's width and the bus, not the network (``DFMP_BENCH_BIMANUAL_RUN`` names a
-    real run instead)."""
-    import torch
-
-    from dfmp.collect.session import CollectConfig, run_collect
-    from dfmp.train.trainer import TrainConfig, train
-
-    run_collect(CollectConfig(robot="panda_bimanual", task="cup_stack", episodes=1, out=tmp / "bimanual", fast=True,
-                              cameras=(), max_seconds=1.5, keep_failures=True), progress=False)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        res = train(TrainConfig(dataset=str(tmp / "bimanual" / "dataset.zarr"), out=str(tmp / "bimanual-run"), policy="dfmp",
-                                preset="tiny", steps=3, batch_size=8, device="cpu", progress=False, val_fraction=0.0))
-    finally:
-        torch.set_num_threads(threads)
-    return Path(res.run_dir)

@@ -98,19 +98,6 @@ def diffusion_policy(diffusion_run):
 def bimanual_ee_run(tmp_path_factory):
     """Run folder of a tiny DFMP on end-effector actions of two Pandas (cup_stack, 8 per arm), trained 3 steps on one
     short scripted episode recorded lock-step by ``dfmp collect --fast --action-space ee``."""
-    import torch
+    from dfmp.bench.reach_data import train_cup_stack_checkpoint
 
-    from dfmp.collect.session import CollectConfig, run_collect
-    from dfmp.train.trainer import TrainConfig, train
-
-    root = tmp_path_factory.mktemp("deploy_bimanual")
-    run_collect(CollectConfig(robot="panda_bimanual", task="cup_stack", episodes=1, out=root / "data", fast=True, cameras=(),
-                              max_seconds=1.5, keep_failures=True, action_space="ee"), progress=False)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        res = train(TrainConfig(dataset=str(root / "data" / "dataset.zarr"), out=str(root / "run"), policy="dfmp",
-                                preset="tiny", steps=3, batch_size=8, device="cpu", progress=False, val_fraction=0.0))
-    finally:
-        torch.set_num_threads(threads)
-    return res.run_dir
+    return train_cup_stack_checkpoint(tmp_path_factory.mktemp("deploy_bimanual"), action_space="ee")

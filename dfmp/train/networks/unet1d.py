@@ -308,6 +308,7 @@ class ConditionalUnet1D(nn.Module):
         self._blocks = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
         self.stride = 2 ** (len(down_dims) - 1)
         self._time_memo = WeightMemo()
+        self._time_weights = [p for m in (self.step_encoder, *(b.time_proj for b in self._blocks)) for p in m.parameters()]
         self._compiled_trunk = None  # set by compile_networks
 
     def encode_cond(self, cond: Tensor) -> CondCache:
@@ -326,8 +327,7 @@ class ConditionalUnet1D(nn.Module):
         """:meth:`time_films`, kept per t value at inference when every row of the batch has the same t."""
         if torch.is_grad_enabled() or t.numel() == 0 or not bool((t == t[0]).all()):
             return self.time_films(t)
-        weights = [p for m in (self.step_encoder, *(b.time_proj for b in self._blocks)) for p in m.parameters()]
-        films = self._time_memo.get((float(t[0]), t.device), weights, lambda: self.time_films(t[:1]))
+        films = self._time_memo.get((float(t[0]), t.device), self._time_weights, lambda: self.time_films(t[:1]))
         return tuple(f.expand(t.shape[0], -1) for f in films)
 
     def first_layer(self, x: Tensor) -> FirstLayerInput:
