@@ -237,8 +237,8 @@ def test_echo_process_round_trip():
                 assert wait_for(lambda: (pub.put(b"hello"), len(got) > 0)[1], 10)
             finally:
                 pub.undeclare()
-    finally:
-        assert stop_process(p) == 0
+    finally:  # a clean exit on SIGTERM; the deadline only bounds a failure (a Zenoh close on a loaded host took > 3 s)
+        assert stop_process(p, timeout_s=15.0) == 0
     assert got[0] == b"hello"
     with pytest.raises(MessageError):
         decode(got[0])
