@@ -153,6 +153,16 @@ class Controller:
         self._g_target: np.ndarray | None = None
         self.counters: Counter[str] = Counter()
 
+    def prepare(self) -> None:
+        """Do before the first cycle what would otherwise make it late: build the IK for EE actions (mink loads
+        the robot model) and solve once at home. Without it the first commanded cycle of an EE checkpoint overran
+        its period in every live bimanual run measured."""
+        if self.config.action_space is ActionSpace.EE:
+            from dfmp.robots.kinematics import Kinematics
+
+            home = np.asarray(self.spec.q_home, dtype=np.float64)
+            self._ik_solver().solve_full(home, Kinematics(self.spec).fk(home))
+
     # ------------------------------------------------------------------ input
 
     def on_chunk(self, chunk: ActionChunk, arrival_ns: int) -> bool:

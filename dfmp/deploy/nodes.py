@@ -428,6 +428,7 @@ def run_controller_node(robot_id: str, config: ControllerNodeConfig, bus: BusCon
     ctrl = Controller(spec, ControllerConfig(hz=config.hz, action_space=config.action_space,
                                              chunk_timeout_s=config.chunk_timeout_s,
                                              scheduler=SchedulerConfig(mode=config.switch)))
+    ctrl.prepare()  # the EE IK built and warm before the first cycle
     loop = RateLoop(config.hz, clock)
     svc = ControllerService(ctrl, loop)
     lock = threading.Lock()

@@ -127,6 +127,26 @@ def test_bimanual_ee_actions_are_8_per_arm_and_solved_per_arm():
     np.testing.assert_allclose(out.command.gripper, grips)
 
 
+def test_prepare_builds_the_ee_ik_before_the_first_cycle_and_joint_control_needs_none():
+    from dfmp.robots.kinematics import Kinematics
+
+    spec = get_robot_spec("panda_bimanual")
+    ctrl = Controller(spec, ControllerConfig(action_space=ActionSpace.EE))
+    assert ctrl._ik is None
+    ctrl.prepare()
+    ik = ctrl._ik
+    assert ik is not None
+    pose = Kinematics(spec).fk(spec.q_home)
+    acts = np.tile(np.concatenate([pose[0], [0.0], pose[1], [0.0]]), (16, 1))
+    ctrl.on_chunk(ActionChunk(0, DT, acts, ActionSpace.EE, start_offset=-1), 0)
+    n = spec.n_joints
+    out = ctrl.step(0, JointState(0, spec.joint_names, spec.q_home, np.zeros(n), np.zeros(n), np.zeros(2)))
+    assert out.status is ControlStatus.OK and ctrl._ik is ik  # the cycle used the prepared solver, built none
+    joint = Controller(SPEC)
+    joint.prepare()
+    assert joint._ik is None
+
+
 def test_counts_overruns_from_the_rate_loop():
     clock = SimClock()
     loop = RateLoop(30.0, clock)
