@@ -6,7 +6,8 @@ temperature 1 carries independent per-token noise, which the demo hides with tem
 seed; DFMP's loss and label smoothing as in :func:`~dfmp.bench.paper.config.dfmp_settings`) and draws one chunk
 per inference, as the baselines do. Levers: the sampling temperature; the exact jump and more Euler steps, or
 fewer (each is one network call: the paper-size chunk's cost); the
-mask source; confidence-ordered unmasking (:func:`~dfmp.train.policies.dfmp.flow.sample_tokens_confident`); a
+mask source; training with random prefixes clamped (``prefix_train``: half the rows, so that the inpainting of a
+plan's executed steps at inference is in distribution); confidence-ordered unmasking (:func:`~dfmp.train.policies.dfmp.flow.sample_tokens_confident`); a
 tokenizer whose tokens are smooth in time (``dct``, :mod:`dfmp.train.tokenizers.dct`), with the U-Net over its
 frequencies (``step`` layout) or in time (``spectral``). The baselines are trained
 for DFMP's wall time (``cfg.baseline_steps``) and measured beside it.
@@ -61,6 +62,8 @@ SETTINGS: tuple[Setting, ...] = (
             sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True), ("flow_steps", 8))),
     Setting("bin, mask, confidence annealed, T 1, 6 steps", train=(("source", "mask"),),
             sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True), ("flow_steps", 6))),
+    Setting("bin, mask, prefix-trained, confidence annealed, T 1", train=(("source", "mask"), ("prefix_train", 0.5)),
+            sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True))),
     Setting("bin, mask, confidence, T 0.3", train=(("source", "mask"),), sampling=(("temperature", 0.3), ("unmask", "confidence"))),
     Setting("dct, mask, confidence, T 1", train=(("tokenizer", "dct"), ("source", "mask")),
             sampling=(*T1, ("unmask", "confidence"))),
@@ -160,7 +163,9 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         findings=tuple(findings(cfg, data)),
         notes=("DFMP rows: bin or dct tokenizer at V = the profile's vocabulary, uniform or mask source, trained with the "
                "profile's DFMP loss and label smoothing; T = sampling temperature of every Euler step (1 = the learned "
-               "posterior); confidence = confidence-ordered unmasking; one chunk per inference, no consensus averaging.",
+               "posterior); confidence = confidence-ordered unmasking; prefix-trained = half the training rows with the "
+               "tokens of a random prefix clamped to the truth (prefix_train 0.5); one chunk per inference, no consensus "
+               "averaging.",
                "Baselines: trained for the steps in the table, chosen so that their training took DFMP's wall time "
                "(PaperConfig.baseline_steps; the table prints what it took here).",
                "Episode seeds are shared by every row (paired), so a row-to-row difference is not episode luck."),
