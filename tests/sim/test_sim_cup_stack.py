@@ -10,7 +10,7 @@ from dfmp.sim.errors import SimError
 from dfmp.sim.expert import Waypoint, WaypointExpert, WaypointPath
 from dfmp.sim.rollout import rollout
 from dfmp.sim.tasks import make_task
-from dfmp.sim.tasks.cup_stack import CUP_HEIGHT_M, GRASP_DEPTH_M, MEET_XY_M
+from dfmp.sim.tasks.cup_stack import CUP_HEIGHT_M, GRASP_DEPTH_M, MEET_XY_M, WAIT_OFFSET_M
 
 
 @pytest.fixture(scope="module")
@@ -188,6 +188,25 @@ def test_the_expert_looks_where_the_bottom_cup_stands_before_it_lowers_the_other
     blind = _NudgeBottomCup(panda_task, seed, blind=True)  # the plan made at reset: lowered 2 cm beside it
     res = rollout(panda_task, blind, seed=seed)
     assert blind.nudged and not blind.expert.replanned and not res.success
+
+
+def test_where_the_top_arm_waits_does_not_tell_where_the_bottom_cup_goes(panda_task):
+    """The top arm's wait is drawn apart from the meeting point: a wait at a fixed offset from it let a policy read
+    the bottom cup's place off its own pose and ignore the cup."""
+    waits, meets = [], []
+    for seed in range(40):
+        panda_task.reset(seed)
+        expert = panda_task.expert(np.random.default_rng(seed))
+        top = panda_task.modes.index(expert.mode)
+        t = expert.replan.at_s
+        waits.append(np.asarray(expert.paths[top].reference(t - 0.1)[0][:2]))
+        meets.append(np.asarray(expert.paths[1 - top].reference(t - 1.5)[0][:2]))  # letting go of the bottom cup
+    waits, meets = np.array(waits), np.array(meets)
+    waits[:, 1] -= np.sign(waits[:, 1]) * WAIT_OFFSET_M["panda"][0]  # each arm waits on its own side
+    for axis in range(2):
+        assert np.ptp(meets[:, axis]) > 0.03 and np.ptp(waits[:, axis]) > 0.03  # both vary
+        r = np.corrcoef(waits[:, axis], meets[:, axis])[0, 1]
+        assert abs(r) < 0.5, f"axis {axis}: wait and meeting point correlate (r = {r:.2f})"
 
 
 def test_a_replan_without_a_state_keeps_the_plan(panda_task):

@@ -24,7 +24,12 @@ is drawn within ±3 cm of (0.50, 0.0) m and each grasp within ±4 mm of its cup'
 top arm leaves its wait it reads the observed cup positions and lowers its cup's base over the bottom
 cup's (the walls leave ~6 mm of play). Without that, every demonstration met at one fixed point with a
 centred grasp, and a policy, whose own grasp and set-down are off by a few millimetres, learned to
-lower its cup over the point rather than over the cup.
+lower its cup over the point rather than over the cup. The top arm's wait is drawn on its own (within ±3 cm
+of its nominal place, independent of the meeting point): a wait at a fixed offset from the meeting point told
+a policy where the bottom cup would stand, and the policies trained on such data went to their own wait + the
+offset and ignored the cup (moving the bottom cup ±3 cm in the observation moved the top arm's predicted
+target by ≤ 1 mm), so in a rollout, where the two arms' chunks each draw a meeting point of their own, the
+top cup came down up to 5 cm beside the bottom one.
 """
 
 from __future__ import annotations
@@ -173,15 +178,16 @@ class CupStack(Task):
 
     def expert(self, rng: np.random.Generator) -> WaypointExpert:
         """The scripted expert (module docstring), with the variation a policy needs to learn from: the
-        meeting point is drawn within ``MEET_JITTER_M`` of ``MEET_XY_M`` and each grasp lands within
-        ``GRASP_JITTER_M`` of its cup's centre; when the top arm leaves its wait it looks (a
+        meeting point and, on its own, the top arm's wait are drawn within ``MEET_JITTER_M`` of ``MEET_XY_M``, and each
+        grasp lands within ``GRASP_JITTER_M`` of its cup's centre; when the top arm leaves its wait it looks (a
         :class:`~dfmp.sim.expert.Replan` on the observed state) where the bottom cup stands and where
         its own cup hangs in the hand, and lowers it over the bottom cup."""
         top = int(rng.integers(2))
         meet = np.asarray(MEET_XY_M) + rng.uniform(-MEET_JITTER_M, MEET_JITTER_M, 2)
         grasp = [self.cup_pose(k)[:2] + rng.uniform(-GRASP_JITTER_M, GRASP_JITTER_M, 2) for k in range(2)]
+        wait = np.asarray(MEET_XY_M) + rng.uniform(-MEET_JITTER_M, MEET_JITTER_M, 2)  # independent of `meet`
         homes = [tuple(self.tcp_xyz(k)) for k in range(2)]
-        paths, t_look = self._paths(top, meet, grasp, homes, meet)
+        paths, t_look = self._paths(top, meet, wait, grasp, homes, meet)
         n = self.robot.n_joints + self.n_arms  # the object state's offset in obs["state"]
 
         def look(obs: dict[str, np.ndarray]) -> list[WaypointPath] | None:
@@ -191,16 +197,18 @@ class CupStack(Task):
             cups = [np.asarray(state[n + 7 * k : n + 7 * k + 2], dtype=np.float64) for k in range(2)]
             hand = np.asarray(paths[top].reference(t_look)[0][:2])  # where the top arm's TCP is told to be
             insert = cups[1 - top] - (cups[top] - hand)  # the top cup's base over the bottom cup's
-            return self._paths(top, meet, grasp, homes, insert)[0]
+            return self._paths(top, meet, wait, grasp, homes, insert)[0]
 
         return WaypointExpert.from_paths(self.ik, self.world.q(), paths, self.modes[top], replan=Replan(t_look, look))
 
-    def _paths(self, top: int, meet: np.ndarray, grasp: list[np.ndarray], homes: list[tuple[float, ...]],
-               insert_xy: np.ndarray) -> tuple[list[WaypointPath], float]:
-        """Both arms' paths, and the time [s] the top arm leaves its wait (from then on it heads for ``insert_xy``)."""
+    def _paths(self, top: int, meet: np.ndarray, wait: np.ndarray, grasp: list[np.ndarray],
+               homes: list[tuple[float, ...]], insert_xy: np.ndarray) -> tuple[list[WaypointPath], float]:
+        """Both arms' paths, and the time [s] the top arm leaves its wait (from then on it heads for ``insert_xy``).
+        The bottom arm sets its cup down at ``meet``; the top arm waits beside ``wait`` (both xy [m])."""
         bottom = 1 - top
         grasp_z = CUP_HEIGHT_M - GRASP_DEPTH_M
         mx, my = (float(v) for v in meet)
+        wx, wy = (float(v) for v in wait)
         ix, iy = (float(v) for v in insert_xy)
         paths: list[WaypointPath] = []
         t_look = 0.0
@@ -229,8 +237,8 @@ class CupStack(Task):
                 insert_z = 2 * CUP_HEIGHT_M - INSERT_DEPTH_M - GRASP_DEPTH_M
                 wait_y, wait_dz = WAIT_OFFSET_M[self.robot.arms[k].name]
                 points += [
-                    Waypoint((mx, my + side * wait_y, CARRY_Z_M + wait_dz), yaw, 1.0, 1.2),
-                    Waypoint((mx, my + side * wait_y, CARRY_Z_M + wait_dz), yaw, 1.0, 2.6),  # until the other hand is gone
+                    Waypoint((wx, wy + side * wait_y, CARRY_Z_M + wait_dz), yaw, 1.0, 1.2),
+                    Waypoint((wx, wy + side * wait_y, CARRY_Z_M + wait_dz), yaw, 1.0, 2.6),  # until the other hand is gone
                 ]
                 t_look = sum(w.duration_s for w in points)
                 points += [
