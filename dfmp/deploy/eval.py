@@ -125,7 +125,8 @@ class EvalConfig:
 
 @dataclass(frozen=True)
 class EpisodeResult:
-    """One episode: seed, success, mode, ticks, chunks, jerk means [rad/s³], hold ticks."""
+    """One episode: seed, success, mode, ticks, chunks, jerk means [rad/s³], hold ticks, and the furthest of the
+    task's stages it reached (None: none, or a task without stages)."""
 
     seed: int
     success: bool
@@ -135,6 +136,7 @@ class EpisodeResult:
     jerk_boundary: float
     jerk_interior: float
     holds: int
+    stage: str | None = None
 
 
 @dataclass(frozen=True)
@@ -152,6 +154,15 @@ class EvalResult:
     latency_steps: int
     per_episode: list[EpisodeResult] = field(default_factory=list)
     robot_path: bool = False
+    stages: tuple[str, ...] = ()
+    """The task's milestones in order (empty for a task without them)."""
+
+    def failed_at(self) -> dict[str, int]:
+        """Failed episodes by the furthest stage they reached (``"none"``: not even the first), in stage order."""
+        if not self.stages:
+            return {}
+        got = Counter(e.stage or "none" for e in self.per_episode if not e.success)
+        return {s: got[s] for s in ("none", *self.stages) if got[s]}
 
     def to_json(self) -> dict[str, Any]:
         """``{"success_rate", "episodes", "ci95", "modes", ...}``; exact floats so runs can be compared."""
@@ -166,6 +177,7 @@ class EvalResult:
             "latency_steps": self.latency_steps,
             "robot_path": self.robot_path,
             "inference_ms_p50": self.inference_ms_p50,
+            **({"failed_at": self.failed_at()} if self.stages else {}),
         }
 
 
@@ -357,7 +369,7 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
             r = rollout(film_task if film else task, actor, seed, config.max_steps, hz, record=film,
                         robot_path=config.robot_path, safety=safety)
             jb, ji = _jerk(np.stack(actor.q_log), actor.boundaries, 1.0 / hz)
-            results.append(EpisodeResult(seed, bool(r.success), r.mode, r.steps, actor.chunks, jb, ji, actor.holds))
+            results.append(EpisodeResult(seed, bool(r.success), r.mode, r.steps, actor.chunks, jb, ji, actor.holds, r.stage))
             if film and config.video_camera in r.frames:
                 write_video(Path(config.video_dir) / f"episode_{i:03d}.mp4", r.frames[config.video_camera], hz)
             if progress is not None:
@@ -381,6 +393,7 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
         latency_steps=config.latency_steps,
         per_episode=results,
         robot_path=config.robot_path,
+        stages=tuple(type(task).stages),
     )
 
 

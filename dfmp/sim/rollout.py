@@ -67,6 +67,7 @@ class RolloutResult:
         steps: control ticks run.
         seed: the episode seed.
         expert_mode: the mode the actor said it chose, if it has a ``mode`` attribute.
+        stage: ``task.stage()`` at the end: the furthest of the task's milestones reached (None without).
         frames: per camera, (T, H, W, 3) uint8 (only with ``record=True`` and cameras).
         states: (T, D_o) observed ``state`` per tick (only with ``record=True``).
         actions: (T, D_a) per tick in the spec's joint-space action layout, per arm
@@ -78,6 +79,7 @@ class RolloutResult:
     steps: int
     seed: int
     expert_mode: str | None = None
+    stage: str | None = None
     frames: dict[str, np.ndarray] = field(default_factory=dict)
     states: np.ndarray | None = None
     actions: np.ndarray | None = None
@@ -140,6 +142,7 @@ def rollout(
         steps=done_at,
         seed=seed,
         expert_mode=getattr(actor, "mode", None),
+        stage=task.stage(),
         frames={c: np.stack(v) for c, v in frames.items() if v},
         states=np.stack(states) if record else None,
         actions=np.stack(actions) if record else None,

@@ -12,6 +12,20 @@ from dfmp.deploy.errors import DeployError, IncompatibleCheckpointError
 from dfmp.deploy.eval import EvalConfig, _jerk, evaluate, wilson_interval
 
 
+def test_failed_episodes_are_counted_by_the_furthest_stage_they_reached():
+    from dfmp.deploy.eval import EpisodeResult, EvalResult
+
+    def ep(success, stage):
+        return EpisodeResult(0, success, None, 10, 1, 0.0, 0.0, 0, stage)
+
+    eps = [ep(False, None), ep(False, "lifted"), ep(False, "lifted"), ep(False, "nested"), ep(True, "nested")]
+    res = EvalResult(0.2, 5, (0.0, 1.0), {}, 0.0, 0.0, 0.0, "replace", 0, eps, stages=("lifted", "set down", "nested"))
+    assert res.failed_at() == {"none": 1, "lifted": 2, "nested": 1}  # in stage order; a success is not a failure
+    assert list(res.failed_at()) == ["none", "lifted", "nested"] and res.to_json()["failed_at"] == res.failed_at()
+    plain = EvalResult(0.2, 5, (0.0, 1.0), {}, 0.0, 0.0, 0.0, "replace", 0, eps)  # a task without stages
+    assert plain.failed_at() == {} and "failed_at" not in plain.to_json()
+
+
 def test_wilson_interval_matches_reference_values():
     # reference: statsmodels proportion_confint(45, 50, method="wilson") = (0.7864, 0.9565)
     lo, hi = wilson_interval(45, 50)

@@ -83,7 +83,7 @@ def test_holding_still_fails(panda_task):
             return obs["state"][:14], np.zeros(2)
 
     res = rollout(panda_task, Hold(), seed=1, max_steps=30)
-    assert not res.success and res.mode is None
+    assert not res.success and res.mode is None and res.stage is None
 
 
 def test_stacked_cups_still_gripped_is_not_success(panda_task):
@@ -103,6 +103,7 @@ def test_stacked_cups_still_gripped_is_not_success(panda_task):
     expert = WaypointExpert.from_paths(task.ik, task.world.q(), holding, full.mode)
     res = rollout(task, lambda rng: expert, seed=2, max_steps=320)
     assert res.mode == full.mode and not res.success
+    assert res.stage == "nested"  # every stage reached, only the release is missing
 
 
 def test_expert_action_layout_is_per_arm(panda_task):
@@ -184,10 +185,11 @@ def test_the_expert_looks_where_the_bottom_cup_stands_before_it_lowers_the_other
     seed = 3
     looking = _NudgeBottomCup(panda_task, seed, blind=False)
     res = rollout(panda_task, looking, seed=seed)
-    assert looking.nudged and looking.expert.replanned and res.success
+    assert looking.nudged and looking.expert.replanned and res.success and res.stage == "nested"
     blind = _NudgeBottomCup(panda_task, seed, blind=True)  # the plan made at reset: lowered 2 cm beside it
     res = rollout(panda_task, blind, seed=seed)
     assert blind.nudged and not blind.expert.replanned and not res.success
+    assert res.stage == "bottom cup set down"  # the stage says where it went wrong: never over the bottom cup
 
 
 def test_where_the_top_arm_waits_does_not_tell_where_the_bottom_cup_goes(panda_task):

@@ -1,7 +1,9 @@
 """Task base: a scene with objects, ``reset(seed)``, observations, ``success()``, ``mode()``, an expert.
 
 A task owns a :class:`~dfmp.sim.world.SimWorld` (``task.world``) and watches it through a monitor (called
-after every step call) to record what happened: touches, grasps, which way the arm went.
+after every step call) to record what happened: touches, grasps, which way the arm went, and how far along
+its ``stages`` (the milestones of a success, in order) the episode came: ``stage()`` names the furthest one
+reached, so an evaluation can say where its failed episodes stopped.
 
 Observation dict (numpy, float64 unless noted):
 
@@ -41,6 +43,8 @@ class Task(ABC):
 
     name: ClassVar[str]
     modes: ClassVar[tuple[str, ...]]
+    stages: ClassVar[tuple[str, ...]] = ()
+    """The milestones of a success in order (none by default); a subclass marks each with :meth:`_reach`."""
     max_steps: ClassVar[int]  # control ticks per episode at control_hz
     control_hz: ClassVar[float] = 30.0
     n_arms: ClassVar[int] = 1
@@ -67,6 +71,7 @@ class Task(ABC):
         self.home_yaws = tuple(self.tcp_yaw(k) for k in range(self.n_arms))
         self.home_yaw = self.home_yaws[0]
         self._mode: str | None = None
+        self._stage = -1
         self._bind()
 
     # ------------------------------------------------------------------ episode
@@ -75,6 +80,7 @@ class Task(ABC):
         """Start an episode: physics to t = 0, objects placed from `seed`; returns the first observation."""
         rng = np.random.default_rng(seed)
         self._mode = None
+        self._stage = -1
         self._reset(rng)
         mujoco.mj_forward(self.world.model, self.world.data)
         return self.observation()
@@ -94,6 +100,14 @@ class Task(ABC):
     def mode(self) -> str | None:
         """The mode this episode has shown so far (one of ``modes``), or None if not yet decided."""
         return self._mode
+
+    def stage(self) -> str | None:
+        """The furthest of ``stages`` this episode has reached, or None (none reached, or a task without stages)."""
+        return self.stages[self._stage] if self._stage >= 0 else None
+
+    def _reach(self, stage: str) -> None:
+        """Mark ``stage`` (one of ``stages``) reached; an earlier one never takes back a later one."""
+        self._stage = max(self._stage, self.stages.index(stage))
 
     @property
     def obs_dim(self) -> int:

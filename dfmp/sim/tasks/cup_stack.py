@@ -14,7 +14,9 @@ The cups are stacked on a meeting point at (0.50, 0.0) m.
 
 Success: one cup stands upright on the table and the other rests nested inside it (bases within
 1 cm in xy, the upper base 2–5 cm above the lower one, both upright within 15°), and no finger
-touches either cup (released). Modes (which cup ends on top): ``left_on_top`` / ``right_on_top``,
+touches either cup (released). Stages on the way (``stage()``, for where a failed episode stopped): both cups
+lifted (bases above 5 cm), the bottom cup set down (upright on the table while the other is up), the top cup
+over it (bases within 1 cm in xy, less than 10 cm above it), nested. Modes (which cup ends on top): ``left_on_top`` / ``right_on_top``,
 measured from the physics — the upper cup the first time the two cups are nested. The expert picks
 either with probability 1/2: the arm holding the bottom cup sets it down on the meeting point and
 backs away, then the other arm lowers its cup into it and lets go.
@@ -72,6 +74,8 @@ NEST_XY_TOL_M = 0.01
 NEST_DZ_M = (0.02, 0.05)
 UPRIGHT_COS = float(np.cos(np.radians(15.0)))
 ON_TABLE_Z_M = 0.01
+LIFTED_Z_M = 0.05  # a cup's base this high is off the table (stage "both cups lifted")
+OVER_DZ_M = 0.10  # the upper base less than this above the lower one, within NEST_XY_TOL_M (stage "top cup over the bottom one")
 
 
 def add_cup(worldbody: mujoco.MjsBody, name: str, rgba: tuple[float, ...]) -> None:
@@ -114,6 +118,7 @@ def _rot_y(a: float) -> np.ndarray:
 @register_task("cup_stack")
 class CupStack(Task):
     modes: ClassVar[tuple[str, ...]] = ("left_on_top", "right_on_top")
+    stages: ClassVar[tuple[str, ...]] = ("both cups lifted", "bottom cup set down", "top cup over the bottom one", "nested")
     max_steps: ClassVar[int] = 360
     n_arms: ClassVar[int] = 2
     state_layout: ClassVar[tuple[str, ...]] = (
@@ -129,12 +134,14 @@ class CupStack(Task):
         self._cup_body = [m.body(c).id for c in CUPS]
         self._cup_qadr = [m.jnt_qposadr[m.joint(f"{c}_free").id] for c in CUPS]
         self._cup_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in self._cup_body])
+        self._lifted = [False, False]
         self._finger_geoms = np.concatenate(
             [w.geom_ids([f"{a.prefix}{f}_pad" for f in FINGER_JOINTS]) for a in self.robot.arms]
         )
 
     def _reset(self, rng: np.random.Generator) -> None:
         self.world.reset()
+        self._lifted = [False, False]
         for k, side in enumerate((1.0, -1.0)):
             x = rng.uniform(*CUP_X_RANGE_M)
             y = side * rng.uniform(*CUP_Y_RANGE_M)
@@ -165,10 +172,29 @@ class CupStack(Task):
         return None
 
     def _monitor(self) -> None:
-        if self._mode is None:
-            upper = self.upper_cup()
-            if upper is not None:
-                self._mode = self.modes[upper]
+        upper = self.upper_cup()
+        if self._mode is None and upper is not None:
+            self._mode = self.modes[upper]
+        self._track_stages(upper)
+
+    def _track_stages(self, upper: int | None) -> None:
+        """Mark the stages (module docstring) reached after this step."""
+        d = self.world.data
+        z = [float(d.xpos[b][2]) for b in self._cup_body]
+        for k in range(2):
+            self._lifted[k] = self._lifted[k] or z[k] > LIFTED_Z_M
+        if not all(self._lifted):
+            return
+        self._reach("both cups lifted")
+        for low in range(2):
+            high = 1 - low
+            if z[low] < ON_TABLE_Z_M and self._upright(low) and z[high] > LIFTED_Z_M:
+                self._reach("bottom cup set down")
+                dxy = float(np.linalg.norm(d.xpos[self._cup_body[high]][:2] - d.xpos[self._cup_body[low]][:2]))
+                if dxy < NEST_XY_TOL_M and z[high] - z[low] < OVER_DZ_M:
+                    self._reach("top cup over the bottom one")
+        if upper is not None:
+            self._reach("nested")
 
     def success(self) -> bool:
         upper = self.upper_cup()
