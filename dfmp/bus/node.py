@@ -35,6 +35,8 @@ from dfmp.messages import MessageError, decode, encode
 
 log = logging.getLogger("dfmp.bus")
 M = TypeVar("M")
+SIGNAL_POLL_S = 0.1
+"""Slice [s] of :meth:`Node.wait`: how late a SIGTERM handled on another thread can stop a waiting main thread."""
 
 
 class NodeConflict(DfmpError):
@@ -223,8 +225,23 @@ class Node:
         self._stop.set()
 
     def wait(self, timeout_s: float | None = None) -> bool:
-        """Block until stopping (True) or the timeout passes (False)."""
-        return self._stop.wait(timeout_s)
+        """Block until stopping (True) or the timeout passes (False).
+
+        Waits in slices of :data:`SIGNAL_POLL_S`: a SIGTERM that the kernel hands to one of Zenoh's threads runs
+        its Python handler only when the main thread next executes bytecode, and a main thread parked in one
+        untimed ``Event.wait`` never did (the echo process of the bus self-test hung on 1 stop in 8 that way).
+        """
+        if timeout_s is None:
+            while not self._stop.wait(SIGNAL_POLL_S):
+                pass
+            return True
+        deadline = time.monotonic() + timeout_s
+        while not self._stop.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            self._stop.wait(min(left, SIGNAL_POLL_S))
+        return True
 
     # ------------------------------------------------------------------ pub/sub
     def publisher(self, key: str, express: bool = True, reliable: bool = False, block: bool = False,

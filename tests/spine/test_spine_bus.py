@@ -224,6 +224,24 @@ def test_queryable_rpc_and_error_reply():
         assert server.counters.queries >= 2
 
 
+def test_a_sigterm_taken_by_another_thread_still_ends_node_wait():
+    """The kernel may hand a process-wide SIGTERM to any thread (Zenoh's, a worker's); Python runs the handler in
+    the main thread only once that thread executes bytecode again. Node.wait must get there: an untimed wait on
+    the old code never returned (the echo process hung on 1 stop in 8 and was SIGKILLed)."""
+    import threading
+
+    with Node("sigwait", kind="tool", robot_id="sigtest") as node:  # installs its SIGTERM handler (main thread)
+
+        def kick() -> None:
+            time.sleep(0.2)
+            signal.pthread_kill(threading.get_ident(), signal.SIGTERM)  # to this thread, not the main one
+
+        th = threading.Thread(target=kick)
+        th.start()
+        assert node.wait(10.0) is True and node.stopping  # old code: parked until the 10 s ran out, then False
+        th.join()
+
+
 def test_echo_process_round_trip():
     ready = bproc.event()
     p = spawn_process(echo_main, "echotest", ready)
@@ -237,7 +255,7 @@ def test_echo_process_round_trip():
                 assert wait_for(lambda: (pub.put(b"hello"), len(got) > 0)[1], 10)
             finally:
                 pub.undeclare()
-    finally:  # a clean exit on SIGTERM; the deadline only bounds a failure (a Zenoh close on a loaded host took > 3 s)
+    finally:  # a clean exit on SIGTERM (it hung on 1 stop in 8 while Node.wait parked the main thread untimed)
         assert stop_process(p, timeout_s=15.0) == 0
     assert got[0] == b"hello"
     with pytest.raises(MessageError):
