@@ -231,13 +231,9 @@ class Node:
         its Python handler only when the main thread next executes bytecode, and a main thread parked in one
         untimed ``Event.wait`` never did (the echo process of the bus self-test hung on 1 stop in 8 that way).
         """
-        if timeout_s is None:
-            while not self._stop.wait(SIGNAL_POLL_S):
-                pass
-            return True
-        deadline = time.monotonic() + timeout_s
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while not self._stop.is_set():
-            left = deadline - time.monotonic()
+            left = SIGNAL_POLL_S if deadline is None else deadline - time.monotonic()
             if left <= 0:
                 return False
             self._stop.wait(min(left, SIGNAL_POLL_S))

@@ -131,9 +131,9 @@ def eval_cmd(
     typer.echo(f"success {res.success_rate:.1%} over {res.episodes} episodes (95% CI {lo:.1%} – {hi:.1%})")
     if res.modes:
         typer.echo("modes: " + ", ".join(f"{k} {v}" for k, v in sorted(res.modes.items())))
-    if res.failed_at():
-        typer.echo("failed episodes by the furthest stage reached: "
-                   + ", ".join(f"{k} {v}" for k, v in res.failed_at().items()))
+    failed_at = res.failed_at()
+    if failed_at:
+        typer.echo("failed episodes by the furthest stage reached: " + ", ".join(f"{k} {v}" for k, v in failed_at.items()))
     typer.echo(f"jerk at chunk boundaries {res.jerk_boundary:.1f} rad/s³ (interior {res.jerk_interior:.1f}), "
                f"switch={res.switch}, latency {res.latency_steps} steps, inference p50 {res.inference_ms_p50:.1f} ms")
 
