@@ -367,3 +367,26 @@ def test_the_spectral_layout_runs_the_unet_in_time_and_needs_a_transform_of_time
     assert out.shape == (3, 8, 2) and bool(out.isfinite().all())
     with pytest.raises(TrainError, match="'spectral' needs a tokenizer whose positions are a transform of time"):
         small_policy(tokenizer="bin", token_layout="spectral")
+
+
+def test_decode_window_decodes_the_draw_to_its_local_posterior_mean():
+    """With ``decode_window`` w the policy's chunk is the tokenizer's local-mean decode of the same draw (same
+    seed: the same tokens) under the logits each token was drawn from; w = 0 is the plain decode; a non-ordinal
+    tokenizer and a bad window are refused."""
+    policy = small_policy(vocab=32).eval()
+    policy.fit(chunks(64))
+    cond = policy.obs_encoder({"state": torch.randn(3, 1, 2)})
+    record = torch.full((3, policy.num_tokens, 32), float("nan"))
+    tokens = policy.sample_tokens(cond, torch.Generator().manual_seed(4), record=record)
+    plain = policy.sample(cond, torch.Generator().manual_seed(4))
+    assert torch.equal(plain, policy.tokenizer.decode(tokens))
+    policy.config["decode_window"] = 3
+    local = policy.sample(cond, torch.Generator().manual_seed(4))
+    assert torch.allclose(local, policy.tokenizer.decode_local(tokens, record, 3))
+    assert not torch.allclose(local, plain)
+    assert (local - plain).abs().max() <= 3.5 * float(policy.tokenizer.bin_width.max())  # never beyond the window
+    with pytest.raises(TrainError, match="ordinal tokenizer"):
+        small_policy("kdtree", decode_window=2)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(TrainError, match="decode_window is a whole number"):
+            small_policy(decode_window=bad)

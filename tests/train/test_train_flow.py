@@ -379,3 +379,44 @@ def test_annealed_choice_gets_greedier_step_by_step():
     plain, annealed = shares(False), shares(True)
     assert plain[0] == annealed[0]  # step 0: noise x 1 either way, the same draws
     assert annealed[1] > plain[1] + 0.03, (plain, annealed)
+
+
+@pytest.mark.parametrize("sampler", ["confident", "euler"])
+def test_the_sampler_records_the_logits_each_token_was_drawn_from(sampler):
+    """``record`` ends with, for every free token, the logits of the step that gave it its final value (the
+    posterior changes from step to step here, so a row from another step would not match); prefix rows stay NaN,
+    and the draws are the same as without ``record``."""
+    vocab, shape = 6, (4, 12)
+    known = torch.zeros(shape, dtype=torch.bool)
+    known[:, :3] = True
+    prefix = (torch.full(shape, 2), known)
+    steps_logits: list[torch.Tensor] = []
+    inputs: list[torch.Tensor] = []
+
+    def posterior(x, t):
+        inputs.append(x.clone())
+        g = torch.Generator().manual_seed(int(1000 * float(t[0])))
+        steps_logits.append(torch.randn(*shape, vocab, generator=g))
+        return steps_logits[-1]
+
+    def run(record):
+        g = torch.Generator().manual_seed(0)
+        if sampler == "confident":
+            return flow.sample_tokens_confident(posterior, vocab, shape, 5, g, prefix, record=record)
+        return flow.sample_tokens(posterior, torch.randint(vocab, shape, generator=torch.Generator().manual_seed(1)),
+                                  5, g, prefix, record=record)
+
+    plain = run(None)
+    steps_logits.clear()
+    inputs.clear()
+    record = torch.full((*shape, vocab), float("nan"))
+    out = run(record)
+    assert torch.equal(out, plain)
+    assert record[known].isnan().all() and not record[~known].isnan().any()
+    matches = torch.stack([(record == lg).all(-1) for lg in steps_logits])  # (calls, B, K)
+    assert (matches.sum(0)[~known] >= 1).all()
+    if sampler == "confident":  # a token keeps the row of the step that unmasked it: the first call after which it is set
+        seen = [*inputs, out]
+        for i, lg in enumerate(steps_logits):
+            new_here = (seen[i] == vocab) & (seen[i + 1] != vocab)
+            assert new_here.any() and (record[new_here] == lg[new_here]).all()

@@ -91,6 +91,52 @@ def test_quantile_soft_targets_are_centred_between_the_bin_means():
     assert (q.argmax(-1) == tok.encode(x)).all()  # at and near a bin mean the peak is the hard label
 
 
+def tok_means(tok, x: torch.Tensor, logits: torch.Tensor, w: int) -> torch.Tensor:
+    """(B, K) the posterior mean of each token's value over the bins within w of x, by hand."""
+    values, p = tok._token_values(), logits.softmax(-1)
+    out = torch.empty(x.shape)
+    for b in range(x.shape[0]):
+        for i in range(x.shape[1]):
+            lo, hi = max(0, int(x[b, i]) - w), min(tok.vocab_size, int(x[b, i]) + w + 1)
+            out[b, i] = (p[b, i, lo:hi] * values[i, lo:hi]).sum() / p[b, i, lo:hi].sum()
+    return out
+
+
+@pytest.mark.parametrize("name", ["bin", "quantile", "dct"])
+def test_decode_local_is_the_posterior_mean_within_the_window_of_the_draw(name):
+    data = smooth_chunks(64, 6, 2, seed=5)
+    v = 16
+    tok = make_tokenizer(name, v, 2, 6).fit(data)
+    k = tok.num_tokens
+    values = tok._token_values()  # (K, V)
+    x = tok.encode(torch.from_numpy(data[:3]))  # (3, K)
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(3, k, v, generator=g) * 2
+    logits[..., 0] += 6  # a far mode every window away from it must leave out
+    for w in (1, 3):
+        assert torch.allclose(tok.decode_local(x, logits, w), tok._decode_values(tok_means(tok, x, logits, w)), atol=1e-5)
+    assert not torch.allclose(tok.decode_local(x, logits, 3), tok.decode(x), atol=1e-3)
+    assert torch.equal(tok.decode_local(x, logits, 0), tok.decode(x))  # window 0 is the plain decode
+    peaked = torch.full((3, k, v), -30.0).scatter(-1, x[..., None], 0.0)  # all mass on the drawn bin
+    assert torch.allclose(tok.decode_local(x, peaked, 3), tok.decode(x), atol=1e-5)
+    unknown = logits.clone()
+    unknown[:, :4] = float("nan")  # never drawn (a clamped prefix token): its own bin
+    values_of = tok._decode_values  # the first 4 tokens keep their own bin's value, the others their local mean
+    mixed = torch.cat([values.gather(1, x.T).T[:, :4], tok_means(tok, x, logits, 3)[:, 4:]], dim=1)
+    assert torch.allclose(tok.decode_local(x, unknown, 3), values_of(mixed), atol=1e-5)
+    with pytest.raises(TokenizerError, match="window must be >= 0"):
+        tok.decode_local(x, logits, -1)
+    with pytest.raises(TokenizerError, match=r"logits of shape \(B, K, V\)"):
+        tok.decode_local(x, logits[..., :-1], 2)
+
+
+def test_decode_local_is_refused_by_tokenizers_without_ordinal_bins():
+    tok = make_tokenizer("kdtree", 8, 2, 6).fit(smooth_chunks(64, 6, 2))
+    x = torch.zeros(1, tok.num_tokens, dtype=torch.long)
+    with pytest.raises(TokenizerError, match="no ordinal bins"):
+        tok.decode_local(x, torch.zeros(1, tok.num_tokens, 8), 2)
+
+
 @pytest.mark.parametrize("name", ["kdtree", "perdimvq"])
 def test_soft_targets_are_refused_by_tokenizers_without_uniform_ordinal_bins(name):
     data = smooth_chunks(64, 6, 2)

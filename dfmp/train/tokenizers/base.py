@@ -20,6 +20,7 @@ from the modules of this package.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from typing import Any, ClassVar
 
@@ -129,6 +130,50 @@ class Tokenizer(nn.Module, ABC):
         Ordinal tokenizers override it; every other tokenizer refuses soft targets here."""
         raise TokenizerError(f"tokenizer {self.name!r} has no ordinal bins; soft targets need a per-scalar bin "
                              f"tokenizer (ordinal = True: bin, quantile)")
+
+    def _token_values(self) -> torch.Tensor:
+        """(K, V) the value token k stands for at index j, in a space where :meth:`_decode_values` is affine
+        (bin, quantile: the action scalar; dct: the coefficient). Ordinal tokenizers override it."""
+        raise TokenizerError(f"tokenizer {self.name!r} has no ordinal bins; a local-mean decode needs a per-scalar "
+                             f"bin tokenizer (ordinal = True: bin, quantile, dct)")
+
+    def _decode_values(self, values: torch.Tensor) -> torch.Tensor:
+        """(B, K) token values (:meth:`_token_values`'s space, fractional allowed) -> (B, T_p, D_a) actions."""
+        raise TokenizerError(f"tokenizer {self.name!r} has no ordinal bins")
+
+    def decode_local(self, tokens: torch.Tensor, logits: torch.Tensor, window: int) -> torch.Tensor:
+        """Decode each token to the posterior mean of its value over the bins within ``window`` of the drawn one.
+
+        For drawn tokens x (B, K) and the posterior logits (B, K, V) each was drawn from, token k decodes to
+
+            v̄_k = Σ_{|j - x_k| <= w} p_kj v_kj / Σ_{|j - x_k| <= w} p_kj,   p_k = softmax(logits_k),
+
+        with v_kj the value of bin j (:meth:`_token_values`): the draw picks the mode (which of two far-apart bin
+        groups), the mean within ±w bins removes the bin-to-bin noise of a draw inside that mode. w = 0 is
+        :meth:`decode`. A row of logits that is not finite (a token that was never drawn, e.g. a clamped
+        prefix token: pass NaN there) decodes to its bin's own value. Only ordinal tokenizers (bin, quantile,
+        dct). Returns (B, T_p, D_a) normalized actions.
+        """
+        if not self.ordinal:
+            self._token_values()  # raises the ordinal error
+        if window < 0:
+            raise TokenizerError(f"{self.name}: decode_local window must be >= 0 bins, got {window}")
+        tokens = torch.as_tensor(tokens)
+        if window == 0:
+            return self.decode(tokens)
+        self.decode(tokens[:1])  # the same checks of shape and range as decode
+        if tuple(logits.shape) != (*tokens.shape, self.vocab_size):
+            raise TokenizerError(f"{self.name}: decode_local expects logits of shape (B, K, V) = "
+                                 f"{(*tokens.shape, self.vocab_size)}, got {tuple(logits.shape)}")
+        with torch.no_grad():
+            x = tokens.to(self.fitted.device, torch.long)
+            logits = logits.to(self.fitted.device, torch.float32)
+            known = torch.isfinite(logits).all(-1, keepdim=True)  # (B, K, 1)
+            j = torch.arange(self.vocab_size, device=x.device)
+            near = (j - x[..., None]).abs() <= window  # (B, K, V)
+            own = j == x[..., None]
+            weight = torch.where(known, logits.masked_fill(~near, -math.inf).softmax(-1), own.float())
+            return self._decode_values((weight * self._token_values()).sum(-1))
 
     def soft_targets(self, actions: torch.Tensor, sigma_bins: float) -> torch.Tensor:
         """Ordinal label smoothing: (B, T_p, D_a) actions -> (B, K, V) target distributions,

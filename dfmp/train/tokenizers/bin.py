@@ -52,6 +52,14 @@ class BinTokenizer(Tokenizer):
         idx = tokens.reshape(tokens.shape[0], self.horizon, self.action_dim).float()
         return self.low + (idx + 0.5) * self.bin_width
 
+    def _token_values(self) -> torch.Tensor:
+        j = torch.arange(self.vocab_size, device=self.low.device, dtype=self.low.dtype)
+        per_dim = self.low[:, None] + (j + 0.5) * self.bin_width[:, None]  # (D_a, V)
+        return per_dim.repeat(self.horizon, 1)  # (K, V), time-major
+
+    def _decode_values(self, values: torch.Tensor) -> torch.Tensor:
+        return values.reshape(values.shape[0], self.horizon, self.action_dim).float()
+
     def _bin_coordinate(self, actions: torch.Tensor) -> torch.Tensor:
         """u = (a - low) / width - 1/2: bin j's centre sits at u = j."""
         return (actions - self.low) / self.bin_width - 0.5

@@ -115,6 +115,13 @@ class DCTTokenizer(Tokenizer):
         j = torch.arange(self.vocab_size, device=self.low.device, dtype=self.low.dtype)
         return self.low[..., None] + (j + 0.5) * self.bin_width[..., None]
 
+    def _token_values(self) -> torch.Tensor:
+        return self.centres().reshape(self.num_tokens, self.vocab_size)  # frequency-major, as the tokens
+
+    def _decode_values(self, values: torch.Tensor) -> torch.Tensor:
+        c = values.reshape(values.shape[0], self.horizon, self.action_dim).float()
+        return torch.einsum("ft,bfd->btd", self.basis, c)
+
     def prefix_guidance(self, x: torch.Tensor, logits: torch.Tensor, actions: torch.Tensor, known: torch.Tensor,
                         sigma: float) -> torch.Tensor:
         """Inpainting a plan's executed steps into a draw of DCT tokens (soft, as a likelihood).

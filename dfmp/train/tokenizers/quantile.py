@@ -57,6 +57,12 @@ class QuantileTokenizer(Tokenizer):
         values = torch.gather(self.centres, 1, idx)
         return values.T.reshape(tokens.shape[0], self.horizon, self.action_dim)
 
+    def _token_values(self) -> torch.Tensor:
+        return self.centres.repeat(self.horizon, 1)  # (K, V), time-major
+
+    def _decode_values(self, values: torch.Tensor) -> torch.Tensor:
+        return values.reshape(values.shape[0], self.horizon, self.action_dim).float()
+
     def _bin_coordinate(self, actions: torch.Tensor) -> torch.Tensor:
         """u = j + (a - c_j) / (c_{j+1} - c_j) for c_j <= a < c_{j+1}, c = the (sorted) bin means; u = j at c_j."""
         b = actions.shape[0]

@@ -218,6 +218,7 @@ def euler_step(
     temperature: float = 1.0,
     last_argmax: bool = False,
     free: Tensor | None = None,
+    record: Tensor | None = None,
 ) -> Tensor:
     """One Euler step of the CTMC from t to t + h for tokens x_t (B, K), driven by posterior logits (B, K, V).
 
@@ -236,14 +237,16 @@ def euler_step(
         temperature: divides the logits before the draw (1 = the learned posterior, 0 = its mode).
         last_argmax: on the last step take the posterior's mode instead of a draw.
         free: (B, K) bool, the tokens allowed to jump (None: all); the others keep their value.
+        record: optional (B, K, V) float32, filled in place: the logits each token's new value was drawn
+            from (for :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`); rows of tokens that did not
+            jump are left as they were.
     """
     if temperature < 0:
         raise TrainError(f"temperature must be >= 0, got {temperature}")
     logits_of = posterior_logits if callable(posterior_logits) else (lambda: posterior_logits)
     if last:
-        if free is None:
-            return _draw(logits_of(), 0.0 if last_argmax else temperature, generator)
-        return _draw_where(logits_of(), free, x_t, 0.0 if last_argmax else temperature, generator)
+        where = torch.ones_like(x_t, dtype=torch.bool) if free is None else free
+        return _draw_where(logits_of(), where, x_t, 0.0 if last_argmax else temperature, generator, record)
     p_jump = jump_probability(t, h, jump)
     if p_jump == 0.0:
         return x_t  # e.g. Euler at t = 0 (kappa'(0) = 0): nothing moves, no network call
@@ -252,13 +255,18 @@ def euler_step(
         jumps &= free
     if not bool(jumps.any()):
         return x_t  # no token jumps in this step: x stays, and the posterior is not needed
-    return _draw_where(logits_of(), jumps, x_t, temperature, generator)
+    return _draw_where(logits_of(), jumps, x_t, temperature, generator, record)
 
 
-def _draw_where(logits: Tensor, where: Tensor, x_t: Tensor, temperature: float, generator: torch.Generator | None) -> Tensor:
-    """x_t (B, K) with the tokens where ``where`` (B, K) bool is set replaced by draws from logits (B, K, V)."""
+def _draw_where(logits: Tensor, where: Tensor, x_t: Tensor, temperature: float, generator: torch.Generator | None,
+                record: Tensor | None = None) -> Tensor:
+    """x_t (B, K) with the tokens where ``where`` (B, K) bool is set replaced by draws from logits (B, K, V);
+    ``record`` (B, K, V), if given, takes those tokens' logits."""
     out = x_t.clone()
-    out[where] = _draw(logits[where], temperature, generator).to(out.dtype)
+    picked = logits[where]
+    out[where] = _draw(picked, temperature, generator).to(out.dtype)
+    if record is not None:
+        record[where] = picked.float()
     return out
 
 
@@ -271,6 +279,7 @@ def sample_tokens(
     jump: str = "euler",
     temperature: float = 1.0,
     last_argmax: bool = False,
+    record: Tensor | None = None,
 ) -> Tensor:
     """Run ``steps`` :func:`euler_step` steps from x0 (B, K) at t = 0 to t = 1; returns x1 (B, K) in [0, V).
 
@@ -287,7 +296,8 @@ def sample_tokens(
         prefix: optional (tokens (B, K), mask (B, K) bool) of known tokens, clamped before every
             step and in the result (token-space inpainting).
         jump: ``euler`` (default) or ``exact``, see :func:`jump_probability`.
-        temperature, last_argmax: see :func:`euler_step`.
+        temperature, last_argmax, record: see :func:`euler_step` (``record`` ends with the logits of every
+            free token's final draw).
     """
     if steps < 1:
         raise TrainError(f"steps must be >= 1, got {steps}")
@@ -303,7 +313,7 @@ def sample_tokens(
         def logits(x: Tensor = x, t: float = t) -> Tensor:
             return posterior_logits(x, torch.full((x.shape[0],), t, device=x.device))
 
-        x = euler_step(x, logits, t, h, generator, i == steps - 1, jump, temperature, last_argmax, free)
+        x = euler_step(x, logits, t, h, generator, i == steps - 1, jump, temperature, last_argmax, free, record)
     return clamp_prefix(x, prefix)
 
 
@@ -326,6 +336,7 @@ def sample_tokens_confident(
     last_argmax: bool = False,
     device=None,
     choice_anneal: bool = False,
+    record: Tensor | None = None,
 ) -> Tensor:
     """Confidence-ordered unmasking from the mask source (MaskGIT's order on the mixture path's schedule).
 
@@ -350,6 +361,8 @@ def sample_tokens_confident(
         choice_anneal: scale the Gumbel noise of step i by 1 - i / steps (MaskGIT's annealed choice temperature):
             the first tokens, which commit the chunk to a mode, are chosen in proportion to their probability,
             the last ones greedily.
+        record: optional (B, K, V) float32, filled in place with the logits each unmasked token was drawn from
+            (for :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`); prefix rows are left as they were.
     Returns:
         x1 (B, K) int64 in [0, V).
     """
@@ -376,4 +389,6 @@ def sample_tokens_confident(
         rank = conf.argsort(dim=-1, descending=True).argsort(dim=-1)  # 0 = the most confident masked draw
         keep = masked & (rank < need[:, None])
         x = torch.where(keep, draw, x)
+        if record is not None:
+            record[keep] = logits[keep]
     return clamp_prefix(x, prefix)

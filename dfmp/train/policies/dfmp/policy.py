@@ -41,6 +41,9 @@ Config keys (all optional; unknown keys are refused):
     training row has the tokens of a random prefix of k in [1, T_p) steps clamped to the truth, as inpainting
     clamps the executed steps at inference; the loss then covers the other tokens only),
     ``choice_anneal`` (False: with confidence unmasking, anneal the choice noise to zero over the steps),
+    ``decode_window`` (0: a token decodes to its bin; w > 0: to the posterior mean over the bins within ±w of the
+    drawn one, :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`, ordinal tokenizers only: the draw picks the
+    mode, the local mean removes the bin-to-bin noise of a draw within it),
     ``prefix_sigma`` (0.05, normalized action units: how closely a draw of a tokenizer without per-step tokens, dct,
     is steered to match the plan's executed steps, :meth:`~dfmp.train.tokenizers.Tokenizer.prefix_guidance`),
     ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
@@ -59,7 +62,7 @@ from dfmp.train.networks.unet1d import TokenInputTable, WeightMemo, unet_from_co
 from dfmp.train.policies import register_policy
 from dfmp.train.policies.base import Policy, PolicyShapes
 from dfmp.train.policies.dfmp import flow
-from dfmp.train.tokenizers import Tokenizer, make_tokenizer
+from dfmp.train.tokenizers import TOKENIZERS, Tokenizer, make_tokenizer
 
 DEFAULTS: dict = {
     "tokenizer": "bin",
@@ -81,6 +84,7 @@ DEFAULTS: dict = {
     "prefix_train": 0.0,
     "prefix_sigma": 0.05,
     "choice_anneal": False,
+    "decode_window": 0,
 }
 
 
@@ -133,7 +137,7 @@ class DFMPPolicy(Policy):
 
     CONFIG_KEYS = frozenset(DEFAULTS)
     SAMPLING_KEYS = frozenset({"flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus", "unmask",
-                               "prefix_sigma", "choice_anneal"})
+                               "prefix_sigma", "choice_anneal", "decode_window"})
     SUPPORTS_PREFIX = True
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
@@ -204,6 +208,12 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp prefix_train is a probability in [0, 1], got {cfg['prefix_train']!r}")
         if not float(cfg["label_sigma"]) >= 0:
             raise TrainError(f"dfmp label_sigma [bins] must be >= 0, got {cfg['label_sigma']!r}")
+        window = cfg["decode_window"]
+        if isinstance(window, bool) or not isinstance(window, int) or window < 0:
+            raise TrainError(f"dfmp decode_window is a whole number of bins >= 0, got {window!r}")
+        if window > 0 and not TOKENIZERS.get(cfg["tokenizer"]).ordinal:
+            raise TrainError(f"dfmp decode_window > 0 averages neighbouring bins: it needs an ordinal tokenizer "
+                             f"(bin, quantile, dct), got {cfg['tokenizer']!r}")
         if int(cfg["samples"]) > MAX_SAMPLES:
             raise TrainError(f"dfmp samples must be <= {MAX_SAMPLES} (one network batch per chunk), got {cfg['samples']!r}")
         if int(cfg["samples"]) < 1 or not 0 <= int(cfg["consensus"]) <= int(cfg["samples"]):
@@ -313,13 +323,15 @@ class DFMPPolicy(Policy):
         prefix: tuple[Tensor, Tensor] | None = None,
         temperature: float | None = None,
         last_argmax: bool | None = None,
+        record: Tensor | None = None,
     ) -> Tensor:
         """Draw tokens (B, K) in [0, V) for cond (B, cond_dim) with ``steps`` Euler steps (default config).
 
         ``prefix`` (from :meth:`prefix_from_actions`) = (tokens (B, K), mask (B, K) bool) clamps known tokens at
         every step; for a ``guide`` tokenizer (actions (B, T_p, D_a), known rows (B, T_p) bool) it adds the
         tokenizer's :meth:`~dfmp.train.tokenizers.Tokenizer.prefix_guidance` to every step's logits instead.
-        ``temperature`` / ``last_argmax`` override the config's sampling settings.
+        ``temperature`` / ``last_argmax`` override the config's sampling settings. ``record`` (B, K, V) float32, if
+        given, is filled with the logits each token was drawn from (rows of clamped tokens are left as they were).
         """
         cache = self.net.encode_cond(cond)
         table = self.input_table()  # kept while the weights stay (inference): saves ~40 % of every step
@@ -341,11 +353,20 @@ class DFMPPolicy(Policy):
         if self.unmask == "confidence":
             return flow.sample_tokens_confident(logits_of, self.vocab_size, shape, n, generator, prefix, temperature,
                                                 last_argmax, device=cond.device,
-                                                choice_anneal=bool(self.config["choice_anneal"]))
+                                                choice_anneal=bool(self.config["choice_anneal"]), record=record)
         return flow.sample_tokens(
             logits_of, x0, n, generator, prefix, jump=self.config["jump"],
-            temperature=temperature, last_argmax=last_argmax,
+            temperature=temperature, last_argmax=last_argmax, record=record,
         )
+
+    def _draw_chunks(self, cond: Tensor, generator, steps, prefix, temperature, last_argmax) -> Tensor:
+        """Sampled tokens decoded to normalized actions (B, T_p, D_a), through ``decode_window``."""
+        window = int(self.config["decode_window"])
+        if window == 0:
+            return self.tokenizer.decode(self.sample_tokens(cond, generator, steps, prefix, temperature, last_argmax))
+        record = torch.full((cond.shape[0], self.num_tokens, self.vocab_size), math.nan, device=cond.device)
+        tokens = self.sample_tokens(cond, generator, steps, prefix, temperature, last_argmax, record=record)
+        return self.tokenizer.decode_local(tokens, record, window)
 
     @torch.no_grad()
     def sample(
@@ -365,12 +386,12 @@ class DFMPPolicy(Policy):
         """
         n = int(kw.get("samples") or self.config["samples"])
         if n == 1:
-            return self.tokenizer.decode(self.sample_tokens(cond, generator, steps, prefix, temperature, last_argmax))
+            return self._draw_chunks(cond, generator, steps, prefix, temperature, last_argmax)
         keep = int(kw.get("consensus") or self.config["consensus"]) or max(1, n // 2)
         rep = cond.repeat_interleave(n, dim=0)
         if prefix is not None:
             prefix = (prefix[0].repeat_interleave(n, dim=0), prefix[1].repeat_interleave(n, dim=0))
-        chunks = self.tokenizer.decode(self.sample_tokens(rep, generator, steps, prefix, temperature, last_argmax))
+        chunks = self._draw_chunks(rep, generator, steps, prefix, temperature, last_argmax)
         return consensus_mean(chunks.reshape(cond.shape[0], n, *chunks.shape[1:]), keep)
 
     def prefix_from_actions(self, actions: Tensor, known_steps: int) -> tuple[Tensor, Tensor]:
