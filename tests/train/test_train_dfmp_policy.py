@@ -371,9 +371,11 @@ def test_the_spectral_layout_runs_the_unet_in_time_and_needs_a_transform_of_time
 
 def test_decode_window_decodes_the_draw_to_its_local_posterior_mean():
     """With ``decode_window`` w the policy's chunk is the tokenizer's local-mean decode of the same draw (same
-    seed: the same tokens) under the logits each token was drawn from; w = 0 is the plain decode; a non-ordinal
-    tokenizer and a bad window are refused."""
-    policy = small_policy(vocab=32).eval()
+    seed: the same tokens) under the logits each token was drawn from; w = 0 is the plain decode; ``auto`` (the
+    default) is V // 8 bins for an ordinal tokenizer and none for the others; a non-ordinal tokenizer given a window
+    and a bad window are refused."""
+    assert small_policy(vocab=32).decode_window == 4 and small_policy("kdtree", vocab=32).decode_window == 0
+    policy = small_policy(vocab=32, decode_window=0).eval()
     policy.fit(chunks(64))
     cond = policy.obs_encoder({"state": torch.randn(3, 1, 2)})
     record = torch.full((3, policy.num_tokens, 32), float("nan"))
@@ -388,5 +390,5 @@ def test_decode_window_decodes_the_draw_to_its_local_posterior_mean():
     with pytest.raises(TrainError, match="ordinal tokenizer"):
         small_policy("kdtree", decode_window=2)
     for bad in (-1, 1.5, True):
-        with pytest.raises(TrainError, match="decode_window is a whole number"):
+        with pytest.raises(TrainError, match="decode_window is 'auto' or a whole number"):
             small_policy(decode_window=bad)

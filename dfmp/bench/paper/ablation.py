@@ -33,6 +33,17 @@ from dfmp.bench.paper.workspace import EVAL_SEED_OFFSET, TrainedRun, Workspace
 Pairs = tuple[tuple[str, Any], ...]
 T1: Pairs = (("temperature", 1.0),)
 UNIFORM: Pairs = (("source", "uniform"),)
+MASK: Pairs = (("source", "mask"),)
+BIN: Pairs = (("decode_window", 0),)
+"""Each token decodes to its bin (the rows before the local-mean decode; every row names its decode and annealing, so
+that a change of DFMP's defaults does not change what a row measures)."""
+PLAIN: Pairs = (*BIN, ("choice_anneal", False))
+ANNEALED: Pairs = (*T1, ("unmask", "confidence"), ("choice_anneal", True))
+
+
+def local_mean(w: int) -> Pairs:
+    """Annealed confidence unmasking at T 1 with the local-mean decode over ±``w`` bins."""
+    return (*ANNEALED, ("decode_window", w))
 
 
 @dataclass(frozen=True)
@@ -51,32 +62,26 @@ class Setting:
 
 
 SETTINGS: tuple[Setting, ...] = (
-    Setting("bin, uniform, T 0.3", train=UNIFORM, sampling=(("temperature", 0.3),)),
-    Setting("bin, uniform, T 1", train=UNIFORM, sampling=T1),
-    Setting("bin, uniform, T 1, exact jump, 20 steps", train=UNIFORM, sampling=(*T1, ("jump", "exact"), ("flow_steps", 20))),
-    Setting("bin, mask, T 1", train=(("source", "mask"),), sampling=(*T1, ("unmask", "random"))),
-    Setting("bin, mask, confidence, T 1", train=(("source", "mask"),), sampling=(*T1, ("unmask", "confidence"))),
-    Setting("bin, mask, confidence annealed, T 1", train=(("source", "mask"),),
-            sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True))),
-    Setting("bin, mask, confidence annealed, T 1, 8 steps", train=(("source", "mask"),),
-            sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True), ("flow_steps", 8))),
-    Setting("bin, mask, confidence annealed, T 1, 6 steps", train=(("source", "mask"),),
-            sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True), ("flow_steps", 6))),
-    Setting("bin, mask, confidence annealed, T 1, local mean ±2", train=(("source", "mask"),),
-            sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True), ("decode_window", 2))),
-    Setting("bin, mask, confidence annealed, T 1, local mean ±4", train=(("source", "mask"),),
-            sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True), ("decode_window", 4))),
-    Setting("bin, mask, confidence annealed, T 1, local mean ±8", train=(("source", "mask"),),
-            sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True), ("decode_window", 8))),
-    Setting("bin, mask, confidence annealed, T 1, posterior mean", train=(("source", "mask"),),
-            sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True), ("decode_window", 1024))),
-    Setting("bin, mask, prefix-trained, confidence annealed, T 1", train=(("source", "mask"), ("prefix_train", 0.5)),
-            sampling=(*T1, ("unmask", "confidence"), ("choice_anneal", True))),
-    Setting("bin, mask, confidence, T 0.3", train=(("source", "mask"),), sampling=(("temperature", 0.3), ("unmask", "confidence"))),
-    Setting("dct, mask, confidence, T 1", train=(("tokenizer", "dct"), ("source", "mask")),
-            sampling=(*T1, ("unmask", "confidence"))),
-    Setting("dct spectral, mask, confidence, T 1", train=(("tokenizer", "dct"), ("source", "mask"), ("token_layout", "spectral")),
-            sampling=(*T1, ("unmask", "confidence"))),
+    Setting("bin, uniform, T 0.3", train=UNIFORM, sampling=(("temperature", 0.3), *PLAIN)),
+    Setting("bin, uniform, T 1", train=UNIFORM, sampling=(*T1, *PLAIN)),
+    Setting("bin, uniform, T 1, exact jump, 20 steps", train=UNIFORM,
+            sampling=(*T1, ("jump", "exact"), ("flow_steps", 20), *PLAIN)),
+    Setting("bin, mask, T 1", train=MASK, sampling=(*T1, ("unmask", "random"), *PLAIN)),
+    Setting("bin, mask, confidence, T 1", train=MASK, sampling=(*T1, ("unmask", "confidence"), *PLAIN)),
+    Setting("bin, mask, confidence annealed, T 1", train=MASK, sampling=(*ANNEALED, *BIN)),
+    Setting("bin, mask, confidence annealed, T 1, 8 steps", train=MASK, sampling=(*ANNEALED, *BIN, ("flow_steps", 8))),
+    Setting("bin, mask, confidence annealed, T 1, 6 steps", train=MASK, sampling=(*ANNEALED, *BIN, ("flow_steps", 6))),
+    Setting("bin, mask, confidence annealed, T 1, local mean ±2", train=MASK, sampling=local_mean(2)),
+    Setting("bin, mask, confidence annealed, T 1, local mean ±4", train=MASK, sampling=local_mean(4)),
+    Setting("bin, mask, confidence annealed, T 1, local mean ±8 (default)", train=MASK, sampling=local_mean(8)),
+    Setting("bin, mask, confidence annealed, T 1, posterior mean", train=MASK, sampling=local_mean(1024)),
+    Setting("bin, mask, prefix-trained, confidence annealed, T 1", train=(*MASK, ("prefix_train", 0.5)),
+            sampling=(*ANNEALED, *BIN)),
+    Setting("bin, mask, confidence, T 0.3", train=MASK, sampling=(("temperature", 0.3), ("unmask", "confidence"), *PLAIN)),
+    Setting("dct, mask, confidence, T 1", train=(("tokenizer", "dct"), *MASK),
+            sampling=(*T1, ("unmask", "confidence"), *PLAIN)),
+    Setting("dct spectral, mask, confidence, T 1", train=(("tokenizer", "dct"), *MASK, ("token_layout", "spectral")),
+            sampling=(*T1, ("unmask", "confidence"), *PLAIN)),
     Setting("flow", policy="flow"),
     Setting("diffusion", policy="diffusion"),
     Setting("imle", policy="imle"),

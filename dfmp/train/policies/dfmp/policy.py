@@ -41,9 +41,10 @@ Config keys (all optional; unknown keys are refused):
     training row has the tokens of a random prefix of k in [1, T_p) steps clamped to the truth, as inpainting
     clamps the executed steps at inference; the loss then covers the other tokens only),
     ``choice_anneal`` (False: with confidence unmasking, anneal the choice noise to zero over the steps),
-    ``decode_window`` (0: a token decodes to its bin; w > 0: to the posterior mean over the bins within ±w of the
-    drawn one, :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`, ordinal tokenizers only: the draw picks the
-    mode, the local mean removes the bin-to-bin noise of a draw within it),
+    ``decode_window`` ("auto": V // 8 bins for an ordinal tokenizer, else 0; 0: a token decodes to its bin; w > 0:
+    to the posterior mean over the bins within ±w of the drawn one, :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`,
+    ordinal tokenizers only: the draw picks the mode, the local mean removes the bin-to-bin noise of a draw within
+    it; see :data:`AUTO_WINDOW_FRACTION`),
     ``prefix_sigma`` (0.05, normalized action units: how closely a draw of a tokenizer without per-step tokens, dct,
     is steered to match the plan's executed steps, :meth:`~dfmp.train.tokenizers.Tokenizer.prefix_guidance`),
     ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
@@ -83,12 +84,17 @@ DEFAULTS: dict = {
     "unmask": "auto",
     "prefix_train": 0.0,
     "prefix_sigma": 0.05,
-    "choice_anneal": False,
-    "decode_window": 0,
+    "choice_anneal": True,
+    "decode_window": "auto",
 }
 
 
 LAYOUTS = ("auto", "step", "spectral", "sequence")
+AUTO_WINDOW_FRACTION = 8
+"""``decode_window: auto`` = V // 8 bins (±1/16 of a dimension's range for bin). In the paper bench's single-chunk
+ablation (rank profile, V = 64, 50 episodes each) the window took one chunk at temperature 1 from 8 / 50 to 33 / 50 on
+pick_place and from 41 / 50 to 49 / 50 on avoid (±2: 22, 47; ±4: 28, 48; the whole vocabulary: 32, 47); a window,
+unlike the whole vocabulary's mean, never averages two values further apart than it (a gripper's open and closed)."""
 MAX_SAMPLES = 1024
 """Largest ``samples`` (chunks drawn per inference and voted on): refused above, before allocating."""
 
@@ -209,9 +215,9 @@ class DFMPPolicy(Policy):
         if not float(cfg["label_sigma"]) >= 0:
             raise TrainError(f"dfmp label_sigma [bins] must be >= 0, got {cfg['label_sigma']!r}")
         window = cfg["decode_window"]
-        if isinstance(window, bool) or not isinstance(window, int) or window < 0:
-            raise TrainError(f"dfmp decode_window is a whole number of bins >= 0, got {window!r}")
-        if window > 0 and not TOKENIZERS.get(cfg["tokenizer"]).ordinal:
+        if window != "auto" and (isinstance(window, bool) or not isinstance(window, int) or window < 0):
+            raise TrainError(f"dfmp decode_window is 'auto' or a whole number of bins >= 0, got {window!r}")
+        if window != "auto" and window > 0 and not TOKENIZERS.get(cfg["tokenizer"]).ordinal:
             raise TrainError(f"dfmp decode_window > 0 averages neighbouring bins: it needs an ordinal tokenizer "
                              f"(bin, quantile, dct), got {cfg['tokenizer']!r}")
         if int(cfg["samples"]) > MAX_SAMPLES:
@@ -219,6 +225,15 @@ class DFMPPolicy(Policy):
         if int(cfg["samples"]) < 1 or not 0 <= int(cfg["consensus"]) <= int(cfg["samples"]):
             raise TrainError(f"dfmp needs samples >= 1 and 0 <= consensus <= samples, got samples={cfg['samples']!r}, "
                              f"consensus={cfg['consensus']!r}")
+
+    @property
+    def decode_window(self) -> int:
+        """The local-mean window in effect [bins]: ``decode_window``, with ``auto`` = V // 8 for an ordinal tokenizer
+        (bin, quantile, dct) and 0 (each token decodes to its bin) for the others."""
+        w = self.config["decode_window"]
+        if w == "auto":
+            return self.vocab_size // AUTO_WINDOW_FRACTION if self.tokenizer.ordinal else 0
+        return int(w)
 
     @property
     def unmask(self) -> str:
@@ -361,7 +376,7 @@ class DFMPPolicy(Policy):
 
     def _draw_chunks(self, cond: Tensor, generator, steps, prefix, temperature, last_argmax) -> Tensor:
         """Sampled tokens decoded to normalized actions (B, T_p, D_a), through ``decode_window``."""
-        window = int(self.config["decode_window"])
+        window = self.decode_window
         if window == 0:
             return self.tokenizer.decode(self.sample_tokens(cond, generator, steps, prefix, temperature, last_argmax))
         record = torch.full((cond.shape[0], self.num_tokens, self.vocab_size), math.nan, device=cond.device)
