@@ -47,10 +47,12 @@ class DemoConfig:
     (cross-entropy reached a lower validation action error than the generalised KL in 3000 steps here), label
     smoothing over neighbouring bins (``label_sigma`` [bins]: 1.0 took the grasp-point error on 30 unseen
     episodes from 13.0 to 7.9 mm and success from 62 % to 76 % on the same 50 episodes; 2.0 gave 70 %), sampling
-    temperature (0.3: 84 % vs 76 % at 0.5 and 60 % at 1.0 on those episodes and that checkpoint), chunks drawn
-    per inference and how many of them are averaged (``samples`` / ``consensus`` of the DFMP config: 62 % vs
-    50 % success and a quarter of the interior jerk on the same 50 episodes of one 3000-step checkpoint
-    without smoothing), Euler steps of the sampler (``flow_steps``), seed, CPU threads for training (1: on a shared 2-core machine a second thread mostly
+    temperature (1: the learned posterior; with the local-mean decode, ``decode_window`` [bins, "auto" = V // 8], one
+    3000-step checkpoint's 50 episodes: T 1 with the window and 16 chunks averaging 8 92 % with both grasp modes
+    (17 / 31), T 0.3 without the window (the demo's setting before it) 92 % with one (6 / 41), one chunk at T 1 84 %
+    with the window and 40 % without), chunks drawn per inference and how many of them are averaged (``samples`` /
+    ``consensus`` of the DFMP config: before the window, 62 % vs 50 % success and a quarter of the interior jerk on
+    the same 50 episodes of one 3000-step checkpoint without smoothing), Euler steps of the sampler (``flow_steps``), seed, CPU threads for training (1: on a shared 2-core machine a second thread mostly
     waits), seconds of loop timing, and how many of the evaluated episodes are re-run with ``replace``
     switching to compare; ``source``: DFMP's source distribution (``mask``: with confidence-ordered unmasking,
     the best single-chunk setting of the paper bench's ablation at temperature 1). Sampling settings are applied to the loaded run, so they also hold for a reused one.
@@ -68,7 +70,8 @@ class DemoConfig:
     loss: str = "ce"
     label_sigma: float = 1.0
     source: str = "mask"
-    temperature: float = 0.3
+    temperature: float = 1.0
+    decode_window: int | str = "auto"
     samples: int = 16
     consensus: int = 8
     flow_steps: int = 10
@@ -101,7 +104,7 @@ def vision_config(**kw: Any) -> DemoConfig:
     real time), no replace comparison, out ``runs/demo-vision``; ``kw`` overrides any field."""
     base = {"out": Path("runs/demo-vision"), "preset": VISION_PRESET, "steps": PRESETS[VISION_PRESET].steps, "threads": 1,
             "compare_episodes": 0, "vision": True, "samples": 8, "consensus": 4, "flow_steps": 6,
-            "source": "uniform"}  # the camera demo's measured figures are with the uniform source
+            "source": "uniform", "temperature": 0.3, "decode_window": 0}  # as its figures were measured
     return DemoConfig(**{**base, **kw})
 
 
@@ -150,7 +153,7 @@ def collect(cfg: DemoConfig) -> Path:
 
 def sampling(cfg: DemoConfig) -> dict[str, Any]:
     """The demo's DFMP sampling settings (inference-only keys, applied to a loaded run)."""
-    return {"temperature": cfg.temperature, "samples": cfg.samples, "consensus": cfg.consensus,
+    return {"temperature": cfg.temperature, "decode_window": cfg.decode_window, "samples": cfg.samples, "consensus": cfg.consensus,
             "flow_steps": cfg.flow_steps}
 
 

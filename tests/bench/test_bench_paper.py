@@ -95,7 +95,7 @@ def test_tiny_run_fills_every_section(tmp_path: Path):
     pc = {p.parent.parent.name.rsplit("-", 1)[0]: json.loads(p.read_text())["policy_config"]
           for p in (cache / "runs" / "pick_place").glob("dfmp*/step_000002/config.json")}
     assert {"dfmp", "dfmp-quantile8", "dfmp-kdtree8"} <= set(pc)
-    assert (pc["dfmp"]["loss"], pc["dfmp"]["label_sigma"], pc["dfmp"]["temperature"], pc["dfmp"]["samples"]) == ("ce", 1.0, 0.3, 1)
+    assert (pc["dfmp"]["loss"], pc["dfmp"]["label_sigma"], pc["dfmp"]["temperature"], pc["dfmp"]["samples"]) == ("ce", 1.0, 1.0, 1)
     assert pc["dfmp-quantile8"]["label_sigma"] == 1.0 and pc["dfmp-kdtree8"]["label_sigma"] == 0.0
     # the ablation trains its levers as runs of their own and samples them as asked; the continuation study's
     # cells ran with the latency and the chunk switching they name

@@ -74,6 +74,7 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("bin, mask, confidence annealed, T 1, local mean ±2", train=MASK, sampling=local_mean(2)),
     Setting("bin, mask, confidence annealed, T 1, local mean ±4", train=MASK, sampling=local_mean(4)),
     Setting("bin, mask, confidence annealed, T 1, local mean ±8 (default)", train=MASK, sampling=local_mean(8)),
+    Setting("bin, mask, confidence annealed, T 1, local mean ±16", train=MASK, sampling=local_mean(16)),
     Setting("bin, mask, confidence annealed, T 1, posterior mean", train=MASK, sampling=local_mean(1024)),
     Setting("bin, mask, prefix-trained, confidence annealed, T 1", train=(*MASK, ("prefix_train", 0.5)),
             sampling=(*ANNEALED, *BIN)),

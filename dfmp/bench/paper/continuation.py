@@ -33,7 +33,7 @@ from dfmp.bench.paper.workspace import EVAL_SEED_OFFSET, Workspace
 
 LATENCIES = (0, 3, 6, 10)
 """Simulated inference delays [control ticks at 30 Hz: 0, 100, 200, 333 ms]."""
-DFMP_SETTING = "bin, mask, confidence, T 1"
+DFMP_SETTING = "bin, mask, confidence annealed, T 1, local mean ±8 (default)"
 """The ablation row whose DFMP run and sampling continue plans here (per-step tokens, so a prefix can be clamped)."""
 TARGET_LATENCY = 6
 

@@ -40,7 +40,7 @@ Config keys (all optional; unknown keys are refused):
     :func:`~dfmp.train.policies.dfmp.flow.sample_tokens_confident`), ``prefix_train`` (0: probability that a
     training row has the tokens of a random prefix of k in [1, T_p) steps clamped to the truth, as inpainting
     clamps the executed steps at inference; the loss then covers the other tokens only),
-    ``choice_anneal`` (False: with confidence unmasking, anneal the choice noise to zero over the steps),
+    ``choice_anneal`` (True: with confidence unmasking, anneal the choice noise to zero over the steps; the ablation's best rows),
     ``decode_window`` ("auto": V // 8 bins for an ordinal tokenizer, else 0; 0: a token decodes to its bin; w > 0:
     to the posterior mean over the bins within ±w of the drawn one, :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`,
     ordinal tokenizers only: the draw picks the mode, the local mean removes the bin-to-bin noise of a draw within
