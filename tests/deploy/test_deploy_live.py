@@ -267,12 +267,18 @@ def test_the_robot_holds_when_its_controller_dies(tiny_run):
             os.kill(dep.processes["controller"].pid, signal.SIGKILL)
             assert wait_for(lambda: safety()["status"] == "stale", 10.0), safety()
             assert safety()["safety"]["stale"] >= 1
-            # decelerates within its limits and holds (the controller that commanded it is gone)
-            assert wait_for(lambda: np.abs(states[-1].velocity).max() < 0.01, 10.0), states[-1].velocity
+            # decelerates within its limits and comes to rest (the controller that commanded it is gone): a
+            # window of 100 states within 0.01 rad (a loaded host's first still instant can be a settling wrist's
+            # turning point), then it holds there for 100 more (contact with the scene may nudge it)
+            def rest() -> bool:
+                return len(states) >= 100 and np.ptp(np.stack([s.position for s in states[-100:]]), axis=0).max() < 0.01
+
+            assert wait_for(rest, 10.0), np.ptp(np.stack([s.position for s in states[-100:]]), axis=0)
             n = len(states)
+            held = np.stack([s.position for s in states[n - 100:n]]).mean(0)
             assert wait_for(lambda: len(states) >= n + 100, 10.0)
             q = np.stack([s.position for s in states[n:n + 100]])
-            assert np.ptp(q, axis=0).max() < 0.01  # as the policy-killed hold: contact with the scene may nudge it
+            assert np.abs(q - held).max() < 0.01
         finally:
             dep.stop()
     assert not any(dep.alive().values())
