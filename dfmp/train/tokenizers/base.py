@@ -158,10 +158,9 @@ class Tokenizer(nn.Module, ABC):
             self._token_values()  # raises the ordinal error
         if window < 0:
             raise TokenizerError(f"{self.name}: decode_local window must be >= 0 bins, got {window}")
-        tokens = torch.as_tensor(tokens)
         if window == 0:
             return self.decode(tokens)
-        self.decode(tokens[:1])  # the same checks of shape and range as decode
+        tokens = self._check_tokens(tokens)
         if tuple(logits.shape) != (*tokens.shape, self.vocab_size):
             raise TokenizerError(f"{self.name}: decode_local expects logits of shape (B, K, V) = "
                                  f"{(*tokens.shape, self.vocab_size)}, got {tuple(logits.shape)}")
@@ -230,6 +229,12 @@ class Tokenizer(nn.Module, ABC):
 
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:
         """Map int64 tokens (B, K) in [0, V) back to normalized actions (B, T_p, D_a), float32."""
+        tokens = self._check_tokens(tokens)
+        with torch.no_grad():
+            return self._decode(tokens.to(self.fitted.device, torch.long))
+
+    def _check_tokens(self, tokens: torch.Tensor) -> torch.Tensor:
+        """``tokens`` as a tensor after the checks of :meth:`decode`: fitted, shape (B, K), integers in [0, V)."""
         self._check_fitted()
         tokens = torch.as_tensor(tokens)
         if tokens.dim() != 2 or tokens.shape[1] != self.num_tokens:
@@ -243,8 +248,7 @@ class Tokenizer(nn.Module, ABC):
                 f"{self.name}: tokens must lie in [0, {self.vocab_size}), got range "
                 f"[{int(tokens.min())}, {int(tokens.max())}]"
             )
-        with torch.no_grad():
-            return self._decode(tokens.to(self.fitted.device, torch.long))
+        return tokens
 
     def _apply(self, fn, recurse: bool = True):
         """Keep the tokenizer's state in float32: a dtype cast of the enclosing policy (e.g.

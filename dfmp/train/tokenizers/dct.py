@@ -107,8 +107,7 @@ class DCTTokenizer(Tokenizer):
 
     def _decode(self, tokens: torch.Tensor) -> torch.Tensor:
         idx = tokens.reshape(tokens.shape[0], self.horizon, self.action_dim).float()
-        c = self.low + (idx + 0.5) * self.bin_width
-        return torch.einsum("ft,bfd->btd", self.basis, c)
+        return self._decode_values((self.low + (idx + 0.5) * self.bin_width).reshape(tokens.shape[0], -1))
 
     def centres(self) -> torch.Tensor:
         """(T_p, D_a, V) the coefficient value each token decodes to."""

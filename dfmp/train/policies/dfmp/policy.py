@@ -215,11 +215,12 @@ class DFMPPolicy(Policy):
         if not float(cfg["label_sigma"]) >= 0:
             raise TrainError(f"dfmp label_sigma [bins] must be >= 0, got {cfg['label_sigma']!r}")
         window = cfg["decode_window"]
-        if window != "auto" and (isinstance(window, bool) or not isinstance(window, int) or window < 0):
-            raise TrainError(f"dfmp decode_window is 'auto' or a whole number of bins >= 0, got {window!r}")
-        if window != "auto" and window > 0 and not TOKENIZERS.get(cfg["tokenizer"]).ordinal:
-            raise TrainError(f"dfmp decode_window > 0 averages neighbouring bins: it needs an ordinal tokenizer "
-                             f"(bin, quantile, dct), got {cfg['tokenizer']!r}")
+        if window != "auto":
+            if isinstance(window, bool) or not isinstance(window, int) or window < 0:
+                raise TrainError(f"dfmp decode_window is 'auto' or a whole number of bins >= 0, got {window!r}")
+            if window > 0 and not TOKENIZERS.get(cfg["tokenizer"]).ordinal:
+                raise TrainError(f"dfmp decode_window > 0 averages neighbouring bins: it needs an ordinal tokenizer "
+                                 f"(bin, quantile, dct), got {cfg['tokenizer']!r}")
         if int(cfg["samples"]) > MAX_SAMPLES:
             raise TrainError(f"dfmp samples must be <= {MAX_SAMPLES} (one network batch per chunk), got {cfg['samples']!r}")
         if int(cfg["samples"]) < 1 or not 0 <= int(cfg["consensus"]) <= int(cfg["samples"]):
