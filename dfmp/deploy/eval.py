@@ -27,6 +27,7 @@ import dataclasses
 import math
 import os
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,42 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def paired_difference_interval(first: Sequence[bool], second: Sequence[bool],
+                               z: float = 1.959964) -> tuple[float, float, float]:
+    """Difference of two success rates measured on the same episodes (paired by seed) with its interval.
+
+    Returns (p1 - p2, lower, upper), 95 % for the default z: Newcombe's score interval for paired proportions
+    (method 10 of Newcombe, Stat. Med. 17:2635, 1998). With a both, b first only, c second only, d neither of n
+    pairs, p1 = (a + b) / n and p2 = (a + c) / n, their Wilson intervals (l1, u1), (l2, u2) and
+    φ = (ad - bc) / sqrt((a + b)(c + d)(a + c)(b + d)) (0 where a margin is empty):
+
+        lower = δ - sqrt((p1 - l1)² - 2φ (p1 - l1)(u2 - p2) + (u2 - p2)²)
+        upper = δ + sqrt((u1 - p1)² - 2φ (u1 - p1)(p2 - l2) + (p2 - l2)²)
+
+    Episodes both policies pass or both fail narrow it: a paired comparison can separate two policies whose own
+    Wilson intervals overlap.
+    """
+    if len(first) != len(second):
+        raise DeployError(f"a paired comparison needs the same episodes: {len(first)} vs {len(second)} outcomes")
+    n = len(first)
+    if n == 0:
+        return 0.0, -1.0, 1.0
+    pairs = [(bool(x), bool(y)) for x, y in zip(first, second, strict=True)]
+    a = sum(x and y for x, y in pairs)
+    b = sum(x and not y for x, y in pairs)
+    c = sum(y and not x for x, y in pairs)
+    d = n - a - b - c
+    p1, p2 = (a + b) / n, (a + c) / n
+    l1, u1 = wilson_interval(a + b, n, z)
+    l2, u2 = wilson_interval(a + c, n, z)
+    margins = (a + b) * (c + d) * (a + c) * (b + d)
+    phi = (a * d - b * c) / math.sqrt(margins) if margins else 0.0
+    delta = p1 - p2
+    lower = delta - math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2))
+    upper = delta + math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2))
+    return delta, max(-1.0, lower), min(1.0, upper)
 
 
 @dataclass(frozen=True)

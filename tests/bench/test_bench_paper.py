@@ -157,3 +157,22 @@ def test_a_profile_borrows_the_studies_it_has_not_run_from_another_profiles_cach
     assert "From the `rank` profile" in md and "rank ablation" in md and "tiny continuation" not in md
     assert "Sections 8 (ablation) come from other profiles' caches" in md
     assert merged_results(get_profile("tiny").replace(root=tmp_path))[1] == {"continuation": "tiny"}
+
+
+def test_a_runs_digest_leaves_out_its_sampling_settings(tmp_path: Path):
+    """A sampling-only change (DFMP's temperature, decode) names the same trained run and is applied at evaluation;
+    a training key names another run."""
+    from dfmp.bench.paper.workspace import Checkpoint, Workspace, run_digest
+
+    cfg = get_profile("tiny").replace(root=tmp_path)
+    ws = Workspace(cfg, tmp_path / "fig")
+    hot = ws._spec("avoid", "dfmp", "bin", 8, None, None, {"temperature": 1.0, "decode_window": 2})
+    cold = ws._spec("avoid", "dfmp", "bin", 8, None, None, {"temperature": 0.3})
+    assert hot["sampling"]["temperature"] == 1.0 and "temperature" not in hot["overrides"]
+    assert hot["overrides"]["source"] == cold["overrides"]["source"]
+    assert run_digest(hot) == run_digest(cold)
+    assert run_digest(ws._spec("avoid", "dfmp", "bin", 8, None, None, {"label_sigma": 2.0})) != run_digest(cold)
+    assert "sampling" not in ws._spec("avoid", "flow", None, None, None, None)
+    ck = Checkpoint(1, tmp_path, tuple(sorted(hot["sampling"].items())))
+    assert ck.sampling_with({"decode_window": 0}) == {**hot["sampling"], "decode_window": 0}
+    assert Checkpoint(1, tmp_path).sampling_with(None) is None

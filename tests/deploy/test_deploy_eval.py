@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dfmp.deploy.errors import DeployError, IncompatibleCheckpointError
-from dfmp.deploy.eval import EvalConfig, _jerk, evaluate, wilson_interval
+from dfmp.deploy.eval import EvalConfig, _jerk, evaluate, paired_difference_interval, wilson_interval
 
 
 def test_failed_episodes_are_counted_by_the_furthest_stage_they_reached():
@@ -35,6 +35,30 @@ def test_wilson_interval_matches_reference_values():
     assert lo == pytest.approx(1 - hi) and lo == pytest.approx(0.2366, abs=1e-4)
     with pytest.raises(DeployError):
         wilson_interval(11, 10)
+
+
+def outcomes(a: int, b: int, c: int, d: int) -> tuple[list[bool], list[bool]]:
+    """Paired outcomes: a both pass, b first only, c second only, d neither."""
+    return [True] * (a + b) + [False] * (c + d), [True] * a + [False] * b + [True] * c + [False] * d
+
+
+def test_paired_difference_interval_uses_the_pairing():
+    first, second = outcomes(27, 31, 16, 26)  # the counts of a measured DFMP vs flow comparison, 100 episodes
+    delta, lo, hi = paired_difference_interval(first, second)
+    assert delta == pytest.approx(0.15) and 0 < lo < delta < hi < 1
+    assert wilson_interval(58, 100)[0] < wilson_interval(43, 100)[1]  # unpaired, the two intervals overlap
+    back = paired_difference_interval(second, first)  # swapping the policies mirrors the interval
+    assert back == pytest.approx((-delta, -hi, -lo))
+    same = paired_difference_interval(first, first)
+    assert same[0] == 0 and same[1] < 0 < same[2] and same[2] - same[1] < 0.05  # the same outcomes: no difference
+    # with a d = b c (no correlation) it is Newcombe's hybrid score interval of two independent rates
+    delta, lo, hi = paired_difference_interval(*outcomes(10, 10, 10, 10))
+    (l1, u1), (l2, u2) = wilson_interval(20, 40), wilson_interval(20, 40)
+    assert lo == pytest.approx(-((0.5 - l1) ** 2 + (u2 - 0.5) ** 2) ** 0.5)
+    assert hi == pytest.approx(((u1 - 0.5) ** 2 + (0.5 - l2) ** 2) ** 0.5)
+    assert paired_difference_interval(*outcomes(0, 50, 0, 0))[1] > 0.85  # one always passes, the other never
+    with pytest.raises(DeployError, match="same episodes"):
+        paired_difference_interval([True], [True, False])
 
 
 def test_jerk_is_the_third_difference():

@@ -387,8 +387,13 @@ def test_decode_window_decodes_the_draw_to_its_local_posterior_mean():
     assert torch.allclose(local, policy.tokenizer.decode_local(tokens, record, 3))
     assert not torch.allclose(local, plain)
     assert (local - plain).abs().max() <= 3.5 * float(policy.tokenizer.bin_width.max())  # never beyond the window
-    with pytest.raises(TrainError, match="ordinal tokenizer"):
-        small_policy("kdtree", decode_window=2)
-    for bad in (-1, 1.5, True):
-        with pytest.raises(TrainError, match="decode_window is 'auto' or a whole number"):
+    policy.config["decode_window"] = "mode"
+    assert policy.decode_window == "mode"
+    mode = policy.sample(cond, torch.Generator().manual_seed(4))
+    assert torch.allclose(mode, policy.tokenizer.decode_mode(tokens, record))
+    for window in (2, "mode"):
+        with pytest.raises(TrainError, match="ordinal tokenizer"):
+            small_policy("kdtree", decode_window=window)
+    for bad in (-1, 1.5, True, "modes"):
+        with pytest.raises(TrainError, match="decode_window is 'auto', 'mode' or a whole number"):
             small_policy(decode_window=bad)

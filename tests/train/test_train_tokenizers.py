@@ -12,6 +12,7 @@ from safetensors.torch import load_file, save_file
 
 from dfmp.train.errors import TokenizerError
 from dfmp.train.tokenizers import TOKENIZERS, available_tokenizers, make_tokenizer, tokenizer_from_config
+from dfmp.train.tokenizers.base import mode_bins
 
 ALL = ["bin", "quantile", "dct", "kdtree", "vqvae", "perdimvq", "chunkvq", "chunkperdimvq"]
 VQ = ["vqvae", "perdimvq", "chunkvq", "chunkperdimvq"]
@@ -130,11 +131,59 @@ def test_decode_local_is_the_posterior_mean_within_the_window_of_the_draw(name):
         tok.decode_local(x, logits[..., :-1], 2)
 
 
+def test_mode_bins_split_a_row_at_deep_dips_only():
+    """A mode runs between the lowest bins of the deep dips between peaks; far-tail wiggles and shallow notches are
+    not modes, and every bin belongs to the mode of the peak on its side of the split."""
+    def row(vals):
+        p = torch.tensor(vals, dtype=torch.float32)
+        return p / p.sum()
+
+    two = row([1, 2, 5, 2, 1, 0.5, 1, 6, 3, 1])  # two peaks (bins 2 and 7), the dip at bin 5
+    notch = row([1, 2, 5, 4.9, 5, 2, 1, 0.5, 0.4, 0.3])  # one mode with a notch
+    tail = row([0.01, 0.02, 0.01, 1, 3, 1, 0.02, 0.03, 0.02, 0.01])  # one mode, wiggles far out
+    p = torch.stack([two, notch, tail])
+    for x in range(10):
+        got = mode_bins(p, torch.full((3,), x))
+        assert got[0].tolist() == [x < 5] * 5 + [x >= 5] * 5
+        assert got[1:].all()
+    batch = p.expand(2, 4, 3, 10)  # any leading shape
+    assert mode_bins(batch, torch.full((2, 4, 3), 8)).shape == (2, 4, 3, 10)
+
+
+@pytest.mark.parametrize("name", ["bin", "quantile", "dct"])
+def test_decode_mode_is_the_mean_of_the_drawn_mode(name):
+    """A unimodal posterior decodes to its mean whichever bin was drawn; a bimodal one to the mean of the drawn
+    bin's mode, never to a value between the modes; a never-drawn (NaN) row to its own bin."""
+    v = 16
+    tok = make_tokenizer(name, v, 2, 6).fit(smooth_chunks(64, 6, 2, seed=5))
+    k = tok.num_tokens
+    j = torch.arange(v, dtype=torch.float32)
+    one = -0.5 * ((j - 7) / 2) ** 2  # one Gaussian mode at bin 7
+    two = torch.logaddexp(-0.5 * ((j - 3) / 1) ** 2, -0.5 * ((j - 12) / 1) ** 2)  # modes at bins 3 and 12
+    for x in (2, 7, 12):
+        tokens = torch.full((1, k), x)
+        full = tok.decode_local(tokens, one.expand(1, k, v), v)  # a window of the whole row: the posterior mean
+        assert torch.allclose(tok.decode_mode(tokens, one.expand(1, k, v)), full, atol=1e-5)
+    near3, near12 = torch.full((1, k), 2), torch.full((1, k), 13)
+    left = two.masked_fill(j >= 7, -1e9).expand(1, k, v)  # bins 7 and 8 tie for the dip: the first splits
+    right = two.masked_fill(j < 7, -1e9).expand(1, k, v)
+    assert torch.allclose(tok.decode_mode(near3, two.expand(1, k, v)), tok.decode_local(near3, left, v), atol=1e-5)
+    assert torch.allclose(tok.decode_mode(near12, two.expand(1, k, v)), tok.decode_local(near12, right, v), atol=1e-5)
+    between = tok.decode_local(near3, two.expand(1, k, v), v)  # the whole row's mean lies between the modes
+    assert not torch.allclose(tok.decode_mode(near3, two.expand(1, k, v)), between, atol=1e-2)
+    unknown = torch.full((1, k, v), float("nan"))
+    assert torch.allclose(tok.decode_mode(near3, unknown), tok.decode(near3), atol=1e-5)
+    with pytest.raises(TokenizerError, match=r"logits of shape \(B, K, V\)"):
+        tok.decode_mode(near3, two.expand(1, k, v)[..., :-1])
+
+
 def test_decode_local_is_refused_by_tokenizers_without_ordinal_bins():
     tok = make_tokenizer("kdtree", 8, 2, 6).fit(smooth_chunks(64, 6, 2))
     x = torch.zeros(1, tok.num_tokens, dtype=torch.long)
     with pytest.raises(TokenizerError, match="no ordinal bins"):
         tok.decode_local(x, torch.zeros(1, tok.num_tokens, 8), 2)
+    with pytest.raises(TokenizerError, match="no ordinal bins"):
+        tok.decode_mode(x, torch.zeros(1, tok.num_tokens, 8))
 
 
 @pytest.mark.parametrize("name", ["kdtree", "perdimvq"])

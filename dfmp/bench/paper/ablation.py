@@ -41,7 +41,7 @@ PLAIN: Pairs = (*BIN, ("choice_anneal", False))
 ANNEALED: Pairs = (*T1, ("unmask", "confidence"), ("choice_anneal", True))
 
 
-def local_mean(w: int) -> Pairs:
+def local_mean(w: int | str) -> Pairs:
     """Annealed confidence unmasking at T 1 with the local-mean decode over ±``w`` bins."""
     return (*ANNEALED, ("decode_window", w))
 
@@ -76,6 +76,15 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("bin, mask, confidence annealed, T 1, local mean ±8 (default)", train=MASK, sampling=local_mean(8)),
     Setting("bin, mask, confidence annealed, T 1, local mean ±16", train=MASK, sampling=local_mean(16)),
     Setting("bin, mask, confidence annealed, T 1, posterior mean", train=MASK, sampling=local_mean(1024)),
+    Setting("bin, mask, confidence annealed, T 1, mode mean", train=MASK, sampling=local_mean("mode")),
+    Setting("bin, mask, confidence annealed, T 1, mode mean, 4 steps", train=MASK,
+            sampling=(*local_mean("mode"), ("flow_steps", 4))),
+    Setting("bin, mask, confidence annealed, T 1, local mean ±8, 4 steps", train=MASK,
+            sampling=(*local_mean(8), ("flow_steps", 4))),
+    Setting("bin, mask, confidence annealed, T 1, posterior mean, 4 steps", train=MASK,
+            sampling=(*local_mean(1024), ("flow_steps", 4))),
+    Setting("bin, mask, confidence annealed, T 1, posterior mean, 6 steps", train=MASK,
+            sampling=(*local_mean(1024), ("flow_steps", 6))),
     Setting("bin, mask, prefix-trained, confidence annealed, T 1", train=(*MASK, ("prefix_train", 0.5)),
             sampling=(*ANNEALED, *BIN)),
     Setting("bin, mask, confidence, T 0.3", train=MASK, sampling=(("temperature", 0.3), ("unmask", "confidence"), *PLAIN)),
@@ -149,7 +158,7 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
             r = train(ws, task, s)
             ev = ws.evaluate(r.final, task, n, sampling=dict(s.sampling) or None)
             cell[task] = {k: ev[k] for k in ("successes", "episodes", "ci95", "jerk_boundary_rad_s3",
-                                             "jerk_interior_rad_s3", "inference_ms_p50", "switch")}
+                                             "jerk_interior_rad_s3", "inference_ms_p50", "switch", "per_episode")}
             cell[task]["train_s"] = float(sum(r.slice_wall_s))
             cell[task]["steps"] = r.final.step
             train_s.append(cell[task]["train_s"])
@@ -192,7 +201,10 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
 
 
 def findings(cfg: PaperConfig, data: dict[str, dict]) -> list[str]:
-    """The best DFMP single-chunk setting at temperature 1 against the best baseline, with what the intervals say."""
+    """The best DFMP single-chunk setting at temperature 1 against the best baseline, with what the intervals say
+    (the paired difference on the shared episode seeds, :func:`~dfmp.deploy.eval.paired_difference_interval`)."""
+    from dfmp.deploy.eval import paired_difference_interval
+
     dfmp = {k: v for k, v in data.items() if v["policy"] == "dfmp"}
     base = {k: v for k, v in data.items() if v["policy"] != "dfmp"}
     if not dfmp:
@@ -212,11 +224,17 @@ def findings(cfg: PaperConfig, data: dict[str, dict]) -> list[str]:
         d, o = b[task], base[top][task]
         lo_d, hi_d = d["ci95"]
         lo_o, hi_o = o["ci95"]
-        verdict = ("ahead of" if lo_d > hi_o else "behind" if hi_d < lo_o else
-                   "level with (the intervals overlap)" if d["successes"] != o["successes"] else "tied with")
+        if len(d.get("per_episode", ())) == len(o.get("per_episode", ())) > 0:  # the same seeds: a paired verdict
+            delta, lo, hi = paired_difference_interval(d["per_episode"], o["per_episode"])
+            verdict = "ahead of" if lo > 0 else "behind" if hi < 0 else "level with"
+            paired = f"; paired difference {100 * delta:+.0f} points (95 % interval {100 * lo:+.0f} to {100 * hi:+.0f})"
+        else:
+            verdict = ("ahead of" if lo_d > hi_o else "behind" if hi_d < lo_o else
+                       "level with (the intervals overlap)" if d["successes"] != o["successes"] else "tied with")
+            paired = ""
         out.append(f"{task}: {best} is {verdict} the best baseline ({top}): {pct(d['successes'], d['episodes'])} "
                    f"({100 * lo_d:.0f}–{100 * hi_d:.0f} %) vs {pct(o['successes'], o['episodes'])} "
-                   f"({100 * lo_o:.0f}–{100 * hi_o:.0f} %), training {d['train_s']:.0f} s vs {o['train_s']:.0f} s.")
+                   f"({100 * lo_o:.0f}–{100 * hi_o:.0f} %){paired}, training {d['train_s']:.0f} s vs {o['train_s']:.0f} s.")
     ref = "bin, uniform, T 1"
     if ref in dfmp and best != ref:
         r = dfmp[ref]

@@ -196,6 +196,7 @@ def checkpoint_rollouts(cfg: PaperConfig, ws: Workspace, ckpt: Checkpoint, sampl
     from dfmp.sim.tasks import make_task
 
     n = int(n or cfg.rollouts)
+    sampling = ckpt.sampling_with(sampling)
     tag = run_tag(sampling, latency_steps, switch)
     path = ckpt.path / f"modes-n{n}-s{START_SEED}-t{cfg.eval_max_steps or 'task'}{tag}.json"
     if path.exists():
@@ -234,8 +235,9 @@ def actor_rollouts(cfg: PaperConfig, ws: Workspace, name: str) -> dict[str, Any]
     def compute() -> dict:
         task = make_task(TASK, robot=cfg.robot)
         try:
-            actor = (_Expert(task) if name == "expert" else
-                     _policy_actor(ws.train(TASK, policy).final, task, cfg.robot, cfg.device, sampling))
+            ck = None if name == "expert" else ws.train(TASK, policy).final
+            actor = (_Expert(task) if ck is None else
+                     _policy_actor(ck, task, cfg.robot, cfg.device, ck.sampling_with(sampling)))
             ws.log(f"multimodality: {n} rollouts of {name} from one {TASK} state")
             with torch_threads(1):
                 return rollouts(actor, task, n, cfg.eval_max_steps)

@@ -39,10 +39,17 @@ EVAL_SEED_OFFSET = 1000
 
 @dataclass(frozen=True)
 class Checkpoint:
-    """A snapshot of a run at ``step``: a folder ``InferencePolicy.load`` accepts."""
+    """A snapshot of a run at ``step``: a folder ``InferencePolicy.load`` accepts. ``sampling``: the sampling settings
+    its run was asked for (e.g. DFMP's temperature), applied at every evaluation under any given there: they are not
+    part of the run's digest, so a change of them re-evaluates but never retrains."""
 
     step: int
     path: Path
+    sampling: tuple[tuple[str, Any], ...] = ()
+
+    def sampling_with(self, sampling: dict[str, Any] | None) -> dict[str, Any] | None:
+        """The settings an evaluation runs with: the run's own, then ``sampling`` over them (None: as saved)."""
+        return {**dict(self.sampling), **(sampling or {})} or None
 
 
 @dataclass(frozen=True)
@@ -97,6 +104,12 @@ def run_tag(sampling: dict[str, Any] | None, latency_steps: int = 0, switch: str
     ``-lat<L>`` for a latency, ``-<switch>`` for a chunk switching; empty for the checkpoint as saved."""
     tag = "".join(f"-{k}{v}" for k, v in sorted((sampling or {}).items()))
     return tag + (f"-lat{latency_steps}" if latency_steps else "") + (f"-{switch}" if switch else "")
+
+
+def run_digest(spec: dict[str, Any]) -> str:
+    """8 hex digits naming a run's folder: a hash of what its weights depend on (the spec less ``sampling``)."""
+    trained = {k: v for k, v in spec.items() if k != "sampling"}
+    return hashlib.sha1(json.dumps(trained, sort_keys=True).encode()).hexdigest()[:8]
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -168,10 +181,18 @@ class Workspace:
     # ---- training ---------------------------------------------------------------------------
     def _spec(self, task: str, policy: str, tokenizer: str | None, vocab: int | None, preset: str | None,
               steps: int | None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+        """What a run is: its training inputs, policy config keys split into ``overrides`` (training) and
+        ``sampling`` (inference only, the policy's ``SAMPLING_KEYS``; present only when there are any)."""
+        from dfmp.train.policies import POLICIES
+
         c = self.cfg
-        return {"task": task, "policy": policy, "tokenizer": tokenizer, "vocab": vocab, "preset": preset or c.preset,
+        keys = {**self.policy_overrides(policy, tokenizer), **(overrides or {})}
+        inference = POLICIES.get(policy).SAMPLING_KEYS
+        spec = {"task": task, "policy": policy, "tokenizer": tokenizer, "vocab": vocab, "preset": preset or c.preset,
                 "steps": int(steps or c.steps), "batch_size": c.batch_size, "seed": c.seed, "episodes": c.episodes,
-                "robot": c.robot, "overrides": {**self.policy_overrides(policy, tokenizer), **(overrides or {})}}
+                "robot": c.robot, "overrides": {k: v for k, v in keys.items() if k not in inference}}
+        sampling = {k: v for k, v in keys.items() if k in inference}
+        return {**spec, "sampling": sampling} if sampling else spec
 
     def policy_overrides(self, policy: str, tokenizer: str | None) -> dict[str, Any]:
         """Policy config keys of a run: ``cfg.dfmp`` for DFMP (without ``label_sigma`` where ``tokenizer``
@@ -202,7 +223,7 @@ class Workspace:
         if steps is None and self.cfg.steps_of(policy) != self.cfg.steps:
             steps = self.cfg.steps_of(policy)  # a baseline trained for DFMP's wall time (cfg.baseline_steps)
         spec = self._spec(task, policy, tokenizer, vocab, preset, steps, overrides)
-        digest = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:8]
+        digest = run_digest(spec)
         label = policy if tokenizer in (None, "bin") and vocab in (None, self.cfg.vocab) else f"{policy}-{tokenizer}{vocab}"
         label += f"-{preset}" if preset not in (None, self.cfg.preset) else ""
         label = name or label
@@ -219,7 +240,7 @@ class Workspace:
                 snap.mkdir(parents=True, exist_ok=True)
                 for f in ("config.json", "model.safetensors"):
                     shutil.copy2(home / "train" / f, snap / f)
-            checkpoints.append(Checkpoint(step, snap))
+            checkpoints.append(Checkpoint(step, snap, tuple(sorted(spec.get("sampling", {}).items()))))
         _write_json(home / "spec.json", spec)
         walls = tuple(float(timing.get(str(s), float("nan"))) for s in snapshots)
         return TrainedRun(task, policy, label, home, tuple(checkpoints), walls)
@@ -243,7 +264,7 @@ class Workspace:
                 tokenizer=spec["tokenizer"], vocab=spec["vocab"], steps=spec["steps"], until=until, batch_size=c.batch_size,
                 device=c.device, seed=c.seed, val_fraction=0.0, val_every=10**9, checkpoint_every=10**9,
                 log_every=max(1, min(50, spec["steps"] // 10)), resume=resume, progress=False,
-                policy_overrides=spec["overrides"],
+                policy_overrides={**spec["overrides"], **spec.get("sampling", {})},
             ))
         return time.perf_counter() - t0
 
@@ -254,11 +275,13 @@ class Workspace:
 
         Returns ``EvalResult.to_json()`` plus ``successes`` (int) and ``per_episode`` success flags.
         Every checkpoint is evaluated on the same episode seeds (paired comparison). ``sampling``: DFMP
-        sampling settings applied to the loaded checkpoint (``InferencePolicy.set_sampling``; None: as saved).
+        sampling settings applied to the loaded checkpoint over its run's own (``InferencePolicy.set_sampling``,
+        :meth:`Checkpoint.sampling_with`; None: the run's own).
         ``latency_steps`` / ``switch``: simulated inference delay [ticks] and chunk switching (None: auto).
         """
         n = int(trials or self.cfg.trials)
         seed = self.cfg.seed + EVAL_SEED_OFFSET
+        sampling = ckpt.sampling_with(sampling)
         tag = run_tag(sampling, latency_steps, switch)
         path = ckpt.path / f"eval-{task}-n{n}-s{seed}-t{self.cfg.eval_max_steps or 'task'}{tag}.json"
         if path.exists():

@@ -160,19 +160,41 @@ class Tokenizer(nn.Module, ABC):
             raise TokenizerError(f"{self.name}: decode_local window must be >= 0 bins, got {window}")
         if window == 0:
             return self.decode(tokens)
+        tokens, logits = self._check_drawn(tokens, logits, "decode_local")
+        j = torch.arange(self.vocab_size, device=tokens.device)
+        return self._decode_within(tokens, logits, (j - tokens[..., None]).abs() <= window)
+
+    def decode_mode(self, tokens: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+        """Decode each token to the posterior mean of its value over the drawn token's whole mode.
+
+        As :meth:`decode_local`, with the window replaced by the mode the draw x_k fell in (:func:`mode_bins`):
+        a unimodal posterior decodes to its mean whatever bin was drawn (no draw noise is left), a posterior with
+        two separated modes (a gripper open or closed, a pillar passed left or right) decodes to the mean of the
+        drawn one and never to a value between them. (B, K) tokens, (B, K, V) logits -> (B, T_p, D_a).
+        """
+        if not self.ordinal:
+            self._token_values()  # raises the ordinal error
+        tokens, logits = self._check_drawn(tokens, logits, "decode_mode")
+        known = torch.isfinite(logits).all(-1, keepdim=True)
+        p = torch.where(known, logits, 0.0).softmax(-1)
+        return self._decode_within(tokens, logits, mode_bins(p, tokens))
+
+    def _check_drawn(self, tokens: torch.Tensor, logits: torch.Tensor, what: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """Validated (B, K) int64 tokens and (B, K, V) float32 logits on this module's device."""
         tokens = self._check_tokens(tokens)
         if tuple(logits.shape) != (*tokens.shape, self.vocab_size):
-            raise TokenizerError(f"{self.name}: decode_local expects logits of shape (B, K, V) = "
+            raise TokenizerError(f"{self.name}: {what} expects logits of shape (B, K, V) = "
                                  f"{(*tokens.shape, self.vocab_size)}, got {tuple(logits.shape)}")
-        with torch.no_grad():
-            x = tokens.to(self.fitted.device, torch.long)
-            logits = logits.to(self.fitted.device, torch.float32)
-            known = torch.isfinite(logits).all(-1, keepdim=True)  # (B, K, 1)
-            j = torch.arange(self.vocab_size, device=x.device)
-            near = (j - x[..., None]).abs() <= window  # (B, K, V)
-            own = j == x[..., None]
-            weight = torch.where(known, logits.masked_fill(~near, -math.inf).softmax(-1), own.float())
-            return self._decode_values((weight * self._token_values()).sum(-1))
+        return tokens.to(self.fitted.device, torch.long), logits.to(self.fitted.device, torch.float32)
+
+    @torch.no_grad()
+    def _decode_within(self, x: torch.Tensor, logits: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        """Posterior mean of each token's value over the bins ``keep`` (B, K, V) bool (which holds the drawn bin);
+        a row of logits that is not finite decodes to its drawn bin's own value."""
+        known = torch.isfinite(logits).all(-1, keepdim=True)  # (B, K, 1)
+        own = torch.arange(self.vocab_size, device=x.device) == x[..., None]
+        weight = torch.where(known, logits.masked_fill(~keep, -math.inf).softmax(-1), own.float())
+        return self._decode_values((weight * self._token_values()).sum(-1))
 
     def soft_targets(self, actions: torch.Tensor, sigma_bins: float) -> torch.Tensor:
         """Ordinal label smoothing: (B, T_p, D_a) actions -> (B, K, V) target distributions,
@@ -306,3 +328,37 @@ class Tokenizer(nn.Module, ABC):
 
     def extra_repr(self) -> str:
         return f"V={self.vocab_size}, D_a={self.action_dim}, T_p={self.horizon}, K={self.num_tokens}"
+
+
+MODE_PEAK_FLOOR = 0.05
+"""A local maximum of a posterior row is a mode's peak when its probability is at least this fraction of the row's
+highest (:func:`mode_bins`): the wiggles of a row's far tail are not modes."""
+MODE_DIP = 0.5
+"""Two neighbouring peaks are separate modes when the lowest bin between them has at most this fraction of the lower
+peak's probability (:func:`mode_bins`); a shallower dip is one mode with a notch."""
+
+
+def mode_bins(p: torch.Tensor, x: torch.Tensor, floor: float = MODE_PEAK_FLOOR, dip: float = MODE_DIP) -> torch.Tensor:
+    """The bins of the mode that bin x fell in: (..., V) probabilities, (...) int64 bins -> (..., V) bool.
+
+    Peaks are the local maxima with p >= ``floor`` · max p. Between two neighbouring peaks a and b the row splits at
+    the lowest bin m (the first if tied) when p_m <= ``dip`` · min(p_a, p_b); the split bin goes to the right-hand
+    mode. A mode runs from one split to the next (the first and last run to the row's ends), so every bin lies in
+    exactly one mode and a row with one peak is one mode.
+    """
+    v = p.shape[-1]
+    j = torch.arange(v, device=p.device).expand_as(p)
+    lower = torch.cat([torch.full_like(p[..., :1], -1.0), p[..., :-1]], -1)
+    upper = torch.cat([p[..., 1:], torch.full_like(p[..., :1], -1.0)], -1)
+    peak = (p > lower) & (p >= upper) & (p >= floor * p.amax(-1, keepdim=True))
+    prev = torch.where(peak, j, -1).cummax(-1).values  # the nearest peak at or left of each bin (-1: none)
+    nxt = torch.where(peak, j, v).flip(-1).cummin(-1).values.flip(-1)  # ... at or right of it (v: none)
+    gap = (prev >= 0) & (nxt < v) & ~peak  # strictly between two peaks; the gap is named by its left peak
+    gid = prev.clamp(min=0)
+    low = torch.full_like(p, math.inf).scatter_reduce(-1, gid, torch.where(gap, p, math.inf), "amin")
+    first = torch.full_like(j, v).scatter_reduce(-1, gid, torch.where(gap & (p == low.gather(-1, gid)), j, v), "amin")
+    split = gap & (j == first.gather(-1, gid))
+    sides = torch.minimum(p.gather(-1, gid), p.gather(-1, nxt.clamp(max=v - 1)))
+    split &= p <= dip * sides
+    mode = split.long().cumsum(-1)
+    return mode == mode.gather(-1, x[..., None].long())

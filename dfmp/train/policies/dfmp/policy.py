@@ -216,11 +216,11 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp label_sigma [bins] must be >= 0, got {cfg['label_sigma']!r}")
         window = cfg["decode_window"]
         if window != "auto":
-            if isinstance(window, bool) or not isinstance(window, int) or window < 0:
-                raise TrainError(f"dfmp decode_window is 'auto' or a whole number of bins >= 0, got {window!r}")
-            if window > 0 and not TOKENIZERS.get(cfg["tokenizer"]).ordinal:
-                raise TrainError(f"dfmp decode_window > 0 averages neighbouring bins: it needs an ordinal tokenizer "
-                                 f"(bin, quantile, dct), got {cfg['tokenizer']!r}")
+            if window != "mode" and (isinstance(window, bool) or not isinstance(window, int) or window < 0):
+                raise TrainError(f"dfmp decode_window is 'auto', 'mode' or a whole number of bins >= 0, got {window!r}")
+            if window != 0 and not TOKENIZERS.get(cfg["tokenizer"]).ordinal:
+                raise TrainError(f"dfmp decode_window {window!r} averages neighbouring bins: it needs an ordinal "
+                                 f"tokenizer (bin, quantile, dct), got {cfg['tokenizer']!r}")
         if int(cfg["samples"]) > MAX_SAMPLES:
             raise TrainError(f"dfmp samples must be <= {MAX_SAMPLES} (one network batch per chunk), got {cfg['samples']!r}")
         if int(cfg["samples"]) < 1 or not 0 <= int(cfg["consensus"]) <= int(cfg["samples"]):
@@ -228,13 +228,14 @@ class DFMPPolicy(Policy):
                              f"consensus={cfg['consensus']!r}")
 
     @property
-    def decode_window(self) -> int:
-        """The local-mean window in effect [bins]: ``decode_window``, with ``auto`` = V // 8 for an ordinal tokenizer
-        (bin, quantile, dct) and 0 (each token decodes to its bin) for the others."""
+    def decode_window(self) -> int | str:
+        """The decode in effect: a local-mean window [bins] (0: each token decodes to its bin) or ``"mode"`` (the
+        mean over the drawn token's mode); ``auto`` = V // 8 for an ordinal tokenizer (bin, quantile, dct) and 0
+        for the others."""
         w = self.config["decode_window"]
         if w == "auto":
             return self.vocab_size // AUTO_WINDOW_FRACTION if self.tokenizer.ordinal else 0
-        return int(w)
+        return w if w == "mode" else int(w)
 
     @property
     def unmask(self) -> str:
@@ -382,6 +383,8 @@ class DFMPPolicy(Policy):
             return self.tokenizer.decode(self.sample_tokens(cond, generator, steps, prefix, temperature, last_argmax))
         record = torch.full((cond.shape[0], self.num_tokens, self.vocab_size), math.nan, device=cond.device)
         tokens = self.sample_tokens(cond, generator, steps, prefix, temperature, last_argmax, record=record)
+        if window == "mode":
+            return self.tokenizer.decode_mode(tokens, record)
         return self.tokenizer.decode_local(tokens, record, window)
 
     @torch.no_grad()
