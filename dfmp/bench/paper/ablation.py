@@ -87,6 +87,8 @@ SETTINGS: tuple[Setting, ...] = (
             sampling=(*local_mean(1024), ("flow_steps", 6))),
     Setting("bin, mask, prefix-trained, confidence annealed, T 1", train=(*MASK, ("prefix_train", 0.5)),
             sampling=(*ANNEALED, *BIN)),
+    Setting("bin, mask, prefix-trained, confidence annealed, T 1, local mean ±8", train=(*MASK, ("prefix_train", 0.5)),
+            sampling=local_mean(8)),
     Setting("bin, mask, confidence, T 0.3", train=MASK, sampling=(("temperature", 0.3), ("unmask", "confidence"), *PLAIN)),
     Setting("dct, mask, confidence, T 1", train=(("tokenizer", "dct"), *MASK),
             sampling=(*T1, ("unmask", "confidence"), *PLAIN)),

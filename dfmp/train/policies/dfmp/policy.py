@@ -44,7 +44,8 @@ Config keys (all optional; unknown keys are refused):
     ``decode_window`` ("auto": V // 8 bins for an ordinal tokenizer, else 0; 0: a token decodes to its bin; w > 0:
     to the posterior mean over the bins within ±w of the drawn one, :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`,
     ordinal tokenizers only: the draw picks the mode, the local mean removes the bin-to-bin noise of a draw within
-    it; see :data:`AUTO_WINDOW_FRACTION`),
+    it; "mode": the mean over the drawn token's whole mode, :meth:`~dfmp.train.tokenizers.Tokenizer.decode_mode`;
+    see :data:`AUTO_WINDOW_FRACTION`),
     ``prefix_sigma`` (0.05, normalized action units: how closely a draw of a tokenizer without per-step tokens, dct,
     is steered to match the plan's executed steps, :meth:`~dfmp.train.tokenizers.Tokenizer.prefix_guidance`),
     ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
@@ -93,8 +94,10 @@ LAYOUTS = ("auto", "step", "spectral", "sequence")
 AUTO_WINDOW_FRACTION = 8
 """``decode_window: auto`` = V // 8 bins (±1/16 of a dimension's range for bin). In the paper bench's single-chunk
 ablation (rank profile, V = 64, 50 episodes each) the window took one chunk at temperature 1 from 8 / 50 to 33 / 50 on
-pick_place and from 41 / 50 to 49 / 50 on avoid (±2: 22, 47; ±4: 28, 48; the whole vocabulary: 32, 47); a window,
-unlike the whole vocabulary's mean, never averages two values further apart than it (a gripper's open and closed)."""
+pick_place and from 41 / 50 to 49 / 50 on avoid (±2: 22, 47; ±4: 28, 48; the whole vocabulary: 32, 47; the drawn
+token's mode, ``"mode"``: 24, 49); a window, unlike the whole vocabulary's mean, never averages two values further
+apart than it (a gripper's open and closed). At 100 episodes against flow on the same seeds: pick_place 58 vs 43
+(paired difference +15 points, 95 % +2 to +27), avoid 98 vs 99."""
 MAX_SAMPLES = 1024
 """Largest ``samples`` (chunks drawn per inference and voted on): refused above, before allocating."""
 
