@@ -176,3 +176,19 @@ def test_a_runs_digest_leaves_out_its_sampling_settings(tmp_path: Path):
     ck = Checkpoint(1, tmp_path, tuple(sorted(hot["sampling"].items())))
     assert ck.sampling_with({"decode_window": 0}) == {**hot["sampling"], "decode_window": 0}
     assert Checkpoint(1, tmp_path).sampling_with(None) is None
+
+
+def test_a_run_resumes_after_its_sampling_settings_changed(tmp_path: Path):
+    """A run trained in slices keeps training when the profile's DFMP sampling changed between slices (the trainer
+    refuses a resume that asks for other policy keys; sampling keys do not change the weights)."""
+    from dfmp.bench.paper.workspace import Workspace
+
+    cold = get_profile("tiny").replace(root=tmp_path, dfmp=(("loss", "ce"), ("temperature", 0.3)))
+    hot = cold.replace(dfmp=(("loss", "ce"), ("temperature", 1.0)))
+    a, b = Workspace(cold, tmp_path / "fig"), Workspace(hot, tmp_path / "fig")
+    spec_a, spec_b = (ws._spec("avoid", "dfmp", "bin", 16, None, None) for ws in (a, b))
+    home = tmp_path / "run"
+    a._train_slice(spec_a, home, 1, "dfmp")
+    b._train_slice(spec_b, home, 2, "dfmp")  # a resume: refused before the sampling keys were left out of it
+    saved = json.loads((home / "train" / "config.json").read_text())
+    assert saved["step"] == 2 and saved["policy_config"]["temperature"] == 0.3  # the run keeps what it was saved with

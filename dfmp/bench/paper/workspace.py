@@ -264,7 +264,9 @@ class Workspace:
                 tokenizer=spec["tokenizer"], vocab=spec["vocab"], steps=spec["steps"], until=until, batch_size=c.batch_size,
                 device=c.device, seed=c.seed, val_fraction=0.0, val_every=10**9, checkpoint_every=10**9,
                 log_every=max(1, min(50, spec["steps"] // 10)), resume=resume, progress=False,
-                policy_overrides={**spec["overrides"], **spec.get("sampling", {})},
+                # a resumed slice keeps the saved sampling keys (evaluation applies the run's own, Checkpoint.sampling):
+                # asking for others would make the resume refuse a run whose training they do not change
+                policy_overrides=spec["overrides"] if resume else {**spec["overrides"], **spec.get("sampling", {})},
             ))
         return time.perf_counter() - t0
 
