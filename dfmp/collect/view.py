@@ -63,6 +63,8 @@ from dfmp.messages import (
 )
 
 log = logging.getLogger("dfmp.collect.view")
+STOP_TIMEOUT_S = 60.0
+"""How long closing a live view may take [s] before the command goes on (with a warning)."""
 
 DEFAULT_PORT = 8765
 
@@ -367,7 +369,7 @@ def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any
     finally:
         stop.set()
         if poller.is_alive():
-            poller.join(5.0)
+            poller.join(STOP_TIMEOUT_S)  # it calls into the bus: gone before the bus closes
         for ring in rings:
             ring.undeclare()
         node.close()
@@ -501,4 +503,9 @@ def background_view(robot_id: str | None, port: int = DEFAULT_PORT, host: str = 
         yield port_box[0]
     finally:
         stop.set()
-        th.join(10.0)
+        # the view must be closed before the command returns: a thread still inside the bus's or the server's Rust
+        # code when the interpreter finalizes aborts the process ("FATAL: exception not rethrown", exit -6), which
+        # a loaded 2-core host hit after a 10 s wait
+        th.join(STOP_TIMEOUT_S)
+        if th.is_alive():
+            log.warning("the live view did not stop within %.0f s", STOP_TIMEOUT_S)
