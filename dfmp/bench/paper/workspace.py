@@ -231,6 +231,7 @@ class Workspace:
         timing_file = home / "timing.json"
         timing: dict[str, float] = json.loads(timing_file.read_text()) if timing_file.exists() else {}
         checkpoints = []
+        sampling = tuple(sorted(spec.get("sampling", {}).items()))
         snapshots = self.cfg.checkpoint_steps() if steps is None else [int(steps)]
         for step in snapshots:
             snap = home / f"step_{step:06d}"
@@ -240,7 +241,7 @@ class Workspace:
                 snap.mkdir(parents=True, exist_ok=True)
                 for f in ("config.json", "model.safetensors"):
                     shutil.copy2(home / "train" / f, snap / f)
-            checkpoints.append(Checkpoint(step, snap, tuple(sorted(spec.get("sampling", {}).items()))))
+            checkpoints.append(Checkpoint(step, snap, sampling))
         _write_json(home / "spec.json", spec)
         walls = tuple(float(timing.get(str(s), float("nan"))) for s in snapshots)
         return TrainedRun(task, policy, label, home, tuple(checkpoints), walls)
