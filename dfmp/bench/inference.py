@@ -2,8 +2,8 @@
 
 Rows (batch 1, CPU, ``torch`` threads as set; random weights, which latency does not depend on):
 
-* paper-size DFMP chunk (U-Net [256, 512, 1024], bin tokenizer, V = 256, 10 Euler steps) on the default
-  path (:func:`dfmp.train.inference.prepare_for_inference` with ``FAST_DTYPE`` / ``FAST_COMPILE``; the
+* paper-size DFMP chunk (U-Net [256, 512, 1024], bin tokenizer, V = 256, 10 Euler steps, and
+  :data:`FEW_STEPS`) on the default path (:func:`dfmp.train.inference.prepare_for_inference` with ``FAST_DTYPE`` / ``FAST_COMPILE``; the
   row names the dtype and compile it resolved to on this machine), in eager fp32, and 100-step DDPM on the
   same network in eager fp32 and on the default path; their ratios;
 * the demo-size (``cpu_small``) chunk with the demo's sampling (16 samples, consensus of 8) and with 1 sample,
@@ -14,7 +14,8 @@ Rows (batch 1, CPU, ``torch`` threads as set; random weights, which latency does
   max / mean |action difference| in normalized units ([-1, 1] spans a joint's training range), over
   ``OBSERVATIONS`` random observations. With ``DFMP_BENCH_CHECKPOINT=<run folder>`` the same comparison
   runs on that trained checkpoint through ``InferencePolicy`` (its sampling settings), in robot units
-  (radians for joint actions).
+  (radians for joint actions); ``DFMP_BENCH_DTYPE=int8`` (or ``bf16``) replaces the default path's dtype
+  there, e.g. to see int8's error on a small trained network that ``auto`` keeps in fp32.
 
 Timings alternate the variants call by call (median of each), so load from other jobs on a shared CPU
 skews them alike. Run: ``python -m dfmp.bench inference`` (``DFMP_BENCH_QUICK=1`` fewer repeats,
@@ -82,22 +83,32 @@ def _label(how: tuple[str, bool]) -> str:
     return f"default path ({how[0]}{', compiled' if how[1] else ', eager'})"
 
 
+FEW_STEPS = 4
+"""The fewer-steps row of :func:`bench_paper`: Euler steps at which 100-step DDPM on the same path is 25x the calls."""
+
+
 def bench_paper() -> list[dict]:
     fast, shapes, how = _prepared("dfmp", "paper", True)
+    few, _, _ = _prepared("dfmp", "paper", True, {"flow_steps": FEW_STEPS})
     eager, _, _ = _prepared("dfmp", "paper", False)
     ddpm, dshapes, _ = _prepared("diffusion", "paper", False)
     ddpm_fast, _, _ = _prepared("diffusion", "paper", True)
-    t = _interleaved_s({"fast": _caller(fast, shapes), "eager": _caller(eager, shapes)}, 3 if quick() else 10)
+    t = _interleaved_s({"fast": _caller(fast, shapes), "few": _caller(few, shapes), "eager": _caller(eager, shapes)},
+                       3 if quick() else 10)
     d = _interleaved_s({"ddpm": _caller(ddpm, dshapes), "ddpm_fast": _caller(ddpm_fast, dshapes)}, 1 if quick() else 3)
     name = "paper DFMP chunk (bin, 10 steps) B=1"
+    few_name = f"paper DFMP chunk (bin, {FEW_STEPS} steps) B=1, {_label(how)}"
     return [
         row("inference", f"{name}, {_label(how)}", t["fast"] * 1e3, "ms", "<= 100 ms"),
         row("inference", f"{name}, eager fp32", t["eager"] * 1e3, "ms"),
+        row("inference", few_name, t["few"] * 1e3, "ms", "<= 100 ms"),
         row("inference", "paper DDPM-100 chunk, same network, eager fp32", d["ddpm"] * 1e3, "ms"),
         row("inference", f"paper DDPM-100 chunk, same network, {_label(how)}", d["ddpm_fast"] * 1e3, "ms"),
         row("inference", "paper DFMP default path speed-up vs DFMP eager fp32", t["eager"] / t["fast"], "x"),
         row("inference", "paper DFMP default path speed-up vs DDPM-100 eager fp32", d["ddpm"] / t["fast"], "x", ">= 25x"),
         row("inference", "paper DFMP vs DDPM-100, both on the default path", d["ddpm_fast"] / t["fast"], "x"),
+        row("inference", f"paper DFMP {FEW_STEPS} steps vs DDPM-100, both on the default path",
+            d["ddpm_fast"] / t["few"], "x", ">= 25x"),
     ]
 
 
@@ -150,7 +161,8 @@ def bench_checkpoint_error(run_dir: str) -> list[dict]:
     from dfmp.train.inference import FAST_COMPILE, FAST_DTYPE, InferencePolicy
 
     eager = InferencePolicy.load(run_dir, device="cpu", dtype="fp32", compile=False)
-    fast = InferencePolicy.load(run_dir, device="cpu", dtype=FAST_DTYPE, compile=FAST_COMPILE)
+    dtype = os.environ.get("DFMP_BENCH_DTYPE", FAST_DTYPE)
+    fast = InferencePolicy.load(run_dir, device="cpu", dtype=dtype, compile=FAST_COMPILE)
     fast.warm_up()
     s = eager.shapes
     lo, hi = (eager.normalizers["state"].min.numpy(), eager.normalizers["state"].max.numpy())
@@ -174,7 +186,7 @@ def bench_checkpoint_error(run_dir: str) -> list[dict]:
     return [row("inference", f"{name}: max |action error|", err.max(), "robot units (rad)"),
             row("inference", f"{name}: mean |action error|", err.mean(), "robot units (rad)"),
             row("inference", f"{name}: chunks identical", 100 * float(np.mean([e.max() == 0 for e in errs])), "%"),
-            row("inference", "checkpoint chunk p50, default path", 1e3 * statistics.median(times["fast"]), "ms"),
+            row("inference", f"checkpoint chunk p50, default path ({fast.dtype})", 1e3 * statistics.median(times["fast"]), "ms"),
             row("inference", "checkpoint chunk p50, eager fp32", 1e3 * statistics.median(times["eager"]), "ms")]
 
 

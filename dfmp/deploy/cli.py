@@ -23,8 +23,9 @@ import typer
 from dfmp.cli import fail, parse_settings
 from dfmp.errors import DfmpError
 
-DTYPE_HELP = ("U-Net weights: auto (default: bf16 GEMMs for a paper-size network on a CPU with native bf16, "
-              "else fp32), fp32 (the exact reference) or bf16.")
+DTYPE_HELP = ("U-Net weights: auto (default: for a paper-size network on a CPU, bf16 GEMMs where the CPU has "
+              "native bf16, else int8 weights; fp32 otherwise), fp32 (the exact reference), bf16, or int8 "
+              "(int8 weights, bf16 products; CPU only).")
 COMPILE_HELP = ("torch.compile the U-Net (default: on for a CPU device, off on a GPU; --no-compile for eager): "
                 "faster chunks after a warm-up of seconds to minutes.")
 SWITCH_HELP = ("Chunk switching: auto (default: prefix for a policy that can continue a plan, DFMP; else replace), "

@@ -8,12 +8,13 @@
 ``state_window`` is (T_o, D_o) float in robot units, oldest first; each ``images/<cam>`` is
 (T_o, H, W, 3) uint8. Row ``action_start = T_o - 1`` of the chunk is the action for the latest
 observation. ``dtype="bf16"`` stores the U-Net's convolution weights in bfloat16 (half the bytes
-read per step, which is what batch-1 latency on a CPU is bound by); activations, normalization and
-the sampler stay fp32.
+read per step, which is what batch-1 latency on a CPU is bound by); ``dtype="int8"`` keeps an int8 copy
+of them with one scale per output channel and multiplies in bf16 (a quarter of the bytes; CPU only);
+activations, normalization and the sampler stay fp32.
 
 The fast path: ``dfmp eval`` / ``dfmp deploy`` load with :data:`FAST_DTYPE` and :data:`FAST_COMPILE`
-(``InferencePolicy.load``'s own defaults stay eager fp32): ``dtype="auto"`` (bf16 GEMMs only where the
-CPU has native bf16 and the network is large, see :func:`resolve_dtype`) and ``compile=None`` (compile on
+(``InferencePolicy.load``'s own defaults stay eager fp32): ``dtype="auto"`` (for a large network on a CPU: bf16
+GEMMs where the CPU has native bf16, else int8 weights, see :func:`resolve_dtype`) and ``compile=None`` (compile on
 CPU, see :func:`resolve_compile`); :meth:`InferencePolicy.warm_up` compiles before the first real
 observation. ``python -m dfmp.bench train`` times it against eager fp32 and states its action error.
 """
@@ -33,15 +34,19 @@ from dfmp.train.networks.unet1d import (
     MatmulConvTranspose1d,
     cast_conv_weights,
     compile_networks,
+    quantize_conv_weights,
 )
 from dfmp.train.policies import make_policy
 from dfmp.train.policies.base import Policy, PolicyShapes
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+"""The float dtypes the U-Net convolution weights can be stored in."""
+DTYPE_NAMES = (*DTYPES, "int8")
+"""What ``dtype`` may name besides ``"auto"``: ``"int8"`` is int8 weights with bf16 products (CPU only)."""
 AUTO_BF16_BYTES = 32 * 2**20
-"""``dtype="auto"`` picks bf16 on a CPU with native bf16 GEMMs when the fp32 convolution weights exceed
-this (paper size: ~260 MB, where bf16 halved the time of a step on an AMX CPU; the small CPU size is
-faster in fp32)."""
+"""``dtype="auto"`` leaves fp32 for bf16 or int8 weights on a CPU when the fp32 convolution weights reach
+this (paper size: ~260 MB, where bf16 halved the time of a step on an AMX CPU and int8 nearly halved it on
+an AVX2 CPU; the small CPU size is as fast or faster in fp32)."""
 FAST_DTYPE = "auto"
 """The dtype ``dfmp eval`` / ``dfmp deploy`` load with unless told otherwise (``--dtype fp32`` opts out)."""
 FAST_COMPILE: bool | None = None
@@ -60,14 +65,20 @@ def native_bf16_cpu() -> bool:
 
 
 def resolve_dtype(dtype: str, policy: torch.nn.Module, device: torch.device) -> str:
-    """``"auto"`` -> ``"bf16"`` on a CPU with :func:`native_bf16_cpu` for a network whose convolution weights
-    reach :data:`AUTO_BF16_BYTES`, else ``"fp32"``; other names are returned (TrainError for an unknown one)."""
-    if dtype not in (*DTYPES, "auto"):
-        raise TrainError(f"dtype must be one of {sorted(DTYPES) + ['auto']}, got {dtype!r}")
+    """``"auto"`` -> for a network whose convolution weights reach :data:`AUTO_BF16_BYTES` on a CPU: ``"bf16"``
+    where the CPU has :func:`native_bf16_cpu`, else ``"int8"`` (measured on an AVX2-only AMD EPYC, paper-size
+    DFMP chunk, one thread: int8 1.9x faster than fp32, where bf16 was 1.6x slower); ``"fp32"`` otherwise.
+    Other names are returned; TrainError for an unknown one, or for ``"int8"`` off a CPU."""
+    if dtype not in (*DTYPE_NAMES, "auto"):
+        raise TrainError(f"dtype must be one of {[*DTYPE_NAMES, 'auto']}, got {dtype!r}")
+    if dtype == "int8" and device.type != "cpu":
+        raise TrainError(f"dtype 'int8' runs on a CPU only (PyTorch's weight-only int8 kernel), not on "
+                         f"{str(device)!r}; use --dtype auto, fp32 or bf16")
     if dtype != "auto":
         return dtype
-    big = conv_weight_bytes(policy) >= AUTO_BF16_BYTES
-    return "bf16" if device.type == "cpu" and big and native_bf16_cpu() else "fp32"
+    if device.type != "cpu" or conv_weight_bytes(policy) < AUTO_BF16_BYTES:
+        return "fp32"
+    return "bf16" if native_bf16_cpu() else "int8"
 
 
 def resolve_compile(compile: bool | None, device: torch.device) -> bool:
@@ -79,11 +90,14 @@ def resolve_compile(compile: bool | None, device: torch.device) -> bool:
 def prepare_for_inference(policy: torch.nn.Module, device: torch.device, dtype: str = "fp32",
                           compile: bool | None = False) -> tuple[str, bool]:
     """Put an eval-mode ``policy`` (on ``device``) on the inference path in place: resolve and apply ``dtype``
-    (:func:`resolve_dtype`, :func:`~dfmp.train.networks.unet1d.cast_conv_weights`) and ``compile``
+    (:func:`resolve_dtype`, :func:`~dfmp.train.networks.unet1d.cast_conv_weights` or
+    :func:`~dfmp.train.networks.unet1d.quantize_conv_weights`) and ``compile``
     (:func:`resolve_compile`, :func:`~dfmp.train.networks.unet1d.compile_networks`, frozen for bf16 weights,
     where freezing was measured to pay). Returns the (dtype, compiled) applied. The benchmarks time exactly this."""
     dtype = resolve_dtype(dtype, policy, device)
-    if dtype != "fp32":
+    if dtype == "int8":
+        quantize_conv_weights(policy)
+    elif dtype != "fp32":
         cast_conv_weights(policy, DTYPES[dtype])
     compiled = resolve_compile(compile, device)
     if compiled:
@@ -139,14 +153,14 @@ class InferencePolicy:
              compile: bool | None = False) -> InferencePolicy:
         """Rebuild the policy from ``config.json`` and its EMA weights from ``model.safetensors``.
 
-        device: ``"cpu"``, ``"cuda"``… (default CUDA if available); dtype: ``"fp32"``, ``"bf16"`` or
-        ``"auto"`` (:func:`resolve_dtype`); compile: ``torch.compile`` the U-Net
+        device: ``"cpu"``, ``"cuda"``… (default CUDA if available); dtype: ``"fp32"``, ``"bf16"``, ``"int8"``
+        (CPU) or ``"auto"`` (:func:`resolve_dtype`); compile: ``torch.compile`` the U-Net
         (:func:`dfmp.train.networks.unet1d.compile_networks`; None: :func:`resolve_compile`): the first
         prediction then takes seconds to minutes (:meth:`warm_up`), later ones are faster (``bench/train.py``).
         ``dfmp eval`` / ``deploy`` pass :data:`FAST_DTYPE` and :data:`FAST_COMPILE`.
         """
-        if dtype not in (*DTYPES, "auto"):
-            raise TrainError(f"dtype must be one of {sorted(DTYPES) + ['auto']}, got {dtype!r}")
+        if dtype not in (*DTYPE_NAMES, "auto"):
+            raise TrainError(f"dtype must be one of {[*DTYPE_NAMES, 'auto']}, got {dtype!r}")
         config = ckpt.load_config(run_dir)
         dev = inference_device(device)
         shapes = PolicyShapes.from_json(config["shapes"])

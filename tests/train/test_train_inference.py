@@ -37,6 +37,9 @@ def test_round_trip_predicts_chunks_in_robot_units(tmp_path, dataset, name):
     assert chunk.shape == (16, 2) and chunk.dtype == np.float32
     again = policy.predict(window, generator=torch.Generator().manual_seed(0))
     np.testing.assert_array_equal(chunk, again)
+    # int8 weights for every policy type (layers whose K the int8 kernel cannot take stay float)
+    int8 = InferencePolicy.load(run, device="cpu", dtype="int8").predict(window, generator=torch.Generator().manual_seed(0))
+    assert int8.shape == (16, 2) and np.isfinite(int8).all()
     # robot units: the same sample through the normalized path, un-normalized by the checkpoint's stats
     obs = policy.obs_tensors(window)
     norm = policy.policy.predict_normalized(obs, generator=torch.Generator().manual_seed(0))[0].numpy()
@@ -102,12 +105,70 @@ def test_fast_path_settings_resolve_per_device_and_cpu(monkeypatch, tmp_path, da
     policy = InferencePolicy.load(tiny_run(dataset, tmp_path / "a", "dfmp"), device="cpu").policy
     assert inference.resolve_dtype("auto", policy, cpu) == "fp32"  # tiny: below AUTO_BF16_BYTES on any CPU
     monkeypatch.setattr(inference, "AUTO_BF16_BYTES", 0)
-    for native, want in ((True, "bf16"), (False, "fp32")):
+    for native, want in ((True, "bf16"), (False, "int8")):
         monkeypatch.setattr(inference, "native_bf16_cpu", lambda n=native: n)
         assert inference.resolve_dtype("auto", policy, cpu) == want
         assert inference.resolve_dtype("auto", policy, gpu) == "fp32" and inference.resolve_dtype("bf16", policy, cpu) == "bf16"
     with pytest.raises(TrainError, match="dtype must be one of"):
         inference.resolve_dtype("fp16", policy, cpu)
+    with pytest.raises(TrainError, match="'int8' runs on a CPU only.*'cuda'"):
+        inference.resolve_dtype("int8", policy, gpu)
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_int8_weights_sample_what_fp32_does_up_to_rounding(tmp_path, dataset, compiled):
+    """``dtype="int8"``: the state dict is untouched (an int8 copy sits beside each convolution weight), one
+    network call stays within the quantization error of fp32, and with the same seed the chunk agrees with the
+    fp32 one to a bin nearly everywhere (a token flips only where two logits were within rounding)."""
+    run = tiny_run(dataset, tmp_path / "q", "dfmp")
+    window = {"state": np.array([[0.1, 0.05], [0.13, 0.07]], np.float32)}
+    fp32 = InferencePolicy.load(run, device="cpu")
+    int8 = InferencePolicy.load(run, device="cpu", dtype="int8", compile=compiled)
+    assert int8.dtype == "int8" and int8.compiled == compiled
+    conv = int8.policy.net.down[0][0].blocks[1][0]
+    assert conv.int8[0].dtype == torch.int8 and conv.weight.dtype == torch.float32
+    for k, v in fp32.policy.state_dict().items():
+        assert torch.equal(v, int8.policy.state_dict()[k]), k
+    int8.warm_up()
+    p = fp32.policy
+    x = torch.randint(0, p.vocab_size, (1, p.num_tokens), generator=torch.Generator().manual_seed(0))
+    t, cond = torch.full((1,), 0.4), torch.randn(1, p.cond_dim, generator=torch.Generator().manual_seed(1))
+    with torch.inference_mode():
+        want = p.posterior_logits(x, t, cond, p.input_table())
+        got = int8.policy.posterior_logits(x, t, cond, int8.policy.input_table())
+    err = (got - want).abs().max().item()
+    assert 0 < err < 0.05 * want.abs().max().item()   # int8 is not fp32, and not far from it
+    a = fp32.predict(window, generator=torch.Generator().manual_seed(3))
+    b = int8.predict(window, generator=torch.Generator().manual_seed(3))
+    stats = load_config(run)["normalizer"]["action"]
+    width = (np.array(stats["max"]) - np.array(stats["min"])) / 16
+    assert b.shape == (16, 2) and np.isfinite(b).all() and np.mean(np.abs(a - b) <= width + 1e-6) >= 0.9
+
+
+def test_int8_convolutions_match_the_float_ones_within_half_a_step_per_weight():
+    """Each int8 weight is within s/2 of its float value (s = max|row| / 127), so an output row is within
+    sum_k |x_k| · s/2 of the float product (plus bf16 rounding of the input): checked for both conv types."""
+    from dfmp.train.networks.unet1d import MatmulConv1d, MatmulConvTranspose1d, quantize_conv_weights
+
+    torch.manual_seed(0)
+    for conv, x in ((MatmulConv1d(24, 40, 5, padding=2), torch.randn(2, 24, 8)),
+                    (MatmulConvTranspose1d(24, 40, 4, 2, 1), torch.randn(2, 24, 4))):
+        with torch.inference_mode():
+            want = conv(x)
+            quantize_conv_weights(conv)
+            got = conv(x)
+        assert got.shape == want.shape and got.dtype == torch.float32
+        q, scale = conv.int8
+        dequant = q.float() * scale.float()[:, None]
+        assert ((dequant - conv.gemm_weight()).abs() <= scale.float()[:, None] * 0.5 + 1e-7).all()
+        bound = x.abs().sum() * scale.float().max() * 0.5 + 0.02 * want.abs().max()
+        assert 0 < (got - want).abs().max() < bound
+    odd = MatmulConv1d(7, 16, 5, padding=2)   # K = 35: the int8 kernel needs K % 8 == 0 (35 crashed it)
+    x = torch.randn(1, 7, 16)
+    with torch.inference_mode():
+        want = odd(x)
+        quantize_conv_weights(odd)
+        assert odd.int8 is None and torch.equal(odd(x), want)
 
 
 def test_sampling_settings_change_on_a_loaded_checkpoint_and_bad_ones_are_refused(tmp_path, dataset):

@@ -134,7 +134,61 @@ class SinusoidalEmbedding(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
-class MatmulConv1d(nn.Conv1d):
+@torch.library.custom_op("dfmp::int8_linear", mutates_args=())
+def int8_linear(x: Tensor, qweight: Tensor, scale: Tensor) -> Tensor:
+    """x (M, K) float times the int8 weight (N, K) with its per-row scale (N,) bf16, transposed -> (M, N) in
+    x's dtype: ``x @ (qweight · scale[:, None]).T``, the product in bf16 by PyTorch's weight-only int8 CPU
+    kernel (``_weight_int8pack_mm``). A custom op so that the compiler hands the kernel the contiguous rows
+    it requires (inductor's own lowering may pass a strided view, which the kernel refuses)."""
+    return torch._weight_int8pack_mm(x.to(torch.bfloat16).contiguous(), qweight, scale).to(x.dtype)
+
+
+@int8_linear.register_fake
+def _int8_linear_shape(x: Tensor, qweight: Tensor, scale: Tensor) -> Tensor:
+    return x.new_empty(x.shape[0], qweight.shape[0])
+
+
+class _GemmConv:
+    """What :class:`MatmulConv1d` and :class:`MatmulConvTranspose1d` share: the convolution as one GEMM
+    ``(M, K) -> (M, N)`` against a weight viewed as (N, K), in the weight's dtype or in int8.
+
+    :meth:`quantize_int8` keeps, beside the float weight (the state dict is unchanged), a copy with one
+    symmetric int8 scale per output row: ``q = round(w / s)``, ``s = max|w_row| / 127``, so every weight is
+    within s/2 of its float value. A batch-1 step then reads a quarter of fp32's bytes. A layer whose K is
+    not a multiple of :attr:`INT8_K_MULTIPLE` keeps its float weight.
+    """
+
+    int8: tuple[Tensor, Tensor] | None = None
+    """(qweight (N, K) int8, scale (N,) bf16) after :meth:`quantize_int8`, else None."""
+
+    def gemm_weight(self) -> Tensor:
+        raise NotImplementedError
+
+    INT8_K_MULTIPLE = 8
+    """PyTorch's int8 CPU kernel needs K (C_in·k) a multiple of this: measured, K = 33 gave NaN, 35 and 36 a
+    segmentation fault. Such a layer (e.g. the 7-D action input of a continuous policy) stays float."""
+
+    def quantize_int8(self) -> None:
+        w = self.gemm_weight().detach().float()
+        if w.shape[1] % self.INT8_K_MULTIPLE:
+            self.int8 = None
+            return
+        # the kernel takes bf16 scales: round max|w_row| / 127 up to a bf16 value (x (1 + 2^-7) outweighs
+        # bf16's rounding of at most 2^-8), so that |w| / s <= 127 and every weight is within s/2
+        scale = (w.abs().amax(dim=1).clamp_min(1e-12) / 127.0 * (1 + 2**-7)).to(torch.bfloat16)
+        q = torch.round(w / scale.float()[:, None]).clamp(-127, 127).to(torch.int8).contiguous()
+        self.int8 = (q, scale)
+
+    def gemm(self, cols: Tensor, bias: Tensor | None) -> Tensor:
+        """cols (M, K) -> (M, N) in cols' dtype, plus ``bias`` (N,) when given."""
+        if self.int8 is not None:
+            out = int8_linear(cols, *self.int8)
+            return out if bias is None else out + bias.to(out.dtype)
+        w = self.gemm_weight()
+        return F.linear(cols.to(w.dtype), w, None if bias is None else bias.to(w.dtype)).to(cols.dtype)
+
+
+class MatmulConv1d(_GemmConv, nn.Conv1d):
     """``nn.Conv1d`` (same parameters and state dict) computed as im2col + one matrix product.
 
     At batch 1 the U-Net reads every weight once per step; on CPU PyTorch's direct Conv1d kernels
@@ -151,19 +205,21 @@ class MatmulConv1d(nn.Conv1d):
             return super().forward(x)
         return self.matmul_forward(x)
 
+    def gemm_weight(self) -> Tensor:
+        return self.weight.reshape(self.out_channels, -1)
+
     def matmul_forward(self, x: Tensor) -> Tensor:
-        """x (B, C_in, T) -> (B, C_out, T_out) by im2col + GEMM (differentiable)."""
+        """x (B, C_in, T) -> (B, C_out, T_out) by im2col + GEMM (differentiable in float weights)."""
         k, stride, pad = self.kernel_size[0], self.stride[0], self.padding[0]
         if pad:
             x = F.pad(x, (pad, pad))
         cols = x.unfold(2, k, stride)  # (B, C_in, T_out, k)
         b, c, t_out, _ = cols.shape
-        cols = cols.permute(0, 2, 1, 3).reshape(b * t_out, c * k).to(self.weight.dtype)
-        out = F.linear(cols, self.weight.reshape(self.out_channels, c * k), self.bias).to(x.dtype)
+        out = self.gemm(cols.permute(0, 2, 1, 3).reshape(b * t_out, c * k), self.bias)
         return out.reshape(b, t_out, self.out_channels).transpose(1, 2)
 
 
-class MatmulConvTranspose1d(nn.ConvTranspose1d):
+class MatmulConvTranspose1d(_GemmConv, nn.ConvTranspose1d):
     """``nn.ConvTranspose1d`` (same state dict) as one matrix product plus an overlap-add (``F.fold``).
 
     Weight (C_in, C_out, k) is viewed as (C_in, C_out·k): each input step emits k output taps that
@@ -176,12 +232,14 @@ class MatmulConvTranspose1d(nn.ConvTranspose1d):
             return super().forward(x, output_size)
         return self.matmul_forward(x)
 
+    def gemm_weight(self) -> Tensor:
+        return self.weight.reshape(self.in_channels, -1).t()
+
     def matmul_forward(self, x: Tensor) -> Tensor:
         """x (B, C_in, T) -> (B, C_out, stride·(T-1) + k - 2·padding) by GEMM + overlap-add."""
         k, stride, pad = self.kernel_size[0], self.stride[0], self.padding[0]
         b, c_in, t = x.shape
-        w = self.weight.reshape(c_in, self.out_channels * k).t()
-        taps = F.linear(x.transpose(1, 2).to(w.dtype), w).to(x.dtype)  # (B, T, C_out·k)
+        taps = self.gemm(x.transpose(1, 2).reshape(b * t, c_in), None).reshape(b, t, -1)  # (B, T, C_out·k)
         full = (t - 1) * stride + k
         out = F.fold(taps.transpose(1, 2), output_size=(1, full), kernel_size=(1, k), stride=(1, stride))
         out = out.reshape(b, self.out_channels, full)[:, :, pad : full - pad]
@@ -418,6 +476,16 @@ def cast_conv_weights(module: nn.Module, dtype: torch.dtype) -> nn.Module:
     for m in module.modules():
         if isinstance(m, MatmulConv1d | MatmulConvTranspose1d):
             m.to(dtype)
+    return module
+
+
+def quantize_conv_weights(module: nn.Module) -> nn.Module:
+    """Give every U-Net convolution of ``module`` (any policy) an int8 copy of its weight for batch-1 CPU
+    inference (:meth:`_GemmConv.quantize_int8`): the GEMMs then read int8 weights and multiply in bf16, while
+    GroupNorm, Mish, FiLM, the first layer's token table and the sampler stay fp32. Returns ``module``."""
+    for m in module.modules():
+        if isinstance(m, _GemmConv):
+            m.quantize_int8()
     return module
 
 
