@@ -3,7 +3,7 @@ own process (robot node, policy node and controller over Zenoh, as ``dfmp deploy
 observation → command latency, and chunk inference latency (batch 1, one CPU thread).
 
 The live checkpoint is ``runs/demo/run`` on the sim ``pick_place`` scene when the demo has been run
-(16 chunks drawn per inference: the heaviest load the demo puts on the CPU), else a tiny DFMP trained
+(with the chunks per inference it was trained with: one since 2026-12-23, 16 before), else a tiny DFMP trained
 here on synthetic reach episodes; the inference figures cover both. The live run lasts 600 s (the
 issue's "0 overruns in 10 minutes"); ``DFMP_BENCH_QUICK=1`` shortens it to 15 s. A second live run drives
 ``panda_bimanual`` on ``cup_stack`` with 16-D chunks (120 s; 15 s quick): ``DFMP_BENCH_BIMANUAL_RUN=<run>``
@@ -84,8 +84,9 @@ def run() -> list[dict]:
         rows += bench_inference(tiny, "tiny DFMP (10 flow steps)", 20 if quick() else 100)
         seconds = 15.0 if quick() else 600.0
         if (DEMO_RUN / "config.json").exists():
-            rows += bench_inference(DEMO_RUN, "demo DFMP cpu_small (10 flow steps, 16 samples)", 20 if quick() else 100)
-            rows += bench_live(DEMO_RUN, seconds, task="pick_place", label="demo DFMP, 16 samples,")
+            samples = json.loads((DEMO_RUN / "config.json").read_text())["policy_config"].get("samples", 1)
+            rows += bench_inference(DEMO_RUN, f"demo DFMP cpu_small (10 flow steps, {samples} samples)", 20 if quick() else 100)
+            rows += bench_live(DEMO_RUN, seconds, task="pick_place", label=f"demo DFMP, {samples} samples,")
         else:
             rows += bench_live(tiny, seconds)
         bimanual = Path(os.environ.get("DFMP_BENCH_BIMANUAL_RUN") or train_cup_stack_checkpoint(Path(tmp) / "bimanual"))

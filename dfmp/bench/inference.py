@@ -6,7 +6,8 @@ Rows (batch 1, CPU, ``torch`` threads as set; random weights, which latency does
   :data:`FEW_STEPS`) on the default path (:func:`dfmp.train.inference.prepare_for_inference` with ``FAST_DTYPE`` / ``FAST_COMPILE``; the
   row names the dtype and compile it resolved to on this machine), in eager fp32, and 100-step DDPM on the
   same network in eager fp32 and on the default path; their ratios;
-* the demo-size (``cpu_small``) chunk with the demo's sampling (16 samples, consensus of 8) and with 1 sample,
+* the demo-size (``cpu_small``) chunk with the demo's sampling (1 sample) and its sampling until 2026-12-23 (16
+  samples, consensus of 8),
   default path and eager fp32;
 * the default path's error against eager fp32 with the same noise (same generator seed: the sampler's
   random draws do not depend on the network's output, so the two runs differ only where rounding flips a
@@ -35,8 +36,9 @@ from dfmp.bench.train import OBS_DIM, _policy
 
 OBSERVATIONS = 32
 """Observations the default path's error is measured over (8 with ``DFMP_BENCH_QUICK=1``)."""
-DEMO_SAMPLING = {"samples": 16, "consensus": 8}
-"""The demo's DFMP sampling (``dfmp.deploy.demo.DemoConfig``): chunks drawn per inference, and averaged."""
+OLD_DEMO_SAMPLING = {"samples": 16, "consensus": 8}
+"""The demo's DFMP sampling until 2026-12-23 (chunks drawn per inference, and averaged); it now draws one
+(``dfmp.deploy.demo.DemoConfig``, DFMP's own default)."""
 
 
 def _interleaved_s(fns: dict[str, object], repeats: int) -> dict[str, float]:
@@ -114,12 +116,12 @@ def bench_paper() -> list[dict]:
 
 def bench_demo_size() -> list[dict]:
     variants = {}
-    for label, sampling in (("16 samples (consensus 8)", DEMO_SAMPLING), ("1 sample", {"samples": 1, "consensus": 0})):
+    for label, sampling in (("16 samples (consensus 8)", OLD_DEMO_SAMPLING), ("1 sample", {"samples": 1, "consensus": 0})):
         for fast in (True, False):
             policy, shapes, how = _prepared("dfmp", "cpu_small", fast, sampling)
             variants[f"cpu_small DFMP chunk, {label}, B=1, {_label(how) if fast else 'eager fp32'}"] = _caller(policy, shapes)
     t = _interleaved_s(variants, 5 if quick() else 20)
-    return [row("inference", k, v * 1e3, "ms", "<= 50 ms" if "16 samples" in k and "default" in k else "")
+    return [row("inference", k, v * 1e3, "ms", "<= 50 ms" if "1 sample" in k and "default" in k else "")
             for k, v in t.items()]
 
 

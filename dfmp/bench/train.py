@@ -185,7 +185,8 @@ def _vision_demo_latency(policy, one: dict) -> list[dict]:
     demo = sampling(vision_config())
     label = f"{demo['samples']} chunks / {demo['consensus']} averaged, {demo['flow_steps']} steps"
     out, ms = [], {}
-    for key, settings in (("demo", demo), ("16/8, 10 steps", sampling(DemoConfig()))):  # the state demo's, used before
+    before = sampling(DemoConfig(samples=16, consensus=8, flow_steps=10))  # the state demo's until 2026-12-23
+    for key, settings in (("demo", demo), ("16/8, 10 steps", before)):
         policy.config.update(settings)
         gen = torch.Generator().manual_seed(0)
         with torch.inference_mode():

@@ -47,13 +47,14 @@ class DemoConfig:
     (cross-entropy reached a lower validation action error than the generalised KL in 3000 steps here), label
     smoothing over neighbouring bins (``label_sigma`` [bins]: 1.0 took the grasp-point error on 30 unseen
     episodes from 13.0 to 7.9 mm and success from 62 % to 76 % on the same 50 episodes; 2.0 gave 70 %), sampling
-    temperature (1: the learned posterior; with the local-mean decode, ``decode_window`` [bins, "auto" = V // 8], one
-    3000-step checkpoint's 50 episodes: T 1 with the window and 16 chunks averaging 8 92 % with both grasp modes
-    (17 / 31), T 0.3 without the window (the demo's setting before it) 92 % with one (6 / 41), one chunk at T 1 84 %
-    with the window and 40 % without), chunks drawn per inference and how many of them are averaged (``samples`` /
-    ``consensus`` of the DFMP config: before the window, 62 % vs 50 % success and a quarter of the interior jerk on
-    the same 50 episodes of one 3000-step checkpoint without smoothing), Euler steps of the sampler (``flow_steps``), seed, CPU threads for training (1: on a shared 2-core machine a second thread mostly
-    waits), seconds of loop timing, and how many of the evaluated episodes are re-run with ``replace``
+    temperature (1: the learned posterior; with the local-mean decode, ``decode_window`` [bins, "auto" = V // 8]),
+    chunks drawn per inference and how many of them are averaged (``samples`` / ``consensus`` of the DFMP config;
+    the demo draws one chunk, DFMP's own default, since 2026-12-23: on the demo's 3000-step checkpoint of that day
+    and its 50 episodes one chunk at T 1 with the window 86 % with both grasp modes (18 / 27) at 22 ms per chunk,
+    16 chunks averaging 8 (the demo's setting before) 94 % (17 / 31) at 145 ms, with a third of one chunk's
+    interior jerk (1407 vs 4839 rad/s³); one chunk with the whole-vocabulary mean 84 %, with ±16 bins 78 %),
+    Euler steps of the sampler (``flow_steps``), seed, CPU threads for training (1: on a shared 2-core machine a
+    second thread mostly waits), seconds of loop timing, and how many of the evaluated episodes are re-run with ``replace``
     switching to compare; ``source``: DFMP's source distribution (``mask``: with confidence-ordered unmasking,
     the best single-chunk setting of the paper bench's ablation at temperature 1). Sampling settings are applied to the loaded run, so they also hold for a reused one.
     ``vision``: the camera variant (build it with :func:`vision_config`); ``live_episodes``: episodes of
@@ -72,8 +73,8 @@ class DemoConfig:
     source: str = "mask"
     temperature: float = 1.0
     decode_window: int | str = "auto"
-    samples: int = 16
-    consensus: int = 8
+    samples: int = 1
+    consensus: int = 0
     flow_steps: int = 10
     seed: int = 0
     threads: int = 1

@@ -77,9 +77,9 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
                       "median chunk inference in the evaluation)",
                       ("task", "policy", "step", "success", "95 % CI", "train s", "inference ms"), tuple(detail))),
         findings=tuple(findings),
-        notes=("DFMP draws one chunk per inference here, as every baseline does. `make demo` trains the same DFMP "
-               "settings for 3000 steps and averages 8 of 16 chunks drawn per inference (consensus), test-time "
-               "compute no baseline gets in this table; its success is in the README.",),
+        notes=("DFMP draws one chunk per inference here, as every baseline does, and as `make demo` does since "
+               "2026-12-23 (it trains the same DFMP settings for 3000 steps; until then it averaged 8 of 16 chunks "
+               "drawn per inference, test-time compute no baseline gets in this table); its success is in the README.",),
         provenance=Provenance(cfg.command(), f"collection seeds {cfg.seed}..{cfg.seed + cfg.episodes - 1}, training seed "
                               f"{cfg.seed}, evaluation master seed {cfg.seed + EVAL_SEED_OFFSET}",
                               f"{cfg.episodes} demonstrations per task; {n} evaluation episodes per checkpoint",

@@ -8,7 +8,7 @@ demonstrations collected with the preset's cameras; the state run is the success
 checkpoint, one cache). Both are evaluated lock-step on the same ``cfg.vision_trials`` episode seeds, with one
 chunk per inference (the success table's setting, the one draw every baseline makes) and with the demos'
 sampling (cameras: :func:`dfmp.deploy.demo.vision_config`, 8 chunks averaging 4 over 6 Euler steps; state:
-:class:`dfmp.deploy.demo.DemoConfig`, 16 averaging 8 over 10).
+:class:`dfmp.deploy.demo.DemoConfig`, one chunk over 10 since 2026-12-23, 16 averaging 8 before).
 """
 
 from __future__ import annotations
