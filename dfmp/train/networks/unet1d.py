@@ -159,14 +159,15 @@ class _GemmConv:
     """
 
     int8: tuple[Tensor, Tensor] | None = None
-    """(qweight (N, K) int8, scale (N,) bf16) after :meth:`quantize_int8`, else None."""
-
-    def gemm_weight(self) -> Tensor:
-        raise NotImplementedError
-
+    """(qweight (N, K) int8, scale (N,) bf16) after :meth:`quantize_int8`, else None. A copy of the weight at that
+    call, used without autograd (inference): quantize again after the weights change."""
     INT8_K_MULTIPLE = 8
     """PyTorch's int8 CPU kernel needs K (C_in·k) a multiple of this: measured, K = 33 gave NaN, 35 and 36 a
     segmentation fault. Such a layer (e.g. the 7-D action input of a continuous policy) stays float."""
+
+    def gemm_weight(self) -> Tensor:
+        """The weight viewed as (N, K) = (output channels or taps, input features), without a copy."""
+        raise NotImplementedError
 
     def quantize_int8(self) -> None:
         w = self.gemm_weight().detach().float()
