@@ -133,6 +133,8 @@ def test_bf16_inference_cast_samples_with_a_float32_tokenizer():
 def test_config_errors_name_the_bad_value():
     with pytest.raises(TrainError, match="unknown dfmp config keys \\['vocabulary'\\]"):
         small_policy(vocabulary=3)
+    with pytest.raises(TrainError, match=r"unmask_grid is one of \('uniform', 'equal'\), got 'cosine'"):
+        small_policy(unmask_grid="cosine")
     with pytest.raises(TrainError, match="loss must be one of"):
         small_policy(loss="mse")
     with pytest.raises(TrainError, match="source must be one of"):

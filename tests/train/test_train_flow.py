@@ -420,3 +420,27 @@ def test_the_sampler_records_the_logits_each_token_was_drawn_from(sampler):
         for i, lg in enumerate(steps_logits):
             new_here = (seen[i] == vocab) & (seen[i + 1] != vocab)
             assert new_here.any() and (record[new_here] == lg[new_here]).all()
+
+
+def test_the_equal_grid_unmasks_the_same_number_of_tokens_every_step_at_the_time_it_names():
+    """``grid="equal"``: t_i = sqrt(i / n), so kappa(t_i) = i / n: every step unmasks F / n tokens (the uniform grid
+    unmasks 7, 21, 35, 49 of 112 in 4 steps), and each network call is told the t whose unmasked share it sees."""
+    free = torch.ones(1, 112, dtype=torch.bool)
+    assert torch.diff(flow.unmask_schedule(free, 4)[:, 0], prepend=torch.zeros(1, dtype=torch.long)).tolist() == [7, 21, 35, 49]
+    assert torch.diff(flow.unmask_schedule(free, 4, "equal")[:, 0], prepend=torch.zeros(1, dtype=torch.long)).tolist() == [28] * 4
+    torch.testing.assert_close(flow.kappa(flow.unmask_times(4, "equal")), torch.arange(5, dtype=torch.float64) / 4)
+    vocab, shape = 9, (2, 112)
+    x1 = torch.randint(vocab, shape, generator=torch.Generator().manual_seed(0))
+    calls: list[tuple[float, float]] = []
+
+    def posterior(x, t):
+        calls.append((float(t[0]), float((x != vocab).float().mean())))
+        return torch.nn.functional.one_hot(x1, vocab).float() * 50.0
+
+    out = flow.sample_tokens_confident(posterior, vocab, shape, 4, generator=torch.Generator().manual_seed(1), grid="equal")
+    assert torch.equal(out, x1)
+    for t, share in calls:
+        assert abs(flow.kappa(torch.tensor(t)).item() - share) < 1 / 112
+    assert [round(t, 3) for t, _ in calls] == [0.0, 0.5, 0.707, 0.866]
+    with pytest.raises(TrainError, match="unmask grid must be one of"):
+        flow.unmask_times(4, "cosine")

@@ -317,11 +317,25 @@ def sample_tokens(
     return clamp_prefix(x, prefix)
 
 
-def unmask_schedule(free: Tensor, steps: int) -> Tensor:
+UNMASK_GRIDS = ("uniform", "equal")
+"""Time grids of :func:`sample_tokens_confident`: ``uniform`` t_i = i / n (kappa = t^2 unmasks few tokens first and
+many last: at n = 4 and K = 112, 7, 21, 35, 49); ``equal`` t_i = sqrt(i / n), kappa(t_i) = i / n, the same number of
+tokens every step (28 at n = 4), each network call still told the t whose unmasked share it sees."""
+
+
+def unmask_times(steps: int, grid: str = "uniform") -> Tensor:
+    """(steps + 1,) float64 times t_0 = 0 < ... < t_steps = 1 of :data:`UNMASK_GRIDS` ``grid``."""
+    if grid not in UNMASK_GRIDS:
+        raise TrainError(f"unmask grid must be one of {UNMASK_GRIDS}, got {grid!r}")
+    u = torch.arange(0, steps + 1, dtype=torch.float64) / steps
+    return u if grid == "uniform" else u.sqrt()
+
+
+def unmask_schedule(free: Tensor, steps: int, grid: str = "uniform") -> Tensor:
     """(steps, B) int64: how many of each row's ``free`` (B, K) tokens are unmasked after step i,
-    round(F kappa(t_{i+1})) with F free tokens per row and t_i = i / steps (all F after the last step)."""
+    round(F kappa(t_{i+1})) with F free tokens per row and t_i of :func:`unmask_times` (all F after the last step)."""
     f = free.sum(-1).to(torch.float64)  # (B,)
-    t = torch.arange(1, steps + 1, dtype=torch.float64) / steps
+    t = unmask_times(steps, grid)[1:]
     return torch.round(kappa(t)[:, None] * f[None, :]).long().to(free.device)
 
 
@@ -337,6 +351,7 @@ def sample_tokens_confident(
     device=None,
     choice_anneal: bool = False,
     record: Tensor | None = None,
+    grid: str = "uniform",
 ) -> Tensor:
     """Confidence-ordered unmasking from the mask source (MaskGIT's order on the mixture path's schedule).
 
@@ -363,6 +378,7 @@ def sample_tokens_confident(
             the last ones greedily.
         record: optional (B, K, V) float32, filled in place with the logits each unmasked token was drawn from
             (for :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`); prefix rows are left as they were.
+        grid: the steps' times, :data:`UNMASK_GRIDS` (``uniform``: t_i = i / steps).
     Returns:
         x1 (B, K) int64 in [0, V).
     """
@@ -373,13 +389,14 @@ def sample_tokens_confident(
     x = torch.full(shape, mask_token, dtype=torch.long, device=device)
     x = clamp_prefix(x, prefix)
     free = torch.ones(shape, dtype=torch.bool, device=x.device) if prefix is None else ~prefix[1].to(torch.bool)
-    target = unmask_schedule(free, steps)
+    target = unmask_schedule(free, steps, grid)
+    times = unmask_times(steps, grid).tolist()
     for i in range(steps):
         masked = x == mask_token
         need = target[i] - (free & ~masked).sum(-1)  # (B,) tokens to unmask in this step
         if not bool((need > 0).any()):
             continue
-        t = torch.full((shape[0],), i / steps, device=x.device)
+        t = torch.full((shape[0],), times[i], device=x.device)
         logits = posterior_logits(x, t).float()
         last = i == steps - 1
         draw = _draw(logits, 0.0 if (last and last_argmax) else temperature, generator)  # (B, K)

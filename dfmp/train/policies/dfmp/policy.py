@@ -41,6 +41,8 @@ Config keys (all optional; unknown keys are refused):
     training row has the tokens of a random prefix of k in [1, T_p) steps clamped to the truth, as inpainting
     clamps the executed steps at inference; the loss then covers the other tokens only),
     ``choice_anneal`` (True: with confidence unmasking, anneal the choice noise to zero over the steps; the ablation's best rows),
+    ``unmask_grid`` ("uniform": with confidence unmasking, step i at t = i / n | "equal": at t = sqrt(i / n), the same
+    number of tokens unmasked every step, :data:`~dfmp.train.policies.dfmp.flow.UNMASK_GRIDS`),
     ``decode_window`` ("auto": V // 8 bins for an ordinal tokenizer, else 0; 0: a token decodes to its bin; w > 0:
     to the posterior mean over the bins within ±w of the drawn one, :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`,
     ordinal tokenizers only: the draw picks the mode, the local mean removes the bin-to-bin noise of a draw within
@@ -86,6 +88,7 @@ DEFAULTS: dict = {
     "prefix_train": 0.0,
     "prefix_sigma": 0.05,
     "choice_anneal": True,
+    "unmask_grid": "uniform",
     "decode_window": "auto",
 }
 
@@ -146,7 +149,8 @@ class DFMPPolicy(Policy):
 
     CONFIG_KEYS = frozenset(DEFAULTS)
     SAMPLING_KEYS = frozenset({"flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus", "unmask",
-                               "prefix_sigma", "choice_anneal", "decode_window"})
+                               "prefix_sigma", "choice_anneal", "decode_window",
+                               "unmask_grid"})
     SUPPORTS_PREFIX = True
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
@@ -217,6 +221,8 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp prefix_train is a probability in [0, 1], got {cfg['prefix_train']!r}")
         if not float(cfg["label_sigma"]) >= 0:
             raise TrainError(f"dfmp label_sigma [bins] must be >= 0, got {cfg['label_sigma']!r}")
+        if cfg["unmask_grid"] not in flow.UNMASK_GRIDS:
+            raise TrainError(f"dfmp unmask_grid is one of {flow.UNMASK_GRIDS}, got {cfg['unmask_grid']!r}")
         window = cfg["decode_window"]
         if window != "auto":
             if window != "mode" and (isinstance(window, bool) or not isinstance(window, int) or window < 0):
@@ -373,7 +379,8 @@ class DFMPPolicy(Policy):
         if self.unmask == "confidence":
             return flow.sample_tokens_confident(logits_of, self.vocab_size, shape, n, generator, prefix, temperature,
                                                 last_argmax, device=cond.device,
-                                                choice_anneal=bool(self.config["choice_anneal"]), record=record)
+                                                choice_anneal=bool(self.config["choice_anneal"]), record=record,
+                                                grid=self.config["unmask_grid"])
         return flow.sample_tokens(
             logits_of, x0, n, generator, prefix, jump=self.config["jump"],
             temperature=temperature, last_argmax=last_argmax, record=record,
