@@ -64,13 +64,18 @@ def native_bf16_cpu() -> bool:
         return False
 
 
+def check_dtype_name(dtype: str) -> None:
+    """TrainError unless ``dtype`` is one of :data:`DTYPE_NAMES` or ``"auto"``."""
+    if dtype not in (*DTYPE_NAMES, "auto"):
+        raise TrainError(f"dtype must be one of {[*DTYPE_NAMES, 'auto']}, got {dtype!r}")
+
+
 def resolve_dtype(dtype: str, policy: torch.nn.Module, device: torch.device) -> str:
     """``"auto"`` -> for a network whose convolution weights reach :data:`AUTO_BF16_BYTES` on a CPU: ``"bf16"``
     where the CPU has :func:`native_bf16_cpu`, else ``"int8"`` (measured on an AVX2-only AMD EPYC, paper-size
     DFMP chunk, one thread: int8 1.9x faster than fp32, where bf16 was 1.6x slower); ``"fp32"`` otherwise.
     Other names are returned; TrainError for an unknown one, or for ``"int8"`` off a CPU."""
-    if dtype not in (*DTYPE_NAMES, "auto"):
-        raise TrainError(f"dtype must be one of {[*DTYPE_NAMES, 'auto']}, got {dtype!r}")
+    check_dtype_name(dtype)
     if dtype == "int8" and device.type != "cpu":
         raise TrainError(f"dtype 'int8' runs on a CPU only (PyTorch's weight-only int8 kernel), not on "
                          f"{str(device)!r}; use --dtype auto, fp32 or bf16")
@@ -159,8 +164,7 @@ class InferencePolicy:
         prediction then takes seconds to minutes (:meth:`warm_up`), later ones are faster (``bench/train.py``).
         ``dfmp eval`` / ``deploy`` pass :data:`FAST_DTYPE` and :data:`FAST_COMPILE`.
         """
-        if dtype not in (*DTYPE_NAMES, "auto"):
-            raise TrainError(f"dtype must be one of {[*DTYPE_NAMES, 'auto']}, got {dtype!r}")
+        check_dtype_name(dtype)  # before anything is read
         config = ckpt.load_config(run_dir)
         dev = inference_device(device)
         shapes = PolicyShapes.from_json(config["shapes"])

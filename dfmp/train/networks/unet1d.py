@@ -13,6 +13,7 @@ Shapes: B batch, T sequence length (T_p actions, or K tokens for DFMP), C channe
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass
 
@@ -148,7 +149,7 @@ def _int8_linear_shape(x: Tensor, qweight: Tensor, scale: Tensor) -> Tensor:
     return x.new_empty(x.shape[0], qweight.shape[0])
 
 
-class _GemmConv:
+class _GemmConv(abc.ABC):
     """What :class:`MatmulConv1d` and :class:`MatmulConvTranspose1d` share: the convolution as one GEMM
     ``(M, K) -> (M, N)`` against a weight viewed as (N, K), in the weight's dtype or in int8.
 
@@ -165,9 +166,9 @@ class _GemmConv:
     """PyTorch's int8 CPU kernel needs K (C_in·k) a multiple of this: measured, K = 33 gave NaN, 35 and 36 a
     segmentation fault. Such a layer (e.g. the 7-D action input of a continuous policy) stays float."""
 
+    @abc.abstractmethod
     def gemm_weight(self) -> Tensor:
         """The weight viewed as (N, K) = (output channels or taps, input features), without a copy."""
-        raise NotImplementedError
 
     def quantize_int8(self) -> None:
         w = self.gemm_weight().detach().float()
