@@ -25,7 +25,7 @@ from dfmp.errors import DfmpError
 
 DTYPE_HELP = ("U-Net weights: auto (default: for a paper-size network on a CPU, bf16 GEMMs where the CPU has "
               "native bf16, else int8 weights; fp32 otherwise), fp32 (the exact reference), bf16, or int8 "
-              "(int8 weights, bf16 products; CPU only).")
+              "(int8 weights and GEMM inputs, fbgemm; CPU only).")
 COMPILE_HELP = ("torch.compile the U-Net (default: on for a CPU device, off on a GPU; --no-compile for eager): "
                 "faster chunks after a warm-up of seconds to minutes.")
 SWITCH_HELP = ("Chunk switching: auto (default: prefix for a policy that can continue a plan, DFMP; else replace), "

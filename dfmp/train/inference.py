@@ -9,8 +9,9 @@
 (T_o, H, W, 3) uint8. Row ``action_start = T_o - 1`` of the chunk is the action for the latest
 observation. ``dtype="bf16"`` stores the U-Net's convolution weights in bfloat16 (half the bytes
 read per step, which is what batch-1 latency on a CPU is bound by); ``dtype="int8"`` keeps an int8 copy
-of them with one scale per output channel and multiplies in bf16 (a quarter of the bytes; CPU only);
-activations, normalization and the sampler stay fp32.
+of them with one scale per output channel (a quarter of the bytes; CPU only) and multiplies in integers with
+the GEMM inputs quantized per call (fbgemm; :mod:`dfmp.train.networks.int8`); normalization, FiLM and the
+sampler stay fp32.
 
 The fast path: ``dfmp eval`` / ``dfmp deploy`` load with :data:`FAST_DTYPE` and :data:`FAST_COMPILE`
 (``InferencePolicy.load``'s own defaults stay eager fp32): ``dtype="auto"`` (for a large network on a CPU: bf16
@@ -42,7 +43,7 @@ from dfmp.train.policies.base import Policy, PolicyShapes
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 """The float dtypes the U-Net convolution weights can be stored in."""
 DTYPE_NAMES = (*DTYPES, "int8")
-"""What ``dtype`` may name besides ``"auto"``: ``"int8"`` is int8 weights with bf16 products (CPU only)."""
+"""What ``dtype`` may name besides ``"auto"``: ``"int8"`` is int8 weights and GEMM inputs (CPU only)."""
 AUTO_BF16_BYTES = 32 * 2**20
 """``dtype="auto"`` leaves fp32 for bf16 or int8 weights on a CPU when the fp32 convolution weights reach
 this (paper size: ~260 MB, where bf16 halved the time of a step on an AMX CPU and int8 nearly halved it on
@@ -73,11 +74,11 @@ def check_dtype_name(dtype: str) -> None:
 def resolve_dtype(dtype: str, policy: torch.nn.Module, device: torch.device) -> str:
     """``"auto"`` -> for a network whose convolution weights reach :data:`AUTO_BF16_BYTES` on a CPU: ``"bf16"``
     where the CPU has :func:`native_bf16_cpu`, else ``"int8"`` (measured on an AVX2-only AMD EPYC, paper-size
-    DFMP chunk, one thread: int8 1.9x faster than fp32, where bf16 was 1.6x slower); ``"fp32"`` otherwise.
+    DFMP chunk, one thread, compiled: int8 ~4x faster than eager fp32, where bf16 was 1.6x slower); ``"fp32"`` otherwise.
     Other names are returned; TrainError for an unknown one, or for ``"int8"`` off a CPU."""
     check_dtype_name(dtype)
     if dtype == "int8" and device.type != "cpu":
-        raise TrainError(f"dtype 'int8' runs on a CPU only (PyTorch's weight-only int8 kernel), not on "
+        raise TrainError(f"dtype 'int8' runs on a CPU only (PyTorch's int8 CPU kernels), not on "
                          f"{str(device)!r}; use --dtype auto, fp32 or bf16")
     if dtype != "auto":
         return dtype

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dfmp.train.errors import TrainError
+from dfmp.train.networks.int8 import Int8Weight, int8_matmul, quantize_rows
 
 TIME_SCALE = 1000.0
 """Time t in [0, 1] is multiplied by this before the sinusoidal embedding (DDPM step indices)."""
@@ -135,56 +136,37 @@ class SinusoidalEmbedding(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
-@torch.library.custom_op("dfmp::int8_linear", mutates_args=())
-def int8_linear(x: Tensor, qweight: Tensor, scale: Tensor) -> Tensor:
-    """x (M, K) float times the int8 weight (N, K) with its per-row scale (N,) bf16, transposed -> (M, N) in
-    x's dtype: ``x @ (qweight · scale[:, None]).T``, the product in bf16 by PyTorch's weight-only int8 CPU
-    kernel (``_weight_int8pack_mm``). A custom op so that the compiler hands the kernel the contiguous rows
-    it requires (inductor's own lowering may pass a strided view, which the kernel refuses)."""
-    return torch._weight_int8pack_mm(x.to(torch.bfloat16).contiguous(), qweight, scale).to(x.dtype)
-
-
-@int8_linear.register_fake
-def _int8_linear_shape(x: Tensor, qweight: Tensor, scale: Tensor) -> Tensor:
-    return x.new_empty(x.shape[0], qweight.shape[0])
-
-
 class _GemmConv(abc.ABC):
     """What :class:`MatmulConv1d` and :class:`MatmulConvTranspose1d` share: the convolution as one GEMM
     ``(M, K) -> (M, N)`` against a weight viewed as (N, K), in the weight's dtype or in int8.
 
     :meth:`quantize_int8` keeps, beside the float weight (the state dict is unchanged), a copy with one
-    symmetric int8 scale per output row: ``q = round(w / s)``, ``s = max|w_row| / 127``, so every weight is
-    within s/2 of its float value. A batch-1 step then reads a quarter of fp32's bytes. A layer whose K is
-    not a multiple of :attr:`INT8_K_MULTIPLE` keeps its float weight.
+    symmetric int8 scale per output row (:mod:`dfmp.train.networks.int8`): a batch-1 step then reads a
+    quarter of fp32's bytes. A layer the int8 kernel cannot take keeps its float weight.
     """
 
-    int8: tuple[Tensor, Tensor] | None = None
-    """(qweight (N, K) int8, scale (N,) bf16) after :meth:`quantize_int8`, else None. A copy of the weight at that
-    call, used without autograd (inference): quantize again after the weights change."""
-    INT8_K_MULTIPLE = 8
-    """PyTorch's int8 CPU kernel needs K (C_in·k) a multiple of this: measured, K = 33 gave NaN, 35 and 36 a
-    segmentation fault. Such a layer (e.g. the 7-D action input of a continuous policy) stays float."""
+    int8: Int8Weight | None = None
+    """The int8 copy after :meth:`quantize_int8`, else None. A copy of the weight at that call, used without
+    autograd (inference): quantize again after the weights change."""
+    keep_float: bool = False
+    """Left float by :func:`quantize_conv_weights`: the U-Net's output layer. Measured on a trained DFMP
+    (``avoid``, 240 network calls of real chunks): in int8 that one layer carried 2/3 of the network's error
+    in the posterior (mean total variation 0.0098 of 0.0146 on the dynamic kernel; on the weight-only one
+    its bf16 output rounds the logits, 0.0107 -> 0.0032 with it float), at 1 % of the paper U-Net's weights."""
 
     @abc.abstractmethod
     def gemm_weight(self) -> Tensor:
         """The weight viewed as (N, K) = (output channels or taps, input features), without a copy."""
 
-    def quantize_int8(self) -> None:
-        w = self.gemm_weight().detach().float()
-        if w.shape[1] % self.INT8_K_MULTIPLE:
-            self.int8 = None
-            return
-        # the kernel takes bf16 scales: round max|w_row| / 127 up to a bf16 value (x (1 + 2^-7) outweighs
-        # bf16's rounding of at most 2^-8), so that |w| / s <= 127 and every weight is within s/2
-        scale = (w.abs().amax(dim=1).clamp_min(1e-12) / 127.0 * (1 + 2**-7)).to(torch.bfloat16)
-        q = torch.round(w / scale.float()[:, None]).clamp(-127, 127).to(torch.int8).contiguous()
-        self.int8 = (q, scale)
+    def quantize_int8(self, kernel: str | None = None) -> None:
+        """Keep an int8 copy of the weight for ``kernel`` (``"dynamic"`` or ``"weight_only"``, default
+        :func:`~dfmp.train.networks.int8.default_kernel`), or none where that kernel cannot take it."""
+        self.int8 = quantize_rows(self.gemm_weight(), kernel)
 
     def gemm(self, cols: Tensor, bias: Tensor | None) -> Tensor:
         """cols (M, K) -> (M, N) in cols' dtype, plus ``bias`` (N,) when given."""
         if self.int8 is not None:
-            out = int8_linear(cols, *self.int8)
+            out = int8_matmul(cols, self.int8).to(cols.dtype)
             return out if bias is None else out + bias.to(out.dtype)
         w = self.gemm_weight()
         return F.linear(cols.to(w.dtype), w, None if bias is None else bias.to(w.dtype)).to(cols.dtype)
@@ -365,6 +347,7 @@ class ConditionalUnet1D(nn.Module):
             self.up.append(nn.ModuleList([block(dout * 2, din), block(din, din), up]))
         start = down_dims[0]
         self.final = nn.Sequential(Conv1dBlock(start, start, kernel_size, n_groups), MatmulConv1d(start, output_dim, 1))
+        self.final[1].keep_float = True  # the output (DFMP: the logits) stays fp32 under quantize_conv_weights
         self._blocks = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
         self.stride = 2 ** (len(down_dims) - 1)
         self._time_memo = WeightMemo()
@@ -481,13 +464,14 @@ def cast_conv_weights(module: nn.Module, dtype: torch.dtype) -> nn.Module:
     return module
 
 
-def quantize_conv_weights(module: nn.Module) -> nn.Module:
+def quantize_conv_weights(module: nn.Module, kernel: str | None = None) -> nn.Module:
     """Give every U-Net convolution of ``module`` (any policy) an int8 copy of its weight for batch-1 CPU
-    inference (:meth:`_GemmConv.quantize_int8`): the GEMMs then read int8 weights and multiply in bf16, while
-    GroupNorm, Mish, FiLM, the first layer's token table and the sampler stay fp32. Returns ``module``."""
+    inference (:meth:`_GemmConv.quantize_int8`, ``kernel`` as there), except the output layer
+    (:attr:`_GemmConv.keep_float`): the GEMMs then read int8 weights, while GroupNorm, Mish, FiLM, the first
+    layer's token table, the output layer and the sampler stay fp32. Returns ``module``."""
     for m in module.modules():
-        if isinstance(m, _GemmConv):
-            m.quantize_int8()
+        if isinstance(m, _GemmConv) and not m.keep_float:
+            m.quantize_int8(kernel)
     return module
 
 
