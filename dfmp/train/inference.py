@@ -46,8 +46,8 @@ DTYPE_NAMES = (*DTYPES, "int8")
 """What ``dtype`` may name besides ``"auto"``: ``"int8"`` is int8 weights and GEMM inputs (CPU only)."""
 AUTO_BF16_BYTES = 32 * 2**20
 """``dtype="auto"`` leaves fp32 for bf16 or int8 weights on a CPU when the fp32 convolution weights reach
-this (paper size: ~260 MB, where bf16 halved the time of a step on an AMX CPU and int8 nearly halved it on
-an AVX2 CPU; the small CPU size is as fast or faster in fp32)."""
+this (paper size: ~260 MB, where bf16 halved the time of a step on an AMX CPU and int8 cut it to a quarter
+on an AVX2 CPU; the small CPU size is as fast or faster in fp32: 35 ms int8 against 33 ms fp32 per compiled chunk)."""
 FAST_DTYPE = "auto"
 """The dtype ``dfmp eval`` / ``dfmp deploy`` load with unless told otherwise (``--dtype fp32`` opts out)."""
 FAST_COMPILE: bool | None = None
@@ -74,7 +74,7 @@ def check_dtype_name(dtype: str) -> None:
 def resolve_dtype(dtype: str, policy: torch.nn.Module, device: torch.device) -> str:
     """``"auto"`` -> for a network whose convolution weights reach :data:`AUTO_BF16_BYTES` on a CPU: ``"bf16"``
     where the CPU has :func:`native_bf16_cpu`, else ``"int8"`` (measured on an AVX2-only AMD EPYC, paper-size
-    DFMP chunk, one thread, compiled: int8 ~4x faster than eager fp32, where bf16 was 1.6x slower); ``"fp32"`` otherwise.
+    DFMP chunk, one thread, compiled: int8 3.8-3.9x faster than eager fp32, where bf16 was 1.6x slower); ``"fp32"`` otherwise.
     Other names are returned; TrainError for an unknown one, or for ``"int8"`` off a CPU."""
     check_dtype_name(dtype)
     if dtype == "int8" and device.type != "cpu":
