@@ -58,8 +58,8 @@ def _weight_only_linear(x: Tensor, qweight: Tensor, scale: Tensor) -> Tensor:
     return torch._weight_int8pack_mm(x.to(torch.bfloat16).contiguous(), qweight, scale).float()
 
 
-# registered with the low-level Library API: a Python custom op made by ``torch.library.custom_op`` cost
-# ~45 µs per call here (a paper-size chunk makes 330 calls), this ~5 µs
+# registered with the low-level Library API: with the op made by ``torch.library.custom_op`` instead, a compiled
+# paper-size DFMP chunk (320 calls of the op) took 111.5 ms against 92.3 ms (two consecutive runs, one thread)
 _LIB.impl("int8_dynamic_linear", _dynamic_linear, "CPU")
 _LIB.impl("int8_weight_only_linear", _weight_only_linear, "CPU")
 
