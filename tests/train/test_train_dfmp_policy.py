@@ -124,7 +124,7 @@ def test_bf16_inference_cast_samples_with_a_float32_tokenizer():
     policy = small_policy("chunkperdimvq").eval()
     policy.fit(chunks(64))
     cast_conv_weights(policy, torch.bfloat16)  # what InferencePolicy.load(dtype="bf16") does
-    assert policy.net.final[1].weight.dtype == torch.bfloat16
+    assert policy.net.final[0][0].weight.dtype == torch.bfloat16 and policy.net.final[1].weight.dtype == torch.float32
     assert all(p.dtype == torch.float32 for p in policy.tokenizer.parameters())
     out = policy.predict_normalized({"state": torch.randn(2, 1, 2)}, generator=torch.Generator().manual_seed(0))
     assert out.shape == (2, 8, 2) and out.dtype == torch.float32 and torch.isfinite(out).all()

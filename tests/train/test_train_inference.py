@@ -53,7 +53,7 @@ def test_camera_policy_round_trip_and_bf16(tmp_path, dataset):
     window = {"state": np.zeros((2, 2), np.float32), "images/front": np.zeros((2, 32, 32, 3), np.uint8)}
     fp32 = InferencePolicy.load(run, device="cpu").predict(window, generator=torch.Generator().manual_seed(0))
     bf16 = InferencePolicy.load(run, device="cpu", dtype="bf16")
-    assert bf16.policy.net.final[1].weight.dtype == torch.bfloat16
+    assert bf16.policy.net.final[0][0].weight.dtype == torch.bfloat16 and bf16.policy.net.final[1].weight.dtype == torch.float32
     out = bf16.predict(window, generator=torch.Generator().manual_seed(0))
     assert out.shape == (16, 2) and np.abs(out - fp32).max() < 0.1 * (np.abs(fp32).max() + 1e-3) + 0.05
     auto = InferencePolicy.load(run, device="cpu", dtype="auto")   # tiny network: stays fp32

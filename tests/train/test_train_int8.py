@@ -132,3 +132,16 @@ def test_a_unet_keeps_its_output_layer_float_and_quantizes_every_other_convoluti
     convs = [m for m in net.modules() if isinstance(m, _GemmConv)]
     assert net.final[1].int8 is None and net.final[1].keep_float
     assert all(m.int8 is not None and m.int8.kernel == kernel for m in convs if m is not net.final[1])
+
+
+def test_a_bf16_unet_keeps_its_output_layer_fp32():
+    """A bf16 GEMM rounds its output to bf16: the output layer (DFMP's logits) stays fp32 in ``cast_conv_weights`` too."""
+    from dfmp.train.networks.unet1d import ConditionalUnet1D, _GemmConv, cast_conv_weights
+
+    net = ConditionalUnet1D(8, 24, 16, down_dims=(16, 32), step_embed_dim=16, kernel_size=3, n_groups=8)
+    cast_conv_weights(net, torch.bfloat16)
+    assert net.final[1].weight.dtype == torch.float32
+    assert all(m.weight.dtype == torch.bfloat16 for m in net.modules() if isinstance(m, _GemmConv) and m is not net.final[1])
+    with torch.inference_mode():
+        out = net(torch.randn(1, 16, 8), torch.full((1,), 0.5), torch.randn(1, 16))
+    assert out.dtype == torch.float32 and torch.isfinite(out).all()

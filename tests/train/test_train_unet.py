@@ -75,7 +75,8 @@ def test_bf16_weights_stay_close_to_fp32():
     x, t, cond = torch.randn(2, 16, 3), torch.rand(2), torch.randn(2, 6)
     ref = net(x, t, cond)
     cast_conv_weights(net, torch.bfloat16)
-    assert net.final[1].weight.dtype == torch.bfloat16 and net.mid[0].time_proj.weight.dtype == torch.float32
+    assert net.final[0][0].weight.dtype == torch.bfloat16 and net.mid[0].time_proj.weight.dtype == torch.float32
+    assert net.final[1].weight.dtype == torch.float32   # the output layer stays fp32 (keep_float)
     with torch.no_grad():
         out = net(x, t, cond)
     assert out.dtype == torch.float32

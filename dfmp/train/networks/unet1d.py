@@ -149,10 +149,10 @@ class _GemmConv(abc.ABC):
     """The int8 copy after :meth:`quantize_int8`, else None. A copy of the weight at that call, used without
     autograd (inference): quantize again after the weights change."""
     keep_float: bool = False
-    """Left float by :func:`quantize_conv_weights`: the U-Net's output layer. Measured on a trained DFMP
+    """Left fp32 by :func:`quantize_conv_weights` and :func:`cast_conv_weights`: the U-Net's output layer. Measured on a trained DFMP
     (``avoid``, 240 network calls of real chunks): in int8 that one layer carried 2/3 of the network's error
     in the posterior (mean total variation 0.0098 of 0.0146 on the dynamic kernel; on the weight-only one
-    its bf16 output rounds the logits, 0.0107 -> 0.0032 with it float), at 1 % of the paper U-Net's weights."""
+    its bf16 output rounds the logits, 0.0107 -> 0.0032 with it float), at under 1 % of the paper U-Net's weights."""
 
     @abc.abstractmethod
     def gemm_weight(self) -> Tensor:
@@ -457,9 +457,10 @@ def unet_from_config(input_dim: int, output_dim: int, cond_dim: int, config: dic
 def cast_conv_weights(module: nn.Module, dtype: torch.dtype) -> nn.Module:
     """Store the U-Net convolution weights of ``module`` (any policy) in ``dtype``, e.g. bf16 for
     batch-1 CPU inference: those weights are nearly all the bytes read per step, and the GEMMs run
-    in bf16 (AMX) while GroupNorm, Mish, FiLM and the sampler stay fp32. Returns ``module``."""
+    in bf16 (AMX) while GroupNorm, Mish, FiLM, the output layer (:attr:`_GemmConv.keep_float`: a bf16 GEMM
+    rounds its output, the logits, to bf16) and the sampler stay fp32. Returns ``module``."""
     for m in module.modules():
-        if isinstance(m, MatmulConv1d | MatmulConvTranspose1d):
+        if isinstance(m, MatmulConv1d | MatmulConvTranspose1d) and not m.keep_float:
             m.to(dtype)
     return module
 
