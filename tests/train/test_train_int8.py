@@ -15,14 +15,18 @@ needs_fbgemm = pytest.mark.skipif(not int8.dynamic_available(), reason="needs Py
 KERNELS = [pytest.param("dynamic", marks=needs_fbgemm), "weight_only"]
 
 
+def _activation_step(x: torch.Tensor) -> torch.Tensor:
+    """The dynamic kernel's quantization step of input ``x``: its range (with 0 in it) over 127 levels."""
+    return (x.max().clamp_min(0) - x.min().clamp_max(0)) / 127
+
+
 def _bound(x: torch.Tensor, q: int8.Int8Weight) -> torch.Tensor:
     """(M, N) bound on |x·ŵᵀ quantized - x·wᵀ|: the weights' share s_n/2·Σ|x|, the activations' share
     (dynamic: s_x·Σ|ŵ| with s_x = range(x)/127; weight-only: bf16 rounding of x and of the output, 2^-7·|x|·|ŵ|)."""
     w_hat = q.dequantized()
     weights = x.abs().sum(1, keepdim=True) * q.scale.float()[None, :] / 2
     if q.kernel == "dynamic":
-        s_x = (x.max().clamp_min(0) - x.min().clamp_max(0)) / 127
-        acts = s_x * w_hat.abs().sum(1)[None, :]
+        acts = _activation_step(x) * w_hat.abs().sum(1)[None, :]
     else:
         acts = 2**-7 * x.abs() @ w_hat.abs().T
     return weights + acts + 1e-5
@@ -81,8 +85,7 @@ def test_both_convolutions_on_int8_match_the_float_ones(kernel):
         assert got.shape == want.shape and got.dtype == torch.float32
         assert 0 < (got - want).abs().max() < 0.03 * want.abs().max()
         # the activations' share of the error alone (the weights are the same on both sides)
-        cols_range = (x.max().clamp_min(0) - x.min().clamp_max(0)) / 127
-        acts = cols_range * q.dequantized().abs().sum(1).max() if kernel == "dynamic" else 2**-6 * want.abs().max()
+        acts = _activation_step(x) * q.dequantized().abs().sum(1).max() if kernel == "dynamic" else 2**-6 * want.abs().max()
         assert (got - same_weights).abs().max() <= acts + 1e-5
 
 

@@ -116,16 +116,16 @@ def quantize_rows(w: Tensor, kernel: str | None = None) -> Int8Weight | None:
     if kernel not in KERNELS:
         raise ValueError(f"int8 kernel must be one of {KERNELS}, got {kernel!r}")
     w = w.detach().float()
+    if kernel == "weight_only" and w.shape[1] % WEIGHT_ONLY_K_MULTIPLE:
+        return None
+    scale = w.abs().amax(dim=1).clamp_min(1e-12) / 127.0
     if kernel == "weight_only":
-        if w.shape[1] % WEIGHT_ONLY_K_MULTIPLE:
-            return None
         # the kernel takes bf16 scales: round max|w_row| / 127 up to a bf16 value (x (1 + 2^-7) outweighs
         # bf16's rounding of at most 2^-8), so that |w| / s <= 127 and every weight is within s/2
-        scale = (w.abs().amax(dim=1).clamp_min(1e-12) / 127.0 * (1 + 2**-7)).to(torch.bfloat16)
-        q = torch.round(w / scale.float()[:, None]).clamp(-127, 127).to(torch.int8).contiguous()
+        scale = (scale * (1 + 2**-7)).to(torch.bfloat16)
+    q = torch.round(w / scale.float()[:, None]).clamp(-127, 127).to(torch.int8).contiguous()
+    if kernel == "weight_only":
         return Int8Weight(q, scale, kernel)
-    scale = w.abs().amax(dim=1).clamp_min(1e-12) / 127.0
-    q = torch.round(w / scale[:, None]).clamp(-127, 127).to(torch.int8).contiguous()
     with warnings.catch_warnings():  # PyTorch warns that quantized tensors are deprecated; fbgemm's ops take one
         warnings.simplefilter("ignore", UserWarning)
         qt = torch._make_per_channel_quantized_tensor(q, scale.double(), torch.zeros(len(q), dtype=torch.long), 0)

@@ -149,10 +149,11 @@ class _GemmConv(abc.ABC):
     """The int8 copy after :meth:`quantize_int8`, else None. A copy of the weight at that call, used without
     autograd (inference): quantize again after the weights change."""
     keep_float: bool = False
-    """Left fp32 by :func:`quantize_conv_weights` and :func:`cast_conv_weights`: the U-Net's output layer. Measured on a trained DFMP
-    (``avoid``, 240 network calls of real chunks): in int8 that one layer carried 2/3 of the network's error
-    in the posterior (mean total variation 0.0098 of 0.0146 on the dynamic kernel; on the weight-only one
-    its bf16 output rounds the logits, 0.0107 -> 0.0032 with it float), at under 1 % of the paper U-Net's weights."""
+    """Left fp32 by :func:`quantize_conv_weights` and :func:`cast_conv_weights`: the U-Net's output layer.
+    Measured on a trained DFMP (``avoid``, 240 network calls of real chunks): in int8 that one layer carried
+    2/3 of the network's error in the posterior (mean total variation 0.0098 of 0.0146 on the dynamic kernel;
+    on the weight-only one its bf16 output rounds the logits, 0.0107 -> 0.0032 with it float), at under 1 % of
+    the paper U-Net's weights."""
 
     @abc.abstractmethod
     def gemm_weight(self) -> Tensor:
@@ -347,7 +348,7 @@ class ConditionalUnet1D(nn.Module):
             self.up.append(nn.ModuleList([block(dout * 2, din), block(din, din), up]))
         start = down_dims[0]
         self.final = nn.Sequential(Conv1dBlock(start, start, kernel_size, n_groups), MatmulConv1d(start, output_dim, 1))
-        self.final[1].keep_float = True  # the output (DFMP: the logits) stays fp32 under quantize_conv_weights
+        self.final[1].keep_float = True  # the output (DFMP: the logits) stays fp32 in int8 and bf16 networks
         self._blocks = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
         self.stride = 2 ** (len(down_dims) - 1)
         self._time_memo = WeightMemo()
