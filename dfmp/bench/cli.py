@@ -31,7 +31,7 @@ def paper_cmd(
     out: Path = typer.Option(Path("BENCHMARKS.md"), "--out", help="Markdown file to write."),
     figures: Path = typer.Option(None, "--figures", help="Folder of the PNGs (default: docs/bench next to --out)."),
     only: str = typer.Option(None, "--only", help="Comma-separated studies: tokenizers, multimodality, success, "
-                             "convergence, speed, systems, vision, ablation (default: all)."),
+                             "convergence, speed, systems, vision, ablation, continuation (default: all)."),
     root: Path = typer.Option(Path("runs/paper"), "--root", help="Cache of datasets, checkpoints and evaluations."),
     device: str = typer.Option(None, "--device", help="torch device for training and evaluation (default: the profile's; "
                                "full uses cuda)."),
@@ -41,8 +41,9 @@ def paper_cmd(
     """Reproduce the paper's claims on the sim tasks and write BENCHMARKS.md with tables and plots.
 
     Studies: tokenizers (Fig. 6), multimodality (Fig. 5), success (Table 1), convergence (Fig. 7),
-    speed (Fig. 9), systems, vision (Table 1's camera row), ablation (what makes one DFMP chunk coherent). Datasets, checkpoints and evaluations are cached under --root, so a
-    re-run reuses them and the Markdown is rewritten after every study.
+    speed (Fig. 9), systems, vision (Table 1's camera row), ablation (what makes one DFMP chunk coherent),
+    continuation (continuing a plan under inference latency). Datasets, checkpoints and evaluations are cached under
+    --root, so a re-run reuses them and the Markdown is rewritten after every study.
 
     Example: [bold]dfmp bench paper --quick[/bold]
     """

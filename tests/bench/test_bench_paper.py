@@ -104,6 +104,9 @@ def test_tiny_run_fills_every_section(tmp_path: Path):
     assert (dct["policy_config"]["tokenizer"], dct["policy_config"]["source"]) == ("dct", "mask")
     cell = json.loads(next((cache / "runs" / "pick_place").glob("flow-*/step_*/eval-*-lat6-prefix.json")).read_text())
     assert (cell["switch"], cell["latency_steps"]) == ("prefix", 6)
+    cell = json.loads(next((cache / "runs" / "avoid").glob("dfmp-sourcemask-prefix_train0.5-*/step_*/eval-*-lat6-prefix.json")).read_text())
+    assert (cell["switch"], cell["latency_steps"]) == ("prefix", 6)
+    assert "| dfmp prefix-trained, prefix (inpainting) | 6 |" in md
     evals = list(cache.glob("runs/*/*/step_*/eval-*.json"))
     assert len(evals) >= 16
     assert all(json.loads(e.read_text())["episodes"] == 1 for e in evals)
@@ -192,3 +195,40 @@ def test_a_run_resumes_after_its_sampling_settings_changed(tmp_path: Path):
     b._train_slice(spec_b, home, 2, "dfmp")  # a resume: refused before the sampling keys were left out of it
     saved = json.loads((home / "train" / "config.json").read_text())
     assert saved["step"] == 2 and saved["policy_config"]["temperature"] == 0.3  # the run keeps what it was saved with
+
+
+def test_continuation_findings_state_each_dfmp_prefix_schemes_drop_and_rank_the_jerk():
+    from dfmp.bench.paper.continuation import SCHEMES, TARGET_LATENCY, findings
+
+    def cell(pp: int, av: int, jerk: float) -> dict:
+        return {"pick_place": {"successes": pp, "episodes": 50, "jerk_boundary_rad_s3": jerk},
+                "avoid": {"successes": av, "episodes": 50, "jerk_boundary_rad_s3": 1.0}}
+
+    labels = [s.label for s in SCHEMES]
+    data = {label: {0: cell(30, 40, 9000.0), TARGET_LATENCY: cell(20 + i, 30, 1000.0 * (i + 1))}
+            for i, label in enumerate(labels)}
+    data["dfmp prefix-trained, prefix (inpainting)"][TARGET_LATENCY] = cell(33, 48, 500.0)
+    out = findings(data)
+    assert out[0].startswith("dfmp prefix (inpainting) at 6 ticks") and "pick_place 40 % vs 60 % (-20 points)" in out[0]
+    assert out[1].startswith("dfmp prefix-trained, prefix (inpainting) at 6 ticks") and "avoid 96 % vs 80 % (+16 points)" in out[1]
+    assert out[2].startswith("Boundary jerk at 6 ticks (pick_place, rad/s³), lowest first: dfmp prefix-trained, prefix (inpainting) 500")
+    assert "best dfmp prefix-trained, prefix (inpainting) (81 %)" in out[3]
+    assert findings({}) == []
+
+
+def test_a_switch_counts_at_3_cm_and_as_wide_only_once_the_arm_had_committed_to_a_side():
+    import numpy as np
+
+    from dfmp.bench.paper.multimodality import WIDE_SWITCH_Y_M, mode_summary, switched_sides
+    from dfmp.sim.tasks.avoid import OBSTACLE_XY_M
+
+    x = np.linspace(0.30, 0.44, 8)  # all before the pillar
+    dither = np.stack([x, [-0.024, -0.035, -0.02, 0.03, 0.08, 0.12, 0.13, 0.14]], axis=1)  # 1 cm right, then left
+    swing = np.stack([x, [-0.024, -0.08, -0.12, -0.05, 0.04, 0.10, 0.12, 0.13]], axis=1)  # 12 cm right, then left
+    past = np.stack([np.linspace(0.30, OBSTACLE_XY_M[0] + 0.1, 8), [-0.02, -0.12, -0.12, -0.12, 0.1, 0.12, 0.12, 0.12]], axis=1)
+    assert switched_sides(dither.tolist()) and not switched_sides(dither.tolist(), WIDE_SWITCH_Y_M)
+    assert switched_sides(swing.tolist()) and switched_sides(swing.tolist(), WIDE_SWITCH_Y_M)
+    assert not switched_sides(past.tolist(), WIDE_SWITCH_Y_M)  # the left turn came after the pillar's x
+    s = mode_summary({"sides": ["left", "left", "right"], "outcomes": ["left", "left", "failed"],
+                      "paths": [dither.tolist(), swing.tolist(), past.tolist()]})
+    assert (s["switched"], s["switched_wide"], s["successes"]) == (2, 1, 2)

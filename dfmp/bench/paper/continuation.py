@@ -10,7 +10,9 @@ history when it lands. Schemes (:class:`dfmp.deploy.scheduler.SwitchMode`):
 - ``replace`` — the new chunk takes over where it lands, whatever it planned for the past rows;
 - ``ensemble`` — ACT's temporal ensembling of every chunk covering the tick.
 
-DFMP is the ablation's :data:`DFMP_SETTING` run, flow the ablation's flow run (both cached there). Per scheme and
+DFMP is the ablation's :data:`DFMP_SETTING` run and its :data:`PREFIX_TRAINED_SETTING` run (trained with random
+prefixes clamped, so that the clamped rows of a late chunk are in its training distribution), flow the ablation's flow
+run (all cached there). Per scheme and
 delay: lock-step success on ``pick_place`` and ``avoid`` over ``cfg.ablation_trials`` episodes (same seeds), the
 commanded joint targets' jerk at chunk boundaries (``pick_place``), and mode switches before the pillar in
 ``cfg.rollouts`` rollouts from the one ``avoid`` state.
@@ -35,6 +37,8 @@ LATENCIES = (0, 3, 6, 10)
 """Simulated inference delays [control ticks at 30 Hz: 0, 100, 200, 333 ms]."""
 DFMP_SETTING = "bin, mask, confidence annealed, T 1, local mean ±8 (default)"
 """The ablation row whose DFMP run and sampling continue plans here (per-step tokens, so a prefix can be clamped)."""
+PREFIX_TRAINED_SETTING = "bin, mask, prefix-trained, confidence annealed, T 1, local mean ±8"
+"""The same DFMP trained with half its rows' tokens of a random prefix clamped to the truth (``prefix_train`` 0.5)."""
 TARGET_LATENCY = 6
 
 
@@ -49,6 +53,7 @@ class Scheme:
 
 SCHEMES: tuple[Scheme, ...] = (
     Scheme("dfmp prefix (inpainting)", DFMP_SETTING, "prefix"),
+    Scheme("dfmp prefix-trained, prefix (inpainting)", PREFIX_TRAINED_SETTING, "prefix"),
     Scheme("dfmp replace", DFMP_SETTING, "replace"),
     Scheme("dfmp ensemble", DFMP_SETTING, "ensemble"),
     Scheme("flow RTC (inpainting)", "flow", "prefix"),
@@ -125,21 +130,21 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         for lat, m in by_lat.items():
             pp, av, mo = m["pick_place"], m["avoid"], m["modes"]
             rows.append((label, str(lat), pct(pp["successes"], n), pct(av["successes"], n),
-                         f"{mo['switched']}/{mo['n']}", f"{pp['jerk_boundary_rad_s3']:.0f}", f"{pp['jerk_interior_rad_s3']:.0f}"))
+                         f"{mo['switched']}/{mo['n']} ({mo['switched_wide']} wide)", f"{pp['jerk_boundary_rad_s3']:.0f}", f"{pp['jerk_interior_rad_s3']:.0f}"))
     png = figure_path(ws.figures_dir, "continuation_latency.png")
     plot(data, png)
     return StudyResult(
         name="continuation",
         tables=(Table(f"Lock-step, the same {n} episode seeds per task for every cell; latency = ticks between an "
                       f"observation and its chunk's arrival (30 Hz); switched = rollouts of {cfg.rollouts} from the one avoid "
-                      "state that went to both sides before the pillar; jerk of the commanded joint targets on pick_place "
+                      "state that went to both sides (beyond ±3 cm; wide: beyond ±6 cm) before the pillar; jerk of the commanded joint targets on pick_place "
                       "[rad/s³] at chunk boundaries and inside chunks",
                       ("scheme", "latency", "pick_place", "avoid", "switched", "jerk boundary", "jerk interior"),
                       tuple(rows)),),
         figures=(Figure(str(png), "Success and boundary jerk against inference latency; DFMP solid, flow dashed."),),
         findings=tuple(findings(data)),
-        notes=(f"DFMP: the ablation's `{DFMP_SETTING}` run with its sampling (one chunk per inference); flow: the ablation's "
-               "flow run. RTC here is the hard-mask inpainting of real-time chunking (the frozen steps put on their own "
+        notes=(f"DFMP: the ablation's `{DFMP_SETTING}` run with its sampling (one chunk per inference); dfmp prefix-trained: "
+               f"its `{PREFIX_TRAINED_SETTING}` run, the same sampling; flow: the ablation's flow run. RTC here is the hard-mask inpainting of real-time chunking (the frozen steps put on their own "
                "path at every ODE step), without RTC's guidance term and soft mask.",
                "The chunk is asked for every T_a = 8 ticks, or sooner where the delay would let the plan run out "
                "(request_period_steps, as live): at 10 ticks every 3 ticks, so that each chunk lands as the previous one "
@@ -152,17 +157,20 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
 
 
 def findings(data: dict[str, dict[int, dict]]) -> list[str]:
-    """DFMP's continuation at :data:`TARGET_LATENCY` ticks against zero latency and against the other schemes."""
-    key = SCHEMES[0].label
-    if key not in data or TARGET_LATENCY not in data[key]:
-        return []
+    """DFMP's continuation (each prefix scheme) at :data:`TARGET_LATENCY` ticks against zero latency and against
+    the other schemes."""
     out = []
-    d0, d6 = data[key][0], data[key][TARGET_LATENCY]
-    rate = {t: (100 * d0[t]["successes"] / d0[t]["episodes"], 100 * d6[t]["successes"] / d6[t]["episodes"])
-            for t in ablation.TASKS}
-    out.append(f"{key} at {TARGET_LATENCY} ticks of latency against 0: "
-               + ", ".join(f"{t} {rate[t][1]:.0f} % vs {rate[t][0]:.0f} % ({rate[t][1] - rate[t][0]:+.0f} points)"
-                           for t in ablation.TASKS) + ".")
+    for key in [s.label for s in SCHEMES if s.switch == "prefix" and s.setting != "flow"]:
+        if key not in data or not {0, TARGET_LATENCY} <= set(data[key]):
+            continue
+        d0, d6 = data[key][0], data[key][TARGET_LATENCY]
+        rate = {t: (100 * d0[t]["successes"] / d0[t]["episodes"], 100 * d6[t]["successes"] / d6[t]["episodes"])
+                for t in ablation.TASKS}
+        out.append(f"{key} at {TARGET_LATENCY} ticks of latency against 0: "
+                   + ", ".join(f"{t} {rate[t][1]:.0f} % vs {rate[t][0]:.0f} % ({rate[t][1] - rate[t][0]:+.0f} points)"
+                               for t in ablation.TASKS) + ".")
+    if not out:
+        return []
     jerk = {label: by[TARGET_LATENCY]["pick_place"]["jerk_boundary_rad_s3"] for label, by in data.items()}
     order = sorted(jerk, key=jerk.get)
     out.append(f"Boundary jerk at {TARGET_LATENCY} ticks (pick_place, rad/s³), lowest first: "

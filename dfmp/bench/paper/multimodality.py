@@ -165,10 +165,13 @@ def plot_histogram(results: dict[str, dict], path) -> None:
 
 SWITCH_Y_M = 0.03
 """A rollout has switched sides when its TCP was beyond +3 cm and beyond -3 cm in y before the pillar."""
+WIDE_SWITCH_Y_M = 0.06
+"""The same beyond ±6 cm: a switch after the arm had committed to a side (the fixed start lies 2.4 cm right of the
+pillar's axis, so a dither of under 1 cm at the first chunk already counts at ±3 cm)."""
 
 
-def switched_sides(path: list[list[float]]) -> bool:
-    """Whether a TCP path (T, 2) [m] went to both sides (|y| > 3 cm) while still before the pillar's x:
+def switched_sides(path: list[list[float]], threshold_m: float = SWITCH_Y_M) -> bool:
+    """Whether a TCP path (T, 2) [m] went to both sides (|y| > ``threshold_m``) while still before the pillar's x:
     the chunk-to-chunk mode switching that temporal consistency is meant to prevent."""
     from dfmp.sim.tasks.avoid import OBSTACLE_HALF_M, OBSTACLE_XY_M
 
@@ -177,7 +180,7 @@ def switched_sides(path: list[list[float]]) -> bool:
         return False
     before = p[p[:, 0] < OBSTACLE_XY_M[0] - OBSTACLE_HALF_M[0]]
     y = before[:, 1] - OBSTACLE_XY_M[1]
-    return bool((y > SWITCH_Y_M).any() and (y < -SWITCH_Y_M).any())
+    return bool((y > threshold_m).any() and (y < -threshold_m).any())
 
 
 def _entropy_bits(c: Counter) -> float:
@@ -214,11 +217,13 @@ def checkpoint_rollouts(cfg: PaperConfig, ws: Workspace, ckpt: Checkpoint, sampl
 
 
 def mode_summary(res: dict[str, Any]) -> dict[str, Any]:
-    """Successes, sides passed (L/R/none), side entropy [bits] and switches of :func:`rollouts`' output."""
+    """Successes, sides passed (L/R/none), side entropy [bits] and switches (at ±3 cm, and ``switched_wide`` at ±6 cm:
+    :data:`WIDE_SWITCH_Y_M`) of :func:`rollouts`' output."""
     sides, outcomes = Counter(res["sides"]), Counter(res["outcomes"])
     return {"n": len(res["sides"]), "successes": outcomes["left"] + outcomes["right"], "left": sides["left"],
             "right": sides["right"], "none": sides["none"], "side_entropy": _entropy_bits(sides),
-            "switched": sum(switched_sides(p) for p in res["paths"])}
+            "switched": sum(switched_sides(p) for p in res["paths"]),
+            "switched_wide": sum(switched_sides(p, WIDE_SWITCH_Y_M) for p in res["paths"])}
 
 
 def actor_rollouts(cfg: PaperConfig, ws: Workspace, name: str) -> dict[str, Any]:
