@@ -93,7 +93,7 @@ def plot(data: dict[str, dict[int, dict]], path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.6), dpi=120)
+    fig, axes = plt.subplots(1, 3, figsize=(12.0, 4.2), dpi=120)
     for label, by_lat in data.items():
         lats = sorted(by_lat)
         style = "-" if label.startswith("dfmp") else "--"
@@ -112,8 +112,9 @@ def plot(data: dict[str, dict[int, dict]], path) -> None:
         ax.set_xlabel("inference latency [control ticks, 30 Hz]")
         ax.set_xticks(LATENCIES)
         ax.grid(True, alpha=0.3)
-    axes[2].legend(fontsize=7)
-    fig.tight_layout()
+    handles, labels = axes[2].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=7, frameon=False)  # below: no line hidden
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path)
     plt.close(fig)
 
