@@ -76,7 +76,7 @@ def eval_cmd(
     dtype: str | None = typer.Option(None, "--dtype", show_default=False, help=DTYPE_HELP),
     compile_: bool | None = typer.Option(None, "--compile/--no-compile", show_default=False, help=COMPILE_HELP + " Done before the first episode."),
     set_: list[str] = typer.Option(None, "--set", help="Sampling setting of the checkpoint's policy, KEY=JSON, repeatable "
-                                   "(DFMP: samples, consensus, temperature, last_argmax, flow_steps, jump, unmask, unmask_grid, choice_anneal, decode_window; "
+                                   "(DFMP: samples, consensus, temperature, last_argmax, flow_steps, jump, unmask, unmask_grid, choice_anneal, decode_window, min_p; "
                                    "e.g. --set samples=16)."),
 ) -> None:
     """Evaluate a checkpoint lock-step on its sim task: success rate with a Wilson 95% interval.

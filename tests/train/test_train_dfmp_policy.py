@@ -135,6 +135,8 @@ def test_config_errors_name_the_bad_value():
         small_policy(vocabulary=3)
     with pytest.raises(TrainError, match=r"unmask_grid is one of \('uniform', 'equal'\), got 'cosine'"):
         small_policy(unmask_grid="cosine")
+    with pytest.raises(TrainError, match=r"min_p is a fraction in \[0, 1\) of a draw's most probable value, got -0.1"):
+        small_policy(min_p=-0.1)
     with pytest.raises(TrainError, match="loss must be one of"):
         small_policy(loss="mse")
     with pytest.raises(TrainError, match="source must be one of"):
@@ -399,3 +401,21 @@ def test_decode_window_decodes_the_draw_to_its_local_posterior_mean():
     for bad in (-1, 1.5, True, "modes"):
         with pytest.raises(TrainError, match="decode_window is 'auto', 'mode' or a whole number"):
             small_policy(decode_window=bad)
+
+
+@pytest.mark.parametrize("unmask", ["confidence", "random"])
+def test_min_p_reaches_every_draw_of_both_samplers(monkeypatch, unmask):
+    from dfmp.train.policies.dfmp import flow
+
+    seen = []
+    draw = flow._draw
+
+    def spy(logits, temperature, generator, min_p=0.0):
+        seen.append(min_p)
+        return draw(logits, temperature, generator, min_p)
+
+    monkeypatch.setattr(flow, "_draw", spy)
+    policy = small_policy(unmask=unmask, min_p=0.25).eval()
+    policy.fit(chunks(64))
+    out = policy.predict_normalized({"state": torch.randn(2, 1, 2)}, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(out).all() and seen and set(seen) == {0.25}

@@ -444,3 +444,28 @@ def test_the_equal_grid_unmasks_the_same_number_of_tokens_every_step_at_the_time
     assert [round(t, 3) for t, _ in calls] == [0.0, 0.5, 0.707, 0.866]
     with pytest.raises(TrainError, match="unmask grid must be one of"):
         flow.unmask_times(4, "cosine")
+
+
+@pytest.mark.parametrize("sampler", ["euler", "confidence"])
+def test_min_p_leaves_out_the_tail_and_keeps_two_comparable_modes_at_their_ratio(sampler):
+    """min_p = 0.1: values under a tenth of the row's most probable one are never drawn; the rest keep their ratios
+    (one draw; the confidence sampler's own choice of which draws to keep favours the likelier values a little)."""
+    V, K, n = 6, 4, 3000
+    probs = torch.tensor([0.40, 0.01, 0.03, 0.30, 0.26, 0.0])  # 0.03 / 0.40 < 0.1 <= 0.26 / 0.40
+    logits = probs.clamp_min(1e-12).log().expand(n, K, V)
+    g = torch.Generator().manual_seed(0)
+    if sampler == "euler":
+        out = flow.euler_step(torch.zeros(n, K, dtype=torch.long), logits, 0.9, 0.1, g, last=True, min_p=0.1)
+        full = flow.euler_step(torch.zeros(n, K, dtype=torch.long), logits, 0.9, 0.1, g, last=True)
+    else:
+        out = flow.sample_tokens_confident(lambda x, t: logits, V, (n, K), steps=3, generator=g, min_p=0.1)
+        full = flow.sample_tokens_confident(lambda x, t: logits, V, (n, K), steps=3, generator=g)
+    share = torch.bincount(out.flatten(), minlength=V).float() / out.numel()
+    assert share[1] == 0 and share[2] == 0 and share[5] == 0
+    kept = probs[[0, 3, 4]] / probs[[0, 3, 4]].sum()
+    assert torch.allclose(share[[0, 3, 4]], kept, atol=0.02 if sampler == "euler" else 0.04)
+    assert (full == 2).float().mean() > 0.01  # without it the tail is drawn (3 % of one draw)
+    with pytest.raises(TrainError, match=r"min_p must lie in \[0, 1\)"):
+        flow.euler_step(torch.zeros(1, K, dtype=torch.long), logits[:1], 0.5, 0.1, min_p=1.0)
+    with pytest.raises(TrainError, match=r"min_p must lie in \[0, 1\)"):
+        flow.sample_tokens_confident(lambda x, t: logits[:1], V, (1, K), min_p=float("nan"))

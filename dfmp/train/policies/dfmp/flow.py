@@ -154,15 +154,23 @@ def flow_loss(logits: Tensor, x1: Tensor, x_t: Tensor, t: Tensor, kind: str = "k
     return token_loss(logits, x1, x_t, t, kind).mean()
 
 
-def _draw(logits: Tensor, temperature: float, generator: torch.Generator | None) -> Tensor:
+def _draw(logits: Tensor, temperature: float, generator: torch.Generator | None, min_p: float = 0.0) -> Tensor:
     """One draw per row of softmax(logits / temperature) (..., V) -> (...) int64; temperature 0 = argmax.
 
     Gumbel-max: argmax(logits / T + G) with G = -log(-log U), U ~ U(0, 1), is an exact draw from the
     softmax and costs a third of softmax + multinomial here (0.19 vs 0.64 ms for 112 x 256 logits).
+
+    ``min_p`` > 0 (min-p sampling): values whose probability is below ``min_p`` times the row's most probable
+    one are left out and the rest renormalized, p(v) / p_max >= min_p <=> l_v / T - l_max / T >= log(min_p):
+    the tail goes, while two modes of comparable weight both stay (unlike a lower temperature, their ratio is kept).
     """
     if temperature == 0:
         return logits.argmax(dim=-1)
-    return (logits.float() / temperature + _gumbel(logits.shape, generator, logits.device)).argmax(dim=-1)
+    scaled = logits.float() / temperature
+    if min_p > 0:
+        top = scaled.amax(dim=-1, keepdim=True)
+        scaled = scaled.masked_fill(scaled < top + math.log(min_p), -math.inf)
+    return (scaled + _gumbel(logits.shape, generator, logits.device)).argmax(dim=-1)
 
 
 def _gumbel(shape: tuple[int, ...], generator: torch.Generator | None, device) -> Tensor:
@@ -219,6 +227,7 @@ def euler_step(
     last_argmax: bool = False,
     free: Tensor | None = None,
     record: Tensor | None = None,
+    min_p: float = 0.0,
 ) -> Tensor:
     """One Euler step of the CTMC from t to t + h for tokens x_t (B, K), driven by posterior logits (B, K, V).
 
@@ -240,13 +249,15 @@ def euler_step(
         record: optional (B, K, V) float32, filled in place: the logits each token's new value was drawn
             from (for :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`); rows of tokens that did not
             jump are left as they were.
+        min_p: leave out values below this fraction of the most probable one (:func:`_draw`; 0 = off).
     """
     if temperature < 0:
         raise TrainError(f"temperature must be >= 0, got {temperature}")
+    check_min_p(min_p)
     logits_of = posterior_logits if callable(posterior_logits) else (lambda: posterior_logits)
     if last:
         where = torch.ones_like(x_t, dtype=torch.bool) if free is None else free
-        return _draw_where(logits_of(), where, x_t, 0.0 if last_argmax else temperature, generator, record)
+        return _draw_where(logits_of(), where, x_t, 0.0 if last_argmax else temperature, generator, record, min_p)
     p_jump = jump_probability(t, h, jump)
     if p_jump == 0.0:
         return x_t  # e.g. Euler at t = 0 (kappa'(0) = 0): nothing moves, no network call
@@ -255,16 +266,22 @@ def euler_step(
         jumps &= free
     if not bool(jumps.any()):
         return x_t  # no token jumps in this step: x stays, and the posterior is not needed
-    return _draw_where(logits_of(), jumps, x_t, temperature, generator, record)
+    return _draw_where(logits_of(), jumps, x_t, temperature, generator, record, min_p)
+
+
+def check_min_p(min_p: float) -> None:
+    """TrainError unless 0 <= ``min_p`` < 1 (1 would keep the mode only: that is temperature 0)."""
+    if not 0 <= float(min_p) < 1:  # NaN fails too
+        raise TrainError(f"min_p must lie in [0, 1), got {min_p!r}")
 
 
 def _draw_where(logits: Tensor, where: Tensor, x_t: Tensor, temperature: float, generator: torch.Generator | None,
-                record: Tensor | None = None) -> Tensor:
+                record: Tensor | None = None, min_p: float = 0.0) -> Tensor:
     """x_t (B, K) with the tokens where ``where`` (B, K) bool is set replaced by draws from logits (B, K, V);
     ``record`` (B, K, V), if given, takes those tokens' logits."""
     out = x_t.clone()
     picked = logits[where]
-    out[where] = _draw(picked, temperature, generator).to(out.dtype)
+    out[where] = _draw(picked, temperature, generator, min_p).to(out.dtype)
     if record is not None:
         record[where] = picked.float()
     return out
@@ -280,6 +297,7 @@ def sample_tokens(
     temperature: float = 1.0,
     last_argmax: bool = False,
     record: Tensor | None = None,
+    min_p: float = 0.0,
 ) -> Tensor:
     """Run ``steps`` :func:`euler_step` steps from x0 (B, K) at t = 0 to t = 1; returns x1 (B, K) in [0, V).
 
@@ -296,7 +314,7 @@ def sample_tokens(
         prefix: optional (tokens (B, K), mask (B, K) bool) of known tokens, clamped before every
             step and in the result (token-space inpainting).
         jump: ``euler`` (default) or ``exact``, see :func:`jump_probability`.
-        temperature, last_argmax, record: see :func:`euler_step` (``record`` ends with the logits of every
+        temperature, last_argmax, record, min_p: see :func:`euler_step` (``record`` ends with the logits of every
             free token's final draw).
     """
     if steps < 1:
@@ -313,7 +331,7 @@ def sample_tokens(
         def logits(x: Tensor = x, t: float = t) -> Tensor:
             return posterior_logits(x, torch.full((x.shape[0],), t, device=x.device))
 
-        x = euler_step(x, logits, t, h, generator, i == steps - 1, jump, temperature, last_argmax, free, record)
+        x = euler_step(x, logits, t, h, generator, i == steps - 1, jump, temperature, last_argmax, free, record, min_p)
     return clamp_prefix(x, prefix)
 
 
@@ -352,6 +370,7 @@ def sample_tokens_confident(
     choice_anneal: bool = False,
     record: Tensor | None = None,
     grid: str = "uniform",
+    min_p: float = 0.0,
 ) -> Tensor:
     """Confidence-ordered unmasking from the mask source (MaskGIT's order on the mixture path's schedule).
 
@@ -379,6 +398,8 @@ def sample_tokens_confident(
         record: optional (B, K, V) float32, filled in place with the logits each unmasked token was drawn from
             (for :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`); prefix rows are left as they were.
         grid: the steps' times, :data:`UNMASK_GRIDS` (``uniform``: t_i = i / steps).
+        min_p: each draw leaves out the values below this fraction of its most probable one (:func:`_draw`; 0 =
+            off); the confidence stays the drawn value's probability under the whole posterior.
     Returns:
         x1 (B, K) int64 in [0, V).
     """
@@ -386,6 +407,7 @@ def sample_tokens_confident(
         raise TrainError(f"steps must be >= 1, got {steps}")
     if temperature < 0:
         raise TrainError(f"temperature must be >= 0, got {temperature}")
+    check_min_p(min_p)
     x = torch.full(shape, mask_token, dtype=torch.long, device=device)
     x = clamp_prefix(x, prefix)
     free = torch.ones(shape, dtype=torch.bool, device=x.device) if prefix is None else ~prefix[1].to(torch.bool)
@@ -399,7 +421,7 @@ def sample_tokens_confident(
         t = torch.full((shape[0],), times[i], device=x.device)
         logits = posterior_logits(x, t).float()
         last = i == steps - 1
-        draw = _draw(logits, 0.0 if (last and last_argmax) else temperature, generator)  # (B, K)
+        draw = _draw(logits, 0.0 if (last and last_argmax) else temperature, generator, min_p)  # (B, K)
         conf = F.log_softmax(logits, dim=-1).gather(-1, draw.unsqueeze(-1)).squeeze(-1)
         noise = _gumbel(conf.shape, generator, conf.device) * ((1.0 - i / steps) if choice_anneal else 1.0)
         conf = (conf + noise).masked_fill(~masked, -math.inf)

@@ -47,7 +47,8 @@ Config keys (all optional; unknown keys are refused):
     to the posterior mean over the bins within ±w of the drawn one, :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`,
     ordinal tokenizers only: the draw picks the mode, the local mean removes the bin-to-bin noise of a draw within
     it; "mode": the mean over the drawn token's whole mode, :meth:`~dfmp.train.tokenizers.Tokenizer.decode_mode`;
-    see :data:`AUTO_WINDOW_FRACTION`),
+    see :data:`AUTO_WINDOW_FRACTION`), ``min_p`` (0: off; > 0: every draw leaves out the values below this fraction
+    of its most probable one, min-p sampling, :func:`~dfmp.train.policies.dfmp.flow._draw`),
     ``prefix_sigma`` (0.05, normalized action units: how closely a draw of a tokenizer without per-step tokens, dct,
     is steered to match the plan's executed steps, :meth:`~dfmp.train.tokenizers.Tokenizer.prefix_guidance`),
     ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
@@ -90,6 +91,7 @@ DEFAULTS: dict = {
     "choice_anneal": True,
     "unmask_grid": "uniform",
     "decode_window": "auto",
+    "min_p": 0.0,
 }
 
 
@@ -150,7 +152,7 @@ class DFMPPolicy(Policy):
     CONFIG_KEYS = frozenset(DEFAULTS)
     SAMPLING_KEYS = frozenset({"flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus", "unmask",
                                "prefix_sigma", "choice_anneal", "decode_window",
-                               "unmask_grid"})
+                               "unmask_grid", "min_p"})
     SUPPORTS_PREFIX = True
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
@@ -208,6 +210,8 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp flow_steps must be >= 1, got {cfg['flow_steps']!r}")
         if not 0 <= float(cfg["temperature"]) < math.inf:  # NaN fails too
             raise TrainError(f"dfmp temperature must be a finite number >= 0, got {cfg['temperature']!r}")
+        if not 0 <= float(cfg["min_p"]) < 1:  # NaN fails too
+            raise TrainError(f"dfmp min_p is a fraction in [0, 1) of a draw's most probable value, got {cfg['min_p']!r}")
         if not 0 < float(cfg["eps"]) < 1:
             raise TrainError(f"dfmp eps must lie in (0, 1), got {cfg['eps']!r}")
         if cfg["unmask"] not in ("auto", *flow.UNMASKS):
@@ -380,10 +384,10 @@ class DFMPPolicy(Policy):
             return flow.sample_tokens_confident(logits_of, self.vocab_size, shape, n, generator, prefix, temperature,
                                                 last_argmax, device=cond.device,
                                                 choice_anneal=bool(self.config["choice_anneal"]), record=record,
-                                                grid=self.config["unmask_grid"])
+                                                grid=self.config["unmask_grid"], min_p=float(self.config["min_p"]))
         return flow.sample_tokens(
             logits_of, x0, n, generator, prefix, jump=self.config["jump"],
-            temperature=temperature, last_argmax=last_argmax, record=record,
+            temperature=temperature, last_argmax=last_argmax, record=record, min_p=float(self.config["min_p"]),
         )
 
     def _draw_chunks(self, cond: Tensor, generator, steps, prefix, temperature, last_argmax) -> Tensor:
