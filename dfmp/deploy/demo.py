@@ -35,6 +35,7 @@ import numpy as np
 
 from dfmp.deploy.errors import DeployError
 from dfmp.messages import ACTION_SPACE_NAMES
+from dfmp.train.policies.dfmp.defaults import DEFAULTS as DFMP_DEFAULTS
 from dfmp.train.presets import PRESETS
 
 DEMO_TASK = "pick_place"
@@ -73,6 +74,7 @@ class DemoConfig:
     source: str = "mask"
     temperature: float = 1.0
     decode_window: int | str = "auto"
+    min_p: float = DFMP_DEFAULTS["min_p"]
     samples: int = 1
     consensus: int = 0
     flow_steps: int = 10
@@ -105,7 +107,7 @@ def vision_config(**kw: Any) -> DemoConfig:
     real time), no replace comparison, out ``runs/demo-vision``; ``kw`` overrides any field."""
     base = {"out": Path("runs/demo-vision"), "preset": VISION_PRESET, "steps": PRESETS[VISION_PRESET].steps, "threads": 1,
             "compare_episodes": 0, "vision": True, "samples": 8, "consensus": 4, "flow_steps": 6,
-            "source": "uniform", "temperature": 0.3, "decode_window": 0}  # as its figures were measured
+            "source": "uniform", "temperature": 0.3, "decode_window": 0, "min_p": 0.0}  # as its figures were measured
     return DemoConfig(**{**base, **kw})
 
 
@@ -154,8 +156,8 @@ def collect(cfg: DemoConfig) -> Path:
 
 def sampling(cfg: DemoConfig) -> dict[str, Any]:
     """The demo's DFMP sampling settings (inference-only keys, applied to a loaded run)."""
-    return {"temperature": cfg.temperature, "decode_window": cfg.decode_window, "samples": cfg.samples, "consensus": cfg.consensus,
-            "flow_steps": cfg.flow_steps}
+    return {"temperature": cfg.temperature, "decode_window": cfg.decode_window, "min_p": cfg.min_p, "samples": cfg.samples,
+            "consensus": cfg.consensus, "flow_steps": cfg.flow_steps}
 
 
 TRAIN_WALL_FILE = "train_wall.json"

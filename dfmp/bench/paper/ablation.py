@@ -29,6 +29,7 @@ from dfmp.bench.paper.multimodality import checkpoint_rollouts, mode_summary
 from dfmp.bench.paper.result import Provenance, StudyResult, Table, pct
 from dfmp.bench.paper.study import study
 from dfmp.bench.paper.workspace import EVAL_SEED_OFFSET, TrainedRun, Workspace
+from dfmp.train.policies.dfmp.defaults import DEFAULTS as DFMP_DEFAULTS
 
 Pairs = tuple[tuple[str, Any], ...]
 T1: Pairs = (("temperature", 1.0),)
@@ -37,13 +38,15 @@ MASK: Pairs = (("source", "mask"),)
 BIN: Pairs = (("decode_window", 0),)
 """Each token decodes to its bin (the rows before the local-mean decode; every row names its decode and annealing, so
 that a change of DFMP's defaults does not change what a row measures)."""
-PLAIN: Pairs = (*BIN, ("choice_anneal", False))
-ANNEALED: Pairs = (*T1, ("unmask", "confidence"), ("choice_anneal", True))
+FULL: Pairs = (("min_p", 0.0),)
+"""Every draw from the whole posterior (the rows before min-p sampling)."""
+PLAIN: Pairs = (*BIN, ("choice_anneal", False), *FULL)
+ANNEALED: Pairs = (*T1, ("unmask", "confidence"), ("choice_anneal", True), *FULL)
 
 
-def local_mean(w: int | str) -> Pairs:
-    """Annealed confidence unmasking at T 1 with the local-mean decode over ±``w`` bins."""
-    return (*ANNEALED, ("decode_window", w))
+def local_mean(w: int | str, min_p: float = 0.0) -> Pairs:
+    """Annealed confidence unmasking at T 1 with the local-mean decode over ±``w`` bins (and min-p sampling)."""
+    return (*T1, ("unmask", "confidence"), ("choice_anneal", True), ("min_p", min_p), ("decode_window", w))
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,15 @@ class Setting:
         return self.policy, self.train
 
 
+DEFAULT_MIN_P = float(DFMP_DEFAULTS["min_p"])
+"""DFMP's default ``min_p`` (:data:`dfmp.train.policies.dfmp.defaults.DEFAULTS`)."""
+DEFAULT_LABEL = f"bin, mask, confidence annealed, T 1, local mean ±8, min-p {DEFAULT_MIN_P:g} (default)"
+"""The row with DFMP's default sampling."""
+MIN_PS = (0.05, 0.1, 0.2, 0.3, 0.5)
+"""The min-p sampling values of the ablation (with the ±8 decode, on the default run)."""
+PREFIX_TRAINED_LABEL = f"bin, mask, prefix-trained, confidence annealed, T 1, local mean ±8, min-p {DEFAULT_MIN_P:g}"
+"""The default sampling on the run trained with random prefixes clamped (``prefix_train`` 0.5)."""
+
 SETTINGS: tuple[Setting, ...] = (
     Setting("bin, uniform, T 0.3", train=UNIFORM, sampling=(("temperature", 0.3), *PLAIN)),
     Setting("bin, uniform, T 1", train=UNIFORM, sampling=(*T1, *PLAIN)),
@@ -73,7 +85,9 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("bin, mask, confidence annealed, T 1, 6 steps", train=MASK, sampling=(*ANNEALED, *BIN, ("flow_steps", 6))),
     Setting("bin, mask, confidence annealed, T 1, local mean ±2", train=MASK, sampling=local_mean(2)),
     Setting("bin, mask, confidence annealed, T 1, local mean ±4", train=MASK, sampling=local_mean(4)),
-    Setting("bin, mask, confidence annealed, T 1, local mean ±8 (default)", train=MASK, sampling=local_mean(8)),
+    Setting("bin, mask, confidence annealed, T 1, local mean ±8", train=MASK, sampling=local_mean(8)),
+    *(Setting(DEFAULT_LABEL if m == DEFAULT_MIN_P else f"bin, mask, confidence annealed, T 1, local mean ±8, min-p {m:g}",
+              train=MASK, sampling=local_mean(8, m)) for m in sorted({*MIN_PS, DEFAULT_MIN_P})),
     Setting("bin, mask, confidence annealed, T 1, local mean ±16", train=MASK, sampling=local_mean(16)),
     Setting("bin, mask, confidence annealed, T 1, posterior mean", train=MASK, sampling=local_mean(1024)),
     Setting("bin, mask, confidence annealed, T 1, mode mean", train=MASK, sampling=local_mean("mode")),
@@ -89,6 +103,7 @@ SETTINGS: tuple[Setting, ...] = (
             sampling=(*ANNEALED, *BIN)),
     Setting("bin, mask, prefix-trained, confidence annealed, T 1, local mean ±8", train=(*MASK, ("prefix_train", 0.5)),
             sampling=local_mean(8)),
+    Setting(PREFIX_TRAINED_LABEL, train=(*MASK, ("prefix_train", 0.5)), sampling=local_mean(8, DEFAULT_MIN_P)),
     Setting("bin, mask, confidence, T 0.3", train=MASK, sampling=(("temperature", 0.3), ("unmask", "confidence"), *PLAIN)),
     Setting("dct, mask, confidence, T 1", train=(("tokenizer", "dct"), *MASK),
             sampling=(*T1, ("unmask", "confidence"), *PLAIN)),

@@ -35,9 +35,9 @@ from dfmp.bench.paper.workspace import EVAL_SEED_OFFSET, Workspace
 
 LATENCIES = (0, 3, 6, 10)
 """Simulated inference delays [control ticks at 30 Hz: 0, 100, 200, 333 ms]."""
-DFMP_SETTING = "bin, mask, confidence annealed, T 1, local mean ±8 (default)"
+DFMP_SETTING = ablation.DEFAULT_LABEL
 """The ablation row whose DFMP run and sampling continue plans here (per-step tokens, so a prefix can be clamped)."""
-PREFIX_TRAINED_SETTING = "bin, mask, prefix-trained, confidence annealed, T 1, local mean ±8"
+PREFIX_TRAINED_SETTING = ablation.PREFIX_TRAINED_LABEL
 """The same DFMP trained with half its rows' tokens of a random prefix clamped to the truth (``prefix_train`` 0.5)."""
 TARGET_LATENCY = 6
 

@@ -234,8 +234,9 @@ def actor_rollouts(cfg: PaperConfig, ws: Workspace, name: str) -> dict[str, Any]
     n = cfg.rollouts
     policy, sampling = VARIANTS.get(name, (name, {}))
     key = f"modes-{name}-n{n}-s{START_SEED}-t{cfg.eval_max_steps or 'task'}"
-    if name != "expert":
-        key += f"-{ws.train(TASK, policy).path.name}"
+    if name != "expert":  # the run and the settings it is sampled with (a changed sampling default is a new entry)
+        run = ws.train(TASK, policy)
+        key += f"-{run.path.name}{run_tag(run.final.sampling_with(sampling))}"
 
     def compute() -> dict:
         task = make_task(TASK, robot=cfg.robot)

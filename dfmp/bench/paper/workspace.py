@@ -99,10 +99,17 @@ def hardware() -> str:
     return f"{platform.node()}: {model}, {os.cpu_count()} cores (load {load} at start){gpu}, torch {torch.__version__}"
 
 
+LEGACY_SAMPLING: dict[str, Any] = {"min_p": 0.0}
+"""Sampling settings at the value that every evaluation cached before the setting existed ran with: left out of a
+cached evaluation's name (:func:`run_tag`), so those evaluations stay valid and a row asking for that value reads them."""
+
+
 def run_tag(sampling: dict[str, Any] | None, latency_steps: int = 0, switch: str | None = None) -> str:
-    """The part of a cached evaluation's file name that names how it ran: ``-k<v>`` per sampling setting (sorted),
-    ``-lat<L>`` for a latency, ``-<switch>`` for a chunk switching; empty for the checkpoint as saved."""
-    tag = "".join(f"-{k}{v}" for k, v in sorted((sampling or {}).items()))
+    """The part of a cached evaluation's file name that names how it ran: ``-k<v>`` per sampling setting (sorted;
+    none for a :data:`LEGACY_SAMPLING` value), ``-lat<L>`` for a latency, ``-<switch>`` for a chunk switching; empty
+    for the checkpoint as saved."""
+    tag = "".join(f"-{k}{v}" for k, v in sorted((sampling or {}).items())
+                  if not (k in LEGACY_SAMPLING and v == LEGACY_SAMPLING[k]))
     return tag + (f"-lat{latency_steps}" if latency_steps else "") + (f"-{switch}" if switch else "")
 
 

@@ -67,33 +67,8 @@ from dfmp.train.networks.unet1d import TokenInputTable, WeightMemo, unet_from_co
 from dfmp.train.policies import register_policy
 from dfmp.train.policies.base import Policy, PolicyShapes
 from dfmp.train.policies.dfmp import flow
+from dfmp.train.policies.dfmp.defaults import DEFAULTS
 from dfmp.train.tokenizers import TOKENIZERS, Tokenizer, make_tokenizer
-
-DEFAULTS: dict = {
-    "tokenizer": "bin",
-    "vocab_size": 256,
-    "tokenizer_options": {},
-    "embed_dim": 128,
-    "token_layout": "auto",
-    "loss": "kl",
-    "source": "mask",
-    "flow_steps": 10,
-    "jump": "euler",
-    "eps": 1e-3,
-    "temperature": 1.0,
-    "last_argmax": False,
-    "samples": 1,
-    "consensus": 0,
-    "label_sigma": 0.0,
-    "unmask": "auto",
-    "prefix_train": 0.0,
-    "prefix_sigma": 0.05,
-    "choice_anneal": True,
-    "unmask_grid": "uniform",
-    "decode_window": "auto",
-    "min_p": 0.0,
-}
-
 
 LAYOUTS = ("auto", "step", "spectral", "sequence")
 AUTO_WINDOW_FRACTION = 8
