@@ -232,3 +232,23 @@ def test_a_switch_counts_at_3_cm_and_as_wide_only_once_the_arm_had_committed_to_
     s = mode_summary({"sides": ["left", "left", "right"], "outcomes": ["left", "left", "failed"],
                       "paths": [dither.tolist(), swing.tolist(), past.tolist()]})
     assert (s["switched"], s["switched_wide"], s["successes"]) == (2, 1, 2)
+
+
+def test_min_p_0_is_left_out_of_a_cached_evaluations_name_and_every_dfmp_row_names_its_min_p():
+    """Evaluations cached before min-p sampling existed ran with min_p 0: their names stay valid for a row that asks
+    for 0, while the default (min_p 0.1, from the demo's settings) is a new name; so every DFMP row names min_p."""
+    from dfmp.bench.paper import ablation
+    from dfmp.bench.paper.workspace import run_tag
+    from dfmp.deploy.demo import DemoConfig, sampling, vision_config
+    from dfmp.train.policies.dfmp.defaults import DEFAULTS
+
+    assert run_tag({"temperature": 1.0, "min_p": 0.0}) == "-temperature1.0"
+    assert run_tag({"temperature": 1.0, "min_p": 0.1}, 6, "prefix") == "-min_p0.1-temperature1.0-lat6-prefix"
+    assert DemoConfig().min_p == DEFAULTS["min_p"] == ablation.DEFAULT_MIN_P > 0
+    assert sampling(DemoConfig())["min_p"] == DEFAULTS["min_p"] and sampling(vision_config())["min_p"] == 0.0
+    assert ("min_p", DEFAULTS["min_p"]) in get_profile("rank").dfmp
+    dfmp_rows = [s for s in ablation.SETTINGS if s.policy == "dfmp"]
+    assert all("min_p" in dict(s.sampling) and "decode_window" in dict(s.sampling) for s in dfmp_rows)
+    default = next(s for s in dfmp_rows if s.label == ablation.DEFAULT_LABEL)
+    assert dict(default.sampling)["min_p"] == DEFAULTS["min_p"] and "(default)" in default.label
+    assert len({s.label for s in ablation.SETTINGS}) == len(ablation.SETTINGS)
