@@ -41,12 +41,13 @@ that a change of DFMP's defaults does not change what a row measures)."""
 FULL: Pairs = (("min_p", 0.0),)
 """Every draw from the whole posterior (the rows before min-p sampling)."""
 PLAIN: Pairs = (*BIN, ("choice_anneal", False), *FULL)
-ANNEALED: Pairs = (*T1, ("unmask", "confidence"), ("choice_anneal", True), *FULL)
+CONFIDENT: Pairs = (*T1, ("unmask", "confidence"), ("choice_anneal", True))
+ANNEALED: Pairs = (*CONFIDENT, *FULL)
 
 
 def local_mean(w: int | str, min_p: float = 0.0) -> Pairs:
     """Annealed confidence unmasking at T 1 with the local-mean decode over ±``w`` bins (and min-p sampling)."""
-    return (*T1, ("unmask", "confidence"), ("choice_anneal", True), ("min_p", min_p), ("decode_window", w))
+    return (*CONFIDENT, ("min_p", min_p), ("decode_window", w))
 
 
 @dataclass(frozen=True)
@@ -203,7 +204,9 @@ def run(cfg: PaperConfig, ws: Workspace) -> StudyResult:
         findings=tuple(findings(cfg, data)),
         notes=("DFMP rows: bin or dct tokenizer at V = the profile's vocabulary, uniform or mask source, trained with the "
                "profile's DFMP loss and label smoothing; T = sampling temperature of every Euler step (1 = the learned "
-               "posterior); confidence = confidence-ordered unmasking; prefix-trained = half the training rows with the "
+               "posterior); confidence = confidence-ordered unmasking; min-p m = every draw leaves out the values below m "
+               "times its most probable one (min-p sampling; the rows without it draw from the whole posterior); "
+               "prefix-trained = half the training rows with the "
                "tokens of a random prefix clamped to the truth (prefix_train 0.5); one chunk per inference, no consensus "
                "averaging.",
                "Baselines: trained for the steps in the table, chosen so that their training took DFMP's wall time "
