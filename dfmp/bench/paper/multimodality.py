@@ -234,14 +234,13 @@ def actor_rollouts(cfg: PaperConfig, ws: Workspace, name: str) -> dict[str, Any]
     n = cfg.rollouts
     policy, sampling = VARIANTS.get(name, (name, {}))
     key = f"modes-{name}-n{n}-s{START_SEED}-t{cfg.eval_max_steps or 'task'}"
-    if name != "expert":  # the run and the settings it is sampled with (a changed sampling default is a new entry)
-        run = ws.train(TASK, policy)
-        key += f"-{run.path.name}{run_tag(run.final.sampling_with(sampling))}"
+    ck = None if name == "expert" else ws.train(TASK, policy).final
+    if ck is not None:  # the run and the settings it is sampled with (a changed sampling default is a new entry)
+        key += f"-{ck.path.parent.name}{run_tag(ck.sampling_with(sampling))}"
 
     def compute() -> dict:
         task = make_task(TASK, robot=cfg.robot)
         try:
-            ck = None if name == "expert" else ws.train(TASK, policy).final
             actor = (_Expert(task) if ck is None else
                      _policy_actor(ck, task, cfg.robot, cfg.device, ck.sampling_with(sampling)))
             ws.log(f"multimodality: {n} rollouts of {name} from one {TASK} state")
