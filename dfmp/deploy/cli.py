@@ -30,6 +30,9 @@ COMPILE_HELP = ("torch.compile the U-Net (default: on for a CPU device, off on a
                 "faster chunks after a warm-up of seconds to minutes.")
 SWITCH_HELP = ("Chunk switching: auto (default: prefix for a policy that can continue a plan, DFMP; else replace), "
                "prefix (DFMP inpainting), replace, or ensemble (ACT temporal ensembling).")
+BLEND_HELP = ("Ease each chunk switch over this many control steps: the command continues the executed motion and "
+              "hands over to the new chunk on a cosine ramp (smoother boundaries, a new plan takes full effect this "
+              "much later); 0 = switch at once. Not used by --switch ensemble.")
 
 
 def _load_checked(checkpoint: Path, device: str | None, dtype: str | None, compile_: bool | None = False):
@@ -60,6 +63,7 @@ def eval_cmd(
     robot: str = typer.Option(None, "--robot", help="Robot (default: the checkpoint's)."),
     switch: str = typer.Option("auto", "--switch", help=SWITCH_HELP),
     latency_steps: int = typer.Option(0, "--latency-steps", min=0, help="Simulated inference latency \\[control steps]."),
+    blend: int = typer.Option(0, "--blend", min=0, help=BLEND_HELP),
     max_steps: int = typer.Option(None, "--max-steps", help="Control steps per episode (default: the task's)."),
     flow_steps: int = typer.Option(None, "--flow-steps", help="Sampler steps (default: the checkpoint's)."),
     robot_path: bool = typer.Option(False, "--robot-path", help="Drive the sim arm through the robot node's safety "
@@ -96,7 +100,7 @@ def eval_cmd(
             torch.set_num_threads(threads)
         cfg = EvalConfig(task=task, robot=robot, episodes=episodes, seed=seed, latency_steps=latency_steps,
                          switch=switch, max_steps=max_steps, video_dir=video, flow_steps=flow_steps,
-                         infer_every=infer_every, robot_path=robot_path)
+                         infer_every=infer_every, robot_path=robot_path, blend_steps=blend)
         if threads < 1:
             raise DfmpError(f"--threads must be >= 1, got {threads}")
         policy = _load_checked(checkpoint, device, dtype, compile_)
@@ -150,6 +154,7 @@ def deploy_cmd(
     robot_id: str = typer.Option(None, "--robot-id", help="Bus namespace (default: the robot name)."),
     hz: float = typer.Option(30.0, "--hz", help="Control rate [Hz]."),
     switch: str = typer.Option("auto", "--switch", help=SWITCH_HELP),
+    blend: int = typer.Option(0, "--blend", min=0, help=BLEND_HELP),
     chunk_timeout: float = typer.Option(0.5, "--chunk-timeout", help="Hold when no chunk arrived for this long \\[s]."),
     duration: float = typer.Option(0.0, "--duration", min=0.0, help="Stop after this many seconds (0 = until Ctrl-C)."),
     episodes: int = typer.Option(0, "--episodes", "-n", min=0, help="With --sim: run this many live episodes (reset between "
@@ -222,7 +227,8 @@ def deploy_cmd(
             with console.status("starting robot, policy and controller processes (a compiled policy warms up first)…"):
                 dep = launch(rid, checkpoint, robot=robot, sim_task=task if sim else None, host=hosts, hz=hz,
                              switch=switch, seed=seed, chunk_timeout_s=chunk_timeout, device=device,
-                             dtype=dtype or FAST_DTYPE, compile=compile_, sampling=sampling, cameras=cams)
+                             dtype=dtype or FAST_DTYPE, compile=compile_, sampling=sampling, cameras=cams,
+                             blend_steps=blend)
         except DfmpError as e:
             raise fail(e) from None
         console.print(f"chunk switching: [bold]{dep.switch.value}[/bold]")

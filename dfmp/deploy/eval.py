@@ -113,6 +113,8 @@ class EvalConfig:
             temporal ensembling more overlapping chunks to average. Fewer still when ``latency_steps`` would
             let the plan run out first (:func:`~dfmp.deploy.scheduler.request_period_steps`, as live).
         ensemble_decay: ACT's m for ``switch=ensemble``.
+        blend_steps: ease each switch over this many control ticks
+            (:class:`~dfmp.deploy.scheduler.SchedulerConfig`; 0: switch at once).
         jpeg_quality: camera frames reach the policy through a JPEG round trip at this quality, as
             ``dfmp collect`` records them and the live sim camera node sends them (0: raw renders, a
             view the policy never had in training: 2-3 grey levels off on average at 64×64).
@@ -135,6 +137,7 @@ class EvalConfig:
     flow_steps: int | None = None
     infer_every: int | None = None
     ensemble_decay: float = 0.01
+    blend_steps: int = 0
     jpeg_quality: int = 90
     robot_path: bool = False
 
@@ -147,6 +150,7 @@ class EvalConfig:
             raise DeployError(f"episodes must be >= 1, got {self.episodes}")
         if self.latency_steps < 0:
             raise DeployError(f"latency_steps must be >= 0 control ticks, got {self.latency_steps}")
+        SchedulerConfig(blend_steps=self.blend_steps)  # refuses a bad blend before a policy is loaded
         if self.switch is not None and self.switch != AUTO:
             try:
                 object.__setattr__(self, "switch", SwitchMode(self.switch))
@@ -395,7 +399,8 @@ def evaluate(policy: Any, config: EvalConfig, progress: Any = None) -> EvalResul
                           f"values, the checkpoint wants {shapes.obs_dim}")
     ctrl = Controller(spec, ControllerConfig(hz=hz, action_space=space, chunk_timeout_s=3600.0,
                                              scheduler=SchedulerConfig(mode=switch, ensemble_decay=config.ensemble_decay,
-                                                                       max_chunks=16)), ik=task.ik)
+                                                                       max_chunks=16, blend_steps=config.blend_steps)),
+                      ik=task.ik)
     runner = PolicyRunner(policy, int(round(NS_PER_S / hz)), space, seed=config.seed, steps=config.flow_steps)
     actor = PolicyActor(runner, ctrl, spec, config.latency_steps, hz, config.infer_every, config.jpeg_quality)
     results: list[EpisodeResult] = []

@@ -85,6 +85,8 @@ class PolicyNodeConfig:
             policy warms up (``InferencePolicy.warm_up``) before the node reports ready.
         stream_timeout_s: a needed stream silent this long is reported by name [s].
         sampling: sampling settings (``InferencePolicy.set_sampling``) as (key, value) pairs.
+        blend_steps: the controller's switch blend [control steps] (``SchedulerConfig.blend_steps``), mirrored so
+            that a prefix is the plan the controller executes.
     """
 
     run_dir: str
@@ -99,6 +101,7 @@ class PolicyNodeConfig:
     compile: bool | None = False
     stream_timeout_s: float = 3.0
     sampling: tuple[tuple[str, Any], ...] = ()
+    blend_steps: int = 0
 
 
 class PolicyService:
@@ -106,10 +109,13 @@ class PolicyService:
 
     A new inference starts once the newest observation is :func:`request_period_steps` (``T_a``, fewer when
     chunks land late) past the one the last chunk answered, and none is running. The service mirrors the
-    chunks it published in a scheduler, so its prefixes are the plan the controller is executing.
+    chunks it published in a scheduler, so its prefixes are the plan the controller is executing; with a switch
+    blend (``blend_steps``) the mirror is stepped once per control step (:meth:`poll`), as the controller's is, so
+    that it eases each switch as the controller does.
     """
 
-    def __init__(self, worker: AsyncRunner, switch: SwitchMode = SwitchMode.PREFIX, latency_margin_s: float = 0.01) -> None:
+    def __init__(self, worker: AsyncRunner, switch: SwitchMode = SwitchMode.PREFIX, latency_margin_s: float = 0.01,
+                 blend_steps: int = 0) -> None:
         self.worker = worker
         self.runner = worker.runner
         s = self.runner.shapes
@@ -117,7 +123,9 @@ class PolicyService:
         self.dt_ns = self.runner.dt_ns
         self.buffer = ObservationBuffer(int(s.T_o), self.dt_ns, tuple(s.cameras))
         self.switch = SwitchMode(switch)
-        self.mirror = ChunkScheduler(SchedulerConfig(mode=self.switch), int(s.action_dim))
+        self.scheduler_config = SchedulerConfig(mode=self.switch, blend_steps=int(blend_steps))
+        self.mirror = ChunkScheduler(self.scheduler_config, int(s.action_dim))
+        self._next_tick_ns: int | None = None
         self.margin_ns = int(latency_margin_s * NS_PER_S)
         self.latency_ns = 0  # running estimate of one inference [ns]
         self.delay_ns = 0  # running estimate of observation stamp -> chunk out [ns]
@@ -127,13 +135,18 @@ class PolicyService:
     def restart(self) -> None:
         """A new episode: forget the observations and the mirrored plan (a running inference's chunk is dropped)."""
         self.buffer.clear()
-        self.mirror = ChunkScheduler(SchedulerConfig(mode=self.switch), int(self.runner.shapes.action_dim))
+        self.mirror = ChunkScheduler(self.scheduler_config, int(self.runner.shapes.action_dim))
+        self._next_tick_ns = None
         self._last_obs_ns = None
         self._drop_next = self.worker.busy
 
     def poll(self, now_ns: int) -> ActionChunk | None:
         """The chunk that finished since the last call, if any; ``now_ns`` (same clock as the stamps) updates
-        the observation-to-chunk delay estimate."""
+        the observation-to-chunk delay estimate (and steps the mirror once per control step when it blends)."""
+        if self.scheduler_config.blend_steps and self.mirror.newest is not None and (
+                self._next_tick_ns is None or now_ns >= self._next_tick_ns):
+            self.mirror.action_at(now_ns)
+            self._next_tick_ns = int(now_ns) + self.dt_ns
         res = self.worker.poll()
         if res is None:
             return None
@@ -291,7 +304,7 @@ def run_policy_node(robot_id: str, config: PolicyNodeConfig, bus: BusConfig | No
     clock = WallClock()
     image_hw = tuple(policy.shapes.image_size)
     with Node("policy", kind="policy", robot_id=robot_id, config=bus) as node, AsyncRunner(runner) as worker:
-        svc = PolicyService(worker, config.switch, config.latency_margin_s)
+        svc = PolicyService(worker, config.switch, config.latency_margin_s, config.blend_steps)
         objects = ObjectStates(n_objects) if n_objects > 0 else None
         watch = StreamWatch(tuple(dict.fromkeys(stream_key_of(f) for f in features)), clock.now_ns(), config.stream_timeout_s)
         lock = threading.Lock()
@@ -355,8 +368,8 @@ def run_policy_node(robot_id: str, config: PolicyNodeConfig, bus: BusConfig | No
 
 @dataclass(frozen=True)
 class ControllerNodeConfig:
-    """Controller node settings: robot, rate [Hz], action space, switching, chunk timeout [s], and whether
-    to ask the OS for real-time (SCHED_FIFO) scheduling of the control loop."""
+    """Controller node settings: robot, rate [Hz], action space, switching, chunk timeout [s], whether
+    to ask the OS for real-time (SCHED_FIFO) scheduling of the control loop, and the switch blend [control steps]."""
 
     robot: str = "ur5"
     hz: float = 30.0
@@ -364,6 +377,7 @@ class ControllerNodeConfig:
     switch: SwitchMode = SwitchMode.PREFIX
     chunk_timeout_s: float = 0.5
     realtime: bool = True
+    blend_steps: int = 0
 
 
 class ControllerService:
@@ -427,7 +441,7 @@ def run_controller_node(robot_id: str, config: ControllerNodeConfig, bus: BusCon
     clock = WallClock()
     ctrl = Controller(spec, ControllerConfig(hz=config.hz, action_space=config.action_space,
                                              chunk_timeout_s=config.chunk_timeout_s,
-                                             scheduler=SchedulerConfig(mode=config.switch)))
+                                             scheduler=SchedulerConfig(mode=config.switch, blend_steps=config.blend_steps)))
     ctrl.prepare()  # the EE IK built and warm before the first cycle
     loop = RateLoop(config.hz, clock)
     svc = ControllerService(ctrl, loop)
@@ -510,6 +524,7 @@ def launch(
     stream_timeout_s: float = 3.0,
     sampling: dict[str, Any] | None = None,
     cameras: tuple[tuple[str, str], ...] = (),
+    blend_steps: int = 0,
 ) -> Deployment:
     """Spawn robot node (the sim node of ``sim_task``, or the real driver at ``host``: one address, or
     ``{arm: address}`` for a robot of several arms), policy node and controller node.
@@ -524,7 +539,8 @@ def launch(
     :data:`COMPILE_READY_TIMEOUT_S` when the policy compiles: ``compile`` True, or None on a CPU device).
 
     ``switch`` None / ``"auto"``: prefix for a policy that can continue a plan, else replace
-    (:func:`~dfmp.deploy.scheduler.resolve_switch`; ``Deployment.switch`` says which runs).
+    (:func:`~dfmp.deploy.scheduler.resolve_switch`; ``Deployment.switch`` says which runs). ``blend_steps``: ease
+    each switch over this many control steps (:class:`~dfmp.deploy.scheduler.SchedulerConfig`; 0: at once).
     """
     from dfmp.deploy.features import GraphStreams, check_features, checkpoint_features
     from dfmp.robots.lease import check_free
@@ -539,6 +555,7 @@ def launch(
     switch = resolve_switch(switch, policy_cls.continues_plans(cfg["policy_config"], cfg["shapes"]), cfg["policy"],
                             policy_cls.PREFIX_BY_DEFAULT)
     log.info("chunk switching: %s", switch.value)
+    SchedulerConfig(mode=switch, blend_steps=blend_steps)  # a bad blend is refused before any process starts
     check_free(robot_id, bus)  # a robot another commander holds: refused, naming it
     space_name = (cfg.get("action_space") or "joint").upper()
     if space_name not in ActionSpace.__members__:
@@ -583,12 +600,14 @@ def launch(
             procs[n] = spawn_process(run_camera_node, c, bus=bus, ready=readies[n], name=f"{robot_id}-{n}")
         procs["controller"] = spawn_process(
             run_controller_node, robot_id,
-            ControllerNodeConfig(robot, hz, ActionSpace[space_name], SwitchMode(switch), chunk_timeout_s),
+            ControllerNodeConfig(robot, hz, ActionSpace[space_name], SwitchMode(switch), chunk_timeout_s,
+                                 blend_steps=blend_steps),
             bus=bus, ready=readies["controller"], name=f"{robot_id}-controller")
         procs["policy"] = spawn_process(
             run_policy_node, robot_id, PolicyNodeConfig(str(run_dir), robot, hz, SwitchMode(switch), seed, device,
                                                      dtype=dtype, compile=compile, stream_timeout_s=stream_timeout_s,
-                                                     sampling=tuple(sorted((sampling or {}).items()))),
+                                                     sampling=tuple(sorted((sampling or {}).items())),
+                                                     blend_steps=blend_steps),
             bus=bus, ready=readies["policy"], name=f"{robot_id}-policy")
         bproc.wait_ready({n: procs[n] for n in readies}, readies, ready_timeout_s, DeployError)
     except BaseException:

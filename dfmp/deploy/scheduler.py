@@ -26,6 +26,14 @@ policy that can continue a plan (DFMP) and ``REPLACE`` for one that cannot (diff
 when asked (flow: its real-time-chunking inpainting, compared in the paper bench's ``continuation`` study);
 ``PREFIX`` asked of a policy that cannot is refused.
 
+With ``blend_steps`` > 0 (``REPLACE`` and ``PREFIX``) a switch eases out of the path being executed: at the first
+output of a new chunk the scheduler keeps the last output ``y`` (at ``t_prev``) and its velocity ``v``, and outputs
+``w(s)·(y + v·(t - t_prev)) + (1 - w(s))·b(t)``, ``w(s) = (1 + cos(π s)) / 2``, ``s = (t - t_prev) / (blend_steps·dt)``
+clamped to [0, 1], ``b`` the new chunk: the command continues the executed motion (position and velocity) and hands
+over to the new plan within ``blend_steps``, after which it is the chunk's exactly. A step in ``b`` (a chunk of another
+mode, the seam between a DFMP chunk's clamped prefix and its first free row, a quantization step) is spread over the
+ramp instead of reaching the robot in one tick.
+
 A chunk covers ``[time_of(0), time_of(T - 1) + dt_ns)``; inside it the action is interpolated
 linearly between the two actions that bracket ``now`` (``interpolate=True``) or held from the
 latest one at or before ``now``. Past the end of every chunk the output is ``STALE`` with no action.
@@ -116,12 +124,15 @@ class SchedulerConfig:
         ensemble_decay: ACT's ``m`` in ``w_i = exp(-m·i)`` (per chunk, oldest ``i = 0``), >= 0.
         max_chunks: chunks kept (older ones are dropped first), >= 1.
         interpolate: interpolate linearly between the actions bracketing ``now`` (else hold the last one).
+        blend_steps: control steps over which a new chunk's offset from the previous output decays to zero
+            (module docstring; 0: switch at once; not used by ``ENSEMBLE``), >= 0.
     """
 
     mode: SwitchMode = SwitchMode.PREFIX
     ensemble_decay: float = 0.01
     max_chunks: int = 8
     interpolate: bool = True
+    blend_steps: int = 0
 
     def __post_init__(self) -> None:
         try:
@@ -132,6 +143,8 @@ class SchedulerConfig:
             raise DeployError(f"ensemble_decay must be a finite number >= 0, got {self.ensemble_decay!r}")
         if not (isinstance(self.max_chunks, int) and self.max_chunks >= 1):
             raise DeployError(f"max_chunks must be an int >= 1, got {self.max_chunks!r}")
+        if not (isinstance(self.blend_steps, int) and not isinstance(self.blend_steps, bool) and self.blend_steps >= 0):
+            raise DeployError(f"blend_steps must be an int >= 0 control steps, got {self.blend_steps!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -202,6 +215,8 @@ class ChunkScheduler:
         self._chunks: list[ActionChunk] = []  # sorted by stamp_ns, oldest first
         self._last_seq_out: int | None = None
         self._newest_stamp_ns: int | None = None
+        self._last_out: tuple[int, np.ndarray, np.ndarray] | None = None  # (t_ns, action, velocity per ns) of the last OK output
+        self._blend: tuple[int, int, int, np.ndarray, np.ndarray] | None = None  # (chunk seq, t_prev_ns, span_ns, y_prev, v_prev)
         self.counters: Counter[str] = Counter()
 
     # ------------------------------------------------------------------ input
@@ -238,6 +253,8 @@ class ChunkScheduler:
         self._chunks.clear()
         self._last_seq_out = None
         self._newest_stamp_ns = None
+        self._last_out = None
+        self._blend = None
 
     @property
     def newest(self) -> ActionChunk | None:
@@ -268,8 +285,28 @@ class ChunkScheduler:
         for c in reversed(self._chunks):
             v = _value(c, t_ns, interp)
             if v is not None:
-                return v[0], c, v[1], 1
+                return v[0] + self._blend_offset(c.seq, t_ns, v[0]), c, v[1], 1
         return None
+
+    def _blend_offset(self, seq: int, t_ns: int, value: np.ndarray) -> np.ndarray | float:
+        """``w(s)·(e(t) - b(t))`` of the switch blend (module docstring) for chunk ``seq``'s value ``b(t)`` at ``t_ns``."""
+        bl = self._blend
+        if bl is None or bl[0] != seq:
+            return 0.0
+        _, t0, span, y0, v = bl
+        s = min(max((t_ns - t0) / span, 0.0), 1.0)
+        return 0.5 * (1.0 + np.cos(np.pi * s)) * (y0 + v * (t_ns - t0) - value)
+
+    def _start_blend(self, chunk: ActionChunk, now_ns: int) -> None:
+        """At the first output of ``chunk``: the last output and its velocity, to ease from (none after a gap of
+        more than two steps: the robot was held, there is no motion to continue)."""
+        self._blend = None
+        if self.config.blend_steps == 0 or self.config.mode is SwitchMode.ENSEMBLE or self._last_out is None:
+            return
+        t0, y0, v = self._last_out
+        if now_ns - t0 > 2 * chunk.dt_ns:
+            return
+        self._blend = (chunk.seq, t0, self.config.blend_steps * chunk.dt_ns, y0, v)
 
     def action_at(self, now_ns: int) -> SchedulerOutput:
         """The action for ``now_ns`` [ns]; drops chunks that ended before it."""
@@ -280,7 +317,15 @@ class ChunkScheduler:
             return SchedulerOutput(status, None)
         action, chunk, index, n = got
         new = chunk.seq != self._last_seq_out
+        if new and n == 1:
+            self._start_blend(chunk, now_ns)
+            action = got[0] if self._blend is None else self._plan(now_ns)[0]
         self._last_seq_out = chunk.seq
+        if self._last_out is not None and now_ns > self._last_out[0]:
+            velocity = (action - self._last_out[1]) / (now_ns - self._last_out[0])  # per ns
+        else:
+            velocity = np.zeros_like(action)
+        self._last_out = (now_ns, action, velocity)
         return SchedulerOutput(ScheduleStatus.OK, action, chunk.seq, index, now_ns - chunk.stamp_ns, new, n)
 
     def prefix_for(self, first_ns: int, dt_ns: int, length: int, until_ns: int) -> Prefix:

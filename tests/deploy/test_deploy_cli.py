@@ -34,6 +34,12 @@ def test_eval_json(avoid_run):
                                       "--no-compile", "--dtype", "fp32"])  # the opt-out of the fast path
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout.strip().splitlines()[-1])["switch"] == "ensemble"
+    # the switch blend eases the same episode's chunk boundaries (12 ticks: a switch at tick 8)
+    res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--episodes", "1", "--max-steps", "12",
+                                      "--seed", "3", "--json", "--blend", "3"])
+    assert res.exit_code == 0, res.output
+    eased = json.loads(res.stdout.strip().splitlines()[-1])
+    assert eased["switch"] == "prefix" and eased["jerk_boundary_rad_s3"] != out["jerk_boundary_rad_s3"]
 
 
 def test_errors_are_one_red_line(avoid_run, tmp_path):
@@ -41,6 +47,9 @@ def test_errors_are_one_red_line(avoid_run, tmp_path):
     assert res.exit_code == 2 and "error:" in res.output and "Traceback" not in res.output
     res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--switch", "blend"])
     assert res.exit_code == 2 and "switch" in res.output
+    for cmd in ("eval", "deploy"):
+        res = runner.invoke(build_app(), [cmd, "--checkpoint", str(avoid_run), "--blend", "-1"])
+        assert res.exit_code == 2 and "--blend" in res.output and "Traceback" not in res.output
     res = runner.invoke(build_app(), ["eval", "--checkpoint", str(avoid_run), "--set", "vocab_size=8"])
     assert res.exit_code == 2 and "cannot be changed" in res.output and "Traceback" not in res.output
     # a checkpoint that needs a task's object state runs only on that sim task: refused before anything starts

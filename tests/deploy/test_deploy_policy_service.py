@@ -7,7 +7,8 @@ import numpy as np
 
 from dfmp.deploy.nodes import PolicyService
 from dfmp.deploy.runner import AsyncRunner, PolicyRunner
-from dfmp.deploy.scheduler import request_period_steps
+from dfmp.deploy.scheduler import ChunkScheduler, SchedulerConfig, SwitchMode, request_period_steps
+from dfmp.messages import ActionChunk
 
 DT = 33_333_333
 MS = 1_000_000
@@ -45,3 +46,29 @@ def test_service_asks_earlier_once_it_measured_late_chunks(tiny_policy):
         assert not svc.maybe_request(104 * DT)  # 3 steps later: not yet
         _feed(svc, q, 105, 105)
         assert svc.maybe_request(105 * DT)  # 4 steps, not T_a = 8
+
+
+def test_a_blending_service_gives_the_eased_plan_the_controller_executes_as_prefix(tiny_policy):
+    """With a switch blend the controller's command eases onto a new chunk; the service's mirror, stepped once per
+    control step by poll(), eases the same way, so the prefix it hands the next inference is what the arm did."""
+    d = int(tiny_policy.shapes.action_dim)
+    old = ActionChunk(0, DT, np.zeros((16, d)), start_offset=-1, seq=0)
+    new = ActionChunk(8 * DT, DT, np.ones((16, d)), start_offset=-1, seq=1)
+    with AsyncRunner(PolicyRunner(tiny_policy, DT, seed=0)) as worker:
+        blended, plain = PolicyService(worker, SwitchMode.PREFIX, blend_steps=4), PolicyService(worker, SwitchMode.PREFIX)
+        controller = ChunkScheduler(SchedulerConfig(mode=SwitchMode.PREFIX, blend_steps=4), d)
+        for sched in (blended.mirror, plain.mirror, controller):
+            sched.add(old)
+        for k in range(11):
+            if k == 8:
+                for sched in (blended.mirror, plain.mirror, controller):
+                    sched.add(new)
+            controller.action_at(k * DT)
+            for svc in (blended, plain):
+                assert svc.poll(k * DT) is None  # nothing was asked of the worker
+        want = controller.prefix_for(9 * DT, DT, 16, 12 * DT)
+        got = blended.mirror.prefix_for(9 * DT, DT, 16, 12 * DT)
+        assert got.known_steps == want.known_steps == 4
+        np.testing.assert_allclose(got.actions, want.actions, atol=1e-12)
+        assert 0 < want.actions[0, 0] < 1  # mid-ramp: the unblended mirror would claim the new plan at once
+        assert plain.mirror.prefix_for(9 * DT, DT, 16, 12 * DT).actions[0, 0] == 1.0

@@ -113,11 +113,62 @@ def test_prefix_for_gives_the_plan_until_the_new_chunk_takes_over():
     assert ChunkScheduler(action_dim=3).prefix_for(0, DT, 16, DT).known_steps == 0
 
 
+def _replace_outputs(blend_steps: int, ticks: range) -> np.ndarray:
+    """Outputs (len(ticks),) of dim 0 for a plan at 0 replaced by one at 1.0 that covers from 7·dt."""
+    s = ChunkScheduler(SchedulerConfig(mode=SwitchMode.REPLACE, blend_steps=blend_steps))
+    s.add(ActionChunk(0, DT, np.zeros((16, 1)), start_offset=-1, seq=0))
+    out = []
+    for k in ticks:
+        if k == 8:
+            s.add(ActionChunk(8 * DT, DT, np.ones((16, 1)), start_offset=-1, seq=1))
+        out.append(s.action_at(k * DT).action[0])
+    return np.array(out)
+
+
+def test_blend_eases_a_switch_over_blend_steps_with_a_cosine():
+    ticks = range(4, 20)
+    sharp, eased = _replace_outputs(0, ticks), _replace_outputs(4, ticks)
+    assert sharp.tolist() == [0.0] * 4 + [1.0] * 12  # the jump of a plain switch at tick 8
+    # from the last command (0 at tick 7, switch at tick 8): 1 - (1 + cos(pi s)) / 2, s = (k - 7) / 4
+    s = np.clip((np.arange(4, 20) - 7) / 4, 0.0, 1.0)
+    np.testing.assert_allclose(eased[4:], (1 - 0.5 * (1 + np.cos(np.pi * s)))[4:], atol=1e-12)
+    assert eased[:4].tolist() == [0.0] * 4 and eased[-8:].tolist() == [1.0] * 8  # the new plan, exactly, from tick 11
+    jerk = lambda q: np.abs(np.diff(q, 3)).max()  # noqa: E731
+    assert jerk(eased) < jerk(sharp) / 4
+
+
+def test_blend_keeps_a_continuing_plan_and_is_off_for_ensemble():
+    # a new chunk that continues the plan (the same ramp) is passed through untouched
+    s = ChunkScheduler(SchedulerConfig(mode=SwitchMode.PREFIX, blend_steps=6))
+    s.add(ramp_chunk(0, 0))
+    a = [s.action_at(k * DT).action[0] for k in range(8)]
+    s.add(ramp_chunk(8 * DT, 1))
+    a += [s.action_at(k * DT).action[0] for k in range(8, 20)]
+    np.testing.assert_allclose(a, np.arange(20) * DT / 1e9, atol=1e-9)
+    # the plan given to the next chunk as its prefix is the eased one the robot executes
+    b = ChunkScheduler(SchedulerConfig(mode=SwitchMode.REPLACE, blend_steps=4))
+    b.add(ActionChunk(0, DT, np.zeros((16, 1)), start_offset=-1, seq=0))
+    b.action_at(7 * DT)
+    b.add(ActionChunk(8 * DT, DT, np.ones((16, 1)), start_offset=-1, seq=1))
+    b.action_at(8 * DT)
+    np.testing.assert_allclose(b.prefix_for(8 * DT, DT, 4, 11 * DT).actions[:, 0],
+                               1 - 0.5 * (1 + np.cos(np.pi * np.arange(1, 5) / 4)), atol=1e-12)
+    e = ChunkScheduler(SchedulerConfig(mode=SwitchMode.ENSEMBLE, blend_steps=4))
+    e.add(ramp_chunk(0, 0, base=0.0))
+    e.action_at(7 * DT)
+    e.add(ramp_chunk(8 * DT, 1, base=1.0))
+    w1 = np.exp(-0.01)  # ACT's weights, no easing: the newer chunk's 1.0 offset enters at once with its weight
+    assert e.action_at(8 * DT).action[0] == pytest.approx(8 * DT / 1e9 + w1 / (1 + w1), abs=1e-6)
+
+
 def test_config_validation_names_bad_value():
     with pytest.raises(DeployError, match="blend"):
         SchedulerConfig(mode="blend")
     with pytest.raises(DeployError, match="max_chunks"):
         SchedulerConfig(max_chunks=0)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(DeployError, match="blend_steps must be an int >= 0"):
+            SchedulerConfig(blend_steps=bad)
 
 
 def test_resolve_switch_picks_what_the_policy_supports():
