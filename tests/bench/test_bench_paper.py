@@ -211,8 +211,10 @@ def test_continuation_findings_state_each_dfmp_prefix_schemes_drop_and_rank_the_
     out = findings(data)
     assert out[0].startswith("dfmp prefix (inpainting) at 6 ticks") and "pick_place 40 % vs 60 % (-20 points)" in out[0]
     assert out[1].startswith("dfmp prefix-trained, prefix (inpainting) at 6 ticks") and "avoid 96 % vs 80 % (+16 points)" in out[1]
-    assert out[2].startswith("Boundary jerk at 6 ticks (pick_place, rad/s³), lowest first: dfmp prefix-trained, prefix (inpainting) 500")
-    assert "best dfmp prefix-trained, prefix (inpainting) (81 %)" in out[3]
+    # one line per DFMP prefix scheme (blended or not), then the jerk ranking and the mean success
+    assert [line.split(" at 6 ticks")[0] for line in out[:-2]] == [s.label for s in SCHEMES if s.switch == "prefix" and s.setting != "flow"]
+    assert out[-2].startswith("Boundary jerk at 6 ticks (pick_place, rad/s³), lowest first: dfmp prefix-trained, prefix (inpainting) 500")
+    assert "best dfmp prefix-trained, prefix (inpainting) (81 %)" in out[-1]
     assert findings({}) == []
 
 
@@ -244,6 +246,7 @@ def test_min_p_0_is_left_out_of_a_cached_evaluations_name_and_every_dfmp_row_nam
 
     assert run_tag({"temperature": 1.0, "min_p": 0.0}) == "-temperature1.0"
     assert run_tag({"temperature": 1.0, "min_p": 0.1}, 6, "prefix") == "-min_p0.1-temperature1.0-lat6-prefix"
+    assert run_tag({"temperature": 1.0}, 6, "prefix", 4) == "-temperature1.0-lat6-prefix-blend4"  # without: as before
     assert DemoConfig().min_p == DEFAULTS["min_p"] == ablation.DEFAULT_MIN_P > 0
     assert sampling(DemoConfig())["min_p"] == DEFAULTS["min_p"] and sampling(vision_config())["min_p"] == 0.0
     assert ("min_p", DEFAULTS["min_p"]) in get_profile("rank").dfmp

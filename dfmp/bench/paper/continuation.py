@@ -8,7 +8,9 @@ history when it lands. Schemes (:class:`dfmp.deploy.scheduler.SwitchMode`):
 - ``prefix`` — DFMP: those rows' tokens are clamped during the Euler steps (inpainting in token space); flow:
   they are inpainted during the ODE solve (real-time chunking, hard mask: :mod:`dfmp.train.policies.flow`);
 - ``replace`` — the new chunk takes over where it lands, whatever it planned for the past rows;
-- ``ensemble`` — ACT's temporal ensembling of every chunk covering the tick.
+- ``ensemble`` — ACT's temporal ensembling of every chunk covering the tick;
+- ``+ blend`` — prefix or replace with the scheduler's switch blend (``dfmp eval --blend``): the command eases from
+  the executed motion onto the new chunk over :data:`BLEND_STEPS` ticks, on a cosine ramp.
 
 DFMP is the ablation's :data:`DFMP_SETTING` run and its :data:`PREFIX_TRAINED_SETTING` run (trained with random
 prefixes clamped, so that the clamped rows of a late chunk are in its training distribution), flow the ablation's flow
@@ -40,25 +42,32 @@ DFMP_SETTING = ablation.DEFAULT_LABEL
 PREFIX_TRAINED_SETTING = ablation.PREFIX_TRAINED_LABEL
 """The same DFMP trained with half its rows' tokens of a random prefix clamped to the truth (``prefix_train`` 0.5)."""
 TARGET_LATENCY = 6
+BLEND_STEPS = 4
+"""The switch blend of the ``+ blend`` schemes [ticks] (:class:`dfmp.deploy.scheduler.SchedulerConfig`): the command
+eases from the executed motion onto a new chunk over 4 ticks (133 ms)."""
 
 
 @dataclass(frozen=True)
 class Scheme:
-    """A policy (an ablation row) and the chunk switching it runs with."""
+    """A policy (an ablation row), the chunk switching it runs with and the switch blend [ticks] (0: none)."""
 
     label: str
     setting: str
     switch: str
+    blend: int = 0
 
 
 SCHEMES: tuple[Scheme, ...] = (
     Scheme("dfmp prefix (inpainting)", DFMP_SETTING, "prefix"),
     Scheme("dfmp prefix-trained, prefix (inpainting)", PREFIX_TRAINED_SETTING, "prefix"),
+    Scheme(f"dfmp prefix + blend {BLEND_STEPS}", DFMP_SETTING, "prefix", BLEND_STEPS),
+    Scheme(f"dfmp prefix-trained, prefix + blend {BLEND_STEPS}", PREFIX_TRAINED_SETTING, "prefix", BLEND_STEPS),
     Scheme("dfmp replace", DFMP_SETTING, "replace"),
     Scheme("dfmp ensemble", DFMP_SETTING, "ensemble"),
     Scheme("flow RTC (inpainting)", "flow", "prefix"),
     Scheme("flow replace", "flow", "replace"),
     Scheme("flow ensemble", "flow", "ensemble"),
+    Scheme(f"flow replace + blend {BLEND_STEPS}", "flow", "replace", BLEND_STEPS),
 )
 
 
@@ -79,10 +88,12 @@ def measure(cfg: PaperConfig, ws: Workspace, scheme: str, latency: int) -> dict[
     out: dict[str, Any] = {}
     for task in ablation.TASKS:
         ck = ablation.train(ws, task, st).final
-        ev = ws.evaluate(ck, task, cfg.ablation_trials, sampling=sampling, latency_steps=latency, switch=sc.switch)
+        ev = ws.evaluate(ck, task, cfg.ablation_trials, sampling=sampling, latency_steps=latency, switch=sc.switch,
+                         blend_steps=sc.blend)
         out[task] = {k: ev[k] for k in ("successes", "episodes", "ci95", "jerk_boundary_rad_s3", "jerk_interior_rad_s3")}
         if task == "avoid":
-            out["modes"] = mode_summary(checkpoint_rollouts(cfg, ws, ck, sampling, latency_steps=latency, switch=sc.switch))
+            out["modes"] = mode_summary(checkpoint_rollouts(cfg, ws, ck, sampling, latency_steps=latency, switch=sc.switch,
+                                                            blend_steps=sc.blend))
     return out
 
 

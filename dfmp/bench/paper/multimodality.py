@@ -57,10 +57,10 @@ def sampling_label(opts: dict[str, float]) -> str:
 
 
 def _policy_actor(ckpt: Checkpoint, task: Any, robot: str, device: str, sampling: dict[str, float] | None = None,
-                  latency_steps: int = 0, switch: str | None = None) -> Any:
+                  latency_steps: int = 0, switch: str | None = None, blend_steps: int = 0) -> Any:
     """The deploy components for ``ckpt`` as a lock-step actor, exactly as ``dfmp.deploy.eval.evaluate`` builds them
-    (``sampling``: :meth:`InferencePolicy.set_sampling` options; ``latency_steps`` [ticks] and ``switch`` (None:
-    auto) as ``dfmp eval --latency-steps --switch``)."""
+    (``sampling``: :meth:`InferencePolicy.set_sampling` options; ``latency_steps`` [ticks], ``switch`` (None:
+    auto) and ``blend_steps`` [ticks] as ``dfmp eval --latency-steps --switch --blend``)."""
     from dfmp.clock import NS_PER_S
     from dfmp.deploy.controller import Controller, ControllerConfig
     from dfmp.deploy.eval import PolicyActor
@@ -78,7 +78,8 @@ def _policy_actor(ckpt: Checkpoint, task: Any, robot: str, device: str, sampling
     space = ActionSpace[(policy.action_space or "joint").upper()]
     ctrl = Controller(spec, ControllerConfig(hz=hz, action_space=space, chunk_timeout_s=3600.0,
                                              scheduler=SchedulerConfig(mode=resolve_switch(switch, policy.supports_prefix, auto_prefix=policy.prefix_by_default),
-                                                                       max_chunks=16)), ik=task.ik)
+                                                                       max_chunks=16, blend_steps=int(blend_steps))),
+                      ik=task.ik)
     return PolicyActor(PolicyRunner(policy, int(round(NS_PER_S / hz)), space), ctrl, spec, int(latency_steps), hz)
 
 
@@ -193,20 +194,22 @@ def _entropy_bits(c: Counter) -> float:
 
 
 def checkpoint_rollouts(cfg: PaperConfig, ws: Workspace, ckpt: Checkpoint, sampling: dict[str, Any] | None = None,
-                        n: int | None = None, latency_steps: int = 0, switch: str | None = None) -> dict[str, Any]:
+                        n: int | None = None, latency_steps: int = 0, switch: str | None = None,
+                        blend_steps: int = 0) -> dict[str, Any]:
     """``n`` (default ``cfg.rollouts``) rollouts of ``ckpt`` with ``sampling`` (and ``latency_steps`` [ticks], chunk
-    ``switch``) from the fixed ``avoid`` start, cached beside the checkpoint: ``{"outcomes", "sides", "paths"}``."""
+    ``switch``, switch blend ``blend_steps`` [ticks]) from the fixed ``avoid`` start, cached beside the checkpoint:
+    ``{"outcomes", "sides", "paths"}``."""
     from dfmp.sim.tasks import make_task
 
     n = int(n or cfg.rollouts)
     sampling = ckpt.sampling_with(sampling)
-    tag = run_tag(sampling, latency_steps, switch)
+    tag = run_tag(sampling, latency_steps, switch, blend_steps)
     path = ckpt.path / f"modes-n{n}-s{START_SEED}-t{cfg.eval_max_steps or 'task'}{tag}.json"
     if path.exists():
         return json.loads(path.read_text())
     task = make_task(TASK, robot=cfg.robot)
     try:
-        actor = _policy_actor(ckpt, task, cfg.robot, cfg.device, sampling, latency_steps, switch)
+        actor = _policy_actor(ckpt, task, cfg.robot, cfg.device, sampling, latency_steps, switch, blend_steps)
         ws.log(f"multimodality: {n} rollouts of {ckpt.path.parent.name}@{ckpt.step}{tag.replace('-', ' ')} from one {TASK} state")
         with torch_threads(1):
             out = rollouts(actor, task, n, cfg.eval_max_steps)

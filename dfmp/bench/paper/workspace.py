@@ -104,13 +104,15 @@ LEGACY_SAMPLING: dict[str, Any] = {"min_p": 0.0}
 cached evaluation's name (:func:`run_tag`), so those evaluations stay valid and a row asking for that value reads them."""
 
 
-def run_tag(sampling: dict[str, Any] | None, latency_steps: int = 0, switch: str | None = None) -> str:
+def run_tag(sampling: dict[str, Any] | None, latency_steps: int = 0, switch: str | None = None,
+            blend_steps: int = 0) -> str:
     """The part of a cached evaluation's file name that names how it ran: ``-k<v>`` per sampling setting (sorted;
-    none for a :data:`LEGACY_SAMPLING` value), ``-lat<L>`` for a latency, ``-<switch>`` for a chunk switching; empty
-    for the checkpoint as saved."""
+    none for a :data:`LEGACY_SAMPLING` value), ``-lat<L>`` for a latency, ``-<switch>`` for a chunk switching,
+    ``-blend<B>`` for a switch blend; empty for the checkpoint as saved."""
     tag = "".join(f"-{k}{v}" for k, v in sorted((sampling or {}).items())
                   if not (k in LEGACY_SAMPLING and v == LEGACY_SAMPLING[k]))
-    return tag + (f"-lat{latency_steps}" if latency_steps else "") + (f"-{switch}" if switch else "")
+    return (tag + (f"-lat{latency_steps}" if latency_steps else "") + (f"-{switch}" if switch else "")
+            + (f"-blend{blend_steps}" if blend_steps else ""))
 
 
 def run_digest(spec: dict[str, Any]) -> str:
@@ -280,19 +282,21 @@ class Workspace:
 
     # ---- evaluation -------------------------------------------------------------------------
     def evaluate(self, ckpt: Checkpoint, task: str, trials: int | None = None,
-                 sampling: dict[str, Any] | None = None, latency_steps: int = 0, switch: str | None = None) -> dict[str, Any]:
+                 sampling: dict[str, Any] | None = None, latency_steps: int = 0, switch: str | None = None,
+                 blend_steps: int = 0) -> dict[str, Any]:
         """Lock-step success of ``ckpt`` on ``task`` over ``trials`` episodes (``dfmp.deploy.eval``), cached.
 
         Returns ``EvalResult.to_json()`` plus ``successes`` (int) and ``per_episode`` success flags.
         Every checkpoint is evaluated on the same episode seeds (paired comparison). ``sampling``: DFMP
         sampling settings applied to the loaded checkpoint over its run's own (``InferencePolicy.set_sampling``,
         :meth:`Checkpoint.sampling_with`; None: the run's own).
-        ``latency_steps`` / ``switch``: simulated inference delay [ticks] and chunk switching (None: auto).
+        ``latency_steps`` / ``switch`` / ``blend_steps``: simulated inference delay [ticks], chunk switching (None: auto)
+        and the switch blend [ticks] (:class:`~dfmp.deploy.scheduler.SchedulerConfig`).
         """
         n = int(trials or self.cfg.trials)
         seed = self.cfg.seed + EVAL_SEED_OFFSET
         sampling = ckpt.sampling_with(sampling)
-        tag = run_tag(sampling, latency_steps, switch)
+        tag = run_tag(sampling, latency_steps, switch, blend_steps)
         path = ckpt.path / f"eval-{task}-n{n}-s{seed}-t{self.cfg.eval_max_steps or 'task'}{tag}.json"
         if path.exists():
             return json.loads(path.read_text())
@@ -306,7 +310,7 @@ class Workspace:
         with torch_threads(1):
             res = evaluate(policy, EvalConfig(task=task, robot=self.cfg.robot, episodes=n, seed=seed,
                                               max_steps=self.cfg.eval_max_steps, latency_steps=int(latency_steps),
-                                              switch=switch))
+                                              switch=switch, blend_steps=int(blend_steps)))
         out = {**res.to_json(), "successes": sum(e.success for e in res.per_episode),
                "per_episode": [bool(e.success) for e in res.per_episode], "seed": seed, "step": ckpt.step}
         _write_json(path, out)
