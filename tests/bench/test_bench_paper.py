@@ -107,6 +107,9 @@ def test_tiny_run_fills_every_section(tmp_path: Path):
     cell = json.loads(next((cache / "runs" / "avoid").glob("dfmp-sourcemask-prefix_train0.5-*/step_*/eval-*-lat6-prefix.json")).read_text())
     assert (cell["switch"], cell["latency_steps"]) == ("prefix", 6)
     assert "| dfmp prefix-trained, prefix (inpainting) | 6 |" in md
+    cell = json.loads(next((cache / "runs" / "pick_place").glob("flow-*/step_*/eval-*-lat6-replace-blend4.json")).read_text())
+    assert (cell["switch"], cell["latency_steps"]) == ("replace", 6)  # the blend is in the name, the switch in the result
+    assert "| flow replace + blend 4 | 6 |" in md and "| dfmp prefix-trained, prefix + blend 4 | 6 |" in md
     evals = list(cache.glob("runs/*/*/step_*/eval-*.json"))
     assert len(evals) >= 16
     assert all(json.loads(e.read_text())["episodes"] == 1 for e in evals)
