@@ -22,6 +22,7 @@ import typer
 
 from dfmp.cli import fail, parse_settings
 from dfmp.errors import DfmpError
+from dfmp.train.policies.dfmp.defaults import SAMPLING_KEYS as DFMP_SAMPLING_KEYS
 
 DTYPE_HELP = ("U-Net weights: auto (default: for a paper-size network on a CPU, bf16 GEMMs where the CPU has "
               "native bf16, else int8 weights; fp32 otherwise), fp32 (the exact reference), bf16, or int8 "
@@ -30,6 +31,8 @@ COMPILE_HELP = ("torch.compile the U-Net (default: on for a CPU device, off on a
                 "faster chunks after a warm-up of seconds to minutes.")
 SWITCH_HELP = ("Chunk switching: auto (default: prefix for a policy that can continue a plan, DFMP; else replace), "
                "prefix (DFMP inpainting), replace, or ensemble (ACT temporal ensembling).")
+SET_HELP = ("Sampling setting of the checkpoint's policy, KEY=JSON, repeatable (DFMP: "
+            + ", ".join(sorted(DFMP_SAMPLING_KEYS)) + "; e.g. --set samples=16).")
 BLEND_HELP = ("Ease each chunk switch over this many control steps: the command continues the executed motion and "
               "hands over to the new chunk on a cosine ramp (smoother boundaries, a new plan takes full effect this "
               "much later); 0 = switch at once. Not used by --switch ensemble.")
@@ -79,9 +82,7 @@ def eval_cmd(
     threads: int = typer.Option(1, "--threads", help="torch CPU threads (batch-1 inference: 1 is fastest on a busy CPU)."),
     dtype: str | None = typer.Option(None, "--dtype", show_default=False, help=DTYPE_HELP),
     compile_: bool | None = typer.Option(None, "--compile/--no-compile", show_default=False, help=COMPILE_HELP + " Done before the first episode."),
-    set_: list[str] = typer.Option(None, "--set", help="Sampling setting of the checkpoint's policy, KEY=JSON, repeatable "
-                                   "(DFMP: samples, consensus, temperature, last_argmax, flow_steps, jump, unmask, unmask_grid, choice_anneal, decode_window, min_p; "
-                                   "e.g. --set samples=16)."),
+    set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Evaluate a checkpoint lock-step on its sim task: success rate with a Wilson 95% interval.
 
@@ -164,7 +165,7 @@ def deploy_cmd(
     dtype: str | None = typer.Option(None, "--dtype", show_default=False, help=DTYPE_HELP),
     compile_: bool | None = typer.Option(None, "--compile/--no-compile", show_default=False, help=COMPILE_HELP + " The policy process compiles before it reports ready."),
     seed: int = typer.Option(0, "--seed", help="Seed of the sim scene and the sampling noise (and of the --episodes seeds, as dfmp eval's)."),
-    set_: list[str] = typer.Option(None, "--set", help="Sampling setting of the checkpoint's policy, KEY=JSON, repeatable (as dfmp eval)."),
+    set_: list[str] = typer.Option(None, "--set", help=SET_HELP),
     camera: list[str] = typer.Option([], "--camera", help="Real camera NAME=SOURCE (V4L2 index, video file, realsense or realsense:SERIAL), as for dfmp collect; "
                                      "repeat for more. With --sim the sim node renders the checkpoint's cameras."),
     view: bool = typer.Option(False, "--view", help="Also serve the live view for Foxglove (state, commands, the policy's chunk, "

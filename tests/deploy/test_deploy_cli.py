@@ -78,6 +78,9 @@ def test_help_names_an_example():
         params = {p.name: p for p in group.commands[cmd].params}
         assert params["compile_"].default is None and "--no-compile" in params["compile_"].secondary_opts
         assert params["dtype"].default is None and "fp32 (the exact reference)" in params["dtype"].help
+        from dfmp.train.policies.dfmp.policy import DFMPPolicy
+
+        assert all(k in params["set_"].help for k in DFMPPolicy.SAMPLING_KEYS)  # the list is the policy's own
 
 
 def test_demo_loop_measurement_runs_the_controller_with_async_inference(tiny_policy):

@@ -67,7 +67,7 @@ from dfmp.train.networks.unet1d import TokenInputTable, WeightMemo, unet_from_co
 from dfmp.train.policies import register_policy
 from dfmp.train.policies.base import Policy, PolicyShapes
 from dfmp.train.policies.dfmp import flow
-from dfmp.train.policies.dfmp.defaults import DEFAULTS
+from dfmp.train.policies.dfmp.defaults import DEFAULTS, SAMPLING_KEYS
 from dfmp.train.tokenizers import TOKENIZERS, Tokenizer, make_tokenizer
 
 LAYOUTS = ("auto", "step", "spectral", "sequence")
@@ -125,9 +125,7 @@ class DFMPPolicy(Policy):
     """Discrete Flow Matching Policy over the tokens of a fitted :class:`~dfmp.train.tokenizers.Tokenizer`."""
 
     CONFIG_KEYS = frozenset(DEFAULTS)
-    SAMPLING_KEYS = frozenset({"flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus", "unmask",
-                               "prefix_sigma", "choice_anneal", "decode_window",
-                               "unmask_grid", "min_p"})
+    SAMPLING_KEYS = SAMPLING_KEYS
     SUPPORTS_PREFIX = True
 
     def __init__(self, shapes: PolicyShapes, config: dict) -> None:
