@@ -232,7 +232,8 @@ def deploy_cmd(
                              blend_steps=blend)
         except DfmpError as e:
             raise fail(e) from None
-        console.print(f"chunk switching: [bold]{dep.switch.value}[/bold]")
+        eased = f", each switch eased over {blend} control steps" if blend and dep.switch.value != "ensemble" else ""
+        console.print(f"chunk switching: [bold]{dep.switch.value}[/bold]{eased}")
         try:
             summary = _supervise(dep, rid, console, duration, episodes, task, seed)
         finally:

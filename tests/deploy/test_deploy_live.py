@@ -11,9 +11,11 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from dfmp.bus import Node, keys
 from dfmp.bus.selftest import wait_for
+from dfmp.deploy.errors import DeployError
 from dfmp.deploy.nodes import ObjectStates, launch, status_key
 from dfmp.messages import ActionChunk, JointCommand, JointState
 from dfmp.robots.spec import get_robot_spec
@@ -99,8 +101,11 @@ def test_object_states_complete_robot_states_and_drop_bad_messages():
 
 def test_live_deploy_of_a_checkpoint_that_observes_the_task_objects(avoid_run):
     """The avoid checkpoint observes q, gripper and the goal (10 values): the sim robot node publishes the
-    goal on dfmp/<rid>/objects with each state, the policy node appends it, chunks and commands flow."""
+    goal on dfmp/<rid>/objects with each state, the policy node appends it, chunks and commands flow (with a switch
+    blend of 3 steps, which controller and policy node both take; a negative one is refused before anything starts)."""
     rid = "deployobj"
+    with pytest.raises(DeployError, match="blend_steps must be an int >= 0"):
+        launch(rid, avoid_run, robot="ur5", sim_task="avoid", device="cpu", blend_steps=-1)
     chunks: list[ActionChunk] = []
     objects: list[JointState] = []
     commands: list[JointCommand] = []
@@ -108,7 +113,7 @@ def test_live_deploy_of_a_checkpoint_that_observes_the_task_objects(avoid_run):
         node.subscribe(keys.chunk(rid), ActionChunk, chunks.append)
         node.subscribe(keys.objects(rid), JointState, objects.append)
         node.subscribe(keys.command(rid), JointCommand, commands.append)
-        dep = launch(rid, avoid_run, robot="ur5", sim_task="avoid", chunk_timeout_s=0.4, device="cpu")
+        dep = launch(rid, avoid_run, robot="ur5", sim_task="avoid", chunk_timeout_s=0.4, device="cpu", blend_steps=3)
         try:
             assert wait_for(lambda: len(chunks) >= 3 and len(commands) >= 10, 30.0), (len(chunks), len(commands))
             assert objects and objects[-1].position.shape == (3,) and objects[-1].names == ("goal_x", "goal_y", "goal_z")
