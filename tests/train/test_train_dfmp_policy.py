@@ -299,7 +299,7 @@ def test_prefix_train_clamps_a_random_prefix_to_the_truth_and_leaves_it_out_of_t
     for spoil in (False, True):
         monkeypatch.setattr(policy, "posterior_logits", lambda *a, spoil=spoil, **k: spy(*a, spoil=spoil, **k))
         torch.manual_seed(0)
-        losses.append(float(policy.loss(cond, data)))
+        losses.append(float(policy.loss(cond, data).detach()))
     x1 = policy.tokenizer.encode(data)
     assert torch.equal(seen["x_t"][fixed], x1[fixed])  # the known tokens are the truth in x_t
     assert losses[0] == pytest.approx(losses[1], rel=1e-6)  # and their logits do not enter the loss
