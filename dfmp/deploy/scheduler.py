@@ -124,7 +124,7 @@ class SchedulerConfig:
         ensemble_decay: ACT's ``m`` in ``w_i = exp(-m·i)`` (per chunk, oldest ``i = 0``), >= 0.
         max_chunks: chunks kept (older ones are dropped first), >= 1.
         interpolate: interpolate linearly between the actions bracketing ``now`` (else hold the last one).
-        blend_steps: control steps over which a new chunk's offset from the previous output decays to zero
+        blend_steps: control steps over which the command hands over from the executed motion to a new chunk
             (module docstring; 0: switch at once; not used by ``ENSEMBLE``), >= 0.
     """
 
