@@ -232,7 +232,7 @@ def deploy_cmd(
                              blend_steps=blend)
         except DfmpError as e:
             raise fail(e) from None
-        eased = f", each switch eased over {blend} control steps" if blend and dep.switch.value != "ensemble" else ""
+        eased = f", each switch eased over {blend} control steps" if blend and dep.switch is not SwitchMode.ENSEMBLE else ""
         console.print(f"chunk switching: [bold]{dep.switch.value}[/bold]{eased}")
         try:
             summary = _supervise(dep, rid, console, duration, episodes, task, seed)

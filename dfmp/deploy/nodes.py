@@ -110,8 +110,8 @@ class PolicyService:
     A new inference starts once the newest observation is :func:`request_period_steps` (``T_a``, fewer when
     chunks land late) past the one the last chunk answered, and none is running. The service mirrors the
     chunks it published in a scheduler, so its prefixes are the plan the controller is executing; with a switch
-    blend (``blend_steps``) the mirror is stepped once per control step (:meth:`poll`), as the controller's is, so
-    that it eases each switch as the controller does.
+    blend (``blend_steps``) the mirror is stepped at every :meth:`poll`, as the controller's scheduler is at every
+    cycle, so that it eases each switch as the controller does.
     """
 
     def __init__(self, worker: AsyncRunner, switch: SwitchMode = SwitchMode.PREFIX, latency_margin_s: float = 0.01,
@@ -125,7 +125,6 @@ class PolicyService:
         self.switch = SwitchMode(switch)
         self.scheduler_config = SchedulerConfig(mode=self.switch, blend_steps=int(blend_steps))
         self.mirror = ChunkScheduler(self.scheduler_config, int(s.action_dim))
-        self._next_tick_ns: int | None = None
         self.margin_ns = int(latency_margin_s * NS_PER_S)
         self.latency_ns = 0  # running estimate of one inference [ns]
         self.delay_ns = 0  # running estimate of observation stamp -> chunk out [ns]
@@ -136,17 +135,14 @@ class PolicyService:
         """A new episode: forget the observations and the mirrored plan (a running inference's chunk is dropped)."""
         self.buffer.clear()
         self.mirror = ChunkScheduler(self.scheduler_config, int(self.runner.shapes.action_dim))
-        self._next_tick_ns = None
         self._last_obs_ns = None
         self._drop_next = self.worker.busy
 
     def poll(self, now_ns: int) -> ActionChunk | None:
         """The chunk that finished since the last call, if any; ``now_ns`` (same clock as the stamps) updates
-        the observation-to-chunk delay estimate (and steps the mirror once per control step when it blends)."""
-        if self.scheduler_config.blend_steps and self.mirror.newest is not None and (
-                self._next_tick_ns is None or now_ns >= self._next_tick_ns):
+        the observation-to-chunk delay estimate (and steps the mirror when it blends)."""
+        if self.scheduler_config.blend_steps and self.mirror.newest is not None:
             self.mirror.action_at(now_ns)
-            self._next_tick_ns = int(now_ns) + self.dt_ns
         res = self.worker.poll()
         if res is None:
             return None

@@ -45,6 +45,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 from enum import Enum, StrEnum
+from typing import NamedTuple
 
 import numpy as np
 
@@ -186,6 +187,17 @@ class Prefix:
     known_steps: int
 
 
+class _Blend(NamedTuple):
+    """A switch blend in progress (module docstring): chunk ``seq`` eases out of the last output ``y`` (at ``t0_ns``,
+    velocity ``v`` per ns) over ``span_ns``."""
+
+    seq: int
+    t0_ns: int
+    span_ns: int
+    y: np.ndarray
+    v: np.ndarray
+
+
 def _value(chunk: ActionChunk, t_ns: int, interpolate: bool) -> tuple[np.ndarray, float] | None:
     """(action (D,) float64, fractional index) of ``chunk`` at ``t_ns``, or None when not covered."""
     a = chunk.actions
@@ -216,7 +228,7 @@ class ChunkScheduler:
         self._last_seq_out: int | None = None
         self._newest_stamp_ns: int | None = None
         self._last_out: tuple[int, np.ndarray, np.ndarray] | None = None  # (t_ns, action, velocity per ns) of the last OK output
-        self._blend: tuple[int, int, int, np.ndarray, np.ndarray] | None = None  # (chunk seq, t_prev_ns, span_ns, y_prev, v_prev)
+        self._blend: _Blend | None = None
         self.counters: Counter[str] = Counter()
 
     # ------------------------------------------------------------------ input
@@ -290,12 +302,11 @@ class ChunkScheduler:
 
     def _blend_offset(self, seq: int, t_ns: int, value: np.ndarray) -> np.ndarray | float:
         """``w(s)·(e(t) - b(t))`` of the switch blend (module docstring) for chunk ``seq``'s value ``b(t)`` at ``t_ns``."""
-        bl = self._blend
-        if bl is None or bl[0] != seq:
+        b = self._blend
+        if b is None or b.seq != seq:
             return 0.0
-        _, t0, span, y0, v = bl
-        s = min(max((t_ns - t0) / span, 0.0), 1.0)
-        return 0.5 * (1.0 + np.cos(np.pi * s)) * (y0 + v * (t_ns - t0) - value)
+        s = min(max((t_ns - b.t0_ns) / b.span_ns, 0.0), 1.0)
+        return 0.5 * (1.0 + np.cos(np.pi * s)) * (b.y + b.v * (t_ns - b.t0_ns) - value)
 
     def _start_blend(self, chunk: ActionChunk, now_ns: int) -> None:
         """At the first output of ``chunk``: the last output and its velocity, to ease from (none after a gap of
@@ -306,7 +317,7 @@ class ChunkScheduler:
         t0, y0, v = self._last_out
         if now_ns - t0 > 2 * chunk.dt_ns:
             return
-        self._blend = (chunk.seq, t0, self.config.blend_steps * chunk.dt_ns, y0, v)
+        self._blend = _Blend(chunk.seq, t0, self.config.blend_steps * chunk.dt_ns, y0, v)
 
     def action_at(self, now_ns: int) -> SchedulerOutput:
         """The action for ``now_ns`` [ns]; drops chunks that ended before it."""
@@ -319,7 +330,7 @@ class ChunkScheduler:
         new = chunk.seq != self._last_seq_out
         if new and n == 1:
             self._start_blend(chunk, now_ns)
-            action = got[0] if self._blend is None else self._plan(now_ns)[0]
+            action = action + self._blend_offset(chunk.seq, now_ns, action)  # `got` had none: the blend starts now
         self._last_seq_out = chunk.seq
         if self._last_out is not None and now_ns > self._last_out[0]:
             velocity = (action - self._last_out[1]) / (now_ns - self._last_out[0])  # per ns
