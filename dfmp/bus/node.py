@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -30,13 +29,63 @@ from typing import Any, TypeVar
 
 from dfmp.bus import keys, local
 from dfmp.bus.config import BusConfig
+from dfmp.bus.signals import StopSignal
 from dfmp.errors import DfmpError
 from dfmp.messages import MessageError, decode, encode
 
 log = logging.getLogger("dfmp.bus")
 M = TypeVar("M")
-SIGNAL_POLL_S = 0.1
-"""Slice [s] of :meth:`Node.wait`: how late a SIGTERM handled on another thread can stop a waiting main thread."""
+CLOSE_TIMEOUT_S = 5.0
+"""How long [s] :meth:`Node.close` waits for Zenoh's undeclares and session close before it logs and goes on."""
+
+
+def release_zenoh(session: Any, declared: list[Any], timeout_s: float = CLOSE_TIMEOUT_S, who: str = "node") -> bool:
+    """Undeclare ``declared`` (newest first) and close ``session``, waiting at most ``timeout_s`` [s] in
+    all; True when everything was released cleanly.
+
+    Zenoh's teardown can block (and then raise "close operation timed out", or never return) when
+    peers leave at the same moment: a connect to a peer that is itself closing is not cancelled
+    (eclipse-zenoh/zenoh#2733). A stopping process must still stop, so a teardown that does not
+    finish is logged with the step it was in and left to a daemon thread (Zenoh's calls release the
+    GIL, so the wait here can time out); the process then exits and the peers' leases expire.
+    """
+    done = threading.Event()
+    step = ["undeclaring"]
+    errors: list[str] = []
+
+    def run() -> None:
+        try:
+            while declared:
+                ent = declared.pop()
+                step[0] = f"undeclaring {ent!r:.80}"
+                try:
+                    ent.undeclare()
+                except Exception as e:  # already gone
+                    log.debug("undeclare failed: %s", e)
+                del ent  # dropped here, while the caller waits (see the join below)
+            if session is not None:
+                step[0] = "closing the session"
+                try:
+                    session.close()
+                except Exception as e:
+                    errors.append(str(e))
+        finally:
+            done.set()
+
+    worker = threading.Thread(target=run, name=f"zenoh-release-{who}", daemon=True)
+    worker.start()
+    if done.wait(timeout_s):
+        # Let the thread end before the caller goes on: a Zenoh object dropped on a daemon thread while
+        # the interpreter finalizes aborts the process ("FATAL: exception not rethrown").
+        worker.join()
+    else:
+        log.warning("%s: Zenoh's teardown did not finish within %.0f s (stuck %s); leaving it behind", who,
+                    timeout_s, step[0])
+        return False
+    if errors:
+        log.warning("%s: Zenoh's session close failed: %s", who, errors[0])
+        return False
+    return True
 
 
 class NodeConflict(DfmpError):
@@ -132,13 +181,12 @@ class Node:
         self.robot_id = keys.check_id(robot_id)
         self.config = config if config is not None else BusConfig.from_env()
         self.counters = Counters()
-        self._stop = threading.Event()
+        self._stop = StopSignal(f"{self.kind}/{self.name}")
         self._handle_signals = handle_signals
         self._liveliness = liveliness
         self._exclusive = exclusive
         self._declared: list[Any] = []
         self._session: Any = None
-        self._old_handlers: dict[int, Any] = {}
         self._local: local.LocalEndpoints | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -158,9 +206,8 @@ class Node:
             if self._liveliness:
                 key = keys.node(self.robot_id, self.kind, self.name)
                 self._declared.append(self._session.liveliness().declare_token(key))
-            if self._handle_signals and threading.current_thread() is threading.main_thread():
-                for sig in (signal.SIGINT, signal.SIGTERM):
-                    self._old_handlers[sig] = signal.signal(sig, self._on_signal)
+            if self._handle_signals:
+                self._stop.install()
         except BaseException:
             self.close()
             raise
@@ -176,33 +223,17 @@ class Node:
                     f"(`dfmp nodes` lists the nodes), or give this robot another id"
                 )
 
-    def _on_signal(self, signum: int, frame: Any) -> None:
-        log.info("%s/%s: signal %d, stopping", self.kind, self.name, signum)
-        self._stop.set()
-
     def close(self) -> None:
         """Undeclare everything (newest first) and close the session. Safe to call twice."""
         self._stop.set()
-        while self._declared:
-            ent = self._declared.pop()
-            try:
-                ent.undeclare()
-            except Exception as e:  # already gone
-                log.debug("undeclare failed: %s", e)
-        if self._session is not None:
-            try:
-                self._session.close()
-            finally:
-                self._session = None
+        if self._declared or self._session is not None:
+            declared, self._declared = self._declared, []
+            session, self._session = self._session, None
+            release_zenoh(session, declared, who=f"{self.kind}/{self.name}")
         if self._local is not None:
             local.release(self._local)
             self._local = None
-        for sig, old in self._old_handlers.items():
-            try:
-                signal.signal(sig, old)
-            except (ValueError, TypeError):
-                pass
-        self._old_handlers.clear()
+        self._stop.restore()
 
     def __enter__(self) -> Node:
         return self.open()
@@ -227,17 +258,11 @@ class Node:
     def wait(self, timeout_s: float | None = None) -> bool:
         """Block until stopping (True) or the timeout passes (False).
 
-        Waits in slices of :data:`SIGNAL_POLL_S`: a SIGTERM that the kernel hands to one of Zenoh's threads runs
-        its Python handler only when the main thread next executes bytecode, and a main thread parked in one
-        untimed ``Event.wait`` never did (the echo process of the bus self-test hung on 1 stop in 8 that way).
+        Waits in slices of :data:`dfmp.bus.signals.POLL_S` (see :mod:`dfmp.bus.signals`: the signal handler
+        takes no lock, and a SIGTERM the kernel hands to one of Zenoh's threads runs its Python handler only
+        when the main thread next executes bytecode).
         """
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while not self._stop.is_set():
-            left = SIGNAL_POLL_S if deadline is None else deadline - time.monotonic()
-            if left <= 0:
-                return False
-            self._stop.wait(min(left, SIGNAL_POLL_S))
-        return True
+        return self._stop.wait(timeout_s)
 
     # ------------------------------------------------------------------ pub/sub
     def publisher(self, key: str, express: bool = True, reliable: bool = False, block: bool = False,

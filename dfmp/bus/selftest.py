@@ -151,3 +151,22 @@ def mesh_member_main(robot_id: str, name: str, names: tuple[str, ...], out: Any,
         while not node.stopping and time.monotonic() < t_end:
             pub.put(hello)
             node.wait(0.02)
+
+
+def signal_inside_wait_main() -> None:
+    """SIGTERM this process while its main thread holds the stop event's lock (where ``Event.wait``
+    holds it, around the flag check): a handler that took that lock would wait for ever. Exits 0 once
+    the stop was seen."""
+    import os
+    import signal
+
+    from dfmp.bus.signals import StopSignal
+
+    halt = StopSignal("selftest")
+    halt.install()
+    with halt.event._cond:  # CPython's Event: the Condition whose lock wait() and set() take
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(10_000):  # the handler runs between two of these bytecodes, the lock held
+            pass
+    if not halt.wait(10.0):
+        raise SystemExit(3)

@@ -49,6 +49,7 @@ import numpy as np
 
 from dfmp.bus import keys
 from dfmp.bus.node import is_concrete
+from dfmp.bus.signals import StopSignal
 from dfmp.collect.errors import CollectError
 from dfmp.collect.mcap_schemas import SCHEMA_OF, Stream, encode_record, schema_data
 from dfmp.messages import (
@@ -280,7 +281,7 @@ def episode_messages(path: Any) -> list[tuple[int, str, Any]]:
     return sorted(out, key=lambda x: x[0])
 
 
-def play_episode(view: LiveView, path: Any, speed: float = 1.0, stop: threading.Event | None = None,
+def play_episode(view: LiveView, path: Any, speed: float = 1.0, stop: threading.Event | StopSignal | None = None,
                  clock: Any = None) -> int:
     """Play a recorded episode (a path, or :func:`episode_messages` of one) into ``view`` at ``speed`` x its
     recorded pace; returns the messages sent.
@@ -414,29 +415,25 @@ def serve_episode(path: Any, host: str = "127.0.0.1", port: int = DEFAULT_PORT, 
     """Play a recorded episode into the same view (the same topics as live) on a WebSocket server, again
     and again while ``loop`` (a client that connects late sees the next pass), until SIGINT/SIGTERM or
     ``stop``. Returns the messages sent."""
-    import signal
-
     msgs = episode_messages(path)  # read (and fail) before binding anything
     if not msgs:
         raise ValueError(f"{path} holds no viewable messages")
-    stop = stop or threading.Event()
-    old = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old[sig] = signal.signal(sig, lambda *_: stop.set())
+    halt = StopSignal("view")
+    if stop is not None:
+        halt.event = stop
+    halt.install()
     sent = 0
     try:
         with served_view(f"dfmp episode {path}", host, port) as (view, bound):
             if ready is not None:
                 ready(bound)
-            while not stop.is_set():
-                sent += play_episode(view, msgs, speed=speed, stop=stop)
+            while not halt.is_set():
+                sent += play_episode(view, msgs, speed=speed, stop=halt)
                 if not loop:
                     break
-                stop.wait(0.5)
+                halt.wait(0.5)
     finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
+        halt.restore()
     return sent
 
 

@@ -6,6 +6,7 @@ import signal
 import socket
 import stat
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import pytest
 
 from dfmp.bus import BusConfig, Node, RpcError, keys, local, spawn_process, stop_process, stop_processes
 from dfmp.bus import process as bproc
+from dfmp.bus.node import release_zenoh
 from dfmp.bus.selftest import (
     burst_main,
     demo_joint_state,
@@ -21,6 +23,7 @@ from dfmp.bus.selftest import (
     echo_main,
     mesh_member_main,
     publisher_main,
+    signal_inside_wait_main,
     wait_for,
 )
 from dfmp.errors import ConfigError
@@ -84,6 +87,53 @@ def test_three_processes_started_together_find_each_other():
     assert codes == [0, 0, 0]  # each left the bus on SIGTERM, none needed SIGKILL
 
 
+class _Stuck:
+    """Zenoh's entity at its ``undeclare`` / session at its ``close``: blocks until released, or raises."""
+
+    def __init__(self, error: Exception | None = None) -> None:
+        self.release = threading.Event()
+        self.error = error
+        self.calls = 0
+
+    def _block(self) -> None:
+        self.calls += 1
+        if self.error is not None:
+            raise self.error
+        self.release.wait()
+
+    undeclare = close = _block
+
+    def __repr__(self) -> str:
+        return "Subscriber(dfmp/x/mesh/*)"
+
+
+def test_a_zenoh_teardown_that_hangs_or_fails_is_logged_and_left_behind(caplog):
+    stuck, after = _Stuck(), _Stuck(RuntimeError("gone"))
+    with caplog.at_level("WARNING", logger="dfmp.bus"):
+        assert release_zenoh(None, [after, stuck], timeout_s=0.05, who="tool/x") is False
+        assert "tool/x: Zenoh's teardown did not finish within 0 s (stuck undeclaring Subscriber(dfmp/x/mesh/*))" in caplog.text
+        failing = _Stuck(RuntimeError("close operation timed out"))
+        assert release_zenoh(failing, [_Stuck(RuntimeError("already gone"))], who="tool/y") is False
+        assert "tool/y: Zenoh's session close failed: close operation timed out" in caplog.text
+    stuck.release.set()
+    wait_for(lambda: after.calls == 1)  # the stuck thread goes on once Zenoh returns
+    node = Node("closer", kind="tool", robot_id="closetest", handle_signals=False).open()
+    session = node.session
+    node.close()
+    assert session.is_closed()  # a real session is released through the same path
+
+
+def test_a_sigterm_that_lands_inside_event_wait_still_stops():
+    # The hang CI met (a node that needed SIGKILL): a handler calling Event.set() while the main thread
+    # held the event's lock inside Event.wait. Run in a child so the old behaviour fails, not hangs.
+    p = spawn_process(signal_inside_wait_main)
+    p.join(60)
+    alive = p.is_alive()
+    if alive:
+        p.kill()
+    assert not alive and p.exitcode == 0
+
+
 def test_configured_endpoints_still_work():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -134,11 +184,8 @@ def test_two_processes_states_frames_and_malformed():
             # the publisher is visible through its liveliness token
             assert ("bustest", "tool", "selftest-pub") in node.alive_nodes()
     finally:
-        t0 = time.monotonic()
-        code = stop_process(p, timeout_s=5.0)
-        elapsed = time.monotonic() - t0
-    assert code == 0, f"publisher exit code {code}"
-    assert elapsed < 1.0, f"SIGTERM to exit took {elapsed:.2f} s"
+        code = stop_process(p, timeout_s=20.0)
+    assert code == 0, f"publisher exit code {code}"  # it left on SIGTERM (SIGKILL gives -9)
 
 
 N_BURST = 1000
