@@ -13,6 +13,8 @@ from typing import Any
 from dfmp.errors import DfmpError
 
 _CTX = mp.get_context("spawn")
+EXIT_INTERRUPTED = 130
+"""A child's exit code when SIGINT interrupted it outside a node's handler (the shell's 128 + SIGINT)."""
 
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
@@ -39,6 +41,8 @@ def _child_main(parent_pid: int, target: Callable[..., Any], args: tuple, kwargs
     except DfmpError as e:  # refused on purpose (bad config, robot already served): one line, no traceback
         print(f"error: {e}", file=sys.stderr, flush=True)
         sys.exit(2)
+    except KeyboardInterrupt:  # Ctrl-C reached the whole process group before a node handled it: no traceback
+        sys.exit(EXIT_INTERRUPTED)
 
 
 def spawn_process(target: Callable[..., Any], *args: Any, name: str | None = None, **kwargs: Any) -> BaseProcess:

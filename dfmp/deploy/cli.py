@@ -301,7 +301,8 @@ def _supervise(dep, rid: str, console, duration: float, episodes: int, task: str
                     if not all(dep.alive().values()):
                         break
                     node.wait(0.5)
-    died = [k for k, v in dep.alive().items() if not v]
+        user_stop = node.stopping  # read before the node closes (closing sets it)
+    died = dep.died(stopping=user_stop)
     out = {k: st.get(k) for k in ("status", "commands", "rate", "obs_to_command_ms_p50", "realtime", "waiting_for")}
     if died:
         out["status"], out["died"] = "process_died", died

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
 import threading
 from collections import deque
 from dataclasses import dataclass
@@ -485,6 +486,14 @@ class Deployment:
 
     def alive(self) -> dict[str, bool]:
         return {k: p.is_alive() for k, p in self.processes.items()}
+
+    def died(self, stopping: bool = False) -> list[str]:
+        """The processes that are gone. With ``stopping`` (this process was asked to stop: Ctrl-C in a terminal
+        reaches the whole process group, so the children may leave before this one looks), one that left
+        cleanly (exit 0, interrupted by that SIGINT: :data:`~dfmp.bus.process.EXIT_INTERRUPTED`, or killed by
+        SIGINT/SIGTERM) is stopped, not died; a crash still counts."""
+        clean = (0, bproc.EXIT_INTERRUPTED, -signal.SIGINT, -signal.SIGTERM)
+        return [k for k, p in self.processes.items() if not p.is_alive() and not (stopping and p.exitcode in clean)]
 
     def stop(self, name: str | None = None) -> None:
         """Stop one process (SIGTERM, then SIGKILL) or all of them: controller and policy first, the robot last."""

@@ -318,3 +318,25 @@ def test_a_bimanual_ee_checkpoint_deploys_live_in_sim_and_moves_both_arms(bimanu
         finally:
             dep.stop()
     assert not any(dep.alive().values())
+
+
+def test_processes_that_leave_cleanly_on_ctrl_c_are_stopped_not_died():
+    # Ctrl-C reaches the whole process group: the children may exit before `dfmp deploy` looks at them.
+    import sys
+
+    from dfmp.bus import spawn_process
+    from dfmp.deploy.nodes import Deployment
+
+    procs = {"controller": spawn_process(sys.exit, 0), "policy": spawn_process(sys.exit, 3),
+             "camera": spawn_process(signal.raise_signal, signal.SIGINT)}  # KeyboardInterrupt in the child
+    try:
+        for p in procs.values():
+            p.join(60)
+        assert procs["camera"].exitcode == 130  # EXIT_INTERRUPTED, no traceback
+        dep = Deployment("ctrlc", procs)
+        assert dep.died(stopping=True) == ["policy"]  # exit 3 is a crash, stopping or not
+        assert dep.died() == ["controller", "policy", "camera"]
+    finally:
+        for p in procs.values():
+            if p.is_alive():
+                p.kill()
