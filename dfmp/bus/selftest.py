@@ -170,3 +170,12 @@ def signal_inside_wait_main() -> None:
             pass
     if not halt.wait(10.0):
         raise SystemExit(3)
+
+
+def interrupted_main() -> None:
+    """Be interrupted as Ctrl-C interrupts a child outside a node: SIGINT with Python's KeyboardInterrupt handler
+    (set here, since a shell's background job inherits SIGINT ignored)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.raise_signal(signal.SIGINT)

@@ -325,10 +325,11 @@ def test_processes_that_leave_cleanly_on_ctrl_c_are_stopped_not_died():
     import sys
 
     from dfmp.bus import spawn_process
+    from dfmp.bus.selftest import interrupted_main
     from dfmp.deploy.nodes import Deployment
 
     procs = {"controller": spawn_process(sys.exit, 0), "policy": spawn_process(sys.exit, 3),
-             "camera": spawn_process(signal.raise_signal, signal.SIGINT)}  # KeyboardInterrupt in the child
+             "camera": spawn_process(interrupted_main)}  # a KeyboardInterrupt in the child
     try:
         for p in procs.values():
             p.join(60)
