@@ -290,11 +290,19 @@ def lease_status(node: Node, robot_id: str, timeout_s: float = 0.5) -> dict[str,
     return json.loads(got[0]) if got else None
 
 
-def check_free(robot_id: str, bus: Any = None, timeout_s: float = 0.5) -> None:
+def check_free(robot_id: str, bus: Any = None, timeout_s: float = 1.5) -> None:
     """Raise :class:`LeaseError` naming the holder when a robot node ``robot_id`` answers and is leased
-    (``dfmp deploy`` calls it before it starts anything)."""
+    (``dfmp deploy`` calls it before it starts anything).
+
+    A session that has just opened may not know the robot's queryable yet (Zenoh sends the declarations after
+    the connect; a query with no known route returns at once, empty), so it asks again until ``timeout_s`` [s]
+    have passed; no answer by then is no robot node. (The robot node refuses a second commander either way:
+    this is the early, clear message.)"""
     with Node("lease-check", kind="tool", robot_id=robot_id, config=bus, handle_signals=False, liveliness=False) as node:
-        st = lease_status(node, robot_id, timeout_s)
+        deadline = time.monotonic() + timeout_s
+        while (st := lease_status(node, robot_id, min(0.5, max(0.05, deadline - time.monotonic())))) is None:
+            if node.wait(min(0.05, deadline - time.monotonic())) or time.monotonic() >= deadline:
+                break
     if st is not None and st.get("holder"):
         raise LeaseError(f"robot {robot_id} is already commanded by {st['holder']} (for {st['held_s']:.0f} s); "
                          "stop it first, or wait until it stops commanding")

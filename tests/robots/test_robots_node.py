@@ -265,3 +265,7 @@ def test_lease_lapses_after_its_timeout() -> None:
     table.holder_gone("id-b")
     assert table.status(1_000_000_000)["holder"] is None
     assert not table.admit(tok_b.encode(), 1_000_000_000) and table.refused["no_lease"] == 1
+
+
+def test_check_free_is_free_when_no_robot_node_answers():
+    check_free("nolease")  # nobody answers within its 1.5 s of asking again: no robot node, nothing to refuse
