@@ -394,35 +394,46 @@ class Node:
                 raise RpcError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
         return out
 
+    def get_until(self, key: str, payload: bytes = b"", timeout_s: float = 2.0) -> list[bytes]:
+        """Query ``key`` until a queryable answers (its OK replies' payloads) or ``timeout_s`` [s] pass (``[]``).
+
+        A node that has just started, or a session that has just opened, may not be routed yet: a query with no
+        known route returns at once, empty, hence the retries. Errors raise :class:`RpcError` (the handler failed)
+        or Zenoh's ``ZError`` (the query was refused).
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            got = self.get(key, payload, timeout_s=max(0.05, min(5.0, deadline - time.monotonic())))
+            if got or time.monotonic() >= deadline:
+                return got
+            time.sleep(0.05)
+
     def ask(self, key: str, payload: bytes = b"", timeout_s: float = 15.0,
             error: type[Exception] = RpcError, who: str = "the node") -> dict[str, Any]:
-        """Query ``key`` until a queryable answers or ``timeout_s`` [s] pass, and return its JSON object.
+        """Query ``key`` until a queryable answers or ``timeout_s`` [s] pass (:meth:`get_until`), and return its
+        JSON object.
 
         Every failure raises ``error`` (the caller's package error) with one line: the handler failed or Zenoh
         refused the query, the reply is not a JSON object, or nobody answered in time (``who`` names the node
-        the message asks about). A node that has just started may not be routed yet, hence the retries.
+        the message asks about).
         """
         import zenoh
 
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                got = self.get(key, payload, timeout_s=max(0.05, min(5.0, deadline - time.monotonic())))
-            except RpcError as e:  # the handler failed: its message already names the key
-                raise error(str(e)) from None
-            except zenoh.ZError as e:
-                raise error(f"{key}: {e}") from None
-            if got:
-                try:
-                    reply = json.loads(got[0] or b"{}")
-                except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
-                    raise error(f"{key}: the reply is not JSON ({e}): {bytes(got[0][:80])!r}") from None
-                if not isinstance(reply, dict):
-                    raise error(f"{key}: expected a JSON object, got {reply!r:.80}")
-                return reply
-            if time.monotonic() >= deadline:
-                raise error(f"no answer from {key} within {timeout_s:g} s (is {who} running?)")
-            time.sleep(0.05)
+        try:
+            got = self.get_until(key, payload, timeout_s)
+        except RpcError as e:  # the handler failed: its message already names the key
+            raise error(str(e)) from None
+        except zenoh.ZError as e:
+            raise error(f"{key}: {e}") from None
+        if not got:
+            raise error(f"no answer from {key} within {timeout_s:g} s (is {who} running?)")
+        try:
+            reply = json.loads(got[0] or b"{}")
+        except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+            raise error(f"{key}: the reply is not JSON ({e}): {bytes(got[0][:80])!r}") from None
+        if not isinstance(reply, dict):
+            raise error(f"{key}: expected a JSON object, got {reply!r:.80}")
+        return reply
 
     def alive_nodes(self, timeout_s: float = 1.0) -> list[tuple[str, str, str]]:
         """(robot_id, kind, name) of every node whose liveliness token is visible."""

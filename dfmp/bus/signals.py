@@ -28,11 +28,12 @@ class StopSignal:
 
     Args:
         who: named in the log line when a signal is first seen.
+        event: the event to set (a caller's own, which other threads may set too); None: a new one.
     """
 
-    def __init__(self, who: str = "process") -> None:
+    def __init__(self, who: str = "process", event: threading.Event | None = None) -> None:
         self.who = who
-        self.event = threading.Event()
+        self.event = event if event is not None else threading.Event()
         self.signum = 0
         self._old: dict[int, Any] = {}
 

@@ -418,9 +418,7 @@ def serve_episode(path: Any, host: str = "127.0.0.1", port: int = DEFAULT_PORT, 
     msgs = episode_messages(path)  # read (and fail) before binding anything
     if not msgs:
         raise ValueError(f"{path} holds no viewable messages")
-    halt = StopSignal("view")
-    if stop is not None:
-        halt.event = stop
+    halt = StopSignal("view", stop)
     halt.install()
     sent = 0
     try:

@@ -283,26 +283,19 @@ def _query(node: Node, robot_id: str, key: str, req: bytes, timeout_s: float) ->
     return node.ask(key, req, timeout_s, error=LeaseError, who=f"a robot node for {robot_id!r}")
 
 
-def lease_status(node: Node, robot_id: str, timeout_s: float = 0.5) -> dict[str, Any] | None:
-    """The robot's lease status, or None when no robot node answers (one query of ``timeout_s`` [s];
-    a node's session is connected to its local peers when it opens)."""
-    got = node.get(lease_key(robot_id), json.dumps({"op": "status"}).encode(), timeout_s=timeout_s)
+def lease_status(node: Node, robot_id: str, timeout_s: float = 1.5) -> dict[str, Any] | None:
+    """The robot's lease status, or None when no robot node answers within ``timeout_s`` [s]
+    (:meth:`~dfmp.bus.Node.get_until`: a session that has just opened may not know the robot's queryable yet)."""
+    got = node.get_until(lease_key(robot_id), json.dumps({"op": "status"}).encode(), timeout_s=timeout_s)
     return json.loads(got[0]) if got else None
 
 
 def check_free(robot_id: str, bus: Any = None, timeout_s: float = 1.5) -> None:
     """Raise :class:`LeaseError` naming the holder when a robot node ``robot_id`` answers and is leased
-    (``dfmp deploy`` calls it before it starts anything).
-
-    A session that has just opened may not know the robot's queryable yet (Zenoh sends the declarations after
-    the connect; a query with no known route returns at once, empty), so it asks again until ``timeout_s`` [s]
-    have passed; no answer by then is no robot node. (The robot node refuses a second commander either way:
-    this is the early, clear message.)"""
+    (``dfmp deploy`` calls it before it starts anything); no answer within ``timeout_s`` [s] is no robot node.
+    (The robot node refuses a second commander either way: this is the early, clear message.)"""
     with Node("lease-check", kind="tool", robot_id=robot_id, config=bus, handle_signals=False, liveliness=False) as node:
-        deadline = time.monotonic() + timeout_s
-        while (st := lease_status(node, robot_id, min(0.5, max(0.05, deadline - time.monotonic())))) is None:
-            if node.wait(min(0.05, deadline - time.monotonic())) or time.monotonic() >= deadline:
-                break
+        st = lease_status(node, robot_id, timeout_s)
     if st is not None and st.get("holder"):
         raise LeaseError(f"robot {robot_id} is already commanded by {st['holder']} (for {st['held_s']:.0f} s); "
                          "stop it first, or wait until it stops commanding")
