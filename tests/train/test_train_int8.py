@@ -34,7 +34,7 @@ def _bound(x: torch.Tensor, q: int8.Int8Weight) -> torch.Tensor:
 
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_each_int8_weight_is_within_half_a_step_of_its_float_value(kernel):
-    w = torch.randn(48, 40, generator=torch.Generator().manual_seed(0))
+    w = torch.randn(48, 64, generator=torch.Generator().manual_seed(0))
     q = int8.quantize_rows(w, kernel)
     assert q.kernel == kernel and q.qweight.dtype == torch.int8 and q.qweight.shape == w.shape
     assert q.qweight.abs().max() <= 127 and (q.qweight.abs().amax(1) >= 126).all()   # each row uses its range
@@ -56,7 +56,7 @@ def test_an_int8_product_is_within_its_error_bound_and_not_exact(kernel):
 
 @needs_fbgemm
 def test_the_weight_only_kernel_refuses_a_k_it_cannot_take_and_the_dynamic_one_takes_it():
-    w = torch.randn(16, 35)   # K = 35 crashed the weight-only kernel (segmentation fault)
+    w = torch.randn(16, 35)   # K = 35 crashed the weight-only kernel (segmentation fault; on AVX-512 every K % 16)
     assert int8.quantize_rows(w, "weight_only") is None
     q = int8.quantize_rows(w, "dynamic")
     x = torch.randn(3, 35)
@@ -70,8 +70,8 @@ def test_both_convolutions_on_int8_match_the_float_ones(kernel):
     """The im2col / overlap-add wiring around the kernel: each convolution with int8 weights is within the
     kernel's bound of the same convolution with the dequantized weights in float, and near the float one."""
     torch.manual_seed(0)
-    for conv, x in ((MatmulConv1d(24, 40, 5, padding=2), torch.randn(2, 24, 8)),
-                    (MatmulConvTranspose1d(24, 40, 4, 2, 1), torch.randn(2, 24, 4))):
+    for conv, x in ((MatmulConv1d(32, 40, 5, padding=2), torch.randn(2, 32, 8)),
+                    (MatmulConvTranspose1d(32, 40, 4, 2, 1), torch.randn(2, 32, 4))):
         with torch.inference_mode():
             want = conv(x)
             quantize_conv_weights(conv, kernel)
@@ -130,7 +130,7 @@ def test_a_unet_keeps_its_output_layer_float_and_quantizes_every_other_convoluti
     """The output layer carried most of int8's error in a trained DFMP's posterior (``_GemmConv.keep_float``)."""
     from dfmp.train.networks.unet1d import ConditionalUnet1D, _GemmConv
 
-    net = ConditionalUnet1D(8, 24, 16, down_dims=(16, 32), step_embed_dim=16, kernel_size=3, n_groups=8)
+    net = ConditionalUnet1D(16, 24, 16, down_dims=(16, 32), step_embed_dim=16, kernel_size=3, n_groups=8)
     quantize_conv_weights(net, kernel)
     convs = [m for m in net.modules() if isinstance(m, _GemmConv)]
     assert net.final[1].int8 is None and net.final[1].keep_float

@@ -37,9 +37,11 @@ from torch import Tensor
 
 KERNELS = ("dynamic", "weight_only")
 """The int8 kernels, fastest first (see the module docstring)."""
-WEIGHT_ONLY_K_MULTIPLE = 8
-"""PyTorch's weight-only int8 CPU kernel needs K (C_in·k) a multiple of this: measured, K = 33 gave NaN,
-35 and 36 a segmentation fault. A layer with another K stays float on that kernel."""
+WEIGHT_ONLY_K_MULTIPLE = 16
+"""PyTorch's weight-only int8 CPU kernel needs K (C_in·k) a multiple of this. Measured (torch 2.14.1): on an
+AVX2-only CPU K = 33 gave NaN, 35 and 36 a segmentation fault; on an AVX-512 one (Zen 4) every K that is not a
+multiple of 16 failed (K = 8, 24, 40, 120, 136: a segmentation fault for 16 input rows, non-finite output for one),
+every multiple of 16 from 16 to 5120 was right for 1 to 33 rows. A layer with another K stays float on that kernel."""
 
 _PACKED: dict[int, object] = {}
 """handle -> fbgemm's packed weight (a ``LinearPackedParamsBase`` script object)."""
