@@ -57,7 +57,7 @@ class DemoConfig:
     Euler steps of the sampler (``flow_steps``), seed, CPU threads for training (1: on a shared 2-core machine a
     second thread mostly waits), seconds of loop timing, and how many of the evaluated episodes are re-run with ``replace``
     switching to compare; ``source``: DFMP's source distribution (``mask``: with confidence-ordered unmasking,
-    the best single-chunk setting of the paper bench's ablation at temperature 1). Sampling settings are applied to the loaded run, so they also hold for a reused one.
+    the best single-chunk setting of the paper bench's ablation at temperature 1); ``min_p`` and ``decode_smooth`` [chunk steps]: DFMP's defaults (min-p sampling, the decoded chunk's low-pass in time). Sampling settings are applied to the loaded run, so they also hold for a reused one.
     ``vision``: the camera variant (build it with :func:`vision_config`); ``live_episodes``: episodes of
     its live ``dfmp deploy --sim`` run; ``robot`` / ``task``: the sim robot and task (a two-arm task needs a
     two-arm robot); ``action_space``: ``joint`` or ``ee`` (end-effector actions per arm, deployed through IK)."""
@@ -75,6 +75,7 @@ class DemoConfig:
     temperature: float = 1.0
     decode_window: int | str = "auto"
     min_p: float = DFMP_DEFAULTS["min_p"]
+    decode_smooth: float = DFMP_DEFAULTS["decode_smooth"]
     samples: int = 1
     consensus: int = 0
     flow_steps: int = 10
@@ -107,7 +108,8 @@ def vision_config(**kw: Any) -> DemoConfig:
     real time), no replace comparison, out ``runs/demo-vision``; ``kw`` overrides any field."""
     base = {"out": Path("runs/demo-vision"), "preset": VISION_PRESET, "steps": PRESETS[VISION_PRESET].steps, "threads": 1,
             "compare_episodes": 0, "vision": True, "samples": 8, "consensus": 4, "flow_steps": 6,
-            "source": "uniform", "temperature": 0.3, "decode_window": 0, "min_p": 0.0}  # as its figures were measured
+            "source": "uniform", "temperature": 0.3, "decode_window": 0, "min_p": 0.0,
+            "decode_smooth": 0.0}  # as its figures were measured
     return DemoConfig(**{**base, **kw})
 
 
@@ -156,8 +158,8 @@ def collect(cfg: DemoConfig) -> Path:
 
 def sampling(cfg: DemoConfig) -> dict[str, Any]:
     """The demo's DFMP sampling settings (inference-only keys, applied to a loaded run)."""
-    return {"temperature": cfg.temperature, "decode_window": cfg.decode_window, "min_p": cfg.min_p, "samples": cfg.samples,
-            "consensus": cfg.consensus, "flow_steps": cfg.flow_steps}
+    return {"temperature": cfg.temperature, "decode_window": cfg.decode_window, "min_p": cfg.min_p,
+            "decode_smooth": cfg.decode_smooth, "samples": cfg.samples, "consensus": cfg.consensus, "flow_steps": cfg.flow_steps}
 
 
 TRAIN_WALL_FILE = "train_wall.json"

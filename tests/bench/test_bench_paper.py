@@ -257,4 +257,10 @@ def test_min_p_0_is_left_out_of_a_cached_evaluations_name_and_every_dfmp_row_nam
     assert all("min_p" in dict(s.sampling) and "decode_window" in dict(s.sampling) for s in dfmp_rows)
     default = next(s for s in dfmp_rows if s.label == ablation.DEFAULT_LABEL)
     assert dict(default.sampling)["min_p"] == DEFAULTS["min_p"] and "(default)" in default.label
+    # the same for decode_smooth: 0 is what every evaluation cached before it ran with, every DFMP row names it
+    assert run_tag({"temperature": 1.0, "decode_smooth": 0.0}) == "-temperature1.0"
+    assert all("decode_smooth" in dict(s.sampling) for s in dfmp_rows)
+    assert dict(default.sampling)["decode_smooth"] == DEFAULTS["decode_smooth"] == DemoConfig().decode_smooth > 0
+    assert sampling(DemoConfig())["decode_smooth"] == DEFAULTS["decode_smooth"] and sampling(vision_config())["decode_smooth"] == 0
+    assert ("decode_smooth", DEFAULTS["decode_smooth"]) in get_profile("rank").dfmp
     assert len({s.label for s in ablation.SETTINGS}) == len(ablation.SETTINGS)

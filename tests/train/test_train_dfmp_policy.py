@@ -419,3 +419,25 @@ def test_min_p_reaches_every_draw_of_both_samplers(monkeypatch, unmask):
     policy.fit(chunks(64))
     out = policy.predict_normalized({"state": torch.randn(2, 1, 2)}, generator=torch.Generator().manual_seed(0))
     assert torch.isfinite(out).all() and seen and set(seen) == {0.25}
+
+
+def test_decode_smooth_low_passes_the_decoded_draw_and_nothing_else():
+    """The same draw (same generator) with decode_smooth σ is the unsmoothed chunk through the Gaussian in time."""
+    from dfmp.train.policies.dfmp.smoothing import gaussian_in_time
+
+    obs = {"state": torch.randn(3, 1, 2, generator=torch.Generator().manual_seed(1))}
+    policy = small_policy().eval()
+    policy.fit(chunks(64))
+    raw = policy.predict_normalized(obs, generator=torch.Generator().manual_seed(0))
+    policy.config["decode_smooth"] = 1.5
+    smooth = policy.predict_normalized(obs, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(smooth, gaussian_in_time(raw, 1.5), atol=1e-6)
+    assert not torch.allclose(smooth, raw)
+    second_diff = lambda x: (x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2]).abs().mean()  # noqa: E731
+    assert second_diff(smooth) < second_diff(raw)
+
+
+@pytest.mark.parametrize("bad", [-0.5, float("nan"), float("inf")])
+def test_decode_smooth_must_be_a_finite_sigma(bad):
+    with pytest.raises(TrainError, match="decode_smooth is a Gaussian's σ in chunk steps, a finite number >= 0"):
+        small_policy(decode_smooth=bad)

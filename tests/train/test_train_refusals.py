@@ -152,6 +152,8 @@ def test_config_json_is_never_written_with_nan(tmp_path):
     ({"samples": 10**9}, "<= 1024"),
     ({"min_p": 1.0}, r"min_p is a fraction in \[0, 1\)"),
     ({"min_p": float("nan")}, "min_p"),
+    ({"decode_smooth": -1.0}, "decode_smooth is a Gaussian's σ"),
+    ({"decode_smooth": float("nan")}, "finite"),
 ])
 def test_sampling_settings_must_be_finite_and_bounded(short_run, setting, words):
     from dfmp.train.inference import InferencePolicy

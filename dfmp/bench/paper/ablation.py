@@ -40,14 +40,17 @@ BIN: Pairs = (("decode_window", 0),)
 that a change of DFMP's defaults does not change what a row measures)."""
 FULL: Pairs = (("min_p", 0.0),)
 """Every draw from the whole posterior (the rows before min-p sampling)."""
-PLAIN: Pairs = (*BIN, ("choice_anneal", False), *FULL)
+SHARP: Pairs = (("decode_smooth", 0.0),)
+"""The decoded chunk as drawn, not low-passed in time (the rows before ``decode_smooth``)."""
+PLAIN: Pairs = (*BIN, ("choice_anneal", False), *FULL, *SHARP)
 CONFIDENT: Pairs = (*T1, ("unmask", "confidence"), ("choice_anneal", True))
-ANNEALED: Pairs = (*CONFIDENT, *FULL)
+ANNEALED: Pairs = (*CONFIDENT, *FULL, *SHARP)
 
 
-def local_mean(w: int | str, min_p: float = 0.0) -> Pairs:
-    """Annealed confidence unmasking at T 1 with the local-mean decode over ±``w`` bins (and min-p sampling)."""
-    return (*CONFIDENT, ("min_p", min_p), ("decode_window", w))
+def local_mean(w: int | str, min_p: float = 0.0, smooth: float = 0.0) -> Pairs:
+    """Annealed confidence unmasking at T 1 with the local-mean decode over ±``w`` bins (and min-p sampling, and the
+    decoded chunk low-passed in time by a Gaussian of ``smooth`` chunk steps)."""
+    return (*CONFIDENT, ("min_p", min_p), ("decode_window", w), ("decode_smooth", smooth))
 
 
 @dataclass(frozen=True)
@@ -67,11 +70,17 @@ class Setting:
 
 DEFAULT_MIN_P = float(DFMP_DEFAULTS["min_p"])
 """DFMP's default ``min_p`` (:data:`dfmp.train.policies.dfmp.defaults.DEFAULTS`)."""
-DEFAULT_LABEL = f"bin, mask, confidence annealed, T 1, local mean ±8, min-p {DEFAULT_MIN_P:g} (default)"
+DEFAULT_SMOOTH = float(DFMP_DEFAULTS["decode_smooth"])
+"""DFMP's default ``decode_smooth`` [chunk steps]."""
+DEFAULT_LABEL = (f"bin, mask, confidence annealed, T 1, local mean ±8, min-p {DEFAULT_MIN_P:g}, smooth {DEFAULT_SMOOTH:g} "
+                 "(default)")
 """The row with DFMP's default sampling."""
 MIN_PS = (0.05, 0.1, 0.2, 0.3, 0.5)
 """The min-p sampling values of the ablation (with the ±8 decode, on the default run)."""
-PREFIX_TRAINED_LABEL = f"bin, mask, prefix-trained, confidence annealed, T 1, local mean ±8, min-p {DEFAULT_MIN_P:g}"
+SMOOTHS = (1.0, 2.0, 3.0)
+"""The ``decode_smooth`` values of the ablation [chunk steps] besides the default (±8 decode, default min-p)."""
+PREFIX_TRAINED_LABEL = (f"bin, mask, prefix-trained, confidence annealed, T 1, local mean ±8, min-p {DEFAULT_MIN_P:g}, "
+                        f"smooth {DEFAULT_SMOOTH:g}")
 """The default sampling on the run trained with random prefixes clamped (``prefix_train`` 0.5)."""
 
 SETTINGS: tuple[Setting, ...] = (
@@ -87,8 +96,11 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("bin, mask, confidence annealed, T 1, local mean ±2", train=MASK, sampling=local_mean(2)),
     Setting("bin, mask, confidence annealed, T 1, local mean ±4", train=MASK, sampling=local_mean(4)),
     Setting("bin, mask, confidence annealed, T 1, local mean ±8", train=MASK, sampling=local_mean(8)),
-    *(Setting(DEFAULT_LABEL if m == DEFAULT_MIN_P else f"bin, mask, confidence annealed, T 1, local mean ±8, min-p {m:g}",
-              train=MASK, sampling=local_mean(8, m)) for m in sorted({*MIN_PS, DEFAULT_MIN_P})),
+    *(Setting(f"bin, mask, confidence annealed, T 1, local mean ±8, min-p {m:g}", train=MASK, sampling=local_mean(8, m))
+      for m in sorted({*MIN_PS, DEFAULT_MIN_P})),
+    *(Setting(DEFAULT_LABEL if z == DEFAULT_SMOOTH else
+              f"bin, mask, confidence annealed, T 1, local mean ±8, min-p {DEFAULT_MIN_P:g}, smooth {z:g}",
+              train=MASK, sampling=local_mean(8, DEFAULT_MIN_P, z)) for z in sorted({*SMOOTHS, DEFAULT_SMOOTH})),
     Setting("bin, mask, confidence annealed, T 1, local mean ±16", train=MASK, sampling=local_mean(16)),
     Setting("bin, mask, confidence annealed, T 1, posterior mean", train=MASK, sampling=local_mean(1024)),
     Setting("bin, mask, confidence annealed, T 1, mode mean", train=MASK, sampling=local_mean("mode")),
@@ -104,7 +116,10 @@ SETTINGS: tuple[Setting, ...] = (
             sampling=(*ANNEALED, *BIN)),
     Setting("bin, mask, prefix-trained, confidence annealed, T 1, local mean ±8", train=(*MASK, ("prefix_train", 0.5)),
             sampling=local_mean(8)),
-    Setting(PREFIX_TRAINED_LABEL, train=(*MASK, ("prefix_train", 0.5)), sampling=local_mean(8, DEFAULT_MIN_P)),
+    Setting(f"bin, mask, prefix-trained, confidence annealed, T 1, local mean ±8, min-p {DEFAULT_MIN_P:g}",
+            train=(*MASK, ("prefix_train", 0.5)), sampling=local_mean(8, DEFAULT_MIN_P)),
+    Setting(PREFIX_TRAINED_LABEL, train=(*MASK, ("prefix_train", 0.5)),
+            sampling=local_mean(8, DEFAULT_MIN_P, DEFAULT_SMOOTH)),
     Setting("bin, mask, confidence, T 0.3", train=MASK, sampling=(("temperature", 0.3), ("unmask", "confidence"), *PLAIN)),
     Setting("dct, mask, confidence, T 1", train=(("tokenizer", "dct"), *MASK),
             sampling=(*T1, ("unmask", "confidence"), *PLAIN)),

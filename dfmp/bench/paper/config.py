@@ -32,13 +32,13 @@ TASKS = ("pick_place", "avoid")
 
 def dfmp_settings(samples: int = 1) -> tuple[tuple[str, float | int | str], ...]:
     """The demo's DFMP settings (:class:`dfmp.deploy.demo.DemoConfig`, one source of truth: loss ``ce``,
-    ``label_sigma``, ``source``, ``temperature``, ``min_p``) with ``samples`` chunks per inference (1: no consensus
+    ``label_sigma``, ``source``, ``temperature``, ``min_p``, ``decode_smooth``) with ``samples`` chunks per inference (1: no consensus
     averaging, the same single draw the baselines make, and the only setting under which modes can be counted)."""
     from dfmp.deploy.demo import DemoConfig
 
     d = DemoConfig()
     return (("loss", d.loss), ("label_sigma", d.label_sigma), ("source", d.source), ("temperature", d.temperature),
-            ("min_p", d.min_p), ("samples", samples), ("consensus", samples))
+            ("min_p", d.min_p), ("decode_smooth", d.decode_smooth), ("samples", samples), ("consensus", samples))
 
 
 @dataclass(frozen=True)

@@ -99,7 +99,7 @@ def hardware() -> str:
     return f"{platform.node()}: {model}, {os.cpu_count()} cores (load {load} at start){gpu}, torch {torch.__version__}"
 
 
-LEGACY_SAMPLING: dict[str, Any] = {"min_p": 0.0}
+LEGACY_SAMPLING: dict[str, Any] = {"min_p": 0.0, "decode_smooth": 0.0}
 """Sampling settings at the value that every evaluation cached before the setting existed ran with: left out of a
 cached evaluation's name (:func:`run_tag`), so those evaluations stay valid and a row asking for that value reads them."""
 

@@ -49,6 +49,8 @@ Config keys (all optional; unknown keys are refused):
     it; "mode": the mean over the drawn token's whole mode, :meth:`~dfmp.train.tokenizers.Tokenizer.decode_mode`;
     see :data:`AUTO_WINDOW_FRACTION`), ``min_p`` (0: off; > 0: every draw leaves out the values below this fraction
     of its most probable one, min-p sampling, :func:`~dfmp.train.policies.dfmp.flow._draw`),
+    ``decode_smooth`` (0: off; σ > 0 [chunk steps]: the decoded chunk low-passed in time by a Gaussian of σ steps,
+    :func:`~dfmp.train.policies.dfmp.smoothing.gaussian_in_time`: the row-to-row noise of independent draws removed),
     ``prefix_sigma`` (0.05, normalized action units: how closely a draw of a tokenizer without per-step tokens, dct,
     is steered to match the plan's executed steps, :meth:`~dfmp.train.tokenizers.Tokenizer.prefix_guidance`),
     ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
@@ -68,6 +70,7 @@ from dfmp.train.policies import register_policy
 from dfmp.train.policies.base import Policy, PolicyShapes
 from dfmp.train.policies.dfmp import flow
 from dfmp.train.policies.dfmp.defaults import DEFAULTS, SAMPLING_KEYS
+from dfmp.train.policies.dfmp.smoothing import gaussian_in_time
 from dfmp.train.tokenizers import TOKENIZERS, Tokenizer, make_tokenizer
 
 LAYOUTS = ("auto", "step", "spectral", "sequence")
@@ -185,6 +188,9 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp temperature must be a finite number >= 0, got {cfg['temperature']!r}")
         if not 0 <= float(cfg["min_p"]) < 1:  # NaN fails too
             raise TrainError(f"dfmp min_p is a fraction in [0, 1) of a draw's most probable value, got {cfg['min_p']!r}")
+        if not 0 <= float(cfg["decode_smooth"]) < math.inf:  # NaN fails too
+            raise TrainError(f"dfmp decode_smooth is a Gaussian's σ in chunk steps, a finite number >= 0 (0: off), "
+                             f"got {cfg['decode_smooth']!r}")
         if not 0 < float(cfg["eps"]) < 1:
             raise TrainError(f"dfmp eps must lie in (0, 1), got {cfg['eps']!r}")
         if cfg["unmask"] not in ("auto", *flow.UNMASKS):
@@ -364,7 +370,12 @@ class DFMPPolicy(Policy):
         )
 
     def _draw_chunks(self, cond: Tensor, generator, steps, prefix, temperature, last_argmax) -> Tensor:
-        """Sampled tokens decoded to normalized actions (B, T_p, D_a), through ``decode_window``."""
+        """Sampled tokens decoded to normalized actions (B, T_p, D_a), through ``decode_window``, then low-passed in
+        time by ``decode_smooth``."""
+        return gaussian_in_time(self._decode_draw(cond, generator, steps, prefix, temperature, last_argmax),
+                                float(self.config["decode_smooth"]))
+
+    def _decode_draw(self, cond: Tensor, generator, steps, prefix, temperature, last_argmax) -> Tensor:
         window = self.decode_window
         if window == 0:
             return self.tokenizer.decode(self.sample_tokens(cond, generator, steps, prefix, temperature, last_argmax))
