@@ -24,8 +24,8 @@ from dfmp.cli import fail, parse_settings
 from dfmp.errors import DfmpError
 from dfmp.train.policies.dfmp.defaults import SAMPLING_KEYS as DFMP_SAMPLING_KEYS
 
-DTYPE_HELP = ("U-Net weights: auto (default: for a paper-size network on a CPU, bf16 GEMMs where the CPU has "
-              "native bf16, else int8 weights; fp32 otherwise), fp32 (the exact reference), bf16, or int8 "
+DTYPE_HELP = ("U-Net weights: auto (default: for a paper-size network on a CPU, int8 weights where fbgemm runs and "
+              "the CPU has no AMX, bf16 GEMMs on AMX; fp32 otherwise), fp32 (the exact reference), bf16, or int8 "
               "(int8 weights and GEMM inputs, fbgemm; CPU only).")
 COMPILE_HELP = ("torch.compile the U-Net (default: on for a CPU device, off on a GPU; --no-compile for eager): "
                 "faster chunks after a warm-up of seconds to minutes.")

@@ -65,6 +65,14 @@ def native_bf16_cpu() -> bool:
         return False
 
 
+def amx_cpu() -> bool:
+    """Whether this CPU has AMX tiles (Intel Sapphire Rapids and later), where oneDNN runs bf16 GEMMs on them."""
+    try:
+        return bool(torch.cpu._is_amx_tile_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 def check_dtype_name(dtype: str) -> None:
     """TrainError unless ``dtype`` is one of :data:`DTYPE_NAMES` or ``"auto"``."""
     if dtype not in (*DTYPE_NAMES, "auto"):
@@ -72,9 +80,12 @@ def check_dtype_name(dtype: str) -> None:
 
 
 def resolve_dtype(dtype: str, policy: torch.nn.Module, device: torch.device) -> str:
-    """``"auto"`` -> for a network whose convolution weights reach :data:`AUTO_BF16_BYTES` on a CPU: ``"bf16"``
-    where the CPU has :func:`native_bf16_cpu`, else ``"int8"`` (measured on an AVX2-only AMD EPYC, paper-size
-    DFMP chunk, one thread, compiled: int8 3.8-3.9x faster than eager fp32, where bf16 was 1.6x slower); ``"fp32"`` otherwise.
+    """``"auto"`` -> for a network whose convolution weights reach :data:`AUTO_BF16_BYTES` on a CPU: ``"int8"`` where
+    fbgemm's dynamic int8 kernel runs (:func:`~dfmp.train.networks.int8.dynamic_available`) and the CPU has no AMX,
+    else ``"bf16"`` where it has :func:`native_bf16_cpu`, else ``"int8"``; ``"fp32"`` otherwise. Measured, paper-size
+    DFMP chunk, one thread, compiled: on an AVX2-only AMD EPYC int8 3.8-3.9x faster than eager fp32, where bf16 was
+    1.6x slower; on an AVX-512 AMD EPYC with native bf16 (Zen 4) int8 47.8 ms against bf16 66.5 ms (eager fp32 224);
+    on an AMX CPU bf16 halved a step against fp32 (int8 not measured there, so AMX keeps bf16).
     Other names are returned; TrainError for an unknown one, or for ``"int8"`` off a CPU."""
     check_dtype_name(dtype)
     if dtype == "int8" and device.type != "cpu":
@@ -84,6 +95,10 @@ def resolve_dtype(dtype: str, policy: torch.nn.Module, device: torch.device) -> 
         return dtype
     if device.type != "cpu" or conv_weight_bytes(policy) < AUTO_BF16_BYTES:
         return "fp32"
+    from dfmp.train.networks.int8 import dynamic_available
+
+    if dynamic_available() and not amx_cpu():
+        return "int8"
     return "bf16" if native_bf16_cpu() else "int8"
 
 

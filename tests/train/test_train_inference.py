@@ -96,8 +96,10 @@ def test_frozen_compile_of_bf16_weights_computes_with_each_policys_own_weights(t
 
 
 def test_fast_path_settings_resolve_per_device_and_cpu(monkeypatch, tmp_path, dataset):
-    """``dtype="auto"``: bf16 only for a large network on a CPU with native bf16 GEMMs; ``compile=None``: on for a CPU."""
+    """``dtype="auto"``: for a large network on a CPU int8 where fbgemm's kernel runs without AMX, bf16 on AMX or where
+    only the weight-only int8 kernel runs on a CPU with native bf16; ``compile=None``: on for a CPU."""
     from dfmp.train import inference
+    from dfmp.train.networks import int8
 
     cpu, gpu = torch.device("cpu"), torch.device("cuda")
     assert inference.resolve_compile(None, cpu) and not inference.resolve_compile(None, gpu)
@@ -105,7 +107,10 @@ def test_fast_path_settings_resolve_per_device_and_cpu(monkeypatch, tmp_path, da
     policy = InferencePolicy.load(tiny_run(dataset, tmp_path / "a", "dfmp"), device="cpu").policy
     assert inference.resolve_dtype("auto", policy, cpu) == "fp32"  # tiny: below AUTO_BF16_BYTES on any CPU
     monkeypatch.setattr(inference, "AUTO_BF16_BYTES", 0)
-    for native, want in ((True, "bf16"), (False, "int8")):
+    for fbgemm, amx, native, want in ((True, False, True, "int8"), (True, False, False, "int8"), (True, True, True, "bf16"),
+                                      (False, False, True, "bf16"), (False, False, False, "int8")):
+        monkeypatch.setattr(int8, "dynamic_available", lambda f=fbgemm: f)
+        monkeypatch.setattr(inference, "amx_cpu", lambda a=amx: a)
         monkeypatch.setattr(inference, "native_bf16_cpu", lambda n=native: n)
         assert inference.resolve_dtype("auto", policy, cpu) == want
         assert inference.resolve_dtype("auto", policy, gpu) == "fp32" and inference.resolve_dtype("bf16", policy, cpu) == "bf16"
