@@ -49,7 +49,7 @@ Config keys (all optional; unknown keys are refused):
     it; "mode": the mean over the drawn token's whole mode, :meth:`~dfmp.train.tokenizers.Tokenizer.decode_mode`;
     see :data:`AUTO_WINDOW_FRACTION`), ``min_p`` (0: off; > 0: every draw leaves out the values below this fraction
     of its most probable one, min-p sampling, :func:`~dfmp.train.policies.dfmp.flow._draw`),
-    ``decode_smooth`` (0: off; σ > 0 [chunk steps]: the decoded chunk low-passed in time by a Gaussian of σ steps,
+    ``decode_smooth`` (1.5; 0: off; σ > 0 [chunk steps]: the decoded chunk low-passed in time by a Gaussian of σ steps,
     :func:`~dfmp.train.policies.dfmp.smoothing.gaussian_in_time`: the row-to-row noise of independent draws removed),
     ``prefix_sigma`` (0.05, normalized action units: how closely a draw of a tokenizer without per-step tokens, dct,
     is steered to match the plan's executed steps, :meth:`~dfmp.train.tokenizers.Tokenizer.prefix_guidance`),
