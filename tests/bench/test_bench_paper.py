@@ -264,3 +264,16 @@ def test_min_p_0_is_left_out_of_a_cached_evaluations_name_and_every_dfmp_row_nam
     assert sampling(DemoConfig())["decode_smooth"] == DEFAULTS["decode_smooth"] and sampling(vision_config())["decode_smooth"] == 0
     assert ("decode_smooth", DEFAULTS["decode_smooth"]) in get_profile("rank").dfmp
     assert len({s.label for s in ablation.SETTINGS}) == len(ablation.SETTINGS)
+
+
+def test_the_continuation_study_trains_its_runs_and_measures_only_the_rows_its_schemes_read():
+    from dfmp.bench.paper import continuation
+    from dfmp.bench.paper.runner import training_jobs
+
+    cfg = get_profile("rank")
+    jobs = training_jobs(cfg, "continuation")
+    runs = [j for j in jobs if j.continuation is None]
+    need = {s.setting for s in continuation.schemes(cfg)}
+    assert runs and all(j.ablation and set(j.ablation) <= need for j in runs)
+    assert {label for j in runs for label in j.ablation} == need
+    assert len([j for j in jobs if j.continuation is not None]) == len(continuation.schemes(cfg)) * len(continuation.LATENCIES)

@@ -65,10 +65,11 @@ def training_jobs(cfg: PaperConfig, study_name: str) -> list[Job]:
         from dfmp.bench.paper.ablation import groups
         from dfmp.bench.paper.continuation import LATENCIES, schemes
 
-        # the runs first (one job per run and task, as the ablation trains them), then the cells, longest delay first
+        # the runs first (one job per run and task, measuring only the rows the schemes read), then the cells,
+        # longest delay first
         need = {s.setting for s in schemes(cfg)}
-        jobs = [Job(t, g[0].policy, ablation=tuple(s.label for s in g)) for t in cfg.tasks for g in groups(cfg)
-                if need & {s.label for s in g}]
+        jobs = [Job(t, g[0].policy, ablation=tuple(s.label for s in g if s.label in need)) for t in cfg.tasks
+                for g in groups(cfg) if need & {s.label for s in g}]
         cells = [Job("avoid", "dfmp" if s.setting != "flow" else "flow", continuation=(s.label, lat))
                  for lat in sorted(LATENCIES, reverse=True) for s in schemes(cfg)]
         return jobs + cells
