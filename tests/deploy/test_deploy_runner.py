@@ -60,7 +60,19 @@ def test_chunk_answers_the_window_and_is_seeded(tiny_policy):
     assert a.latency_s > 0
 
 
-def test_prefix_clamps_the_known_actions(tiny_policy):
+@pytest.fixture
+def unsmoothed_policy(tiny_run):
+    """The tiny policy with its decoded chunks as drawn: ``decode_smooth`` low-passes the clamped rows along with the
+    rest (by design: the first free rows then continue them without the clamped tokens' quantization seam)."""
+    from dfmp.train.inference import InferencePolicy
+
+    policy = InferencePolicy.load(tiny_run, device="cpu")
+    policy.set_sampling({"decode_smooth": 0.0})
+    return policy
+
+
+def test_prefix_clamps_the_known_actions(unsmoothed_policy):
+    tiny_policy = unsmoothed_policy
     runner = PolicyRunner(tiny_policy, DT, seed=0)
     w = _window()
     norm = tiny_policy.normalizers["action"]

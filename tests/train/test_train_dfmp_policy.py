@@ -89,7 +89,7 @@ def test_consensus_mean_stays_in_the_majority_mode_and_averages_its_noise():
 
 
 def test_samples_draws_several_chunks_per_observation_and_keeps_the_prefix():
-    policy = small_policy(samples=6, consensus=3).eval()
+    policy = small_policy(samples=6, consensus=3, decode_smooth=0.0).eval()   # the clamped rows as clamped
     data = chunks(64)
     policy.fit(data)
     obs = {"state": torch.randn(2, 1, 2)}
@@ -379,7 +379,7 @@ def test_decode_window_decodes_the_draw_to_its_local_posterior_mean():
     default) is V // 8 bins for an ordinal tokenizer and none for the others; a non-ordinal tokenizer given a window
     and a bad window are refused."""
     assert small_policy(vocab=32).decode_window == 4 and small_policy("kdtree", vocab=32).decode_window == 0
-    policy = small_policy(vocab=32, decode_window=0).eval()
+    policy = small_policy(vocab=32, decode_window=0, decode_smooth=0.0).eval()
     policy.fit(chunks(64))
     cond = policy.obs_encoder({"state": torch.randn(3, 1, 2)})
     record = torch.full((3, policy.num_tokens, 32), float("nan"))
@@ -426,7 +426,7 @@ def test_decode_smooth_low_passes_the_decoded_draw_and_nothing_else():
     from dfmp.train.policies.dfmp.smoothing import gaussian_in_time
 
     obs = {"state": torch.randn(3, 1, 2, generator=torch.Generator().manual_seed(1))}
-    policy = small_policy().eval()
+    policy = small_policy(decode_smooth=0.0).eval()
     policy.fit(chunks(64))
     raw = policy.predict_normalized(obs, generator=torch.Generator().manual_seed(0))
     policy.config["decode_smooth"] = 1.5

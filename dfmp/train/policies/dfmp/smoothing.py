@@ -7,7 +7,11 @@ along time removes it and leaves the plan (which side, when the gripper closes) 
 
     a_s[t] = Σ_j g[j] · a[clip(t + j, 0, T_p - 1)],   g[j] ∝ exp(-j² / 2σ²),  |j| <= ceil(3σ) (capped at T_p - 1)
 
-(edges replicate-padded; σ = 0 returns the chunk unchanged). Imports: torch only.
+(edges replicate-padded; σ = 0 returns the chunk unchanged). With prefix inpainting the clamped rows are low-passed
+too: they are history (bar the row at the takeover tick), and smoothing across them lets the first free rows continue
+the executed plan instead of the clamped tokens' bin values (a quantization seam of up to half a bin). Measured (rank
+profile, BENCHMARKS 8d): σ 1.5 took one chunk from 69 to 80 of 100 pick_place episodes and its boundary / interior jerk
+from 9909 / 4966 to 1534 / 207 rad/s³. Imports: torch only.
 """
 
 from __future__ import annotations
