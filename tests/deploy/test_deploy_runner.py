@@ -72,10 +72,9 @@ def unsmoothed_policy(tiny_run):
 
 
 def test_prefix_clamps_the_known_actions(unsmoothed_policy):
-    tiny_policy = unsmoothed_policy
-    runner = PolicyRunner(tiny_policy, DT, seed=0)
+    runner = PolicyRunner(unsmoothed_policy, DT, seed=0)
     w = _window()
-    norm = tiny_policy.normalizers["action"]
+    norm = unsmoothed_policy.normalizers["action"]
     lo, hi = norm.min.numpy(), norm.max.numpy()
     rng = np.random.default_rng(0)
     known = 5
@@ -83,7 +82,7 @@ def test_prefix_clamps_the_known_actions(unsmoothed_policy):
     mask = np.arange(16) < known
     res = runner.infer(w, Prefix(acts, mask, known))
     assert res.prefix_steps == known
-    vocab = tiny_policy.policy.vocab_size
+    vocab = unsmoothed_policy.policy.vocab_size
     tol = (hi - lo) / 2 * (2.0 / vocab) * 0.51 + 1e-5  # half a bin of the Bin tokenizer, in robot units
     err = np.abs(res.chunk.actions[:known] - acts[:known])
     assert np.all(err <= tol), (err.max(axis=0), tol)

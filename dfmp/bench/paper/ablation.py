@@ -45,6 +45,8 @@ SHARP: Pairs = (("decode_smooth", 0.0),)
 PLAIN: Pairs = (*BIN, ("choice_anneal", False), *FULL, *SHARP)
 CONFIDENT: Pairs = (*T1, ("unmask", "confidence"), ("choice_anneal", True))
 ANNEALED: Pairs = (*CONFIDENT, *FULL, *SHARP)
+PREFIX_TRAINED: Pairs = (*MASK, ("prefix_train", 0.5))
+"""The mask-source run trained with half its rows' tokens of a random prefix clamped to the truth."""
 
 
 def local_mean(w: int | str, min_p: float = 0.0, smooth: float = 0.0) -> Pairs:
@@ -68,19 +70,25 @@ class Setting:
         return self.policy, self.train
 
 
+def mean8_label(prefix_trained: bool = False, min_p: float | None = None, smooth: float | None = None) -> str:
+    """The label of a row with annealed confidence unmasking at T 1 and the ±8 local-mean decode: its run (prefix-trained
+    or not), then its ``min_p`` and ``decode_smooth`` where given."""
+    run = "bin, mask, prefix-trained" if prefix_trained else "bin, mask"
+    return (f"{run}, confidence annealed, T 1, local mean ±8" + (f", min-p {min_p:g}" if min_p is not None else "")
+            + (f", smooth {smooth:g}" if smooth is not None else ""))
+
+
 DEFAULT_MIN_P = float(DFMP_DEFAULTS["min_p"])
 """DFMP's default ``min_p`` (:data:`dfmp.train.policies.dfmp.defaults.DEFAULTS`)."""
 DEFAULT_SMOOTH = float(DFMP_DEFAULTS["decode_smooth"])
 """DFMP's default ``decode_smooth`` [chunk steps]."""
-DEFAULT_LABEL = (f"bin, mask, confidence annealed, T 1, local mean ±8, min-p {DEFAULT_MIN_P:g}, smooth {DEFAULT_SMOOTH:g} "
-                 "(default)")
+DEFAULT_LABEL = mean8_label(min_p=DEFAULT_MIN_P, smooth=DEFAULT_SMOOTH) + " (default)"
 """The row with DFMP's default sampling."""
 MIN_PS = (0.05, 0.1, 0.2, 0.3, 0.5)
 """The min-p sampling values of the ablation (with the ±8 decode, on the default run)."""
 SMOOTHS = (1.0, 2.0, 3.0)
 """The ``decode_smooth`` values of the ablation [chunk steps] besides the default (±8 decode, default min-p)."""
-PREFIX_TRAINED_LABEL = (f"bin, mask, prefix-trained, confidence annealed, T 1, local mean ±8, min-p {DEFAULT_MIN_P:g}, "
-                        f"smooth {DEFAULT_SMOOTH:g}")
+PREFIX_TRAINED_LABEL = mean8_label(True, DEFAULT_MIN_P, DEFAULT_SMOOTH)
 """The default sampling on the run trained with random prefixes clamped (``prefix_train`` 0.5)."""
 
 SETTINGS: tuple[Setting, ...] = (
@@ -95,11 +103,9 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("bin, mask, confidence annealed, T 1, 6 steps", train=MASK, sampling=(*ANNEALED, *BIN, ("flow_steps", 6))),
     Setting("bin, mask, confidence annealed, T 1, local mean ±2", train=MASK, sampling=local_mean(2)),
     Setting("bin, mask, confidence annealed, T 1, local mean ±4", train=MASK, sampling=local_mean(4)),
-    Setting("bin, mask, confidence annealed, T 1, local mean ±8", train=MASK, sampling=local_mean(8)),
-    *(Setting(f"bin, mask, confidence annealed, T 1, local mean ±8, min-p {m:g}", train=MASK, sampling=local_mean(8, m))
-      for m in sorted({*MIN_PS, DEFAULT_MIN_P})),
-    *(Setting(DEFAULT_LABEL if z == DEFAULT_SMOOTH else
-              f"bin, mask, confidence annealed, T 1, local mean ±8, min-p {DEFAULT_MIN_P:g}, smooth {z:g}",
+    Setting(mean8_label(), train=MASK, sampling=local_mean(8)),
+    *(Setting(mean8_label(min_p=m), train=MASK, sampling=local_mean(8, m)) for m in sorted({*MIN_PS, DEFAULT_MIN_P})),
+    *(Setting(DEFAULT_LABEL if z == DEFAULT_SMOOTH else mean8_label(min_p=DEFAULT_MIN_P, smooth=z),
               train=MASK, sampling=local_mean(8, DEFAULT_MIN_P, z)) for z in sorted({*SMOOTHS, DEFAULT_SMOOTH})),
     Setting("bin, mask, confidence annealed, T 1, local mean ±16", train=MASK, sampling=local_mean(16)),
     Setting("bin, mask, confidence annealed, T 1, posterior mean", train=MASK, sampling=local_mean(1024)),
@@ -112,14 +118,11 @@ SETTINGS: tuple[Setting, ...] = (
             sampling=(*local_mean(1024), ("flow_steps", 4))),
     Setting("bin, mask, confidence annealed, T 1, posterior mean, 6 steps", train=MASK,
             sampling=(*local_mean(1024), ("flow_steps", 6))),
-    Setting("bin, mask, prefix-trained, confidence annealed, T 1", train=(*MASK, ("prefix_train", 0.5)),
+    Setting("bin, mask, prefix-trained, confidence annealed, T 1", train=PREFIX_TRAINED,
             sampling=(*ANNEALED, *BIN)),
-    Setting("bin, mask, prefix-trained, confidence annealed, T 1, local mean ±8", train=(*MASK, ("prefix_train", 0.5)),
-            sampling=local_mean(8)),
-    Setting(f"bin, mask, prefix-trained, confidence annealed, T 1, local mean ±8, min-p {DEFAULT_MIN_P:g}",
-            train=(*MASK, ("prefix_train", 0.5)), sampling=local_mean(8, DEFAULT_MIN_P)),
-    Setting(PREFIX_TRAINED_LABEL, train=(*MASK, ("prefix_train", 0.5)),
-            sampling=local_mean(8, DEFAULT_MIN_P, DEFAULT_SMOOTH)),
+    Setting(mean8_label(True), train=PREFIX_TRAINED, sampling=local_mean(8)),
+    Setting(mean8_label(True, DEFAULT_MIN_P), train=PREFIX_TRAINED, sampling=local_mean(8, DEFAULT_MIN_P)),
+    Setting(PREFIX_TRAINED_LABEL, train=PREFIX_TRAINED, sampling=local_mean(8, DEFAULT_MIN_P, DEFAULT_SMOOTH)),
     Setting("bin, mask, confidence, T 0.3", train=MASK, sampling=(("temperature", 0.3), ("unmask", "confidence"), *PLAIN)),
     Setting("dct, mask, confidence, T 1", train=(("tokenizer", "dct"), *MASK),
             sampling=(*T1, ("unmask", "confidence"), *PLAIN)),
