@@ -262,6 +262,32 @@ def test_sampling_folds_the_embedding_into_the_first_layer_without_changing_the_
     assert small_policy("bin", token_layout="sequence").input_table() is None  # position embedding: no table
 
 
+def test_training_through_the_input_table_gives_the_gradients_of_the_embedding_path(monkeypatch):
+    from dfmp.train.policies.dfmp.policy import DFMPPolicy
+
+    def loss_and_grads(policy) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        policy.zero_grad()
+        torch.manual_seed(5)  # the same t, source and path draws both times
+        loss = policy.loss(cond, torch.from_numpy(chunks(4)))
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in policy.parameters() if p.grad is not None]
+
+    policy = small_policy("bin", loss="ce", label_sigma=1.0).train()
+    policy.fit(chunks(32))
+    cond = torch.randn(4, policy.cond_dim)
+    calls = []
+    table_of = DFMPPolicy.input_table
+    monkeypatch.setattr(DFMPPolicy, "input_table", lambda self: calls.append(1) or table_of(self))
+    fast, fast_grads = loss_and_grads(policy)
+    assert calls and policy.embed.weight.grad is not None and policy.embed.weight.grad.abs().sum() > 0
+    monkeypatch.setattr(DFMPPolicy, "input_table", lambda self: None)  # the embedding, then the first convolution
+    slow, slow_grads = loss_and_grads(policy)
+    torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-5)
+    assert len(fast_grads) == len(slow_grads)
+    for a, b in zip(fast_grads, slow_grads, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
 def test_the_input_table_is_kept_at_inference_until_the_weights_change():
     policy = small_policy("bin").eval()
     policy.fit(chunks(32))

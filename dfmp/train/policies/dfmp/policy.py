@@ -300,7 +300,10 @@ class DFMPPolicy(Policy):
         known = self._training_prefix(b, x1.device)
         if known is not None:
             x_t = torch.where(known, x1, x_t)
-        logits = self.posterior_logits(x_t, t, cond)
+        # the step layout's first layer as lookup tables (computed afresh from the weights, with autograd): the same
+        # logits and gradients as the embeddings through the first convolution, whose G·E·k-deep products per step
+        # (G·E = 2048 channels at 16-D actions) cost the most of a training step (python -m dfmp.bench train)
+        logits = self.posterior_logits(x_t, t, cond, self.input_table())
         sigma = float(self.config["label_sigma"])
         if sigma > 0:  # cross-entropy against smoothed labels (loss "ce", ordinal tokenizer: checked at construction)
             per_token = flow.soft_cross_entropy_loss(logits, self.tokenizer.soft_targets(action, sigma))
