@@ -469,3 +469,32 @@ def test_min_p_leaves_out_the_tail_and_keeps_two_comparable_modes_at_their_ratio
         flow.euler_step(torch.zeros(1, K, dtype=torch.long), logits[:1], 0.5, 0.1, min_p=1.0)
     with pytest.raises(TrainError, match=r"min_p must lie in \[0, 1\)"):
         flow.sample_tokens_confident(lambda x, t: logits[:1], V, (1, K), min_p=float("nan"))
+
+
+def test_peak_order_keeps_the_weights_of_two_modes_where_the_draw_order_favours_the_majority():
+    """A chunk of K = 8 tokens that is all 0 (30 %) or all 1 (70 %), as a consistent posterior gives it: once a token
+    is kept the others follow it, before that each is 0 w.p. 0.3. The first step keeps one token. Ordered by the drawn
+    value's probability, the 1s drawn (p 0.7) are kept before the 0s (p 0.3): all-0 chunks come out ~16 % of the time
+    (0.3·0.3 / (0.3·0.3 + 0.7·0.7)); ordered by each position's peak (0.7 everywhere, independent of the draw), the
+    kept token is an exact draw and all-0 chunks keep their 30 %. 4000 chunks: binomial sd 0.7 points."""
+    vocab, k, rows = 2, 8, 4000
+    prior = torch.log(torch.tensor([0.3, 0.7]))
+
+    def posterior(x, t):
+        kept = x != vocab
+        first = torch.where(kept.any(-1), torch.where(kept, x, vocab).amin(-1), -1)  # the value kept, -1 if none
+        logits = prior.expand(x.shape[0], k, vocab).clone()
+        follow = first >= 0
+        logits[follow] = torch.nn.functional.one_hot(first[follow], vocab).float()[:, None, :].expand(-1, k, -1) * 30.0
+        return logits
+
+    def zeros_share(order: str) -> float:
+        out = flow.sample_tokens_confident(posterior, vocab, (rows, k), steps=3, order=order,
+                                           generator=torch.Generator().manual_seed(0))
+        assert ((out == out[:, :1]).all(-1)).all()  # every chunk follows one mode
+        return float((out[:, 0] == 0).float().mean())
+
+    assert 0.27 < zeros_share("peak") < 0.33
+    assert zeros_share("draw") < 0.20
+    with pytest.raises(TrainError, match="order must be one of"):
+        flow.sample_tokens_confident(posterior, vocab, (1, k), order="value")

@@ -42,9 +42,15 @@ SOURCES = ("uniform", "mask")
 JUMPS = ("euler", "exact")
 """Per-step jump probability of the sampler, see :func:`jump_probability`."""
 
-UNMASKS = ("random", "confidence")
-"""Which tokens leave the mask in a step: ``random`` (the CTMC's Euler jumps) or ``confidence`` (the ones whose
-draw the posterior is surest of, :func:`sample_tokens_confident`; mask source only)."""
+UNMASKS = ("random", "confidence", "peak")
+"""Which tokens leave the mask in a step: ``random`` (the CTMC's Euler jumps), ``confidence`` (the ones whose
+draw the posterior is surest of, :func:`sample_tokens_confident`; mask source only) or ``peak`` (the positions whose
+posterior is sharpest, whatever was drawn there: the same order without its bias towards a majority mode; mask
+source only)."""
+
+ORDERS = ("draw", "peak")
+"""What orders confidence unmasking (:func:`sample_tokens_confident`): the drawn value's probability (MaskGIT) or
+the position's most probable value's (independent of the draw)."""
 
 
 def kappa(t: Tensor) -> Tensor:
@@ -371,6 +377,7 @@ def sample_tokens_confident(
     record: Tensor | None = None,
     grid: str = "uniform",
     min_p: float = 0.0,
+    order: str = "draw",
 ) -> Tensor:
     """Confidence-ordered unmasking from the mask source (MaskGIT's order on the mixture path's schedule).
 
@@ -400,6 +407,13 @@ def sample_tokens_confident(
         grid: the steps' times, :data:`UNMASK_GRIDS` (``uniform``: t_i = i / steps).
         min_p: each draw leaves out the values below this fraction of its most probable one (:func:`_draw`; 0 =
             off); the confidence stays the drawn value's probability under the whole posterior.
+        order: :data:`ORDERS`. ``draw``: the confidence is p(x̂), the drawn value's probability. That choice depends
+            on the values drawn and so biases them: where a token's posterior gives a chunk's two modes 30 % and 70 %,
+            the draws of the 70 % mode are the surer ones and are kept first, and the chunk follows the majority mode
+            more often than 70 % (a test measures ~15 % for the minority with identical positions). ``peak``: the
+            confidence is max_v p(v), the position's own sharpness, the same whatever was drawn: the order still
+            commits the surest positions first, and every kept draw is an exact draw of its position's posterior
+            given the tokens kept before, so the modes keep their weights (as with the random order).
     Returns:
         x1 (B, K) int64 in [0, V).
     """
@@ -408,6 +422,8 @@ def sample_tokens_confident(
     if temperature < 0:
         raise TrainError(f"temperature must be >= 0, got {temperature}")
     check_min_p(min_p)
+    if order not in ORDERS:
+        raise TrainError(f"order must be one of {ORDERS}, got {order!r}")
     x = torch.full(shape, mask_token, dtype=torch.long, device=device)
     x = clamp_prefix(x, prefix)
     free = torch.ones(shape, dtype=torch.bool, device=x.device) if prefix is None else ~prefix[1].to(torch.bool)
@@ -422,7 +438,8 @@ def sample_tokens_confident(
         logits = posterior_logits(x, t).float()
         last = i == steps - 1
         draw = _draw(logits, 0.0 if (last and last_argmax) else temperature, generator, min_p)  # (B, K)
-        conf = F.log_softmax(logits, dim=-1).gather(-1, draw.unsqueeze(-1)).squeeze(-1)
+        log_p = F.log_softmax(logits, dim=-1)
+        conf = log_p.amax(dim=-1) if order == "peak" else log_p.gather(-1, draw.unsqueeze(-1)).squeeze(-1)
         noise = _gumbel(conf.shape, generator, conf.device) * ((1.0 - i / steps) if choice_anneal else 1.0)
         conf = (conf + noise).masked_fill(~masked, -math.inf)
         rank = conf.argsort(dim=-1, descending=True).argsort(dim=-1)  # 0 = the most confident masked draw
