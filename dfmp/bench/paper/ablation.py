@@ -49,10 +49,11 @@ PREFIX_TRAINED: Pairs = (*MASK, ("prefix_train", 0.5))
 """The mask-source run trained with half its rows' tokens of a random prefix clamped to the truth."""
 
 
-def local_mean(w: int | str, min_p: float = 0.0, smooth: float = 0.0) -> Pairs:
-    """Annealed confidence unmasking at T 1 with the local-mean decode over ±``w`` bins (and min-p sampling, and the
-    decoded chunk low-passed in time by a Gaussian of ``smooth`` chunk steps)."""
-    return (*CONFIDENT, ("min_p", min_p), ("decode_window", w), ("decode_smooth", smooth))
+def local_mean(w: int | str, min_p: float = 0.0, smooth: float = 0.0, unmask: str = "confidence") -> Pairs:
+    """Annealed confidence unmasking at T 1 (or ``unmask`` "peak" or "random" instead) with the local-mean decode over
+    ±``w`` bins (and min-p sampling, and the decoded chunk low-passed in time by a Gaussian of ``smooth`` chunk steps)."""
+    return (*T1, ("unmask", unmask), ("choice_anneal", True), ("min_p", min_p), ("decode_window", w),
+            ("decode_smooth", smooth))
 
 
 @dataclass(frozen=True)
@@ -70,11 +71,13 @@ class Setting:
         return self.policy, self.train
 
 
-def mean8_label(prefix_trained: bool = False, min_p: float | None = None, smooth: float | None = None) -> str:
-    """The label of a row with annealed confidence unmasking at T 1 and the ±8 local-mean decode: its run (prefix-trained
-    or not), then its ``min_p`` and ``decode_smooth`` where given."""
+def mean8_label(prefix_trained: bool = False, min_p: float | None = None, smooth: float | None = None,
+                unmask: str = "confidence") -> str:
+    """The label of a row with annealed ``unmask`` unmasking at T 1 (confidence or peak; or random) and the ±8
+    local-mean decode: its run (prefix-trained or not), then its ``min_p`` and ``decode_smooth`` where given."""
     run = "bin, mask, prefix-trained" if prefix_trained else "bin, mask"
-    return (f"{run}, confidence annealed, T 1, local mean ±8" + (f", min-p {min_p:g}" if min_p is not None else "")
+    order = "random" if unmask == "random" else f"{unmask} annealed"
+    return (f"{run}, {order}, T 1, local mean ±8" + (f", min-p {min_p:g}" if min_p is not None else "")
             + (f", smooth {smooth:g}" if smooth is not None else ""))
 
 
@@ -88,6 +91,8 @@ MIN_PS = (0.05, 0.1, 0.2, 0.3, 0.5)
 """The min-p sampling values of the ablation (with the ±8 decode, on the default run)."""
 SMOOTHS = (1.0, 2.0, 3.0)
 """The ``decode_smooth`` values of the ablation [chunk steps] besides the default (±8 decode, default min-p)."""
+ORDERS = ("peak", "random")
+"""The unmasking orders measured beside the default's (confidence) with the default decode, min-p and smoothing."""
 PREFIX_TRAINED_LABEL = mean8_label(True, DEFAULT_MIN_P, DEFAULT_SMOOTH)
 """The default sampling on the run trained with random prefixes clamped (``prefix_train`` 0.5)."""
 
@@ -107,6 +112,8 @@ SETTINGS: tuple[Setting, ...] = (
     *(Setting(mean8_label(min_p=m), train=MASK, sampling=local_mean(8, m)) for m in sorted({*MIN_PS, DEFAULT_MIN_P})),
     *(Setting(DEFAULT_LABEL if z == DEFAULT_SMOOTH else mean8_label(min_p=DEFAULT_MIN_P, smooth=z),
               train=MASK, sampling=local_mean(8, DEFAULT_MIN_P, z)) for z in sorted({*SMOOTHS, DEFAULT_SMOOTH})),
+    *(Setting(mean8_label(min_p=DEFAULT_MIN_P, smooth=DEFAULT_SMOOTH, unmask=u), train=MASK,
+              sampling=local_mean(8, DEFAULT_MIN_P, DEFAULT_SMOOTH, u)) for u in ORDERS),
     Setting("bin, mask, confidence annealed, T 1, local mean ±16", train=MASK, sampling=local_mean(16)),
     Setting("bin, mask, confidence annealed, T 1, posterior mean", train=MASK, sampling=local_mean(1024)),
     Setting("bin, mask, confidence annealed, T 1, mode mean", train=MASK, sampling=local_mean("mode")),
