@@ -10,7 +10,9 @@ The speed-up rows divide 100-step DDPM in eager fp32 (Diffusion Policy's default
 given variant, and, like for like, DDPM by DFMP with the same optimizations, all in the same run.
 Vision: one DFMP training step (batch 64, the 7-value UR5 proprioception, front + wrist cameras) per
 camera preset, ``vision_paper`` (ResNet-18 GN at 96×96) and ``vision_cpu`` (small CNN at 64×64), and
-their ratio, measured in the same run; and batch-1 chunk inference of each.
+their ratio, measured in the same run; and batch-1 chunk inference of each. Bimanual: one training step at
+cup_stack's 16-D actions for DFMP (through its input table, and with the embeddings through the first convolution
+as before) and flow, and the table's speed-up.
 Run: ``python -m dfmp.bench train`` (``DFMP_BENCH_QUICK=1`` fewer repeats, ``DFMP_BENCH_THREADS=N``).
 """
 
@@ -140,6 +142,59 @@ def bench_train_step() -> list[dict]:
     return rows
 
 
+BIMANUAL_OBS_DIM, BIMANUAL_ACTION_DIM = 30, 16
+"""cup_stack on two Pandas: 14 joints, 2 grippers, two cup poses (xyz + wxyz) in; per arm TCP xyz, wxyz, gripper out."""
+BIMANUAL_CONFIG = {"obs_encoder": {"state_hidden": [256, 256]}}
+"""The MLP state encoder of the cup_stack runs (BENCHMARKS section 10)."""
+
+
+def bench_bimanual_train_step() -> list[dict]:
+    """One training step (batch 64, ``cpu_small``, V 64) at cup_stack's 16-D actions: DFMP through its input table
+    (the default), DFMP with the embeddings through the first convolution (what the table replaces: 16 x 128 = 2048
+    input channels), and flow; the same run, so the ratio compares like with like."""
+    import contextlib
+
+    import torch
+
+    from dfmp.train.policies import make_policy
+    from dfmp.train.policies.base import PolicyShapes
+    from dfmp.train.policies.dfmp.policy import DFMPPolicy
+    from dfmp.train.presets import get_preset
+    from dfmp.train.trainer import preset_policy_config
+
+    preset = get_preset("cpu_small")
+    shapes = PolicyShapes(BIMANUAL_OBS_DIM, BIMANUAL_ACTION_DIM, preset.T_o, preset.T_p, preset.T_a)
+    batch, repeats = 64, 3 if quick() else 10
+    obs = {"state": torch.randn(batch, shapes.T_o, BIMANUAL_OBS_DIM)}
+    action = torch.rand(batch, shapes.T_p, BIMANUAL_ACTION_DIM) * 2 - 1
+    rng = np.random.default_rng(0)
+    fit = np.clip(rng.normal(0, 0.4, (2048, shapes.T_p, BIMANUAL_ACTION_DIM)), -1, 1).astype(np.float32)
+
+    @contextlib.contextmanager
+    def embeddings_first():
+        table = DFMPPolicy.input_table
+        DFMPPolicy.input_table = lambda self: None
+        try:
+            yield
+        finally:
+            DFMPPolicy.input_table = table
+
+    ms = {}
+    for label, name, extra, ctx in (("dfmp", "dfmp", {"loss": "ce", "label_sigma": 1.0}, contextlib.nullcontext),
+                                    ("dfmp, embeddings through the first convolution", "dfmp",
+                                     {"loss": "ce", "label_sigma": 1.0}, embeddings_first),
+                                    ("flow", "flow", {}, contextlib.nullcontext)):
+        torch.manual_seed(0)
+        policy = make_policy(name, shapes, preset_policy_config(name, preset, {**BIMANUAL_CONFIG, **extra}))
+        policy.fit(fit)
+        with ctx():
+            ms[label] = _median_s(_train_step(policy, obs, action), repeats) * 1e3
+    rows = [row("train", f"train step {label} 16-D small B={batch}", v, "ms") for label, v in ms.items()]
+    rows.append(row("train", "train step speed-up dfmp input table vs embeddings, 16-D",
+                    ms["dfmp, embeddings through the first convolution"] / ms["dfmp"], "x"))
+    return rows
+
+
 VISION_PRESETS = ("vision_paper", "vision_cpu")
 PROPRIO_DIM = 7
 """UR5 proprioception: 6 joints + gripper (what a camera run conditions on besides the images)."""
@@ -235,4 +290,4 @@ def run() -> list[dict]:
     if os.environ.get("DFMP_BENCH_THREADS"):
         torch.set_num_threads(int(os.environ["DFMP_BENCH_THREADS"]))
     rows = [row("train", "torch threads", torch.get_num_threads(), "threads")]
-    return rows + bench_latency() + bench_train_step() + bench_vision()
+    return rows + bench_latency() + bench_train_step() + bench_bimanual_train_step() + bench_vision()
