@@ -45,8 +45,8 @@ JUMPS = ("euler", "exact")
 UNMASKS = ("random", "confidence", "peak")
 """Which tokens leave the mask in a step: ``random`` (the CTMC's Euler jumps), ``confidence`` (the ones whose
 draw the posterior is surest of, :func:`sample_tokens_confident`; mask source only) or ``peak`` (the positions whose
-posterior is sharpest, whatever was drawn there: the same order without its bias towards a majority mode; mask
-source only)."""
+posterior is sharpest, whatever was drawn there: the same order without its bias towards a majority mode where the
+posterior is consistent, though not on the trained avoid network, BENCHMARKS 8e; mask source only)."""
 
 ORDERS = ("draw", "peak")
 """What orders confidence unmasking (:func:`sample_tokens_confident`): the drawn value's probability (MaskGIT) or
@@ -410,10 +410,12 @@ def sample_tokens_confident(
         order: :data:`ORDERS`. ``draw``: the confidence is p(x̂), the drawn value's probability. That choice depends
             on the values drawn and so biases them: where a token's posterior gives a chunk's two modes 30 % and 70 %,
             the draws of the 70 % mode are the surer ones and are kept first, and the chunk follows the majority mode
-            more often than 70 % (a test measures ~15 % for the minority with identical positions). ``peak``: the
+            more often than 70 % (a test measures ~16 % for the minority with identical positions). ``peak``: the
             confidence is max_v p(v), the position's own sharpness, the same whatever was drawn: the order still
             commits the surest positions first, and every kept draw is an exact draw of its position's posterior
-            given the tokens kept before, so the modes keep their weights (as with the random order).
+            given the tokens kept before, so a consistent posterior's modes keep their weights (as with the random
+            order). A trained network is not that consistent: on avoid the peak order split 25/75 where the random
+            order split 37/63 (BENCHMARKS 8e).
     Returns:
         x1 (B, K) int64 in [0, V).
     """
