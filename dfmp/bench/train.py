@@ -153,6 +153,7 @@ def bench_bimanual_train_step() -> list[dict]:
     (the default), DFMP with the embeddings through the first convolution (what the table replaces: 16 x 128 = 2048
     input channels), and flow; the same run, so the ratio compares like with like."""
     import contextlib
+    from unittest import mock
 
     import torch
 
@@ -170,24 +171,16 @@ def bench_bimanual_train_step() -> list[dict]:
     rng = np.random.default_rng(0)
     fit = np.clip(rng.normal(0, 0.4, (2048, shapes.T_p, BIMANUAL_ACTION_DIM)), -1, 1).astype(np.float32)
 
-    @contextlib.contextmanager
-    def embeddings_first():
-        table = DFMPPolicy.input_table
-        DFMPPolicy.input_table = lambda self: None
-        try:
-            yield
-        finally:
-            DFMPPolicy.input_table = table
-
+    dfmp = {"loss": "ce", "label_sigma": 1.0}  # the cup_stack runs' DFMP loss
+    embeddings_first = mock.patch.object(DFMPPolicy, "input_table", lambda self: None)  # the path before the table
     ms = {}
-    for label, name, extra, ctx in (("dfmp", "dfmp", {"loss": "ce", "label_sigma": 1.0}, contextlib.nullcontext),
-                                    ("dfmp, embeddings through the first convolution", "dfmp",
-                                     {"loss": "ce", "label_sigma": 1.0}, embeddings_first),
-                                    ("flow", "flow", {}, contextlib.nullcontext)):
+    for label, name, extra, ctx in (("dfmp", "dfmp", dfmp, contextlib.nullcontext()),
+                                    ("dfmp, embeddings through the first convolution", "dfmp", dfmp, embeddings_first),
+                                    ("flow", "flow", {}, contextlib.nullcontext())):
         torch.manual_seed(0)
         policy = make_policy(name, shapes, preset_policy_config(name, preset, {**BIMANUAL_CONFIG, **extra}))
         policy.fit(fit)
-        with ctx():
+        with ctx:
             ms[label] = _median_s(_train_step(policy, obs, action), repeats) * 1e3
     rows = [row("train", f"train step {label} 16-D small B={batch}", v, "ms") for label, v in ms.items()]
     rows.append(row("train", "train step speed-up dfmp input table vs embeddings, 16-D",

@@ -91,7 +91,7 @@ MIN_PS = (0.05, 0.1, 0.2, 0.3, 0.5)
 """The min-p sampling values of the ablation (with the ±8 decode, on the default run)."""
 SMOOTHS = (1.0, 2.0, 3.0)
 """The ``decode_smooth`` values of the ablation [chunk steps] besides the default (±8 decode, default min-p)."""
-ORDERS = ("peak", "random")
+UNMASK_ORDERS = ("peak", "random")
 """The unmasking orders measured beside the default's (confidence) with the default decode, min-p and smoothing."""
 PREFIX_TRAINED_LABEL = mean8_label(True, DEFAULT_MIN_P, DEFAULT_SMOOTH)
 """The default sampling on the run trained with random prefixes clamped (``prefix_train`` 0.5)."""
@@ -113,7 +113,7 @@ SETTINGS: tuple[Setting, ...] = (
     *(Setting(DEFAULT_LABEL if z == DEFAULT_SMOOTH else mean8_label(min_p=DEFAULT_MIN_P, smooth=z),
               train=MASK, sampling=local_mean(8, DEFAULT_MIN_P, z)) for z in sorted({*SMOOTHS, DEFAULT_SMOOTH})),
     *(Setting(mean8_label(min_p=DEFAULT_MIN_P, smooth=DEFAULT_SMOOTH, unmask=u), train=MASK,
-              sampling=local_mean(8, DEFAULT_MIN_P, DEFAULT_SMOOTH, u)) for u in ORDERS),
+              sampling=local_mean(8, DEFAULT_MIN_P, DEFAULT_SMOOTH, u)) for u in UNMASK_ORDERS),
     Setting("bin, mask, confidence annealed, T 1, local mean ±16", train=MASK, sampling=local_mean(16)),
     Setting("bin, mask, confidence annealed, T 1, posterior mean", train=MASK, sampling=local_mean(1024)),
     Setting("bin, mask, confidence annealed, T 1, mode mean", train=MASK, sampling=local_mean("mode")),

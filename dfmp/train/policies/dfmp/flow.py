@@ -52,6 +52,9 @@ ORDERS = ("draw", "peak")
 """What orders confidence unmasking (:func:`sample_tokens_confident`): the drawn value's probability (MaskGIT) or
 the position's most probable value's (independent of the draw)."""
 
+ORDER_OF_UNMASK: dict[str, str] = {"confidence": "draw", "peak": "peak"}
+"""The :data:`UNMASKS` that run :func:`sample_tokens_confident` (mask source only), and the order each asks it for."""
+
 
 def kappa(t: Tensor) -> Tensor:
     """Scheduler kappa(t) = t^2: probability that a token has reached x1 by time t."""

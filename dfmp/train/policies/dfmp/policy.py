@@ -38,7 +38,8 @@ Config keys (all optional; unknown keys are refused):
     ``unmask`` ("auto": confidence from the mask source, else random | "random": the CTMC's Euler jumps |
     "confidence": the surest draws first, mask source only,
     :func:`~dfmp.train.policies.dfmp.flow.sample_tokens_confident` | "peak": the sharpest positions first, whatever
-    was drawn there, mask source only: the same order without the majority-mode bias of "confidence"), ``prefix_train`` (0: probability that a
+    was drawn there, mask source only: "confidence" without its bias towards a majority mode on a consistent posterior,
+    though not on the trained avoid network, BENCHMARKS 8e), ``prefix_train`` (0: probability that a
     training row has the tokens of a random prefix of k in [1, T_p) steps clamped to the truth, as inpainting
     clamps the executed steps at inference; the loss then covers the other tokens only),
     ``choice_anneal`` (True: with confidence unmasking, anneal the choice noise to zero over the steps; the ablation's best rows),
@@ -196,7 +197,7 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp eps must lie in (0, 1), got {cfg['eps']!r}")
         if cfg["unmask"] not in ("auto", *flow.UNMASKS):
             raise TrainError(f"dfmp unmask must be one of {('auto', *flow.UNMASKS)}, got {cfg['unmask']!r}")
-        if cfg["unmask"] in ("confidence", "peak") and cfg["source"] != "mask":
+        if cfg["unmask"] in flow.ORDER_OF_UNMASK and cfg["source"] != "mask":
             raise TrainError(f"dfmp unmask {cfg['unmask']!r} orders the unmasking of mask tokens: it needs source 'mask', "
                              f"got {cfg['source']!r}")
         if not 0 < float(cfg["prefix_sigma"]) < math.inf:
@@ -363,12 +364,12 @@ class DFMPPolicy(Policy):
         n = int(steps or self.config["flow_steps"])
         temperature = float(self.config["temperature"] if temperature is None else temperature)
         last_argmax = bool(self.config["last_argmax"] if last_argmax is None else last_argmax)
-        if self.unmask in ("confidence", "peak"):
+        if self.unmask in flow.ORDER_OF_UNMASK:
             return flow.sample_tokens_confident(logits_of, self.vocab_size, shape, n, generator, prefix, temperature,
                                                 last_argmax, device=cond.device,
                                                 choice_anneal=bool(self.config["choice_anneal"]), record=record,
                                                 grid=self.config["unmask_grid"], min_p=float(self.config["min_p"]),
-                                                order="peak" if self.unmask == "peak" else "draw")
+                                                order=flow.ORDER_OF_UNMASK[self.unmask])
         return flow.sample_tokens(
             logits_of, x0, n, generator, prefix, jump=self.config["jump"],
             temperature=temperature, last_argmax=last_argmax, record=record, min_p=float(self.config["min_p"]),
