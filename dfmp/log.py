@@ -33,3 +33,12 @@ def setup_logging(level: str | None = None, process_name: str | None = None) -> 
     handler.setFormatter(logging.Formatter(fmt))
     root.addHandler(handler)
     root.setLevel(level.upper())
+
+
+def make_console(stderr: bool = False, **options):
+    """A rich ``Console`` for a command's messages: ``print`` never hard-wraps a line (a path in a message
+    survives copy-paste at any terminal width, and no message depends on ``COLUMNS``); tables are still laid out
+    to the width. ``options``: more ``Console`` arguments (``quiet``, ...)."""
+    from rich.console import Console
+
+    return Console(stderr=stderr, soft_wrap=True, **options)

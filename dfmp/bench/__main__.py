@@ -47,10 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         ap.error(f"unknown benchmark(s) {unknown}; available: {discover()}")
 
-    from rich.console import Console
     from rich.table import Table
 
-    console = Console()
+    from dfmp.log import make_console
+
+    console = make_console()
     rows: list[dict] = []
     failed: list[str] = []
     for name in names:

@@ -47,9 +47,9 @@ def paper_cmd(
 
     Example: [bold]dfmp bench paper --quick[/bold]
     """
-    from rich.console import Console
+    from dfmp.log import make_console
 
-    console = Console(stderr=True)
+    console = make_console(stderr=True)
     try:
         if quick + tiny + rank > 1:
             raise DfmpError("choose one of --quick, --tiny and --rank")

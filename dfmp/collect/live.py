@@ -104,15 +104,14 @@ class LiveRecorder:
 
     def __init__(self, cfg: CollectConfig, node: Node, keys_in: KeyReader, camera_hz: float, settle_s: float,
                  calibration: str) -> None:
-        from rich.console import Console
-
         from dfmp.collect.mcap_schemas import Stream
+        from dfmp.log import make_console
         from dfmp.robots.spec import get_robot_spec
 
         self.cfg, self.node, self.keys_in = cfg, node, keys_in
         self.spec = get_robot_spec(cfg.robot)
         self.camera_hz, self.settle_s, self.calibration = camera_hz, settle_s, calibration
-        self.console = Console()
+        self.console = make_console()
         self.rec: Any = None
         self.gaps: Any = None
         self.control: list[str] = []

@@ -11,13 +11,13 @@ def doctor() -> None:
 
     Example: [bold]dfmp doctor[/bold]
     """
-    from rich.console import Console
     from rich.markup import escape
     from rich.table import Table
 
     from dfmp.doctor import run_checks
+    from dfmp.log import make_console
 
-    console = Console()
+    console = make_console()
     with console.status("running checks…"):
         rows = run_checks()
     table = Table(show_header=True, header_style="bold", box=None)

@@ -17,11 +17,11 @@ def nodes(
     Example: [bold]dfmp nodes[/bold]
     """
     import zenoh
-    from rich.console import Console
     from rich.table import Table
 
     from dfmp.bus import BusConfig, Node
     from dfmp.cli import fail
+    from dfmp.log import make_console
 
     cfg = BusConfig.from_env(connect=tuple(c for c in connect.split(",") if c) or None)
     try:
@@ -32,7 +32,7 @@ def nodes(
     if as_json:
         typer.echo(json.dumps([{"robot_id": r, "kind": k, "name": n} for r, k, n in found]))
         return
-    console = Console()
+    console = make_console()
     if not found:
         console.print("[yellow]no dfmp nodes found[/yellow] (is anything running? `dfmp deploy --sim` starts some)")
         return

@@ -88,10 +88,11 @@ def eval_cmd(
 
     Example: [bold]dfmp eval --checkpoint runs/demo/run --episodes 50 --seed 0 --json[/bold]
     """
-    from rich.console import Console
     from rich.progress import Progress
 
-    console = Console(stderr=True)
+    from dfmp.log import make_console
+
+    console = make_console(stderr=True)
     try:
         import torch
 
@@ -180,12 +181,11 @@ def deploy_cmd(
     Examples: [bold]dfmp deploy --robot ur5 --sim --checkpoint runs/reach --duration 30[/bold]
               [bold]dfmp deploy --robot ur5 --sim --task pick_place --checkpoint runs/demo/run --episodes 10 --json[/bold]
     """
-    from rich.console import Console
-
     from dfmp.deploy.nodes import check_sampling, launch
     from dfmp.deploy.scheduler import AUTO, SwitchMode
+    from dfmp.log import make_console
 
-    console = Console(stderr=as_json, quiet=as_json)
+    console = make_console(stderr=as_json, quiet=as_json)
     rid = robot_id or robot
     if switch != AUTO and switch not in {m.value for m in SwitchMode}:
         raise fail(DfmpError(f"--switch must be one of {[AUTO, *(m.value for m in SwitchMode)]}, got {switch!r}"))

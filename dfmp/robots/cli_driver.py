@@ -20,13 +20,13 @@ from __future__ import annotations
 import json
 
 import typer
-from rich.console import Console
 
 from dfmp.cli import fail
 from dfmp.errors import DfmpError
+from dfmp.log import make_console
 
-console = Console()
-err_console = Console(stderr=True)
+console = make_console()
+err_console = make_console(stderr=True)
 
 robot_app = typer.Typer(help="Robot drivers: run a robot node, e-stop it, list the backends.", no_args_is_help=True)
 

@@ -44,9 +44,9 @@ def expert_cmd(
 
     Example: dfmp sim expert --task avoid --robot panda --episodes 100 --json
     """
-    from rich.console import Console
     from rich.progress import Progress
 
+    from dfmp.log import make_console
     from dfmp.sim.rollout import rollout
     from dfmp.sim.tasks import make_task
 
@@ -69,7 +69,7 @@ def expert_cmd(
         fractions = {m: round(c / episodes, 4) for m, c in modes.items()}
         typer.echo(json.dumps({"success_rate": round(rate, 4), "episodes": episodes, "modes": modes, "mode_fractions": fractions}))
         return
-    con = Console()
+    con = make_console()
     con.print(f"[bold]{task}[/bold] on [bold]{robot}[/bold]: success {rate:.1%} over {episodes} episodes (seeds {seed}..{seed + episodes - 1})")
     for m, c in modes.items():
         con.print(f"  mode {m}: {c}")
@@ -94,9 +94,9 @@ def view_cmd(
     suffix = out.suffix.lower()
     if suffix not in (".mp4", ".png"):
         raise fail(DfmpError(f"--out must end in .mp4 or .png, got {out.name!r}"))
-    from rich.console import Console
     from rich.status import Status
 
+    from dfmp.log import make_console
     from dfmp.sim.rollout import rollout
     from dfmp.sim.tasks import make_task
 
@@ -114,7 +114,7 @@ def view_cmd(
         raise fail(e) from None
     except OSError as e:
         raise fail(f"cannot write --out {out}: {e.strerror or e}; choose another path") from None
-    Console().print(f"wrote {out} ({len(frames)} frames, success={res.success}, mode={res.mode})")
+    make_console().print(f"wrote {out} ({len(frames)} frames, success={res.success}, mode={res.mode})")
 
 
 def _write_mp4(path: Path, frames, fps: float) -> None:

@@ -42,9 +42,9 @@ def compare_command(
 
     Example: dfmp tokenizers compare --dataset data/pick_place.zarr --vocab 16,64,256,1024 --json
     """
-    from rich.console import Console
+    from dfmp.log import make_console
 
-    err = Console(stderr=True)
+    err = make_console(stderr=True)
     try:
         try:
             sizes = [int(v) for v in _parse_list(vocab, "--vocab")]
@@ -118,7 +118,7 @@ def compare_command(
         table.add_column(f"V={v}", justify="right")
     for name, row in result.mse.items():
         table.add_row(name, *("—" if row[str(v)] is None else f"{row[str(v)]:.2e}" for v in sizes))
-    Console().print(table)
+    make_console().print(table)
 
 
 def list_command() -> None:
