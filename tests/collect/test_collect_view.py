@@ -85,21 +85,29 @@ def test_the_views_own_session_downsamples_the_display_keys_in_zenoh(private_bus
     assert display_rules(10.0, 5.0) == pytest.approx({"**/dfmp/arm1/display/state": 10 / 0.9,
                                                       "**/dfmp/arm1/display/camera/*": 5 / 0.9})
     bus = BusConfig.from_env(settings=(("downsampling", json.dumps(downsampling("arm1", 30.0, 10.0))),))
-    got: dict[str, int] = {}
+    arrivals: dict[str, list[float]] = {}
     with Node("pub", "tool", "arm1", handle_signals=False) as pub, Node("view", "tool", "arm1", config=bus, handle_signals=False) as view:
         for sub in ("state", "camera/front", "policy/chunk"):
-            view.subscribe_raw(f"dfmp/arm1/{sub}", lambda k, _p: got.__setitem__(k, got.get(k, 0) + 1))
+            view.subscribe_raw(f"dfmp/arm1/{sub}", lambda k, _p: arrivals.setdefault(k, []).append(time.monotonic()))
         pubs = {sub: pub.publisher(f"dfmp/arm1/{sub}") for sub in ("state", "camera/front", "policy/chunk")}
         st = JointState(5, ("a",), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(0))
-        assert wait_for(lambda: (pubs["policy/chunk"].put(st), got.get("dfmp/arm1/policy/chunk", 0) > 0)[1], 30.0, 0.2)
-        got.clear()
-        for _ in range(50):  # a burst of a few ms, far shorter than 10 / 10 Hz
+        assert wait_for(lambda: (pubs["policy/chunk"].put(st), "dfmp/arm1/policy/chunk" in arrivals)[1], 30.0, 0.2)
+        arrivals.clear()
+        for _ in range(60):  # ~200 Hz, paced so that best effort does not drop a burst on a loaded machine
             for p in pubs.values():
                 p.put(st)
-        # policy/chunk is not limited: most of its 50 arrive (best effort may drop a few of a burst)
-        assert wait_for(lambda: got.get("dfmp/arm1/policy/chunk", 0) >= 25, 10.0), got
-        time.sleep(0.5)  # let the rest of the burst arrive (or not)
-    assert 1 <= got.get("dfmp/arm1/state", 0) < 10 and 1 <= got.get("dfmp/arm1/camera/front", 0) < 10, got
+            time.sleep(0.005)
+        # policy/chunk is not limited: most of its 60 arrive
+        assert wait_for(lambda: len(arrivals.get("dfmp/arm1/policy/chunk", ())) >= 30, 10.0), arrivals.keys()
+        time.sleep(0.5)  # let the rest arrive (or not)
+    got = {k: len(v) for k, v in arrivals.items()}
+    # the ingress rules pass at most one message per 1 / freq of arrival time (one more for delivery jitter), and
+    # hold back part of what the unlimited key delivered
+    for key, hz in (("dfmp/arm1/state", 30.0 / 0.9), ("dfmp/arm1/camera/front", 10.0 / 0.9)):
+        times = arrivals.get(key, [])
+        assert times, (key, got)
+        assert len(times) <= 2 + hz * (times[-1] - times[0]), (key, got, times[-1] - times[0])
+        assert len(times) < got["dfmp/arm1/policy/chunk"], (key, got)
 
 
 def test_layout_plots_fields_that_the_view_topics_have():
