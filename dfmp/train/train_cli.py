@@ -5,6 +5,7 @@ Examples::
     dfmp train --dataset data/pick_place.zarr --policy dfmp --tokenizer bin --vocab 256 --out runs/pp
     dfmp train --dataset data/pick_place.zarr --policy diffusion --preset cpu_small --steps 2000 --out runs/dp
     dfmp train --dataset data/pick_place.zarr --out runs/pp --resume --steps 200000
+    dfmp train --dataset data/cs/dataset.zarr --policy flow --minutes 30 --out runs/cs-flow
     torchrun --nproc_per_node 2 -m dfmp.train.train_cli --dataset D --policy flow --out runs/ddp
 
 Heavy libraries (torch, zarr) are imported inside the command body.
@@ -32,6 +33,9 @@ def train_command(
     vocab: int = typer.Option(None, "--vocab", "-V", help="DFMP vocabulary size; default from the preset."),
     preset: str = typer.Option(None, "--preset", help=f"{' | '.join(PRESETS)} (default cpu_small; with --resume, the run's)."),
     steps: int = typer.Option(None, "--steps", "-n", help="Total optimizer steps (with --resume: the new total)."),
+    minutes: float = typer.Option(None, "--minutes", help="Train for this wall-clock budget [min] instead of --steps: "
+                                  "the step rate measured over its first 5 % fixes the total, so the cosine schedule "
+                                  "ends at the budget; stops (checkpointed) at the deadline either way."),
     batch_size: int = typer.Option(None, "--batch-size", "-b", help="Batch size per process."),
     lr: float = typer.Option(None, "--lr", help="Peak AdamW learning rate."),
     obs_noise: float = typer.Option(None, "--obs-noise", help="Std of Gaussian noise on the normalized state "
@@ -50,9 +54,9 @@ def train_command(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
     """Train a policy on a dataset; writes model.safetensors + config.json (+ train state) to --out."""
-    from rich.console import Console
+    from dfmp.log import make_console
 
-    console = Console(stderr=True)
+    console = make_console(stderr=True)
     try:
         from dfmp.cli import parse_settings
 
@@ -65,7 +69,7 @@ def train_command(
             dataset=str(dataset), out=str(out), policy=policy, preset=preset, tokenizer=tokenizer, vocab=vocab,
             steps=steps, batch_size=batch_size, lr=lr, obs_noise=obs_noise, device=device, seed=seed, val_fraction=val_fraction,
             resume=resume, checkpoint_every=checkpoint_every, cameras=tuple(camera) if camera else None,
-            policy_overrides=overrides, progress=progress, until=until, privileged=privileged,
+            policy_overrides=overrides, progress=progress, until=until, privileged=privileged, minutes=minutes,
         )
         if threads is not None and threads < 1:
             raise DfmpError(f"--threads must be >= 1, got {threads}")
@@ -80,11 +84,18 @@ def train_command(
         console.print(f"[yellow]interrupted[/yellow] at step {result.step}: checkpoint saved in {result.run_dir}; "
                       f"continue with: dfmp train --dataset {dataset} --out {out} --resume")
         raise typer.Exit(130)
+    if result.budget_reached:
+        console.print(f"[yellow]budget reached[/yellow] after {result.seconds / 60:.1f} min at step {result.step} of the "
+                      f"planned {result.planned_steps} (the step rate fell after it was measured); checkpoint saved in "
+                      f"{result.run_dir}; finish the schedule with: dfmp train --dataset {dataset} --out {out} --resume")
+        return
     val = result.val or {}
     console.print(
         f"[green]done[/green] step {result.step} loss {result.loss:.4f}"
         + (f" val_loss {val['val_loss']:.4f} val_action_mse {val['val_action_mse']:.4f}" if val else "")
-        + f" in {result.seconds:.1f} s -> {result.run_dir}"
+        + f" in {result.seconds:.1f} s"
+        + (f" ({minutes:g} min budget: {result.planned_steps} steps planned)" if result.planned_steps else "")
+        + f" -> {result.run_dir}"
     )
 
 

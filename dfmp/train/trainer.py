@@ -4,6 +4,7 @@ One call, :func:`train`, takes a :class:`TrainConfig` and writes a run folder (s
 :mod:`dfmp.train.checkpoint`) plus ``metrics.jsonl`` (one JSON row per log interval, validation rows
 with ``val_loss`` and ``val_action_mse``) and ``loss.png``. ``resume=True`` continues a run from its
 last checkpoint with the same batches, noise and schedule, so the loss curve continues unchanged.
+``minutes`` trains for a wall-clock budget instead of a step count (:mod:`dfmp.train.budget`).
 
 Mixed precision (bf16 autocast) is used on CUDA only: on this CPU fp32 is faster. Under ``torchrun``
 (``WORLD_SIZE`` > 1) the policy is wrapped in DistributedDataParallel (NCCL on GPU, gloo on CPU);
@@ -27,6 +28,7 @@ from torch import nn
 
 from dfmp.lock import WriterLock
 from dfmp.train import checkpoint as ckpt
+from dfmp.train.budget import StepBudget
 from dfmp.train.data.dataset import SequenceDataset
 from dfmp.train.data.normalizer import MinMaxNormalizer
 from dfmp.train.errors import TrainError
@@ -44,6 +46,10 @@ MAX_VOCAB = 65_536
 """Largest tokenizer vocabulary accepted (the paper's sweep ends at 1024; one logit table is V wide)."""
 DEVICE_TYPES = ("cpu", "cuda", "mps")
 DEFAULT_PRESET = "cpu_small"
+_clock = time.perf_counter
+"""The trainer's clock [s] (a test drives a budget run with a fake one)."""
+UNPLANNED_STEPS = 10**12
+"""A budget run's total before its first rate estimate (the warm-up does not depend on it)."""
 
 
 def _check_range(name: str, value: float | int | None, low: float, high: float, unit: str = "") -> None:
@@ -116,6 +122,10 @@ class TrainConfig:
     until: int | None = None
     """Stop (with a checkpoint) once this step is reached, keeping the schedule of ``steps``: lets a
     long run be trained in slices with ``resume``."""
+    minutes: float | None = None
+    """Wall-clock budget [min] from the call to the last step, instead of ``steps``: the measured step rate fixes
+    the total (:mod:`dfmp.train.budget`), so the cosine schedule ends at the budget; the run stops (checkpointed)
+    at the deadline either way. Not with ``steps``, ``until`` or ``resume``; one process only."""
     privileged: bool = False
     """Camera runs: also condition on the sim's object state (``data/object_state``), which no real
     robot has. By default a camera run sees its cameras and proprioception only; a run without
@@ -129,6 +139,15 @@ class TrainConfig:
         _check_range("--vocab", self.vocab, 2, MAX_VOCAB)
         _check_range("--steps", self.steps, 0, math.inf)
         _check_range("--until", self.until, 1, math.inf)
+        if self.minutes is not None:
+            if not (isinstance(self.minutes, int | float) and math.isfinite(self.minutes) and self.minutes > 0):
+                raise TrainError(f"--minutes is a wall-clock budget in minutes, a finite number > 0, got {self.minutes!r}")
+            clash = [flag for flag, v in (("--steps", self.steps), ("--until", self.until)) if v is not None]
+            clash += ["--resume"] if self.resume else []
+            if clash:
+                raise TrainError(f"--minutes plans the run's steps from its measured step rate, so it cannot be "
+                                 f"combined with {', '.join(clash)}: pass --steps for a fixed length, or --minutes "
+                                 "for a fresh run (a budget run is resumed to its planned steps with --resume alone)")
         for name, every in (("--checkpoint-every", self.checkpoint_every), ("val_every", self.val_every),
                             ("log_every", self.log_every)):
             _check_range(name, every, 1, math.inf, " steps")
@@ -167,6 +186,10 @@ class TrainResult:
     seconds: float
     interrupted: bool = False
     """True when Ctrl-C stopped the run early (its checkpoint is at ``step``)."""
+    planned_steps: int | None = None
+    """A ``minutes`` run: the total its measured step rate fixed (the config's ``steps``)."""
+    budget_reached: bool = False
+    """A ``minutes`` run stopped by its deadline before ``planned_steps`` (its checkpoint is at ``step``)."""
 
 
 class Ema:
@@ -257,14 +280,21 @@ class _Run:
             preset = Preset(**{**sp, "down_dims": tuple(sp["down_dims"]), "cameras": tuple(sp["cameras"]),
                                **({"image_size": tuple(sp["image_size"])} if "image_size" in sp else {})})
             self.preset = preset.with_overrides(steps=cfg.steps)
+            if self.preset.steps == UNPLANNED_STEPS:
+                raise TrainError(f"the --minutes run in {str(self.run_dir)!r} stopped before it had measured its step "
+                                 "rate, so it has no planned length: start it again, or pass --steps N to resume it")
             norms = {k: MinMaxNormalizer.from_json(v) for k, v in saved["normalizer"].items()}
             self.policy_name, seed, val_fraction = saved["policy"], saved["train"]["seed"], saved["train"]["val_fraction"]
             self.preset_name = saved["train"].get("preset_name")
+            self.minutes = saved["train"].get("minutes")
             # runs saved before the flag trained on the whole data/state
             privileged = bool(saved["train"].get("privileged", True))
         else:
             self.preset, norms = cfg.resolved_preset(), None
+            if cfg.minutes is not None:
+                self.preset = self.preset.with_overrides(steps=UNPLANNED_STEPS)
             self.preset_name = cfg.preset or DEFAULT_PRESET
+            self.minutes = cfg.minutes
             self.policy_name, seed, val_fraction = cfg.policy or "dfmp", cfg.seed, cfg.val_fraction
             privileged = cfg.privileged
         p = self.preset
@@ -290,8 +320,8 @@ class _Run:
         self.ema = Ema(self.policy, p.ema_power)
         self.opt = torch.optim.AdamW(self.policy.parameters(), lr=p.lr, betas=(0.95, 0.999),
                                      weight_decay=p.weight_decay)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(
-            self.opt, lambda s: lr_factor(s, p.warmup_steps, p.steps))
+        self.sched = torch.optim.lr_scheduler.LambdaLR(  # reads self.preset: a budget run sets its steps late
+            self.opt, lambda s: lr_factor(s, self.preset.warmup_steps, self.preset.steps))
         self.batch_gen = torch.Generator().manual_seed(seed * 1000 + self.rank)
         self.step = 0
         if saved is not None:
@@ -359,7 +389,7 @@ class _Run:
             "dataset": str(self.cfg.dataset),
             "step": self.step,
             "train": {"preset": asdict(self.preset), "preset_name": self.preset_name, "seed": self.seed, "val_fraction": self.val_fraction,
-                      "privileged": self.data.privileged,
+                      "privileged": self.data.privileged, "minutes": self.minutes,
                       "world_size": self.world, "device": str(self.device)},
         }
 
@@ -577,7 +607,7 @@ def train(cfg: TrainConfig) -> TrainResult:
 
 
 def _train(cfg: TrainConfig) -> TrainResult:
-    t0 = time.perf_counter()
+    t0 = _clock()
     run_dir = Path(cfg.out)
     dir_existed = run_dir.exists()
     held_files = dir_existed and any(run_dir.iterdir())
@@ -606,15 +636,29 @@ def _train_loop(run: _Run, cfg: TrainConfig, t0: float) -> TrainResult:
     stop = p.steps if cfg.until is None else min(p.steps, cfg.until)
     if stop <= run.step:
         raise TrainError(f"until={cfg.until} is not past the run's step {run.step}")
+    budget = None
+    if cfg.minutes is not None:
+        if run.world > 1:
+            raise TrainError("--minutes plans the steps from one process's step rate; under torchrun pass --steps")
+        budget = StepBudget(cfg.minutes * 60.0, t0)
     if run.step == 0:
         run.save()  # the config exists from the start; a crash before the first checkpoint still names the run
     window: list[float] = []
     last_loss, last_val, tick, tick_step = float("nan"), None, time.perf_counter(), run.step
+    expired = False
     with _progress(cfg.progress and run.main) as bar, _StopOnSigint(run.world == 1) as sigint:
-        task = bar.add_task("train", total=p.steps, completed=run.step, loss=0.0, lr=0.0, its=0.0)
+        task = bar.add_task("train", total=None if budget else p.steps, completed=run.step, loss=0.0, lr=0.0, its=0.0)
         while run.step < stop:
             window.append(run.train_step())
-            last = run.step == stop or sigint.requested
+            if budget is not None:
+                now = _clock()
+                planned = budget.update(run.step, now)
+                if planned is not None and planned != run.preset.steps:
+                    run.preset = run.preset.with_overrides(steps=planned)
+                    stop = planned
+                    bar.update(task, total=planned)
+                expired = budget.expired(now) and run.step < stop
+            last = run.step >= stop or sigint.requested or expired
             if run.step % p.log_every == 0 or last:
                 now = time.perf_counter()
                 its = (run.step - tick_step) / max(now - tick, 1e-9)
@@ -623,7 +667,7 @@ def _train_loop(run: _Run, cfg: TrainConfig, t0: float) -> TrainResult:
                 run.log({"step": run.step, "loss": last_loss, "lr": lr, "it_s": its})
                 bar.update(task, completed=run.step, loss=last_loss, lr=lr, its=its)
                 window, tick, tick_step = [], now, run.step
-            if sigint.requested:
+            if sigint.requested or expired:
                 break
             if run.step % p.val_every == 0 or last:
                 last_val = run.validate()
@@ -632,15 +676,25 @@ def _train_loop(run: _Run, cfg: TrainConfig, t0: float) -> TrainResult:
             if run.step % p.checkpoint_every == 0 or last:
                 run.save()
                 run.plot()
-    if sigint.requested:
+    planned = None
+    if budget is not None:
+        if not budget.fixed:  # stopped while still measuring: the estimate so far (or here) is the run's length
+            run.preset = run.preset.with_overrides(steps=budget.planned or run.step)
+        planned = run.preset.steps
+    if sigint.requested or expired:
         if run.saved_step != run.step:
             run.save()
             run.plot()
-        run.log({"step": run.step, "interrupted": True})
-        return TrainResult(run.run_dir, run.step, last_loss, last_val, time.perf_counter() - t0, interrupted=True)
+        if sigint.requested:
+            run.log({"step": run.step, "interrupted": True})
+        else:
+            run.log({"step": run.step, "budget_reached": True, "planned_steps": planned})
+        return TrainResult(run.run_dir, run.step, last_loss, last_val, _clock() - t0, interrupted=sigint.requested,
+                           planned_steps=planned, budget_reached=expired and not sigint.requested)
     in_sync = run.ddp_in_sync()
-    run.log({"step": run.step, "done": True, "world_size": run.world, "ddp_in_sync": in_sync})
+    run.log({"step": run.step, "done": True, "world_size": run.world, "ddp_in_sync": in_sync,
+             **({"planned_steps": planned} if planned is not None else {})})
     if run.world > 1:
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
-    return TrainResult(run.run_dir, run.step, last_loss, last_val, time.perf_counter() - t0)
+    return TrainResult(run.run_dir, run.step, last_loss, last_val, _clock() - t0, planned_steps=planned)
