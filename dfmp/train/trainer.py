@@ -652,11 +652,14 @@ def _train_loop(run: _Run, cfg: TrainConfig, t0: float) -> TrainResult:
             window.append(run.train_step())
             if budget is not None:
                 now = _clock()
+                was_fixed = budget.fixed
                 planned = budget.update(run.step, now)
                 if planned is not None and planned != run.preset.steps:
                     run.preset = run.preset.with_overrides(steps=planned)
                     stop = planned
                     bar.update(task, total=planned)
+                if budget.fixed and not was_fixed:  # the plan in the metrics, for a run without a progress bar
+                    run.log({"step": run.step, "planned_steps": planned, "budget_minutes": cfg.minutes})
                 expired = budget.expired(now) and run.step < stop
             last = run.step >= stop or sigint.requested or expired
             if run.step % p.log_every == 0 or last:

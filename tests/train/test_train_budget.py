@@ -70,6 +70,8 @@ def test_a_budget_run_plans_its_steps_and_ends_its_cosine_at_the_budget(tmp_path
     assert logged[-1]["step"] == 120 and logged[-1]["lr"] == pytest.approx(0.0, abs=1e-12)  # the cosine's end
     assert max(r["lr"] for r in logged) == pytest.approx(config["train"]["preset"]["lr"], rel=0.05)
     assert rows(out)[-1]["done"] and rows(out)[-1]["planned_steps"] == 120
+    # the plan is logged when it is fixed: 20 steps measured after the first, and 5 % of the 60 s gone
+    assert [r for r in rows(out) if "budget_minutes" in r] == [{"step": 21, "planned_steps": 120, "budget_minutes": 1.0}]
 
 
 def test_a_run_that_slows_down_stops_at_the_deadline_and_resumes_to_its_plan(tmp_path, dataset, fake_clock):
