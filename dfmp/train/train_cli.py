@@ -34,8 +34,8 @@ def train_command(
     preset: str = typer.Option(None, "--preset", help=f"{' | '.join(PRESETS)} (default cpu_small; with --resume, the run's)."),
     steps: int = typer.Option(None, "--steps", "-n", help="Total optimizer steps (with --resume: the new total)."),
     minutes: float = typer.Option(None, "--minutes", help="Train for this wall-clock budget [min] instead of --steps: "
-                                  "the step rate measured over its first 5 % fixes the total, so the cosine schedule "
-                                  "ends at the budget; stops (checkpointed) at the deadline either way."),
+                                  "the measured step rate plans the total, re-planned as it goes, so the cosine "
+                                  "schedule ends at the budget (the plan is logged in metrics.jsonl)."),
     batch_size: int = typer.Option(None, "--batch-size", "-b", help="Batch size per process."),
     lr: float = typer.Option(None, "--lr", help="Peak AdamW learning rate."),
     obs_noise: float = typer.Option(None, "--obs-noise", help="Std of Gaussian noise on the normalized state "
@@ -84,11 +84,6 @@ def train_command(
         console.print(f"[yellow]interrupted[/yellow] at step {result.step}: checkpoint saved in {result.run_dir}; "
                       f"continue with: dfmp train --dataset {dataset} --out {out} --resume")
         raise typer.Exit(130)
-    if result.budget_reached:
-        console.print(f"[yellow]budget reached[/yellow] after {result.seconds / 60:.1f} min at step {result.step} of the "
-                      f"planned {result.planned_steps} (the step rate fell after it was measured); checkpoint saved in "
-                      f"{result.run_dir}; finish the schedule with: dfmp train --dataset {dataset} --out {out} --resume")
-        return
     val = result.val or {}
     console.print(
         f"[green]done[/green] step {result.step} loss {result.loss:.4f}"

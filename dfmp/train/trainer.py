@@ -123,9 +123,10 @@ class TrainConfig:
     """Stop (with a checkpoint) once this step is reached, keeping the schedule of ``steps``: lets a
     long run be trained in slices with ``resume``."""
     minutes: float | None = None
-    """Wall-clock budget [min] from the call to the last step, instead of ``steps``: the measured step rate fixes
-    the total (:mod:`dfmp.train.budget`), so the cosine schedule ends at the budget; the run stops (checkpointed)
-    at the deadline either way. Not with ``steps``, ``until`` or ``resume``; one process only."""
+    """Wall-clock budget [min] from the call to the last step, instead of ``steps``: the measured step rate plans
+    the total, re-planned after every step (:mod:`dfmp.train.budget`), so the cosine schedule ends at the budget;
+    the run ends when the time is up. Not with ``steps``, ``until`` or ``resume``;
+    one process only."""
     privileged: bool = False
     """Camera runs: also condition on the sim's object state (``data/object_state``), which no real
     robot has. By default a camera run sees its cameras and proprioception only; a run without
@@ -187,9 +188,7 @@ class TrainResult:
     interrupted: bool = False
     """True when Ctrl-C stopped the run early (its checkpoint is at ``step``)."""
     planned_steps: int | None = None
-    """A ``minutes`` run: the total its measured step rate fixed (the config's ``steps``)."""
-    budget_reached: bool = False
-    """A ``minutes`` run stopped by its deadline before ``planned_steps`` (its checkpoint is at ``step``)."""
+    """A ``minutes`` run: its planned total when it stopped (the config's ``steps``; ``step`` unless interrupted)."""
 
 
 class Ema:
@@ -645,23 +644,21 @@ def _train_loop(run: _Run, cfg: TrainConfig, t0: float) -> TrainResult:
         run.save()  # the config exists from the start; a crash before the first checkpoint still names the run
     window: list[float] = []
     last_loss, last_val, tick, tick_step = float("nan"), None, time.perf_counter(), run.step
-    expired = False
     with _progress(cfg.progress and run.main) as bar, _StopOnSigint(run.world == 1) as sigint:
         task = bar.add_task("train", total=None if budget else p.steps, completed=run.step, loss=0.0, lr=0.0, its=0.0)
         while run.step < stop:
             window.append(run.train_step())
             if budget is not None:
                 now = _clock()
-                was_fixed = budget.fixed
+                was_measured = budget.measured
                 planned = budget.update(run.step, now)
                 if planned is not None and planned != run.preset.steps:
                     run.preset = run.preset.with_overrides(steps=planned)
                     stop = planned
                     bar.update(task, total=planned)
-                if budget.fixed and not was_fixed:  # the plan in the metrics, for a run without a progress bar
+                if budget.measured and not was_measured:  # the plan in the metrics, for a run without a progress bar
                     run.log({"step": run.step, "planned_steps": planned, "budget_minutes": cfg.minutes})
-                expired = budget.expired(now) and run.step < stop
-            last = run.step >= stop or sigint.requested or expired
+            last = run.step >= stop or sigint.requested
             if run.step % p.log_every == 0 or last:
                 now = time.perf_counter()
                 its = (run.step - tick_step) / max(now - tick, 1e-9)
@@ -670,7 +667,7 @@ def _train_loop(run: _Run, cfg: TrainConfig, t0: float) -> TrainResult:
                 run.log({"step": run.step, "loss": last_loss, "lr": lr, "it_s": its})
                 bar.update(task, completed=run.step, loss=last_loss, lr=lr, its=its)
                 window, tick, tick_step = [], now, run.step
-            if sigint.requested or expired:
+            if sigint.requested:
                 break
             if run.step % p.val_every == 0 or last:
                 last_val = run.validate()
@@ -681,19 +678,16 @@ def _train_loop(run: _Run, cfg: TrainConfig, t0: float) -> TrainResult:
                 run.plot()
     planned = None
     if budget is not None:
-        if not budget.fixed:  # stopped while still measuring: the estimate so far (or here) is the run's length
-            run.preset = run.preset.with_overrides(steps=budget.planned or run.step)
+        if budget.planned is None:  # stopped before the first estimate: the run's length is what it did
+            run.preset = run.preset.with_overrides(steps=run.step)
         planned = run.preset.steps
-    if sigint.requested or expired:
+    if sigint.requested:
         if run.saved_step != run.step:
             run.save()
             run.plot()
-        if sigint.requested:
-            run.log({"step": run.step, "interrupted": True})
-        else:
-            run.log({"step": run.step, "budget_reached": True, "planned_steps": planned})
-        return TrainResult(run.run_dir, run.step, last_loss, last_val, _clock() - t0, interrupted=sigint.requested,
-                           planned_steps=planned, budget_reached=expired and not sigint.requested)
+        run.log({"step": run.step, "interrupted": True})
+        return TrainResult(run.run_dir, run.step, last_loss, last_val, _clock() - t0, interrupted=True,
+                           planned_steps=planned)
     in_sync = run.ddp_in_sync()
     run.log({"step": run.step, "done": True, "world_size": run.world, "ddp_in_sync": in_sync,
              **({"planned_steps": planned} if planned is not None else {})})

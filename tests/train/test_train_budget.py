@@ -45,14 +45,16 @@ def rows(run_dir):
     return [json.loads(r) for r in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_the_plan_is_steps_done_plus_the_measured_rate_times_the_time_left():
+def test_the_plan_is_steps_done_plus_the_mean_rate_times_the_time_left():
     budget = StepBudget(100.0, start_s=0.0)
     assert budget.update(1, 1.0) is None  # the first step (start-up costs) only starts the measurement
     assert budget.update(2, 3.0) == 2 + int(1 / 2.0 * 97.0)  # 1 step in 2 s, 97 s left
-    plans = [budget.update(k, 3.0 + (k - 2) * 1.0) for k in range(3, PLAN_MIN_STEPS + 5)]
-    assert budget.fixed and budget.planned == plans[-1]
-    assert budget.update(1000, 99.0) == plans[-1]  # fixed: a later rate no longer moves the schedule
-    assert not budget.expired(99.9) and budget.expired(100.0)
+    for k in range(3, PLAN_MIN_STEPS + 1):  # from here 1 s a step
+        assert budget.update(k, k + 1.0) == k + int((k - 1) / k * (100.0 - k - 1.0)) and not budget.measured
+    budget.update(PLAN_MIN_STEPS + 1, PLAN_MIN_STEPS + 2.0)
+    assert budget.measured  # 20 steps measured, and past 5 % of the budget
+    assert budget.update(60, 99.5) == 60  # half a second left at ~0.6 steps/s: no further step fits
+    assert budget.update(61, 101.0) == 61  # past the deadline: the plan is what was done
     for bad in (0.0, -1.0, math.nan, math.inf):
         with pytest.raises(ValueError, match="finite number of seconds"):
             StepBudget(bad, 0.0)
@@ -63,7 +65,7 @@ def test_a_budget_run_plans_its_steps_and_ends_its_cosine_at_the_budget(tmp_path
     result = train(TrainConfig(dataset=dataset, out=str(out), policy="flow", preset="tiny", minutes=1.0,
                                log_every=10, progress=False))
     # 0.5 s a step, 60 s: the rate measured from step 1 on plans 120 steps, and the run does them all
-    assert result.planned_steps == 120 and result.step == 120 and not result.budget_reached
+    assert result.planned_steps == 120 and result.step == 120
     config = load_config(out)
     assert config["step"] == 120 and config["train"]["preset"]["steps"] == 120 and config["train"]["minutes"] == 1.0
     logged = [r for r in rows(out) if "lr" in r]
@@ -74,19 +76,31 @@ def test_a_budget_run_plans_its_steps_and_ends_its_cosine_at_the_budget(tmp_path
     assert [r for r in rows(out) if "budget_minutes" in r] == [{"step": 21, "planned_steps": 120, "budget_minutes": 1.0}]
 
 
-def test_a_run_that_slows_down_stops_at_the_deadline_and_resumes_to_its_plan(tmp_path, dataset, fake_clock):
-    fake_clock["per_step"] = lambda step: 0.5 if step <= 30 else 2.0  # the rate is measured fast, then drops
+def test_a_run_that_slows_down_compresses_its_cosine_to_end_at_the_deadline(tmp_path, dataset, fake_clock):
+    fake_clock["per_step"] = lambda step: 0.5 if step <= 30 else 2.0  # planned at 2 steps/s, then 0.5 steps/s
+    out = tmp_path / "run"
+    result = train(TrainConfig(dataset=dataset, out=str(out), policy="flow", preset="tiny", minutes=1.0,
+                               log_every=1, progress=False))
+    assert [r["planned_steps"] for r in rows(out) if "budget_minutes" in r] == [120]  # the plan as first measured ...
+    # ... re-planned as the rate fell: the run ends where the time does, its cosine at zero
+    assert result.step == result.planned_steps
+    assert 58.0 <= fake_clock["now"] <= 60.0 + 2.0 and 30 < result.step < 60
+    logged = [r for r in rows(out) if "lr" in r]
+    peak = load_config(out)["train"]["preset"]["lr"]
+    assert logged[-1]["step"] == result.step and logged[-1]["lr"] < 0.01 * peak  # the last plan came a step late
+    assert load_config(out)["train"]["preset"]["steps"] == result.step
+
+
+def test_a_step_that_outlasts_the_deadline_ends_the_run_there(tmp_path, dataset, fake_clock):
+    fake_clock["per_step"] = lambda step: 0.5 if step < 40 else 30.0  # step 40 ends at 49.5 s, step 41 at 79.5 s
     out = tmp_path / "run"
     result = train(TrainConfig(dataset=dataset, out=str(out), policy="flow", preset="tiny", minutes=1.0,
                                log_every=10, checkpoint_every=100, progress=False))
-    # 30 steps in 15 s, then 2 s a step: the 60 s pass at step 53, well short of the 120 planned
-    assert result.budget_reached and result.planned_steps == 120 and result.step == 53
+    assert result.step == result.planned_steps == 41 and result.seconds == 79.5
     _, meta = load_weights(out / "train_state.safetensors")
-    assert meta["step"] == 53  # checkpointed where the deadline stopped it
-    assert rows(out)[-1] == {"step": 53, "budget_reached": True, "planned_steps": 120}
-    assert load_config(out)["train"]["preset"]["steps"] == 120
-    resumed = train(TrainConfig(dataset=dataset, out=str(out), resume=True, progress=False))
-    assert resumed.step == 120 and not resumed.budget_reached
+    assert meta["step"] == 41 and load_config(out)["train"]["preset"]["steps"] == 41  # checkpointed, and done
+    with pytest.raises(TrainError, match="already at step 41"):
+        train(TrainConfig(dataset=dataset, out=str(out), resume=True, progress=False))
 
 
 def test_minutes_is_refused_when_it_cannot_plan(tmp_path, dataset):
