@@ -33,7 +33,7 @@ def train_command(
     vocab: int = typer.Option(None, "--vocab", "-V", help="DFMP vocabulary size; default from the preset."),
     preset: str = typer.Option(None, "--preset", help=f"{' | '.join(PRESETS)} (default cpu_small; with --resume, the run's)."),
     steps: int = typer.Option(None, "--steps", "-n", help="Total optimizer steps (with --resume: the new total)."),
-    minutes: float = typer.Option(None, "--minutes", help="Train for this wall-clock budget [min] instead of --steps: "
+    minutes: float = typer.Option(None, "--minutes", help="Train for this wall-clock budget \\[min] instead of --steps: "
                                   "the measured step rate plans the total, re-planned as it goes, so the cosine "
                                   "schedule ends at the budget (the plan is logged in metrics.jsonl)."),
     batch_size: int = typer.Option(None, "--batch-size", "-b", help="Batch size per process."),
