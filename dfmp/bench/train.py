@@ -36,7 +36,10 @@ VARIANTS = {  # label: (policy, config overrides, sampler steps)
 }
 
 
-def _policy(name: str, preset_name: str, overrides: dict | None = None):
+def _policy(name: str, preset_name: str, overrides: dict | None = None, obs_dim: int = OBS_DIM,
+            action_dim: int = ACTION_DIM, vocab: int | None = 256):
+    """``name`` on ``preset_name`` (its vocabulary replaced by ``vocab`` unless None), seeded, its tokenizer fitted on
+    2048 clipped Gaussian chunks; returns (policy, shapes)."""
     import torch
 
     from dfmp.train.policies import make_policy
@@ -45,11 +48,11 @@ def _policy(name: str, preset_name: str, overrides: dict | None = None):
     from dfmp.train.trainer import preset_policy_config
 
     preset = get_preset(preset_name)
-    shapes = PolicyShapes(OBS_DIM, ACTION_DIM, preset.T_o, preset.T_p, preset.T_a)
+    shapes = PolicyShapes(obs_dim, action_dim, preset.T_o, preset.T_p, preset.T_a)
     torch.manual_seed(0)
-    policy = make_policy(name, shapes, preset_policy_config(name, preset.with_overrides(vocab=256), overrides))
+    policy = make_policy(name, shapes, preset_policy_config(name, preset.with_overrides(vocab=vocab), overrides))
     rng = np.random.default_rng(0)
-    policy.fit(np.clip(rng.normal(0, 0.4, (2048, shapes.T_p, ACTION_DIM)), -1, 1).astype(np.float32))
+    policy.fit(np.clip(rng.normal(0, 0.4, (2048, shapes.T_p, action_dim)), -1, 1).astype(np.float32))
     return policy, shapes
 
 
@@ -157,19 +160,9 @@ def bench_bimanual_train_step() -> list[dict]:
 
     import torch
 
-    from dfmp.train.policies import make_policy
-    from dfmp.train.policies.base import PolicyShapes
     from dfmp.train.policies.dfmp.policy import DFMPPolicy
-    from dfmp.train.presets import get_preset
-    from dfmp.train.trainer import preset_policy_config
 
-    preset = get_preset("cpu_small")
-    shapes = PolicyShapes(BIMANUAL_OBS_DIM, BIMANUAL_ACTION_DIM, preset.T_o, preset.T_p, preset.T_a)
     batch, repeats = 64, 3 if quick() else 10
-    obs = {"state": torch.randn(batch, shapes.T_o, BIMANUAL_OBS_DIM)}
-    action = torch.rand(batch, shapes.T_p, BIMANUAL_ACTION_DIM) * 2 - 1
-    rng = np.random.default_rng(0)
-    fit = np.clip(rng.normal(0, 0.4, (2048, shapes.T_p, BIMANUAL_ACTION_DIM)), -1, 1).astype(np.float32)
 
     dfmp = {"loss": "ce", "label_sigma": 1.0}  # the cup_stack runs' DFMP loss
     embeddings_first = mock.patch.object(DFMPPolicy, "input_table", lambda self: None)  # the path before the table
@@ -177,9 +170,11 @@ def bench_bimanual_train_step() -> list[dict]:
     for label, name, extra, ctx in (("dfmp", "dfmp", dfmp, contextlib.nullcontext()),
                                     ("dfmp, embeddings through the first convolution", "dfmp", dfmp, embeddings_first),
                                     ("flow", "flow", {}, contextlib.nullcontext())):
-        torch.manual_seed(0)
-        policy = make_policy(name, shapes, preset_policy_config(name, preset, {**BIMANUAL_CONFIG, **extra}))
-        policy.fit(fit)
+        policy, shapes = _policy(name, "cpu_small", {**BIMANUAL_CONFIG, **extra}, BIMANUAL_OBS_DIM,
+                                 BIMANUAL_ACTION_DIM, vocab=None)  # the preset's V 64
+        torch.manual_seed(1)
+        obs = {"state": torch.randn(batch, shapes.T_o, BIMANUAL_OBS_DIM)}
+        action = torch.rand(batch, shapes.T_p, BIMANUAL_ACTION_DIM) * 2 - 1
         with ctx:
             ms[label] = _median_s(_train_step(policy, obs, action), repeats) * 1e3
     rows = [row("train", f"train step {label} 16-D small B={batch}", v, "ms") for label, v in ms.items()]

@@ -43,7 +43,14 @@ FULL: Pairs = (("min_p", 0.0),)
 SHARP: Pairs = (("decode_smooth", 0.0),)
 """The decoded chunk as drawn, not low-passed in time (the rows before ``decode_smooth``)."""
 PLAIN: Pairs = (*BIN, ("choice_anneal", False), *FULL, *SHARP)
-CONFIDENT: Pairs = (*T1, ("unmask", "confidence"), ("choice_anneal", True))
+
+
+def annealed(unmask: str = "confidence") -> Pairs:
+    """``unmask`` ordered unmasking with annealed choice noise at T 1 (``choice_anneal`` has no effect on "random")."""
+    return (*T1, ("unmask", unmask), ("choice_anneal", True))
+
+
+CONFIDENT: Pairs = annealed()
 ANNEALED: Pairs = (*CONFIDENT, *FULL, *SHARP)
 PREFIX_TRAINED: Pairs = (*MASK, ("prefix_train", 0.5))
 """The mask-source run trained with half its rows' tokens of a random prefix clamped to the truth."""
@@ -52,8 +59,7 @@ PREFIX_TRAINED: Pairs = (*MASK, ("prefix_train", 0.5))
 def local_mean(w: int | str, min_p: float = 0.0, smooth: float = 0.0, unmask: str = "confidence") -> Pairs:
     """Annealed confidence unmasking at T 1 (or ``unmask`` "peak" or "random" instead) with the local-mean decode over
     ±``w`` bins (and min-p sampling, and the decoded chunk low-passed in time by a Gaussian of ``smooth`` chunk steps)."""
-    return (*T1, ("unmask", unmask), ("choice_anneal", True), ("min_p", min_p), ("decode_window", w),
-            ("decode_smooth", smooth))
+    return (*annealed(unmask), ("min_p", min_p), ("decode_window", w), ("decode_smooth", smooth))
 
 
 @dataclass(frozen=True)
