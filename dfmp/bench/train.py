@@ -71,11 +71,14 @@ COMPILED = ("dfmp/bin", "dfmp/kdtree", "diffusion")
 
 
 def _train_step(policy, obs: dict, action):
-    """One AdamW step of ``policy`` (put in train mode) on a fixed batch, as a zero-argument callable to time."""
+    """One step of the trainer's optimizer (fused AdamW) for ``policy`` (put in train mode) on a fixed batch, as a
+    zero-argument callable to time."""
     import torch
 
+    from dfmp.train.trainer import make_optimizer
+
     policy.train()
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    opt = make_optimizer(policy.parameters(), 1e-4, 0.0, next(policy.parameters()).device)
 
     def step() -> None:
         loss = policy.compute_loss(obs, action)

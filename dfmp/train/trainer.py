@@ -212,6 +212,21 @@ class Ema:
         self.step += 1
 
 
+FUSED_DEVICES = ("cpu", "cuda")
+"""Devices whose AdamW runs fused (one kernel over all tensors, the same update): on this 2-core CPU a
+cup_stack training step took 59 instead of 64 ms (DFMP) and 41 instead of 45 ms (flow), medians of 8 × 20
+interleaved steps in one process."""
+
+
+def make_optimizer(params, lr: float, weight_decay: float, device: torch.device) -> torch.optim.AdamW:
+    """The training optimizer: AdamW with Diffusion Policy's betas (0.95, 0.999), fused on :data:`FUSED_DEVICES`.
+
+    A run resumed from a checkpoint keeps the implementation it was saved with (``load_state_dict`` restores the
+    saved parameter group, ``fused`` included), so its updates continue unchanged."""
+    return torch.optim.AdamW(params, lr=lr, betas=(0.95, 0.999), weight_decay=weight_decay,
+                             fused=True if device.type in FUSED_DEVICES else None)
+
+
 def lr_factor(step: int, warmup: int, total: int) -> float:
     """Linear warm-up over ``warmup`` steps, then cosine decay to 0 at ``total``."""
     if step < warmup:
@@ -317,8 +332,7 @@ class _Run:
         if saved is None:
             self.policy.fit(self.data.train.action_chunks(limit=FIT_LIMIT, seed=seed))
         self.ema = Ema(self.policy, p.ema_power)
-        self.opt = torch.optim.AdamW(self.policy.parameters(), lr=p.lr, betas=(0.95, 0.999),
-                                     weight_decay=p.weight_decay)
+        self.opt = make_optimizer(self.policy.parameters(), p.lr, p.weight_decay, self.device)
         self.sched = torch.optim.lr_scheduler.LambdaLR(  # reads self.preset: a budget run sets its steps late
             self.opt, lambda s: lr_factor(s, self.preset.warmup_steps, self.preset.steps))
         self.batch_gen = torch.Generator().manual_seed(seed * 1000 + self.rank)

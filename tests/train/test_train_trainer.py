@@ -7,7 +7,7 @@ import torch
 from typer.testing import CliRunner
 
 from dfmp.cli import build_app
-from dfmp.train.checkpoint import CheckpointError, load_config, load_weights
+from dfmp.train.checkpoint import CheckpointError, load_config, load_weights, save_weights
 from dfmp.train.data.synthetic import write_bimodal
 from dfmp.train.errors import TrainError
 from dfmp.train.trainer import Ema, TrainConfig, lr_factor, train
@@ -81,6 +81,22 @@ def test_resume_continues_the_same_curve(tmp_path, dataset):
     b, _ = load_weights(tmp_path / "sliced" / "model.safetensors")
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-6)
+
+
+def test_adamw_runs_fused_and_a_resumed_run_keeps_the_implementation_it_was_saved_with(tmp_path, dataset):
+    common = dict(dataset=dataset, policy="flow", preset="tiny", log_every=1, val_every=6, checkpoint_every=3,
+                  progress=False)
+    out = tmp_path / "run"
+    train(TrainConfig(out=str(out), steps=3, **common))
+    _, meta = load_weights(out / "train_state.safetensors")
+    assert meta["optimizer"]["param_groups"][0]["fused"] is True
+    # a run saved before the fused default (the group says None) continues on the per-tensor loop
+    state, meta = load_weights(out / "train_state.safetensors")
+    meta["optimizer"]["param_groups"][0]["fused"] = None
+    save_weights(out / "train_state.safetensors", state, meta)
+    train(TrainConfig(out=str(out), steps=6, resume=True, **common))
+    _, meta = load_weights(out / "train_state.safetensors")
+    assert meta["step"] == 6 and meta["optimizer"]["param_groups"][0]["fused"] is None
 
 
 def test_refuses_to_overwrite_a_run_or_resume_nothing(tmp_path, dataset):
