@@ -331,6 +331,31 @@ def test_prefix_train_clamps_a_random_prefix_to_the_truth_and_leaves_it_out_of_t
     assert losses[0] == pytest.approx(losses[1], rel=1e-6)  # and their logits do not enter the loss
 
 
+@pytest.mark.parametrize("label_sigma", [0.0, 1.0])
+def test_loss_on_masked_counts_the_mask_tokens_only(monkeypatch, label_sigma):
+    data = torch.from_numpy(chunks(64))
+    losses = {}
+    for loss_on in ("all", "masked"):
+        policy = small_policy(vocab=16, source="mask", loss="ce", label_sigma=label_sigma, loss_on=loss_on)
+        policy.fit(data.numpy())
+        cond = torch.randn(64, policy.cond_dim, generator=torch.Generator().manual_seed(1))
+        real, seen = policy.posterior_logits, {}
+
+        def spy(x_t, t, cond, table=None, spoil=False, real=real, seen=seen):
+            seen["x_t"] = x_t
+            logits = real(x_t, t, cond, table)
+            visible = (x_t != 16)[..., None]
+            return torch.where(visible, -logits * 100, logits) if spoil else logits
+
+        for spoil in (False, True):
+            monkeypatch.setattr(policy, "posterior_logits", lambda *a, spoil=spoil, spy=spy, **k: spy(*a, spoil=spoil, **k))
+            torch.manual_seed(0)
+            losses[loss_on, spoil] = float(policy.loss(cond, data).detach())
+        assert bool((seen["x_t"] == 16).any()) and bool((seen["x_t"] != 16).any())  # both kinds in the batch
+    assert losses["masked", False] == pytest.approx(losses["masked", True], rel=1e-6)  # visible logits left out
+    assert losses["all", False] != pytest.approx(losses["all", True], rel=1e-3)  # the paper's loss counts them
+
+
 def test_prefix_train_and_confidence_unmasking_refuse_what_they_cannot_do():
     with pytest.raises(TrainError, match="prefix_train is a probability"):
         small_policy(prefix_train=1.5)
@@ -340,6 +365,10 @@ def test_prefix_train_and_confidence_unmasking_refuse_what_they_cannot_do():
         small_policy(source="uniform", unmask="confidence")
     with pytest.raises(TrainError, match="unmask must be one of"):
         small_policy(unmask="sorted")
+    with pytest.raises(TrainError, match="loss_on 'masked' counts the loss of mask tokens"):
+        small_policy(source="uniform", loss_on="masked")
+    with pytest.raises(TrainError, match="loss_on must be one of"):
+        small_policy(loss_on="visible")
 
 
 def test_which_checkpoints_continue_plans_is_known_before_loading_weights():

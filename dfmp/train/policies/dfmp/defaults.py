@@ -21,6 +21,7 @@ DEFAULTS: dict = {
     "samples": 1,
     "consensus": 0,
     "label_sigma": 0.0,
+    "loss_on": "all",
     "unmask": "auto",
     "prefix_train": 0.0,
     "prefix_sigma": 0.05,

@@ -35,6 +35,8 @@ Config keys (all optional; unknown keys are refused):
     ``samples`` (1) and ``consensus`` (0 = samples // 2), see :func:`consensus_mean`, ``label_sigma`` (0:
     one-hot labels; > 0: cross-entropy against a Gaussian of that many bins around the true value, for ordinal
     tokenizers, so that a new input between two training inputs can land between their bins),
+    ``loss_on`` ("all": every token's loss, as the paper | "masked": the mask tokens' only, mask source only — the
+    sampler reads the posterior of masked positions alone, and a visible token's loss asks for the bin it shows),
     ``unmask`` ("auto": confidence from the mask source, else random | "random": the CTMC's Euler jumps |
     "confidence": the surest draws first, mask source only,
     :func:`~dfmp.train.policies.dfmp.flow.sample_tokens_confident` | "peak": the sharpest positions first, whatever
@@ -76,6 +78,8 @@ from dfmp.train.policies.dfmp.smoothing import gaussian_in_time
 from dfmp.train.tokenizers import TOKENIZERS, Tokenizer, make_tokenizer
 
 LAYOUTS = ("auto", "step", "spectral", "sequence")
+LOSS_ON = ("all", "masked")
+"""Which tokens' losses a training step averages (``loss_on``)."""
 AUTO_WINDOW_FRACTION = 8
 """``decode_window: auto`` = V // 8 bins (±1/16 of a dimension's range for bin). In the paper bench's single-chunk
 ablation (rank profile, V = 64, 50 episodes each) the window took one chunk at temperature 1 from 8 / 50 to 33 / 50 on
@@ -206,6 +210,11 @@ class DFMPPolicy(Policy):
             raise TrainError(f"dfmp prefix_train is a probability in [0, 1], got {cfg['prefix_train']!r}")
         if not float(cfg["label_sigma"]) >= 0:
             raise TrainError(f"dfmp label_sigma [bins] must be >= 0, got {cfg['label_sigma']!r}")
+        if cfg["loss_on"] not in LOSS_ON:
+            raise TrainError(f"dfmp loss_on must be one of {LOSS_ON}, got {cfg['loss_on']!r}")
+        if cfg["loss_on"] == "masked" and cfg["source"] != "mask":
+            raise TrainError(f"dfmp loss_on 'masked' counts the loss of mask tokens: it needs source 'mask', "
+                             f"got {cfg['source']!r}")
         if cfg["unmask_grid"] not in flow.UNMASK_GRIDS:
             raise TrainError(f"dfmp unmask_grid is one of {flow.UNMASK_GRIDS}, got {cfg['unmask_grid']!r}")
         window = cfg["decode_window"]
@@ -302,6 +311,8 @@ class DFMPPolicy(Policy):
         known = self._training_prefix(b, x1.device)
         if known is not None:
             x_t = torch.where(known, x1, x_t)
+        if self.config["loss_on"] == "masked":  # the visible tokens (given, or clamped) carry no loss
+            known = x_t != self.vocab_size
         # the step layout's first layer as lookup tables (computed afresh from the weights, with autograd): the same
         # logits and gradients as the embeddings through the first convolution, whose G·E·k-deep products per step
         # (G·E = 2048 channels at 16-D actions) cost the most of a training step (python -m dfmp.bench train)
