@@ -73,7 +73,6 @@ COMPILED = ("dfmp/bin", "dfmp/kdtree", "diffusion")
 def _train_step(policy, obs: dict, action):
     """One step of the trainer's optimizer (fused AdamW) for ``policy`` (put in train mode) on a fixed batch, as a
     zero-argument callable to time."""
-
     from dfmp.train.trainer import make_optimizer
 
     policy.train()

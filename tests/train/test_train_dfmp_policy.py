@@ -301,6 +301,23 @@ def test_the_input_table_is_kept_at_inference_until_the_weights_change():
     assert policy.input_table() is not policy.input_table()
 
 
+def loss_with_spoiled_logits(monkeypatch, policy, cond, data, where) -> tuple[tuple[float, float], torch.Tensor]:
+    """``policy.loss`` twice on the same draws, as computed and with the logits at ``where(x_t)`` (B, K) bool turned
+    against their own values; returns the two losses and the x_t the network saw."""
+    real, seen, losses = policy.posterior_logits, {}, []
+
+    def spy(x_t, t, cond, table=None, spoil=False):
+        seen["x_t"] = x_t
+        logits = real(x_t, t, cond, table)
+        return torch.where(where(x_t)[..., None], -logits * 100, logits) if spoil else logits
+
+    for spoil in (False, True):
+        monkeypatch.setattr(policy, "posterior_logits", lambda *a, spoil=spoil, **k: spy(*a, spoil=spoil, **k))
+        torch.manual_seed(0)
+        losses.append(float(policy.loss(cond, data).detach()))
+    return (losses[0], losses[1]), seen["x_t"]
+
+
 def test_prefix_train_clamps_a_random_prefix_to_the_truth_and_leaves_it_out_of_the_loss(monkeypatch):
     data = torch.from_numpy(chunks(64))
     policy = small_policy(vocab=16, prefix_train=1.0)
@@ -313,21 +330,10 @@ def test_prefix_train_clamps_a_random_prefix_to_the_truth_and_leaves_it_out_of_t
     fixed = torch.zeros(64, 16, dtype=torch.bool)
     fixed[:, :6] = True  # the first 3 steps of every row
     monkeypatch.setattr(policy, "_training_prefix", lambda b, device: fixed)
-    real, seen = policy.posterior_logits, {}
-
-    def spy(x_t, t, cond, table=None, spoil=False):
-        seen["x_t"] = x_t
-        logits = real(x_t, t, cond, table)
-        return torch.where(fixed[..., None], -logits * 100, logits) if spoil else logits
-
-    cond = torch.randn(64, policy.cond_dim)
-    losses = []
-    for spoil in (False, True):
-        monkeypatch.setattr(policy, "posterior_logits", lambda *a, spoil=spoil, **k: spy(*a, spoil=spoil, **k))
-        torch.manual_seed(0)
-        losses.append(float(policy.loss(cond, data).detach()))
+    losses, x_t = loss_with_spoiled_logits(monkeypatch, policy, torch.randn(64, policy.cond_dim), data,
+                                           lambda x_t: fixed)
     x1 = policy.tokenizer.encode(data)
-    assert torch.equal(seen["x_t"][fixed], x1[fixed])  # the known tokens are the truth in x_t
+    assert torch.equal(x_t[fixed], x1[fixed])  # the known tokens are the truth in x_t
     assert losses[0] == pytest.approx(losses[1], rel=1e-6)  # and their logits do not enter the loss
 
 
@@ -339,19 +345,9 @@ def test_loss_on_masked_counts_the_mask_tokens_only(monkeypatch, label_sigma):
         policy = small_policy(vocab=16, source="mask", loss="ce", label_sigma=label_sigma, loss_on=loss_on)
         policy.fit(data.numpy())
         cond = torch.randn(64, policy.cond_dim, generator=torch.Generator().manual_seed(1))
-        real, seen = policy.posterior_logits, {}
-
-        def spy(x_t, t, cond, table=None, spoil=False, real=real, seen=seen):
-            seen["x_t"] = x_t
-            logits = real(x_t, t, cond, table)
-            visible = (x_t != 16)[..., None]
-            return torch.where(visible, -logits * 100, logits) if spoil else logits
-
-        for spoil in (False, True):
-            monkeypatch.setattr(policy, "posterior_logits", lambda *a, spoil=spoil, spy=spy, **k: spy(*a, spoil=spoil, **k))
-            torch.manual_seed(0)
-            losses[loss_on, spoil] = float(policy.loss(cond, data).detach())
-        assert bool((seen["x_t"] == 16).any()) and bool((seen["x_t"] != 16).any())  # both kinds in the batch
+        (losses[loss_on, False], losses[loss_on, True]), x_t = loss_with_spoiled_logits(
+            monkeypatch, policy, cond, data, lambda x_t: x_t != 16)  # the visible tokens
+        assert bool((x_t == 16).any()) and bool((x_t != 16).any())  # both kinds in the batch
     assert losses["masked", False] == pytest.approx(losses["masked", True], rel=1e-6)  # visible logits left out
     assert losses["all", False] != pytest.approx(losses["all", True], rel=1e-3)  # the paper's loss counts them
 

@@ -88,10 +88,9 @@ def test_adamw_runs_fused_and_a_resumed_run_keeps_the_implementation_it_was_save
                   progress=False)
     out = tmp_path / "run"
     train(TrainConfig(out=str(out), steps=3, **common))
-    _, meta = load_weights(out / "train_state.safetensors")
+    state, meta = load_weights(out / "train_state.safetensors")
     assert meta["optimizer"]["param_groups"][0]["fused"] is True
     # a run saved before the fused default (the group says None) continues on the per-tensor loop
-    state, meta = load_weights(out / "train_state.safetensors")
     meta["optimizer"]["param_groups"][0]["fused"] = None
     save_weights(out / "train_state.safetensors", state, meta)
     train(TrainConfig(out=str(out), steps=6, resume=True, **common))
