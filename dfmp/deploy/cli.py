@@ -77,6 +77,10 @@ def eval_cmd(
     as_json: bool = typer.Option(False, "--json", help='Print {"success_rate", "episodes", "ci95", "modes", ...} only.'),
     compare: bool = typer.Option(False, "--compare", help="Run the same episodes with prefix and with replace switching "
                                  "(replace and ensemble for a policy without prefix support): success and boundary jerk."),
+    against: Path = typer.Option(None, "--against", help="A saved dfmp eval --json output of another checkpoint or "
+                                 "setting on the same --episodes and --seed: also print this run's success minus "
+                                 "that one's, paired episode by episode, with its 95% interval (a paired interval "
+                                 "can separate two runs whose own intervals overlap)."),
     video: Path = typer.Option(None, "--video", help="Write mp4s of the first episodes to this folder."),
     device: str = typer.Option("cpu", "--device", help="torch device for inference (cpu, cuda)."),
     threads: int = typer.Option(1, "--threads", help="torch CPU threads (batch-1 inference: 1 is fastest on a busy CPU)."),
@@ -86,7 +90,8 @@ def eval_cmd(
 ) -> None:
     """Evaluate a checkpoint lock-step on its sim task: success rate with a Wilson 95% interval.
 
-    Example: [bold]dfmp eval --checkpoint runs/demo/run --episodes 50 --seed 0 --json[/bold]
+    Example: [bold]dfmp eval --checkpoint runs/demo/run --episodes 50 --seed 0 --json > a.json[/bold], then
+    [bold]dfmp eval --checkpoint runs/other --episodes 50 --seed 0 --against a.json[/bold]
     """
     from rich.progress import Progress
 
@@ -96,8 +101,11 @@ def eval_cmd(
     try:
         import torch
 
-        from dfmp.deploy.eval import EvalConfig, evaluate
+        from dfmp.deploy.eval import EvalConfig, evaluate, paired_against, read_outcomes
 
+        if against is not None and compare:
+            raise DfmpError("--against pairs one evaluation with a saved one; it does not combine with --compare")
+        other = read_outcomes(against) if against is not None else None  # a bad file fails before the episodes run
         if threads:
             torch.set_num_threads(threads)
         cfg = EvalConfig(task=task, robot=robot, episodes=episodes, seed=seed, latency_steps=latency_steps,
@@ -122,6 +130,7 @@ def eval_cmd(
                 both = compare_switching(policy, cfg, progress=step)
             else:
                 res = evaluate(policy, cfg, progress=step)
+                paired = paired_against(res, other, str(against)) if other is not None else None
     except DfmpError as e:
         raise fail(e) from None
     if compare:
@@ -133,7 +142,7 @@ def eval_cmd(
                        f"chunk boundaries {r.jerk_boundary:.1f} rad/s³ (interior {r.jerk_interior:.1f})")
         return
     if as_json:
-        typer.echo(json.dumps(res.to_json()))
+        typer.echo(json.dumps({**res.to_json(), **({"against": {"file": str(against), **paired}} if paired else {})}))
         return
     lo, hi = res.ci95
     typer.echo(f"success {res.success_rate:.1%} over {res.episodes} episodes (95% CI {lo:.1%} – {hi:.1%})")
@@ -144,6 +153,11 @@ def eval_cmd(
         typer.echo("failed episodes by the furthest stage reached: " + ", ".join(f"{k} {v}" for k, v in failed_at.items()))
     typer.echo(f"jerk at chunk boundaries {res.jerk_boundary:.1f} rad/s³ (interior {res.jerk_interior:.1f}), "
                f"switch={res.switch}, latency {res.latency_steps} steps, inference p50 {res.inference_ms_p50:.1f} ms")
+    if paired:
+        d, (plo, phi) = paired["difference"], paired["ci95"]
+        verdict = ("ahead" if plo > 0 else "behind" if phi < 0 else "not separated: the interval holds 0")
+        typer.echo(f"against {against}: {d:+.1%} (paired 95% CI {plo:+.1%} – {phi:+.1%}; {paired['only_this']} episodes "
+                   f"only this run passed, {paired['only_other']} only the other): {verdict}")
 
 
 def deploy_cmd(

@@ -24,11 +24,12 @@ span holds a chunk switch (``jerk_boundary``), and the mean over the ticks whose
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -90,6 +91,44 @@ def paired_difference_interval(first: Sequence[bool], second: Sequence[bool],
     lower = delta - math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2))
     upper = delta + math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2))
     return delta, max(-1.0, lower), min(1.0, upper)
+
+
+def read_outcomes(path: str | os.PathLike[str]) -> list[tuple[int, bool]]:
+    """(seed, success) per episode from a saved ``dfmp eval --json`` output (:meth:`EvalResult.to_json`).
+
+    Raises DeployError naming the file and what is wrong with it (missing, not JSON, no ``per_episode`` rows:
+    written by ``--compare`` or by a version before the rows were saved)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise DeployError(f"{path}: no such file (save one with dfmp eval ... --json > {path})") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise DeployError(f"{path}: not a dfmp eval --json output ({e})") from None
+    rows = doc.get("per_episode") if isinstance(doc, dict) else None
+    if not isinstance(rows, list) or not rows:
+        raise DeployError(f"{path}: has no per_episode rows; it must be the output of one dfmp eval --json "
+                          f"(not --compare), by this version")
+    try:
+        return [(int(r["seed"]), bool(r["success"])) for r in rows]
+    except (KeyError, TypeError, ValueError):
+        raise DeployError(f"{path}: a per_episode row has no seed and success: {rows[0]!r:.120}") from None
+
+
+def paired_against(result: EvalResult, other: Sequence[tuple[int, bool]], name: str = "the other run") -> dict[str, Any]:
+    """``result``'s success minus ``other``'s (:func:`read_outcomes`), paired episode by episode, with the 95 %
+    interval of :func:`paired_difference_interval`: ``{"difference", "ci95", "episodes", "only_this", "only_other"}``.
+
+    Raises DeployError unless both ran the same episode seeds (the same ``--episodes`` and ``--seed``)."""
+    mine = [(e.seed, bool(e.success)) for e in result.per_episode]
+    if [s for s, _ in mine] != [s for s, _ in other]:
+        raise DeployError(f"{name} ran other episodes ({len(other)} from seed {other[0][0] if other else '-'}) than this "
+                          f"evaluation ({len(mine)} from seed {mine[0][0] if mine else '-'}): pass the same --episodes "
+                          f"and --seed to pair them")
+    first, second = [ok for _, ok in mine], [ok for _, ok in other]
+    delta, lo, hi = paired_difference_interval(first, second)
+    return {"difference": delta, "ci95": [round(lo, 4), round(hi, 4)], "episodes": len(mine),
+            "only_this": sum(x and not y for x, y in zip(first, second)),
+            "only_other": sum(y and not x for x, y in zip(first, second))}
 
 
 @dataclass(frozen=True)
@@ -206,7 +245,8 @@ class EvalResult:
         return {s: got[s] for s in ("none", *self.stages) if got[s]}
 
     def to_json(self) -> dict[str, Any]:
-        """``{"success_rate", "episodes", "ci95", "modes", ...}``; exact floats so runs can be compared."""
+        """``{"success_rate", "episodes", "ci95", "modes", ..., "per_episode"}``; exact floats so runs can be compared,
+        and one row per episode (its seed, success, mode, stage, jerk) so two evaluations on the same seeds pair up."""
         return {
             "success_rate": self.success_rate,
             "episodes": self.episodes,
@@ -219,6 +259,7 @@ class EvalResult:
             "robot_path": self.robot_path,
             "inference_ms_p50": self.inference_ms_p50,
             **({"failed_at": self.failed_at()} if self.stages else {}),
+            "per_episode": [asdict(e) for e in self.per_episode],
         }
 
 

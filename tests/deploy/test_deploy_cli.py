@@ -42,6 +42,38 @@ def test_eval_json(avoid_run):
     assert eased["switch"] == "prefix" and eased["jerk_boundary_rad_s3"] != out["jerk_boundary_rad_s3"]
 
 
+def test_eval_against_pairs_the_run_with_a_saved_one_episode_by_episode(avoid_run, tmp_path):
+    args = ["eval", "--checkpoint", str(avoid_run), "--episodes", "2", "--max-steps", "12", "--seed", "3"]
+    res = runner.invoke(build_app(), [*args, "--json"])
+    assert res.exit_code == 0, res.output
+    saved = json.loads(res.stdout.strip().splitlines()[-1])
+    rows = saved["per_episode"]
+    assert len(rows) == 2 and len({r["seed"] for r in rows}) == 2
+    # the saved run differs from this one in episode 0 only: the difference is +1/2 or -1/2, by its sign
+    rows[0]["success"] = not rows[0]["success"]
+    (tmp_path / "a.json").write_text(json.dumps(saved))
+    res = runner.invoke(build_app(), [*args, "--json", "--against", str(tmp_path / "a.json")])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    mine = out["per_episode"][0]["success"]
+    assert out["against"]["difference"] == (0.5 if mine else -0.5)
+    assert (out["against"]["only_this"], out["against"]["only_other"]) == ((1, 0) if mine else (0, 1))
+    lo, hi = out["against"]["ci95"]
+    assert -1 <= lo < out["against"]["difference"] < hi <= 1
+    res = runner.invoke(build_app(), [*args, "--against", str(tmp_path / "a.json")])
+    assert res.exit_code == 0 and f"against {tmp_path / 'a.json'}: {'+' if mine else '-'}50.0%" in res.output, res.output
+    assert "not separated" in res.output
+    # other episodes, another kind of file, no file, with --compare: one clear line each
+    res = runner.invoke(build_app(), [*args[:-1], "4", "--against", str(tmp_path / "a.json")])
+    assert res.exit_code == 2 and "ran other episodes" in res.output and "--seed" in res.output, res.output
+    (tmp_path / "b.json").write_text(json.dumps({"prefix": saved}))
+    for bad, why in ((tmp_path / "b.json", "has no per_episode rows"), (tmp_path / "nope.json", "no such file")):
+        res = runner.invoke(build_app(), [*args, "--against", str(bad)])
+        assert res.exit_code == 2 and why in res.output and str(bad) in res.output and "Traceback" not in res.output
+    res = runner.invoke(build_app(), [*args, "--compare", "--against", str(tmp_path / "a.json")])
+    assert res.exit_code == 2 and "does not combine with --compare" in res.output
+
+
 def test_errors_are_one_red_line(avoid_run, tmp_path):
     res = runner.invoke(build_app(), ["eval", "--checkpoint", str(tmp_path / "nope"), "--episodes", "1"])
     assert res.exit_code == 2 and "error:" in res.output and "Traceback" not in res.output

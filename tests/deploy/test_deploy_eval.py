@@ -94,7 +94,8 @@ def test_same_seed_same_result_and_json_shape(avoid_policy):
     assert a.per_episode == b.per_episode
     assert [r.seed for r in a.per_episode] == [r.seed for r in b.per_episode]
     j = a.to_json()
-    assert set(j) >= {"success_rate", "episodes", "ci95", "modes"} and j["episodes"] == 2
+    assert set(j) >= {"success_rate", "episodes", "ci95", "modes", "per_episode"} and j["episodes"] == 2
+    assert [(e["seed"], e["success"], e["chunks"]) for e in j["per_episode"]] == [(r.seed, r.success, r.chunks) for r in a.per_episode]
     assert all(r.chunks == 3 for r in a.per_episode)  # ticks 0, 8, 16 with T_a = 8
     other = evaluate(avoid_policy, EvalConfig(episodes=2, seed=6, max_steps=24))
     assert [r.seed for r in other.per_episode] != [r.seed for r in a.per_episode]
