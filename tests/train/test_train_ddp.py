@@ -25,3 +25,18 @@ def test_torchrun_two_cpu_processes_gloo(tmp_path):
     assert done[0]["world_size"] == 2 and done[0]["ddp_in_sync"] is True
     assert load_config(out)["train"]["world_size"] == 2
     assert (out / "model.safetensors").exists()
+
+
+def test_torchrun_refuses_a_minutes_budget_with_the_reason(tmp_path):
+    """Each rank would plan its own total from its own step rate, so ``--minutes`` under torchrun is refused."""
+    data = write_bimodal(tmp_path / "d.zarr", episodes=4, length=24)
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "dfmp.train.train_cli", "--dataset", str(data), "--out", str(out), "--policy", "flow",
+           "--preset", "tiny", "--minutes", "1", "--batch-size", "8", "--device", "cpu", "--threads", "1",
+           "--no-progress"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    assert proc.returncode != 0, proc.stdout[-2000:]
+    assert "under torchrun pass --steps" in proc.stdout + proc.stderr, proc.stderr[-4000:]
+    assert not out.exists()  # a refused fresh run leaves no folder behind
