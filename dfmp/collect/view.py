@@ -313,10 +313,34 @@ def start_server(name: str, host: str, port: int, context: Any) -> Any:
 
     if not 0 <= port <= 65535:
         raise ViewError(f"the live view's port must be in 0..65535, got {port}")
+    _quiet_sdk_logs_at_exit()
     try:
         return foxglove.start_server(name=name, host=host, port=port, context=context)
     except RuntimeError as e:
         raise ViewError(f"the live view cannot listen on {host}:{port} ({e}); choose another port (0 = a free one)") from None
+
+
+_exit_hook: list[Callable[[], None]] = []
+
+
+def _quiet_sdk_logs_at_exit() -> None:
+    """Stop the foxglove SDK forwarding its Rust log records to Python ``logging`` when the interpreter exits.
+
+    The SDK logs from its own runtime's threads, each record taking the GIL; one that comes while the
+    interpreter finalizes (a client's disconnect, the server's shutdown) makes CPython end that thread
+    with ``pthread_exit``, whose unwinding the runtime's task guard catches, and the process aborts
+    ("FATAL: exception not rethrown", exit -6) after its work is done (2 of 15 ``dfmp replay --real --view``
+    runs on a loaded 2-core host). ``atexit`` runs before finalization, while a thread may still take the GIL."""
+    if _exit_hook:
+        return
+    import atexit
+
+    from foxglove import _foxglove_py
+
+    stop = getattr(_foxglove_py, "disable_logging", None)  # the SDK's own switch ("Stop forwarding SDK logs")
+    if stop is not None:
+        _exit_hook.append(stop)
+        atexit.register(stop)
 
 
 def run_view(config: ViewConfig, stop: threading.Event | None = None, ready: Any = None) -> dict[str, int]:

@@ -196,6 +196,27 @@ def test_view_arguments_are_checked_in_one_line(tmp_path):
         assert res.exit_code == 2 and msg in res.output and "Traceback" not in res.output, res.output
 
 
+def test_a_view_stops_the_sdks_log_forwarding_before_the_interpreter_finalizes(monkeypatch):
+    """The SDK's Rust threads log through Python's logging (taking the GIL); one that logs while the interpreter
+    finalizes aborts the process (exit -6), so the first server registers the SDK's own switch-off with atexit."""
+    import atexit
+
+    import foxglove
+    from foxglove import _foxglove_py
+
+    from dfmp.collect import view
+
+    registered = []
+    monkeypatch.setattr(atexit, "register", lambda fn, *a, **k: registered.append(fn) or fn)
+    monkeypatch.setattr(view, "_exit_hook", [])
+    servers = [view.start_server("test", "127.0.0.1", 0, foxglove.Context()) for _ in range(2)]
+    try:
+        assert registered == [_foxglove_py.disable_logging]  # once per process, however many views
+    finally:
+        for server in servers:
+            server.stop()
+
+
 @pytest.mark.timeout(240)
 def test_background_view_behind_collect_view_serves_the_live_bus(tmp_path, private_bus, child_env):
     from dfmp.collect.view import background_view
