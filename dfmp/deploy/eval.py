@@ -127,8 +127,8 @@ def paired_against(result: EvalResult, other: Sequence[tuple[int, bool]], name: 
     first, second = [ok for _, ok in mine], [ok for _, ok in other]
     delta, lo, hi = paired_difference_interval(first, second)
     return {"difference": delta, "ci95": [round(lo, 4), round(hi, 4)], "episodes": len(mine),
-            "only_this": sum(x and not y for x, y in zip(first, second)),
-            "only_other": sum(y and not x for x, y in zip(first, second))}
+            "only_this": sum(x and not y for x, y in zip(first, second, strict=True)),
+            "only_other": sum(y and not x for x, y in zip(first, second, strict=True))}
 
 
 @dataclass(frozen=True)
