@@ -220,6 +220,25 @@ class InferenceResult:
     prefix_steps: int = 0
 
 
+def tcp_kinematics(policy: Any) -> Any:
+    """The robot's :class:`~dfmp.robots.kinematics.Kinematics` when ``policy`` takes TCP positions (``ee_dim`` > 0,
+    trained with ``--tcp``), else None; refuses a checkpoint whose TCP input does not fit its robot's arms."""
+    ee_dim = int(getattr(policy, "ee_dim", 0) or 0)
+    if not ee_dim:
+        return None
+    from dfmp.robots.kinematics import Kinematics
+    from dfmp.robots.spec import get_robot_spec
+
+    robot = getattr(policy, "robot", None)
+    if robot is None:
+        raise IncompatibleCheckpointError("the checkpoint takes TCP positions (--tcp) but does not say which robot's")
+    spec = get_robot_spec(robot)
+    if ee_dim != 3 * spec.n_arms:
+        raise IncompatibleCheckpointError(f"the checkpoint takes {ee_dim} TCP coordinates, the {robot} has "
+                                          f"{spec.n_arms} arm(s) (3 each)")
+    return Kinematics(spec)
+
+
 class PolicyRunner:
     """Calls a policy on observation windows and stamps its chunks (see the module docstring).
 
@@ -245,6 +264,18 @@ class PolicyRunner:
         self._seq = 0
         self.counters: Counter[str] = Counter()
         self.latencies_s: deque[float] = deque(maxlen=10_000)
+        self._kinematics = tcp_kinematics(policy)
+
+    def _policy_input(self, window: ObsWindow) -> dict[str, np.ndarray]:
+        """The window as the policy takes it: with each arm's TCP position (``ee_xyz``, (T_o, 3·n_arms) [m], the
+        forward kinematics of the window's joints) when the policy was trained with ``--tcp``."""
+        obs = window.as_policy_input()
+        if self._kinematics is not None:
+            from dfmp.train.data.dataset import EE_KEY
+
+            n = self._kinematics.spec.n_joints
+            obs[EE_KEY] = np.stack([self._kinematics.fk(s[:n])[:, :3].reshape(-1) for s in window.state]).astype(np.float32)
+        return obs
 
     def _generator(self, seed: int) -> Any:
         import torch
@@ -282,7 +313,7 @@ class PolicyRunner:
                 known = prefix.known_steps
         t0 = time.perf_counter()
         try:
-            actions = self.policy.predict(window.as_policy_input(), self.generator, **kw)
+            actions = self.policy.predict(self._policy_input(window), self.generator, **kw)
         except DfmpError as e:
             raise DeployError(f"inference failed: {e}") from None
         latency = time.perf_counter() - t0

@@ -6,7 +6,8 @@
     execute = chunk[policy.action_start : policy.action_start + policy.shapes.T_a]
 
 ``state_window`` is (T_o, D_o) float in robot units, oldest first; each ``images/<cam>`` is
-(T_o, H, W, 3) uint8. Row ``action_start = T_o - 1`` of the chunk is the action for the latest
+(T_o, H, W, 3) uint8; a policy trained with ``--tcp`` (:attr:`InferencePolicy.ee_dim` > 0) also takes ``ee_xyz``
+(T_o, 3·n_arms), each arm's TCP position [m] (:class:`dfmp.deploy.runner.PolicyRunner` computes it from the joints). Row ``action_start = T_o - 1`` of the chunk is the action for the latest
 observation. ``dtype="bf16"`` stores the U-Net's convolution weights in bfloat16 (half the bytes
 read per step, which is what batch-1 latency on a CPU is bound by); ``dtype="int8"`` keeps an int8 copy
 of them with one scale per output channel (a quarter of the bytes; CPU only) and multiplies in integers with
@@ -28,6 +29,7 @@ import numpy as np
 import torch
 
 from dfmp.train import checkpoint as ckpt
+from dfmp.train.data.dataset import EE_KEY
 from dfmp.train.data.normalizer import MinMaxNormalizer
 from dfmp.train.errors import TrainError
 from dfmp.train.networks.unet1d import (
@@ -209,6 +211,11 @@ class InferencePolicy:
         return self.shapes.action_start
 
     @property
+    def ee_dim(self) -> int:
+        """Width of the TCP-position input ``ee_xyz`` (3 per arm; 0: the policy does not take it)."""
+        return int(self.policy.obs_encoder.ee_dim)
+
+    @property
     def robot(self) -> str | None:
         return self.config.get("robot")
 
@@ -240,6 +247,14 @@ class InferencePolicy:
             raise TrainError("obs_window['state'] holds NaN or Inf")
         norm = self.normalizers["state"].normalize(state.astype(np.float32))
         obs = {"state": torch.from_numpy(norm)[None].to(self.device)}
+        if self.ee_dim:
+            ee = np.asarray(obs_window[EE_KEY], dtype=np.float32) if EE_KEY in obs_window else None
+            if ee is None or ee.shape != (s.T_o, self.ee_dim):
+                raise TrainError(f"obs_window[{EE_KEY!r}] must be ({s.T_o}, {self.ee_dim}): this policy is conditioned on "
+                                 f"each arm's TCP position [m] (trained with --tcp), got {None if ee is None else ee.shape}")
+            if not np.isfinite(ee).all():
+                raise TrainError(f"obs_window[{EE_KEY!r}] holds NaN or Inf")
+            obs[EE_KEY] = torch.from_numpy(self.normalizers[EE_KEY].normalize(ee))[None].to(self.device)
         for cam in s.cameras:
             key = f"images/{cam}"
             img = obs_window.get(key)
@@ -315,6 +330,9 @@ class InferencePolicy:
         t0 = time.perf_counter()
         s = self.shapes
         window = {"state": np.tile(self.neutral_state(), (s.T_o, 1)).astype(np.float32)}
+        if self.ee_dim:
+            ee = self.normalizers[EE_KEY]
+            window[EE_KEY] = np.tile(((ee.min + ee.max) / 2).cpu().numpy(), (s.T_o, 1)).astype(np.float32)
         for cam in s.cameras:
             window[f"images/{cam}"] = np.zeros((s.T_o, *s.image_size, 3), np.uint8)
         for i in range(runs):

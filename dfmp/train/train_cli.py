@@ -48,6 +48,9 @@ def train_command(
     set_: list[str] = typer.Option(None, "--set", help='Extra policy config, KEY=JSON (e.g. --set loss=\'"ce"\').'),
     privileged: bool = typer.Option(False, "--privileged", help="Camera runs: also condition on the sim's object "
                                     "state (no real robot has it); default cameras + proprioception only."),
+    tcp: bool = typer.Option(False, "--tcp", help="Also condition on each arm's TCP position (the dataset's "
+                             "data/ee_pose; at deploy computed from the observed joints): end-effector targets become "
+                             "a near-linear function of the input. With --resume, the run's choice."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     until: int = typer.Option(None, "--until", help="Stop at this step (checkpointed); continue later with --resume."),
     threads: int = typer.Option(None, "--threads", help="torch CPU threads (default: torch's choice)."),
@@ -70,6 +73,7 @@ def train_command(
             steps=steps, batch_size=batch_size, lr=lr, obs_noise=obs_noise, device=device, seed=seed, val_fraction=val_fraction,
             resume=resume, checkpoint_every=checkpoint_every, cameras=tuple(camera) if camera else None,
             policy_overrides=overrides, progress=progress, until=until, privileged=privileged, minutes=minutes,
+            tcp=tcp,
         )
         if threads is not None and threads < 1:
             raise DfmpError(f"--threads must be >= 1, got {threads}")

@@ -131,6 +131,9 @@ class TrainConfig:
     """Camera runs: also condition on the sim's object state (``data/object_state``), which no real
     robot has. By default a camera run sees its cameras and proprioception only; a run without
     cameras always takes the object state (see :mod:`dfmp.train.data.dataset`)."""
+    tcp: bool = False
+    """Also condition on each arm's TCP position (the store's ``data/ee_pose`` xyz; at inference the deploy layer
+    computes it from the observed joints): the policy's ``obs_encoder.ee_dim`` (with ``resume``, the run's)."""
 
     def __post_init__(self) -> None:
         """Refuse every out-of-range value before a folder is created or a tensor allocated."""
@@ -303,6 +306,7 @@ class _Run:
             self.minutes = saved["train"].get("minutes")
             # runs saved before the flag trained on the whole data/state
             privileged = bool(saved["train"].get("privileged", True))
+            tcp = int(saved["policy_config"].get("obs_encoder", {}).get("ee_dim", 0)) > 0
         else:
             self.preset, norms = cfg.resolved_preset(), None
             if cfg.minutes is not None:
@@ -311,10 +315,11 @@ class _Run:
             self.minutes = cfg.minutes
             self.policy_name, seed, val_fraction = cfg.policy or "dfmp", cfg.seed, cfg.val_fraction
             privileged = cfg.privileged
+            tcp = cfg.tcp
         p = self.preset
         self.seed, self.val_fraction = seed, val_fraction
         self.data = SequenceDataset(cfg.dataset, p.T_o, p.T_p, p.T_a, p.cameras, val_fraction, seed, norms,
-                                    privileged=privileged, aux_object=bool(p.cameras) and p.aux_object > 0)
+                                    privileged=privileged, aux_object=bool(p.cameras) and p.aux_object > 0, tcp=tcp)
         self.shapes = PolicyShapes(self.data.obs_dim, self.data.action_dim, p.T_o, p.T_p, p.T_a,
                                    p.cameras, tuple(self.data.image_size))
         torch.manual_seed(seed)
@@ -322,6 +327,11 @@ class _Run:
             policy_config = saved["policy_config"]
         else:
             policy_config = preset_policy_config(self.policy_name, p, cfg.policy_overrides, self.data.aux_dim)
+            enc = dict(policy_config.get("obs_encoder", {}))
+            if "ee_dim" in enc:
+                raise TrainError("obs_encoder.ee_dim is set by --tcp (from the dataset's arms), not by --set")
+            if self.data.ee_dim:
+                policy_config["obs_encoder"] = {**enc, "ee_dim": self.data.ee_dim}
         vocab = policy_config.get("vocab_size")
         if isinstance(vocab, int | float) and not 2 <= vocab <= MAX_VOCAB:
             raise TrainError(f"vocab_size must be >= 2 and <= {MAX_VOCAB}, got {vocab!r}")

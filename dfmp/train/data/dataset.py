@@ -17,6 +17,12 @@ and always takes the whole ``data/state``. :func:`state_columns` does the split 
 ``aux_object=True`` adds ``obs["aux/object_state"]`` (B, T_o, D_obj) float32, the normalized object state,
 to every batch: a training-only target for the image encoder's auxiliary head (the policy is not
 conditioned on it; see :mod:`dfmp.train.networks.obs_encoder`).
+
+``tcp=True`` adds ``obs["ee_xyz"]`` (B, T_o, 3·n_arms) float32, each arm's TCP position [m] normalized: the xyz
+columns of the store's ``data/ee_pose`` (what the robot recorded: its node's forward kinematics of the joints). A
+policy conditioned on it sees where its hands are as an input, instead of learning the forward kinematics of the
+joint angles; at inference the deploy layer computes the same positions from the observed joints
+(:class:`dfmp.deploy.runner.PolicyRunner`).
 """
 
 from __future__ import annotations
@@ -57,6 +63,18 @@ PRIVILEGED = "object_state"
 """Name of the sim-only object-state feature (the last columns of ``data/state``)."""
 AUX_KEY = "aux/object_state"
 """Batch key of the auxiliary object-state target (``ObsEncoder.AUX_KEY``)."""
+EE_KEY = "ee_xyz"
+"""Batch key (and normalizer name) of the TCP-position input (``ObsEncoder.EE_KEY``)."""
+EE_POSE = "ee_pose"
+"""The store's end-effector poses, (N, 7·n_arms): per arm xyz [m] + wxyz."""
+
+
+def tcp_positions(ee_pose: np.ndarray) -> np.ndarray:
+    """(N, 7·n_arms) poses (per arm xyz [m] + wxyz) -> (N, 3·n_arms) positions: each arm's xyz, arms in order."""
+    ee = np.asarray(ee_pose)
+    if ee.ndim != 2 or ee.shape[1] == 0 or ee.shape[1] % 7:
+        raise DatasetError(f"data/{EE_POSE} must be (N, 7 x arms), per arm xyz + wxyz, got {ee.shape}")
+    return ee.reshape(len(ee), -1, 7)[:, :, :3].reshape(len(ee), -1).astype(np.float32)
 
 
 def state_columns(buffer: ReplayBuffer, privileged: bool) -> tuple[int, tuple[str, ...]]:
@@ -92,6 +110,7 @@ class Split:
     images: dict[str, np.ndarray]
     T_o: int
     aux: np.ndarray | None = None
+    ee: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.sampler)
@@ -105,6 +124,8 @@ class Split:
             obs[f"images/{cam}"] = torch.from_numpy(arr[obs_win]).to(device)
         if self.aux is not None:
             obs[AUX_KEY] = torch.from_numpy(self.aux[obs_win]).to(device)
+        if self.ee is not None:
+            obs[EE_KEY] = torch.from_numpy(self.ee[obs_win]).to(device)
         return obs, torch.from_numpy(self.action[win]).to(device)
 
     def random_batch(self, batch_size: int, generator: torch.Generator, device: torch.device | str = "cpu"):
@@ -133,6 +154,7 @@ class SequenceDataset:
         privileged: also condition a camera run on the sim's object state (see the module doc); runs
             without cameras always do.
         aux_object: give batches the normalized object state as an auxiliary training target (module doc).
+        tcp: give batches each arm's normalized TCP position from ``data/ee_pose`` as an input (module doc).
     """
 
     def __init__(
@@ -147,9 +169,11 @@ class SequenceDataset:
         normalizers: dict[str, MinMaxNormalizer] | None = None,
         privileged: bool = False,
         aux_object: bool = False,
+        tcp: bool = False,
     ) -> None:
         self.path = Path(path)
-        with_keys = [k for k in ("robot_q", PRIVILEGED) if k in _data_keys(path)]
+        keys = _data_keys(path)
+        with_keys = [k for k in ("robot_q", PRIVILEGED, *((EE_POSE,) if tcp else ())) if k in keys]
         self.buffer: ReplayBuffer = load_replay(path, ("action", "state", *with_keys, *(f"images_{c}" for c in cameras)))
         self.privileged = bool(privileged or not cameras)
         n_state, self.state_features = state_columns(self.buffer, self.privileged)
@@ -171,6 +195,19 @@ class SequenceDataset:
                 self.normalizers[PRIVILEGED] = MinMaxNormalizer.fit(obj)
             aux = self.normalizers[PRIVILEGED].normalize(obj).astype(np.float32)
         self.aux_dim = 0 if aux is None else aux.shape[1]
+        ee = None
+        if tcp:
+            if EE_POSE not in self.buffer.data:
+                raise DatasetError(f"a TCP-position input (--tcp) needs data/{EE_POSE} (the end-effector poses a "
+                                   f"recording keeps); {str(path)!r} has none")
+            xyz = tcp_positions(self.buffer.data[EE_POSE])
+            if not np.isfinite(xyz).all():
+                raise DatasetError(f"data/{EE_POSE} in {str(path)!r} holds NaN or Inf")
+            if EE_KEY not in self.normalizers:
+                self.normalizers[EE_KEY] = MinMaxNormalizer.fit(xyz)
+            ee = self.normalizers[EE_KEY].normalize(xyz).astype(np.float32)
+        self.ee_dim = 0 if ee is None else ee.shape[1]
+        """Width of the TCP-position input (3 per arm), 0 without ``tcp``."""
         images = {c: self.buffer.require(f"images_{c}") for c in cameras}
         for cam, arr in images.items():
             if arr.dtype != np.uint8 or arr.ndim != 4 or arr.shape[-1] != 3:
@@ -183,7 +220,7 @@ class SequenceDataset:
         ends = self.buffer.episode_ends
 
         def split(eps: np.ndarray) -> Split:
-            return Split(SequenceSampler(ends, eps, T_o, T_p, T_a), norm_state, norm_action, images, T_o, aux)
+            return Split(SequenceSampler(ends, eps, T_o, T_p, T_a), norm_state, norm_action, images, T_o, aux, ee)
 
         self.train, self.val = split(train_eps), split(val_eps)
         if len(self.train) == 0:

@@ -3,8 +3,9 @@
 Observation dict (normalized state, raw images), as every policy receives it:
     ``"state"``:         (B, T_o, D_o) float, normalized to [-1, 1]
     ``"images/<cam>"``:  (B, T_o, H, W, 3) uint8, one entry per camera in ``PolicyShapes.cameras``
+    ``"ee_xyz"``:        (B, T_o, ee_dim) float, normalized, each arm's TCP position (only with ``ee_dim`` > 0)
 
-Per step, the state goes through an identity or an MLP, each camera through its own conv backbone
+Per step, the state (with the TCP positions appended, when the encoder has ``ee_dim``) goes through an identity or an MLP, each camera through its own conv backbone
 (the paper's ResNet-18 with GroupNorm instead of BatchNorm, or a three-layer CNN that trains on a
 CPU), a spatial-softmax keypoint head, random crop while training and centre crop at evaluation;
 the per-step features are concatenated over T_o.
@@ -174,13 +175,18 @@ class ObsEncoder(nn.Module):
     ``backbone`` (``"resnet18"``, the paper's, or ``"small_cnn"``, the CPU one), ``cnn_width`` (16, the
     small CNN's first layer), ``crop_ratio`` (0.9), ``num_kp`` (32), ``image_feat`` (64), ``keypoint_head`` (``"linear_relu"`` when
     absent, as older checkpoints; presets write ``"linear"``, see :class:`CameraEncoder`), ``aux_dim`` (0:
-    none; else the width of the auxiliary target, see the module docstring) and ``aux_weight`` (1.0).
+    none; else the width of the auxiliary target, see the module docstring), ``aux_weight`` (1.0) and ``ee_dim``
+    (0: none; else 3 per arm: the TCP positions ``obs["ee_xyz"]`` are appended to each step's state before the state
+    MLP, so a target written in TCP coordinates is a near-linear function of the input rather than of the joints'
+    forward kinematics; set by ``dfmp train --tcp``).
     """
 
     ALLOWED = frozenset({"state_hidden", "backbone", "cnn_width", "crop_ratio", "num_kp", "image_feat", "aux_dim",
-                         "aux_weight", "keypoint_head"})
+                         "aux_weight", "keypoint_head", "ee_dim"})
     AUX_KEY = "aux/object_state"
     """Observation key of the auxiliary target, (B, T_o, aux_dim) normalized; only training batches carry it."""
+    EE_KEY = "ee_xyz"
+    """Observation key of the TCP positions, (B, T_o, ee_dim) normalized (with ``ee_dim`` > 0)."""
 
     def __init__(self, obs_dim: int, T_o: int, cameras: tuple[str, ...], image_size: tuple[int, int], config: dict):
         super().__init__()
@@ -188,7 +194,10 @@ class ObsEncoder(nn.Module):
         if unknown:
             raise TrainError(f"unknown obs_encoder config keys {sorted(unknown)}; allowed: {sorted(self.ALLOWED)}")
         self.obs_dim, self.T_o, self.cameras = obs_dim, T_o, tuple(cameras)
-        self.state = StateEncoder(obs_dim, tuple(config.get("state_hidden", ())))
+        self.ee_dim = int(config.get("ee_dim", 0))
+        if self.ee_dim < 0 or self.ee_dim % 3:
+            raise TrainError(f"ee_dim is 3 TCP coordinates per arm (0: none), got {self.ee_dim}")
+        self.state = StateEncoder(obs_dim + self.ee_dim, tuple(config.get("state_hidden", ())))
         self.cams = nn.ModuleDict({cam: make_camera_encoder(image_size, config) for cam in self.cameras})
         per_step = self.state.out_dim + sum(c.out_dim for c in self.cams.values())
         self.out_dim = T_o * per_step
@@ -221,10 +230,17 @@ class ObsEncoder(nn.Module):
             got = None if state is None else tuple(state.shape)
             raise TrainError(f"obs['state'] must be (B, {self.T_o}, {self.obs_dim}), got {got}")
         b = state.shape[0]
+        if self.ee_dim:
+            ee = obs.get(self.EE_KEY)
+            if ee is None or tuple(ee.shape) != (b, self.T_o, self.ee_dim):
+                got = None if ee is None else tuple(ee.shape)
+                raise TrainError(f"obs[{self.EE_KEY!r}] (the TCP positions this policy is conditioned on) must be "
+                                 f"({b}, {self.T_o}, {self.ee_dim}), got {got}")
+            state = torch.cat([state, ee.to(state.dtype)], dim=-1)
         weight = next(self.state.parameters(), None)
         if weight is not None:
             state = state.to(weight.dtype)
-        feats = [self.state(state.reshape(b * self.T_o, self.obs_dim))]
+        feats = [self.state(state.reshape(b * self.T_o, self.obs_dim + self.ee_dim))]
         for cam, enc in self.cams.items():
             img = obs.get(f"images/{cam}")
             if img is None:
