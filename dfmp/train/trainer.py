@@ -365,8 +365,12 @@ class _Run:
         asked = {"policy": (cfg.policy, saved["policy"]), "tokenizer": (cfg.tokenizer, want.get("tokenizer")),
                  "vocab": (cfg.vocab, want.get("vocab_size"))}
         bad = [f"--{k} {a!r} (the run has {h!r})" for k, (a, h) in asked.items() if a is not None and h is not None and a != h]
-        bad += [f"--set {k}={v!r} (the run has {want.get(k)!r})" for k, v in cfg.policy_overrides.items()
-                if want.get(k) != v]
+        had_ee = int(want.get("obs_encoder", {}).get("ee_dim", 0))
+        saved_set = {**want, "obs_encoder": {k: v for k, v in want.get("obs_encoder", {}).items() if k != "ee_dim"}}
+        bad += [f"--set {k}={v!r} (the run has {saved_set.get(k)!r})" for k, v in cfg.policy_overrides.items()
+                if saved_set.get(k) != v]  # obs_encoder.ee_dim is --tcp's, not --set's
+        if cfg.tcp and not had_ee:
+            bad.append("--tcp (the run was trained without TCP positions)")
         train = saved.get("train", {})
         if cfg.preset is not None:
             had = train.get("preset_name")

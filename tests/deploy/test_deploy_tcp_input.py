@@ -97,6 +97,17 @@ def test_the_tcp_width_comes_from_the_flag_not_from_set(store, tmp_path):
                           device="cpu", progress=False, policy_overrides={"obs_encoder": {"ee_dim": 3}}))
 
 
+def test_a_tcp_run_resumes_with_its_own_command_line(store, tmp_path):
+    from dfmp.train import checkpoint as ckpt
+
+    kw = dict(dataset=str(store), out=str(tmp_path / "r"), policy="dfmp", preset="tiny", steps=4, device="cpu",
+              progress=False, val_fraction=0.0, tcp=True, policy_overrides={"obs_encoder": {"state_hidden": [16]}})
+    train(TrainConfig(**kw, until=2))
+    res = train(TrainConfig(**kw, resume=True))  # the same --set obs_encoder: its saved ee_dim is --tcp's, not a change
+    assert res.step == 4
+    assert ckpt.load_config(tmp_path / "r")["policy_config"]["obs_encoder"] == {"state_hidden": [16], "ee_dim": 3}
+
+
 def test_the_checkpoint_takes_tcp_positions_and_the_runner_computes_them_from_the_joints(tcp_policy):
     assert tcp_policy.ee_dim == 3 and tcp_policy.config["policy_config"]["obs_encoder"]["ee_dim"] == 3
     spec = get_robot_spec("ur5")
