@@ -498,3 +498,24 @@ def test_peak_order_keeps_the_weights_of_two_modes_where_the_draw_order_favours_
     assert zeros_share("draw") < 0.20
     with pytest.raises(TrainError, match="order must be one of"):
         flow.sample_tokens_confident(posterior, vocab, (1, k), order="value")
+
+
+@pytest.mark.parametrize("tau, lo, hi", [(0.0, 1.0, 1.0), (1.0, 0.8, 0.97), (50.0, 0.42, 0.58)])
+def test_the_choice_temperature_moves_the_first_choice_from_greedy_to_random(tau, lo, hi):
+    """The 5 sharp / 5 flat tokens of the test above: the first step keeps sharp ones always at choice temperature 0
+    (greedy), 89 % of the time at 1, and about half the time (the random order's share) at 50."""
+    vocab, k, rows = 8, 10, 1000
+    sharp = torch.zeros(k, dtype=torch.bool)
+    sharp[::2] = True
+    logits = torch.where(sharp[:, None], torch.nn.functional.one_hot(torch.arange(k) % vocab, vocab) * 20.0,
+                         torch.zeros(k, vocab))[None]
+    seen: list[torch.Tensor] = []
+
+    def posterior(x, t):
+        seen.append(x.clone())
+        return logits.expand(x.shape[0], -1, -1)
+
+    flow.sample_tokens_confident(posterior, vocab, (rows, k), steps=2, generator=torch.Generator().manual_seed(0),
+                                 choice_temperature=tau)
+    share = float((seen[1] != vocab)[:, sharp].sum()) / (2 * rows)
+    assert lo <= share <= hi, share

@@ -155,6 +155,7 @@ def test_config_json_is_never_written_with_nan(tmp_path):
     ({"min_p": float("nan")}, "min_p"),
     ({"decode_smooth": -1.0}, "decode_smooth is a Gaussian's σ"),
     ({"decode_smooth": float("nan")}, "finite"),
+    ({"choice_temperature": -1.0}, "choice_temperature scales the choice noise"),
 ])
 def test_sampling_settings_must_be_finite_and_bounded(short_run, setting, words):
     from dfmp.train.inference import InferencePolicy

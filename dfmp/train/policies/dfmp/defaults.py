@@ -30,11 +30,12 @@ DEFAULTS: dict = {
     "decode_window": "auto",
     "min_p": 0.1,
     "decode_smooth": 1.5,
+    "choice_temperature": 1.0,
 }
 
 SAMPLING_KEYS: frozenset[str] = frozenset({
     "flow_steps", "jump", "temperature", "last_argmax", "samples", "consensus", "unmask", "prefix_sigma",
-    "choice_anneal", "decode_window", "unmask_grid", "min_p", "decode_smooth",
+    "choice_anneal", "decode_window", "unmask_grid", "min_p", "decode_smooth", "choice_temperature",
 })
 """The keys of :data:`DEFAULTS` that change inference only (``dfmp eval|deploy --set``, ``InferencePolicy.set_sampling``)."""
 

@@ -381,6 +381,7 @@ def sample_tokens_confident(
     grid: str = "uniform",
     min_p: float = 0.0,
     order: str = "draw",
+    choice_temperature: float = 1.0,
 ) -> Tensor:
     """Confidence-ordered unmasking from the mask source (MaskGIT's order on the mixture path's schedule).
 
@@ -405,6 +406,9 @@ def sample_tokens_confident(
         choice_anneal: scale the Gumbel noise of step i by 1 - i / steps (MaskGIT's annealed choice temperature):
             the first tokens, which commit the chunk to a mode, are chosen in proportion to their probability,
             the last ones greedily.
+        choice_temperature: the scale of that Gumbel noise (1: chosen in proportion to p; MaskGIT uses 4.5): larger
+            makes the first steps' choice of positions closer to random (the CTMC's own order), so the positions
+            that split a chunk's modes are not all left for the last steps and drawn there together.
         record: optional (B, K, V) float32, filled in place with the logits each unmasked token was drawn from
             (for :meth:`~dfmp.train.tokenizers.Tokenizer.decode_local`); prefix rows are left as they were.
         grid: the steps' times, :data:`UNMASK_GRIDS` (``uniform``: t_i = i / steps).
@@ -445,7 +449,7 @@ def sample_tokens_confident(
         draw = _draw(logits, 0.0 if (last and last_argmax) else temperature, generator, min_p)  # (B, K)
         log_p = F.log_softmax(logits, dim=-1)
         conf = log_p.amax(dim=-1) if order == "peak" else log_p.gather(-1, draw.unsqueeze(-1)).squeeze(-1)
-        noise = _gumbel(conf.shape, generator, conf.device) * ((1.0 - i / steps) if choice_anneal else 1.0)
+        noise = _gumbel(conf.shape, generator, conf.device) * choice_temperature * ((1.0 - i / steps) if choice_anneal else 1.0)
         conf = (conf + noise).masked_fill(~masked, -math.inf)
         rank = conf.argsort(dim=-1, descending=True).argsort(dim=-1)  # 0 = the most confident masked draw
         keep = masked & (rank < need[:, None])

@@ -45,6 +45,8 @@ Config keys (all optional; unknown keys are refused):
     training row has the tokens of a random prefix of k in [1, T_p) steps clamped to the truth, as inpainting
     clamps the executed steps at inference; the loss then covers the other tokens only),
     ``choice_anneal`` (True: with confidence unmasking, anneal the choice noise to zero over the steps; the ablation's best rows),
+    ``choice_temperature`` (1.0: the scale of that choice noise; larger: the first positions unmasked closer to a random
+    choice, MaskGIT's choice temperature),
     ``unmask_grid`` ("uniform": with confidence unmasking, step i at t = i / n | "equal": at t = sqrt(i / n), the same
     number of tokens unmasked every step, :data:`~dfmp.train.policies.dfmp.flow.UNMASK_GRIDS`),
     ``decode_window`` ("auto": V // 8 bins for an ordinal tokenizer, else 0; 0: a token decodes to its bin; w > 0:
@@ -215,6 +217,9 @@ class DFMPPolicy(Policy):
         if cfg["loss_on"] == "masked" and cfg["source"] != "mask":
             raise TrainError(f"dfmp loss_on 'masked' counts the loss of mask tokens: it needs source 'mask', "
                              f"got {cfg['source']!r}")
+        if not 0 <= float(cfg["choice_temperature"]) < math.inf:  # NaN fails too
+            raise TrainError(f"dfmp choice_temperature scales the choice noise of confidence unmasking, a finite "
+                             f"number >= 0, got {cfg['choice_temperature']!r}")
         if cfg["unmask_grid"] not in flow.UNMASK_GRIDS:
             raise TrainError(f"dfmp unmask_grid is one of {flow.UNMASK_GRIDS}, got {cfg['unmask_grid']!r}")
         window = cfg["decode_window"]
@@ -380,7 +385,8 @@ class DFMPPolicy(Policy):
                                                 last_argmax, device=cond.device,
                                                 choice_anneal=bool(self.config["choice_anneal"]), record=record,
                                                 grid=self.config["unmask_grid"], min_p=float(self.config["min_p"]),
-                                                order=flow.ORDER_OF_UNMASK[self.unmask])
+                                                order=flow.ORDER_OF_UNMASK[self.unmask],
+                                                choice_temperature=float(self.config["choice_temperature"]))
         return flow.sample_tokens(
             logits_of, x0, n, generator, prefix, jump=self.config["jump"],
             temperature=temperature, last_argmax=last_argmax, record=record, min_p=float(self.config["min_p"]),
