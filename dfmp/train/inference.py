@@ -7,8 +7,8 @@
 
 ``state_window`` is (T_o, D_o) float in robot units, oldest first; each ``images/<cam>`` is
 (T_o, H, W, 3) uint8; a policy trained with ``--tcp`` (:attr:`InferencePolicy.ee_dim` > 0) also takes ``ee_xyz``
-(T_o, 3·n_arms), each arm's TCP position [m] (:class:`dfmp.deploy.runner.PolicyRunner` computes it from the joints). Row ``action_start = T_o - 1`` of the chunk is the action for the latest
-observation. ``dtype="bf16"`` stores the U-Net's convolution weights in bfloat16 (half the bytes
+(T_o, 3·n_arms), each arm's TCP position [m] (:class:`dfmp.deploy.runner.PolicyRunner` computes it from the
+joints). Row ``action_start = T_o - 1`` of the chunk is the action for the latest observation. ``dtype="bf16"`` stores the U-Net's convolution weights in bfloat16 (half the bytes
 read per step, which is what batch-1 latency on a CPU is bound by); ``dtype="int8"`` keeps an int8 copy
 of them with one scale per output channel (a quarter of the bytes; CPU only) and multiplies in integers with
 the GEMM inputs quantized per call (fbgemm; :mod:`dfmp.train.networks.int8`); normalization, FiLM and the

@@ -5,9 +5,9 @@ Observation dict (normalized state, raw images), as every policy receives it:
     ``"images/<cam>"``:  (B, T_o, H, W, 3) uint8, one entry per camera in ``PolicyShapes.cameras``
     ``"ee_xyz"``:        (B, T_o, ee_dim) float, normalized, each arm's TCP position (only with ``ee_dim`` > 0)
 
-Per step, the state (with the TCP positions appended, when the encoder has ``ee_dim``) goes through an identity or an MLP, each camera through its own conv backbone
-(the paper's ResNet-18 with GroupNorm instead of BatchNorm, or a three-layer CNN that trains on a
-CPU), a spatial-softmax keypoint head, random crop while training and centre crop at evaluation;
+Per step, the state (with the TCP positions appended, when the encoder has ``ee_dim``) goes through an
+identity or an MLP, each camera through its own conv backbone (the paper's ResNet-18 with GroupNorm instead
+of BatchNorm, or a three-layer CNN that trains on a CPU), a spatial-softmax keypoint head, random crop while training and centre crop at evaluation;
 the per-step features are concatenated over T_o.
 
 Auxiliary target (``aux_dim`` > 0, training only): a small MLP head regresses a privileged target
