@@ -275,6 +275,11 @@ def _rng_bytes(gen: torch.Generator | None = None) -> torch.Tensor:
     return (gen.get_state() if gen is not None else torch.get_rng_state()).clone()
 
 
+def _ee_dim(policy_config: dict) -> int:
+    """The TCP-position input width a saved ``policy_config`` was built with (``obs_encoder.ee_dim``; 0: none)."""
+    return int(policy_config.get("obs_encoder", {}).get("ee_dim", 0))
+
+
 class _Run:
     """State of one training run (kept out of the public API: call :func:`train`)."""
 
@@ -306,7 +311,7 @@ class _Run:
             self.minutes = saved["train"].get("minutes")
             # runs saved before the flag trained on the whole data/state
             privileged = bool(saved["train"].get("privileged", True))
-            tcp = int(saved["policy_config"].get("obs_encoder", {}).get("ee_dim", 0)) > 0
+            tcp = _ee_dim(saved["policy_config"]) > 0
         else:
             self.preset, norms = cfg.resolved_preset(), None
             if cfg.minutes is not None:
@@ -365,11 +370,10 @@ class _Run:
         asked = {"policy": (cfg.policy, saved["policy"]), "tokenizer": (cfg.tokenizer, want.get("tokenizer")),
                  "vocab": (cfg.vocab, want.get("vocab_size"))}
         bad = [f"--{k} {a!r} (the run has {h!r})" for k, (a, h) in asked.items() if a is not None and h is not None and a != h]
-        had_ee = int(want.get("obs_encoder", {}).get("ee_dim", 0))
         saved_set = {**want, "obs_encoder": {k: v for k, v in want.get("obs_encoder", {}).items() if k != "ee_dim"}}
         bad += [f"--set {k}={v!r} (the run has {saved_set.get(k)!r})" for k, v in cfg.policy_overrides.items()
                 if saved_set.get(k) != v]  # obs_encoder.ee_dim is --tcp's, not --set's
-        if cfg.tcp and not had_ee:
+        if cfg.tcp and not _ee_dim(want):
             bad.append("--tcp (the run was trained without TCP positions)")
         train = saved.get("train", {})
         if cfg.preset is not None:

@@ -324,22 +324,35 @@ def test_confident_unmasking_follows_the_schedule_and_never_changes_a_kept_token
         assert torch.equal(b[kept], a[kept])
 
 
+def _sharp_and_flat(vocab: int, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every other of ``k`` positions sharp (one bin at p = 1), the rest flat (p = 1 / vocab for every bin):
+    (sharp (k,) bool, logits (1, k, vocab))."""
+    sharp = torch.zeros(k, dtype=torch.bool)
+    sharp[::2] = True
+    logits = torch.where(sharp[:, None], torch.nn.functional.one_hot(torch.arange(k) % vocab, vocab) * 20.0,
+                         torch.zeros(k, vocab))[None]
+    return sharp, logits
+
+
+def _recording(logits: torch.Tensor, seen: list[torch.Tensor]):
+    """A posterior that returns ``logits`` for any input and appends each x_t it is asked about to ``seen``."""
+
+    def posterior(x, t):
+        seen.append(x.clone())
+        return logits.expand(x.shape[0], -1, -1)
+
+    return posterior
+
+
 def test_confident_unmasking_keeps_the_surer_draws_first_and_the_prefix():
     """Draws are kept in proportion to their probability: with 5 sharp tokens (p = 1) and 5 flat ones (p = 1/8
     for any draw), the 2 tokens unmasked in the first step are sharp ones 5 / (5 + 5/8) = 89 % of the time each
     (random order: 50 %), and a flat one still gets chosen sometimes (the greedy order never would). Prefix
     tokens are never redrawn."""
     vocab, k, rows = 8, 10, 1000
-    sharp = torch.zeros(k, dtype=torch.bool)
-    sharp[::2] = True
-    logits = torch.where(sharp[:, None], torch.nn.functional.one_hot(torch.arange(k) % vocab, vocab) * 20.0,
-                         torch.zeros(k, vocab))[None]
+    sharp, logits = _sharp_and_flat(vocab, k)
     first: list[torch.Tensor] = []
-
-    def posterior(x, t):
-        first.append(x.clone())
-        return logits.expand(x.shape[0], -1, -1)
-
+    posterior = _recording(logits, first)
     flow.sample_tokens_confident(posterior, vocab, (rows, k), steps=2, generator=torch.Generator().manual_seed(0))
     after_first = first[1] != vocab  # round(10 * 0.5^2) = 2 unmasked after the first step
     assert (after_first.sum(-1) == 2).all()
@@ -358,19 +371,11 @@ def test_annealed_choice_gets_greedier_step_by_step():
     5 flat tokens, 4 steps (unmasked after each: 1, 2, 6, 10): the share of sharp tokens among the ones the third
     step (noise x 0.5) keeps is higher with annealing, over 2000 rows."""
     vocab, k, rows = 8, 10, 2000
-    sharp = torch.zeros(k, dtype=torch.bool)
-    sharp[::2] = True
-    logits = torch.where(sharp[:, None], torch.nn.functional.one_hot(torch.arange(k) % vocab, vocab) * 20.0,
-                         torch.zeros(k, vocab))[None]
+    sharp, logits = _sharp_and_flat(vocab, k)
 
     def shares(anneal: bool) -> tuple[float, float]:
         seen: list[torch.Tensor] = []
-
-        def posterior(x, t):
-            seen.append(x.clone())
-            return logits.expand(x.shape[0], -1, -1)
-
-        flow.sample_tokens_confident(posterior, vocab, (rows, k), steps=4, generator=torch.Generator().manual_seed(0),
+        flow.sample_tokens_confident(_recording(logits, seen), vocab, (rows, k), steps=4, generator=torch.Generator().manual_seed(0),
                                      choice_anneal=anneal)
         first = seen[1] != vocab
         third = (seen[3] != vocab) & (seen[2] == vocab)
@@ -505,17 +510,9 @@ def test_the_choice_temperature_moves_the_first_choice_from_greedy_to_random(tau
     """The 5 sharp / 5 flat tokens of the test above: the first step keeps sharp ones always at choice temperature 0
     (greedy), 89 % of the time at 1, and about half the time (the random order's share) at 50."""
     vocab, k, rows = 8, 10, 1000
-    sharp = torch.zeros(k, dtype=torch.bool)
-    sharp[::2] = True
-    logits = torch.where(sharp[:, None], torch.nn.functional.one_hot(torch.arange(k) % vocab, vocab) * 20.0,
-                         torch.zeros(k, vocab))[None]
+    sharp, logits = _sharp_and_flat(vocab, k)
     seen: list[torch.Tensor] = []
-
-    def posterior(x, t):
-        seen.append(x.clone())
-        return logits.expand(x.shape[0], -1, -1)
-
-    flow.sample_tokens_confident(posterior, vocab, (rows, k), steps=2, generator=torch.Generator().manual_seed(0),
-                                 choice_temperature=tau)
+    flow.sample_tokens_confident(_recording(logits, seen), vocab, (rows, k), steps=2,
+                                 generator=torch.Generator().manual_seed(0), choice_temperature=tau)
     share = float((seen[1] != vocab)[:, sharp].sum()) / (2 * rows)
     assert lo <= share <= hi, share
