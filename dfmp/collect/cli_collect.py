@@ -42,7 +42,7 @@ def _remove_if_nothing_recorded(out: Path, fresh: bool) -> None:
 def collect(
     robot: str = typer.Option("ur5", "--robot", help="Robot name: any registered robot, e.g. ur5 or panda."),
     sim: bool = typer.Option(False, "--sim", help="Use the MuJoCo sim robot and its task (else a real robot via --driver)."),
-    task: str = typer.Option("pick_place", "--task", help="Sim task (pick_place, avoid)."),
+    task: str = typer.Option("pick_place", "--task", help="Sim task (pick_place, avoid; cup_stack on two arms)."),
     leader: str = typer.Option("scripted", "--leader", help="scripted (the sim task's expert), gello (--port), keyboard (keys typed here, also over ssh -t), spacemouse or gamepad."),
     episodes: int = typer.Option(5, "--episodes", min=1, help="Episodes to keep."),
     out: Path = typer.Option(Path("data/run"), "--out", help="Output directory (episodes/ and dataset.zarr)."),

@@ -9,11 +9,16 @@ Camera presets: ``vision_paper`` is the paper's visuomotor configuration (ResNet
 and a spatial-softmax head per camera, front + wrist at 96×96, random crop to 84×84, for a GPU);
 ``vision_cpu`` trains on a 2-core CPU: the small U-Net and a three-layer CNN with spatial softmax
 per camera at 64×64 (``python -m dfmp.bench train`` times one step of each).
+
+``cup_stack`` is the bimanual state task's measured configuration on a 2-core CPU (BENCHMARKS.md section 10):
+``cpu_small`` with an MLP state encoder [256, 256], lr 2e-3, DFMP's cross-entropy loss with labels smoothed over
+one bin, and one chunk every 12 ticks (T_a = 12: re-planning every 8 redraws the arms' order and deadlocks them).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
+from typing import Any
 
 from dfmp.train.errors import TrainError
 
@@ -32,6 +37,10 @@ class Preset:
     random training crop, ``cnn_width`` the small CNN's first-layer channels; ``aux_object`` > 0 adds an
     auxiliary loss of that weight: the image features regress the sim's object state (a training-only target
     from ``data/object_state``; the policy is still conditioned on cameras + proprioception alone).
+
+    ``state_hidden``: widths of the state encoder's MLP (``obs_encoder.state_hidden``; empty = the state as is);
+    ``policy_options``: (key, value) pairs of policy config offered to each policy that reads the key (e.g. DFMP's
+    ``loss``); ``--set`` overrides both.
     """
 
     T_o: int = 2
@@ -58,6 +67,8 @@ class Preset:
     crop_ratio: float = 0.9
     cnn_width: int = 16
     aux_object: float = 0.0
+    state_hidden: tuple[int, ...] = ()
+    policy_options: tuple[tuple[str, Any], ...] = ()
     checkpoint_every: int = 5_000
     val_every: int = 1_000
     log_every: int = 50
@@ -80,12 +91,14 @@ class Preset:
         """The policy's ``obs_encoder`` config for this preset's cameras (empty without cameras); ``aux_dim``:
         width of the auxiliary object-state target (used when ``aux_object`` > 0)."""
         if not self.cameras:
-            return {}
+            return {"state_hidden": list(self.state_hidden)} if self.state_hidden else {}
         config = {"backbone": self.backbone, "crop_ratio": self.crop_ratio, "keypoint_head": "linear"}
         if self.aux_object > 0 and aux_dim > 0:
             config.update(aux_dim=int(aux_dim), aux_weight=float(self.aux_object))
         if self.backbone == "small_cnn":
             config["cnn_width"] = self.cnn_width
+        if self.state_hidden:
+            config["state_hidden"] = list(self.state_hidden)
         return config
 
     def unet_config(self) -> dict:
@@ -108,6 +121,8 @@ PRESETS: dict[str, Preset] = {
                     checkpoint_every=100, val_every=100, log_every=10),
     "pick_place": replace(_PAPER, steps=50_000, cameras=("front",)),
     "avoid": replace(_PAPER, steps=20_000),
+    "cup_stack": replace(_CPU, T_a=12, lr=2e-3, steps=24_000, state_hidden=(256, 256),
+                         policy_options=(("loss", "ce"), ("label_sigma", 1.0))),
     "vision_paper": replace(_PAPER, steps=50_000, cameras=("front", "wrist"), backbone="resnet18",
                             image_size=(96, 96), crop_ratio=0.875),
     "vision_cpu": replace(_CPU, steps=5_000, cameras=("front", "wrist"), backbone="small_cnn",

@@ -239,14 +239,17 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
 
 
 def preset_policy_config(policy: str, preset: Preset, overrides: dict | None = None, aux_dim: int = 0) -> dict:
-    """Policy config from a preset: the U-Net, flow steps and tokenizer where the policy reads them;
+    """Policy config from a preset: the U-Net, the state encoder, and flow steps, tokenizer and the preset's
+    ``policy_options`` where the policy reads them;
     ``aux_dim``: the dataset's auxiliary object-state width (see ``Preset.aux_object``)."""
     cls = POLICIES.get(policy)  # an unknown name raises TrainError listing the known ones
-    offered = {"flow_steps": preset.flow_steps, "tokenizer": preset.tokenizer, "vocab_size": preset.vocab}
+    offered = {"flow_steps": preset.flow_steps, "tokenizer": preset.tokenizer, "vocab_size": preset.vocab,
+               **dict(preset.policy_options)}
     keys = cls.CONFIG_KEYS
     config = {"unet": preset.unet_config(), **{k: v for k, v in offered.items() if keys is None or k in keys}}
-    if preset.cameras:
-        config["obs_encoder"] = preset.obs_encoder_config(aux_dim)
+    encoder = preset.obs_encoder_config(aux_dim)
+    if encoder:
+        config["obs_encoder"] = encoder
     return {**config, **(overrides or {})}
 
 
@@ -300,7 +303,9 @@ class _Run:
             self._check_resume_matches(saved)
             sp = saved["train"]["preset"]
             preset = Preset(**{**sp, "down_dims": tuple(sp["down_dims"]), "cameras": tuple(sp["cameras"]),
-                               **({"image_size": tuple(sp["image_size"])} if "image_size" in sp else {})})
+                               **({"image_size": tuple(sp["image_size"])} if "image_size" in sp else {}),
+                               "state_hidden": tuple(sp.get("state_hidden", ())),
+                               "policy_options": tuple((str(k), v) for k, v in sp.get("policy_options", ()))})
             self.preset = preset.with_overrides(steps=cfg.steps)
             if self.preset.steps == UNPLANNED_STEPS:
                 raise TrainError(f"the --minutes run in {str(self.run_dir)!r} stopped before it had measured its step "

@@ -138,3 +138,19 @@ def test_cli_trains_and_reports_user_errors_without_traceback(tmp_path, dataset)
                              "--preset", "tiny", "--steps", "3", "--no-progress", "--set", "flow_steps=4"])
     assert ok.exit_code == 0, ok.output
     assert load_config(tmp_path / "r")["policy_config"]["flow_steps"] == 4
+
+
+def test_a_task_preset_carries_its_state_encoder_and_policy_options_and_resumes_with_them(tmp_path, dataset):
+    common = dict(dataset=dataset, preset="cup_stack", log_every=1, val_every=2, checkpoint_every=2, progress=False)
+    train(TrainConfig(out=str(tmp_path / "dfmp"), policy="dfmp", steps=2, **common))
+    config = load_config(tmp_path / "dfmp")
+    pc = config["policy_config"]
+    assert pc["loss"] == "ce" and pc["label_sigma"] == 1.0 and pc["obs_encoder"] == {"state_hidden": [256, 256]}
+    assert config["shapes"]["T_a"] == 12 and config["train"]["preset"]["lr"] == 2e-3
+    train(TrainConfig(out=str(tmp_path / "dfmp"), policy="dfmp", steps=4, resume=True, **common))
+    assert load_config(tmp_path / "dfmp")["step"] == 4
+    # a policy that does not read a preset option is not given it; --set replaces the preset's encoder
+    train(TrainConfig(out=str(tmp_path / "flow"), policy="flow", steps=2, **common,
+                      policy_overrides={"obs_encoder": {"state_hidden": [32]}}))
+    pc = load_config(tmp_path / "flow")["policy_config"]
+    assert "loss" not in pc and "label_sigma" not in pc and pc["obs_encoder"] == {"state_hidden": [32]}
