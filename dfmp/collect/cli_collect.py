@@ -50,7 +50,7 @@ def collect(
     cameras: str = typer.Option("front", "--cameras", help="Comma-separated sim cameras (front, side, wrist) or 'none'."),
     image_size: str = typer.Option("96x96", "--image-size", help="HxW of camera renders and exported images."),
     hz: float = typer.Option(30.0, "--hz", help="Control rate [Hz]."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the first episode (episode i uses seed + i)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of episode 0 (episode i uses seed + i, plus one per failed or discarded take before it; with --resume, i goes on from the episodes already in OUT)."),
     resume: bool = typer.Option(False, "--resume", help="Add episodes to an existing OUT."),
     keep_failures: bool = typer.Option(False, "--keep-failures", help="Also keep episodes the task judged failed."),
     max_seconds: float = typer.Option(0.0, "--max-seconds", min=0.0, help="Episode time limit in seconds (0 = the task's / 60 s for a device leader)."),
