@@ -79,6 +79,13 @@ class Preset:
         if not 0.0 <= self.obs_noise < 1.0:
             raise TrainError(f"obs_noise is a std in normalized [-1, 1] units and must be in [0, 1), got {self.obs_noise}")
 
+    @classmethod
+    def from_json(cls, data: dict) -> Preset:
+        """The preset a run's ``config.json`` saved (``asdict`` there): JSON lists back to the tuples the fields hold
+        (``policy_options``' pairs included); fields the run predates keep their defaults."""
+        return cls(**{k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
+                      for k, v in data.items()})
+
     def with_overrides(self, **kw) -> Preset:
         """A copy with the non-None keyword values replaced (unknown names raise)."""
         fields = set(asdict(self))
@@ -88,17 +95,16 @@ class Preset:
         return replace(self, **{k: v for k, v in kw.items() if v is not None})
 
     def obs_encoder_config(self, aux_dim: int = 0) -> dict:
-        """The policy's ``obs_encoder`` config for this preset's cameras (empty without cameras); ``aux_dim``:
-        width of the auxiliary object-state target (used when ``aux_object`` > 0)."""
+        """The policy's ``obs_encoder`` config: the state MLP's widths and the cameras' encoders (empty when the
+        preset has neither); ``aux_dim``: width of the auxiliary object-state target (used when ``aux_object`` > 0)."""
+        config: dict = {"state_hidden": list(self.state_hidden)} if self.state_hidden else {}
         if not self.cameras:
-            return {"state_hidden": list(self.state_hidden)} if self.state_hidden else {}
-        config = {"backbone": self.backbone, "crop_ratio": self.crop_ratio, "keypoint_head": "linear"}
+            return config
+        config.update(backbone=self.backbone, crop_ratio=self.crop_ratio, keypoint_head="linear")
         if self.aux_object > 0 and aux_dim > 0:
             config.update(aux_dim=int(aux_dim), aux_weight=float(self.aux_object))
         if self.backbone == "small_cnn":
             config["cnn_width"] = self.cnn_width
-        if self.state_hidden:
-            config["state_hidden"] = list(self.state_hidden)
         return config
 
     def unet_config(self) -> dict:

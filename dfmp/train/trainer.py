@@ -301,12 +301,7 @@ class _Run:
             raise TrainError(f"{str(self.run_dir)!r} already holds a run; pass --resume or choose another --out")
         if saved is not None:
             self._check_resume_matches(saved)
-            sp = saved["train"]["preset"]
-            preset = Preset(**{**sp, "down_dims": tuple(sp["down_dims"]), "cameras": tuple(sp["cameras"]),
-                               **({"image_size": tuple(sp["image_size"])} if "image_size" in sp else {}),
-                               "state_hidden": tuple(sp.get("state_hidden", ())),
-                               "policy_options": tuple((str(k), v) for k, v in sp.get("policy_options", ()))})
-            self.preset = preset.with_overrides(steps=cfg.steps)
+            self.preset = Preset.from_json(saved["train"]["preset"]).with_overrides(steps=cfg.steps)
             if self.preset.steps == UNPLANNED_STEPS:
                 raise TrainError(f"the --minutes run in {str(self.run_dir)!r} stopped before it had measured its step "
                                  "rate, so it has no planned length: start it again, or pass --steps N to resume it")
