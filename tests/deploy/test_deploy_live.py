@@ -52,8 +52,11 @@ def test_live_deploy_then_policy_killed(tiny_run):
             assert st["commands"] >= n0 + 30 and st["rate"]["cycles"] >= st["commands"]
 
             os.kill(dep.processes["policy"].pid, signal.SIGKILL)  # no goodbye: the token and chunks just stop
-            assert wait_for(lambda: json.loads(node.get(status_key(RID), timeout_s=3.0)[0])["status"]
-                            in ("hold_timeout", "hold_stale"), 5.0)
+            def held_and_gone() -> bool:  # the chunk timeout can fire before the policy's liveliness token is dropped
+                st = json.loads(node.get(status_key(RID), timeout_s=3.0)[0])
+                return st["status"] in ("hold_timeout", "hold_stale") and not st["policy_alive"]
+
+            assert wait_for(held_and_gone, 15.0)
             st = json.loads(node.get(status_key(RID), timeout_s=3.0)[0])
             assert st["status"] in ("hold_timeout", "hold_stale"), st
             assert "no fresh chunk" in st["reason"] or "plan ended" in st["reason"], st
