@@ -252,16 +252,14 @@ def _release_offset_mm(res) -> float:
     raise AssertionError("no arm let go of its cup over the other one")
 
 
-def test_the_expert_corrects_its_miss_over_the_bottom_cup_before_it_lowers_it(panda_task):
-    """The expert carries the top cup over the bottom one missing by up to MISS_M per axis (the errors a policy
-    makes, shown with their correction), then looks again and moves by the bases' offset: it lets go within a
-    millimetre of the axis, where without the second look it lets go off by the miss, or lands on the rim and
-    tilts further off."""
+def test_the_expert_corrects_the_carry_over_the_bottom_cup_before_it_lowers_it(panda_task):
+    """Over the bottom cup the expert looks again and moves by the bases' offset: it lets go within a millimetre of
+    the axis, where with one look it let go ~3 mm off (the cup shifts in the hand on the carry)."""
     checked, skipped = [], []
-    for seed in range(4):
+    for seed in range(6):
         checked.append(_release_offset_mm(rollout(panda_task, panda_task.expert, seed=seed, record=True)))
         panda_task.reset(seed)
         actor = _SkipCheck(panda_task.expert(np.random.default_rng([seed, 1])))
         skipped.append(_release_offset_mm(rollout(panda_task, actor, seed=seed, record=True)))
-    assert max(checked) < 1.5, checked
-    assert max(skipped) > 4.0 and np.mean(skipped) > 2 * np.mean(checked) + 1.0, (checked, skipped)
+    assert max(checked) < 1.5 and np.mean(checked) < 1.0, checked
+    assert np.mean(skipped) > 1.8 and np.mean(skipped) > 2 * np.mean(checked), (checked, skipped)

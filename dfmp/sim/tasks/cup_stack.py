@@ -24,11 +24,13 @@ backs away, then the other arm lowers its cup into it and lets go.
 The expert varies what a policy must react to and looks before the one precise move: its meeting point
 is drawn within ±3 cm of (0.50, 0.0) m and each grasp within ±4 mm of its cup's centre, and when the
 top arm leaves its wait it reads the observed cup positions and carries its cup's base over the bottom
-cup's (the walls leave ~6 mm of play). It arrives missing by up to ±6 mm per axis on purpose, then looks
-again, moves by the two bases' observed offset and lowers the cup: the demonstrations show the
-correction of the errors a policy makes there (4–7 mm), and let go within 0.3 ± 0.4 mm of the axis.
-With one look they let go 2.9 ± 0.9 mm off in x (the cup shifts in the hand on the carry), and the
-policies' own few millimetres came on top of that. Without the first look, every demonstration met at one fixed point with a
+cup's (the walls leave ~6 mm of play); when it is there it looks again, moves by the two bases' observed
+offset and lowers the cup, so the demonstrations let go within 0.3 ± 0.4 mm of the axis (lock-step;
+1.5 mm median through the collect path). With one look they let go 2.9 ± 0.9 mm off in x (the cup shifts
+in the hand on the carry), and the policies' own few millimetres came on top of that. (A carry that
+missed by up to ±6 mm per axis on purpose, so that the demonstrations would show the correction, made
+DFMP worse, 40/100 against 52–54: it reproduced the miss, 7–10 mm of scatter at the rim, and did not
+correct it; BENCHMARKS section 10.) Without the first look, every demonstration met at one fixed point with a
 centred grasp, and a policy, whose own grasp and set-down are off by a few millimetres, learned to
 lower its cup over the point rather than over the cup. The top arm's wait is drawn on its own (within ±3 cm
 of its nominal place, independent of the meeting point): a wait at a fixed offset from the meeting point told
@@ -73,7 +75,6 @@ GRASP_DEPTH_M = 0.015  # TCP below the rim when grasping (the pads reach 1 cm pa
 HOVER_Z_M = 0.16
 CARRY_Z_M = 0.21
 INSERT_DEPTH_M = 0.012  # the upper cup's base below the lower cup's rim when it is let go
-MISS_M = 0.006  # the expert carries the top cup over the bottom one missing by up to this, per axis [m], then corrects
 CHECK_SETTLE_S = 0.1  # it holds over the bottom cup this long [s] before it looks again
 CORRECT_S = 0.3  # and moves by what it sees in this long [s], before it lowers the cup
 
@@ -214,14 +215,12 @@ class CupStack(Task):
         meeting point and, on its own, the top arm's wait are drawn within ``MEET_JITTER_M`` of ``MEET_XY_M``, and each
         grasp lands within ``GRASP_JITTER_M`` of its cup's centre. It looks twice (a chain of
         :class:`~dfmp.sim.expert.Replan` on the observed state): when the top arm leaves its wait, where the bottom cup
-        stands and where its own cup hangs in the hand, and it carries the cup over the bottom one, missing by up to
-        ``MISS_M``; when it is there, how far the two cups' bases are apart, and it corrects by that before it lowers
-        the cup."""
+        stands and where its own cup hangs in the hand, and it carries the cup over the bottom one; when it is there,
+        how far the two cups' bases are apart, and it moves by that before it lowers the cup."""
         top = int(rng.integers(2))
         meet = np.asarray(MEET_XY_M) + rng.uniform(-MEET_JITTER_M, MEET_JITTER_M, 2)
         grasp = [self.cup_pose(k)[:2] + rng.uniform(-GRASP_JITTER_M, GRASP_JITTER_M, 2) for k in range(2)]
         wait = np.asarray(MEET_XY_M) + rng.uniform(-MEET_JITTER_M, MEET_JITTER_M, 2)  # independent of `meet`
-        miss = rng.uniform(-MISS_M, MISS_M, 2)
         homes = [tuple(self.tcp_xyz(k)) for k in range(2)]
         paths, t_look, t_check = self._paths(top, meet, wait, grasp, homes, meet, meet)
         n = self.robot.n_joints + self.n_arms  # the object state's offset in obs["state"]
@@ -238,7 +237,7 @@ class CupStack(Task):
             if cups is None:
                 return None
             hand = np.asarray(paths[top].reference(t_look)[0][:2])  # where the top arm's TCP is told to be
-            carried[0] = cups[1 - top] - (cups[top] - hand) + miss  # the top cup's base over the bottom cup's, missed
+            carried[0] = cups[1 - top] - (cups[top] - hand)  # the top cup's base over the bottom cup's
             return self._paths(top, meet, wait, grasp, homes, carried[0], carried[0])[0]
 
         def check(obs: dict[str, np.ndarray]) -> list[WaypointPath] | None:
