@@ -7,8 +7,7 @@ the task state after ``reset``); :meth:`WaypointExpert.act` looks up the TCP pos
 on a minimum-jerk path and solves IK warm-started from its previous answer, so its targets are
 smooth and deterministic. A :class:`Replan` looks once more: at its time the expert hands the
 observation to a function that returns new paths (the same up to that time, so the motion stays
-smooth), as a person would look where a placed object actually ended up before reaching for it; its
-``then`` is the next look (a chain, run in order).
+smooth), as a person would look where a placed object actually ended up before reaching for it.
 
 TCP orientations are "top-down": the approach axis (TCP z) points to -z of the world, rotated by a
 yaw [rad] about the vertical: ``R = diag(1, -1, -1) @ Rz(yaw)``.
@@ -121,17 +120,11 @@ class Replan:
 
     ``paths`` gets the observation dict of that tick and returns one :class:`WaypointPath` per arm, each
     equal to the old one before ``at_s``; it returns None (the plan is kept) when the observation does
-    not hold what it needs (a live leader that sees no state). ``then`` is the next look (``at_s`` later
-    than this one's), pending once this one has run, whether or not it replanned.
+    not hold what it needs (a live leader that sees no state).
     """
 
     at_s: float
     paths: Callable[[dict[str, np.ndarray]], Sequence[WaypointPath] | None]
-    then: Replan | None = None
-
-    def __post_init__(self) -> None:
-        if self.then is not None and not self.then.at_s > self.at_s:
-            raise SimError(f"a chained look must come after the one before it: {self.then.at_s} s after {self.at_s} s")
 
 
 class WaypointExpert:
@@ -163,8 +156,8 @@ class WaypointExpert:
         self.mode = mode
         self.paths = paths
         self.replan = replan
-        self.replanned = 0
-        """How many of the :class:`Replan` chain's looks replaced the paths (0 while pending, or when they kept the plan)."""
+        self.replanned = False
+        """Whether the :class:`Replan` ran on an observation (False while pending, or when it kept the plan)."""
         self._q = np.asarray(q_start, dtype=np.float64).copy()
 
     @property
@@ -178,13 +171,13 @@ class WaypointExpert:
 
     def act(self, obs: dict[str, np.ndarray], t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Joint targets (n_total,) [rad] and grippers (n_arms,) for time `t_s` [s]."""
-        while self.replan is not None and t_s >= self.replan.at_s:
+        if self.replan is not None and t_s >= self.replan.at_s:
             new = self.replan.paths(obs) if obs is not None else None
-            self.replan = self.replan.then  # each look once, in order
+            self.replan = None  # once
             if new is not None:
                 if len(new) != len(self.paths):
                     raise SimError(f"a replan returned {len(new)} paths for {len(self.paths)} arms")
-                self.paths, self.replanned = tuple(new), self.replanned + 1
+                self.paths, self.replanned = tuple(new), True
         refs = [p.reference(t_s) for p in self.paths]
         targets = np.stack([top_down_pose(xyz, yaw) for xyz, yaw, _ in refs])
         self._q = self.ik.solve(self._q, targets)

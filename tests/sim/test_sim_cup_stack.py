@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dfmp.sim.errors import SimError
-from dfmp.sim.expert import Replan, Waypoint, WaypointExpert, WaypointPath
+from dfmp.sim.expert import Waypoint, WaypointExpert, WaypointPath
 from dfmp.sim.rollout import rollout
 from dfmp.sim.tasks import make_task
 from dfmp.sim.tasks.cup_stack import CUP_HEIGHT_M, GRASP_DEPTH_M, MEET_XY_M, WAIT_OFFSET_M
@@ -215,51 +215,5 @@ def test_a_replan_without_a_state_keeps_the_plan(panda_task):
     panda_task.reset(0)
     expert = panda_task.expert(np.random.default_rng([0, 1]))
     before = expert.paths
-    t_check = expert.replan.then.at_s
     expert.act({}, expert.replan.at_s)  # a live leader sees no state: the plan made at reset goes on
-    assert expert.paths is before and not expert.replanned and expert.replan.at_s == t_check  # the next look waits
-    expert.act({}, t_check)
     assert expert.paths is before and not expert.replanned and expert.replan is None
-
-
-def test_chained_looks_run_in_order():
-    with pytest.raises(SimError, match="after"):
-        Replan(2.0, lambda obs: None, then=Replan(1.0, lambda obs: None))
-
-
-class _SkipCheck:
-    """The expert without its second look (the correction over the bottom cup): the chain stops after the first."""
-
-    def __init__(self, expert) -> None:
-        self.expert = expert
-
-    def act(self, obs, t_s):
-        out = self.expert.act(obs, t_s)
-        if self.expert.replanned:
-            self.expert.replan = None
-        return out
-
-
-def _release_offset_mm(res) -> float:
-    """|top cup base − bottom cup base| in xy [mm] at the tick the top arm opens its hand over the other cup."""
-    cups = [res.states[:, 16 + 7 * k : 18 + 7 * k] for k in range(2)]
-    z = [res.states[:, 18 + 7 * k] for k in range(2)]
-    for k in range(2):
-        g = res.actions[:, 8 * k + 7]
-        for t in range(1, len(g)):
-            if g[t] < 0.5 <= g[t - 1] and z[k][t] > z[1 - k][t] + 0.02:
-                return float(np.linalg.norm(cups[k][t] - cups[1 - k][t]) * 1e3)
-    raise AssertionError("no arm let go of its cup over the other one")
-
-
-def test_the_expert_corrects_the_carry_over_the_bottom_cup_before_it_lowers_it(panda_task):
-    """Over the bottom cup the expert looks again and moves by the bases' offset: it lets go within a millimetre of
-    the axis, where with one look it let go ~3 mm off (the cup shifts in the hand on the carry)."""
-    checked, skipped = [], []
-    for seed in range(6):
-        checked.append(_release_offset_mm(rollout(panda_task, panda_task.expert, seed=seed, record=True)))
-        panda_task.reset(seed)
-        actor = _SkipCheck(panda_task.expert(np.random.default_rng([seed, 1])))
-        skipped.append(_release_offset_mm(rollout(panda_task, actor, seed=seed, record=True)))
-    assert max(checked) < 1.5 and np.mean(checked) < 1.0, checked
-    assert np.mean(skipped) > 1.8 and np.mean(skipped) > 2 * np.mean(checked), (checked, skipped)

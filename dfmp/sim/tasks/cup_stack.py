@@ -23,15 +23,15 @@ backs away, then the other arm lowers its cup into it and lets go.
 
 The expert varies what a policy must react to and looks before the one precise move: its meeting point
 is drawn within ±3 cm of (0.50, 0.0) m and each grasp within ±4 mm of its cup's centre, and when the
-top arm leaves its wait it reads the observed cup positions and carries its cup's base over the bottom
-cup's (the walls leave ~6 mm of play); when it is there it looks again, moves by the two bases' observed
-offset and lowers the cup, so the demonstrations let go within 0.3 ± 0.4 mm of the axis (lock-step;
-1.5 mm median through the collect path). With one look they let go 2.9 ± 0.9 mm off in x (the cup shifts
-in the hand on the carry), and the policies' own few millimetres came on top of that. (A carry that
-missed by up to ±6 mm per axis on purpose, so that the demonstrations would show the correction, made
-DFMP worse, 40/100 against 52–54: it reproduced the miss, 7–10 mm of scatter at the rim, and did not
-correct it; BENCHMARKS section 10.) Without the first look, every demonstration met at one fixed point with a
-centred grasp, and a policy, whose own grasp and set-down are off by a few millimetres, learned to
+top arm leaves its wait it reads the observed cup positions and lowers its cup's base over the bottom
+cup's (the walls leave ~6 mm of play). The demonstrations let go 2.9 ± 0.9 mm off the axis in x (the
+cup shifts in the hand on the carry). A second look over the bottom cup, moving by the bases' observed
+offset before the descent, centred them (0.3 ± 0.4 mm lock-step, 1.5 mm through the collect path) and
+did not help DFMP (41/100 against 52–54, BENCHMARKS section 10; its top cup still came to the rim 5–8 mm
+off the axis with 5–10 mm of scatter: the error is the policy's own); a carry that missed by ±6 mm on
+purpose and was corrected there (the correction shown) did not either (40/100: the policy reproduced
+the miss and did not correct it). So the expert looks once. Without the first look, every
+demonstration met at one fixed point with a centred grasp, and a policy, whose own grasp and set-down are off by a few millimetres, learned to
 lower its cup over the point rather than over the cup. The top arm's wait is drawn on its own (within ±3 cm
 of its nominal place, independent of the meeting point): a wait at a fixed offset from the meeting point told
 a policy where the bottom cup would stand, and the policies trained on such data went to their own wait + the
@@ -75,8 +75,6 @@ GRASP_DEPTH_M = 0.015  # TCP below the rim when grasping (the pads reach 1 cm pa
 HOVER_Z_M = 0.16
 CARRY_Z_M = 0.21
 INSERT_DEPTH_M = 0.012  # the upper cup's base below the lower cup's rim when it is let go
-CHECK_SETTLE_S = 0.1  # it holds over the bottom cup this long [s] before it looks again
-CORRECT_S = 0.3  # and moves by what it sees in this long [s], before it lowers the cup
 
 NEST_XY_TOL_M = 0.01
 NEST_DZ_M = (0.02, 0.05)
@@ -213,57 +211,39 @@ class CupStack(Task):
     def expert(self, rng: np.random.Generator) -> WaypointExpert:
         """The scripted expert (module docstring), with the variation a policy needs to learn from: the
         meeting point and, on its own, the top arm's wait are drawn within ``MEET_JITTER_M`` of ``MEET_XY_M``, and each
-        grasp lands within ``GRASP_JITTER_M`` of its cup's centre. It looks twice (a chain of
-        :class:`~dfmp.sim.expert.Replan` on the observed state): when the top arm leaves its wait, where the bottom cup
-        stands and where its own cup hangs in the hand, and it carries the cup over the bottom one; when it is there,
-        how far the two cups' bases are apart, and it moves by that before it lowers the cup."""
+        grasp lands within ``GRASP_JITTER_M`` of its cup's centre; when the top arm leaves its wait it looks (a
+        :class:`~dfmp.sim.expert.Replan` on the observed state) where the bottom cup stands and where
+        its own cup hangs in the hand, and lowers it over the bottom cup."""
         top = int(rng.integers(2))
         meet = np.asarray(MEET_XY_M) + rng.uniform(-MEET_JITTER_M, MEET_JITTER_M, 2)
         grasp = [self.cup_pose(k)[:2] + rng.uniform(-GRASP_JITTER_M, GRASP_JITTER_M, 2) for k in range(2)]
         wait = np.asarray(MEET_XY_M) + rng.uniform(-MEET_JITTER_M, MEET_JITTER_M, 2)  # independent of `meet`
         homes = [tuple(self.tcp_xyz(k)) for k in range(2)]
-        paths, t_look, t_check = self._paths(top, meet, wait, grasp, homes, meet, meet)
+        paths, t_look = self._paths(top, meet, wait, grasp, homes, meet)
         n = self.robot.n_joints + self.n_arms  # the object state's offset in obs["state"]
-        carried = [meet]  # where the first look sent the top arm's TCP (xy [m])
 
-        def cups_xy(obs: dict[str, np.ndarray]) -> list[np.ndarray] | None:
+        def look(obs: dict[str, np.ndarray]) -> list[WaypointPath] | None:
             state = obs.get("state")
             if state is None or len(state) < self.obs_dim:
                 return None
-            return [np.asarray(state[n + 7 * k : n + 7 * k + 2], dtype=np.float64) for k in range(2)]
-
-        def look(obs: dict[str, np.ndarray]) -> list[WaypointPath] | None:
-            cups = cups_xy(obs)
-            if cups is None:
-                return None
+            cups = [np.asarray(state[n + 7 * k : n + 7 * k + 2], dtype=np.float64) for k in range(2)]
             hand = np.asarray(paths[top].reference(t_look)[0][:2])  # where the top arm's TCP is told to be
-            carried[0] = cups[1 - top] - (cups[top] - hand)  # the top cup's base over the bottom cup's
-            return self._paths(top, meet, wait, grasp, homes, carried[0], carried[0])[0]
+            insert = cups[1 - top] - (cups[top] - hand)  # the top cup's base over the bottom cup's
+            return self._paths(top, meet, wait, grasp, homes, insert)[0]
 
-        def check(obs: dict[str, np.ndarray]) -> list[WaypointPath] | None:
-            cups = cups_xy(obs)
-            if cups is None:
-                return None
-            place = carried[0] - (cups[top] - cups[1 - top])  # move by the bases' offset
-            return self._paths(top, meet, wait, grasp, homes, carried[0], place)[0]
-
-        replan = Replan(t_look, look, then=Replan(t_check, check))
-        return WaypointExpert.from_paths(self.ik, self.world.q(), paths, self.modes[top], replan=replan)
+        return WaypointExpert.from_paths(self.ik, self.world.q(), paths, self.modes[top], replan=Replan(t_look, look))
 
     def _paths(self, top: int, meet: np.ndarray, wait: np.ndarray, grasp: list[np.ndarray],
-               homes: list[tuple[float, ...]], carry_xy: np.ndarray,
-               place_xy: np.ndarray) -> tuple[list[WaypointPath], float, float]:
-        """Both arms' paths, the time [s] the top arm leaves its wait, and the time it is over the bottom cup.
-        The bottom arm sets its cup down at ``meet``; the top arm waits beside ``wait``, carries its cup to
-        ``carry_xy`` (its TCP), moves it to ``place_xy`` and lowers it there (all xy [m])."""
+               homes: list[tuple[float, ...]], insert_xy: np.ndarray) -> tuple[list[WaypointPath], float]:
+        """Both arms' paths, and the time [s] the top arm leaves its wait (from then on it heads for ``insert_xy``).
+        The bottom arm sets its cup down at ``meet``; the top arm waits beside ``wait`` (both xy [m])."""
         bottom = 1 - top
         grasp_z = CUP_HEIGHT_M - GRASP_DEPTH_M
         mx, my = (float(v) for v in meet)
         wx, wy = (float(v) for v in wait)
-        cx, cy = (float(v) for v in carry_xy)
-        px, py = (float(v) for v in place_xy)
+        ix, iy = (float(v) for v in insert_xy)
         paths: list[WaypointPath] = []
-        t_look = t_check = 0.0
+        t_look = 0.0
         for k in range(2):
             yaw = self.home_yaws[k]
             x, y = (float(v) for v in grasp[k])
@@ -285,7 +265,7 @@ class CupStack(Task):
                     Waypoint((mx, my, HOVER_Z_M), yaw, 0.0, 0.4),
                     Waypoint((home[0], home[1], 0.3), yaw, 0.0, 0.8),
                 ]
-            else:  # wait beside the meeting point, then carry the cup over the other one, correct, lower it, let go
+            else:  # wait beside the meeting point, then lower the cup into the other one and let go
                 insert_z = 2 * CUP_HEIGHT_M - INSERT_DEPTH_M - GRASP_DEPTH_M
                 wait_y, wait_dz = WAIT_OFFSET_M[self.robot.arms[k].name]
                 points += [
@@ -294,16 +274,11 @@ class CupStack(Task):
                 ]
                 t_look = sum(w.duration_s for w in points)
                 points += [
-                    Waypoint((cx, cy, CARRY_Z_M), yaw, 1.0, 1.1),
-                    Waypoint((cx, cy, CARRY_Z_M), yaw, 1.0, CHECK_SETTLE_S),
-                ]
-                t_check = sum(w.duration_s for w in points)
-                points += [
-                    Waypoint((px, py, CARRY_Z_M), yaw, 1.0, CORRECT_S),
-                    Waypoint((px, py, insert_z), yaw, 1.0, 0.8),
-                    Waypoint((px, py, insert_z), yaw, 0.0, 0.4),
-                    Waypoint((px, py, insert_z), yaw, 0.0, 0.3),
-                    Waypoint((px, py, CARRY_Z_M), yaw, 0.0, 0.6),
+                    Waypoint((ix, iy, CARRY_Z_M), yaw, 1.0, 1.1),
+                    Waypoint((ix, iy, insert_z), yaw, 1.0, 0.8),
+                    Waypoint((ix, iy, insert_z), yaw, 0.0, 0.4),
+                    Waypoint((ix, iy, insert_z), yaw, 0.0, 0.3),
+                    Waypoint((ix, iy, CARRY_Z_M), yaw, 0.0, 0.6),
                 ]
             paths.append(WaypointPath(Waypoint(home, yaw, 0.0, 1.0), points))
-        return paths, t_look, t_check
+        return paths, t_look
