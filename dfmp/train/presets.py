@@ -83,8 +83,10 @@ class Preset:
     def from_json(cls, data: dict) -> Preset:
         """The preset a run's ``config.json`` saved (``asdict`` there): JSON lists back to the tuples the fields hold
         (``policy_options``' pairs included); fields the run predates keep their defaults."""
-        return cls(**{k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
-                      for k, v in data.items()})
+        def tuples(v):  # a JSON list, and the lists inside it (policy_options' pairs), as tuples
+            return tuple(tuples(x) for x in v) if isinstance(v, list) else v
+
+        return cls(**{k: tuples(v) for k, v in data.items()})
 
     def with_overrides(self, **kw) -> Preset:
         """A copy with the non-None keyword values replaced (unknown names raise)."""

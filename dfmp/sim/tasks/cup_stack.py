@@ -31,8 +31,8 @@ did not help DFMP (41/100 against 52–54, BENCHMARKS section 10; its top cup st
 off the axis with 5–10 mm of scatter: the error is the policy's own); a carry that missed by ±6 mm on
 purpose and was corrected there (the correction shown) did not either (40/100: the policy reproduced
 the miss and did not correct it). So the expert looks once. Without the first look, every
-demonstration met at one fixed point with a centred grasp, and a policy, whose own grasp and set-down are off by a few millimetres, learned to
-lower its cup over the point rather than over the cup. The top arm's wait is drawn on its own (within ±3 cm
+demonstration met at one fixed point with a centred grasp, and a policy, whose own grasp and set-down
+are off by a few millimetres, learned to lower its cup over the point rather than over the cup. The top arm's wait is drawn on its own (within ±3 cm
 of its nominal place, independent of the meeting point): a wait at a fixed offset from the meeting point told
 a policy where the bottom cup would stand, and the policies trained on such data went to their own wait + the
 offset and ignored the cup (moving the bottom cup ±3 cm in the observation moved the top arm's predicted
