@@ -68,10 +68,9 @@ class Predictor(Protocol):
         -> (T_p, D_a) float32 actions in robot units. ``kw``: ``steps=`` (sampler steps), ``prefix=``."""
         ...
 
-    def prefix(self, actions: np.ndarray, known_steps: int, obs_window: Mapping[str, np.ndarray] | None = None) -> Any:
-        """The ``predict(obs_window, prefix=...)`` argument continuing ``actions`` (T_p, D_a) [robot units] over the
-        first ``known_steps`` steps (only called when ``supports_prefix``); ``obs_window`` is the window it will be
-        predicted with (a TCP-relative policy's origin)."""
+    def prefix(self, actions: np.ndarray, known_steps: int) -> Any:
+        """The ``predict(prefix=...)`` argument continuing ``actions`` (T_p, D_a) [robot units] over the
+        first ``known_steps`` steps (only called when ``supports_prefix``)."""
         ...
 
 
@@ -293,11 +292,11 @@ class PolicyRunner:
     def start_offset(self) -> int:
         return -(int(self.shapes.T_o) - 1)
 
-    def _token_prefix(self, prefix: Prefix, obs: Mapping[str, np.ndarray]) -> Any:
+    def _token_prefix(self, prefix: Prefix) -> Any:
         if not self.policy.supports_prefix:
             self.counters["prefix_unsupported"] += 1
             return None
-        return self.policy.prefix(prefix.actions, prefix.known_steps, obs)
+        return self.policy.prefix(prefix.actions, prefix.known_steps)
 
     def infer(self, window: ObsWindow, prefix: Prefix | None = None) -> InferenceResult:
         """Predict the chunk answering ``window``; ``prefix`` (T_p rows) continues the current plan."""
@@ -305,20 +304,16 @@ class PolicyRunner:
         if self.steps is not None:
             kw["steps"] = self.steps
         known = 0
-        try:
-            obs = self._policy_input(window)
-        except DfmpError as e:
-            raise DeployError(f"inference failed: {e}") from None
         if prefix is not None and prefix.known_steps > 0:
             if prefix.actions.shape != (self.shapes.T_p, self.shapes.action_dim):
                 raise DeployError(f"prefix has shape {prefix.actions.shape}, expected ({self.shapes.T_p}, {self.shapes.action_dim})")
-            tok = self._token_prefix(prefix, obs)
+            tok = self._token_prefix(prefix)
             if tok is not None:
                 kw["prefix"] = tok
                 known = prefix.known_steps
         t0 = time.perf_counter()
         try:
-            actions = self.policy.predict(obs, self.generator, **kw)
+            actions = self.policy.predict(self._policy_input(window), self.generator, **kw)
         except DfmpError as e:
             raise DeployError(f"inference failed: {e}") from None
         latency = time.perf_counter() - t0

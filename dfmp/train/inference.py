@@ -8,9 +8,7 @@
 ``state_window`` is (T_o, D_o) float in robot units, oldest first; each ``images/<cam>`` is
 (T_o, H, W, 3) uint8; a policy trained with ``--tcp`` (:attr:`InferencePolicy.ee_dim` > 0) also takes ``ee_xyz``
 (T_o, 3·n_arms), each arm's TCP position [m] (:class:`dfmp.deploy.runner.PolicyRunner` computes it from the
-joints); a policy trained with ``--relative`` (:attr:`InferencePolicy.relative`) predicts each arm's xyz as an offset
-from that TCP position at the latest observation, and :meth:`InferencePolicy.predict` adds it back, so its chunks
-are absolute like every other policy's (:mod:`dfmp.train.data.action_frame`). Row ``action_start = T_o - 1`` of the chunk is the action for the latest observation. ``dtype="bf16"`` stores the U-Net's convolution weights in bfloat16 (half the bytes
+joints). Row ``action_start = T_o - 1`` of the chunk is the action for the latest observation. ``dtype="bf16"`` stores the U-Net's convolution weights in bfloat16 (half the bytes
 read per step, which is what batch-1 latency on a CPU is bound by); ``dtype="int8"`` keeps an int8 copy
 of them with one scale per output channel (a quarter of the bytes; CPU only) and multiplies in integers with
 the GEMM inputs quantized per call (fbgemm; :mod:`dfmp.train.networks.int8`); normalization, FiLM and the
@@ -31,7 +29,6 @@ import numpy as np
 import torch
 
 from dfmp.train import checkpoint as ckpt
-from dfmp.train.data.action_frame import ABSOLUTE, RELATIVE, check_frame, to_absolute, to_relative
 from dfmp.train.data.dataset import EE_KEY
 from dfmp.train.data.normalizer import MinMaxNormalizer
 from dfmp.train.errors import TrainError
@@ -187,7 +184,6 @@ class InferencePolicy:
         """
         check_dtype_name(dtype)  # before anything is read
         config = ckpt.load_config(run_dir)
-        check_frame(config.get("action_frame", ABSOLUTE))
         dev = inference_device(device)
         shapes = PolicyShapes.from_json(config["shapes"])
         policy = make_policy(config["policy"], shapes, config["policy_config"])
@@ -218,17 +214,6 @@ class InferencePolicy:
     def ee_dim(self) -> int:
         """Width of the TCP-position input ``ee_xyz`` (3 per arm; 0: the policy does not take it)."""
         return int(self.policy.obs_encoder.ee_dim)
-
-    @property
-    def relative(self) -> bool:
-        """Whether the network predicts xyz relative to the TCP (``--relative``; :meth:`predict` returns absolute)."""
-        return self.config.get("action_frame", ABSOLUTE) == RELATIVE
-
-    def _anchor(self, obs_window: dict[str, np.ndarray]) -> np.ndarray:
-        """(3·n_arms,) the TCP positions [m] at the window's latest observation (a relative policy's origin)."""
-        if self.ee_dim == 0 or EE_KEY not in obs_window:
-            raise TrainError(f"a relative policy needs obs_window[{EE_KEY!r}], each arm's TCP position [m]")
-        return np.asarray(obs_window[EE_KEY], dtype=np.float32)[-1]
 
     @property
     def robot(self) -> str | None:
@@ -289,8 +274,7 @@ class InferencePolicy:
         """
         obs = self.obs_tensors(obs_window)
         action = self.policy.predict_normalized(obs, generator=generator, **kw)[0]
-        chunk = self.normalizers["action"].unnormalize(action.float().cpu().numpy())
-        return to_absolute(chunk, self._anchor(obs_window)) if self.relative else chunk
+        return self.normalizers["action"].unnormalize(action.float().cpu().numpy())
 
     @property
     def supports_prefix(self) -> bool:
@@ -302,19 +286,11 @@ class InferencePolicy:
         """Whether ``--switch auto`` continues plans with this policy (:attr:`Policy.PREFIX_BY_DEFAULT`)."""
         return bool(self.policy.PREFIX_BY_DEFAULT)
 
-    def prefix(self, actions: np.ndarray, known_steps: int,
-               obs_window: dict[str, np.ndarray] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The sampler prefix (``predict(obs_window, prefix=...)``) that continues ``actions`` (T_p, D_a) in robot
+    def prefix(self, actions: np.ndarray, known_steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The sampler prefix (``predict(..., prefix=...)``) that continues ``actions`` (T_p, D_a) in robot
         units over the first ``known_steps`` steps: normalized, then :meth:`Policy.prefix_from_actions`
-        (DFMP: tokens (1, K) and their clamp mask (1, K)). A policy without prefix support raises TrainError.
-        ``obs_window``: the window the prefix will be predicted with (a relative policy's origin; others ignore it)."""
-        actions = np.asarray(actions, dtype=np.float32)
-        if self.relative:
-            if obs_window is None:
-                raise TrainError("a relative policy continues a plan in the frame of the window it predicts from: pass "
-                                 "obs_window to prefix()")
-            actions = to_relative(actions, self._anchor(obs_window))
-        norm = self.normalizers["action"].normalize(actions)
+        (DFMP: tokens (1, K) and their clamp mask (1, K)). A policy without prefix support raises TrainError."""
+        norm = self.normalizers["action"].normalize(np.asarray(actions, dtype=np.float32))
         t = torch.from_numpy(np.ascontiguousarray(norm))[None].to(self.device)
         return self.policy.prefix_from_actions(t, int(known_steps))
 
@@ -368,8 +344,4 @@ class InferencePolicy:
                       **kw) -> np.ndarray:
         """Batched normalized obs dict (as from :meth:`obs_tensors`, B ≥ 1) -> (B, T_p, D_a) robot units."""
         action = self.policy.predict_normalized(obs, generator=generator, **kw)
-        chunks = self.normalizers["action"].unnormalize(action.float().cpu().numpy())
-        if not self.relative:
-            return chunks
-        ee = self.normalizers[EE_KEY].unnormalize(obs[EE_KEY][:, -1].float().cpu().numpy())  # (B, 3·n_arms) [m]
-        return to_absolute(chunks, ee)
+        return self.normalizers["action"].unnormalize(action.float().cpu().numpy())

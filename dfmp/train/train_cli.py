@@ -51,10 +51,6 @@ def train_command(
     tcp: bool = typer.Option(False, "--tcp", help="Also condition on each arm's TCP position (the dataset's "
                              "data/ee_pose; at deploy computed from the observed joints): end-effector targets become "
                              "a near-linear function of the input. With --resume, the run's choice."),
-    relative: bool = typer.Option(False, "--relative", help="End-effector actions only: each arm's xyz target as an "
-                                  "offset from its TCP at the latest observation (orientation and gripper stay "
-                                  "absolute; implies --tcp). Pair it with --tokenizer quantile, whose bins then sit "
-                                  "where the small moves are. With --resume, the run's choice."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
     until: int = typer.Option(None, "--until", help="Stop at this step (checkpointed); continue later with --resume."),
     threads: int = typer.Option(None, "--threads", help="torch CPU threads (default: torch's choice)."),
@@ -77,7 +73,7 @@ def train_command(
             steps=steps, batch_size=batch_size, lr=lr, obs_noise=obs_noise, device=device, seed=seed, val_fraction=val_fraction,
             resume=resume, checkpoint_every=checkpoint_every, cameras=tuple(camera) if camera else None,
             policy_overrides=overrides, progress=progress, until=until, privileged=privileged, minutes=minutes,
-            tcp=tcp, relative=relative,
+            tcp=tcp,
         )
         if threads is not None and threads < 1:
             raise DfmpError(f"--threads must be >= 1, got {threads}")

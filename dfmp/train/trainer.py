@@ -29,7 +29,6 @@ from torch import nn
 from dfmp.lock import WriterLock
 from dfmp.train import checkpoint as ckpt
 from dfmp.train.budget import StepBudget
-from dfmp.train.data.action_frame import ABSOLUTE, RELATIVE
 from dfmp.train.data.dataset import SequenceDataset
 from dfmp.train.data.normalizer import MinMaxNormalizer
 from dfmp.train.errors import TrainError
@@ -135,9 +134,6 @@ class TrainConfig:
     tcp: bool = False
     """Also condition on each arm's TCP position (the store's ``data/ee_pose`` xyz; at inference the deploy layer
     computes it from the observed joints): the policy's ``obs_encoder.ee_dim`` (with ``resume``, the run's)."""
-    relative: bool = False
-    """End-effector xyz targets relative to each arm's TCP at the latest observation
-    (:mod:`dfmp.train.data.action_frame`; implies ``tcp``; with ``resume``, the run's); saved as ``action_frame``."""
 
     def __post_init__(self) -> None:
         """Refuse every out-of-range value before a folder is created or a tensor allocated."""
@@ -316,7 +312,6 @@ class _Run:
             # runs saved before the flag trained on the whole data/state
             privileged = bool(saved["train"].get("privileged", True))
             tcp = _ee_dim(saved["policy_config"]) > 0
-            relative = saved.get("action_frame", ABSOLUTE) == RELATIVE
         else:
             self.preset, norms = cfg.resolved_preset(), None
             if cfg.minutes is not None:
@@ -325,13 +320,11 @@ class _Run:
             self.minutes = cfg.minutes
             self.policy_name, seed, val_fraction = cfg.policy or "dfmp", cfg.seed, cfg.val_fraction
             privileged = cfg.privileged
-            tcp = cfg.tcp or cfg.relative  # the relative frame is anchored at the TCP positions
-            relative = cfg.relative
+            tcp = cfg.tcp
         p = self.preset
         self.seed, self.val_fraction = seed, val_fraction
         self.data = SequenceDataset(cfg.dataset, p.T_o, p.T_p, p.T_a, p.cameras, val_fraction, seed, norms,
-                                    privileged=privileged, aux_object=bool(p.cameras) and p.aux_object > 0, tcp=tcp,
-                                    relative=relative)
+                                    privileged=privileged, aux_object=bool(p.cameras) and p.aux_object > 0, tcp=tcp)
         self.shapes = PolicyShapes(self.data.obs_dim, self.data.action_dim, p.T_o, p.T_p, p.T_a,
                                    p.cameras, tuple(self.data.image_size))
         torch.manual_seed(seed)
@@ -382,8 +375,6 @@ class _Run:
                 if saved_set.get(k) != v]  # obs_encoder.ee_dim is --tcp's, not --set's
         if cfg.tcp and not _ee_dim(want):
             bad.append("--tcp (the run was trained without TCP positions)")
-        if cfg.relative and saved.get("action_frame", ABSOLUTE) != RELATIVE:
-            bad.append("--relative (the run was trained on absolute actions)")
         train = saved.get("train", {})
         if cfg.preset is not None:
             had = train.get("preset_name")
@@ -425,7 +416,6 @@ class _Run:
             "robot": attrs.get("robot"),
             "task": attrs.get("task"),
             "action_space": attrs.get("action_space"),
-            "action_frame": RELATIVE if self.data.relative else ABSOLUTE,
             "control_hz": attrs.get("control_hz"),
             "dataset": str(self.cfg.dataset),
             "step": self.step,

@@ -78,7 +78,6 @@ def test_sigint_saves_the_interrupted_step_and_resume_continues(dataset, tmp_pat
     ({"batch_size": 7}, "--batch-size 7"),
     ({"lr": 0.5}, "--lr 0.5"),
     ({"tcp": True}, "--tcp (the run was trained without TCP positions)"),
-    ({"relative": True}, "--relative (the run was trained on absolute actions)"),
 ])
 def test_resume_refuses_a_changed_setting(short_run, dataset, change, words):
     before = ckpt.load_config(short_run)

@@ -23,10 +23,6 @@ columns of the store's ``data/ee_pose`` (what the robot recorded: its node's for
 policy conditioned on it sees where its hands are as an input, instead of learning the forward kinematics of the
 joint angles; at inference the deploy layer computes the same positions from the observed joints
 (:class:`dfmp.deploy.runner.PolicyRunner`).
-
-``relative=True`` (with ``tcp``, on end-effector actions) gives the action windows in the relative frame of
-:mod:`dfmp.train.data.action_frame`: each arm's xyz columns minus its TCP position at the window's row ``T_o - 1``
-(the latest observation), the ``action`` normalizer fitted on those relative windows.
 """
 
 from __future__ import annotations
@@ -37,7 +33,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dfmp.train.data.action_frame import anchor_rows
 from dfmp.train.data.normalizer import MinMaxNormalizer
 from dfmp.train.data.replay import DatasetError, ReplayBuffer, load_replay
 from dfmp.train.data.sampler import SequenceSampler
@@ -116,9 +111,6 @@ class Split:
     T_o: int
     aux: np.ndarray | None = None
     ee: np.ndarray | None = None
-    offset: np.ndarray | None = None
-    """Relative frame: (N, D_a) normalized action units to subtract from a window anchored at step n (its TCP
-    positions in the xyz columns, 0 elsewhere); None: absolute actions."""
 
     def __len__(self) -> int:
         return len(self.sampler)
@@ -134,13 +126,7 @@ class Split:
             obs[AUX_KEY] = torch.from_numpy(self.aux[obs_win]).to(device)
         if self.ee is not None:
             obs[EE_KEY] = torch.from_numpy(self.ee[obs_win]).to(device)
-        return obs, torch.from_numpy(self._actions(win)).to(device)
-
-    def _actions(self, win: np.ndarray) -> np.ndarray:
-        """Normalized action windows (n, T_p, D_a) of sample windows (n, T_p); relative to row T_o - 1's TCP."""
-        if self.offset is None:
-            return self.action[win]
-        return self.action[win] - self.offset[win[:, self.T_o - 1]][:, None]
+        return obs, torch.from_numpy(self.action[win]).to(device)
 
     def random_batch(self, batch_size: int, generator: torch.Generator, device: torch.device | str = "cpu"):
         """A uniformly drawn batch; indices come from ``generator`` (so resuming reproduces them)."""
@@ -152,7 +138,7 @@ class Split:
         idx = np.arange(len(self))
         if limit is not None and len(idx) > limit:
             idx = np.sort(np.random.default_rng(seed).choice(idx, limit, replace=False))
-        return self._actions(self.sampler.windows(idx))
+        return self.action[self.sampler.windows(idx)]
 
 
 class SequenceDataset:
@@ -169,7 +155,6 @@ class SequenceDataset:
             without cameras always do.
         aux_object: give batches the normalized object state as an auxiliary training target (module doc).
         tcp: give batches each arm's normalized TCP position from ``data/ee_pose`` as an input (module doc).
-        relative: action windows in the TCP-relative frame (needs ``tcp``; module doc).
     """
 
     def __init__(
@@ -185,7 +170,6 @@ class SequenceDataset:
         privileged: bool = False,
         aux_object: bool = False,
         tcp: bool = False,
-        relative: bool = False,
     ) -> None:
         self.path = Path(path)
         keys = _data_keys(path)
@@ -197,12 +181,10 @@ class SequenceDataset:
         state = self.buffer.require("state")[:, :n_state].astype(np.float32)
         if action.ndim != 2 or state.ndim != 2:
             raise DatasetError(f"data/action and data/state must be (N, D), got {action.shape} and {state.shape}")
-        if relative and not tcp:
-            raise DatasetError("a relative action frame is anchored at each arm's TCP position, so it needs the TCP "
-                               "input too (--tcp)")
-        self.normalizers = dict(normalizers or {"state": MinMaxNormalizer.fit(state)})
-        if not relative and "action" not in self.normalizers:
-            self.normalizers["action"] = MinMaxNormalizer.fit(action)
+        self.normalizers = dict(normalizers or {
+            "action": MinMaxNormalizer.fit(action),
+            "state": MinMaxNormalizer.fit(state),
+        })
         aux = None
         if aux_object:
             if PRIVILEGED not in self.buffer.data:
@@ -232,30 +214,13 @@ class SequenceDataset:
                 raise DatasetError(f"data/images_{cam} must be (N, H, W, 3) uint8, got {arr.shape} {arr.dtype}")
         self.image_size = next(iter(images.values())).shape[1:3] if images else (96, 96)
         self.cameras = tuple(cameras)
-        ends = self.buffer.episode_ends
-        offset = None
-        if relative:
-            space = self.buffer.attrs.get("action_space")
-            if space != "ee":
-                raise DatasetError(f"a relative action frame offsets end-effector xyz targets, but {str(path)!r} holds "
-                                   f"{space or 'unlabelled'} actions (its action_space attribute); export it with "
-                                   f"end-effector actions")
-            anchor = anchor_rows(xyz, action.shape[1])  # (N, D_a): the TCP positions [m] in the xyz columns
-            if "action" not in self.normalizers:
-                every = SequenceSampler(ends, np.arange(self.buffer.n_episodes), T_o, T_p, T_a)
-                win = every.windows(np.arange(len(every)))
-                self.normalizers["action"] = MinMaxNormalizer.fit(action[win] - anchor[win[:, T_o - 1]][:, None])
-            norm = self.normalizers["action"]
-            offset = norm.normalize(anchor) - norm.normalize(np.zeros_like(anchor))
-        self.relative = bool(relative)
-        """Whether the action windows are in the TCP-relative frame (:mod:`dfmp.train.data.action_frame`)."""
         norm_state = self.normalizers["state"].normalize(state)
         norm_action = self.normalizers["action"].normalize(action)
         train_eps, val_eps = split_episodes(self.buffer.n_episodes, val_fraction, seed)
+        ends = self.buffer.episode_ends
 
         def split(eps: np.ndarray) -> Split:
-            return Split(SequenceSampler(ends, eps, T_o, T_p, T_a), norm_state, norm_action, images, T_o, aux, ee,
-                         offset)
+            return Split(SequenceSampler(ends, eps, T_o, T_p, T_a), norm_state, norm_action, images, T_o, aux, ee)
 
         self.train, self.val = split(train_eps), split(val_eps)
         if len(self.train) == 0:
