@@ -3,7 +3,7 @@
 A camera policy has to read the block's position off its images before anything else. This bench
 isolates that: ``N`` reset scenes of ``pick_place`` on the sim UR5 (block uniform on the table, arm
 at home), rendered at the ``vision_cpu`` size from each camera; the ``vision_cpu`` encoder (small CNN +
-spatial softmax, random crop) plus a linear head is trained to regress the block's table xy, and the
+spatial softmax, random crop) plus a linear head is trained (the trainer's AdamW) to regress the block's table xy, and the
 held-out error [cm] is reported after a few steps and at the end, beside the error of guessing the mean.
 A camera whose error stays at the mean for hundreds of steps will not train a camera policy on a CPU
 (the old front view, 1.35 m away with the block ~2 px, did not start learning before ~300 steps).
@@ -31,6 +31,7 @@ def probe(camera: str, steps: int, size: tuple[int, int], every: int = 100, seed
     from dfmp.sim.tasks import make_task
     from dfmp.train.networks.obs_encoder import make_camera_encoder
     from dfmp.train.presets import get_preset
+    from dfmp.train.trainer import make_optimizer
 
     p = get_preset("vision_cpu")
     n = N_TRAIN + N_TEST
@@ -47,7 +48,7 @@ def probe(camera: str, steps: int, size: tuple[int, int], every: int = 100, seed
     torch.manual_seed(seed)
     enc = make_camera_encoder(size, {"backbone": p.backbone, "cnn_width": p.cnn_width, "crop_ratio": p.crop_ratio})
     head = torch.nn.Linear(enc.out_dim, 2)
-    opt = torch.optim.AdamW([*enc.parameters(), *head.parameters()], lr=p.lr, weight_decay=p.weight_decay)
+    opt = make_optimizer([*enc.parameters(), *head.parameters()], p.lr, p.weight_decay, torch.device("cpu"))
     gen = torch.Generator().manual_seed(seed)
     err: list[tuple[int, float]] = []
     t0 = time.perf_counter()
