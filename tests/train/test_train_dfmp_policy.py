@@ -492,3 +492,38 @@ def test_decode_smooth_low_passes_the_decoded_draw_and_nothing_else():
 def test_decode_smooth_must_be_a_finite_sigma(bad):
     with pytest.raises(TrainError, match="decode_smooth is a Gaussian's σ in chunk steps, a finite number >= 0"):
         small_policy(decode_smooth=bad)
+
+
+def test_held_dims_get_no_tokens_and_come_back_at_their_training_mean(tmp_path):
+    """``held_dims``: those action dimensions are left out of the tokens (tokenizer, network input, logits) and every
+    chunk holds them at their mean over the fitted chunks; the others train, sample and continue plans as before."""
+    data = chunks(64, dim=4)
+    data[..., 1] = 0.3 + 0.01 * data[..., 1]  # a dimension the demonstrations barely move
+    policy = small_policy(action_dim=4, held_dims=[1]).eval()
+    policy.fit(data)
+    assert policy.tokenizer.action_dim == 3 and policy.num_tokens == 8 * 3
+    np.testing.assert_allclose(float(policy.held_value), data[..., 1].mean(), atol=1e-6)
+    loss = policy.compute_loss({"state": torch.randn(8, 1, 2)}, torch.from_numpy(data[:8]))
+    assert torch.isfinite(loss)
+    obs = {"state": torch.randn(3, 1, 2)}
+    out = policy.predict_normalized(obs, generator=torch.Generator().manual_seed(0))
+    assert out.shape == (3, 8, 4)
+    # the held dimension at its mean (up to decode_smooth's float rounding), the others drawn
+    torch.testing.assert_close(out[..., 1], torch.full((3, 8), float(data[..., 1].mean())), atol=1e-5, rtol=0)
+    assert out[..., [0, 2, 3]].std() > 0.05
+    tokens, mask = policy.prefix_from_actions(torch.from_numpy(data[:3]), known_steps=2)
+    assert tokens.shape == (3, 24) and int(mask.sum()) == 3 * 2 * 3
+    assert torch.equal(tokens, policy.tokenizer.encode(torch.from_numpy(data[:3][..., [0, 2, 3]])))  # the kept dims' tokens
+    drawn = policy.sample_tokens(policy.obs_encoder(obs), torch.Generator().manual_seed(1), steps=5, prefix=(tokens, mask))
+    assert torch.equal(drawn[mask], tokens[mask])
+    path = tmp_path / "model.safetensors"  # the mean travels with the weights
+    save_file({k: v.contiguous() for k, v in policy.state_dict().items()}, str(path))
+    fresh = make_policy("dfmp", policy.shapes, policy.checkpoint_config()).eval()
+    fresh.load_state_dict(load_file(str(path)))
+    assert torch.equal(fresh.predict_normalized(obs, generator=torch.Generator().manual_seed(0)), out)
+
+
+@pytest.mark.parametrize("bad", [[4], [1, 1], [0, 1, 2, 3], [-1], "1", [True], [1.5]])
+def test_held_dims_must_be_distinct_dimensions_that_leave_some_tokenized(bad):
+    with pytest.raises(TrainError, match="held_dims"):
+        small_policy(action_dim=4, held_dims=bad)

@@ -31,6 +31,7 @@ DEFAULTS: dict = {
     "min_p": 0.1,
     "decode_smooth": 1.5,
     "choice_temperature": 1.0,
+    "held_dims": [],
 }
 
 SAMPLING_KEYS: frozenset[str] = frozenset({

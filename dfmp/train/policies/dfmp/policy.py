@@ -59,6 +59,10 @@ Config keys (all optional; unknown keys are refused):
     :func:`~dfmp.train.policies.dfmp.smoothing.gaussian_in_time`: the row-to-row noise of independent draws removed),
     ``prefix_sigma`` (0.05, normalized action units: how closely a draw of a tokenizer without per-step tokens, dct,
     is steered to match the plan's executed steps, :meth:`~dfmp.train.tokenizers.Tokenizer.prefix_guidance`),
+    ``held_dims`` ([]: every action dimension is tokenized; a list of indices of D_a: these dimensions get no tokens
+    and every chunk holds them at their training mean, for dimensions the demonstrations barely move, e.g. an
+    end-effector action's quaternions on cup_stack, ranges 1e-4 to 0.054, 8 of 16 tokens per row: the tokenizer, the
+    network's input and its logits then cover the other dimensions only),
     ``unet``, ``obs_encoder``. The sampling keys only change inference and may be overridden there.
 """
 
@@ -113,6 +117,17 @@ def consensus_mean(chunks: Tensor, keep: int) -> Tensor:
     return chunks[torch.arange(b)[:, None], near].mean(1)
 
 
+def check_held_dims(held, action_dim: int) -> tuple[int, ...]:
+    """``held_dims`` as a sorted tuple of distinct action dimensions, leaving at least one tokenized; else TrainError."""
+    if isinstance(held, str | bytes) or not all(isinstance(d, int) and not isinstance(d, bool) for d in held):
+        raise TrainError(f"dfmp held_dims is a list of action dimensions (whole numbers), got {held!r}")
+    out = tuple(sorted(set(held)))
+    if len(out) != len(held) or any(not 0 <= d < action_dim for d in out) or len(out) >= action_dim:
+        raise TrainError(f"dfmp held_dims must be distinct dimensions of the {action_dim}-D action, in [0, {action_dim}), "
+                         f"leaving at least one tokenized; got {list(held)}")
+    return out
+
+
 def step_groups(tokenizer: Tokenizer) -> int | None:
     """G when the tokenizer's K tokens are G per position of T_p, position-major (token k sits at position
     k // G: the step it describes for bin, its frequency for dct), else None."""
@@ -143,8 +158,15 @@ class DFMPPolicy(Policy):
         super().__init__(shapes, {**DEFAULTS, **config})
         self.check_config(self.config)
         cfg = self.config
+        held = check_held_dims(cfg["held_dims"], shapes.action_dim)
+        self.held = held
+        """Action dimensions held at their training mean (``held_dims``), not tokenized."""
+        self.register_buffer("kept", torch.tensor([d for d in range(shapes.action_dim) if d not in held]),
+                             persistent=False)
+        if held:
+            self.register_buffer("held_value", torch.zeros(len(held)))  # normalized units; set by fit, saved
         self.tokenizer: Tokenizer = make_tokenizer(
-            cfg["tokenizer"], int(cfg["vocab_size"]), shapes.action_dim, shapes.T_p, **dict(cfg["tokenizer_options"])
+            cfg["tokenizer"], int(cfg["vocab_size"]), len(self.kept), shapes.T_p, **dict(cfg["tokenizer_options"])
         )
         self.vocab_size = self.tokenizer.vocab_size
         self.num_tokens = self.tokenizer.num_tokens
@@ -270,8 +292,24 @@ class DFMPPolicy(Policy):
 
     # --- training ------------------------------------------------------------------------------
     def fit(self, actions: np.ndarray) -> None:
-        """Fit the tokenizer on normalized action chunks (N, T_p, D_a)."""
-        self.tokenizer.fit(actions)
+        """Fit the tokenizer on normalized action chunks (N, T_p, D_a) (and the held dimensions' means)."""
+        a = torch.as_tensor(np.asarray(actions, dtype=np.float32))
+        self.tokenizer.fit(a[..., self.kept.cpu()])
+        if self.held:
+            self.held_value.copy_(a[..., list(self.held)].reshape(-1, len(self.held)).mean(0))
+
+    def _tokenized(self, action: Tensor) -> Tensor:
+        """(..., D_a) -> (..., D_a - len(held_dims)): the dimensions that have tokens."""
+        return action if not self.held else action.index_select(-1, self.kept.to(action.device))
+
+    def _with_held(self, kept: Tensor) -> Tensor:
+        """(B, T_p, D_a - len(held_dims)) decoded actions -> (B, T_p, D_a), the held dimensions at their mean."""
+        if not self.held:
+            return kept
+        out = kept.new_empty((*kept.shape[:-1], self.shapes.action_dim))
+        out[..., self.kept.to(kept.device)] = kept
+        out[..., list(self.held)] = self.held_value.to(kept.dtype)
+        return out
 
     def posterior_logits(self, x_t: Tensor, t: Tensor, cond, table: TokenInputTable | None = None) -> Tensor:
         """Logits (B, K, V) of p_{1|t}(. | x_t) for tokens x_t (B, K), t (B,), cond (B, cond_dim) or its cache.
@@ -308,6 +346,7 @@ class DFMPPolicy(Policy):
 
     def loss(self, cond: Tensor, action: Tensor) -> Tensor:
         """Scalar DFMP loss for cond (B, cond_dim) and normalized action (B, T_p, D_a)."""
+        action = self._tokenized(action)
         x1 = self.tokenizer.encode(action)
         b = x1.shape[0]
         t = flow.sample_time(b, float(self.config["eps"]), device=x1.device)
@@ -395,7 +434,7 @@ class DFMPPolicy(Policy):
     def _draw_chunks(self, cond: Tensor, generator, steps, prefix, temperature, last_argmax) -> Tensor:
         """Sampled tokens decoded to normalized actions (B, T_p, D_a), through ``decode_window``, then low-passed in
         time by ``decode_smooth``."""
-        return gaussian_in_time(self._decode_draw(cond, generator, steps, prefix, temperature, last_argmax),
+        return gaussian_in_time(self._with_held(self._decode_draw(cond, generator, steps, prefix, temperature, last_argmax)),
                                 float(self.config["decode_smooth"]))
 
     def _decode_draw(self, cond: Tensor, generator, steps, prefix, temperature, last_argmax) -> Tensor:
@@ -446,6 +485,7 @@ class DFMPPolicy(Policy):
         """
         if not 0 <= known_steps <= self.shapes.T_p:
             raise TrainError(f"known_steps must lie in [0, {self.shapes.T_p}], got {known_steps}")
+        actions = self._tokenized(actions)
         if self.prefix_mode == "guide":
             known = (torch.arange(self.shapes.T_p, device=actions.device) < known_steps).expand(actions.shape[0], -1)
             return actions.float(), known
